@@ -1,0 +1,44 @@
+"""The ``dvlo4d`` command.
+
+Sub-commands live in :mod:`dvlo4d.commands`, one module each, exposing
+``register(subparsers)``; they are discovered here so that adding a command touches one file.
+Heavy imports (torch, Lightning) happen inside each command's handler, so ``--help`` is fast.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import pkgutil
+import sys
+
+from dvlo4d import __version__, commands
+from dvlo4d.errors import DVLO4DError
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="dvlo4d",
+        description="DVLO4D deep visual-LiDAR odometry: data, training, evaluation, benchmarks.",
+    )
+    parser.add_argument("--version", action="version", version=f"dvlo4d {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
+        importlib.import_module(f"{commands.__name__}.{info.name}").register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    try:
+        return int(args.func(args) or 0)
+    except DVLO4DError as exc:
+        print(f"dvlo4d {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Sub-commands of ``dvlo4d``: one module each, with ``register(subparsers)``."""

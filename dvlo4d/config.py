@@ -1,0 +1,152 @@
+"""The typed configuration: one dataclass schema, YAML files and ``key=value`` overrides.
+
+Composition order (later wins): the schema's defaults, the YAML chain of the experiment file
+(a file may name a parent with ``extends: other.yaml``, relative to itself), then dotted
+overrides from the command line. An unknown key or a value of the wrong type raises
+:class:`dvlo4d.errors.ConfigError` naming the key.
+
+Each section's schema lives beside the code it configures (``dvlo4d/data/config.py``,
+``dvlo4d/model/config.py``); this module composes them with the training sections.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from dvlo4d.data.config import DataConfig
+from dvlo4d.errors import ConfigError
+from dvlo4d.model.config import ModelConfig
+
+
+@dataclass
+class LossConfig:
+    """Collective Average Loss (Eq. 9-11)."""
+
+    # alpha per level, coarsest (l3) to finest (l0). The paper prints 1.6, 0.8, 0.4, 0.8; every
+    # IRMVLab code base (EfficientLO-Net, PWCLO-Net, DVLO) uses 0.2 for the finest level, so the
+    # paper's last value is probably a typo. We keep the paper's value (network_anchors.md 1.11).
+    alpha: list[float] = field(default_factory=lambda: [1.6, 0.8, 0.4, 0.8])
+    beta: float = 0.8  # weight of the refined (TIU update) loss L_re, Eq. 10
+    k_t_init: float = 0.0  # learnable translation weight of Eq. 9
+    k_q_init: float = -2.5  # learnable rotation weight of Eq. 9
+
+
+@dataclass
+class OptimConfig:
+    """Adam with the paper's step decay (Section IV-B)."""
+
+    lr: float = 1e-3
+    betas: list[float] = field(default_factory=lambda: [0.9, 0.999])
+    eps: float = 1e-8
+    weight_decay: float = 1e-4  # EfficientLO-Net/DVLO code; the paper is silent
+    decay_every_epochs: int = 13
+    decay_factor: float = 0.7  # EfficientLO-Net StepLR gamma; the paper says "exponential decay"
+    min_lr: float = 1e-5
+    grad_clip_norm: float = 0.0  # 0 disables clipping
+    offset_lr_mult: float = 0.1  # SQF sampling-offset layers (Deformable DETR lr_linear_proj_mult)
+
+
+@dataclass
+class TrainerConfig:
+    """What is passed to ``lightning.Trainer`` (plus a few run-level knobs)."""
+
+    max_epochs: int = 300
+    accelerator: str = "auto"
+    devices: Any = "auto"
+    num_nodes: int = 1
+    strategy: str = "auto"
+    precision: str = "32-true"
+    deterministic: bool = False
+    log_every_n_steps: int = 10
+    check_val_every_n_epoch: int = 1
+    limit_train_batches: float = 1.0
+    limit_val_batches: float = 1.0
+    checkpoint_every_n_steps: int = 500
+    save_top_k: int = 3
+    early_stopping_patience: int = 0  # epochs without val/t_rel_mean improvement; 0 disables
+    max_nonfinite_steps: int = 100  # stop after this many skipped NaN/Inf steps; 0 = never stop
+
+
+@dataclass
+class RunConfig:
+    name: str = "dvlo4d"
+    root: str = "runs"
+    seed: int = 42
+    ckpt_path: str | None = None  # "last" resumes runs/<name>/checkpoints/last.ckpt
+
+
+@dataclass
+class Config:
+    run: RunConfig = field(default_factory=RunConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    trainer: TrainerConfig = field(default_factory=TrainerConfig)
+
+
+def _yaml_chain(path: Path, seen: tuple[Path, ...] = ()) -> list[DictConfig]:
+    """The YAML of ``path`` after those it ``extends`` (parents first)."""
+    path = path.resolve()
+    if path in seen:
+        raise ConfigError(f"{path}: 'extends' cycle through {', '.join(map(str, seen))}")
+    if not path.is_file():
+        raise ConfigError(f"{path}: config file not found")
+    try:
+        node = OmegaConf.load(path)
+    except Exception as exc:  # yaml errors come in several types
+        raise ConfigError(f"{path}: not valid YAML ({exc})") from None
+    parent = node.pop("extends", None)
+    chain = _yaml_chain(path.parent / parent, (*seen, path)) if parent else []
+    return [*chain, node]
+
+
+def _merge(base: DictConfig, other: Any, source: str) -> DictConfig:
+    try:
+        return OmegaConf.merge(base, other)
+    except OmegaConfBaseException as exc:
+        key = getattr(exc, "full_key", None) or ""
+        reason = str(getattr(exc, "msg", exc)).splitlines()[0]
+        raise ConfigError(f"{source}: bad config key '{key}': {reason}") from None
+
+
+def load_config(path: str | os.PathLike | None = None, overrides: list[str] | None = None) -> DictConfig:
+    """Compose the schema, the YAML chain of ``path`` and ``key=value`` overrides."""
+    cfg = OmegaConf.structured(Config)
+    if path is not None:
+        for node in _yaml_chain(Path(path)):
+            cfg = _merge(cfg, node, str(path))
+    if overrides:
+        bad = [o for o in overrides if "=" not in o]
+        if bad:
+            raise ConfigError(f"overrides must be key=value, got {bad}")
+        cfg = _merge(cfg, OmegaConf.from_dotlist(list(overrides)), "command line")
+    OmegaConf.resolve(cfg)
+    OmegaConf.set_readonly(cfg, True)
+    return cfg
+
+
+def to_dict(cfg: DictConfig) -> dict[str, Any]:
+    """Plain, resolved dict (for checkpoints and ``save_hyperparameters``)."""
+    return OmegaConf.to_container(cfg, resolve=True)  # type: ignore[return-value]
+
+
+def from_dict(d: dict[str, Any]) -> DictConfig:
+    """Re-validate a plain dict (e.g. from a checkpoint) against the schema."""
+    cfg = _merge(OmegaConf.structured(Config), d, "checkpoint config")
+    OmegaConf.set_readonly(cfg, True)
+    return cfg
+
+
+def save_config(cfg: DictConfig, path: str | os.PathLike) -> None:
+    """Write the resolved config as YAML (atomically)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(OmegaConf.to_yaml(cfg, resolve=True))
+    os.replace(tmp, path)

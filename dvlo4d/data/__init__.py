@@ -1,0 +1,1 @@
+"""Datasets: KITTI odometry layout, the synthetic world, clip shards and the datamodule."""

@@ -1,0 +1,30 @@
+"""Schema of the ``data`` config section (shards, clips, transforms, loaders)."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass
+class DataConfig:
+    # where the shards are (written by `dvlo4d shards`)
+    train_shards: str = "shards/kitti_train"
+    val_shards: str = "shards/kitti_val"
+    train_sequences: list[str] = field(default_factory=lambda: [f"{i:02d}" for i in range(7)])
+    val_sequences: list[str] = field(default_factory=lambda: ["07", "08", "09", "10"])
+    clip_len: int = 60  # T_C: frame pairs per training clip (Section IV-B)
+    sub_clip_len: int = 3  # T_s: frames per sub-clip of the Collective Average Loss
+    batch_size: int = 8  # clips per batch, per rank
+    num_workers: int = 4
+    # cylindrical grid (EfficientLO-Net; DESIGN.md section 2)
+    grid_h: int = 64
+    grid_w: int = 1800
+    fov_up_deg: float = 2.0
+    fov_down_deg: float = -24.8
+    crop_radius: float = 30.0  # horizontal range crop [m] (EfficientLO-Net PyTorch)
+    # image_2 zero-padded (never resized) to this size, DVLO: 384 x 1296
+    image_h: int = 384
+    image_w: int = 1296
+    # robustness settings of Table V
+    frame_step: int = 1  # 2 = the paper's 5 Hz setting (pairs t-2 -> t)
+    lidar_noise_sigma: float = 0.0  # Gaussian noise [m] added to every LiDAR coordinate
+    augment: bool = True  # EfficientLO-Net augmentation of one frame per pair (training only)

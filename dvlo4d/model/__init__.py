@@ -1,0 +1,1 @@
+"""The DVLO4D network (Section III of the paper)."""

@@ -1,0 +1,4 @@
+#!/usr/bin/env bash
+# Run the whole test suite in the project's own virtual environment (created on first use).
+source "$(dirname "$0")/scripts/env.sh" "synth,dev"
+exec python -m pytest "$@"
