@@ -1,0 +1,124 @@
+"""Checkpointing that survives pre-emption, full disks and DDP.
+
+* :class:`AtomicCheckpointIO` writes every checkpoint to a temporary file in the target folder,
+  fsyncs it and renames it over the target, so a reader never sees half a checkpoint; a failed
+  write (full disk, I/O error) keeps the previous file, warns, counts and lets training go on.
+* :class:`LastCheckpoint` writes ``last.ckpt`` every N training batches (a batch = B whole clips,
+  so checkpoints fall on clip boundaries and the memory banks are empty there), at every epoch
+  end and when training ends.
+* :class:`PreemptionHandler` turns SIGUSR2/SIGTERM into a flag (never saves inside the signal
+  handler: framework_pitfalls.md 7.2). At the next batch boundary all ranks reduce the flag,
+  save ``last.ckpt`` together, rank 0 asks SLURM to requeue the job, and training stops.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import signal
+import subprocess
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import torch
+from lightning.fabric.utilities.types import _PATH
+from lightning.pytorch.plugins.io import TorchCheckpointIO
+
+log = logging.getLogger(__name__)
+
+
+class AtomicCheckpointIO(TorchCheckpointIO):
+    """``torch.save`` to a temporary file, fsync, then ``os.replace`` onto the target."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.failed_saves = 0
+
+    def save_checkpoint(self, checkpoint: dict[str, Any], path: _PATH, storage_options: Any | None = None) -> None:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                torch.save(checkpoint, f)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except OSError as exc:
+            self.failed_saves += 1
+            Path(tmp).unlink(missing_ok=True)
+            log.error("checkpoint write to %s failed (%s); the previous file is kept (%d failed saves)",
+                      path, exc, self.failed_saves)
+
+
+class LastCheckpoint(L.Callback):
+    """Write ``dirpath/last.ckpt`` every ``every_n_batches`` training batches, at epoch ends and
+    at the end of training (all ranks call ``save_checkpoint``; only rank 0 writes)."""
+
+    def __init__(self, dirpath: str | os.PathLike, every_n_batches: int = 0):
+        self.path = Path(dirpath) / "last.ckpt"
+        self.every_n_batches = every_n_batches
+        self.frozen = False  # set after a pre-emption save: later hooks must not overwrite it
+        self._batches = 0
+
+    def save(self, trainer: L.Trainer) -> None:
+        if not self.frozen:
+            trainer.save_checkpoint(self.path)
+
+    def on_train_batch_end(self, trainer: L.Trainer, *args: Any) -> None:
+        self._batches += 1
+        if self.every_n_batches > 0 and self._batches % self.every_n_batches == 0:
+            self.save(trainer)
+
+    def on_train_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        self.save(trainer)
+
+
+class PreemptionHandler(L.Callback):
+    """Flag-then-save pre-emption (framework_pitfalls.md 7.3, "hardened")."""
+
+    def __init__(self, last: LastCheckpoint, signals: tuple[int, ...] = (signal.SIGUSR2, signal.SIGTERM),
+                 requeue: bool | None = None):
+        self.last = last
+        self.signals = signals
+        self.requeue = ("SLURM_JOB_ID" in os.environ) if requeue is None else requeue
+        self.requested = False
+        self._previous: dict[int, Any] = {}
+
+    def request(self, *_: Any) -> None:
+        """Signal handler body (also callable directly): only sets a flag."""
+        self.requested = True
+
+    def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
+        if stage != "fit":
+            return
+        for sig in self.signals:
+            try:
+                self._previous[sig] = signal.signal(sig, self.request)
+            except ValueError:  # not the main thread (e.g. some notebook runners): no handler
+                log.warning("cannot install a handler for signal %s outside the main thread", sig)
+
+    def teardown(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
+        for sig, previous in self._previous.items():
+            signal.signal(sig, previous)
+        self._previous.clear()
+
+    def on_train_batch_end(self, trainer: L.Trainer, *args: Any) -> None:
+        # every rank takes part in the reduction, so every rank saves and stops at the same batch
+        if not trainer.strategy.reduce_boolean_decision(self.requested, all=False):
+            return
+        log.warning("pre-emption requested: saving %s and stopping", self.last.path)
+        self.last.save(trainer)
+        # a save at the (early) epoch end would mark the interrupted epoch as finished
+        self.last.frozen = True
+        trainer.should_stop = True
+        if self.requeue and trainer.is_global_zero:
+            job = os.environ.get("SLURM_ARRAY_JOB_ID")
+            job = f"{job}_{os.environ['SLURM_ARRAY_TASK_ID']}" if job else os.environ.get("SLURM_JOB_ID")
+            if job and shutil.which("scontrol"):
+                result = subprocess.run(["scontrol", "requeue", job], capture_output=True, text=True)
+                log.warning("scontrol requeue %s: %s", job, result.returncode == 0 and "ok" or result.stderr)
+            else:
+                log.error("cannot requeue: no SLURM job id or no scontrol on PATH")

@@ -1,0 +1,225 @@
+"""The LightningModule: Temporal Clip Training with the Collective Average Loss (Section III-E).
+
+A training batch is B whole clips of T frame pairs (docs/INTERFACES.md). ``training_step`` walks
+the clip's sub-clips of T_s pairs in order. The memory banks are a local variable: empty at the
+clip's first frame, carried across sub-clips and detached between them (truncated BPTT); one
+optimizer step per sub-clip on the Collective Average Loss (manual optimization). Nothing crosses
+batches, so DDP and resume stay clean (framework_pitfalls.md 3.4).
+
+Randomness of the model (dropout, random-K grouping) comes from the global torch RNG, which is
+re-seeded at every training step from (seed, global step, rank): a resumed run draws exactly what
+the uninterrupted run drew, whatever else touched the RNG in between.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from typing import Any
+
+import lightning as L
+import numpy as np
+import torch
+from omegaconf import DictConfig
+
+from dvlo4d.config import from_dict, to_dict
+from dvlo4d.geometry import qt_to_matrix
+from dvlo4d.losses import FrameLosses, PoseLoss, collective_average_loss, frame_loss
+from dvlo4d.model.dvlo4d import DVLO4D
+
+log = logging.getLogger(__name__)
+
+FRAME_KEYS = ("grids", "images", "lidar_to_image")
+
+
+def step_seed(seed: int, step: int, rank: int) -> int:
+    """A 63-bit seed, a pure function of (seed, step, rank)."""
+    return int(np.random.SeedSequence([seed, step, rank]).generate_state(2, np.uint64)[0] >> np.uint64(1))
+
+
+def predicted_pose(out: Any) -> torch.Tensor:
+    """The network's final estimate (q^re, t^re) as (B, 4, 4)."""
+    return qt_to_matrix(out.q_re, out.t_re)
+
+
+class DVLO4DModule(L.LightningModule):
+    """DVLO4D + Collective Average Loss. ``config`` is the full resolved config (dict or DictConfig)."""
+
+    def __init__(self, config: dict[str, Any] | DictConfig):
+        super().__init__()
+        cfg = from_dict(config if isinstance(config, dict) else to_dict(config))
+        # plain containers only: OmegaConf objects break torch>=2.6 weights_only loading
+        self.save_hyperparameters({"config": to_dict(cfg)})
+        self.cfg = cfg
+        self.net = DVLO4D(cfg.model)
+        self.pose_loss = PoseLoss(cfg.loss.k_t_init, cfg.loss.k_q_init)
+        self.automatic_optimization = False
+        self.nonfinite_steps = 0
+        self._val_memory = None
+        self._val_metric = None  # created lazily on the module's device
+
+    # ------------------------------------------------------------------ optimisation
+
+    def configure_optimizers(self) -> dict[str, Any]:
+        o = self.cfg.optim
+        offsets = [p for n, p in self.named_parameters() if "sampling_offsets" in n]
+        offset_ids = {id(p) for p in offsets}
+        rest = [p for p in self.parameters() if id(p) not in offset_ids]
+        groups = [{"params": rest, "lr": o.lr}]
+        if offsets:  # Deformable DETR trains its offset projections at 0.1x the lr (anchors 5.1)
+            groups.append({"params": offsets, "lr": o.lr * o.offset_lr_mult})
+        opt = torch.optim.Adam(groups, lr=o.lr, betas=tuple(o.betas), eps=o.eps, weight_decay=o.weight_decay)
+        floor = o.min_lr / o.lr
+
+        def decay(epoch: int) -> float:
+            # "exponential decay every 13 epochs until it reached 0.00001" (Section IV-B):
+            # StepLR(13, 0.7) clipped at 1e-5 as in EfficientLO-Net's train.py
+            return max(o.decay_factor ** (epoch // o.decay_every_epochs), floor)
+
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, decay)
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "epoch"}}
+
+    def on_train_epoch_end(self) -> None:
+        self.lr_schedulers().step()  # manual optimization: Lightning does not step it
+
+    # ------------------------------------------------------------------ clip walking
+
+    def _pair_inputs(self, batch: dict[str, Any], i: int) -> tuple[torch.Tensor, ...]:
+        """Network inputs of pair i (frames i -> i+1) of every clip of the batch."""
+        g, im, l2i = (batch[k] for k in FRAME_KEYS)
+        return g[:, i], g[:, i + 1], im[:, i], im[:, i + 1], l2i[:, i], l2i[:, i + 1], batch["image_size"]
+
+    def _frame_losses(self, out: Any, rel_pose: torch.Tensor) -> FrameLosses:
+        use_re = self.cfg.model.use_tiu
+        return frame_loss(self.pose_loss, rel_pose, out.q, out.t, out.q_re if use_re else None,
+                          out.t_re if use_re else None, list(self.cfg.loss.alpha), self.cfg.loss.beta)
+
+    def run_sub_clip(self, batch: dict[str, Any], start: int, stop: int, memory: Any):
+        """Forward pairs ``start..stop-1``; returns (CAL loss, per-frame losses, memory)."""
+        frames = []
+        for i in range(start, stop):
+            out = self.net(*self._pair_inputs(batch, i), memory)
+            frames.append(self._frame_losses(out, batch["rel_poses"][:, i]))
+            memory = out.memory
+        return collective_average_loss(frames), frames, memory
+
+    def training_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+        torch.manual_seed(step_seed(self.cfg.run.seed, self.global_step, self.global_rank))
+        opt = self.optimizers()
+        t0 = time.perf_counter()
+        rel = batch["rel_poses"]
+        B, T = rel.shape[:2]
+        T_s = int(batch.get("sub_clip_len", self.cfg.data.sub_clip_len))
+        memory = self.net.init_memory(B, rel.device)  # reset: every clip starts at its first frame
+        logs: list[dict[str, float]] = []
+        for start in range(0, T, T_s):
+            loss, frames, memory = self.run_sub_clip(batch, start, min(start + T_s, T), memory)
+            memory = memory.detach()  # truncated BPTT: no gradient into the previous sub-clip
+            if not torch.isfinite(loss):
+                self._skip_nonfinite("loss", batch)
+                continue
+            opt.zero_grad(set_to_none=True)
+            self.manual_backward(loss)
+            grad_norm = self._grad_norm()
+            if not torch.isfinite(grad_norm) and not self._has_grad_scaler():
+                opt.zero_grad(set_to_none=True)
+                self._skip_nonfinite("gradient", batch)
+                continue
+            if self.cfg.optim.grad_clip_norm > 0:
+                self.clip_gradients(opt, gradient_clip_val=self.cfg.optim.grad_clip_norm, gradient_clip_algorithm="norm")
+            opt.step()
+            logs.append(self._sub_clip_log(loss, frames, grad_norm))
+        if logs:
+            mean = {k: float(np.mean([d[k] for d in logs])) for k in logs[0]}
+            self.log_dict({f"train/{k}": v for k, v in mean.items()}, on_step=True, on_epoch=True,
+                          batch_size=B, sync_dist=True)
+        self.log("train/lr", opt.param_groups[0]["lr"], on_step=True, on_epoch=False, batch_size=B)
+        self.log("train/pairs_per_s", B * T / (time.perf_counter() - t0), on_step=True, on_epoch=False, batch_size=B)
+        self.log("train/nonfinite_steps", float(self.nonfinite_steps), on_step=True, on_epoch=False, batch_size=B)
+
+    def _sub_clip_log(self, loss: torch.Tensor, frames: list[FrameLosses], grad_norm: torch.Tensor) -> dict[str, float]:
+        out = {"loss": loss.item(), "grad_norm": grad_norm.item(),
+               "k_t": self.pose_loss.k_t.item(), "k_q": self.pose_loss.k_q.item()}
+        levels = len(frames[0].levels)
+        for j in range(levels):  # level names l3 (coarsest) .. l0 (finest), as in the paper
+            out[f"loss_l{levels - 1 - j}"] = float(np.mean([f.levels[j].item() for f in frames]))
+        if frames[0].refined is not None:
+            out["loss_refined"] = float(np.mean([f.refined.item() for f in frames]))
+        return out
+
+    def _grad_norm(self) -> torch.Tensor:
+        grads = [p.grad.detach().norm() for p in self.parameters() if p.grad is not None]
+        norm = torch.stack(grads).norm() if grads else torch.zeros((), device=self.device)
+        scaler = getattr(self.trainer.precision_plugin, "scaler", None) if self._trainer else None
+        return norm / scaler.get_scale() if scaler is not None else norm
+
+    def _has_grad_scaler(self) -> bool:
+        return self._trainer is not None and getattr(self.trainer.precision_plugin, "scaler", None) is not None
+
+    def _skip_nonfinite(self, what: str, batch: dict[str, Any]) -> None:
+        """NaN/Inf guard: the step is skipped (weights untouched), counted, and after
+        ``trainer.max_nonfinite_steps`` such steps training stops with an error."""
+        self.nonfinite_steps += 1
+        log.warning("non-finite %s in a sub-clip of clips %s: step skipped (%d so far)",
+                    what, list(batch.get("keys", [])), self.nonfinite_steps)
+        limit = self.cfg.trainer.max_nonfinite_steps
+        if limit and self.nonfinite_steps >= limit:
+            raise FloatingPointError(f"{self.nonfinite_steps} non-finite training steps (limit "
+                                     f"trainer.max_nonfinite_steps={limit}); last clips {list(batch.get('keys', []))}")
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Never write a poisoned checkpoint."""
+        bad = [n for n, p in self.named_parameters() if not torch.isfinite(p).all()]
+        if bad:
+            raise FloatingPointError(f"refusing to checkpoint non-finite parameters: {bad[:5]}")
+        checkpoint["dvlo4d_nonfinite_steps"] = self.nonfinite_steps
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        self.nonfinite_steps = int(checkpoint.get("dvlo4d_nonfinite_steps", 0))
+
+    # ------------------------------------------------------------------ validation
+
+    @property
+    def val_metric(self):
+        from dvlo4d.metrics_torch import OdometryMetric
+
+        if self._val_metric is None:
+            self._val_metric = OdometryMetric().to(self.device)
+        return self._val_metric
+
+    @torch.no_grad()
+    def predict_chunk(self, batch: dict[str, Any], memory: Any) -> tuple[torch.Tensor, Any]:
+        """Relative poses (B, T, 4, 4) of every pair of a chunk, the memory carried through."""
+        poses = []
+        for i in range(batch["rel_poses"].shape[1]):
+            out = self.net(*self._pair_inputs(batch, i), memory)
+            poses.append(predicted_pose(out))
+            memory = out.memory
+        return torch.stack(poses, dim=1), memory
+
+    def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+        B = batch["rel_poses"].shape[0]
+        if batch.get("is_first_chunk", True) or self._val_memory is None:
+            self._val_memory = self.net.init_memory(B, self.device)
+        pred, self._val_memory = self.predict_chunk(batch, self._val_memory)
+        frames = batch["frame_index"][:, 1:]  # pair i ends at frame i+1
+        for b in range(B):
+            self.val_metric.update([batch["sequence"][b]] * pred.shape[1], frames[b], pred[b], batch["rel_poses"][b])
+
+    def on_validation_epoch_end(self) -> None:
+        metric = self.val_metric
+        results = metric.compute()
+        self.log_dict({f"val/{k}": float(v) for k, v in results.items()}, sync_dist=False, rank_zero_only=False)
+        if self.global_rank == 0 and not self.trainer.sanity_checking:
+            self._log_trajectories(metric)
+        metric.reset()
+        self._val_memory = None
+
+    def _log_trajectories(self, metric: Any) -> None:
+        from dvlo4d.viz import trajectory_figure
+
+        tb = next((lg for lg in self.loggers if isinstance(lg, L.pytorch.loggers.TensorBoardLogger)), None)
+        if tb is None:
+            return
+        for seq, (gt, est) in metric.trajectories().items():
+            tb.experiment.add_figure(f"val/trajectory/{seq}", trajectory_figure(gt, est, title=f"sequence {seq}"),
+                                     global_step=self.global_step)

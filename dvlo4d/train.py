@@ -1,0 +1,114 @@
+"""Building and running a training job: run directory, loggers, callbacks, Trainer, resume.
+
+The run directory is ``<run.root>/<run.name>``: a pure function of the config, so DDP children
+(which re-run the command line) and SLURM requeues land in the same folder, find ``last.ckpt``
+and append to the same TensorBoard/CSV logs.
+"""
+from __future__ import annotations
+
+import logging
+import os
+from datetime import timedelta
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
+from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
+from lightning.pytorch.plugins.environments import SLURMEnvironment
+from lightning.pytorch.strategies import DDPStrategy
+from omegaconf import DictConfig
+
+from dvlo4d.callbacks import AtomicCheckpointIO, LastCheckpoint, PreemptionHandler
+from dvlo4d.config import save_config, to_dict
+from dvlo4d.data.datamodule import ClipDataModule
+from dvlo4d.lit import DVLO4DModule
+
+log = logging.getLogger(__name__)
+
+MONITOR = "val/t_rel_mean"
+
+
+def run_dir(cfg: DictConfig) -> Path:
+    return Path(cfg.run.root) / cfg.run.name
+
+
+def resolve_ckpt_path(cfg: DictConfig) -> str | None:
+    """``run.ckpt_path``: None (fresh), ``last`` (this run's last.ckpt if it exists), or a path."""
+    ckpt = cfg.run.ckpt_path
+    if ckpt in (None, "", "none"):
+        return None
+    if ckpt == "last":
+        last = run_dir(cfg) / "checkpoints" / "last.ckpt"
+        if last.is_file():
+            return str(last)
+        log.warning("run.ckpt_path=last but %s does not exist yet: starting fresh", last)
+        return None
+    if not Path(ckpt).is_file():
+        raise FileNotFoundError(f"run.ckpt_path: {ckpt} not found")
+    return str(ckpt)
+
+
+def _strategy(cfg: DictConfig) -> Any:
+    if cfg.trainer.strategy in ("ddp", "ddp_spawn"):
+        # every parameter takes part in every step (masked empty memory), so no unused-parameter
+        # search; buffers (BatchNorm statistics) are broadcast from rank 0 as usual
+        return DDPStrategy(start_method="spawn" if cfg.trainer.strategy == "ddp_spawn" else "popen",
+                           timeout=timedelta(seconds=int(os.environ.get("DVLO4D_DDP_TIMEOUT_S", 1800))))
+    return cfg.trainer.strategy
+
+
+def build_trainer(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = None) -> L.Trainer:
+    """A Trainer with the project's loggers, checkpoints and pre-emption handling."""
+    root = run_dir(cfg)
+    ckpt_dir = root / "checkpoints"
+    t = cfg.trainer
+    last = LastCheckpoint(ckpt_dir, every_n_batches=t.checkpoint_every_n_steps)
+    callbacks: list[L.Callback] = [
+        ModelCheckpoint(dirpath=ckpt_dir, monitor=MONITOR, mode="min", save_top_k=t.save_top_k,
+                        filename="epoch{epoch:03d}-trel{val/t_rel_mean:.3f}", auto_insert_metric_name=False,
+                        save_last=False),
+        last,
+        PreemptionHandler(last),
+    ]
+    if t.early_stopping_patience > 0:
+        callbacks.append(EarlyStopping(monitor=MONITOR, mode="min", patience=t.early_stopping_patience))
+    callbacks.extend(extra_callbacks or [])
+    plugins: list[Any] = [AtomicCheckpointIO()]
+    if SLURMEnvironment.detect():
+        plugins.append(SLURMEnvironment(auto_requeue=False))  # our PreemptionHandler requeues
+    loggers = [TensorBoardLogger(save_dir=str(root), name="", version="tensorboard", default_hp_metric=False),
+               CSVLogger(save_dir=str(root), name="", version="csv")]
+    return L.Trainer(
+        default_root_dir=str(root),
+        max_epochs=t.max_epochs,
+        accelerator=t.accelerator,
+        devices=t.devices,
+        num_nodes=t.num_nodes,
+        strategy=_strategy(cfg),
+        precision=t.precision,
+        deterministic=t.deterministic,
+        log_every_n_steps=t.log_every_n_steps,
+        check_val_every_n_epoch=t.check_val_every_n_epoch,
+        limit_train_batches=t.limit_train_batches,
+        limit_val_batches=t.limit_val_batches,
+        num_sanity_val_steps=0,
+        logger=loggers,
+        callbacks=callbacks,
+        plugins=plugins,
+        use_distributed_sampler=False,  # the ClipDataModule splits clips by rank itself
+        enable_model_summary=False,
+    )
+
+
+def fit(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = None) -> tuple[L.Trainer, DVLO4DModule]:
+    """Train per ``cfg``; resumes when ``run.ckpt_path`` says so."""
+    L.seed_everything(cfg.run.seed, workers=True)
+    root = run_dir(cfg)
+    trainer = build_trainer(cfg, extra_callbacks)
+    if trainer.is_global_zero:
+        save_config(cfg, root / "config.yaml")
+    module = DVLO4DModule(to_dict(cfg))
+    datamodule = ClipDataModule(cfg.data, seed=cfg.run.seed)
+    trainer.fit(module, datamodule=datamodule, ckpt_path=resolve_ckpt_path(cfg), weights_only=False)
+    return trainer, module
