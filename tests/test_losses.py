@@ -43,8 +43,8 @@ def test_collective_average_loss_matches_direct_computation():
         per_frame = sum(a * direct_level_loss(q_gt, t_gt, q, t, k_t, k_q) for a, q, t in zip(alpha, qs, ts))
         per_frame += beta * direct_level_loss(q_gt, t_gt, q_re, t_re, k_t, k_q)
         expected += per_frame / T_s
-        assert math.isclose(f.levels[2].item(), direct_level_loss(q_gt, t_gt, qs[2], ts[2], k_t, k_q), rel_tol=1e-9)
-    assert math.isclose(collective_average_loss(frames).item(), expected, rel_tol=1e-9)
+        assert math.isclose(f.levels[2].item(), direct_level_loss(q_gt, t_gt, qs[2], ts[2], k_t, k_q), rel_tol=1e-6)  # exp(-k) is float32
+    assert math.isclose(collective_average_loss(frames).item(), expected, rel_tol=1e-6)  # exp(-k) is float32
 
 
 def test_k_t_k_q_are_learnable_and_initialised_from_the_paper():

@@ -1,15 +1,166 @@
-"""Schema of the ``model`` config section. Defaults are the paper size (Section IV-B)."""
+"""Schema of the ``model`` config section. Defaults are the paper size (Section IV-B).
+
+Per-level lists run from the finest level l0 to the coarsest l(L-1), as in EfficientLO-Net's
+code; the network's pose outputs run the other way (coarsest first, INTERFACES.md). Where a value
+is marked [paper] it is printed in the DVLO4D paper; [ELO] is EfficientLO-Net's PyTorch code
+(network_anchors.md section 1), [DVLO] the DVLO code (section 3), [DETR] Deformable DETR
+(section 5.1) and [ours] is a choice the paper and the references leave open.
+"""
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
+from typing import Any, Mapping
 
 
 @dataclass
 class ModelConfig:
-    # point encoder: strides of each level vs the previous one on the 64 x 1800 grid
+    """Every hyper-parameter of :class:`dvlo4d.model.dvlo4d.DVLO4D`.
+
+    Point encoder (Section III-A, [ELO] 1.5 and 1.7):
+        strides: stride (rows, cols) of each level vs the previous one; 64 x 1800 ->
+            16x225, 8x113, 4x57, 4x29 = 3600/904/228/116 queries [paper, ELO].
+        channels: output channels of each level's set conv [ELO] (= the last MLP width).
+        sa_hidden: hidden MLP widths of each set conv before ``channels`` [ELO].
+        sa_windows: grouping window (rows, cols) on the finer grid per level [ELO].
+        sa_k: neighbours per query (random-K inside window and radius) [ELO].
+        sa_radius: neighbour radius in metres [ELO PyTorch; TF uses 0.5 at l0].
+        wrap_azimuth: windows wrap around in azimuth. [ELO] wraps only its random-K grouping;
+            we wrap every window on the cylinder (the seam is an artefact of the projection).
+        fov_up_deg, fov_down_deg: vertical FOV of the input grid, used to re-project warped
+            points; keep equal to ``data.fov_up_deg`` / ``data.fov_down_deg`` [ELO].
+
+    Image encoder (Section III-A, [DVLO] 3.3):
+        image_channels: channels of the four image levels [DVLO].
+        image_strides: (first, second) conv stride of each block; (2, 3) then (1, 2) turns
+            384 x 1296 into 64x216, 32x108, 16x54, 8x27 [DVLO].
+
+    Sparse Query Fusion (Section III-B, Eq. 1-2):
+        fusion: ``"query"`` (SQF at every level) or ``"none"`` (LiDAR only, the "w/o SQF" row).
+        sqf_heads: attention heads [ours; DETR uses 8 on 256 channels, l0 has only 16].
+        sqf_points: M, sampling points per head and camera [DETR].
+        fusion_max_depth: points deeper than this (metres along the optical axis) are outside
+            the fusion mask [DVLO PC_AREA_SCOPE z <= 70.4].
+
+    Attentive cost volume and refinement (Section III-C, [ELO] 1.8-1.10):
+        cost_dim: embedding width D of cost volumes, masks and up-convolutions [ELO].
+        cost_hidden: first MLP width of those blocks [ELO].
+        cost_init_window, cost_init_k: window and K_q of the initial (un-warped) cost volume,
+            built at level L-2 and set-conv-pooled onto L-1 [ELO].
+        cost_windows, cost_k: window and K_q of the refinement cost volumes, levels 0..L-2 [ELO].
+        cost_patch_window, cost_patch_k: stage-2 (patch-to-patch) window and K [ELO].
+        cost_radius: stage-2 radius per level 0..L-2 (the initial one uses level L-2's) [ELO].
+        cost_query_radius: stage-1 radius (effectively unbounded) [ELO].
+        up_window, up_k, up_radius: up-convolution of embeddings and masks from level l+1 onto
+            level l, radius per level 0..L-2 [ELO].
+        head_hidden, head_dropout: pose head FC width and dropout [ELO].
+
+    Temporal Interaction and Update (Section III-D):
+        use_tiu: TIU on; off = the coarsest pose from the cost-volume head and q^re = q^0.
+        history_len: T_h, frames kept in the MFB and MPB [paper: 30].
+        tiu_dim: width of the pose-history encoders (MHSA + LSTM) [ours].
+        tiu_heads: heads of the MHSA and of the MHCA over the MFB [ours].
+        tiu_hidden: hidden width of the TIU MLP heads [ours].
+
+    Memory/speed:
+        activation_checkpointing: recompute the per-level blocks in the backward pass
+            (``torch.utils.checkpoint``) to fit batch 8 at paper size on a 24 GB card.
+    """
+
+    # point encoder
     strides: list[list[int]] = field(default_factory=lambda: [[4, 8], [2, 2], [2, 2], [1, 2]])
     channels: list[int] = field(default_factory=lambda: [16, 32, 64, 128])
-    # ablation switches (Tables IV-VI)
+    sa_hidden: list[list[int]] = field(default_factory=lambda: [[8, 8], [16, 16], [32, 32], [64, 64]])
+    sa_windows: list[list[int]] = field(default_factory=lambda: [[9, 15], [7, 11], [5, 9], [5, 9]])
+    sa_k: list[int] = field(default_factory=lambda: [32, 32, 16, 16])
+    sa_radius: list[float] = field(default_factory=lambda: [0.75, 3.0, 6.0, 12.0])
+    wrap_azimuth: bool = True
+    fov_up_deg: float = 2.0
+    fov_down_deg: float = -24.8
+    # image encoder
+    image_channels: list[int] = field(default_factory=lambda: [16, 32, 64, 128])
+    image_strides: list[list[int]] = field(default_factory=lambda: [[2, 3], [1, 2], [1, 2], [1, 2]])
+    # sparse query fusion
     fusion: str = "query"  # "query" (Sparse Query Fusion) or "none" (LiDAR only)
-    use_tiu: bool = True  # Temporal Interaction and Update module
-    history_len: int = 30  # T_h: frames in the Memory Feature/Pose Banks
+    sqf_heads: int = 4
+    sqf_points: int = 4
+    fusion_max_depth: float = 70.4
+    # attentive cost volume, masks, up-convolution, pose heads
+    cost_dim: int = 64
+    cost_hidden: int = 128
+    cost_init_window: list[int] = field(default_factory=lambda: [5, 35])
+    cost_init_k: int = 32
+    cost_windows: list[list[int]] = field(default_factory=lambda: [[11, 41], [7, 25], [5, 15]])
+    cost_k: int = 6
+    cost_patch_window: list[int] = field(default_factory=lambda: [3, 5])
+    cost_patch_k: int = 4
+    cost_radius: list[float] = field(default_factory=lambda: [1.0, 2.0, 4.5])
+    cost_query_radius: float = 100.0
+    up_window: list[int] = field(default_factory=lambda: [7, 15])
+    up_k: int = 8
+    up_radius: list[float] = field(default_factory=lambda: [3.0, 6.0, 9.0])
+    head_hidden: int = 256
+    head_dropout: float = 0.5
+    # temporal interaction and update (ablation switches of Table VI)
+    use_tiu: bool = True
+    history_len: int = 30  # T_h
+    tiu_dim: int = 64
+    tiu_heads: int = 4
+    tiu_hidden: int = 256
+    # memory
+    activation_checkpointing: bool = False
+
+    @property
+    def num_levels(self) -> int:
+        return len(self.strides)
+
+    @classmethod
+    def from_any(cls, cfg: "ModelConfig | Mapping[str, Any]") -> "ModelConfig":
+        """A validated :class:`ModelConfig` from itself, an omegaconf node or a plain mapping."""
+        if not isinstance(cfg, ModelConfig):
+            try:  # omegaconf DictConfig (structured or not): plain container first
+                from omegaconf import DictConfig, OmegaConf
+
+                if isinstance(cfg, DictConfig):
+                    cfg = OmegaConf.to_container(cfg, resolve=True)  # type: ignore[assignment]
+            except ImportError:  # pragma: no cover - omegaconf is a dependency
+                pass
+            names = {f.name for f in fields(cls)}
+            unknown = set(cfg) - names
+            if unknown:
+                raise ValueError(f"model config: unknown keys {sorted(unknown)}")
+            cfg = cls(**dict(cfg))
+        cfg.validate()
+        return cfg
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the first inconsistent field."""
+        L = self.num_levels
+        if L < 2:
+            raise ValueError("model.strides: at least two levels are needed")
+        per_level = {
+            "channels": self.channels,
+            "sa_hidden": self.sa_hidden,
+            "sa_windows": self.sa_windows,
+            "sa_k": self.sa_k,
+            "sa_radius": self.sa_radius,
+            "image_channels": self.image_channels,
+            "image_strides": self.image_strides,
+        }
+        for name, value in per_level.items():
+            if len(value) != L:
+                raise ValueError(f"model.{name}: {len(value)} entries for {L} levels")
+        for name in ("cost_windows", "cost_radius", "up_radius"):
+            if len(getattr(self, name)) != L - 1:
+                raise ValueError(f"model.{name}: needs {L - 1} entries (levels 0..L-2)")
+        if self.fusion not in ("query", "none"):
+            raise ValueError(f"model.fusion: 'query' or 'none', got {self.fusion!r}")
+        if self.fusion == "query":
+            for c in self.channels:
+                if c % self.sqf_heads:
+                    raise ValueError(f"model.sqf_heads: {self.sqf_heads} does not divide {c} channels")
+        if self.tiu_dim % self.tiu_heads or self.cost_dim % self.tiu_heads:
+            raise ValueError("model.tiu_heads: must divide tiu_dim and cost_dim")
+        if self.history_len < 1:
+            raise ValueError("model.history_len: T_h must be >= 1")
+        if not self.fov_down_deg < self.fov_up_deg:
+            raise ValueError("model.fov_down_deg: must be below fov_up_deg")
