@@ -30,7 +30,7 @@ class LossConfig:
     # alpha per level, coarsest (l3) to finest (l0). The paper prints 1.6, 0.8, 0.4, 0.8; every
     # IRMVLab code base (EfficientLO-Net, PWCLO-Net, DVLO) uses 0.2 for the finest level, so the
     # paper's last value is probably a typo. We keep the paper's value (network_anchors.md 1.11).
-    alpha: list[float] = field(default_factory=lambda: [1.6, 0.8, 0.4, 0.8])
+    alpha: list[float] = field(default_factory=lambda: [1.6, 0.8, 0.4, 0.8])  # alpha^l of Eq. 11, coarsest (l3) to finest (l0); paper values
     beta: float = 0.8  # weight of the refined (TIU update) loss L_re, Eq. 10
     k_t_init: float = 0.0  # learnable translation weight of Eq. 9
     k_q_init: float = -2.5  # learnable rotation weight of Eq. 9
@@ -40,13 +40,13 @@ class LossConfig:
 class OptimConfig:
     """Adam with the paper's step decay (Section IV-B)."""
 
-    lr: float = 1e-3
-    betas: list[float] = field(default_factory=lambda: [0.9, 0.999])
-    eps: float = 1e-8
+    lr: float = 1e-3  # initial learning rate (Section IV-B)
+    betas: list[float] = field(default_factory=lambda: [0.9, 0.999])  # Adam beta1, beta2 (Section IV-B)
+    eps: float = 1e-8  # Adam epsilon
     weight_decay: float = 1e-4  # EfficientLO-Net/DVLO code; the paper is silent
-    decay_every_epochs: int = 13
+    decay_every_epochs: int = 13  # the lr decays every this many epochs (Section IV-B)
     decay_factor: float = 0.7  # EfficientLO-Net StepLR gamma; the paper says "exponential decay"
-    min_lr: float = 1e-5
+    min_lr: float = 1e-5  # the decay stops at this lr (Section IV-B)
     grad_clip_norm: float = 0.0  # 0 disables clipping
     offset_lr_mult: float = 0.1  # SQF sampling-offset layers (Deformable DETR lr_linear_proj_mult)
 
@@ -55,28 +55,28 @@ class OptimConfig:
 class TrainerConfig:
     """What is passed to ``lightning.Trainer`` (plus a few run-level knobs)."""
 
-    max_epochs: int = 300
-    accelerator: str = "auto"
-    devices: Any = "auto"
-    num_nodes: int = 1
-    strategy: str = "auto"
-    precision: str = "32-true"
-    deterministic: bool = False
-    log_every_n_steps: int = 10
-    check_val_every_n_epoch: int = 1
-    limit_train_batches: float = 1.0
-    limit_val_batches: float = 1.0
-    checkpoint_every_n_steps: int = 500
-    save_top_k: int = 3
+    max_epochs: int = 300  # training epochs (Section IV-B)
+    accelerator: str = "auto"  # cpu, gpu, auto
+    devices: Any = "auto"  # devices per node (int, list or "auto")
+    num_nodes: int = 1  # nodes (SLURM: --nodes)
+    strategy: str = "auto"  # auto, ddp, ddp_spawn
+    precision: str = "32-true"  # 32-true, bf16-mixed, 16-mixed
+    deterministic: bool = False  # torch deterministic algorithms (exact reproducibility)
+    log_every_n_steps: int = 10  # logging interval in optimizer steps (one per sub-clip)
+    check_val_every_n_epoch: int = 1  # validation interval in epochs
+    limit_train_batches: Any = 1.0  # fraction (float) or number (int) of train batches per epoch
+    limit_val_batches: Any = 1.0  # fraction or number of validation chunks
+    checkpoint_every_n_steps: int = 500  # write last.ckpt every this many training batches (0: epoch ends only)
+    save_top_k: int = 3  # keep the k best checkpoints by val/t_rel_mean
     early_stopping_patience: int = 0  # epochs without val/t_rel_mean improvement; 0 disables
     max_nonfinite_steps: int = 100  # stop after this many skipped NaN/Inf steps; 0 = never stop
 
 
 @dataclass
 class RunConfig:
-    name: str = "dvlo4d"
-    root: str = "runs"
-    seed: int = 42
+    name: str = "dvlo4d"  # run name: the run directory is <root>/<name>
+    root: str = "runs"  # folder of all run directories
+    seed: int = 42  # seed of data order, augmentation and model randomness
     ckpt_path: str | None = None  # "last" resumes runs/<name>/checkpoints/last.ckpt
 
 

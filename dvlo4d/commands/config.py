@@ -1,0 +1,26 @@
+"""``dvlo4d config``: print the resolved config of an experiment, or the config reference."""
+from __future__ import annotations
+
+import argparse
+
+
+def _run(args: argparse.Namespace) -> int:
+    if args.reference:
+        from dvlo4d.config_reference import reference_markdown
+
+        print(reference_markdown())
+        return 0
+    from omegaconf import OmegaConf
+
+    from dvlo4d.config import load_config
+
+    print(OmegaConf.to_yaml(load_config(args.config, args.overrides), resolve=True), end="")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("config", help="print a resolved config or the config reference", description=__doc__)
+    p.add_argument("--config", help="experiment YAML (default: the schema's defaults)")
+    p.add_argument("--reference", action="store_true", help="print every key, default and meaning as Markdown")
+    p.add_argument("overrides", nargs="*", help="dotted key=value overrides")
+    p.set_defaults(func=_run)

@@ -1,0 +1,70 @@
+"""The configuration reference, generated from the schema so it cannot drift.
+
+Each field's meaning is the trailing ``# ...`` comment on its line in the dataclass source
+(comment lines above a field are section headings, not part of its meaning). ``dvlo4d config --reference``
+prints the Markdown; the README embeds it between markers and a test checks they agree.
+"""
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import io
+import tokenize
+from typing import Any
+
+from dvlo4d.config import Config
+
+BEGIN = "<!-- config-reference:begin -->"
+END = "<!-- config-reference:end -->"
+
+
+def _field_comments(cls: type) -> dict[str, str]:
+    """{field name: its comment} from the class source."""
+    source = inspect.getsource(cls)
+    comments: dict[int, str] = {}
+    for tok in tokenize.generate_tokens(io.StringIO(source).readline):
+        if tok.type == tokenize.COMMENT:
+            comments[tok.start[0]] = tok.string.lstrip("#").strip()
+    lines = source.splitlines()
+    out: dict[str, str] = {}
+    for f in dataclasses.fields(cls):
+        for lineno, line in enumerate(lines, 1):
+            stripped = line.strip()
+            if stripped.startswith(f"{f.name}:"):
+                out[f.name] = comments.get(lineno, "")
+                break
+    return out
+
+
+def _default(f: dataclasses.Field) -> Any:
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
+        return f.default_factory()  # type: ignore[misc]
+    return None
+
+
+def _type_name(tp: Any) -> str:
+    return tp if isinstance(tp, str) else getattr(tp, "__name__", str(tp))
+
+
+def reference_rows(cls: type = Config, prefix: str = "") -> list[tuple[str, str, str, str]]:
+    """(key, type, default, meaning) for every leaf of the schema."""
+    rows = []
+    comments = _field_comments(cls)
+    hints = {f.name: f.type for f in dataclasses.fields(cls)}
+    for f in dataclasses.fields(cls):
+        default = _default(f)
+        if dataclasses.is_dataclass(default):
+            rows.extend(reference_rows(type(default), f"{prefix}{f.name}."))
+            continue
+        rows.append((f"{prefix}{f.name}", _type_name(hints[f.name]), repr(default), comments.get(f.name, "")))
+    return rows
+
+
+def reference_markdown() -> str:
+    """The Markdown table of every config key."""
+    lines = ["| key | type | default | meaning |", "|---|---|---|---|"]
+    for key, tp, default, meaning in reference_rows():
+        lines.append(f"| `{key}` | `{tp}` | `{default}` | {meaning.replace('|', '/')} |")
+    return "\n".join(lines)

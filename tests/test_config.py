@@ -1,0 +1,52 @@
+"""Config composition: schema + YAML chain + overrides; errors name the key."""
+from __future__ import annotations
+
+import pytest
+
+from dvlo4d.config import from_dict, load_config, save_config, to_dict
+from dvlo4d.config_reference import reference_markdown, reference_rows
+from dvlo4d.errors import ConfigError
+
+
+def test_yaml_chain_and_overrides(tmp_path):
+    (tmp_path / "base.yaml").write_text("data:\n  batch_size: 4\n  clip_len: 10\noptim:\n  lr: 0.01\n")
+    (tmp_path / "child.yaml").write_text("extends: base.yaml\ndata:\n  clip_len: 20\n")
+    cfg = load_config(tmp_path / "child.yaml", ["optim.lr=0.5"])
+    assert (cfg.data.batch_size, cfg.data.clip_len, cfg.optim.lr) == (4, 20, 0.5)
+    assert cfg.run.seed == 42  # schema default
+
+
+def test_unknown_key_and_wrong_type_name_the_key(tmp_path):
+    (tmp_path / "bad.yaml").write_text("data:\n  bach_size: 4\n")
+    with pytest.raises(ConfigError, match=r"bad.yaml.*'data.bach_size'"):
+        load_config(tmp_path / "bad.yaml")
+    with pytest.raises(ConfigError, match=r"'optim.lr'.*could not be converted"):
+        load_config(None, ["optim.lr=fast"])
+    with pytest.raises(ConfigError, match="key=value"):
+        load_config(None, ["optim.lr"])
+
+
+def test_extends_cycle_and_missing_file(tmp_path):
+    (tmp_path / "a.yaml").write_text("extends: b.yaml\n")
+    (tmp_path / "b.yaml").write_text("extends: a.yaml\n")
+    with pytest.raises(ConfigError, match="cycle"):
+        load_config(tmp_path / "a.yaml")
+    with pytest.raises(ConfigError, match="not found"):
+        load_config(tmp_path / "nope.yaml")
+
+
+def test_plain_dict_round_trip_and_saved_yaml(tmp_path):
+    cfg = load_config(None, ["run.name=x", "data.batch_size=2"])
+    d = to_dict(cfg)
+    assert isinstance(d, dict) and isinstance(d["data"]["train_sequences"], list)
+    assert to_dict(from_dict(d)) == d
+    save_config(cfg, tmp_path / "run" / "config.yaml")
+    assert to_dict(load_config(tmp_path / "run" / "config.yaml")) == d
+
+
+def test_every_key_is_documented_and_reference_lists_it():
+    rows = reference_rows()
+    undocumented = [key for key, _, _, meaning in rows if not meaning]
+    assert not undocumented, f"config fields without a trailing '# meaning' comment: {undocumented}"
+    md = reference_markdown()
+    assert all(f"`{key}`" in md for key, *_ in rows)
