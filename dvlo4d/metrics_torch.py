@@ -20,7 +20,7 @@ from torchmetrics import Metric
 from dvlo4d.geometry import accumulate_poses, lidar_to_cam
 from dvlo4d.metrics import kitti_odometry_errors, mean_of_sequences, rpe
 
-__all__ = ["encode_sequence", "decode_sequence", "KittiOdometryMetric"]
+__all__ = ["encode_sequence", "decode_sequence", "OdometryMetric"]
 
 _MAX_SEQ_BYTES = 6  # 48 bits: exact in a float64 state
 
@@ -38,13 +38,13 @@ def decode_sequence(code: int) -> str:
     return int(code).to_bytes(_MAX_SEQ_BYTES, "big").lstrip(b"\0").decode("utf-8")
 
 
-class KittiOdometryMetric(Metric):
+class OdometryMetric(Metric):
     """Per-sequence and mean KITTI t_rel (%) / r_rel (deg/100 m), plus RPE over one frame pair.
 
     ``update(seq_ids, frame_idx, pred, gt)``: ``seq_ids`` B sequence ids (strings such as "07")
-    or their int codes (B,); ``frame_idx`` (B,) the index of the pair's first frame (pair ``i``
-    maps frame ``i+1`` into frame ``i``); ``pred``, ``gt`` (B, 4, 4) relative poses (LiDAR frame
-    for the model). ``tr``: optional ``{seq: (4, 4) or (3, 4) velodyne->cam0}``; trajectories of
+    or their :func:`encode_sequence` codes (B,); ``frame_idx`` (B,) a frame index that orders the
+    pairs of a sequence (e.g. the pair's last frame; one value per pair); ``pred``, ``gt``
+    (B, 4, 4) relative poses (LiDAR frame for the model). ``tr``: optional ``{seq: (4, 4) or (3, 4) velodyne->cam0}``; trajectories of
     those sequences are converted to camera 0 (``Tr @ P @ inv(Tr)``) before scoring, as the
     devkit scores KITTI's camera-0 files. Trajectories start at the identity.
 
@@ -63,9 +63,11 @@ class KittiOdometryMetric(Metric):
         self._tr = {k: torch.as_tensor(v, dtype=torch.float64).cpu() for k, v in (tr or {}).items()}
         for name in ("seq_ids", "frame_idx", "rel_pred", "rel_gt"):
             self.add_state(name, default=[], dist_reduce_fx="cat")
+        self._scored: dict[str, tuple[np.ndarray, np.ndarray]] | None = None  # of the last compute()
 
     def update(self, seq_ids: list[str] | torch.Tensor, frame_idx: torch.Tensor, pred: torch.Tensor, gt: torch.Tensor) -> None:
         """Store one batch of B pairs; ``pred``, ``gt`` (B, 4, 4)."""
+        self._scored = None
         if not isinstance(seq_ids, torch.Tensor):
             seq_ids = torch.tensor([encode_sequence(s) for s in seq_ids], dtype=torch.int64)
         b = pred.shape[0]
@@ -88,12 +90,18 @@ class KittiOdometryMetric(Metric):
 
     def trajectories(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """``{seq: (gt (N+1, 4, 4), pred (N+1, 4, 4))}`` float64, sorted by sequence id, in the
-        scoring frame (camera 0 for sequences given in ``tr``), gathered from all ranks.
+        scoring frame (camera 0 for sequences given in ``tr``).
 
-        Call it on every rank (it syncs, like ``compute``), e.g. right after ``compute()``."""
-        already = self._is_synced
-        with self.sync_context(should_sync=not already, should_unsync=not already):
+        After ``compute()`` these are the trajectories it scored (all ranks' pairs); no
+        communication happens here, so rank 0 alone may call it. Before any ``compute()`` since
+        the last ``reset()`` they are built from this rank's own pairs."""
+        if self._scored is None:
             return self._trajectories()
+        return self._scored
+
+    def reset(self) -> None:
+        super().reset()
+        self._scored = None
 
     def _trajectories(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """:meth:`trajectories` from the states as they are (synced or local)."""
@@ -120,8 +128,9 @@ class KittiOdometryMetric(Metric):
 
     def compute(self) -> dict[str, torch.Tensor]:
         trajs = self._trajectories()  # compute() has synced the states already
+        self._scored = trajs
         if not trajs:
-            warnings.warn("KittiOdometryMetric.compute: no pair was seen on any rank; the means are NaN", RuntimeWarning, stacklevel=2)
+            warnings.warn("OdometryMetric.compute: no pair was seen on any rank; the means are NaN", RuntimeWarning, stacklevel=2)
         values: dict[str, float] = {}
         kitti = {}
         rpes = {}

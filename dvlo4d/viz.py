@@ -48,12 +48,14 @@ def save_figure(fig: Figure, path: str | os.PathLike, dpi: int = DEFAULT_DPI) ->
 
 def plot_trajectory(
     gt: ArrayLike,
-    estimates: Mapping[str, ArrayLike],
+    estimates: ArrayLike | Mapping[str, ArrayLike],
     title: str = "",
     figsize: tuple[float, float] = (6.0, 6.0),
 ) -> Figure:
-    """Top view (x, z) of the ground truth (black) and each estimate ``{label: (N, 4, 4)}``;
-    equal axes, start marked."""
+    """Top view (x, z) of the ground truth (black) and each estimate ``{label: (N, 4, 4)}`` (or
+    one (N, 4, 4) estimate, labelled "estimate"); equal axes, start marked."""
+    if not isinstance(estimates, Mapping):
+        estimates = {"estimate": estimates}
     fig = new_figure(figsize)
     ax = fig.add_subplot(1, 1, 1)
     g = as_poses(gt, "gt")
@@ -135,7 +137,7 @@ def plot_sequence_bars(
     return fig
 
 
-def save_trajectory_plot(path: str | os.PathLike, gt: ArrayLike, estimates: Mapping[str, ArrayLike], title: str = "", dpi: int = DEFAULT_DPI) -> Path:
+def save_trajectory_plot(path: str | os.PathLike, gt: ArrayLike, estimates: ArrayLike | Mapping[str, ArrayLike], title: str = "", dpi: int = DEFAULT_DPI) -> Path:
     """:func:`plot_trajectory` written as PNG."""
     return save_figure(plot_trajectory(gt, estimates, title), path, dpi)
 
