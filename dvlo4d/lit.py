@@ -180,6 +180,8 @@ class DVLO4DModule(L.LightningModule):
 
     @property
     def val_metric(self):
+        """Devkit t_rel/r_rel per validation sequence, scored in the LiDAR frame (the camera-0
+        numbers of ``dvlo4d evaluate`` differ by ~5e-4 points: Tr's lever arm)."""
         from dvlo4d.metrics_torch import OdometryMetric
 
         if self._val_metric is None:
@@ -215,11 +217,11 @@ class DVLO4DModule(L.LightningModule):
         self._val_memory = None
 
     def _log_trajectories(self, metric: Any) -> None:
-        from dvlo4d.viz import trajectory_figure
+        from dvlo4d.viz import plot_trajectory
 
         tb = next((lg for lg in self.loggers if isinstance(lg, L.pytorch.loggers.TensorBoardLogger)), None)
         if tb is None:
             return
         for seq, (gt, est) in metric.trajectories().items():
-            tb.experiment.add_figure(f"val/trajectory/{seq}", trajectory_figure(gt, est, title=f"sequence {seq}"),
+            tb.experiment.add_figure(f"val/trajectory/{seq}", plot_trajectory(gt, est, title=f"sequence {seq}"),
                                      global_step=self.global_step)
