@@ -11,10 +11,15 @@ class DataConfig:
     val_shards: str = "shards/kitti_val"
     train_sequences: list[str] = field(default_factory=lambda: [f"{i:02d}" for i in range(7)])
     val_sequences: list[str] = field(default_factory=lambda: ["07", "08", "09", "10"])
+    # test split (a `sequences` shard set like val; by default the paper's evaluation sequences)
+    test_shards: str = "shards/kitti_val"
+    test_sequences: list[str] = field(default_factory=lambda: ["07", "08", "09", "10"])
     clip_len: int = 60  # T_C: frame pairs per training clip (Section IV-B)
     sub_clip_len: int = 3  # T_s: frames per sub-clip of the Collective Average Loss
     batch_size: int = 8  # clips per batch, per rank
     num_workers: int = 4
+    # batches each loader worker prepares ahead; a full-size batch is several GB, so keep it small
+    prefetch_factor: int = 1
     # cylindrical grid (EfficientLO-Net; DESIGN.md section 2)
     grid_h: int = 64
     grid_w: int = 1800
@@ -27,4 +32,7 @@ class DataConfig:
     # robustness settings of Table V
     frame_step: int = 1  # 2 = the paper's 5 Hz setting (pairs t-2 -> t)
     lidar_noise_sigma: float = 0.0  # Gaussian noise [m] added to every LiDAR coordinate
-    augment: bool = True  # EfficientLO-Net augmentation of one frame per pair (training only)
+    augment: bool = True  # EfficientLO-Net augmentation, drawn per frame (training only; transforms.py)
+    aug_prob: float = 0.5  # probability that a frame is augmented (dvlo4d/data/transforms.py)
+    # corrupt shard members are skipped and counted; at most one warning per this many seconds
+    corrupt_warn_interval_s: float = 30.0

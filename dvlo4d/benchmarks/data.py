@@ -1,0 +1,120 @@
+"""``dvlo4d bench data``: throughput of the training data path (decode + augment + project + collate).
+
+The same clips, in the same order, go through the same :class:`TrainClipDataset` twice: once read
+from the clip shards, once straight from the KITTI folder, each with 0, 1 and 2 loader workers
+(``--workers``). Without ``--kitti-root`` a synthetic KITTI-layout folder (random structured
+scans and images at KITTI's sizes) is written to a temporary folder and sharded first.
+Timings include the workers' start-up, as in training (workers are not persistent).
+"""
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from dvlo4d.data import kitti
+from dvlo4d.data.shards import ClipPlan, RawClip, ShardSet, WriteConfig, read_kitti_clip, write_shards
+
+NAME = "data"
+HELP = "train-loader throughput (clips/s, frames/s) from shards and from the KITTI folder"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", default=None, help="experiment YAML (its data section is used)")
+    p.add_argument("--kitti-root", default=None, help="KITTI root; default: write a synthetic one")
+    p.add_argument("--shards", default=None, help="train shard set of --kitti-root; default: write one")
+    p.add_argument("--sequences", default="00", help="sequences to use (default 00)")
+    p.add_argument("--clip-len", type=int, default=10, help="pairs per clip when writing shards (default 10)")
+    p.add_argument("--batch-size", type=int, default=2, help="clips per batch (default 2)")
+    p.add_argument("--batches", type=int, default=3, help="batches per measurement (default 3)")
+    p.add_argument("--workers", default="0,1,2", help="loader worker counts (default 0,1,2)")
+    p.add_argument("--points", type=int, default=120_000, help="points per synthetic scan (default 120000)")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="data config overrides, e.g. grid_w=900")
+
+
+class KittiClipReader:
+    """Reads :class:`ClipPlan` clips straight from a KITTI folder (picklable for workers)."""
+
+    def __init__(self, root: str):
+        self.root = root
+        self._open: dict[str, kitti.KittiSequence] = {}
+
+    def __call__(self, plan: ClipPlan) -> RawClip:
+        if plan.sequence not in self._open:
+            self._open[plan.sequence] = kitti.open_sequence(self.root, plan.sequence)
+        return read_kitti_clip(self._open[plan.sequence], plan.first_frame, plan.num_frames, plan.key)
+
+
+def synthetic_kitti(root: Path, seq: str, frames: int, points: int, seed: int = 0) -> None:
+    """A KITTI-layout sequence at KITTI's sizes: 64-ring scans, 376 x 1241 images of random
+    17-pixel-wide stripes (PNGs of roughly KITTI's size)."""
+    rng = np.random.default_rng(seed)
+    calib = kitti.KittiCalib(*(np.array([[718.9, 0, 607.2, 0], [0, 718.9, 185.2, 0], [0, 0, 1, 0]]),) * 4, np.eye(4))
+    ring = np.radians(np.linspace(-24.8, 2.0, 64))
+    with kitti.KittiSequenceWriter(root, seq, calib) as w:
+        for t in range(frames):
+            az = rng.uniform(-np.pi, np.pi, points)
+            el = ring[rng.integers(0, 64, points)]
+            r = rng.uniform(3.0, 60.0, points)
+            scan = np.c_[r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el),
+                         rng.uniform(0, 1, points)].astype(np.float32)
+            image = np.repeat(rng.integers(0, 256, (376, 1241 // 17 + 1, 3), dtype=np.uint8), 17, axis=1)[:, :1241]
+            pose = np.eye(4)
+            pose[2, 3] = 0.8 * t
+            w.add_frame(scan, image, pose, 0.1 * t)
+
+
+def _measure(dataset, workers: int, prefetch: int) -> dict:
+    from dvlo4d.data.datamodule import ClipLoader
+
+    loader = ClipLoader(dataset, workers, prefetch)
+    t0 = time.perf_counter()
+    clips = frames = 0
+    for batch in loader:
+        clips += len(batch["keys"])
+        frames += int(batch["frame_index"].numel())
+    dt = time.perf_counter() - t0
+    return {"workers": workers, "batches": len(loader), "clips": clips, "seconds": round(dt, 3),
+            "clips_per_s": round(clips / dt, 3), "frames_per_s": round(frames / dt, 2)}
+
+
+def run(args: argparse.Namespace) -> dict:
+    from dvlo4d.config import load_config
+    from dvlo4d.data.datamodule import TrainClipDataset
+    from dvlo4d.data.transforms import ClipTransform
+
+    data = load_config(args.config, [f"data.{kv}" for kv in args.set]).data
+    seqs = kitti.parse_sequence_list(args.sequences)
+    tmp = tempfile.TemporaryDirectory(prefix="dvlo4d-bench-")
+    root = Path(args.kitti_root or Path(tmp.name) / "kitti")
+    needed = args.batch_size * args.batches
+    if args.kitti_root is None:
+        for s in seqs:
+            synthetic_kitti(root, s, needed * args.clip_len + 1, args.points)
+    shard_dir = args.shards or str(Path(tmp.name) / "bench")
+    if args.shards is None:
+        write_shards(WriteConfig(str(root), seqs, shard_dir, args.clip_len), progress=False, log=lambda m: None)
+    shards = ShardSet(shard_dir)
+    clips = shards.clips_of(seqs)[:needed]
+    plans = [ClipPlan(c.sequence, c.first_frame, c.num_frames) for c in clips]  # the same clips
+    transform = ClipTransform.from_config(data, seed=0)
+
+    def dataset(read, entries):
+        return TrainClipDataset(read, entries, transform, args.batch_size, data.sub_clip_len, seed=0,
+                                augment=bool(data.augment))
+
+    workers = [int(w) for w in args.workers.split(",")]
+    result = {
+        "clip_len": shards.clip_len, "batch_size": args.batch_size, "batches": args.batches,
+        "grid": [data.grid_h, data.grid_w], "image": [data.image_h, data.image_w],
+        "frame_step": data.frame_step, "lidar_noise_sigma": data.lidar_noise_sigma,
+        "points_per_scan": len(shards.read_clip(clips[0], 0, 1).scans[0]),
+        "shards": [_measure(dataset(shards.read_clip, clips), w, data.prefetch_factor) for w in workers],
+        "kitti_folder": [_measure(dataset(KittiClipReader(str(root)), plans), w, data.prefetch_factor)
+                         for w in workers],
+    }
+    tmp.cleanup()
+    return result

@@ -1,0 +1,391 @@
+"""``ClipDataModule``: training clips and evaluation sequences from clip shards, for many GPUs.
+
+Training (``TrainClipDataset``):
+
+* The epoch's clip order is a pure function of ``(seed, epoch, rank, world_size)``: every rank
+  permutes the FULL clip list with ``(seed, epoch)``, keeps ``n = N // (B * world_size)`` global
+  batches (the remainder is dropped) and takes global batch ``j * world_size + rank`` as its
+  batch ``j``. So every rank yields exactly ``n`` batches (no DDP hang) and ``__len__`` is exact.
+* A clip is read with one seek and one contiguous read (the manifest has its byte range), so the
+  shuffle is a true per-clip shuffle across all shards with no sample buffer; the cost is one
+  seek per clip (~150 MB at full size), i.e. streaming speed.
+* With ``W`` loader workers, worker ``w`` builds batches ``start + w, start + w + W, ...``; the
+  DataLoader takes batches from the workers round-robin, so batches arrive in order ``0..n-1``
+  whatever ``W`` is, and every batch is collated from whole clips inside one worker.
+* Exact resume: the loader (:class:`ClipLoader`) has ``state_dict() -> {"epoch",
+  "batches_done"}`` and ``load_state_dict()``; Lightning saves and restores it with the fit loop
+  (and the datamodule's own ``state_dict`` carries the same), and a resumed epoch starts at
+  batch ``batches_done`` without reading the skipped clips. Every rank consumed the same number
+  of batches, so rank 0's state is valid on every rank.
+* A clip whose shard members are corrupt or truncated is skipped with a rate-limited warning;
+  its slot in the batch is filled with a good clip of the same batch (else the next good clip of
+  the rank's epoch list), so batch shapes and batch counts never change. Each batch carries
+  ``corrupt_skipped``; the loader adds them up in the main process into
+  ``ClipDataModule.corrupt_samples`` (summed over workers).
+
+Validation/test (``SequenceChunkDataset``): whole sequences, assigned to ranks by greedy
+longest-processing-time on their pair counts, each streamed in frame order in chunks of
+``clip_len`` pairs (batch size 1, ``is_first_chunk``/``is_last_chunk``). Ranks may get different
+numbers of batches: the evaluation step must run no per-step collective (the trajectory metric
+gathers at epoch end). A rank with no sequence gets an empty loader. The loader uses at most ONE
+worker so that chunks arrive in frame order. A corrupt chunk is skipped and counted, and the next
+chunk of that sequence is flagged ``is_first_chunk`` (the memory restarts there); the count
+travels with the rank's next evaluation batch (skips after its last batch go uncounted, but are
+still warned about).
+"""
+from __future__ import annotations
+
+import logging
+import time
+from typing import Any, Callable, Iterator, Sequence
+
+import lightning as L
+import numpy as np
+from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+
+from dvlo4d.data.shards import ClipEntry, RawClip, ShardSet
+from dvlo4d.data.transforms import ClipTransform, collate
+from dvlo4d.errors import ConfigError, DataFormatError
+
+log = logging.getLogger(__name__)
+
+
+class RateLimitedWarning:
+    """Log a warning at most once per ``interval_s`` seconds (per process); counts the rest."""
+
+    def __init__(self, interval_s: float):
+        self.interval_s = interval_s
+        self._last = -float("inf")
+        self._suppressed = 0
+
+    def __call__(self, message: str) -> None:
+        now = time.monotonic()
+        if now - self._last < self.interval_s:
+            self._suppressed += 1
+            return
+        extra = f" ({self._suppressed} similar warning(s) suppressed)" if self._suppressed else ""
+        log.warning("%s%s", message, extra)
+        self._last, self._suppressed = now, 0
+
+
+# ----------------------------------------------------------------------------- pure orderings
+
+
+def epoch_batches(num_clips: int, batch_size: int, seed: int, epoch: int, rank: int,
+                  world_size: int) -> list[list[int]]:
+    """Clip indices of every batch of ``rank`` in ``epoch``: a pure function of its arguments."""
+    if not 0 <= rank < world_size:
+        raise ValueError(f"rank {rank} outside world size {world_size}")
+    order = np.random.default_rng([seed & 0xFFFFFFFF, epoch, 0xC11F]).permutation(num_clips)
+    n = num_clips // (batch_size * world_size)
+    starts = (np.arange(n) * world_size + rank) * batch_size
+    return [order[s:s + batch_size].tolist() for s in starts]
+
+
+def assign_sequences(num_pairs: dict[str, int], world_size: int) -> list[list[str]]:
+    """Whole sequences per rank, balanced by length (greedy LPT; ties to the lowest rank);
+    each rank's sequences in id order."""
+    loads = [0] * world_size
+    ranks: list[list[str]] = [[] for _ in range(world_size)]
+    for seq in sorted(num_pairs, key=lambda s: (-num_pairs[s], s)):
+        r = min(range(world_size), key=lambda i: (loads[i], i))
+        loads[r] += num_pairs[seq]
+        ranks[r].append(seq)
+    return [sorted(r) for r in ranks]
+
+
+def sequence_ids(values: Sequence[Any]) -> list[str]:
+    """Sequence ids from the config. YAML reads an unquoted ``07`` as the integer 7 (octal), so
+    one-digit ids are zero-padded back to KITTI's two digits."""
+    ids = [str(v) for v in values]
+    return [f"{int(v):02d}" if v.isdigit() and len(v) == 1 else v for v in ids]
+
+
+def _worker() -> tuple[int, int]:
+    info = get_worker_info()
+    return (0, 1) if info is None else (info.id, info.num_workers)
+
+
+# ----------------------------------------------------------------------------- training
+
+
+class TrainClipDataset(IterableDataset):
+    """Batches of whole, transformed clips for one rank (see the module docstring).
+
+    ``read_clip(entry) -> RawClip`` reads a clip (``ShardSet.read_clip`` or any other source);
+    ``clips`` are the entries (objects with ``.key``) in a fixed order."""
+
+    def __init__(self, read_clip: Callable[[Any], RawClip], clips: Sequence[Any], transform: ClipTransform,
+                 batch_size: int, sub_clip_len: int, seed: int, rank: int = 0, world_size: int = 1,
+                 augment: bool = True, warn_interval_s: float = 30.0):
+        super().__init__()
+        self.read_clip, self.clips, self.transform = read_clip, list(clips), transform
+        self.batch_size, self.sub_clip_len, self.seed = int(batch_size), int(sub_clip_len), int(seed)
+        self.rank, self.world_size, self.augment = int(rank), int(world_size), bool(augment)
+        self.epoch, self.start_batch = 0, 0
+        self._warn = RateLimitedWarning(warn_interval_s)
+        if self.num_batches == 0:
+            raise ConfigError(f"{len(self.clips)} training clips are fewer than one global batch of "
+                              f"{self.batch_size} x {self.world_size} ranks")
+
+    @property
+    def num_batches(self) -> int:
+        return len(self.clips) // (self.batch_size * self.world_size)
+
+    def __len__(self) -> int:
+        return self.num_batches
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def set_start_batch(self, start: int) -> None:
+        """Skip the first ``start`` batches of the epoch (resume), without reading them."""
+        self.start_batch = int(start)
+
+    def batch_keys(self, epoch: int | None = None) -> list[list[str]]:
+        """The clip keys of this rank's batches in ``epoch`` (default: the current one)."""
+        e = self.epoch if epoch is None else epoch
+        idx = epoch_batches(len(self.clips), self.batch_size, self.seed, e, self.rank, self.world_size)
+        return [[self.clips[i].key for i in b] for b in idx]
+
+    def __iter__(self) -> Iterator[dict]:
+        wid, nw = _worker()
+        batches = epoch_batches(len(self.clips), self.batch_size, self.seed, self.epoch, self.rank, self.world_size)
+        flat = [i for b in batches for i in b]
+        for j in range(self.start_batch + wid, len(batches), nw):
+            yield self._batch(batches[j], flat[(j + 1) * self.batch_size:] + flat[:j * self.batch_size])
+
+    def _sample(self, i: int) -> dict | None:
+        entry = self.clips[i]
+        try:
+            return self.transform(self.read_clip(entry), self.epoch, self.augment, entry.key)
+        except DataFormatError as exc:
+            self._warn(f"skipping corrupt clip {entry.key}: {exc}")
+            return None
+
+    def _batch(self, idx: list[int], fallback: list[int]) -> dict:
+        samples = [self._sample(i) for i in idx]
+        good = [s for s in samples if s is not None]
+        skipped = len(samples) - len(good)
+        for i in fallback:
+            if good:
+                break
+            s = self._sample(i)
+            skipped += s is None
+            good += [s] if s is not None else []
+        if not good:
+            raise DataFormatError(self.clips[idx[0]].key, "every clip of this rank's epoch is corrupt")
+        filled = [s if s is not None else good[k % len(good)] for k, s in enumerate(samples)]
+        return collate(filled, self.sub_clip_len, skipped)
+
+
+# ----------------------------------------------------------------------------- evaluation
+
+
+class SequenceChunkDataset(IterableDataset):
+    """Chunks of ``chunk_len`` pairs (after frame skipping) of whole sequences, in frame order."""
+
+    def __init__(self, shards: ShardSet, sequences: Sequence[str], transform: ClipTransform, chunk_len: int,
+                 sub_clip_len: int, warn_interval_s: float = 30.0):
+        super().__init__()
+        self.shards, self.sequences, self.transform = shards, list(sequences), transform
+        self.chunk_len, self.sub_clip_len = int(chunk_len), int(sub_clip_len)
+        self._warn = RateLimitedWarning(warn_interval_s)
+        self.plan = [c for s in self.sequences for c in self._chunks(s)]
+
+    def _chunks(self, seq: str) -> list[tuple[str, int, int, int, bool]]:
+        """(sequence, chunk index, first frame, last frame, is last) of one sequence."""
+        step = self.transform.frame_step
+        pairs = (int(self.shards.sequences[seq]["num_frames"]) - 1) // step
+        starts = range(0, pairs, self.chunk_len)
+        return [(seq, k, s * step, min(s + self.chunk_len, pairs) * step, s + self.chunk_len >= pairs)
+                for k, s in enumerate(starts)]
+
+    def __len__(self) -> int:
+        return len(self.plan)
+
+    def __iter__(self) -> Iterator[dict]:
+        wid, nw = _worker()
+        skipped, restart = 0, False  # chunks skipped since the last batch; restart the sequence
+        for j in range(wid, len(self.plan), nw):
+            seq, k, first, last, is_last = self.plan[j]
+            restart = restart and k > 0
+            try:
+                raw = self.shards.read_frames(seq, first, last)
+            except DataFormatError as exc:
+                self._warn(f"skipping corrupt chunk {k} of sequence {seq}: {exc}")
+                skipped, restart = skipped + 1, True
+                continue
+            batch = collate([self.transform(raw, 0, False, seq)], self.sub_clip_len, skipped)
+            batch.update(chunk_index=k, is_first_chunk=k == 0 or restart, is_last_chunk=is_last)
+            skipped, restart = 0, False
+            yield batch
+
+
+# ----------------------------------------------------------------------------- loader
+
+
+class ClipLoader(DataLoader):
+    """A DataLoader over a self-batching dataset that counts what it handed out.
+
+    ``state_dict()``/``load_state_dict()`` make it a stateful loader for Lightning's fit loop
+    (training resume); ``on_batch(batch)`` runs in the main process for every batch."""
+
+    def __init__(self, dataset: IterableDataset, num_workers: int, prefetch_factor: int,
+                 epoch_fn: Callable[[], int] | None = None, on_batch: Callable[[dict], None] | None = None):
+        super().__init__(dataset, batch_size=None, num_workers=num_workers,
+                         prefetch_factor=prefetch_factor if num_workers > 0 else None)
+        self._epoch_fn, self._on_batch = epoch_fn, on_batch
+        self._resume: dict | None = None
+        self._epoch, self._done = 0, 0
+
+    def __iter__(self) -> Iterator[dict]:
+        if self._epoch_fn is not None and hasattr(self.dataset, "set_epoch"):
+            self.dataset.set_epoch(self._epoch_fn())
+        self._epoch = getattr(self.dataset, "epoch", 0)
+        start = 0
+        if self._resume is not None and int(self._resume["epoch"]) == self._epoch:
+            start = int(self._resume["batches_done"])
+        self._resume = None
+        if hasattr(self.dataset, "set_start_batch"):
+            self.dataset.set_start_batch(start)
+        self._done = start
+        return self._counted(super().__iter__())
+
+    def _counted(self, it: Iterator[dict]) -> Iterator[dict]:
+        for batch in it:
+            self._done += 1
+            if self._on_batch is not None:
+                self._on_batch(batch)
+            yield batch
+
+    def state_dict(self) -> dict[str, int]:
+        """``{"epoch", "batches_done"}``: the position in the current epoch."""
+        if self._resume is not None:
+            return dict(self._resume)
+        return {"epoch": self._epoch, "batches_done": self._done}
+
+    def load_state_dict(self, state: dict[str, int]) -> None:
+        """Resume at ``state`` on the next iteration of the same epoch."""
+        self._resume = {"epoch": int(state["epoch"]), "batches_done": int(state["batches_done"])}
+
+
+# ----------------------------------------------------------------------------- the datamodule
+
+
+class ClipDataModule(L.LightningDataModule):
+    """Clips for training, whole sequences for validation/test (see the module docstring).
+
+    ``ClipDataModule(cfg.data, seed=cfg.run.seed)``; rank and world size come from the Trainer
+    in :meth:`setup` (``rank``/``world_size`` override them, for tests and tools)."""
+
+    def __init__(self, cfg: Any, seed: int = 0, rank: int | None = None, world_size: int | None = None):
+        super().__init__()
+        self.cfg, self.seed = cfg, int(seed)
+        self._rank_arg, self._world_arg = rank, world_size
+        self.rank, self.world_size = rank or 0, world_size or 1
+        self.train_shards: ShardSet | None = None
+        self.eval_shards: dict[str, ShardSet] = {}
+        self.corrupt_samples = 0
+        self._epoch = 0
+        self._resume: dict | None = None
+        self._train_loader: ClipLoader | None = None
+
+    # -- set-up
+
+    def setup(self, stage: str | None = None) -> None:
+        trainer = self.trainer
+        self.rank = self._rank_arg if self._rank_arg is not None else (trainer.global_rank if trainer else 0)
+        self.world_size = self._world_arg if self._world_arg is not None else (trainer.world_size if trainer else 1)
+        self.transform = ClipTransform.from_config(self.cfg, self.seed)
+        if stage in (None, "fit"):
+            self.train_shards = ShardSet(self.cfg.train_shards)
+            self._check_train_shards(self.train_shards)
+        for split, want in (("val", stage in (None, "fit", "validate")), ("test", stage in (None, "test"))):
+            sequences = sequence_ids(getattr(self.cfg, f"{split}_sequences"))
+            if want and sequences:
+                shards = ShardSet(getattr(self.cfg, f"{split}_shards"))
+                if shards.kind != "sequences":
+                    raise DataFormatError(shards.root, f"{split} needs a 'sequences' shard set (dvlo4d shards "
+                                                       f"--kind sequences), this one holds '{shards.kind}'")
+                shards.clips_of(sequences)
+                for s in sequences:
+                    shards.sequence_clips(s)
+                self.eval_shards[split] = shards
+
+    def _check_train_shards(self, shards: ShardSet) -> None:
+        step, T = int(self.cfg.frame_step), int(self.cfg.clip_len)
+        if shards.clip_len % step or shards.clip_len // step != T:
+            raise ConfigError(
+                f"{shards.root}: shards hold clips of {shards.clip_len} pairs; with data.frame_step={step} "
+                f"data.clip_len must be {shards.clip_len // step} (got {T}); or write shards with "
+                f"--clip-len {T * step}")
+        short = [c.key for c in shards.clips if c.num_pairs != shards.clip_len]
+        if short:
+            raise DataFormatError(shards.root, f"training needs whole clips; {short[0]} is shorter")
+
+    # -- training
+
+    def train_dataset(self) -> TrainClipDataset:
+        if self.train_shards is None:
+            raise RuntimeError("call setup('fit') first")
+        clips: list[ClipEntry] = self.train_shards.clips_of(sequence_ids(self.cfg.train_sequences))
+        return TrainClipDataset(self.train_shards.read_clip, clips, self.transform, self.cfg.batch_size,
+                                self.cfg.sub_clip_len, self.seed, self.rank, self.world_size,
+                                bool(self.cfg.augment), float(self.cfg.corrupt_warn_interval_s))
+
+    def train_dataloader(self) -> ClipLoader:
+        loader = ClipLoader(self.train_dataset(), int(self.cfg.num_workers), int(self.cfg.prefetch_factor),
+                            epoch_fn=self._current_epoch, on_batch=self._count)
+        if self._resume is not None:
+            loader.load_state_dict(self._resume)
+            self._resume = None
+        self._train_loader = loader
+        return loader
+
+    def _current_epoch(self) -> int:
+        return self.trainer.current_epoch if self.trainer is not None else self._epoch
+
+    def set_epoch(self, epoch: int) -> None:
+        """The epoch of the next training iteration when no Trainer is attached."""
+        self._epoch = int(epoch)
+
+    def _count(self, batch: dict) -> None:
+        self.corrupt_samples += int(batch.get("corrupt_skipped", 0))
+
+    # -- evaluation
+
+    def _eval_loader(self, split: str) -> ClipLoader:
+        shards = self.eval_shards.get(split)
+        sequences = sequence_ids(getattr(self.cfg, f"{split}_sequences")) if shards is not None else []
+        mine: list[str] = []
+        if sequences:
+            step = int(self.cfg.frame_step)
+            pairs = {s: (int(shards.sequences[s]["num_frames"]) - 1) // step for s in sequences}
+            mine = assign_sequences(pairs, self.world_size)[self.rank]
+        dataset = SequenceChunkDataset(shards, mine, self.transform, int(self.cfg.clip_len), int(self.cfg.sub_clip_len),
+                                       float(self.cfg.corrupt_warn_interval_s))
+        workers = min(int(self.cfg.num_workers), 1)  # one worker keeps the chunks in frame order
+        return ClipLoader(dataset, workers, int(self.cfg.prefetch_factor), on_batch=self._count)
+
+    def val_dataloader(self) -> ClipLoader:
+        return self._eval_loader("val")
+
+    def test_dataloader(self) -> ClipLoader:
+        return self._eval_loader("test")
+
+    # -- resume
+
+    def state_dict(self) -> dict[str, int]:
+        """``{"epoch", "batches_done"}`` of the training stream (same as the loader's)."""
+        if self._train_loader is not None:
+            return self._train_loader.state_dict()
+        return dict(self._resume) if self._resume else {"epoch": self._epoch, "batches_done": 0}
+
+    def load_state_dict(self, state: dict[str, int]) -> None:
+        """Resume the training stream at ``state`` (idempotent with the loader's own restore)."""
+        state = {"epoch": int(state["epoch"]), "batches_done": int(state["batches_done"])}
+        if self._train_loader is not None:
+            self._train_loader.load_state_dict(state)
+        else:
+            self._resume = state

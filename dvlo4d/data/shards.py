@@ -1,0 +1,557 @@
+"""Clip shards: webdataset tar files of KITTI clips, their manifest, a writer and a reader.
+
+A *clip* is ``clip_len + 1`` consecutive frames of one sequence (``clip_len`` frame pairs). Each
+clip is ONE webdataset sample (key ``<seq>_<first frame:06d>``, no dots) whose members sit next
+to each other in the tar, in this order::
+
+    <key>.meta.json       sequence, first frame, frame indices, labeled, calib P2 (3x4), Tr (4x4)
+    <key>.000.bin         frame 0: the KITTI velodyne bytes, unchanged (float32 x, y, z, r)
+    <key>.000.png         frame 0: the image_2 PNG bytes, unchanged (lossless by construction)
+    <key>.000.pose.npy    frame 0: float64 (4, 4) T_rel of the pair (frame-1 -> frame), LiDAR
+    ...                   frame; the identity for the clip's frame 0 (no incoming pair). Absent
+                          for unlabeled sequences.
+
+Shards are plain USTAR tar files (one 512-byte header per member), so ``wds.WebDataset`` reads
+them as they are. Beside them, ``manifest.json`` holds the format version, the creation config,
+every sequence with its frame count, every shard with its size, and every clip with its shard,
+byte range and member offsets. The reader uses the offsets to read a clip with one seek and one
+contiguous read, which makes a per-clip shuffle across all shards as cheap as streaming a shard
+(a full-size clip is ~150 MB, so one seek per clip is negligible).
+
+Two kinds of shard sets:
+
+* ``clips`` (training): clips start every ``stride`` frames (default ``clip_len``: consecutive
+  clips share their boundary frame); frames after the last whole clip are reported, a sequence
+  shorter than one clip is reported and contributes no clip.
+* ``sequences`` (validation/test): every sequence is cut into chunks of ``clip_len`` pairs that
+  share their boundary frame, the last one shorter, so the chunks read back in order give the
+  whole sequence.
+
+Writing is atomic and resumable: a shard is written to ``*.tar.tmp`` and renamed when complete;
+after every shard ``manifest.partial.json`` records what is done, and ``manifest.json`` appears
+only at the very end. Re-running the same command continues after the last complete shard.
+"""
+from __future__ import annotations
+
+import io
+import json
+import os
+import re
+import sys
+import tarfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from dvlo4d.data import kitti
+from dvlo4d.errors import ConfigError, DataFormatError
+from dvlo4d.geometry import kitti_relative_lidar_poses
+
+FORMAT = "dvlo4d-clip-shards"
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+PARTIAL_MANIFEST = "manifest.partial.json"
+KINDS = ("clips", "sequences")
+_BLOCK = 512
+_SEQ_RE = re.compile(r"^[A-Za-z0-9-]+$")
+_SIZE_RE = re.compile(r"^\s*([0-9]*\.?[0-9]+(?:[eE][0-9]+)?)\s*([KMGT]?i?B?)?\s*$", re.IGNORECASE)
+_UNITS = {"": 1, "B": 1, "K": 1e3, "M": 1e6, "G": 1e9, "T": 1e12}
+
+
+def parse_size(text: str) -> int:
+    """``"1GB"``, ``"500MB"``, ``"2e9"``, ``"64KiB"`` to bytes (decimal units; ``i`` = binary)."""
+    match = _SIZE_RE.match(str(text))
+    if not match:
+        raise ValueError(f"bad size {text!r}; expected e.g. 1GB, 500MB, 2e9")
+    unit = (match.group(2) or "").upper()
+    scale = _UNITS[unit[:1]] if unit[:1] in _UNITS else 1
+    if "I" in unit:
+        scale = 1024 ** ("KMGT".index(unit[0]) + 1)
+    return int(float(match.group(1)) * scale)
+
+
+def clip_key(seq: str, first_frame: int) -> str:
+    """Clip key ``<seq>_<first frame, 6 digits>``; never contains a dot."""
+    if not _SEQ_RE.match(seq):
+        raise ValueError(f"sequence id {seq!r} must be letters, digits or '-' (it becomes a tar key)")
+    return f"{seq}_{first_frame:06d}"
+
+
+def frame_suffixes(position: int, labeled: bool) -> tuple[str, ...]:
+    """Member suffixes of the frame at ``position`` of a clip, in tar order."""
+    names = (f"{position:03d}.bin", f"{position:03d}.png")
+    return names + ((f"{position:03d}.pose.npy",) if labeled else ())
+
+
+def _padded(n: int) -> int:
+    return -(-n // _BLOCK) * _BLOCK
+
+
+def _npy_bytes(array: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, array, allow_pickle=False)
+    return buf.getvalue()
+
+
+# ----------------------------------------------------------------------------- manifest records
+
+
+@dataclass(frozen=True)
+class ClipEntry:
+    """One clip of a manifest: where it is and what it holds.
+
+    ``members`` is ``((suffix, data_offset, size), ...)`` with offsets in bytes from the start of
+    the shard; ``offset``/``nbytes`` span the clip's members (headers included)."""
+
+    key: str
+    shard: str
+    sequence: str
+    first_frame: int
+    num_frames: int
+    offset: int
+    nbytes: int
+    members: tuple[tuple[str, int, int], ...]
+
+    @property
+    def num_pairs(self) -> int:
+        return self.num_frames - 1
+
+    def as_dict(self) -> dict:
+        return {
+            "key": self.key, "shard": self.shard, "sequence": self.sequence,
+            "first_frame": self.first_frame, "num_frames": self.num_frames,
+            "offset": self.offset, "bytes": self.nbytes, "members": [list(m) for m in self.members],
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ClipEntry":
+        members = tuple((str(s), int(o), int(n)) for s, o, n in d["members"])
+        return cls(d["key"], d["shard"], d["sequence"], int(d["first_frame"]), int(d["num_frames"]),
+                   int(d["offset"]), int(d["bytes"]), members)
+
+
+@dataclass
+class RawClip:
+    """Decoded frames of one clip (or a stretch of one sequence), before any transform.
+
+    ``rel_poses[i]`` (float64 (F-1, 4, 4)) maps points of frame i+1 into frame i (LiDAR frame);
+    None for unlabeled sequences. ``frame_index`` (F,) are the source frame numbers."""
+
+    key: str
+    sequence: str
+    frame_index: np.ndarray  # (F,) int64
+    scans: list[np.ndarray]  # F x float32 (N_i, 4)
+    images: list[np.ndarray]  # F x uint8 (h, w, 3) RGB
+    rel_poses: np.ndarray | None  # (F-1, 4, 4) float64
+    P2: np.ndarray  # (3, 4)
+    Tr: np.ndarray  # (4, 4) velodyne -> cam0
+
+    def __len__(self) -> int:
+        return len(self.scans)
+
+
+def read_kitti_clip(seq: kitti.KittiSequence, first: int, num_frames: int, key: str | None = None) -> RawClip:
+    """Frames ``first .. first + num_frames - 1`` of a KITTI sequence as a :class:`RawClip`."""
+    idx = np.arange(first, first + num_frames, dtype=np.int64)
+    rel = None
+    if seq.poses is not None:
+        rel = kitti_relative_lidar_poses(seq.poses[first:first + num_frames], seq.calib.Tr)
+    return RawClip(key or clip_key(seq.seq, first), seq.seq, idx, [seq.scan(int(i)) for i in idx],
+                   [seq.image(int(i)) for i in idx], rel, seq.calib.P2.copy(), seq.calib.Tr.copy())
+
+
+# ----------------------------------------------------------------------------- planning
+
+
+@dataclass(frozen=True)
+class ClipPlan:
+    """A clip to write: sequence, first frame, number of frames."""
+
+    sequence: str
+    first_frame: int
+    num_frames: int
+
+    @property
+    def key(self) -> str:
+        return clip_key(self.sequence, self.first_frame)
+
+
+def plan_clips(num_frames: int, seq: str, clip_len: int, stride: int, kind: str) -> tuple[list[ClipPlan], str | None]:
+    """The clips of one sequence and a note when frames stay uncovered (None if all covered)."""
+    if kind == "sequences":
+        starts = range(0, max(num_frames - 1, 0), clip_len)
+        plans = [ClipPlan(seq, s, min(clip_len, num_frames - 1 - s) + 1) for s in starts]
+        note = None if plans else f"sequence {seq}: {num_frames} frame(s), no frame pair: not written"
+        return plans, note
+    plans = [ClipPlan(seq, s, clip_len + 1) for s in range(0, num_frames - clip_len, stride)]
+    if not plans:
+        return [], (f"sequence {seq}: {num_frames} frames is shorter than one clip of {clip_len + 1} "
+                    f"frames: no clip written")
+    covered = plans[-1].first_frame + clip_len + 1
+    note = None
+    if covered < num_frames:
+        note = f"sequence {seq}: the last {num_frames - covered} of {num_frames} frames are in no clip"
+    return plans, note
+
+
+# ----------------------------------------------------------------------------- writer
+
+
+class _ShardFile:
+    """One tar being written to ``<final>.tmp``; ``close()`` renames it into place."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.tmp = path.with_name(path.name + ".tmp")
+        self._tar = tarfile.open(self.tmp, "w", format=tarfile.USTAR_FORMAT)
+        self.clips: list[ClipEntry] = []
+
+    @property
+    def nbytes(self) -> int:
+        return self._tar.offset
+
+    def add_clip(self, key: str, plan: ClipPlan, members: list[tuple[str, bytes]]) -> ClipEntry:
+        start = self._tar.offset
+        records = []
+        for suffix, data in members:
+            info = tarfile.TarInfo(f"{key}.{suffix}")
+            info.size, info.mtime, info.mode = len(data), 0, 0o644
+            header = self._tar.offset
+            self._tar.addfile(info, io.BytesIO(data))
+            records.append((suffix, header + _BLOCK, len(data)))
+        entry = ClipEntry(key, self.path.name, plan.sequence, plan.first_frame, plan.num_frames,
+                          start, self._tar.offset - start, tuple(records))
+        self.clips.append(entry)
+        return entry
+
+    def close(self) -> dict:
+        self._tar.close()
+        os.replace(self.tmp, self.path)
+        return {"name": self.path.name, "bytes": self.path.stat().st_size, "num_clips": len(self.clips)}
+
+
+def clip_members(seq: kitti.KittiSequence, plan: ClipPlan) -> list[tuple[str, bytes]]:
+    """The tar members (suffix, bytes) of one clip, read from the KITTI folder and validated."""
+    frames = range(plan.first_frame, plan.first_frame + plan.num_frames)
+    labeled = seq.poses is not None
+    meta = {
+        "sequence": plan.sequence, "first_frame": plan.first_frame, "num_frames": plan.num_frames,
+        "frame_index": list(frames), "labeled": labeled,
+        "P2": seq.calib.P2.tolist(), "Tr": seq.calib.Tr.tolist(),
+    }
+    members: list[tuple[str, bytes]] = [("meta.json", json.dumps(meta).encode())]
+    rel = kitti_relative_lidar_poses(seq.poses[frames.start:frames.stop], seq.calib.Tr) if labeled else None
+    for pos, frame in enumerate(frames):
+        scan = seq.scan_path(frame).read_bytes()
+        kitti.decode_velodyne(scan, seq.scan_path(frame))
+        image = seq.image_path(frame).read_bytes()
+        kitti.decode_image(image, seq.image_path(frame))
+        members += [(f"{pos:03d}.bin", scan), (f"{pos:03d}.png", image)]
+        if labeled:
+            pose = np.eye(4) if pos == 0 else rel[pos - 1]
+            members.append((f"{pos:03d}.pose.npy", _npy_bytes(np.ascontiguousarray(pose, np.float64))))
+    return members
+
+
+def _atomic_json(path: Path, obj: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    os.replace(tmp, path)
+
+
+@dataclass
+class WriteConfig:
+    """What ``dvlo4d shards`` was asked to do (stored in the manifest as ``created``)."""
+
+    kitti_root: str
+    sequences: list[str]
+    out: str
+    clip_len: int = 60
+    stride: int | None = None
+    shard_size: int = 1_000_000_000
+    kind: str = "clips"
+
+    def resolved(self) -> dict:
+        stride = self.stride or self.clip_len
+        return {"kitti_root": str(Path(self.kitti_root).resolve()), "sequences": list(self.sequences),
+                "clip_len": self.clip_len, "stride": stride, "shard_size": self.shard_size, "kind": self.kind}
+
+    def validate(self) -> None:
+        if self.kind not in KINDS:
+            raise ConfigError(f"shard kind must be one of {KINDS}, got {self.kind!r}")
+        if self.clip_len < 1 or (self.stride is not None and self.stride < 1):
+            raise ConfigError("clip_len and stride must be >= 1")
+        if self.kind == "sequences" and self.stride not in (None, self.clip_len):
+            raise ConfigError("sequence shards need stride == clip_len (chunks share their boundary frame)")
+        if self.clip_len > 999:
+            raise ConfigError("clip_len must be < 1000 (3-digit frame members)")
+
+
+def write_shards(cfg: WriteConfig, overwrite: bool = False, progress: bool = True, log=None) -> dict:
+    """Write (or resume writing) a shard set; returns the manifest. ``log`` gets notes (stderr)."""
+    cfg.validate()
+    log = log or (lambda msg: print(msg, file=sys.stderr))
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    created = cfg.resolved()
+    done = _resume_state(out, created, overwrite)
+    if done.get("complete"):
+        log(f"{out / MANIFEST}: already complete ({len(done['clips'])} clips)")
+        return done
+    seqs = {s: kitti.open_sequence(cfg.kitti_root, s) for s in cfg.sequences}
+    plans, seq_info, notes = [], {}, []
+    for s, seq in seqs.items():
+        if not seq.has_images:
+            raise DataFormatError(seq.folder / "image_2", "image_2 folder not found")
+        p, note = plan_clips(len(seq), s, cfg.clip_len, created["stride"], cfg.kind)
+        plans += p
+        seq_info[s] = {"num_frames": len(seq), "labeled": seq.labeled, "num_clips": len(p),
+                       "P2": seq.calib.P2.tolist(), "Tr": seq.calib.Tr.tolist()}
+        if note:
+            notes.append(note)
+            log(note)
+    clips = [ClipEntry.from_dict(c) for c in done["clips"]]
+    shards = list(done["shards"])
+    if [c.key for c in clips] != [p.key for p in plans[:len(clips)]]:
+        raise DataFormatError(out / PARTIAL_MANIFEST, "the finished clips do not match the plan; use --overwrite")
+    base = out.name
+    manifest = {"format": FORMAT, "format_version": FORMAT_VERSION, "kind": cfg.kind,
+                "clip_len": cfg.clip_len, "stride": created["stride"], "created": created,
+                "sequences": seq_info, "notes": notes, "shards": shards, "clips": []}
+    todo = plans[len(clips):]
+    bar = _progress(len(plans), len(clips), progress)
+    current: _ShardFile | None = None
+
+    def finish_shard() -> None:
+        shards.append(current.close())
+        clips.extend(current.clips)
+        _atomic_json(out / PARTIAL_MANIFEST, {**manifest, "shards": shards, "clips": [c.as_dict() for c in clips]})
+
+    for plan in todo:
+        members = clip_members(seqs[plan.sequence], plan)
+        size = sum(_BLOCK + _padded(len(b)) for _, b in members)
+        if current is not None and current.clips and current.nbytes + size > cfg.shard_size:
+            finish_shard()
+            current = None
+        if current is None:
+            current = _ShardFile(out / f"{base}-{len(shards):06d}.tar")
+        current.add_clip(plan.key, plan, members)
+        bar.update(1)
+    if current is not None:
+        finish_shard()
+    bar.close()
+    manifest.update(shards=shards, clips=[c.as_dict() for c in clips])
+    _atomic_json(out / MANIFEST, manifest)
+    (out / PARTIAL_MANIFEST).unlink(missing_ok=True)
+    return manifest
+
+
+def _progress(total: int, initial: int, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, unit="clip", desc="shards", disable=not enabled, file=sys.stderr)
+
+
+def _resume_state(out: Path, created: dict, overwrite: bool) -> dict:
+    """Finished shards/clips of an earlier run with the same config; removes stale temporaries."""
+    base = out.name
+    stale = list(out.glob(f"{base}-*.tar.tmp"))
+    if overwrite:
+        stale += list(out.glob(f"{base}-*.tar")) + [out / MANIFEST, out / PARTIAL_MANIFEST]
+    for p in stale:
+        p.unlink(missing_ok=True)
+    for name, complete in ((MANIFEST, True), (PARTIAL_MANIFEST, False)):
+        path = out / name
+        if not path.is_file():
+            continue
+        old = json.loads(path.read_text())
+        if old.get("created") != created:
+            raise ConfigError(f"{path}: written with a different config {old.get('created')}; "
+                              f"pass --overwrite to replace it")
+        return {**old, "complete": complete} if complete else old
+    if list(out.glob(f"{base}-*.tar")):
+        raise ConfigError(f"{out}: holds shards but no manifest; pass --overwrite to replace them")
+    return {"shards": [], "clips": []}
+
+
+# ----------------------------------------------------------------------------- reader
+
+
+class ShardSet:
+    """A written shard set: the validated manifest and random access to clips and frames."""
+
+    def __init__(self, root: str | os.PathLike):
+        self.root = Path(root)
+        path = self.root / MANIFEST
+        if not path.is_file():
+            partial = (self.root / PARTIAL_MANIFEST).is_file()
+            hint = " (writing was interrupted; re-run `dvlo4d shards`)" if partial else ""
+            raise DataFormatError(path, f"manifest not found{hint}")
+        try:
+            self.manifest = json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise DataFormatError(path, f"not valid JSON ({exc})") from None
+        fmt, version = self.manifest.get("format"), self.manifest.get("format_version")
+        if fmt != FORMAT or version != FORMAT_VERSION:
+            raise DataFormatError(path, f"not a {FORMAT} v{FORMAT_VERSION} manifest (format {fmt!r} v{version})")
+        self.clips = [ClipEntry.from_dict(c) for c in self.manifest["clips"]]
+        self._check(path)
+        self._by_sequence: dict[str, list[ClipEntry]] = {}
+        for c in sorted(self.clips, key=lambda c: (c.sequence, c.first_frame)):
+            self._by_sequence.setdefault(c.sequence, []).append(c)
+
+    def _check(self, path: Path) -> None:
+        shards = {s["name"]: s for s in self.manifest["shards"]}
+        for name in shards:
+            if not (self.root / name).is_file():
+                raise DataFormatError(self.root / name, "shard listed in the manifest is missing")
+        counts: dict[str, int] = {}
+        for c in self.clips:
+            if c.shard not in shards:
+                raise DataFormatError(path, f"clip {c.key} names shard {c.shard}, which the manifest does not list")
+            if c.sequence not in self.manifest["sequences"]:
+                raise DataFormatError(path, f"clip {c.key} belongs to unlisted sequence {c.sequence}")
+            counts[c.shard] = counts.get(c.shard, 0) + 1
+        for name, s in shards.items():
+            if counts.get(name, 0) != s["num_clips"]:
+                raise DataFormatError(path, f"shard {name}: manifest lists {counts.get(name, 0)} clips, "
+                                            f"says {s['num_clips']}")
+
+    @property
+    def kind(self) -> str:
+        return self.manifest["kind"]
+
+    @property
+    def clip_len(self) -> int:
+        return int(self.manifest["clip_len"])
+
+    @property
+    def sequences(self) -> dict[str, dict]:
+        return self.manifest["sequences"]
+
+    def shard_paths(self) -> list[Path]:
+        return [self.root / s["name"] for s in self.manifest["shards"]]
+
+    def clips_of(self, sequences: list[str]) -> list[ClipEntry]:
+        """Clips of the given sequences, sorted by key; a sequence not in the set is an error."""
+        missing = [s for s in sequences if s not in self.sequences]
+        if missing:
+            raise DataFormatError(self.root / MANIFEST, f"sequence(s) {', '.join(missing)} not in this shard set "
+                                                        f"(it has {', '.join(sorted(self.sequences))})")
+        wanted = set(sequences)
+        return sorted((c for c in self.clips if c.sequence in wanted), key=lambda c: c.key)
+
+    def read_clip(self, entry: ClipEntry, start: int = 0, stop: int | None = None) -> RawClip:
+        """Frames ``start .. stop-1`` (clip positions) of a clip: one seek, one contiguous read."""
+        stop = entry.num_frames if stop is None else stop
+        if not 0 <= start < stop <= entry.num_frames:
+            raise ValueError(f"frames {start}..{stop - 1} are not in clip {entry.key} of {entry.num_frames} frames")
+        info = self.sequences[entry.sequence]
+        labeled = bool(info["labeled"])
+        names = [s for p in range(start, stop) for s in frame_suffixes(p, labeled)]
+        table = {s: (o, n) for s, o, n in entry.members}
+        path = self.root / entry.shard
+        missing = [s for s in names if s not in table]
+        if missing:
+            raise DataFormatError(path, f"member {entry.key}.{missing[0]} is not in the manifest")
+        lo = table[names[0]][0] - _BLOCK
+        hi = table[names[-1]][0] + table[names[-1]][1]
+        blob = _read_range(path, lo, hi - lo)
+        data = {s: _member(blob, lo, path, entry.key, s, *table[s]) for s in names}
+        where = f"{path}:{entry.key}"
+        scans = [kitti.decode_velodyne(data[f"{p:03d}.bin"], f"{where}.{p:03d}.bin") for p in range(start, stop)]
+        images = [kitti.decode_image(data[f"{p:03d}.png"], f"{where}.{p:03d}.png") for p in range(start, stop)]
+        rel = None
+        if labeled:
+            rel = np.stack([_decode_pose(data[f"{p:03d}.pose.npy"], f"{where}.{p:03d}.pose.npy")
+                            for p in range(start + 1, stop)]) if stop - start > 1 else np.zeros((0, 4, 4))
+        idx = np.arange(entry.first_frame + start, entry.first_frame + stop, dtype=np.int64)
+        return RawClip(entry.key, entry.sequence, idx, scans, images, rel,
+                       np.asarray(info["P2"], np.float64), np.asarray(info["Tr"], np.float64))
+
+    def sequence_clips(self, sequence: str) -> list[ClipEntry]:
+        """The chunks of a sequence shard set in frame order (checked to chain without gaps)."""
+        chunks = self._by_sequence.get(sequence, [])
+        expect = 0
+        for c in chunks:
+            if c.first_frame != expect:
+                raise DataFormatError(self.root / MANIFEST, f"sequence {sequence}: chunk {c.key} starts at frame "
+                                                            f"{c.first_frame}, expected {expect}")
+            expect = c.first_frame + c.num_pairs
+        frames = self.sequences[sequence]["num_frames"]
+        if chunks and expect != frames - 1:
+            raise DataFormatError(self.root / MANIFEST, f"sequence {sequence}: chunks end at frame {expect}, "
+                                                        f"the sequence has {frames} frames")
+        return chunks
+
+    def read_frames(self, sequence: str, first: int, last: int) -> RawClip:
+        """Frames ``first .. last`` (inclusive) of a ``sequences`` shard set, across chunks."""
+        parts = []
+        for c in self.sequence_clips(sequence):
+            lo, hi = max(first, c.first_frame), min(last, c.first_frame + c.num_pairs)
+            if lo <= hi:
+                parts.append(self.read_clip(c, lo - c.first_frame, hi - c.first_frame + 1))
+        if not parts:
+            raise ValueError(f"frames {first}..{last} are not in sequence {sequence}")
+        return _concat(parts, f"{sequence}_{first:06d}")
+
+
+def _concat(parts: list[RawClip], key: str) -> RawClip:
+    """Join consecutive stretches of one sequence (a part may repeat the previous part's last frame)."""
+    out = parts[0]
+    for p in parts[1:]:
+        skip = 1 if p.frame_index[0] == out.frame_index[-1] else 0
+        rel = None if out.rel_poses is None else np.concatenate([out.rel_poses, p.rel_poses])
+        out = RawClip(out.key, out.sequence, np.concatenate([out.frame_index, p.frame_index[skip:]]),
+                      out.scans + p.scans[skip:], out.images + p.images[skip:], rel, out.P2, out.Tr)
+    return RawClip(key, out.sequence, out.frame_index, out.scans, out.images, out.rel_poses, out.P2, out.Tr)
+
+
+def _read_range(path: Path, offset: int, size: int) -> bytes:
+    try:
+        with open(path, "rb") as f:
+            f.seek(offset)
+            return f.read(size)
+    except OSError as exc:
+        raise DataFormatError(path, f"cannot read ({exc.strerror})") from None
+
+
+def _member(blob: bytes, base: int, path: Path, key: str, suffix: str, offset: int, size: int) -> bytes:
+    """The data of one member, after checking its tar header names it and has its size."""
+    head = blob[offset - _BLOCK - base: offset - base]
+    data = blob[offset - base: offset - base + size]
+    where = f"{path}:{key}.{suffix}"
+    if len(head) < _BLOCK or len(data) < size:
+        raise DataFormatError(where, f"truncated member ({len(data)} of {size} bytes)")
+    try:
+        info = tarfile.TarInfo.frombuf(head, "utf-8", "surrogateescape")
+    except tarfile.HeaderError as exc:
+        raise DataFormatError(where, f"bad tar header ({exc})") from None
+    if info.name != f"{key}.{suffix}" or info.size != size:
+        raise DataFormatError(where, f"tar header says {info.name!r} of {info.size} bytes: manifest mismatch")
+    return data
+
+
+def _decode_pose(raw: bytes, where: str) -> np.ndarray:
+    try:
+        pose = np.load(io.BytesIO(raw), allow_pickle=False)
+    except (ValueError, EOFError, OSError) as exc:
+        raise DataFormatError(where, f"unreadable pose ({exc})") from None
+    if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
+        raise DataFormatError(where, f"pose must be a finite (4, 4) array, got {pose.shape}")
+    return pose.astype(np.float64)
+
+
+def iter_clip_keys(root: str | os.PathLike) -> Iterator[str]:
+    """Keys of the samples in the shards, in tar order, by reading the tar headers (a check that
+    the shards and the manifest agree, independent of the offsets)."""
+    for path in ShardSet(root).shard_paths():
+        with tarfile.open(path, "r") as tar:
+            last = None
+            for member in tar:
+                key = member.name.split(".", 1)[0]
+                if key != last:
+                    yield key
+                    last = key

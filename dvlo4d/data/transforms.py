@@ -1,0 +1,223 @@
+"""Per-clip transforms: 5 Hz frame skipping, LiDAR noise, augmentation, range crop, projection
+to the cylindrical grid, image normalisation/padding, and collation into the batch contract of
+``docs/INTERFACES.md``.
+
+Order per frame t of a clip (after frame skipping): Gaussian noise on the raw xyz (a sensor
+effect, so before anything else) -> augmentation ``A_t`` -> horizontal range crop (so the grid
+never holds a point beyond the crop radius, whatever the augmentation did) -> projection to the
+grid (nearest point per pixel).
+
+Augmentation (EfficientLO-Net, network_anchors.md 1.3, generalised to clips): the reference
+augments ONE of the two frames of a pair. In a clip every frame belongs to two pairs, so we
+draw an independent ``A_t`` per frame: the identity with probability ``1 - aug_prob`` (0.5),
+else the EfficientLO-Net distribution (roll/pitch ``clip(0.01 n, +-0.02) pi/4``, yaw
+``clip(0.05 n, +-0.1) pi/4``, ``R = Rx Ry Rz``; translation ``clip(0.5 n, +-1)``,
+``clip(0.1 n, +-0.2)``, ``clip(0.05 n, +-0.15)`` m). Frame t's points become ``A_t p``, so the
+target of pair (t-1, t) becomes ``A_{t-1} @ T_rel @ inv(A_t)`` and the frame's projection into
+the camera ``P2 @ Tr @ inv(A_t)``. For a single pair with one side the identity this is exactly
+the reference's ``A T`` / ``T inv(A)``.
+
+Randomness: every draw comes from a generator seeded with ``(seed, epoch, stream, frame
+index, purpose)`` where the stream is the clip key (training) or the sequence id (evaluation),
+so a clip is transformed identically whatever the worker count, the rank layout or the resume
+point, and a frame shared by two evaluation chunks gets the same noise in both. Evaluation uses
+epoch 0, so every validation run sees the same noise (comparable metrics); it never augments.
+"""
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from dvlo4d.data.shards import RawClip
+from dvlo4d.errors import ConfigError
+from dvlo4d.geometry import se3_inverse
+from dvlo4d.projection import project_to_grid
+
+IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
+IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
+_AUG, _NOISE = 0, 1  # purposes of the per-frame generators
+
+
+def stream_id(name: str) -> int:
+    """A stable 64-bit integer of a string (Python's ``hash`` is salted per process)."""
+    return int.from_bytes(hashlib.blake2b(name.encode(), digest_size=8).digest(), "little")
+
+
+def frame_rng(seed: int, epoch: int, stream: str, frame: int, purpose: int) -> np.random.Generator:
+    """The generator of one random draw: a pure function of its arguments."""
+    return np.random.default_rng([seed & 0xFFFFFFFF, epoch, stream_id(stream), frame, purpose])
+
+
+# ----------------------------------------------------------------------------- geometry
+
+
+def _rot(axis: int, angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    i, j = [a for a in range(3) if a != axis]
+    R = np.eye(3)
+    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
+    return R
+
+
+def efficientlo_augmentation(rng: np.random.Generator) -> np.ndarray:
+    """One draw of EfficientLO-Net's ``aug_matrix`` (4, 4) float64 (LiDAR frame)."""
+    sigma = np.array([0.01, 0.01, 0.05])
+    bound = np.array([0.02, 0.02, 0.1])
+    roll, pitch, yaw = np.clip(sigma * rng.standard_normal(3), -bound, bound) * (np.pi / 4)
+    t = np.clip(np.array([0.5, 0.1, 0.05]) * rng.standard_normal(3), -np.array([1.0, 0.2, 0.15]),
+                np.array([1.0, 0.2, 0.15]))
+    A = np.eye(4)
+    A[:3, :3] = _rot(0, roll) @ _rot(1, pitch) @ _rot(2, yaw)
+    A[:3, 3] = t
+    return A
+
+
+def apply_transform(A: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+    """``A p`` for points (N, 3) -> float32 (N, 3); a new array even for the identity."""
+    xyz = np.asarray(xyz, np.float32)
+    if np.array_equal(A, np.eye(4)):
+        return xyz.copy()
+    R, t = A[:3, :3].astype(np.float32), A[:3, 3].astype(np.float32)
+    out = np.empty_like(xyz)
+    for i in range(3):  # explicit rows, not BLAS: no thread oversubscription inside loader workers
+        out[:, i] = xyz[:, 0] * R[i, 0] + xyz[:, 1] * R[i, 1] + xyz[:, 2] * R[i, 2] + t[i]
+    return out
+
+
+def augmented_targets(rel: np.ndarray, A: np.ndarray) -> np.ndarray:
+    """Targets (T, 4, 4) of pairs after augmenting frame t by ``A[t]`` (T+1, 4, 4):
+    ``A_t @ T_rel_t @ inv(A_{t+1})``."""
+    return A[:-1] @ rel @ se3_inverse(A[1:])
+
+
+def subsample(raw: RawClip, step: int) -> RawClip:
+    """Every ``step``-th frame from the first; pair poses composed (``T_{t-s,t} = prod T``).
+    Trailing frames that do not complete a step are dropped."""
+    if step == 1:
+        return raw
+    pairs = (len(raw) - 1) // step
+    keep = np.arange(pairs + 1) * step
+    rel = None
+    if raw.rel_poses is not None:
+        rel = np.zeros((pairs, 4, 4))
+        for k in range(pairs):
+            rel[k] = np.linalg.multi_dot(list(raw.rel_poses[k * step:(k + 1) * step]))
+    return RawClip(raw.key, raw.sequence, raw.frame_index[keep], [raw.scans[i] for i in keep],
+                   [raw.images[i] for i in keep], rel, raw.P2, raw.Tr)
+
+
+def range_crop(xyz: np.ndarray, radius: float) -> np.ndarray:
+    """Points (N, 3) with horizontal range ``sqrt(x^2 + y^2) <= radius`` (no crop if radius <= 0)."""
+    if radius <= 0:
+        return xyz
+    return xyz[np.einsum("ij,ij->i", xyz[:, :2], xyz[:, :2]) <= radius * radius]
+
+
+def project_scan(xyz: np.ndarray, H: int, W: int, fov_up_deg: float, fov_down_deg: float) -> torch.Tensor:
+    """Cylindrical grid (3, H, W) float32 of points (N, 3), nearest point per pixel."""
+    grid, _ = project_to_grid(torch.from_numpy(np.ascontiguousarray(xyz))[None], H, W, fov_up_deg, fov_down_deg)
+    return grid[0].permute(2, 0, 1).contiguous()
+
+
+def prepare_image(image: np.ndarray, h: int, w: int) -> torch.Tensor:
+    """uint8 RGB (h0, w0, 3) -> float32 (3, h, w): /255, ImageNet-normalised, zero-padded
+    (bottom/right, never resized). An image larger than (h, w) is a config error."""
+    h0, w0 = image.shape[:2]
+    if h0 > h or w0 > w:
+        raise ConfigError(f"data.image_h/image_w = {h}x{w} is smaller than an image of {h0}x{w0}; "
+                          f"images are padded, never resized")
+    out = np.zeros((3, h, w), np.float32)
+    scale, shift = 1.0 / (255.0 * IMAGENET_STD), IMAGENET_MEAN / IMAGENET_STD
+    for c in range(3):  # (x / 255 - mean) / std, one channel plane at a time
+        out[c, :h0, :w0] = image[:, :, c] * scale[c] - shift[c]
+    return torch.from_numpy(out)
+
+
+# ----------------------------------------------------------------------------- the clip transform
+
+
+@dataclass(frozen=True)
+class ClipTransform:
+    """Raw clip -> one sample of the batch contract (all but the batch dimension)."""
+
+    grid_h: int
+    grid_w: int
+    fov_up_deg: float
+    fov_down_deg: float
+    crop_radius: float
+    image_h: int
+    image_w: int
+    frame_step: int = 1
+    lidar_noise_sigma: float = 0.0
+    aug_prob: float = 0.5
+    seed: int = 0
+
+    @classmethod
+    def from_config(cls, cfg, seed: int) -> "ClipTransform":
+        """From a ``DataConfig`` (or the ``data`` section of the composed config)."""
+        if int(cfg.frame_step) < 1:
+            raise ConfigError(f"data.frame_step must be >= 1, got {cfg.frame_step}")
+        return cls(int(cfg.grid_h), int(cfg.grid_w), float(cfg.fov_up_deg), float(cfg.fov_down_deg),
+                   float(cfg.crop_radius), int(cfg.image_h), int(cfg.image_w), int(cfg.frame_step),
+                   float(cfg.lidar_noise_sigma), float(cfg.aug_prob), int(seed))
+
+    def augmentations(self, stream: str, frames: np.ndarray, epoch: int) -> np.ndarray:
+        """(F, 4, 4) per-frame augmentations (identity with probability 1 - aug_prob)."""
+        out = np.tile(np.eye(4), (len(frames), 1, 1))
+        for t, f in enumerate(frames):
+            rng = frame_rng(self.seed, epoch, stream, int(f), _AUG)
+            if rng.random() < self.aug_prob:
+                out[t] = efficientlo_augmentation(rng)
+        return out
+
+    def frame_points(self, scan: np.ndarray, A: np.ndarray, stream: str, frame: int, epoch: int) -> np.ndarray:
+        """Noise, augmentation and range crop of one scan (N, 4) -> points (M, 3) float32."""
+        xyz = scan[:, :3]
+        if self.lidar_noise_sigma > 0:
+            rng = frame_rng(self.seed, epoch, stream, frame, _NOISE)
+            xyz = xyz + rng.normal(0.0, self.lidar_noise_sigma, xyz.shape).astype(np.float32)
+        return range_crop(apply_transform(A, xyz), self.crop_radius)
+
+    def __call__(self, raw: RawClip, epoch: int = 0, augment: bool = False, stream: str | None = None) -> dict:
+        """Sample dict: grids (F, 3, H, W), images (F, 1, 3, h, w), lidar_to_image (F, 1, 3, 4),
+        image_size (1, 2), rel_poses (F-1, 4, 4) (NaN when unlabeled), frame_index (F,), key, sequence."""
+        clip = subsample(raw, self.frame_step)
+        stream = stream or clip.key
+        F = len(clip)
+        A = self.augmentations(stream, clip.frame_index, epoch) if augment else np.tile(np.eye(4), (F, 1, 1))
+        grids = torch.stack([
+            project_scan(self.frame_points(s, A[t], stream, int(clip.frame_index[t]), epoch),
+                         self.grid_h, self.grid_w, self.fov_up_deg, self.fov_down_deg)
+            for t, s in enumerate(clip.scans)])
+        images = torch.stack([prepare_image(im, self.image_h, self.image_w) for im in clip.images])[:, None]
+        l2i = (clip.P2 @ clip.Tr)[None] @ se3_inverse(A)  # (F, 3, 4)
+        rel = np.full((F - 1, 4, 4), np.nan) if clip.rel_poses is None else augmented_targets(clip.rel_poses, A)
+        sizes = {im.shape[:2] for im in clip.images}
+        if len(sizes) != 1:
+            raise ConfigError(f"clip {clip.key}: images of different sizes {sorted(sizes)}")
+        return {
+            "grids": grids,
+            "images": images,
+            "lidar_to_image": torch.from_numpy(l2i.astype(np.float32))[:, None],
+            "image_size": torch.tensor([sizes.pop()], dtype=torch.long),
+            "rel_poses": torch.from_numpy(rel.astype(np.float32)),
+            "frame_index": torch.from_numpy(clip.frame_index.astype(np.int64)),
+            "key": clip.key,
+            "sequence": clip.sequence,
+        }
+
+
+TENSOR_KEYS = ("grids", "images", "lidar_to_image", "image_size", "rel_poses", "frame_index")
+
+
+def collate(samples: list[dict], sub_clip_len: int, corrupt_skipped: int = 0) -> dict:
+    """Stack B samples into the batch contract (INTERFACES.md) plus ``corrupt_skipped`` (int)."""
+    batch = {k: torch.stack([s[k] for s in samples]) for k in TENSOR_KEYS}
+    batch["keys"] = [s["key"] for s in samples]
+    batch["sequence"] = [s["sequence"] for s in samples]
+    batch["sub_clip_len"] = int(sub_clip_len)
+    batch["corrupt_skipped"] = int(corrupt_skipped)
+    return batch

@@ -1,0 +1,267 @@
+"""Clip shards: exact round trip against the KITTI source, manifest, resume, webdataset compatibility,
+sequence shards, and errors for missing/mismatched files."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import tarfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dvlo4d.data import kitti as K
+from dvlo4d.data import shards as S
+from dvlo4d.errors import ConfigError, DataFormatError
+from dvlo4d.geometry import se3_inverse
+
+from .conftest import KITTI_TR_04_10
+
+IMAGE_HW = (20, 60)
+
+
+def make_calib() -> K.KittiCalib:
+    P = np.array([[60.0, 0, 30.0, 0], [0, 60.0, 10.0, 0], [0, 0, 1, 0]])
+    P2 = P.copy()
+    P2[:, 3] = [4.5, -0.1, 0.004]
+    return K.KittiCalib(P, P, P2, P2, KITTI_TR_04_10.copy())
+
+
+def world_points(rng: np.random.Generator, n: int = 1500) -> np.ndarray:
+    """A static scene (n, 3): a ground plane and walls around the origin, in the LiDAR FOV."""
+    ground = np.c_[rng.uniform(-18, 18, (n // 3, 2)), np.full(n // 3, -1.7)]
+    ang = rng.uniform(-np.pi, np.pi, n - n // 3)
+    r = rng.choice([8.0, 14.0], n - n // 3) + rng.normal(0, 0.05, n - n // 3)
+    walls = np.c_[r * np.cos(ang), r * np.sin(ang), rng.uniform(-1.6, 0.3, n - n // 3)]
+    return np.vstack([ground, walls])
+
+
+def lidar_trajectory(n: int, rng: np.random.Generator) -> np.ndarray:
+    """LiDAR poses P_t (n, 4, 4): forward motion with a little yaw and jitter."""
+    P = np.tile(np.eye(4), (n, 1, 1))
+    for t in range(1, n):
+        yaw = 0.02 + rng.normal(0, 0.005)
+        step = np.eye(4)
+        step[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+        step[:3, 3] = [0.6 + rng.normal(0, 0.05), rng.normal(0, 0.02), rng.normal(0, 0.01)]
+        P[t] = P[t - 1] @ step
+    return P
+
+
+def make_kitti(root: Path, lengths: dict[str, int], seed: int = 0, labeled: bool = True) -> dict:
+    """A tiny KITTI-layout root; returns per sequence the LiDAR poses, scans and images written."""
+    rng = np.random.default_rng(seed)
+    calib, Tr = make_calib(), KITTI_TR_04_10
+    truth = {}
+    for seq, n in lengths.items():
+        W = world_points(rng)
+        P = lidar_trajectory(n, rng)
+        scans, images = [], []
+        with K.KittiSequenceWriter(root, seq, calib, labeled=labeled) as w:
+            for t in range(n):
+                inv = se3_inverse(P[t])
+                xyz = W @ inv[:3, :3].T + inv[:3, 3]
+                scan = np.c_[xyz, rng.uniform(0, 1, len(xyz))].astype(np.float32)
+                image = rng.integers(0, 256, (*IMAGE_HW, 3), dtype=np.uint8)
+                w.add_frame(scan, image, Tr @ P[t] @ se3_inverse(Tr), 0.1 * t)
+                scans.append(scan)
+                images.append(image)
+        truth[seq] = {"P": P, "scans": scans, "images": images}
+    return truth
+
+
+def write(root: Path, out: Path, seqs: list[str], clip_len: int = 4, **kw) -> dict:
+    cfg = S.WriteConfig(str(root), seqs, str(out), clip_len, **kw)
+    return S.write_shards(cfg, progress=False, log=lambda m: None)
+
+
+@pytest.fixture(scope="module")
+def kitti_root(tmp_path_factory) -> tuple[Path, dict]:
+    root = tmp_path_factory.mktemp("kitti")
+    return root, make_kitti(root, {"00": 14, "01": 9, "02": 3})
+
+
+def test_round_trip_is_exact_and_manifest_matches_files(kitti_root, tmp_path):
+    root, truth = kitti_root
+    out = tmp_path / "train"
+    notes = []
+    manifest = S.write_shards(S.WriteConfig(str(root), ["00", "01", "02"], str(out), 4, shard_size=40_000),
+                              progress=False, log=notes.append)
+    # 00: 14 frames -> clips at 0, 4, 8 (frame 13 uncovered); 01: 9 frames -> 0, 4; 02: too short
+    assert [c["key"] for c in manifest["clips"]] == ["00_000000", "00_000004", "00_000008", "01_000000", "01_000004"]
+    assert any("02" in n and "shorter than one clip" in n for n in notes)
+    assert any("00" in n and "last 1 of 14" in n for n in notes)
+    assert manifest["sequences"]["02"]["num_clips"] == 0 and manifest["sequences"]["00"]["num_frames"] == 14
+    assert len(manifest["shards"]) > 1, "a small shard size must roll over to several shards"
+    assert sorted(p.name for p in out.glob("*.tar")) == [s["name"] for s in manifest["shards"]]
+    assert all(s["name"].startswith("train-") for s in manifest["shards"])
+    for s in manifest["shards"]:
+        assert (out / s["name"]).stat().st_size == s["bytes"]
+    assert list(S.iter_clip_keys(out)) == [c["key"] for c in manifest["clips"]]
+    assert json.loads((out / "manifest.json").read_text()) == manifest
+    assert not list(out.glob("*.tmp")) and not (out / S.PARTIAL_MANIFEST).exists()
+
+    shards = S.ShardSet(out)
+    for entry in shards.clips:
+        raw = shards.read_clip(entry)
+        t = truth[entry.sequence]
+        frames = range(entry.first_frame, entry.first_frame + entry.num_frames)
+        assert list(raw.frame_index) == list(frames)
+        for i, f in enumerate(frames):
+            assert np.array_equal(raw.scans[i], t["scans"][f]) and raw.scans[i].dtype == np.float32
+            assert np.array_equal(raw.images[i], t["images"][f])
+        expect = se3_inverse(t["P"][frames.start:frames.stop - 1]) @ t["P"][frames.start + 1:frames.stop]
+        assert np.abs(raw.rel_poses - expect).max() < 1e-6
+        assert np.array_equal(raw.P2, make_calib().P2) and np.array_equal(raw.Tr, KITTI_TR_04_10)
+        part = shards.read_clip(entry, 2, 4)  # a sub-range: frames 2..3, one pair
+        assert list(part.frame_index) == list(frames[2:4]) and np.array_equal(part.rel_poses[0], raw.rel_poses[2])
+
+
+def test_shards_are_standard_webdataset(kitti_root, tmp_path):
+    wds = pytest.importorskip("webdataset")
+    root, truth = kitti_root
+    out = tmp_path / "w"
+    manifest = write(root, out, ["00"], shard_size=60_000)
+    urls = [str(out / s["name"]) for s in manifest["shards"]]
+    samples = list(wds.WebDataset(urls, shardshuffle=False, empty_check=False))
+    assert [s["__key__"] for s in samples] == [c["key"] for c in manifest["clips"]]
+    first = samples[1]
+    meta = json.loads(first["meta.json"])
+    assert meta["first_frame"] == 4 and meta["frame_index"] == [4, 5, 6, 7, 8]
+    assert np.array_equal(K.decode_velodyne(first["002.bin"]), truth["00"]["scans"][6])
+    assert np.array_equal(K.decode_image(first["002.png"]), truth["00"]["images"][6])
+    assert set(first) >= {f"{p:03d}.{e}" for p in range(5) for e in ("bin", "png", "pose.npy")}
+
+
+def test_stride_and_sequence_shards(kitti_root, tmp_path):
+    root, truth = kitti_root
+    m = write(root, tmp_path / "s2", ["01"], clip_len=4, stride=2)
+    assert [c["first_frame"] for c in m["clips"]] == [0, 2, 4]
+    seqs = write(root, tmp_path / "seq", ["00", "01"], clip_len=4, kind="sequences")
+    # 00: 13 pairs -> chunks of 4, 4, 4, 1 pairs; 01: 8 pairs -> 4, 4
+    assert [(c["first_frame"], c["num_frames"]) for c in seqs["clips"] if c["sequence"] == "00"] == [
+        (0, 5), (4, 5), (8, 5), (12, 2)]
+    shards = S.ShardSet(tmp_path / "seq")
+    whole = shards.read_frames("00", 0, 13)  # across all four chunks
+    assert list(whole.frame_index) == list(range(14))
+    assert all(np.array_equal(a, b) for a, b in zip(whole.scans, truth["00"]["scans"]))
+    P = truth["00"]["P"]
+    assert np.abs(whole.rel_poses - se3_inverse(P[:-1]) @ P[1:]).max() < 1e-6
+    mid = shards.read_frames("00", 3, 9)
+    assert list(mid.frame_index) == list(range(3, 10)) and len(mid.rel_poses) == 6
+    with pytest.raises(ConfigError):
+        write(root, tmp_path / "bad", ["00"], clip_len=4, stride=2, kind="sequences")
+
+
+def test_unlabeled_sequence_has_no_poses(tmp_path):
+    make_kitti(tmp_path / "k", {"11": 6}, labeled=False)
+    write(tmp_path / "k", tmp_path / "u", ["11"])
+    shards = S.ShardSet(tmp_path / "u")
+    raw = shards.read_clip(shards.clips[0])
+    assert raw.rel_poses is None and not any(m[0].endswith("pose.npy") for m in shards.clips[0].members)
+
+
+def test_interrupted_write_resumes_and_never_looks_complete(kitti_root, tmp_path, monkeypatch):
+    root, _ = kitti_root
+    out = tmp_path / "r"
+    reference = write(root, tmp_path / "ref", ["00", "01"], shard_size=40_000)
+    real = S.clip_members
+    calls = {"n": 0}
+
+    def failing(seq, plan):
+        calls["n"] += 1
+        if calls["n"] == 4:
+            raise KeyboardInterrupt  # killed while writing the 4th clip
+        return real(seq, plan)
+
+    monkeypatch.setattr(S, "clip_members", failing)
+    with pytest.raises(KeyboardInterrupt):
+        write(root, out, ["00", "01"], shard_size=40_000)
+    assert not (out / "manifest.json").exists()
+    with pytest.raises(DataFormatError, match="interrupted"):
+        S.ShardSet(out)
+    partial = json.loads((out / S.PARTIAL_MANIFEST).read_text())
+    done = {s["name"] for s in partial["shards"]}
+    assert all((out / n).is_file() for n in done)
+    assert {p.name for p in out.glob("*.tar")} == done  # the half-written shard is only a .tmp
+    monkeypatch.setattr(S, "clip_members", real)
+    calls["n"] = 0
+    resumed = write(root, out, ["00", "01"], shard_size=40_000)
+    rename = {"shard": lambda v: v.split("-")[-1]}
+    assert [{k: rename.get(k, lambda v: v)(v) for k, v in c.items()} for c in resumed["clips"]] == [
+        {k: rename.get(k, lambda v: v)(v) for k, v in c.items()} for c in reference["clips"]]
+    for s in resumed["shards"]:
+        assert (out / s["name"]).read_bytes() == (tmp_path / "ref" / s["name"].replace("r-", "ref-")).read_bytes()
+    assert write(root, out, ["00", "01"], shard_size=40_000) == {**resumed, "complete": True}
+    with pytest.raises(ConfigError, match="different config"):
+        write(root, out, ["00"], shard_size=40_000)
+
+
+def test_missing_shard_and_manifest_mismatch_are_errors(kitti_root, tmp_path):
+    root, _ = kitti_root
+    out = tmp_path / "m"
+    manifest = write(root, out, ["00"], shard_size=40_000)
+    (out / manifest["shards"][-1]["name"]).unlink()
+    with pytest.raises(DataFormatError, match="missing"):
+        S.ShardSet(out)
+    out2 = tmp_path / "m2"
+    write(root, out2, ["00"])
+    m = json.loads((out2 / "manifest.json").read_text())
+    m["format_version"] = 99
+    (out2 / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(DataFormatError, match="v1"):
+        S.ShardSet(out2)
+    out3 = tmp_path / "m3"
+    write(root, out3, ["00", "01"])
+    m = json.loads((out3 / "manifest.json").read_text())
+    m["clips"][0]["members"][1][1] += 512  # the offset of a member no longer matches the tar
+    (out3 / "manifest.json").write_text(json.dumps(m))
+    shards = S.ShardSet(out3)
+    with pytest.raises(DataFormatError, match="manifest mismatch|bad tar header"):
+        shards.read_clip(shards.clips[0])
+    with pytest.raises(DataFormatError, match="not in this shard set"):
+        shards.clips_of(["05"])
+
+
+def test_truncated_shard_member_raises_data_format_error(kitti_root, tmp_path):
+    root, _ = kitti_root
+    out = tmp_path / "t"
+    manifest = write(root, out, ["01"])
+    shard = out / manifest["shards"][0]["name"]
+    last = S.ClipEntry.from_dict(manifest["clips"][-1])
+    suffix, offset, size = last.members[-2]  # the last frame's png
+    with open(shard, "r+b") as f:
+        f.truncate(offset + size // 2)
+    shards = S.ShardSet(out)
+    shards.read_clip(S.ClipEntry.from_dict(manifest["clips"][0]))  # the first clip is intact
+    with pytest.raises(DataFormatError, match=r"truncated member") as exc:
+        shards.read_clip(last)
+    assert str(shard) in str(exc.value) and suffix in str(exc.value)
+    with tarfile.open(out / manifest["shards"][0]["name"], "r:") as tar:  # still a readable tar prefix
+        assert tar.next() is not None
+
+
+def test_cli_writes_shards(kitti_root, tmp_path):
+    root, _ = kitti_root
+    out = tmp_path / "cli"
+    res = subprocess.run([sys.executable, "-m", "dvlo4d.cli", "shards", "--kitti-root", str(root), "--sequences",
+                          "00-02", "--out", str(out), "--clip-len", "4", "--shard-size", "50kB", "--no-progress"],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    summary = json.loads(res.stdout)
+    assert summary["clips"] == 5 and summary["shards"] == len(list(out.glob("cli-*.tar")))
+    assert "02" in res.stderr and "shorter than one clip" in res.stderr
+    assert summary["sequences"]["02"] == {"num_frames": 3, "num_clips": 0}
+
+
+@pytest.mark.parametrize("text,value", [("1GB", 10**9), ("500MB", 5 * 10**8), ("2e9", 2 * 10**9), ("64KiB", 65536),
+                                        ("50kB", 50_000), ("123", 123)])
+def test_parse_size(text, value):
+    assert S.parse_size(text) == value
+
+
+def test_clip_keys_have_no_dots():
+    assert S.clip_key("05", 1200) == "05_001200"
+    with pytest.raises(ValueError):
+        S.clip_key("0.5", 0)
