@@ -38,6 +38,8 @@ class ModelConfig:
         fusion: ``"query"`` (SQF at every level) or ``"none"`` (LiDAR only, the "w/o SQF" row).
         sqf_heads: attention heads [ours; DETR uses 8 on 256 channels, l0 has only 16].
         sqf_points: M, sampling points per head and camera [DETR].
+        num_cameras: N_c, cameras per frame (1 for KITTI image_2, 7 ring cameras on Argoverse);
+            offsets and weights are per camera (Eq. 1's ``du^{ikj}``).
         fusion_max_depth: points deeper than this (metres along the optical axis) are outside
             the fusion mask [DVLO PC_AREA_SCOPE z <= 70.4].
 
@@ -83,6 +85,7 @@ class ModelConfig:
     fusion: str = "query"  # "query" (Sparse Query Fusion) or "none" (LiDAR only)
     sqf_heads: int = 4
     sqf_points: int = 4
+    num_cameras: int = 1
     fusion_max_depth: float = 70.4
     # attentive cost volume, masks, up-convolution, pose heads
     cost_dim: int = 64
@@ -160,6 +163,8 @@ class ModelConfig:
                     raise ValueError(f"model.sqf_heads: {self.sqf_heads} does not divide {c} channels")
         if self.tiu_dim % self.tiu_heads or self.cost_dim % self.tiu_heads:
             raise ValueError("model.tiu_heads: must divide tiu_dim and cost_dim")
+        if self.num_cameras < 1:
+            raise ValueError("model.num_cameras: N_c must be >= 1")
         if self.history_len < 1:
             raise ValueError("model.history_len: T_h must be >= 1")
         if not self.fov_down_deg < self.fov_up_deg:

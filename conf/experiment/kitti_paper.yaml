@@ -1,0 +1,41 @@
+# DVLO4D at paper size on KITTI (Section IV-B; missing details from EfficientLO-Net and DVLO,
+# see dvlo4d/model/config.py). model: owned by the network (issue 5); data/optim/trainer
+# sections are added separately. Expects the 64 x 1800 grid and 384 x 1296 padded images.
+model:
+  strides: [[4, 8], [2, 2], [2, 2], [1, 2]]  # 64x1800 -> 16x225, 8x113, 4x57, 4x29 = 3600/904/228/116 queries
+  channels: [16, 32, 64, 128]
+  sa_hidden: [[8, 8], [16, 16], [32, 32], [64, 64]]
+  sa_windows: [[9, 15], [7, 11], [5, 9], [5, 9]]
+  sa_k: [32, 32, 16, 16]
+  sa_radius: [0.75, 3.0, 6.0, 12.0]
+  wrap_azimuth: true
+  fov_up_deg: 2.0
+  fov_down_deg: -24.8
+  image_channels: [16, 32, 64, 128]
+  image_strides: [[2, 3], [1, 2], [1, 2], [1, 2]]  # 384x1296 -> 64x216, 32x108, 16x54, 8x27
+  fusion: query
+  sqf_heads: 4
+  sqf_points: 4
+  num_cameras: 1
+  fusion_max_depth: 70.4
+  cost_dim: 64
+  cost_hidden: 128
+  cost_init_window: [5, 35]
+  cost_init_k: 32
+  cost_windows: [[11, 41], [7, 25], [5, 15]]
+  cost_k: 6
+  cost_patch_window: [3, 5]
+  cost_patch_k: 4
+  cost_radius: [1.0, 2.0, 4.5]
+  cost_query_radius: 100.0
+  up_window: [7, 15]
+  up_k: 8
+  up_radius: [3.0, 6.0, 9.0]
+  head_hidden: 256
+  head_dropout: 0.5
+  use_tiu: true
+  history_len: 30  # T_h
+  tiu_dim: 64
+  tiu_heads: 4
+  tiu_hidden: 256
+  activation_checkpointing: false

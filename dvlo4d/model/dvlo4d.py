@@ -1,0 +1,243 @@
+"""The DVLO4D network (Section III): one frame pair and the memory in, the poses of every level,
+the temporally refined pose and the new memory out (docs/INTERFACES.md).
+
+Two entry points share one code path:
+
+* ``forward(grid_prev, grid_cur, img_prev, img_cur, l2i_prev, l2i_cur, image_size, memory)``
+  encodes both frames and estimates the pose of the pair;
+* ``encode(grid, image, lidar_to_image, image_size)`` encodes one frame (point encoder, image
+  pyramid, SQF at every level; both frames use the same weights and the same fused features, so
+  a frame's encoding serves as "current" in one pair and "previous" in the next), and
+  ``estimate(enc_prev, enc_cur, memory)`` runs the cost volumes, the refinement and the TIU.
+  A training loop encodes each of the T_s + 1 frames of a sub-clip once and calls ``estimate``
+  per pair.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import torch
+from torch import nn
+
+from dvlo4d.model.config import ModelConfig
+from dvlo4d.model.cost_volume import AttentiveCostVolume
+from dvlo4d.model.fusion import QueryFusion
+from dvlo4d.model.image_encoder import ImageEncoder
+from dvlo4d.model.layers import maybe_checkpoint
+from dvlo4d.model.point_encoder import PointEncoder, SetConv
+from dvlo4d.model.refinement import (
+    CoarseEmbedding,
+    EmbeddingUpsampler,
+    LevelState,
+    PoseHead,
+    RefinementLevel,
+    level_fov,
+)
+from dvlo4d.model.temporal import MemoryState, TemporalInteraction, TemporalUpdate
+
+
+@dataclass
+class FrameEncoding:
+    """One frame's multi-level (fused) features.
+
+    xyz: per level l0..l(L-1), (B, H_l, W_l, 3) points of the level grid (zeros = empty).
+    features: per level, (B, H_l, W_l, C_l).
+    input_rows: H of the input grid (the level grids' vertical FOV derives from it).
+    """
+
+    xyz: list[torch.Tensor]
+    features: list[torch.Tensor]
+    input_rows: int
+
+
+@dataclass
+class DVLO4DOutput:
+    """Poses map points of the current frame into the previous frame.
+
+    q, t: per level, coarsest first (l3, l2, l1, l0): (B, 4) unit quaternions, (B, 3).
+    q_re, t_re: (B, 4), (B, 3) after the Temporal Update (``q[-1]``, ``t[-1]`` with TIU off).
+    e_ego: (B, D) the ego feature pushed into the MFB.
+    memory: the memory after this pair.
+    """
+
+    q: list[torch.Tensor]
+    t: list[torch.Tensor]
+    q_re: torch.Tensor
+    t_re: torch.Tensor
+    e_ego: torch.Tensor
+    memory: MemoryState
+
+
+class FrameEncoder(nn.Module):
+    """Point encoder interleaved with SQF: level l's fused features feed level l+1's set conv
+    (DVLO's order, network_anchors.md 3.6)."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.points = PointEncoder(
+            cfg.strides, cfg.channels, cfg.sa_hidden, cfg.sa_windows, cfg.sa_k, cfg.sa_radius, cfg.wrap_azimuth
+        )
+        if cfg.fusion == "query":
+            self.image = ImageEncoder(cfg.image_channels, cfg.image_strides)
+            self.fusion = nn.ModuleList(
+                QueryFusion(c, ci, cfg.sqf_heads, cfg.sqf_points, cfg.num_cameras, cfg.fusion_max_depth)
+                for c, ci in zip(cfg.channels, cfg.image_channels)
+            )
+
+    def _level(
+        self,
+        l: int,
+        xyz: torch.Tensor,
+        features: torch.Tensor | None,
+        image_features: torch.Tensor | None,
+        lidar_to_image: torch.Tensor | None,
+        image_size: torch.Tensor | None,
+        padded_hw: tuple[int, int],
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Set conv of level l on the level below (B, H, W, 3/C), then SQF with image level l."""
+        xyz_l, feat_l = self.points[l](xyz, features)
+        if self.cfg.fusion == "query":
+            feat_l = self.fusion[l](feat_l, xyz_l, image_features, lidar_to_image, image_size, padded_hw)
+        return xyz_l, feat_l
+
+    def forward(
+        self,
+        grid: torch.Tensor,
+        image: torch.Tensor | None,
+        lidar_to_image: torch.Tensor | None,
+        image_size: torch.Tensor | None,
+    ) -> FrameEncoding:
+        """grid (B, 3, H, W); image (B, N_c, 3, h, w), lidar_to_image (B, N_c, 3, 4),
+        image_size (B, N_c, 2) (ignored, may be None, when fusion is "none")."""
+        B, _, H, _ = grid.shape
+        xyz = grid.permute(0, 2, 3, 1)  # (B, H, W, 3)
+        features = None
+        image_levels: list[torch.Tensor | None] = [None] * self.cfg.num_levels
+        padded_hw = (0, 0)
+        if self.cfg.fusion == "query":
+            if image is None or lidar_to_image is None or image_size is None:
+                raise ValueError("fusion='query' needs image, lidar_to_image and image_size")
+            Nc, _, h, w = image.shape[1:]
+            padded_hw = (h, w)
+            pyramid = maybe_checkpoint(self.image, image.flatten(0, 1), enabled=self.cfg.activation_checkpointing)
+            image_levels = [f.unflatten(0, (B, Nc)) for f in pyramid]  # (B, N_c, C_l, h_l, w_l)
+        xyzs, feats = [], []
+        for l in range(self.cfg.num_levels):
+            xyz, features = maybe_checkpoint(
+                self._level, l, xyz, features, image_levels[l], lidar_to_image, image_size, padded_hw,
+                enabled=self.cfg.activation_checkpointing,
+            )
+            xyzs.append(xyz)
+            feats.append(features)
+        return FrameEncoding(xyzs, feats, H)
+
+
+class DVLO4D(nn.Module):
+    """DVLO4D: encoders, Sparse Query Fusion, iterative pose estimation and TIU."""
+
+    def __init__(self, cfg: ModelConfig | Mapping[str, Any]) -> None:
+        """``cfg``: a :class:`ModelConfig`, the ``model`` node of :func:`dvlo4d.config.load_config`
+        or a plain mapping of its fields (validated)."""
+        super().__init__()
+        cfg = ModelConfig.from_any(cfg)
+        self.cfg = cfg
+        L, D, hid = cfg.num_levels, cfg.cost_dim, cfg.cost_hidden
+        self.encoder = FrameEncoder(cfg)
+
+        def cost_volume(level: int, window: list[int], k: int) -> AttentiveCostVolume:
+            c = cfg.channels[level]
+            return AttentiveCostVolume(
+                c, c, D, hid, window, k, cfg.cost_query_radius,
+                cfg.cost_patch_window, cfg.cost_patch_k, cfg.cost_radius[level], cfg.wrap_azimuth,
+            )
+
+        pool = SetConv(D, [hid, D, D], cfg.strides[L - 1], cfg.sa_windows[L - 1], cfg.sa_k[L - 1],
+                       cfg.sa_radius[L - 1], cfg.wrap_azimuth)
+        self.coarse = CoarseEmbedding(
+            cfg.channels[L - 1], D, hid, cost_volume(L - 2, cfg.cost_init_window, cfg.cost_init_k), pool
+        )
+
+        def upsampler(level: int) -> EmbeddingUpsampler:
+            return EmbeddingUpsampler(cfg.channels[level], D, D, hid, cfg.strides[level + 1], cfg.up_window,
+                                      cfg.up_k, cfg.up_radius[level], cfg.wrap_azimuth)
+
+        # refinement levels, coarsest first: L-2, ..., 0
+        self.refine = nn.ModuleList(
+            RefinementLevel(
+                cfg.channels[l], D, hid, cost_volume(l, cfg.cost_windows[l], cfg.cost_k),
+                upsampler(l), upsampler(l), PoseHead(D, cfg.head_hidden, cfg.head_dropout),
+            )
+            for l in reversed(range(L - 1))
+        )
+        if cfg.use_tiu:
+            self.interaction = TemporalInteraction(D, cfg.tiu_dim, cfg.tiu_heads, cfg.tiu_hidden, cfg.history_len)
+            self.update = TemporalUpdate(cfg.tiu_dim, cfg.tiu_hidden)
+        else:
+            self.coarse_head = PoseHead(D, cfg.head_hidden, cfg.head_dropout)
+
+    def init_memory(self, batch_size: int, device: torch.device | str | None = None) -> MemoryState:
+        """Empty MFB and MPB (zeros, all invalid) for ``batch_size`` sequences."""
+        return MemoryState.empty(batch_size, self.cfg.history_len, self.cfg.cost_dim, device)
+
+    def encode(
+        self,
+        grid: torch.Tensor,
+        image: torch.Tensor | None = None,
+        lidar_to_image: torch.Tensor | None = None,
+        image_size: torch.Tensor | None = None,
+    ) -> FrameEncoding:
+        """Encode one frame: grid (B, 3, H, W), image (B, N_c, 3, h, w), lidar_to_image
+        (B, N_c, 3, 4), image_size (B, N_c, 2)."""
+        return self.encoder(grid, image, lidar_to_image, image_size)
+
+    def _level_fov(self, enc: FrameEncoding, level: int) -> tuple[float, float]:
+        row_stride = math.prod(s[0] for s in self.cfg.strides[: level + 1])
+        rows = enc.xyz[level].shape[1]
+        return level_fov(self.cfg.fov_up_deg, self.cfg.fov_down_deg, enc.input_rows, row_stride, rows)
+
+    def estimate(self, prev: FrameEncoding, cur: FrameEncoding, memory: MemoryState) -> DVLO4DOutput:
+        """Pose of the pair (previous, current) from the two encodings and the memory."""
+        if memory.history_len != self.cfg.history_len:
+            raise ValueError(f"memory holds {memory.history_len} frames, the model T_h={self.cfg.history_len}")
+        L = self.cfg.num_levels
+        ckpt = self.cfg.activation_checkpointing
+        f1 = list(zip(cur.xyz, cur.features))  # frame 1 = current
+        f2 = list(zip(prev.xyz, prev.features))  # frame 2 = previous
+        embedding, mask, e_ego = maybe_checkpoint(self.coarse, f1[L - 2], f2[L - 2], f1[L - 1], enabled=ckpt)
+        if self.cfg.use_tiu:
+            q_enc, t_enc = self.interaction.encode_history(memory)
+            q, t = self.interaction(e_ego, memory, q_enc, t_enc)
+        else:
+            q, t = self.coarse_head(e_ego)
+        qs, ts = [q], [t]
+        state = LevelState(cur.xyz[L - 1], embedding, mask, q, t)  # the coarsest grid is un-warped
+        for step, level in zip(self.refine, reversed(range(L - 1))):
+            q, t, state = maybe_checkpoint(step, f1[level], f2[level], state, q, t,
+                                           self._level_fov(cur, level), enabled=ckpt)
+            qs.append(q)
+            ts.append(t)
+        if self.cfg.use_tiu:
+            q_re, t_re = self.update(q, t, q_enc, t_enc)
+        else:
+            q_re, t_re = q, t
+        return DVLO4DOutput(qs, ts, q_re, t_re, e_ego, memory.push(e_ego, q_re, t_re))
+
+    def forward(
+        self,
+        grid_prev: torch.Tensor,
+        grid_cur: torch.Tensor,
+        img_prev: torch.Tensor | None,
+        img_cur: torch.Tensor | None,
+        l2i_prev: torch.Tensor | None,
+        l2i_cur: torch.Tensor | None,
+        image_size: torch.Tensor | None,
+        memory: MemoryState,
+    ) -> DVLO4DOutput:
+        """One frame pair (docs/INTERFACES.md): grids (B, 3, H, W), images (B, N_c, 3, h, w),
+        projections (B, N_c, 3, 4), image_size (B, N_c, 2), and the memory state."""
+        prev = self.encode(grid_prev, img_prev, l2i_prev, image_size)
+        cur = self.encode(grid_cur, img_cur, l2i_cur, image_size)
+        return self.estimate(prev, cur, memory)

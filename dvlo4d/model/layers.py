@@ -1,0 +1,111 @@
+"""Small building blocks shared by the network's modules: shared MLPs and masked reductions.
+
+Every reduction over a neighbour set or a memory bank is masked: empty pixels, empty windows
+and empty banks must never leak into a max, a softmax or an attention (network_anchors.md 1.14),
+and an all-invalid set gives zeros, never NaN.
+"""
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import torch
+import torch.utils.checkpoint
+from torch import nn
+
+
+class SharedMLP(nn.Module):
+    """Pointwise MLP on channel-last tensors (..., C): Linear -> BatchNorm -> ReLU per layer.
+
+    The 1x1 Conv2d + BN + ReLU stacks of EfficientLO-Net (network_anchors.md 1.7-1.9), including
+    their ReLU after the last layer; BatchNorm normalises over every leading position.
+    """
+
+    def __init__(self, in_channels: int, widths: list[int]) -> None:
+        super().__init__()
+        self.linears = nn.ModuleList()
+        self.norms = nn.ModuleList()
+        for width in widths:
+            self.linears.append(nn.Linear(in_channels, width, bias=False))
+            self.norms.append(nn.BatchNorm1d(width))
+            in_channels = width
+        self.out_channels = in_channels
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        shape = x.shape[:-1]
+        x = x.reshape(-1, x.shape[-1])  # (M, C)
+        for linear, norm in zip(self.linears, self.norms):
+            x = torch.relu(norm(linear(x)))
+        return x.reshape(*shape, self.out_channels)
+
+
+def masked_softmax(logits: torch.Tensor, mask: torch.Tensor, dim: int) -> torch.Tensor:
+    """Softmax over ``dim`` restricted to ``mask`` (broadcastable bool); all-masked -> zeros."""
+    mask = mask.expand_as(logits)
+    neg = torch.finfo(logits.dtype).min
+    logits = torch.where(mask, logits, torch.full_like(logits, neg))
+    top = logits.amax(dim=dim, keepdim=True).detach()
+    e = torch.exp(logits - top) * mask
+    return e / e.sum(dim=dim, keepdim=True).clamp_min(torch.finfo(logits.dtype).tiny)
+
+
+def masked_max(x: torch.Tensor, mask: torch.Tensor, dim: int) -> torch.Tensor:
+    """Max over ``dim`` of entries where ``mask`` (x: (..., K, C), mask (..., K) for dim=-2);
+    positions with no valid entry give zeros."""
+    m = mask.unsqueeze(-1) if mask.dim() < x.dim() else mask
+    neg = torch.finfo(x.dtype).min
+    out = torch.where(m, x, torch.full_like(x, neg)).amax(dim=dim)
+    any_valid = m.any(dim=dim)
+    return torch.where(any_valid, out, torch.zeros_like(out))
+
+
+def masked_softmax_pool(embedding: torch.Tensor, logits: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """``sum_i softmax_i(M_i) * E_i`` per channel over the valid points only
+    (EfficientLO-Net ``softmax_valid``, network_anchors.md 1.9; the paper's ``E (.) M``).
+
+    Args:
+        embedding: (B, N, D) E; logits: (B, N, D) learnable mask M; valid: (B, N) bool.
+    Returns:
+        (B, D) pooled embedding (zeros for a scan without valid points).
+    """
+    weights = masked_softmax(logits, valid.unsqueeze(-1), dim=1)  # (B, N, D)
+    return (weights * embedding).sum(dim=1)
+
+
+class MaskedMultiheadAttention(nn.Module):
+    """Multi-head scaled dot-product attention with a key mask that tolerates empty key sets.
+
+    ``torch.nn.MultiheadAttention`` returns NaN when every key of a query is masked (an empty
+    memory bank at the first frame); this one returns zeros there.
+    """
+
+    def __init__(self, query_dim: int, key_dim: int, embed_dim: int, heads: int) -> None:
+        super().__init__()
+        if embed_dim % heads:
+            raise ValueError(f"{heads} heads do not divide {embed_dim} channels")
+        self.heads = heads
+        self.q = nn.Linear(query_dim, embed_dim)
+        self.k = nn.Linear(key_dim, embed_dim)
+        self.v = nn.Linear(key_dim, embed_dim)
+        self.out = nn.Linear(embed_dim, query_dim)
+
+    def forward(self, query: torch.Tensor, keys: torch.Tensor, key_valid: torch.Tensor) -> torch.Tensor:
+        """query (B, Nq, Cq), keys (B, Nk, Ck), key_valid (B, Nk) bool -> (B, Nq, Cq)."""
+        B, Nq, _ = query.shape
+        Nk = keys.shape[1]
+        h = self.heads
+        q = self.q(query).reshape(B, Nq, h, -1).transpose(1, 2)  # (B, h, Nq, d)
+        k = self.k(keys).reshape(B, Nk, h, -1).transpose(1, 2)  # (B, h, Nk, d)
+        v = self.v(keys).reshape(B, Nk, h, -1).transpose(1, 2)  # (B, h, Nk, d)
+        logits = q @ k.transpose(-1, -2) / q.shape[-1] ** 0.5  # (B, h, Nq, Nk)
+        attn = masked_softmax(logits, key_valid[:, None, None, :], dim=-1)
+        out = (attn @ v).transpose(1, 2).reshape(B, Nq, -1)  # (B, Nq, h*d)
+        return self.out(out)
+
+
+def maybe_checkpoint(fn: Callable[..., Any], *args: Any, enabled: bool) -> Any:
+    """``fn(*args)``, recomputed in the backward pass (``torch.utils.checkpoint``) when
+    ``enabled`` and gradients are on. The RNG state is restored for the recomputation, so
+    random-K grouping picks the same neighbours both times."""
+    if enabled and torch.is_grad_enabled():
+        return torch.utils.checkpoint.checkpoint(fn, *args, use_reentrant=False, preserve_rng_state=True)
+    return fn(*args)

@@ -1,0 +1,94 @@
+"""Hierarchical point encoder on the cylindrical grid (Section III-A, EfficientLO-Net).
+
+Each level keeps the strided pixels of the previous level's grid as its points (projection-aware
+"stride sampling", network_anchors.md 1.5) and describes each with a set conv over random-K
+neighbours inside a window and a radius (1.7). Empty pixels stay empty at every level: their
+features are zeros.
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from dvlo4d.model.grouping import gather_neighbours, group_window, strided_centres
+from dvlo4d.model.layers import SharedMLP, masked_max
+
+
+class SetConv(nn.Module):
+    """EfficientLO-Net set conv (``PointNetSaModule``, network_anchors.md 1.7).
+
+    Queries are the pixels ``(h * s_H, w * s_W)`` of the support grid; each groups K random
+    neighbours in a ``window`` of the support grid within ``radius``, encodes
+    ``[xyz_k - xyz_centre, f_k]`` with a shared MLP and max-pools over the valid neighbours.
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        widths: list[int],
+        stride: tuple[int, int] | list[int],
+        window: tuple[int, int] | list[int],
+        k: int,
+        radius: float,
+        wrap: bool,
+    ) -> None:
+        super().__init__()
+        self.stride = tuple(stride)
+        self.window = tuple(window)
+        self.k = k
+        self.radius = radius
+        self.wrap = wrap
+        self.mlp = SharedMLP(3 + in_channels, widths)
+        self.out_channels = self.mlp.out_channels
+
+    def forward(
+        self, xyz: torch.Tensor, features: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """xyz (B, Hs, Ws, 3), features (B, Hs, Ws, C) or None (raw scan: xyz only)
+        -> query xyz (B, Hq, Wq, 3) and features (B, Hq, Wq, C_out), Hq = ceil(Hs / s_H)."""
+        sh, sw = self.stride
+        query = xyz[:, ::sh, ::sw]  # (B, Hq, Wq, 3)
+        B, Hq, Wq, _ = query.shape
+        nb = group_window(
+            query,
+            xyz,
+            strided_centres(Hq, sh, xyz.device),
+            strided_centres(Wq, sw, xyz.device),
+            self.window,
+            self.k,
+            self.radius,
+            nearest=False,
+            wrap=self.wrap,
+            randomise=self.training,
+        )
+        rel = gather_neighbours(xyz, nb.index) - query.reshape(B, Hq * Wq, 1, 3)  # (B, Nq, K, 3)
+        grouped = rel if features is None else torch.cat([rel, gather_neighbours(features, nb.index)], -1)
+        h = self.mlp(grouped)  # (B, Nq, K, C_out)
+        out = masked_max(h, nb.mask, dim=-2)  # (B, Nq, C_out), zeros at empty queries
+        return query, out.reshape(B, Hq, Wq, -1)
+
+
+class PointEncoder(nn.ModuleList):
+    """The four set-conv levels (l0 finest .. l3 coarsest), shared by both frames.
+
+    The raw scan has no features (EfficientLO-Net feeds an all-zero 3-channel tensor, which is
+    the same as none). Level l+1 reads the (fused) features of level l, so the levels are
+    called one at a time by :class:`dvlo4d.model.dvlo4d.FrameEncoder`, interleaved with fusion.
+    """
+
+    def __init__(
+        self,
+        strides: list[list[int]],
+        channels: list[int],
+        hidden: list[list[int]],
+        windows: list[list[int]],
+        ks: list[int],
+        radii: list[float],
+        wrap: bool,
+    ) -> None:
+        in_ch = [0, *channels[:-1]]
+        super().__init__(
+            SetConv(c_in, [*h, c_out], s, w, k, r, wrap)
+            for c_in, c_out, h, s, w, k, r in zip(in_ch, channels, hidden, strides, windows, ks, radii)
+        )
+

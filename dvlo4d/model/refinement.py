@@ -1,0 +1,223 @@
+"""Iterative pose estimation (Section III-C): coarse embedding, learnable masks, pose heads, and
+the warp-refinement over the levels (EfficientLO-Net, network_anchors.md 1.8-1.10).
+
+Frame 1 is the current frame and frame 2 the previous one: the pose ``(q, t)`` maps points of
+the current frame into the previous frame, so warping frame 1 with it brings it onto frame 2.
+
+Coarsest level L-1: the initial cost volume is built at level L-2 on the un-warped grids and
+set-conv-pooled onto the level L-1 points (EfficientLO-Net's ``layer3_1``; the paper calls it
+"the coarsest cost volume"); the mask ``M = MLP([f1, E])`` pools it into one vector, the ego
+feature ``E_ego`` of Section III-D, from which a pose head (or the TIU) gives ``(q, t)^{L-1}``.
+
+Each finer level l: warp the level's frame-1 points with the current pose
+(``p' = q [0, p] q^-1 + t``), re-project them with their features onto the level grid, build the
+cost volume against frame 2, up-sample the coarser embedding and mask, predict the new
+embedding ``E'_l`` and mask ``M_l``, pool ``softmax(M_l) (.) E'_l`` over the valid points, and
+compose the head's residual: ``q^l = dq q^{l+1}``, ``[0, t^l] = dq [0, t^{l+1}] dq^-1 + [0, dt]``.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import nn
+
+from dvlo4d.geometry import qt_compose, quat_normalize, quat_rotate
+from dvlo4d.model.cost_volume import AttentiveCostVolume
+from dvlo4d.model.grouping import coarse_centres, gather_neighbours, group_window, valid_points
+from dvlo4d.model.layers import SharedMLP, masked_max, masked_softmax_pool
+from dvlo4d.model.point_encoder import SetConv
+from dvlo4d.projection import project_to_grid
+
+
+class LevelState(NamedTuple):
+    """What a level hands to the next finer one.
+
+    xyz: (B, H, W, 3) the level's frame-1 grid after its warp and re-projection.
+    embedding: (B, H, W, D) the level's embedding ``E'``; mask: (B, H, W, D) its mask ``M``.
+    dq, dt: (B, 4), (B, 3) the motion predicted at this level on top of the pose ``xyz`` was
+        warped with; applying it moves ``xyz`` into the frame of the next level's warp.
+    """
+
+    xyz: torch.Tensor
+    embedding: torch.Tensor
+    mask: torch.Tensor
+    dq: torch.Tensor
+    dt: torch.Tensor
+
+
+def level_fov(fov_up_deg: float, fov_down_deg: float, input_rows: int, row_stride: int, level_rows: int) -> tuple[float, float]:
+    """Vertical FOV (up, down) in degrees whose ``level_rows`` rows sit on the strided input rows.
+
+    Row i of a level is input row ``i * row_stride``, so its bottom row is at
+    ``up - (level_rows - 1) * row_stride * dphi``. EfficientLO-Net re-projects onto the full
+    input FOV instead, which shifts the coarse rows against the strided ones (network_anchors.md
+    1.4, last point); we keep the re-projected grid aligned with the encoder's grid.
+    """
+    dphi = (fov_up_deg - fov_down_deg) / max(input_rows - 1, 1)
+    return fov_up_deg, fov_up_deg - (level_rows - 1) * row_stride * dphi
+
+
+def warp_points(xyz: torch.Tensor, q: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """``q [0, p] q^-1 + t`` for grid points (B, H, W, 3) with q (B, 4), t (B, 3); empty stay 0."""
+    B = xyz.shape[0]
+    moved = quat_rotate(q.view(B, 1, 1, 4), xyz) + t.view(B, 1, 1, 3)
+    return torch.where(valid_points(xyz).unsqueeze(-1), moved, torch.zeros_like(moved))
+
+
+def warp_and_reproject(
+    xyz: torch.Tensor, features: torch.Tensor, q: torch.Tensor, t: torch.Tensor, fov: tuple[float, float]
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Warp a level's grid (B, H, W, 3) with its features (B, H, W, C) and scatter both back
+    onto an H x W grid of vertical FOV ``fov`` (nearest point per pixel, differentiable)."""
+    B, H, W, C = features.shape
+    warped = warp_points(xyz, q, t).reshape(B, H * W, 3)
+    grid, feats = project_to_grid(warped, H, W, fov[0], fov[1], features=features.reshape(B, H * W, C))
+    return grid, feats
+
+
+class PoseHead(nn.Module):
+    """EfficientLO-Net pose head (network_anchors.md 1.9): FC D -> hidden (no activation),
+    dropout, then FC -> 4 (normalised quaternion) and FC -> 3 (translation)."""
+
+    def __init__(self, dim: int, hidden: int, dropout: float) -> None:
+        super().__init__()
+        self.fc = nn.Linear(dim, hidden)
+        self.dropout_q = nn.Dropout(dropout)
+        self.dropout_t = nn.Dropout(dropout)
+        self.fc_q = nn.Linear(hidden, 4)
+        self.fc_t = nn.Linear(hidden, 3)
+
+    def forward(self, pooled: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """pooled (B, D) -> q (B, 4) unit, t (B, 3)."""
+        x = self.fc(pooled)
+        return quat_normalize(self.fc_q(self.dropout_q(x))), self.fc_t(self.dropout_t(x))
+
+
+class EmbeddingUpsampler(nn.Module):
+    """EfficientLO-Net ``set_upconv_module`` (network_anchors.md 1.9): for every dense pixel,
+    K random coarse neighbours in a window around ``(h // s_H, w // s_W)``;
+    ``[xyz_k - xyz_i, f_k]`` -> MLP -> max over K -> concat dense features -> MLP."""
+
+    def __init__(
+        self,
+        dense_channels: int,
+        coarse_channels: int,
+        dim: int,
+        hidden: int,
+        stride: list[int],
+        window: list[int],
+        k: int,
+        radius: float,
+        wrap: bool,
+    ) -> None:
+        super().__init__()
+        self.stride, self.window, self.k, self.radius, self.wrap = tuple(stride), tuple(window), k, radius, wrap
+        self.mlp1 = SharedMLP(3 + coarse_channels, [hidden, dim])
+        self.mlp2 = SharedMLP(dim + dense_channels, [dim])
+
+    def forward(
+        self, dense_xyz: torch.Tensor, dense_feat: torch.Tensor, coarse_xyz: torch.Tensor, coarse_feat: torch.Tensor
+    ) -> torch.Tensor:
+        """dense (B, H, W, 3/C), coarse (B, Hc, Wc, 3/D) -> (B, H, W, dim), zeros at empty pixels."""
+        B, H, W, _ = dense_xyz.shape
+        nb = group_window(
+            dense_xyz,
+            coarse_xyz,
+            coarse_centres(H, self.stride[0], dense_xyz.device),
+            coarse_centres(W, self.stride[1], dense_xyz.device),
+            self.window,
+            self.k,
+            self.radius,
+            nearest=False,
+            wrap=self.wrap,
+            randomise=self.training,
+        )
+        rel = gather_neighbours(coarse_xyz, nb.index) - dense_xyz.reshape(B, H * W, 1, 3)
+        up = masked_max(self.mlp1(torch.cat([rel, gather_neighbours(coarse_feat, nb.index)], -1)), nb.mask, dim=-2)
+        out = self.mlp2(torch.cat([up, dense_feat.reshape(B, H * W, -1)], -1))  # (B, N, dim)
+        out = out * valid_points(dense_xyz).reshape(B, H * W, 1)
+        return out.reshape(B, H, W, -1)
+
+
+class CoarseEmbedding(nn.Module):
+    """Coarsest-level embedding and mask: the initial cost volume at level L-2, set-conv-pooled
+    onto the level L-1 points (EfficientLO-Net ``cost_volume1`` + ``layer3_1``), and the mask
+    ``M = MLP([f1, E])`` (``flow_predictor0``). ``E_ego`` is the mask-pooled embedding."""
+
+    def __init__(
+        self,
+        coarse_channels: int,
+        dim: int,
+        hidden: int,
+        cost_volume: AttentiveCostVolume,
+        pool: SetConv,
+    ) -> None:
+        super().__init__()
+        self.cost_volume = cost_volume
+        self.pool = pool
+        self.predict_mask = SharedMLP(coarse_channels + dim, [hidden, dim])
+
+    def forward(
+        self,
+        fine1: tuple[torch.Tensor, torch.Tensor],
+        fine2: tuple[torch.Tensor, torch.Tensor],
+        coarse1: tuple[torch.Tensor, torch.Tensor],
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """fine1/fine2: (xyz, features) of level L-2 of frames 1/2; coarse1: level L-1 of frame 1.
+        Returns E (B, Hc, Wc, D), M (B, Hc, Wc, D) and E_ego (B, D)."""
+        cost = self.cost_volume(fine1[0], fine1[1], fine2[0], fine2[1])  # (B, H, W, D) at L-2
+        _, embedding = self.pool(fine1[0], cost)  # (B, Hc, Wc, D) at the L-1 points
+        xyz_c, feat_c = coarse1
+        B = xyz_c.shape[0]
+        mask = self.predict_mask(torch.cat([feat_c, embedding], -1))
+        valid = valid_points(xyz_c).reshape(B, -1)
+        e_ego = masked_softmax_pool(embedding.reshape(B, -1, embedding.shape[-1]), mask.reshape(B, -1, mask.shape[-1]), valid)
+        return embedding, mask, e_ego
+
+
+class RefinementLevel(nn.Module):
+    """One warp-refinement step at level l < L-1 (network_anchors.md 1.10)."""
+
+    def __init__(
+        self,
+        channels: int,
+        dim: int,
+        hidden: int,
+        cost_volume: AttentiveCostVolume,
+        up_embedding: EmbeddingUpsampler,
+        up_mask: EmbeddingUpsampler,
+        head: PoseHead,
+    ) -> None:
+        super().__init__()
+        self.cost_volume = cost_volume
+        self.up_embedding = up_embedding
+        self.up_mask = up_mask
+        self.predict_embedding = SharedMLP(channels + 2 * dim, [hidden, dim])  # flow_predictor
+        self.predict_mask = SharedMLP(channels + 2 * dim, [hidden, dim])  # flow_predictor_w
+        self.head = head
+
+    def forward(
+        self,
+        frame1: tuple[torch.Tensor, torch.Tensor],
+        frame2: tuple[torch.Tensor, torch.Tensor],
+        coarse: LevelState,
+        q: torch.Tensor,
+        t: torch.Tensor,
+        fov: tuple[float, float],
+    ) -> tuple[torch.Tensor, torch.Tensor, LevelState]:
+        """Refine ``(q, t)`` (B, 4), (B, 3) from level l+1 with the (xyz, features) of level l of
+        frames 1 and 2 ((B, H, W, 3), (B, H, W, C)); returns ``(q^l, t^l)`` and the level state."""
+        xyz1, feat1 = warp_and_reproject(frame1[0], frame1[1], q, t, fov)  # (B, H, W, 3), (B, H, W, C)
+        cost = self.cost_volume(xyz1, feat1, frame2[0], frame2[1])  # (B, H, W, D)
+        coarse_xyz = warp_points(coarse.xyz, coarse.dq, coarse.dt)  # into the frame of this warp
+        up_e = self.up_embedding(xyz1, feat1, coarse_xyz, coarse.embedding)
+        up_m = self.up_mask(xyz1, feat1, coarse_xyz, coarse.mask)
+        embedding = self.predict_embedding(torch.cat([feat1, up_e, cost], -1))  # E'_l
+        mask = self.predict_mask(torch.cat([feat1, up_m, cost], -1))  # M_l
+        B, H, W, D = embedding.shape
+        valid = valid_points(xyz1).reshape(B, H * W)
+        pooled = masked_softmax_pool(embedding.reshape(B, H * W, D), mask.reshape(B, H * W, D), valid)
+        dq, dt = self.head(pooled)
+        q_l, t_l = qt_compose(dq, dt, q, t)
+        return quat_normalize(q_l), t_l, LevelState(xyz1, embedding, mask, dq, dt)

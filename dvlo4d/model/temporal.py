@@ -1,0 +1,212 @@
+"""Temporal Interaction and Update (Section III-D) and its explicit memory.
+
+Memory Feature Bank (MFB): the ego features ``E_ego`` of the last T_h frames. Memory Pose Bank
+(MPB): their refined poses ``(q^re, t^re)``. Both are sliding windows, oldest entry first and
+newest at index T_h - 1; at T = 0 they are zeros with an all-False validity mask, and pushing a
+frame into a full bank drops the oldest one. The state is a plain object passed in and out of
+the network (no module state), so training, evaluation and an online API can all drive it.
+
+Temporal Interaction: the pose history is encoded by a temporal encoder, an MHSA followed by an
+LSTM, separately for quaternions (``Q_enc``) and translations (``T_enc``); ``E_ego`` of the
+current frame attends to the MFB (Eq. 3, MHCA); MLPs on ``[E_ego, Q_enc]`` and
+``[E_ego, T_enc]`` give the coarsest-level pose (Eq. 4-5). Temporal Update: MLPs re-encode the
+finest pose ``(q^0, t^0)`` into ``F_q0``, ``F_t0``; MLPs on ``[F_q0, Q_enc]`` and
+``[F_t0, T_enc]`` give ``(q^re, t^re)`` (Eq. 6-7).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from dvlo4d.geometry import quat_normalize
+from dvlo4d.model.layers import MaskedMultiheadAttention
+
+
+@dataclass
+class SlidingWindowBank:
+    """A FIFO of the last T_h per-frame vectors of each batch element.
+
+    values: (B, T_h, C), zeros where empty; valid: (B, T_h) bool. Index T_h - 1 is the newest
+    entry; valid entries are always the newest ones (a right-aligned window).
+    """
+
+    values: torch.Tensor
+    valid: torch.Tensor
+
+    @classmethod
+    def empty(cls, batch_size: int, length: int, dim: int, device: torch.device | str | None = None,
+              dtype: torch.dtype = torch.float32) -> "SlidingWindowBank":
+        return cls(
+            torch.zeros(batch_size, length, dim, device=device, dtype=dtype),
+            torch.zeros(batch_size, length, dtype=torch.bool, device=device),
+        )
+
+    def push(self, value: torch.Tensor) -> "SlidingWindowBank":
+        """A new bank with ``value`` (B, C) appended as newest and the oldest entry dropped."""
+        values = torch.cat([self.values[:, 1:], value.unsqueeze(1).to(self.values.dtype)], 1)
+        valid = torch.cat([self.valid[:, 1:], torch.ones_like(self.valid[:, :1])], 1)
+        return type(self)(values, valid)
+
+    def reset(self, mask: torch.Tensor) -> "SlidingWindowBank":
+        """A new bank with the batch elements selected by ``mask`` (B,) bool emptied."""
+        keep = ~mask.to(self.valid.device)
+        return type(self)(self.values * keep[:, None, None].to(self.values.dtype), self.valid & keep[:, None])
+
+    def detach(self) -> "SlidingWindowBank":
+        return type(self)(self.values.detach(), self.valid)
+
+    def to(self, device: torch.device | str) -> "SlidingWindowBank":
+        return type(self)(self.values.to(device), self.valid.to(device))
+
+
+class MemoryFeatureBank(SlidingWindowBank):
+    """MFB: ``E_ego`` (B, T_h, D) of the last T_h frames."""
+
+
+class MemoryPoseBank(SlidingWindowBank):
+    """MPB: refined poses (B, T_h, 7) of the last T_h frames as ``(q, t)``."""
+
+    @property
+    def q(self) -> torch.Tensor:
+        return self.values[..., :4]  # (B, T_h, 4)
+
+    @property
+    def t(self) -> torch.Tensor:
+        return self.values[..., 4:]  # (B, T_h, 3)
+
+
+@dataclass
+class MemoryState:
+    """The temporal memory of a batch: the MFB and the MPB, pushed together.
+
+    ``reset(mask)`` empties the selected batch elements in place (it rebinds the banks, so
+    tensors of an autograd graph are never modified) and returns ``self``; ``push``,
+    ``detach`` and ``to`` return new states.
+    """
+
+    features: MemoryFeatureBank
+    poses: MemoryPoseBank
+
+    @classmethod
+    def empty(cls, batch_size: int, history_len: int, feature_dim: int,
+              device: torch.device | str | None = None) -> "MemoryState":
+        return cls(
+            MemoryFeatureBank.empty(batch_size, history_len, feature_dim, device),
+            MemoryPoseBank.empty(batch_size, history_len, 7, device),
+        )
+
+    @property
+    def valid(self) -> torch.Tensor:
+        """(B, T_h) bool, True for frames in the banks."""
+        return self.features.valid
+
+    @property
+    def batch_size(self) -> int:
+        return self.valid.shape[0]
+
+    @property
+    def history_len(self) -> int:
+        return self.valid.shape[1]
+
+    @property
+    def device(self) -> torch.device:
+        return self.valid.device
+
+    def push(self, e_ego: torch.Tensor, q: torch.Tensor, t: torch.Tensor) -> "MemoryState":
+        """Append one frame: e_ego (B, D), q (B, 4), t (B, 3)."""
+        return MemoryState(self.features.push(e_ego), self.poses.push(torch.cat([q, t], -1)))
+
+    def reset(self, mask: torch.Tensor) -> "MemoryState":
+        self.features = self.features.reset(mask)
+        self.poses = self.poses.reset(mask)
+        return self
+
+    def detach(self) -> "MemoryState":
+        return MemoryState(self.features.detach(), self.poses.detach())
+
+    def to(self, device: torch.device | str) -> "MemoryState":
+        return MemoryState(self.features.to(device), self.poses.to(device))
+
+
+def mlp(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
+    """Two-layer MLP with ReLU (the paper's "MLP" of Eq. 4-7)."""
+    return nn.Sequential(nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, out_dim))
+
+
+class TemporalEncoder(nn.Module):
+    """MHSA then LSTM over a pose history (B, T_h, C) -> (B, dim) (Section III-D).
+
+    The history is embedded (plus a learnable embedding of the slot), self-attends over its
+    valid frames (residual + LayerNorm), and the LSTM runs oldest to newest; empty slots enter
+    the LSTM as zeros with a validity flag. Its last hidden state is ``Q_enc`` / ``T_enc``.
+    """
+
+    def __init__(self, in_dim: int, dim: int, heads: int, history_len: int) -> None:
+        super().__init__()
+        self.embed = nn.Linear(in_dim, dim)
+        self.slot = nn.Parameter(torch.zeros(history_len, dim))
+        nn.init.normal_(self.slot, std=0.02)
+        self.attention = MaskedMultiheadAttention(dim, dim, dim, heads)
+        self.norm = nn.LayerNorm(dim)
+        self.lstm = nn.LSTM(dim + 1, dim, batch_first=True)
+
+    def forward(self, history: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """history (B, T_h, C), valid (B, T_h) bool -> (B, dim)."""
+        keep = valid.unsqueeze(-1).to(history.dtype)  # (B, T_h, 1)
+        x = self.embed(history) + self.slot  # (B, T_h, dim)
+        x = self.norm(x + self.attention(x, x, valid)) * keep
+        _, (h, _) = self.lstm(torch.cat([x, keep], -1))
+        return h[-1]  # (B, dim)
+
+
+class TemporalInteraction(nn.Module):
+    """Eq. 3-5: coarsest-level ``(q^{L-1}, t^{L-1})`` from ``E_ego`` and the memory.
+
+    The MHCA of ``E_ego`` over the MFB is added to ``E_ego`` (a residual, so that with an empty
+    bank the current feature passes unchanged; the paper's Eq. 3 writes the attention alone).
+    """
+
+    def __init__(self, feature_dim: int, dim: int, heads: int, hidden: int, history_len: int) -> None:
+        super().__init__()
+        self.quat_encoder = TemporalEncoder(4, dim, heads, history_len)
+        self.trans_encoder = TemporalEncoder(3, dim, heads, history_len)
+        self.cross_attention = MaskedMultiheadAttention(feature_dim, feature_dim, feature_dim, heads)
+        self.head_q = mlp(feature_dim + dim, hidden, 4)
+        self.head_t = mlp(feature_dim + dim, hidden, 3)
+
+    def encode_history(self, memory: MemoryState) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(Q_enc, T_enc)`` (B, dim) each, from the MPB."""
+        valid = memory.poses.valid
+        return self.quat_encoder(memory.poses.q, valid), self.trans_encoder(memory.poses.t, valid)
+
+    def forward(
+        self, e_ego: torch.Tensor, memory: MemoryState, q_enc: torch.Tensor, t_enc: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """e_ego (B, D) -> q (B, 4) unit, t (B, 3)."""
+        bank = memory.features
+        attended = self.cross_attention(e_ego.unsqueeze(1), bank.values, bank.valid).squeeze(1)
+        e = e_ego + attended  # Eq. 3
+        q = quat_normalize(self.head_q(torch.cat([e, q_enc], -1)))  # Eq. 4
+        t = self.head_t(torch.cat([e, t_enc], -1))  # Eq. 5
+        return q, t
+
+
+class TemporalUpdate(nn.Module):
+    """Eq. 6-7: ``(q^re, t^re)`` from the finest-level ``(q^0, t^0)`` and the pose history."""
+
+    def __init__(self, dim: int, hidden: int) -> None:
+        super().__init__()
+        self.encode_q = mlp(4, hidden, dim)  # F_q0
+        self.encode_t = mlp(3, hidden, dim)  # F_t0
+        self.head_q = mlp(2 * dim, hidden, 4)
+        self.head_t = mlp(2 * dim, hidden, 3)
+
+    def forward(
+        self, q0: torch.Tensor, t0: torch.Tensor, q_enc: torch.Tensor, t_enc: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """q0 (B, 4), t0 (B, 3), Q_enc/T_enc (B, dim) -> q^re (B, 4) unit, t^re (B, 3)."""
+        q = quat_normalize(self.head_q(torch.cat([self.encode_q(q0), q_enc], -1)))
+        t = self.head_t(torch.cat([self.encode_t(t0), t_enc], -1))
+        return q, t

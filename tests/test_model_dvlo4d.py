@@ -1,0 +1,178 @@
+"""The whole network: shapes at both sizes, gradients, determinism, switches, checkpointing."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from dvlo4d.config import load_config
+from dvlo4d.model.config import ModelConfig
+from dvlo4d.model.dvlo4d import DVLO4D
+from tests.conftest import KITTI_TR_04_10
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = REPO / "conf" / "experiment" / "tiny.yaml"
+PAPER = REPO / "conf" / "experiment" / "kitti_paper.yaml"
+P2 = np.array([[707.0912, 0.0, 601.8873, 46.88783], [0.0, 707.0912, 183.1104, 0.1178601], [0.0, 0.0, 1.0, 0.006203223]])
+
+
+def _inputs(B: int, H: int, W: int, h: int, w: int, seed: int = 0):
+    """Two scans of a box-shaped street (walls, ground) and two images, KITTI calibration."""
+    g = torch.Generator().manual_seed(seed)
+    el = torch.deg2rad(torch.linspace(2.0, -24.8, H))
+    az = math.pi - (torch.arange(W) + 0.5) * 2 * math.pi / W
+
+    def scan(shift: float) -> torch.Tensor:
+        d = torch.stack([el.cos()[:, None] * az.cos(), el.cos()[:, None] * az.sin(), el.sin()[:, None].expand(H, W)], 0)
+        r_wall = 7.0 / d[1].abs().clamp_min(1e-3)  # walls at y = +-7 m
+        r_ground = 1.73 / (-d[2]).clamp_min(1e-3)  # ground 1.73 m below
+        r = torch.minimum(torch.minimum(r_wall, r_ground), torch.full_like(r_wall, 25.0))
+        r = r + 0.05 * torch.rand(B, H, W, generator=g)
+        xyz = d[None] * r[:, None] + torch.tensor([shift, 0.0, 0.0]).view(1, 3, 1, 1)
+        drop = (torch.rand(B, 1, H, W, generator=g) < 0.15).expand(B, 3, H, W)
+        return torch.where(drop, torch.zeros_like(xyz), xyz)
+
+    l2i = torch.tensor(P2 @ KITTI_TR_04_10, dtype=torch.float32)
+    scale = torch.tensor([[w / 1296, 0, 0], [0, h / 384, 0], [0, 0, 1.0]])  # shrink the camera for small images
+    l2i = (scale @ l2i).expand(B, 1, 3, 4).contiguous()
+    size = torch.tensor([min(h, 370), min(w, 1226)]).expand(B, 1, 2).contiguous()
+    imgs = [torch.randn(B, 1, 3, h, w, generator=g) for _ in range(2)]
+    return scan(0.0), scan(-0.8), imgs[0], imgs[1], l2i, l2i, size
+
+
+def _tiny(**override) -> tuple[DVLO4D, tuple]:
+    cfg = load_config(TINY, [f"model.{k}={v}" for k, v in override.items()])
+    torch.manual_seed(0)
+    return DVLO4D(cfg.model), _inputs(2, 16, 256, 64, 192)
+
+
+def _filled_memory(net: DVLO4D, B: int, n: int):
+    g = torch.Generator().manual_seed(1)
+    mem = net.init_memory(B)
+    for _ in range(n):
+        q = torch.nn.functional.normalize(torch.randn(B, 4, generator=g), dim=-1)
+        mem = mem.push(torch.randn(B, net.cfg.cost_dim, generator=g), q, torch.randn(B, 3, generator=g))
+    return mem
+
+
+def test_configs_load_and_validate():
+    for path in (TINY, PAPER):
+        cfg = load_config(path)
+        m = ModelConfig.from_any(cfg.model)
+        assert m.num_levels == 4
+    assert ModelConfig.from_any(load_config(PAPER).model) == ModelConfig()  # paper = the defaults
+    with pytest.raises(ValueError, match="sa_k"):
+        ModelConfig.from_any({"sa_k": [1, 2]})
+    with pytest.raises(ValueError, match="unknown"):
+        ModelConfig.from_any({"no_such_key": 1})
+
+
+def test_tiny_shapes_at_every_level_and_memory_grows():
+    net, args = _tiny()
+    net.eval()
+    enc = net.encode(args[1], args[3], args[5], args[6])
+    expected = [(8, 64, 8), (4, 32, 16), (4, 16, 32), (4, 8, 64)]
+    assert [tuple(x.shape) for x in enc.xyz] == [(2, h, w, 3) for h, w, _ in expected]
+    assert [tuple(f.shape) for f in enc.features] == [(2, h, w, c) for h, w, c in expected]
+    for x, f in zip(enc.xyz, enc.features):  # empty pixels have zero features at every level
+        assert (f[~(x != 0).any(-1)] == 0).all()
+    mem = net.init_memory(2)
+    with torch.no_grad():
+        for i in range(3):
+            out = net(*args, mem)
+            mem = out.memory
+            assert mem.valid.sum(1).tolist() == [i + 1] * 2
+    assert len(out.q) == len(out.t) == 4
+    for q, t in zip([*out.q, out.q_re], [*out.t, out.t_re]):
+        assert q.shape == (2, 4) and t.shape == (2, 3)
+        assert torch.allclose(q.norm(dim=-1), torch.ones(2), atol=1e-5)
+    assert torch.equal(mem.poses.values[:, -1], torch.cat([out.q_re, out.t_re], -1))
+    assert torch.equal(mem.features.values[:, -1], out.e_ego)
+
+
+def test_paper_size_forward_on_cpu_batch_1():
+    cfg = load_config(PAPER)
+    torch.manual_seed(0)
+    net = DVLO4D(cfg.model).eval()
+    args = _inputs(1, 64, 1800, 384, 1296)
+    with torch.no_grad():
+        enc = net.encode(args[1], args[3], args[5], args[6])
+        out = net.estimate(net.encode(args[0], args[2], args[4], args[6]), enc, net.init_memory(1))
+    assert [tuple(f.shape[1:]) for f in enc.features] == [(16, 225, 16), (8, 113, 32), (4, 57, 64), (4, 29, 128)]
+    assert [int(np.prod(f.shape[1:3])) for f in enc.features] == [3600, 904, 228, 116]  # the paper's queries
+    image_levels = net.encoder.image(args[3].flatten(0, 1))
+    assert [tuple(f.shape[1:]) for f in image_levels] == [(16, 64, 216), (32, 32, 108), (64, 16, 54), (128, 8, 27)]
+    assert all(torch.isfinite(q).all() for q in [*out.q, *out.t, out.q_re, out.t_re])
+    assert out.memory.history_len == 30 and out.e_ego.shape == (1, 64)
+
+
+def _perturb_zero_initialised(net: DVLO4D) -> None:
+    """Deformable-DETR zero inits (offsets, weights, query projection) block gradients to the
+    position embedding at step 0; give them small values so every path is exercised."""
+    g = torch.Generator().manual_seed(2)
+    with torch.no_grad():
+        for p in net.parameters():
+            if p.dim() > 1 and (p == 0).all():
+                p.copy_(torch.randn(p.shape, generator=g) * 0.01)
+
+
+def test_gradients_reach_every_parameter_including_the_image_encoder():
+    net, args = _tiny()
+    net.train()
+    _perturb_zero_initialised(net)
+    out = net(*args, _filled_memory(net, 2, 3))
+    loss = sum(q.sum() * (i + 1) + t.sum() for i, (q, t) in enumerate(zip(out.q, out.t))) + out.q_re.sum() + out.t_re.sum()
+    loss.backward()
+    dead = [n for n, p in net.named_parameters() if p.grad is None or not (p.grad != 0).any()]
+    assert dead == []
+    image = [p for n, p in net.named_parameters() if n.startswith("encoder.image.")]
+    assert image and all((p.grad != 0).any() for p in image)  # never detached (DVLO's GlobalFuser bug)
+
+
+def test_eval_is_deterministic_and_encode_estimate_equals_forward():
+    net, args = _tiny()
+    net.eval()
+    mem = _filled_memory(net, 2, 2)
+    with torch.no_grad():
+        a = net(*args, mem)
+        torch.manual_seed(123)  # the global RNG must not matter in evaluation
+        b = net(*args, mem)
+        prev = net.encode(args[0], args[2], args[4], args[6])
+        cur = net.encode(args[1], args[3], args[5], args[6])
+        c = net.estimate(prev, cur, mem)
+    for x, y, z in zip([*a.q, *a.t, a.q_re, a.t_re], [*b.q, *b.t, b.q_re, b.t_re], [*c.q, *c.t, c.q_re, c.t_re]):
+        assert torch.equal(x, y) and torch.equal(x, z)
+
+
+def test_ablation_switches():
+    net, args = _tiny(use_tiu=False)
+    net.eval()
+    with torch.no_grad():
+        out = net(*args, net.init_memory(2))
+    assert torch.equal(out.q_re, out.q[-1]) and torch.equal(out.t_re, out.t[-1])
+    assert not hasattr(net, "interaction") and hasattr(net, "coarse_head")
+    net, args = _tiny(fusion="none", history_len=4)
+    net.eval()
+    assert not any(n.startswith("encoder.image") or ".fusion." in n for n, _ in net.named_parameters())
+    with torch.no_grad():
+        out = net(args[0], args[1], None, None, None, None, None, net.init_memory(2))
+    assert out.memory.history_len == 4 and out.q_re.shape == (2, 4)
+    with pytest.raises(ValueError, match="T_h"):
+        net(*args, DVLO4D(load_config(TINY).model).init_memory(2))
+
+
+def test_activation_checkpointing_gives_the_same_gradients():
+    grads = []
+    for ckpt in (False, True):
+        net, args = _tiny(activation_checkpointing=ckpt)
+        net.train()
+        torch.manual_seed(5)  # same random-K draws and dropout masks in both runs
+        out = net(*args, _filled_memory(net, 2, 2))
+        (sum(q.sum() + t.sum() for q, t in zip(out.q, out.t)) + out.t_re.sum()).backward()
+        grads.append({n: p.grad.clone() for n, p in net.named_parameters() if p.grad is not None})
+    assert grads[0].keys() == grads[1].keys()
+    for n in grads[0]:
+        assert torch.allclose(grads[0][n], grads[1][n], atol=1e-5, rtol=1e-4), n

@@ -1,0 +1,118 @@
+"""Warp, re-projection, composition and the refinement step."""
+from __future__ import annotations
+
+import math
+
+import torch
+
+from dvlo4d.geometry import matrix_to_quat, qt_to_matrix, quat_normalize, transform_points
+from dvlo4d.model.cost_volume import AttentiveCostVolume
+from dvlo4d.model.refinement import (
+    EmbeddingUpsampler,
+    LevelState,
+    PoseHead,
+    RefinementLevel,
+    level_fov,
+    warp_and_reproject,
+    warp_points,
+)
+from dvlo4d.projection import project_to_grid
+
+
+def _ring_scan(H: int, W: int, B: int = 1, seed: int = 0) -> torch.Tensor:
+    """(B, H, W, 3) one point at every pixel centre of a 64-beam-like scan, ranges 8-20 m."""
+    g = torch.Generator().manual_seed(seed)
+    el = torch.deg2rad(torch.linspace(2.0, -24.8, H))
+    az = math.pi - (torch.arange(W) + 0.5) * 2 * math.pi / W
+    r = 8 + 12 * torch.rand(B, H, W, generator=g)
+    x = r * el.cos()[:, None] * az.cos()
+    y = r * el.cos()[:, None] * az.sin()
+    z = r * el.sin()[:, None]
+    return torch.stack([x, y, z], -1)
+
+
+def _pose(yaw_deg: float = 3.0, t=(0.8, 0.1, 0.02)) -> tuple[torch.Tensor, torch.Tensor]:
+    a = math.radians(yaw_deg) / 2
+    return torch.tensor([[math.cos(a), 0.0, 0.0, math.sin(a)]]), torch.tensor([t])
+
+
+def test_warp_and_reproject_equals_transform_then_projection():
+    xyz = _ring_scan(16, 225)
+    xyz[0, 3, 10:20] = 0.0
+    feats = torch.randn(1, 16, 225, 5)
+    q, t = _pose()
+    fov = (2.0, -24.8)
+    grid, f = warp_and_reproject(xyz, feats, q, t, fov)
+    T = qt_to_matrix(q, t)  # (1, 4, 4)
+    pts = transform_points(T, xyz.reshape(1, -1, 3))
+    pts = torch.where((xyz.reshape(1, -1, 3) != 0).any(-1, keepdim=True), pts, torch.zeros_like(pts))
+    ref_grid, ref_f = project_to_grid(pts, 16, 225, *fov, features=feats.reshape(1, -1, 5))
+    assert torch.allclose(grid, ref_grid, atol=1e-5) and torch.allclose(f, ref_f, atol=1e-6)
+    assert (warp_points(xyz, q, t)[0, 3, 10:20] == 0).all()  # empty pixels stay empty
+
+
+def test_level_fov_keeps_strided_rows_in_their_rows():
+    """Re-projecting the un-warped strided points onto the level grid keeps every row."""
+    H, W = 64, 1800
+    scan = _ring_scan(H, W)
+    for row_stride, (sh, sw) in [(4, (4, 8)), (8, (8, 16)), (16, (16, 32))]:
+        strided = scan[:, ::sh, ::sw]
+        Hl, Wl = strided.shape[1:3]
+        fov = level_fov(2.0, -24.8, H, row_stride, Hl)
+        grid, _ = project_to_grid(strided.reshape(1, -1, 3), Hl, Wl, *fov)
+        assert torch.allclose(grid, strided), row_stride
+
+
+def _refinement_level(C: int = 6, D: int = 8) -> RefinementLevel:
+    cv = AttentiveCostVolume(C, C, D, 16, [3, 7], 4, 100.0, [3, 5], 4, 2.0, True)
+    up = lambda: EmbeddingUpsampler(C, D, D, 16, [1, 2], [3, 5], 4, 6.0, True)  # noqa: E731
+    return RefinementLevel(C, D, 16, cv, up(), up(), PoseHead(D, 32, 0.5))
+
+
+def _level_inputs(C: int = 6, D: int = 8):
+    torch.manual_seed(0)
+    xyz1 = _ring_scan(4, 32, B=2, seed=1)
+    xyz2 = _ring_scan(4, 32, B=2, seed=2)
+    f1, f2 = torch.randn(2, 4, 32, C), torch.randn(2, 4, 32, C)
+    coarse_xyz = xyz1[:, :, ::2]
+    coarse = LevelState(coarse_xyz, torch.randn(2, 4, 16, D), torch.randn(2, 4, 16, D),
+                        quat_normalize(torch.randn(2, 4)), torch.randn(2, 3) * 0.1)
+    q = quat_normalize(torch.tensor([[1.0, 0.01, -0.02, 0.03], [1.0, 0.0, 0.0, -0.05]]))
+    t = torch.tensor([[0.5, 0.0, 0.1], [1.0, -0.2, 0.0]])
+    return (xyz1, f1), (xyz2, f2), coarse, q, t
+
+
+def test_refinement_with_identity_residual_leaves_the_pose_unchanged():
+    level = _refinement_level().eval()
+    with torch.no_grad():  # the head outputs exactly the identity residual
+        level.head.fc_q.weight.zero_()
+        level.head.fc_q.bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0]))
+        level.head.fc_t.weight.zero_()
+        level.head.fc_t.bias.zero_()
+    frame1, frame2, coarse, q, t = _level_inputs()
+    q_l, t_l, state = level(frame1, frame2, coarse, q, t, (2.0, -24.8))
+    assert torch.allclose(q_l, q, atol=1e-6) and torch.allclose(t_l, t, atol=1e-6)
+    assert torch.allclose(state.dq, torch.tensor([[1.0, 0, 0, 0]]).expand(2, 4))
+
+
+def test_refinement_composes_the_residual_like_matrices():
+    level = _refinement_level().eval()
+    frame1, frame2, coarse, q, t = _level_inputs()
+    with torch.no_grad():
+        q_l, t_l, state = level(frame1, frame2, coarse, q, t, (2.0, -24.8))
+    expected = qt_to_matrix(state.dq, state.dt) @ qt_to_matrix(q, t)
+    got = qt_to_matrix(q_l, t_l)
+    assert torch.allclose(got, expected, atol=1e-5)
+    assert torch.allclose(q_l.norm(dim=-1), torch.ones(2), atol=1e-6)
+    # the residual warp is applied on top of the coarse pose: a pose given by its matrix
+    assert torch.allclose(matrix_to_quat(got[:, :3, :3]).abs(), q_l.abs(), atol=1e-5)
+
+
+def test_upsampler_output_is_zero_at_empty_pixels():
+    up = EmbeddingUpsampler(6, 8, 8, 16, [1, 2], [3, 5], 4, 6.0, True).eval()
+    (xyz1, f1), _, coarse, _, _ = _level_inputs()
+    xyz1 = xyz1.clone()
+    xyz1[:, 1, 5:9] = 0.0
+    out = up(xyz1, f1, coarse.xyz, coarse.embedding)
+    assert out.shape == (2, 4, 32, 8)
+    assert (out[:, 1, 5:9] == 0).all() and (out[:, 0].abs().sum(-1) > 0).all()

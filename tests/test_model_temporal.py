@@ -1,0 +1,84 @@
+"""Memory banks (sliding windows, resets) and the Temporal Interaction and Update modules."""
+from __future__ import annotations
+
+import torch
+
+from dvlo4d.model.temporal import (
+    MemoryFeatureBank,
+    MemoryPoseBank,
+    MemoryState,
+    TemporalInteraction,
+    TemporalUpdate,
+)
+
+
+def test_bank_starts_empty_and_drops_the_oldest_entry():
+    bank = MemoryFeatureBank.empty(2, 3, 4)
+    assert torch.equal(bank.values, torch.zeros(2, 3, 4)) and not bank.valid.any()
+    for i in range(5):
+        bank = bank.push(torch.full((2, 4), float(i)))
+        n = min(i + 1, 3)
+        assert bank.valid.sum(1).tolist() == [n, n]
+        assert bank.valid[:, 3 - n :].all()  # valid entries are the newest, right-aligned
+    assert bank.values[0, :, 0].tolist() == [2.0, 3.0, 4.0]  # oldest first, 0 and 1 dropped
+
+
+def test_reset_empties_only_the_selected_batch_elements():
+    mem = MemoryState.empty(3, 4, 5)
+    for _ in range(2):
+        mem = mem.push(torch.randn(3, 5), torch.randn(3, 4), torch.randn(3, 3))
+    before = mem.features.values.clone()
+    out = mem.reset(torch.tensor([False, True, False]))
+    assert out is mem
+    assert mem.valid.sum(1).tolist() == [2, 0, 2]
+    assert torch.equal(mem.features.values[1], torch.zeros(4, 5)) and torch.equal(mem.poses.values[1], torch.zeros(4, 7))
+    assert torch.equal(mem.features.values[0], before[0]) and torch.equal(mem.features.values[2], before[2])
+    mem = mem.reset(torch.ones(3, dtype=torch.bool))
+    assert not mem.valid.any()
+
+
+def test_push_detach_and_to_keep_content_and_cut_the_graph():
+    e = torch.randn(2, 5, requires_grad=True)
+    q, t = torch.randn(2, 4), torch.randn(2, 3)
+    mem = MemoryState.empty(2, 3, 5).push(e, q, t)
+    assert mem.features.values.requires_grad
+    d = mem.detach().to("cpu")
+    assert not d.features.values.requires_grad
+    assert torch.equal(d.poses.q[:, -1], q) and torch.equal(d.poses.t[:, -1], t)
+    assert torch.equal(d.features.values[:, -1], e.detach())
+    assert (d.batch_size, d.history_len) == (2, 3)
+    assert isinstance(d.poses, MemoryPoseBank) and isinstance(d.features, MemoryFeatureBank)
+
+
+def _filled(mem: MemoryState, n: int, seed: int = 0) -> MemoryState:
+    g = torch.Generator().manual_seed(seed)
+    for _ in range(n):
+        mem = mem.push(torch.randn(mem.batch_size, 8, generator=g), torch.randn(mem.batch_size, 4, generator=g),
+                       torch.randn(mem.batch_size, 3, generator=g))
+    return mem
+
+
+def test_tiu_ignores_the_content_of_empty_slots_and_is_finite_when_empty():
+    torch.manual_seed(0)
+    inter = TemporalInteraction(feature_dim=8, dim=16, heads=4, hidden=32, history_len=5).eval()
+    update = TemporalUpdate(dim=16, hidden=32).eval()
+    e = torch.randn(2, 8, requires_grad=True)
+    empty = MemoryState.empty(2, 5, 8)
+    q_enc, t_enc = inter.encode_history(empty)
+    q, t = inter(e, empty, q_enc, t_enc)
+    q_re, t_re = update(q, t, q_enc, t_enc)
+    (q.sum() + t.sum() + q_re.sum() + t_re.sum()).backward()
+    assert torch.isfinite(e.grad).all() and torch.isfinite(q).all() and torch.isfinite(t_re).all()
+    assert torch.allclose(q.norm(dim=-1), torch.ones(2)) and torch.allclose(q_re.norm(dim=-1), torch.ones(2))
+    # two valid frames; garbage written into the empty slots must not matter
+    mem = _filled(empty, 2)
+    garbage = MemoryState(
+        MemoryFeatureBank(torch.where(mem.valid[..., None], mem.features.values, torch.randn(2, 5, 8) * 100), mem.valid),
+        MemoryPoseBank(torch.where(mem.valid[..., None], mem.poses.values, torch.randn(2, 5, 7) * 100), mem.valid),
+    )
+    with torch.no_grad():
+        a = inter(e, mem, *inter.encode_history(mem))
+        b = inter(e, garbage, *inter.encode_history(garbage))
+        c = inter(e, empty, q_enc, t_enc)
+    assert torch.allclose(a[0], b[0], atol=1e-6) and torch.allclose(a[1], b[1], atol=1e-6)
+    assert not torch.allclose(a[1], c[1])  # the history is used
