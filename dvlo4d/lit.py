@@ -83,23 +83,32 @@ class DVLO4DModule(L.LightningModule):
 
     # ------------------------------------------------------------------ clip walking
 
-    def _pair_inputs(self, batch: dict[str, Any], i: int) -> tuple[torch.Tensor, ...]:
-        """Network inputs of pair i (frames i -> i+1) of every clip of the batch."""
+    def _encode_frame(self, batch: dict[str, Any], i: int) -> Any:
+        """Encoding of frame i of every clip of the batch (point + image pyramids, fused)."""
         g, im, l2i = (batch[k] for k in FRAME_KEYS)
-        return g[:, i], g[:, i + 1], im[:, i], im[:, i + 1], l2i[:, i], l2i[:, i + 1], batch["image_size"]
+        return self.net.encode(g[:, i], im[:, i], l2i[:, i], batch["image_size"])
 
     def _frame_losses(self, out: Any, rel_pose: torch.Tensor) -> FrameLosses:
         use_re = self.cfg.model.use_tiu
         return frame_loss(self.pose_loss, rel_pose, out.q, out.t, out.q_re if use_re else None,
                           out.t_re if use_re else None, list(self.cfg.loss.alpha), self.cfg.loss.beta)
 
+    def walk_pairs(self, batch: dict[str, Any], start: int, stop: int, memory: Any) -> tuple[list[Any], Any]:
+        """Network outputs of pairs ``start..stop-1``, the memory carried through; each frame is
+        encoded once (a frame is the current frame of one pair and the previous of the next)."""
+        outs = []
+        prev = self._encode_frame(batch, start)
+        for i in range(start, stop):
+            cur = self._encode_frame(batch, i + 1)
+            out = self.net.estimate(prev, cur, memory)
+            outs.append(out)
+            memory, prev = out.memory, cur
+        return outs, memory
+
     def run_sub_clip(self, batch: dict[str, Any], start: int, stop: int, memory: Any):
         """Forward pairs ``start..stop-1``; returns (CAL loss, per-frame losses, memory)."""
-        frames = []
-        for i in range(start, stop):
-            out = self.net(*self._pair_inputs(batch, i), memory)
-            frames.append(self._frame_losses(out, batch["rel_poses"][:, i]))
-            memory = out.memory
+        outs, memory = self.walk_pairs(batch, start, stop, memory)
+        frames = [self._frame_losses(out, batch["rel_poses"][:, i]) for i, out in zip(range(start, stop), outs)]
         return collective_average_loss(frames), frames, memory
 
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> None:
@@ -191,12 +200,8 @@ class DVLO4DModule(L.LightningModule):
     @torch.no_grad()
     def predict_chunk(self, batch: dict[str, Any], memory: Any) -> tuple[torch.Tensor, Any]:
         """Relative poses (B, T, 4, 4) of every pair of a chunk, the memory carried through."""
-        poses = []
-        for i in range(batch["rel_poses"].shape[1]):
-            out = self.net(*self._pair_inputs(batch, i), memory)
-            poses.append(predicted_pose(out))
-            memory = out.memory
-        return torch.stack(poses, dim=1), memory
+        outs, memory = self.walk_pairs(batch, 0, batch["rel_poses"].shape[1], memory)
+        return torch.stack([predicted_pose(out) for out in outs], dim=1), memory
 
     def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
         B = batch["rel_poses"].shape[0]

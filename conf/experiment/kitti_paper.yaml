@@ -39,3 +39,45 @@ model:
   tiu_heads: 4
   tiu_hidden: 256
   activation_checkpointing: false
+# Table I training (Section IV-B): sequences 00-06, validation 07-10, 300 epochs, batch 8,
+# clips of T_C = 60 pairs split into sub-clips of T_s = 3, T_h = 30 (model.history_len).
+data:
+  train_shards: shards/kitti_train
+  val_shards: shards/kitti_val
+  test_shards: shards/kitti_val
+  train_sequences: ["00", "01", "02", "03", "04", "05", "06"]
+  val_sequences: ["07", "08", "09", "10"]
+  test_sequences: ["07", "08", "09", "10"]
+  clip_len: 60
+  sub_clip_len: 3
+  batch_size: 8
+  num_workers: 8
+  grid_h: 64
+  grid_w: 1800
+  fov_up_deg: 2.0
+  fov_down_deg: -24.8
+  crop_radius: 30.0
+  image_h: 384
+  image_w: 1296
+  frame_step: 1
+  lidar_noise_sigma: 0.0
+  augment: true
+loss:
+  alpha: [1.6, 0.8, 0.4, 0.8]  # as printed; EfficientLO-Net/PWCLO-Net/DVLO code use 0.2 for the last
+  beta: 0.8
+  k_t_init: 0.0
+  k_q_init: -2.5
+optim:
+  lr: 1.0e-3
+  betas: [0.9, 0.999]
+  weight_decay: 1.0e-4
+  decay_every_epochs: 13
+  decay_factor: 0.7
+  min_lr: 1.0e-5
+trainer:
+  max_epochs: 300
+  accelerator: gpu
+  devices: 1
+  precision: 32-true
+run:
+  name: kitti_paper

@@ -40,3 +40,29 @@ model:
   tiu_heads: 4
   tiu_hidden: 64
   activation_checkpointing: false
+data:
+  train_shards: shards/synth_tiny_train
+  val_shards: shards/synth_tiny_val
+  test_shards: shards/synth_tiny_val
+  train_sequences: ["00", "01", "02", "03"]
+  val_sequences: ["08", "09"]
+  test_sequences: ["08", "09"]
+  clip_len: 8
+  sub_clip_len: 3
+  batch_size: 2
+  num_workers: 0
+  grid_h: 16
+  grid_w: 256
+  image_h: 64
+  image_w: 192
+optim:
+  decay_every_epochs: 13
+trainer:
+  max_epochs: 10
+  accelerator: cpu
+  devices: 1
+  log_every_n_steps: 5
+  checkpoint_every_n_steps: 50
+  save_top_k: 1
+run:
+  name: tiny

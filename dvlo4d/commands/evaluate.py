@@ -1,0 +1,33 @@
+"""``dvlo4d evaluate``: run a checkpoint over whole sequences and score it like the paper."""
+from __future__ import annotations
+
+import argparse
+
+
+def _run(args: argparse.Namespace) -> int:
+    from dvlo4d.data.kitti import parse_sequence_list
+    from dvlo4d.evaluate import evaluate
+    from dvlo4d.report import format_table
+
+    methods = evaluate(args.ckpt, parse_sequence_list(args.sequences), args.out, kitti_root=args.kitti_root,
+                       shards=args.shards, setting=args.setting, noise_sigma=args.noise_sigma,
+                       baselines=args.baseline, device=args.device, progress=not args.no_progress)
+    print(format_table(methods))
+    print(f"\nwritten to {args.out}: poses/, metrics.json, metrics.csv, table.md, plots/")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("evaluate", help="evaluate a checkpoint on whole sequences", description=__doc__)
+    p.add_argument("--ckpt", required=True, help="checkpoint (.ckpt) written by dvlo4d fit")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--kitti-root", help="KITTI odometry root (sequences/, poses/)")
+    src.add_argument("--shards", help="a sequences shard set (dvlo4d shards --kind sequences)")
+    p.add_argument("--sequences", default="07-10", help="e.g. 07-10 or 09,10 (default 07-10)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--setting", default="10hz", choices=["10hz", "5hz", "noise"], help="robustness setting (Table V)")
+    p.add_argument("--noise-sigma", type=float, default=None, help="LiDAR noise sigma [m] for --setting noise (default 0.02)")
+    p.add_argument("--baseline", action="store_true", help="add zero-motion and mean-velocity reference rows")
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, ...")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run)

@@ -1,0 +1,148 @@
+"""Evaluation: run a trained model over whole sequences, in frame order, with the memory banks
+carried over the whole sequence (a sliding window of T_h frames), and score it like the paper.
+
+Sources are a KITTI odometry root or a ``sequences`` shard set (``dvlo4d shards --kind
+sequences``). The robustness settings of Table V: ``10hz`` (as recorded), ``5hz`` (pairs
+t-2 -> t, every second scan dropped) and ``noise`` (Gaussian noise of ``noise_sigma`` metres on
+every LiDAR coordinate).
+"""
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Callable, Iterator
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from dvlo4d.data import kitti
+from dvlo4d.data.shards import RawClip, ShardSet, read_kitti_clip
+from dvlo4d.data.transforms import ClipTransform, collate
+from dvlo4d.errors import ConfigError
+from dvlo4d.lit import DVLO4DModule
+
+SETTINGS = ("10hz", "5hz", "noise")
+DEFAULT_NOISE_SIGMA = 0.02  # [m]; the paper does not give its sigma
+
+
+@dataclasses.dataclass
+class SequenceSource:
+    """Frames of one sequence from a KITTI root or a sequences shard set."""
+
+    sequence: str
+    num_frames: int
+    Tr: np.ndarray  # (4, 4) velodyne -> cam0
+    gt_cam: np.ndarray | None  # (N, 4, 4) KITTI camera-0 poses, None when unlabeled
+    read: Callable[[int, int], RawClip]  # (first, last) -> frames first..last inclusive
+
+
+def kitti_source(root: str | Path, seq: str) -> SequenceSource:
+    s = kitti.open_sequence(root, seq)
+    return SequenceSource(seq, len(s), s.calib.Tr, s.poses,
+                          lambda a, b: read_kitti_clip(s, a, b - a + 1))
+
+
+def shard_source(shards: ShardSet, seq: str) -> SequenceSource:
+    """A sequence of a ``sequences`` shard set; its ground truth is rebuilt while streaming from
+    the stored float64 LiDAR-frame relative poses (see :func:`predict_sequence`)."""
+    first = shards.read_frames(seq, 0, 0)
+    return SequenceSource(seq, int(shards.sequences[seq]["num_frames"]), first.Tr, None,
+                          lambda a, b: shards.read_frames(seq, a, b))
+
+
+def sequence_chunks(source: SequenceSource, transform: ClipTransform, chunk_len: int) -> Iterator[tuple[dict, RawClip]]:
+    """(batch (B = 1), raw frames) of ``chunk_len`` pairs of one sequence in frame order (pairs
+    of frames ``frame_step`` apart); consecutive chunks share their boundary frame."""
+    step = transform.frame_step
+    pairs = (source.num_frames - 1) // step
+    for k, start in enumerate(range(0, pairs, chunk_len)):
+        stop = min(start + chunk_len, pairs)
+        raw = source.read(start * step, stop * step)
+        batch = collate([transform(raw, 0, False, source.sequence)], 1)
+        batch.update(chunk_index=k, is_first_chunk=k == 0, is_last_chunk=stop == pairs)
+        yield batch, raw
+
+
+def _to_device(batch: dict, device: torch.device) -> dict:
+    return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+
+
+@torch.no_grad()
+def predict_sequence(module: DVLO4DModule, source: SequenceSource, transform: ClipTransform,
+                     chunk_len: int = 60, progress: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+    """Predicted LiDAR-frame relative poses (P, 4, 4) of every pair of the sequence, and the
+    recorded float64 ground truth between consecutive source frames (10 Hz; None if unlabeled)."""
+    module.eval()
+    device = module.device
+    step = transform.frame_step
+    pairs = (source.num_frames - 1) // step
+    memory = module.net.init_memory(1, device)
+    out, gt = [], []
+    with tqdm(total=pairs, desc=f"sequence {source.sequence}", unit="pair", disable=not progress) as bar:
+        for batch, raw in sequence_chunks(source, transform, chunk_len):
+            pred, memory = module.predict_chunk(_to_device(batch, device), memory)
+            out.append(pred[0].double().cpu().numpy())
+            gt.append(raw.rel_poses)
+            bar.update(pred.shape[1])
+    empty = np.zeros((0, 4, 4))
+    labeled = bool(gt) and all(g is not None for g in gt)
+    return (np.concatenate(out) if out else empty), (np.concatenate(gt) if labeled else None)
+
+
+def eval_transform(module: DVLO4DModule, setting: str, noise_sigma: float | None) -> ClipTransform:
+    """The model's own data settings (grid, crop, image size) with the robustness setting."""
+    if setting not in SETTINGS:
+        raise ConfigError(f"--setting must be one of {SETTINGS}, got {setting!r}")
+    base = ClipTransform.from_config(module.cfg.data, module.cfg.run.seed)
+    return dataclasses.replace(
+        base,
+        frame_step=2 if setting == "5hz" else 1,
+        lidar_noise_sigma=(noise_sigma if noise_sigma is not None else DEFAULT_NOISE_SIGMA) if setting == "noise" else 0.0,
+    )
+
+
+def load_module(ckpt: str | Path, device: str | torch.device = "cpu") -> DVLO4DModule:
+    module = DVLO4DModule.load_from_checkpoint(str(ckpt), map_location=device, weights_only=False)
+    return module.to(device).eval()
+
+
+def evaluate(
+    ckpt: str | Path,
+    sequences: list[str],
+    out: str | Path,
+    kitti_root: str | Path | None = None,
+    shards: str | Path | None = None,
+    setting: str = "10hz",
+    noise_sigma: float | None = None,
+    baselines: bool = False,
+    baseline_translation: np.ndarray | None = None,
+    device: str = "cpu",
+    progress: bool = True,
+) -> list:
+    """Run and score a checkpoint; writes poses/, metrics.json/.csv, table.md and plots to ``out``.
+
+    ``baselines`` adds the zero-motion and mean-velocity rows; the mean velocity's step is
+    ``baseline_translation`` (e.g. the training sequences' mean, camera-0 frame) or, if None,
+    each sequence's own mean (an oracle: it knows the average speed)."""
+    from dvlo4d.report import lidar_relative_to_cam_trajectory, reference_baselines, write_run_outputs
+
+    if (kitti_root is None) == (shards is None):
+        raise ConfigError("give exactly one of --kitti-root or --shards")
+    module = load_module(ckpt, device)
+    transform = eval_transform(module, setting, noise_sigma)
+    shard_set = ShardSet(shards) if shards is not None else None
+    results, gts = {}, {}
+    for seq in sequences:
+        source = kitti_source(kitti_root, seq) if shard_set is None else shard_source(shard_set, seq)
+        rel, gt_rel = predict_sequence(module, source, transform, int(module.cfg.data.clip_len), progress)
+        gt_cam = source.gt_cam
+        if gt_cam is None and gt_rel is not None:
+            gt_cam = lidar_relative_to_cam_trajectory(gt_rel, source.Tr)
+        if gt_cam is None:
+            raise ConfigError(f"sequence {seq} has no ground truth: it cannot be scored (use the online API)")
+        gt = gt_cam[:: transform.frame_step][: len(rel) + 1]
+        est = lidar_relative_to_cam_trajectory(rel, source.Tr, start=gt[0])
+        results[seq], gts[seq] = (gt, est), gt
+    refs = reference_baselines(gts, baseline_translation) if baselines else None
+    return write_run_outputs(Path(out), results, baselines=refs)
