@@ -1,7 +1,8 @@
 """The configuration reference, generated from the schema so it cannot drift.
 
-Each field's meaning is the trailing ``# ...`` comment on its line in the dataclass source
-(comment lines above a field are section headings, not part of its meaning). ``dvlo4d config --reference``
+Each field's meaning is its entry in the class docstring (Google style, ``name: text`` or
+``a, b: text``, continued on more-indented lines) or else the trailing ``# ...`` comment on its
+line in the dataclass source (comment lines above a field are section headings). ``dvlo4d config --reference``
 prints the Markdown; the README embeds it between markers and a test checks they agree.
 """
 from __future__ import annotations
@@ -9,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import io
+import re
 import tokenize
 from typing import Any
 
@@ -16,6 +18,28 @@ from dvlo4d.config import Config
 
 BEGIN = "<!-- config-reference:begin -->"
 END = "<!-- config-reference:end -->"
+
+
+_DOC_ENTRY = re.compile(r"^(\s*)([a-z_][a-z0-9_]*(?:, [a-z_][a-z0-9_]*)*): (.*)$")
+
+
+def _docstring_entries(cls: type) -> dict[str, str]:
+    """{field name: text} of the ``name: text`` entries of the class docstring."""
+    out: dict[str, str] = {}
+    names: list[str] = []
+    indent = -1
+    for line in (inspect.getdoc(cls) or "").splitlines():
+        m = _DOC_ENTRY.match(line)
+        if m:
+            indent, names = len(m.group(1)), m.group(2).split(", ")
+            for n in names:
+                out[n] = m.group(3).strip()
+        elif names and line.strip() and len(line) - len(line.lstrip()) > indent:
+            for n in names:
+                out[n] += " " + line.strip()
+        else:
+            names = []
+    return out
 
 
 def _field_comments(cls: type) -> dict[str, str]:
@@ -51,7 +75,7 @@ def _type_name(tp: Any) -> str:
 def reference_rows(cls: type = Config, prefix: str = "") -> list[tuple[str, str, str, str]]:
     """(key, type, default, meaning) for every leaf of the schema."""
     rows = []
-    comments = _field_comments(cls)
+    comments = {**_field_comments(cls), **{k: v for k, v in _docstring_entries(cls).items() if v}}
     hints = {f.name: f.type for f in dataclasses.fields(cls)}
     for f in dataclasses.fields(cls):
         default = _default(f)

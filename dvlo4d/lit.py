@@ -144,6 +144,9 @@ class DVLO4DModule(L.LightningModule):
         self.log("train/lr", opt.param_groups[0]["lr"], on_step=True, on_epoch=False, batch_size=B)
         self.log("train/pairs_per_s", B * T / (time.perf_counter() - t0), on_step=True, on_epoch=False, batch_size=B)
         self.log("train/nonfinite_steps", float(self.nonfinite_steps), on_step=True, on_epoch=False, batch_size=B)
+        # corrupt clips the loader replaced in this batch; summed over the epoch and the ranks
+        self.log("data/corrupt_samples", float(batch.get("corrupt_skipped", 0)), on_step=False, on_epoch=True,
+                 reduce_fx="sum", sync_dist=True, batch_size=B)
 
     def _sub_clip_log(self, loss: torch.Tensor, frames: list[FrameLosses], grad_norm: torch.Tensor) -> dict[str, float]:
         out = {"loss": loss.item(), "grad_norm": grad_norm.item(),

@@ -7,32 +7,32 @@ from dataclasses import dataclass, field
 @dataclass
 class DataConfig:
     # where the shards are (written by `dvlo4d shards`)
-    train_shards: str = "shards/kitti_train"
-    val_shards: str = "shards/kitti_val"
-    train_sequences: list[str] = field(default_factory=lambda: [f"{i:02d}" for i in range(7)])
-    val_sequences: list[str] = field(default_factory=lambda: ["07", "08", "09", "10"])
+    train_shards: str = "shards/kitti_train"  # training clip shard set (dvlo4d shards --kind clips)
+    val_shards: str = "shards/kitti_val"  # validation sequence shard set (dvlo4d shards --kind sequences)
+    train_sequences: list[str] = field(default_factory=lambda: [f"{i:02d}" for i in range(7)])  # KITTI 00-06 (Section IV-A)
+    val_sequences: list[str] = field(default_factory=lambda: ["07", "08", "09", "10"])  # KITTI 07-10 (Section IV-A)
     # test split (a `sequences` shard set like val; by default the paper's evaluation sequences)
-    test_shards: str = "shards/kitti_val"
-    test_sequences: list[str] = field(default_factory=lambda: ["07", "08", "09", "10"])
+    test_shards: str = "shards/kitti_val"  # test sequence shard set
+    test_sequences: list[str] = field(default_factory=lambda: ["07", "08", "09", "10"])  # test sequences
     clip_len: int = 60  # T_C: frame pairs per training clip (Section IV-B)
     sub_clip_len: int = 3  # T_s: frames per sub-clip of the Collective Average Loss
     batch_size: int = 8  # clips per batch, per rank
-    num_workers: int = 4
+    num_workers: int = 4  # data-loader worker processes per rank
     # batches each loader worker prepares ahead; a full-size batch is several GB, so keep it small
-    prefetch_factor: int = 1
+    prefetch_factor: int = 1  # batches each worker prepares ahead (a full-size batch is several GB)
     # cylindrical grid (EfficientLO-Net; DESIGN.md section 2)
-    grid_h: int = 64
-    grid_w: int = 1800
-    fov_up_deg: float = 2.0
-    fov_down_deg: float = -24.8
+    grid_h: int = 64  # rows of the cylindrical grid (EfficientLO-Net: 64)
+    grid_w: int = 1800  # columns of the cylindrical grid (EfficientLO-Net: 1800 = 0.2 deg)
+    fov_up_deg: float = 2.0  # upper vertical FOV limit [deg] (HDL-64E)
+    fov_down_deg: float = -24.8  # lower vertical FOV limit [deg] (HDL-64E)
     crop_radius: float = 30.0  # horizontal range crop [m] (EfficientLO-Net PyTorch)
     # image_2 zero-padded (never resized) to this size, DVLO: 384 x 1296
-    image_h: int = 384
-    image_w: int = 1296
+    image_h: int = 384  # padded image height (DVLO: 384)
+    image_w: int = 1296  # padded image width (DVLO: 1296)
     # robustness settings of Table V
     frame_step: int = 1  # 2 = the paper's 5 Hz setting (pairs t-2 -> t)
     lidar_noise_sigma: float = 0.0  # Gaussian noise [m] added to every LiDAR coordinate
     augment: bool = True  # EfficientLO-Net augmentation, drawn per frame (training only; transforms.py)
     aug_prob: float = 0.5  # probability that a frame is augmented (dvlo4d/data/transforms.py)
     # corrupt shard members are skipped and counted; at most one warning per this many seconds
-    corrupt_warn_interval_s: float = 30.0
+    corrupt_warn_interval_s: float = 30.0  # at most one corrupt-sample warning per this many seconds
