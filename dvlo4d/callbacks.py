@@ -4,8 +4,10 @@
   fsyncs it and renames it over the target, so a reader never sees half a checkpoint; a failed
   write (full disk, I/O error) keeps the previous file, warns, counts and lets training go on.
 * :class:`LastCheckpoint` writes ``last.ckpt`` every N training batches (a batch = B whole clips,
-  so checkpoints fall on clip boundaries and the memory banks are empty there), at every epoch
-  end and when training ends.
+  so checkpoints fall on clip boundaries and the memory banks are empty there), after the last
+  batch of every epoch and when training ends. Lightning 2.6 resumes a checkpoint taken after an
+  epoch's last batch without training the next epoch; :func:`normalize_epoch_end_checkpoint`
+  rewrites such a checkpoint's loop state into "epoch finished" on load.
 * :class:`PreemptionHandler` turns SIGUSR2/SIGTERM into a flag (never saves inside the signal
   handler: framework_pitfalls.md 7.2). At the next batch boundary all ranks reduce the flag,
   save ``last.ckpt`` together, rank 0 asks SLURM to requeue the job, and training stops.
@@ -53,9 +55,49 @@ class AtomicCheckpointIO(TorchCheckpointIO):
                       path, exc, self.failed_saves)
 
 
+def last_batch(trainer: L.Trainer) -> bool:
+    """Whether the batch that just ended is the last of its epoch."""
+    return bool(trainer.fit_loop.epoch_loop.batch_progress.is_last_batch)
+
+
+def epoch_finished_in_batch_loop(trainer: L.Trainer) -> bool:
+    """True after the last batch of an epoch, before Lightning marks the epoch complete."""
+    progress = trainer.fit_loop.epoch_progress.current
+    return last_batch(trainer) and progress.started > progress.completed
+
+
+def normalize_epoch_end_checkpoint(checkpoint: dict[str, Any]) -> None:
+    """Rewrite, in place, a checkpoint taken after an epoch's last batch (flagged by
+    ``dvlo4d_epoch_finished`` at save time) into the loop state of a finished epoch, so that
+    Lightning resumes with the next epoch instead of an empty one. The data position moves to
+    the next epoch's start. Validation of that epoch, if any, is not replayed."""
+    if not checkpoint.pop("dvlo4d_epoch_finished", False):
+        return
+    fit_loop = checkpoint["loops"]["fit_loop"]
+    epochs = fit_loop["epoch_progress"]
+    done = epochs["current"]["completed"] + 1
+    epochs["current"] = {k: done for k in epochs["current"]}
+    epochs["total"] = {k: epochs["total"]["completed"] + 1 for k in epochs["total"]}
+    for key, value in fit_loop.items():
+        if key.startswith("epoch_loop.") and not key.startswith("epoch_loop.val_loop") \
+                and isinstance(value, dict) and "current" in value:
+            value["current"] = {k: 0 for k in value["current"]}
+            if "is_last_batch" in value:
+                value["is_last_batch"] = False
+    position = {"epoch": done, "batches_done": 0}
+    loaders = fit_loop.get("state_dict", {}).get("combined_loader")
+    if loaders:
+        fit_loop["state_dict"]["combined_loader"] = [dict(position) for _ in loaders]
+    for key, value in checkpoint.items():
+        if isinstance(value, dict) and set(value) == {"epoch", "batches_done"}:  # datamodule state
+            checkpoint[key] = dict(position)
+    checkpoint["epoch"] = done
+
+
 class LastCheckpoint(L.Callback):
-    """Write ``dirpath/last.ckpt`` every ``every_n_batches`` training batches, at epoch ends and
-    at the end of training (all ranks call ``save_checkpoint``; only rank 0 writes)."""
+    """Write ``dirpath/last.ckpt`` every ``every_n_batches`` training batches, after the last
+    batch of every epoch, and at the end of training (all ranks call ``save_checkpoint``; only
+    rank 0 writes)."""
 
     def __init__(self, dirpath: str | os.PathLike, every_n_batches: int = 0):
         self.path = Path(dirpath) / "last.ckpt"
@@ -69,10 +111,11 @@ class LastCheckpoint(L.Callback):
 
     def on_train_batch_end(self, trainer: L.Trainer, *args: Any) -> None:
         self._batches += 1
-        if self.every_n_batches > 0 and self._batches % self.every_n_batches == 0:
+        periodic = self.every_n_batches > 0 and self._batches % self.every_n_batches == 0
+        if periodic or last_batch(trainer):
             self.save(trainer)
 
-    def on_train_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+    def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         self.save(trainer)
 
 
@@ -107,18 +150,23 @@ class PreemptionHandler(L.Callback):
 
     def on_train_batch_end(self, trainer: L.Trainer, *args: Any) -> None:
         # every rank takes part in the reduction, so every rank saves and stops at the same batch
-        if not trainer.strategy.reduce_boolean_decision(self.requested, all=False):
+        if self.last.frozen or not trainer.strategy.reduce_boolean_decision(self.requested, all=False):
             return
         log.warning("pre-emption requested: saving %s and stopping", self.last.path)
         self.last.save(trainer)
-        # a save at the (early) epoch end would mark the interrupted epoch as finished
-        self.last.frozen = True
+        self.last.frozen = True  # later hooks (epoch end, train end) must not overwrite it
         trainer.should_stop = True
-        if self.requeue and trainer.is_global_zero:
-            job = os.environ.get("SLURM_ARRAY_JOB_ID")
-            job = f"{job}_{os.environ['SLURM_ARRAY_TASK_ID']}" if job else os.environ.get("SLURM_JOB_ID")
-            if job and shutil.which("scontrol"):
-                result = subprocess.run(["scontrol", "requeue", job], capture_output=True, text=True)
-                log.warning("scontrol requeue %s: %s", job, result.returncode == 0 and "ok" or result.stderr)
-            else:
-                log.error("cannot requeue: no SLURM job id or no scontrol on PATH")
+        self._requeue(trainer)
+
+    def _requeue(self, trainer: L.Trainer) -> None:
+        """``scontrol requeue`` (rank 0, after the checkpoint is on disk: requeueing a running job
+        ends it)."""
+        if not (self.requeue and trainer.is_global_zero):
+            return
+        job = os.environ.get("SLURM_ARRAY_JOB_ID")
+        job = f"{job}_{os.environ['SLURM_ARRAY_TASK_ID']}" if job else os.environ.get("SLURM_JOB_ID")
+        if job and shutil.which("scontrol"):
+            result = subprocess.run(["scontrol", "requeue", job], capture_output=True, text=True)
+            log.warning("scontrol requeue %s: %s", job, "ok" if result.returncode == 0 else result.stderr)
+        else:
+            log.error("cannot requeue: no SLURM job id or no scontrol on PATH")

@@ -70,6 +70,8 @@ class TrainerConfig:
     save_top_k: int = 3  # keep the k best checkpoints by val/t_rel_mean
     early_stopping_patience: int = 0  # epochs without val/t_rel_mean improvement; 0 disables
     max_nonfinite_steps: int = 100  # stop after this many skipped NaN/Inf steps; 0 = never stop
+    max_time: str | None = None  # wall-clock budget "DD:HH:MM:SS" (training stops cleanly, last.ckpt written)
+    enable_progress_bar: bool = True  # Lightning's progress bar
 
 
 @dataclass

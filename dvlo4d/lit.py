@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig
 
+from dvlo4d.callbacks import epoch_finished_in_batch_loop, normalize_epoch_end_checkpoint
 from dvlo4d.config import from_dict, to_dict
 from dvlo4d.geometry import qt_to_matrix
 from dvlo4d.losses import FrameLosses, PoseLoss, collective_average_loss, frame_loss
@@ -59,27 +60,26 @@ class DVLO4DModule(L.LightningModule):
 
     # ------------------------------------------------------------------ optimisation
 
-    def configure_optimizers(self) -> dict[str, Any]:
+    def configure_optimizers(self) -> torch.optim.Optimizer:
         o = self.cfg.optim
         offsets = [p for n, p in self.named_parameters() if "sampling_offsets" in n]
         offset_ids = {id(p) for p in offsets}
         rest = [p for p in self.parameters() if id(p) not in offset_ids]
-        groups = [{"params": rest, "lr": o.lr}]
+        groups = [{"params": rest, "lr": o.lr, "initial_lr": o.lr}]
         if offsets:  # Deformable DETR trains its offset projections at 0.1x the lr (anchors 5.1)
-            groups.append({"params": offsets, "lr": o.lr * o.offset_lr_mult})
-        opt = torch.optim.Adam(groups, lr=o.lr, betas=tuple(o.betas), eps=o.eps, weight_decay=o.weight_decay)
-        floor = o.min_lr / o.lr
+            groups.append({"params": offsets, "lr": o.lr * o.offset_lr_mult, "initial_lr": o.lr * o.offset_lr_mult})
+        return torch.optim.Adam(groups, lr=o.lr, betas=tuple(o.betas), eps=o.eps, weight_decay=o.weight_decay)
 
-        def decay(epoch: int) -> float:
-            # "exponential decay every 13 epochs until it reached 0.00001" (Section IV-B):
-            # StepLR(13, 0.7) clipped at 1e-5 as in EfficientLO-Net's train.py
-            return max(o.decay_factor ** (epoch // o.decay_every_epochs), floor)
+    def lr_factor(self, epoch: int) -> float:
+        """"Exponential decay every 13 epochs until it reached 0.00001" (Section IV-B): StepLR(13,
+        0.7) with the lr floored at 1e-5, as EfficientLO-Net's train.py. A pure function of the
+        epoch (no scheduler state), so a resumed run gets the same lr wherever it stopped."""
+        o = self.cfg.optim
+        return max(o.decay_factor ** (epoch // o.decay_every_epochs), o.min_lr / o.lr)
 
-        sched = torch.optim.lr_scheduler.LambdaLR(opt, decay)
-        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "epoch"}}
-
-    def on_train_epoch_end(self) -> None:
-        self.lr_schedulers().step()  # manual optimization: Lightning does not step it
+    def on_train_epoch_start(self) -> None:
+        for group in self.optimizers().optimizer.param_groups:
+            group["lr"] = group["initial_lr"] * self.lr_factor(self.current_epoch)
 
     # ------------------------------------------------------------------ clip walking
 
@@ -184,9 +184,12 @@ class DVLO4DModule(L.LightningModule):
         if bad:
             raise FloatingPointError(f"refusing to checkpoint non-finite parameters: {bad[:5]}")
         checkpoint["dvlo4d_nonfinite_steps"] = self.nonfinite_steps
+        if self._trainer is not None and self.trainer.training:
+            checkpoint["dvlo4d_epoch_finished"] = epoch_finished_in_batch_loop(self.trainer)
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         self.nonfinite_steps = int(checkpoint.get("dvlo4d_nonfinite_steps", 0))
+        normalize_epoch_end_checkpoint(checkpoint)  # before Lightning restores its loops
 
     # ------------------------------------------------------------------ validation
 

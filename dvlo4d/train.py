@@ -82,6 +82,8 @@ def build_trainer(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = No
     return L.Trainer(
         default_root_dir=str(root),
         max_epochs=t.max_epochs,
+        max_time=t.max_time,
+        enable_progress_bar=t.enable_progress_bar,
         accelerator=t.accelerator,
         devices=t.devices,
         num_nodes=t.num_nodes,

@@ -1,0 +1,212 @@
+"""Training: dvlo4d fit end to end, exact resume, memory reset/detach, NaN guard, checkpoints."""
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+import pytest
+import torch
+
+from dvlo4d.callbacks import AtomicCheckpointIO, PreemptionHandler
+from dvlo4d.config import load_config, to_dict
+from dvlo4d.data.datamodule import ClipDataModule
+from dvlo4d.lit import DVLO4DModule
+from dvlo4d.train import fit, run_dir
+
+from .conftest import REPO, tiny_overrides
+
+TINY = REPO / "conf" / "experiment" / "tiny.yaml"
+
+
+class RecordSteps(L.Callback):
+    """Per training batch: the clip keys and the logged sub-clip mean loss."""
+
+    def __init__(self) -> None:
+        self.keys: list[list[str]] = []
+        self.losses: list[float] = []
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        self.keys.append(list(batch["keys"]))
+        self.losses.append(float(trainer.callback_metrics["train/loss_step"]))
+
+
+class PreemptAt(L.Callback):
+    """Simulates the SLURM signal arriving while the n-th training batch of the run is processed."""
+
+    def __init__(self, after_batches: int) -> None:
+        self.after, self.seen = after_batches, 0
+
+    def on_train_batch_start(self, trainer, *args) -> None:
+        self.seen += 1
+        if self.seen == self.after:
+            next(c for c in trainer.callbacks if isinstance(c, PreemptionHandler)).request()
+
+
+def read_csv_metrics(root: Path) -> list[dict[str, str]]:
+    with open(root / "csv" / "metrics.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def test_fit_tiny_logs_and_checkpoints(tiny_world, tmp_path):
+    cfg = load_config(TINY, tiny_overrides(tiny_world, tmp_path, **{"run.name": "smoke"}))
+    rec = RecordSteps()
+    trainer, _ = fit(cfg, [rec])
+    root = run_dir(cfg)
+    assert (root / "checkpoints" / "last.ckpt").is_file()
+    assert any((root / "tensorboard").glob("events.out.tfevents.*"))
+    assert (root / "config.yaml").is_file() and load_config(root / "config.yaml").data.clip_len == 4
+    rows = read_csv_metrics(root)
+    logged = {k for r in rows for k, v in r.items() if v}
+    for key in ("train/loss_step", "train/loss_l0_step", "train/loss_l3_step", "train/loss_refined_step",
+                "train/k_t_step", "train/k_q_step", "train/grad_norm_step", "train/lr", "train/pairs_per_s",
+                "val/t_rel_mean", "val/rpe_t/08", "data/corrupt_samples"):
+        assert key in logged, key
+    # 2 sequences x 6 clips of 4 pairs, batch 2 -> 6 batches of 2 sub-clips: 12 optimizer steps
+    assert len(rec.keys) == 6 and trainer.global_step == 12
+    ckpt = torch.load(root / "checkpoints" / "last.ckpt", weights_only=False)
+    assert ckpt["hyper_parameters"]["config"]["data"]["clip_len"] == 4  # a plain dict
+
+
+def test_training_loss_falls_on_a_fixed_clip(tiny_world, tmp_path):
+    """Overfit: the same two clips every epoch, no augmentation, no dropout randomness in eval."""
+    cfg = load_config(TINY, tiny_overrides(
+        tiny_world, tmp_path, **{"run.name": "overfit", "trainer.max_epochs": 12, "trainer.limit_train_batches": 1,
+                                 "trainer.check_val_every_n_epoch": 100, "data.augment": False,
+                                 "data.train_sequences": "[00]", "optim.lr": 3e-3}))
+    rec = RecordSteps()
+    fit(cfg, [rec])
+    first, last = np.mean(rec.losses[:2]), np.mean(rec.losses[-2:])
+    assert last < first - 0.5, (first, last, rec.losses)
+
+
+def _weights(path: Path) -> dict[str, torch.Tensor]:
+    return torch.load(path, weights_only=False)["state_dict"]
+
+
+@pytest.mark.parametrize("stop_after", [3, 6])  # mid-epoch, and exactly at the epoch boundary
+def test_exact_resume_reproduces_the_uninterrupted_run(tiny_world, tmp_path, stop_after):
+    common = {"trainer.max_epochs": 2, "trainer.deterministic": True, "trainer.check_val_every_n_epoch": 100,
+              "trainer.checkpoint_every_n_steps": 0}
+    straight_cfg = load_config(TINY, tiny_overrides(tiny_world, tmp_path, **{"run.name": "straight", **common}))
+    straight = RecordSteps()
+    fit(straight_cfg, [straight])
+
+    cut_cfg = load_config(TINY, tiny_overrides(tiny_world, tmp_path, **{"run.name": "cut", **common}))
+    first = RecordSteps()
+    trainer, _ = fit(cut_cfg, [first, PreemptAt(stop_after)])
+    assert len(first.keys) == stop_after and trainer.should_stop
+    resumed_cfg = load_config(TINY, tiny_overrides(tiny_world, tmp_path,
+                                                   **{"run.name": "cut", "run.ckpt_path": "last", **common}))
+    second = RecordSteps()
+    fit(resumed_cfg, [second])
+
+    assert first.keys + second.keys == straight.keys  # the data position continues
+    assert np.allclose(first.losses + second.losses, straight.losses, rtol=0, atol=1e-6)
+    a = _weights(run_dir(straight_cfg) / "checkpoints" / "last.ckpt")
+    b = _weights(run_dir(resumed_cfg) / "checkpoints" / "last.ckpt")
+    assert a.keys() == b.keys()
+    assert max((a[k].double() - b[k].double()).abs().max().item() for k in a) <= 1e-6
+
+
+def _module_and_batch(world, tmp_path, **extra):
+    cfg = load_config(TINY, tiny_overrides(world, tmp_path, **extra))
+    dm = ClipDataModule(cfg.data, seed=cfg.run.seed, rank=0, world_size=1)
+    dm.setup("fit")
+    batch = next(iter(dm.train_dataloader()))
+    return DVLO4DModule(to_dict(cfg)), batch
+
+
+def test_memory_resets_at_each_clip_and_is_detached_between_sub_clips(tiny_world, tmp_path):
+    module, batch = _module_and_batch(tiny_world, tmp_path)
+    torch.manual_seed(0)
+    # a clip starts from empty memory: its first pair sees no valid memory slot
+    memory = module.net.init_memory(2, "cpu")
+    assert not memory.valid.any()
+    # sub-clip 1 with an input that requires grad, then sub-clip 2 from the detached memory
+    grids = batch["grids"].clone().requires_grad_(True)
+    b = dict(batch, grids=grids)
+    loss1, _, memory = module.run_sub_clip(b, 0, 2, memory)
+    assert memory.valid[:, -2:].all() if memory.valid.shape[1] >= 2 else memory.valid.all()
+    memory = memory.detach()
+    b2 = dict(batch, grids=batch["grids"].detach())
+    loss2, _, _ = module.run_sub_clip(b2, 2, 4, memory)
+    loss2.backward()
+    assert grids.grad is None  # no gradient reaches the previous sub-clip
+    # with the memory NOT detached, the gradient would flow back into sub-clip 1's input
+    _, _, mem_attached = module.run_sub_clip(b, 0, 2, module.net.init_memory(2, "cpu"))
+    loss3, _, _ = module.run_sub_clip(b2, 2, 4, mem_attached)
+    loss3.backward()
+    assert grids.grad is not None and grids.grad.abs().sum() > 0
+
+
+def test_a_fresh_clip_gives_the_same_output_whatever_came_before(tiny_world, tmp_path):
+    module, batch = _module_and_batch(tiny_world, tmp_path)
+    module.eval()
+    fresh, _ = module.predict_chunk(batch, module.net.init_memory(2, "cpu"))
+    # run other clips first (as a previous batch would), then the same batch from a reset memory
+    _, carried = module.predict_chunk(dict(batch, grids=batch["grids"].flip(0)), module.net.init_memory(2, "cpu"))
+    again, _ = module.predict_chunk(batch, carried.reset(torch.ones(2, dtype=torch.bool)))
+    assert torch.equal(fresh, again)
+    # and without the reset the history changes the estimate: the memory is really used
+    differs, _ = module.predict_chunk(batch, carried)
+    assert not torch.equal(fresh, differs)
+
+
+def test_nonfinite_loss_skips_the_step_and_counts(tiny_world, tmp_path):
+    cfg = load_config(TINY, tiny_overrides(tiny_world, tmp_path, **{"run.name": "nan", "trainer.max_nonfinite_steps": 0,
+                                                                  "trainer.limit_train_batches": 1}))
+
+    class PoisonTargets(L.Callback):
+        def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
+            self.before = {k: v.clone() for k, v in pl_module.state_dict().items()}
+            batch["rel_poses"][:] = float("nan")
+
+        def on_train_batch_end(self, trainer, pl_module, *args):
+            after = pl_module.state_dict()
+            params = dict(pl_module.named_parameters())
+            assert all(torch.equal(self.before[k], after[k]) for k in params), "weights changed on a NaN step"
+
+    trainer, module = fit(cfg, [PoisonTargets()])
+    assert module.nonfinite_steps == 2  # both sub-clips of the batch skipped
+    ckpt = torch.load(run_dir(cfg) / "checkpoints" / "last.ckpt", weights_only=False)
+    assert ckpt["dvlo4d_nonfinite_steps"] == 2
+    assert all(torch.isfinite(v).all() for v in ckpt["state_dict"].values())
+
+
+def test_nonfinite_limit_stops_and_poisoned_weights_are_never_saved(tiny_world, tmp_path):
+    module, batch = _module_and_batch(tiny_world, tmp_path, **{"trainer.max_nonfinite_steps": 1})
+    with pytest.raises(FloatingPointError, match="max_nonfinite_steps=1"):
+        module._skip_nonfinite("loss", batch)
+    with torch.no_grad():
+        next(module.parameters()).fill_(float("nan"))
+    with pytest.raises(FloatingPointError, match="non-finite parameters"):
+        module.on_save_checkpoint({})
+
+
+def test_failed_checkpoint_write_keeps_the_previous_file(tmp_path, monkeypatch):
+    io = AtomicCheckpointIO()
+    path = tmp_path / "last.ckpt"
+    io.save_checkpoint({"step": 1}, path)
+    good = path.read_bytes()
+
+    def disk_full(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(torch, "save", disk_full)
+    io.save_checkpoint({"step": 2}, path)
+    assert path.read_bytes() == good and io.failed_saves == 1
+    assert [p.name for p in tmp_path.iterdir()] == ["last.ckpt"]  # no temporary left behind
+    monkeypatch.undo()
+    assert torch.load(path, weights_only=False)["step"] == 1
+
+
+def test_lr_schedule_is_the_papers_step_decay(tiny_world, tmp_path):
+    module, _ = _module_and_batch(tiny_world, tmp_path)
+    lrs = [1e-3 * module.lr_factor(e) for e in range(500)]
+    assert lrs[0] == lrs[12] == 1e-3 and math.isclose(lrs[13], 7e-4) and math.isclose(lrs[26], 4.9e-4)
+    assert math.isclose(lrs[499], 1e-5) and min(lrs) == lrs[499]
+    opt = module.configure_optimizers()
+    assert len(opt.param_groups) == 2 and math.isclose(opt.param_groups[1]["lr"] / opt.param_groups[0]["lr"], 0.1)
