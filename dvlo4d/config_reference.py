@@ -92,3 +92,12 @@ def reference_markdown() -> str:
     for key, tp, default, meaning in reference_rows():
         lines.append(f"| `{key}` | `{tp}` | `{default}` | {meaning.replace('|', '/')} |")
     return "\n".join(lines)
+
+
+def embed_in(text: str, block: str, begin: str = BEGIN, end: str = END) -> str:
+    """``text`` with the part between the ``begin`` and ``end`` markers replaced by ``block``."""
+    head, sep1, rest = text.partition(begin)
+    _, sep2, tail = rest.partition(end)
+    if not (sep1 and sep2):
+        raise ValueError(f"markers {begin} / {end} not found")
+    return f"{head}{begin}\n{block}\n{end}{tail}"

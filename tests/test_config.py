@@ -50,3 +50,13 @@ def test_every_key_is_documented_and_reference_lists_it():
     assert not undocumented, f"config fields without a trailing '# meaning' comment: {undocumented}"
     md = reference_markdown()
     assert all(f"`{key}`" in md for key, *_ in rows)
+
+
+def test_readme_config_reference_is_up_to_date():
+    from dvlo4d.config_reference import BEGIN, END
+
+    from .conftest import REPO
+
+    readme = (REPO / "README.md").read_text()
+    block = readme.split(BEGIN, 1)[1].split(END, 1)[0].strip()
+    assert block == reference_markdown(), "run: dvlo4d config --update-readme README.md"

@@ -2,13 +2,19 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 
 def _run(args: argparse.Namespace) -> int:
-    if args.reference:
-        from dvlo4d.config_reference import reference_markdown
+    if args.reference or args.update_readme:
+        from dvlo4d.config_reference import embed_in, reference_markdown
 
-        print(reference_markdown())
+        if args.update_readme:
+            path = Path(args.update_readme)
+            path.write_text(embed_in(path.read_text(), reference_markdown()))
+            print(f"config reference written into {path}")
+        else:
+            print(reference_markdown())
         return 0
     from omegaconf import OmegaConf
 
@@ -22,5 +28,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("config", help="print a resolved config or the config reference", description=__doc__)
     p.add_argument("--config", help="experiment YAML (default: the schema's defaults)")
     p.add_argument("--reference", action="store_true", help="print every key, default and meaning as Markdown")
+    p.add_argument("--update-readme", metavar="README", help="write the reference between the README's markers")
     p.add_argument("overrides", nargs="*", help="dotted key=value overrides")
     p.set_defaults(func=_run)

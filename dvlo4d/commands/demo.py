@@ -1,0 +1,25 @@
+"""``dvlo4d demo``: synthetic world -> shards -> CPU training -> evaluation, in minutes."""
+from __future__ import annotations
+
+import argparse
+
+
+def _run(args: argparse.Namespace) -> int:
+    from dvlo4d.demo import run_demo
+
+    summary = run_demo(args.out, minutes=args.minutes, seed=args.seed, retrain=args.retrain,
+                       overrides=args.overrides, progress=not args.no_progress)
+    return 0 if summary["passed"] or not args.strict else 1
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("demo", help="run the whole pipeline on the synthetic world (CPU, minutes)",
+                       description=__doc__)
+    p.add_argument("--out", default="demo_out", help="output folder (reused on re-runs; default demo_out)")
+    p.add_argument("--minutes", type=float, default=10.0, help="end-to-end time budget (default 10)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the world and of training")
+    p.add_argument("--retrain", action="store_true", help="train again even if a finished run exists")
+    p.add_argument("--strict", action="store_true", help="exit 1 if t_rel misses the 1/5-of-mean-velocity target")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("overrides", nargs="*", help="config overrides for training, e.g. data.batch_size=4")
+    p.set_defaults(func=_run)

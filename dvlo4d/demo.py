@@ -1,0 +1,170 @@
+"""``dvlo4d demo``: the whole pipeline on the built-in synthetic world, on a CPU, in minutes.
+
+1. a synthetic KITTI-layout world: training sequences and held-out sequences of another seed;
+2. clip shards (training) and sequence shards (held-out);
+3. the tiny DVLO4D config trained within the time budget (``trainer.max_time``);
+4. the held-out sequences evaluated with the memory banks over the whole sequence, next to the
+   zero-motion and mean-velocity baselines (the mean velocity of the TRAINING sequences);
+5. a summary: the table, where the plots, TensorBoard logs and checkpoints are, what next.
+
+Re-running reuses the world, the shards and a finished training run (``--retrain`` trains again).
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from dvlo4d.data import kitti
+from dvlo4d.data.shards import MANIFEST, WriteConfig, write_shards
+
+REPO_CONF = Path(__file__).resolve().parent.parent / "conf" / "experiment" / "tiny.yaml"
+DONE_MARKER = "training_done.json"
+
+
+@dataclass
+class DemoPlan:
+    """What the demo generates and how long each part may take."""
+
+    out: Path
+    minutes: float = 10.0
+    seed: int = 0
+    train_sequences: list[str] = field(default_factory=lambda: ["00", "01", "02", "03"])
+    heldout_sequences: list[str] = field(default_factory=lambda: ["20", "21"])
+    frames: int = 300
+    heldout_frames: int = 300
+    eval_reserve_s: float = 75.0  # kept for evaluation and reporting out of the budget
+
+    @property
+    def kitti_root(self) -> Path:
+        return self.out / "kitti"
+
+    @property
+    def train_shards(self) -> Path:
+        return self.out / "shards" / "train"
+
+    @property
+    def heldout_shards(self) -> Path:
+        return self.out / "shards" / "heldout"
+
+    @property
+    def eval_dir(self) -> Path:
+        return self.out / "eval"
+
+
+def _have_sequence(root: Path, seq: str, frames: int) -> bool:
+    try:
+        return len(kitti.open_sequence(root, seq)) == frames
+    except Exception:  # absent or half-written: generate it again
+        return False
+
+
+def make_world(plan: DemoPlan, progress: bool = True) -> None:
+    """Synthetic sequences (reused when already there); held-out ones from another seed."""
+    from dvlo4d.data.synth import generate_dataset
+
+    for seqs, frames, seed in ((plan.train_sequences, plan.frames, plan.seed),
+                               (plan.heldout_sequences, plan.heldout_frames, plan.seed + 1000)):
+        todo = [s for s in seqs if not _have_sequence(plan.kitti_root, s, frames)]
+        if todo:
+            print(f"[demo] generating synthetic sequences {', '.join(todo)} ({frames} frames, seed {seed})")
+            generate_dataset(plan.kitti_root, preset="tiny", sequences=tuple(todo), frames=frames, seed=seed,
+                             progress=progress)
+
+
+def make_shards(plan: DemoPlan, clip_len: int) -> None:
+    for out, seqs, kind in ((plan.train_shards, plan.train_sequences, "clips"),
+                            (plan.heldout_shards, plan.heldout_sequences, "sequences")):
+        if not (out / MANIFEST).is_file():
+            print(f"[demo] writing {kind} shards to {out}")
+            write_shards(WriteConfig(str(plan.kitti_root), list(seqs), str(out), clip_len=clip_len, kind=kind),
+                         progress=False)
+
+
+def training_mean_translation(plan: DemoPlan) -> np.ndarray:
+    """Mean camera-0 relative translation of the training sequences: the step of the fair
+    mean-velocity baseline (it never sees the held-out sequences)."""
+    from dvlo4d.report import mean_relative_translation
+
+    return np.mean([mean_relative_translation(kitti.open_sequence(plan.kitti_root, s).poses)
+                    for s in plan.train_sequences], axis=0)
+
+
+def _hms(seconds: float) -> str:
+    s = max(int(seconds), 30)
+    return f"00:{s // 3600:02d}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+
+def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0, retrain: bool = False,
+             overrides: list[str] | None = None, plan: DemoPlan | None = None, progress: bool = True) -> dict:
+    """Run the demo; returns (and writes to ``out/demo_summary.json``) the headline figures."""
+    from dvlo4d.config import load_config
+    from dvlo4d.evaluate import evaluate
+    from dvlo4d.report import format_table
+    from dvlo4d.train import fit, run_dir
+
+    start = time.monotonic()
+    plan = plan or DemoPlan(Path(out), minutes=minutes, seed=seed)
+    plan.out.mkdir(parents=True, exist_ok=True)
+    base = load_config(REPO_CONF)
+    make_world(plan, progress)
+    make_shards(plan, int(base.data.clip_len))
+    cfg = load_config(REPO_CONF, [
+        f"data.train_shards={plan.train_shards}", f"data.val_shards={plan.heldout_shards}",
+        f"data.test_shards={plan.heldout_shards}",
+        f"data.train_sequences=[{','.join(plan.train_sequences)}]",
+        f"data.val_sequences=[{','.join(plan.heldout_sequences)}]",
+        f"data.test_sequences=[{','.join(plan.heldout_sequences)}]",
+        f"run.root={plan.out / 'runs'}", "run.name=demo", f"run.seed={plan.seed}",
+        "trainer.max_epochs=1000", "trainer.check_val_every_n_epoch=1000",
+        f"trainer.enable_progress_bar={progress}",
+        *(overrides or []),
+    ])
+    root = run_dir(cfg)
+    marker = root / DONE_MARKER
+    if retrain or not marker.is_file():
+        budget = plan.minutes * 60 - (time.monotonic() - start) - plan.eval_reserve_s
+        print(f"[demo] training the tiny DVLO4D on CPU for {budget / 60:.1f} min "
+              f"(TensorBoard: tensorboard --logdir {root})")
+        from omegaconf import OmegaConf
+
+        cfg = OmegaConf.merge(cfg, {"trainer": {"max_time": _hms(budget)}})
+        trainer, _ = fit(cfg)
+        marker.write_text(json.dumps({"epochs": trainer.current_epoch, "global_step": trainer.global_step}))
+    ckpt = root / "checkpoints" / "last.ckpt"
+    print(f"[demo] evaluating {ckpt} on the held-out sequences {', '.join(plan.heldout_sequences)}")
+    methods = evaluate(ckpt, plan.heldout_sequences, plan.eval_dir, shards=plan.heldout_shards, baselines=True,
+                       baseline_translation=training_mean_translation(plan), progress=progress)
+    summary = summarize(methods, plan, root, time.monotonic() - start)
+    print("\n" + format_table(methods) + "\n")
+    print(f"mean t_rel: DVLO4D {summary['t_rel_mean']:.2f} %  vs  mean velocity {summary['mean_velocity_t_rel_mean']:.2f} %"
+          f"  (ratio {summary['ratio_to_mean_velocity']:.3f}; the target is <= 0.2)")
+    print(f"\nplots and tables: {plan.eval_dir}   checkpoints: {root / 'checkpoints'}   "
+          f"TensorBoard: tensorboard --logdir {root}")
+    print("next, on real KITTI: dvlo4d shards --kitti-root /data/kitti --sequences 00-06 --out shards/kitti_train; "
+          "dvlo4d shards --kitti-root /data/kitti --sequences 07-10 --kind sequences --out shards/kitti_val; "
+          "dvlo4d fit --config conf/experiment/kitti_paper.yaml (see README)")
+    return summary
+
+
+def summarize(methods: list, plan: DemoPlan, root: Path, elapsed_s: float) -> dict:
+    """Headline figures of the demo, written to ``out/demo_summary.json``."""
+    by_name = {m.name: m for m in methods}
+    main = methods[0]
+    mv = next(m for n, m in by_name.items() if "velocity" in n.lower())
+    zero = next(m for n, m in by_name.items() if "zero" in n.lower())
+    summary = {
+        "t_rel_mean": main.mean_t_rel, "r_rel_mean": main.mean_r_rel,
+        "mean_velocity_t_rel_mean": mv.mean_t_rel, "zero_motion_t_rel_mean": zero.mean_t_rel,
+        "ratio_to_mean_velocity": main.mean_t_rel / mv.mean_t_rel,
+        "target_ratio": 0.2,
+        "passed": bool(main.mean_t_rel <= 0.2 * mv.mean_t_rel),
+        "sequences": {s: {"t_rel": m.kitti.t_rel, "r_rel": m.kitti.r_rel} for s, m in main.sequences.items()},
+        "elapsed_s": round(elapsed_s, 1),
+        "run_dir": str(root), "eval_dir": str(plan.eval_dir),
+    }
+    (plan.out / "demo_summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
