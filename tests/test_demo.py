@@ -1,0 +1,35 @@
+"""A short demo run: every file the demo promises exists and the summary agrees with the table."""
+from __future__ import annotations
+
+import json
+
+import cv2
+import pytest
+
+from dvlo4d.demo import DemoPlan, run_demo
+
+
+def test_short_demo_writes_consistent_outputs(tmp_path, capsys):
+    pytest.importorskip("embreex")
+    plan = DemoPlan(tmp_path / "demo", minutes=30, train_sequences=["00", "01"], heldout_sequences=["20"],
+                    frames=29, heldout_frames=25)
+    quick = ["trainer.max_epochs=1", "trainer.limit_train_batches=2", "data.clip_len=4"]
+    summary = run_demo(plan=plan, overrides=quick, progress=False)
+    out = capsys.readouterr().out
+    assert "Mean velocity" in out and "Zero motion" in out and "ratio" in out
+    on_disk = json.loads((plan.out / "demo_summary.json").read_text())
+    assert on_disk["passed"] == summary["passed"] and on_disk["target_ratio"] == 0.2
+    metrics = json.loads((plan.eval_dir / "metrics.json").read_text())
+    assert set(summary["sequences"]) == {"20"}
+    assert (plan.eval_dir / "poses" / "20.txt").read_text().count("\n") == 25
+    assert (plan.eval_dir / "table.md").is_file() and (plan.eval_dir / "metrics.csv").is_file()
+    img = cv2.imread(str(plan.eval_dir / "plots" / "trajectory_20.png"))
+    assert img is not None and img.std() > 0
+    assert set(metrics["baselines"]) == {"Zero motion", "Mean velocity"}
+    assert metrics["baselines"]["Mean velocity"]["mean_of_sequences"]["t_rel"] == pytest.approx(
+        on_disk["mean_velocity_t_rel_mean"], nan_ok=True)
+    # a re-run reuses the world, the shards and the finished run: no training again
+    ckpt = plan.out / "runs" / "demo" / "checkpoints" / "last.ckpt"
+    mtime = ckpt.stat().st_mtime
+    again = run_demo(plan=plan, overrides=quick, progress=False)
+    assert ckpt.stat().st_mtime == mtime and again["t_rel_mean"] == pytest.approx(summary["t_rel_mean"], nan_ok=True)
