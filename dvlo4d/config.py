@@ -72,6 +72,7 @@ class TrainerConfig:
     max_nonfinite_steps: int = 100  # stop after this many skipped NaN/Inf steps; 0 = never stop
     max_time: str | None = None  # wall-clock budget "DD:HH:MM:SS" (training stops cleanly, last.ckpt written)
     enable_progress_bar: bool = True  # Lightning's progress bar
+    cpu_threads: int = 0  # torch intra-op threads of the main process (0: torch's default); 1 is far faster for tiny CPU runs
 
 
 @dataclass

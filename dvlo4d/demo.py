@@ -123,6 +123,10 @@ def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0,
         f"trainer.enable_progress_bar={progress}",
         *(overrides or []),
     ])
+    if cfg.trainer.cpu_threads > 0:  # training and evaluation alike (see trainer.cpu_threads)
+        import torch
+
+        torch.set_num_threads(cfg.trainer.cpu_threads)
     root = run_dir(cfg)
     marker = root / DONE_MARKER
     if retrain or not marker.is_file():

@@ -123,12 +123,13 @@ class DVLO4DModule(L.LightningModule):
         for start in range(0, T, T_s):
             loss, frames, memory = self.run_sub_clip(batch, start, min(start + T_s, T), memory)
             memory = memory.detach()  # truncated BPTT: no gradient into the previous sub-clip
-            if not torch.isfinite(loss):
+            # collective: under DDP a rank that skipped its backward alone would hang the others
+            if not self.trainer.strategy.reduce_boolean_decision(bool(torch.isfinite(loss)), all=True):
                 self._skip_nonfinite("loss", batch)
                 continue
             opt.zero_grad(set_to_none=True)
             self.manual_backward(loss)
-            grad_norm = self._grad_norm()
+            grad_norm = self._grad_norm()  # all-reduced gradients: the same decision on every rank
             if not torch.isfinite(grad_norm) and not self._has_grad_scaler():
                 opt.zero_grad(set_to_none=True)
                 self._skip_nonfinite("gradient", batch)

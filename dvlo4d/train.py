@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import lightning as L
+import torch
 from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 from lightning.pytorch.plugins.environments import SLURMEnvironment
@@ -106,6 +107,9 @@ def build_trainer(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = No
 def fit(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = None) -> tuple[L.Trainer, DVLO4DModule]:
     """Train per ``cfg``; resumes when ``run.ckpt_path`` says so."""
     L.seed_everything(cfg.run.seed, workers=True)
+    if cfg.trainer.cpu_threads > 0:
+        # many small ops: extra threads only add synchronisation (tiny CPU runs get ~10x faster)
+        torch.set_num_threads(cfg.trainer.cpu_threads)
     root = run_dir(cfg)
     trainer = build_trainer(cfg, extra_callbacks)
     if trainer.is_global_zero:

@@ -50,7 +50,7 @@ data:
   clip_len: 8
   sub_clip_len: 3
   batch_size: 2
-  num_workers: 0
+  num_workers: 1
   grid_h: 16
   grid_w: 256
   image_h: 64
@@ -62,6 +62,7 @@ trainer:
   accelerator: cpu
   devices: 1
   log_every_n_steps: 5
+  cpu_threads: 1
   checkpoint_every_n_steps: 50
   save_top_k: 1
 run:

@@ -5,7 +5,12 @@ import argparse
 
 
 def _run(args: argparse.Namespace) -> int:
+    import torch
+
     from dvlo4d.data.kitti import parse_sequence_list
+
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
     from dvlo4d.evaluate import evaluate
     from dvlo4d.report import format_table
 
@@ -29,5 +34,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--noise-sigma", type=float, default=None, help="LiDAR noise sigma [m] for --setting noise (default 0.02)")
     p.add_argument("--baseline", action="store_true", help="add zero-motion and mean-velocity reference rows")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, ...")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default; 1 is fastest for tiny models)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)
