@@ -109,9 +109,6 @@ def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0,
     start = time.monotonic()
     plan = plan or DemoPlan(Path(out), minutes=minutes, seed=seed)
     plan.out.mkdir(parents=True, exist_ok=True)
-    base = load_config(REPO_CONF)
-    make_world(plan, progress)
-    make_shards(plan, int(base.data.clip_len))
     cfg = load_config(REPO_CONF, [
         f"data.train_shards={plan.train_shards}", f"data.val_shards={plan.heldout_shards}",
         f"data.test_shards={plan.heldout_shards}",
@@ -123,6 +120,8 @@ def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0,
         f"trainer.enable_progress_bar={progress}",
         *(overrides or []),
     ])
+    make_world(plan, progress)
+    make_shards(plan, int(cfg.data.clip_len))
     if cfg.trainer.cpu_threads > 0:  # training and evaluation alike (see trainer.cpu_threads)
         import torch
 
@@ -145,7 +144,8 @@ def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0,
     summary = summarize(methods, plan, root, time.monotonic() - start)
     print("\n" + format_table(methods) + "\n")
     print(f"mean t_rel: DVLO4D {summary['t_rel_mean']:.2f} %  vs  mean velocity {summary['mean_velocity_t_rel_mean']:.2f} %"
-          f"  (ratio {summary['ratio_to_mean_velocity']:.3f}; the target is <= 0.2)")
+          f"  (ratio {summary['ratio_to_mean_velocity']:.3f}; the target is <= 0.2"
+          f"{'' if summary['passed'] else ': NOT reached'})")
     print(f"\nplots and tables: {plan.eval_dir}   checkpoints: {root / 'checkpoints'}   "
           f"TensorBoard: tensorboard --logdir {root}")
     print("next, on real KITTI: dvlo4d shards --kitti-root /data/kitti --sequences 00-06 --out shards/kitti_train; "
@@ -170,5 +170,6 @@ def summarize(methods: list, plan: DemoPlan, root: Path, elapsed_s: float) -> di
         "elapsed_s": round(elapsed_s, 1),
         "run_dir": str(root), "eval_dir": str(plan.eval_dir),
     }
-    (plan.out / "demo_summary.json").write_text(json.dumps(summary, indent=2))
+    strict = json.loads(json.dumps(summary), parse_constant=lambda c: None)  # NaN -> null: strict JSON
+    (plan.out / "demo_summary.json").write_text(json.dumps(strict, indent=2, allow_nan=False))
     return summary

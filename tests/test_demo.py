@@ -26,8 +26,8 @@ def test_short_demo_writes_consistent_outputs(tmp_path, capsys):
     img = cv2.imread(str(plan.eval_dir / "plots" / "trajectory_20.png"))
     assert img is not None and img.std() > 0
     assert set(metrics["baselines"]) == {"Zero motion", "Mean velocity"}
-    assert metrics["baselines"]["Mean velocity"]["mean_of_sequences"]["t_rel"] == pytest.approx(
-        on_disk["mean_velocity_t_rel_mean"], nan_ok=True)
+    # the held-out sequence here is shorter than 100 m: no KITTI segment, t_rel is null (NaN)
+    assert metrics["baselines"]["Mean velocity"]["mean_of_sequences"]["t_rel"] == on_disk["mean_velocity_t_rel_mean"]
     # a re-run reuses the world, the shards and the finished run: no training again
     ckpt = plan.out / "runs" / "demo" / "checkpoints" / "last.ckpt"
     mtime = ckpt.stat().st_mtime

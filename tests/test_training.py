@@ -148,11 +148,11 @@ def test_a_fresh_clip_gives_the_same_output_whatever_came_before(tiny_world, tmp
     fresh, _ = module.predict_chunk(batch, module.net.init_memory(2, "cpu"))
     # run other clips first (as a previous batch would), then the same batch from a reset memory
     _, carried = module.predict_chunk(dict(batch, grids=batch["grids"].flip(0)), module.net.init_memory(2, "cpu"))
-    again, _ = module.predict_chunk(batch, carried.reset(torch.ones(2, dtype=torch.bool)))
-    assert torch.equal(fresh, again)
-    # and without the reset the history changes the estimate: the memory is really used
+    # without a reset the history changes the estimate: the memory is really used
     differs, _ = module.predict_chunk(batch, carried)
     assert not torch.equal(fresh, differs)
+    again, _ = module.predict_chunk(batch, carried.reset(torch.ones(2, dtype=torch.bool)))
+    assert torch.equal(fresh, again)
 
 
 def test_nonfinite_loss_skips_the_step_and_counts(tiny_world, tmp_path):
