@@ -34,6 +34,12 @@ def run_dir(cfg: DictConfig) -> Path:
     return Path(cfg.run.root) / cfg.run.name
 
 
+def csv_metrics_files(root: str | Path) -> list[Path]:
+    """The run's CSV metrics files, one per (re)start, oldest first."""
+    files = Path(root).glob("csv/version_*/metrics.csv")
+    return sorted(files, key=lambda p: int(p.parent.name.split("_")[1]))
+
+
 def resolve_ckpt_path(cfg: DictConfig) -> str | None:
     """``run.ckpt_path``: None (fresh), ``last`` (this run's last.ckpt if it exists), or a path."""
     ckpt = cfg.run.ckpt_path
@@ -78,8 +84,10 @@ def build_trainer(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = No
     plugins: list[Any] = [AtomicCheckpointIO()]
     if SLURMEnvironment.detect():
         plugins.append(SLURMEnvironment(auto_requeue=False))  # our PreemptionHandler requeues
+    # TensorBoard appends to one folder across resumes; Lightning's CSV writer deletes an existing
+    # metrics.csv, so every (re)start writes csv/version_N/metrics.csv and history is kept
     loggers = [TensorBoardLogger(save_dir=str(root), name="", version="tensorboard", default_hp_metric=False),
-               CSVLogger(save_dir=str(root), name="", version="csv")]
+               CSVLogger(save_dir=str(root), name="csv")]
     return L.Trainer(
         default_root_dir=str(root),
         max_epochs=t.max_epochs,

@@ -22,7 +22,7 @@ from dvlo4d.config import load_config
 from dvlo4d.data.datamodule import TrainClipDataset, sequence_ids
 from dvlo4d.data.shards import ShardSet
 from dvlo4d.evaluate import load_module
-from dvlo4d.train import fit, run_dir
+from dvlo4d.train import csv_metrics_files, fit, run_dir
 
 from .conftest import REPO, tiny_overrides
 
@@ -129,7 +129,7 @@ def test_each_rank_sees_disjoint_clips_covering_the_epoch(ddp_run):
 
 
 def _csv_rows(root: Path) -> list[dict[str, str]]:
-    with open(root / "csv" / "metrics.csv") as f:
+    with open(csv_metrics_files(root)[-1]) as f:
         return list(csv.DictReader(f))
 
 

@@ -14,7 +14,7 @@ from dvlo4d.callbacks import AtomicCheckpointIO, PreemptionHandler
 from dvlo4d.config import load_config, to_dict
 from dvlo4d.data.datamodule import ClipDataModule
 from dvlo4d.lit import DVLO4DModule
-from dvlo4d.train import fit, run_dir
+from dvlo4d.train import csv_metrics_files, fit, run_dir
 
 from .conftest import REPO, tiny_overrides
 
@@ -46,7 +46,7 @@ class PreemptAt(L.Callback):
 
 
 def read_csv_metrics(root: Path) -> list[dict[str, str]]:
-    with open(root / "csv" / "metrics.csv") as f:
+    with open(csv_metrics_files(root)[-1]) as f:
         return list(csv.DictReader(f))
 
 
@@ -104,6 +104,7 @@ def test_exact_resume_reproduces_the_uninterrupted_run(tiny_world, tmp_path, sto
     fit(resumed_cfg, [second])
 
     assert first.keys + second.keys == straight.keys  # the data position continues
+    assert len(csv_metrics_files(run_dir(resumed_cfg))) == 2  # the first run's CSV log survives the resume
     assert np.allclose(first.losses + second.losses, straight.losses, rtol=0, atol=1e-6)
     a = _weights(run_dir(straight_cfg) / "checkpoints" / "last.ckpt")
     b = _weights(run_dir(resumed_cfg) / "checkpoints" / "last.ckpt")
