@@ -79,7 +79,10 @@ def build_trainer(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = No
         PreemptionHandler(last),
     ]
     if t.early_stopping_patience > 0:
-        callbacks.append(EarlyStopping(monitor=MONITOR, mode="min", patience=t.early_stopping_patience))
+        # check_finite=False: validation sequences shorter than 100 m have no KITTI segment and a
+        # NaN t_rel, which must not end the run
+        callbacks.append(EarlyStopping(monitor=MONITOR, mode="min", patience=t.early_stopping_patience,
+                                       check_finite=False))
     callbacks.extend(extra_callbacks or [])
     plugins: list[Any] = [AtomicCheckpointIO()]
     if SLURMEnvironment.detect():
