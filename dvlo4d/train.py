@@ -126,6 +126,6 @@ def fit(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = None) -> tup
     if trainer.is_global_zero:
         save_config(cfg, root / "config.yaml")
     module = DVLO4DModule(to_dict(cfg))
-    datamodule = ClipDataModule(cfg.data, seed=cfg.run.seed)
+    datamodule = ClipDataModule(cfg.data, seed=cfg.run.seed, num_cameras=cfg.model.num_cameras)
     trainer.fit(module, datamodule=datamodule, ckpt_path=resolve_ckpt_path(cfg), weights_only=False)
     return trainer, module

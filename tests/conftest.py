@@ -40,9 +40,9 @@ def tiny_world(tmp_path_factory) -> dict[str, Path]:
     generate_dataset(kitti_root, preset="tiny", sequences=("00", "01"), frames=25, seed=3)
     generate_dataset(kitti_root, preset="tiny", sequences=("08",), frames=21, seed=4)
     train, val = root / "shards_train", root / "shards_val"
-    write_shards(WriteConfig(kitti_root=str(kitti_root), sequences=["00", "01"], out=str(train), clip_len=4),
+    write_shards(WriteConfig(root=str(kitti_root), sequences=["00", "01"], out=str(train), clip_len=4),
                  progress=False)
-    write_shards(WriteConfig(kitti_root=str(kitti_root), sequences=["08"], out=str(val), clip_len=4,
+    write_shards(WriteConfig(root=str(kitti_root), sequences=["08"], out=str(val), clip_len=4,
                              kind="sequences"), progress=False)
     return {"kitti": kitti_root, "train": train, "val": val}
 

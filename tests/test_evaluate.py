@@ -278,7 +278,7 @@ def test_evaluate_on_an_unlabeled_sequence_is_a_config_error(ckpt, tiny_world, t
         evaluate(ckpt, ["18"], tmp_path / "out", kitti_root=root, progress=False)
     assert not (tmp_path / "out" / "metrics.json").exists()
     # the same from a sequences shard set of the unlabeled sequence
-    write_shards(WriteConfig(kitti_root=str(root), sequences=["18"], out=str(tmp_path / "shards"), clip_len=4,
+    write_shards(WriteConfig(root=str(root), sequences=["18"], out=str(tmp_path / "shards"), clip_len=4,
                              kind="sequences"), progress=False)
     with pytest.raises(ConfigError, match="no ground truth"):
         evaluate(ckpt, ["18"], tmp_path / "out2", shards=tmp_path / "shards", progress=False)

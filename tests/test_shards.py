@@ -110,10 +110,11 @@ def test_round_trip_is_exact_and_manifest_matches_files(kitti_root, tmp_path):
         assert list(raw.frame_index) == list(frames)
         for i, f in enumerate(frames):
             assert np.array_equal(raw.scans[i], t["scans"][f]) and raw.scans[i].dtype == np.float32
-            assert np.array_equal(raw.images[i], t["images"][f])
+            assert len(raw.images[i]) == 1 and np.array_equal(raw.images[i][0], t["images"][f])
         expect = se3_inverse(t["P"][frames.start:frames.stop - 1]) @ t["P"][frames.start + 1:frames.stop]
         assert np.abs(raw.rel_poses - expect).max() < 1e-6
-        assert np.array_equal(raw.P2, make_calib().P2) and np.array_equal(raw.Tr, KITTI_TR_04_10)
+        assert np.array_equal(raw.lidar_to_image, (make_calib().P2 @ KITTI_TR_04_10)[None])
+        assert np.array_equal(raw.Tr, KITTI_TR_04_10)
         part = shards.read_clip(entry, 2, 4)  # a sub-range: frames 2..3, one pair
         assert list(part.frame_index) == list(frames[2:4]) and np.array_equal(part.rel_poses[0], raw.rel_poses[2])
 
@@ -169,11 +170,11 @@ def test_interrupted_write_resumes_and_never_looks_complete(kitti_root, tmp_path
     real = S.clip_members
     calls = {"n": 0}
 
-    def failing(seq, plan):
+    def failing(seq, plan, cameras):
         calls["n"] += 1
         if calls["n"] == 4:
             raise KeyboardInterrupt  # killed while writing the 4th clip
-        return real(seq, plan)
+        return real(seq, plan, cameras)
 
     monkeypatch.setattr(S, "clip_members", failing)
     with pytest.raises(KeyboardInterrupt):
@@ -210,7 +211,7 @@ def test_missing_shard_and_manifest_mismatch_are_errors(kitti_root, tmp_path):
     m = json.loads((out2 / "manifest.json").read_text())
     m["format_version"] = 99
     (out2 / "manifest.json").write_text(json.dumps(m))
-    with pytest.raises(DataFormatError, match="v1"):
+    with pytest.raises(DataFormatError, match="v99"):
         S.ShardSet(out2)
     out3 = tmp_path / "m3"
     write(root, out3, ["00", "01"])
@@ -252,7 +253,8 @@ def test_cli_writes_shards(kitti_root, tmp_path):
     summary = json.loads(res.stdout)
     assert summary["clips"] == 5 and summary["shards"] == len(list(out.glob("cli-*.tar")))
     assert "02" in res.stderr and "shorter than one clip" in res.stderr
-    assert summary["sequences"]["02"] == {"num_frames": 3, "num_clips": 0}
+    assert summary["sequences"]["02"] == {"num_frames": 3, "num_clips": 0, "cameras": 1,
+                                          "source": str(root / "sequences" / "02")}
 
 
 @pytest.mark.parametrize("text,value", [("1GB", 10**9), ("500MB", 5 * 10**8), ("2e9", 2 * 10**9), ("64KiB", 65536),

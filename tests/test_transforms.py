@@ -89,7 +89,7 @@ def test_lidar_to_image_projects_augmented_points_like_the_raw_ones(clip):
     s = T(raw, epoch=1, augment=True)
     A = T.augmentations(raw.key, raw.frame_index, epoch=1)
     pts = raw.scans[2][:, :3].copy()
-    uv_raw, d_raw = project_to_image(torch.from_numpy(pts).double(), torch.from_numpy(raw.P2 @ raw.Tr))
+    uv_raw, d_raw = project_to_image(torch.from_numpy(pts).double(), torch.from_numpy(raw.lidar_to_image[0]))
     moved = torch.from_numpy(X.apply_transform(A[2], pts)).double()
     uv_aug, d_aug = project_to_image(moved, s["lidar_to_image"][2, 0].double())
     front = d_raw > 1.0
@@ -146,7 +146,7 @@ def test_image_normalisation_and_padding():
     expect = (img[..., c] / 255.0 - [0.485, 0.456, 0.406][c]) / [0.229, 0.224, 0.225][c]
     assert np.allclose(out[c, :5, :7].numpy(), expect, atol=1e-6)
     assert out[:, 5:].abs().sum() == 0 and out[:, :, 7:].abs().sum() == 0
-    with pytest.raises(ConfigError, match="padded, never resized"):
+    with pytest.raises(ConfigError, match="never resized to fit"):
         X.prepare_image(img, 4, 12)
 
 
@@ -163,7 +163,7 @@ def test_sample_contract_and_determinism(clip):
     assert not torch.equal(a["rel_poses"], other["rel_poses"])
     plain = T(raw, 2, False)
     assert torch.allclose(plain["rel_poses"], torch.from_numpy(raw.rel_poses).float())
-    unlabeled = T(RawClip(raw.key, raw.sequence, raw.frame_index, raw.scans, raw.images, None, raw.P2, raw.Tr))
+    unlabeled = T(RawClip(raw.key, raw.sequence, raw.frame_index, raw.scans, raw.images, None, raw.lidar_to_image, raw.Tr))
     assert torch.isnan(unlabeled["rel_poses"]).all()
     batch = X.collate([a, b], sub_clip_len=3, corrupt_skipped=1)
     assert batch["grids"].shape == (2, 9, 3, 16, 128) and batch["keys"] == [raw.key] * 2

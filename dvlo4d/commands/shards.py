@@ -1,4 +1,8 @@
-"""``dvlo4d shards``: write webdataset clip shards (and ``manifest.json``) from a KITTI folder.
+"""``dvlo4d shards``: write webdataset clip shards (and ``manifest.json``) from a KITTI odometry
+folder (``--kitti-root``) or Argoverse-1 tracking logs (``--argoverse-root`` and ``--split``).
+
+Argoverse logs of a split are indexed 00, 01, ... in log-id order (the manifest records which
+log each index is); ``--sequences`` picks indices ("00-23") or log ids, all logs by default.
 
 ``--kind clips`` (training): clips of ``clip_len + 1`` frames every ``stride`` frames.
 ``--kind sequences`` (validation/test): every sequence in chunks of ``clip_len`` pairs, the last
@@ -16,12 +20,22 @@ def _run(args: argparse.Namespace) -> int:
     from dvlo4d.data.shards import WriteConfig, parse_size, write_shards
     from dvlo4d.errors import ConfigError
 
+    if (args.kitti_root is None) == (args.argoverse_root is None):
+        raise ConfigError("give exactly one of --kitti-root and --argoverse-root")
+    if args.argoverse_root is not None and args.split is None:
+        raise ConfigError("--argoverse-root needs --split train|val|test")
+    if args.kitti_root is not None and not args.sequences:
+        raise ConfigError("--kitti-root needs --sequences, e.g. 00-06")
     try:
-        sequences = parse_sequence_list(args.sequences)
+        sequences = parse_sequence_list(args.sequences) if args.sequences else []
         shard_size = parse_size(args.shard_size)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
-    cfg = WriteConfig(args.kitti_root, sequences, args.out, args.clip_len, args.stride, shard_size, args.kind)
+    kitti_data = args.kitti_root is not None
+    cfg = WriteConfig(args.kitti_root if kitti_data else args.argoverse_root, sequences, args.out, args.clip_len,
+                      args.stride, shard_size, args.kind, dataset="kitti" if kitti_data else "argoverse",
+                      split=None if kitti_data else args.split,
+                      cameras=args.cameras.split(",") if args.cameras else None)
     manifest = write_shards(cfg, overwrite=args.overwrite, progress=not args.no_progress)
     summary = {
         "out": args.out,
@@ -29,7 +43,8 @@ def _run(args: argparse.Namespace) -> int:
         "shards": len(manifest["shards"]),
         "clips": len(manifest["clips"]),
         "bytes": sum(s["bytes"] for s in manifest["shards"]),
-        "sequences": {s: {"num_frames": v["num_frames"], "num_clips": v["num_clips"]}
+        "sequences": {s: {"num_frames": v["num_frames"], "num_clips": v["num_clips"], "source": v["source"],
+                          "cameras": len(v["cameras"])}
                       for s, v in manifest["sequences"].items()},
         "notes": manifest["notes"],
     }
@@ -38,10 +53,13 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("shards", help="write webdataset clip shards from a KITTI folder", description=__doc__,
+    p = sub.add_parser("shards", help="write webdataset clip shards from KITTI or Argoverse", description=__doc__,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--kitti-root", required=True, help="KITTI odometry root (with sequences/ and poses/)")
-    p.add_argument("--sequences", required=True, help='sequence ids, e.g. "00-06" or "07,09"')
+    p.add_argument("--kitti-root", help="KITTI odometry root (with sequences/ and poses/)")
+    p.add_argument("--argoverse-root", help="Argoverse-1 tracking root (with train1..4/, val/, test/)")
+    p.add_argument("--split", choices=("train", "val", "test"), help="Argoverse split")
+    p.add_argument("--cameras", help="Argoverse cameras to keep, comma-separated (default: the 7 ring cameras)")
+    p.add_argument("--sequences", help='KITTI ids ("00-06", "07,09"); Argoverse log indices or ids (default all)')
     p.add_argument("--out", required=True, help="output folder shards/NAME (shards NAME-000000.tar, ...)")
     p.add_argument("--clip-len", type=int, default=60, help="frame pairs per clip (default 60)")
     p.add_argument("--stride", type=int, default=None, help="frames between clip starts (default: clip-len)")

@@ -26,9 +26,10 @@ class DataConfig:
     fov_up_deg: float = 2.0  # upper vertical FOV limit [deg] (HDL-64E)
     fov_down_deg: float = -24.8  # lower vertical FOV limit [deg] (HDL-64E)
     crop_radius: float = 30.0  # horizontal range crop [m] (EfficientLO-Net PyTorch)
-    # image_2 zero-padded (never resized) to this size, DVLO: 384 x 1296
+    # images zero-padded to this size (after data.image_scale), DVLO: 384 x 1296
     image_h: int = 384  # padded image height (DVLO: 384)
     image_w: int = 1296  # padded image width (DVLO: 1296)
+    image_scale: float = 1.0  # images (and their projections) are resized by this factor before padding; 1 = KITTI as is
     # robustness settings of Table V
     frame_step: int = 1  # 2 = the paper's 5 Hz setting (pairs t-2 -> t)
     lidar_noise_sigma: float = 0.0  # Gaussian noise [m] added to every LiDAR coordinate

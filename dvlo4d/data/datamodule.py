@@ -277,11 +277,14 @@ class ClipDataModule(L.LightningDataModule):
     """Clips for training, whole sequences for validation/test (see the module docstring).
 
     ``ClipDataModule(cfg.data, seed=cfg.run.seed)``; rank and world size come from the Trainer
-    in :meth:`setup` (``rank``/``world_size`` override them, for tests and tools)."""
+    in :meth:`setup` (``rank``/``world_size`` override them, for tests and tools). With
+    ``num_cameras`` (the model's N_c) every shard set must hold that many cameras."""
 
-    def __init__(self, cfg: Any, seed: int = 0, rank: int | None = None, world_size: int | None = None):
+    def __init__(self, cfg: Any, seed: int = 0, rank: int | None = None, world_size: int | None = None,
+                 num_cameras: int | None = None):
         super().__init__()
         self.cfg, self.seed = cfg, int(seed)
+        self.num_cameras = num_cameras
         self._rank_arg, self._world_arg = rank, world_size
         self.rank, self.world_size = rank or 0, world_size or 1
         self.train_shards: ShardSet | None = None
@@ -301,6 +304,7 @@ class ClipDataModule(L.LightningDataModule):
         if stage in (None, "fit"):
             self.train_shards = ShardSet(self.cfg.train_shards)
             self._check_train_shards(self.train_shards)
+            self._check_cameras(self.train_shards)
         for split, want in (("val", stage in (None, "fit", "validate")), ("test", stage in (None, "test"))):
             sequences = sequence_ids(getattr(self.cfg, f"{split}_sequences"))
             if want and sequences:
@@ -309,9 +313,15 @@ class ClipDataModule(L.LightningDataModule):
                     raise DataFormatError(shards.root, f"{split} needs a 'sequences' shard set (dvlo4d shards "
                                                        f"--kind sequences), this one holds '{shards.kind}'")
                 shards.clips_of(sequences)
+                self._check_cameras(shards)
                 for s in sequences:
                     shards.sequence_clips(s)
                 self.eval_shards[split] = shards
+
+    def _check_cameras(self, shards: ShardSet) -> None:
+        if self.num_cameras is not None and shards.num_cameras != self.num_cameras:
+            raise ConfigError(f"{shards.root}: the shards hold {shards.num_cameras} camera(s) per frame, the model "
+                              f"model.num_cameras={self.num_cameras}")
 
     def _check_train_shards(self, shards: ShardSet) -> None:
         step, T = int(self.cfg.frame_step), int(self.cfg.clip_len)

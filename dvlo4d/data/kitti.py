@@ -317,12 +317,13 @@ def open_sequence(root: str | os.PathLike, seq: str) -> KittiSequence:
 
 
 def parse_sequence_list(spec: str) -> list[str]:
-    """``"00-06"``, ``"07,09"`` or ``"00-02,05"`` to two-digit ids."""
+    """``"00-06"``, ``"07,09"`` or ``"00-02,05"`` to two-digit ids; a part that is not a number
+    range (an Argoverse log id such as ``c6911883-1843-3727-8eaa-41dc8cda8993``) is kept as is."""
     out: list[str] = []
     for part in filter(None, (p.strip() for p in spec.split(","))):
         lo, dash, hi = part.partition("-")
-        if dash:
-            if not (lo.isdigit() and hi.isdigit()) or int(lo) > int(hi):
+        if dash and lo.isdigit() and hi.isdigit():
+            if int(lo) > int(hi):
                 raise ValueError(f"bad sequence range {part!r}")
             out.extend(f"{i:02d}" for i in range(int(lo), int(hi) + 1))
         else:

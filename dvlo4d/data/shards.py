@@ -1,15 +1,23 @@
-"""Clip shards: webdataset tar files of KITTI clips, their manifest, a writer and a reader.
+"""Clip shards: webdataset tar files of clips (KITTI, Argoverse, synthetic), their manifest, a
+writer and a reader.
 
 A *clip* is ``clip_len + 1`` consecutive frames of one sequence (``clip_len`` frame pairs). Each
 clip is ONE webdataset sample (key ``<seq>_<first frame:06d>``, no dots) whose members sit next
 to each other in the tar, in this order::
 
-    <key>.meta.json       sequence, first frame, frame indices, labeled, calib P2 (3x4), Tr (4x4)
-    <key>.000.bin         frame 0: the KITTI velodyne bytes, unchanged (float32 x, y, z, r)
-    <key>.000.png         frame 0: the image_2 PNG bytes, unchanged (lossless by construction)
+    <key>.meta.json       sequence, first frame, frame indices, labeled, cameras, Tr (4x4)
+    <key>.000.bin         frame 0: float32 (x, y, z, r) rows in the LiDAR frame: the KITTI
+                          velodyne bytes unchanged (Argoverse: the PLY sweep's x, y, z, intensity)
+    <key>.000.png         frame 0, camera 0: the image file's bytes, unchanged (PNG or .jpg)
+    <key>.000.cam1.jpg    frame 0, camera 1 (multi-camera sets only; then cam2, ...)
     <key>.000.pose.npy    frame 0: float64 (4, 4) T_rel of the pair (frame-1 -> frame), LiDAR
     ...                   frame; the identity for the clip's frame 0 (no incoming pair). Absent
                           for unlabeled sequences.
+
+Per sequence the manifest holds the cameras (name, the (3, 4) LiDAR -> image projection, the
+image file type) and ``Tr``, the LiDAR -> pose-file frame (KITTI: velodyne -> cam0; Argoverse:
+the identity, poses are ego-frame). Format version 1 (single camera, ``P2`` and ``Tr``) is
+still read.
 
 Shards are plain USTAR tar files (one 512-byte header per member), so ``wds.WebDataset`` reads
 them as they are. Beside them, ``manifest.json`` holds the format version, the creation config,
@@ -46,11 +54,13 @@ from typing import Iterator
 import numpy as np
 
 from dvlo4d.data import kitti
+from dvlo4d.data.sources import CameraModel, FrameSource, KittiSource
 from dvlo4d.errors import ConfigError, DataFormatError
-from dvlo4d.geometry import kitti_relative_lidar_poses
 
 FORMAT = "dvlo4d-clip-shards"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
+DATASETS = ("kitti", "argoverse")
 MANIFEST = "manifest.json"
 PARTIAL_MANIFEST = "manifest.partial.json"
 KINDS = ("clips", "sequences")
@@ -79,10 +89,23 @@ def clip_key(seq: str, first_frame: int) -> str:
     return f"{seq}_{first_frame:06d}"
 
 
-def frame_suffixes(position: int, labeled: bool) -> tuple[str, ...]:
-    """Member suffixes of the frame at ``position`` of a clip, in tar order."""
-    names = (f"{position:03d}.bin", f"{position:03d}.png")
+def image_suffix(position: int, camera: int, ext: str) -> str:
+    """Member suffix of camera ``camera``'s image (``ext`` "png"/"jpg"): camera 0 keeps the
+    single-camera name ``000.png``, the others are ``000.cam1.jpg``, ..."""
+    return f"{position:03d}.{ext}" if camera == 0 else f"{position:03d}.cam{camera}.{ext}"
+
+
+def frame_suffixes(position: int, labeled: bool, image_exts: tuple[str, ...] = ("png",)) -> tuple[str, ...]:
+    """Member suffixes of the frame at ``position`` of a clip, in tar order (one image per camera)."""
+    names = (f"{position:03d}.bin", *(image_suffix(position, k, e) for k, e in enumerate(image_exts)))
     return names + ((f"{position:03d}.pose.npy",) if labeled else ())
+
+
+def _image_ext(path: Path) -> str:
+    ext = path.suffix.lower().lstrip(".")
+    if ext not in ("png", "jpg", "jpeg"):
+        raise DataFormatError(path, "images must be .png or .jpg files")
+    return "jpg" if ext == "jpeg" else ext
 
 
 def _padded(n: int) -> int:
@@ -137,29 +160,39 @@ class RawClip:
     """Decoded frames of one clip (or a stretch of one sequence), before any transform.
 
     ``rel_poses[i]`` (float64 (F-1, 4, 4)) maps points of frame i+1 into frame i (LiDAR frame);
-    None for unlabeled sequences. ``frame_index`` (F,) are the source frame numbers."""
+    None for unlabeled sequences. ``frame_index`` (F,) are the source frame numbers.
+    ``images[t][k]`` is camera k's image of frame t; ``lidar_to_image[k]`` its projection."""
 
     key: str
     sequence: str
     frame_index: np.ndarray  # (F,) int64
     scans: list[np.ndarray]  # F x float32 (N_i, 4)
-    images: list[np.ndarray]  # F x uint8 (h, w, 3) RGB
+    images: list[list[np.ndarray]]  # F x N_c x uint8 (h, w, 3) RGB
     rel_poses: np.ndarray | None  # (F-1, 4, 4) float64
-    P2: np.ndarray  # (3, 4)
-    Tr: np.ndarray  # (4, 4) velodyne -> cam0
+    lidar_to_image: np.ndarray  # (N_c, 3, 4) float64, KITTI: P2 @ Tr
+    Tr: np.ndarray  # (4, 4) LiDAR -> frame of the pose files (KITTI velodyne -> cam0)
 
     def __len__(self) -> int:
         return len(self.scans)
 
+    @property
+    def num_cameras(self) -> int:
+        return len(self.lidar_to_image)
+
+
+def read_source_clip(source: FrameSource, first: int, num_frames: int, key: str | None = None) -> RawClip:
+    """Frames ``first .. first + num_frames - 1`` of a sequence, read from its dataset folder."""
+    idx = np.arange(first, first + num_frames, dtype=np.int64)
+    rel = source.relative_poses(first, first + num_frames) if source.labeled else None
+    scans = [kitti.decode_velodyne(source.scan_bytes(int(i)), f"{source.folder}: frame {int(i)}") for i in idx]
+    images = [[kitti.read_image(source.image_file(int(i), k)) for k in range(len(source.cameras))] for i in idx]
+    return RawClip(key or clip_key(source.seq, first), source.seq, idx, scans, images, rel,
+                   np.stack([c.lidar_to_image for c in source.cameras]), np.array(source.lidar_to_reference))
+
 
 def read_kitti_clip(seq: kitti.KittiSequence, first: int, num_frames: int, key: str | None = None) -> RawClip:
     """Frames ``first .. first + num_frames - 1`` of a KITTI sequence as a :class:`RawClip`."""
-    idx = np.arange(first, first + num_frames, dtype=np.int64)
-    rel = None
-    if seq.poses is not None:
-        rel = kitti_relative_lidar_poses(seq.poses[first:first + num_frames], seq.calib.Tr)
-    return RawClip(key or clip_key(seq.seq, first), seq.seq, idx, [seq.scan(int(i)) for i in idx],
-                   [seq.image(int(i)) for i in idx], rel, seq.calib.P2.copy(), seq.calib.Tr.copy())
+    return read_source_clip(KittiSource(seq), first, num_frames, key)
 
 
 # ----------------------------------------------------------------------------- planning
@@ -232,23 +265,34 @@ class _ShardFile:
         return {"name": self.path.name, "bytes": self.path.stat().st_size, "num_clips": len(self.clips)}
 
 
-def clip_members(seq: kitti.KittiSequence, plan: ClipPlan) -> list[tuple[str, bytes]]:
-    """The tar members (suffix, bytes) of one clip, read from the KITTI folder and validated."""
+def camera_records(source: FrameSource) -> list[dict]:
+    """The manifest's description of a sequence's cameras (name, projection, image file type)."""
+    if not source.cameras:
+        raise DataFormatError(source.folder, "no camera")
+    return [{"name": c.name, "lidar_to_image": np.asarray(c.lidar_to_image, np.float64).tolist(),
+             "image_ext": _image_ext(source.image_file(0, k))} for k, c in enumerate(source.cameras)]
+
+
+def clip_members(source: FrameSource, plan: ClipPlan, cameras: list[dict]) -> list[tuple[str, bytes]]:
+    """The tar members (suffix, bytes) of one clip, read from the dataset folder and validated."""
     frames = range(plan.first_frame, plan.first_frame + plan.num_frames)
-    labeled = seq.poses is not None
+    labeled = source.labeled
     meta = {
         "sequence": plan.sequence, "first_frame": plan.first_frame, "num_frames": plan.num_frames,
-        "frame_index": list(frames), "labeled": labeled,
-        "P2": seq.calib.P2.tolist(), "Tr": seq.calib.Tr.tolist(),
+        "frame_index": list(frames), "labeled": labeled, "cameras": cameras,
+        "Tr": np.asarray(source.lidar_to_reference).tolist(),
     }
     members: list[tuple[str, bytes]] = [("meta.json", json.dumps(meta).encode())]
-    rel = kitti_relative_lidar_poses(seq.poses[frames.start:frames.stop], seq.calib.Tr) if labeled else None
+    rel = source.relative_poses(frames.start, frames.stop) if labeled else None
     for pos, frame in enumerate(frames):
-        scan = seq.scan_path(frame).read_bytes()
-        kitti.decode_velodyne(scan, seq.scan_path(frame))
-        image = seq.image_path(frame).read_bytes()
-        kitti.decode_image(image, seq.image_path(frame))
-        members += [(f"{pos:03d}.bin", scan), (f"{pos:03d}.png", image)]
+        members.append((f"{pos:03d}.bin", source.scan_bytes(frame)))
+        for k, cam in enumerate(cameras):
+            path = source.image_file(frame, k)
+            if _image_ext(path) != cam["image_ext"]:
+                raise DataFormatError(path, f"camera {cam['name']}: a .{_image_ext(path)} among .{cam['image_ext']} images")
+            image = path.read_bytes()
+            kitti.decode_image(image, path)
+            members.append((image_suffix(pos, k, cam["image_ext"]), image))
         if labeled:
             pose = np.eye(4) if pos == 0 else rel[pos - 1]
             members.append((f"{pos:03d}.pose.npy", _npy_bytes(np.ascontiguousarray(pose, np.float64))))
@@ -263,24 +307,40 @@ def _atomic_json(path: Path, obj: dict) -> None:
 
 @dataclass
 class WriteConfig:
-    """What ``dvlo4d shards`` was asked to do (stored in the manifest as ``created``)."""
+    """What ``dvlo4d shards`` was asked to do (stored in the manifest as ``created``).
 
-    kitti_root: str
+    ``root`` is a KITTI odometry root (``dataset="kitti"``, ``sequences`` are its ids) or an
+    Argoverse-1 tracking root (``dataset="argoverse"``, ``split`` train/val/test; ``sequences``
+    are indices "00".. into the split's logs sorted by log id, or log ids; empty = all logs;
+    ``cameras`` the Argoverse cameras to keep, in order; None = the 7 ring cameras).
+    """
+
+    root: str
     sequences: list[str]
     out: str
     clip_len: int = 60
     stride: int | None = None
     shard_size: int = 1_000_000_000
     kind: str = "clips"
+    dataset: str = "kitti"
+    split: str | None = None
+    cameras: list[str] | None = None
 
     def resolved(self) -> dict:
         stride = self.stride or self.clip_len
-        return {"kitti_root": str(Path(self.kitti_root).resolve()), "sequences": list(self.sequences),
-                "clip_len": self.clip_len, "stride": stride, "shard_size": self.shard_size, "kind": self.kind}
+        return {"dataset": self.dataset, "root": str(Path(self.root).resolve()), "split": self.split,
+                "sequences": list(self.sequences), "cameras": self.cameras, "clip_len": self.clip_len, "stride": stride,
+                "shard_size": self.shard_size, "kind": self.kind}
 
     def validate(self) -> None:
         if self.kind not in KINDS:
             raise ConfigError(f"shard kind must be one of {KINDS}, got {self.kind!r}")
+        if self.dataset not in DATASETS:
+            raise ConfigError(f"dataset must be one of {DATASETS}, got {self.dataset!r}")
+        if (self.dataset == "argoverse") != (self.split is not None):
+            raise ConfigError("an Argoverse shard set needs a split (train, val or test); KITTI takes none")
+        if self.dataset == "kitti" and self.cameras is not None:
+            raise ConfigError("KITTI shards have one camera (image_2); cameras= is for Argoverse")
         if self.clip_len < 1 or (self.stride is not None and self.stride < 1):
             raise ConfigError("clip_len and stride must be >= 1")
         if self.kind == "sequences" and self.stride not in (None, self.clip_len):
@@ -300,15 +360,14 @@ def write_shards(cfg: WriteConfig, overwrite: bool = False, progress: bool = Tru
     if done.get("complete"):
         log(f"{out / MANIFEST}: already complete ({len(done['clips'])} clips)")
         return done
-    seqs = {s: kitti.open_sequence(cfg.kitti_root, s) for s in cfg.sequences}
+    seqs = open_sources(cfg)
     plans, seq_info, notes = [], {}, []
     for s, seq in seqs.items():
-        if not seq.has_images:
-            raise DataFormatError(seq.folder / "image_2", "image_2 folder not found")
         p, note = plan_clips(len(seq), s, cfg.clip_len, created["stride"], cfg.kind)
         plans += p
         seq_info[s] = {"num_frames": len(seq), "labeled": seq.labeled, "num_clips": len(p),
-                       "P2": seq.calib.P2.tolist(), "Tr": seq.calib.Tr.tolist()}
+                       "source": str(seq.folder), "cameras": camera_records(seq),
+                       "Tr": np.asarray(seq.lidar_to_reference).tolist()}
         if note:
             notes.append(note)
             log(note)
@@ -330,7 +389,7 @@ def write_shards(cfg: WriteConfig, overwrite: bool = False, progress: bool = Tru
         _atomic_json(out / PARTIAL_MANIFEST, {**manifest, "shards": shards, "clips": [c.as_dict() for c in clips]})
 
     for plan in todo:
-        members = clip_members(seqs[plan.sequence], plan)
+        members = clip_members(seqs[plan.sequence], plan, seq_info[plan.sequence]["cameras"])
         size = sum(_BLOCK + _padded(len(b)) for _, b in members)
         if current is not None and current.clips and current.nbytes + size > cfg.shard_size:
             finish_shard()
@@ -346,6 +405,31 @@ def write_shards(cfg: WriteConfig, overwrite: bool = False, progress: bool = Tru
     _atomic_json(out / MANIFEST, manifest)
     (out / PARTIAL_MANIFEST).unlink(missing_ok=True)
     return manifest
+
+
+def open_sources(cfg: WriteConfig) -> dict[str, FrameSource]:
+    """The sequences to write, by shard sequence id."""
+    if cfg.dataset == "kitti":
+        out = {}
+        for s in cfg.sequences:
+            seq = kitti.open_sequence(cfg.root, s)
+            if not seq.has_images:
+                raise DataFormatError(seq.folder / "image_2", "image_2 folder not found")
+            out[s] = KittiSource(seq)
+        return out
+    from dvlo4d.data.argoverse import RING_CAMERAS, ArgoverseLog, list_logs
+
+    logs = list_logs(cfg.root, cfg.split)
+    ids = {f"{i:02d}": log for i, log in enumerate(logs)}
+    by_name = {log.name: i for i, log in ids.items()}
+    wanted = list(cfg.sequences) or list(ids)
+    unknown = [s for s in wanted if s not in ids and s not in by_name]
+    if unknown:
+        raise ConfigError(f"{cfg.root} ({cfg.split}): no log {', '.join(unknown)}; the split has {len(ids)} logs, "
+                          f"indices 00-{len(ids) - 1:02d} in log-id order")
+    chosen = [s if s in ids else by_name[s] for s in wanted]
+    cameras = list(cfg.cameras or RING_CAMERAS)
+    return {s: ArgoverseLog(ids[s], seq=s, cameras=cameras) for s in chosen}
 
 
 def _progress(total: int, initial: int, enabled: bool):
@@ -394,8 +478,12 @@ class ShardSet:
         except json.JSONDecodeError as exc:
             raise DataFormatError(path, f"not valid JSON ({exc})") from None
         fmt, version = self.manifest.get("format"), self.manifest.get("format_version")
-        if fmt != FORMAT or version != FORMAT_VERSION:
-            raise DataFormatError(path, f"not a {FORMAT} v{FORMAT_VERSION} manifest (format {fmt!r} v{version})")
+        if fmt != FORMAT or version not in READABLE_VERSIONS:
+            raise DataFormatError(path, f"not a {FORMAT} manifest of version {READABLE_VERSIONS} (format {fmt!r} v{version})")
+        if version == 1:  # single camera: image_2 with P2 @ Tr
+            for info in self.manifest["sequences"].values():
+                l2i = np.asarray(info["P2"], np.float64) @ np.asarray(info["Tr"], np.float64)
+                info["cameras"] = [{"name": "image_2", "lidar_to_image": l2i.tolist(), "image_ext": "png"}]
         self.clips = [ClipEntry.from_dict(c) for c in self.manifest["clips"]]
         self._check(path)
         self._by_sequence: dict[str, list[ClipEntry]] = {}
@@ -427,6 +515,19 @@ class ShardSet:
     def clip_len(self) -> int:
         return int(self.manifest["clip_len"])
 
+    def cameras(self, sequence: str) -> list[CameraModel]:
+        """The cameras of a sequence, in the order of the network's camera axis."""
+        return [CameraModel(c["name"], np.asarray(c["lidar_to_image"], np.float64))
+                for c in self.sequences[sequence]["cameras"]]
+
+    @property
+    def num_cameras(self) -> int:
+        """N_c, the same for every sequence of the set (else a DataFormatError)."""
+        counts = {len(v["cameras"]) for v in self.sequences.values()}
+        if len(counts) != 1:
+            raise DataFormatError(self.root / MANIFEST, f"sequences with different camera counts {sorted(counts)}")
+        return counts.pop()
+
     @property
     def sequences(self) -> dict[str, dict]:
         return self.manifest["sequences"]
@@ -450,7 +551,8 @@ class ShardSet:
             raise ValueError(f"frames {start}..{stop - 1} are not in clip {entry.key} of {entry.num_frames} frames")
         info = self.sequences[entry.sequence]
         labeled = bool(info["labeled"])
-        names = [s for p in range(start, stop) for s in frame_suffixes(p, labeled)]
+        exts = tuple(c["image_ext"] for c in info["cameras"])
+        names = [s for p in range(start, stop) for s in frame_suffixes(p, labeled, exts)]
         table = {s: (o, n) for s, o, n in entry.members}
         path = self.root / entry.shard
         missing = [s for s in names if s not in table]
@@ -462,14 +564,15 @@ class ShardSet:
         data = {s: _member(blob, lo, path, entry.key, s, *table[s]) for s in names}
         where = f"{path}:{entry.key}"
         scans = [kitti.decode_velodyne(data[f"{p:03d}.bin"], f"{where}.{p:03d}.bin") for p in range(start, stop)]
-        images = [kitti.decode_image(data[f"{p:03d}.png"], f"{where}.{p:03d}.png") for p in range(start, stop)]
+        images = [[kitti.decode_image(data[image_suffix(p, k, e)], f"{where}.{image_suffix(p, k, e)}")
+                   for k, e in enumerate(exts)] for p in range(start, stop)]
         rel = None
         if labeled:
             rel = np.stack([_decode_pose(data[f"{p:03d}.pose.npy"], f"{where}.{p:03d}.pose.npy")
                             for p in range(start + 1, stop)]) if stop - start > 1 else np.zeros((0, 4, 4))
         idx = np.arange(entry.first_frame + start, entry.first_frame + stop, dtype=np.int64)
-        return RawClip(entry.key, entry.sequence, idx, scans, images, rel,
-                       np.asarray(info["P2"], np.float64), np.asarray(info["Tr"], np.float64))
+        l2i = np.stack([c.lidar_to_image for c in self.cameras(entry.sequence)])
+        return RawClip(entry.key, entry.sequence, idx, scans, images, rel, l2i, np.asarray(info["Tr"], np.float64))
 
     def sequence_clips(self, sequence: str) -> list[ClipEntry]:
         """The chunks of a sequence shard set in frame order (checked to chain without gaps)."""
@@ -505,8 +608,8 @@ def _concat(parts: list[RawClip], key: str) -> RawClip:
         skip = 1 if p.frame_index[0] == out.frame_index[-1] else 0
         rel = None if out.rel_poses is None else np.concatenate([out.rel_poses, p.rel_poses])
         out = RawClip(out.key, out.sequence, np.concatenate([out.frame_index, p.frame_index[skip:]]),
-                      out.scans + p.scans[skip:], out.images + p.images[skip:], rel, out.P2, out.Tr)
-    return RawClip(key, out.sequence, out.frame_index, out.scans, out.images, out.rel_poses, out.P2, out.Tr)
+                      out.scans + p.scans[skip:], out.images + p.images[skip:], rel, out.lidar_to_image, out.Tr)
+    return RawClip(key, out.sequence, out.frame_index, out.scans, out.images, out.rel_poses, out.lidar_to_image, out.Tr)
 
 
 def _read_range(path: Path, offset: int, size: int) -> bytes:

@@ -106,7 +106,7 @@ def subsample(raw: RawClip, step: int) -> RawClip:
         for k in range(pairs):
             rel[k] = np.linalg.multi_dot(list(raw.rel_poses[k * step:(k + 1) * step]))
     return RawClip(raw.key, raw.sequence, raw.frame_index[keep], [raw.scans[i] for i in keep],
-                   [raw.images[i] for i in keep], rel, raw.P2, raw.Tr)
+                   [raw.images[i] for i in keep], rel, raw.lidar_to_image, raw.Tr)
 
 
 def range_crop(xyz: np.ndarray, radius: float) -> np.ndarray:
@@ -122,13 +122,35 @@ def project_scan(xyz: np.ndarray, H: int, W: int, fov_up_deg: float, fov_down_de
     return grid[0].permute(2, 0, 1).contiguous()
 
 
+def scaled_size(hw: tuple[int, int], scale: float) -> tuple[int, int]:
+    """(h, w) of an image of size ``hw`` resized by ``scale`` (rounded, at least 1 pixel)."""
+    return max(1, round(hw[0] * scale)), max(1, round(hw[1] * scale))
+
+
+def image_scale_matrix(hw: tuple[int, int], new_hw: tuple[int, int]) -> np.ndarray:
+    """(3, 3) ``S`` with ``S @ P`` the projection into the image resized from ``hw`` to ``new_hw``
+    (pixel centres at integer uv stay centres: ``u' = (u + 0.5) w'/w - 0.5``)."""
+    sy, sx = new_hw[0] / hw[0], new_hw[1] / hw[1]
+    return np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
+
+
+def resize_image(image: np.ndarray, scale: float) -> np.ndarray:
+    """uint8 RGB resized by ``scale`` (area averaging when shrinking); ``scale == 1`` is a no-op."""
+    if scale == 1.0:
+        return image
+    import cv2
+
+    h, w = scaled_size(image.shape[:2], scale)
+    return cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
+
+
 def prepare_image(image: np.ndarray, h: int, w: int) -> torch.Tensor:
     """uint8 RGB (h0, w0, 3) -> float32 (3, h, w): /255, ImageNet-normalised, zero-padded
     (bottom/right, never resized). An image larger than (h, w) is a config error."""
     h0, w0 = image.shape[:2]
     if h0 > h or w0 > w:
         raise ConfigError(f"data.image_h/image_w = {h}x{w} is smaller than an image of {h0}x{w0}; "
-                          f"images are padded, never resized")
+                          f"images are padded after data.image_scale, never resized to fit")
     out = np.zeros((3, h, w), np.float32)
     scale, shift = 1.0 / (255.0 * IMAGENET_STD), IMAGENET_MEAN / IMAGENET_STD
     for c in range(3):  # (x / 255 - mean) / std, one channel plane at a time
@@ -154,15 +176,18 @@ class ClipTransform:
     lidar_noise_sigma: float = 0.0
     aug_prob: float = 0.5
     seed: int = 0
+    image_scale: float = 1.0
 
     @classmethod
     def from_config(cls, cfg, seed: int) -> "ClipTransform":
         """From a ``DataConfig`` (or the ``data`` section of the composed config)."""
         if int(cfg.frame_step) < 1:
             raise ConfigError(f"data.frame_step must be >= 1, got {cfg.frame_step}")
+        if not float(cfg.image_scale) > 0:
+            raise ConfigError(f"data.image_scale must be > 0, got {cfg.image_scale}")
         return cls(int(cfg.grid_h), int(cfg.grid_w), float(cfg.fov_up_deg), float(cfg.fov_down_deg),
                    float(cfg.crop_radius), int(cfg.image_h), int(cfg.image_w), int(cfg.frame_step),
-                   float(cfg.lidar_noise_sigma), float(cfg.aug_prob), int(seed))
+                   float(cfg.lidar_noise_sigma), float(cfg.aug_prob), int(seed), float(cfg.image_scale))
 
     def augmentations(self, stream: str, frames: np.ndarray, epoch: int) -> np.ndarray:
         """(F, 4, 4) per-frame augmentations (identity with probability 1 - aug_prob)."""
@@ -181,9 +206,23 @@ class ClipTransform:
             xyz = xyz + rng.normal(0.0, self.lidar_noise_sigma, xyz.shape).astype(np.float32)
         return range_crop(apply_transform(A, xyz), self.crop_radius)
 
+    def cameras(self, clip: RawClip) -> tuple[list[list[np.ndarray]], np.ndarray, np.ndarray]:
+        """Images (F x N_c, resized by ``image_scale``), projections (N_c, 3, 4) into them and the
+        image sizes (N_c, 2) as (h, w); every frame of a camera must have one size."""
+        sizes = []
+        for k in range(clip.num_cameras):
+            hw = {frame[k].shape[:2] for frame in clip.images}
+            if len(hw) != 1:
+                raise ConfigError(f"clip {clip.key}: camera {k} has images of different sizes {sorted(hw)}")
+            sizes.append(hw.pop())
+        new = [scaled_size(hw, self.image_scale) for hw in sizes]
+        l2i = np.stack([image_scale_matrix(a, b) @ P for a, b, P in zip(sizes, new, clip.lidar_to_image)])
+        images = [[resize_image(im, self.image_scale) for im in frame] for frame in clip.images]
+        return images, l2i, np.array([[im.shape[0], im.shape[1]] for im in images[0]])
+
     def __call__(self, raw: RawClip, epoch: int = 0, augment: bool = False, stream: str | None = None) -> dict:
-        """Sample dict: grids (F, 3, H, W), images (F, 1, 3, h, w), lidar_to_image (F, 1, 3, 4),
-        image_size (1, 2), rel_poses (F-1, 4, 4) (NaN when unlabeled), frame_index (F,), key, sequence."""
+        """Sample dict: grids (F, 3, H, W), images (F, N_c, 3, h, w), lidar_to_image (F, N_c, 3, 4),
+        image_size (N_c, 2), rel_poses (F-1, 4, 4) (NaN when unlabeled), frame_index (F,), key, sequence."""
         clip = subsample(raw, self.frame_step)
         stream = stream or clip.key
         F = len(clip)
@@ -192,17 +231,16 @@ class ClipTransform:
             project_scan(self.frame_points(s, A[t], stream, int(clip.frame_index[t]), epoch),
                          self.grid_h, self.grid_w, self.fov_up_deg, self.fov_down_deg)
             for t, s in enumerate(clip.scans)])
-        images = torch.stack([prepare_image(im, self.image_h, self.image_w) for im in clip.images])[:, None]
-        l2i = (clip.P2 @ clip.Tr)[None] @ se3_inverse(A)  # (F, 3, 4)
+        frames, P, sizes = self.cameras(clip)
+        images = torch.stack([torch.stack([prepare_image(im, self.image_h, self.image_w) for im in frame])
+                              for frame in frames])  # (F, N_c, 3, h, w)
+        l2i = P[None] @ se3_inverse(A)[:, None]  # (F, N_c, 3, 4): frame t's points are A_t p
         rel = np.full((F - 1, 4, 4), np.nan) if clip.rel_poses is None else augmented_targets(clip.rel_poses, A)
-        sizes = {im.shape[:2] for im in clip.images}
-        if len(sizes) != 1:
-            raise ConfigError(f"clip {clip.key}: images of different sizes {sorted(sizes)}")
         return {
             "grids": grids,
             "images": images,
-            "lidar_to_image": torch.from_numpy(l2i.astype(np.float32))[:, None],
-            "image_size": torch.tensor([sizes.pop()], dtype=torch.long),
+            "lidar_to_image": torch.from_numpy(l2i.astype(np.float32)),
+            "image_size": torch.from_numpy(sizes.astype(np.int64)),
             "rel_poses": torch.from_numpy(rel.astype(np.float32)),
             "frame_index": torch.from_numpy(clip.frame_index.astype(np.int64)),
             "key": clip.key,
