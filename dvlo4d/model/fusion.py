@@ -56,6 +56,10 @@ def camera_references(
         fusion mask (B, N_c, N) bool: the point is valid, in front of the camera within
         ``max_depth`` and inside the valid image area (DVLO ``pts_valid``, 3.2).
     """
+    if image_size.shape[-2] != lidar_to_image.shape[-3]:  # no silent broadcast of one camera's size
+        raise ValueError(
+            f"image_size has {image_size.shape[-2]} cameras, lidar_to_image {lidar_to_image.shape[-3]}"
+        )
     uv, depth = project_to_image(xyz[:, None], lidar_to_image)  # (B, Nc, N, 2), (B, Nc, N)
     size = image_size.to(uv.dtype)  # (B, Nc, 2) as (h, w)
     u, v = uv.unbind(-1)
@@ -131,6 +135,12 @@ class SparseQueryFusion(nn.Module):
         Nc, _, h, w = image_features.shape[1:]
         if Nc != self.cameras:
             raise ValueError(f"SparseQueryFusion built for {self.cameras} cameras, got {Nc}")
+        if ref.shape[:3] != (B, Nc, N) or in_view.shape != (B, Nc, N):
+            # a (B, 1, ...) projection would otherwise broadcast camera 0's references to all cameras
+            raise ValueError(
+                f"references {tuple(ref.shape)} / fusion mask {tuple(in_view.shape)} do not match "
+                f"{Nc} cameras of image features and {N} points (expected (B, N_c, N) = {(B, Nc, N)})"
+            )
         H, M = self.heads, self.points
         d = C // H
         query = features + self.position(xyz)  # (B, N, C)
