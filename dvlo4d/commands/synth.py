@@ -1,5 +1,6 @@
-"""``dvlo4d synth``: write synthetic sequences in the KITTI odometry layout (needs the
-``synth`` extra: ``pip install dvlo4d[synth]``)."""
+"""``dvlo4d synth``: write synthetic sequences in the KITTI odometry layout, or (multi-camera
+presets ``ring-tiny``, ``ring``) as Argoverse-1 tracking logs ``OUT/SPLIT/synth-SEED-ID/`` (needs
+the ``synth`` extra: ``pip install dvlo4d[synth]``)."""
 from __future__ import annotations
 
 import argparse
@@ -7,21 +8,32 @@ import argparse
 
 def _run(args: argparse.Namespace) -> int:
     from dvlo4d.data.kitti import parse_sequence_list
-    from dvlo4d.data.synth import generate_dataset
+    from dvlo4d.data.synth import generate_dataset, get_preset
 
     dynamic = {"on": True, "off": False, "style": None}[args.dynamic]
+    layout = args.layout
+    if layout is None:  # the preset's own layout
+        layout = "argoverse" if get_preset(args.preset).multi_camera else "kitti"
     folders = generate_dataset(args.out, args.preset, parse_sequence_list(args.sequences), args.frames, args.seed,
-                               dynamic_objects=dynamic, style=args.style, progress=not args.quiet)
+                               dynamic_objects=dynamic, style=args.style, progress=not args.quiet, layout=layout,
+                               split=args.split)
     for folder in folders:
         print(folder)
     return 0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("synth", help="write a synthetic KITTI-layout dataset", description=__doc__)
-    p.add_argument("--out", required=True, help="output root (gets sequences/ and poses/)")
-    p.add_argument("--preset", choices=("tiny", "kitti"), default="tiny",
-                   help="sensor sizes: tiny (32 beams x 512, 192 x 64 px) or kitti (HDL-64E, 1241 x 376)")
+    p = sub.add_parser("synth", help="write a synthetic KITTI-layout (or Argoverse-layout) dataset",
+                       description=__doc__)
+    p.add_argument("--out", required=True, help="output root (KITTI: gets sequences/ and poses/; Argoverse: SPLIT/)")
+    p.add_argument("--preset", choices=("tiny", "kitti", "ring-tiny", "ring"), default="tiny",
+                   help="sensor sizes: tiny (32 beams x 512, 192 x 64 px) or kitti (HDL-64E, 1241 x 376); "
+                        "multi-camera: ring-tiny (tiny LiDAR, 7 ring cameras of 96 x 60 px) or ring "
+                        "(HDL-64E, 7 ring cameras of 480 x 300 px)")
+    p.add_argument("--layout", choices=("kitti", "argoverse"), default=None,
+                   help="output layout (default: kitti for single-camera presets, argoverse for multi-camera "
+                        "ones; the KITTI layout holds one camera only)")
+    p.add_argument("--split", default="val", help="Argoverse split folder, e.g. train1 or val (default: val)")
     p.add_argument("--sequences", default="00", help="ids, e.g. 00,01 or 00-03 (default: 00)")
     p.add_argument("--frames", type=int, default=None, help="frames per sequence (default: the preset's)")
     p.add_argument("--seed", type=int, default=0, help="world seed; each sequence id gets its own sub-seed")

@@ -1,8 +1,12 @@
-"""image_2: KITTI-like calibration and a ray-cast camera with procedural textures.
+"""Ray-cast pinhole cameras with procedural textures: KITTI's image_2 and multi-camera rigs.
 
-The calibration follows KITTI odometry: ``P0..P3`` rectified projections (cam0 at the origin,
-image_2 a colour camera ~6 cm to the left of it), ``Tr`` the velodyne -> cam0 extrinsic of a
-LiDAR mounted ~0.27 m behind and above the cameras. Smaller images scale the intrinsics, so the
+A :class:`Camera` is built from intrinsics ``K``, a LiDAR -> camera extrinsic and an image size
+(:meth:`Camera.from_kitti` for image_2, :meth:`Camera.from_rig` for a
+:class:`~dvlo4d.data.synth.presets.RigCameraSpec`).
+
+The KITTI calibration follows KITTI odometry: ``P0..P3`` rectified projections (cam0 at the
+origin, image_2 a colour camera ~6 cm to the left of it), ``Tr`` the velodyne -> cam0 extrinsic of
+a LiDAR mounted ~0.27 m behind and above the cameras. Smaller images scale the intrinsics, so the
 field of view stays KITTI's.
 """
 from __future__ import annotations
@@ -12,7 +16,7 @@ import numpy as np
 from dvlo4d.data.kitti import KittiCalib
 
 from . import textures
-from .presets import CameraSpec
+from .presets import CameraSpec, RigCameraSpec
 from .raycast import Hits, rotate
 from .world import World
 
@@ -47,20 +51,43 @@ def kitti_like_calib(spec: CameraSpec) -> KittiCalib:
 
 
 class Camera:
-    """Pinhole image_2 of ``calib``: one ray per pixel centre (integer pixel coordinates, the
-    convention of ``P2 @ Tr`` projections)."""
+    """Pinhole camera of intrinsics ``K`` (3, 3) and extrinsic ``camera_SE3_lidar`` (4, 4, LiDAR
+    -> camera; camera frame x right, y down, z forward), ``width`` x ``height`` px: one ray per
+    pixel centre (integer pixel coordinates, the convention of ``K @ camera_SE3_lidar[:3]``
+    projections). Depths are along the optical axis (camera z), as the projection's."""
 
-    def __init__(self, spec: CameraSpec, calib: KittiCalib):
-        self.width, self.height = spec.width, spec.height
-        K = calib.P2[:, :3]
-        b = np.linalg.solve(K, calib.P2[:, 3])  # cam2 = cam0 + b
-        R, t = calib.Tr[:3, :3], calib.Tr[:3, 3]
+    def __init__(self, K: np.ndarray, camera_SE3_lidar: np.ndarray, width: int, height: int, name: str = "image_2"):
+        self.name = name
+        self.width, self.height = int(width), int(height)
+        self.K = np.asarray(K, np.float64)
+        self.camera_SE3_lidar = np.asarray(camera_SE3_lidar, np.float64)
+        R, t = self.camera_SE3_lidar[:3, :3], self.camera_SE3_lidar[:3, 3]
         u, v = np.meshgrid(np.arange(self.width), np.arange(self.height))
         pix = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], 1)  # (H*W, 3)
-        d_cam = np.linalg.solve(K, pix.T).T  # (H*W, 3), z = 1: ray parameter = depth
-        self.origin = -R.T @ (b + t)  # (3,) camera centre in the LiDAR frame
+        d_cam = np.linalg.solve(self.K, pix.T).T  # (H*W, 3), z = 1: ray parameter = depth
+        self.origin = -R.T @ t  # (3,) camera centre in the LiDAR frame
         self.directions = (d_cam @ R).astype(np.float32)  # (H*W, 3) = (R^T d)^T, LiDAR frame
         self.ray_length = np.linalg.norm(self.directions, axis=1)  # (H*W,) metres per unit of depth
+
+    @classmethod
+    def from_kitti(cls, spec: CameraSpec, calib: KittiCalib) -> "Camera":
+        """image_2 of a KITTI calibration: ``K`` of ``P2``, extrinsic cam2 <- velodyne
+        (``Tr`` followed by image_2's offset from cam0)."""
+        K = calib.P2[:, :3]
+        b = np.linalg.solve(K, calib.P2[:, 3])  # cam2 = cam0 + b
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = calib.Tr[:3, :3], b + calib.Tr[:3, 3]
+        return cls(K, T, spec.width, spec.height, "image_2")
+
+    @classmethod
+    def from_rig(cls, spec: RigCameraSpec) -> "Camera":
+        """One camera of a multi-camera rig."""
+        return cls(spec.K, spec.camera_SE3_lidar, spec.width, spec.height, spec.name)
+
+    @property
+    def lidar_to_image(self) -> np.ndarray:
+        """(3, 4) projection of LiDAR-frame points into this image: ``K @ camera_SE3_lidar[:3]``."""
+        return self.K @ self.camera_SE3_lidar[:3]
 
     def rays(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World origin (3,) and float32 directions (H*W, 3) for a sensor pose (4, 4)."""

@@ -2,12 +2,20 @@
 
 A *preset* fixes the sensors: ``kitti`` models the HDL-64E and KITTI's 1241 x 376 image_2;
 ``tiny`` scales beams, columns and pixels down (same fields of view) for tests, demos and CPU
-training. A *style* fixes the character of one sequence (density of buildings, trees, turns,
-speeds, traffic); every sequence id gets one of the styles, see :func:`style_for`.
+training. The *multi-camera* presets ``ring-tiny`` (the ``tiny`` LiDAR, 7 ring cameras of
+96 x 60 px) and ``ring`` (the ``kitti`` LiDAR, 7 ring cameras of 480 x 300 px) replace image_2 by a
+rig of Argoverse-1-like ring cameras (:func:`argoverse_ring`) and are written in the Argoverse-1
+tracking layout (``generate_dataset(..., layout="argoverse")``).
+
+A *style* fixes the character of one sequence (density of buildings, trees, turns, speeds,
+traffic); every sequence id gets one of the styles, see :func:`style_for`.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
+
+import numpy as np
 
 from dvlo4d.errors import DVLO4DError
 
@@ -38,7 +46,81 @@ class CameraSpec:
 
 
 @dataclass(frozen=True)
+class RigCameraSpec:
+    """One camera of a multi-camera rig, mounted on the vehicle around the LiDAR.
+
+    The camera looks horizontally along ``yaw_deg`` (about the LiDAR's z axis, counter-clockwise
+    from its x axis = forward, so +90 deg looks left), tilted down by ``pitch_deg``. Square pixels:
+    the focal length follows from ``hfov_deg`` and ``width``; the principal point is the image
+    centre (pixel centres at integer coordinates). Camera frame: x right, y down, z forward.
+    """
+
+    name: str
+    yaw_deg: float
+    hfov_deg: float = 68.0
+    width: int = 96
+    height: int = 60
+    mount: tuple[float, float, float] = (0.0, 0.0, 0.0)  # camera centre in the LiDAR frame [m]
+    pitch_deg: float = 0.0
+
+    @property
+    def K(self) -> np.ndarray:
+        """(3, 3) pinhole intrinsics."""
+        f = 0.5 * self.width / math.tan(math.radians(self.hfov_deg) / 2)
+        return np.array([[f, 0.0, (self.width - 1) / 2], [0.0, f, (self.height - 1) / 2], [0.0, 0.0, 1.0]])
+
+    @property
+    def vfov_deg(self) -> float:
+        return math.degrees(2 * math.atan(0.5 * self.height / self.K[1, 1]))
+
+    @property
+    def camera_SE3_lidar(self) -> np.ndarray:
+        """(4, 4) LiDAR -> camera transform: ``p_cam = R (p_lidar - mount)``."""
+        yaw, pitch = math.radians(self.yaw_deg), math.radians(self.pitch_deg)
+        forward = np.array([math.cos(yaw) * math.cos(pitch), math.sin(yaw) * math.cos(pitch), -math.sin(pitch)])
+        right = np.array([math.sin(yaw), -math.cos(yaw), 0.0])
+        down = np.cross(forward, right)
+        T = np.eye(4)
+        T[:3, :3] = np.stack([right, down, forward])  # rows: the camera axes in LiDAR coordinates
+        T[:3, 3] = -T[:3, :3] @ np.asarray(self.mount, np.float64)
+        return T
+
+
+# Argoverse-1's seven ring cameras and the yaws [deg] at which this rig mounts them (Argoverse's
+# own: front centre 0, front left/right ~ +-45, side left/right ~ +-95, rear left/right ~ +-152).
+RING_YAWS: dict[str, float] = {
+    "ring_front_center": 0.0,
+    "ring_front_left": 45.0,
+    "ring_front_right": -45.0,
+    "ring_rear_left": 152.0,
+    "ring_rear_right": -152.0,
+    "ring_side_left": 95.0,
+    "ring_side_right": -95.0,
+}
+
+
+def argoverse_ring(width: int, height: int, hfov_deg: float = 68.0, radius: float = 0.15, drop: float = 0.2,
+                   pitch_deg: float = 2.0) -> tuple[RigCameraSpec, ...]:
+    """The seven Argoverse-1 ring cameras (in the order of ``argoverse.RING_CAMERAS``), each
+    ``width`` x ``height`` px with a horizontal field of view ``hfov_deg``, mounted ``radius``
+    metres out from the LiDAR axis along its yaw and ``drop`` metres below the LiDAR, tilted down
+    by ``pitch_deg`` (so that the image reaches the LiDAR's lowest beam, -24.8 deg). With the
+    default 68 deg neighbouring images overlap by 11-23 deg, so the ring covers 360 deg and
+    some points are seen by two cameras."""
+    cams = []
+    for name, yaw in RING_YAWS.items():
+        a = math.radians(yaw)
+        mount = (round(radius * math.cos(a), 6), round(radius * math.sin(a), 6), -drop)
+        cams.append(RigCameraSpec(name, yaw, hfov_deg, width, height, mount, pitch_deg))
+    return tuple(cams)
+
+
+@dataclass(frozen=True)
 class Preset:
+    """Sensors and world sizes. ``rig`` empty: one KITTI image_2 of ``camera``'s size (KITTI
+    layout); otherwise the cameras of a multi-camera rig (Argoverse layout; ``camera`` is then
+    only the size of the first rig camera, kept for code that reports one image size)."""
+
     name: str
     lidar: LidarSpec
     camera: CameraSpec
@@ -46,6 +128,11 @@ class Preset:
     ground_cell: float  # ground mesh cell [m]
     ground_margin: float  # ground is meshed this far from any road [m]
     straight_scale: float  # scales the straight road lengths (short = more turns)
+    rig: tuple[RigCameraSpec, ...] = ()
+
+    @property
+    def multi_camera(self) -> bool:
+        return bool(self.rig)
 
 
 @dataclass(frozen=True)
@@ -91,6 +178,10 @@ PRESETS: dict[str, Preset] = {
         straight_scale=0.5,
     ),
 }
+PRESETS["ring-tiny"] = replace(PRESETS["tiny"], name="ring-tiny", camera=CameraSpec(96, 60), default_frames=50,
+                               rig=argoverse_ring(96, 60))
+PRESETS["ring"] = replace(PRESETS["kitti"], name="ring", camera=CameraSpec(480, 300), default_frames=300,
+                          rig=argoverse_ring(480, 300))
 
 
 def get_preset(name: str) -> Preset:
@@ -98,7 +189,9 @@ def get_preset(name: str) -> Preset:
     try:
         return PRESETS[name]
     except KeyError:
-        raise DVLO4DError(f"unknown synth preset {name!r} (known: {', '.join(sorted(PRESETS))})") from None
+        single = ", ".join(sorted(k for k, p in PRESETS.items() if not p.multi_camera))
+        multi = ", ".join(sorted(k for k, p in PRESETS.items() if p.multi_camera))
+        raise DVLO4DError(f"unknown synth preset {name!r} (known: {single}; multi-camera: {multi})") from None
 
 
 def get_style(name: str) -> Style:
