@@ -49,6 +49,7 @@ class OptimConfig:
     min_lr: float = 1e-5  # the decay stops at this lr (Section IV-B)
     grad_clip_norm: float = 0.0  # 0 disables clipping
     offset_lr_mult: float = 0.1  # SQF sampling-offset layers (Deformable DETR lr_linear_proj_mult)
+    memory_warmup_epochs: int = 0  # first epochs train with empty MFB/MPB at every pair (TIU sees no history); 0 = off, as the paper
 
 
 @dataclass

@@ -102,6 +102,13 @@ def eval_transform(module: DVLO4DModule, setting: str, noise_sigma: float | None
     )
 
 
+def detect_protocol(shards: str | Path | None) -> str:
+    """"argoverse" for shards written from Argoverse logs (Table II: ATE / RPE), else "kitti"."""
+    if shards is None:
+        return "kitti"
+    return "argoverse" if ShardSet(shards).manifest["created"].get("dataset") == "argoverse" else "kitti"
+
+
 def load_module(ckpt: str | Path, device: str | torch.device = "cpu") -> DVLO4DModule:
     module = DVLO4DModule.load_from_checkpoint(str(ckpt), map_location=device, weights_only=False)
     return module.to(device).eval()
@@ -119,12 +126,14 @@ def evaluate(
     baseline_translation: np.ndarray | None = None,
     device: str = "cpu",
     progress: bool = True,
+    protocol: str | None = None,
 ) -> list:
     """Run and score a checkpoint; writes poses/, metrics.json/.csv, table.md and plots to ``out``.
 
     ``baselines`` adds the zero-motion and mean-velocity rows; the mean velocity's step is
     ``baseline_translation`` (e.g. the training sequences' mean, camera-0 frame) or, if None,
-    each sequence's own mean (an oracle: it knows the average speed)."""
+    each sequence's own mean (an oracle: it knows the average speed). ``protocol`` (default:
+    :func:`detect_protocol`) picks the table layout: KITTI t_rel/r_rel or Argoverse ATE/RPE."""
     from dvlo4d.report import lidar_relative_to_cam_trajectory, reference_baselines, write_run_outputs
 
     if (kitti_root is None) == (shards is None):
@@ -145,4 +154,4 @@ def evaluate(
         est = lidar_relative_to_cam_trajectory(rel, source.Tr, start=gt[0])
         results[seq], gts[seq] = (gt, est), gt
     refs = reference_baselines(gts, baseline_translation) if baselines else None
-    return write_run_outputs(Path(out), results, baselines=refs)
+    return write_run_outputs(Path(out), results, baselines=refs, protocol=protocol or detect_protocol(shards))

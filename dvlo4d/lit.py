@@ -93,13 +93,22 @@ class DVLO4DModule(L.LightningModule):
         return frame_loss(self.pose_loss, rel_pose, out.q, out.t, out.q_re if use_re else None,
                           out.t_re if use_re else None, list(self.cfg.loss.alpha), self.cfg.loss.beta)
 
+    def memory_warmup(self) -> bool:
+        """True while ``optim.memory_warmup_epochs`` hides the memory from training pairs."""
+        return self.training and self.current_epoch < self.cfg.optim.memory_warmup_epochs
+
     def walk_pairs(self, batch: dict[str, Any], start: int, stop: int, memory: Any) -> tuple[list[Any], Any]:
         """Network outputs of pairs ``start..stop-1``, the memory carried through; each frame is
-        encoded once (a frame is the current frame of one pair and the previous of the next)."""
+        encoded once (a frame is the current frame of one pair and the previous of the next).
+        During the memory warm-up every pair sees empty banks: the pose must come from the pair
+        itself before the TIU may lean on the pose history (a short-run shortcut otherwise)."""
         outs = []
+        warmup = self.memory_warmup()
         prev = self._encode_frame(batch, start)
         for i in range(start, stop):
             cur = self._encode_frame(batch, i + 1)
+            if warmup:
+                memory = memory.reset(torch.ones(memory.batch_size, dtype=torch.bool, device=memory.device))
             out = self.net.estimate(prev, cur, memory)
             outs.append(out)
             memory, prev = out.memory, cur

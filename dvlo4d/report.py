@@ -65,6 +65,7 @@ UNITS = {
     "rpe_trans": "m per frame pair",
     "rpe_rot": "deg per frame pair",
 }
+PROTOCOLS = ("kitti", "argoverse")
 ZERO_MOTION = "Zero motion"
 MEAN_VELOCITY = "Mean velocity"
 
@@ -103,10 +104,21 @@ class MethodMetrics:
     mean_r_rel: float
     pooled: OdometryErrors
 
+    @property
+    def mean_ate(self) -> float:
+        """Plain mean over sequences of the SE(3)-aligned ATE RMSE [m] (Table II's "ATE")."""
+        return float(np.mean([m.ate_se3.rmse for m in self.sequences.values()]))
+
+    @property
+    def mean_rpe(self) -> float:
+        """Plain mean over sequences of the frame-to-frame translational RPE RMSE [m] (Table II's "RPE")."""
+        return float(np.nanmean([m.rpe.trans_rmse for m in self.sequences.values()]))
+
     def as_dict(self) -> dict:
         return {
             "sequences": {s: m.as_dict() for s, m in self.sequences.items()},
-            "mean_of_sequences": {"t_rel": self.mean_t_rel, "r_rel": self.mean_r_rel},
+            "mean_of_sequences": {"t_rel": self.mean_t_rel, "r_rel": self.mean_r_rel,
+                                  "ate_se3": self.mean_ate, "rpe_trans": self.mean_rpe},
             "pooled": {"t_rel": self.pooled.t_rel, "r_rel": self.pooled.r_rel, "num_segments": self.pooled.num_segments},
         }
 
@@ -206,12 +218,43 @@ def _fmt(x: float, digits: int = 2) -> str:
     return "n/a" if x is None or not math.isfinite(x) else f"{x:.{digits}f}"
 
 
-def format_table(methods: Sequence[MethodMetrics]) -> str:
-    """Markdown laid out like the paper's Table I (per-sequence t_rel / r_rel and their plain
-    mean), then the pooled leaderboard figure and an ATE / RPE table."""
+def _sequence_ids(methods: Sequence[MethodMetrics]) -> list[str]:
     seqs: list[str] = []
     for m in methods:
         seqs.extend(s for s in m.sequences if s not in seqs)
+    return seqs
+
+
+def format_argoverse_table(methods: Sequence[MethodMetrics]) -> str:
+    """Markdown laid out like the paper's Table II: ATE / RPE per log and their plain mean
+    ("Mean on 00-23" over the 24 evaluation logs; here over the logs evaluated)."""
+    seqs = _sequence_ids(methods)
+    span = f"{seqs[0]}-{seqs[-1]}" if len(seqs) > 1 else seqs[0]
+    head = ["Method"] + [f"{s} {k}" for s in seqs for k in ("ATE", "RPE")] + [f"Mean on {span} ATE", "RPE"]
+    lines = [
+        "## Argoverse odometry: ATE [m] / RPE [m]",
+        "",
+        "| " + " | ".join(head) + " |",
+        "|" + "|".join(["---"] + ["---:"] * (len(head) - 1)) + "|",
+    ]
+    for m in methods:
+        cells = [m.name]
+        for s in seqs:
+            sm = m.sequences.get(s)
+            cells += [_fmt(sm.ate_se3.rmse, 3), _fmt(sm.rpe.trans_rmse, 3)] if sm else ["", ""]
+        lines.append("| " + " | ".join(cells + [_fmt(m.mean_ate, 3), _fmt(m.mean_rpe, 3)]) + " |")
+    lines += ["", "ATE: RMSE of the positions after an SE(3) Umeyama alignment of the whole log; RPE: RMSE "
+              "of the translation error of consecutive sweeps (10 Hz). Mean: plain mean over the logs.", ""]
+    return "\n".join(lines)
+
+
+def format_table(methods: Sequence[MethodMetrics], protocol: str = "kitti") -> str:
+    """Markdown laid out like the paper's Table I (per-sequence t_rel / r_rel and their plain
+    mean), then the pooled leaderboard figure and an ATE / RPE table. ``protocol="argoverse"``
+    puts the Table II layout (:func:`format_argoverse_table`) first."""
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"protocol must be one of {PROTOCOLS}, got {protocol!r}")
+    seqs = _sequence_ids(methods)
     head = ["Method"] + [f"{s} {k}" for s in seqs for k in ("t_rel", "r_rel")] + ["Mean t_rel", "Mean r_rel"]
     lines = [
         "## KITTI odometry: t_rel [%] / r_rel [deg/100 m]",
@@ -248,7 +291,8 @@ def format_table(methods: Sequence[MethodMetrics]) -> str:
                 f"{_fmt(sm.ate_sim3.rmse, 3)} | {_fmt(sm.rpe.trans_rmse, 4)} | {_fmt(sm.rpe.rot_rmse, 4)} |"
             )
     lines += ["", "ATE: position RMSE after Umeyama alignment; RPE: RMSE over consecutive frame pairs.", ""]
-    return "\n".join(lines)
+    kitti_part = "\n".join(lines)
+    return format_argoverse_table(methods) + "\n" + kitti_part if protocol == "argoverse" else kitti_part
 
 
 def _json_ready(obj: object) -> object:
@@ -310,6 +354,7 @@ def write_run_outputs(
     method: str = "DVLO4D",
     write_pose_files: bool = True,
     plots: bool = True,
+    protocol: str = "kitti",
 ) -> list[MethodMetrics]:
     """Score and write a run. ``results``: ``{seq: (gt_cam0 (N, 4, 4), est_cam0 (N, 4, 4))}``;
     ``baselines``: ``{name: {seq: est_cam0}}`` scored against the same GT (see
@@ -318,7 +363,8 @@ def write_run_outputs(
     Writes under ``out_dir``: ``poses/<seq>.txt`` (the estimate, KITTI format) and
     ``baselines/<name>/<seq>.txt`` when ``write_pose_files``; ``metrics.json``, ``metrics.csv``,
     ``table.md``; with ``plots``: ``plots/trajectory_<seq>.png``, ``plots/errors_per_length.png``
-    and ``plots/sequences.png``. Returns the scores, the method first then the baselines.
+    and ``plots/sequences.png``. ``protocol`` "argoverse" leads ``table.md`` with the ATE / RPE
+    table of the paper's Table II. Returns the scores, the method first then the baselines.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -341,7 +387,7 @@ def write_run_outputs(
                 write_poses(folder / f"{s}.txt", as_poses(ests[s]))
     write_metrics_json(out / "metrics.json", main, others)
     write_metrics_csv(out / "metrics.csv", [main, *others])
-    (out / "table.md").write_text(format_table([main, *others]))
+    (out / "table.md").write_text(format_table([main, *others], protocol))
     if plots:
         for s, (g, e) in sorted(results.items()):
             save_trajectory_plot(out / "plots" / f"trajectory_{s}.png", g, {method: e}, title=f"Sequence {s}")

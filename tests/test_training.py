@@ -211,3 +211,33 @@ def test_lr_schedule_is_the_papers_step_decay(tiny_world, tmp_path):
     assert math.isclose(lrs[499], 1e-5) and min(lrs) == lrs[499]
     opt = module.configure_optimizers()
     assert len(opt.param_groups) == 2 and math.isclose(opt.param_groups[1]["lr"] / opt.param_groups[0]["lr"], 0.1)
+
+
+def test_memory_warmup_hides_the_banks_from_every_training_pair(tiny_world, tmp_path):
+    module, batch = _module_and_batch(tiny_world, tmp_path, **{"optim.memory_warmup_epochs": 1,
+                                                                "model.head_dropout": 0.0})
+    module.train()
+    B, T = batch["rel_poses"].shape[:2]
+
+    def fresh_memory_each_pair() -> list:
+        outs, prev = [], module._encode_frame(batch, 0)
+        for i in range(T):
+            cur = module._encode_frame(batch, i + 1)
+            outs.append(module.net.estimate(prev, cur, module.net.init_memory(B)))
+            prev = cur
+        return outs
+
+    with torch.no_grad():
+        torch.manual_seed(0)
+        warm, memory = module.walk_pairs(batch, 0, T, module.net.init_memory(B))
+        torch.manual_seed(0)
+        reference = fresh_memory_each_pair()
+        module.cfg = load_config(TINY, tiny_overrides(tiny_world, tmp_path, **{"model.head_dropout": 0.0}))
+        torch.manual_seed(0)
+        after, _ = module.walk_pairs(batch, 0, T, module.net.init_memory(B))
+    assert memory.valid.sum(1).tolist() == [1] * B  # only the last pair, pushed into emptied banks
+    for w, r in zip(warm, reference):
+        assert torch.equal(w.t_re, r.t_re) and torch.equal(w.q_re, r.q_re)
+    # after the warm-up the banks are carried: from the second pair on the poses differ
+    assert torch.equal(after[0].t_re, reference[0].t_re)
+    assert all(not torch.allclose(a.t_re, r.t_re) for a, r in zip(after[1:], reference[1:]))

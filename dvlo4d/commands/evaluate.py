@@ -11,13 +11,20 @@ def _run(args: argparse.Namespace) -> int:
 
     if args.threads > 0:
         torch.set_num_threads(args.threads)
-    from dvlo4d.evaluate import evaluate
+    from dvlo4d.data.shards import ShardSet
+    from dvlo4d.evaluate import detect_protocol, evaluate
     from dvlo4d.report import format_table
 
-    methods = evaluate(args.ckpt, parse_sequence_list(args.sequences), args.out, kitti_root=args.kitti_root,
+    if args.sequences:
+        sequences = parse_sequence_list(args.sequences)
+    else:  # a shard set: all its sequences; a KITTI root: the paper's 07-10
+        sequences = sorted(ShardSet(args.shards).sequences) if args.shards else parse_sequence_list("07-10")
+    protocol = args.protocol or detect_protocol(args.shards)
+    methods = evaluate(args.ckpt, sequences, args.out, kitti_root=args.kitti_root,
                        shards=args.shards, setting=args.setting, noise_sigma=args.noise_sigma,
-                       baselines=args.baseline, device=args.device, progress=not args.no_progress)
-    print(format_table(methods))
+                       baselines=args.baseline, device=args.device, progress=not args.no_progress,
+                       protocol=protocol)
+    print(format_table(methods, protocol))
     print(f"\nwritten to {args.out}: poses/, metrics.json, metrics.csv, table.md, plots/")
     return 0
 
@@ -28,7 +35,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--kitti-root", help="KITTI odometry root (sequences/, poses/)")
     src.add_argument("--shards", help="a sequences shard set (dvlo4d shards --kind sequences)")
-    p.add_argument("--sequences", default="07-10", help="e.g. 07-10 or 09,10 (default 07-10)")
+    p.add_argument("--sequences", default=None,
+                   help="e.g. 07-10 or 09,10 (default: every sequence of --shards; 07-10 of --kitti-root)")
+    p.add_argument("--protocol", choices=["kitti", "argoverse"], default=None,
+                   help="table layout: KITTI t_rel/r_rel or Argoverse ATE/RPE (default: from the shards' dataset)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--setting", default="10hz", choices=["10hz", "5hz", "noise"], help="robustness setting (Table V)")
     p.add_argument("--noise-sigma", type=float, default=None, help="LiDAR noise sigma [m] for --setting noise (default 0.02)")
