@@ -37,3 +37,11 @@ def test_bench_model_reports_speed_and_memory(capsys):
     assert [r["batch"] for r in entry["runs"]] == [1, 2]
     assert all(r["train_ms_per_sub_clip"] > 0 and r["train_peak_mb"] > 0 for r in entry["runs"])
     assert isinstance(entry["batch_8_fits_24gb"], bool)
+
+
+def test_bench_model_runs_a_camera_ring(capsys):
+    args = ["bench", "model", "--config", *TINY, "model.num_cameras=3", "--batch-sizes", "1", "--iters", "1",
+            "--warmup", "0", "--frames", "1", "--checkpointing", "off", "--sub-clip-len", "1", "--threads", "1"]
+    assert main(args) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["cameras"] == 3 and out["infer_ms_per_pair"] > 0

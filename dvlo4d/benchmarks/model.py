@@ -57,10 +57,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch default)")
 
 
-def synthetic_frames(n: int, B: int, H: int, W: int, h: int, w: int, seed: int = 0) -> list[tuple]:
-    """``n`` frames of (grid (B, 3, H, W), image (B, 1, 3, h, w), lidar_to_image (B, 1, 3, 4),
-    image_size (B, 1, 2)): a street with walls at +-7 m and a ground 1.73 m below, driven along
-    +x at 0.8 m per frame, 15 % of the pixels dropped."""
+def synthetic_frames(n: int, B: int, H: int, W: int, h: int, w: int, seed: int = 0, cameras: int = 1) -> list[tuple]:
+    """``n`` frames of (grid (B, 3, H, W), image (B, N_c, 3, h, w), lidar_to_image (B, N_c, 3, 4),
+    image_size (B, N_c, 2)): a street with walls at +-7 m and a ground 1.73 m below, driven along
+    +x at 0.8 m per frame, 15 % of the pixels dropped; camera k is KITTI's image_2 turned by
+    2 pi k / N_c about the vertical axis (a ring)."""
     import torch
 
     g = torch.Generator().manual_seed(seed)
@@ -68,16 +69,21 @@ def synthetic_frames(n: int, B: int, H: int, W: int, h: int, w: int, seed: int =
     az = math.pi - (torch.arange(W) + 0.5) * 2 * math.pi / W
     d = torch.stack([el.cos()[:, None] * az.cos(), el.cos()[:, None] * az.sin(), el.sin()[:, None].expand(H, W)], 0)
     r = torch.minimum(7.0 / d[1].abs().clamp_min(1e-3), 1.73 / (-d[2]).clamp_min(1e-3)).clamp_max(25.0)
-    l2i = torch.tensor(_P2) @ torch.tensor(_TR)
-    l2i = (torch.diag(torch.tensor([w / 1296, h / 384, 1.0])) @ l2i).expand(B, 1, 3, 4).contiguous()
-    size = torch.tensor([min(h, 370), min(w, 1226)]).expand(B, 1, 2).contiguous()
+    l2i = torch.diag(torch.tensor([w / 1296, h / 384, 1.0])).double() @ torch.tensor(_P2).double() @ torch.tensor(_TR).double()
+    ring = []
+    for k in range(cameras):
+        c, s = math.cos(2 * math.pi * k / cameras), math.sin(2 * math.pi * k / cameras)
+        yaw = torch.tensor([[c, s, 0, 0], [-s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=torch.float64)
+        ring.append(l2i @ yaw)
+    l2i = torch.stack(ring).float().expand(B, cameras, 3, 4).contiguous()
+    size = torch.tensor([min(h, 370), min(w, 1226)]).expand(B, cameras, 2).contiguous()
     frames = []
     for _ in range(n):
         rr = r + 0.05 * torch.rand(B, H, W, generator=g)
         xyz = d[None] * rr[:, None]
         drop = (torch.rand(B, 1, H, W, generator=g) < 0.15).expand(B, 3, H, W)
         grid = torch.where(drop, torch.zeros_like(xyz), xyz)
-        frames.append((grid, torch.randn(B, 1, 3, h, w, generator=g), l2i, size))
+        frames.append((grid, torch.randn(B, cameras, 3, h, w, generator=g), l2i, size))
     return frames
 
 
@@ -123,7 +129,7 @@ def measure_inference(config: str, overrides: list[str], device_name: str, frame
     cfg, net, device = _build(config, overrides, False, device_name)
     net.eval()
     H, W, h, w = _sizes(cfg)
-    data = [_move(f, device) for f in synthetic_frames(frames + 1, 1, H, W, h, w)]
+    data = [_move(f, device) for f in synthetic_frames(frames + 1, 1, H, W, h, w, cameras=cfg.model.num_cameras)]
     with torch.no_grad():
         mem = net.init_memory(1, device)
         prev = net.encode(*data[0])
@@ -159,7 +165,7 @@ def measure_training(config: str, overrides: list[str], device_name: str, batch:
     cfg, net, device = _build(config, overrides, checkpointing, device_name)
     net.train()
     H, W, h, w = _sizes(cfg)
-    data = [_move(f, device) for f in synthetic_frames(sub_clip_len + 1, batch, H, W, h, w)]
+    data = [_move(f, device) for f in synthetic_frames(sub_clip_len + 1, batch, H, W, h, w, cameras=cfg.model.num_cameras)]
     opt = torch.optim.Adam(net.parameters(), lr=1e-4)
 
     def step() -> None:
@@ -224,6 +230,7 @@ def run(args: argparse.Namespace) -> dict:
         "device": torch.cuda.get_device_name(args.device) if cuda else f"cpu ({torch.get_num_threads()} threads)",
         "grid": [cfg.data.grid_h, cfg.data.grid_w],
         "image": [cfg.data.image_h, cfg.data.image_w],
+        "cameras": cfg.model.num_cameras,
         "parameters": n_params,
         "sub_clip_len": sub_clip,
         "memory_measure": "cuda max_memory_allocated - allocated before the step" if cuda

@@ -9,7 +9,7 @@ HELP = "synthetic world: frames/s of LiDAR + camera simulation (JSON)"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--preset", choices=("tiny", "kitti"), default="kitti")
+    parser.add_argument("--preset", choices=("tiny", "kitti", "ring-tiny", "ring"), default="kitti")
     parser.add_argument("--frames", type=int, default=10, help="frames to simulate (after one warm-up frame)")
     parser.add_argument("--sequence", default="00", help="sequence id (picks the style)")
     parser.add_argument("--seed", type=int, default=0)
@@ -41,5 +41,6 @@ def run(args: argparse.Namespace) -> dict:
         "cpu_seconds_per_frame": round(cpu / args.frames, 4),
         "frames_per_s": round(args.frames / elapsed, 2),
         "points_per_scan": round(points / args.frames),
+        "cameras": len(seq.cameras),
         "image_size": [seq.camera.height, seq.camera.width],
     }
