@@ -176,3 +176,20 @@ def test_activation_checkpointing_gives_the_same_gradients():
     assert grads[0].keys() == grads[1].keys()
     for n in grads[0]:
         assert torch.allclose(grads[0][n], grads[1][n], atol=1e-5, rtol=1e-4), n
+
+
+def test_identity_pose_init_starts_every_output_at_the_identity():
+    net, args = _tiny()
+    net.eval()
+    with torch.no_grad():
+        out = net(*args, _filled_memory(net, 2, 3))
+    identity = torch.tensor([1.0, 0.0, 0.0, 0.0]).expand(2, 4)
+    for q, t in zip([*out.q, out.q_re], [*out.t, out.t_re]):
+        assert torch.allclose(q, identity, atol=1e-7) and torch.allclose(t, torch.zeros(2, 3), atol=1e-7)
+    default, _ = _tiny(pose_init="default")  # PyTorch's init, as the reference code: arbitrary rotations
+    with torch.no_grad():
+        out = default.eval()(*args, default.init_memory(2))
+    angles = [float(2 * torch.arccos(q[:, 0].abs().clamp(max=1)).max()) for q in out.q]
+    assert max(angles) > math.radians(10)
+    with pytest.raises(ValueError, match="pose_init"):
+        _tiny(pose_init="zeros")

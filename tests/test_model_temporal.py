@@ -82,3 +82,27 @@ def test_tiu_ignores_the_content_of_empty_slots_and_is_finite_when_empty():
         c = inter(e, empty, q_enc, t_enc)
     assert torch.allclose(a[0], b[0], atol=1e-6) and torch.allclose(a[1], b[1], atol=1e-6)
     assert not torch.allclose(a[1], c[1])  # the history is used
+
+
+def test_residual_update_passes_the_finest_pose_through_and_composes_like_matrices():
+    from dvlo4d.geometry import qt_to_matrix
+
+    torch.manual_seed(0)
+    q0 = torch.nn.functional.normalize(torch.randn(3, 4), dim=-1)
+    t0, q_enc, t_enc = torch.randn(3, 3), torch.randn(3, 16), torch.randn(3, 16)
+    residual = TemporalUpdate(16, 32, "residual", identity_init=True)
+    q, t = residual(q0, t0, q_enc, t_enc)
+    assert torch.allclose(qt_to_matrix(q, t), qt_to_matrix(q0, t0), atol=1e-6)  # untrained: (q^0, t^0) itself
+    direct = TemporalUpdate(16, 32, "direct", identity_init=True)
+    qd, td = direct(q0, t0, q_enc, t_enc)  # untrained, Eq. 6-7 as written: the identity, whatever q^0
+    assert torch.allclose(qd, torch.tensor([1.0, 0, 0, 0]).expand(3, 4)) and torch.equal(td, torch.zeros(3, 3))
+    with torch.no_grad():  # a trained-looking correction: the result is [dq|dt] @ [q0|t0]
+        for layer in (residual.head_q[-1], residual.head_t[-1]):
+            layer.weight.normal_(0, 0.05)
+            layer.bias.add_(torch.randn_like(layer.bias) * 0.1)
+        q, t = residual(q0, t0, q_enc, t_enc)
+        direct.load_state_dict(residual.state_dict())
+        dq, dt = direct(q0, t0, q_enc, t_enc)  # the same MLPs read directly = the correction
+    expect = qt_to_matrix(dq, dt) @ qt_to_matrix(q0, t0)
+    assert torch.allclose(qt_to_matrix(q, t), expect, atol=1e-5)
+    assert not torch.allclose(expect, qt_to_matrix(q0, t0), atol=1e-3)

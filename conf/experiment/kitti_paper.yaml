@@ -33,11 +33,13 @@ model:
   up_radius: [3.0, 6.0, 9.0]
   head_hidden: 256
   head_dropout: 0.5
+  pose_init: identity  # [ours] pose outputs start at the identity (the paper and ELO leave it to the default init)
   use_tiu: true
   history_len: 30  # T_h
   tiu_dim: 64
   tiu_heads: 4
   tiu_hidden: 256
+  tiu_update: residual  # [ours] Eq. 6-7's MLPs correct (q^0, t^0) instead of regressing the pose anew
   activation_checkpointing: false
 # Table I training (Section IV-B): sequences 00-06, validation 07-10, 300 epochs, batch 8,
 # clips of T_C = 60 pairs split into sub-clips of T_s = 3, T_h = 30 (model.history_len).

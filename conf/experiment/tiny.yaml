@@ -34,11 +34,13 @@ model:
   up_radius: [3.0, 6.0, 9.0]
   head_hidden: 64
   head_dropout: 0.5
+  pose_init: identity
   use_tiu: true
   history_len: 10
   tiu_dim: 32
   tiu_heads: 4
   tiu_hidden: 64
+  tiu_update: residual
   activation_checkpointing: false
 data:
   train_shards: shards/synth_tiny_train

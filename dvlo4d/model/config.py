@@ -55,6 +55,9 @@ class ModelConfig:
         up_window, up_k, up_radius: up-convolution of embeddings and masks from level l+1 onto
             level l, radius per level 0..L-2 [ELO].
         head_hidden, head_dropout: pose head FC width and dropout [ELO].
+        pose_init: ``"identity"``: every pose output layer (refinement heads, TIU heads) starts
+            at the identity pose (zero weights, bias q = (1, 0, 0, 0)) [ours]; ``"default"``:
+            PyTorch's default init, as the [ELO] code (random rotations of 70-170 deg at first).
 
     Temporal Interaction and Update (Section III-D):
         use_tiu: TIU on; off = the coarsest pose from the cost-volume head and q^re = q^0.
@@ -62,6 +65,8 @@ class ModelConfig:
         tiu_dim: width of the pose-history encoders (MHSA + LSTM) [ours].
         tiu_heads: heads of the MHSA and of the MHCA over the MFB [ours].
         tiu_hidden: hidden width of the TIU MLP heads [ours].
+        tiu_update: Eq. 6-7 read ``"direct"`` (the MLPs output (q^re, t^re), as written) or
+            ``"residual"`` (they output a correction composed onto (q^0, t^0)) [ours].
 
     Memory/speed:
         activation_checkpointing: recompute the per-level blocks in the backward pass
@@ -103,12 +108,14 @@ class ModelConfig:
     up_radius: list[float] = field(default_factory=lambda: [3.0, 6.0, 9.0])
     head_hidden: int = 256
     head_dropout: float = 0.5
+    pose_init: str = "identity"
     # temporal interaction and update (ablation switches of Table VI)
     use_tiu: bool = True
     history_len: int = 30  # T_h
     tiu_dim: int = 64
     tiu_heads: int = 4
     tiu_hidden: int = 256
+    tiu_update: str = "residual"
     # memory
     activation_checkpointing: bool = False
 
@@ -155,6 +162,10 @@ class ModelConfig:
         for name in ("cost_windows", "cost_radius", "up_radius"):
             if len(getattr(self, name)) != L - 1:
                 raise ValueError(f"model.{name}: needs {L - 1} entries (levels 0..L-2)")
+        if self.pose_init not in ("identity", "default"):
+            raise ValueError(f"model.pose_init: 'identity' or 'default', got {self.pose_init!r}")
+        if self.tiu_update not in ("direct", "residual"):
+            raise ValueError(f"model.tiu_update: 'direct' or 'residual', got {self.tiu_update!r}")
         if self.fusion not in ("query", "none"):
             raise ValueError(f"model.fusion: 'query' or 'none', got {self.fusion!r}")
         if self.fusion == "query":

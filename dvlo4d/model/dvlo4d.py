@@ -145,6 +145,7 @@ class DVLO4D(nn.Module):
         cfg = ModelConfig.from_any(cfg)
         self.cfg = cfg
         L, D, hid = cfg.num_levels, cfg.cost_dim, cfg.cost_hidden
+        identity = cfg.pose_init == "identity"
         self.encoder = FrameEncoder(cfg)
 
         def cost_volume(level: int, window: list[int], k: int) -> AttentiveCostVolume:
@@ -168,15 +169,16 @@ class DVLO4D(nn.Module):
         self.refine = nn.ModuleList(
             RefinementLevel(
                 cfg.channels[l], D, hid, cost_volume(l, cfg.cost_windows[l], cfg.cost_k),
-                upsampler(l), upsampler(l), PoseHead(D, cfg.head_hidden, cfg.head_dropout),
+                upsampler(l), upsampler(l), PoseHead(D, cfg.head_hidden, cfg.head_dropout, identity),
             )
             for l in reversed(range(L - 1))
         )
         if cfg.use_tiu:
-            self.interaction = TemporalInteraction(D, cfg.tiu_dim, cfg.tiu_heads, cfg.tiu_hidden, cfg.history_len)
-            self.update = TemporalUpdate(cfg.tiu_dim, cfg.tiu_hidden)
+            self.interaction = TemporalInteraction(D, cfg.tiu_dim, cfg.tiu_heads, cfg.tiu_hidden, cfg.history_len,
+                                                   identity)
+            self.update = TemporalUpdate(cfg.tiu_dim, cfg.tiu_hidden, cfg.tiu_update, identity)
         else:
-            self.coarse_head = PoseHead(D, cfg.head_hidden, cfg.head_dropout)
+            self.coarse_head = PoseHead(D, cfg.head_hidden, cfg.head_dropout, identity)
 
     def init_memory(self, batch_size: int, device: torch.device | str | None = None) -> MemoryState:
         """Empty MFB and MPB (zeros, all invalid) for ``batch_size`` sequences."""

@@ -102,6 +102,19 @@ class MaskedMultiheadAttention(nn.Module):
         return self.out(out)
 
 
+def init_pose_output(q_layer: nn.Linear, t_layer: nn.Linear) -> None:
+    """Start a pose output at the identity: zero weights, quaternion bias (1, 0, 0, 0), zero
+    translation bias. Gradients still reach the weights from the first step (``dL/dW = x``); only
+    the layers below wait one step. Without it a freshly built head emits rotations of 70-170
+    deg, so every refinement level warps its points by a random rotation before its cost volume
+    (the references leave the initialisation to PyTorch's default; ``model.pose_init``)."""
+    with torch.no_grad():
+        for layer in (q_layer, t_layer):
+            layer.weight.zero_()
+            layer.bias.zero_()
+        q_layer.bias[0] = 1.0
+
+
 def maybe_checkpoint(fn: Callable[..., Any], *args: Any, enabled: bool) -> Any:
     """``fn(*args)``, recomputed in the backward pass (``torch.utils.checkpoint``) when
     ``enabled`` and gradients are on. The RNG state is restored for the recomputation, so

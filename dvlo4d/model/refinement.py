@@ -25,7 +25,7 @@ from torch import nn
 from dvlo4d.geometry import qt_compose, quat_normalize, quat_rotate
 from dvlo4d.model.cost_volume import AttentiveCostVolume
 from dvlo4d.model.grouping import coarse_centres, gather_neighbours, group_window, valid_points
-from dvlo4d.model.layers import SharedMLP, masked_max, masked_softmax_pool
+from dvlo4d.model.layers import SharedMLP, init_pose_output, masked_max, masked_softmax_pool
 from dvlo4d.model.point_encoder import SetConv
 from dvlo4d.projection import project_to_grid
 
@@ -78,15 +78,18 @@ def warp_and_reproject(
 
 class PoseHead(nn.Module):
     """EfficientLO-Net pose head (network_anchors.md 1.9): FC D -> hidden (no activation),
-    dropout, then FC -> 4 (normalised quaternion) and FC -> 3 (translation)."""
+    dropout, then FC -> 4 (normalised quaternion) and FC -> 3 (translation). ``identity_init``
+    starts the output at the identity pose (:func:`~dvlo4d.model.layers.init_pose_output`)."""
 
-    def __init__(self, dim: int, hidden: int, dropout: float) -> None:
+    def __init__(self, dim: int, hidden: int, dropout: float, identity_init: bool = False) -> None:
         super().__init__()
         self.fc = nn.Linear(dim, hidden)
         self.dropout_q = nn.Dropout(dropout)
         self.dropout_t = nn.Dropout(dropout)
         self.fc_q = nn.Linear(hidden, 4)
         self.fc_t = nn.Linear(hidden, 3)
+        if identity_init:
+            init_pose_output(self.fc_q, self.fc_t)
 
     def forward(self, pooled: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """pooled (B, D) -> q (B, 4) unit, t (B, 3)."""

@@ -12,6 +12,12 @@ current frame attends to the MFB (Eq. 3, MHCA); MLPs on ``[E_ego, Q_enc]`` and
 ``[E_ego, T_enc]`` give the coarsest-level pose (Eq. 4-5). Temporal Update: MLPs re-encode the
 finest pose ``(q^0, t^0)`` into ``F_q0``, ``F_t0``; MLPs on ``[F_q0, Q_enc]`` and
 ``[F_t0, T_enc]`` give ``(q^re, t^re)`` (Eq. 6-7).
+
+Two readings of Eq. 6-7 (``model.tiu_update``): ``"direct"`` regresses ``(q^re, t^re)`` as the
+equations are written; ``"residual"`` lets the same MLPs regress a correction ``(dq, dt)``
+composed onto ``(q^0, t^0)`` like a refinement level (``q^re = dq q^0``,
+``t^re = dq t^0 dq^-1 + dt``), so an untrained update passes the finest pose through instead of
+having to learn the identity map to 0.01-radian precision first.
 """
 from __future__ import annotations
 
@@ -20,8 +26,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from dvlo4d.geometry import quat_normalize
-from dvlo4d.model.layers import MaskedMultiheadAttention
+from dvlo4d.geometry import qt_compose, quat_normalize
+from dvlo4d.model.layers import MaskedMultiheadAttention, init_pose_output
 
 
 @dataclass
@@ -168,13 +174,16 @@ class TemporalInteraction(nn.Module):
     bank the current feature passes unchanged; the paper's Eq. 3 writes the attention alone).
     """
 
-    def __init__(self, feature_dim: int, dim: int, heads: int, hidden: int, history_len: int) -> None:
+    def __init__(self, feature_dim: int, dim: int, heads: int, hidden: int, history_len: int,
+                 identity_init: bool = False) -> None:
         super().__init__()
         self.quat_encoder = TemporalEncoder(4, dim, heads, history_len)
         self.trans_encoder = TemporalEncoder(3, dim, heads, history_len)
         self.cross_attention = MaskedMultiheadAttention(feature_dim, feature_dim, feature_dim, heads)
         self.head_q = mlp(feature_dim + dim, hidden, 4)
         self.head_t = mlp(feature_dim + dim, hidden, 3)
+        if identity_init:
+            init_pose_output(self.head_q[-1], self.head_t[-1])
 
     def encode_history(self, memory: MemoryState) -> tuple[torch.Tensor, torch.Tensor]:
         """``(Q_enc, T_enc)`` (B, dim) each, from the MPB."""
@@ -194,14 +203,20 @@ class TemporalInteraction(nn.Module):
 
 
 class TemporalUpdate(nn.Module):
-    """Eq. 6-7: ``(q^re, t^re)`` from the finest-level ``(q^0, t^0)`` and the pose history."""
+    """Eq. 6-7: ``(q^re, t^re)`` from the finest-level ``(q^0, t^0)`` and the pose history,
+    ``mode`` "direct" or "residual" (module docstring)."""
 
-    def __init__(self, dim: int, hidden: int) -> None:
+    def __init__(self, dim: int, hidden: int, mode: str = "direct", identity_init: bool = False) -> None:
         super().__init__()
+        if mode not in ("direct", "residual"):
+            raise ValueError(f"TemporalUpdate mode must be 'direct' or 'residual', got {mode!r}")
+        self.mode = mode
         self.encode_q = mlp(4, hidden, dim)  # F_q0
         self.encode_t = mlp(3, hidden, dim)  # F_t0
         self.head_q = mlp(2 * dim, hidden, 4)
         self.head_t = mlp(2 * dim, hidden, 3)
+        if identity_init:
+            init_pose_output(self.head_q[-1], self.head_t[-1])
 
     def forward(
         self, q0: torch.Tensor, t0: torch.Tensor, q_enc: torch.Tensor, t_enc: torch.Tensor
@@ -209,4 +224,7 @@ class TemporalUpdate(nn.Module):
         """q0 (B, 4), t0 (B, 3), Q_enc/T_enc (B, dim) -> q^re (B, 4) unit, t^re (B, 3)."""
         q = quat_normalize(self.head_q(torch.cat([self.encode_q(q0), q_enc], -1)))
         t = self.head_t(torch.cat([self.encode_t(t0), t_enc], -1))
+        if self.mode == "residual":
+            q, t = qt_compose(q, t, q0, t0)
+            q = quat_normalize(q)
         return q, t
