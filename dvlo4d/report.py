@@ -21,7 +21,7 @@ import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -225,24 +225,30 @@ def _sequence_ids(methods: Sequence[MethodMetrics]) -> list[str]:
     return seqs
 
 
+def _paired_table(title: str, methods: Sequence[MethodMetrics], names: tuple[str, str], mean_head: list[str],
+                  per_sequence: Callable[[SequenceMetrics], list[str]],
+                  mean: Callable[[MethodMetrics], list[str]]) -> list[str]:
+    """Markdown lines: one row per method, two cells per sequence, then the two mean cells."""
+    seqs = _sequence_ids(methods)
+    head = ["Method"] + [f"{s} {k}" for s in seqs for k in names] + mean_head
+    lines = [title, "", "| " + " | ".join(head) + " |", "|" + "|".join(["---"] + ["---:"] * (len(head) - 1)) + "|"]
+    for m in methods:
+        cells = [m.name]
+        for s in seqs:
+            cells += per_sequence(m.sequences[s]) if s in m.sequences else ["", ""]
+        lines.append("| " + " | ".join(cells + mean(m)) + " |")
+    return lines
+
+
 def format_argoverse_table(methods: Sequence[MethodMetrics]) -> str:
     """Markdown laid out like the paper's Table II: ATE / RPE per log and their plain mean
     ("Mean on 00-23" over the 24 evaluation logs; here over the logs evaluated)."""
     seqs = _sequence_ids(methods)
     span = f"{seqs[0]}-{seqs[-1]}" if len(seqs) > 1 else seqs[0]
-    head = ["Method"] + [f"{s} {k}" for s in seqs for k in ("ATE", "RPE")] + [f"Mean on {span} ATE", "RPE"]
-    lines = [
-        "## Argoverse odometry: ATE [m] / RPE [m]",
-        "",
-        "| " + " | ".join(head) + " |",
-        "|" + "|".join(["---"] + ["---:"] * (len(head) - 1)) + "|",
-    ]
-    for m in methods:
-        cells = [m.name]
-        for s in seqs:
-            sm = m.sequences.get(s)
-            cells += [_fmt(sm.ate_se3.rmse, 3), _fmt(sm.rpe.trans_rmse, 3)] if sm else ["", ""]
-        lines.append("| " + " | ".join(cells + [_fmt(m.mean_ate, 3), _fmt(m.mean_rpe, 3)]) + " |")
+    lines = _paired_table("## Argoverse odometry: ATE [m] / RPE [m]", methods, ("ATE", "RPE"),
+                          [f"Mean on {span} ATE", "RPE"],
+                          lambda sm: [_fmt(sm.ate_se3.rmse, 3), _fmt(sm.rpe.trans_rmse, 3)],
+                          lambda m: [_fmt(m.mean_ate, 3), _fmt(m.mean_rpe, 3)])
     lines += ["", "ATE: RMSE of the positions after an SE(3) Umeyama alignment of the whole log; RPE: RMSE "
               "of the translation error of consecutive sweeps (10 Hz). Mean: plain mean over the logs.", ""]
     return "\n".join(lines)
@@ -254,21 +260,9 @@ def format_table(methods: Sequence[MethodMetrics], protocol: str = "kitti") -> s
     puts the Table II layout (:func:`format_argoverse_table`) first."""
     if protocol not in PROTOCOLS:
         raise ValueError(f"protocol must be one of {PROTOCOLS}, got {protocol!r}")
-    seqs = _sequence_ids(methods)
-    head = ["Method"] + [f"{s} {k}" for s in seqs for k in ("t_rel", "r_rel")] + ["Mean t_rel", "Mean r_rel"]
-    lines = [
-        "## KITTI odometry: t_rel [%] / r_rel [deg/100 m]",
-        "",
-        "| " + " | ".join(head) + " |",
-        "|" + "|".join(["---"] + ["---:"] * (len(head) - 1)) + "|",
-    ]
-    for m in methods:
-        cells = [m.name]
-        for s in seqs:
-            k = m.sequences[s].kitti if s in m.sequences else None
-            cells += [_fmt(k.t_rel), _fmt(k.r_rel)] if k else ["", ""]
-        cells += [_fmt(m.mean_t_rel), _fmt(m.mean_r_rel)]
-        lines.append("| " + " | ".join(cells) + " |")
+    lines = _paired_table("## KITTI odometry: t_rel [%] / r_rel [deg/100 m]", methods, ("t_rel", "r_rel"),
+                          ["Mean t_rel", "Mean r_rel"], lambda sm: [_fmt(sm.kitti.t_rel), _fmt(sm.kitti.r_rel)],
+                          lambda m: [_fmt(m.mean_t_rel), _fmt(m.mean_r_rel)])
     lines += [
         "",
         "Mean: plain mean of the per-sequence values (the paper's \"mean\" column). "
