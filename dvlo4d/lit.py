@@ -37,6 +37,19 @@ def step_seed(seed: int, step: int, rank: int) -> int:
     return int(np.random.SeedSequence([seed, step, rank]).generate_state(2, np.uint64)[0] >> np.uint64(1))
 
 
+# model keys added after checkpoints were written with the behaviour of these values
+LEGACY_MODEL_VALUES = {"tiu_update": "direct"}
+
+
+def legacy_defaults(config: dict[str, Any]) -> dict[str, Any]:
+    """A stored config missing a later-added model key gets the behaviour it was trained with,
+    not the new default (a checkpoint from before ``model.tiu_update`` used Eq. 6-7 "direct")."""
+    model = config.get("model")
+    if not isinstance(model, dict) or all(k in model for k in LEGACY_MODEL_VALUES):
+        return config
+    return {**config, "model": {**LEGACY_MODEL_VALUES, **model}}
+
+
 def predicted_pose(out: Any) -> torch.Tensor:
     """The network's final estimate (q^re, t^re) as (B, 4, 4)."""
     return qt_to_matrix(out.q_re, out.t_re)
@@ -47,7 +60,8 @@ class DVLO4DModule(L.LightningModule):
 
     def __init__(self, config: dict[str, Any] | DictConfig):
         super().__init__()
-        cfg = from_dict(config if isinstance(config, dict) else to_dict(config))
+        config = legacy_defaults(config if isinstance(config, dict) else to_dict(config))
+        cfg = from_dict(config)
         # plain containers only: OmegaConf objects break torch>=2.6 weights_only loading
         self.save_hyperparameters({"config": to_dict(cfg)})
         self.cfg = cfg

@@ -217,6 +217,10 @@ def test_memory_warmup_hides_the_banks_from_every_training_pair(tiny_world, tmp_
     module, batch = _module_and_batch(tiny_world, tmp_path, **{"optim.memory_warmup_epochs": 1,
                                                                 "model.head_dropout": 0.0})
     module.train()
+    with torch.no_grad():  # the identity-initialised pose layers ignore their input until trained
+        for p in module.parameters():
+            if p.dim() > 1 and (p == 0).all():
+                p.normal_(0.0, 0.05)
     B, T = batch["rel_poses"].shape[:2]
 
     def fresh_memory_each_pair() -> list:
@@ -241,3 +245,13 @@ def test_memory_warmup_hides_the_banks_from_every_training_pair(tiny_world, tmp_
     # after the warm-up the banks are carried: from the second pair on the poses differ
     assert torch.equal(after[0].t_re, reference[0].t_re)
     assert all(not torch.allclose(a.t_re, r.t_re) for a, r in zip(after[1:], reference[1:]))
+
+
+def test_a_checkpoint_config_without_later_keys_keeps_its_trained_behaviour():
+    from dvlo4d.lit import legacy_defaults
+
+    cfg = to_dict(load_config(TINY))
+    old = {**cfg, "model": {k: v for k, v in cfg["model"].items() if k != "tiu_update"}}
+    assert DVLO4DModule(old).net.update.mode == "direct"  # written before tiu_update existed
+    assert DVLO4DModule(cfg).net.update.mode == cfg["model"]["tiu_update"] == "residual"
+    assert legacy_defaults(cfg) is cfg
