@@ -2,7 +2,8 @@
 
 1. a synthetic KITTI-layout world: training sequences and held-out sequences of another seed;
 2. clip shards (training) and sequence shards (held-out);
-3. the tiny DVLO4D config trained within the time budget (``trainer.max_time``);
+3. the tiny DVLO4D network trained within the time budget (``conf/experiment/demo.yaml``: tiny.yaml
+   with the schedule compressed into minutes; ``trainer.max_time``);
 4. the held-out sequences evaluated with the memory banks over the whole sequence, next to the
    zero-motion and mean-velocity baselines (the mean velocity of the TRAINING sequences);
 5. a summary: the table, where the plots, TensorBoard logs and checkpoints are, what next.
@@ -21,7 +22,7 @@ import numpy as np
 from dvlo4d.data import kitti
 from dvlo4d.data.shards import MANIFEST, WriteConfig, write_shards
 
-REPO_CONF = Path(__file__).resolve().parent.parent / "conf" / "experiment" / "tiny.yaml"
+REPO_CONF = Path(__file__).resolve().parent.parent / "conf" / "experiment" / "demo.yaml"
 DONE_MARKER = "training_done.json"
 
 

@@ -33,3 +33,13 @@ def test_short_demo_writes_consistent_outputs(tmp_path, capsys):
     mtime = ckpt.stat().st_mtime
     again = run_demo(plan=plan, overrides=quick, progress=False)
     assert ckpt.stat().st_mtime == mtime and again["t_rel_mean"] == pytest.approx(summary["t_rel_mean"], nan_ok=True)
+
+
+def test_demo_config_trains_the_tiny_network():
+    from dvlo4d.config import load_config, to_dict
+    from dvlo4d.demo import REPO_CONF
+
+    demo, tiny = (to_dict(load_config(p))["model"] for p in (REPO_CONF, REPO_CONF.parent / "tiny.yaml"))
+    assert REPO_CONF.name == "demo.yaml" and demo.pop("head_dropout") == 0.0
+    tiny.pop("head_dropout")
+    assert demo == tiny  # only the schedule differs (lr, decay, warm-up, batch)

@@ -521,7 +521,9 @@ def test_tiny_dvlo4d_forward_with_three_cameras_and_wrong_camera_count():
 def test_training_step_gives_gradients_to_every_camera_block():
     from dvlo4d.lit import DVLO4DModule
 
-    module = DVLO4DModule(to_dict(tiny_config()))
+    # identity-initialised pose outputs (zero weights) pass no gradient down at step 0; the
+    # reference init does, which is what this test needs
+    module = DVLO4DModule(to_dict(tiny_config(**{"model.pose_init": "default"})))
     module.train()
     batch = ring_batch(1, 3, seed=1)  # a 3-frame clip: 2 pairs, one sub-clip
     torch.manual_seed(0)

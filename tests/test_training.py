@@ -120,8 +120,13 @@ def _module_and_batch(world, tmp_path, **extra):
     return DVLO4DModule(to_dict(cfg)), batch
 
 
+# The memory tests need outputs that depend on the memory and pass gradients at step 0: the
+# identity-initialised pose layers (model.pose_init=identity) do neither until trained.
+UNTRAINED_BUT_LIVE = {"model.pose_init": "default"}
+
+
 def test_memory_resets_at_each_clip_and_is_detached_between_sub_clips(tiny_world, tmp_path):
-    module, batch = _module_and_batch(tiny_world, tmp_path)
+    module, batch = _module_and_batch(tiny_world, tmp_path, **UNTRAINED_BUT_LIVE)
     torch.manual_seed(0)
     # a clip starts from empty memory: its first pair sees no valid memory slot
     memory = module.net.init_memory(2, "cpu")
@@ -144,7 +149,7 @@ def test_memory_resets_at_each_clip_and_is_detached_between_sub_clips(tiny_world
 
 
 def test_a_fresh_clip_gives_the_same_output_whatever_came_before(tiny_world, tmp_path):
-    module, batch = _module_and_batch(tiny_world, tmp_path)
+    module, batch = _module_and_batch(tiny_world, tmp_path, **UNTRAINED_BUT_LIVE)
     module.eval()
     fresh, _ = module.predict_chunk(batch, module.net.init_memory(2, "cpu"))
     # run other clips first (as a previous batch would), then the same batch from a reset memory
