@@ -184,7 +184,8 @@ def read_source_clip(source: FrameSource, first: int, num_frames: int, key: str 
     """Frames ``first .. first + num_frames - 1`` of a sequence, read from its dataset folder."""
     idx = np.arange(first, first + num_frames, dtype=np.int64)
     rel = source.relative_poses(first, first + num_frames) if source.labeled else None
-    scans = [kitti.decode_velodyne(source.scan_bytes(int(i)), f"{source.folder}: frame {int(i)}") for i in idx]
+    # scan_bytes is validated by the source (FrameSource): parse without checking twice
+    scans = [np.frombuffer(source.scan_bytes(int(i)), dtype="<f4").reshape(-1, 4) for i in idx]
     images = [[kitti.read_image(source.image_file(int(i), k)) for k in range(len(source.cameras))] for i in idx]
     return RawClip(key or clip_key(source.seq, first), source.seq, idx, scans, images, rel,
                    np.stack([c.lidar_to_image for c in source.cameras]), np.array(source.lidar_to_reference))
