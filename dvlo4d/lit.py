@@ -38,12 +38,13 @@ def step_seed(seed: int, step: int, rank: int) -> int:
 
 
 # model keys added after checkpoints were written with the behaviour of these values
-LEGACY_MODEL_VALUES = {"tiu_update": "direct"}
+LEGACY_MODEL_VALUES = {"tiu_update": "direct", "tiu_activation": "relu"}
 
 
 def legacy_defaults(config: dict[str, Any]) -> dict[str, Any]:
     """A stored config missing a later-added model key gets the behaviour it was trained with,
-    not the new default (a checkpoint from before ``model.tiu_update`` used Eq. 6-7 "direct")."""
+    not the new default (a checkpoint from before ``model.tiu_update`` used Eq. 6-7 "direct", one
+    from before ``model.tiu_activation`` ReLU)."""
     model = config.get("model")
     if not isinstance(model, dict) or all(k in model for k in LEGACY_MODEL_VALUES):
         return config

@@ -193,3 +193,5 @@ def test_identity_pose_init_starts_every_output_at_the_identity():
     assert max(angles) > math.radians(10)
     with pytest.raises(ValueError, match="pose_init"):
         _tiny(pose_init="zeros")
+    with pytest.raises(ValueError, match="tiu_activation"):
+        _tiny(tiu_activation="gelu")

@@ -256,7 +256,17 @@ def test_a_checkpoint_config_without_later_keys_keeps_its_trained_behaviour():
     from dvlo4d.lit import legacy_defaults
 
     cfg = to_dict(load_config(TINY))
-    old = {**cfg, "model": {k: v for k, v in cfg["model"].items() if k != "tiu_update"}}
+    old = {**cfg, "model": {k: v for k, v in cfg["model"].items() if k not in ("tiu_update", "tiu_activation")}}
     assert DVLO4DModule(old).net.update.mode == "direct"  # written before tiu_update existed
-    assert DVLO4DModule(cfg).net.update.mode == cfg["model"]["tiu_update"] == "residual"
+    assert isinstance(DVLO4DModule(old).net.interaction.head_q[1], torch.nn.ReLU)  # before tiu_activation
+    # a checkpoint of the residual update, written before tiu_activation: residual, ReLU
+    mid = {**cfg, "model": {k: v for k, v in cfg["model"].items() if k != "tiu_activation"}}
+    assert DVLO4DModule(mid).net.update.mode == "residual"
+    assert isinstance(DVLO4DModule(mid).net.update.head_q[1], torch.nn.ReLU)
+    new = DVLO4DModule(cfg).net
+    assert new.update.mode == cfg["model"]["tiu_update"] == "residual"
+    assert cfg["model"]["tiu_activation"] == "leaky_relu"
+    assert all(isinstance(mlp[1], torch.nn.LeakyReLU) and mlp[1].negative_slope == 0.1
+               for mlp in (new.interaction.head_q, new.interaction.head_t, new.update.encode_q,
+                           new.update.encode_t, new.update.head_q, new.update.head_t))
     assert legacy_defaults(cfg) is cfg

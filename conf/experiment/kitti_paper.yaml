@@ -40,6 +40,7 @@ model:
   tiu_heads: 4
   tiu_hidden: 256
   tiu_update: residual  # [ours] Eq. 6-7's MLPs correct (q^0, t^0) instead of regressing the pose anew
+  tiu_activation: leaky_relu  # [ours] the paper's "MLP" of Eq. 4-7 names no activation; ReLU units died
   activation_checkpointing: false
 # Table I training (Section IV-B): sequences 00-06, validation 07-10, 300 epochs, batch 8,
 # clips of T_C = 60 pairs split into sub-clips of T_s = 3, T_h = 30 (model.history_len).

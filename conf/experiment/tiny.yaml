@@ -41,6 +41,7 @@ model:
   tiu_heads: 4
   tiu_hidden: 64
   tiu_update: residual
+  tiu_activation: leaky_relu
   activation_checkpointing: false
 data:
   train_shards: shards/synth_tiny_train

@@ -67,6 +67,9 @@ class ModelConfig:
         tiu_hidden: hidden width of the TIU MLP heads [ours].
         tiu_update: Eq. 6-7 read ``"direct"`` (the MLPs output (q^re, t^re), as written) or
             ``"residual"`` (they output a correction composed onto (q^0, t^0)) [ours].
+        tiu_activation: hidden activation of the TIU MLPs of Eq. 4-7, ``"leaky_relu"`` (slope
+            0.1, DVLO's fusion MLPs) or ``"relu"``; with ReLU the rotation MLPs lost every hidden
+            unit in short CPU runs (the coarsest rotation became a constant) [ours].
 
     Memory/speed:
         activation_checkpointing: recompute the per-level blocks in the backward pass
@@ -116,6 +119,7 @@ class ModelConfig:
     tiu_heads: int = 4
     tiu_hidden: int = 256
     tiu_update: str = "residual"
+    tiu_activation: str = "leaky_relu"
     # memory
     activation_checkpointing: bool = False
 
@@ -166,6 +170,8 @@ class ModelConfig:
             raise ValueError(f"model.pose_init: 'identity' or 'default', got {self.pose_init!r}")
         if self.tiu_update not in ("direct", "residual"):
             raise ValueError(f"model.tiu_update: 'direct' or 'residual', got {self.tiu_update!r}")
+        if self.tiu_activation not in ("leaky_relu", "relu"):
+            raise ValueError(f"model.tiu_activation: 'leaky_relu' or 'relu', got {self.tiu_activation!r}")
         if self.fusion not in ("query", "none"):
             raise ValueError(f"model.fusion: 'query' or 'none', got {self.fusion!r}")
         if self.fusion == "query":

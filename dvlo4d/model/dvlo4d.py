@@ -175,8 +175,8 @@ class DVLO4D(nn.Module):
         )
         if cfg.use_tiu:
             self.interaction = TemporalInteraction(D, cfg.tiu_dim, cfg.tiu_heads, cfg.tiu_hidden, cfg.history_len,
-                                                   identity)
-            self.update = TemporalUpdate(cfg.tiu_dim, cfg.tiu_hidden, cfg.tiu_update, identity)
+                                                   identity, cfg.tiu_activation)
+            self.update = TemporalUpdate(cfg.tiu_dim, cfg.tiu_hidden, cfg.tiu_update, identity, cfg.tiu_activation)
         else:
             self.coarse_head = PoseHead(D, cfg.head_hidden, cfg.head_dropout, identity)
 

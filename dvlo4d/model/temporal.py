@@ -136,9 +136,11 @@ class MemoryState:
         return MemoryState(self.features.to(device), self.poses.to(device))
 
 
-def mlp(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
-    """Two-layer MLP with ReLU (the paper's "MLP" of Eq. 4-7)."""
-    return nn.Sequential(nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, out_dim))
+def mlp(in_dim: int, hidden: int, out_dim: int, activation: str = "leaky_relu") -> nn.Sequential:
+    """Two-layer MLP (the paper's "MLP" of Eq. 4-7), hidden activation ``"leaky_relu"`` (slope
+    0.1, as DVLO's fusion MLPs, network_anchors.md 3.5) or ``"relu"`` (``model.tiu_activation``)."""
+    act = nn.LeakyReLU(0.1) if activation == "leaky_relu" else nn.ReLU()
+    return nn.Sequential(nn.Linear(in_dim, hidden), act, nn.Linear(hidden, out_dim))
 
 
 class TemporalEncoder(nn.Module):
@@ -175,13 +177,13 @@ class TemporalInteraction(nn.Module):
     """
 
     def __init__(self, feature_dim: int, dim: int, heads: int, hidden: int, history_len: int,
-                 identity_init: bool = False) -> None:
+                 identity_init: bool = False, activation: str = "leaky_relu") -> None:
         super().__init__()
         self.quat_encoder = TemporalEncoder(4, dim, heads, history_len)
         self.trans_encoder = TemporalEncoder(3, dim, heads, history_len)
         self.cross_attention = MaskedMultiheadAttention(feature_dim, feature_dim, feature_dim, heads)
-        self.head_q = mlp(feature_dim + dim, hidden, 4)
-        self.head_t = mlp(feature_dim + dim, hidden, 3)
+        self.head_q = mlp(feature_dim + dim, hidden, 4, activation)
+        self.head_t = mlp(feature_dim + dim, hidden, 3, activation)
         if identity_init:
             init_pose_output(self.head_q[-1], self.head_t[-1])
 
@@ -206,15 +208,16 @@ class TemporalUpdate(nn.Module):
     """Eq. 6-7: ``(q^re, t^re)`` from the finest-level ``(q^0, t^0)`` and the pose history,
     ``mode`` "direct" or "residual" (module docstring)."""
 
-    def __init__(self, dim: int, hidden: int, mode: str = "direct", identity_init: bool = False) -> None:
+    def __init__(self, dim: int, hidden: int, mode: str = "direct", identity_init: bool = False,
+                 activation: str = "leaky_relu") -> None:
         super().__init__()
         if mode not in ("direct", "residual"):
             raise ValueError(f"TemporalUpdate mode must be 'direct' or 'residual', got {mode!r}")
         self.mode = mode
-        self.encode_q = mlp(4, hidden, dim)  # F_q0
-        self.encode_t = mlp(3, hidden, dim)  # F_t0
-        self.head_q = mlp(2 * dim, hidden, 4)
-        self.head_t = mlp(2 * dim, hidden, 3)
+        self.encode_q = mlp(4, hidden, dim, activation)  # F_q0
+        self.encode_t = mlp(3, hidden, dim, activation)  # F_t0
+        self.head_q = mlp(2 * dim, hidden, 4, activation)
+        self.head_t = mlp(2 * dim, hidden, 3, activation)
         if identity_init:
             init_pose_output(self.head_q[-1], self.head_t[-1])
 
