@@ -96,6 +96,47 @@ def test_lidar_to_image_projects_augmented_points_like_the_raw_ones(clip):
     assert torch.allclose(uv_aug[front], uv_raw[front], atol=2e-2) and torch.allclose(d_aug, d_raw, atol=1e-3)
 
 
+def test_reversed_clip_plays_the_frames_backwards_with_inverted_poses(clip):
+    raw, _ = clip
+    rev = X.reverse_clip(raw)
+    F = len(raw)
+    assert rev.frame_index.tolist() == raw.frame_index[::-1].tolist()
+    for i in range(F - 1):
+        # pair i of the reversed clip maps points of its frame i+1 (original frame F-2-i) into
+        # its frame i (original frame F-1-i): checked on the points themselves
+        src, dst = raw.scans[F - 2 - i][:, :3], raw.scans[F - 1 - i][:, :3]
+        assert rev.scans[i + 1] is raw.scans[F - 2 - i]
+        moved = X.apply_transform(rev.rel_poses[i], X.apply_transform(raw.rel_poses[F - 2 - i], dst))
+        assert np.allclose(moved, dst, atol=1e-4)  # float32 points
+        assert np.allclose(X.apply_transform(rev.rel_poses[i], src),
+                           X.apply_transform(np.linalg.inv(raw.rel_poses[F - 2 - i]), src), atol=1e-4)
+    whole = np.linalg.multi_dot(list(raw.rel_poses))  # first frame <- last frame
+    whole_rev = np.linalg.multi_dot(list(rev.rel_poses))  # last frame <- first frame
+    assert np.allclose(whole_rev @ whole, np.eye(4), atol=1e-9)
+    twice = X.reverse_clip(rev)
+    assert np.allclose(twice.rel_poses, raw.rel_poses, atol=1e-12) and twice.frame_index.tolist() == raw.frame_index.tolist()
+
+
+def test_training_clips_are_reversed_with_reverse_prob_and_evaluation_never(clip):
+    raw, _ = clip
+    always = transform(reverse_prob=1.0)
+    fwd, back = always(raw, epoch=0), always(raw, epoch=0, reverse=True)  # evaluation / training call
+    assert torch.equal(back["grids"], fwd["grids"].flip(0)) and torch.equal(back["images"], fwd["images"].flip(0))
+    assert back["frame_index"].tolist() == fwd["frame_index"].flip(0).tolist()
+    expected = np.linalg.inv(raw.rel_poses[::-1])
+    assert np.allclose(back["rel_poses"].double().numpy(), expected, atol=1e-6)
+    never = transform(reverse_prob=0.0)
+    assert torch.equal(never(raw, epoch=0, reverse=True)["grids"], fwd["grids"])
+    half = transform(reverse_prob=0.5)
+    draws = [half.reversed(f"clip{k}", epoch) for k in range(100) for epoch in range(4)]
+    assert 0.4 < np.mean(draws) < 0.6  # about half, drawn afresh per clip and epoch
+    assert draws == [half.reversed(f"clip{k}", epoch) for k in range(100) for epoch in range(4)]  # reproducible
+    with pytest.raises(ConfigError, match="reverse_prob"):
+        from dvlo4d.config import load_config
+
+        X.ClipTransform.from_config(load_config(None, ["data.reverse_prob=1.5"]).data, seed=0)
+
+
 def test_five_hz_composes_consecutive_poses(clip):
     raw, P = clip
     fast = X.subsample(raw, 2)

@@ -35,5 +35,6 @@ class DataConfig:
     lidar_noise_sigma: float = 0.0  # Gaussian noise [m] added to every LiDAR coordinate
     augment: bool = True  # EfficientLO-Net augmentation, drawn per frame (training only; transforms.py)
     aug_prob: float = 0.5  # probability that a frame is augmented (dvlo4d/data/transforms.py)
+    reverse_prob: float = 0.0  # probability that a training clip is played backwards, poses inverted (ours; 0 = the paper)
     # corrupt shard members are skipped and counted; at most one warning per this many seconds
     corrupt_warn_interval_s: float = 30.0  # at most one corrupt-sample warning per this many seconds

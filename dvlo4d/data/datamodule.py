@@ -158,7 +158,7 @@ class TrainClipDataset(IterableDataset):
     def _sample(self, i: int) -> dict | None:
         entry = self.clips[i]
         try:
-            return self.transform(self.read_clip(entry), self.epoch, self.augment, entry.key)
+            return self.transform(self.read_clip(entry), self.epoch, self.augment, entry.key, reverse=True)
         except DataFormatError as exc:
             self._warn(f"skipping corrupt clip {entry.key}: {exc}")
             return None

@@ -17,6 +17,12 @@ target of pair (t-1, t) becomes ``A_{t-1} @ T_rel @ inv(A_t)`` and the frame's p
 the camera ``P2 @ Tr @ inv(A_t)``. For a single pair with one side the identity this is exactly
 the reference's ``A T`` / ``T inv(A)``.
 
+Time reversal (``data.reverse_prob``, ours; 0 = the paper): a training clip is played backwards
+with this probability, its pair poses inverted. A network that estimates motion from what one
+frame looks like (a street -> its usual speed) instead of from the pair cannot fit a clip and its
+reverse at once; the demo's short CPU runs learned exactly that shortcut without it (the same scan
+twice gave 0.7-0.9 m of forward motion, a reversed clip forward motion too).
+
 Randomness: every draw comes from a generator seeded with ``(seed, epoch, stream, frame
 index, purpose)`` where the stream is the clip key (training) or the sequence id (evaluation),
 so a clip is transformed identically whatever the worker count, the rank layout or the resume
@@ -38,7 +44,7 @@ from dvlo4d.projection import project_to_grid
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
-_AUG, _NOISE = 0, 1  # purposes of the per-frame generators
+_AUG, _NOISE, _REVERSE = 0, 1, 2  # purposes of the generators
 
 
 def stream_id(name: str) -> int:
@@ -109,6 +115,15 @@ def subsample(raw: RawClip, step: int) -> RawClip:
                    [raw.images[i] for i in keep], rel, raw.lidar_to_image, raw.Tr)
 
 
+def reverse_clip(raw: RawClip) -> RawClip:
+    """The clip played backwards: frames in reverse order; pair i of the result is the original
+    pair F-2-i run the other way, so its pose is ``inv(rel[F-2-i])`` (a general inverse: poses
+    read from KITTI's printed files are only nearly orthonormal)."""
+    rel = None if raw.rel_poses is None else np.linalg.inv(raw.rel_poses[::-1])
+    return RawClip(raw.key, raw.sequence, raw.frame_index[::-1].copy(), raw.scans[::-1], raw.images[::-1], rel,
+                   raw.lidar_to_image, raw.Tr)
+
+
 def range_crop(xyz: np.ndarray, radius: float) -> np.ndarray:
     """Points (N, 3) with horizontal range ``sqrt(x^2 + y^2) <= radius`` (no crop if radius <= 0)."""
     if radius <= 0:
@@ -177,6 +192,7 @@ class ClipTransform:
     aug_prob: float = 0.5
     seed: int = 0
     image_scale: float = 1.0
+    reverse_prob: float = 0.0
 
     @classmethod
     def from_config(cls, cfg, seed: int) -> "ClipTransform":
@@ -185,9 +201,12 @@ class ClipTransform:
             raise ConfigError(f"data.frame_step must be >= 1, got {cfg.frame_step}")
         if not float(cfg.image_scale) > 0:
             raise ConfigError(f"data.image_scale must be > 0, got {cfg.image_scale}")
+        if not 0.0 <= float(cfg.reverse_prob) <= 1.0:
+            raise ConfigError(f"data.reverse_prob must be in [0, 1], got {cfg.reverse_prob}")
         return cls(int(cfg.grid_h), int(cfg.grid_w), float(cfg.fov_up_deg), float(cfg.fov_down_deg),
                    float(cfg.crop_radius), int(cfg.image_h), int(cfg.image_w), int(cfg.frame_step),
-                   float(cfg.lidar_noise_sigma), float(cfg.aug_prob), int(seed), float(cfg.image_scale))
+                   float(cfg.lidar_noise_sigma), float(cfg.aug_prob), int(seed), float(cfg.image_scale),
+                   float(cfg.reverse_prob))
 
     def augmentations(self, stream: str, frames: np.ndarray, epoch: int) -> np.ndarray:
         """(F, 4, 4) per-frame augmentations (identity with probability 1 - aug_prob)."""
@@ -220,11 +239,19 @@ class ClipTransform:
         images = [[resize_image(im, self.image_scale) for im in frame] for frame in clip.images]
         return images, l2i, np.array([[im.shape[0], im.shape[1]] for im in images[0]])
 
-    def __call__(self, raw: RawClip, epoch: int = 0, augment: bool = False, stream: str | None = None) -> dict:
+    def reversed(self, stream: str, epoch: int) -> bool:
+        """Whether training clip ``stream`` is played backwards in ``epoch`` (``reverse_prob``)."""
+        return self.reverse_prob > 0 and frame_rng(self.seed, epoch, stream, 0, _REVERSE).random() < self.reverse_prob
+
+    def __call__(self, raw: RawClip, epoch: int = 0, augment: bool = False, stream: str | None = None,
+                 reverse: bool = False) -> dict:
         """Sample dict: grids (F, 3, H, W), images (F, N_c, 3, h, w), lidar_to_image (F, N_c, 3, 4),
-        image_size (N_c, 2), rel_poses (F-1, 4, 4) (NaN when unlabeled), frame_index (F,), key, sequence."""
+        image_size (N_c, 2), rel_poses (F-1, 4, 4) (NaN when unlabeled), frame_index (F,), key, sequence.
+        ``reverse`` (training): the clip may be played backwards (``reverse_prob``)."""
         clip = subsample(raw, self.frame_step)
         stream = stream or clip.key
+        if reverse and self.reversed(stream, epoch):
+            clip = reverse_clip(clip)
         F = len(clip)
         A = self.augmentations(stream, clip.frame_index, epoch) if augment else np.tile(np.eye(4), (F, 1, 1))
         grids = torch.stack([
