@@ -6,7 +6,9 @@
    with the schedule compressed into minutes; ``trainer.max_time``);
 4. the held-out sequences evaluated with the memory banks over the whole sequence, next to the
    zero-motion and mean-velocity baselines (the mean velocity of the TRAINING sequences);
-5. a summary: the table, where the plots, TensorBoard logs and checkpoints are, what next.
+5. the pair probes of :mod:`dvlo4d.probe` on held-out pairs (identical and reversed pairs: does
+   the network measure motion or guess it from one frame?);
+6. a summary: the table, where the plots, TensorBoard logs and checkpoints are, what next.
 
 Re-running reuses the world, the shards and a finished training run (``--retrain`` trains again).
 """
@@ -37,7 +39,8 @@ class DemoPlan:
     heldout_sequences: list[str] = field(default_factory=lambda: ["20", "21"])
     frames: int = 300
     heldout_frames: int = 300
-    eval_reserve_s: float = 75.0  # kept for evaluation and reporting out of the budget
+    eval_reserve_s: float = 85.0  # kept for evaluation, the probes and reporting out of the budget
+    probe_frames: int = 21  # frames per probed stretch (3 stretches per held-out sequence)
 
     @property
     def kitti_root(self) -> Path:
@@ -94,6 +97,23 @@ def training_mean_translation(plan: DemoPlan) -> np.ndarray:
                     for s in plan.train_sequences], axis=0)
 
 
+def run_probes(plan: DemoPlan, ckpt: Path):
+    """:func:`dvlo4d.probe.probe_pairs` on three stretches of every held-out sequence."""
+    from dvlo4d.data.shards import ShardSet
+    from dvlo4d.evaluate import eval_transform, load_module, shard_source
+    from dvlo4d.probe import probe_pairs
+
+    module = load_module(ckpt)
+    shards = ShardSet(plan.heldout_shards)
+    clips = []
+    for seq in plan.heldout_sequences:
+        source = shard_source(shards, seq)
+        n = plan.probe_frames
+        for first in np.linspace(0, source.num_frames - n, 3).astype(int):
+            clips.append(source.read(int(first), int(first) + n - 1))
+    return probe_pairs(module, clips, eval_transform(module, "10hz", None))
+
+
 def _hms(seconds: float) -> str:
     s = max(int(seconds), 30)
     return f"00:{s // 3600:02d}:{s % 3600 // 60:02d}:{s % 60:02d}"
@@ -142,11 +162,18 @@ def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0,
     print(f"[demo] evaluating {ckpt} on the held-out sequences {', '.join(plan.heldout_sequences)}")
     methods = evaluate(ckpt, plan.heldout_sequences, plan.eval_dir, shards=plan.heldout_shards, baselines=True,
                        baseline_translation=training_mean_translation(plan), progress=progress)
-    summary = summarize(methods, plan, root, time.monotonic() - start)
+    probe = run_probes(plan, ckpt)
+    summary = summarize(methods, plan, root, time.monotonic() - start, probe.as_dict())
     print("\n" + format_table(methods) + "\n")
     print(f"mean t_rel: DVLO4D {summary['t_rel_mean']:.2f} %  vs  mean velocity {summary['mean_velocity_t_rel_mean']:.2f} %"
           f"  (ratio {summary['ratio_to_mean_velocity']:.3f}; the target is <= 0.2"
           f"{'' if summary['passed'] else ': NOT reached'})")
+    print(f"pair probes ({probe.pairs} held-out pairs, each alone, LiDAR x): forward {probe.forward:+.2f} m "
+          f"(truth {probe.true_forward:+.2f}, corr {probe.forward_corr:.2f}); the same pairs reversed "
+          f"{probe.reversed_forward:+.2f} m (truth {-probe.true_forward:+.2f}); a frame paired with itself "
+          f"|t| = {probe.identical_translation:.2f} m (truth 0)"
+          + ("" if probe.registers else ": the network guesses motion from single frames rather than "
+             "measuring it (see dvlo4d/probe.py)"))
     print(f"\nplots and tables: {plan.eval_dir}   checkpoints: {root / 'checkpoints'}   "
           f"TensorBoard: tensorboard --logdir {root}")
     print("next, on real KITTI: dvlo4d shards --kitti-root /data/kitti --sequences 00-06 --out shards/kitti_train; "
@@ -155,7 +182,7 @@ def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0,
     return summary
 
 
-def summarize(methods: list, plan: DemoPlan, root: Path, elapsed_s: float) -> dict:
+def summarize(methods: list, plan: DemoPlan, root: Path, elapsed_s: float, probe: dict | None = None) -> dict:
     """Headline figures of the demo, written to ``out/demo_summary.json``."""
     by_name = {m.name: m for m in methods}
     main = methods[0]
@@ -168,6 +195,7 @@ def summarize(methods: list, plan: DemoPlan, root: Path, elapsed_s: float) -> di
         "target_ratio": 0.2,
         "passed": bool(main.mean_t_rel <= 0.2 * mv.mean_t_rel),
         "sequences": {s: {"t_rel": m.kitti.t_rel, "r_rel": m.kitti.r_rel} for s, m in main.sequences.items()},
+        "pair_probe": probe,
         "elapsed_s": round(elapsed_s, 1),
         "run_dir": str(root), "eval_dir": str(plan.eval_dir),
     }

@@ -1,0 +1,94 @@
+"""Pair probes: does a trained network measure motion from the pair, or guess it from one frame?
+
+A pose regressor can lower its training loss without registering the two scans at all, by
+learning what motion usually goes with what a scene looks like (a street -> its usual speed).
+Held-out metrics then look like partial success. Two probes tell the cases apart, each pair
+estimated on its own (empty memory banks, so the pose history cannot answer either):
+
+* **identical pair**: frame t given as both the previous and the current frame. The true motion
+  is zero; a network that registers says ~0 m, one that guesses says the usual speed.
+* **reversed pair**: (t+1, t) instead of (t, t+1). The true motion is the inverse; a network
+  that registers flips the sign of its forward motion, one that guesses does not.
+
+Reported against the forward (LiDAR x) motion of the same pairs played normally.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from dvlo4d.data.shards import RawClip
+from dvlo4d.data.transforms import ClipTransform, collate
+from dvlo4d.geometry import qt_to_matrix
+
+
+@dataclass
+class PairProbe:
+    """Forward motion [m] (LiDAR x; mean over the probed pairs) and the mean translation norm of
+    identical pairs."""
+
+    pairs: int
+    true_forward: float  # ground truth of the normal pairs
+    forward: float  # predicted, normal pairs
+    reversed_forward: float  # predicted, the same pairs played backwards (truth: about -true_forward)
+    identical_translation: float  # predicted |t| for a frame paired with itself (truth: 0)
+    forward_corr: float  # correlation of the predicted and true forward motion, normal pairs
+
+    def as_dict(self) -> dict[str, float]:
+        return asdict(self)
+
+    @property
+    def registers(self) -> bool:
+        """A rough verdict: reversed pairs move backwards and identical pairs stay put (both within
+        half the true forward motion)."""
+        half = 0.5 * abs(self.true_forward)
+        return self.reversed_forward < -half and self.identical_translation < half
+
+
+def _single_pair_translations(module: Any, batch: dict, order: list[tuple[int, int]]) -> np.ndarray:
+    """Predicted translations (len(order), B, 3) of the pairs (previous, current) of ``order``."""
+    net = module.net
+    B = batch["grids"].shape[0]
+    enc = {}
+    out = []
+    for prev, cur in order:
+        for i in (prev, cur):
+            if i not in enc:
+                enc[i] = module._encode_frame(batch, i)
+        pose = net.estimate(enc[prev], enc[cur], net.init_memory(B, batch["grids"].device))
+        out.append(qt_to_matrix(pose.q_re, pose.t_re)[:, :3, 3].cpu().numpy())
+    return np.stack(out)
+
+
+@torch.no_grad()
+def probe_pairs(module: Any, clips: list[RawClip], transform: ClipTransform) -> PairProbe:
+    """Run both probes on every pair of ``clips`` (labelled, equal length) with ``module`` (a
+    :class:`~dvlo4d.lit.DVLO4DModule`) in eval mode."""
+    if not clips:
+        raise ValueError("probe_pairs needs at least one clip")
+    was_training = module.training
+    module.eval()
+    try:
+        device = next(module.parameters()).device
+        batch = collate([transform(c) for c in clips], sub_clip_len=1)
+        batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
+        F = batch["grids"].shape[1]
+        normal = _single_pair_translations(module, batch, [(i, i + 1) for i in range(F - 1)])
+        backwards = _single_pair_translations(module, batch, [(i + 1, i) for i in range(F - 1)])
+        same = _single_pair_translations(module, batch, [(i, i) for i in range(F - 1)])
+    finally:
+        module.train(was_training)
+    truth = batch["rel_poses"][..., 0, 3].transpose(0, 1).cpu().numpy()  # (F-1, B)
+    fwd = normal[..., 0]
+    corr = float(np.corrcoef(fwd.ravel(), truth.ravel())[0, 1]) if fwd.std() > 0 and truth.std() > 0 else float("nan")
+    return PairProbe(
+        pairs=int(truth.size),
+        true_forward=float(truth.mean()),
+        forward=float(fwd.mean()),
+        reversed_forward=float(backwards[..., 0].mean()),
+        identical_translation=float(np.linalg.norm(same, axis=-1).mean()),
+        forward_corr=corr,
+    )
