@@ -22,7 +22,6 @@ import torch
 
 from dvlo4d.data.shards import RawClip
 from dvlo4d.data.transforms import ClipTransform, collate
-from dvlo4d.geometry import qt_to_matrix
 
 
 @dataclass
@@ -48,18 +47,15 @@ class PairProbe:
         return self.reversed_forward < -half and self.identical_translation < half
 
 
-def _single_pair_translations(module: Any, batch: dict, order: list[tuple[int, int]]) -> np.ndarray:
-    """Predicted translations (len(order), B, 3) of the pairs (previous, current) of ``order``."""
+def _single_pair_translations(module: Any, frames: list[Any], order: list[tuple[int, int]], batch_size: int,
+                              device: torch.device) -> np.ndarray:
+    """Predicted translations (len(order), B, 3) of the pairs (previous, current) of ``order``,
+    from the encodings ``frames`` of every frame, each pair with empty memory banks."""
     net = module.net
-    B = batch["grids"].shape[0]
-    enc = {}
     out = []
     for prev, cur in order:
-        for i in (prev, cur):
-            if i not in enc:
-                enc[i] = module._encode_frame(batch, i)
-        pose = net.estimate(enc[prev], enc[cur], net.init_memory(B, batch["grids"].device))
-        out.append(qt_to_matrix(pose.q_re, pose.t_re)[:, :3, 3].cpu().numpy())
+        memory = net.init_memory(batch_size, device)
+        out.append(net.estimate(frames[prev], frames[cur], memory).t_re.cpu().numpy())
     return np.stack(out)
 
 
@@ -75,10 +71,12 @@ def probe_pairs(module: Any, clips: list[RawClip], transform: ClipTransform) -> 
         device = next(module.parameters()).device
         batch = collate([transform(c) for c in clips], sub_clip_len=1)
         batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
-        F = batch["grids"].shape[1]
-        normal = _single_pair_translations(module, batch, [(i, i + 1) for i in range(F - 1)])
-        backwards = _single_pair_translations(module, batch, [(i + 1, i) for i in range(F - 1)])
-        same = _single_pair_translations(module, batch, [(i, i) for i in range(F - 1)])
+        frames = [module._encode_frame(batch, i) for i in range(batch["grids"].shape[1])]  # each once
+        pairs = range(len(frames) - 1)
+        B = len(clips)
+        normal = _single_pair_translations(module, frames, [(i, i + 1) for i in pairs], B, device)
+        backwards = _single_pair_translations(module, frames, [(i + 1, i) for i in pairs], B, device)
+        same = _single_pair_translations(module, frames, [(i, i) for i in pairs], B, device)
     finally:
         module.train(was_training)
     truth = batch["rel_poses"][..., 0, 3].transpose(0, 1).cpu().numpy()  # (F-1, B)
