@@ -17,3 +17,11 @@ def test_console_script_installed():
     assert exe.is_file(), "the dvlo4d console script is not installed beside the interpreter"
     out = subprocess.run([exe, "--version"], capture_output=True, text=True, check=True)
     assert out.stdout.startswith("dvlo4d ")
+
+
+def test_building_the_parser_imports_neither_torch_nor_lightning():
+    """``dvlo4d --help`` (and every parse error) stays fast: heavy imports wait for a handler."""
+    code = ("import sys; from dvlo4d.cli import build_parser; build_parser(); "
+            "print(sorted(m for m in ('torch', 'lightning', 'webdataset') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"

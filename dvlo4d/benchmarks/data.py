@@ -12,11 +12,14 @@ import argparse
 import tempfile
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from dvlo4d.data import kitti
-from dvlo4d.data.shards import ClipPlan, RawClip, ShardSet, WriteConfig, read_kitti_clip, write_shards
+
+if TYPE_CHECKING:  # the shard module imports torch: not at ``dvlo4d --help`` time
+    from dvlo4d.data.shards import ClipPlan, RawClip
 
 NAME = "data"
 HELP = "train-loader throughput (clips/s, frames/s) from shards and from the KITTI folder"
@@ -43,6 +46,8 @@ class KittiClipReader:
         self._open: dict[str, kitti.KittiSequence] = {}
 
     def __call__(self, plan: ClipPlan) -> RawClip:
+        from dvlo4d.data.shards import read_kitti_clip
+
         if plan.sequence not in self._open:
             self._open[plan.sequence] = kitti.open_sequence(self.root, plan.sequence)
         return read_kitti_clip(self._open[plan.sequence], plan.first_frame, plan.num_frames, plan.key)
@@ -84,6 +89,7 @@ def _measure(dataset, workers: int, prefetch: int) -> dict:
 def run(args: argparse.Namespace) -> dict:
     from dvlo4d.config import load_config
     from dvlo4d.data.datamodule import TrainClipDataset
+    from dvlo4d.data.shards import ClipPlan, ShardSet, WriteConfig, write_shards
     from dvlo4d.data.transforms import ClipTransform
 
     data = load_config(args.config, [f"data.{kv}" for kv in args.set]).data
