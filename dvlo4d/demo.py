@@ -174,6 +174,10 @@ def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0,
           f"|t| = {probe.identical_translation:.2f} m (truth 0)"
           + ("" if probe.registers else ": the network guesses motion from single frames rather than "
              "measuring it (see dvlo4d/probe.py)"))
+    print(f"yaw of the same pairs: spread {probe.yaw_std:.2f} deg/frame (truth {probe.true_yaw_std:.2f}), "
+          f"correlation with the truth {probe.yaw_corr:.2f}, reversed {probe.reversed_yaw_corr:.2f}; "
+          f"a frame paired with itself turns {probe.identical_yaw:.2f} deg (truth 0)"
+          + ("" if probe.registers_yaw else ": rotation is not measured from the pair"))
     print(f"\nplots and tables: {plan.eval_dir}   checkpoints: {root / 'checkpoints'}   "
           f"TensorBoard: tensorboard --logdir {root}")
     print("next, on real KITTI: dvlo4d shards --kitti-root /data/kitti --sequences 00-06 --out shards/kitti_train; "

@@ -21,7 +21,8 @@ def test_short_demo_writes_consistent_outputs(tmp_path, capsys):
     assert on_disk["passed"] == summary["passed"] and on_disk["target_ratio"] == 0.2
     probe = on_disk["pair_probe"]  # held-out pairs alone, reversed and identical (dvlo4d/probe.py)
     assert probe["pairs"] == 3 * (plan.probe_frames - 1) and "pair probes" in out
-    assert set(probe) >= {"forward", "reversed_forward", "identical_translation", "true_forward"}
+    assert set(probe) >= {"forward", "reversed_forward", "identical_translation", "true_forward", "yaw_corr"}
+    assert "yaw of the same pairs" in out
     metrics = json.loads((plan.eval_dir / "metrics.json").read_text())
     assert set(summary["sequences"]) == {"20"}
     assert (plan.eval_dir / "poses" / "20.txt").read_text().count("\n") == 25

@@ -19,32 +19,39 @@ REPO = Path(__file__).resolve().parent.parent
 
 
 class _Net:
-    def __init__(self, guess: float | None):
-        self.guess = guess
+    def __init__(self, guess: float | None, order_blind_yaw: bool):
+        self.guess, self.order_blind_yaw = guess, order_blind_yaw
 
     def init_memory(self, batch_size, device=None):
         return None
 
     def estimate(self, prev, cur, memory):
         B = prev.shape[0]
-        dx = torch.full((B,), self.guess) if self.guess is not None else cur - prev
+        dx, dyaw = (torch.full((B,), self.guess), torch.zeros(B)) if self.guess is not None else (cur - prev).unbind(-1)
+        if self.order_blind_yaw:  # the turn of the road the two frames show, whichever comes first
+            dyaw = torch.where(cur[:, 0] == prev[:, 0], 1.0, (cur - prev)[:, 1].abs())
         t = torch.stack([dx, torch.zeros(B), torch.zeros(B)], -1)
-        return SimpleNamespace(q_re=torch.tensor([[1.0, 0.0, 0.0, 0.0]]).expand(B, 4), t_re=t)
+        half = torch.deg2rad(dyaw) / 2
+        q = torch.stack([half.cos(), torch.zeros(B), torch.zeros(B), half.sin()], -1)  # about z
+        return SimpleNamespace(q_re=q, t_re=t)
 
 
 class _Module(torch.nn.Module):
-    """Encodes frame i as its true position along LiDAR x; estimates by differencing (an ideal
-    registration) or returns a fixed forward motion whatever the frames (a pure guess)."""
+    """Encodes frame i as its true position along LiDAR x and its heading; estimates by
+    differencing (an ideal registration) or returns a fixed forward motion and no turn whatever
+    the frames (a pure guess); ``order_blind_yaw``: the yaw of the unordered pair (the fixture
+    turns left only), as a network that reads the bend of the road off the scene."""
 
-    def __init__(self, guess: float | None = None):
+    def __init__(self, guess: float | None = None, order_blind_yaw: bool = False):
         super().__init__()
         self.weight = torch.nn.Parameter(torch.zeros(1))
-        self.net = _Net(guess)
+        self.net = _Net(guess, order_blind_yaw)
 
     def _encode_frame(self, batch, i):
         # p_prev = R p_cur + t: frame i+1 sits at t_i in frame i (straight, near-zero rotation)
-        steps = batch["rel_poses"][:, :, 0, 3].double()
-        return torch.cat([torch.zeros(steps.shape[0], 1, dtype=steps.dtype), steps.cumsum(1)], 1)[:, i].float()
+        rel = batch["rel_poses"].double()
+        steps = torch.stack([rel[..., 0, 3], torch.rad2deg(torch.atan2(rel[..., 1, 0], rel[..., 0, 0]))], -1)
+        return torch.cat([torch.zeros_like(steps[:, :1]), steps.cumsum(1)], 1)[:, i].float()  # (B, 2)
 
 
 @pytest.fixture(scope="module")
@@ -61,6 +68,7 @@ def _transform():
 
 def test_an_ideal_registration_flips_reversed_pairs_and_keeps_identical_ones_still(clips):
     truth = np.concatenate([c.rel_poses[:, 0, 3] for c in clips])
+    yaw = np.degrees(np.concatenate([np.arctan2(c.rel_poses[:, 1, 0], c.rel_poses[:, 0, 0]) for c in clips]))
     p = probe_pairs(_Module(), clips, _transform())
     assert p.pairs == 10
     assert p.true_forward == pytest.approx(truth.mean(), abs=1e-6)
@@ -68,7 +76,11 @@ def test_an_ideal_registration_flips_reversed_pairs_and_keeps_identical_ones_sti
     assert p.reversed_forward == pytest.approx(-p.true_forward, abs=1e-5)
     assert p.identical_translation == pytest.approx(0.0, abs=1e-6)
     assert p.forward_corr == pytest.approx(1.0, abs=1e-6) or truth.std() == 0
-    assert p.registers
+    assert yaw.std() > 0.1  # the fixture turns ~1.1 +- 0.3 deg per frame
+    assert p.true_yaw_std == pytest.approx(yaw.std(), rel=1e-4)
+    assert p.yaw_std == pytest.approx(yaw.std(), rel=1e-3) and p.yaw_corr == pytest.approx(1.0, abs=1e-4)
+    assert p.reversed_yaw_corr == pytest.approx(1.0, abs=1e-4) and p.identical_yaw == pytest.approx(0.0, abs=1e-5)
+    assert p.registers and p.registers_yaw
 
 
 def test_a_guess_from_single_frames_is_flagged(clips):
@@ -76,8 +88,20 @@ def test_a_guess_from_single_frames_is_flagged(clips):
     assert p.forward == p.reversed_forward == pytest.approx(0.6)
     assert p.identical_translation == pytest.approx(0.6)
     assert not p.registers
+    assert p.yaw_std == 0.0 and np.isnan(p.yaw_corr)  # a constant yaw has no correlation with the truth
+    assert not p.registers_yaw
     assert set(p.as_dict()) == {"pairs", "true_forward", "forward", "reversed_forward", "identical_translation",
-                                "forward_corr"}
+                                "forward_corr", "true_yaw_std", "yaw_std", "yaw_corr", "reversed_yaw_corr",
+                                "identical_yaw"}
+
+
+def test_a_yaw_read_off_the_scene_keeps_its_sign_when_the_pair_is_reversed(clips):
+    p = probe_pairs(_Module(order_blind_yaw=True), clips, _transform())
+    assert p.registers  # the translation is registered ...
+    assert p.yaw_corr == pytest.approx(1.0, abs=1e-4)  # ... and the yaw of normal pairs looks right,
+    assert p.reversed_yaw_corr == pytest.approx(-1.0, abs=1e-4)  # but reversed pairs turn the same way
+    assert p.identical_yaw == pytest.approx(1.0, abs=1e-5)
+    assert not p.registers_yaw
 
 
 def test_the_tiny_network_is_probed_in_eval_mode_and_left_as_it_was(clips):
@@ -90,6 +114,6 @@ def test_the_tiny_network_is_probed_in_eval_mode_and_left_as_it_was(clips):
     module = DVLO4DModule(to_dict(cfg)).train()
     p = probe_pairs(module, clips, ClipTransform.from_config(cfg.data, seed=0))
     assert module.training and p.pairs == 10
-    assert all(np.isfinite(v) for v in (p.forward, p.reversed_forward, p.identical_translation))
+    assert all(np.isfinite(v) for v in (p.forward, p.reversed_forward, p.identical_translation, p.yaw_std))
     with pytest.raises(ValueError, match="at least one clip"):
         probe_pairs(module, [], _transform())
