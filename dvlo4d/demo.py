@@ -114,6 +114,13 @@ def run_probes(plan: DemoPlan, ckpt: Path):
     return probe_pairs(module, clips, eval_transform(module, "10hz", None))
 
 
+def decay_interval(minutes: float) -> int:
+    """Epochs between lr decays for a ``minutes`` budget: the demo's anneal (x0.8 per step,
+    ``demo.yaml``) spread over the budget, tuned on 2 cores (~1 epoch per minute of the demo
+    world) where 20 minutes anneal well with a decay every epoch."""
+    return max(1, round(minutes / 20))
+
+
 def _hms(seconds: float) -> str:
     s = max(int(seconds), 30)
     return f"00:{s // 3600:02d}:{s % 3600 // 60:02d}:{s % 60:02d}"
@@ -139,6 +146,7 @@ def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0,
         f"run.root={plan.out / 'runs'}", "run.name=demo", f"run.seed={plan.seed}",
         "trainer.max_epochs=1000", "trainer.check_val_every_n_epoch=1000",
         f"trainer.enable_progress_bar={progress}",
+        f"optim.decay_every_epochs={decay_interval(plan.minutes)}",
         *(overrides or []),
     ])
     make_world(plan, progress)

@@ -5,6 +5,7 @@ import json
 
 import cv2
 import pytest
+from omegaconf import OmegaConf
 
 from dvlo4d.demo import DemoPlan, run_demo
 
@@ -32,6 +33,9 @@ def test_short_demo_writes_consistent_outputs(tmp_path, capsys):
     assert set(metrics["baselines"]) == {"Zero motion", "Mean velocity"}
     # the held-out sequence here is shorter than 100 m: no KITTI segment, t_rel is null (NaN)
     assert metrics["baselines"]["Mean velocity"]["mean_of_sequences"]["t_rel"] == on_disk["mean_velocity_t_rel_mean"]
+    # the lr anneal is spread over the budget: 30 minutes decay every 2 epochs (demo.decay_interval)
+    trained = OmegaConf.load(plan.out / "runs" / "demo" / "config.yaml")
+    assert trained.optim.decay_every_epochs == 2 and trained.data.reverse_prob == 0.5
     # a re-run reuses the world, the shards and the finished run: no training again
     ckpt = plan.out / "runs" / "demo" / "checkpoints" / "last.ckpt"
     mtime = ckpt.stat().st_mtime
@@ -47,3 +51,9 @@ def test_demo_config_trains_the_tiny_network():
     assert REPO_CONF.name == "demo.yaml" and demo.pop("head_dropout") == 0.0
     tiny.pop("head_dropout")
     assert demo == tiny  # only the schedule differs (lr, decay, warm-up, batch)
+
+
+def test_the_anneal_scales_with_the_budget():
+    from dvlo4d.demo import decay_interval
+
+    assert [decay_interval(m) for m in (5, 10, 20, 30, 60, 120)] == [1, 1, 1, 2, 3, 6]
