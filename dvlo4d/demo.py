@@ -115,7 +115,7 @@ def run_probes(plan: DemoPlan, ckpt: Path):
 
 
 def decay_interval(minutes: float) -> int:
-    """Epochs between lr decays for a ``minutes`` budget: the demo's anneal (x0.8 per step,
+    """Epochs between lr decays for a ``minutes`` budget: the demo's anneal (x0.8 per decay,
     ``demo.yaml``) spread over the budget, tuned on 2 cores (~1 epoch per minute of the demo
     world) where 20 minutes anneal well with a decay every epoch."""
     return max(1, round(minutes / 20))

@@ -30,8 +30,8 @@ from dvlo4d.geometry import quat_to_matrix
 
 @dataclass
 class PairProbe:
-    """Forward motion [m] (LiDAR x; mean over the probed pairs) and the mean translation norm of
-    identical pairs."""
+    """Forward motion [m] (LiDAR x; mean over the probed pairs), the mean translation norm of
+    identical pairs, and the yaw [deg] of normal, reversed and identical pairs against the truth."""
 
     pairs: int
     true_forward: float  # ground truth of the normal pairs

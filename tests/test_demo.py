@@ -50,7 +50,7 @@ def test_demo_config_trains_the_tiny_network():
     demo, tiny = (to_dict(load_config(p))["model"] for p in (REPO_CONF, REPO_CONF.parent / "tiny.yaml"))
     assert REPO_CONF.name == "demo.yaml" and demo.pop("head_dropout") == 0.0
     tiny.pop("head_dropout")
-    assert demo == tiny  # only the schedule differs (lr, decay, warm-up, batch)
+    assert demo == tiny  # the network is tiny's: only schedule, data order and batch differ
 
 
 def test_the_anneal_scales_with_the_budget():
