@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED = REPO.parent / "shared"
-KITTI_METRIC_FIXTURE = SHARED / "fixtures" / "kitti_odom_metric"
+# Real KITTI ground truth 09/10 and example estimates, carried in the repo (source and licence:
+# tests/fixtures/kitti_odom_metric/SOURCE.txt).
+KITTI_METRIC_FIXTURE = REPO / "tests" / "fixtures" / "kitti_odom_metric"
 
 # velodyne->cam0 "Tr" of KITTI odometry sequences 04-10 (data_odometry_calib.zip)
 KITTI_TR_04_10 = np.array(
@@ -24,7 +25,7 @@ KITTI_TR_04_10 = np.array(
 @pytest.fixture(scope="session")
 def kitti_fixture() -> Path:
     if not KITTI_METRIC_FIXTURE.is_dir():
-        pytest.fail(f"KITTI metric fixture missing at {KITTI_METRIC_FIXTURE} (../shared beside the repo)")
+        pytest.fail(f"KITTI metric fixture missing at {KITTI_METRIC_FIXTURE} (tests/fixtures/kitti_odom_metric in the repo)")
     return KITTI_METRIC_FIXTURE
 
 
