@@ -121,23 +121,15 @@ def decay_interval(minutes: float) -> int:
     return max(1, round(minutes / 20))
 
 
-def _hms(seconds: float) -> str:
-    s = max(int(seconds), 30)
-    return f"00:{s // 3600:02d}:{s % 3600 // 60:02d}:{s % 60:02d}"
-
-
-def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0, retrain: bool = False,
-             overrides: list[str] | None = None, plan: DemoPlan | None = None, progress: bool = True) -> dict:
-    """Run the demo; returns (and writes to ``out/demo_summary.json``) the headline figures."""
+def demo_config(plan: DemoPlan, progress: bool = True, overrides: list[str] | None = None,
+                config: str | Path = REPO_CONF):
+    """The demo's training config (``config``, by default ``conf/experiment/demo.yaml``) on the
+    plan's world: its shards and sequences, run folder, seed and the budget's lr anneal
+    (:func:`decay_interval`), then the user's ``overrides``. Validation is off: the demo and
+    ``dvlo4d bench learning`` evaluate the held-out sequences themselves."""
     from dvlo4d.config import load_config
-    from dvlo4d.evaluate import evaluate
-    from dvlo4d.report import format_table
-    from dvlo4d.train import fit, run_dir
 
-    start = time.monotonic()
-    plan = plan or DemoPlan(Path(out), minutes=minutes, seed=seed)
-    plan.out.mkdir(parents=True, exist_ok=True)
-    cfg = load_config(REPO_CONF, [
+    return load_config(config, [
         f"data.train_shards={plan.train_shards}", f"data.val_shards={plan.heldout_shards}",
         f"data.test_shards={plan.heldout_shards}",
         f"data.train_sequences=[{','.join(plan.train_sequences)}]",
@@ -149,6 +141,24 @@ def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0,
         f"optim.decay_every_epochs={decay_interval(plan.minutes)}",
         *(overrides or []),
     ])
+
+
+def _hms(seconds: float) -> str:
+    s = max(int(seconds), 30)
+    return f"00:{s // 3600:02d}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+
+def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0, retrain: bool = False,
+             overrides: list[str] | None = None, plan: DemoPlan | None = None, progress: bool = True) -> dict:
+    """Run the demo; returns (and writes to ``out/demo_summary.json``) the headline figures."""
+    from dvlo4d.evaluate import evaluate
+    from dvlo4d.report import format_table
+    from dvlo4d.train import fit, run_dir
+
+    start = time.monotonic()
+    plan = plan or DemoPlan(Path(out), minutes=minutes, seed=seed)
+    plan.out.mkdir(parents=True, exist_ok=True)
+    cfg = demo_config(plan, progress, overrides)
     make_world(plan, progress)
     make_shards(plan, int(cfg.data.clip_len))
     if cfg.trainer.cpu_threads > 0:  # training and evaluation alike (see trainer.cpu_threads)

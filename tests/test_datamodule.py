@@ -305,3 +305,46 @@ def test_lightning_fit_resumes_mid_epoch_at_the_next_batch(data, tmp_path):
     resumed = _Recorder()
     _trainer().fit(resumed, datamodule=ClipDataModule(cfg, seed=3), ckpt_path=tmp_path / "mid.ckpt", weights_only=False)
     assert resumed.seen == straight.seen[n + 5:]
+
+
+def _batches(dm: ClipDataModule, epoch: int) -> list[dict]:
+    dm.set_epoch(epoch)
+    return list(dm.train_dataloader())
+
+
+def test_clip_cache_serves_exactly_what_the_shards_give(data):
+    """data.cache_mb: the same batches, bit for bit (reversed clips included), as reading and
+    transforming every clip; the second epoch reads no shard; the budget caps what is kept."""
+    plain = module(data, augment=False, reverse_prob=0.5)
+    cached = module(data, augment=False, reverse_prob=0.5, cache_mb=64)
+    reads = []
+    read = cached.train_shards.read_clip
+    cached.train_shards.read_clip = lambda entry: reads.append(entry.key) or read(entry)
+    reversed_seen = 0
+    for epoch in (0, 1, 2):
+        n_reads = len(reads)
+        got, want = _batches(cached, epoch), _batches(plain, epoch)
+        assert len(got) == len(want) > 0
+        for g, w in zip(got, want):
+            assert g["keys"] == w["keys"]
+            for k in ("grids", "images", "lidar_to_image", "image_size", "rel_poses", "frame_index"):
+                assert torch.equal(g[k], w[k]), (epoch, k)
+            reversed_seen += int((g["frame_index"][:, 0] > g["frame_index"][:, -1]).sum())
+        if epoch > 0:
+            assert len(reads) == n_reads  # served from memory
+    assert reversed_seen > 0
+    cache = cached._cache
+    assert cache.hits > 0 and len(cache) == len(set(reads))
+
+    small = module(data, augment=False, cache_mb=0.05)  # room for no clip of ~60 KB
+    _batches(small, 0)
+    assert len(small._cache) == 0 and small._cache.bytes == 0
+
+
+@pytest.mark.parametrize("over, message", [({"augment": True}, "augment=false"),
+                                           ({"augment": False, "num_workers": 1}, "num_workers=0"),
+                                           ({"augment": False, "lidar_noise_sigma": 0.02}, "lidar_noise_sigma=0")])
+def test_clip_cache_refuses_settings_it_would_get_wrong(data, over, message):
+    dm = module(data, cache_mb=64, **over)
+    with pytest.raises(ConfigError, match=message):
+        dm.train_dataloader()

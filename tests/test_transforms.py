@@ -56,6 +56,43 @@ def test_augmented_targets_keep_geometry_consistent(clip):
         assert np.abs(cur - raw.scans[t][:, :3]).max() > 1e-2  # the points really moved
 
 
+def test_per_clip_augmentation_keeps_the_motion_history_smooth(clip):
+    """aug_per="clip": one A for every frame, targets exactly A T inv(A), the points still align;
+    on a constant straight the per-clip targets stay constant while per-frame ones are
+    anti-correlated noise (the Memory Pose Bank's input)."""
+    raw, _ = clip
+    T = transform(crop_radius=0.0, aug_prob=1.0, aug_per="clip")
+    A = T.augmentations(raw.key, raw.frame_index, epoch=2)
+    assert not np.allclose(A[0], np.eye(4)) and np.allclose(A, A[0])
+    s = T(raw, epoch=2, augment=True)
+    expected = A[0] @ raw.rel_poses @ se3_inverse(A[0])
+    assert np.allclose(s["rel_poses"].double().numpy(), expected, atol=1e-5)
+    cur = T.frame_points(raw.scans[3], A[3], raw.key, 3, 2)
+    prev = T.frame_points(raw.scans[2], A[2], raw.key, 2, 2)
+    assert np.abs(X.apply_transform(expected[2], cur) - prev).max() < 1e-3
+
+    straight = np.tile(np.eye(4), (400, 1, 1))
+    straight[:, 0, 3] = 1.0  # 1 m per frame forward
+    frames = np.arange(401)
+    forward = {}
+    for per in ("frame", "clip"):
+        Tp = transform(aug_prob=1.0, aug_per=per)
+        targets = [X.augmented_targets(straight[:20], Tp.augmentations(f"c{i}", frames[:21], 0))[:, 0, 3]
+                   for i in range(20)]
+        forward[per] = np.stack(targets)  # (clips, pairs)
+    lag1 = np.corrcoef(forward["frame"][:, :-1].ravel(), forward["frame"][:, 1:].ravel())[0, 1]
+    assert forward["frame"].std() > 0.3 and lag1 < -0.4
+    assert forward["clip"].std(axis=1).max() < 1e-9  # constant within each clip
+    assert 0.9 < forward["clip"].mean() < 1.0 + 1e-9  # conjugation by A keeps |t| = 1 m
+
+
+def test_aug_per_rejects_unknown_modes():
+    from dvlo4d.data.config import DataConfig
+
+    with pytest.raises(ConfigError, match="aug_per"):
+        X.ClipTransform.from_config(DataConfig(aug_per="pair"), seed=0)
+
+
 def _grid_points(grid: torch.Tensor) -> np.ndarray:
     g = grid.permute(1, 2, 0).reshape(-1, 3).numpy()
     return g[np.abs(g).sum(1) > 0].astype(np.float64)

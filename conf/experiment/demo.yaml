@@ -14,7 +14,9 @@
 #   - loss weights start nearer their equilibrium (k_t -2.0, k_q -3.5; the paper: 0.0, -2.5; both
 #     stay learnable): they move by ~lr per step, far too slowly for a run of a few hundred steps;
 #   - no augmentation (few epochs: precision in the real motion range matters more than invariance);
-#   - no head dropout, batch 8 on 2 torch threads (1.4x the pairs/s of batch 4 on one thread).
+#   - no head dropout, batch 8 on 2 torch threads (1.4x the pairs/s of batch 4 on one thread);
+#   - the decoded, projected clips stay in memory (data.cache_mb; ~270 MB for the demo world), read in
+#     the training process (num_workers 0): after the first epoch the loader costs next to nothing.
 extends: tiny.yaml
 model:
   head_dropout: 0.0
@@ -22,6 +24,8 @@ data:
   batch_size: 8
   augment: false
   reverse_prob: 0.5
+  cache_mb: 1024
+  num_workers: 0
 loss:
   k_t_init: -2.0
   k_q_init: -3.5

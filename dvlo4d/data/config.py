@@ -34,7 +34,13 @@ class DataConfig:
     frame_step: int = 1  # 2 = the paper's 5 Hz setting (pairs t-2 -> t)
     lidar_noise_sigma: float = 0.0  # Gaussian noise [m] added to every LiDAR coordinate
     augment: bool = True  # EfficientLO-Net augmentation, drawn per frame (training only; transforms.py)
-    aug_prob: float = 0.5  # probability that a frame is augmented (dvlo4d/data/transforms.py)
+    aug_prob: float = 0.5  # probability that a frame (aug_per=frame) or a clip (aug_per=clip) is augmented
+    # frame: an own A_t per frame, targets A_{t-1} T inv(A_t) (EfficientLO-Net's per-pair draw, generalised);
+    # clip: one A per clip, targets A T inv(A): the motion history stays as smooth as at test time
+    aug_per: str = "frame"
     reverse_prob: float = 0.0  # probability that a training clip is played backwards, poses inverted (ours; 0 = the paper)
+    # decoded, projected training clips kept in memory up to this many MB (0: off); needs augment=false,
+    # lidar_noise_sigma=0 and num_workers=0 (the cache lives in the training process; data/clip_cache.py)
+    cache_mb: float = 0.0
     # corrupt shard members are skipped and counted; at most one warning per this many seconds
     corrupt_warn_interval_s: float = 30.0  # at most one corrupt-sample warning per this many seconds

@@ -43,6 +43,7 @@ import lightning as L
 import numpy as np
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
+from dvlo4d.data.clip_cache import ClipCache
 from dvlo4d.data.shards import ClipEntry, RawClip, ShardSet
 from dvlo4d.data.transforms import ClipTransform, collate
 from dvlo4d.errors import ConfigError, DataFormatError
@@ -117,9 +118,11 @@ class TrainClipDataset(IterableDataset):
 
     def __init__(self, read_clip: Callable[[Any], RawClip], clips: Sequence[Any], transform: ClipTransform,
                  batch_size: int, sub_clip_len: int, seed: int, rank: int = 0, world_size: int = 1,
-                 augment: bool = True, warn_interval_s: float = 30.0):
+                 augment: bool = True, warn_interval_s: float = 30.0, cache: ClipCache | None = None):
         super().__init__()
-        self.read_clip, self.clips, self.transform = read_clip, list(clips), transform
+        if cache is not None and augment:
+            raise ConfigError("data.cache_mb needs data.augment=false: augmented clips differ every epoch")
+        self.read_clip, self.clips, self.transform, self.cache = read_clip, list(clips), transform, cache
         self.batch_size, self.sub_clip_len, self.seed = int(batch_size), int(sub_clip_len), int(seed)
         self.rank, self.world_size, self.augment = int(rank), int(world_size), bool(augment)
         self.epoch, self.start_batch = 0, 0
@@ -158,6 +161,8 @@ class TrainClipDataset(IterableDataset):
     def _sample(self, i: int) -> dict | None:
         entry = self.clips[i]
         try:
+            if self.cache is not None:
+                return self.cache(entry, self.epoch)
             return self.transform(self.read_clip(entry), self.epoch, self.augment, entry.key, reverse=True)
         except DataFormatError as exc:
             self._warn(f"skipping corrupt clip {entry.key}: {exc}")
@@ -293,6 +298,7 @@ class ClipDataModule(L.LightningDataModule):
         self._epoch = 0
         self._resume: dict | None = None
         self._train_loader: ClipLoader | None = None
+        self._cache: ClipCache | None = None
 
     # -- set-up
 
@@ -342,7 +348,18 @@ class ClipDataModule(L.LightningDataModule):
         clips: list[ClipEntry] = self.train_shards.clips_of(sequence_ids(self.cfg.train_sequences))
         return TrainClipDataset(self.train_shards.read_clip, clips, self.transform, self.cfg.batch_size,
                                 self.cfg.sub_clip_len, self.seed, self.rank, self.world_size,
-                                bool(self.cfg.augment), float(self.cfg.corrupt_warn_interval_s))
+                                bool(self.cfg.augment), float(self.cfg.corrupt_warn_interval_s), self._clip_cache())
+
+    def _clip_cache(self) -> ClipCache | None:
+        """One in-memory clip cache per datamodule (kept across epochs), or None (``data.cache_mb``)."""
+        if float(self.cfg.cache_mb) <= 0:
+            return None
+        if int(self.cfg.num_workers) != 0:
+            raise ConfigError(f"data.cache_mb={self.cfg.cache_mb} needs data.num_workers=0: the cache lives in the "
+                              f"training process (loader workers restart every epoch and would lose it)")
+        if self._cache is None:
+            self._cache = ClipCache(self.train_shards.read_clip, self.transform, float(self.cfg.cache_mb))
+        return self._cache
 
     def train_dataloader(self) -> ClipLoader:
         loader = ClipLoader(self.train_dataset(), int(self.cfg.num_workers), int(self.cfg.prefetch_factor),

@@ -17,6 +17,13 @@ target of pair (t-1, t) becomes ``A_{t-1} @ T_rel @ inv(A_t)`` and the frame's p
 the camera ``P2 @ Tr @ inv(A_t)``. For a single pair with one side the identity this is exactly
 the reference's ``A T`` / ``T inv(A)``.
 
+That per-frame draw makes the pair targets of a clip anti-correlated noise (on a constant 1 m per
+frame straight, the targets' forward component has std 0.44 m and lag-1 correlation -0.62),
+while at test time the motion history is smooth: the Memory Pose Bank is trained on a history it
+never meets. ``aug_per="clip"`` (ours) draws ONE ``A`` per clip (identity with probability
+``1 - aug_prob``), every frame's points become ``A p`` and every target ``A @ T_rel @ inv(A)``:
+the clip is seen from a slightly displaced and tilted sensor, its history as smooth as recorded.
+
 Time reversal (``data.reverse_prob``, ours; 0 = the paper): a training clip is played backwards
 with this probability, its pair poses inverted. A network that estimates motion from what one
 frame looks like (a street -> its usual speed) instead of from the pair cannot fit a clip and its
@@ -44,7 +51,8 @@ from dvlo4d.projection import project_to_grid
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
-_AUG, _NOISE, _REVERSE = 0, 1, 2  # purposes of the generators
+_AUG, _NOISE, _REVERSE, _AUG_CLIP = 0, 1, 2, 3  # purposes of the generators
+AUG_PER = ("frame", "clip")
 
 
 def stream_id(name: str) -> int:
@@ -193,6 +201,7 @@ class ClipTransform:
     seed: int = 0
     image_scale: float = 1.0
     reverse_prob: float = 0.0
+    aug_per: str = "frame"
 
     @classmethod
     def from_config(cls, cfg, seed: int) -> "ClipTransform":
@@ -203,14 +212,22 @@ class ClipTransform:
             raise ConfigError(f"data.image_scale must be > 0, got {cfg.image_scale}")
         if not 0.0 <= float(cfg.reverse_prob) <= 1.0:
             raise ConfigError(f"data.reverse_prob must be in [0, 1], got {cfg.reverse_prob}")
+        if cfg.aug_per not in AUG_PER:
+            raise ConfigError(f"data.aug_per must be one of {AUG_PER}, got {cfg.aug_per!r}")
         return cls(int(cfg.grid_h), int(cfg.grid_w), float(cfg.fov_up_deg), float(cfg.fov_down_deg),
                    float(cfg.crop_radius), int(cfg.image_h), int(cfg.image_w), int(cfg.frame_step),
                    float(cfg.lidar_noise_sigma), float(cfg.aug_prob), int(seed), float(cfg.image_scale),
-                   float(cfg.reverse_prob))
+                   float(cfg.reverse_prob), str(cfg.aug_per))
 
     def augmentations(self, stream: str, frames: np.ndarray, epoch: int) -> np.ndarray:
-        """(F, 4, 4) per-frame augmentations (identity with probability 1 - aug_prob)."""
+        """(F, 4, 4) augmentations of the frames: one draw per frame, or with ``aug_per="clip"``
+        one draw for the whole clip (identity with probability 1 - aug_prob)."""
         out = np.tile(np.eye(4), (len(frames), 1, 1))
+        if self.aug_per == "clip":
+            rng = frame_rng(self.seed, epoch, stream, 0, _AUG_CLIP)
+            if rng.random() < self.aug_prob:
+                out[:] = efficientlo_augmentation(rng)
+            return out
         for t, f in enumerate(frames):
             rng = frame_rng(self.seed, epoch, stream, int(f), _AUG)
             if rng.random() < self.aug_prob:
