@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import time
 from dataclasses import dataclass
@@ -158,10 +159,12 @@ def _lightning_callback():
             self._record(trainer, pl_module)
 
         def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
-            self._pairs += int(np.prod(batch["rel_poses"].shape[:2]))
-            while len(self.points) <= len(self.marks) and self.training_s() >= self.marks[len(self.points) - 1]:
+            # pairs of every rank; under DDP rank 0's clock decides for all (no rank stops alone)
+            self._pairs += int(np.prod(batch["rel_poses"].shape[:2])) * trainer.world_size
+            due = len(self.points) <= len(self.marks) and self.training_s() >= self.marks[len(self.points) - 1]
+            if trainer.strategy.broadcast(due, src=0):
                 self._record(trainer, pl_module)
-            if self.training_s() >= self.budget_s:
+            if trainer.strategy.broadcast(self.training_s() >= self.budget_s, src=0):
                 trainer.should_stop = True
 
         def on_train_end(self, trainer, pl_module) -> None:
@@ -169,6 +172,10 @@ def _lightning_callback():
                 self._record(trainer, pl_module)
 
         def _record(self, trainer, pl_module) -> None:
+            """Score on rank 0 (every rank holds the same weights); the others wait at the next step."""
+            if trainer.global_rank != 0:
+                self.points.append({})
+                return
             train_s = self.training_s()
             tic = time.perf_counter()
             figures = self.score(pl_module)
@@ -256,10 +263,13 @@ def run(args: argparse.Namespace) -> dict:
     make_shards(plan, int(cfg.data.clip_len))
     held = heldout_set(plan, args.heldout, progress)
     cfg = OmegaConf.merge(cfg, {"trainer": {"max_time": None}})
-    shutil.rmtree(out / "runs", ignore_errors=True)  # every curve trains from scratch
+    if "LOCAL_RANK" not in os.environ:  # not in a DDP child, which re-runs this command into rank 0's run
+        shutil.rmtree(out / "runs", ignore_errors=True)  # every curve trains from scratch
     curve = _lightning_callback()(args.minutes * 60, args.points, make_scorer(held))
     t0 = time.perf_counter()
-    fit(cfg, extra_callbacks=[curve])
+    trainer, _ = fit(cfg, extra_callbacks=[curve])
+    if trainer.global_rank != 0:  # a DDP child re-ran this command: rank 0 reports
+        return {}
     result = {
         "benchmark": NAME, "label": args.label or out.name, "config": str(config), "overrides": list(args.overrides),
         "seed": args.seed, "minutes": args.minutes, "heldout": held.name, "sequences": held.sequences,

@@ -11,7 +11,8 @@ from dvlo4d import benchmarks
 
 def _run(args: argparse.Namespace) -> int:
     result = args.bench_run(args)
-    print(json.dumps(result, indent=2, sort_keys=False))
+    if result:  # a DDP child of a benchmark returns nothing: rank 0 reports
+        print(json.dumps(result, indent=2, sort_keys=False))
     return 0
 
 
