@@ -9,7 +9,7 @@ t_rel per sequence and mean, its ratio to the mean-velocity baseline, and the pa
 
 Two held-out sets, so that recipes are never tuned on the figure that is reported:
 
-* ``--heldout validation`` (default): sequences 30 and 31 of a world of its own seed (the demo
+* ``--heldout validation`` (default): sequences 32 and 33 (the styles of 20 and 21) of a world of its own seed (the demo
   world's seed + 2000), for decisions;
 * ``--heldout demo``: the demo's held-out sequences 20 and 21 (seed + 1000), the reported figure.
 
@@ -33,7 +33,7 @@ import numpy as np
 NAME = "learning"
 HELP = "learning curve of the demo recipe: held-out t_rel ratio and probes vs training minutes and steps"
 
-VALIDATION_SEQUENCES = ["30", "31"]
+VALIDATION_SEQUENCES = ["32", "33"]  # boulevard and urban, the styles of the held-out 20 and 21
 VALIDATION_SEED_OFFSET = 2000  # the demo's held-out world uses +1000, its training world +0
 
 
@@ -78,7 +78,8 @@ def heldout_set(plan: Any, which: str, progress: bool) -> HeldOut:
     if which == "demo":
         shards, sequences = plan.heldout_shards, list(plan.heldout_sequences)
     else:
-        shards, sequences = plan.out / "shards" / "validation", list(VALIDATION_SEQUENCES)
+        sequences = list(VALIDATION_SEQUENCES)
+        shards = plan.out / "shards" / f"validation_{'_'.join(sequences)}"
         todo = [s for s in sequences if not _have_sequence(plan.kitti_root, s, plan.heldout_frames)]
         if todo:
             seed = plan.seed + VALIDATION_SEED_OFFSET
@@ -216,8 +217,12 @@ def plot_curves(curves: dict[str, dict], path: Path) -> Path:
             axes[0][c].plot(x, [p["ratio"] for p in pts], "o-", color=color, label=label)
             axes[1][c].plot(x, [p["probe"]["forward_corr"] for p in pts], "o-", color=color, label=f"{label}: forward")
             axes[1][c].plot(x, [p["probe"]["yaw_corr"] for p in pts], "s--", color=color, label=f"{label}: yaw")
+    zero = {round(c["zero_motion_t_rel"] / c["mean_velocity_t_rel"], 3) for c in curves.values()
+            if c.get("zero_motion_t_rel") and c.get("mean_velocity_t_rel")}
     for c, xlabel in enumerate(("training minutes", "optimizer steps")):
-        axes[0][c].axhline(1.0, color="grey", lw=0.8)
+        axes[0][c].axhline(1.0, color="grey", lw=0.8, label="mean velocity")
+        for z in sorted(zero):
+            axes[0][c].axhline(z, color="grey", lw=0.8, ls="--", label=f"zero motion ({z:.2f})")
         axes[0][c].axhline(0.2, color="green", lw=0.8, ls=":", label="target 0.2")
         axes[0][c].set_ylabel("held-out t_rel / mean velocity")
         axes[1][c].axhline(0.0, color="grey", lw=0.8)
