@@ -43,6 +43,7 @@ import lightning as L
 import numpy as np
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
+from dvlo4d.data.remote import RemoteShardSet, open_shard_set
 from dvlo4d.data.shards import ClipEntry, RawClip, ShardSet
 from dvlo4d.data.transforms import ClipTransform, collate
 from dvlo4d.errors import ConfigError, DataFormatError
@@ -302,13 +303,13 @@ class ClipDataModule(L.LightningDataModule):
         self.world_size = self._world_arg if self._world_arg is not None else (trainer.world_size if trainer else 1)
         self.transform = ClipTransform.from_config(self.cfg, self.seed)
         if stage in (None, "fit"):
-            self.train_shards = ShardSet(self.cfg.train_shards)
+            self.train_shards = open_shard_set(self.cfg.train_shards, self.cfg)
             self._check_train_shards(self.train_shards)
             self._check_cameras(self.train_shards)
         for split, want in (("val", stage in (None, "fit", "validate")), ("test", stage in (None, "test"))):
             sequences = sequence_ids(getattr(self.cfg, f"{split}_sequences"))
             if want and sequences:
-                shards = ShardSet(getattr(self.cfg, f"{split}_shards"))
+                shards = open_shard_set(getattr(self.cfg, f"{split}_shards"), self.cfg)
                 if shards.kind != "sequences":
                     raise DataFormatError(shards.root, f"{split} needs a 'sequences' shard set (dvlo4d shards "
                                                        f"--kind sequences), this one holds '{shards.kind}'")
@@ -340,6 +341,11 @@ class ClipDataModule(L.LightningDataModule):
         if self.train_shards is None:
             raise RuntimeError("call setup('fit') first")
         clips: list[ClipEntry] = self.train_shards.clips_of(sequence_ids(self.cfg.train_sequences))
+        if isinstance(self.train_shards, RemoteShardSet):  # shard-level streaming (streaming.py)
+            from dvlo4d.data.streaming import streaming_dataset  # (it imports this module)
+
+            return streaming_dataset(self.train_shards, clips, self.transform, self.cfg, self.seed, self.rank,
+                                     self.world_size)
         return TrainClipDataset(self.train_shards.read_clip, clips, self.transform, self.cfg.batch_size,
                                 self.cfg.sub_clip_len, self.seed, self.rank, self.world_size,
                                 bool(self.cfg.augment), float(self.cfg.corrupt_warn_interval_s))

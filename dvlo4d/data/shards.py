@@ -474,8 +474,12 @@ class ShardSet:
             partial = (self.root / PARTIAL_MANIFEST).is_file()
             hint = " (writing was interrupted; re-run `dvlo4d shards`)" if partial else ""
             raise DataFormatError(path, f"manifest not found{hint}")
+        self._load(path.read_text(), path)
+
+    def _load(self, text: str, path: str | os.PathLike) -> None:
+        """Parse and validate the manifest ``text`` read from ``path`` (also used by remote sets)."""
         try:
-            self.manifest = json.loads(path.read_text())
+            self.manifest = json.loads(text)
         except json.JSONDecodeError as exc:
             raise DataFormatError(path, f"not valid JSON ({exc})") from None
         fmt, version = self.manifest.get("format"), self.manifest.get("format_version")
@@ -493,9 +497,7 @@ class ShardSet:
 
     def _check(self, path: Path) -> None:
         shards = {s["name"]: s for s in self.manifest["shards"]}
-        for name in shards:
-            if not (self.root / name).is_file():
-                raise DataFormatError(self.root / name, "shard listed in the manifest is missing")
+        self._check_shard_files(shards)
         counts: dict[str, int] = {}
         for c in self.clips:
             if c.shard not in shards:
@@ -507,6 +509,16 @@ class ShardSet:
             if counts.get(name, 0) != s["num_clips"]:
                 raise DataFormatError(path, f"shard {name}: manifest lists {counts.get(name, 0)} clips, "
                                             f"says {s['num_clips']}")
+
+    def _check_shard_files(self, shards: dict[str, dict]) -> None:
+        """Every shard the manifest lists exists (``shards``: name -> manifest record)."""
+        for name in shards:
+            if not (self.root / name).is_file():
+                raise DataFormatError(self.root / name, "shard listed in the manifest is missing")
+
+    def _read_bytes(self, shard: str, offset: int, size: int) -> bytes:
+        """``size`` bytes of shard ``shard`` from byte ``offset`` (remote sets override this)."""
+        return _read_range(self.root / shard, offset, size)
 
     @property
     def kind(self) -> str:
@@ -561,7 +573,7 @@ class ShardSet:
             raise DataFormatError(path, f"member {entry.key}.{missing[0]} is not in the manifest")
         lo = table[names[0]][0] - _BLOCK
         hi = table[names[-1]][0] + table[names[-1]][1]
-        blob = _read_range(path, lo, hi - lo)
+        blob = self._read_bytes(entry.shard, lo, hi - lo)
         data = {s: _member(blob, lo, path, entry.key, s, *table[s]) for s in names}
         where = f"{path}:{entry.key}"
         scans = [kitti.decode_velodyne(data[f"{p:03d}.bin"], f"{where}.{p:03d}.bin") for p in range(start, stop)]

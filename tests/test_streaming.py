@@ -1,0 +1,286 @@
+"""Remote shard sets streamed over a real loopback HTTP server (and a pipe: command): the same
+clips and bytes as the local loader, rank/worker splits, exact resume, dropped connections,
+set-up errors, and a tiny `dvlo4d fit` from a URL."""
+from __future__ import annotations
+
+import http.server
+import re
+import threading
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from dvlo4d.config import load_config
+from dvlo4d.data import shards as S
+from dvlo4d.data.datamodule import ClipDataModule
+from dvlo4d.data.remote import RemoteShardSet, parse_spec
+from dvlo4d.data.streaming import buffer_order, stream_plan
+from dvlo4d.errors import ConfigError, DataFormatError
+
+from .conftest import REPO, tiny_overrides
+from .test_shards import make_kitti, write
+
+B = 2
+
+
+class ShardServer:
+    """A ThreadingHTTPServer on 127.0.0.1 serving ``root`` with Range/HEAD support, a request log
+    and faults: ``cut[name] = (responses, after)`` closes the next ``responses`` responses of
+    file ``name`` (None: all) after ``after`` body bytes."""
+
+    def __init__(self, root: Path):
+        self.root, self.log, self.cut = root, [], {}
+        self.lock = threading.Lock()
+        server = self
+
+        class Handler(http.server.BaseHTTPRequestHandler):
+            def log_message(self, *args):  # quiet
+                pass
+
+            def do_HEAD(self):
+                self._serve(body=False)
+
+            def do_GET(self):
+                self._serve(body=True)
+
+            def _serve(self, body: bool):
+                path = server.root / self.path.lstrip("/")
+                if not path.is_file():
+                    self.send_error(404)
+                    return
+                data = path.read_bytes()
+                lo, hi, status = 0, len(data), 200
+                m = re.match(r"bytes=(\d+)-(\d*)", self.headers.get("Range", ""))
+                if m:
+                    lo, hi, status = int(m.group(1)), int(m.group(2) or len(data) - 1) + 1, 206
+                self.send_response(status)
+                self.send_header("Content-Length", str(hi - lo))
+                if status == 206:
+                    self.send_header("Content-Range", f"bytes {lo}-{hi - 1}/{len(data)}")
+                self.end_headers()
+                if not body:
+                    return
+                with server.lock:
+                    fault = server.cut.get(path.name)
+                    send = hi - lo
+                    if fault is not None and fault[0] != 0:
+                        send = min(send, fault[1])
+                        server.cut[path.name] = (None if fault[0] is None else fault[0] - 1, fault[1])
+                    server.log.append((path.relative_to(server.root).as_posix(), lo, lo + send))
+                self.wfile.write(data[lo:lo + send])
+                self.close_connection = True
+
+        self.httpd = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.thread = threading.Thread(target=self.httpd.serve_forever, daemon=True)
+        self.thread.start()
+
+    def url(self, path: str = "") -> str:
+        return f"http://127.0.0.1:{self.httpd.server_address[1]}/{path}"
+
+    def bytes_of(self, prefix: str) -> int:
+        return sum(hi - lo for p, lo, hi in self.log if p.startswith(prefix) and p.endswith(".tar"))
+
+    def close(self) -> None:
+        self.httpd.shutdown()
+        self.httpd.server_close()
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory) -> dict:
+    root = tmp_path_factory.mktemp("stream")
+    make_kitti(root / "kitti", {"00": 21, "01": 21, "07": 11})
+    write(root / "kitti", root / "train", ["00", "01"], clip_len=4, stride=2, shard_size=500_000)  # 18 clips, 6 shards
+    write(root / "kitti", root / "val", ["07"], clip_len=4, kind="sequences", shard_size=300_000)
+    server = ShardServer(root)
+    yield {"root": root, "server": server}
+    server.close()
+
+
+def config(world: dict, **over):
+    base = {"train_shards": world["root"] / "train", "val_shards": world["root"] / "val",
+            "test_shards": world["root"] / "val", "train_sequences": "[00,01]", "val_sequences": "[07]",
+            "test_sequences": "[07]", "clip_len": 4, "batch_size": B, "num_workers": 0, "grid_h": 16,
+            "grid_w": 128, "image_h": 32, "image_w": 96, "remote_retries": 2, "remote_timeout_s": 5.0}
+    base.update(over)
+    return load_config(None, [f"data.{k}={v}" for k, v in base.items()]).data
+
+
+def module(world: dict, rank: int = 0, size: int = 1, seed: int = 5, stage: str = "fit", **over) -> ClipDataModule:
+    dm = ClipDataModule(config(world, **over), seed=seed, rank=rank, world_size=size)
+    dm.setup(stage)
+    return dm
+
+
+def run_epoch(dm: ClipDataModule, epoch: int) -> list[dict]:
+    dm.set_epoch(epoch)
+    return list(dm.train_dataloader())
+
+
+ALL_KEYS = sorted(f"{s}_{f:06d}" for s in ("00", "01") for f in range(0, 17, 2))  # 18 clips
+
+
+def test_source_specs_are_parsed_into_manifest_and_shard_locations():
+    p = parse_spec("https://h/kitti/train/")
+    assert (p.url("manifest.json"), p.url("a-000001.tar"), p.names) == \
+        ("https://h/kitti/train/manifest.json", "https://h/kitti/train/a-000001.tar", None)
+    p = parse_spec("https://h/kitti/train/shard-{000000..000002}.tar")
+    assert p.names == ("shard-000000.tar", "shard-000001.tar", "shard-000002.tar")
+    assert p.url("manifest.json") == "https://h/kitti/train/manifest.json"
+    p = parse_spec("pipe:aws s3 cp s3://bucket/t/x-{0..1}.tar -")
+    assert (p.url("manifest.json"), p.url("x-0.tar"), p.names) == \
+        ("pipe:aws s3 cp s3://bucket/t/manifest.json -", "pipe:aws s3 cp s3://bucket/t/x-0.tar -", ("x-0.tar", "x-1.tar"))
+    assert parse_spec("pipe:gsutil cat gs://b/t/").url("m.json") == "pipe:gsutil cat gs://b/t/m.json"
+    with pytest.raises(ConfigError, match="exactly one word"):
+        parse_spec("pipe:cat a.tar b.tar")
+
+
+def test_shuffle_buffer_order_is_a_seeded_permutation_within_reach():
+    order = buffer_order(50, 4, np.random.default_rng(0))
+    assert sorted(order) == list(range(50)) and order != list(range(50))
+    assert order == buffer_order(50, 4, np.random.default_rng(0))
+    # the buffer holds 4 items: output position p is an input read by then (p + 4 inputs)
+    assert all(i < p + 4 for p, i in enumerate(order))
+    assert buffer_order(7, 1, np.random.default_rng(0)) == list(range(7))
+
+
+def test_one_http_epoch_sees_the_local_clips_with_the_same_bytes(world):
+    server = world["server"]
+    local = module(world)
+    remote = module(world, train_shards=server.url("train/"))
+    assert type(remote.train_shards) is RemoteShardSet and len(remote.train_dataloader()) == len(ALL_KEYS) // B
+    got, want = run_epoch(remote, 0), run_epoch(local, 0)
+    assert len(got) == len(want) == len(ALL_KEYS) // B
+    assert Counter(k for b in got for k in b["keys"]) == Counter(ALL_KEYS)
+    assert sum(b["corrupt_skipped"] for b in got) == 0
+    by_key = {k: b["grids"][i] for b in want for i, k in enumerate(b["keys"])}
+    for b in got:  # the transforms are seeded per (epoch, clip): equal grids = equal decoded bytes
+        assert all(torch.equal(b["grids"][i], by_key[k]) for i, k in enumerate(b["keys"]))
+    entry = remote.train_shards.clips[5]
+    blob = remote.train_shards.read_range(entry.shard, entry.offset, entry.nbytes)
+    assert blob == (world["root"] / "train" / entry.shard).read_bytes()[entry.offset:entry.offset + entry.nbytes]
+    assert [b["keys"] for b in got] == remote.train_dataset().batch_keys(0)
+    # validation over HTTP: the same chunks, in frame order, with the memory reset flags
+    val_remote = module(world, stage="validate", val_shards=server.url("val/"))
+    val_local = module(world, stage="validate")
+    a, b = list(val_remote.val_dataloader()), list(val_local.val_dataloader())
+    assert [x["chunk_index"] for x in a] == [0, 1, 2] and [x["is_first_chunk"] for x in a] == [True, False, False]
+    assert all(torch.equal(x["grids"], y["grids"]) for x, y in zip(a, b)) and len(a) == len(b)
+
+
+def test_two_ranks_two_workers_disjoint_equal_and_pure(world):
+    url = world["server"].url("train/")
+    per_rank = []
+    for rank in (0, 1):
+        dm = module(world, rank=rank, size=2, num_workers=2, train_shards=url)
+        keys = [b["keys"] for b in run_epoch(dm, 3)]
+        assert keys == dm.train_dataset().batch_keys(3)  # what the pure plan says, in order
+        assert keys == [b["keys"] for b in run_epoch(module(world, rank=rank, size=2, num_workers=2,
+                                                             train_shards=url), 3)]
+        assert len(keys) == len(dm.train_dataloader()) == len(ALL_KEYS) // (2 * B)
+        per_rank.append([k for b in keys for k in b])
+    assert not set(per_rank[0]) & set(per_rank[1])
+    assert len(set(per_rank[0] + per_rank[1])) == 2 * 4 * B
+    plans = [stream_plan(module(world).train_shards.clips, B, 5, e, 0, 2, 2, 4) for e in (3, 4)]
+    assert plans[0] != plans[1]  # a new order every epoch
+    for p in plans[0]:  # every worker streams a contiguous run of whole shards' clips, batches from it
+        assert sorted(i for b in p.batches for i in b) == sorted(p.block)
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_resume_mid_epoch_over_http_matches_and_skips_consumed_shards(world, workers):
+    server = world["server"]
+    url = server.url("train/")
+    full = run_epoch(module(world, num_workers=workers, train_shards=url, shuffle_buffer=2), 1)
+    first = len(server.log)
+    resumed = module(world, num_workers=workers, train_shards=url, shuffle_buffer=2)
+    resumed.set_epoch(1)
+    resumed.load_state_dict({"epoch": 1, "batches_done": 6})
+    rest = list(resumed.train_dataloader())
+    assert [b["keys"] for b in rest] == [b["keys"] for b in full[6:]]
+    assert all(torch.equal(a["grids"], b["grids"]) for a, b in zip(rest, full[6:]))
+    assert resumed.state_dict() == {"epoch": 1, "batches_done": len(full)}
+    served = server.log[first:]
+    plan = resumed.train_dataset().plan(1)
+    clips = resumed.train_shards.clips
+    done = {clips[i].key for p in plan for k, b in enumerate(p.batches) if p.worker + k * len(plan) < 6 for i in b}
+    todo = {clips[i].key for p in plan for k, b in enumerate(p.batches) if p.worker + k * len(plan) >= 6 for i in b}
+    for c in clips:  # no byte of a clip already handed out is requested again (Range requests)
+        asked = any(p == f"train/{c.shard}" and lo < c.offset + c.nbytes and c.offset < hi for p, lo, hi in served)
+        assert asked == (c.key in todo), (c.key, c.key in done)
+
+
+def test_dropped_connection_is_retried_then_the_shard_rest_is_skipped_and_counted(world):
+    server = world["server"]
+    url = server.url("train/")
+    clean = [b["keys"] for b in run_epoch(module(world, train_shards=url), 2)]
+    shard = module(world).train_shards.clips[7].shard
+    server.cut[shard] = (2, 40_000)  # two drops: remote_retries=2 reconnects, Range from where it stopped
+    before = len(server.log)
+    retried = run_epoch(module(world, train_shards=url), 2)
+    assert [b["keys"] for b in retried] == clean and sum(b["corrupt_skipped"] for b in retried) == 0
+    tries = [r for r in server.log[before:] if r[0] == f"train/{shard}"]
+    assert len(tries) == 3 and tries[1][1] == tries[0][2] and tries[2][1] == tries[1][2]  # resumed, not restarted
+    server.cut[shard] = (None, 40_000)  # every response is cut: given up after 2 retries
+    before = len(server.log)
+    skipped = run_epoch(module(world, train_shards=url), 2)
+    server.cut.clear()
+    requests = [r for r in server.log[before:] if r[0] == f"train/{shard}"]
+    assert len(requests) == 3  # the first try and 2 retries, then no more requests for that shard
+    assert len(skipped) == len(clean)  # the run goes on, same batch count
+    lost = [c.key for c in module(world).train_shards.clips if c.shard == shard]
+    assert sum(b["corrupt_skipped"] for b in skipped) == len(lost)
+    seen = {k for b in skipped for k in b["keys"]}
+    assert seen == set(ALL_KEYS) - set(lost)
+
+
+def test_setup_errors_name_the_url(world, tmp_path):
+    server = world["server"]
+    with pytest.raises(DataFormatError, match=re.escape(server.url("nowhere/manifest.json")) + ".*404"):
+        module(world, train_shards=server.url("nowhere/"))
+    missing = world["root"] / "train" / "train-000003.tar"
+    hidden = missing.rename(missing.with_suffix(".hidden"))
+    try:
+        with pytest.raises(DataFormatError, match=re.escape(server.url("train/train-000003.tar")) + ".*404"):
+            module(world, train_shards=server.url("train/"))
+    finally:
+        hidden.rename(missing)
+    with pytest.raises(DataFormatError, match="manifest does not list"):
+        RemoteShardSet(server.url("train/train-{000000..000009}.tar"))
+    closed = http.server.ThreadingHTTPServer(("127.0.0.1", 0), http.server.BaseHTTPRequestHandler)
+    port = closed.server_address[1]
+    closed.server_close()  # nothing listens there now
+    with pytest.raises(DataFormatError, match=f"127.0.0.1:{port}/x/manifest.json.*cannot reach"):
+        RemoteShardSet(f"http://127.0.0.1:{port}/x/", timeout_s=2.0)
+
+
+def test_pipe_command_with_a_brace_pattern_streams_the_chosen_shards(world):
+    train = world["root"] / "train"
+    dm = module(world, train_shards=f"pipe:cat {train}/train-{{000000..000003}}.tar")
+    chosen = {c.key for c in S.ShardSet(train).clips if c.shard <= "train-000003.tar"}
+    assert {c.key for c in dm.train_shards.clips} == chosen and len(chosen) == 12
+    batches = run_epoch(dm, 0)
+    assert Counter(k for b in batches for k in b["keys"]) == Counter(chosen)
+    with pytest.raises(DataFormatError, match="cannot read"):
+        RemoteShardSet(f"pipe:cat {tmp_missing(train)}/x.tar")
+
+
+def tmp_missing(train: Path) -> Path:
+    return train / "no-such-folder"
+
+
+def test_tiny_fit_streams_its_training_clips_over_http(tiny_world, tmp_path):
+    from dvlo4d.train import fit
+
+    server = ShardServer(tiny_world["train"].parent)
+    try:
+        url = server.url(f"{tiny_world['train'].name}/")
+        cfg = load_config(REPO / "conf/experiment/tiny.yaml", tiny_overrides(tiny_world, tmp_path, **{
+            "data.train_shards": url, "data.train_sequences": "[00]", "data.val_sequences": "[]"}))
+        fit(cfg)
+        assert server.bytes_of(tiny_world["train"].name) > 0
+    finally:
+        server.close()
+    assert list(tmp_path.rglob("last.ckpt"))
