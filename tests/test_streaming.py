@@ -165,7 +165,10 @@ def test_one_http_epoch_sees_the_local_clips_with_the_same_bytes(world):
     # validation over HTTP: the same chunks, in frame order, with the memory reset flags
     val_remote = module(world, stage="validate", val_shards=server.url("val/"))
     val_local = module(world, stage="validate")
+    before = len(server.log)
     a, b = list(val_remote.val_dataloader()), list(val_local.val_dataloader())
+    val_shards = {c.shard for c in val_local.eval_shards["val"].clips}
+    assert len([r for r in server.log[before:] if r[0].startswith("val/v")]) == len(val_shards) == 2  # one request each
     assert [x["chunk_index"] for x in a] == [0, 1, 2] and [x["is_first_chunk"] for x in a] == [True, False, False]
     assert all(torch.equal(x["grids"], y["grids"]) for x, y in zip(a, b)) and len(a) == len(b)
 
@@ -284,3 +287,19 @@ def test_tiny_fit_streams_its_training_clips_over_http(tiny_world, tmp_path):
     finally:
         server.close()
     assert list(tmp_path.rglob("last.ckpt"))
+
+
+def test_bench_data_streams_a_url_beside_local_random_access(world, capsys):
+    import json
+
+    from dvlo4d.cli import main
+
+    sets = ["grid_h=16", "grid_w=128", "image_h=32", "image_w=96"]
+    assert main(["bench", "data", "--shards", world["server"].url("train/"), "--sequences", "00", "--batch-size", "2",
+                 "--batches", "2", "--workers", "0", "--set", *sets]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["clips"] == 4 and out["download_mb_per_s"] > 0
+    (stream,), (local,) = out["streaming"], out["local_random_access"]
+    assert stream["clips"] == local["clips"] == 4 and stream["batches"] == local["batches"] == 2
+    assert stream["mb_per_s"] > 0 and out["streaming_vs_local_clips_per_s"][0] == pytest.approx(
+        stream["clips_per_s"] / local["clips_per_s"], abs=1e-3)

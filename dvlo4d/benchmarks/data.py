@@ -5,10 +5,17 @@ from the clip shards, once straight from the KITTI folder, each with 0, 1 and 2 
 (``--workers``). Without ``--kitti-root`` a synthetic KITTI-layout folder (random structured
 scans and images at KITTI's sizes) is written to a temporary folder and sharded first.
 Timings include the workers' start-up, as in training (workers are not persistent).
+
+Remote shards (``--shards URL``, any source spec of :mod:`dvlo4d.data.remote`), or the local ones
+served over loopback HTTP (``--serve``): the same clips are streamed (the
+:class:`~dvlo4d.data.streaming.StreamingTrainDataset` of training) and, after one plain download
+of their shards into a temporary folder, read by local random access, in the same run; clips/s,
+MB/s of clip bytes and the download's MB/s are reported side by side.
 """
 from __future__ import annotations
 
 import argparse
+import http.server
 import tempfile
 import time
 from pathlib import Path
@@ -28,7 +35,10 @@ HELP = "train-loader throughput (clips/s, frames/s) from shards and from the KIT
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default=None, help="experiment YAML (its data section is used)")
     p.add_argument("--kitti-root", default=None, help="KITTI root; default: write a synthetic one")
-    p.add_argument("--shards", default=None, help="train shard set of --kitti-root; default: write one")
+    p.add_argument("--shards", default=None,
+                   help="train shard set: a folder (of --kitti-root), or a URL / pipe: command to stream; default: write one")
+    p.add_argument("--serve", action="store_true",
+                   help="also serve the local shards over a loopback HTTP server and stream them from there")
     p.add_argument("--sequences", default="00", help="sequences to use (default 00)")
     p.add_argument("--clip-len", type=int, default=10, help="pairs per clip when writing shards (default 10)")
     p.add_argument("--batch-size", type=int, default=2, help="clips per batch (default 2)")
@@ -86,13 +96,95 @@ def _measure(dataset, workers: int, prefetch: int) -> dict:
             "clips_per_s": round(clips / dt, 3), "frames_per_s": round(frames / dt, 2)}
 
 
+def _measure_stream(make, clips, workers: int, prefetch: int) -> dict:
+    """``_measure`` plus MB/s of the clip bytes handed out (every clip is read once)."""
+    out = _measure(make(workers), workers, prefetch)
+    mb = sum(c.nbytes for c in clips[:out["clips"]]) / 1e6
+    return {**out, "mb_per_s": round(mb / out["seconds"], 2)}
+
+
+def _download(remote, clips, folder: Path) -> float:
+    """Copy the shards holding ``clips`` (and a manifest of just those) into ``folder``; MB/s."""
+    import json
+
+    names = sorted({c.shard for c in clips})
+    manifest = dict(remote.manifest)
+    manifest["shards"] = [s for s in manifest["shards"] if s["name"] in names]
+    manifest["clips"] = [c for c in manifest["clips"] if c["shard"] in names]
+    folder.mkdir(parents=True)
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    t0, total = time.perf_counter(), 0
+    for s in manifest["shards"]:
+        with open(folder / s["name"], "wb") as f:
+            for offset in range(0, s["bytes"], 64 << 20):
+                chunk = remote.read_range(s["name"], offset, min(64 << 20, s["bytes"] - offset))
+                f.write(chunk)
+                total += len(chunk)
+    remote.reader.close()
+    return round(total / 1e6 / (time.perf_counter() - t0), 2)
+
+
+class _QuietHandler(http.server.SimpleHTTPRequestHandler):
+    def log_message(self, *args) -> None:  # no request lines on stderr
+        pass
+
+
+def _serve(folder: Path) -> http.server.ThreadingHTTPServer:
+    """A loopback HTTP server for ``folder`` (stdlib, no Range support: streams read through)."""
+    import functools
+    import threading
+
+    httpd = http.server.ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(_QuietHandler, directory=str(folder)))
+    threading.Thread(target=httpd.serve_forever, daemon=True).start()
+    return httpd
+
+
+def _streaming(args, data, transform, url: str, seqs: list[str], tmp: Path) -> dict:
+    """Streaming from ``url`` vs local random access on a downloaded copy of the same shards."""
+    from dvlo4d.data.datamodule import TrainClipDataset
+    from dvlo4d.data.remote import RemoteShardSet
+    from dvlo4d.data.shards import ShardSet
+    from dvlo4d.data.streaming import StreamingTrainDataset
+
+    remote = RemoteShardSet(url, int(data.remote_retries), float(data.remote_timeout_s))
+    clips = remote.clips_of(seqs)[:args.batch_size * args.batches]
+    copy = tmp / "downloaded"
+    download = _download(remote, clips, copy)
+    local = ShardSet(copy)
+    local_clips = local.clips_of(seqs)[:len(clips)]
+
+    def streamed(workers: int):
+        return StreamingTrainDataset(remote, clips, transform, args.batch_size, data.sub_clip_len, seed=0,
+                                     augment=bool(data.augment), num_workers=workers,
+                                     shuffle_buffer=int(data.shuffle_buffer))
+
+    def random_access(workers: int):
+        return TrainClipDataset(local.read_clip, local_clips, transform, args.batch_size, data.sub_clip_len,
+                                seed=0, augment=bool(data.augment))
+
+    workers = [int(w) for w in args.workers.split(",")]
+    stream = [_measure_stream(streamed, clips, w, data.prefetch_factor) for w in workers]
+    rand = [_measure_stream(random_access, local_clips, w, data.prefetch_factor) for w in workers]
+    return {"url": url, "clips": len(clips), "clip_mb": round(sum(c.nbytes for c in clips) / 1e6 / len(clips), 2),
+            "download_mb_per_s": download, "streaming": stream, "local_random_access": rand,
+            "streaming_vs_local_clips_per_s": [round(a["clips_per_s"] / b["clips_per_s"], 3)
+                                               for a, b in zip(stream, rand)]}
+
+
 def run(args: argparse.Namespace) -> dict:
     from dvlo4d.config import load_config
     from dvlo4d.data.datamodule import TrainClipDataset
+    from dvlo4d.data.remote import is_remote
     from dvlo4d.data.shards import ClipPlan, ShardSet, WriteConfig, write_shards
     from dvlo4d.data.transforms import ClipTransform
 
     data = load_config(args.config, [f"data.{kv}" for kv in args.set]).data
+    if args.shards is not None and is_remote(args.shards):
+        if args.serve:
+            raise SystemExit("bench data: --serve serves local shards; --shards is already a URL")
+        with tempfile.TemporaryDirectory(prefix="dvlo4d-bench-") as tmp:
+            return _streaming(args, data, ClipTransform.from_config(data, seed=0), args.shards,
+                              kitti.parse_sequence_list(args.sequences), Path(tmp))
     seqs = kitti.parse_sequence_list(args.sequences)
     tmp = tempfile.TemporaryDirectory(prefix="dvlo4d-bench-")
     root = Path(args.kitti_root or Path(tmp.name) / "kitti")
@@ -122,5 +214,14 @@ def run(args: argparse.Namespace) -> dict:
         "kitti_folder": [_measure(dataset(KittiClipReader(str(root)), plans), w, data.prefetch_factor)
                          for w in workers],
     }
+    if args.serve:
+        folder = Path(shard_dir).resolve()
+        httpd = _serve(folder.parent)
+        try:
+            url = f"http://127.0.0.1:{httpd.server_address[1]}/{folder.name}/"
+            result["remote"] = _streaming(args, data, transform, url, seqs, Path(tmp.name))
+        finally:
+            httpd.shutdown()
+            httpd.server_close()
     tmp.cleanup()
     return result

@@ -22,6 +22,7 @@ exists, has the manifest's size), so a 404 or an unreachable host is an error na
 """
 from __future__ import annotations
 
+import bisect
 import http.client
 import json
 import os
@@ -302,6 +303,8 @@ class RemoteShardSet(ShardSet):
                               f"got {retries}, {timeout_s}")
         self._reader: ShardReader | None = None
         self._held: tuple[str, int, bytes] | None = None
+        self._recent: dict[tuple[str, int], bytes] = {}  # the last clips read whole (random access)
+        self._index: dict[str, tuple[list[int], list[Any]]] | None = None  # shard -> clip offsets, clips
         url = self.spec.url(MANIFEST)
         self._load(self._selected(fetch_text(url, self.timeout_s), url), url)
 
@@ -344,7 +347,7 @@ class RemoteShardSet(ShardSet):
         return self._reader
 
     def __getstate__(self) -> dict:
-        return {**self.__dict__, "_reader": None, "_held": None}
+        return {**self.__dict__, "_reader": None, "_held": None, "_recent": {}}
 
     def read_range(self, shard: str, offset: int, size: int, until: int | None = None) -> bytes:
         """Bytes of a shard through this process's reader (``until``: see :meth:`ShardReader.read`)."""
@@ -360,11 +363,30 @@ class RemoteShardSet(ShardSet):
             self._held = None
 
     def _read_bytes(self, shard: str, offset: int, size: int) -> bytes:
+        """A range of one clip: from the clip being decoded, else its whole clip is read (and
+        kept among the last two), so that the overlapping reads of a sequence's chunks (their
+        boundary frames) cost no second request."""
         if self._held is not None and self._held[0] == shard:
             base, blob = self._held[1], self._held[2]
             if base <= offset and offset + size <= base + len(blob):
                 return blob[offset - base:offset - base + size]
-        return self.read_range(shard, offset, size)
+        if self._index is None:
+            self._index = {}
+            for c in sorted(self.clips, key=lambda c: c.offset):
+                starts, entries = self._index.setdefault(c.shard, ([], []))
+                starts.append(c.offset)
+                entries.append(c)
+        starts, entries = self._index.get(shard, ([], []))
+        k = bisect.bisect_right(starts, offset) - 1
+        if k < 0 or offset + size > entries[k].offset + entries[k].nbytes:  # not inside one clip
+            return self.read_range(shard, offset, size)
+        base = entries[k].offset
+        if (shard, base) not in self._recent:
+            self._recent[(shard, base)] = self.read_range(shard, base, entries[k].nbytes)
+            while len(self._recent) > 2:
+                self._recent.pop(next(iter(self._recent)))
+        blob = self._recent[(shard, base)]
+        return blob[offset - base:offset - base + size]
 
 
 def open_shard_set(spec: Any, cfg: Any = None) -> ShardSet:
