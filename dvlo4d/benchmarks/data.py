@@ -10,16 +10,21 @@ Remote shards (``--shards URL``, any source spec of :mod:`dvlo4d.data.remote`), 
 served over loopback HTTP (``--serve``): the same clips are streamed (the
 :class:`~dvlo4d.data.streaming.StreamingTrainDataset` of training) and, after one plain download
 of their shards into a temporary folder, read by local random access, in the same run; clips/s,
-MB/s of clip bytes and the download's MB/s are reported side by side.
+MB/s of clip bytes and the download's MB/s are reported side by side (the two alternate,
+``--repeats`` times each, and each reports its fastest run).
 """
 from __future__ import annotations
 
 import argparse
-import http.server
+import contextlib
+import json
+import re
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Iterator
 
 import numpy as np
 
@@ -37,6 +42,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--kitti-root", default=None, help="KITTI root; default: write a synthetic one")
     p.add_argument("--shards", default=None,
                    help="train shard set: a folder (of --kitti-root), or a URL / pipe: command to stream; default: write one")
+    p.add_argument("--repeats", type=int, default=2,
+                   help="streaming vs local: alternate this many runs of each, report the fastest (default 2)")
     p.add_argument("--serve", action="store_true",
                    help="also serve the local shards over a loopback HTTP server and stream them from there")
     p.add_argument("--sequences", default="00", help="sequences to use (default 00)")
@@ -105,8 +112,6 @@ def _measure_stream(make, clips, workers: int, prefetch: int) -> dict:
 
 def _download(remote, clips, folder: Path) -> float:
     """Copy the shards holding ``clips`` (and a manifest of just those) into ``folder``; MB/s."""
-    import json
-
     names = sorted({c.shard for c in clips})
     manifest = dict(remote.manifest)
     manifest["shards"] = [s for s in manifest["shards"] if s["name"] in names]
@@ -124,19 +129,22 @@ def _download(remote, clips, folder: Path) -> float:
     return round(total / 1e6 / (time.perf_counter() - t0), 2)
 
 
-class _QuietHandler(http.server.SimpleHTTPRequestHandler):
-    def log_message(self, *args) -> None:  # no request lines on stderr
-        pass
-
-
-def _serve(folder: Path) -> http.server.ThreadingHTTPServer:
-    """A loopback HTTP server for ``folder`` (stdlib, no Range support: streams read through)."""
-    import functools
-    import threading
-
-    httpd = http.server.ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(_QuietHandler, directory=str(folder)))
-    threading.Thread(target=httpd.serve_forever, daemon=True).start()
-    return httpd
+@contextlib.contextmanager
+def _serve(folder: Path) -> Iterator[int]:
+    """``python -m http.server`` on 127.0.0.1 for ``folder`` in its own process (so that serving
+    does not share the loader's interpreter); yields its port. It ignores Range requests: a
+    worker that starts mid-shard reads through from the shard's start."""
+    proc = subprocess.Popen([sys.executable, "-u", "-m", "http.server", "0", "--bind", "127.0.0.1",
+                             "--directory", str(folder)], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        line = proc.stdout.readline()  # "Serving HTTP on 127.0.0.1 port N (http://...) ..."
+        match = re.search(r"port (\d+)", line)
+        if match is None:
+            raise RuntimeError(f"http.server did not start: {line!r}")
+        yield int(match.group(1))
+    finally:
+        proc.kill()
+        proc.wait()
 
 
 def _streaming(args, data, transform, url: str, seqs: list[str], tmp: Path) -> dict:
@@ -162,9 +170,12 @@ def _streaming(args, data, transform, url: str, seqs: list[str], tmp: Path) -> d
         return TrainClipDataset(local.read_clip, local_clips, transform, args.batch_size, data.sub_clip_len,
                                 seed=0, augment=bool(data.augment))
 
-    workers = [int(w) for w in args.workers.split(",")]
-    stream = [_measure_stream(streamed, clips, w, data.prefetch_factor) for w in workers]
-    rand = [_measure_stream(random_access, local_clips, w, data.prefetch_factor) for w in workers]
+    stream, rand = [], []
+    for w in [int(w) for w in args.workers.split(",")]:  # alternate, keep each one's fastest run
+        runs = [(_measure_stream(streamed, clips, w, data.prefetch_factor),
+                 _measure_stream(random_access, local_clips, w, data.prefetch_factor)) for _ in range(args.repeats)]
+        stream.append(min((a for a, _ in runs), key=lambda m: m["seconds"]))
+        rand.append(min((b for _, b in runs), key=lambda m: m["seconds"]))
     return {"url": url, "clips": len(clips), "clip_mb": round(sum(c.nbytes for c in clips) / 1e6 / len(clips), 2),
             "download_mb_per_s": download, "streaming": stream, "local_random_access": rand,
             "streaming_vs_local_clips_per_s": [round(a["clips_per_s"] / b["clips_per_s"], 3)
@@ -216,12 +227,8 @@ def run(args: argparse.Namespace) -> dict:
     }
     if args.serve:
         folder = Path(shard_dir).resolve()
-        httpd = _serve(folder.parent)
-        try:
-            url = f"http://127.0.0.1:{httpd.server_address[1]}/{folder.name}/"
+        with _serve(folder.parent) as port:
+            url = f"http://127.0.0.1:{port}/{folder.name}/"
             result["remote"] = _streaming(args, data, transform, url, seqs, Path(tmp.name))
-        finally:
-            httpd.shutdown()
-            httpd.server_close()
     tmp.cleanup()
     return result
