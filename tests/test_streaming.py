@@ -6,6 +6,7 @@ from __future__ import annotations
 import http.server
 import re
 import threading
+import time
 from collections import Counter
 from pathlib import Path
 
@@ -28,8 +29,9 @@ B = 2
 
 class ShardServer:
     """A ThreadingHTTPServer on 127.0.0.1 serving ``root`` with Range/HEAD support, a request log
-    and faults: ``cut[name] = (responses, after)`` closes the next ``responses`` responses of
-    file ``name`` (None: all) after ``after`` body bytes."""
+    and faults: ``cut[name] = (responses, after, stall_s)`` cuts the next ``responses`` responses
+    of file ``name`` (None: all) after ``after`` body bytes: it stalls ``stall_s`` seconds, then
+    closes the connection."""
 
     def __init__(self, root: Path):
         self.root, self.log, self.cut = root, [], {}
@@ -63,14 +65,17 @@ class ShardServer:
                 self.end_headers()
                 if not body:
                     return
+                stall = 0.0
                 with server.lock:
                     fault = server.cut.get(path.name)
                     send = hi - lo
                     if fault is not None and fault[0] != 0:
-                        send = min(send, fault[1])
-                        server.cut[path.name] = (None if fault[0] is None else fault[0] - 1, fault[1])
+                        send, stall = min(send, fault[1]), (fault[2] if len(fault) > 2 else 0.0)
+                        server.cut[path.name] = (None if fault[0] is None else fault[0] - 1, *fault[1:])
                     server.log.append((path.relative_to(server.root).as_posix(), lo, lo + send))
                 self.wfile.write(data[lo:lo + send])
+                self.wfile.flush()
+                time.sleep(stall)
                 self.close_connection = True
 
         self.httpd = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
@@ -237,6 +242,21 @@ def test_dropped_connection_is_retried_then_the_shard_rest_is_skipped_and_counte
     assert sum(b["corrupt_skipped"] for b in skipped) == len(lost)
     seen = {k for b in skipped for k in b["keys"]}
     assert seen == set(ALL_KEYS) - set(lost)
+
+
+def test_a_stalled_connection_times_out_and_the_shard_rest_is_skipped(world):
+    server = world["server"]
+    entry = module(world).train_shards.clips[4]
+    server.cut[entry.shard] = (None, 40_000, 20.0)  # sends 40 kB, then nothing for 20 s
+    try:
+        t0 = time.monotonic()
+        batches = run_epoch(module(world, train_shards=server.url("train/"), remote_timeout_s=0.3, remote_retries=1), 0)
+        took = time.monotonic() - t0
+    finally:
+        server.cut.clear()
+    lost = {c.key for c in module(world).train_shards.clips if c.shard == entry.shard}
+    assert len(batches) == len(ALL_KEYS) // B and sum(b["corrupt_skipped"] for b in batches) == len(lost)
+    assert took < 10.0  # two 0.3 s timeouts, not the server's 2 x 20 s stall
 
 
 def test_setup_errors_name_the_url(world, tmp_path):
