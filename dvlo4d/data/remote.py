@@ -81,9 +81,8 @@ def parse_spec(text: str) -> RemoteSpec:
         i = hits[0]
         folder, _, last = words[i].rpartition("/")
         head = "pipe:" + " ".join(words[:i] + [folder + "/"])
-        tail = " " + " ".join(words[i + 1:]) if i + 1 < len(words) else ""
-        tail = tail.rstrip() if tail.strip() else ""
-        return RemoteSpec(text, head, tail, _names(last, text))
+        rest = " ".join(words[i + 1:]).strip()
+        return RemoteSpec(text, head, f" {rest}" if rest else "", _names(last, text))
     folder, _, last = text.rpartition("/")
     if last.endswith(".tar"):
         return RemoteSpec(text, folder + "/", "", _names(last, text))
@@ -122,7 +121,7 @@ class _Connection:
                 self.close()
                 raise
             return
-        headers = {"Range": f"bytes={offset}-{end - 1}"} if offset > 0 or end > 0 else {}
+        headers = {"Range": f"bytes={offset}-{end - 1}"} if end > 0 else {}  # end 0: the whole file
         self._resp = urllib.request.urlopen(urllib.request.Request(url, headers=headers), timeout=timeout_s)
         if offset > 0 and self._resp.status != 206:  # the server ignored Range: read up to offset
             self.drop(offset)
