@@ -27,7 +27,6 @@ import http.client
 import json
 import os
 import select
-import socket
 import time
 import urllib.error
 import urllib.request
@@ -171,7 +170,6 @@ class ShardReader:
         self.retries, self.timeout_s = int(retries), float(timeout_s)
         self.failures: dict[str, int] = {}  # connections lost, per shard
         self.dead: set[str] = set()  # shards whose rest is skipped
-        self.bytes_read = 0
         self._conn: _Connection | None = None
         self._shard, self._pos, self._end = "", 0, 0
 
@@ -204,7 +202,6 @@ class ShardReader:
                 continue
             out += data
             self._pos += len(data)
-            self.bytes_read += len(data)
         return bytes(out)
 
     def _lost(self, url: str, shard: str, exc: BaseException) -> None:
@@ -235,7 +232,7 @@ def _reason(exc: BaseException) -> str:
         return f"HTTP {exc.code} {exc.reason}"
     if isinstance(exc, urllib.error.URLError):
         return f"cannot reach the server: {exc.reason}"
-    if isinstance(exc, (socket.timeout, TimeoutError)):
+    if isinstance(exc, TimeoutError):  # socket.timeout is TimeoutError
         return f"timed out: {exc}"
     return f"{type(exc).__name__}: {exc}"
 
@@ -393,4 +390,5 @@ def open_shard_set(spec: Any, cfg: Any = None) -> ShardSet:
     config, for ``remote_retries`` / ``remote_timeout_s``)."""
     if not is_remote(spec):
         return ShardSet(Path(spec))
-    return RemoteShardSet(str(spec), int(getattr(cfg, "remote_retries", 3)), float(getattr(cfg, "remote_timeout_s", 30.0)))
+    return RemoteShardSet(str(spec), int(getattr(cfg, "remote_retries", 3)),
+                          float(getattr(cfg, "remote_timeout_s", 30.0)))
