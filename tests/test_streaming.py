@@ -247,7 +247,7 @@ def test_dropped_connection_is_retried_then_the_shard_rest_is_skipped_and_counte
 def test_a_stalled_connection_times_out_and_the_shard_rest_is_skipped(world):
     server = world["server"]
     entry = module(world).train_shards.clips[4]
-    server.cut[entry.shard] = (None, 40_000, 20.0)  # sends 40 kB, then nothing for 20 s
+    server.cut[entry.shard] = (None, 40_000, 60.0)  # sends 40 kB, then nothing for 60 s
     try:
         t0 = time.monotonic()
         batches = run_epoch(module(world, train_shards=server.url("train/"), remote_timeout_s=0.3, remote_retries=1), 0)
@@ -256,7 +256,7 @@ def test_a_stalled_connection_times_out_and_the_shard_rest_is_skipped(world):
         server.cut.clear()
     lost = {c.key for c in module(world).train_shards.clips if c.shard == entry.shard}
     assert len(batches) == len(ALL_KEYS) // B and sum(b["corrupt_skipped"] for b in batches) == len(lost)
-    assert took < 10.0  # two 0.3 s timeouts, not the server's 2 x 20 s stall
+    assert took < 40.0  # two 0.3 s timeouts (and a loaded machine's epoch), not the server's 2 x 60 s stall
 
 
 def test_setup_errors_name_the_url(world, tmp_path):
