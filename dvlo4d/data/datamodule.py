@@ -44,6 +44,7 @@ import numpy as np
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from dvlo4d.data.clip_cache import ClipCache
+from dvlo4d.data.remote import RemoteShardSet, open_shard_set
 from dvlo4d.data.shards import ClipEntry, RawClip, ShardSet
 from dvlo4d.data.transforms import ClipTransform, collate
 from dvlo4d.errors import ConfigError, DataFormatError
@@ -308,13 +309,13 @@ class ClipDataModule(L.LightningDataModule):
         self.world_size = self._world_arg if self._world_arg is not None else (trainer.world_size if trainer else 1)
         self.transform = ClipTransform.from_config(self.cfg, self.seed)
         if stage in (None, "fit"):
-            self.train_shards = ShardSet(self.cfg.train_shards)
+            self.train_shards = open_shard_set(self.cfg.train_shards, self.cfg)
             self._check_train_shards(self.train_shards)
             self._check_cameras(self.train_shards)
         for split, want in (("val", stage in (None, "fit", "validate")), ("test", stage in (None, "test"))):
             sequences = sequence_ids(getattr(self.cfg, f"{split}_sequences"))
             if want and sequences:
-                shards = ShardSet(getattr(self.cfg, f"{split}_shards"))
+                shards = open_shard_set(getattr(self.cfg, f"{split}_shards"), self.cfg)
                 if shards.kind != "sequences":
                     raise DataFormatError(shards.root, f"{split} needs a 'sequences' shard set (dvlo4d shards "
                                                        f"--kind sequences), this one holds '{shards.kind}'")
@@ -346,6 +347,13 @@ class ClipDataModule(L.LightningDataModule):
         if self.train_shards is None:
             raise RuntimeError("call setup('fit') first")
         clips: list[ClipEntry] = self.train_shards.clips_of(sequence_ids(self.cfg.train_sequences))
+        if isinstance(self.train_shards, RemoteShardSet):  # shard-level streaming (streaming.py)
+            if float(self.cfg.cache_mb) > 0:
+                raise ConfigError("data.cache_mb works on local shard folders only; remote shards stream")
+            from dvlo4d.data.streaming import streaming_dataset  # (it imports this module)
+
+            return streaming_dataset(self.train_shards, clips, self.transform, self.cfg, self.seed, self.rank,
+                                     self.world_size)
         return TrainClipDataset(self.train_shards.read_clip, clips, self.transform, self.cfg.batch_size,
                                 self.cfg.sub_clip_len, self.seed, self.rank, self.world_size,
                                 bool(self.cfg.augment), float(self.cfg.corrupt_warn_interval_s), self._clip_cache())
