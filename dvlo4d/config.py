@@ -74,6 +74,7 @@ class TrainerConfig:
     max_time: str | None = None  # wall-clock budget "DD:HH:MM:SS" (training stops cleanly, last.ckpt written)
     enable_progress_bar: bool = True  # Lightning's progress bar
     cpu_threads: int = 0  # torch intra-op threads of the main process (0: torch's default); 1 is far faster for tiny CPU runs
+    callbacks: list[str] = field(default_factory=list)  # extra Lightning callbacks on every rank, as "package.module:Class" (constructed without arguments)
 
 
 @dataclass

@@ -234,6 +234,15 @@ class DVLO4DModule(L.LightningModule):
         outs, memory = self.walk_pairs(batch, 0, batch["rel_poses"].shape[1], memory)
         return torch.stack([predicted_pose(out) for out in outs], dim=1), memory
 
+    def on_validation_start(self) -> None:
+        """Every rank validates with rank 0's buffers (BatchNorm running statistics), the ones
+        the checkpoint holds: DDP broadcasts them only before each training step, and the step's
+        sub-clip forwards then update them on each rank from its own clips."""
+        if torch.distributed.is_available() and torch.distributed.is_initialized() \
+                and torch.distributed.get_world_size() > 1:
+            for buffer in self.buffers():
+                torch.distributed.broadcast(buffer.data, src=0)
+
     def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
         B = batch["rel_poses"].shape[0]
         if batch.get("is_first_chunk", True) or self._val_memory is None:

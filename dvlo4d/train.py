@@ -6,6 +6,7 @@ and append to the same TensorBoard/CSV logs.
 """
 from __future__ import annotations
 
+import importlib
 import logging
 import os
 from datetime import timedelta
@@ -16,13 +17,14 @@ import lightning as L
 import torch
 from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
-from lightning.pytorch.plugins.environments import SLURMEnvironment
+from lightning.pytorch.plugins.environments import ClusterEnvironment, SLURMEnvironment, TorchElasticEnvironment
 from lightning.pytorch.strategies import DDPStrategy
 from omegaconf import DictConfig
 
 from dvlo4d.callbacks import AtomicCheckpointIO, LastCheckpoint, PreemptionHandler
 from dvlo4d.config import save_config, to_dict
 from dvlo4d.data.datamodule import ClipDataModule
+from dvlo4d.errors import ConfigError
 from dvlo4d.lit import DVLO4DModule
 
 log = logging.getLogger(__name__)
@@ -65,6 +67,35 @@ def _strategy(cfg: DictConfig) -> Any:
     return cfg.trainer.strategy
 
 
+def cluster_environment() -> ClusterEnvironment | None:
+    """The SLURM environment when srun started this process, else None (Lightning then picks
+    TorchElastic for torchrun or its own environment for ``MASTER_ADDR``/``NODE_RANK``/
+    ``WORLD_SIZE``). torchrun inside an allocation (``srun torchrun ...``) is TorchElastic's: there
+    ``SLURM_PROCID`` numbers the torchrun agents, not the ranks. ``auto_requeue=False``: our
+    :class:`PreemptionHandler` saves and requeues."""
+    if SLURMEnvironment.detect() and not TorchElasticEnvironment.detect():
+        return SLURMEnvironment(auto_requeue=False)
+    return None
+
+
+def import_callbacks(paths: list[str]) -> list[L.Callback]:
+    """``trainer.callbacks``: instances of ``package.module:Class`` (no-argument constructors)."""
+    out: list[L.Callback] = []
+    for path in paths:
+        module_name, _, name = path.partition(":")
+        if not module_name or not name:
+            raise ConfigError(f"trainer.callbacks: '{path}' is not of the form package.module:Class")
+        try:
+            cls = getattr(importlib.import_module(module_name), name)
+        except (ImportError, AttributeError) as exc:
+            raise ConfigError(f"trainer.callbacks: cannot import '{path}' ({exc})") from None
+        callback = cls()
+        if not isinstance(callback, L.Callback):
+            raise ConfigError(f"trainer.callbacks: '{path}' is not a lightning Callback")
+        out.append(callback)
+    return out
+
+
 def build_trainer(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = None) -> L.Trainer:
     """A Trainer with the project's loggers, checkpoints and pre-emption handling."""
     root = run_dir(cfg)
@@ -83,10 +114,12 @@ def build_trainer(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = No
         # NaN t_rel, which must not end the run
         callbacks.append(EarlyStopping(monitor=MONITOR, mode="min", patience=t.early_stopping_patience,
                                        check_finite=False))
+    callbacks.extend(import_callbacks(list(t.callbacks)))
     callbacks.extend(extra_callbacks or [])
     plugins: list[Any] = [AtomicCheckpointIO()]
-    if SLURMEnvironment.detect():
-        plugins.append(SLURMEnvironment(auto_requeue=False))  # our PreemptionHandler requeues
+    environment = cluster_environment()
+    if environment is not None:
+        plugins.append(environment)
     # TensorBoard appends to one folder across resumes; Lightning's CSV writer deletes an existing
     # metrics.csv, so every (re)start writes csv/version_N/metrics.csv and history is kept
     loggers = [TensorBoardLogger(save_dir=str(root), name="", version="tensorboard", default_hp_metric=False),

@@ -13,7 +13,7 @@
 #SBATCH --nodes=2
 #SBATCH --ntasks-per-node=4          # must equal trainer.devices
 #SBATCH --gpus-per-node=4
-#SBATCH --cpus-per-task=8            # data-loader workers per rank (data.num_workers)
+#SBATCH --cpus-per-task=8            # per rank: 7 data-loader workers (data.num_workers) + the rank
 #SBATCH --mem=0
 #SBATCH --time=24:00:00
 #SBATCH --signal=USR2@180            # to the srun tasks (no "B:"), 3 min before the limit
@@ -23,11 +23,18 @@
 set -euo pipefail
 CONFIG=${1:-conf/experiment/kitti_paper.yaml}
 shift || true
+CPUS=${SLURM_CPUS_PER_TASK:-8}
 export PYTHONFAULTHANDLER=1
-export OMP_NUM_THREADS=${SLURM_CPUS_PER_TASK:-8}
-# Lightning derives MASTER_PORT from the job id; set it when several jobs share nodes
+export OMP_NUM_THREADS=$CPUS
+# One rendezvous port per job (ranks find rank 0 at the first node of SLURM_NODELIST). Lightning's
+# own default, 15000 + the job id's last 4 digits, repeats every 10000 ids; this one every 20000.
 export MASTER_PORT=${MASTER_PORT:-$((15000 + SLURM_JOB_ID % 20000))}
+# Real clusters (README "Multi-node and SLURM"): name the interface the nodes reach each other on
+# when the default route is not it, and bound a hung collective (a dead rank) in seconds.
+# export NCCL_SOCKET_IFNAME=ib0 GLOO_SOCKET_IFNAME=ib0
+# export DVLO4D_DDP_TIMEOUT_S=1800
+# Loader workers: the task's CPUs minus one for the rank's own process.
 srun dvlo4d fit --config "$CONFIG" \
   run.name="${SLURM_JOB_NAME}-${SLURM_JOB_ID}" run.ckpt_path=last \
   trainer.strategy=ddp trainer.num_nodes="$SLURM_NNODES" trainer.devices="$SLURM_NTASKS_PER_NODE" \
-  data.num_workers="${SLURM_CPUS_PER_TASK:-8}" "$@"
+  data.num_workers="$(( CPUS > 1 ? CPUS - 1 : 0 ))" "$@"
