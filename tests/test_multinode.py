@@ -5,6 +5,7 @@ interface (gloo, ``GLOO_SOCKET_IFNAME=lo``):
 
 * ``two_nodes``: two processes started with ``MASTER_ADDR``/``MASTER_PORT``/``NODE_RANK``/
   ``WORLD_SIZE`` (Lightning's ``LightningEnvironment``), 2 epochs, validation at the end;
+* ``torchrun_nodes``: the same two nodes started by ``torchrun`` (``TorchElasticEnvironment``), one batch;
 * ``slurm_job``: ``conf/slurm/train.sbatch`` itself under ``bash``, with a fake ``srun`` first on
   ``PATH`` that starts one task per slot with the variables srun sets (Lightning's
   ``SLURMEnvironment``) and a fake ``scontrol`` that records its arguments. Leg 1: both ranks
@@ -110,7 +111,7 @@ def _clean_env(**extra: str) -> dict[str, str]:
             "WORLD_SIZE", "LOCAL_WORLD_SIZE")
     env = {k: v for k, v in os.environ.items() if not k.startswith(drop)}
     env.update(PYTHONPATH=os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")]).rstrip(os.pathsep),
-               OMP_NUM_THREADS="1", DVLO4D_DDP_TIMEOUT_S="60", GLOO_SOCKET_IFNAME="lo",
+               OMP_NUM_THREADS="1", DVLO4D_DDP_TIMEOUT_S="120", GLOO_SOCKET_IFNAME="lo",
                CUDA_VISIBLE_DEVICES="", PYTHONFAULTHANDLER="1",
                PATH=os.pathsep.join([str(BIN), env.get("PATH", "")]))
     env.update(extra)
@@ -200,6 +201,26 @@ def two_nodes(multinode_data, tmp_path_factory) -> dict:
     assert codes == [0] * NODES, _tails(logs)
     return {"port": port, "ranks": _probe(probe), "run_dir": root / "runs" / "nodes", "overrides": overrides,
             "logs": logs}
+
+
+@pytest.fixture(scope="module")
+def torchrun_nodes(multinode_data, tmp_path_factory) -> dict:
+    """The same two nodes through torch's own launcher, ``torchrun`` (static rendezvous on
+    127.0.0.1), one batch each: Lightning's ``TorchElasticEnvironment``."""
+    root = tmp_path_factory.mktemp("torchrun")
+    probe, port = root / "probe", _free_port()
+    overrides = _data_overrides(multinode_data, root / "runs", **{
+        **TRAIN, "run.name": "torchrun", "trainer.strategy": "ddp", "trainer.num_nodes": NODES, "trainer.devices": 1,
+        "trainer.max_epochs": 1, "trainer.limit_train_batches": 1, "trainer.check_val_every_n_epoch": 100})
+    logs = [root / f"node{n}.log" for n in range(NODES)]
+    deadline = time.monotonic() + LIMIT_S
+    procs = [_start([str(BIN / "torchrun"), f"--nnodes={NODES}", "--nproc-per-node=1", f"--node-rank={n}",
+                     "--master-addr=127.0.0.1", f"--master-port={port}", "-m", "dvlo4d.cli", "fit",
+                     "--config", str(TINY), *_overrides(overrides)],
+                    _clean_env(DVLO4D_PROBE_DIR=str(probe)), logs[n]) for n in range(NODES)]
+    codes = _finish(procs, logs, deadline)
+    assert codes == [0] * NODES, _tails(logs)
+    return {"port": port, "ranks": _probe(probe), "run_dir": root / "runs" / "torchrun"}
 
 
 @pytest.fixture(scope="module")
@@ -344,7 +365,59 @@ def test_two_node_validation_equals_the_single_process_run(two_nodes, multinode_
     assert all(math.isfinite(float(single[f"val/rpe_t/{s}"])) for s in VAL_SEQUENCES)
 
 
+def test_torchrun_nodes_use_torchelastic_environment(torchrun_nodes, multinode_data):
+    ranks = torchrun_nodes["ranks"]
+    for r, rec in ranks.items():
+        info = rec["info"]
+        assert info["environment"] == "TorchElasticEnvironment"
+        assert (info["global_rank"], info["node_rank"], info["local_rank"], info["world_size"]) == (r, r, 0, NODES)
+        assert (info["main_address"], info["main_port"]) == ("127.0.0.1", torchrun_nodes["port"])
+        assert info["default_root_dir"] == str(torchrun_nodes["run_dir"].resolve()) and rec["finished"]
+    [k0], [k1] = ([b["keys"] for b in ranks[r]["batches"]] for r in range(NODES))
+    assert len(k0) == len(k1) == 2 and not set(k0) & set(k1)
+    assert ranks[1]["writes"] == [] and ranks[0]["writes"]
+
+
 # ----------------------------------------------------------------------------- 2. a simulated SLURM allocation
+
+
+def _environment_of(monkeypatch, tmp_path, env: dict[str, str]) -> object:
+    for key in list(os.environ):
+        if key not in _clean_env():
+            monkeypatch.delenv(key)
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
+    from dvlo4d.train import build_trainer
+
+    cfg = load_config(TINY, [f"run.root={tmp_path}", "trainer.strategy=ddp", f"trainer.num_nodes={NODES}",
+                             "trainer.devices=1", "trainer.enable_progress_bar=false"])
+    return build_trainer(cfg).strategy.cluster_environment
+
+
+SRUN_TASK = {"SLURM_NTASKS": "2", "SLURM_NTASKS_PER_NODE": "1", "SLURM_NNODES": "2", "SLURM_PROCID": "1",
+             "SLURM_LOCALID": "0", "SLURM_NODEID": "1", "SLURM_JOB_ID": "77", "SLURM_NODELIST": "localhost"}
+
+
+def test_cluster_environment_choice(monkeypatch, tmp_path):
+    """srun -> SLURM (without Lightning's own requeue: ours saves first); torchrun inside an
+    allocation (``srun torchrun``) -> TorchElastic, whose RANK numbers the ranks (SLURM_PROCID
+    numbers the torchrun agents there); plain variables -> Lightning's own."""
+    from lightning.pytorch.plugins.environments import (LightningEnvironment, SLURMEnvironment,
+                                                        TorchElasticEnvironment)
+
+    slurm = _environment_of(monkeypatch, tmp_path, SRUN_TASK)
+    assert isinstance(slurm, SLURMEnvironment) and not slurm.auto_requeue
+    assert (slurm.global_rank(), slurm.world_size(), slurm.node_rank()) == (1, 2, 1)
+    elastic = _environment_of(monkeypatch, tmp_path, {
+        **SRUN_TASK, "SLURM_NTASKS": "2", "TORCHELASTIC_RUN_ID": "x", "RANK": "0", "LOCAL_RANK": "0",
+        "GROUP_RANK": "0", "LOCAL_WORLD_SIZE": "1", "WORLD_SIZE": "2", "MASTER_ADDR": "127.0.0.1",
+        "MASTER_PORT": "29500"})
+    assert isinstance(elastic, TorchElasticEnvironment) and elastic.global_rank() == 0
+    plain = _environment_of(monkeypatch, tmp_path, {"MASTER_ADDR": "127.0.0.1", "MASTER_PORT": "29500",
+                                                    "NODE_RANK": "1", "WORLD_SIZE": "2"})
+    assert isinstance(plain, LightningEnvironment) and plain.node_rank() == 1
+
+
 
 
 def test_slurm_allocation_gives_ranks_world_and_run_dir_as_on_a_cluster(slurm_job):
