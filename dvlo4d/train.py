@@ -89,10 +89,9 @@ def import_callbacks(paths: list[str]) -> list[L.Callback]:
             cls = getattr(importlib.import_module(module_name), name)
         except (ImportError, AttributeError) as exc:
             raise ConfigError(f"trainer.callbacks: cannot import '{path}' ({exc})") from None
-        callback = cls()
-        if not isinstance(callback, L.Callback):
-            raise ConfigError(f"trainer.callbacks: '{path}' is not a lightning Callback")
-        out.append(callback)
+        if not (isinstance(cls, type) and issubclass(cls, L.Callback)):
+            raise ConfigError(f"trainer.callbacks: '{path}' is not a lightning Callback class")
+        out.append(cls())
     return out
 
 

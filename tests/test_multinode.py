@@ -394,6 +394,22 @@ def _environment_of(monkeypatch, tmp_path, env: dict[str, str]) -> object:
     return build_trainer(cfg).strategy.cluster_environment
 
 
+def test_trainer_callbacks_by_import_path():
+    from lightning.pytorch.callbacks import LearningRateMonitor
+
+    from dvlo4d.errors import ConfigError
+    from dvlo4d.train import import_callbacks
+
+    [monitor] = import_callbacks(["lightning.pytorch.callbacks:LearningRateMonitor"])
+    assert isinstance(monitor, LearningRateMonitor)
+    for bad, why in (("lightning.pytorch.callbacks.LearningRateMonitor", "not of the form"),
+                     ("dvlo4d.no_such_module:X", "cannot import"), ("dvlo4d.train:NoSuchClass", "cannot import"),
+                     ("dvlo4d.train:fit", "not a lightning Callback class")):
+        with pytest.raises(ConfigError, match=why) as info:
+            import_callbacks([bad])
+        assert bad in str(info.value) and "trainer.callbacks" in str(info.value)
+
+
 SRUN_TASK = {"SLURM_NTASKS": "2", "SLURM_NTASKS_PER_NODE": "1", "SLURM_NNODES": "2", "SLURM_PROCID": "1",
              "SLURM_LOCALID": "0", "SLURM_NODEID": "1", "SLURM_JOB_ID": "77", "SLURM_NODELIST": "localhost"}
 
