@@ -5,7 +5,7 @@ interface (gloo, ``GLOO_SOCKET_IFNAME=lo``):
 
 * ``two_nodes``: two processes started with ``MASTER_ADDR``/``MASTER_PORT``/``NODE_RANK``/
   ``WORLD_SIZE`` (Lightning's ``LightningEnvironment``), 2 epochs, validation at the end;
-* ``torchrun_nodes``: the same two nodes started by ``torchrun`` (``TorchElasticEnvironment``), one batch;
+* ``torchrun_nodes``: the same two nodes with the variables torchrun sets (``TorchElasticEnvironment``), one batch;
 * ``slurm_job``: ``conf/slurm/train.sbatch`` itself under ``bash``, with a fake ``srun`` first on
   ``PATH`` that starts one task per slot with the variables srun sets (Lightning's
   ``SLURMEnvironment``) and a fake ``scontrol`` that records its arguments. Leg 1: both ranks
@@ -45,7 +45,7 @@ TINY = REPO / "conf" / "experiment" / "tiny.yaml"
 SBATCH = REPO / "conf" / "slurm" / "train.sbatch"
 BIN = Path(sys.executable).parent  # the venv's dvlo4d entry point lives beside its python
 NODES = 2
-LIMIT_S = 240  # wall-clock bound of every started process group
+LIMIT_S = 240  # wall-clock bound of each fixture's processes (below pytest-timeout's 300 s)
 VAL_SEQUENCES = ["01", "08"]  # as many validation sequences as ranks
 JOB_NAME = "dvlo4d"
 
@@ -146,6 +146,9 @@ def _finish(procs: list[subprocess.Popen], logs: list[Path], deadline: float) ->
     except subprocess.TimeoutExpired:
         _kill(procs)
         pytest.fail(f"multi-node run exceeded {LIMIT_S} s and was killed\n{_tails(logs)}")
+    except BaseException:  # pytest-timeout, Ctrl-C: leave no rank behind
+        _kill(procs)
+        raise
 
 
 def _probe(probe_dir: Path) -> dict[int, dict]:
@@ -205,19 +208,21 @@ def two_nodes(multinode_data, tmp_path_factory) -> dict:
 
 @pytest.fixture(scope="module")
 def torchrun_nodes(multinode_data, tmp_path_factory) -> dict:
-    """The same two nodes through torch's own launcher, ``torchrun`` (static rendezvous on
-    127.0.0.1), one batch each: Lightning's ``TorchElasticEnvironment``."""
+    """The same two nodes started with the variables ``torchrun --nnodes=2 --nproc-per-node=1``
+    gives its workers (Lightning's ``TorchElasticEnvironment``), one batch each. torchrun itself
+    is not run: its workers leave the agent's session, so a hung run could not be bounded."""
     root = tmp_path_factory.mktemp("torchrun")
     probe, port = root / "probe", _free_port()
     overrides = _data_overrides(multinode_data, root / "runs", **{
         **TRAIN, "run.name": "torchrun", "trainer.strategy": "ddp", "trainer.num_nodes": NODES, "trainer.devices": 1,
         "trainer.max_epochs": 1, "trainer.limit_train_batches": 1, "trainer.check_val_every_n_epoch": 100})
+    cmd = [sys.executable, "-m", "dvlo4d.cli", "fit", "--config", str(TINY), *_overrides(overrides)]
     logs = [root / f"node{n}.log" for n in range(NODES)]
     deadline = time.monotonic() + LIMIT_S
-    procs = [_start([str(BIN / "torchrun"), f"--nnodes={NODES}", "--nproc-per-node=1", f"--node-rank={n}",
-                     "--master-addr=127.0.0.1", f"--master-port={port}", "-m", "dvlo4d.cli", "fit",
-                     "--config", str(TINY), *_overrides(overrides)],
-                    _clean_env(DVLO4D_PROBE_DIR=str(probe)), logs[n]) for n in range(NODES)]
+    procs = [_start(cmd, _clean_env(
+        MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(n), LOCAL_RANK="0", GROUP_RANK=str(n),
+        ROLE_RANK=str(n), WORLD_SIZE=str(NODES), LOCAL_WORLD_SIZE="1", ROLE_WORLD_SIZE=str(NODES),
+        TORCHELASTIC_RUN_ID="test", DVLO4D_PROBE_DIR=str(probe)), logs[n]) for n in range(NODES)]
     codes = _finish(procs, logs, deadline)
     assert codes == [0] * NODES, _tails(logs)
     return {"port": port, "ranks": _probe(probe), "run_dir": root / "runs" / "torchrun"}
@@ -246,6 +251,7 @@ def slurm_job(multinode_data, tmp_path_factory) -> dict:
         "SLURM_JOB_NODELIST": "localhost", "FAKE_SCONTROL_LOG": str(root / "scontrol.calls"),
     }
     legs = []
+    deadline = time.monotonic() + LIMIT_S  # both legs together
     for leg in (1, 2):
         slurm_dir, probe = root / f"leg{leg}", root / f"leg{leg}" / "probe"
         slurm_dir.mkdir()
@@ -253,20 +259,22 @@ def slurm_job(multinode_data, tmp_path_factory) -> dict:
                          DVLO4D_PROBE_PAUSE_AT="1" if leg == 1 else "0")
         env["PATH"] = os.pathsep.join([str(fake), env["PATH"]])
         logs = [slurm_dir / "sbatch.log", *(slurm_dir / f"task{i}.log" for i in range(NODES))]
-        deadline = time.monotonic() + LIMIT_S
         job = _start(cmd, env, logs[0])
         signalled = []
         if leg == 1:
             paused = [probe / f"paused{r}" for r in range(NODES)]
-            while not all(p.is_file() and p.read_text() for p in paused):
-                if job.poll() is not None or time.monotonic() > deadline:
-                    _kill([job])
-                    pytest.fail(f"the ranks never paused after their first batch\n{_tails(logs)}")
-                time.sleep(0.05)
-            for p in paused:  # SLURM signals every task; here one by one
-                signalled.append(int(p.read_text()))
-                os.kill(signalled[-1], signal.SIGUSR2)
-            (probe / "release").write_text("")
+            try:
+                while not all(p.is_file() and p.read_text() for p in paused):
+                    if job.poll() is not None or time.monotonic() > deadline:
+                        pytest.fail(f"the ranks never paused after their first batch\n{_tails(logs)}")
+                    time.sleep(0.05)
+                for p in paused:  # SLURM signals every task; here one by one
+                    signalled.append(int(p.read_text()))
+                    os.kill(signalled[-1], signal.SIGUSR2)
+                (probe / "release").write_text("")
+            except BaseException:
+                _kill([job])
+                raise
         [code] = _finish([job], logs, deadline)
         task_codes = [int((slurm_dir / f"task{i}.rc").read_text()) for i in range(NODES)]
         calls = (root / "scontrol.calls").read_text().splitlines() if (root / "scontrol.calls").is_file() else []
@@ -365,7 +373,7 @@ def test_two_node_validation_equals_the_single_process_run(two_nodes, multinode_
     assert all(math.isfinite(float(single[f"val/rpe_t/{s}"])) for s in VAL_SEQUENCES)
 
 
-def test_torchrun_nodes_use_torchelastic_environment(torchrun_nodes, multinode_data):
+def test_torchrun_style_nodes_use_torchelastic_environment(torchrun_nodes, multinode_data):
     ranks = torchrun_nodes["ranks"]
     for r, rec in ranks.items():
         info = rec["info"]
