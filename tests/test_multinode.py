@@ -45,7 +45,10 @@ TINY = REPO / "conf" / "experiment" / "tiny.yaml"
 SBATCH = REPO / "conf" / "slurm" / "train.sbatch"
 BIN = Path(sys.executable).parent  # the venv's dvlo4d entry point lives beside its python
 NODES = 2
-LIMIT_S = 240  # wall-clock bound of each fixture's processes (below pytest-timeout's 300 s)
+LIMIT_S = 270  # wall-clock bound of each launch (the SLURM fixture launches twice)
+# a module fixture's launches count toward the first test that uses it: room for two launches on
+# a loaded machine (a quiet 2-core machine needs ~40 s for both)
+pytestmark = pytest.mark.timeout(2 * LIMIT_S + 60)
 VAL_SEQUENCES = ["01", "08"]  # as many validation sequences as ranks
 JOB_NAME = "dvlo4d"
 
@@ -251,7 +254,6 @@ def slurm_job(multinode_data, tmp_path_factory) -> dict:
         "SLURM_JOB_NODELIST": "localhost", "FAKE_SCONTROL_LOG": str(root / "scontrol.calls"),
     }
     legs = []
-    deadline = time.monotonic() + LIMIT_S  # both legs together
     for leg in (1, 2):
         slurm_dir, probe = root / f"leg{leg}", root / f"leg{leg}" / "probe"
         slurm_dir.mkdir()
@@ -259,6 +261,7 @@ def slurm_job(multinode_data, tmp_path_factory) -> dict:
                          DVLO4D_PROBE_PAUSE_AT="1" if leg == 1 else "0")
         env["PATH"] = os.pathsep.join([str(fake), env["PATH"]])
         logs = [slurm_dir / "sbatch.log", *(slurm_dir / f"task{i}.log" for i in range(NODES))]
+        deadline = time.monotonic() + LIMIT_S
         job = _start(cmd, env, logs[0])
         signalled = []
         if leg == 1:
