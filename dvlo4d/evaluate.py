@@ -9,18 +9,24 @@ every LiDAR coordinate).
 from __future__ import annotations
 
 import dataclasses
+import logging
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Callable, Iterator, Sequence
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
+from dvlo4d.baselines import KISS_ICP, iter_scans, kiss_icp_available, kiss_icp_poses, parse_baselines
 from dvlo4d.data import kitti
 from dvlo4d.data.shards import RawClip, ShardSet, read_kitti_clip
 from dvlo4d.data.transforms import ClipTransform, collate
 from dvlo4d.errors import ConfigError
 from dvlo4d.lit import DVLO4DModule
+from dvlo4d.report import MEAN_VELOCITY, ZERO_MOTION
+
+log = logging.getLogger(__name__)
+ROW_NAMES = {ZERO_MOTION: "zero-motion", MEAN_VELOCITY: "mean-velocity"}
 
 SETTINGS = ("10hz", "5hz", "noise")
 DEFAULT_NOISE_SIGMA = 0.02  # [m]; the paper does not give its sigma
@@ -109,6 +115,24 @@ def detect_protocol(shards: str | Path | None) -> str:
     return "argoverse" if ShardSet(shards).manifest["created"].get("dataset") == "argoverse" else "kitti"
 
 
+def kiss_icp_row_possible() -> bool:
+    """Whether the KISS-ICP row can be made; if not, says so in one warning line."""
+    if kiss_icp_available():
+        return True
+    log.warning("KISS-ICP row skipped: the kiss-icp package is not installed (pip install 'dvlo4d[baselines]')")
+    return False
+
+
+def kiss_icp_trajectory(source: SequenceSource, frame_step: int, start: np.ndarray) -> np.ndarray:
+    """KISS-ICP on every ``frame_step``-th scan of ``source``, as a camera-0 trajectory
+    (M, 4, 4) starting at ``start`` (the scored frame, like the network's estimate)."""
+    from dvlo4d.geometry import relative_poses
+    from dvlo4d.report import lidar_relative_to_cam_trajectory
+
+    lidar = kiss_icp_poses(iter_scans(source.read, source.num_frames, frame_step))  # (M, 4, 4), P_0 = I
+    return lidar_relative_to_cam_trajectory(relative_poses(lidar), source.Tr, start=start)
+
+
 def load_module(ckpt: str | Path, device: str | torch.device = "cpu") -> DVLO4DModule:
     module = DVLO4DModule.load_from_checkpoint(str(ckpt), map_location=device, weights_only=False)
     return module.to(device).eval()
@@ -122,7 +146,7 @@ def evaluate(
     shards: str | Path | None = None,
     setting: str = "10hz",
     noise_sigma: float | None = None,
-    baselines: bool = False,
+    baselines: bool | str | Sequence[str] = False,
     baseline_translation: np.ndarray | None = None,
     device: str = "cpu",
     progress: bool = True,
@@ -130,7 +154,10 @@ def evaluate(
 ) -> list:
     """Run and score a checkpoint; writes poses/, metrics.json/.csv, table.md and plots to ``out``.
 
-    ``baselines`` adds the zero-motion and mean-velocity rows; the mean velocity's step is
+    ``baselines`` (:func:`dvlo4d.baselines.parse_baselines`: True, or names from
+    ``zero-motion,mean-velocity,kiss-icp``) adds reference rows; KISS-ICP runs on the same scans
+    (every ``frame_step``-th; without the LiDAR noise of ``--setting noise``) and is skipped
+    with one warning when the package is absent. The mean velocity's step is
     ``baseline_translation`` (e.g. the training sequences' mean, camera-0 frame) or, if None,
     each sequence's own mean (an oracle: it knows the average speed). ``protocol`` (default:
     :func:`detect_protocol`) picks the table layout: KITTI t_rel/r_rel or Argoverse ATE/RPE."""
@@ -138,10 +165,12 @@ def evaluate(
 
     if (kitti_root is None) == (shards is None):
         raise ConfigError("give exactly one of --kitti-root or --shards")
+    wanted = parse_baselines(baselines)
+    kiss = "kiss-icp" in wanted and kiss_icp_row_possible()
     module = load_module(ckpt, device)
     transform = eval_transform(module, setting, noise_sigma)
     shard_set = ShardSet(shards) if shards is not None else None
-    results, gts = {}, {}
+    results, gts, kiss_ests = {}, {}, {}
     for seq in sequences:
         source = kitti_source(kitti_root, seq) if shard_set is None else shard_source(shard_set, seq)
         rel, gt_rel = predict_sequence(module, source, transform, int(module.cfg.data.clip_len), progress)
@@ -153,5 +182,10 @@ def evaluate(
         gt = gt_cam[:: transform.frame_step][: len(rel) + 1]
         est = lidar_relative_to_cam_trajectory(rel, source.Tr, start=gt[0])
         results[seq], gts[seq] = (gt, est), gt
-    refs = reference_baselines(gts, baseline_translation) if baselines else None
-    return write_run_outputs(Path(out), results, baselines=refs, protocol=protocol or detect_protocol(shards))
+        if kiss:
+            kiss_ests[seq] = kiss_icp_trajectory(source, transform.frame_step, gt[0])[: len(gt)]
+    refs = reference_baselines(gts, baseline_translation) if wanted else {}
+    refs = {n: refs[n] for n in (ZERO_MOTION, MEAN_VELOCITY) if n in refs and ROW_NAMES[n] in wanted}
+    if kiss:
+        refs[KISS_ICP] = kiss_ests
+    return write_run_outputs(Path(out), results, baselines=refs or None, protocol=protocol or detect_protocol(shards))

@@ -383,12 +383,23 @@ def write_run_outputs(
     write_metrics_csv(out / "metrics.csv", [main, *others])
     (out / "table.md").write_text(format_table([main, *others], protocol))
     if plots:
-        for s, (g, e) in sorted(results.items()):
-            save_trajectory_plot(out / "plots" / f"trajectory_{s}.png", g, {method: e}, title=f"Sequence {s}")
-        per_length = {s: sm.kitti for s, sm in main.sequences.items()}
-        per_length["pooled"] = main.pooled
-        save_errors_per_length_plot(out / "plots" / "errors_per_length.png", per_length, title=method)
-        bars = {method: {s: (sm.kitti.t_rel, sm.kitti.r_rel) for s, sm in main.sequences.items()}}
-        bars[method]["mean"] = (main.mean_t_rel, main.mean_r_rel)
-        save_sequence_bars_plot(out / "plots" / "sequences.png", bars, title=f"{method}: KITTI t_rel / r_rel")
+        write_plots(out / "plots", results, baselines or {}, [main, *others])
     return [main, *others]
+
+
+def write_plots(folder: Path, results: Mapping[str, tuple[ArrayLike, ArrayLike]],
+                baselines: Mapping[str, Mapping[str, ArrayLike]], scores: Sequence[MethodMetrics]) -> None:
+    """``trajectory_<seq>.png`` (ground truth and every method of the table), ``sequences.png``
+    (t_rel / r_rel bars of every method per sequence and their mean) and
+    ``errors_per_length.png`` (the first method per sequence and pooled; it names the segment
+    lengths that had no segment, e.g. 300-800 m on sequences shorter than 300 m)."""
+    main = scores[0]
+    for s, (g, e) in sorted(results.items()):
+        estimates = {main.name: e, **{name: ests[s] for name, ests in baselines.items()}}
+        save_trajectory_plot(folder / f"trajectory_{s}.png", g, estimates, title=f"Sequence {s}")
+    per_length = {s: sm.kitti for s, sm in main.sequences.items()}
+    per_length["pooled"] = main.pooled
+    save_errors_per_length_plot(folder / "errors_per_length.png", per_length, title=main.name)
+    bars = {m.name: {**{s: (sm.kitti.t_rel, sm.kitti.r_rel) for s, sm in m.sequences.items()},
+                     "mean": (m.mean_t_rel, m.mean_r_rel)} for m in scores}
+    save_sequence_bars_plot(folder / "sequences.png", bars, title="KITTI t_rel / r_rel per sequence")

@@ -22,6 +22,7 @@ __all__ = [
     "save_figure",
     "plot_trajectory",
     "plot_errors_per_length",
+    "missing_lengths_note",
     "plot_sequence_bars",
     "save_trajectory_plot",
     "save_errors_per_length_plot",
@@ -81,9 +82,13 @@ def plot_errors_per_length(
     figsize: tuple[float, float] = (10.0, 4.0),
 ) -> Figure:
     """t_rel (%) and r_rel (deg/100 m) against segment length, one line per ``{label: result}``
-    (e.g. one per sequence or method); lengths without segments are left out."""
+    (e.g. one per sequence or method); lengths without segments are left out, and the figure
+    says which (:func:`missing_lengths_note`)."""
     fig = new_figure(figsize)
     ax_t, ax_r = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
+    note = missing_lengths_note(results)
+    if note:
+        fig.text(0.5, 0.01, note, ha="center", va="bottom", fontsize="small", color="firebrick")
     for label, res in results.items():
         rows = [le for le in res.per_length.values() if le.num_segments]
         lengths = [le.length for le in rows]
@@ -97,8 +102,25 @@ def plot_errors_per_length(
         ax.legend(loc="best", fontsize="small")
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.06 if note else 0, 1, 1))
     return fig
+
+
+def _metres(lengths: list[float]) -> str:
+    return ", ".join(f"{x:g}" for x in lengths) + " m"
+
+
+def missing_lengths_note(results: Mapping[str, OdometryErrors]) -> str:
+    """"" when every segment length has segments in some result, else a line naming the
+    lengths shown and those without any segment (trajectories shorter than them)."""
+    lengths = sorted({le.length for res in results.values() for le in res.per_length.values()})
+    shown = [x for x in lengths if any(res.per_length[x].num_segments for res in results.values() if x in res.per_length)]
+    absent = [x for x in lengths if x not in shown]
+    if not absent:
+        return ""
+    if not shown:
+        return f"no segment of any length ({_metres(absent)}): the trajectories are too short to score"
+    return f"only {_metres(shown)} segments exist here; none of {_metres(absent)} (the trajectories are shorter)"
 
 
 def plot_sequence_bars(

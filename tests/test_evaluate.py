@@ -73,7 +73,11 @@ class Runs:
 
     @property
     def kitti(self) -> Path:  # 10 Hz from the KITTI root, with the reference rows
-        return self.get("kitti", "--kitti-root", str(self.world["kitti"]), "--baseline")
+        return self.get("kitti", "--kitti-root", str(self.world["kitti"]), "--baselines")
+
+    @property
+    def kiss(self) -> Path:  # 10 Hz from the sequences shard set, the KISS-ICP row alone
+        return self.get("kiss", "--shards", str(self.world["val"]), "--baselines", "kiss-icp")
 
     @property
     def shards(self) -> Path:  # 10 Hz from the sequences shard set
@@ -196,7 +200,7 @@ def test_kitti_root_and_shards_give_the_same_poses(runs):
     # the ground truth rebuilt from the shards' relative poses scores the same
     assert jb["ate_se3"]["rmse"] == pytest.approx(ja["ate_se3"]["rmse"], abs=1e-6)
     assert jb["rpe"] == pytest.approx(ja["rpe"], abs=1e-6)
-    assert not (runs.shards / "baselines").exists()  # no --baseline, no reference rows
+    assert not (runs.shards / "baselines").exists()  # no --baselines, no reference rows
 
 
 def test_5hz_setting_scores_every_second_frame(runs, seq08, ckpt):
@@ -301,3 +305,70 @@ def test_evaluate_needs_exactly_one_source(ckpt, tiny_world, tmp_path):
         with pytest.raises(SystemExit) as exc:
             cli.main(["evaluate", "--ckpt", str(ckpt), "--sequences", SEQ, "--out", str(tmp_path / "cli"), *extra])
         assert exc.value.code == 2
+
+
+# ----------------------------------------------------------------------------- the KISS-ICP row
+
+
+def direct_kiss_icp_camera_poses(seq: kitti.KittiSequence, root: Path) -> np.ndarray:
+    """KISS-ICP 1.x run here on the velodyne files themselves (deskew off, 2-100 m, voxel
+    max_range / 100), its LiDAR poses turned into camera-0 poses from the first GT pose."""
+    from kiss_icp.config import KISSConfig
+    from kiss_icp.config.config import DataConfig, MappingConfig
+    from kiss_icp.kiss_icp import KissICP
+
+    odo = KissICP(KISSConfig(data=DataConfig(max_range=100.0, min_range=2.0, deskew=False),
+                             mapping=MappingConfig(voxel_size=1.0)))
+    lidar = []
+    for path in sorted((root / "sequences" / SEQ / "velodyne").glob("*.bin")):
+        xyz = np.fromfile(path, dtype=np.float32).reshape(-1, 4)[:, :3].astype(np.float64)
+        odo.register_frame(xyz, np.zeros(len(xyz)))
+        lidar.append(odo.last_pose.copy())
+    Tr = seq.calib.Tr
+    return np.stack([seq.poses[0] @ Tr @ P @ np.linalg.inv(Tr) for P in lidar])
+
+
+def test_kiss_icp_row_equals_kiss_icp_run_on_the_scans(runs, seq08, tiny_world):
+    out = runs.kiss
+    direct = direct_kiss_icp_camera_poses(seq08, tiny_world["kitti"])
+    row = read_pose_lines(out / "baselines" / "kiss_icp" / f"{SEQ}.txt")
+    assert row.shape == direct.shape == (N_FRAMES, 4, 4)
+    # the registration moved: not the zero-motion row (on this tiny 20 m world it lags the truth)
+    assert np.linalg.norm(direct[-1, :3, 3] - direct[0, :3, 3]) > 0.5
+    assert np.abs(row - direct).max() < 1e-6  # pose files print 9 significant digits
+    doc = json.loads((out / "metrics.json").read_text())
+    assert set(doc["baselines"]) == {"KISS-ICP"}  # only the rows asked for
+    from dvlo4d.report import evaluate_method
+
+    mine = evaluate_method("direct", {SEQ: (seq08.poses, direct)}).sequences[SEQ]
+    got = doc["baselines"]["KISS-ICP"]["sequences"][SEQ]
+    assert got["ate_se3"]["rmse"] == pytest.approx(mine.ate_se3.rmse, abs=1e-5)
+    assert got["rpe"]["trans_rmse"] == pytest.approx(mine.rpe.trans_rmse, abs=1e-5)
+    table = (out / "table.md").read_text()
+    assert "| KISS-ICP |" in table
+
+
+def test_kiss_icp_row_is_skipped_with_one_line_without_the_package(ckpt, tiny_world, tmp_path, monkeypatch, caplog):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "kiss_icp", None)  # import kiss_icp now raises ImportError
+    with caplog.at_level("WARNING", logger="dvlo4d.evaluate"):
+        methods = evaluate(ckpt, [SEQ], tmp_path, shards=tiny_world["val"], baselines="zero-motion,kiss-icp",
+                           progress=False)
+    assert [m.name for m in methods] == ["DVLO4D", "Zero motion"]
+    lines = [r.getMessage() for r in caplog.records if "KISS-ICP" in r.getMessage()]
+    assert len(lines) == 1 and "dvlo4d[baselines]" in lines[0]
+    assert not (tmp_path / "baselines" / "kiss_icp").exists()
+
+
+def test_baselines_flag_vocabulary(tmp_path, capsys):
+    from dvlo4d.baselines import parse_baselines
+
+    assert parse_baselines(None) == parse_baselines("") == ()
+    assert parse_baselines(True) == ("zero-motion", "mean-velocity")
+    assert parse_baselines("kiss-icp,zero-motion") == ("zero-motion", "kiss-icp")
+    with pytest.raises(ConfigError, match="unknown kiss"):
+        parse_baselines("kiss")
+    # metrics scores pose files: no scans, so kiss-icp there is a clear error
+    rc = cli.main(["metrics", "--gt", str(tmp_path), "--est", str(tmp_path), "--baselines", "kiss-icp"])
+    assert rc == 2 and "KISS-ICP needs the LiDAR scans" in capsys.readouterr().err

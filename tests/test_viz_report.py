@@ -72,6 +72,51 @@ def test_trajectory_plot_draws_the_top_view(pairs, tmp_path):
     assert [t.get_text() for t in single.axes[0].get_legend().get_texts()] == ["ground truth", "estimate", "start"]
 
 
+def test_errors_per_length_plot_says_which_lengths_are_missing(pairs):
+    gt, est = pairs["10"]
+    dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1))])
+    n = int(np.searchsorted(dist, 250.0))  # a 250 m stretch: segments of 100 and 200 m only
+    short = kitti_odometry_errors(gt[:n], est[:n])
+    fig = plot_errors_per_length({"10 (250 m)": short})
+    notes = [t.get_text() for t in fig.texts]
+    assert notes == ["only 100, 200 m segments exist here; none of 300, 400, 500, 600, 700, 800 m "
+                     "(the trajectories are shorter)"]
+    assert [t.get_text() for t in plot_errors_per_length({"10": kitti_odometry_errors(gt, est)}).texts] == []
+    with pytest.warns(RuntimeWarning, match="no KITTI segment"):
+        tiny = kitti_odometry_errors(gt[:20], est[:20])
+    assert "no segment of any length" in plot_errors_per_length({"x": tiny}).texts[0].get_text()
+
+
+def test_run_plots_show_every_method_of_the_table(pairs, tmp_path, monkeypatch):
+    import dvlo4d.report as report
+
+    drawn = {}  # file name -> the data the plot was drawn from
+
+    def recording(real):
+        def save(path, *args, **kwargs):
+            drawn[Path(path).name] = args
+            return real(path, *args, **kwargs)
+        return save
+
+    for name in ("save_trajectory_plot", "save_sequence_bars_plot"):
+        monkeypatch.setattr(report, name, recording(getattr(report, name)))
+    baselines = reference_baselines({s: g for s, (g, _) in pairs.items()})
+    baselines["KISS-ICP"] = {s: e for s, (_, e) in pairs.items()}  # any third row
+    scores = write_run_outputs(tmp_path, pairs, baselines=baselines, method="Example")
+    names = [m.name for m in scores]
+    assert names == ["Example", "Zero motion", "Mean velocity", "KISS-ICP"]
+    gt, estimates = drawn["trajectory_09.png"][:2]
+    assert list(estimates) == names
+    legend = plot_trajectory(gt, estimates).axes[0].get_legend().get_texts()
+    assert [t.get_text() for t in legend] == ["ground truth", *names, "start"]
+    bars = drawn["sequences.png"][0]
+    assert list(bars) == names and bars["Mean velocity"]["10"] == pytest.approx(
+        (scores[2].sequences["10"].kitti.t_rel, scores[2].sequences["10"].kitti.r_rel))
+    fig = plot_sequence_bars(bars)
+    assert len(fig.axes[0].patches) == 4 * 3  # four methods over 09, 10, mean
+    assert [t.get_text() for t in fig.axes[0].get_legend().get_texts()] == names
+
+
 # ----------------------------------------------------------------------------- trajectories and baselines
 
 

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import argparse
 
+from dvlo4d.commands.metrics import add_baselines_option
+
 
 def _run(args: argparse.Namespace) -> int:
     import torch
@@ -22,7 +24,7 @@ def _run(args: argparse.Namespace) -> int:
     protocol = args.protocol or detect_protocol(args.shards)
     methods = evaluate(args.ckpt, sequences, args.out, kitti_root=args.kitti_root,
                        shards=args.shards, setting=args.setting, noise_sigma=args.noise_sigma,
-                       baselines=args.baseline, device=args.device, progress=not args.no_progress,
+                       baselines=args.baselines, device=args.device, progress=not args.no_progress,
                        protocol=protocol)
     print(format_table(methods, protocol))
     print(f"\nwritten to {args.out}: poses/, metrics.json, metrics.csv, table.md, plots/")
@@ -42,7 +44,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--setting", default="10hz", choices=["10hz", "5hz", "noise"], help="robustness setting (Table V)")
     p.add_argument("--noise-sigma", type=float, default=None, help="LiDAR noise sigma [m] for --setting noise (default 0.02)")
-    p.add_argument("--baseline", action="store_true", help="add zero-motion and mean-velocity reference rows")
+    add_baselines_option(p, "add reference rows, comma-separated from zero-motion,mean-velocity,kiss-icp "
+                            "(bare flag: zero-motion,mean-velocity; kiss-icp needs pip install 'dvlo4d[baselines]')")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, ...")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default; 1 is fastest for tiny models)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -14,9 +14,15 @@ def _run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from dvlo4d.data.kitti import parse_sequence_list, read_poses
-    from dvlo4d.errors import DataFormatError
-    from dvlo4d.report import evaluate_method, format_table, reference_baselines, write_run_outputs
+    from dvlo4d.baselines import parse_baselines
+    from dvlo4d.errors import ConfigError, DataFormatError
+    from dvlo4d.report import (MEAN_VELOCITY, ZERO_MOTION, evaluate_method, format_table, reference_baselines,
+                               write_run_outputs)
 
+    wanted = parse_baselines(args.baselines)
+    if "kiss-icp" in wanted:
+        raise ConfigError("metrics --baselines kiss-icp: KISS-ICP needs the LiDAR scans, which pose files do not "
+                          "hold; run dvlo4d evaluate --baselines kiss-icp on the KITTI root or shards instead")
     gt_dir, est_dir = Path(args.gt), Path(args.est)
     for d in (gt_dir, est_dir):
         if not d.is_dir():
@@ -36,7 +42,11 @@ def _run(args: argparse.Namespace) -> int:
         if gt.shape[0] != est.shape[0]:
             raise DataFormatError(est_dir / f"{s}.txt", f"{est.shape[0]} poses, but the ground truth has {gt.shape[0]}")
         results[s] = (gt, est)
-    baselines = reference_baselines({s: g for s, (g, _) in results.items()}) if args.baselines else None
+    baselines = None
+    if wanted:
+        refs = reference_baselines({s: g for s, (g, _) in results.items()})
+        baselines = {name: refs[name] for name, key in ((ZERO_MOTION, "zero-motion"), (MEAN_VELOCITY, "mean-velocity"))
+                     if key in wanted}
     if args.out:
         scores = write_run_outputs(args.out, results, baselines=baselines, method=args.method)
     else:
@@ -48,6 +58,13 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
+def add_baselines_option(p: argparse.ArgumentParser, help_text: str) -> None:
+    """``--baselines [LIST]`` (the same flag in evaluate and metrics): absent -> no reference rows,
+    bare -> zero-motion,mean-velocity, else a comma-separated list (checked when the command runs)."""
+    p.add_argument("--baselines", nargs="?", const="zero-motion,mean-velocity", default="", metavar="LIST",
+                   help=help_text)
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("metrics", help="score KITTI-format pose files (t_rel, r_rel, ATE, RPE)", description=__doc__)
     p.add_argument("--gt", required=True, help="folder of ground-truth <seq>.txt pose files")
@@ -55,5 +72,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sequences", default="", help='e.g. "09,10" or "07-10" (default: every <seq>.txt in --est with a GT file)')
     p.add_argument("--out", default="", help="write metrics.json, metrics.csv, table.md, poses and plots to this folder")
     p.add_argument("--method", default="estimate", help="row name of the estimate in the table (default: estimate)")
-    p.add_argument("--baselines", action="store_true", help="add zero-motion and mean-velocity (per-sequence GT mean) rows")
+    add_baselines_option(p, "add reference rows, comma-separated from zero-motion,mean-velocity (per-sequence "
+                            "GT mean); bare flag: both. kiss-icp needs the scans: use dvlo4d evaluate")
     p.set_defaults(func=_run)
