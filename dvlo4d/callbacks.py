@@ -107,7 +107,7 @@ class LastCheckpoint(L.Callback):
 
     def save(self, trainer: L.Trainer) -> None:
         if not self.frozen:
-            trainer.save_checkpoint(self.path)
+            trainer.save_checkpoint(self.path, weights_only=False)  # the full state: loops, optimizer
 
     def on_train_batch_end(self, trainer: L.Trainer, *args: Any) -> None:
         self._batches += 1

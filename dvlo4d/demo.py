@@ -5,12 +5,16 @@
 3. the tiny DVLO4D network trained within the time budget (``conf/experiment/demo.yaml``: tiny.yaml
    with the schedule compressed into minutes; ``trainer.max_time``);
 4. the held-out sequences evaluated with the memory banks over the whole sequence, next to the
-   zero-motion and mean-velocity baselines (the mean velocity of the TRAINING sequences);
+   zero-motion and mean-velocity baselines (the mean velocity of the TRAINING sequences) and
+   KISS-ICP (a classical LiDAR odometry, the extra ``dvlo4d[baselines]``; skipped without it);
+   they are also scored at points during training (TensorBoard ``val/...``, one console line each);
 5. the pair probes of :mod:`dvlo4d.probe` on held-out pairs (identical and reversed pairs: does
    the network measure motion or guess it from one frame?);
 6. a summary: the table, where the plots, TensorBoard logs and checkpoints are, what next.
 
 Re-running reuses the world, the shards and a finished training run (``--retrain`` trains again).
+``--minutes`` bounds the whole run (:mod:`dvlo4d.demo_budget`): it ends within the budget plus
+max(1 min, 10 %), or refuses at once, saying what it cannot fit.
 """
 from __future__ import annotations
 
@@ -26,6 +30,7 @@ from dvlo4d.data.shards import MANIFEST, WriteConfig, write_shards
 
 REPO_CONF = Path(__file__).resolve().parent.parent / "conf" / "experiment" / "demo.yaml"
 DONE_MARKER = "training_done.json"
+MEANINGFUL_STEPS = 500  # fewer optimizer steps: the network has barely begun to learn (10 minutes: ~650)
 
 
 @dataclass
@@ -39,7 +44,6 @@ class DemoPlan:
     heldout_sequences: list[str] = field(default_factory=lambda: ["20", "21"])
     frames: int = 300
     heldout_frames: int = 300
-    eval_reserve_s: float = 85.0  # kept for evaluation, the probes and reporting out of the budget
     probe_frames: int = 21  # frames per probed stretch (3 stretches per held-out sequence)
 
     @property
@@ -57,6 +61,17 @@ class DemoPlan:
     @property
     def eval_dir(self) -> Path:
         return self.out / "eval"
+
+
+    def world_frames_todo(self) -> int:
+        """Frames of the synthetic world still to generate."""
+        return sum(n for seqs, n in ((self.train_sequences, self.frames), (self.heldout_sequences, self.heldout_frames))
+                   for s in seqs if not _have_sequence(self.kitti_root, s, n))
+
+    def shard_frames_todo(self) -> int:
+        """Frames still to write into shards."""
+        return ((0 if (self.train_shards / MANIFEST).is_file() else len(self.train_sequences) * self.frames)
+                + (0 if (self.heldout_shards / MANIFEST).is_file() else len(self.heldout_sequences) * self.heldout_frames))
 
 
 def _have_sequence(root: Path, seq: str, frames: int) -> bool:
@@ -126,13 +141,33 @@ def _hms(seconds: float) -> str:
     return f"00:{s // 3600:02d}:{s % 3600 // 60:02d}:{s % 60:02d}"
 
 
+def train_within(cfg, plan: DemoPlan, train_s: float, progress: bool):
+    """``fit`` for ``train_s`` seconds (``trainer.max_time``) with the demo's dashboards: held-out
+    evaluation points, the budget on the progress bar, the tally of what was trained."""
+    from omegaconf import OmegaConf
+
+    from dvlo4d.dashboard import BudgetProgressBar, HeldoutEvaluation, TrainingTally
+    from dvlo4d.demo_budget import heldout_points_s
+    from dvlo4d.train import fit
+
+    tally = TrainingTally()
+    heldout = HeldoutEvaluation(plan.heldout_shards, plan.heldout_sequences, heldout_points_s(train_s, plan.minutes),
+                                train_s, tally)
+    callbacks = [tally, heldout] + ([BudgetProgressBar(time.monotonic() + train_s)] if progress else [])
+    cfg = OmegaConf.merge(cfg, {"trainer": {"max_time": _hms(train_s)}})
+    trainer, _ = fit(cfg, extra_callbacks=callbacks)
+    return trainer, tally.tally
+
+
 def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0, retrain: bool = False,
              overrides: list[str] | None = None, plan: DemoPlan | None = None, progress: bool = True) -> dict:
     """Run the demo; returns (and writes to ``out/demo_summary.json``) the headline figures."""
+    from dvlo4d.baselines import kiss_icp_available
     from dvlo4d.config import load_config
+    from dvlo4d.demo_budget import check_left, margin_s, plan_budget
     from dvlo4d.evaluate import evaluate
     from dvlo4d.report import format_table
-    from dvlo4d.train import fit, run_dir
+    from dvlo4d.train import run_dir
 
     start = time.monotonic()
     plan = plan or DemoPlan(Path(out), minutes=minutes, seed=seed)
@@ -144,35 +179,44 @@ def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0,
         f"data.val_sequences=[{','.join(plan.heldout_sequences)}]",
         f"data.test_sequences=[{','.join(plan.heldout_sequences)}]",
         f"run.root={plan.out / 'runs'}", "run.name=demo", f"run.seed={plan.seed}",
-        "trainer.max_epochs=1000", "trainer.check_val_every_n_epoch=1000",
+        "trainer.max_epochs=1000", "trainer.check_val_every_n_epoch=1000", "trainer.log_every_n_steps=1",
         f"trainer.enable_progress_bar={progress}",
         f"optim.decay_every_epochs={decay_interval(plan.minutes)}",
         *(overrides or []),
     ])
+    root = run_dir(cfg)
+    marker = root / DONE_MARKER
+    training = retrain or not marker.is_file()
+    kiss = kiss_icp_available()
+    heldout_frames = len(plan.heldout_sequences) * plan.heldout_frames
+    budget = plan_budget(plan.minutes, plan.world_frames_todo(), plan.shard_frames_todo(),
+                         heldout_frames - len(plan.heldout_sequences), heldout_frames, kiss)
+    print(f"[demo] {budget.summary()}" + ("" if training else "; training reused (--retrain trains again)"))
     make_world(plan, progress)
     make_shards(plan, int(cfg.data.clip_len))
     if cfg.trainer.cpu_threads > 0:  # training and evaluation alike (see trainer.cpu_threads)
         import torch
 
         torch.set_num_threads(cfg.trainer.cpu_threads)
-    root = run_dir(cfg)
-    marker = root / DONE_MARKER
-    if retrain or not marker.is_file():
-        budget = plan.minutes * 60 - (time.monotonic() - start) - plan.eval_reserve_s
-        print(f"[demo] training the tiny DVLO4D on CPU for {budget / 60:.1f} min "
+    if training:
+        train_s = check_left(plan.minutes, time.monotonic() - start, budget.final_s)
+        print(f"[demo] training the tiny DVLO4D on CPU for {train_s / 60:.1f} min "
               f"(TensorBoard: tensorboard --logdir {root})")
-        from omegaconf import OmegaConf
-
-        cfg = OmegaConf.merge(cfg, {"trainer": {"max_time": _hms(budget)}})
-        trainer, _ = fit(cfg)
-        marker.write_text(json.dumps({"epochs": trainer.current_epoch, "global_step": trainer.global_step}))
+        trainer, tally = train_within(cfg, plan, train_s, progress)
+        marker.write_text(json.dumps({"epochs": trainer.current_epoch, "global_step": trainer.global_step,
+                                      "minutes": plan.minutes, "trained": tally.as_dict()}))
+        print(f"[demo] trained {tally.sentence()}")
+    trained = json.loads(marker.read_text()).get("trained", {})
     ckpt = root / "checkpoints" / "last.ckpt"
     print(f"[demo] evaluating {ckpt} on the held-out sequences {', '.join(plan.heldout_sequences)}")
-    methods = evaluate(ckpt, plan.heldout_sequences, plan.eval_dir, shards=plan.heldout_shards, baselines=True,
+    methods = evaluate(ckpt, plan.heldout_sequences, plan.eval_dir, shards=plan.heldout_shards,
+                       baselines=("zero-motion", "mean-velocity", "kiss-icp"),
                        baseline_translation=training_mean_translation(plan), progress=progress)
+    log_final_point(root, methods[0], plan)
     probe = run_probes(plan, ckpt)
-    summary = summarize(methods, plan, root, time.monotonic() - start, probe.as_dict())
+    summary = summarize(methods, plan, root, time.monotonic() - start, probe.as_dict(), trained)
     print("\n" + format_table(methods) + "\n")
+    print(trained_note(trained))
     print(f"mean t_rel: DVLO4D {summary['t_rel_mean']:.2f} %  vs  mean velocity {summary['mean_velocity_t_rel_mean']:.2f} %"
           f"  (ratio {summary['ratio_to_mean_velocity']:.3f}; the target is <= 0.2"
           f"{'' if summary['passed'] else ': NOT reached'})")
@@ -186,7 +230,10 @@ def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0,
           f"correlation with the truth {probe.yaw_corr:.2f}, reversed {probe.reversed_yaw_corr:.2f}; "
           f"a frame paired with itself turns {probe.identical_yaw:.2f} deg (truth 0)"
           + ("" if probe.registers_yaw else ": rotation is not measured from the pair"))
-    print(f"\nplots and tables: {plan.eval_dir}   checkpoints: {root / 'checkpoints'}   "
+    elapsed = time.monotonic() - start
+    print(f"\n[demo] {elapsed / 60:.1f} min end to end (budget {plan.minutes:g} min, +{margin_s(plan.minutes) / 60:.1f} "
+          f"min margin{'' if elapsed <= plan.minutes * 60 + margin_s(plan.minutes) else ': EXCEEDED'})")
+    print(f"plots and tables: {plan.eval_dir}   checkpoints: {root / 'checkpoints'}   "
           f"TensorBoard: tensorboard --logdir {root}")
     print("next, on real KITTI: dvlo4d shards --kitti-root /data/kitti --sequences 00-06 --out shards/kitti_train; "
           "dvlo4d shards --kitti-root /data/kitti --sequences 07-10 --kind sequences --out shards/kitti_val; "
@@ -194,7 +241,40 @@ def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0,
     return summary
 
 
-def summarize(methods: list, plan: DemoPlan, root: Path, elapsed_s: float, probe: dict | None = None) -> dict:
+def trained_note(trained: dict) -> str:
+    """The console line beside the table: how much was trained, and whether that can mean anything."""
+    if not trained:
+        return "trained: unknown (a run from before the demo counted its training; --retrain trains again)"
+    line = (f"trained: {trained['optimizer_steps']} optimizer steps, {trained['epochs']:.2f} epochs, "
+            f"{trained['pairs']} frame pairs in {trained['train_s'] / 60:.1f} min")
+    if trained["optimizer_steps"] < MEANINGFUL_STEPS:
+        line += (f"  -- TOO SHORT TO MEAN MUCH: under {MEANINGFUL_STEPS} steps the network has barely begun to "
+                 f"learn, so the DVLO4D row shows an almost untrained network (give more --minutes)")
+    return line
+
+
+def log_final_point(root: Path, main, plan: DemoPlan) -> None:
+    """The final table's DVLO4D row as the last held-out point in TensorBoard (same tags)."""
+    from lightning.pytorch.loggers import TensorBoardLogger
+
+    from dvlo4d.dashboard import HeldoutScores, log_heldout
+    from dvlo4d.data.kitti import read_poses
+
+    step = json.loads((root / DONE_MARKER).read_text()).get("global_step", 0)
+    trajectories = {s: (kitti.open_sequence(plan.kitti_root, s).poses, read_poses(plan.eval_dir / "poses" / f"{s}.txt"))
+                    for s in main.sequences}
+    scores = HeldoutScores(int(step), {s: m.kitti.t_rel for s, m in main.sequences.items()},
+                           {s: m.kitti.r_rel for s, m in main.sequences.items()},
+                           {s: m.rpe.trans_rmse for s, m in main.sequences.items()}, main.mean_t_rel, main.mean_r_rel,
+                           trajectories)
+    logger = TensorBoardLogger(save_dir=str(root), name="", version="tensorboard", default_hp_metric=False)
+    log_heldout([logger], scores)
+    logger.finalize("success")
+    print(scores.line(f"final, step {step}"))
+
+
+def summarize(methods: list, plan: DemoPlan, root: Path, elapsed_s: float, probe: dict | None = None,
+              trained: dict | None = None) -> dict:
     """Headline figures of the demo, written to ``out/demo_summary.json``."""
     by_name = {m.name: m for m in methods}
     main = methods[0]
@@ -208,6 +288,8 @@ def summarize(methods: list, plan: DemoPlan, root: Path, elapsed_s: float, probe
         "passed": bool(main.mean_t_rel <= 0.2 * mv.mean_t_rel),
         "sequences": {s: {"t_rel": m.kitti.t_rel, "r_rel": m.kitti.r_rel} for s, m in main.sequences.items()},
         "pair_probe": probe,
+        "trained": trained or None,
+        "kiss_icp_t_rel_mean": next((m.mean_t_rel for m in methods if m.name == "KISS-ICP"), None),
         "elapsed_s": round(elapsed_s, 1),
         "run_dir": str(root), "eval_dir": str(plan.eval_dir),
     }

@@ -24,6 +24,7 @@ from dvlo4d.callbacks import AtomicCheckpointIO, LastCheckpoint, PreemptionHandl
 from dvlo4d.config import save_config, to_dict
 from dvlo4d.data.datamodule import ClipDataModule
 from dvlo4d.lit import DVLO4DModule
+from dvlo4d.quiet import silence_known_noise
 
 log = logging.getLogger(__name__)
 
@@ -67,6 +68,7 @@ def _strategy(cfg: DictConfig) -> Any:
 
 def build_trainer(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = None) -> L.Trainer:
     """A Trainer with the project's loggers, checkpoints and pre-emption handling."""
+    silence_known_noise()
     root = run_dir(cfg)
     ckpt_dir = root / "checkpoints"
     t = cfg.trainer
