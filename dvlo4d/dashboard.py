@@ -148,17 +148,20 @@ def log_heldout(loggers: Sequence[Any], scores: HeldoutScores) -> None:
 class HeldoutEvaluation(L.Callback):
     """Held-out evaluations at ``at_s`` seconds of the training phase (at most one per batch).
 
-    A point is skipped when less than ``1.5 x`` the last evaluation's duration is left before
-    ``phase_s`` (the training budget): an evaluation must not push the run past its budget.
+    A point is skipped when less than ``1.5 x`` the last evaluation's duration (before the first:
+    ``expected_eval_s``) is left before ``phase_s`` (the training budget): an evaluation must not
+    push the run past its budget.
     ``say`` prints the console line (the progress bar's ``print`` keeps the bar intact)."""
 
     def __init__(self, shards: str | Path, sequences: Sequence[str], at_s: Sequence[float], phase_s: float,
-                 tally: TrainingTally | None = None, say: Callable[[str], None] = print):
+                 tally: TrainingTally | None = None, say: Callable[[str], None] = print,
+                 expected_eval_s: float = 0.0):
         self.shards, self.sequences = Path(shards), list(sequences)
         self.at_s, self.phase_s = sorted(at_s), phase_s
         self.tally, self.say = tally, say
         self.points: list[HeldoutScores] = []
-        self.last_eval_s = 0.0
+        self.last_eval_s = expected_eval_s
+        self.measured = False  # whether last_eval_s was measured (else the estimate)
         self._start = 0.0
 
     def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
@@ -174,7 +177,7 @@ class HeldoutEvaluation(L.Callback):
             return  # no time left for it within the budget
         t0 = time.monotonic()
         scores = score_heldout(pl_module, self.shards, self.sequences)
-        self.last_eval_s = time.monotonic() - t0
+        self.last_eval_s, self.measured = time.monotonic() - t0, True
         if self.tally is not None:
             self.tally.tally.eval_s += self.last_eval_s
         self.points.append(scores)
@@ -184,6 +187,20 @@ class HeldoutEvaluation(L.Callback):
             say = bar.print if isinstance(bar, TQDMProgressBar) and bar.is_enabled else self.say
             say(scores.line(f"at step {scores.step} (epoch {trainer.current_epoch}, {elapsed / 60:.1f} min; "
                             f"evaluated in {self.last_eval_s:.0f} s)"))
+
+
+class BudgetStop(L.Callback):
+    """Stops training at the first batch end after which ``reserve_s()`` (the final evaluation,
+    re-estimated as the run measures the machine) would no longer fit before ``deadline`` (a
+    ``time.monotonic()`` value): a slow or busy machine shortens training, not the budget."""
+
+    def __init__(self, deadline: float, reserve_s: Callable[[], float]):
+        self.deadline, self.reserve_s = deadline, reserve_s
+        self.stopped_early = False
+
+    def on_train_batch_end(self, trainer: L.Trainer, *args: Any) -> None:
+        if not trainer.should_stop and time.monotonic() + self.reserve_s() >= self.deadline:
+            trainer.should_stop = self.stopped_early = True
 
 
 class BudgetProgressBar(TQDMProgressBar):

@@ -62,7 +62,6 @@ class DemoPlan:
     def eval_dir(self) -> Path:
         return self.out / "eval"
 
-
     def world_frames_todo(self) -> int:
         """Frames of the synthetic world still to generate."""
         return sum(n for seqs, n in ((self.train_sequences, self.frames), (self.heldout_sequences, self.heldout_frames))
@@ -141,19 +140,28 @@ def _hms(seconds: float) -> str:
     return f"00:{s // 3600:02d}:{s % 3600 // 60:02d}:{s % 60:02d}"
 
 
-def train_within(cfg, plan: DemoPlan, train_s: float, progress: bool):
+def train_within(cfg, plan: DemoPlan, train_s: float, budget, progress: bool):
     """``fit`` for ``train_s`` seconds (``trainer.max_time``) with the demo's dashboards: held-out
-    evaluation points, the budget on the progress bar, the tally of what was trained."""
+    evaluation points, the budget on the progress bar, the tally of what was trained. Training
+    stops earlier when the held-out points show the machine evaluates slower than ``budget``
+    (a :class:`dvlo4d.demo_budget.BudgetPlan`) assumed, so that the final evaluation still fits."""
     from omegaconf import OmegaConf
 
-    from dvlo4d.dashboard import BudgetProgressBar, HeldoutEvaluation, TrainingTally
+    from dvlo4d.dashboard import BudgetProgressBar, BudgetStop, HeldoutEvaluation, TrainingTally
     from dvlo4d.demo_budget import heldout_points_s
     from dvlo4d.train import fit
 
     tally = TrainingTally()
     heldout = HeldoutEvaluation(plan.heldout_shards, plan.heldout_sequences, heldout_points_s(train_s, plan.minutes),
-                                train_s, tally)
-    callbacks = [tally, heldout] + ([BudgetProgressBar(time.monotonic() + train_s)] if progress else [])
+                                train_s, tally, expected_eval_s=budget.network_eval_s)
+
+    def reserve_s() -> float:  # the final evaluation, its network part as measured at the held-out points
+        measured = heldout.last_eval_s if heldout.measured else budget.network_eval_s
+        return budget.final_s + max(measured - budget.network_eval_s, 0.0)
+
+    deadline = time.monotonic() + train_s + budget.final_s
+    callbacks = [tally, heldout, BudgetStop(deadline, reserve_s)]
+    callbacks += [BudgetProgressBar(time.monotonic() + train_s)] if progress else []
     cfg = OmegaConf.merge(cfg, {"trainer": {"max_time": _hms(train_s)}})
     trainer, _ = fit(cfg, extra_callbacks=callbacks)
     return trainer, tally.tally
@@ -202,7 +210,7 @@ def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0,
         train_s = check_left(plan.minutes, time.monotonic() - start, budget.final_s)
         print(f"[demo] training the tiny DVLO4D on CPU for {train_s / 60:.1f} min "
               f"(TensorBoard: tensorboard --logdir {root})")
-        trainer, tally = train_within(cfg, plan, train_s, progress)
+        trainer, tally = train_within(cfg, plan, train_s, budget, progress)
         marker.write_text(json.dumps({"epochs": trainer.current_epoch, "global_step": trainer.global_step,
                                       "minutes": plan.minutes, "trained": tally.as_dict()}))
         print(f"[demo] trained {tally.sentence()}")
@@ -212,7 +220,8 @@ def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0,
     methods = evaluate(ckpt, plan.heldout_sequences, plan.eval_dir, shards=plan.heldout_shards,
                        baselines=("zero-motion", "mean-velocity", "kiss-icp"),
                        baseline_translation=training_mean_translation(plan), progress=progress)
-    log_final_point(root, methods[0], plan)
+    if training:  # a re-run without training has logged its final point already
+        log_final_point(root, methods[0], plan)
     probe = run_probes(plan, ckpt)
     summary = summarize(methods, plan, root, time.monotonic() - start, probe.as_dict(), trained)
     print("\n" + format_table(methods) + "\n")

@@ -48,6 +48,7 @@ class BudgetPlan:
     shards_s: float
     final_s: float  # final evaluation reserve
     train_s: float  # what is left for training (held-out evaluation points included)
+    network_eval_s: float = 0.0  # the network's part of final_s (one pass over the held-out pairs)
 
     def summary(self) -> str:
         parts = [f"world {self.world_s:.0f} s" if self.world_s else "world reused",
@@ -73,7 +74,8 @@ def plan_budget(minutes: float, world_frames_todo: int, shard_frames_todo: int, 
     world = world_frames_todo * costs.world_s_per_frame
     shards = shard_frames_todo * costs.shards_s_per_frame
     final = final_eval_s(heldout_pairs, heldout_frames, kiss_icp, costs)
-    plan = BudgetPlan(budget, world, shards, final, budget - world - shards - final)
+    plan = BudgetPlan(budget, world, shards, final, budget - world - shards - final,
+                      heldout_pairs * costs.eval_s_per_pair)
     if plan.train_s < MIN_TRAIN_S:
         need = (world + shards + final + MIN_TRAIN_S) / 60.0
         again = (final + MIN_TRAIN_S) / 60.0

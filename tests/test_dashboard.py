@@ -108,3 +108,19 @@ def test_demo_refuses_a_budget_it_cannot_fit_before_doing_anything(tmp_path, cap
     err = capsys.readouterr().err
     assert "--minutes 1 cannot fit the demo" in err and "use --minutes" in err
     assert not (out / "kitti").exists() and not (out / "shards").exists()  # nothing generated
+
+
+def test_budget_stop_keeps_the_final_evaluation_inside_the_budget():
+    import time
+    from types import SimpleNamespace
+
+    from dvlo4d.dashboard import BudgetStop
+
+    reserve = [10.0]
+    stop = BudgetStop(time.monotonic() + 60.0, lambda: reserve[0])
+    trainer = SimpleNamespace(should_stop=False)
+    stop.on_train_batch_end(trainer)
+    assert not trainer.should_stop  # 10 s of final evaluation fit in the 60 s left
+    reserve[0] = 75.0  # the held-out points measured a slower machine
+    stop.on_train_batch_end(trainer)
+    assert trainer.should_stop and stop.stopped_early

@@ -30,7 +30,20 @@ def test_short_demo_writes_consistent_outputs(tmp_path, capsys):
     assert (plan.eval_dir / "table.md").is_file() and (plan.eval_dir / "metrics.csv").is_file()
     img = cv2.imread(str(plan.eval_dir / "plots" / "trajectory_20.png"))
     assert img is not None and img.std() > 0
-    assert set(metrics["baselines"]) == {"Zero motion", "Mean velocity"}
+    assert set(metrics["baselines"]) == {"Zero motion", "Mean velocity", "KISS-ICP"}  # the classical peer too
+    # what was trained, beside the table: 2 batches of 8 clips of 4 pairs, far too short to mean much
+    trained = on_disk["trained"]
+    assert trained["batches"] == 2 and trained["pairs"] == 2 * 8 * 4 and trained["optimizer_steps"] > 0
+    assert f"trained: {trained['optimizer_steps']} optimizer steps" in out and "TOO SHORT TO MEAN MUCH" in out
+    assert "[demo] budget 30 min" in out and "min end to end (budget 30 min" in out
+    # the final table's row is the last held-out point in TensorBoard, with its trajectory image
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(plan.out / "runs" / "demo" / "tensorboard"), size_guidance={"images": 0})
+    events.Reload()
+    assert events.Scalars("val/rpe_t/20")[-1].value == pytest.approx(
+        metrics["sequences"]["20"]["rpe"]["trans_rmse"], rel=1e-6)
+    assert len(events.Images("val/trajectory/20")) >= 1
     # the held-out sequence here is shorter than 100 m: no KITTI segment, t_rel is null (NaN)
     assert metrics["baselines"]["Mean velocity"]["mean_of_sequences"]["t_rel"] == on_disk["mean_velocity_t_rel_mean"]
     # the lr anneal is spread over the budget: 30 minutes decay every 2 epochs (demo.decay_interval)
