@@ -103,8 +103,9 @@ def check_left(minutes: float, elapsed_s: float, final_s: float) -> float:
 
 def heldout_points_s(train_s: float, minutes: float) -> list[float]:
     """Training-time offsets [s] of the held-out evaluations during training: evenly spread,
-    ``clamp(round(minutes / 2.5), 2, 8)`` of them (with the final evaluation at least 3 points)."""
-    n = min(max(round(minutes / 2.5), 2), 8)
+    ``clamp(round(minutes / 10), 2, 8)`` of them (with the final evaluation at least 3 points;
+    each costs one pass over the held-out sequences, ~4 % of a 10-minute budget)."""
+    n = min(max(round(minutes / 10), 2), 8)
     return [train_s * k / (n + 1) for k in range(1, n + 1)]
 
 

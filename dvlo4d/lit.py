@@ -249,8 +249,17 @@ class DVLO4DModule(L.LightningModule):
         self.log_dict({f"val/{k}": float(v) for k, v in results.items()}, sync_dist=False, rank_zero_only=False)
         if self.global_rank == 0 and not self.trainer.sanity_checking:
             self._log_trajectories(metric)
+            self._say_validation(results)
         metric.reset()
         self._val_memory = None
+
+    def _say_validation(self, results: dict[str, torch.Tensor]) -> None:
+        """One console line per validation: the mean t_rel and each sequence's (the bar keeps the loss)."""
+        per_seq = ", ".join(f"{k.split('/', 1)[1]}: {float(v):.1f}" for k, v in results.items() if k.startswith("t_rel/"))
+        line = (f"validation at step {self.global_step} (epoch {self.current_epoch}): mean t_rel "
+                f"{float(results['t_rel_mean']):.2f} % ({per_seq}), mean r_rel {float(results['r_rel_mean']):.2f} deg/100 m")
+        bar = self.trainer.progress_bar_callback
+        (bar.print if bar is not None and bar.is_enabled else print)(line)
 
     def _log_trajectories(self, metric: Any) -> None:
         from dvlo4d.viz import plot_trajectory

@@ -3,6 +3,7 @@ in TensorBoard, per-step training scalars, the tally of what was trained, the kn
 and a budget that refuses at once what it cannot fit."""
 from __future__ import annotations
 
+import logging
 import warnings
 
 import pytest
@@ -33,14 +34,23 @@ def dashboard_run(tiny_world, tmp_path_factory):
     tally = TrainingTally()
     heldout = HeldoutEvaluation(tiny_world["val"], ["08"], at_s=[0.0, 0.0, 0.0], phase_s=1e9, tally=tally,
                                 say=said.append)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        trainer, _ = fit(cfg, extra_callbacks=[tally, heldout])
-    torch.set_num_threads(before)
+    records: list[logging.LogRecord] = []
+    handler = logging.Handler(logging.INFO)
+    handler.emit = records.append  # every Lightning log line of the run
+    lightning_log = logging.getLogger("lightning.pytorch")
+    lightning_log.addHandler(handler)
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            trainer, _ = fit(cfg, extra_callbacks=[tally, heldout])
+    finally:
+        lightning_log.removeHandler(handler)
+        torch.set_num_threads(before)
     events = EventAccumulator(str(run_dir(cfg) / "tensorboard"), size_guidance={"scalars": 0, "images": 0})
     events.Reload()
     return {"cfg": cfg, "trainer": trainer, "tally": tally.tally, "heldout": heldout, "said": said,
-            "events": events, "warnings": [str(w.message) for w in caught]}
+            "events": events, "warnings": [str(w.message) for w in caught],
+            "log": [r.getMessage() for r in records]}
 
 
 def test_heldout_points_reach_tensorboard_and_the_console(dashboard_run, tiny_world, tmp_path):
@@ -72,8 +82,10 @@ def test_tally_counts_what_was_trained(dashboard_run):
     assert "optimizer steps" in t.sentence() and f"{3 * B * T} frame pairs" in t.sentence()
 
 
-def test_known_framework_noise_is_silenced(dashboard_run, caplog):
+def test_known_framework_noise_is_silenced(dashboard_run):
     assert not [w for w in dashboard_run["warnings"] if any(n in w for n in NOISE)]
+    assert not [m for m in dashboard_run["log"] if any(n in m for n in NOISE)]
+    assert any("max_epochs=1" in m for m in dashboard_run["log"])  # other Lightning lines still come
     # the filters are targeted: other warnings still show
     from dvlo4d.quiet import silence_known_noise
 
@@ -98,7 +110,7 @@ def test_budget_refuses_at_once_what_it_cannot_fit():
         check_left(3, 150.0, 50.0)
     points = heldout_points_s(90.0, 3)
     assert points == pytest.approx([30.0, 60.0])  # with the final evaluation: three points
-    assert len(heldout_points_s(600.0, 10)) == 4 and len(heldout_points_s(3600.0, 60)) == 8
+    assert len(heldout_points_s(600.0, 10)) == 2 and len(heldout_points_s(3600.0, 60)) == 6
 
 
 def test_demo_refuses_a_budget_it_cannot_fit_before_doing_anything(tmp_path, capsys):

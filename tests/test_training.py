@@ -50,7 +50,7 @@ def read_csv_metrics(root: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
-def test_fit_tiny_logs_and_checkpoints(tiny_world, tmp_path):
+def test_fit_tiny_logs_and_checkpoints(tiny_world, tmp_path, capsys):
     cfg = load_config(TINY, tiny_overrides(tiny_world, tmp_path, **{"run.name": "smoke"}))
     rec = RecordSteps()
     trainer, _ = fit(cfg, [rec])
@@ -66,6 +66,9 @@ def test_fit_tiny_logs_and_checkpoints(tiny_world, tmp_path):
         assert key in logged, key
     # 2 sequences x 6 clips of 4 pairs, batch 2 -> 6 batches of 2 sub-clips: 12 optimizer steps
     assert len(rec.keys) == 6 and trainer.global_step == 12
+    # one console line per validation with the mean t_rel (the held-out 08 is < 100 m: n/a -> nan)
+    said = [line for line in capsys.readouterr().out.splitlines() if line.startswith("validation at step")]
+    assert said == ["validation at step 12 (epoch 0): mean t_rel nan % (08: nan), mean r_rel nan deg/100 m"]
     ckpt = torch.load(root / "checkpoints" / "last.ckpt", weights_only=False)
     assert ckpt["hyper_parameters"]["config"]["data"]["clip_len"] == 4  # a plain dict
 

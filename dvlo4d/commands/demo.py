@@ -16,7 +16,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="run the whole pipeline on the synthetic world (CPU, minutes)",
                        description=__doc__)
     p.add_argument("--out", default="demo_out", help="output folder (reused on re-runs; default demo_out)")
-    p.add_argument("--minutes", type=float, default=10.0, help="end-to-end time budget (default 10)")
+    p.add_argument("--minutes", type=float, default=10.0, help="time budget of the whole run in minutes: it ends within it plus max(1 min, 10 %%), "
+                        "or refuses at once saying what does not fit (default 10)")
     p.add_argument("--seed", type=int, default=0, help="seed of the world and of training")
     p.add_argument("--retrain", action="store_true", help="train again even if a finished run exists")
     p.add_argument("--strict", action="store_true", help="exit 1 if t_rel misses the 1/5-of-mean-velocity target")
