@@ -31,9 +31,11 @@ def test_short_demo_writes_consistent_outputs(tmp_path, capsys):
     img = cv2.imread(str(plan.eval_dir / "plots" / "trajectory_20.png"))
     assert img is not None and img.std() > 0
     assert set(metrics["baselines"]) == {"Zero motion", "Mean velocity", "KISS-ICP"}  # the classical peer too
-    # what was trained, beside the table: 2 batches of 8 clips of 4 pairs, far too short to mean much
+    # what was trained, beside the table: one epoch of batches of 8 clips of 4 pairs (14 clips: one
+    # full batch), far too short to mean much
     trained = on_disk["trained"]
-    assert trained["batches"] == 2 and trained["pairs"] == 2 * 8 * 4 and trained["optimizer_steps"] > 0
+    assert trained["batches"] == 1 and trained["pairs"] == 8 * 4 and trained["epochs"] == 1.0
+    assert trained["optimizer_steps"] == json.loads((plan.out / "runs" / "demo" / "training_done.json").read_text())["global_step"]
     assert f"trained: {trained['optimizer_steps']} optimizer steps" in out and "TOO SHORT TO MEAN MUCH" in out
     assert "[demo] budget 30 min" in out and "min end to end (budget 30 min" in out
     # the final table's row is the last held-out point in TensorBoard, with its trajectory image
