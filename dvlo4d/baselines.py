@@ -12,15 +12,12 @@ trajectory of the table is ``C_t = C_0 @ Tr @ P_t @ inv(Tr)``, as for the networ
 """
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass
 from typing import Iterable, Iterator, Sequence
 
 import numpy as np
 
 from dvlo4d.errors import ConfigError
-
-log = logging.getLogger(__name__)
 
 BASELINES = ("zero-motion", "mean-velocity", "kiss-icp")
 DEFAULT_BASELINES = ("zero-motion", "mean-velocity")  # the bare ``--baselines`` flag
