@@ -26,6 +26,7 @@ from dvlo4d.config import save_config, to_dict
 from dvlo4d.data.datamodule import ClipDataModule
 from dvlo4d.errors import ConfigError
 from dvlo4d.lit import DVLO4DModule
+from dvlo4d.quiet import silence_known_noise
 
 log = logging.getLogger(__name__)
 
@@ -97,6 +98,7 @@ def import_callbacks(paths: list[str]) -> list[L.Callback]:
 
 def build_trainer(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = None) -> L.Trainer:
     """A Trainer with the project's loggers, checkpoints and pre-emption handling."""
+    silence_known_noise()
     root = run_dir(cfg)
     ckpt_dir = root / "checkpoints"
     t = cfg.trainer
