@@ -25,15 +25,15 @@ from dvlo4d.model.config import ModelConfig
 
 @dataclass
 class LossConfig:
-    """Collective Average Loss (Eq. 9-11)."""
+    """Collective Average Loss (Eq. 8-10)."""
 
     # alpha per level, coarsest (l3) to finest (l0). The paper prints 1.6, 0.8, 0.4, 0.8; every
     # IRMVLab code base (EfficientLO-Net, PWCLO-Net, DVLO) uses 0.2 for the finest level, so the
     # paper's last value is probably a typo. We keep the paper's value (network_anchors.md 1.11).
-    alpha: list[float] = field(default_factory=lambda: [1.6, 0.8, 0.4, 0.8])  # alpha^l of Eq. 11, coarsest (l3) to finest (l0); paper values
-    beta: float = 0.8  # weight of the refined (TIU update) loss L_re, Eq. 10
-    k_t_init: float = 0.0  # learnable translation weight of Eq. 9
-    k_q_init: float = -2.5  # learnable rotation weight of Eq. 9
+    alpha: list[float] = field(default_factory=lambda: [1.6, 0.8, 0.4, 0.8])  # alpha^l of Eq. 10, coarsest (l3) to finest (l0); paper values
+    beta: float = 0.8  # weight of the refined (TIU update) loss L_re, Eq. 9
+    k_t_init: float = 0.0  # learnable translation weight of Eq. 8
+    k_q_init: float = -2.5  # learnable rotation weight of Eq. 8
 
 
 @dataclass

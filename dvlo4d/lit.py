@@ -25,6 +25,7 @@ from dvlo4d.callbacks import epoch_finished_in_batch_loop, normalize_epoch_end_c
 from dvlo4d.config import from_dict, to_dict
 from dvlo4d.geometry import qt_to_matrix
 from dvlo4d.losses import FrameLosses, PoseLoss, collective_average_loss, frame_loss
+from dvlo4d.model.config import LEGACY_MODEL_VALUES, with_legacy_defaults
 from dvlo4d.model.dvlo4d import DVLO4D
 
 log = logging.getLogger(__name__)
@@ -37,18 +38,14 @@ def step_seed(seed: int, step: int, rank: int) -> int:
     return int(np.random.SeedSequence([seed, step, rank]).generate_state(2, np.uint64)[0] >> np.uint64(1))
 
 
-# model keys added after checkpoints were written with the behaviour of these values
-LEGACY_MODEL_VALUES = {"tiu_update": "direct", "tiu_activation": "relu"}
-
-
 def legacy_defaults(config: dict[str, Any]) -> dict[str, Any]:
-    """A stored config missing a later-added model key gets the behaviour it was trained with,
-    not the new default (a checkpoint from before ``model.tiu_update`` used Eq. 6-7 "direct", one
-    from before ``model.tiu_activation`` ReLU)."""
+    """A stored full config whose ``model`` section lacks a later-added key gets the behaviour it
+    was trained with (:func:`dvlo4d.model.config.with_legacy_defaults`, the one place that
+    :class:`DVLO4D` also reads), not the schema's new default."""
     model = config.get("model")
     if not isinstance(model, dict) or all(k in model for k in LEGACY_MODEL_VALUES):
         return config
-    return {**config, "model": {**LEGACY_MODEL_VALUES, **model}}
+    return {**config, "model": with_legacy_defaults(model)}
 
 
 def predicted_pose(out: Any) -> torch.Tensor:

@@ -1,5 +1,5 @@
-"""The supervised pose losses of Section III-E: per level (Eq. 9), refined (Eq. 10) and the
-Collective Average Loss over the frames of a sub-clip (Eq. 11)."""
+"""The supervised pose losses of Section III-E: per level (Eq. 8), refined (Eq. 9) and the
+Collective Average Loss over the frames of a sub-clip (Eq. 10)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -12,18 +12,18 @@ from dvlo4d.geometry import matrix_to_quat
 
 def translation_error(t_gt: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     """Mean over batch and components of ``sqrt((t - t_gt)^2 + 1e-10)``: the element-wise L1 of
-    Eq. 9, smoothed at 0 exactly as EfficientLO-Net's ``get_loss`` (network_anchors.md 1.11)."""
+    Eq. 8, smoothed at 0 exactly as EfficientLO-Net's ``get_loss`` (network_anchors.md 1.11)."""
     return torch.sqrt((t - t_gt) ** 2 + 1e-10).mean()
 
 
 def rotation_error(q_gt: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
-    """Batch mean of ``|| q_gt - q/|q| ||_2`` (Eq. 9), quaternions (B, 4) scalar-first."""
+    """Batch mean of ``|| q_gt - q/|q| ||_2`` (Eq. 8), quaternions (B, 4) scalar-first."""
     q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-10)
     return torch.sqrt(((q_gt - q) ** 2).sum(-1) + 1e-10).mean()
 
 
 class PoseLoss(nn.Module):
-    """Eq. 9/10: ``L = e_t exp(-k_t) + k_t + e_q exp(-k_q) + k_q`` with learnable k_t, k_q shared by
+    """Eq. 8/9: ``L = e_t exp(-k_t) + k_t + e_q exp(-k_q) + k_q`` with learnable k_t, k_q shared by
     every level (initial values 0.0 and -2.5, Section IV-B)."""
 
     def __init__(self, k_t_init: float = 0.0, k_q_init: float = -2.5):
@@ -61,7 +61,7 @@ def frame_loss(
     alpha: list[float],
     beta: float,
 ) -> FrameLosses:
-    """``sum_l alpha^l L^l + beta L_re`` for one frame (the summand of Eq. 11).
+    """``sum_l alpha^l L^l + beta L_re`` for one frame (the summand of Eq. 10).
 
     ``q_levels``/``t_levels`` are ordered coarsest (l3) to finest (l0), like ``alpha``. Without
     the Temporal Update (``q_re is None``) the refined term is absent.
@@ -79,7 +79,7 @@ def frame_loss(
 
 
 def collective_average_loss(frames: list[FrameLosses]) -> torch.Tensor:
-    """Eq. 11: ``L_CAL = (1 / T_s) sum_t (sum_l alpha^l L^l_t + beta L_re,t)`` over the T_s frames
+    """Eq. 10: ``L_CAL = (1 / T_s) sum_t (sum_l alpha^l L^l_t + beta L_re,t)`` over the T_s frames
     of a sub-clip. One pose per frame, so MOTR's clip-wide normalisation reduces to 1/T_s
     (network_anchors.md 5.3)."""
     if not frames:

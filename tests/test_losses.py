@@ -1,4 +1,4 @@
-"""Eq. 9-11 against a direct, loop-based computation."""
+"""Eq. 8-10 against a direct, loop-based computation."""
 from __future__ import annotations
 
 import math
@@ -11,7 +11,7 @@ from dvlo4d.losses import PoseLoss, collective_average_loss, frame_loss
 
 
 def direct_level_loss(q_gt, t_gt, q, t, k_t, k_q):
-    """Eq. 9 written out with loops over the batch and components."""
+    """Eq. 8 written out with loops over the batch and components."""
     B = len(q)
     et = sum(math.sqrt((t[b][c] - t_gt[b][c]) ** 2 + 1e-10) for b in range(B) for c in range(3)) / (3 * B)
     eq = 0.0
@@ -48,15 +48,24 @@ def test_collective_average_loss_matches_direct_computation():
 
 
 def test_k_t_k_q_are_learnable_and_initialised_from_the_paper():
+    """Eq. 8's gradients in closed form: dL/dk_t = 1 - e_t exp(-k_t), dL/dk_q = 1 - e_q exp(-k_q),
+    dL/dt = exp(-k_t) sign(t - t_gt) / (3B) for the element-wise L1 term."""
     loss_fn = PoseLoss()
     assert loss_fn.k_t.item() == 0.0 and loss_fn.k_q.item() == -2.5
     rel = torch.eye(4).expand(2, 4, 4)
     q = torch.tensor([[0.9, 0.1, 0.0, 0.0]] * 2, requires_grad=True)
-    t = torch.zeros(2, 3, requires_grad=True)
-    f = frame_loss(loss_fn, rel, [q], [t + 0.5], None, None, [1.0], 0.8)
+    t = torch.tensor([[0.5, -0.25, 0.0]] * 2, requires_grad=True)
+    alpha = 0.7
+    f = frame_loss(loss_fn, rel, [q], [t], None, None, [alpha], 0.8)
     assert f.refined is None
     f.total.backward()
-    assert loss_fn.k_t.grad is not None and loss_fn.k_q.grad is not None and q.grad.abs().sum() > 0
+    e_t = (0.5 + 0.25 + math.sqrt(1e-10)) / 3  # per-component smoothed L1, batch mean
+    n = math.hypot(0.9, 0.1)
+    e_q = math.sqrt((1 - 0.9 / n) ** 2 + (0.1 / n) ** 2 + 1e-10)  # identity target (1, 0, 0, 0)
+    assert math.isclose(loss_fn.k_t.grad.item(), alpha * (1 - e_t * math.exp(0.0)), rel_tol=1e-5)
+    assert math.isclose(loss_fn.k_q.grad.item(), alpha * (1 - e_q * math.exp(2.5)), rel_tol=1e-5)
+    expected_t_grad = alpha * math.exp(0.0) / 6 * torch.tensor([[1.0, -1.0, 0.0]] * 2)  # d sqrt(x^2+eps)/dx at 0 is 0
+    assert torch.allclose(t.grad, expected_t_grad, atol=1e-6)
 
 
 def test_perfect_prediction_leaves_only_the_k_terms():

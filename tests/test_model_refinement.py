@@ -5,7 +5,7 @@ import math
 
 import torch
 
-from dvlo4d.geometry import matrix_to_quat, qt_to_matrix, quat_normalize, transform_points
+from dvlo4d.geometry import qt_to_matrix, quat_normalize, transform_points
 from dvlo4d.model.cost_volume import AttentiveCostVolume
 from dvlo4d.model.refinement import (
     EmbeddingUpsampler,
@@ -92,20 +92,31 @@ def test_refinement_with_identity_residual_leaves_the_pose_unchanged():
     frame1, frame2, coarse, q, t = _level_inputs()
     q_l, t_l, state = level(frame1, frame2, coarse, q, t, (2.0, -24.8))
     assert torch.allclose(q_l, q, atol=1e-6) and torch.allclose(t_l, t, atol=1e-6)
-    assert torch.allclose(state.dq, torch.tensor([[1.0, 0, 0, 0]]).expand(2, 4))
+    assert torch.allclose(state.pending_q, torch.tensor([[1.0, 0, 0, 0]]).expand(2, 4))
 
 
 def test_refinement_composes_the_residual_like_matrices():
+    """q^l = dq q^{l+1}, [0, t^l] = dq [0, t^{l+1}] dq^-1 + [0, dt] (Section III-C): with the head
+    set to emit a known residual, the level's pose is that residual's matrix times the input's."""
     level = _refinement_level().eval()
+    dq = quat_normalize(torch.tensor([[0.98, 0.05, -0.1, 0.15]]))  # ~20 deg: order matters
+    dt = torch.tensor([[0.3, -0.2, 0.05]])
+    with torch.no_grad():  # constant head output: zero weights, the residual as bias
+        level.head.fc_q.weight.zero_()
+        level.head.fc_q.bias.copy_(dq[0] * 2.0)  # unnormalised on purpose: the head normalises
+        level.head.fc_t.weight.zero_()
+        level.head.fc_t.bias.copy_(dt[0])
     frame1, frame2, coarse, q, t = _level_inputs()
     with torch.no_grad():
         q_l, t_l, state = level(frame1, frame2, coarse, q, t, (2.0, -24.8))
-    expected = qt_to_matrix(state.dq, state.dt) @ qt_to_matrix(q, t)
+    expected = qt_to_matrix(dq, dt) @ qt_to_matrix(q, t)  # (2, 4, 4): residual applied after
     got = qt_to_matrix(q_l, t_l)
     assert torch.allclose(got, expected, atol=1e-5)
+    assert not torch.allclose(got, qt_to_matrix(q, t) @ qt_to_matrix(dq, dt), atol=1e-3)  # not the other order
     assert torch.allclose(q_l.norm(dim=-1), torch.ones(2), atol=1e-6)
-    # the residual warp is applied on top of the coarse pose: a pose given by its matrix
-    assert torch.allclose(matrix_to_quat(got[:, :3, :3]).abs(), q_l.abs(), atol=1e-5)
+    # the state hands the residual (what the finer level's up-sampling still has to apply)
+    assert torch.allclose(state.pending_q, dq.expand(2, 4), atol=1e-6)
+    assert torch.allclose(state.pending_t, dt.expand(2, 3), atol=1e-6)
 
 
 def test_upsampler_output_is_zero_at_empty_pixels():

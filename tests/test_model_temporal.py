@@ -3,13 +3,8 @@ from __future__ import annotations
 
 import torch
 
-from dvlo4d.model.temporal import (
-    MemoryFeatureBank,
-    MemoryPoseBank,
-    MemoryState,
-    TemporalInteraction,
-    TemporalUpdate,
-)
+from dvlo4d.model.memory import MemoryFeatureBank, MemoryPoseBank, MemoryState
+from dvlo4d.model.temporal import TemporalInteraction, TemporalUpdate
 
 
 def test_bank_starts_empty_and_drops_the_oldest_entry():
@@ -27,22 +22,23 @@ def test_reset_empties_only_the_selected_batch_elements():
     mem = MemoryState.empty(3, 4, 5)
     for _ in range(2):
         mem = mem.push(torch.randn(3, 5), torch.randn(3, 4), torch.randn(3, 3))
-    before = mem.features.values.clone()
+    before_f, before_p, before_valid = mem.features.values.clone(), mem.poses.values.clone(), mem.valid.clone()
     out = mem.reset(torch.tensor([False, True, False]))
-    assert out is mem
-    assert mem.valid.sum(1).tolist() == [2, 0, 2]
-    assert torch.equal(mem.features.values[1], torch.zeros(4, 5)) and torch.equal(mem.poses.values[1], torch.zeros(4, 7))
-    assert torch.equal(mem.features.values[0], before[0]) and torch.equal(mem.features.values[2], before[2])
-    mem = mem.reset(torch.ones(3, dtype=torch.bool))
-    assert not mem.valid.any()
+    assert out.valid.sum(1).tolist() == [2, 0, 2]
+    assert torch.equal(out.features.values[1], torch.zeros(4, 5)) and torch.equal(out.poses.values[1], torch.zeros(4, 7))
+    assert torch.equal(out.features.values[0], before_f[0]) and torch.equal(out.features.values[2], before_f[2])
+    # pure, like push and detach: the state it was called on is unchanged
+    assert torch.equal(mem.valid, before_valid) and torch.equal(mem.features.values, before_f)
+    assert torch.equal(mem.poses.values, before_p)
+    assert not out.reset(torch.ones(3, dtype=torch.bool)).valid.any()
 
 
-def test_push_detach_and_to_keep_content_and_cut_the_graph():
+def test_push_and_detach_keep_content_and_cut_the_graph():
     e = torch.randn(2, 5, requires_grad=True)
     q, t = torch.randn(2, 4), torch.randn(2, 3)
     mem = MemoryState.empty(2, 3, 5).push(e, q, t)
     assert mem.features.values.requires_grad
-    d = mem.detach().to("cpu")
+    d = mem.detach()
     assert not d.features.values.requires_grad
     assert torch.equal(d.poses.q[:, -1], q) and torch.equal(d.poses.t[:, -1], t)
     assert torch.equal(d.features.values[:, -1], e.detach())

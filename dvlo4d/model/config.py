@@ -11,6 +11,20 @@ from __future__ import annotations
 from dataclasses import dataclass, field, fields
 from typing import Any, Mapping
 
+# Checkpoint compatibility: model keys added after checkpoints were written, with the behaviour
+# those checkpoints were trained with (not the new default). A stored model config that lacks
+# one of them gets this value, wherever it is read (DVLO4D, DVLO4DModule, evaluate, Odometry).
+LEGACY_MODEL_VALUES: dict[str, Any] = {
+    "tiu_update": "direct",  # before model.tiu_update, Eq. 6-7 were read "direct"
+    "tiu_activation": "relu",  # before model.tiu_activation, the TIU MLPs used ReLU
+}
+
+
+def with_legacy_defaults(model: Mapping[str, Any]) -> dict[str, Any]:
+    """A stored model config (plain mapping) with :data:`LEGACY_MODEL_VALUES` filled in where it
+    lacks them; a complete config comes back unchanged."""
+    return {**LEGACY_MODEL_VALUES, **model}
+
 
 @dataclass
 class ModelConfig:
@@ -112,7 +126,7 @@ class ModelConfig:
     head_hidden: int = 256
     head_dropout: float = 0.5
     pose_init: str = "identity"
-    # temporal interaction and update (ablation switches of Table VI)
+    # temporal interaction and update (switches of Table VI's TIU row and Table VIII's T_h)
     use_tiu: bool = True
     history_len: int = 30  # T_h
     tiu_dim: int = 64
@@ -129,7 +143,11 @@ class ModelConfig:
 
     @classmethod
     def from_any(cls, cfg: "ModelConfig | Mapping[str, Any]") -> "ModelConfig":
-        """A validated :class:`ModelConfig` from itself, an omegaconf node or a plain mapping."""
+        """A validated :class:`ModelConfig` from itself, an omegaconf node or a plain mapping.
+
+        A mapping missing keys is read as a stored (checkpoint) config: the keys of
+        :data:`LEGACY_MODEL_VALUES` get their legacy values, every other key its default.
+        """
         if not isinstance(cfg, ModelConfig):
             try:  # omegaconf DictConfig (structured or not): plain container first
                 from omegaconf import DictConfig, OmegaConf
@@ -142,7 +160,7 @@ class ModelConfig:
             unknown = set(cfg) - names
             if unknown:
                 raise ValueError(f"model config: unknown keys {sorted(unknown)}")
-            cfg = cls(**dict(cfg))
+            cfg = cls(**with_legacy_defaults(cfg))
         cfg.validate()
         return cfg
 

@@ -35,7 +35,8 @@ from dvlo4d.model.refinement import (
     RefinementLevel,
     level_fov,
 )
-from dvlo4d.model.temporal import MemoryState, TemporalInteraction, TemporalUpdate
+from dvlo4d.model.memory import MemoryState
+from dvlo4d.model.temporal import TemporalInteraction, TemporalUpdate
 
 
 @dataclass
@@ -215,7 +216,7 @@ class DVLO4D(nn.Module):
         else:
             q, t = self.coarse_head(e_ego)
         qs, ts = [q], [t]
-        state = LevelState(cur.xyz[L - 1], embedding, mask, q, t)  # the coarsest grid is un-warped
+        state = LevelState(cur.xyz[L - 1], embedding, mask, q, t)  # un-warped grid: the whole pose is pending
         for step, level in zip(self.refine, reversed(range(L - 1))):
             q, t, state = maybe_checkpoint(step, f1[level], f2[level], state, q, t,
                                            self._level_fov(cur, level), enabled=ckpt)

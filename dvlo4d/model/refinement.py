@@ -35,15 +35,17 @@ class LevelState(NamedTuple):
 
     xyz: (B, H, W, 3) the level's frame-1 grid after its warp and re-projection.
     embedding: (B, H, W, D) the level's embedding ``E'``; mask: (B, H, W, D) its mask ``M``.
-    dq, dt: (B, 4), (B, 3) the motion predicted at this level on top of the pose ``xyz`` was
-        warped with; applying it moves ``xyz`` into the frame of the next level's warp.
+    pending_q, pending_t: (B, 4), (B, 3) the motion not yet applied to ``xyz``: warping ``xyz``
+        with it moves the points into the frame of the next finer level's warp. At the coarsest
+        level (un-warped grid) it is the absolute pose ``(q, t)^{L-1}``; at a refinement level it
+        is the level's residual ``(dq, dt)``, the points having been warped with ``(q, t)^{l+1}``.
     """
 
     xyz: torch.Tensor
     embedding: torch.Tensor
     mask: torch.Tensor
-    dq: torch.Tensor
-    dt: torch.Tensor
+    pending_q: torch.Tensor
+    pending_t: torch.Tensor
 
 
 def level_fov(fov_up_deg: float, fov_down_deg: float, input_rows: int, row_stride: int, level_rows: int) -> tuple[float, float]:
@@ -213,7 +215,7 @@ class RefinementLevel(nn.Module):
         frames 1 and 2 ((B, H, W, 3), (B, H, W, C)); returns ``(q^l, t^l)`` and the level state."""
         xyz1, feat1 = warp_and_reproject(frame1[0], frame1[1], q, t, fov)  # (B, H, W, 3), (B, H, W, C)
         cost = self.cost_volume(xyz1, feat1, frame2[0], frame2[1])  # (B, H, W, D)
-        coarse_xyz = warp_points(coarse.xyz, coarse.dq, coarse.dt)  # into the frame of this warp
+        coarse_xyz = warp_points(coarse.xyz, coarse.pending_q, coarse.pending_t)  # into the frame of this warp
         up_e = self.up_embedding(xyz1, feat1, coarse_xyz, coarse.embedding)
         up_m = self.up_mask(xyz1, feat1, coarse_xyz, coarse.mask)
         embedding = self.predict_embedding(torch.cat([feat1, up_e, cost], -1))  # E'_l
