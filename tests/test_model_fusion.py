@@ -5,7 +5,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from dvlo4d.model.fusion import QueryFusion, SparseQueryFusion, camera_references
+from dvlo4d.model.fusion import LevelFusion, SparseQueryFusion, camera_references
 from tests.conftest import KITTI_TR_04_10
 
 # KITTI odometry image_2 projection of sequences 04-10 (calib.txt P2)
@@ -65,7 +65,7 @@ def test_initial_fusion_is_eq1_and_picks_only_cameras_that_see_the_point():
     per camera every sample equals that camera's projected feature, so the output is known."""
     torch.manual_seed(0)
     C, Ci, Nc = 8, 6, 2
-    sqf = SparseQueryFusion(C, Ci, heads=2, points=3, cameras=Nc)
+    sqf = SparseQueryFusion(channels=C, image_channels=Ci, heads=2, points=3, cameras=Nc)
     feats = torch.randn(1, 4, C)
     xyz = torch.randn(1, 4, 3)
     const = torch.randn(Nc, Ci)
@@ -83,7 +83,8 @@ def test_initial_fusion_is_eq1_and_picks_only_cameras_that_see_the_point():
 
 def test_points_outside_every_camera_stay_lidar_only_and_image_changes_the_others():
     torch.manual_seed(0)
-    fusion = QueryFusion(8, 4, heads=2, points=2, cameras=1, max_depth=70.4)
+    fusion = LevelFusion(local=SparseQueryFusion(channels=8, image_channels=4, heads=2, points=2, cameras=1),
+                         channels=8, max_depth=70.4)
     xyz = _points(64, 1).reshape(1, 8, 8, 3)
     feats = torch.randn(1, 8, 8, 8) * (xyz != 0).any(-1, keepdim=True)
     image = torch.randn(1, 1, 4, 12, 40)

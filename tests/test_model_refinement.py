@@ -64,9 +64,15 @@ def test_level_fov_keeps_strided_rows_in_their_rows():
 
 
 def _refinement_level(C: int = 6, D: int = 8) -> RefinementLevel:
-    cv = AttentiveCostVolume(C, C, D, 16, [3, 7], 4, 100.0, [3, 5], 4, 2.0, True)
-    up = lambda: EmbeddingUpsampler(C, D, D, 16, [1, 2], [3, 5], 4, 6.0, True)  # noqa: E731
-    return RefinementLevel(C, D, 16, cv, up(), up(), PoseHead(D, 32, 0.5))
+    cv = AttentiveCostVolume(channels1=C, channels2=C, dim=D, hidden=16, query_window=[3, 7], query_k=4,
+                             query_radius=100.0, patch_window=[3, 5], patch_k=4, patch_radius=2.0, wrap=True)
+    return RefinementLevel(channels=C, dim=D, hidden=16, cost_volume=cv, up_embedding=_upsampler(C, D),
+                           up_mask=_upsampler(C, D), head=PoseHead(dim=D, hidden=32, dropout=0.5))
+
+
+def _upsampler(C: int = 6, D: int = 8) -> EmbeddingUpsampler:
+    return EmbeddingUpsampler(dense_channels=C, coarse_channels=D, dim=D, hidden=16, stride=[1, 2], window=[3, 5],
+                              k=4, radius=6.0, wrap=True)
 
 
 def _level_inputs(C: int = 6, D: int = 8):
@@ -120,7 +126,7 @@ def test_refinement_composes_the_residual_like_matrices():
 
 
 def test_upsampler_output_is_zero_at_empty_pixels():
-    up = EmbeddingUpsampler(6, 8, 8, 16, [1, 2], [3, 5], 4, 6.0, True).eval()
+    up = _upsampler().eval()
     (xyz1, f1), _, coarse, _, _ = _level_inputs()
     xyz1 = xyz1.clone()
     xyz1[:, 1, 5:9] = 0.0

@@ -86,10 +86,10 @@ def test_residual_update_passes_the_finest_pose_through_and_composes_like_matric
     torch.manual_seed(0)
     q0 = torch.nn.functional.normalize(torch.randn(3, 4), dim=-1)
     t0, q_enc, t_enc = torch.randn(3, 3), torch.randn(3, 16), torch.randn(3, 16)
-    residual = TemporalUpdate(16, 32, "residual", identity_init=True)
+    residual = TemporalUpdate(dim=16, hidden=32, mode="residual", identity_init=True)
     q, t = residual(q0, t0, q_enc, t_enc)
     assert torch.allclose(qt_to_matrix(q, t), qt_to_matrix(q0, t0), atol=1e-6)  # untrained: (q^0, t^0) itself
-    direct = TemporalUpdate(16, 32, "direct", identity_init=True)
+    direct = TemporalUpdate(dim=16, hidden=32, mode="direct", identity_init=True)
     qd, td = direct(q0, t0, q_enc, t_enc)  # untrained, Eq. 6-7 as written: the identity, whatever q^0
     assert torch.allclose(qd, torch.tensor([1.0, 0, 0, 0]).expand(3, 4)) and torch.equal(td, torch.zeros(3, 3))
     with torch.no_grad():  # a trained-looking correction: the result is [dq|dt] @ [q0|t0]

@@ -18,7 +18,7 @@ import torch
 
 from dvlo4d.config import load_config, to_dict
 from dvlo4d.model.dvlo4d import DVLO4D
-from dvlo4d.model.fusion import QueryFusion, SparseQueryFusion, camera_references
+from dvlo4d.model.fusion import LevelFusion, SparseQueryFusion, camera_references
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = REPO / "conf" / "experiment" / "tiny.yaml"
@@ -148,7 +148,7 @@ def perturbed_sqf(cameras: int = 3, seed: int = 0, offset_weight: float = 0.0, *
     [-2.5, 2.5] level pixels, query-dependent only if ``offset_weight`` > 0."""
     c, ci, heads, points = dims.get("c", C), dims.get("ci", CI), dims.get("heads", HEADS), dims.get("points", M)
     torch.manual_seed(seed)
-    sqf = SparseQueryFusion(c, ci, heads, points, cameras)
+    sqf = SparseQueryFusion(channels=c, image_channels=ci, heads=heads, points=points, cameras=cameras)
     g = torch.Generator().manual_seed(seed + 1)
     with torch.no_grad():
         sqf.query_proj.weight.normal_(0.0, 0.5, generator=g)
@@ -329,10 +329,15 @@ def test_sqf_equals_a_naive_loop_implementation_of_eq1_eq2():
     assert torch.allclose(got, expected, atol=1e-10), (got - expected).abs().max()
 
 
-# ----------------------------------------------------------------------------------- QueryFusion
-def perturbed_query_fusion(cameras: int = 3, seed: int = 0) -> QueryFusion:
-    fusion = QueryFusion(C, CI, HEADS, M, cameras, MAX_DEPTH)
-    fusion.sqf = perturbed_sqf(cameras, seed, offset_weight=0.05)
+# ----------------------------------------------------------------------------------- LevelFusion
+def query_fusion(cameras: int) -> LevelFusion:
+    return LevelFusion(local=SparseQueryFusion(channels=C, image_channels=CI, heads=HEADS, points=M, cameras=cameras),
+                       channels=C, max_depth=MAX_DEPTH)
+
+
+def perturbed_query_fusion(cameras: int = 3, seed: int = 0) -> LevelFusion:
+    fusion = query_fusion(cameras)
+    fusion.local = perturbed_sqf(cameras, seed, offset_weight=0.05)
     return fusion
 
 
@@ -394,7 +399,7 @@ def test_camera_order_equivariance():
     feats, xyz, image, l2i, size = fusion_inputs(seed=1)
     perm = [2, 0, 1]
     permuted = copy.deepcopy(fusion)
-    permuted.sqf = _permute_camera_blocks(fusion.sqf, perm)
+    permuted.local = _permute_camera_blocks(fusion.local, perm)
     with torch.no_grad():
         base = fusion(feats, xyz, image, l2i, size, PADDED)
         same = permuted(feats, xyz, image[:, perm], l2i[:, perm], size[:, perm], PADDED)
@@ -409,12 +414,12 @@ def test_a_camera_that_sees_nothing_has_no_effect():
     """A 4th camera (random images, looking backwards from behind every point) on top of the same
     three per-camera parameter blocks leaves every output unchanged, and gets no gradient."""
     three = perturbed_query_fusion(seed=2)
-    four = QueryFusion(C, CI, HEADS, M, 4, MAX_DEPTH)
+    four = query_fusion(4)
     H = HEADS
     with torch.no_grad():
         for name, param in four.named_parameters():
             src = dict(three.named_parameters())[name]
-            if name.startswith("sqf.sampling_offsets") or name.startswith("sqf.attention_weights"):
+            if name.startswith("local.sampling_offsets") or name.startswith("local.attention_weights"):
                 tail = (M, 2) if "sampling_offsets" in name else (M,)
                 view = param.view(H, 4, *tail, *param.shape[1:])
                 view[:, :3] = src.view(H, 3, *tail, *src.shape[1:])
@@ -433,7 +438,7 @@ def test_a_camera_that_sees_nothing_has_no_effect():
     out.square().sum().backward()
     assert (image4.grad[0, 3] == 0).all() and (image4.grad[0, :3] != 0).any()
     for name in ("sampling_offsets", "attention_weights"):
-        grad = getattr(four.sqf, name).bias.grad.view(H, 4, -1)
+        grad = getattr(four.local, name).bias.grad.view(H, 4, -1)
         assert (grad[:, 3] == 0).all() and all((grad[:, k] != 0).any() for k in range(3)), name
 
 
@@ -533,7 +538,7 @@ def test_training_step_gives_gradients_to_every_camera_block():
     H, Nc = module.cfg.model.sqf_heads, 3
     for level, fusion in enumerate(module.net.encoder.fusion):
         for name in ("sampling_offsets", "attention_weights"):
-            grad = getattr(fusion.sqf, name).bias.grad
+            grad = getattr(fusion.local, name).bias.grad
             assert grad is not None and torch.isfinite(grad).all(), (level, name)
             per_camera = grad.view(H, Nc, -1)
             for k in range(Nc):

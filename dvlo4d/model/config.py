@@ -11,6 +11,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field, fields
 from typing import Any, Mapping
 
+FUSION_STRATEGIES = ("query", "attention", "cnn", "clustering", "none")  # model.fusion, Table VII (+ Table VI)
+
 # Checkpoint compatibility: model keys added after checkpoints were written, with the behaviour
 # those checkpoints were trained with (not the new default). A stored model config that lacks
 # one of them gets this value, wherever it is read (DVLO4D, DVLO4DModule, evaluate, Odometry).
@@ -49,11 +51,18 @@ class ModelConfig:
             384 x 1296 into 64x216, 32x108, 16x54, 8x27 [DVLO].
 
     Sparse Query Fusion (Section III-B, Eq. 1-2):
-        fusion: ``"query"`` (SQF at every level) or ``"none"`` (LiDAR only, the "w/o SQF" row).
-        sqf_heads: attention heads [ours; DETR uses 8 on 256 channels, l0 has only 16].
+        fusion: the local fuser at every level (Table VII): ``"query"`` (SQF, the paper's),
+            ``"attention"`` (dense window attention, after Swin), ``"cnn"`` (EPNet LI-Fusion of the
+            image feature at the projection), ``"clustering"`` (DVLO's context clusters), or
+            ``"none"`` (LiDAR only, Table VI's "w/o SQF" row); dvlo4d/model/local_fusion.py.
+        sqf_heads: attention heads of SQF and of ``"attention"`` [ours; DETR uses 8 on 256
+            channels, l0 has only 16].
         sqf_points: M, sampling points per head and camera [DETR].
         num_cameras: N_c, cameras per frame (1 for KITTI image_2, 7 ring cameras on Argoverse);
             offsets and weights are per camera (Eq. 1's ``du^{ikj}``).
+        fusion_window: side of the feature-pixel window of ``fusion: attention`` [Swin: 7].
+        cluster_region: (rows, cols) feature pixels per clustering region of
+            ``fusion: clustering`` [DVLO: 8 x 27 at every level].
         fusion_max_depth: points deeper than this (metres along the optical axis) are outside
             the fusion mask [DVLO PC_AREA_SCOPE z <= 70.4].
 
@@ -104,9 +113,11 @@ class ModelConfig:
     image_channels: list[int] = field(default_factory=lambda: [16, 32, 64, 128])
     image_strides: list[list[int]] = field(default_factory=lambda: [[2, 3], [1, 2], [1, 2], [1, 2]])
     # sparse query fusion
-    fusion: str = "query"  # "query" (Sparse Query Fusion) or "none" (LiDAR only)
+    fusion: str = "query"  # "query" (Sparse Query Fusion), "attention", "cnn", "clustering", "none"
     sqf_heads: int = 4
     sqf_points: int = 4
+    fusion_window: int = 7
+    cluster_region: list[int] = field(default_factory=lambda: [8, 27])
     num_cameras: int = 1
     fusion_max_depth: float = 70.4
     # attentive cost volume, masks, up-convolution, pose heads
@@ -190,9 +201,11 @@ class ModelConfig:
             raise ValueError(f"model.tiu_update: 'direct' or 'residual', got {self.tiu_update!r}")
         if self.tiu_activation not in ("leaky_relu", "relu"):
             raise ValueError(f"model.tiu_activation: 'leaky_relu' or 'relu', got {self.tiu_activation!r}")
-        if self.fusion not in ("query", "none"):
-            raise ValueError(f"model.fusion: 'query' or 'none', got {self.fusion!r}")
-        if self.fusion == "query":
+        if self.fusion not in FUSION_STRATEGIES:
+            raise ValueError(f"model.fusion: one of {', '.join(FUSION_STRATEGIES)}, got {self.fusion!r}")
+        if self.fusion_window < 1 or len(self.cluster_region) != 2 or min(self.cluster_region) < 1:
+            raise ValueError("model.fusion_window / model.cluster_region: positive sizes, cluster_region [rows, cols]")
+        if self.fusion in ("query", "attention"):
             for c in self.channels:
                 if c % self.sqf_heads:
                     raise ValueError(f"model.sqf_heads: {self.sqf_heads} does not divide {c} channels")

@@ -19,7 +19,7 @@ import torch
 from torch import nn
 
 from dvlo4d.model.grouping import Neighbours, gather_neighbours, group_window, strided_centres
-from dvlo4d.model.layers import SharedMLP, masked_softmax
+from dvlo4d.model.layers import masked_softmax, shared_mlp
 
 
 def relative_encoding(centre: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
@@ -35,6 +35,7 @@ class AttentiveCostVolume(nn.Module):
 
     def __init__(
         self,
+        *,
         channels1: int,
         channels2: int,
         dim: int,
@@ -51,12 +52,11 @@ class AttentiveCostVolume(nn.Module):
         self.query_window, self.query_k, self.query_radius = tuple(query_window), query_k, query_radius
         self.patch_window, self.patch_k, self.patch_radius = tuple(patch_window), patch_k, patch_radius
         self.wrap = wrap
-        self.mlp1 = SharedMLP(10 + channels1 + channels2, [hidden, dim, dim])
+        self.mlp1 = shared_mlp(10 + channels1 + channels2, [hidden, dim, dim])
         self.pos1 = nn.Linear(10, dim)  # FC_pi
-        self.mlp2 = SharedMLP(2 * dim, [hidden, dim])
+        self.mlp2 = shared_mlp(2 * dim, [hidden, dim])
         self.pos2 = nn.Linear(10, dim)  # FC_pc
-        self.mlp3 = SharedMLP(dim + channels1 + dim, [hidden, dim])
-        self.out_channels = dim
+        self.mlp3 = shared_mlp(dim + channels1 + dim, [hidden, dim])
 
     def _group(
         self, xyz1: torch.Tensor, xyz2: torch.Tensor, window: tuple[int, int], k: int, radius: float, nearest: bool

@@ -23,9 +23,9 @@ from torch import nn
 
 from dvlo4d.model.config import ModelConfig
 from dvlo4d.model.cost_volume import AttentiveCostVolume
-from dvlo4d.model.fusion import QueryFusion
+from dvlo4d.model.fusion import LevelFusion, local_fusion
 from dvlo4d.model.image_encoder import ImageEncoder
-from dvlo4d.model.layers import maybe_checkpoint
+from dvlo4d.model.layers import maybe_checkpoint, rename_legacy_keys
 from dvlo4d.model.point_encoder import PointEncoder, SetConv
 from dvlo4d.model.refinement import (
     CoarseEmbedding,
@@ -72,19 +72,27 @@ class DVLO4DOutput:
 
 
 class FrameEncoder(nn.Module):
-    """Point encoder interleaved with SQF: level l's fused features feed level l+1's set conv
-    (DVLO's order, network_anchors.md 3.6)."""
+    """Point encoder interleaved with fusion (SQF, or a Table VII alternative): level l's fused
+    features feed level l+1's set conv (DVLO's order, network_anchors.md 3.6)."""
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         self.cfg = cfg
         self.points = PointEncoder(
-            cfg.strides, cfg.channels, cfg.sa_hidden, cfg.sa_windows, cfg.sa_k, cfg.sa_radius, cfg.wrap_azimuth
+            strides=cfg.strides, channels=cfg.channels, hidden=cfg.sa_hidden, windows=cfg.sa_windows, ks=cfg.sa_k,
+            radii=cfg.sa_radius, wrap=cfg.wrap_azimuth,
         )
-        if cfg.fusion == "query":
+        self.fuses = cfg.fusion != "none"
+        if self.fuses:
             self.image = ImageEncoder(cfg.image_channels, cfg.image_strides)
             self.fusion = nn.ModuleList(
-                QueryFusion(c, ci, cfg.sqf_heads, cfg.sqf_points, cfg.num_cameras, cfg.fusion_max_depth)
+                LevelFusion(
+                    local=local_fusion(cfg.fusion, channels=c, image_channels=ci, cameras=cfg.num_cameras,
+                                       heads=cfg.sqf_heads, points=cfg.sqf_points, window=cfg.fusion_window,
+                                       region=cfg.cluster_region),
+                    channels=c,
+                    max_depth=cfg.fusion_max_depth,
+                )
                 for c, ci in zip(cfg.channels, cfg.image_channels)
             )
 
@@ -100,7 +108,7 @@ class FrameEncoder(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Set conv of level l on the level below (B, H, W, 3/C), then SQF with image level l."""
         xyz_l, feat_l = self.points[l](xyz, features)
-        if self.cfg.fusion == "query":
+        if self.fuses:
             feat_l = self.fusion[l](feat_l, xyz_l, image_features, lidar_to_image, image_size, padded_hw)
         return xyz_l, feat_l
 
@@ -118,9 +126,9 @@ class FrameEncoder(nn.Module):
         features = None
         image_levels: list[torch.Tensor | None] = [None] * self.cfg.num_levels
         padded_hw = (0, 0)
-        if self.cfg.fusion == "query":
+        if self.fuses:
             if image is None or lidar_to_image is None or image_size is None:
-                raise ValueError("fusion='query' needs image, lidar_to_image and image_size")
+                raise ValueError(f"fusion={self.cfg.fusion!r} needs image, lidar_to_image and image_size")
             Nc, _, h, w = image.shape[1:]
             padded_hw = (h, w)
             pyramid = maybe_checkpoint(self.image, image.flatten(0, 1), enabled=self.cfg.activation_checkpointing)
@@ -136,8 +144,14 @@ class FrameEncoder(nn.Module):
         return FrameEncoding(xyzs, feats, H)
 
 
+def _legacy_keys_hook(state_dict: dict, prefix: str, *args: Any) -> None:
+    """Load checkpoints written before the current parameter names (:func:`rename_legacy_keys`)."""
+    rename_legacy_keys(state_dict, prefix)
+
+
 class DVLO4D(nn.Module):
-    """DVLO4D: encoders, Sparse Query Fusion, iterative pose estimation and TIU."""
+    """DVLO4D: encoders, Sparse Query Fusion (or a Table VII fusion), iterative pose estimation
+    and TIU."""
 
     def __init__(self, cfg: ModelConfig | Mapping[str, Any]) -> None:
         """``cfg``: a :class:`ModelConfig`, the ``model`` node of :func:`dvlo4d.config.load_config`
@@ -152,34 +166,43 @@ class DVLO4D(nn.Module):
         def cost_volume(level: int, window: list[int], k: int) -> AttentiveCostVolume:
             c = cfg.channels[level]
             return AttentiveCostVolume(
-                c, c, D, hid, window, k, cfg.cost_query_radius,
-                cfg.cost_patch_window, cfg.cost_patch_k, cfg.cost_radius[level], cfg.wrap_azimuth,
+                channels1=c, channels2=c, dim=D, hidden=hid, query_window=window, query_k=k,
+                query_radius=cfg.cost_query_radius, patch_window=cfg.cost_patch_window, patch_k=cfg.cost_patch_k,
+                patch_radius=cfg.cost_radius[level], wrap=cfg.wrap_azimuth,
             )
 
-        pool = SetConv(D, [hid, D, D], cfg.strides[L - 1], cfg.sa_windows[L - 1], cfg.sa_k[L - 1],
-                       cfg.sa_radius[L - 1], cfg.wrap_azimuth)
-        self.coarse = CoarseEmbedding(
-            cfg.channels[L - 1], D, hid, cost_volume(L - 2, cfg.cost_init_window, cfg.cost_init_k), pool
-        )
-
         def upsampler(level: int) -> EmbeddingUpsampler:
-            return EmbeddingUpsampler(cfg.channels[level], D, D, hid, cfg.strides[level + 1], cfg.up_window,
-                                      cfg.up_k, cfg.up_radius[level], cfg.wrap_azimuth)
+            return EmbeddingUpsampler(
+                dense_channels=cfg.channels[level], coarse_channels=D, dim=D, hidden=hid,
+                stride=cfg.strides[level + 1], window=cfg.up_window, k=cfg.up_k, radius=cfg.up_radius[level],
+                wrap=cfg.wrap_azimuth,
+            )
 
+        def pose_head() -> PoseHead:
+            return PoseHead(dim=D, hidden=cfg.head_hidden, dropout=cfg.head_dropout, identity_init=identity)
+
+        pool = SetConv(in_channels=D, widths=[hid, D, D], stride=cfg.strides[L - 1], window=cfg.sa_windows[L - 1],
+                       k=cfg.sa_k[L - 1], radius=cfg.sa_radius[L - 1], wrap=cfg.wrap_azimuth)
+        self.coarse = CoarseEmbedding(coarse_channels=cfg.channels[L - 1], dim=D, hidden=hid,
+                                      cost_volume=cost_volume(L - 2, cfg.cost_init_window, cfg.cost_init_k), pool=pool)
         # refinement levels, coarsest first: L-2, ..., 0
         self.refine = nn.ModuleList(
             RefinementLevel(
-                cfg.channels[l], D, hid, cost_volume(l, cfg.cost_windows[l], cfg.cost_k),
-                upsampler(l), upsampler(l), PoseHead(D, cfg.head_hidden, cfg.head_dropout, identity),
+                channels=cfg.channels[l], dim=D, hidden=hid, cost_volume=cost_volume(l, cfg.cost_windows[l], cfg.cost_k),
+                up_embedding=upsampler(l), up_mask=upsampler(l), head=pose_head(),
             )
             for l in reversed(range(L - 1))
         )
         if cfg.use_tiu:
-            self.interaction = TemporalInteraction(D, cfg.tiu_dim, cfg.tiu_heads, cfg.tiu_hidden, cfg.history_len,
-                                                   identity, cfg.tiu_activation)
-            self.update = TemporalUpdate(cfg.tiu_dim, cfg.tiu_hidden, cfg.tiu_update, identity, cfg.tiu_activation)
+            self.interaction = TemporalInteraction(
+                feature_dim=D, dim=cfg.tiu_dim, heads=cfg.tiu_heads, hidden=cfg.tiu_hidden,
+                history_len=cfg.history_len, identity_init=identity, activation=cfg.tiu_activation,
+            )
+            self.update = TemporalUpdate(dim=cfg.tiu_dim, hidden=cfg.tiu_hidden, mode=cfg.tiu_update,
+                                         identity_init=identity, activation=cfg.tiu_activation)
         else:
-            self.coarse_head = PoseHead(D, cfg.head_hidden, cfg.head_dropout, identity)
+            self.coarse_head = pose_head()
+        self._register_load_state_dict_pre_hook(_legacy_keys_hook)
 
     def init_memory(self, batch_size: int, device: torch.device | str | None = None) -> MemoryState:
         """Empty MFB and MPB (zeros, all invalid) for ``batch_size`` sequences."""

@@ -1,4 +1,5 @@
-"""Sparse Query Fusion (Section III-B, Eq. 1-2), global adaptive fusion and the fusion mask.
+"""Sparse Query Fusion (Section III-B, Eq. 1-2), global adaptive fusion and the fusion mask;
+the local fusers Table VII compares SQF with are in :mod:`dvlo4d.model.local_fusion`.
 
 The LiDAR points of a level are the queries: their features plus an embedding of their xyz.
 Each query's reference point is its projection ``T_k(P_i)`` into every camera k (``P2 @ Tr``
@@ -30,7 +31,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from dvlo4d.model.layers import masked_softmax
+from dvlo4d.model.layers import make_mlp, masked_softmax
+from dvlo4d.model.local_fusion import ClusterFusion, PointSamplingFusion, WindowAttentionFusion
 from dvlo4d.projection import project_to_image
 
 
@@ -81,10 +83,10 @@ class SparseQueryFusion(nn.Module):
     """Deformable sampling (Eq. 1) and multi-head cross-attention (Eq. 2) of LiDAR queries over
     the image features of one level."""
 
-    def __init__(self, channels: int, image_channels: int, heads: int, points: int, cameras: int) -> None:
+    def __init__(self, *, channels: int, image_channels: int, heads: int, points: int, cameras: int) -> None:
         super().__init__()
         self.heads, self.points, self.cameras = heads, points, cameras
-        self.position = nn.Sequential(nn.Linear(3, channels), nn.ReLU(), nn.Linear(channels, channels))
+        self.position = make_mlp(3, [channels, channels], activation="relu")
         self.sampling_offsets = nn.Linear(channels, heads * cameras * points * 2)
         self.attention_weights = nn.Linear(channels, heads * cameras * points)
         self.query_proj = nn.Linear(channels, channels)
@@ -167,12 +169,8 @@ class GlobalAdaptiveFusion(nn.Module):
 
     def __init__(self, channels: int) -> None:
         super().__init__()
-
-        def gate() -> nn.Sequential:
-            return nn.Sequential(nn.Linear(channels, channels), nn.LeakyReLU(0.1), nn.Linear(channels, channels))
-
-        self.gate_lidar = gate()
-        self.gate_image = gate()
+        self.gate_lidar = make_mlp(channels, [channels, channels], activation="leaky_relu")
+        self.gate_image = make_mlp(channels, [channels, channels], activation="leaky_relu")
 
     def forward(self, lidar: torch.Tensor, fused: torch.Tensor) -> torch.Tensor:
         """lidar F_P (..., C), fused F_L = F_attn (..., C) -> F_G (..., C)."""
@@ -181,15 +179,30 @@ class GlobalAdaptiveFusion(nn.Module):
         return (a_p * lidar + a_l * fused) / (a_p + a_l).clamp_min(1e-6)
 
 
-class QueryFusion(nn.Module):
-    """One level of fusion: SQF, global adaptive fusion, and the fusion mask (points outside
-    every camera keep their LiDAR features)."""
+def local_fusion(strategy: str, *, channels: int, image_channels: int, cameras: int, heads: int, points: int,
+                 window: int, region: list[int]) -> nn.Module:
+    """The local fuser of ``model.fusion`` (Table VII): ``"query"`` (SQF, the paper's), or one of
+    the compared strategies of :mod:`dvlo4d.model.local_fusion`."""
+    if strategy == "query":
+        return SparseQueryFusion(channels=channels, image_channels=image_channels, heads=heads, points=points,
+                                 cameras=cameras)
+    if strategy == "attention":
+        return WindowAttentionFusion(channels=channels, image_channels=image_channels, heads=heads, window=window,
+                                     cameras=cameras)
+    if strategy == "cnn":
+        return PointSamplingFusion(channels=channels, image_channels=image_channels, cameras=cameras)
+    if strategy == "clustering":
+        return ClusterFusion(channels=channels, image_channels=image_channels, region=region, cameras=cameras)
+    raise ValueError(f"no local fusion strategy {strategy!r}")
 
-    def __init__(
-        self, channels: int, image_channels: int, heads: int, points: int, cameras: int, max_depth: float
-    ) -> None:
+
+class LevelFusion(nn.Module):
+    """One level of fusion: a local fuser (SQF or a Table VII alternative), the global adaptive
+    fusion, and the fusion mask (points outside every camera keep their LiDAR features)."""
+
+    def __init__(self, *, local: nn.Module, channels: int, max_depth: float) -> None:
         super().__init__()
-        self.sqf = SparseQueryFusion(channels, image_channels, heads, points, cameras)
+        self.local = local
         self.global_fusion = GlobalAdaptiveFusion(channels)
         self.max_depth = max_depth
 
@@ -209,7 +222,7 @@ class QueryFusion(nn.Module):
         pts = xyz.reshape(B, Hl * Wl, 3)
         valid = (pts != 0).any(-1)
         ref, in_view = camera_references(pts, valid, lidar_to_image, image_size, padded_hw, self.max_depth)
-        f_attn = self.sqf(f_p, pts, image_features, ref, in_view)
-        f_g = self.global_fusion(f_p, f_attn)
+        f_local = self.local(f_p, pts, image_features, ref, in_view)
+        f_g = self.global_fusion(f_p, f_local)
         fused = torch.where(in_view.any(1).unsqueeze(-1), f_g, f_p)  # fusion mask
         return fused.reshape(B, Hl, Wl, C)

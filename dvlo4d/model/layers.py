@@ -1,4 +1,4 @@
-"""Small building blocks shared by the network's modules: shared MLPs and masked reductions.
+"""Small building blocks shared by the network's modules: the MLP builder and masked reductions.
 
 Every reduction over a neighbour set or a memory bank is masked: empty pixels, empty windows
 and empty banks must never leak into a max, a softmax or an attention (network_anchors.md 1.14),
@@ -6,6 +6,7 @@ and an all-invalid set gives zeros, never NaN.
 """
 from __future__ import annotations
 
+import re
 from typing import Any, Callable
 
 import torch
@@ -13,29 +14,58 @@ import torch.utils.checkpoint
 from torch import nn
 
 
-class SharedMLP(nn.Module):
-    """Pointwise MLP on channel-last tensors (..., C): Linear -> BatchNorm -> ReLU per layer.
-
-    The 1x1 Conv2d + BN + ReLU stacks of EfficientLO-Net (network_anchors.md 1.7-1.9), including
-    their ReLU after the last layer; BatchNorm normalises over every leading position.
-    """
-
-    def __init__(self, in_channels: int, widths: list[int]) -> None:
-        super().__init__()
-        self.linears = nn.ModuleList()
-        self.norms = nn.ModuleList()
-        for width in widths:
-            self.linears.append(nn.Linear(in_channels, width, bias=False))
-            self.norms.append(nn.BatchNorm1d(width))
-            in_channels = width
-        self.out_channels = in_channels
+class ChannelLastBatchNorm(nn.BatchNorm1d):
+    """BatchNorm over every leading position of a channel-last tensor (..., C)."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        shape = x.shape[:-1]
-        x = x.reshape(-1, x.shape[-1])  # (M, C)
-        for linear, norm in zip(self.linears, self.norms):
-            x = torch.relu(norm(linear(x)))
-        return x.reshape(*shape, self.out_channels)
+        return super().forward(x.reshape(-1, x.shape[-1])).view(x.shape)
+
+
+def make_mlp(
+    in_dim: int,
+    widths: list[int],
+    *,
+    activation: str = "relu",
+    batch_norm: bool = False,
+    activate_last: bool = False,
+) -> nn.Sequential:
+    """The one MLP builder of the network: ``Linear -> [BatchNorm] -> activation`` per width on
+    channel-last tensors (..., C).
+
+    ``activation``: ``"relu"`` or ``"leaky_relu"`` (slope 0.1, DVLO's fusion MLPs,
+    network_anchors.md 3.5). ``batch_norm=True, activate_last=True`` is EfficientLO-Net's shared
+    MLP (1x1 conv, no bias, + BN + ReLU after every layer, the last included; network_anchors.md
+    1.7-1.9); the defaults give the two-layer ``Linear -> act -> Linear`` heads of the fusion and
+    the TIU. Layer indices are those of ``nn.Sequential`` (``0`` = first Linear).
+    """
+    if activation not in ("relu", "leaky_relu"):
+        raise ValueError(f"activation: 'relu' or 'leaky_relu', got {activation!r}")
+    layers: list[nn.Module] = []
+    for i, width in enumerate(widths):
+        layers.append(nn.Linear(in_dim, width, bias=not batch_norm))
+        if batch_norm:
+            layers.append(ChannelLastBatchNorm(width))
+        if activate_last or i < len(widths) - 1:
+            layers.append(nn.LeakyReLU(0.1) if activation == "leaky_relu" else nn.ReLU())
+        in_dim = width
+    return nn.Sequential(*layers)
+
+
+def shared_mlp(in_dim: int, widths: list[int]) -> nn.Sequential:
+    """EfficientLO-Net's shared MLP: :func:`make_mlp` with BN and ReLU after every layer."""
+    return make_mlp(in_dim, widths, batch_norm=True, activate_last=True)
+
+
+def rename_legacy_keys(state_dict: dict, prefix: str) -> None:
+    """Checkpoint compatibility (in place): keys of the network before the one MLP builder and the
+    Table VII fusion options. ``SharedMLP`` held ``linears.i`` / ``norms.i`` (now Sequential
+    indices ``3i`` / ``3i + 1``), the level fusion held its SQF as ``sqf`` (now ``local``)."""
+    pattern = re.compile(r"(^|\.)(linears|norms)\.(\d+)\.")
+    for key in [k for k in state_dict if k.startswith(prefix)]:
+        new = pattern.sub(lambda m: f"{m.group(1)}{3 * int(m.group(3)) + (m.group(2) == 'norms')}.", key)
+        new = new.replace(".sqf.", ".local.")
+        if new != key:
+            state_dict[new] = state_dict.pop(key)
 
 
 def masked_softmax(logits: torch.Tensor, mask: torch.Tensor, dim: int) -> torch.Tensor:
@@ -78,7 +108,7 @@ class MaskedMultiheadAttention(nn.Module):
     memory bank at the first frame); this one returns zeros there.
     """
 
-    def __init__(self, query_dim: int, key_dim: int, embed_dim: int, heads: int) -> None:
+    def __init__(self, *, query_dim: int, key_dim: int, embed_dim: int, heads: int) -> None:
         super().__init__()
         if embed_dim % heads:
             raise ValueError(f"{heads} heads do not divide {embed_dim} channels")

@@ -11,7 +11,7 @@ import torch
 from torch import nn
 
 from dvlo4d.model.grouping import gather_neighbours, group_window, strided_centres
-from dvlo4d.model.layers import SharedMLP, masked_max
+from dvlo4d.model.layers import masked_max, shared_mlp
 
 
 class SetConv(nn.Module):
@@ -24,6 +24,7 @@ class SetConv(nn.Module):
 
     def __init__(
         self,
+        *,
         in_channels: int,
         widths: list[int],
         stride: tuple[int, int] | list[int],
@@ -38,8 +39,7 @@ class SetConv(nn.Module):
         self.k = k
         self.radius = radius
         self.wrap = wrap
-        self.mlp = SharedMLP(3 + in_channels, widths)
-        self.out_channels = self.mlp.out_channels
+        self.mlp = shared_mlp(3 + in_channels, widths)
 
     def forward(
         self, xyz: torch.Tensor, features: torch.Tensor | None
@@ -78,6 +78,7 @@ class PointEncoder(nn.ModuleList):
 
     def __init__(
         self,
+        *,
         strides: list[list[int]],
         channels: list[int],
         hidden: list[list[int]],
@@ -88,7 +89,7 @@ class PointEncoder(nn.ModuleList):
     ) -> None:
         in_ch = [0, *channels[:-1]]
         super().__init__(
-            SetConv(c_in, [*h, c_out], s, w, k, r, wrap)
+            SetConv(in_channels=c_in, widths=[*h, c_out], stride=s, window=w, k=k, radius=r, wrap=wrap)
             for c_in, c_out, h, s, w, k, r in zip(in_ch, channels, hidden, strides, windows, ks, radii)
         )
 

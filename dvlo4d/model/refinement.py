@@ -25,7 +25,7 @@ from torch import nn
 from dvlo4d.geometry import qt_compose, quat_normalize, quat_rotate
 from dvlo4d.model.cost_volume import AttentiveCostVolume
 from dvlo4d.model.grouping import coarse_centres, gather_neighbours, group_window, valid_points
-from dvlo4d.model.layers import SharedMLP, init_pose_output, masked_max, masked_softmax_pool
+from dvlo4d.model.layers import init_pose_output, masked_max, masked_softmax_pool, shared_mlp
 from dvlo4d.model.point_encoder import SetConv
 from dvlo4d.projection import project_to_grid
 
@@ -83,7 +83,7 @@ class PoseHead(nn.Module):
     dropout, then FC -> 4 (normalised quaternion) and FC -> 3 (translation). ``identity_init``
     starts the output at the identity pose (:func:`~dvlo4d.model.layers.init_pose_output`)."""
 
-    def __init__(self, dim: int, hidden: int, dropout: float, identity_init: bool = False) -> None:
+    def __init__(self, *, dim: int, hidden: int, dropout: float, identity_init: bool = False) -> None:
         super().__init__()
         self.fc = nn.Linear(dim, hidden)
         self.dropout_q = nn.Dropout(dropout)
@@ -106,6 +106,7 @@ class EmbeddingUpsampler(nn.Module):
 
     def __init__(
         self,
+        *,
         dense_channels: int,
         coarse_channels: int,
         dim: int,
@@ -118,8 +119,8 @@ class EmbeddingUpsampler(nn.Module):
     ) -> None:
         super().__init__()
         self.stride, self.window, self.k, self.radius, self.wrap = tuple(stride), tuple(window), k, radius, wrap
-        self.mlp1 = SharedMLP(3 + coarse_channels, [hidden, dim])
-        self.mlp2 = SharedMLP(dim + dense_channels, [dim])
+        self.mlp1 = shared_mlp(3 + coarse_channels, [hidden, dim])
+        self.mlp2 = shared_mlp(dim + dense_channels, [dim])
 
     def forward(
         self, dense_xyz: torch.Tensor, dense_feat: torch.Tensor, coarse_xyz: torch.Tensor, coarse_feat: torch.Tensor
@@ -152,6 +153,7 @@ class CoarseEmbedding(nn.Module):
 
     def __init__(
         self,
+        *,
         coarse_channels: int,
         dim: int,
         hidden: int,
@@ -161,7 +163,7 @@ class CoarseEmbedding(nn.Module):
         super().__init__()
         self.cost_volume = cost_volume
         self.pool = pool
-        self.predict_mask = SharedMLP(coarse_channels + dim, [hidden, dim])
+        self.predict_mask = shared_mlp(coarse_channels + dim, [hidden, dim])
 
     def forward(
         self,
@@ -186,6 +188,7 @@ class RefinementLevel(nn.Module):
 
     def __init__(
         self,
+        *,
         channels: int,
         dim: int,
         hidden: int,
@@ -198,8 +201,8 @@ class RefinementLevel(nn.Module):
         self.cost_volume = cost_volume
         self.up_embedding = up_embedding
         self.up_mask = up_mask
-        self.predict_embedding = SharedMLP(channels + 2 * dim, [hidden, dim])  # flow_predictor
-        self.predict_mask = SharedMLP(channels + 2 * dim, [hidden, dim])  # flow_predictor_w
+        self.predict_embedding = shared_mlp(channels + 2 * dim, [hidden, dim])  # flow_predictor
+        self.predict_mask = shared_mlp(channels + 2 * dim, [hidden, dim])  # flow_predictor_w
         self.head = head
 
     def forward(

@@ -20,15 +20,8 @@ import torch
 from torch import nn
 
 from dvlo4d.geometry import qt_compose, quat_normalize
-from dvlo4d.model.layers import MaskedMultiheadAttention, init_pose_output
+from dvlo4d.model.layers import MaskedMultiheadAttention, init_pose_output, make_mlp
 from dvlo4d.model.memory import MemoryState
-
-
-def mlp(in_dim: int, hidden: int, out_dim: int, activation: str = "leaky_relu") -> nn.Sequential:
-    """Two-layer MLP (the paper's "MLP" of Eq. 4-7), hidden activation ``"leaky_relu"`` (slope
-    0.1, as DVLO's fusion MLPs, network_anchors.md 3.5) or ``"relu"`` (``model.tiu_activation``)."""
-    act = nn.LeakyReLU(0.1) if activation == "leaky_relu" else nn.ReLU()
-    return nn.Sequential(nn.Linear(in_dim, hidden), act, nn.Linear(hidden, out_dim))
 
 
 class TemporalEncoder(nn.Module):
@@ -39,12 +32,12 @@ class TemporalEncoder(nn.Module):
     the LSTM as zeros with a validity flag. Its last hidden state is ``Q_enc`` / ``T_enc``.
     """
 
-    def __init__(self, in_dim: int, dim: int, heads: int, history_len: int) -> None:
+    def __init__(self, *, in_dim: int, dim: int, heads: int, history_len: int) -> None:
         super().__init__()
         self.embed = nn.Linear(in_dim, dim)
         self.slot = nn.Parameter(torch.zeros(history_len, dim))
         nn.init.normal_(self.slot, std=0.02)
-        self.attention = MaskedMultiheadAttention(dim, dim, dim, heads)
+        self.attention = MaskedMultiheadAttention(query_dim=dim, key_dim=dim, embed_dim=dim, heads=heads)
         self.norm = nn.LayerNorm(dim)
         self.lstm = nn.LSTM(dim + 1, dim, batch_first=True)
 
@@ -64,14 +57,15 @@ class TemporalInteraction(nn.Module):
     bank the current feature passes unchanged; the paper's Eq. 3 writes the attention alone).
     """
 
-    def __init__(self, feature_dim: int, dim: int, heads: int, hidden: int, history_len: int,
+    def __init__(self, *, feature_dim: int, dim: int, heads: int, hidden: int, history_len: int,
                  identity_init: bool = False, activation: str = "leaky_relu") -> None:
         super().__init__()
-        self.quat_encoder = TemporalEncoder(4, dim, heads, history_len)
-        self.trans_encoder = TemporalEncoder(3, dim, heads, history_len)
-        self.cross_attention = MaskedMultiheadAttention(feature_dim, feature_dim, feature_dim, heads)
-        self.head_q = mlp(feature_dim + dim, hidden, 4, activation)
-        self.head_t = mlp(feature_dim + dim, hidden, 3, activation)
+        self.quat_encoder = TemporalEncoder(in_dim=4, dim=dim, heads=heads, history_len=history_len)
+        self.trans_encoder = TemporalEncoder(in_dim=3, dim=dim, heads=heads, history_len=history_len)
+        self.cross_attention = MaskedMultiheadAttention(query_dim=feature_dim, key_dim=feature_dim,
+                                                        embed_dim=feature_dim, heads=heads)
+        self.head_q = make_mlp(feature_dim + dim, [hidden, 4], activation=activation)
+        self.head_t = make_mlp(feature_dim + dim, [hidden, 3], activation=activation)
         if identity_init:
             init_pose_output(self.head_q[-1], self.head_t[-1])
 
@@ -96,16 +90,16 @@ class TemporalUpdate(nn.Module):
     """Eq. 6-7: ``(q^re, t^re)`` from the finest-level ``(q^0, t^0)`` and the pose history,
     ``mode`` "direct" or "residual" (module docstring)."""
 
-    def __init__(self, dim: int, hidden: int, mode: str = "direct", identity_init: bool = False,
+    def __init__(self, *, dim: int, hidden: int, mode: str = "direct", identity_init: bool = False,
                  activation: str = "leaky_relu") -> None:
         super().__init__()
         if mode not in ("direct", "residual"):
             raise ValueError(f"TemporalUpdate mode must be 'direct' or 'residual', got {mode!r}")
         self.mode = mode
-        self.encode_q = mlp(4, hidden, dim, activation)  # F_q0
-        self.encode_t = mlp(3, hidden, dim, activation)  # F_t0
-        self.head_q = mlp(2 * dim, hidden, 4, activation)
-        self.head_t = mlp(2 * dim, hidden, 3, activation)
+        self.encode_q = make_mlp(4, [hidden, dim], activation=activation)  # F_q0
+        self.encode_t = make_mlp(3, [hidden, dim], activation=activation)  # F_t0
+        self.head_q = make_mlp(2 * dim, [hidden, 4], activation=activation)
+        self.head_t = make_mlp(2 * dim, [hidden, 3], activation=activation)
         if identity_init:
             init_pose_output(self.head_q[-1], self.head_t[-1])
 
