@@ -49,6 +49,7 @@ class OptimConfig:
     min_lr: float = 1e-5  # the decay stops at this lr (Section IV-B)
     grad_clip_norm: float = 0.0  # 0 disables clipping
     offset_lr_mult: float = 0.1  # SQF sampling-offset layers (Deformable DETR lr_linear_proj_mult)
+    sub_clips_per_step: int = 1  # one optimizer step per this many sub-clips (their CAL averaged); 1 = the paper, >1 holds steps equal across T_s (Table VIII)
     memory_warmup_epochs: int = 0  # first epochs train with empty MFB/MPB at every pair (TIU sees no history); 0 = off, as the paper
 
 
@@ -119,18 +120,44 @@ def _merge(base: DictConfig, other: Any, source: str) -> DictConfig:
         raise ConfigError(f"{source}: bad config key '{key}': {reason}") from None
 
 
+# The network re-projects warped points onto the grid the data code projected the scan to, so
+# its vertical FOV is the data's: data.fov_* is the one source, model.fov_* follows it (the model
+# keeps its copy so that a network built from a checkpoint's model section alone is complete).
+FOV_KEYS = ("fov_up_deg", "fov_down_deg")
+
+
+def _tie_fov(cfg: DictConfig, explicit: DictConfig | None, source: str) -> None:
+    """Copy ``data.fov_*`` into ``model.fov_*``; a ``model.fov_*`` set explicitly (in ``explicit``,
+    the user's YAML and overrides, or a stored config) must equal the data's value."""
+    for key in FOV_KEYS:
+        data_value, model_value = float(cfg.data[key]), float(cfg.model[key])
+        is_set = explicit is not None and OmegaConf.select(explicit, f"model.{key}") is not None
+        if is_set and model_value != data_value:
+            raise ConfigError(
+                f"{source}: model.{key}={model_value} disagrees with data.{key}={data_value}; the network "
+                f"re-projects onto the data grid's FOV, so set data.{key} only (model.{key} follows it)"
+            )
+        cfg.model[key] = data_value
+
+
 def load_config(path: str | os.PathLike | None = None, overrides: list[str] | None = None) -> DictConfig:
-    """Compose the schema, the YAML chain of ``path`` and ``key=value`` overrides."""
+    """Compose the schema, the YAML chain of ``path`` and ``key=value`` overrides; ``model.fov_*``
+    follows ``data.fov_*`` (:func:`_tie_fov`)."""
     cfg = OmegaConf.structured(Config)
+    explicit: list[DictConfig] = []
     if path is not None:
         for node in _yaml_chain(Path(path)):
             cfg = _merge(cfg, node, str(path))
+            explicit.append(node)
     if overrides:
         bad = [o for o in overrides if "=" not in o]
         if bad:
             raise ConfigError(f"overrides must be key=value, got {bad}")
-        cfg = _merge(cfg, OmegaConf.from_dotlist(list(overrides)), "command line")
+        dotlist = OmegaConf.from_dotlist(list(overrides))
+        cfg = _merge(cfg, dotlist, "command line")
+        explicit.append(dotlist)
     OmegaConf.resolve(cfg)
+    _tie_fov(cfg, OmegaConf.merge(*explicit) if explicit else None, str(path or "command line"))
     OmegaConf.set_readonly(cfg, True)
     return cfg
 
@@ -143,6 +170,7 @@ def to_dict(cfg: DictConfig) -> dict[str, Any]:
 def from_dict(d: dict[str, Any]) -> DictConfig:
     """Re-validate a plain dict (e.g. from a checkpoint) against the schema."""
     cfg = _merge(OmegaConf.structured(Config), d, "checkpoint config")
+    _tie_fov(cfg, OmegaConf.create(d), "checkpoint config")
     OmegaConf.set_readonly(cfg, True)
     return cfg
 

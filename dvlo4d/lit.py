@@ -4,7 +4,9 @@ A training batch is B whole clips of T frame pairs (docs/INTERFACES.md). ``train
 the clip's sub-clips of T_s pairs in order. The memory banks are a local variable: empty at the
 clip's first frame, carried across sub-clips and detached between them (truncated BPTT); one
 optimizer step per sub-clip on the Collective Average Loss (manual optimization). Nothing crosses
-batches, so DDP and resume stay clean (framework_pitfalls.md 3.4).
+batches, so DDP and resume stay clean (framework_pitfalls.md 3.4). ``optim.sub_clips_per_step`` > 1
+averages the CAL of that many consecutive sub-clips into one optimizer step (the T_s ablation
+with the number of optimizer steps held equal, conf/experiment/ablation/ts1_th30_equal_steps.yaml).
 
 Randomness of the model (dropout, random-K grouping) comes from the global torch RNG, which is
 re-seeded at every training step from (seed, global step, rank): a resumed run draws exactly what
@@ -62,6 +64,8 @@ class DVLO4DModule(L.LightningModule):
         cfg = from_dict(config)
         # plain containers only: OmegaConf objects break torch>=2.6 weights_only loading
         self.save_hyperparameters({"config": to_dict(cfg)})
+        if cfg.optim.sub_clips_per_step < 1:
+            raise ValueError(f"optim.sub_clips_per_step: must be >= 1, got {cfg.optim.sub_clips_per_step}")
         self.cfg = cfg
         self.net = DVLO4D(cfg.model)
         self.pose_loss = PoseLoss(cfg.loss.k_t_init, cfg.loss.k_q_init)
@@ -141,15 +145,28 @@ class DVLO4DModule(L.LightningModule):
         T_s = int(batch.get("sub_clip_len", self.cfg.data.sub_clip_len))
         memory = self.net.init_memory(B, rel.device)  # reset: every clip starts at its first frame
         logs: list[dict[str, float]] = []
-        for start in range(0, T, T_s):
+        starts = list(range(0, T, T_s))
+        per_step = self.cfg.optim.sub_clips_per_step  # sub-clips whose mean CAL makes one optimizer step
+        group: list[tuple[torch.Tensor, list[FrameLosses]]] = []
+        for n, start in enumerate(starts):
+            if not group:
+                opt.zero_grad(set_to_none=True)
+                group_size, group_ok = min(per_step, len(starts) - n), True
             loss, frames, memory = self.run_sub_clip(batch, start, min(start + T_s, T), memory)
             memory = memory.detach()  # truncated BPTT: no gradient into the previous sub-clip
+            group.append((loss, frames))
             # collective: under DDP a rank that skipped its backward alone would hang the others
             if not self.trainer.strategy.reduce_boolean_decision(bool(torch.isfinite(loss)), all=True):
                 self._skip_nonfinite("loss", batch)
+                group_ok = False
+            elif group_ok:
+                self.manual_backward(loss / group_size if group_size > 1 else loss)
+            if len(group) < group_size:
                 continue
-            opt.zero_grad(set_to_none=True)
-            self.manual_backward(loss)
+            done, group = group, []
+            if not group_ok:
+                opt.zero_grad(set_to_none=True)
+                continue
             grad_norm = self._grad_norm()  # all-reduced gradients: the same decision on every rank
             if not torch.isfinite(grad_norm) and not self._has_grad_scaler():
                 opt.zero_grad(set_to_none=True)
@@ -158,7 +175,7 @@ class DVLO4DModule(L.LightningModule):
             if self.cfg.optim.grad_clip_norm > 0:
                 self.clip_gradients(opt, gradient_clip_val=self.cfg.optim.grad_clip_norm, gradient_clip_algorithm="norm")
             opt.step()
-            logs.append(self._sub_clip_log(loss, frames, grad_norm))
+            logs.extend(self._sub_clip_log(loss, frames, grad_norm) for loss, frames in done)
         if logs:
             mean = {k: float(np.mean([d[k] for d in logs])) for k in logs[0]}
             self.log_dict({f"train/{k}": v for k, v in mean.items()}, on_step=True, on_epoch=True,

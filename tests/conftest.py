@@ -5,6 +5,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 REPO = Path(__file__).resolve().parents[1]
 # Real KITTI ground truth 09/10 and example estimates, carried in the repo (source and licence:
@@ -59,3 +60,42 @@ def tiny_overrides(world: dict[str, Path], run_root: Path, **extra: object) -> l
     }
     base.update(extra)
     return [f"{k}={v}" for k, v in base.items()]
+
+
+@pytest.fixture
+def one_thread():
+    """As tiny.yaml's trainer.cpu_threads: 1 (far faster for tiny CPU steps than torch's default)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def first_clip(batch: dict, sub_clip_len: int) -> dict:
+    """A training batch cut to its first clip (B = 1 keeps a step cheap), with sub-clips of T_s."""
+    B = batch["rel_poses"].shape[0]
+    cut = {k: v[:1] if (torch.is_tensor(v) or isinstance(v, (list, tuple))) and len(v) == B else v
+           for k, v in batch.items()}
+    return {**cut, "sub_clip_len": sub_clip_len}
+
+
+class _Batches(torch.utils.data.Dataset):
+    def __init__(self, batches: list[dict]) -> None:
+        self.batches = batches
+
+    def __len__(self) -> int:
+        return len(self.batches)
+
+    def __getitem__(self, i: int) -> dict:
+        return self.batches[i]
+
+
+def train_on(module, batches: list[dict]):
+    """One epoch of ``module.training_step`` over ready-made batches (a real Lightning loop on the
+    CPU, no logger, checkpoint or validation); returns the trainer."""
+    import lightning as L
+
+    trainer = L.Trainer(max_epochs=1, accelerator="cpu", logger=False, enable_checkpointing=False,
+                        enable_progress_bar=False, enable_model_summary=False, limit_val_batches=0)
+    trainer.fit(module, train_dataloaders=torch.utils.data.DataLoader(_Batches(batches), batch_size=None))
+    return trainer

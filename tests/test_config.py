@@ -60,3 +60,20 @@ def test_readme_config_reference_is_up_to_date():
     readme = (REPO / "README.md").read_text()
     block = readme.split(BEGIN, 1)[1].split(END, 1)[0].strip()
     assert block == reference_markdown(), "run: dvlo4d config --update-readme README.md"
+
+
+def test_model_fov_follows_the_data_fov_and_a_mismatch_is_refused():
+    from .conftest import REPO
+
+    tiny = REPO / "conf" / "experiment" / "tiny.yaml"
+    cfg = load_config(tiny, ["data.fov_up_deg=3.5", "data.fov_down_deg=-20.0"])
+    assert (cfg.model.fov_up_deg, cfg.model.fov_down_deg) == (3.5, -20.0)  # derived, not the default 2.0
+    assert load_config(tiny, ["data.fov_up_deg=3.5", "model.fov_up_deg=3.5"]).model.fov_up_deg == 3.5
+    with pytest.raises(ConfigError, match="model.fov_up_deg=2.5 disagrees with data.fov_up_deg=3.5"):
+        load_config(tiny, ["data.fov_up_deg=3.5", "model.fov_up_deg=2.5"])
+    with pytest.raises(ConfigError, match="model.fov_down_deg"):
+        load_config(tiny, ["model.fov_down_deg=-30.0"])
+    stored = to_dict(load_config(tiny))
+    stored["model"]["fov_down_deg"] = -30.0  # a checkpoint config whose network looked elsewhere
+    with pytest.raises(ConfigError, match="checkpoint config: model.fov_down_deg"):
+        from_dict(stored)

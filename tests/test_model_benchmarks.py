@@ -2,11 +2,14 @@
 from __future__ import annotations
 
 import json
+import math
 
 import pytest
 import torch
 
 from dvlo4d.cli import main
+from dvlo4d.config import load_config
+from dvlo4d.model.dvlo4d import DVLO4D
 
 TINY = ["conf/experiment/tiny.yaml", "data.grid_h=16", "data.grid_w=256", "data.image_h=64", "data.image_w=192"]
 
@@ -22,7 +25,12 @@ def _keep_torch_threads():
 def test_bench_grouping_reports_speedup_and_recall(capsys):
     assert main(["bench", "grouping", "--config", *TINY, "--iters", "1", "--threads", "1"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert [lv["queries"] for lv in out["levels"]] == [512, 128, 64, 32]
+    cfg = load_config(TINY[0], TINY[1:])
+    rows, cols, queries = cfg.data.grid_h, cfg.data.grid_w, []
+    for sh, sw in cfg.model.strides:  # each level keeps every (sh, sw)-th pixel of the one below
+        rows, cols = -(-rows // sh), -(-cols // sw)
+        queries.append(rows * cols)
+    assert [lv["queries"] for lv in out["levels"]] == queries == [512, 128, 64, 32]
     for lv in out["levels"]:
         assert lv["speedup"] > 0 and 0.0 <= lv["window_recall"] <= 1.0
 
@@ -32,11 +40,21 @@ def test_bench_model_reports_speed_and_memory(capsys):
             "--frames", "1", "--checkpointing", "off", "--sub-clip-len", "1", "--threads", "1"]
     assert main(args) == 0
     out = json.loads(capsys.readouterr().out)
-    assert out["parameters"] > 0 and out["infer_ms_per_pair"] > 0
+    cfg = load_config(TINY[0], TINY[1:])
+    assert out["parameters"] == sum(p.numel() for p in DVLO4D(cfg.model).parameters())  # the network's count
+    assert (out["grid"], out["image"], out["cameras"], out["sub_clip_len"]) == ([16, 256], [64, 192], 1, 1)
+    assert math.isfinite(out["infer_ms_per_pair"]) and out["infer_ms_per_pair"] > 0
     (entry,) = out["training"]
-    assert [r["batch"] for r in entry["runs"]] == [1, 2]
-    assert all(r["train_ms_per_sub_clip"] > 0 and r["train_peak_mb"] > 0 for r in entry["runs"])
-    assert isinstance(entry["batch_8_fits_24gb"], bool)
+    assert entry["activation_checkpointing"] is False
+    lo, hi = entry["runs"]
+    assert (lo["batch"], hi["batch"]) == (1, 2)
+    assert all(math.isfinite(r["train_ms_per_sub_clip"]) and r["train_ms_per_sub_clip"] > 0 for r in (lo, hi))
+    # the derived figures follow from the measured ones: slope per clip, extrapolation to 8 clips
+    per_clip = hi["train_peak_mb"] - lo["train_peak_mb"]
+    assert math.isclose(entry["per_clip_mb"], per_clip, rel_tol=1e-9, abs_tol=1e-9)
+    est8 = lo["train_peak_mb"] + 7 * per_clip
+    assert math.isclose(entry["batch_8_estimate_mb"], est8, rel_tol=1e-9, abs_tol=1e-9)
+    assert entry["batch_8_fits_24gb"] is (est8 < 24 * 1024)
 
 
 def test_bench_model_runs_a_camera_ring(capsys):

@@ -1,12 +1,15 @@
 """The whole network: shapes at both sizes, gradients, determinism, switches, checkpointing."""
 from __future__ import annotations
 
+import dataclasses
 import math
+import re
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from omegaconf import OmegaConf
 
 from dvlo4d.config import load_config
 from dvlo4d.model.config import ModelConfig
@@ -62,12 +65,40 @@ def test_configs_load_and_validate():
     for path in (TINY, PAPER):
         cfg = load_config(path)
         m = ModelConfig.from_any(cfg.model)
-        assert m.num_levels == 4
+        assert dataclasses.asdict(m) == OmegaConf.to_container(cfg.model)  # every key carried over as loaded
+        net = DVLO4D(m)
+        assert len(net.refine) == m.num_levels - 1 == len(m.strides) - 1  # one refinement per finer level
+    three = {k: v[:3] for k, v in dataclasses.asdict(ModelConfig()).items()
+             if k in ("strides", "channels", "sa_hidden", "sa_windows", "sa_k", "sa_radius", "image_channels",
+                      "image_strides")}
+    three.update(cost_windows=[[11, 41], [7, 25]], cost_radius=[1.0, 2.0], up_radius=[3.0, 6.0])
+    assert ModelConfig.from_any(three).num_levels == 3
     assert ModelConfig.from_any(load_config(PAPER).model) == ModelConfig()  # paper = the defaults
     with pytest.raises(ValueError, match="sa_k"):
         ModelConfig.from_any({"sa_k": [1, 2]})
     with pytest.raises(ValueError, match="unknown"):
         ModelConfig.from_any({"no_such_key": 1})
+    with pytest.raises(ValueError, match="model.fusion: one of query, attention, cnn, clustering, none"):
+        ModelConfig.from_any({"fusion": "swin"})
+
+
+def test_checkpoints_with_the_old_parameter_names_load_exactly():
+    """Before the one MLP builder, shared MLPs held ``linears.i`` / ``norms.i`` and the level fusion
+    ``sqf``; such a state dict loads (strict) into the same values."""
+    net, _ = _tiny()
+    new = net.state_dict()
+
+    def old_name(key: str) -> str:
+        key = key.replace(".local.", ".sqf.")
+        return re.sub(r"\.(mlp1?|mlp2|mlp3|mlp|predict_mask|predict_embedding)\.(\d+)\.",
+                      lambda m: f".{m.group(1)}.{'norms' if int(m.group(2)) % 3 else 'linears'}.{int(m.group(2)) // 3}.",
+                      key)
+
+    old = {old_name(k): v.clone() + 1.0 for k, v in new.items()}
+    assert any(".linears.0." in k for k in old) and any(".norms.1." in k for k in old) and any(".sqf." in k for k in old)
+    fresh, _ = _tiny()
+    fresh.load_state_dict(old, strict=True)
+    assert all(torch.equal(fresh.state_dict()[k], v + 1.0) for k, v in new.items())
 
 
 def test_tiny_shapes_at_every_level_and_memory_grows():

@@ -14,9 +14,10 @@ from dvlo4d.callbacks import AtomicCheckpointIO, PreemptionHandler
 from dvlo4d.config import load_config, to_dict
 from dvlo4d.data.datamodule import ClipDataModule
 from dvlo4d.lit import DVLO4DModule
+from dvlo4d.model.dvlo4d import DVLO4D
 from dvlo4d.train import csv_metrics_files, fit, run_dir
 
-from .conftest import REPO, tiny_overrides
+from .conftest import REPO, first_clip, tiny_overrides, train_on
 
 TINY = REPO / "conf" / "experiment" / "tiny.yaml"
 
@@ -70,16 +71,31 @@ def test_fit_tiny_logs_and_checkpoints(tiny_world, tmp_path):
     assert ckpt["hyper_parameters"]["config"]["data"]["clip_len"] == 4  # a plain dict
 
 
-def test_training_loss_falls_on_a_fixed_clip(tiny_world, tmp_path):
-    """Overfit: the same two clips every epoch, no augmentation, no dropout randomness in eval."""
+def test_training_loss_falls_and_the_model_tells_motions_apart(tiny_world, tmp_path):
+    """Overfit on the training clips of two sequences (no augmentation). The loss must fall, and
+    the trained model must tell the pairs' different motions apart: its forward translations
+    follow the truth across the 48 training pairs. A fit of the output biases alone (one constant
+    pose, which also lowers the loss) has no spread and no correlation, and fails."""
     cfg = load_config(TINY, tiny_overrides(
         tiny_world, tmp_path, **{"run.name": "overfit", "trainer.max_epochs": 12, "trainer.limit_train_batches": 1,
                                  "trainer.check_val_every_n_epoch": 100, "data.augment": False,
-                                 "data.train_sequences": "[00]", "optim.lr": 3e-3}))
+                                 "optim.lr": 3e-3}))
     rec = RecordSteps()
-    fit(cfg, [rec])
+    _, module = fit(cfg, [rec])
     first, last = np.mean(rec.losses[:2]), np.mean(rec.losses[-2:])
     assert last < first - 0.5, (first, last, rec.losses)
+    dm = ClipDataModule(cfg.data, seed=cfg.run.seed, rank=0, world_size=1)
+    dm.setup("fit")
+    module.eval()
+    pred, true = [], []
+    for batch in dm.train_dataloader():
+        poses, _ = module.predict_chunk(batch, module.net.init_memory(batch["rel_poses"].shape[0]))
+        pred.append(poses[..., 0, 3].flatten())
+        true.append(batch["rel_poses"][..., 0, 3].flatten())
+    pred, true = torch.cat(pred).double(), torch.cat(true).double()
+    assert len(true) == 48 and true.std() > 0.05  # the two sequences do move at different speeds
+    corr = torch.corrcoef(torch.stack([pred, true]))[0, 1]
+    assert pred.std() > 0.3 * true.std() and corr > 0.5, (float(pred.std()), float(true.std()), float(corr))
 
 
 def _weights(path: Path) -> dict[str, torch.Tensor]:
@@ -125,27 +141,23 @@ def _module_and_batch(world, tmp_path, **extra):
 UNTRAINED_BUT_LIVE = {"model.pose_init": "default"}
 
 
-def test_memory_resets_at_each_clip_and_is_detached_between_sub_clips(tiny_world, tmp_path):
-    module, batch = _module_and_batch(tiny_world, tmp_path, **UNTRAINED_BUT_LIVE)
-    torch.manual_seed(0)
-    # a clip starts from empty memory: its first pair sees no valid memory slot
-    memory = module.net.init_memory(2, "cpu")
-    assert not memory.valid.any()
-    # sub-clip 1 with an input that requires grad, then sub-clip 2 from the detached memory
-    grids = batch["grids"].clone().requires_grad_(True)
-    b = dict(batch, grids=grids)
-    loss1, _, memory = module.run_sub_clip(b, 0, 2, memory)
-    assert memory.valid[:, -2:].all() if memory.valid.shape[1] >= 2 else memory.valid.all()
-    memory = memory.detach()
-    b2 = dict(batch, grids=batch["grids"].detach())
-    loss2, _, _ = module.run_sub_clip(b2, 2, 4, memory)
-    loss2.backward()
-    assert grids.grad is None  # no gradient reaches the previous sub-clip
-    # with the memory NOT detached, the gradient would flow back into sub-clip 1's input
-    _, _, mem_attached = module.run_sub_clip(b, 0, 2, module.net.init_memory(2, "cpu"))
-    loss3, _, _ = module.run_sub_clip(b2, 2, 4, mem_attached)
-    loss3.backward()
-    assert grids.grad is not None and grids.grad.abs().sum() > 0
+def test_memory_resets_at_each_clip_and_is_detached_between_sub_clips(tiny_world, tmp_path, monkeypatch, one_thread):
+    """What training_step hands the network at every pair of two consecutive batches (clips of
+    4 pairs, T_s = 2): empty banks at each clip's first pair, a growing history after it, and a
+    memory cut from the graph exactly at the sub-clip boundaries (truncated BPTT)."""
+    module, batch = _module_and_batch(tiny_world, tmp_path)
+    seen: list[tuple[int, bool]] = []  # (valid frames in the banks, memory attached to a graph)
+    estimate = DVLO4D.estimate
+
+    def spy(net, prev, cur, memory):
+        seen.append((int(memory.valid.sum()), memory.features.values.grad_fn is not None))
+        return estimate(net, prev, cur, memory)
+
+    monkeypatch.setattr(DVLO4D, "estimate", spy)
+    clip = first_clip(batch, 2)
+    train_on(module, [clip, clip])
+    one_clip = [(0, False), (1, True), (2, False), (3, True)]  # pairs 0..3; sub-clips (0, 1), (2, 3)
+    assert seen == one_clip + one_clip
 
 
 def test_a_fresh_clip_gives_the_same_output_whatever_came_before(tiny_world, tmp_path):
@@ -258,6 +270,9 @@ def test_a_checkpoint_config_without_later_keys_keeps_its_trained_behaviour():
     cfg = to_dict(load_config(TINY))
     old = {**cfg, "model": {k: v for k, v in cfg["model"].items() if k not in ("tiu_update", "tiu_activation")}}
     assert DVLO4DModule(old).net.update.mode == "direct"  # written before tiu_update existed
+    # the network built from the stored model section alone reads it the same way (one source)
+    alone = DVLO4D(old["model"])
+    assert alone.update.mode == "direct" and isinstance(alone.interaction.head_q[1], torch.nn.ReLU)
     assert isinstance(DVLO4DModule(old).net.interaction.head_q[1], torch.nn.ReLU)  # before tiu_activation
     # a checkpoint of the residual update, written before tiu_activation: residual, ReLU
     mid = {**cfg, "model": {k: v for k, v in cfg["model"].items() if k != "tiu_activation"}}

@@ -13,8 +13,6 @@
 extends: kitti_paper.yaml
 model:
   num_cameras: 7
-  fov_up_deg: 15.0
-  fov_down_deg: -25.0
   image_strides: [[2, 3], [1, 2], [1, 2], [1, 2]]  # 336x480 -> 56x80, 28x40, 14x20, 7x10
 data:
   train_shards: shards/argoverse_train

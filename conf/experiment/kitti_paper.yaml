@@ -9,8 +9,6 @@ model:
   sa_k: [32, 32, 16, 16]
   sa_radius: [0.75, 3.0, 6.0, 12.0]
   wrap_azimuth: true
-  fov_up_deg: 2.0
-  fov_down_deg: -24.8
   image_channels: [16, 32, 64, 128]
   image_strides: [[2, 3], [1, 2], [1, 2], [1, 2]]  # 384x1296 -> 64x216, 32x108, 16x54, 8x27
   fusion: query

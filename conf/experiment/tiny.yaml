@@ -1,7 +1,7 @@
 # Tiny DVLO4D for CPU tests and the demo: the paper's network with small numbers.
 # model: owned by the network (issue 5); data/optim/trainer sections are added separately.
 # The model section expects a 16 x 256 grid (data.grid_h/grid_w) and 64 x 192 images
-# (data.image_h/image_w); fov_up_deg/fov_down_deg must equal the data section's.
+# (data.image_h/image_w); model.fov_* follows data.fov_* (dvlo4d/config.py).
 model:
   strides: [[2, 4], [2, 2], [1, 2], [1, 2]]  # 16x256 -> 8x64, 4x32, 4x16, 4x8 = 512/128/64/32 queries
   channels: [8, 16, 32, 64]
@@ -10,8 +10,6 @@ model:
   sa_k: [8, 8, 8, 8]
   sa_radius: [1.5, 3.0, 6.0, 12.0]
   wrap_azimuth: true
-  fov_up_deg: 2.0
-  fov_down_deg: -24.8
   image_channels: [8, 16, 32, 64]
   image_strides: [[2, 2], [1, 2], [1, 2], [1, 2]]  # 64x192 -> 16x48, 8x24, 4x12, 2x6
   fusion: query

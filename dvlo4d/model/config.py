@@ -43,7 +43,8 @@ class ModelConfig:
         wrap_azimuth: windows wrap around in azimuth. [ELO] wraps only its random-K grouping;
             we wrap every window on the cylinder (the seam is an artefact of the projection).
         fov_up_deg, fov_down_deg: vertical FOV of the input grid, used to re-project warped
-            points; keep equal to ``data.fov_up_deg`` / ``data.fov_down_deg`` [ELO].
+            points [ELO]; ``load_config`` copies ``data.fov_*`` here and refuses a different
+            explicit value (set ``data.fov_*`` only).
 
     Image encoder (Section III-A, [DVLO] 3.3):
         image_channels: channels of the four image levels [DVLO].

@@ -1,4 +1,4 @@
-# Table IV row "TIU + CAL, no SQF" (= Table V fusion "none"): LiDAR-only features.
+# Table VI row "TIU + CAL, no SQF": LiDAR-only features (no image branch, no fusion).
 extends: ../kitti_paper.yaml
 model:
   fusion: none

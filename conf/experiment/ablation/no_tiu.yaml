@@ -1,4 +1,4 @@
-# Table IV row "SQF + CAL, no TIU": coarsest pose from the cost-volume head, no temporal update.
+# Table VI row "SQF + CAL, no TIU": coarsest pose from the cost-volume head, no temporal update.
 extends: ../kitti_paper.yaml
 model:
   use_tiu: false
