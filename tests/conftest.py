@@ -71,11 +71,16 @@ def one_thread():
     torch.set_num_threads(n)
 
 
-def first_clip(batch: dict, sub_clip_len: int) -> dict:
-    """A training batch cut to its first clip (B = 1 keeps a step cheap), with sub-clips of T_s."""
-    B = batch["rel_poses"].shape[0]
+def first_clip(batch: dict, sub_clip_len: int, pairs: int | None = None) -> dict:
+    """A training batch cut to its first clip (B = 1 keeps a step cheap) and, with ``pairs``, to
+    its first ``pairs`` pairs, with sub-clips of T_s."""
+    B, T = batch["rel_poses"].shape[:2]
     cut = {k: v[:1] if (torch.is_tensor(v) or isinstance(v, (list, tuple))) and len(v) == B else v
            for k, v in batch.items()}
+    if pairs is not None:  # per-frame tensors have T + 1 entries on dim 1, per-pair ones T
+        cut = {k: v[:, : pairs + 1] if torch.is_tensor(v) and v.dim() > 1 and v.shape[1] == T + 1
+               else v[:, :pairs] if torch.is_tensor(v) and v.dim() > 1 and v.shape[1] == T else v
+               for k, v in cut.items()}
     return {**cut, "sub_clip_len": sub_clip_len}
 
 

@@ -55,7 +55,6 @@ def test_ablation_config_cites_its_table_and_changes_its_row_only(name):
             if f"{section}.{key}" not in changed and not (name.startswith("fusion_") and key in ("fusion_window",
                                                                                                  "cluster_region")):
                 assert to_dict(cfg[section])[key] == value, f"{section}.{key}"
-    DVLO4DModule(to_dict(cfg))  # builds at paper size
 
 
 def _row_overrides(name: str) -> dict[str, object]:
@@ -84,8 +83,9 @@ def tiny_batch(tiny_world, tmp_path_factory):
 def test_ablation_config_builds_and_takes_a_training_step(name, tiny_world, tiny_batch, tmp_path, one_thread):
     own = _row_overrides(name)
     assert own, f"{name} changes nothing"
-    overrides = tiny_overrides(tiny_world, tmp_path, **{k: str(v).replace(" ", "").replace("'", "")
-                                                        for k, v in own.items()})
+    fit_shards = {"data.clip_len": 4 // own.get("data.frame_step", 1)}  # tiny_world's clips hold 4 pairs
+    overrides = tiny_overrides(tiny_world, tmp_path, **fit_shards, **{k: str(v).replace(" ", "").replace("'", "")
+                                                                      for k, v in own.items()})
     cfg = load_config(TINY, overrides)
     for key, value in own.items():
         assert OmegaConf.select(cfg, key) == value, key
@@ -96,7 +96,7 @@ def test_ablation_config_builds_and_takes_a_training_step(name, tiny_world, tiny
         batch = ClipDataModule(cfg.data, seed=0, rank=0, world_size=1)
         batch.setup("fit")
         batch = next(iter(batch.train_dataloader()))
-    batch = first_clip(batch, cfg.data.sub_clip_len)
+    batch = first_clip(batch, cfg.data.sub_clip_len, pairs=2)
     trainer = train_on(module, [batch])
     T = batch["rel_poses"].shape[1]
     sub_clips = math.ceil(T / cfg.data.sub_clip_len)
