@@ -5,7 +5,7 @@ import math
 
 import torch
 
-from dvlo4d.geometry import matrix_to_quat, qt_to_matrix, quat_normalize, transform_points
+from dvlo4d.geometry import qt_to_matrix, quat_normalize, transform_points
 from dvlo4d.model.cost_volume import AttentiveCostVolume
 from dvlo4d.model.refinement import (
     EmbeddingUpsampler,
@@ -64,9 +64,15 @@ def test_level_fov_keeps_strided_rows_in_their_rows():
 
 
 def _refinement_level(C: int = 6, D: int = 8) -> RefinementLevel:
-    cv = AttentiveCostVolume(C, C, D, 16, [3, 7], 4, 100.0, [3, 5], 4, 2.0, True)
-    up = lambda: EmbeddingUpsampler(C, D, D, 16, [1, 2], [3, 5], 4, 6.0, True)  # noqa: E731
-    return RefinementLevel(C, D, 16, cv, up(), up(), PoseHead(D, 32, 0.5))
+    cv = AttentiveCostVolume(channels1=C, channels2=C, dim=D, hidden=16, query_window=[3, 7], query_k=4,
+                             query_radius=100.0, patch_window=[3, 5], patch_k=4, patch_radius=2.0, wrap=True)
+    return RefinementLevel(channels=C, dim=D, hidden=16, cost_volume=cv, up_embedding=_upsampler(C, D),
+                           up_mask=_upsampler(C, D), head=PoseHead(dim=D, hidden=32, dropout=0.5))
+
+
+def _upsampler(C: int = 6, D: int = 8) -> EmbeddingUpsampler:
+    return EmbeddingUpsampler(dense_channels=C, coarse_channels=D, dim=D, hidden=16, stride=[1, 2], window=[3, 5],
+                              k=4, radius=6.0, wrap=True)
 
 
 def _level_inputs(C: int = 6, D: int = 8):
@@ -92,24 +98,35 @@ def test_refinement_with_identity_residual_leaves_the_pose_unchanged():
     frame1, frame2, coarse, q, t = _level_inputs()
     q_l, t_l, state = level(frame1, frame2, coarse, q, t, (2.0, -24.8))
     assert torch.allclose(q_l, q, atol=1e-6) and torch.allclose(t_l, t, atol=1e-6)
-    assert torch.allclose(state.dq, torch.tensor([[1.0, 0, 0, 0]]).expand(2, 4))
+    assert torch.allclose(state.pending_q, torch.tensor([[1.0, 0, 0, 0]]).expand(2, 4))
 
 
 def test_refinement_composes_the_residual_like_matrices():
+    """q^l = dq q^{l+1}, [0, t^l] = dq [0, t^{l+1}] dq^-1 + [0, dt] (Section III-C): with the head
+    set to emit a known residual, the level's pose is that residual's matrix times the input's."""
     level = _refinement_level().eval()
+    dq = quat_normalize(torch.tensor([[0.98, 0.05, -0.1, 0.15]]))  # ~20 deg: order matters
+    dt = torch.tensor([[0.3, -0.2, 0.05]])
+    with torch.no_grad():  # constant head output: zero weights, the residual as bias
+        level.head.fc_q.weight.zero_()
+        level.head.fc_q.bias.copy_(dq[0] * 2.0)  # unnormalised on purpose: the head normalises
+        level.head.fc_t.weight.zero_()
+        level.head.fc_t.bias.copy_(dt[0])
     frame1, frame2, coarse, q, t = _level_inputs()
     with torch.no_grad():
         q_l, t_l, state = level(frame1, frame2, coarse, q, t, (2.0, -24.8))
-    expected = qt_to_matrix(state.dq, state.dt) @ qt_to_matrix(q, t)
+    expected = qt_to_matrix(dq, dt) @ qt_to_matrix(q, t)  # (2, 4, 4): residual applied after
     got = qt_to_matrix(q_l, t_l)
     assert torch.allclose(got, expected, atol=1e-5)
+    assert not torch.allclose(got, qt_to_matrix(q, t) @ qt_to_matrix(dq, dt), atol=1e-3)  # not the other order
     assert torch.allclose(q_l.norm(dim=-1), torch.ones(2), atol=1e-6)
-    # the residual warp is applied on top of the coarse pose: a pose given by its matrix
-    assert torch.allclose(matrix_to_quat(got[:, :3, :3]).abs(), q_l.abs(), atol=1e-5)
+    # the state hands the residual (what the finer level's up-sampling still has to apply)
+    assert torch.allclose(state.pending_q, dq.expand(2, 4), atol=1e-6)
+    assert torch.allclose(state.pending_t, dt.expand(2, 3), atol=1e-6)
 
 
 def test_upsampler_output_is_zero_at_empty_pixels():
-    up = EmbeddingUpsampler(6, 8, 8, 16, [1, 2], [3, 5], 4, 6.0, True).eval()
+    up = _upsampler().eval()
     (xyz1, f1), _, coarse, _, _ = _level_inputs()
     xyz1 = xyz1.clone()
     xyz1[:, 1, 5:9] = 0.0

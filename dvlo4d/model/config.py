@@ -11,6 +11,22 @@ from __future__ import annotations
 from dataclasses import dataclass, field, fields
 from typing import Any, Mapping
 
+FUSION_STRATEGIES = ("query", "attention", "cnn", "clustering", "none")  # model.fusion, Table VII (+ Table VI)
+
+# Checkpoint compatibility: model keys added after checkpoints were written, with the behaviour
+# those checkpoints were trained with (not the new default). A stored model config that lacks
+# one of them gets this value, wherever it is read (DVLO4D, DVLO4DModule, evaluate, Odometry).
+LEGACY_MODEL_VALUES: dict[str, Any] = {
+    "tiu_update": "direct",  # before model.tiu_update, Eq. 6-7 were read "direct"
+    "tiu_activation": "relu",  # before model.tiu_activation, the TIU MLPs used ReLU
+}
+
+
+def with_legacy_defaults(model: Mapping[str, Any]) -> dict[str, Any]:
+    """A stored model config (plain mapping) with :data:`LEGACY_MODEL_VALUES` filled in where it
+    lacks them; a complete config comes back unchanged."""
+    return {**LEGACY_MODEL_VALUES, **model}
+
 
 @dataclass
 class ModelConfig:
@@ -27,7 +43,8 @@ class ModelConfig:
         wrap_azimuth: windows wrap around in azimuth. [ELO] wraps only its random-K grouping;
             we wrap every window on the cylinder (the seam is an artefact of the projection).
         fov_up_deg, fov_down_deg: vertical FOV of the input grid, used to re-project warped
-            points; keep equal to ``data.fov_up_deg`` / ``data.fov_down_deg`` [ELO].
+            points [ELO]; ``load_config`` copies ``data.fov_*`` here and refuses a different
+            explicit value (set ``data.fov_*`` only).
 
     Image encoder (Section III-A, [DVLO] 3.3):
         image_channels: channels of the four image levels [DVLO].
@@ -35,11 +52,18 @@ class ModelConfig:
             384 x 1296 into 64x216, 32x108, 16x54, 8x27 [DVLO].
 
     Sparse Query Fusion (Section III-B, Eq. 1-2):
-        fusion: ``"query"`` (SQF at every level) or ``"none"`` (LiDAR only, the "w/o SQF" row).
-        sqf_heads: attention heads [ours; DETR uses 8 on 256 channels, l0 has only 16].
+        fusion: the local fuser at every level (Table VII): ``"query"`` (SQF, the paper's),
+            ``"attention"`` (dense window attention, after Swin), ``"cnn"`` (EPNet LI-Fusion of the
+            image feature at the projection), ``"clustering"`` (DVLO's context clusters), or
+            ``"none"`` (LiDAR only, Table VI's "w/o SQF" row); dvlo4d/model/local_fusion.py.
+        sqf_heads: attention heads of SQF and of ``"attention"`` [ours; DETR uses 8 on 256
+            channels, l0 has only 16].
         sqf_points: M, sampling points per head and camera [DETR].
         num_cameras: N_c, cameras per frame (1 for KITTI image_2, 7 ring cameras on Argoverse);
             offsets and weights are per camera (Eq. 1's ``du^{ikj}``).
+        fusion_window: side of the feature-pixel window of ``fusion: attention`` [Swin: 7].
+        cluster_region: (rows, cols) feature pixels per clustering region of
+            ``fusion: clustering`` [DVLO: 8 x 27 at every level].
         fusion_max_depth: points deeper than this (metres along the optical axis) are outside
             the fusion mask [DVLO PC_AREA_SCOPE z <= 70.4].
 
@@ -90,9 +114,11 @@ class ModelConfig:
     image_channels: list[int] = field(default_factory=lambda: [16, 32, 64, 128])
     image_strides: list[list[int]] = field(default_factory=lambda: [[2, 3], [1, 2], [1, 2], [1, 2]])
     # sparse query fusion
-    fusion: str = "query"  # "query" (Sparse Query Fusion) or "none" (LiDAR only)
+    fusion: str = "query"  # "query" (Sparse Query Fusion), "attention", "cnn", "clustering", "none"
     sqf_heads: int = 4
     sqf_points: int = 4
+    fusion_window: int = 7
+    cluster_region: list[int] = field(default_factory=lambda: [8, 27])
     num_cameras: int = 1
     fusion_max_depth: float = 70.4
     # attentive cost volume, masks, up-convolution, pose heads
@@ -112,7 +138,7 @@ class ModelConfig:
     head_hidden: int = 256
     head_dropout: float = 0.5
     pose_init: str = "identity"
-    # temporal interaction and update (ablation switches of Table VI)
+    # temporal interaction and update (switches of Table VI's TIU row and Table VIII's T_h)
     use_tiu: bool = True
     history_len: int = 30  # T_h
     tiu_dim: int = 64
@@ -129,7 +155,11 @@ class ModelConfig:
 
     @classmethod
     def from_any(cls, cfg: "ModelConfig | Mapping[str, Any]") -> "ModelConfig":
-        """A validated :class:`ModelConfig` from itself, an omegaconf node or a plain mapping."""
+        """A validated :class:`ModelConfig` from itself, an omegaconf node or a plain mapping.
+
+        A mapping missing keys is read as a stored (checkpoint) config: the keys of
+        :data:`LEGACY_MODEL_VALUES` get their legacy values, every other key its default.
+        """
         if not isinstance(cfg, ModelConfig):
             try:  # omegaconf DictConfig (structured or not): plain container first
                 from omegaconf import DictConfig, OmegaConf
@@ -142,7 +172,7 @@ class ModelConfig:
             unknown = set(cfg) - names
             if unknown:
                 raise ValueError(f"model config: unknown keys {sorted(unknown)}")
-            cfg = cls(**dict(cfg))
+            cfg = cls(**with_legacy_defaults(cfg))
         cfg.validate()
         return cfg
 
@@ -172,9 +202,11 @@ class ModelConfig:
             raise ValueError(f"model.tiu_update: 'direct' or 'residual', got {self.tiu_update!r}")
         if self.tiu_activation not in ("leaky_relu", "relu"):
             raise ValueError(f"model.tiu_activation: 'leaky_relu' or 'relu', got {self.tiu_activation!r}")
-        if self.fusion not in ("query", "none"):
-            raise ValueError(f"model.fusion: 'query' or 'none', got {self.fusion!r}")
-        if self.fusion == "query":
+        if self.fusion not in FUSION_STRATEGIES:
+            raise ValueError(f"model.fusion: one of {', '.join(FUSION_STRATEGIES)}, got {self.fusion!r}")
+        if self.fusion_window < 1 or len(self.cluster_region) != 2 or min(self.cluster_region) < 1:
+            raise ValueError("model.fusion_window / model.cluster_region: positive sizes, cluster_region [rows, cols]")
+        if self.fusion in ("query", "attention"):
             for c in self.channels:
                 if c % self.sqf_heads:
                     raise ValueError(f"model.sqf_heads: {self.sqf_heads} does not divide {c} channels")

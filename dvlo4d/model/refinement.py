@@ -25,7 +25,7 @@ from torch import nn
 from dvlo4d.geometry import qt_compose, quat_normalize, quat_rotate
 from dvlo4d.model.cost_volume import AttentiveCostVolume
 from dvlo4d.model.grouping import coarse_centres, gather_neighbours, group_window, valid_points
-from dvlo4d.model.layers import SharedMLP, init_pose_output, masked_max, masked_softmax_pool
+from dvlo4d.model.layers import init_pose_output, masked_max, masked_softmax_pool, shared_mlp
 from dvlo4d.model.point_encoder import SetConv
 from dvlo4d.projection import project_to_grid
 
@@ -35,15 +35,17 @@ class LevelState(NamedTuple):
 
     xyz: (B, H, W, 3) the level's frame-1 grid after its warp and re-projection.
     embedding: (B, H, W, D) the level's embedding ``E'``; mask: (B, H, W, D) its mask ``M``.
-    dq, dt: (B, 4), (B, 3) the motion predicted at this level on top of the pose ``xyz`` was
-        warped with; applying it moves ``xyz`` into the frame of the next level's warp.
+    pending_q, pending_t: (B, 4), (B, 3) the motion not yet applied to ``xyz``: warping ``xyz``
+        with it moves the points into the frame of the next finer level's warp. At the coarsest
+        level (un-warped grid) it is the absolute pose ``(q, t)^{L-1}``; at a refinement level it
+        is the level's residual ``(dq, dt)``, the points having been warped with ``(q, t)^{l+1}``.
     """
 
     xyz: torch.Tensor
     embedding: torch.Tensor
     mask: torch.Tensor
-    dq: torch.Tensor
-    dt: torch.Tensor
+    pending_q: torch.Tensor
+    pending_t: torch.Tensor
 
 
 def level_fov(fov_up_deg: float, fov_down_deg: float, input_rows: int, row_stride: int, level_rows: int) -> tuple[float, float]:
@@ -81,7 +83,7 @@ class PoseHead(nn.Module):
     dropout, then FC -> 4 (normalised quaternion) and FC -> 3 (translation). ``identity_init``
     starts the output at the identity pose (:func:`~dvlo4d.model.layers.init_pose_output`)."""
 
-    def __init__(self, dim: int, hidden: int, dropout: float, identity_init: bool = False) -> None:
+    def __init__(self, *, dim: int, hidden: int, dropout: float, identity_init: bool = False) -> None:
         super().__init__()
         self.fc = nn.Linear(dim, hidden)
         self.dropout_q = nn.Dropout(dropout)
@@ -104,6 +106,7 @@ class EmbeddingUpsampler(nn.Module):
 
     def __init__(
         self,
+        *,
         dense_channels: int,
         coarse_channels: int,
         dim: int,
@@ -116,8 +119,8 @@ class EmbeddingUpsampler(nn.Module):
     ) -> None:
         super().__init__()
         self.stride, self.window, self.k, self.radius, self.wrap = tuple(stride), tuple(window), k, radius, wrap
-        self.mlp1 = SharedMLP(3 + coarse_channels, [hidden, dim])
-        self.mlp2 = SharedMLP(dim + dense_channels, [dim])
+        self.mlp1 = shared_mlp(3 + coarse_channels, [hidden, dim])
+        self.mlp2 = shared_mlp(dim + dense_channels, [dim])
 
     def forward(
         self, dense_xyz: torch.Tensor, dense_feat: torch.Tensor, coarse_xyz: torch.Tensor, coarse_feat: torch.Tensor
@@ -150,6 +153,7 @@ class CoarseEmbedding(nn.Module):
 
     def __init__(
         self,
+        *,
         coarse_channels: int,
         dim: int,
         hidden: int,
@@ -159,7 +163,7 @@ class CoarseEmbedding(nn.Module):
         super().__init__()
         self.cost_volume = cost_volume
         self.pool = pool
-        self.predict_mask = SharedMLP(coarse_channels + dim, [hidden, dim])
+        self.predict_mask = shared_mlp(coarse_channels + dim, [hidden, dim])
 
     def forward(
         self,
@@ -184,6 +188,7 @@ class RefinementLevel(nn.Module):
 
     def __init__(
         self,
+        *,
         channels: int,
         dim: int,
         hidden: int,
@@ -196,8 +201,8 @@ class RefinementLevel(nn.Module):
         self.cost_volume = cost_volume
         self.up_embedding = up_embedding
         self.up_mask = up_mask
-        self.predict_embedding = SharedMLP(channels + 2 * dim, [hidden, dim])  # flow_predictor
-        self.predict_mask = SharedMLP(channels + 2 * dim, [hidden, dim])  # flow_predictor_w
+        self.predict_embedding = shared_mlp(channels + 2 * dim, [hidden, dim])  # flow_predictor
+        self.predict_mask = shared_mlp(channels + 2 * dim, [hidden, dim])  # flow_predictor_w
         self.head = head
 
     def forward(
@@ -213,7 +218,7 @@ class RefinementLevel(nn.Module):
         frames 1 and 2 ((B, H, W, 3), (B, H, W, C)); returns ``(q^l, t^l)`` and the level state."""
         xyz1, feat1 = warp_and_reproject(frame1[0], frame1[1], q, t, fov)  # (B, H, W, 3), (B, H, W, C)
         cost = self.cost_volume(xyz1, feat1, frame2[0], frame2[1])  # (B, H, W, D)
-        coarse_xyz = warp_points(coarse.xyz, coarse.dq, coarse.dt)  # into the frame of this warp
+        coarse_xyz = warp_points(coarse.xyz, coarse.pending_q, coarse.pending_t)  # into the frame of this warp
         up_e = self.up_embedding(xyz1, feat1, coarse_xyz, coarse.embedding)
         up_m = self.up_mask(xyz1, feat1, coarse_xyz, coarse.mask)
         embedding = self.predict_embedding(torch.cat([feat1, up_e, cost], -1))  # E'_l

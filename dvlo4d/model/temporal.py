@@ -1,10 +1,5 @@
-"""Temporal Interaction and Update (Section III-D) and its explicit memory.
-
-Memory Feature Bank (MFB): the ego features ``E_ego`` of the last T_h frames. Memory Pose Bank
-(MPB): their refined poses ``(q^re, t^re)``. Both are sliding windows, oldest entry first and
-newest at index T_h - 1; at T = 0 they are zeros with an all-False validity mask, and pushing a
-frame into a full bank drops the oldest one. The state is a plain object passed in and out of
-the network (no module state), so training, evaluation and an online API can all drive it.
+"""Temporal Interaction and Update (Section III-D); the memory it reads (MFB, MPB) is
+:mod:`dvlo4d.model.memory`.
 
 Temporal Interaction: the pose history is encoded by a temporal encoder, an MHSA followed by an
 LSTM, separately for quaternions (``Q_enc``) and translations (``T_enc``); ``E_ego`` of the
@@ -21,126 +16,12 @@ having to learn the identity map to 0.01-radian precision first.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 from torch import nn
 
 from dvlo4d.geometry import qt_compose, quat_normalize
-from dvlo4d.model.layers import MaskedMultiheadAttention, init_pose_output
-
-
-@dataclass
-class SlidingWindowBank:
-    """A FIFO of the last T_h per-frame vectors of each batch element.
-
-    values: (B, T_h, C), zeros where empty; valid: (B, T_h) bool. Index T_h - 1 is the newest
-    entry; valid entries are always the newest ones (a right-aligned window).
-    """
-
-    values: torch.Tensor
-    valid: torch.Tensor
-
-    @classmethod
-    def empty(cls, batch_size: int, length: int, dim: int, device: torch.device | str | None = None,
-              dtype: torch.dtype = torch.float32) -> "SlidingWindowBank":
-        return cls(
-            torch.zeros(batch_size, length, dim, device=device, dtype=dtype),
-            torch.zeros(batch_size, length, dtype=torch.bool, device=device),
-        )
-
-    def push(self, value: torch.Tensor) -> "SlidingWindowBank":
-        """A new bank with ``value`` (B, C) appended as newest and the oldest entry dropped."""
-        values = torch.cat([self.values[:, 1:], value.unsqueeze(1).to(self.values.dtype)], 1)
-        valid = torch.cat([self.valid[:, 1:], torch.ones_like(self.valid[:, :1])], 1)
-        return type(self)(values, valid)
-
-    def reset(self, mask: torch.Tensor) -> "SlidingWindowBank":
-        """A new bank with the batch elements selected by ``mask`` (B,) bool emptied."""
-        keep = ~mask.to(self.valid.device)
-        return type(self)(self.values * keep[:, None, None].to(self.values.dtype), self.valid & keep[:, None])
-
-    def detach(self) -> "SlidingWindowBank":
-        return type(self)(self.values.detach(), self.valid)
-
-    def to(self, device: torch.device | str) -> "SlidingWindowBank":
-        return type(self)(self.values.to(device), self.valid.to(device))
-
-
-class MemoryFeatureBank(SlidingWindowBank):
-    """MFB: ``E_ego`` (B, T_h, D) of the last T_h frames."""
-
-
-class MemoryPoseBank(SlidingWindowBank):
-    """MPB: refined poses (B, T_h, 7) of the last T_h frames as ``(q, t)``."""
-
-    @property
-    def q(self) -> torch.Tensor:
-        return self.values[..., :4]  # (B, T_h, 4)
-
-    @property
-    def t(self) -> torch.Tensor:
-        return self.values[..., 4:]  # (B, T_h, 3)
-
-
-@dataclass
-class MemoryState:
-    """The temporal memory of a batch: the MFB and the MPB, pushed together.
-
-    ``reset(mask)`` empties the selected batch elements in place (it rebinds the banks, so
-    tensors of an autograd graph are never modified) and returns ``self``; ``push``,
-    ``detach`` and ``to`` return new states.
-    """
-
-    features: MemoryFeatureBank
-    poses: MemoryPoseBank
-
-    @classmethod
-    def empty(cls, batch_size: int, history_len: int, feature_dim: int,
-              device: torch.device | str | None = None) -> "MemoryState":
-        return cls(
-            MemoryFeatureBank.empty(batch_size, history_len, feature_dim, device),
-            MemoryPoseBank.empty(batch_size, history_len, 7, device),
-        )
-
-    @property
-    def valid(self) -> torch.Tensor:
-        """(B, T_h) bool, True for frames in the banks."""
-        return self.features.valid
-
-    @property
-    def batch_size(self) -> int:
-        return self.valid.shape[0]
-
-    @property
-    def history_len(self) -> int:
-        return self.valid.shape[1]
-
-    @property
-    def device(self) -> torch.device:
-        return self.valid.device
-
-    def push(self, e_ego: torch.Tensor, q: torch.Tensor, t: torch.Tensor) -> "MemoryState":
-        """Append one frame: e_ego (B, D), q (B, 4), t (B, 3)."""
-        return MemoryState(self.features.push(e_ego), self.poses.push(torch.cat([q, t], -1)))
-
-    def reset(self, mask: torch.Tensor) -> "MemoryState":
-        self.features = self.features.reset(mask)
-        self.poses = self.poses.reset(mask)
-        return self
-
-    def detach(self) -> "MemoryState":
-        return MemoryState(self.features.detach(), self.poses.detach())
-
-    def to(self, device: torch.device | str) -> "MemoryState":
-        return MemoryState(self.features.to(device), self.poses.to(device))
-
-
-def mlp(in_dim: int, hidden: int, out_dim: int, activation: str = "leaky_relu") -> nn.Sequential:
-    """Two-layer MLP (the paper's "MLP" of Eq. 4-7), hidden activation ``"leaky_relu"`` (slope
-    0.1, as DVLO's fusion MLPs, network_anchors.md 3.5) or ``"relu"`` (``model.tiu_activation``)."""
-    act = nn.LeakyReLU(0.1) if activation == "leaky_relu" else nn.ReLU()
-    return nn.Sequential(nn.Linear(in_dim, hidden), act, nn.Linear(hidden, out_dim))
+from dvlo4d.model.layers import MaskedMultiheadAttention, init_pose_output, make_mlp
+from dvlo4d.model.memory import MemoryState
 
 
 class TemporalEncoder(nn.Module):
@@ -151,12 +32,12 @@ class TemporalEncoder(nn.Module):
     the LSTM as zeros with a validity flag. Its last hidden state is ``Q_enc`` / ``T_enc``.
     """
 
-    def __init__(self, in_dim: int, dim: int, heads: int, history_len: int) -> None:
+    def __init__(self, *, in_dim: int, dim: int, heads: int, history_len: int) -> None:
         super().__init__()
         self.embed = nn.Linear(in_dim, dim)
         self.slot = nn.Parameter(torch.zeros(history_len, dim))
         nn.init.normal_(self.slot, std=0.02)
-        self.attention = MaskedMultiheadAttention(dim, dim, dim, heads)
+        self.attention = MaskedMultiheadAttention(query_dim=dim, key_dim=dim, embed_dim=dim, heads=heads)
         self.norm = nn.LayerNorm(dim)
         self.lstm = nn.LSTM(dim + 1, dim, batch_first=True)
 
@@ -176,14 +57,15 @@ class TemporalInteraction(nn.Module):
     bank the current feature passes unchanged; the paper's Eq. 3 writes the attention alone).
     """
 
-    def __init__(self, feature_dim: int, dim: int, heads: int, hidden: int, history_len: int,
+    def __init__(self, *, feature_dim: int, dim: int, heads: int, hidden: int, history_len: int,
                  identity_init: bool = False, activation: str = "leaky_relu") -> None:
         super().__init__()
-        self.quat_encoder = TemporalEncoder(4, dim, heads, history_len)
-        self.trans_encoder = TemporalEncoder(3, dim, heads, history_len)
-        self.cross_attention = MaskedMultiheadAttention(feature_dim, feature_dim, feature_dim, heads)
-        self.head_q = mlp(feature_dim + dim, hidden, 4, activation)
-        self.head_t = mlp(feature_dim + dim, hidden, 3, activation)
+        self.quat_encoder = TemporalEncoder(in_dim=4, dim=dim, heads=heads, history_len=history_len)
+        self.trans_encoder = TemporalEncoder(in_dim=3, dim=dim, heads=heads, history_len=history_len)
+        self.cross_attention = MaskedMultiheadAttention(query_dim=feature_dim, key_dim=feature_dim,
+                                                        embed_dim=feature_dim, heads=heads)
+        self.head_q = make_mlp(feature_dim + dim, [hidden, 4], activation=activation)
+        self.head_t = make_mlp(feature_dim + dim, [hidden, 3], activation=activation)
         if identity_init:
             init_pose_output(self.head_q[-1], self.head_t[-1])
 
@@ -208,16 +90,16 @@ class TemporalUpdate(nn.Module):
     """Eq. 6-7: ``(q^re, t^re)`` from the finest-level ``(q^0, t^0)`` and the pose history,
     ``mode`` "direct" or "residual" (module docstring)."""
 
-    def __init__(self, dim: int, hidden: int, mode: str = "direct", identity_init: bool = False,
+    def __init__(self, *, dim: int, hidden: int, mode: str = "direct", identity_init: bool = False,
                  activation: str = "leaky_relu") -> None:
         super().__init__()
         if mode not in ("direct", "residual"):
             raise ValueError(f"TemporalUpdate mode must be 'direct' or 'residual', got {mode!r}")
         self.mode = mode
-        self.encode_q = mlp(4, hidden, dim, activation)  # F_q0
-        self.encode_t = mlp(3, hidden, dim, activation)  # F_t0
-        self.head_q = mlp(2 * dim, hidden, 4, activation)
-        self.head_t = mlp(2 * dim, hidden, 3, activation)
+        self.encode_q = make_mlp(4, [hidden, dim], activation=activation)  # F_q0
+        self.encode_t = make_mlp(3, [hidden, dim], activation=activation)  # F_t0
+        self.head_q = make_mlp(2 * dim, [hidden, 4], activation=activation)
+        self.head_t = make_mlp(2 * dim, [hidden, 3], activation=activation)
         if identity_init:
             init_pose_output(self.head_q[-1], self.head_t[-1])
 
