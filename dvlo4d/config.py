@@ -18,6 +18,7 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from dvlo4d.config_checks import check_values
 from dvlo4d.data.config import DataConfig
 from dvlo4d.errors import ConfigError
 from dvlo4d.model.config import ModelConfig
@@ -71,7 +72,7 @@ class TrainerConfig:
     save_top_k: int = 3  # keep the k best checkpoints by val/t_rel_mean
     early_stopping_patience: int = 0  # epochs without val/t_rel_mean improvement; 0 disables
     max_nonfinite_steps: int = 100  # stop after this many skipped NaN/Inf steps; 0 = never stop
-    max_time: str | None = None  # wall-clock budget "DD:HH:MM:SS" (training stops cleanly, last.ckpt written)
+    max_time: str | None = None  # wall-clock budget of one start, "DD:HH:MM:SS" from the first batch (stops inside the epoch, last.ckpt written; a resume gets a new budget)
     enable_progress_bar: bool = True  # Lightning's progress bar
     cpu_threads: int = 0  # torch intra-op threads of the main process (0: torch's default); 1 is far faster for tiny CPU runs
 
@@ -82,6 +83,7 @@ class RunConfig:
     root: str = "runs"  # folder of all run directories
     seed: int = 42  # seed of data order, augmentation and model randomness
     ckpt_path: str | None = None  # "last" resumes runs/<name>/checkpoints/last.ckpt
+    allow_config_change: bool = False  # resume even if the config differs from the checkpoint's in keys the exact resume depends on
 
 
 @dataclass
@@ -131,6 +133,7 @@ def load_config(path: str | os.PathLike | None = None, overrides: list[str] | No
             raise ConfigError(f"overrides must be key=value, got {bad}")
         cfg = _merge(cfg, OmegaConf.from_dotlist(list(overrides)), "command line")
     OmegaConf.resolve(cfg)
+    check_values(cfg)
     OmegaConf.set_readonly(cfg, True)
     return cfg
 

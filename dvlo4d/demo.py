@@ -15,6 +15,7 @@ Re-running reuses the world, the shards and a finished training run (``--retrain
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -164,6 +165,9 @@ def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0,
         from omegaconf import OmegaConf
 
         cfg = OmegaConf.merge(cfg, {"trainer": {"max_time": _hms(budget)}})
+        if root.exists():  # an earlier (re)train: fit refuses to overwrite a run, the demo starts over
+            print(f"[demo] removing the earlier training run {root}")
+            shutil.rmtree(root)
         trainer, _ = fit(cfg)
         marker.write_text(json.dumps({"epochs": trainer.current_epoch, "global_step": trainer.global_step}))
     ckpt = root / "checkpoints" / "last.ckpt"

@@ -22,3 +22,7 @@ class DataFormatError(DVLO4DError, ValueError):
 
 class ConfigError(DVLO4DError, ValueError):
     """A configuration key is unknown or has a value of the wrong type."""
+
+
+class TrainingError(DVLO4DError, RuntimeError):
+    """A training run cannot give a meaningful result (e.g. it made no optimizer step)."""

@@ -19,7 +19,7 @@ from tqdm import tqdm
 from dvlo4d.data import kitti
 from dvlo4d.data.shards import RawClip, ShardSet, read_kitti_clip
 from dvlo4d.data.transforms import ClipTransform, collate
-from dvlo4d.errors import ConfigError
+from dvlo4d.errors import ConfigError, DataFormatError
 from dvlo4d.lit import DVLO4DModule
 
 SETTINGS = ("10hz", "5hz", "noise")
@@ -110,6 +110,16 @@ def detect_protocol(shards: str | Path | None) -> str:
 
 
 def load_module(ckpt: str | Path, device: str | torch.device = "cpu") -> DVLO4DModule:
+    """A trained module from a checkpoint of ``dvlo4d fit``; a missing or damaged file is a
+    :class:`DataFormatError` naming it."""
+    from dvlo4d.resume import checkpoint_problem
+
+    path = Path(ckpt)
+    if not path.is_file():
+        raise DataFormatError(path, "checkpoint not found")
+    problem = checkpoint_problem(path)
+    if problem:
+        raise DataFormatError(path, problem)
     module = DVLO4DModule.load_from_checkpoint(str(ckpt), map_location=device, weights_only=False)
     return module.to(device).eval()
 
@@ -138,9 +148,14 @@ def evaluate(
 
     if (kitti_root is None) == (shards is None):
         raise ConfigError("give exactly one of --kitti-root or --shards")
+    shard_set = ShardSet(shards) if shards is not None else None
+    if shard_set is not None:
+        shard_set.clips_of(list(sequences))  # an unknown sequence: a clear error before any work
+    else:
+        for seq in sequences:
+            kitti.open_sequence(kitti_root, seq)
     module = load_module(ckpt, device)
     transform = eval_transform(module, setting, noise_sigma)
-    shard_set = ShardSet(shards) if shards is not None else None
     results, gts = {}, {}
     for seq in sequences:
         source = kitti_source(kitti_root, seq) if shard_set is None else shard_source(shard_set, seq)

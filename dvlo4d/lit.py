@@ -23,6 +23,7 @@ from omegaconf import DictConfig
 
 from dvlo4d.callbacks import epoch_finished_in_batch_loop, normalize_epoch_end_checkpoint
 from dvlo4d.config import from_dict, to_dict
+from dvlo4d.errors import TrainingError
 from dvlo4d.geometry import qt_to_matrix
 from dvlo4d.losses import FrameLosses, PoseLoss, collective_average_loss, frame_loss
 from dvlo4d.model.dvlo4d import DVLO4D
@@ -169,9 +170,10 @@ class DVLO4DModule(L.LightningModule):
         self.log("train/lr", opt.param_groups[0]["lr"], on_step=True, on_epoch=False, batch_size=B)
         self.log("train/pairs_per_s", B * T / (time.perf_counter() - t0), on_step=True, on_epoch=False, batch_size=B)
         self.log("train/nonfinite_steps", float(self.nonfinite_steps), on_step=True, on_epoch=False, batch_size=B)
-        # corrupt clips the loader replaced in this batch; summed over the epoch and the ranks
-        self.log("data/corrupt_samples", float(batch.get("corrupt_skipped", 0)), on_step=False, on_epoch=True,
-                 reduce_fx="sum", sync_dist=True, batch_size=B)
+        # distinct corrupt clips this rank met so far in this start (ClipDataModule): the epoch's
+        # last value, the largest over the ranks
+        self.log("data/corrupt_samples", float(batch.get("corrupt_total", 0)), on_step=False, on_epoch=True,
+                 reduce_fx="max", sync_dist=True, batch_size=B)
 
     def _sub_clip_log(self, loss: torch.Tensor, frames: list[FrameLosses], grad_norm: torch.Tensor) -> dict[str, float]:
         out = {"loss": loss.item(), "grad_norm": grad_norm.item(),
@@ -202,6 +204,14 @@ class DVLO4DModule(L.LightningModule):
         if limit and self.nonfinite_steps >= limit:
             raise FloatingPointError(f"{self.nonfinite_steps} non-finite training steps (limit "
                                      f"trainer.max_nonfinite_steps={limit}); last clips {list(batch.get('keys', []))}")
+
+    def on_train_end(self) -> None:
+        """A run that ends without one optimizer step has trained nothing: an error, not a
+        result (unless it was stopped on purpose, by a signal or the time budget)."""
+        if self.trainer.global_step == 0 and not self.trainer.should_stop:
+            raise TrainingError(f"training ended without a single optimizer step ({self.nonfinite_steps} "
+                                f"non-finite step(s) skipped): are the training targets valid (labeled "
+                                f"sequences, finite poses)? The checkpoint written holds untrained weights")
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """Never write a poisoned checkpoint."""
@@ -235,6 +245,8 @@ class DVLO4DModule(L.LightningModule):
         return torch.stack([predicted_pose(out) for out in outs], dim=1), memory
 
     def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+        if batch.get("padding", False):
+            return  # a rank without a validation sequence: nothing to score (see ClipDataModule)
         B = batch["rel_poses"].shape[0]
         if batch.get("is_first_chunk", True) or self._val_memory is None:
             self._val_memory = self.net.init_memory(B, self.device)

@@ -2,7 +2,8 @@
 
 The run directory is ``<run.root>/<run.name>``: a pure function of the config, so DDP children
 (which re-run the command line) and SLURM requeues land in the same folder, find ``last.ckpt``
-and append to the same TensorBoard/CSV logs.
+and append to the same TensorBoard/CSV logs. What a start may do there (resume, refuse a changed
+config, refuse to overwrite) is :mod:`dvlo4d.resume`.
 """
 from __future__ import annotations
 
@@ -20,10 +21,12 @@ from lightning.pytorch.plugins.environments import SLURMEnvironment
 from lightning.pytorch.strategies import DDPStrategy
 from omegaconf import DictConfig
 
-from dvlo4d.callbacks import AtomicCheckpointIO, LastCheckpoint, PreemptionHandler
-from dvlo4d.config import save_config, to_dict
+from dvlo4d.callbacks import AtomicCheckpointIO, LastCheckpoint, PreemptionHandler, remove_stale_temporaries
+from dvlo4d.config_checks import parse_duration
+from dvlo4d.config import to_dict
 from dvlo4d.data.datamodule import ClipDataModule
 from dvlo4d.lit import DVLO4DModule
+from dvlo4d.resume import check_start, resolve_ckpt_path, save_start_config
 
 log = logging.getLogger(__name__)
 
@@ -38,22 +41,6 @@ def csv_metrics_files(root: str | Path) -> list[Path]:
     """The run's CSV metrics files, one per (re)start, oldest first."""
     files = Path(root).glob("csv/version_*/metrics.csv")
     return sorted(files, key=lambda p: int(p.parent.name.split("_")[1]))
-
-
-def resolve_ckpt_path(cfg: DictConfig) -> str | None:
-    """``run.ckpt_path``: None (fresh), ``last`` (this run's last.ckpt if it exists), or a path."""
-    ckpt = cfg.run.ckpt_path
-    if ckpt in (None, "", "none"):
-        return None
-    if ckpt == "last":
-        last = run_dir(cfg) / "checkpoints" / "last.ckpt"
-        if last.is_file():
-            return str(last)
-        log.warning("run.ckpt_path=last but %s does not exist yet: starting fresh", last)
-        return None
-    if not Path(ckpt).is_file():
-        raise FileNotFoundError(f"run.ckpt_path: {ckpt} not found")
-    return str(ckpt)
 
 
 def _strategy(cfg: DictConfig) -> Any:
@@ -76,7 +63,9 @@ def build_trainer(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = No
                         filename="epoch{epoch:03d}-trel{val/t_rel_mean:.3f}", auto_insert_metric_name=False,
                         save_last=False),
         last,
-        PreemptionHandler(last),
+        # trainer.max_time is handled here, not by Lightning's Timer: it stops inside the epoch
+        # (an exact resume) and is one start's budget (Lightning's carries over across resumes)
+        PreemptionHandler(last, max_time=parse_duration(t.max_time)),
     ]
     if t.early_stopping_patience > 0:
         # check_finite=False: validation sequences shorter than 100 m have no KITTI segment and a
@@ -94,7 +83,6 @@ def build_trainer(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = No
     return L.Trainer(
         default_root_dir=str(root),
         max_epochs=t.max_epochs,
-        max_time=t.max_time,
         enable_progress_bar=t.enable_progress_bar,
         accelerator=t.accelerator,
         devices=t.devices,
@@ -122,10 +110,16 @@ def fit(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = None) -> tup
         # many small ops: extra threads only add synchronisation (tiny CPU runs get ~10x faster)
         torch.set_num_threads(cfg.trainer.cpu_threads)
     root = run_dir(cfg)
+    ckpt_path = resolve_ckpt_path(cfg, root)
+    check_start(cfg, root, ckpt_path)
     trainer = build_trainer(cfg, extra_callbacks)
     if trainer.is_global_zero:
-        save_config(cfg, root / "config.yaml")
+        for stale in remove_stale_temporaries(root / "checkpoints"):
+            log.warning("removed %s, left by an interrupted checkpoint write", stale)
+        save_start_config(cfg, root)
     module = DVLO4DModule(to_dict(cfg))
     datamodule = ClipDataModule(cfg.data, seed=cfg.run.seed, num_cameras=cfg.model.num_cameras)
-    trainer.fit(module, datamodule=datamodule, ckpt_path=resolve_ckpt_path(cfg), weights_only=False)
+    handler = next(c for c in trainer.callbacks if isinstance(c, PreemptionHandler))
+    with handler.installed():
+        trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path, weights_only=False)
     return trainer, module

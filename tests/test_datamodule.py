@@ -180,8 +180,9 @@ def test_corrupt_members_are_skipped_counted_and_warned(data, tmp_path, caplog, 
     lasts = _last_in_shard(tmp_path / "train")
     hit = [(j, [k for k in b if k in lasts]) for j, b in enumerate(dm.train_dataset().batch_keys(0))]
     (j1, (v1,)), (j2, (v2,)) = [h for h in hit if len(h[1]) == 1][:2]
+    # set up first: a shard truncated while the job runs (a fresh set-up refuses it by its size)
+    dm = module(data, train_shards=tmp_path / "train", num_workers=workers, max_corrupt_fraction=0.1)
     paths = [_truncate_member(tmp_path / "train", v) for v in (v1, v2)]
-    dm = module(data, train_shards=tmp_path / "train", num_workers=workers)
     with caplog.at_level(logging.WARNING, logger="dvlo4d.data.datamodule"):
         batches = list(dm.train_dataloader())
     assert len(batches) == len(dm.train_dataloader()) and all(len(b["keys"]) == B for b in batches)
@@ -235,8 +236,8 @@ def test_validation_at_five_hz_and_corrupt_chunk(data, tmp_path):
     assert torch.allclose(chunks[2]["rel_poses"][0, 1].double(), expect, atol=1e-5)
     shutil.copytree(data["root"] / "val", tmp_path / "val")
     # cut the stored chunk of frames 4..8 at frame 5: output chunks 1 (frames 4..8) and 2 (8..12) are lost
-    _truncate_member(tmp_path / "val", "07_000004", "001.png")
-    dm = module(data, stage="validate", val_shards=tmp_path / "val", val_sequences="[07]")
+    dm = module(data, stage="validate", val_shards=tmp_path / "val", val_sequences="[07]", max_corrupt_fraction=0.5)
+    _truncate_member(tmp_path / "val", "07_000004", "001.png")  # while the job runs
     chunks = list(dm.val_dataloader())
     assert [c["chunk_index"] for c in chunks] == [0, 3, 4, 5]
     assert [c["is_first_chunk"] for c in chunks] == [True, True, False, False]

@@ -232,9 +232,11 @@ def test_truncated_shard_member_raises_data_format_error(kitti_root, tmp_path):
     shard = out / manifest["shards"][0]["name"]
     last = S.ClipEntry.from_dict(manifest["clips"][-1])
     suffix, offset, size = last.members[-2]  # the last frame's png
+    shards = S.ShardSet(out)  # opened before the damage (truncated while a job runs)
     with open(shard, "r+b") as f:
         f.truncate(offset + size // 2)
-    shards = S.ShardSet(out)
+    with pytest.raises(DataFormatError, match=r"the manifest says"):  # a fresh open refuses it at once
+        S.ShardSet(out)
     shards.read_clip(S.ClipEntry.from_dict(manifest["clips"][0]))  # the first clip is intact
     with pytest.raises(DataFormatError, match=r"truncated member") as exc:
         shards.read_clip(last)

@@ -163,20 +163,23 @@ def test_a_fresh_clip_gives_the_same_output_whatever_came_before(tiny_world, tmp
 
 def test_nonfinite_loss_skips_the_step_and_counts(tiny_world, tmp_path):
     cfg = load_config(TINY, tiny_overrides(tiny_world, tmp_path, **{"run.name": "nan", "trainer.max_nonfinite_steps": 0,
-                                                                  "trainer.limit_train_batches": 1}))
+                                                                  "trainer.limit_train_batches": 2}))
 
-    class PoisonTargets(L.Callback):
+    class PoisonTargets(L.Callback):  # the first batch only: the second trains (a run needs one step)
         def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
             self.before = {k: v.clone() for k, v in pl_module.state_dict().items()}
-            batch["rel_poses"][:] = float("nan")
+            if batch_idx == 0:
+                batch["rel_poses"][:] = float("nan")
 
-        def on_train_batch_end(self, trainer, pl_module, *args):
+        def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
             after = pl_module.state_dict()
             params = dict(pl_module.named_parameters())
-            assert all(torch.equal(self.before[k], after[k]) for k in params), "weights changed on a NaN step"
+            if batch_idx == 0:
+                assert all(torch.equal(self.before[k], after[k]) for k in params), "weights changed on a NaN step"
 
     trainer, module = fit(cfg, [PoisonTargets()])
-    assert module.nonfinite_steps == 2  # both sub-clips of the batch skipped
+    assert module.nonfinite_steps == 2  # both sub-clips of the first batch skipped
+    assert trainer.global_step == 2  # the second batch's two sub-clips stepped
     ckpt = torch.load(run_dir(cfg) / "checkpoints" / "last.ckpt", weights_only=False)
     assert ckpt["dvlo4d_nonfinite_steps"] == 2
     assert all(torch.isfinite(v).all() for v in ckpt["state_dict"].values())

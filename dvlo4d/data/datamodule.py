@@ -20,14 +20,21 @@ Training (``TrainClipDataset``):
 * A clip whose shard members are corrupt or truncated is skipped with a rate-limited warning;
   its slot in the batch is filled with a good clip of the same batch (else the next good clip of
   the rank's epoch list), so batch shapes and batch counts never change. Each batch carries
-  ``corrupt_skipped``; the loader adds them up in the main process into
-  ``ClipDataModule.corrupt_samples`` (summed over workers).
+  ``corrupt_skipped`` and the keys of the clips that failed (``corrupt_keys``); the main process
+  collects the distinct keys (``ClipDataModule.corrupt_samples`` counts distinct clips, not
+  retries) and stops the run with an error naming the shards once more than
+  ``data.max_corrupt_fraction`` of the training clips (or of a split's chunks) are corrupt.
+* Loader workers ignore SIGINT/SIGTERM/SIGUSR1/SIGUSR2: a signal to the whole process group
+  (scancel, a scheduler's pre-emption, Ctrl-C) reaches the main process, which saves and stops
+  (:class:`dvlo4d.callbacks.PreemptionHandler`), instead of killing a worker and the job.
 
 Validation/test (``SequenceChunkDataset``): whole sequences, assigned to ranks by greedy
 longest-processing-time on their pair counts, each streamed in frame order in chunks of
 ``clip_len`` pairs (batch size 1, ``is_first_chunk``/``is_last_chunk``). Ranks may get different
 numbers of batches: the evaluation step must run no per-step collective (the trajectory metric
-gathers at epoch end). A rank with no sequence gets an empty loader. The loader uses at most ONE
+gathers at epoch end). A rank with no sequence (more ranks than sequences) gets one padding batch
+(``{"padding": True}``) that the evaluation step skips: Lightning refuses an empty loader on one
+rank, and every rank must reach the epoch-end gather. The loader uses at most ONE
 worker so that chunks arrive in frame order. A corrupt chunk is skipped and counted, and the next
 chunk of that sequence is flagged ``is_first_chunk`` (the memory restarts there); the count
 travels with the rank's next evaluation batch (skips after its last batch go uncounted, but are
@@ -35,7 +42,10 @@ still warned about).
 """
 from __future__ import annotations
 
+import functools
 import logging
+import os
+import signal
 import time
 from typing import Any, Callable, Iterator, Sequence
 
@@ -46,6 +56,8 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 from dvlo4d.data.shards import ClipEntry, RawClip, ShardSet
 from dvlo4d.data.transforms import ClipTransform, collate
 from dvlo4d.errors import ConfigError, DataFormatError
+
+WORKER_IGNORED_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGUSR1, signal.SIGUSR2)
 
 log = logging.getLogger(__name__)
 
@@ -99,6 +111,18 @@ def sequence_ids(values: Sequence[Any]) -> list[str]:
     one-digit ids are zero-padded back to KITTI's two digits."""
     ids = [str(v) for v in values]
     return [f"{int(v):02d}" if v.isdigit() and len(v) == 1 else v for v in ids]
+
+
+def worker_init(worker_id: int, rank: int = 0) -> None:
+    """Loader worker start-up: ignore the pre-emption signals (torch's workers die of SIGTERM
+    from anyone but their parent; the main process handles the signal and shuts the workers down),
+    then Lightning's worker seeding when ``seed_everything(workers=True)`` asked for it."""
+    for sig in WORKER_IGNORED_SIGNALS:
+        signal.signal(sig, signal.SIG_IGN)
+    if os.environ.get("PL_SEED_WORKERS") == "1":
+        from lightning.fabric.utilities.seed import pl_worker_init_function
+
+        pl_worker_init_function(worker_id, rank=rank)
 
 
 def _worker() -> tuple[int, int]:
@@ -155,28 +179,30 @@ class TrainClipDataset(IterableDataset):
         for j in range(self.start_batch + wid, len(batches), nw):
             yield self._batch(batches[j], flat[(j + 1) * self.batch_size:] + flat[:j * self.batch_size])
 
-    def _sample(self, i: int) -> dict | None:
+    def _sample(self, i: int, bad: list[str]) -> dict | None:
         entry = self.clips[i]
         try:
             return self.transform(self.read_clip(entry), self.epoch, self.augment, entry.key, reverse=True)
         except DataFormatError as exc:
             self._warn(f"skipping corrupt clip {entry.key}: {exc}")
+            bad.append(entry.key)
             return None
 
     def _batch(self, idx: list[int], fallback: list[int]) -> dict:
-        samples = [self._sample(i) for i in idx]
+        bad: list[str] = []
+        samples = [self._sample(i, bad) for i in idx]
         good = [s for s in samples if s is not None]
         skipped = len(samples) - len(good)
         for i in fallback:
             if good:
                 break
-            s = self._sample(i)
+            s = self._sample(i, bad)
             skipped += s is None
             good += [s] if s is not None else []
         if not good:
             raise DataFormatError(self.clips[idx[0]].key, "every clip of this rank's epoch is corrupt")
         filled = [s if s is not None else good[k % len(good)] for k, s in enumerate(samples)]
-        return collate(filled, self.sub_clip_len, skipped)
+        return {**collate(filled, self.sub_clip_len, skipped), "corrupt_keys": bad}
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -185,13 +211,15 @@ class TrainClipDataset(IterableDataset):
 class SequenceChunkDataset(IterableDataset):
     """Chunks of ``chunk_len`` pairs (after frame skipping) of whole sequences, in frame order."""
 
-    def __init__(self, shards: ShardSet, sequences: Sequence[str], transform: ClipTransform, chunk_len: int,
-                 sub_clip_len: int, warn_interval_s: float = 30.0):
+    def __init__(self, shards: ShardSet | None, sequences: Sequence[str], transform: ClipTransform, chunk_len: int,
+                 sub_clip_len: int, warn_interval_s: float = 30.0, padding: bool = False):
         super().__init__()
         self.shards, self.sequences, self.transform = shards, list(sequences), transform
         self.chunk_len, self.sub_clip_len = int(chunk_len), int(sub_clip_len)
         self._warn = RateLimitedWarning(warn_interval_s)
         self.plan = [c for s in self.sequences for c in self._chunks(s)]
+        # a rank without a sequence yields one batch to skip (see the module docstring)
+        self.padding = bool(padding) and not self.plan
 
     def _chunks(self, seq: str) -> list[tuple[str, int, int, int, bool]]:
         """(sequence, chunk index, first frame, last frame, is last) of one sequence."""
@@ -202,11 +230,16 @@ class SequenceChunkDataset(IterableDataset):
                 for k, s in enumerate(starts)]
 
     def __len__(self) -> int:
-        return len(self.plan)
+        return 1 if self.padding else len(self.plan)
 
     def __iter__(self) -> Iterator[dict]:
         wid, nw = _worker()
+        if self.padding:
+            if wid == 0:
+                yield {"padding": True, "corrupt_skipped": 0, "corrupt_keys": []}
+            return
         skipped, restart = 0, False  # chunks skipped since the last batch; restart the sequence
+        bad: list[str] = []
         for j in range(wid, len(self.plan), nw):
             seq, k, first, last, is_last = self.plan[j]
             restart = restart and k > 0
@@ -215,10 +248,11 @@ class SequenceChunkDataset(IterableDataset):
             except DataFormatError as exc:
                 self._warn(f"skipping corrupt chunk {k} of sequence {seq}: {exc}")
                 skipped, restart = skipped + 1, True
+                bad.append(f"{seq}/chunk{k}")
                 continue
             batch = collate([self.transform(raw, 0, False, seq)], self.sub_clip_len, skipped)
-            batch.update(chunk_index=k, is_first_chunk=k == 0 or restart, is_last_chunk=is_last)
-            skipped, restart = 0, False
+            batch.update(chunk_index=k, is_first_chunk=k == 0 or restart, is_last_chunk=is_last, corrupt_keys=bad)
+            skipped, restart, bad = 0, False, []
             yield batch
 
 
@@ -232,9 +266,11 @@ class ClipLoader(DataLoader):
     (training resume); ``on_batch(batch)`` runs in the main process for every batch."""
 
     def __init__(self, dataset: IterableDataset, num_workers: int, prefetch_factor: int,
-                 epoch_fn: Callable[[], int] | None = None, on_batch: Callable[[dict], None] | None = None):
+                 epoch_fn: Callable[[], int] | None = None, on_batch: Callable[[dict], None] | None = None,
+                 rank: int = 0):
         super().__init__(dataset, batch_size=None, num_workers=num_workers,
-                         prefetch_factor=prefetch_factor if num_workers > 0 else None)
+                         prefetch_factor=prefetch_factor if num_workers > 0 else None,
+                         worker_init_fn=functools.partial(worker_init, rank=rank))
         self._epoch_fn, self._on_batch = epoch_fn, on_batch
         self._resume: dict | None = None
         self._epoch, self._done = 0, 0
@@ -289,7 +325,8 @@ class ClipDataModule(L.LightningDataModule):
         self.rank, self.world_size = rank or 0, world_size or 1
         self.train_shards: ShardSet | None = None
         self.eval_shards: dict[str, ShardSet] = {}
-        self.corrupt_samples = 0
+        self.corrupt: dict[str, set[str]] = {"train": set(), "val": set(), "test": set()}  # distinct keys
+        self._totals: dict[str, int] = {}  # clips (train) / chunks (val, test) of each split on this rank
         self._epoch = 0
         self._resume: dict | None = None
         self._train_loader: ClipLoader | None = None
@@ -305,6 +342,7 @@ class ClipDataModule(L.LightningDataModule):
             self.train_shards = ShardSet(self.cfg.train_shards)
             self._check_train_shards(self.train_shards)
             self._check_cameras(self.train_shards)
+            self._check_labeled(self.train_shards, sequence_ids(self.cfg.train_sequences), "train")
         for split, want in (("val", stage in (None, "fit", "validate")), ("test", stage in (None, "test"))):
             sequences = sequence_ids(getattr(self.cfg, f"{split}_sequences"))
             if want and sequences:
@@ -316,12 +354,25 @@ class ClipDataModule(L.LightningDataModule):
                 self._check_cameras(shards)
                 for s in sequences:
                     shards.sequence_clips(s)
+                if split == "val":  # the validation metric needs the ground truth
+                    self._check_labeled(shards, sequences, split)
                 self.eval_shards[split] = shards
 
     def _check_cameras(self, shards: ShardSet) -> None:
         if self.num_cameras is not None and shards.num_cameras != self.num_cameras:
             raise ConfigError(f"{shards.root}: the shards hold {shards.num_cameras} camera(s) per frame, the model "
                               f"model.num_cameras={self.num_cameras}")
+
+    @staticmethod
+    def _check_labeled(shards: ShardSet, sequences: list[str], split: str) -> None:
+        shards.clips_of(sequences)  # unknown sequences: a clear error first
+        unlabeled = [s for s in sequences if not shards.sequences[s].get("labeled", True)]
+        if unlabeled:
+            sources = ", ".join(str(shards.sequences[s].get("source", "?")) for s in unlabeled)
+            raise ConfigError(f"{shards.root}: {split} sequence(s) {', '.join(unlabeled)} have no ground-truth poses "
+                              f"(written from {sources} without a poses file): {split} needs labeled sequences; "
+                              f"add the poses (KITTI poses/<seq>.txt) and re-run `dvlo4d shards`, or drop them "
+                              f"from data.{split}_sequences")
 
     def _check_train_shards(self, shards: ShardSet) -> None:
         step, T = int(self.cfg.frame_step), int(self.cfg.clip_len)
@@ -345,8 +396,11 @@ class ClipDataModule(L.LightningDataModule):
                                 bool(self.cfg.augment), float(self.cfg.corrupt_warn_interval_s))
 
     def train_dataloader(self) -> ClipLoader:
-        loader = ClipLoader(self.train_dataset(), int(self.cfg.num_workers), int(self.cfg.prefetch_factor),
-                            epoch_fn=self._current_epoch, on_batch=self._count)
+        dataset = self.train_dataset()
+        self._totals["train"] = len(dataset.clips)
+        loader = ClipLoader(dataset, int(self.cfg.num_workers), int(self.cfg.prefetch_factor),
+                            epoch_fn=self._current_epoch, on_batch=functools.partial(self._count, "train"),
+                            rank=self.rank)
         if self._resume is not None:
             loader.load_state_dict(self._resume)
             self._resume = None
@@ -360,8 +414,35 @@ class ClipDataModule(L.LightningDataModule):
         """The epoch of the next training iteration when no Trainer is attached."""
         self._epoch = int(epoch)
 
-    def _count(self, batch: dict) -> None:
-        self.corrupt_samples += int(batch.get("corrupt_skipped", 0))
+    @property
+    def corrupt_samples(self) -> int:
+        """Distinct corrupt clips (training) and chunks (evaluation) this rank met so far."""
+        return sum(len(v) for v in self.corrupt.values())
+
+    def _count(self, split: str, batch: dict) -> None:
+        """Main process, every batch: collect the distinct corrupt keys, stop past the limit,
+        and hand the running count to the step (``corrupt_total``)."""
+        seen = self.corrupt[split]
+        new = [k for k in batch.get("corrupt_keys", []) if k not in seen]
+        seen.update(new)
+        batch["corrupt_total"] = len(seen)
+        total, limit = self._totals.get(split, 0), float(self.cfg.max_corrupt_fraction)
+        if new and total and len(seen) > limit * total:
+            raise DataFormatError(self._shard_names(split, seen),
+                                  f"{len(seen)} of {total} {'clips' if split == 'train' else 'chunks'} of the {split} "
+                                  f"split are corrupt, more than data.max_corrupt_fraction={limit:g} "
+                                  f"(e.g. {', '.join(sorted(seen)[:5])}); check the shards (dvlo4d shards "
+                                  f"re-writes them) or raise the limit")
+
+    def _shard_names(self, split: str, keys: set[str]) -> str:
+        """The shard file(s) holding ``keys``, for the error message."""
+        if split == "train" and self.train_shards is not None:
+            names = sorted({str(self.train_shards.root / c.shard) for c in self.train_shards.clips if c.key in keys})
+        else:
+            shards = self.eval_shards.get(split)
+            seqs = {k.split("/")[0] for k in keys}
+            names = sorted({str(shards.root / c.shard) for c in shards.clips if c.sequence in seqs}) if shards else []
+        return ", ".join(names) or "the shards"
 
     # -- evaluation
 
@@ -374,9 +455,11 @@ class ClipDataModule(L.LightningDataModule):
             pairs = {s: (int(shards.sequences[s]["num_frames"]) - 1) // step for s in sequences}
             mine = assign_sequences(pairs, self.world_size)[self.rank]
         dataset = SequenceChunkDataset(shards, mine, self.transform, int(self.cfg.clip_len), int(self.cfg.sub_clip_len),
-                                       float(self.cfg.corrupt_warn_interval_s))
+                                       float(self.cfg.corrupt_warn_interval_s), padding=bool(sequences))
+        self._totals[split] = len(dataset.plan)
         workers = min(int(self.cfg.num_workers), 1)  # one worker keeps the chunks in frame order
-        return ClipLoader(dataset, workers, int(self.cfg.prefetch_factor), on_batch=self._count)
+        return ClipLoader(dataset, workers, int(self.cfg.prefetch_factor), on_batch=functools.partial(self._count, split),
+                          rank=self.rank)
 
     def val_dataloader(self) -> ClipLoader:
         return self._eval_loader("val")

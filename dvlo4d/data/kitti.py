@@ -27,6 +27,10 @@ import numpy as np
 from dvlo4d.errors import DataFormatError
 
 CALIB_KEYS = ("P0", "P1", "P2", "P3", "Tr")
+# Sanity limits of the content checks (a flipped exponent bit gives 1e24 m or 1e180 m):
+MAX_POINT_COORD_M = 1000.0  # |x|, |y|, |z| of a LiDAR point (HDL-64E: 120 m range; VLP-32C: 200 m)
+MAX_POSE_TRANSLATION_M = 1.0e7  # |t| of an absolute pose (a planet-sized bound)
+RIGID_TOL = 1e-2  # max |R^T R - I| and |det R - 1| (text poses of 7 digits are ~1e-6 off)
 _FRAME_RE = re.compile(r"^(\d{6})\.(bin|png)$")
 
 
@@ -130,6 +134,10 @@ def decode_velodyne(raw: bytes, path: str | os.PathLike = "<bytes>") -> np.ndarr
     bad = ~np.isfinite(points).all(axis=1)
     if bad.any():
         raise DataFormatError(path, f"{int(bad.sum())} point(s) with NaN or Inf, first at index {int(np.argmax(bad))}")
+    far = (np.abs(points[:, :3]) > MAX_POINT_COORD_M).any(axis=1)
+    if far.any():
+        raise DataFormatError(path, f"{int(far.sum())} point(s) farther than {MAX_POINT_COORD_M:g} m, first at index "
+                                    f"{int(np.argmax(far))} ({np.abs(points[far][0, :3]).max():.3g} m): corrupt scan")
     return points
 
 
@@ -194,7 +202,31 @@ def read_poses(path: str | os.PathLike) -> np.ndarray:
     poses = np.zeros((len(rows), 4, 4))
     poses[:, :3, :] = np.stack(rows).reshape(-1, 3, 4)
     poses[:, 3, 3] = 1.0
+    problem = rigid_problem(poses, MAX_POSE_TRANSLATION_M)
+    if problem:
+        index, what = problem
+        raise DataFormatError(path, f"line {index + 1}: {what}")
     return poses
+
+
+def rigid_problem(poses: np.ndarray, max_translation: float, tol: float = RIGID_TOL) -> tuple[int, str] | None:
+    """(index, what) of the first pose of (N, 4, 4) ``poses`` that is not a rigid transform
+    (rotation block orthonormal with det +1 within ``tol``, bottom row 0 0 0 1, ``|t| <=
+    max_translation``); None if all are."""
+    R, t = poses[:, :3, :3], poses[:, :3, 3]  # (N, 3, 3), (N, 3)
+    ortho = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2))  # (N,)
+    det = np.linalg.det(R)
+    bottom = np.abs(poses[:, 3] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=1)
+    checks = ((ortho > tol, lambda i: f"rotation is not orthonormal (max |R^T R - I| = {ortho[i]:.3g})"),
+              (np.abs(det - 1) > tol, lambda i: f"rotation has determinant {det[i]:.3g}, not +1"),
+              (bottom > 0, lambda i: f"bottom row {poses[i, 3].tolist()} is not 0 0 0 1"),
+              (np.linalg.norm(t, axis=1) > max_translation,
+               lambda i: f"translation of {np.linalg.norm(t[i]):.3g} m exceeds {max_translation:g} m"))
+    for bad, message in checks:
+        if bad.any():
+            i = int(np.argmax(bad))
+            return i, f"not a rigid pose: {message(i)}"
+    return None
 
 
 def write_poses(path: str | os.PathLike, poses: np.ndarray) -> None:

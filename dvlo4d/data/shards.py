@@ -15,9 +15,16 @@ to each other in the tar, in this order::
                           for unlabeled sequences.
 
 Per sequence the manifest holds the cameras (name, the (3, 4) LiDAR -> image projection, the
-image file type) and ``Tr``, the LiDAR -> pose-file frame (KITTI: velodyne -> cam0; Argoverse:
-the identity, poses are ego-frame). Format version 1 (single camera, ``P2`` and ``Tr``) is
-still read.
+image file type, the image size) and ``Tr``, the LiDAR -> pose-file frame (KITTI: velodyne ->
+cam0; Argoverse: the identity, poses are ego-frame). Format version 1 (single camera, ``P2`` and
+``Tr``) and 2 (no checksums) are still read.
+
+Integrity (format version 3): the manifest records every shard's size and every member's CRC-32.
+Opening a set compares each tar's size with the manifest (a rewritten, truncated or empty tar is
+refused at set-up, by file name); every read verifies the members' CRC-32s and then their content
+(finite scans within ``kitti.MAX_POINT_COORD_M``, rigid poses, images of the sequence's size), so
+a damaged member is a :class:`DataFormatError` naming the shard and member, which training skips
+and counts.
 
 Shards are plain USTAR tar files (one 512-byte header per member), so ``wds.WebDataset`` reads
 them as they are. Beside them, ``manifest.json`` holds the format version, the creation config,
@@ -47,6 +54,7 @@ import os
 import re
 import sys
 import tarfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
@@ -58,8 +66,8 @@ from dvlo4d.data.sources import CameraModel, FrameSource, KittiSource
 from dvlo4d.errors import ConfigError, DataFormatError
 
 FORMAT = "dvlo4d-clip-shards"
-FORMAT_VERSION = 2
-READABLE_VERSIONS = (1, 2)
+FORMAT_VERSION = 3
+READABLE_VERSIONS = (1, 2, 3)
 DATASETS = ("kitti", "argoverse")
 MANIFEST = "manifest.json"
 PARTIAL_MANIFEST = "manifest.partial.json"
@@ -68,6 +76,7 @@ _BLOCK = 512
 _SEQ_RE = re.compile(r"^[A-Za-z0-9-]+$")
 _SIZE_RE = re.compile(r"^\s*([0-9]*\.?[0-9]+(?:[eE][0-9]+)?)\s*([KMGT]?i?B?)?\s*$", re.IGNORECASE)
 _UNITS = {"": 1, "B": 1, "K": 1e3, "M": 1e6, "G": 1e9, "T": 1e12}
+MAX_PAIR_TRANSLATION_M = 100.0  # |t| of one frame pair's relative pose (1000 km/h at 10 Hz is 28 m)
 
 
 def parse_size(text: str) -> int:
@@ -126,7 +135,8 @@ class ClipEntry:
     """One clip of a manifest: where it is and what it holds.
 
     ``members`` is ``((suffix, data_offset, size), ...)`` with offsets in bytes from the start of
-    the shard; ``offset``/``nbytes`` span the clip's members (headers included)."""
+    the shard; ``offset``/``nbytes`` span the clip's members (headers included); ``crc32`` the
+    members' CRC-32s in the same order (None in manifests before format version 3)."""
 
     key: str
     shard: str
@@ -136,6 +146,7 @@ class ClipEntry:
     offset: int
     nbytes: int
     members: tuple[tuple[str, int, int], ...]
+    crc32: tuple[int, ...] | None = None
 
     @property
     def num_pairs(self) -> int:
@@ -146,13 +157,15 @@ class ClipEntry:
             "key": self.key, "shard": self.shard, "sequence": self.sequence,
             "first_frame": self.first_frame, "num_frames": self.num_frames,
             "offset": self.offset, "bytes": self.nbytes, "members": [list(m) for m in self.members],
+            **({"crc32": list(self.crc32)} if self.crc32 is not None else {}),
         }
 
     @classmethod
     def from_dict(cls, d: dict) -> "ClipEntry":
         members = tuple((str(s), int(o), int(n)) for s, o, n in d["members"])
+        crc = tuple(int(c) for c in d["crc32"]) if "crc32" in d else None
         return cls(d["key"], d["shard"], d["sequence"], int(d["first_frame"]), int(d["num_frames"]),
-                   int(d["offset"]), int(d["bytes"]), members)
+                   int(d["offset"]), int(d["bytes"]), members, crc)
 
 
 @dataclass
@@ -248,15 +261,16 @@ class _ShardFile:
 
     def add_clip(self, key: str, plan: ClipPlan, members: list[tuple[str, bytes]]) -> ClipEntry:
         start = self._tar.offset
-        records = []
+        records, crcs = [], []
         for suffix, data in members:
             info = tarfile.TarInfo(f"{key}.{suffix}")
             info.size, info.mtime, info.mode = len(data), 0, 0o644
             header = self._tar.offset
             self._tar.addfile(info, io.BytesIO(data))
             records.append((suffix, header + _BLOCK, len(data)))
+            crcs.append(zlib.crc32(data))
         entry = ClipEntry(key, self.path.name, plan.sequence, plan.first_frame, plan.num_frames,
-                          start, self._tar.offset - start, tuple(records))
+                          start, self._tar.offset - start, tuple(records), tuple(crcs))
         self.clips.append(entry)
         return entry
 
@@ -271,7 +285,9 @@ def camera_records(source: FrameSource) -> list[dict]:
     if not source.cameras:
         raise DataFormatError(source.folder, "no camera")
     return [{"name": c.name, "lidar_to_image": np.asarray(c.lidar_to_image, np.float64).tolist(),
-             "image_ext": _image_ext(source.image_file(0, k))} for k, c in enumerate(source.cameras)]
+             "image_ext": _image_ext(source.image_file(0, k)),
+             "image_size": list(kitti.read_image(source.image_file(0, k)).shape[:2])}  # (h, w) of frame 0
+            for k, c in enumerate(source.cameras)]
 
 
 def clip_members(source: FrameSource, plan: ClipPlan, cameras: list[dict]) -> list[tuple[str, bytes]]:
@@ -292,12 +308,20 @@ def clip_members(source: FrameSource, plan: ClipPlan, cameras: list[dict]) -> li
             if _image_ext(path) != cam["image_ext"]:
                 raise DataFormatError(path, f"camera {cam['name']}: a .{_image_ext(path)} among .{cam['image_ext']} images")
             image = path.read_bytes()
-            kitti.decode_image(image, path)
+            _check_image_size(kitti.decode_image(image, path), cam, path)
             members.append((image_suffix(pos, k, cam["image_ext"]), image))
         if labeled:
             pose = np.eye(4) if pos == 0 else rel[pos - 1]
             members.append((f"{pos:03d}.pose.npy", _npy_bytes(np.ascontiguousarray(pose, np.float64))))
     return members
+
+
+def _check_image_size(image: np.ndarray, camera: dict, where: str | os.PathLike) -> None:
+    """A camera's images all have the size of its first (manifest ``image_size``, if recorded)."""
+    want = camera.get("image_size")
+    if want is not None and list(image.shape[:2]) != list(want):
+        raise DataFormatError(where, f"image of {image.shape[1]} x {image.shape[0]} px, but camera {camera['name']}'s "
+                                     f"images are {want[1]} x {want[0]} px")
 
 
 def _atomic_json(path: Path, obj: dict) -> None:
@@ -493,9 +517,17 @@ class ShardSet:
 
     def _check(self, path: Path) -> None:
         shards = {s["name"]: s for s in self.manifest["shards"]}
-        for name in shards:
-            if not (self.root / name).is_file():
-                raise DataFormatError(self.root / name, "shard listed in the manifest is missing")
+        for name, info in shards.items():
+            shard = self.root / name
+            if not shard.is_file():
+                raise DataFormatError(shard, "shard listed in the manifest is missing")
+            size = shard.stat().st_size
+            if size == 0:
+                raise DataFormatError(shard, "empty shard (0 bytes); re-write the set with `dvlo4d shards --overwrite`")
+            if "bytes" in info and size != int(info["bytes"]):
+                raise DataFormatError(shard, f"{size} bytes, the manifest says {int(info['bytes'])}: the shard was "
+                                             f"changed, truncated or replaced after writing; re-write the set with "
+                                             f"`dvlo4d shards --overwrite`")
         counts: dict[str, int] = {}
         for c in self.clips:
             if c.shard not in shards:
@@ -554,7 +586,8 @@ class ShardSet:
         labeled = bool(info["labeled"])
         exts = tuple(c["image_ext"] for c in info["cameras"])
         names = [s for p in range(start, stop) for s in frame_suffixes(p, labeled, exts)]
-        table = {s: (o, n) for s, o, n in entry.members}
+        crcs = entry.crc32 or (None,) * len(entry.members)
+        table = {s: (o, n, c) for (s, o, n), c in zip(entry.members, crcs)}
         path = self.root / entry.shard
         missing = [s for s in names if s not in table]
         if missing:
@@ -565,7 +598,7 @@ class ShardSet:
         data = {s: _member(blob, lo, path, entry.key, s, *table[s]) for s in names}
         where = f"{path}:{entry.key}"
         scans = [kitti.decode_velodyne(data[f"{p:03d}.bin"], f"{where}.{p:03d}.bin") for p in range(start, stop)]
-        images = [[kitti.decode_image(data[image_suffix(p, k, e)], f"{where}.{image_suffix(p, k, e)}")
+        images = [[self._image(data[image_suffix(p, k, e)], info["cameras"][k], f"{where}.{image_suffix(p, k, e)}")
                    for k, e in enumerate(exts)] for p in range(start, stop)]
         rel = None
         if labeled:
@@ -574,6 +607,12 @@ class ShardSet:
         idx = np.arange(entry.first_frame + start, entry.first_frame + stop, dtype=np.int64)
         l2i = np.stack([c.lidar_to_image for c in self.cameras(entry.sequence)])
         return RawClip(entry.key, entry.sequence, idx, scans, images, rel, l2i, np.asarray(info["Tr"], np.float64))
+
+    @staticmethod
+    def _image(raw: bytes, camera: dict, where: str) -> np.ndarray:
+        image = kitti.decode_image(raw, where)
+        _check_image_size(image, camera, where)
+        return image
 
     def sequence_clips(self, sequence: str) -> list[ClipEntry]:
         """The chunks of a sequence shard set in frame order (checked to chain without gaps)."""
@@ -622,8 +661,10 @@ def _read_range(path: Path, offset: int, size: int) -> bytes:
         raise DataFormatError(path, f"cannot read ({exc.strerror})") from None
 
 
-def _member(blob: bytes, base: int, path: Path, key: str, suffix: str, offset: int, size: int) -> bytes:
-    """The data of one member, after checking its tar header names it and has its size."""
+def _member(blob: bytes, base: int, path: Path, key: str, suffix: str, offset: int, size: int,
+            crc: int | None = None) -> bytes:
+    """The data of one member, after checking its tar header names it and has its size, and its
+    CRC-32 (when the manifest has one)."""
     head = blob[offset - _BLOCK - base: offset - base]
     data = blob[offset - base: offset - base + size]
     where = f"{path}:{key}.{suffix}"
@@ -635,6 +676,8 @@ def _member(blob: bytes, base: int, path: Path, key: str, suffix: str, offset: i
         raise DataFormatError(where, f"bad tar header ({exc})") from None
     if info.name != f"{key}.{suffix}" or info.size != size:
         raise DataFormatError(where, f"tar header says {info.name!r} of {info.size} bytes: manifest mismatch")
+    if crc is not None and zlib.crc32(data) != crc:
+        raise DataFormatError(where, f"CRC-32 {zlib.crc32(data):08x} differs from the manifest's {crc:08x}: corrupt member")
     return data
 
 
@@ -645,6 +688,9 @@ def _decode_pose(raw: bytes, where: str) -> np.ndarray:
         raise DataFormatError(where, f"unreadable pose ({exc})") from None
     if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
         raise DataFormatError(where, f"pose must be a finite (4, 4) array, got {pose.shape}")
+    problem = kitti.rigid_problem(pose[None].astype(np.float64), MAX_PAIR_TRANSLATION_M)
+    if problem:
+        raise DataFormatError(where, problem[1])
     return pose.astype(np.float64)
 
 

@@ -1,0 +1,96 @@
+"""Issue 16.1: DDP validation on any rank count. With more ranks than validation sequences a rank
+has no sequence; Lightning refused its empty loader ("ClipLoader within local rank has zero
+length") and the job died at its first validation. Now such a rank runs one padding batch, every
+rank reaches the epoch-end gather, and the metric equals the single-process one.
+
+2 gloo ranks with 1 sequence and 3 ranks with 2 sequences (``ddp_spawn``, validation on), then
+the same checkpoint validated in one process.
+"""
+from __future__ import annotations
+
+import json
+import math
+import socket
+from pathlib import Path
+
+import lightning as L
+import pytest
+
+from dvlo4d.config import load_config
+from dvlo4d.data.datamodule import ClipDataModule
+from dvlo4d.data.shards import WriteConfig, write_shards
+from dvlo4d.evaluate import load_module
+from dvlo4d.train import fit, run_dir
+
+from .conftest import REPO, tiny_overrides
+
+TINY = REPO / "conf" / "experiment" / "tiny.yaml"
+
+
+class RecordValidation(L.Callback):
+    """Per rank: the validation batches it ran (padding or a sequence) and the metrics it logged."""
+
+    def __init__(self, out: str) -> None:
+        self.out = out
+        self.batches: list[str] = []
+
+    def on_validation_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0) -> None:
+        self.batches.append("padding" if batch.get("padding") else batch["sequence"][0])
+
+    def on_validation_end(self, trainer, pl_module) -> None:
+        metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}
+        path = Path(self.out) / f"rank{trainer.global_rank}.json"
+        path.write_text(json.dumps({"batches": self.batches, "metrics": metrics}))
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def two_sequence_val(tiny_world, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("val2") / "shards"
+    write_shards(WriteConfig(root=str(tiny_world["kitti"]), sequences=["00", "08"], out=str(out), clip_len=4,
+                             kind="sequences"), progress=False)
+    return out
+
+
+def _same(a: float, b: float) -> bool:
+    return (math.isnan(a) and math.isnan(b)) or math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-9)
+
+
+@pytest.mark.parametrize("world,sequences", [(2, ["08"]), (3, ["00", "08"])])
+def test_ddp_validation_with_more_ranks_than_sequences_equals_the_single_process_metric(
+        tiny_world, two_sequence_val, tmp_path, monkeypatch, world, sequences):
+    val = tiny_world["val"] if sequences == ["08"] else two_sequence_val
+    cfg = load_config(TINY, tiny_overrides(tiny_world, tmp_path / "runs", **{
+        "run.name": f"val{world}", "trainer.devices": world, "trainer.strategy": "ddp_spawn",
+        "trainer.accelerator": "cpu", "trainer.limit_train_batches": 1, "trainer.checkpoint_every_n_steps": 0,
+        "data.val_shards": val, "data.val_sequences": f"[{','.join(sequences)}]"}))
+    out = tmp_path / "ranks"
+    out.mkdir()
+    monkeypatch.setenv("DVLO4D_DDP_TIMEOUT_S", "60")
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    monkeypatch.setenv("MASTER_ADDR", "127.0.0.1")
+    monkeypatch.setenv("MASTER_PORT", str(_free_port()))
+    trainer, _ = fit(cfg, [RecordValidation(str(out))])
+    assert trainer.state.finished
+    ranks = [json.loads((out / f"rank{r}.json").read_text()) for r in range(world)]
+    # whole sequences per rank; the ranks beyond the sequence count ran one padding batch
+    owners = [sorted(set(r["batches"]) - {"padding"}) for r in ranks]
+    assert sorted(s for o in owners for s in o) == sorted(sequences)
+    assert [r["batches"] for r in ranks[len(sequences):]] == [["padding"]] * (world - len(sequences))
+
+    # the same weights validated in one process
+    module = load_module(run_dir(cfg) / "checkpoints" / "last.ckpt")
+    dm = ClipDataModule(cfg.data, seed=cfg.run.seed, num_cameras=cfg.model.num_cameras)
+    single = L.Trainer(accelerator="cpu", devices=1, logger=False, enable_progress_bar=False,
+                       enable_model_summary=False).validate(module, datamodule=dm, verbose=False)[0]
+    keys = {f"val/{m}/{s}" for m in ("rpe_t", "rpe_r", "t_rel", "r_rel") for s in sequences}
+    assert keys <= set(single) and single[f"val/rpe_t/{sequences[0]}"] > 0
+    for r in ranks:
+        assert set(r["metrics"]) == set(single)
+        bad = {k: (r["metrics"][k], single[k]) for k in single if not _same(r["metrics"][k], float(single[k]))}
+        assert not bad, bad
