@@ -228,6 +228,10 @@ class PreemptionHandler(L.Callback):
         self.last.save(trainer)
         self.last.frozen = True  # later hooks (epoch end, train end) must not overwrite it
         trainer.should_stop = True
+        if not last_batch(trainer):
+            # Lightning validates when a val epoch stops early: minutes of a grace period, and a
+            # mid-epoch metric; the resumed run validates this epoch at its end anyway
+            trainer.limit_val_batches = 0
         if signalled and trainer.strategy.reduce_boolean_decision(self.wants_requeue, all=False):
             self._requeue(trainer)
         elif signalled and self.requeue:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from typing import Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 import torch
@@ -64,6 +64,14 @@ class OdometryMetric(Metric):
         for name in ("seq_ids", "frame_idx", "rel_pred", "rel_gt"):
             self.add_state(name, default=[], dist_reduce_fx="cat")
         self._scored: dict[str, tuple[np.ndarray, np.ndarray]] | None = None  # of the last compute()
+
+    def _apply(self, fn: Callable, *args: Any, **kwargs: Any) -> "OdometryMetric":
+        """``.to(device)`` resets torchmetrics' dtype to that of a float32 dummy; the idle rank's
+        empty state must stay float64 (a float32 one breaks the gather: "Received data size
+        doesn't match expected size", seen with more DDP ranks than validation sequences)."""
+        out = super()._apply(fn, *args, **kwargs)
+        out._dtype = torch.float64
+        return out
 
     def update(self, seq_ids: list[str] | torch.Tensor, frame_idx: torch.Tensor, pred: torch.Tensor, gt: torch.Tensor) -> None:
         """Store one batch of B pairs; ``pred``, ``gt`` (B, 4, 4)."""

@@ -35,6 +35,7 @@ class SendSignal(L.Callback):
         self.sig, self.at, self.target, self.seen = sig, at, target, 0
         self.keys: list[list[str]] = []
         self.losses: list[float] = []
+        self.val_batches = 0
 
     def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
         self.seen += 1
@@ -48,6 +49,9 @@ class SendSignal(L.Callback):
         self.keys.append(list(batch["keys"]))
         self.losses.append(float(trainer.callback_metrics["train/loss_step"]))
 
+    def on_validation_batch_end(self, *args, **kwargs) -> None:
+        self.val_batches += 1
+
 
 def main(argv: list[str]) -> int:
     out, plan, target, final, overrides = Path(argv[0]), argv[1], argv[2], argv[3] == "yes", argv[4:]
@@ -60,7 +64,7 @@ def main(argv: list[str]) -> int:
         last = next(c for c in trainer.callbacks if isinstance(c, LastCheckpoint))
         handler = next(c for c in trainer.callbacks if isinstance(c, PreemptionHandler))
         starts.append({"signal": signal.Signals(sig).name if sig else None, "keys": rec.keys, "losses": rec.losses,
-                       "saves": last.saves, "frozen": last.frozen, "reason": handler.reason,
+                       "saves": last.saves, "frozen": last.frozen, "val_batches": rec.val_batches, "reason": handler.reason,
                        "received": [signal.Signals(s).name for s in handler.received],
                        "global_step": trainer.global_step, "rank": trainer.global_rank,
                        "world_size": trainer.world_size})

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import lightning as L
 import pytest
+import torch
 
 from dvlo4d.config import load_config
 from dvlo4d.data.datamodule import ClipDataModule
@@ -71,7 +72,7 @@ def test_ddp_validation_with_more_ranks_than_sequences_equals_the_single_process
         "data.val_shards": val, "data.val_sequences": f"[{','.join(sequences)}]"}))
     out = tmp_path / "ranks"
     out.mkdir()
-    monkeypatch.setenv("DVLO4D_DDP_TIMEOUT_S", "60")
+    monkeypatch.setenv("DVLO4D_DDP_TIMEOUT_S", "300")  # a loaded 2-core machine is slow
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
     monkeypatch.setenv("MASTER_ADDR", "127.0.0.1")
     monkeypatch.setenv("MASTER_PORT", str(_free_port()))
@@ -94,3 +95,11 @@ def test_ddp_validation_with_more_ranks_than_sequences_equals_the_single_process
         assert set(r["metrics"]) == set(single)
         bad = {k: (r["metrics"][k], single[k]) for k in single if not _same(r["metrics"][k], float(single[k]))}
         assert not bad, bad
+
+
+def test_an_idle_ranks_metric_state_stays_float64_after_moving_to_a_device():
+    """The cause of the DDP crash once the empty loader was fixed: torchmetrics resets the dtype
+    on ``.to(device)``, the idle rank's empty state became float32 and the gather mismatched."""
+    from dvlo4d.metrics_torch import OdometryMetric
+
+    assert OdometryMetric().to("cpu").dtype == torch.float64

@@ -23,6 +23,7 @@ from dvlo4d.config import load_config
 from dvlo4d.data import kitti as K
 from dvlo4d.data import shards as S
 from dvlo4d.data.datamodule import ClipDataModule
+from dvlo4d.data.transforms import TENSOR_KEYS
 from dvlo4d.errors import ConfigError, DataFormatError, TrainingError
 from dvlo4d.resume import resolve_ckpt_path
 from dvlo4d.train import fit, run_dir
@@ -57,10 +58,16 @@ def _member(shards: S.ShardSet, key: str, suffix: str) -> tuple[Path, int, int]:
     return shards.root / entry.shard, offset, size
 
 
+def _read_only(raw, epoch=0, augment=False, stream=None, reverse=False) -> dict:
+    """A stand-in transform: the clip was read and checked; skip the projection (speed)."""
+    return {**{k: torch.zeros(1) for k in TENSOR_KEYS}, "key": raw.key, "sequence": raw.sequence}
+
+
 def _datamodule(world, tmp_path, **extra) -> ClipDataModule:
     cfg = load_config(TINY, tiny_overrides(world, tmp_path, **extra))
     dm = ClipDataModule(cfg.data, seed=cfg.run.seed, rank=0, world_size=1)
     dm.setup("fit")
+    dm.transform = _read_only
     return dm
 
 
@@ -196,7 +203,7 @@ def test_pose_files_must_be_rigid_in_readers_and_in_dvlo4d_metrics(tiny_world, t
     far = poses.copy()
     far[2, 0, 3] = 2.7e180
     K.write_poses(est / "00.txt", far)
-    with pytest.raises(DataFormatError, match=r"line 3: .*translation of 2.7e\+180 m"):
+    with pytest.raises(DataFormatError, match=r"line 3: .*translation of 2.7e\+180 m exceeds"):
         K.read_poses(est / "00.txt")
     K.write_poses(est / "00.txt", poses)
     assert cli_main(["metrics", "--gt", str(gt), "--est", str(est)]) == 0  # the good file scores
@@ -250,13 +257,22 @@ def test_a_run_that_ends_without_an_optimizer_step_is_an_error(tiny_world, tmp_p
 # ----------------------------------------------------------------------------- 6, 8: resume and checkpoints
 
 
-@pytest.fixture
-def trained(tiny_world, tmp_path):
-    """A finished 1-batch run in tmp_path/run."""
-    base = {"run.name": "run", "trainer.limit_train_batches": 1, **NO_VAL}
-    cfg = load_config(TINY, tiny_overrides(tiny_world, tmp_path, **base))
+TRAINED = {"run.name": "run", "trainer.limit_train_batches": 1, **NO_VAL}
+
+
+@pytest.fixture(scope="module")
+def trained_once(tiny_world, tmp_path_factory) -> Path:
+    cfg = load_config(TINY, tiny_overrides(tiny_world, tmp_path_factory.mktemp("trained"), **TRAINED))
     fit(cfg)
-    return {"cfg": cfg, "base": base, "root": run_dir(cfg), "world": tiny_world, "tmp": tmp_path}
+    return run_dir(cfg)
+
+
+@pytest.fixture
+def trained(tiny_world, tmp_path, trained_once):
+    """A finished 1-batch run, copied to tmp_path/run (run.root is a key a resume may change)."""
+    shutil.copytree(trained_once, tmp_path / "run")
+    cfg = load_config(TINY, tiny_overrides(tiny_world, tmp_path, **TRAINED))
+    return {"cfg": cfg, "base": TRAINED, "root": run_dir(cfg), "world": tiny_world, "tmp": tmp_path}
 
 
 def _cfg(trained, **extra):

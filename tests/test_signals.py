@@ -85,9 +85,12 @@ def test_each_signal_to_the_process_group_saves_once_stops_cleanly_and_resumes_e
 def test_each_signal_to_the_main_process_saves_once_stops_cleanly_and_resumes_exactly(tiny_world, tmp_path, straight):
     out = tmp_path / "self.json"
     plan = ",".join(f"{s}@1" for s in SIGNALS)
-    assert fault_job.main([str(out), plan, "self", "yes", *overrides(tiny_world, tmp_path, "self")]) == 0
+    # validation on: a stop must not run it (Lightning validates when a val epoch stops early)
+    job = overrides(tiny_world, tmp_path, "self", **{"trainer.check_val_every_n_epoch": 1})
+    assert fault_job.main([str(out), plan, "self", "yes", *job]) == 0
     starts = json.loads(out.with_name("self.rank0.json").read_text())
     _assert_chain_is_exact(starts, straight, tmp_path / "self" / "checkpoints" / "last.ckpt")
+    assert [s["val_batches"] for s in starts[:-1]] == [0] * len(SIGNALS) and starts[-1]["val_batches"] > 0
 
 
 def _free_port() -> int:

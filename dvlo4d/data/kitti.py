@@ -214,14 +214,15 @@ def rigid_problem(poses: np.ndarray, max_translation: float, tol: float = RIGID_
     (rotation block orthonormal with det +1 within ``tol``, bottom row 0 0 0 1, ``|t| <=
     max_translation``); None if all are."""
     R, t = poses[:, :3, :3], poses[:, :3, 3]  # (N, 3, 3), (N, 3)
-    ortho = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2))  # (N,)
-    det = np.linalg.det(R)
+    with np.errstate(over="ignore", invalid="ignore"):  # garbage may overflow: it fails the checks
+        ortho = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2))  # (N,)
+        det = np.linalg.det(R)
     bottom = np.abs(poses[:, 3] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=1)
-    checks = ((ortho > tol, lambda i: f"rotation is not orthonormal (max |R^T R - I| = {ortho[i]:.3g})"),
-              (np.abs(det - 1) > tol, lambda i: f"rotation has determinant {det[i]:.3g}, not +1"),
+    reach = np.abs(t).max(axis=1)  # largest translation component (a norm could overflow)
+    checks = ((~(ortho <= tol), lambda i: f"rotation is not orthonormal (max |R^T R - I| = {ortho[i]:.3g})"),
+              (~(np.abs(det - 1) <= tol), lambda i: f"rotation has determinant {det[i]:.3g}, not +1"),
               (bottom > 0, lambda i: f"bottom row {poses[i, 3].tolist()} is not 0 0 0 1"),
-              (np.linalg.norm(t, axis=1) > max_translation,
-               lambda i: f"translation of {np.linalg.norm(t[i]):.3g} m exceeds {max_translation:g} m"))
+              (reach > max_translation, lambda i: f"translation of {reach[i]:.3g} m exceeds {max_translation:g} m"))
     for bad, message in checks:
         if bad.any():
             i = int(np.argmax(bad))
