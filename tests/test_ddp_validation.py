@@ -62,6 +62,7 @@ def _same(a: float, b: float) -> bool:
     return (math.isnan(a) and math.isnan(b)) or math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-9)
 
 
+@pytest.mark.timeout(900)  # 3 interpreters on a shared 2-core machine can take minutes to start
 @pytest.mark.parametrize("world,sequences", [(2, ["08"]), (3, ["00", "08"])])
 def test_ddp_validation_with_more_ranks_than_sequences_equals_the_single_process_metric(
         tiny_world, two_sequence_val, tmp_path, monkeypatch, world, sequences):

@@ -99,6 +99,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.timeout(900)  # two 2-rank jobs on a shared 2-core machine
 def test_ddp_group_sigusr2_saves_once_requeues_once_and_resumes_at_the_next_batch(tiny_world, tmp_path):
     """2 gloo ranks launched like ``dvlo4d fit trainer.strategy=ddp`` (Lightning re-runs the
     command per rank), each with a loader worker; SIGUSR2 to the whole group under a SLURM job id,

@@ -38,4 +38,4 @@ class DataConfig:
     reverse_prob: float = 0.0  # probability that a training clip is played backwards, poses inverted (ours; 0 = the paper)
     # corrupt shard members are skipped and counted; at most one warning per this many seconds
     corrupt_warn_interval_s: float = 30.0  # at most one corrupt-sample warning per this many seconds
-    max_corrupt_fraction: float = 0.01  # stop with an error naming the shards once more than this fraction of a split's clips (distinct) is corrupt
+    max_corrupt_fraction: float = 0.01  # stop with an error naming the shards once more than this fraction of the training clips (distinct, per rank) is corrupt

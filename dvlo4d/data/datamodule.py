@@ -23,7 +23,8 @@ Training (``TrainClipDataset``):
   ``corrupt_skipped`` and the keys of the clips that failed (``corrupt_keys``); the main process
   collects the distinct keys (``ClipDataModule.corrupt_samples`` counts distinct clips, not
   retries) and stops the run with an error naming the shards once more than
-  ``data.max_corrupt_fraction`` of the training clips (or of a split's chunks) are corrupt.
+  ``data.max_corrupt_fraction`` of the training clips are corrupt (corrupt evaluation chunks
+  are counted, not limited: one bad chunk must not end a long run).
 * Loader workers ignore SIGINT/SIGTERM/SIGUSR1/SIGUSR2: a signal to the whole process group
   (scancel, a scheduler's pre-emption, Ctrl-C) reaches the main process, which saves and stops
   (:class:`dvlo4d.callbacks.PreemptionHandler`), instead of killing a worker and the job.
@@ -420,28 +421,22 @@ class ClipDataModule(L.LightningDataModule):
         return sum(len(v) for v in self.corrupt.values())
 
     def _count(self, split: str, batch: dict) -> None:
-        """Main process, every batch: collect the distinct corrupt keys, stop past the limit,
-        and hand the running count to the step (``corrupt_total``)."""
+        """Main process, every batch: collect the distinct corrupt keys, stop training past the
+        limit, and hand the running count to the step (``corrupt_total``)."""
         seen = self.corrupt[split]
         new = [k for k in batch.get("corrupt_keys", []) if k not in seen]
         seen.update(new)
         batch["corrupt_total"] = len(seen)
         total, limit = self._totals.get(split, 0), float(self.cfg.max_corrupt_fraction)
-        if new and total and len(seen) > limit * total:
-            raise DataFormatError(self._shard_names(split, seen),
-                                  f"{len(seen)} of {total} {'clips' if split == 'train' else 'chunks'} of the {split} "
-                                  f"split are corrupt, more than data.max_corrupt_fraction={limit:g} "
-                                  f"(e.g. {', '.join(sorted(seen)[:5])}); check the shards (dvlo4d shards "
+        if split == "train" and new and total and len(seen) > limit * total:  # evaluation only counts
+            raise DataFormatError(self._shard_names(seen),
+                                  f"{len(seen)} of {total} clips of the train split are corrupt, more than "
+                                  f"data.max_corrupt_fraction={limit:g} (e.g. {', '.join(sorted(seen)[:5])}); check the shards (dvlo4d shards "
                                   f"re-writes them) or raise the limit")
 
-    def _shard_names(self, split: str, keys: set[str]) -> str:
-        """The shard file(s) holding ``keys``, for the error message."""
-        if split == "train" and self.train_shards is not None:
-            names = sorted({str(self.train_shards.root / c.shard) for c in self.train_shards.clips if c.key in keys})
-        else:
-            shards = self.eval_shards.get(split)
-            seqs = {k.split("/")[0] for k in keys}
-            names = sorted({str(shards.root / c.shard) for c in shards.clips if c.sequence in seqs}) if shards else []
+    def _shard_names(self, keys: set[str]) -> str:
+        """The training shard file(s) holding clips ``keys``, for the error message."""
+        names = sorted({str(self.train_shards.root / c.shard) for c in self.train_shards.clips if c.key in keys})
         return ", ".join(names) or "the shards"
 
     # -- evaluation
