@@ -244,6 +244,14 @@ class DVLO4DModule(L.LightningModule):
         outs, memory = self.walk_pairs(batch, 0, batch["rel_poses"].shape[1], memory)
         return torch.stack([predicted_pose(out) for out in outs], dim=1), memory
 
+    def on_validation_epoch_start(self) -> None:
+        """Every rank validates rank 0's network, the one the checkpoint holds: DDP broadcasts the
+        BatchNorm statistics at the start of each training forward, so after the last step every
+        rank holds its own running statistics (a sequence's score then depended on its rank)."""
+        if self.trainer.world_size > 1 and torch.distributed.is_available() and torch.distributed.is_initialized():
+            for buffer in self.net.buffers():
+                torch.distributed.broadcast(buffer.data, src=0)
+
     def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
         if batch.get("padding", False):
             return  # a rank without a validation sequence: nothing to score (see ClipDataModule)
