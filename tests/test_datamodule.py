@@ -2,6 +2,8 @@
 evaluation sequences, set-up errors, and a Lightning fit/resume round."""
 from __future__ import annotations
 
+import json
+
 import logging
 import shutil
 from pathlib import Path
@@ -158,9 +160,10 @@ def test_resume_skips_consumed_batches_without_reading_them(data, monkeypatch, w
 
 def _truncate_member(shard_root: Path, key: str, suffix: str = "002.bin") -> Path:
     """Cut the shard file in the middle of member ``key.suffix`` (the clip must be its shard's last)."""
-    shards = S.ShardSet(shard_root)
-    entry = next(c for c in shards.clips if c.key == key)
-    assert [c for c in shards.clips if c.shard == entry.shard][-1] == entry
+    # the manifest, not ShardSet: a set with an already truncated shard is refused when opened
+    clips = [S.ClipEntry.from_dict(c) for c in json.loads((shard_root / S.MANIFEST).read_text())["clips"]]
+    entry = next(c for c in clips if c.key == key)
+    assert [c for c in clips if c.shard == entry.shard][-1] == entry
     _, offset, size = next(m for m in entry.members if m[0] == suffix)
     path = shard_root / entry.shard
     with open(path, "r+b") as f:
