@@ -19,6 +19,7 @@ max(1 min, 10 %), or refuses at once, saying what it cannot fit.
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -220,6 +221,9 @@ def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0,
         train_s = check_left(plan.minutes, time.monotonic() - start, budget.final_s)
         print(f"[demo] training the tiny DVLO4D on CPU for {train_s / 60:.1f} min "
               f"(TensorBoard: tensorboard --logdir {root})")
+        if root.exists():  # an earlier (re)train: fit refuses to overwrite a run, the demo starts over
+            print(f"[demo] removing the earlier training run {root}")
+            shutil.rmtree(root)
         trainer, tally = train_within(cfg, plan, train_s, budget, progress)
         marker.write_text(json.dumps({"epochs": trainer.current_epoch, "global_step": trainer.global_step,
                                       "minutes": plan.minutes, "trained": tally.as_dict()}))

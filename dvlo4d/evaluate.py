@@ -21,7 +21,7 @@ from dvlo4d.baselines import KISS_ICP, iter_scans, kiss_icp_available, kiss_icp_
 from dvlo4d.data import kitti
 from dvlo4d.data.shards import RawClip, ShardSet, read_kitti_clip
 from dvlo4d.data.transforms import ClipTransform, collate
-from dvlo4d.errors import ConfigError
+from dvlo4d.errors import ConfigError, DataFormatError
 from dvlo4d.lit import DVLO4DModule
 from dvlo4d.report import MEAN_VELOCITY, ZERO_MOTION
 
@@ -134,6 +134,16 @@ def kiss_icp_trajectory(source: SequenceSource, frame_step: int, start: np.ndarr
 
 
 def load_module(ckpt: str | Path, device: str | torch.device = "cpu") -> DVLO4DModule:
+    """A trained module from a checkpoint of ``dvlo4d fit``; a missing or damaged file is a
+    :class:`DataFormatError` naming it."""
+    from dvlo4d.resume import checkpoint_problem
+
+    path = Path(ckpt)
+    if not path.is_file():
+        raise DataFormatError(path, "checkpoint not found")
+    problem = checkpoint_problem(path)
+    if problem:
+        raise DataFormatError(path, problem)
     module = DVLO4DModule.load_from_checkpoint(str(ckpt), map_location=device, weights_only=False)
     return module.to(device).eval()
 
@@ -167,9 +177,14 @@ def evaluate(
         raise ConfigError("give exactly one of --kitti-root or --shards")
     wanted = parse_baselines(baselines)
     kiss = "kiss-icp" in wanted and kiss_icp_row_possible()
+    shard_set = ShardSet(shards) if shards is not None else None
+    if shard_set is not None:
+        shard_set.clips_of(list(sequences))  # an unknown sequence: a clear error before any work
+    else:
+        for seq in sequences:
+            kitti.open_sequence(kitti_root, seq)
     module = load_module(ckpt, device)
     transform = eval_transform(module, setting, noise_sigma)
-    shard_set = ShardSet(shards) if shards is not None else None
     results, gts, kiss_ests = {}, {}, {}
     for seq in sequences:
         source = kitti_source(kitti_root, seq) if shard_set is None else shard_source(shard_set, seq)

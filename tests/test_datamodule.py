@@ -2,6 +2,8 @@
 evaluation sequences, set-up errors, and a Lightning fit/resume round."""
 from __future__ import annotations
 
+import json
+
 import logging
 import shutil
 from pathlib import Path
@@ -158,9 +160,10 @@ def test_resume_skips_consumed_batches_without_reading_them(data, monkeypatch, w
 
 def _truncate_member(shard_root: Path, key: str, suffix: str = "002.bin") -> Path:
     """Cut the shard file in the middle of member ``key.suffix`` (the clip must be its shard's last)."""
-    shards = S.ShardSet(shard_root)
-    entry = next(c for c in shards.clips if c.key == key)
-    assert [c for c in shards.clips if c.shard == entry.shard][-1] == entry
+    # the manifest, not ShardSet: a set with an already truncated shard is refused when opened
+    clips = [S.ClipEntry.from_dict(c) for c in json.loads((shard_root / S.MANIFEST).read_text())["clips"]]
+    entry = next(c for c in clips if c.key == key)
+    assert [c for c in clips if c.shard == entry.shard][-1] == entry
     _, offset, size = next(m for m in entry.members if m[0] == suffix)
     path = shard_root / entry.shard
     with open(path, "r+b") as f:
@@ -180,8 +183,9 @@ def test_corrupt_members_are_skipped_counted_and_warned(data, tmp_path, caplog, 
     lasts = _last_in_shard(tmp_path / "train")
     hit = [(j, [k for k in b if k in lasts]) for j, b in enumerate(dm.train_dataset().batch_keys(0))]
     (j1, (v1,)), (j2, (v2,)) = [h for h in hit if len(h[1]) == 1][:2]
+    # set up first: a shard truncated while the job runs (a fresh set-up refuses it by its size)
+    dm = module(data, train_shards=tmp_path / "train", num_workers=workers, max_corrupt_fraction=0.1)
     paths = [_truncate_member(tmp_path / "train", v) for v in (v1, v2)]
-    dm = module(data, train_shards=tmp_path / "train", num_workers=workers)
     with caplog.at_level(logging.WARNING, logger="dvlo4d.data.datamodule"):
         batches = list(dm.train_dataloader())
     assert len(batches) == len(dm.train_dataloader()) and all(len(b["keys"]) == B for b in batches)
@@ -235,8 +239,8 @@ def test_validation_at_five_hz_and_corrupt_chunk(data, tmp_path):
     assert torch.allclose(chunks[2]["rel_poses"][0, 1].double(), expect, atol=1e-5)
     shutil.copytree(data["root"] / "val", tmp_path / "val")
     # cut the stored chunk of frames 4..8 at frame 5: output chunks 1 (frames 4..8) and 2 (8..12) are lost
-    _truncate_member(tmp_path / "val", "07_000004", "001.png")
-    dm = module(data, stage="validate", val_shards=tmp_path / "val", val_sequences="[07]")
+    dm = module(data, stage="validate", val_shards=tmp_path / "val", val_sequences="[07]", max_corrupt_fraction=0.5)
+    _truncate_member(tmp_path / "val", "07_000004", "001.png")  # while the job runs
     chunks = list(dm.val_dataloader())
     assert [c["chunk_index"] for c in chunks] == [0, 3, 4, 5]
     assert [c["is_first_chunk"] for c in chunks] == [True, True, False, False]
