@@ -28,7 +28,7 @@ def test_bench_grouping_reports_speedup_and_recall(capsys):
 
 
 def test_bench_model_reports_speed_and_memory(capsys):
-    args = ["bench", "model", "--config", *TINY, "--batch-sizes", "1", "2", "--iters", "1", "--warmup", "0",
+    args = ["bench", "model", "--config", *TINY, "--batch-size", "1", "2", "--iters", "1", "--warmup", "0",
             "--frames", "1", "--checkpointing", "off", "--sub-clip-len", "1", "--threads", "1"]
     assert main(args) == 0
     out = json.loads(capsys.readouterr().out)
@@ -40,7 +40,7 @@ def test_bench_model_reports_speed_and_memory(capsys):
 
 
 def test_bench_model_runs_a_camera_ring(capsys):
-    args = ["bench", "model", "--config", *TINY, "model.num_cameras=3", "--batch-sizes", "1", "--iters", "1",
+    args = ["bench", "model", "--config", *TINY, "model.num_cameras=3", "--batch-size", "1", "--iters", "1",
             "--warmup", "0", "--frames", "1", "--checkpointing", "off", "--sub-clip-len", "1", "--threads", "1"]
     assert main(args) == 0
     out = json.loads(capsys.readouterr().out)

@@ -278,11 +278,11 @@ def test_driving_lanes_are_free_of_obstacles():
 
 def test_cli_writes_a_dataset_and_bench_prints_json(tmp_path, capsys):
     out = tmp_path / "ds"
-    assert cli.main(["synth", "--out", str(out), "--sequences", "04-05", "--frames", "3", "--quiet"]) == 0
+    assert cli.main(["synth", "--out", str(out), "--sequences", "04-05", "--frames", "3", "--no-progress"]) == 0
     assert K.list_sequences(out) == ["04", "05"] and len(K.open_sequence(out, "05")) == 3
     # --style overrides the id's style (05 is suburban by id): a different world
     assert cli.main(["synth", "--out", str(tmp_path / "u"), "--sequences", "05", "--frames", "3", "--style", "urban",
-                     "--quiet"]) == 0
+                     "--no-progress"]) == 0
     assert not np.array_equal(K.open_sequence(tmp_path / "u", "05").scan(2), K.open_sequence(out, "05").scan(2))
     capsys.readouterr()
     assert cli.main(["bench", "synth", "--preset", "tiny", "--frames", "3"]) == 0

@@ -213,11 +213,11 @@ def test_layout_and_preset_must_match(tmp_path):
 def test_cli_writes_an_argoverse_log(tmp_path, capsys):
     out = tmp_path / "av"
     assert cli.main(["synth", "--out", str(out), "--preset", "ring-tiny", "--sequences", "07", "--frames", "2",
-                     "--split", "train1", "--seed", "9", "--quiet"]) == 0
+                     "--split", "train1", "--seed", "9", "--no-progress"]) == 0
     assert capsys.readouterr().out.strip() == str(out / "train1" / "synth-9-07")
     assert list_logs(out, "train") == [out / "train1" / "synth-9-07"]
     log = ArgoverseLog(out / "train1" / "synth-9-07")
     assert len(log) == 2 and len(log.camera_calibs) == 7
     assert cli.main(["synth", "--out", str(tmp_path / "k"), "--preset", "ring-tiny", "--layout", "kitti",
-                     "--frames", "2", "--quiet"]) == 2
+                     "--frames", "2", "--no-progress"]) == 2
     assert "KITTI layout holds one image_2" in capsys.readouterr().err

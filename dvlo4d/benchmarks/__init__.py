@@ -1,2 +1,3 @@
 """Benchmarks for ``dvlo4d bench NAME``: one module each, with ``NAME``, ``HELP``,
-``add_arguments(parser)`` and ``run(args) -> dict`` (printed as JSON)."""
+``EXAMPLES`` (command lines for the help's epilog), ``add_arguments(parser)`` and
+``run(args) -> dict`` (printed as JSON)."""

@@ -23,19 +23,24 @@ if TYPE_CHECKING:  # the shard module imports torch: not at ``dvlo4d --help`` ti
 
 NAME = "data"
 HELP = "train-loader throughput (clips/s, frames/s) from shards and from the KITTI folder"
+EXAMPLES = (
+    "dvlo4d bench data                                   # a synthetic KITTI-size folder, 0/1/2 workers",
+    "dvlo4d bench data --kitti-root /data/kitti --sequences 00 --workers 0,4",
+    "dvlo4d bench data --config conf/experiment/kitti_paper.yaml data.grid_w=900",
+)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", default=None, help="experiment YAML (its data section is used)")
-    p.add_argument("--kitti-root", default=None, help="KITTI root; default: write a synthetic one")
-    p.add_argument("--shards", default=None, help="train shard set of --kitti-root; default: write one")
-    p.add_argument("--sequences", default="00", help="sequences to use (default 00)")
-    p.add_argument("--clip-len", type=int, default=10, help="pairs per clip when writing shards (default 10)")
-    p.add_argument("--batch-size", type=int, default=2, help="clips per batch (default 2)")
-    p.add_argument("--batches", type=int, default=3, help="batches per measurement (default 3)")
-    p.add_argument("--workers", default="0,1,2", help="loader worker counts (default 0,1,2)")
-    p.add_argument("--points", type=int, default=120_000, help="points per synthetic scan (default 120000)")
-    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="data config overrides, e.g. grid_w=900")
+    p.add_argument("--config", default=None, help="experiment YAML, its data section is used (default: the schema's defaults)")
+    p.add_argument("--kitti-root", default=None, help="KITTI odometry root (default: write a synthetic one to a temporary folder)")
+    p.add_argument("--shards", default=None, help="train shard set of --kitti-root (default: write one to a temporary folder)")
+    p.add_argument("--sequences", default="00", help="sequences to use")
+    p.add_argument("--clip-len", type=int, default=10, help="pairs per clip when writing shards")
+    p.add_argument("--batch-size", type=int, default=2, help="clips per batch")
+    p.add_argument("--batches", type=int, default=3, help="batches per measurement")
+    p.add_argument("--workers", default="0,1,2", help="loader worker counts, comma-separated")
+    p.add_argument("--points", type=int, default=120_000, help="points per synthetic scan")
+    p.add_argument("overrides", nargs="*", help="dotted key=value config overrides, e.g. data.grid_w=900")
 
 
 class KittiClipReader:
@@ -92,7 +97,7 @@ def run(args: argparse.Namespace) -> dict:
     from dvlo4d.data.shards import ClipPlan, ShardSet, WriteConfig, write_shards
     from dvlo4d.data.transforms import ClipTransform
 
-    data = load_config(args.config, [f"data.{kv}" for kv in args.set]).data
+    data = load_config(args.config, args.overrides).data
     seqs = kitti.parse_sequence_list(args.sequences)
     tmp = tempfile.TemporaryDirectory(prefix="dvlo4d-bench-")
     root = Path(args.kitti_root or Path(tmp.name) / "kitti")

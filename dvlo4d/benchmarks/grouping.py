@@ -17,16 +17,20 @@ import time
 
 NAME = "grouping"
 HELP = "window grouping vs brute-force kNN (torch.cdist + topk) on a paper-size scan (JSON)"
+EXAMPLES = (
+    "dvlo4d bench grouping --threads 1",
+    "dvlo4d bench grouping --device cuda --iters 20",
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", default="conf/experiment/kitti_paper.yaml", help="experiment YAML")
-    parser.add_argument("overrides", nargs="*", help="key=value config overrides")
-    parser.add_argument("--device", default="cpu", help="cpu or cuda")
-    parser.add_argument("--batch-size", type=int, default=1)
+    parser.add_argument("--config", default="conf/experiment/kitti_paper.yaml", help="experiment YAML (its model and data grid are used)")
+    parser.add_argument("overrides", nargs="*", help="dotted key=value config overrides, e.g. data.grid_w=900")
+    parser.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1, ...")
+    parser.add_argument("--batch-size", type=int, default=1, help="scans grouped at once")
     parser.add_argument("--iters", type=int, default=5, help="timed repetitions (median reported)")
     parser.add_argument("--chunk", type=int, default=1024, help="queries per cdist chunk")
-    parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch default)")
+    parser.add_argument("--threads", type=int, default=0, help="torch CPU threads, 0 = torch's own choice")
 
 
 def _timed(fn, iters: int, device) -> float:

@@ -30,6 +30,11 @@ from typing import Any
 
 NAME = "model"
 HELP = "DVLO4D parameters, inference/training speed and peak memory (JSON)"
+EXAMPLES = (
+    "dvlo4d bench model --config conf/experiment/tiny.yaml --threads 1",
+    "dvlo4d bench model --config conf/experiment/kitti_paper.yaml --threads 1 --batch-size 1",
+    "dvlo4d bench model --config conf/experiment/kitti_paper.yaml --device cuda --batch-size 1 8",
+)
 
 # KITTI odometry image_2 projection and velodyne->cam0 of sequences 04-10 (calib.txt)
 _P2 = [[707.0912, 0.0, 601.8873, 46.88783], [0.0, 707.0912, 183.1104, 0.1178601], [0.0, 0.0, 1.0, 0.006203223]]
@@ -44,17 +49,17 @@ _GB24 = 24 * 1024
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", default="conf/experiment/tiny.yaml", help="experiment YAML")
-    parser.add_argument("overrides", nargs="*", help="key=value config overrides (e.g. data.grid_h=16)")
-    parser.add_argument("--device", default="cpu", help="cpu or cuda")
-    parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 2],
-                        help="training batch sizes to measure (clips per batch)")
+    parser.add_argument("overrides", nargs="*", help="dotted key=value config overrides, e.g. data.grid_h=16")
+    parser.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1, ...")
+    parser.add_argument("--batch-size", dest="batch_sizes", metavar="N", type=int, nargs="+", default=[1, 2],
+                        help="training batch sizes to measure, clips per batch (one or more)")
     parser.add_argument("--sub-clip-len", type=int, default=None, help="T_s (default: data.sub_clip_len)")
     parser.add_argument("--frames", type=int, default=5, help="frames of the inference run")
     parser.add_argument("--iters", type=int, default=3, help="timed training steps per measurement (median)")
     parser.add_argument("--warmup", type=int, default=2, help="untimed training steps first")
     parser.add_argument("--checkpointing", choices=["off", "on", "both"], default="both",
                         help="activation checkpointing settings to measure")
-    parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch default)")
+    parser.add_argument("--threads", type=int, default=0, help="torch CPU threads, 0 = torch's own choice")
 
 
 def synthetic_frames(n: int, B: int, H: int, W: int, h: int, w: int, seed: int = 0, cameras: int = 1) -> list[tuple]:

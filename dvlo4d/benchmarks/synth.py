@@ -6,22 +6,36 @@ import time
 
 NAME = "synth"
 HELP = "synthetic world: frames/s of LiDAR + camera simulation (JSON)"
+EXAMPLES = (
+    "dvlo4d bench synth                        # kitti preset: HDL-64E-like LiDAR + 1241 x 376 image",
+    "dvlo4d bench synth --preset tiny --frames 50",
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--preset", choices=("tiny", "kitti", "ring-tiny", "ring"), default="kitti")
+    parser.add_argument("--preset", choices=("tiny", "kitti", "ring-tiny", "ring"), default="kitti",
+                        help="sensor sizes, as dvlo4d synth --preset")
     parser.add_argument("--frames", type=int, default=10, help="frames to simulate (after one warm-up frame)")
-    parser.add_argument("--sequence", default="00", help="sequence id (picks the style)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--sequences", default="00", help="one sequence id (picks the style)")
+    parser.add_argument("--seed", type=int, default=0, help="world seed")
 
 
 def run(args: argparse.Namespace) -> dict:
     """Build one sequence's world, then time ``args.frames`` frames (in memory, no disk): wall
     clock and this process's CPU time (the latter is robust to other jobs on a shared machine)."""
+    from dvlo4d.data.kitti import parse_sequence_list
     from dvlo4d.data.synth import SynthSequence
+    from dvlo4d.errors import ConfigError
 
+    try:
+        ids = parse_sequence_list(args.sequences)
+    except ValueError as exc:
+        raise ConfigError(f"--sequences: {exc}") from None
+    if len(ids) != 1:
+        raise ConfigError(f"bench synth times one sequence, --sequences {args.sequences} names {len(ids)}")
+    sequence = ids[0]
     t0 = time.perf_counter()
-    seq = SynthSequence(args.preset, args.sequence, args.frames + 1, args.seed)
+    seq = SynthSequence(args.preset, sequence, args.frames + 1, args.seed)
     build = time.perf_counter() - t0
     seq.frame(0)
     points = 0
@@ -32,7 +46,7 @@ def run(args: argparse.Namespace) -> dict:
     return {
         "benchmark": NAME,
         "preset": args.preset,
-        "sequence": args.sequence,
+        "sequence": sequence,
         "style": seq.style.name,
         "frames": args.frames,
         "world_build_s": round(build, 3),

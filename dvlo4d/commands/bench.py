@@ -7,6 +7,7 @@ import json
 import pkgutil
 
 from dvlo4d import benchmarks
+from dvlo4d.cli_help import command_parser
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -16,10 +17,15 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("bench", help="benchmarks (JSON out)", description=__doc__)
+    mods = [importlib.import_module(f"{benchmarks.__name__}.{info.name}")
+            for info in sorted(pkgutil.iter_modules(benchmarks.__path__), key=lambda m: m.name)]
+    p = command_parser(sub, "bench", help="benchmarks (JSON out)", description=__doc__,
+                       examples=[f"dvlo4d bench {mod.NAME} --help" for mod in mods] + [
+                           "dvlo4d bench model --config conf/experiment/tiny.yaml --threads 1"])
     names = p.add_subparsers(dest="benchmark", metavar="NAME", required=True)
-    for info in sorted(pkgutil.iter_modules(benchmarks.__path__), key=lambda m: m.name):
-        mod = importlib.import_module(f"{benchmarks.__name__}.{info.name}")
-        bp = names.add_parser(mod.NAME, help=mod.HELP, description=mod.HELP)
+    for mod in mods:
+        # a benchmark module gives NAME, HELP, EXAMPLES (command lines), add_arguments and run
+        bp = command_parser(names, mod.NAME, help=mod.HELP, description=mod.__doc__ or mod.HELP,
+                            examples=getattr(mod, "EXAMPLES", ()))
         mod.add_arguments(bp)
         bp.set_defaults(func=_run, bench_run=mod.run)

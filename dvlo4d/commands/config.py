@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import argparse
+
+from dvlo4d.cli_help import command_parser
 from pathlib import Path
 
 
@@ -25,9 +27,14 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("config", help="print a resolved config or the config reference", description=__doc__)
+    p = command_parser(sub, "config", help="print a resolved config or the config reference",
+                       description=__doc__, examples=(
+                           "dvlo4d config --config conf/experiment/tiny.yaml trainer.max_epochs=2",
+                           "dvlo4d config --reference",
+                           "dvlo4d config --update-readme README.md",
+                       ))
     p.add_argument("--config", help="experiment YAML (default: the schema's defaults)")
     p.add_argument("--reference", action="store_true", help="print every key, default and meaning as Markdown")
-    p.add_argument("--update-readme", metavar="README", help="write the reference between the README's markers")
+    p.add_argument("--update-readme", metavar="README", help="write the reference between the markers of this README file (default: none, print only)")
     p.add_argument("overrides", nargs="*", help="dotted key=value overrides")
     p.set_defaults(func=_run)

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import argparse
 
+from dvlo4d.cli_help import command_parser
+
 
 def _run(args: argparse.Namespace) -> int:
     from dvlo4d.demo import run_demo
@@ -13,10 +15,14 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("demo", help="run the whole pipeline on the synthetic world (CPU, minutes)",
-                       description=__doc__)
-    p.add_argument("--out", default="demo_out", help="output folder (reused on re-runs; default demo_out)")
-    p.add_argument("--minutes", type=float, default=10.0, help="end-to-end time budget (default 10)")
+    p = command_parser(sub, "demo", help="run the whole pipeline on the synthetic world (CPU, minutes)",
+                       description=__doc__, examples=(
+                           "dvlo4d demo                                  # 10 minutes into demo_out/",
+                           "dvlo4d demo --out demo_60 --minutes 60",
+                           "dvlo4d demo --retrain data.batch_size=4      # train again with an override",
+                       ))
+    p.add_argument("--out", default="demo_out", help="output folder (reused on re-runs)")
+    p.add_argument("--minutes", type=float, default=10.0, help="end-to-end time budget in minutes")
     p.add_argument("--seed", type=int, default=0, help="seed of the world and of training")
     p.add_argument("--retrain", action="store_true", help="train again even if a finished run exists")
     p.add_argument("--strict", action="store_true", help="exit 1 if t_rel misses the 1/5-of-mean-velocity target")

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import argparse
 
+from dvlo4d.cli_help import command_parser
+
 
 def _run(args: argparse.Namespace) -> int:
     import torch
@@ -30,20 +32,25 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("evaluate", help="evaluate a checkpoint on whole sequences", description=__doc__)
+    p = command_parser(sub, "evaluate", help="evaluate a checkpoint on whole sequences", description=__doc__, examples=(
+        "dvlo4d evaluate --ckpt runs/tiny/checkpoints/last.ckpt --shards shards/synth_tiny_val --out eval_tiny",
+        "dvlo4d evaluate --ckpt runs/kitti_paper/checkpoints/last.ckpt --kitti-root /data/kitti --sequences 07-10 --out eval",
+        "dvlo4d evaluate --ckpt runs/kitti_paper/checkpoints/last.ckpt --shards shards/kitti_val --out eval_5hz --setting 5hz",
+        "dvlo4d evaluate --ckpt runs/kitti_paper/checkpoints/last.ckpt --shards shards/kitti_val --out eval_noise --setting noise --noise-sigma 0.02",
+    ))
     p.add_argument("--ckpt", required=True, help="checkpoint (.ckpt) written by dvlo4d fit")
     src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--kitti-root", help="KITTI odometry root (sequences/, poses/)")
-    src.add_argument("--shards", help="a sequences shard set (dvlo4d shards --kind sequences)")
+    src.add_argument("--kitti-root", help="KITTI odometry root with sequences/ and poses/ (give this or --shards)")
+    src.add_argument("--shards", help="a sequences shard set written by dvlo4d shards --kind sequences (give this or --kitti-root)")
     p.add_argument("--sequences", default=None,
                    help="e.g. 07-10 or 09,10 (default: every sequence of --shards; 07-10 of --kitti-root)")
     p.add_argument("--protocol", choices=["kitti", "argoverse"], default=None,
                    help="table layout: KITTI t_rel/r_rel or Argoverse ATE/RPE (default: from the shards' dataset)")
-    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--out", required=True, help="output folder (poses/, metrics.json, metrics.csv, table.md, plots/)")
     p.add_argument("--setting", default="10hz", choices=["10hz", "5hz", "noise"], help="robustness setting (Table V)")
-    p.add_argument("--noise-sigma", type=float, default=None, help="LiDAR noise sigma [m] for --setting noise (default 0.02)")
+    p.add_argument("--noise-sigma", type=float, default=None, help="LiDAR noise sigma in metres for --setting noise (default: 0.02)")
     p.add_argument("--baseline", action="store_true", help="add zero-motion and mean-velocity reference rows")
-    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, ...")
-    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default; 1 is fastest for tiny models)")
+    p.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1, ...")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads, 0 = torch's own choice; 1 is fastest for tiny models")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import argparse
 
+from dvlo4d.cli_help import command_parser
+
 
 def _run(args: argparse.Namespace) -> int:
     from pathlib import Path
@@ -49,11 +51,15 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("metrics", help="score KITTI-format pose files (t_rel, r_rel, ATE, RPE)", description=__doc__)
+    p = command_parser(sub, "metrics", help="score KITTI-format pose files (t_rel, r_rel, ATE, RPE)",
+                       description=__doc__, examples=(
+                           "dvlo4d metrics --gt /data/kitti/poses --est eval/poses --sequences 07-10",
+                           "dvlo4d metrics --gt /data/kitti/poses --est other_method/ --sequences 09,10 --out scored --baselines",
+                       ))
     p.add_argument("--gt", required=True, help="folder of ground-truth <seq>.txt pose files")
     p.add_argument("--est", required=True, help="folder of estimated <seq>.txt pose files")
     p.add_argument("--sequences", default="", help='e.g. "09,10" or "07-10" (default: every <seq>.txt in --est with a GT file)')
-    p.add_argument("--out", default="", help="write metrics.json, metrics.csv, table.md, poses and plots to this folder")
-    p.add_argument("--method", default="estimate", help="row name of the estimate in the table (default: estimate)")
+    p.add_argument("--out", default="", help="output folder for metrics.json, metrics.csv, table.md, poses and plots (default: print the table only)")
+    p.add_argument("--method", default="estimate", help="row name of the estimate in the table")
     p.add_argument("--baselines", action="store_true", help="add zero-motion and mean-velocity (per-sequence GT mean) rows")
     p.set_defaults(func=_run)

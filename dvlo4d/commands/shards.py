@@ -12,6 +12,8 @@ Re-running the same command resumes after the last complete shard.
 from __future__ import annotations
 
 import argparse
+
+from dvlo4d.cli_help import command_parser
 import json
 
 
@@ -53,19 +55,24 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("shards", help="write webdataset clip shards from KITTI or Argoverse", description=__doc__,
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--kitti-root", help="KITTI odometry root (with sequences/ and poses/)")
-    p.add_argument("--argoverse-root", help="Argoverse-1 tracking root (with train1..4/, val/, test/)")
-    p.add_argument("--split", choices=("train", "val", "test"), help="Argoverse split")
+    p = command_parser(sub, "shards", help="write webdataset clip shards from KITTI or Argoverse",
+                       description=__doc__, examples=(
+                           "dvlo4d shards --kitti-root /data/kitti --sequences 00-06 --out shards/kitti_train",
+                           "dvlo4d shards --kitti-root /data/kitti --sequences 07-10 --out shards/kitti_val --kind sequences",
+                           "dvlo4d shards --kitti-root data/synth --sequences 00-03 --out shards/synth_tiny_train --clip-len 8",
+                           "dvlo4d shards --argoverse-root /data/argoverse --split val --kind sequences --out shards/argoverse_val",
+                       ))
+    p.add_argument("--kitti-root", help="KITTI odometry root with sequences/ and poses/ (default: none; give this or --argoverse-root)")
+    p.add_argument("--argoverse-root", help="Argoverse-1 tracking root with train1..4/, val/, test/ (default: none; give this or --kitti-root)")
+    p.add_argument("--split", choices=("train", "val", "test"), help="Argoverse split (default: none; required with --argoverse-root)")
     p.add_argument("--cameras", help="Argoverse cameras to keep, comma-separated (default: the 7 ring cameras)")
-    p.add_argument("--sequences", help='KITTI ids ("00-06", "07,09"); Argoverse log indices or ids (default all)')
+    p.add_argument("--sequences", help='KITTI ids ("00-06", "07,09"; required with --kitti-root); Argoverse log indices or ids (default: all logs)')
     p.add_argument("--out", required=True, help="output folder shards/NAME (shards NAME-000000.tar, ...)")
-    p.add_argument("--clip-len", type=int, default=60, help="frame pairs per clip (default 60)")
-    p.add_argument("--stride", type=int, default=None, help="frames between clip starts (default: clip-len)")
-    p.add_argument("--shard-size", default="1GB", help="target shard size (default 1GB; a clip is never split)")
+    p.add_argument("--clip-len", type=int, default=60, help="frame pairs per clip")
+    p.add_argument("--stride", type=int, default=None, help="frames between clip starts (default: --clip-len, clips do not overlap)")
+    p.add_argument("--shard-size", default="1GB", help="target shard size, a clip is never split")
     p.add_argument("--kind", choices=("clips", "sequences"), default="clips",
-                   help="clips for training, sequences for validation/test (default clips)")
+                   help="clips for training, sequences for validation/test")
     p.add_argument("--overwrite", action="store_true", help="replace an existing or different shard set")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)

@@ -1,9 +1,12 @@
 """``dvlo4d synth``: write synthetic sequences in the KITTI odometry layout, or (multi-camera
-presets ``ring-tiny``, ``ring``) as Argoverse-1 tracking logs ``OUT/SPLIT/synth-SEED-ID/`` (needs
-the ``synth`` extra: ``pip install dvlo4d[synth]``)."""
+presets ``ring-tiny``, ``ring``) as Argoverse-1 tracking logs ``OUT/SPLIT/synth-SEED-ID/``.
+
+Needs the ``synth`` extra (the Embree ray caster): ``pip install dvlo4d[synth]``."""
 from __future__ import annotations
 
 import argparse
+
+from dvlo4d.cli_help import command_parser
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -15,7 +18,7 @@ def _run(args: argparse.Namespace) -> int:
     if layout is None:  # the preset's own layout
         layout = "argoverse" if get_preset(args.preset).multi_camera else "kitti"
     folders = generate_dataset(args.out, args.preset, parse_sequence_list(args.sequences), args.frames, args.seed,
-                               dynamic_objects=dynamic, style=args.style, progress=not args.quiet, layout=layout,
+                               dynamic_objects=dynamic, style=args.style, progress=not args.no_progress, layout=layout,
                                split=args.split)
     for folder in folders:
         print(folder)
@@ -23,8 +26,12 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("synth", help="write a synthetic KITTI-layout (or Argoverse-layout) dataset",
-                       description=__doc__)
+    p = command_parser(sub, "synth", help="write a synthetic KITTI-layout (or Argoverse-layout) dataset",
+                       description=__doc__, examples=(
+                           "dvlo4d synth --out data/synth --preset tiny --sequences 00-03 --frames 300 --seed 0",
+                           "dvlo4d synth --out data/kitti_like --preset kitti --sequences 00 --frames 500",
+                           "dvlo4d synth --out data/ring --preset ring-tiny --sequences 00-01 --frames 100 --split val",
+                       ))
     p.add_argument("--out", required=True, help="output root (KITTI: gets sequences/ and poses/; Argoverse: SPLIT/)")
     p.add_argument("--preset", choices=("tiny", "kitti", "ring-tiny", "ring"), default="tiny",
                    help="sensor sizes: tiny (32 beams x 512, 192 x 64 px) or kitti (HDL-64E, 1241 x 376); "
@@ -38,8 +45,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--frames", type=int, default=None, help="frames per sequence (default: the preset's)")
     p.add_argument("--seed", type=int, default=0, help="world seed; each sequence id gets its own sub-seed")
     p.add_argument("--dynamic", choices=("style", "on", "off"), default="style",
-                   help="moving vehicles: the sequence style's default, always, or never")
+                   help="moving vehicles: the sequence style's default, always (on), or never (off)")
     p.add_argument("--style", choices=("urban", "suburban", "boulevard"), default=None,
                    help="world character of every sequence (default: by id, 00 urban, 01 suburban, 02 boulevard, ...)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)
