@@ -1,0 +1,51 @@
+"""The project carries every file its tests and commands need: nothing in it may read a folder
+beside the repository (the development workspace's ``shared/`` does not exist on a user's clone;
+issue 17, item 1)."""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+SCANNED_DIRS = ("dvlo4d", "tests", "scripts", "conf", ".ci", "docs")
+SCANNED_FILES = ("pyproject.toml", "README.md")
+# Built from parts so that this file does not match itself. Caught: the folder beside the repo,
+# its absolute path, a path built with the folder's name as a string, and its sub-folders.
+WORKSPACE = "sha" + "red"
+FORBIDDEN = re.compile(r"\.\./" + WORKSPACE + r"\b|/work/" + WORKSPACE + r"\b|[\"']" + WORKSPACE + r"[\"']"
+                       r"|\b" + WORKSPACE + r"/(fixtures|paper|reference)\b")
+TEXT_SUFFIXES = {".py", ".sh", ".md", ".txt", ".yaml", ".yml", ".toml", ".cfg", ".ini", ".json", ".sbatch", ""}
+
+
+def _project_files() -> list[Path]:
+    files = [REPO / f for f in SCANNED_FILES] + sorted(REPO.glob("*.sh"))
+    for d in SCANNED_DIRS:
+        files += [p for p in sorted((REPO / d).rglob("*"))
+                  if p.is_file() and "__pycache__" not in p.parts and p.suffix in TEXT_SUFFIXES]
+    return [p for p in files if p.is_file()]
+
+
+def test_nothing_in_the_project_names_the_workspace_folder():
+    files = _project_files()
+    assert len(files) > 50 and REPO / "test.sh" in files and REPO / ".ci" / "run" in files
+    hits = []
+    for path in files:
+        for n, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
+            if FORBIDDEN.search(line):
+                hits.append(f"{path.relative_to(REPO)}:{n}: {line.strip()}")
+    assert not hits, "files that read outside the repository:\n" + "\n".join(hits)
+
+
+def test_the_pattern_catches_the_ways_of_naming_it():
+    for bad in ("../" + WORKSPACE + "/fixtures/kitti_odom_metric", "/work/" + WORKSPACE + "/paper/x.tex",
+                'REPO.parent / "' + WORKSPACE + '" / "fixtures"', WORKSPACE + "/fixtures/kitti"):
+        assert FORBIDDEN.search(bad), bad
+    for fine in ("shared MLPs", "weights are shared by both frames", "tests/fixtures/kitti_odom_metric"):
+        assert not FORBIDDEN.search(fine), fine
+
+
+def test_the_kitti_metric_fixture_is_in_the_repo(kitti_fixture):
+    assert kitti_fixture.is_relative_to(REPO)
+    for rel in ("poses/09.txt", "poses/10.txt", "estimates/example_1/09.txt", "estimates/example_1/10.txt",
+                "SOURCE.txt"):
+        assert (kitti_fixture / rel).is_file(), rel
