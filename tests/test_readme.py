@@ -33,6 +33,7 @@ def _env() -> dict[str, str]:
             "PYTHONPATH": str(REPO)}
 
 
+@pytest.mark.timeout(900)  # ~30 s of CPU in 10 processes; on a crowded shared machine far longer
 def test_marked_readme_blocks_run(tmp_path):
     pytest.importorskip("embreex")
     marked = [b for b in _blocks() if b.marked]
