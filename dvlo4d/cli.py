@@ -12,6 +12,7 @@ import pkgutil
 import sys
 
 from dvlo4d import __version__, commands
+from dvlo4d.cli_help import HelpFormatter, examples_epilog
 from dvlo4d.errors import DVLO4DError
 
 
@@ -19,6 +20,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="dvlo4d",
         description="DVLO4D deep visual-LiDAR odometry: data, training, evaluation, benchmarks.",
+        formatter_class=HelpFormatter,
+        epilog=examples_epilog(
+            "dvlo4d synth --out data/synth --preset tiny --sequences 00-03,08-09 --frames 300",
+            "dvlo4d shards --kitti-root data/synth --sequences 00-03 --out shards/synth_tiny_train --clip-len 8",
+            "dvlo4d fit --config conf/experiment/tiny.yaml",
+            "dvlo4d evaluate --ckpt runs/tiny/checkpoints/last.ckpt --shards shards/synth_tiny_val --out eval_tiny",
+            "dvlo4d COMMAND --help                # every command's options, defaults and examples",
+        ),
     )
     parser.add_argument("--version", action="version", version=f"dvlo4d {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")

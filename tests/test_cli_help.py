@@ -69,7 +69,7 @@ def test_every_command_is_walked():
     assert {("bench", n) for n in ("data", "grouping", "model", "synth")} <= {p for p, _ in COMMANDS}
 
 
-@pytest.mark.parametrize("path", [p for p, _ in COMMANDS], ids=IDS)
+@pytest.mark.parametrize("path", [()] + [p for p, _ in COMMANDS], ids=["dvlo4d"] + IDS)
 def test_help_is_plain_text_and_ends_with_examples_that_parse(path, capsys):
     text = _help_text(path, capsys)
     assert "`" not in text, f"dvlo4d {' '.join(path)} --help has reST backticks"
@@ -82,7 +82,7 @@ def test_help_is_plain_text_and_ends_with_examples_that_parse(path, capsys):
     parser = cli.build_parser()
     for line in lines:  # each example is a valid command line of this CLI
         argv = shlex.split(line, comments=True)[1:]
-        if "--help" in argv:
+        if "--help" in argv or "COMMAND" in argv:
             continue
         try:
             parser.parse_args(argv)
