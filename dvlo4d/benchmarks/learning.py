@@ -33,24 +33,31 @@ import numpy as np
 NAME = "learning"
 HELP = "learning curve of the demo recipe: held-out t_rel ratio and probes vs training minutes and steps"
 
+EXAMPLES = (
+    "dvlo4d bench learning --minutes 10 --out bench_learning              # decisions: the validation world",
+    "dvlo4d bench learning --heldout demo --out bench_demo                # the reported figure: held-out 20/21",
+    "dvlo4d bench learning --out bench_ddp trainer.devices=2 trainer.strategy=ddp trainer.cpu_threads=1",
+    "dvlo4d bench learning --compare bench_learning/curve.json bench_demo/curve.json --out cmp",
+)
+
 VALIDATION_SEQUENCES = ["32", "33"]  # boulevard and urban, the styles of the held-out 20 and 21
 VALIDATION_SEED_OFFSET = 2000  # the demo's held-out world uses +1000, its training world +0
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--minutes", type=float, default=10.0, help="training time budget in minutes (default 10)")
-    p.add_argument("--points", type=int, default=5, help="scored points after the start (default 5)")
-    p.add_argument("--config", default=None, help="experiment YAML (default conf/experiment/demo.yaml)")
-    p.add_argument("--out", default="bench_learning", help="output folder (default bench_learning)")
-    p.add_argument("--world", default="demo_world", help="folder of the synthetic worlds, reused (default demo_world)")
+    p.add_argument("--minutes", type=float, default=10.0, help="training time budget in minutes")
+    p.add_argument("--points", type=int, default=5, help="scored points after the start")
+    p.add_argument("--config", default=None, help="experiment YAML (default: conf/experiment/demo.yaml)")
+    p.add_argument("--out", default="bench_learning", help="output folder")
+    p.add_argument("--world", default="demo_world", help="folder of the synthetic worlds, reused across runs")
     p.add_argument("--heldout", choices=("validation", "demo"), default="validation",
-                   help="scored sequences: the validation world (decisions) or the demo's held-out ones (default validation)")
-    p.add_argument("--seed", type=int, default=0, help="training seed run.seed (the worlds keep seed 0; default 0)")
+                   help="scored sequences: the validation world (decisions) or the demo's held-out ones")
+    p.add_argument("--seed", type=int, default=0, help="training seed run.seed (the worlds keep seed 0)")
     p.add_argument("--label", default=None, help="name of the curve in plots (default: the --out folder's name)")
     p.add_argument("--compare", nargs="+", default=None, metavar="JSON",
-                   help="plot saved curve.json files together into <out>/compare.png; no training")
+                   help="plot saved curve.json files together into <out>/compare.png; no training (default: train)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    p.add_argument("overrides", nargs="*", help="config overrides, e.g. data.batch_size=4")
+    p.add_argument("overrides", nargs="*", help="dotted key=value config overrides, e.g. data.batch_size=4")
 
 
 # ----------------------------------------------------------------------------- held-out scoring
