@@ -28,6 +28,7 @@ import numpy as np
 
 from dvlo4d.data import kitti
 from dvlo4d.data.shards import MANIFEST, WriteConfig, write_shards
+from dvlo4d.errors import ConfigError
 
 REPO_CONF = Path(__file__).resolve().parent.parent / "conf" / "experiment" / "demo.yaml"
 DONE_MARKER = "training_done.json"
@@ -203,6 +204,10 @@ def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0,
     plan = plan or DemoPlan(Path(out), minutes=minutes, seed=seed)
     plan.out.mkdir(parents=True, exist_ok=True)
     cfg = demo_config(plan, progress, overrides)
+    if str(cfg.trainer.devices) not in ("1", "auto") or str(cfg.trainer.strategy).startswith("ddp"):
+        # a DDP child re-runs this command from the top (world, run folder, evaluation): not for the demo
+        raise ConfigError("the demo trains in one process; train on several ranks with dvlo4d fit or "
+                          "dvlo4d bench learning (trainer.devices=2 trainer.strategy=ddp)")
     root = run_dir(cfg)
     marker = root / DONE_MARKER
     training = retrain or not marker.is_file()

@@ -72,3 +72,14 @@ def test_the_anneal_scales_with_the_budget():
     from dvlo4d.demo import decay_interval
 
     assert [decay_interval(m) for m in (5, 10, 20, 30, 60, 120)] == [1, 1, 1, 2, 3, 6]
+
+
+def test_demo_refuses_ddp_overrides_before_doing_anything(tmp_path):
+    """A DDP child re-runs the command from the top (world, run folder, evaluation): the demo
+    trains in one process and says where to train on several ranks."""
+    from dvlo4d.errors import ConfigError
+
+    plan = DemoPlan(tmp_path / "demo", minutes=30)
+    with pytest.raises(ConfigError, match="bench learning"):
+        run_demo(plan=plan, overrides=["trainer.devices=2", "trainer.strategy=ddp"], progress=False)
+    assert not (plan.out / "kitti").exists()

@@ -90,7 +90,8 @@ def _dvlo4d_lines() -> list[str]:
     lines = []
     for block in _blocks():
         if block.lang in ("bash", "sh"):
-            lines += [ln.strip() for ln in block.code.splitlines() if ln.strip().startswith("dvlo4d ")]
+            joined = block.code.replace("\\\n", " ")  # a command continued over lines is one command
+            lines += [ln.strip() for ln in joined.splitlines() if ln.strip().startswith("dvlo4d ")]
     return lines
 
 

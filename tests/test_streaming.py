@@ -233,7 +233,7 @@ def test_dropped_connection_is_retried_then_the_shard_rest_is_skipped_and_counte
     assert len(tries) == 3 and tries[1][1] == tries[0][2] and tries[2][1] == tries[1][2]  # resumed, not restarted
     server.cut[shard] = (None, 40_000)  # every response is cut: given up after 2 retries
     before = len(server.log)
-    skipped = run_epoch(module(world, train_shards=url), 2)
+    skipped = run_epoch(module(world, train_shards=url, max_corrupt_fraction=1.0), 2)  # skip-and-count only
     server.cut.clear()
     requests = [r for r in server.log[before:] if r[0] == f"train/{shard}"]
     assert len(requests) == 3  # the first try and 2 retries, then no more requests for that shard
@@ -250,7 +250,8 @@ def test_a_stalled_connection_times_out_and_the_shard_rest_is_skipped(world):
     server.cut[entry.shard] = (None, 40_000, 60.0)  # sends 40 kB, then nothing for 60 s
     try:
         t0 = time.monotonic()
-        batches = run_epoch(module(world, train_shards=server.url("train/"), remote_timeout_s=0.3, remote_retries=1), 0)
+        batches = run_epoch(module(world, train_shards=server.url("train/"), remote_timeout_s=0.3, remote_retries=1,
+                                  max_corrupt_fraction=1.0), 0)  # skip-and-count only
         took = time.monotonic() - t0
     finally:
         server.cut.clear()
@@ -314,9 +315,9 @@ def test_bench_data_streams_a_url_beside_local_random_access(world, capsys):
 
     from dvlo4d.cli import main
 
-    sets = ["grid_h=16", "grid_w=128", "image_h=32", "image_w=96"]
+    sets = ["data.grid_h=16", "data.grid_w=128", "data.image_h=32", "data.image_w=96"]
     assert main(["bench", "data", "--shards", world["server"].url("train/"), "--sequences", "00", "--batch-size", "2",
-                 "--batches", "2", "--workers", "0", "--set", *sets]) == 0
+                 "--batches", "2", "--workers", "0", *sets]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["clips"] == 4 and out["download_mb_per_s"] > 0
     (stream,), (local,) = out["streaming"], out["local_random_access"]

@@ -41,11 +41,11 @@ class DataConfig:
     aug_prob: float = 0.5  # probability that a frame (aug_per=frame) or a clip (aug_per=clip) is augmented
     # frame: an own A_t per frame, targets A_{t-1} T inv(A_t) (EfficientLO-Net's per-pair draw, generalised);
     # clip: one A per clip, targets A T inv(A): the motion history stays as smooth as at test time
-    aug_per: str = "frame"
+    aug_per: str = "frame"  # "frame" (per-frame draws, the references) or "clip" (one draw per clip, ours)
     reverse_prob: float = 0.0  # probability that a training clip is played backwards, poses inverted (ours; 0 = the paper)
     # decoded, projected training clips kept in memory up to this many MB (0: off); needs augment=false,
     # lidar_noise_sigma=0 and num_workers=0 (the cache lives in the training process; data/clip_cache.py)
-    cache_mb: float = 0.0
+    cache_mb: float = 0.0  # MB of decoded, projected training clips kept in memory (0: off; needs augment=false, num_workers=0)
     # corrupt shard members are skipped and counted; at most one warning per this many seconds
     corrupt_warn_interval_s: float = 30.0  # at most one corrupt-sample warning per this many seconds
     max_corrupt_fraction: float = 0.01  # stop with an error naming the shards once more than this fraction of the training clips (distinct, per rank) is corrupt

@@ -187,11 +187,12 @@ class StreamingTrainDataset(TrainClipDataset):
         self.read_clip.reset([], set())
         self.read_clip.shards.reader.close()
 
-    def _take(self, i: int) -> dict | None:
-        return self._ahead.pop(i) if i in self._ahead else self._sample(i)
+    def _take(self, i: int, bad: list[str]) -> dict | None:
+        return self._ahead.pop(i) if i in self._ahead else self._sample(i, bad)
 
     def _stream_batch(self, idx: list[int], later: Callable[[], Iterator[int]]) -> dict:
-        samples = [self._take(i) for i in idx]
+        bad: list[str] = []  # keys of the clips that failed (the datamodule counts distinct ones)
+        samples = [self._take(i, bad) for i in idx]
         good = [s for s in samples if s is not None]
         skipped = len(samples) - len(good)
         if not good and self._last_good is not None:
@@ -199,7 +200,7 @@ class StreamingTrainDataset(TrainClipDataset):
         if not good:  # the worker's first batch is all corrupt: borrow its next good clip
             for i in later():
                 if i not in self._ahead:
-                    self._ahead[i] = self._sample(i)
+                    self._ahead[i] = self._sample(i, bad)
                 if self._ahead[i] is not None:
                     good = [self._ahead[i]]
                     break
@@ -207,7 +208,7 @@ class StreamingTrainDataset(TrainClipDataset):
             raise DataFormatError(self.clips[idx[0]].key, "every clip of this worker's epoch is corrupt")
         self._last_good = good[-1]
         filled = [s if s is not None else good[k % len(good)] for k, s in enumerate(samples)]
-        return collate(filled, self.sub_clip_len, skipped)
+        return {**collate(filled, self.sub_clip_len, skipped), "corrupt_keys": bad}
 
 
 def streaming_dataset(shards: RemoteShardSet, clips: Sequence[ClipEntry], transform: ClipTransform, cfg: Any,
