@@ -393,6 +393,11 @@ def test_torchrun_style_nodes_use_torchelastic_environment(torchrun_nodes, multi
 
 
 def _environment_of(monkeypatch, tmp_path, env: dict[str, str]) -> object:
+    from lightning.pytorch.utilities.rank_zero import rank_zero_only
+
+    # building a Trainer as global rank 1 sets Lightning's process-wide rank_zero_only.rank, which
+    # would silence every later logger of this pytest process: restore it after the test
+    monkeypatch.setattr(rank_zero_only, "rank", getattr(rank_zero_only, "rank", 0))
     for key in list(os.environ):
         if key not in _clean_env():
             monkeypatch.delenv(key)
