@@ -8,7 +8,7 @@
    zero-motion and mean-velocity baselines (the mean velocity of the TRAINING sequences) and
    KISS-ICP (a classical LiDAR odometry, the extra ``dvlo4d[baselines]``; skipped without it);
    they are also scored at points during training (TensorBoard ``val/...``, one console line each);
-5. the pair probes of :mod:`dvlo4d.probe` on held-out pairs (identical and reversed pairs: does
+5. the pair probes of :mod:`dvlo4d.evaluation.probe` on held-out pairs (identical and reversed pairs: does
    the network measure motion or guess it from one frame?);
 6. a summary: the table, where the plots, TensorBoard logs and checkpoints are, what next.
 
@@ -107,17 +107,17 @@ def make_shards(plan: DemoPlan, clip_len: int) -> None:
 def training_mean_translation(plan: DemoPlan) -> np.ndarray:
     """Mean camera-0 relative translation of the training sequences: the step of the fair
     mean-velocity baseline (it never sees the held-out sequences)."""
-    from dvlo4d.report import mean_relative_translation
+    from dvlo4d.evaluation.report import mean_relative_translation
 
     return np.mean([mean_relative_translation(kitti.open_sequence(plan.kitti_root, s).poses)
                     for s in plan.train_sequences], axis=0)
 
 
 def run_probes(plan: DemoPlan, ckpt: Path):
-    """:func:`dvlo4d.probe.probe_pairs` on three stretches of every held-out sequence."""
+    """:func:`dvlo4d.evaluation.probe.probe_pairs` on three stretches of every held-out sequence."""
     from dvlo4d.data.shards import ShardSet
-    from dvlo4d.evaluate import eval_transform, load_module, shard_source
-    from dvlo4d.probe import probe_pairs
+    from dvlo4d.evaluation.evaluate import eval_transform, load_module, shard_source
+    from dvlo4d.evaluation.probe import probe_pairs
 
     module = load_module(ckpt)
     shards = ShardSet(plan.heldout_shards)
@@ -171,9 +171,9 @@ def train_within(cfg, plan: DemoPlan, train_s: float, budget, progress: bool):
     (a :class:`dvlo4d.demo_budget.BudgetPlan`) assumed, so that the final evaluation still fits."""
     from omegaconf import OmegaConf
 
-    from dvlo4d.dashboard import BudgetProgressBar, BudgetStop, HeldoutEvaluation, TrainingTally
+    from dvlo4d.training.dashboard import BudgetProgressBar, BudgetStop, HeldoutEvaluation, TrainingTally
     from dvlo4d.demo_budget import heldout_points_s
-    from dvlo4d.train import fit
+    from dvlo4d.training.train import fit
 
     tally = TrainingTally()
     heldout = HeldoutEvaluation(plan.heldout_shards, plan.heldout_sequences, heldout_points_s(train_s, plan.minutes),
@@ -194,11 +194,11 @@ def train_within(cfg, plan: DemoPlan, train_s: float, budget, progress: bool):
 def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0, retrain: bool = False,
              overrides: list[str] | None = None, plan: DemoPlan | None = None, progress: bool = True) -> dict:
     """Run the demo; returns (and writes to ``out/demo_summary.json``) the headline figures."""
-    from dvlo4d.baselines import kiss_icp_available
+    from dvlo4d.evaluation.baselines import kiss_icp_available
     from dvlo4d.demo_budget import check_left, margin_s, plan_budget
-    from dvlo4d.evaluate import evaluate
-    from dvlo4d.report import format_table
-    from dvlo4d.train import run_dir
+    from dvlo4d.evaluation.evaluate import evaluate
+    from dvlo4d.evaluation.report import format_table
+    from dvlo4d.training.train import run_dir
 
     start = time.monotonic()
     plan = plan or DemoPlan(Path(out), minutes=minutes, seed=seed)
@@ -253,7 +253,7 @@ def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0,
           f"{probe.reversed_forward:+.2f} m (truth {-probe.true_forward:+.2f}); a frame paired with itself "
           f"|t| = {probe.identical_translation:.2f} m (truth 0)"
           + ("" if probe.registers else ": the network guesses motion from single frames rather than "
-             "measuring it (see dvlo4d/probe.py)"))
+             "measuring it (see dvlo4d/evaluation/probe.py)"))
     print(f"yaw of the same pairs: spread {probe.yaw_std:.2f} deg/frame (truth {probe.true_yaw_std:.2f}), "
           f"correlation with the truth {probe.yaw_corr:.2f}, reversed {probe.reversed_yaw_corr:.2f}; "
           f"a frame paired with itself turns {probe.identical_yaw:.2f} deg (truth 0)"
@@ -285,7 +285,7 @@ def log_final_point(root: Path, main, plan: DemoPlan) -> None:
     """The final table's DVLO4D row as the last held-out point in TensorBoard (same tags)."""
     from lightning.pytorch.loggers import TensorBoardLogger
 
-    from dvlo4d.dashboard import HeldoutScores, log_heldout
+    from dvlo4d.training.dashboard import HeldoutScores, log_heldout
     from dvlo4d.data.kitti import read_poses
 
     step = json.loads((root / DONE_MARKER).read_text()).get("global_step", 0)

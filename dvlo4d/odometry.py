@@ -20,7 +20,7 @@ import torch
 from dvlo4d.data.kitti import KittiCalib
 from dvlo4d.data.shards import RawClip
 from dvlo4d.data.transforms import ClipTransform
-from dvlo4d.lit import DVLO4DModule, predicted_pose
+from dvlo4d.training.lit import DVLO4DModule, predicted_pose
 
 Calib = KittiCalib | np.ndarray  # KittiCalib, or (3, 4) / (N_c, 3, 4) LiDAR -> image projections
 
@@ -38,7 +38,7 @@ class Odometry:
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str | torch.device = "cpu",
                         calib: Calib | None = None) -> "Odometry":
-        from dvlo4d.evaluate import load_module
+        from dvlo4d.evaluation.evaluate import load_module
 
         return cls(load_module(path, device), calib)
 

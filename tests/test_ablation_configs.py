@@ -11,7 +11,7 @@ from omegaconf import OmegaConf
 
 from dvlo4d.config import _yaml_chain, load_config, to_dict
 from dvlo4d.data.datamodule import ClipDataModule
-from dvlo4d.lit import DVLO4DModule
+from dvlo4d.training.lit import DVLO4DModule
 
 from .conftest import REPO, first_clip, tiny_overrides, train_on
 

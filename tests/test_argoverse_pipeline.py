@@ -39,7 +39,7 @@ def ring_world(tmp_path_factory) -> dict[str, Path]:
 
 @pytest.fixture(scope="module")
 def ring_ckpt(ring_world, tmp_path_factory) -> Path:
-    from dvlo4d.train import fit, run_dir
+    from dvlo4d.training.train import fit, run_dir
 
     before = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -62,7 +62,7 @@ def test_ring_shards_hold_seven_cameras_indexed_by_log(ring_world):
 
 
 def test_training_with_seven_cameras_then_argoverse_evaluation(ring_world, ring_ckpt, tmp_path):
-    from dvlo4d.evaluate import evaluate
+    from dvlo4d.evaluation.evaluate import evaluate
 
     methods = evaluate(ring_ckpt, ["00"], tmp_path / "eval", shards=ring_world["val"], progress=False)
     table = (tmp_path / "eval" / "table.md").read_text()
@@ -81,7 +81,7 @@ def test_training_with_seven_cameras_then_argoverse_evaluation(ring_world, ring_
 
 
 def test_online_api_with_seven_images_matches_evaluate(ring_world, ring_ckpt, tmp_path):
-    from dvlo4d.evaluate import evaluate
+    from dvlo4d.evaluation.evaluate import evaluate
     from dvlo4d.odometry import Odometry
 
     evaluate(ring_ckpt, ["00"], tmp_path / "eval", shards=ring_world["val"], progress=False)
@@ -98,7 +98,7 @@ def test_online_api_with_seven_images_matches_evaluate(ring_world, ring_ckpt, tm
 
 def test_model_refuses_shards_with_another_camera_count(ring_world, tmp_path):
     from dvlo4d.errors import ConfigError
-    from dvlo4d.train import fit
+    from dvlo4d.training.train import fit
 
     world = {"train": ring_world["train"], "val": ring_world["val"]}
     cfg = load_config(TINY, tiny_overrides(world, tmp_path, **{"data.val_sequences": "[00]",

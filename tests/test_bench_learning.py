@@ -11,7 +11,7 @@ import pytest
 
 from dvlo4d.benchmarks import learning
 from dvlo4d.config import load_config
-from dvlo4d.train import fit
+from dvlo4d.training.train import fit
 
 from .conftest import REPO, tiny_overrides
 

@@ -1,4 +1,4 @@
-"""The demo's dashboards (dvlo4d/dashboard.py) and budget (dvlo4d/demo_budget.py): held-out points
+"""The demo's dashboards (dvlo4d/training/dashboard.py) and budget (dvlo4d/demo_budget.py): held-out points
 in TensorBoard, per-step training scalars, the tally of what was trained, the known-noise filters,
 and a budget that refuses at once what it cannot fit."""
 from __future__ import annotations
@@ -12,10 +12,10 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from dvlo4d import cli
 from dvlo4d.config import load_config
-from dvlo4d.dashboard import HeldoutEvaluation, TrainingTally
+from dvlo4d.training.dashboard import HeldoutEvaluation, TrainingTally
 from dvlo4d.demo_budget import MIN_TRAIN_S, BudgetError, Costs, check_left, heldout_points_s, margin_s, plan_budget
-from dvlo4d.evaluate import evaluate
-from dvlo4d.train import fit, run_dir
+from dvlo4d.evaluation.evaluate import evaluate
+from dvlo4d.training.train import fit, run_dir
 
 from .conftest import REPO, tiny_overrides
 
@@ -87,7 +87,7 @@ def test_known_framework_noise_is_silenced(dashboard_run):
     assert not [m for m in dashboard_run["log"] if any(n in m for n in NOISE)]
     assert any("max_epochs=1" in m for m in dashboard_run["log"])  # other Lightning lines still come
     # the filters are targeted: other warnings still show
-    from dvlo4d.quiet import silence_known_noise
+    from dvlo4d.training.quiet import silence_known_noise
 
     silence_known_noise()
     with pytest.warns(UserWarning, match="something else"):
@@ -126,7 +126,7 @@ def test_budget_stop_keeps_the_final_evaluation_inside_the_budget():
     import time
     from types import SimpleNamespace
 
-    from dvlo4d.dashboard import BudgetStop
+    from dvlo4d.training.dashboard import BudgetStop
 
     reserve = [10.0]
     stop = BudgetStop(time.monotonic() + 60.0, lambda: reserve[0])

@@ -21,8 +21,8 @@ import torch
 from dvlo4d.config import load_config
 from dvlo4d.data.datamodule import TrainClipDataset, sequence_ids
 from dvlo4d.data.shards import ShardSet
-from dvlo4d.evaluate import load_module
-from dvlo4d.train import csv_metrics_files, fit, run_dir
+from dvlo4d.evaluation.evaluate import load_module
+from dvlo4d.training.train import csv_metrics_files, fit, run_dir
 
 from .conftest import REPO, tiny_overrides
 

@@ -20,7 +20,7 @@ def test_short_demo_writes_consistent_outputs(tmp_path, capsys):
     assert "Mean velocity" in out and "Zero motion" in out and "ratio" in out
     on_disk = json.loads((plan.out / "demo_summary.json").read_text())
     assert on_disk["passed"] == summary["passed"] and on_disk["target_ratio"] == 0.2
-    probe = on_disk["pair_probe"]  # held-out pairs alone, reversed and identical (dvlo4d/probe.py)
+    probe = on_disk["pair_probe"]  # held-out pairs alone, reversed and identical (dvlo4d/evaluation/probe.py)
     assert probe["pairs"] == 3 * (plan.probe_frames - 1) and "pair probes" in out
     assert set(probe) >= {"forward", "reversed_forward", "identical_translation", "true_forward", "yaw_corr"}
     assert "yaw of the same pairs" in out

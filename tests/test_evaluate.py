@@ -22,11 +22,11 @@ from dvlo4d.config import load_config
 from dvlo4d.data import kitti
 from dvlo4d.data.shards import WriteConfig, write_shards
 from dvlo4d.errors import ConfigError
-from dvlo4d.evaluate import evaluate
+from dvlo4d.evaluation.evaluate import evaluate
 from dvlo4d.geometry import lidar_to_cam, relative_poses
 from dvlo4d.odometry import Odometry
-from dvlo4d.report import CSV_COLUMNS
-from dvlo4d.train import fit, run_dir
+from dvlo4d.evaluation.report import CSV_COLUMNS
+from dvlo4d.training.train import fit, run_dir
 
 from .conftest import REPO, tiny_overrides
 
@@ -338,7 +338,7 @@ def test_kiss_icp_row_equals_kiss_icp_run_on_the_scans(runs, seq08, tiny_world):
     assert np.abs(row - direct).max() < 1e-6  # pose files print 9 significant digits
     doc = json.loads((out / "metrics.json").read_text())
     assert set(doc["baselines"]) == {"KISS-ICP"}  # only the rows asked for
-    from dvlo4d.report import evaluate_method
+    from dvlo4d.evaluation.report import evaluate_method
 
     mine = evaluate_method("direct", {SEQ: (seq08.poses, direct)}).sequences[SEQ]
     got = doc["baselines"]["KISS-ICP"]["sequences"][SEQ]
@@ -352,7 +352,7 @@ def test_kiss_icp_row_is_skipped_with_one_line_without_the_package(ckpt, tiny_wo
     import sys
 
     monkeypatch.setitem(sys.modules, "kiss_icp", None)  # import kiss_icp now raises ImportError
-    with caplog.at_level("WARNING", logger="dvlo4d.evaluate"):
+    with caplog.at_level("WARNING", logger="dvlo4d.evaluation.evaluate"):
         methods = evaluate(ckpt, [SEQ], tmp_path, shards=tiny_world["val"], baselines="zero-motion,kiss-icp",
                            progress=False)
     assert [m.name for m in methods] == ["DVLO4D", "Zero motion"]
@@ -362,7 +362,7 @@ def test_kiss_icp_row_is_skipped_with_one_line_without_the_package(ckpt, tiny_wo
 
 
 def test_baselines_flag_vocabulary(tmp_path, capsys):
-    from dvlo4d.baselines import parse_baselines
+    from dvlo4d.evaluation.baselines import parse_baselines
 
     assert parse_baselines(None) == parse_baselines("") == ()
     assert parse_baselines(True) == ("zero-motion", "mean-velocity")

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import torch
 
-from dvlo4d.callbacks import AtomicCheckpointIO
+from dvlo4d.training.callbacks import AtomicCheckpointIO
 from dvlo4d.cli import main as cli_main
 from dvlo4d.config import load_config
 from dvlo4d.data import kitti as K
@@ -25,8 +25,8 @@ from dvlo4d.data import shards as S
 from dvlo4d.data.datamodule import ClipDataModule
 from dvlo4d.data.transforms import TENSOR_KEYS
 from dvlo4d.errors import ConfigError, DataFormatError, TrainingError
-from dvlo4d.resume import resolve_ckpt_path
-from dvlo4d.train import fit, run_dir
+from dvlo4d.training.resume import resolve_ckpt_path
+from dvlo4d.training.train import fit, run_dir
 
 from .conftest import tiny_overrides
 from .test_training import TINY
@@ -314,7 +314,7 @@ def test_a_damaged_last_ckpt_is_named_and_the_newest_good_checkpoint_resumes(tra
     shutil.copy(last, good)
     last.write_bytes(last.read_bytes()[: last.stat().st_size // 2])  # truncated by a full disk
     cfg = _cfg(trained, **{"run.ckpt_path": "last"})
-    with caplog.at_level(logging.WARNING, logger="dvlo4d.resume"):
+    with caplog.at_level(logging.WARNING, logger="dvlo4d.training.resume"):
         assert resolve_ckpt_path(cfg, trained["root"]) == str(good)
     assert f"{last}: unreadable checkpoint, probably truncated" in caplog.text and str(good) in caplog.text
     good.unlink()

@@ -7,7 +7,7 @@ import numpy as np
 import torch
 
 from dvlo4d.geometry import qt_to_matrix
-from dvlo4d.losses import PoseLoss, collective_average_loss, frame_loss
+from dvlo4d.training.losses import PoseLoss, collective_average_loss, frame_loss
 
 
 def direct_level_loss(q_gt, t_gt, q, t, k_t, k_q):
@@ -71,7 +71,7 @@ def test_k_t_k_q_are_learnable_and_initialised_from_the_paper():
 def test_perfect_prediction_leaves_only_the_k_terms():
     loss_fn = PoseLoss()
     rel = qt_to_matrix(torch.tensor([[0.99, 0.0, 0.1, 0.0]]), torch.tensor([[1.0, 0.2, 0.0]]))
-    from dvlo4d.losses import pose_targets
+    from dvlo4d.training.losses import pose_targets
     q, t = pose_targets(rel)
     value = loss_fn(q, t, q, t).item()
     # e_t = sqrt(1e-10) = 1e-5 per component, e_q = 1e-5

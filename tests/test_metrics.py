@@ -26,7 +26,7 @@ from dvlo4d.metrics import (
     trajectory_distances,
     umeyama_alignment,
 )
-from dvlo4d.metrics_torch import OdometryMetric, decode_sequence, encode_sequence
+from dvlo4d.evaluation.metrics_torch import OdometryMetric, decode_sequence, encode_sequence
 from tests.conftest import KITTI_METRIC_FIXTURE, KITTI_TR_04_10
 
 LENGTHS = [100, 200, 300, 400, 500, 600, 700, 800]

@@ -524,7 +524,7 @@ def test_tiny_dvlo4d_forward_with_three_cameras_and_wrong_camera_count():
 
 
 def test_training_step_gives_gradients_to_every_camera_block():
-    from dvlo4d.lit import DVLO4DModule
+    from dvlo4d.training.lit import DVLO4DModule
 
     # identity-initialised pose outputs (zero weights) pass no gradient down at step 0; the
     # reference init does, which is what this test needs

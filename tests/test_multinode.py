@@ -36,8 +36,8 @@ import torch
 from dvlo4d.config import load_config
 from dvlo4d.data.datamodule import ClipDataModule, TrainClipDataset, sequence_ids
 from dvlo4d.data.shards import ShardSet
-from dvlo4d.evaluate import load_module
-from dvlo4d.train import csv_metrics_files
+from dvlo4d.evaluation.evaluate import load_module
+from dvlo4d.training.train import csv_metrics_files
 
 from .conftest import REPO, tiny_overrides
 
@@ -403,7 +403,7 @@ def _environment_of(monkeypatch, tmp_path, env: dict[str, str]) -> object:
             monkeypatch.delenv(key)
     for key, value in env.items():
         monkeypatch.setenv(key, value)
-    from dvlo4d.train import build_trainer
+    from dvlo4d.training.train import build_trainer
 
     cfg = load_config(TINY, [f"run.root={tmp_path}", "trainer.strategy=ddp", f"trainer.num_nodes={NODES}",
                              "trainer.devices=1", "trainer.enable_progress_bar=false"])
@@ -414,13 +414,13 @@ def test_trainer_callbacks_by_import_path():
     from lightning.pytorch.callbacks import LearningRateMonitor
 
     from dvlo4d.errors import ConfigError
-    from dvlo4d.train import import_callbacks
+    from dvlo4d.training.train import import_callbacks
 
     [monitor] = import_callbacks(["lightning.pytorch.callbacks:LearningRateMonitor"])
     assert isinstance(monitor, LearningRateMonitor)
     for bad, why in (("lightning.pytorch.callbacks.LearningRateMonitor", "not of the form"),
-                     ("dvlo4d.no_such_module:X", "cannot import"), ("dvlo4d.train:NoSuchClass", "cannot import"),
-                     ("dvlo4d.train:fit", "not a lightning Callback class")):
+                     ("dvlo4d.no_such_module:X", "cannot import"), ("dvlo4d.training.train:NoSuchClass", "cannot import"),
+                     ("dvlo4d.training.train:fit", "not a lightning Callback class")):
         with pytest.raises(ConfigError, match=why) as info:
             import_callbacks([bad])
         assert bad in str(info.value) and "trainer.callbacks" in str(info.value)

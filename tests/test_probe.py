@@ -11,7 +11,7 @@ import torch
 from dvlo4d.data import kitti as K
 from dvlo4d.data.shards import read_kitti_clip
 from dvlo4d.data.transforms import ClipTransform
-from dvlo4d.probe import probe_pairs
+from dvlo4d.evaluation.probe import probe_pairs
 
 from .test_shards import make_kitti
 
@@ -106,7 +106,7 @@ def test_a_yaw_read_off_the_scene_keeps_its_sign_when_the_pair_is_reversed(clips
 
 def test_the_tiny_network_is_probed_in_eval_mode_and_left_as_it_was(clips):
     from dvlo4d.config import load_config, to_dict
-    from dvlo4d.lit import DVLO4DModule
+    from dvlo4d.training.lit import DVLO4DModule
 
     cfg = load_config(REPO / "conf" / "experiment" / "tiny.yaml",
                       ["data.grid_w=128", "data.image_h=32", "data.image_w=96", "model.pose_init=default",

@@ -296,7 +296,7 @@ def tmp_missing(train: Path) -> Path:
 
 
 def test_tiny_fit_streams_its_training_clips_over_http(tiny_world, tmp_path):
-    from dvlo4d.train import fit
+    from dvlo4d.training.train import fit
 
     server = ShardServer(tiny_world["train"].parent)
     try:

@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 import torch
 
-from dvlo4d.callbacks import AtomicCheckpointIO, PreemptionHandler
+from dvlo4d.training.callbacks import AtomicCheckpointIO, PreemptionHandler
 from dvlo4d.config import load_config, to_dict
 from dvlo4d.data.datamodule import ClipDataModule
-from dvlo4d.lit import DVLO4DModule
+from dvlo4d.training.lit import DVLO4DModule
 from dvlo4d.model.dvlo4d import DVLO4D
-from dvlo4d.train import csv_metrics_files, fit, run_dir
+from dvlo4d.training.train import csv_metrics_files, fit, run_dir
 
 from .conftest import REPO, first_clip, tiny_overrides, train_on
 
@@ -273,7 +273,7 @@ def test_memory_warmup_hides_the_banks_from_every_training_pair(tiny_world, tmp_
 
 
 def test_a_checkpoint_config_without_later_keys_keeps_its_trained_behaviour():
-    from dvlo4d.lit import legacy_defaults
+    from dvlo4d.training.lit import legacy_defaults
 
     cfg = to_dict(load_config(TINY))
     old = {**cfg, "model": {k: v for k, v in cfg["model"].items() if k not in ("tiu_update", "tiu_activation")}}

@@ -15,7 +15,7 @@ from dvlo4d.cli import main
 from dvlo4d.data.kitti import read_poses, write_poses
 from dvlo4d.geometry import kitti_relative_lidar_poses
 from dvlo4d.metrics import kitti_odometry_errors, kitti_odometry_errors_pooled
-from dvlo4d.report import (
+from dvlo4d.evaluation.report import (
     lidar_relative_to_cam_trajectory,
     mean_relative_translation,
     mean_velocity_trajectory,
@@ -24,7 +24,7 @@ from dvlo4d.report import (
     write_run_outputs,
     zero_motion_trajectory,
 )
-from dvlo4d.viz import plot_errors_per_length, plot_sequence_bars, plot_trajectory, save_figure, save_trajectory_plot
+from dvlo4d.evaluation.viz import plot_errors_per_length, plot_sequence_bars, plot_trajectory, save_figure, save_trajectory_plot
 from tests.conftest import KITTI_TR_04_10
 
 
@@ -88,7 +88,7 @@ def test_errors_per_length_plot_says_which_lengths_are_missing(pairs):
 
 
 def test_run_plots_show_every_method_of_the_table(pairs, tmp_path, monkeypatch):
-    import dvlo4d.report as report
+    import dvlo4d.evaluation.report as report
 
     drawn = {}  # file name -> the data the plot was drawn from
 

@@ -4,7 +4,7 @@
 # paper's 300 epochs:
 #   - clips played backwards half of the time (data.reverse_prob=0.5; the paper: 0): without it a
 #     short run learns the speed and the bend of the road from single frames instead of registering
-#     the pair (dvlo4d/probe.py: identical and reversed pairs got the usual forward motion and turn);
+#     the pair (dvlo4d/evaluation/probe.py: identical and reversed pairs got the usual forward motion and turn);
 #   - lr 4e-3 x0.8 every `optim.decay_every_epochs` epochs (1e-5 floor), a pose regressor only gets
 #     precise when the lr anneals; the paper's StepLR(13 epochs) never decays in minutes. The demo
 #     sets decay_every_epochs to max(1, round(minutes / 20)) (2 cores: ~1 epoch per minute), so

@@ -5,7 +5,7 @@ Trains the demo recipe (``conf/experiment/demo.yaml`` unless ``--config``) on th
 moments (plus the untrained start). Each point: optimizer steps, training pairs seen, training
 pairs/s (loader, checkpoints and logging included: wall time of the training loop), held-out
 t_rel per sequence and mean, its ratio to the mean-velocity baseline, and the pair probes of
-:mod:`dvlo4d.probe`. The time spent scoring is not charged to the training budget.
+:mod:`dvlo4d.evaluation.probe`. The time spent scoring is not charged to the training budget.
 
 Two held-out sets, so that recipes are never tuned on the figure that is reported:
 
@@ -80,7 +80,7 @@ def heldout_set(plan: Any, which: str, progress: bool) -> HeldOut:
     from dvlo4d.data.synth import generate_dataset
     from dvlo4d.demo import _have_sequence, training_mean_translation
     from dvlo4d.data import kitti
-    from dvlo4d.report import MEAN_VELOCITY, ZERO_MOTION, evaluate_method, reference_baselines
+    from dvlo4d.evaluation.report import MEAN_VELOCITY, ZERO_MOTION, evaluate_method, reference_baselines
 
     if which == "demo":
         shards, sequences = plan.heldout_shards, list(plan.heldout_sequences)
@@ -107,9 +107,9 @@ def make_scorer(held: HeldOut, probe_frames: int = 21) -> Callable[[Any], dict]:
     over each whole sequence, as ``dvlo4d evaluate``), the ratio to mean velocity and the pair
     probes on three stretches per sequence. Restores training mode."""
     from dvlo4d.data.shards import ShardSet
-    from dvlo4d.evaluate import eval_transform, predict_sequence, shard_source
-    from dvlo4d.probe import probe_pairs
-    from dvlo4d.report import evaluate_method, lidar_relative_to_cam_trajectory
+    from dvlo4d.evaluation.evaluate import eval_transform, predict_sequence, shard_source
+    from dvlo4d.evaluation.probe import probe_pairs
+    from dvlo4d.evaluation.report import evaluate_method, lidar_relative_to_cam_trajectory
 
     shards = ShardSet(held.shards)
     sources = {s: shard_source(shards, s) for s in held.sequences}
@@ -212,7 +212,7 @@ def _lightning_callback():
 
 def plot_curves(curves: dict[str, dict], path: Path) -> Path:
     """Ratio to mean velocity and probe correlations against training minutes and optimizer steps."""
-    from dvlo4d.viz import new_figure, save_figure
+    from dvlo4d.evaluation.viz import new_figure, save_figure
 
     fig = new_figure((11.0, 7.5))
     axes = [[fig.add_subplot(2, 2, 1 + r * 2 + c) for c in range(2)] for r in range(2)]
@@ -264,7 +264,7 @@ def run(args: argparse.Namespace) -> dict:
     from omegaconf import OmegaConf
 
     from dvlo4d.demo import REPO_CONF, DemoPlan, demo_config, make_shards, make_world
-    from dvlo4d.train import fit
+    from dvlo4d.training.train import fit
 
     progress = not args.no_progress
     plan = DemoPlan(Path(args.world), minutes=args.minutes, seed=0)

@@ -15,8 +15,8 @@ def _run(args: argparse.Namespace) -> int:
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     from dvlo4d.data.shards import ShardSet
-    from dvlo4d.evaluate import detect_protocol, evaluate
-    from dvlo4d.report import format_table
+    from dvlo4d.evaluation.evaluate import detect_protocol, evaluate
+    from dvlo4d.evaluation.report import format_table
 
     if args.sequences:
         sequences = parse_sequence_list(args.sequences)

@@ -8,7 +8,7 @@ from dvlo4d.cli_help import command_parser
 
 def _run(args: argparse.Namespace) -> int:
     from dvlo4d.config import load_config
-    from dvlo4d.train import fit, run_dir
+    from dvlo4d.training.train import fit, run_dir
 
     cfg = load_config(args.config, args.overrides)
     trainer, _ = fit(cfg)

@@ -27,7 +27,7 @@ Training (``TrainClipDataset``):
   are counted, not limited: one bad chunk must not end a long run).
 * Loader workers ignore SIGINT/SIGTERM/SIGUSR1/SIGUSR2: a signal to the whole process group
   (scancel, a scheduler's pre-emption, Ctrl-C) reaches the main process, which saves and stops
-  (:class:`dvlo4d.callbacks.PreemptionHandler`), instead of killing a worker and the job.
+  (:class:`dvlo4d.training.callbacks.PreemptionHandler`), instead of killing a worker and the job.
 
 Validation/test (``SequenceChunkDataset``): whole sequences, assigned to ranks by greedy
 longest-processing-time on their pair counts, each streamed in frame order in chunks of

@@ -106,11 +106,11 @@ class HeldoutScores:
 
 def score_heldout(module: L.LightningModule, shards: str | Path, sequences: Sequence[str]) -> HeldoutScores:
     """The held-out sequences, whole, through ``module`` in eval mode (restored after), scored
-    with the devkit metric in camera 0 as :func:`dvlo4d.evaluate.evaluate` scores them."""
+    with the devkit metric in camera 0 as :func:`dvlo4d.evaluation.evaluate.evaluate` scores them."""
     from dvlo4d.data.shards import ShardSet
-    from dvlo4d.evaluate import eval_transform, predict_sequence, shard_source
+    from dvlo4d.evaluation.evaluate import eval_transform, predict_sequence, shard_source
     from dvlo4d.metrics import kitti_odometry_errors, mean_of_sequences, rpe
-    from dvlo4d.report import lidar_relative_to_cam_trajectory
+    from dvlo4d.evaluation.report import lidar_relative_to_cam_trajectory
 
     was_training = module.training
     shard_set = ShardSet(shards)
@@ -134,7 +134,7 @@ def score_heldout(module: L.LightningModule, shards: str | Path, sequences: Sequ
 
 def log_heldout(loggers: Sequence[Any], scores: HeldoutScores) -> None:
     """Scalars to every logger, trajectory figures (ground truth and estimate) to TensorBoard."""
-    from dvlo4d.viz import plot_trajectory
+    from dvlo4d.evaluation.viz import plot_trajectory
 
     for logger in loggers:
         logger.log_metrics(scores.metrics(), step=scores.step)

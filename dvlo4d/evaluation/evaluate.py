@@ -17,13 +17,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from dvlo4d.baselines import KISS_ICP, iter_scans, kiss_icp_available, kiss_icp_poses, parse_baselines
+from dvlo4d.evaluation.baselines import KISS_ICP, iter_scans, kiss_icp_available, kiss_icp_poses, parse_baselines
 from dvlo4d.data import kitti
 from dvlo4d.data.shards import RawClip, ShardSet, read_kitti_clip
 from dvlo4d.data.transforms import ClipTransform, collate
 from dvlo4d.errors import ConfigError, DataFormatError
-from dvlo4d.lit import DVLO4DModule
-from dvlo4d.report import MEAN_VELOCITY, ZERO_MOTION
+from dvlo4d.training.lit import DVLO4DModule
+from dvlo4d.evaluation.report import MEAN_VELOCITY, ZERO_MOTION
 
 log = logging.getLogger(__name__)
 ROW_NAMES = {ZERO_MOTION: "zero-motion", MEAN_VELOCITY: "mean-velocity"}
@@ -127,7 +127,7 @@ def kiss_icp_trajectory(source: SequenceSource, frame_step: int, start: np.ndarr
     """KISS-ICP on every ``frame_step``-th scan of ``source``, as a camera-0 trajectory
     (M, 4, 4) starting at ``start`` (the scored frame, like the network's estimate)."""
     from dvlo4d.geometry import relative_poses
-    from dvlo4d.report import lidar_relative_to_cam_trajectory
+    from dvlo4d.evaluation.report import lidar_relative_to_cam_trajectory
 
     lidar = kiss_icp_poses(iter_scans(source.read, source.num_frames, frame_step))  # (M, 4, 4), P_0 = I
     return lidar_relative_to_cam_trajectory(relative_poses(lidar), source.Tr, start=start)
@@ -136,7 +136,7 @@ def kiss_icp_trajectory(source: SequenceSource, frame_step: int, start: np.ndarr
 def load_module(ckpt: str | Path, device: str | torch.device = "cpu") -> DVLO4DModule:
     """A trained module from a checkpoint of ``dvlo4d fit``; a missing or damaged file is a
     :class:`DataFormatError` naming it."""
-    from dvlo4d.resume import checkpoint_problem
+    from dvlo4d.training.resume import checkpoint_problem
 
     path = Path(ckpt)
     if not path.is_file():
@@ -164,14 +164,14 @@ def evaluate(
 ) -> list:
     """Run and score a checkpoint; writes poses/, metrics.json/.csv, table.md and plots to ``out``.
 
-    ``baselines`` (:func:`dvlo4d.baselines.parse_baselines`: True, or names from
+    ``baselines`` (:func:`dvlo4d.evaluation.baselines.parse_baselines`: True, or names from
     ``zero-motion,mean-velocity,kiss-icp``) adds reference rows; KISS-ICP runs on the same scans
     (every ``frame_step``-th; without the LiDAR noise of ``--setting noise``) and is skipped
     with one warning when the package is absent. The mean velocity's step is
     ``baseline_translation`` (e.g. the training sequences' mean, camera-0 frame) or, if None,
     each sequence's own mean (an oracle: it knows the average speed). ``protocol`` (default:
     :func:`detect_protocol`) picks the table layout: KITTI t_rel/r_rel or Argoverse ATE/RPE."""
-    from dvlo4d.report import lidar_relative_to_cam_trajectory, reference_baselines, write_run_outputs
+    from dvlo4d.evaluation.report import lidar_relative_to_cam_trajectory, reference_baselines, write_run_outputs
 
     if (kitti_root is None) == (shards is None):
         raise ConfigError("give exactly one of --kitti-root or --shards")

@@ -23,11 +23,11 @@ import numpy as np
 import torch
 from omegaconf import DictConfig
 
-from dvlo4d.callbacks import epoch_finished_in_batch_loop, normalize_epoch_end_checkpoint
+from dvlo4d.training.callbacks import epoch_finished_in_batch_loop, normalize_epoch_end_checkpoint
 from dvlo4d.config import from_dict, to_dict
 from dvlo4d.errors import TrainingError
 from dvlo4d.geometry import qt_to_matrix
-from dvlo4d.losses import FrameLosses, PoseLoss, collective_average_loss, frame_loss
+from dvlo4d.training.losses import FrameLosses, PoseLoss, collective_average_loss, frame_loss
 from dvlo4d.model.config import LEGACY_MODEL_VALUES, with_legacy_defaults
 from dvlo4d.model.dvlo4d import DVLO4D
 
@@ -246,7 +246,7 @@ class DVLO4DModule(L.LightningModule):
     def val_metric(self):
         """Devkit t_rel/r_rel per validation sequence, scored in the LiDAR frame (the camera-0
         numbers of ``dvlo4d evaluate`` differ by ~5e-4 points: Tr's lever arm)."""
-        from dvlo4d.metrics_torch import OdometryMetric
+        from dvlo4d.evaluation.metrics_torch import OdometryMetric
 
         if self._val_metric is None:
             self._val_metric = OdometryMetric().to(self.device)
@@ -296,7 +296,7 @@ class DVLO4DModule(L.LightningModule):
         (bar.print if bar is not None and bar.is_enabled else print)(line)
 
     def _log_trajectories(self, metric: Any) -> None:
-        from dvlo4d.viz import plot_trajectory
+        from dvlo4d.evaluation.viz import plot_trajectory
 
         tb = next((lg for lg in self.loggers if isinstance(lg, L.pytorch.loggers.TensorBoardLogger)), None)
         if tb is None:

@@ -1,4 +1,4 @@
-"""Targeted filters for known, harmless framework noise (installed by :func:`dvlo4d.train.build_trainer`).
+"""Targeted filters for known, harmless framework noise (installed by :func:`dvlo4d.training.train.build_trainer`).
 
 Each filter matches one message from one framework module, so every other warning still shows:
 

@@ -3,7 +3,7 @@
 The run directory is ``<run.root>/<run.name>``: a pure function of the config, so DDP children
 (which re-run the command line) and SLURM requeues land in the same folder, find ``last.ckpt``
 and append to the same TensorBoard/CSV logs. What a start may do there (resume, refuse a changed
-config, refuse to overwrite) is :mod:`dvlo4d.resume`.
+config, refuse to overwrite) is :mod:`dvlo4d.training.resume`.
 """
 from __future__ import annotations
 
@@ -22,14 +22,14 @@ from lightning.pytorch.plugins.environments import ClusterEnvironment, SLURMEnvi
 from lightning.pytorch.strategies import DDPStrategy
 from omegaconf import DictConfig
 
-from dvlo4d.callbacks import AtomicCheckpointIO, LastCheckpoint, PreemptionHandler, remove_stale_temporaries
+from dvlo4d.training.callbacks import AtomicCheckpointIO, LastCheckpoint, PreemptionHandler, remove_stale_temporaries
 from dvlo4d.config_checks import parse_duration
 from dvlo4d.config import to_dict
 from dvlo4d.data.datamodule import ClipDataModule
 from dvlo4d.errors import ConfigError
-from dvlo4d.lit import DVLO4DModule
-from dvlo4d.quiet import silence_known_noise
-from dvlo4d.resume import check_start, resolve_ckpt_path, save_start_config
+from dvlo4d.training.lit import DVLO4DModule
+from dvlo4d.training.quiet import silence_known_noise
+from dvlo4d.training.resume import check_start, resolve_ckpt_path, save_start_config
 
 log = logging.getLogger(__name__)
 

@@ -39,7 +39,7 @@ from dvlo4d.metrics import (
     mean_of_sequences,
     rpe,
 )
-from dvlo4d.viz import save_errors_per_length_plot, save_sequence_bars_plot, save_trajectory_plot
+from dvlo4d.evaluation.viz import save_errors_per_length_plot, save_sequence_bars_plot, save_trajectory_plot
 
 __all__ = [
     "UNITS",

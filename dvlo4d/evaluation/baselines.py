@@ -1,6 +1,6 @@
 """Reference rows of the evaluation table: ``--baselines zero-motion,mean-velocity,kiss-icp``.
 
-* ``zero-motion`` and ``mean-velocity`` need only the ground truth (:func:`dvlo4d.report.reference_baselines`);
+* ``zero-motion`` and ``mean-velocity`` need only the ground truth (:func:`dvlo4d.evaluation.report.reference_baselines`);
 * ``kiss-icp`` is KISS-ICP (Vizzo et al., RA-L 2023), a classical LiDAR odometry, run on the same
   scans the network sees. It is the optional extra ``pip install dvlo4d[baselines]``; without
   the package the row is skipped with one warning line.
@@ -8,7 +8,7 @@
 KISS-ICP estimates LiDAR poses ``P_t`` (frame 0 = identity, the scanner's frame: KITTI velodyne
 x forward, y left, z up), the project's LiDAR convention (DESIGN.md section 2); the camera-0
 trajectory of the table is ``C_t = C_0 @ Tr @ P_t @ inv(Tr)``, as for the network's estimate
-(:func:`dvlo4d.report.lidar_relative_to_cam_trajectory`).
+(:func:`dvlo4d.evaluation.report.lidar_relative_to_cam_trajectory`).
 """
 from __future__ import annotations
 
@@ -77,7 +77,7 @@ def kiss_icp_poses(scans: Iterable[np.ndarray], settings: KissIcpSettings = Kiss
 
 def iter_scans(read, num_frames: int, step: int = 1, chunk: int = 50) -> Iterator[np.ndarray]:
     """Scans of frames ``0, step, 2 step, ...`` (< num_frames) from ``read(first, last)`` (a
-    :class:`dvlo4d.evaluate.SequenceSource`'s reader), ``chunk`` frames per read."""
+    :class:`dvlo4d.evaluation.evaluate.SequenceSource`'s reader), ``chunk`` frames per read."""
     for first in range(0, num_frames, chunk):
         last = min(first + chunk, num_frames) - 1
         clip = read(first, last)

@@ -91,7 +91,7 @@ def _single_pair_poses(module: Any, frames: list[Any], order: list[tuple[int, in
 @torch.no_grad()
 def probe_pairs(module: Any, clips: list[RawClip], transform: ClipTransform) -> PairProbe:
     """Run both probes on every pair of ``clips`` (labelled, equal length) with ``module`` (a
-    :class:`~dvlo4d.lit.DVLO4DModule`) in eval mode."""
+    :class:`~dvlo4d.training.lit.DVLO4DModule`) in eval mode."""
     if not clips:
         raise ValueError("probe_pairs needs at least one clip")
     was_training = module.training
