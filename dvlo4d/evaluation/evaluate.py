@@ -136,14 +136,9 @@ def kiss_icp_trajectory(source: SequenceSource, frame_step: int, start: np.ndarr
 def load_module(ckpt: str | Path, device: str | torch.device = "cpu") -> DVLO4DModule:
     """A trained module from a checkpoint of ``dvlo4d fit``; a missing or damaged file is a
     :class:`DataFormatError` naming it."""
-    from dvlo4d.training.resume import checkpoint_problem
+    from dvlo4d.training.resume import require_checkpoint
 
-    path = Path(ckpt)
-    if not path.is_file():
-        raise DataFormatError(path, "checkpoint not found")
-    problem = checkpoint_problem(path)
-    if problem:
-        raise DataFormatError(path, problem)
+    require_checkpoint(Path(ckpt))
     module = DVLO4DModule.load_from_checkpoint(str(ckpt), map_location=device, weights_only=False)
     return module.to(device).eval()
 

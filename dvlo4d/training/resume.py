@@ -43,6 +43,17 @@ SAFE_TO_CHANGE = (
 )
 
 
+def require_checkpoint(path: Path, what: str = "") -> Path:
+    """``path`` if it is a loadable checkpoint, else a :class:`DataFormatError` naming it
+    (``what`` prefixes the "not found" message, e.g. the config key that named the file)."""
+    if not path.is_file():
+        raise DataFormatError(path, f"{what}checkpoint not found")
+    problem = checkpoint_problem(path)
+    if problem:
+        raise DataFormatError(path, problem)
+    return path
+
+
 def checkpoint_problem(path: Path) -> str | None:
     """None if ``path`` loads as a training checkpoint, else what is wrong with it (memory-mapped
     load: the tensors are not read)."""
@@ -73,13 +84,7 @@ def resolve_ckpt_path(cfg: DictConfig, run_root: Path) -> str | None:
     if ckpt in (None, "", "none"):
         return None
     if ckpt != "last":
-        path = Path(ckpt)
-        if not path.is_file():
-            raise DataFormatError(path, "run.ckpt_path: checkpoint not found")
-        problem = checkpoint_problem(path)
-        if problem:
-            raise DataFormatError(path, problem)
-        return str(path)
+        return str(require_checkpoint(Path(ckpt), "run.ckpt_path: "))
     folder = run_root / "checkpoints"
     last = folder / "last.ckpt"
     candidates = sorted(folder.glob("*.ckpt"), key=lambda p: (p != last, -p.stat().st_mtime))
