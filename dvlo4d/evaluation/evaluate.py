@@ -21,7 +21,7 @@ from dvlo4d.evaluation.baselines import KISS_ICP, iter_scans, kiss_icp_available
 from dvlo4d.data import kitti
 from dvlo4d.data.shards import RawClip, ShardSet, read_kitti_clip
 from dvlo4d.data.transforms import ClipTransform, collate
-from dvlo4d.errors import ConfigError, DataFormatError
+from dvlo4d.errors import ConfigError
 from dvlo4d.training.lit import DVLO4DModule
 from dvlo4d.evaluation.report import MEAN_VELOCITY, ZERO_MOTION
 
