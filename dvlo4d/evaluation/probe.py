@@ -68,7 +68,7 @@ def yaw_deg(R: np.ndarray) -> np.ndarray:
     return np.degrees(np.arctan2(R[..., 1, 0], R[..., 0, 0]))
 
 
-def _correlation(a: np.ndarray, b: np.ndarray) -> float:
+def correlation(a: np.ndarray, b: np.ndarray) -> float:
     """Pearson correlation of two arrays, NaN when either is constant."""
     a, b = a.ravel(), b.ravel()
     return float(np.corrcoef(a, b)[0, 1]) if a.std() > 0 and b.std() > 0 else float("nan")
@@ -117,10 +117,10 @@ def probe_pairs(module: Any, clips: list[RawClip], transform: ClipTransform) -> 
         forward=float(fwd.mean()),
         reversed_forward=float(backwards[..., 0].mean()),
         identical_translation=float(np.linalg.norm(same, axis=-1).mean()),
-        forward_corr=_correlation(fwd, truth),
+        forward_corr=correlation(fwd, truth),
         true_yaw_std=float(true_yaw.std()),
         yaw_std=float(yaw.std()),
-        yaw_corr=_correlation(yaw, true_yaw),
-        reversed_yaw_corr=_correlation(yaw_back, -true_yaw),
+        yaw_corr=correlation(yaw, true_yaw),
+        reversed_yaw_corr=correlation(yaw_back, -true_yaw),
         identical_yaw=float(np.abs(yaw_same).mean()),
     )
