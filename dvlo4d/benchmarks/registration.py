@@ -10,7 +10,7 @@ sequences): the correlation of predicted and true forward motion (LiDAR x) and y
 normalised RMSE (RMSE / spread of the truth: 1 is no better than predicting the mean) of the
 refined pose ``(q_re, t_re)``.
 
-Pair kinds (``--kinds``):
+Pair kinds (``--kind``):
 
 * ``moved``: one scan and the same scan moved by a random motion ``M`` (yaw U(+-3 deg),
   x U(+-1.5 m), y U(+-0.3 m)); the current frame's camera projection moves with its points
@@ -32,16 +32,18 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
+
+if TYPE_CHECKING:
+    import torch
 
 NAME = "registration"
 HELP = "steps the pair path needs to measure motion: moved copies of a scan vs real consecutive pairs"
 EXAMPLES = (
     "dvlo4d bench registration --steps 300 --out bench_registration",
-    "dvlo4d bench registration --kinds real --steps 400 model.fusion=none",
+    "dvlo4d bench registration --kind real --steps 400 model.fusion=none",
 )
 KINDS = ("moved", "real")
 MAX_YAW_DEG, MAX_X, MAX_Y = 3.0, 1.5, 0.3  # the random motion of a moved pair
@@ -51,7 +53,7 @@ VALIDATION_PAIRS = 64
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int, default=300, help="optimizer steps per pair kind")
     p.add_argument("--every", type=int, default=50, help="score every this many steps")
-    p.add_argument("--kinds", nargs="+", choices=KINDS, default=list(KINDS), help="pair kinds to train on")
+    p.add_argument("--kind", nargs="+", choices=KINDS, default=list(KINDS), help="pair kinds to train on, one curve each")
     p.add_argument("--config", default=None, help="experiment YAML (default: conf/experiment/demo.yaml)")
     p.add_argument("--out", default="bench_registration", help="output folder")
     p.add_argument("--world", default="demo_world", help="folder of the synthetic worlds (as bench learning)")
@@ -140,6 +142,8 @@ def sample_pair(kind: str, sequences: list[Sequence], rng: np.random.Generator,
 def batch_of(pairs: list[tuple[Frame, Frame, np.ndarray]], cfg: Any) -> tuple[tuple, tuple, torch.Tensor]:
     """Network inputs of the previous and current frames ((grid, image, lidar_to_image,
     image_size), batched) and the targets (B, 4, 4)."""
+    import torch
+
     from dvlo4d.data.transforms import project_scan
 
     d = cfg.data
@@ -169,9 +173,10 @@ def pair_scores(pred_x: np.ndarray, true_x: np.ndarray, pred_yaw: np.ndarray, tr
             "yaw_corr": correlation(pred_yaw, true_yaw), "yaw_nrmse": nrmse(pred_yaw, true_yaw)}
 
 
-@torch.no_grad()
 def score(module: Any, batches: list[tuple[tuple, tuple, torch.Tensor]]) -> dict:
     """:func:`pair_scores` of the refined pose on fixed batches (eval mode, empty banks)."""
+    import torch
+
     from dvlo4d.evaluation.probe import yaw_deg
     from dvlo4d.geometry import quat_to_matrix
 
@@ -180,8 +185,9 @@ def score(module: Any, batches: list[tuple[tuple, tuple, torch.Tensor]]) -> dict
     px, tx, pyaw, tyaw = [], [], [], []
     try:
         for prev, cur, T in batches:
-            out = module.net(prev[0], cur[0], prev[1], cur[1], prev[2], cur[2], prev[3],
-                             module.net.init_memory(T.shape[0]))
+            with torch.no_grad():
+                out = module.net(prev[0], cur[0], prev[1], cur[1], prev[2], cur[2], prev[3],
+                                 module.net.init_memory(T.shape[0]))
             px.append(out.t_re[:, 0].numpy())
             tx.append(T[:, 0, 3].numpy())
             pyaw.append(yaw_deg(quat_to_matrix(out.q_re).numpy()))
@@ -195,6 +201,8 @@ def registration_curve(cfg: Any, kind: str, train: list[Sequence], validation: d
                        every: int, seed: int) -> list[dict]:
     """Train a fresh module on ``kind`` pairs for ``steps`` optimizer steps; score the
     ``validation`` batches (name -> batches) at step 0 and every ``every`` steps."""
+    import torch
+
     from dvlo4d.training.lit import DVLO4DModule
 
     torch.manual_seed(seed)
@@ -259,6 +267,8 @@ def plot(curves: dict[str, list[dict]], path: Path) -> Path:
 def run(args: argparse.Namespace) -> dict:
     if args.steps < 1 or args.every < 1:
         raise SystemExit("bench registration: --steps and --every must be >= 1")
+    import torch
+
     from dvlo4d.benchmarks.learning import VALIDATION_SEQUENCES, heldout_set
     from dvlo4d.demo import REPO_CONF, DemoPlan, demo_config, make_world
 
@@ -273,7 +283,7 @@ def run(args: argparse.Namespace) -> dict:
     val = [load_sequence(plan.kitti_root, VALIDATION_SEQUENCES[0], cfg)]
     t0 = time.perf_counter()
     curves = {}
-    for kind in args.kinds:
+    for kind in args.kind:
         scored = {"real": validation_batches("real", val, cfg)}
         if kind == "moved":
             scored = {"moved": validation_batches("moved", val, cfg), **scored}
