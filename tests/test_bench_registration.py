@@ -3,6 +3,9 @@ pairs, the sequence's own motion for real ones), its scores are the textbook fig
 network trained on moved pairs measures their motion within tens of steps."""
 from __future__ import annotations
 
+import json
+from argparse import Namespace
+
 import numpy as np
 import pytest
 
@@ -81,3 +84,17 @@ def test_a_fresh_network_learns_moved_pairs_and_the_curve_counts_its_steps(setup
     assert 0 == pts[0]["train_s"] < pts[1]["train_s"] < pts[2]["train_s"]
     assert all(np.isfinite(p["real"]["forward_nrmse"]) for p in pts)
     assert pts[-1]["moved"]["forward_corr"] > 0.6, pts  # measured 0.9+ (seed 0); an untrained network: about 0
+
+
+def test_compare_plots_saved_runs_named_by_their_overrides(tmp_path):
+    point = {"step": 0, "real": {"forward_corr": None, "forward_nrmse": 1.0, "yaw_corr": None, "yaw_nrmse": 1.0}}
+    later = {"step": 100, "real": {"forward_corr": 0.9, "forward_nrmse": 0.3, "yaw_corr": 0.2, "yaw_nrmse": 0.9}}
+    files = []
+    for name, overrides in (("a", ["optim.lr=1e-3"]), ("b", [])):
+        f = tmp_path / name / "registration.json"
+        f.parent.mkdir()
+        f.write_text(json.dumps({"overrides": overrides, "curves": {"real": [point, later]}}))
+        files.append(str(f))
+    out = reg.run(Namespace(compare=files, out=str(tmp_path / "cmp")))
+    assert out["compare"] == ["optim.lr=1e-3 (real)", "b (real)"]
+    assert (tmp_path / "cmp" / "compare.png").stat().st_size > 10_000

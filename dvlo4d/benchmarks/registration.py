@@ -44,6 +44,7 @@ HELP = "steps the pair path needs to measure motion: moved copies of a scan vs r
 EXAMPLES = (
     "dvlo4d bench registration --steps 300 --out bench_registration",
     "dvlo4d bench registration --kind real --steps 400 model.fusion=none",
+    "dvlo4d bench registration --compare a/registration.json b/registration.json --out cmp",
 )
 KINDS = ("moved", "real")
 MAX_YAW_DEG, MAX_X, MAX_Y = 3.0, 1.5, 0.3  # the random motion of a moved pair
@@ -59,6 +60,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--world", default="demo_world", help="folder of the synthetic worlds (as bench learning)")
     p.add_argument("--seed", type=int, default=0, help="seed of the network and of the training pairs")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: trainer.cpu_threads)")
+    p.add_argument("--compare", nargs="+", default=None, metavar="JSON",
+                   help="plot saved registration.json files together into <out>/compare.png; no training")
     p.add_argument("overrides", nargs="*", help="dotted key=value config overrides, e.g. optim.lr=1e-3")
 
 
@@ -242,7 +245,8 @@ def validation_batches(kind: str, sequences: list[Sequence], cfg: Any, pairs: in
 
 
 def plot(curves: dict[str, list[dict]], path: Path) -> Path:
-    """Forward and yaw correlation vs optimizer steps, one line per (training kind, scored kind)."""
+    """Forward and yaw correlation vs optimizer steps, one line per (training kind, scored kind);
+    missing correlations (a constant prediction) are gaps."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -252,8 +256,8 @@ def plot(curves: dict[str, list[dict]], path: Path) -> Path:
     for ax, key, title in zip(axes, ("forward_corr", "yaw_corr"), ("forward motion", "yaw")):
         for kind, pts in curves.items():
             for scored in (k for k in pts[0] if isinstance(pts[0][k], dict)):
-                ax.plot([p["step"] for p in pts], [p[scored][key] for p in pts], marker="o",
-                        label=f"trained on {kind}, scored on {scored} pairs")
+                values = [np.nan if p[scored][key] is None else p[scored][key] for p in pts]
+                ax.plot([p["step"] for p in pts], values, marker="o", label=f"trained on {kind}, scored on {scored} pairs")
         ax.axhline(0.0, color="grey", lw=0.8)
         ax.set(xlabel="optimizer steps", ylabel="correlation with the truth", title=title, ylim=(-1, 1))
         ax.legend(fontsize=8)
@@ -264,7 +268,19 @@ def plot(curves: dict[str, list[dict]], path: Path) -> Path:
     return path
 
 
+def compare(files: list[str], out: Path) -> dict:
+    """One plot of saved runs: each curve named by its run's overrides (or its folder) and kind."""
+    curves = {}
+    for f in files:
+        saved = json.loads(Path(f).read_text())
+        name = " ".join(saved.get("overrides") or []) or Path(f).parent.name
+        curves.update({f"{name} ({kind})": pts for kind, pts in saved["curves"].items()})
+    return {"benchmark": NAME, "compare": list(curves), "png": str(plot(curves, out / "compare.png"))}
+
+
 def run(args: argparse.Namespace) -> dict:
+    if args.compare:
+        return compare(args.compare, Path(args.out))
     if args.steps < 1 or args.every < 1:
         raise SystemExit("bench registration: --steps and --every must be >= 1")
     import torch
