@@ -98,3 +98,14 @@ def test_compare_plots_saved_runs_named_by_their_overrides(tmp_path):
     out = reg.run(Namespace(compare=files, out=str(tmp_path / "cmp")))
     assert out["compare"] == ["optim.lr=1e-3 (real)", "b (real)"]
     assert (tmp_path / "cmp" / "compare.png").stat().st_size > 10_000
+
+
+def test_real_moved_pair_is_the_real_pair_with_its_current_frame_moved(setup):
+    _, train, _ = setup
+    prev, cur, T = reg.sample_pair("real", train, np.random.default_rng(9), reverse_prob=0.0)
+    prev_m, cur_m, T_m = reg.sample_pair("real-moved", train, np.random.default_rng(9), reverse_prob=0.0)
+    assert prev_m is prev and cur_m.xyz.shape == cur.xyz.shape
+    # T_m maps the moved current points where T maps the original ones: into the previous frame
+    np.testing.assert_allclose(apply_transform(T_m, cur_m.xyz.astype(np.float64)),
+                               apply_transform(T, cur.xyz.astype(np.float64)), atol=1e-3)
+    assert not np.allclose(T_m, T, atol=1e-3)

@@ -20,6 +20,9 @@ Pair kinds (``--kind``):
 * ``real``: consecutive frames of the training sequences, played backwards half of the time as in
   the demo (``data.reverse_prob``): the demo's task. The two scans sample the surfaces at different
   points; ground rings and walls along the road look the same whatever the forward motion.
+* ``real-moved``: a real pair whose current frame is moved as well, by the motion of a moved pair:
+  the real task with every pair turning and shifting as much as a moved pair does (is it the
+  size of the motion or the resampling that makes real pairs hard?).
 
 ``moved`` is scored on moved validation pairs and on real ones (does what it learns transfer?),
 ``real`` on real ones. Writes ``<out>/registration.json`` and ``<out>/registration.png``.
@@ -46,7 +49,7 @@ EXAMPLES = (
     "dvlo4d bench registration --kind real --steps 400 model.fusion=none",
     "dvlo4d bench registration --compare a/registration.json b/registration.json --out cmp",
 )
-KINDS = ("moved", "real")
+KINDS = ("moved", "real", "real-moved")
 MAX_YAW_DEG, MAX_X, MAX_Y = 3.0, 1.5, 0.3  # the random motion of a moved pair
 VALIDATION_PAIRS = 64
 
@@ -54,7 +57,8 @@ VALIDATION_PAIRS = 64
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int, default=300, help="optimizer steps per pair kind")
     p.add_argument("--every", type=int, default=50, help="score every this many steps")
-    p.add_argument("--kind", nargs="+", choices=KINDS, default=list(KINDS), help="pair kinds to train on, one curve each")
+    p.add_argument("--kind", nargs="+", choices=KINDS, default=["moved", "real"],
+                   help="pair kinds to train on, one curve each")
     p.add_argument("--config", default=None, help="experiment YAML (default: conf/experiment/demo.yaml)")
     p.add_argument("--out", default="bench_registration", help="output folder")
     p.add_argument("--world", default="demo_world", help="folder of the synthetic worlds (as bench learning)")
@@ -134,12 +138,16 @@ def sample_pair(kind: str, sequences: list[Sequence], rng: np.random.Generator,
         frame = seq.frames[rng.integers(len(seq.frames))]
         M = random_motion(rng)
         return frame, moved_frame(frame, M), M
-    if kind != "real":
+    if kind not in ("real", "real-moved"):
         raise ValueError(f"pair kind must be one of {KINDS}, got {kind!r}")
     i = int(rng.integers(len(seq.rel)))
+    prev, cur, T = seq.frames[i], seq.frames[i + 1], seq.rel[i]
     if rng.random() < reverse_prob:
-        return seq.frames[i + 1], seq.frames[i], np.linalg.inv(seq.rel[i])
-    return seq.frames[i], seq.frames[i + 1], seq.rel[i]
+        prev, cur, T = cur, prev, np.linalg.inv(T)
+    if kind == "real-moved":
+        M = random_motion(rng)
+        cur, T = moved_frame(cur, M), T @ M
+    return prev, cur, T
 
 
 def batch_of(pairs: list[tuple[Frame, Frame, np.ndarray]], cfg: Any) -> tuple[tuple, tuple, torch.Tensor]:
