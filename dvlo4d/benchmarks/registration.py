@@ -65,7 +65,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the network and of the training pairs")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: trainer.cpu_threads)")
     p.add_argument("--compare", nargs="+", default=None, metavar="JSON",
-                   help="plot saved registration.json files together into <out>/compare.png; no training")
+                   help="plot saved registration.json files together into <out>/compare.png; no training (default: train)")
     p.add_argument("overrides", nargs="*", help="dotted key=value config overrides, e.g. optim.lr=1e-3")
 
 
