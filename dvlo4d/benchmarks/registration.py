@@ -65,7 +65,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the network and of the training pairs")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: trainer.cpu_threads)")
     p.add_argument("--compare", nargs="+", default=None, metavar="JSON",
-                   help="plot saved registration.json files together into <out>/compare.png; no training (default: train)")
+                   help="plot saved registration.json files together into <out>/compare.png; no training "
+                        "(default: train)")
     p.add_argument("overrides", nargs="*", help="dotted key=value config overrides, e.g. optim.lr=1e-3")
 
 
@@ -173,6 +174,12 @@ def batch_of(pairs: list[tuple[Frame, Frame, np.ndarray]], cfg: Any) -> tuple[tu
 # ----------------------------------------------------------------------------- training and scoring
 
 
+def estimate_pairs(module: Any, prev: tuple, cur: tuple) -> Any:
+    """The network's output for batched pairs (:func:`batch_of`), each with empty memory banks."""
+    return module.net(prev[0], cur[0], prev[1], cur[1], prev[2], cur[2], prev[3],
+                      module.net.init_memory(prev[0].shape[0]))
+
+
 def pair_scores(pred_x: np.ndarray, true_x: np.ndarray, pred_yaw: np.ndarray, true_yaw: np.ndarray) -> dict:
     """Correlation and normalised RMSE (RMSE / std of the truth) of forward motion and yaw."""
     from dvlo4d.evaluation.probe import correlation
@@ -197,8 +204,7 @@ def score(module: Any, batches: list[tuple[tuple, tuple, torch.Tensor]]) -> dict
     try:
         for prev, cur, T in batches:
             with torch.no_grad():
-                out = module.net(prev[0], cur[0], prev[1], cur[1], prev[2], cur[2], prev[3],
-                                 module.net.init_memory(T.shape[0]))
+                out = estimate_pairs(module, prev, cur)
             px.append(out.t_re[:, 0].numpy())
             tx.append(T[:, 0, 3].numpy())
             pyaw.append(yaw_deg(quat_to_matrix(out.q_re).numpy()))
@@ -232,8 +238,7 @@ def registration_curve(cfg: Any, kind: str, train: list[Sequence], validation: d
     for step in range(1, steps + 1):
         t0 = time.perf_counter()
         prev, cur, T = batch_of([sample_pair(kind, train, rng, reverse) for _ in range(B)], cfg)
-        out = module.net(prev[0], cur[0], prev[1], cur[1], prev[2], cur[2], prev[3], module.net.init_memory(B))
-        loss = module._frame_losses(out, T).total
+        loss = module._frame_losses(estimate_pairs(module, prev, cur), T).total
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -265,7 +270,8 @@ def plot(curves: dict[str, list[dict]], path: Path) -> Path:
         for kind, pts in curves.items():
             for scored in (k for k in pts[0] if isinstance(pts[0][k], dict)):
                 values = [np.nan if p[scored][key] is None else p[scored][key] for p in pts]
-                ax.plot([p["step"] for p in pts], values, marker="o", label=f"trained on {kind}, scored on {scored} pairs")
+                ax.plot([p["step"] for p in pts], values, marker="o",
+                        label=f"trained on {kind}, scored on {scored} pairs")
         ax.axhline(0.0, color="grey", lw=0.8)
         ax.set(xlabel="optimizer steps", ylabel="correlation with the truth", title=title, ylim=(-1, 1))
         ax.legend(fontsize=8)
@@ -306,12 +312,10 @@ def run(args: argparse.Namespace) -> dict:
     train = [load_sequence(plan.kitti_root, s, cfg) for s in plan.train_sequences]
     val = [load_sequence(plan.kitti_root, VALIDATION_SEQUENCES[0], cfg)]
     t0 = time.perf_counter()
-    curves = {}
-    for kind in args.kind:
-        scored = {"real": validation_batches("real", val, cfg)}
-        if kind == "moved":
-            scored = {"moved": validation_batches("moved", val, cfg), **scored}
-        curves[kind] = registration_curve(cfg, kind, train, scored, args.steps, args.every, args.seed)
+    real = {"real": validation_batches("real", val, cfg)}  # built once, shared by every curve
+    moved = {"moved": validation_batches("moved", val, cfg), **real} if "moved" in args.kind else real
+    curves = {kind: registration_curve(cfg, kind, train, moved if kind == "moved" else real, args.steps,
+                                       args.every, args.seed) for kind in args.kind}
     result = {"benchmark": NAME, "config": str(config), "overrides": list(args.overrides), "seed": args.seed,
               "batch_size": int(cfg.data.batch_size), "validation_sequence": VALIDATION_SEQUENCES[0],
               "wall_s": round(time.perf_counter() - t0, 1), "curves": curves}
