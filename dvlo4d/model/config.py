@@ -76,9 +76,23 @@ class ModelConfig:
         cost_patch_window, cost_patch_k: stage-2 (patch-to-patch) window and K [ELO].
         cost_radius: stage-2 radius per level 0..L-2 (the initial one uses level L-2's) [ELO].
         cost_query_radius: stage-1 radius (effectively unbounded) [ELO].
+        fine_cost_target: what frame-1 level-0 points search in frame 2 at the finest refinement:
+            ``"level"``, frame 2's level-0 points [ELO]; ``"input"``, every point of frame 2's
+            input grid, each carrying the level-0 feature of the cell it falls in [ours; a
+            coarse level 0 (the tiny 8 x 64) samples the surfaces too sparsely to measure a
+            turn: point-to-point ICP from level-0 points registers yaw against the input grid
+            (correlation 0.84-0.97) but not against level 0 (0.25)].
+        fine_cost_window: the stage-1 window (rows, cols) on frame 2's input grid of
+            ``fine_cost_target: input`` (``cost_windows[0]`` is on the level-0 grid) [ours].
         up_window, up_k, up_radius: up-convolution of embeddings and masks from level l+1 onto
             level l, radius per level 0..L-2 [ELO].
         head_hidden, head_dropout: pose head FC width and dropout [ELO].
+        pose_solver: where the refinement levels' residual poses come from: ``"regression"``, the
+            FC pose heads [paper, ELO]; ``"procrustes"``, a damped weighted point-to-point
+            Gauss-Newton step on soft correspondences and learned confidences
+            (dvlo4d/model/pose_solver.py; DMLO's learned matching + geometric pose) [ours]. The
+            coarsest pose still comes from the TIU (or its head).
+        solver_damping: lambda of that step's normal equations (m^2; confidences sum to 1) [ours].
         pose_init: ``"identity"``: every pose output layer (refinement heads, TIU heads) starts
             at the identity pose (zero weights, bias q = (1, 0, 0, 0)) [ours]; ``"default"``:
             PyTorch's default init, as the [ELO] code (random rotations of 70-170 deg at first).
@@ -132,11 +146,15 @@ class ModelConfig:
     cost_patch_k: int = 4
     cost_radius: list[float] = field(default_factory=lambda: [1.0, 2.0, 4.5])
     cost_query_radius: float = 100.0
+    fine_cost_target: str = "level"
+    fine_cost_window: list[int] = field(default_factory=lambda: [5, 17])
     up_window: list[int] = field(default_factory=lambda: [7, 15])
     up_k: int = 8
     up_radius: list[float] = field(default_factory=lambda: [3.0, 6.0, 9.0])
     head_hidden: int = 256
     head_dropout: float = 0.5
+    pose_solver: str = "regression"
+    solver_damping: float = 1.0e-3
     pose_init: str = "identity"
     # temporal interaction and update (switches of Table VI's TIU row and Table VIII's T_h)
     use_tiu: bool = True
@@ -196,6 +214,14 @@ class ModelConfig:
         for name in ("cost_windows", "cost_radius", "up_radius"):
             if len(getattr(self, name)) != L - 1:
                 raise ValueError(f"model.{name}: needs {L - 1} entries (levels 0..L-2)")
+        if self.pose_solver not in ("regression", "procrustes"):
+            raise ValueError(f"model.pose_solver: 'regression' or 'procrustes', got {self.pose_solver!r}")
+        if self.solver_damping <= 0:
+            raise ValueError(f"model.solver_damping: must be > 0, got {self.solver_damping}")
+        if self.fine_cost_target not in ("level", "input"):
+            raise ValueError(f"model.fine_cost_target: 'level' or 'input', got {self.fine_cost_target!r}")
+        if len(self.fine_cost_window) != 2 or min(self.fine_cost_window) < 1:
+            raise ValueError(f"model.fine_cost_window: [rows, cols] >= 1, got {self.fine_cost_window}")
         if self.pose_init not in ("identity", "default"):
             raise ValueError(f"model.pose_init: 'identity' or 'default', got {self.pose_init!r}")
         if self.tiu_update not in ("direct", "residual"):

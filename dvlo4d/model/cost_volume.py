@@ -1,7 +1,9 @@
 """Attentive cost volume (Section III-C; EfficientLO-Net / PWCLO-Net, network_anchors.md 1.8).
 
-Both frames are on the same level grid: frame 1 (the current frame, warped and re-projected
-during refinement) and frame 2 (the previous frame).
+Frame 1 is the current frame (warped and re-projected during refinement), frame 2 the previous
+one. Both are on the same level grid, except where frame 2 is a ``target_stride`` times finer
+grid (``model.fine_cost_target: input``): frame-1 pixel (h, w) then searches frame 2 around pixel
+(h * s_H, w * s_W).
 
 * Stage 1, point-to-point: for each frame-1 point i the K_q nearest frame-2 points j in a window
   around the same pixel; ``h_ij = MLP1([Eu_ij, f1_i, f2_j])``,
@@ -47,8 +49,11 @@ class AttentiveCostVolume(nn.Module):
         patch_k: int,
         patch_radius: float,
         wrap: bool,
+        target_stride: tuple[int, int] | list[int] = (1, 1),
+        correspondences: bool = False,
     ) -> None:
         super().__init__()
+        self.target_stride = tuple(target_stride)
         self.query_window, self.query_k, self.query_radius = tuple(query_window), query_k, query_radius
         self.patch_window, self.patch_k, self.patch_radius = tuple(patch_window), patch_k, patch_radius
         self.wrap = wrap
@@ -57,17 +62,20 @@ class AttentiveCostVolume(nn.Module):
         self.mlp2 = shared_mlp(2 * dim, [hidden, dim])
         self.pos2 = nn.Linear(10, dim)  # FC_pc
         self.mlp3 = shared_mlp(dim + channels1 + dim, [hidden, dim])
+        self.match_logit = nn.Linear(dim, 1) if correspondences else None  # soft correspondences (match)
 
     def _group(
-        self, xyz1: torch.Tensor, xyz2: torch.Tensor, window: tuple[int, int], k: int, radius: float, nearest: bool
+        self, xyz1: torch.Tensor, xyz2: torch.Tensor, window: tuple[int, int], k: int, radius: float, nearest: bool,
+        stride: tuple[int, int] = (1, 1),
     ) -> Neighbours:
-        """Neighbours in ``xyz2`` (B, H, W, 3) of every ``xyz1`` pixel, window centred on the same pixel."""
+        """Neighbours in ``xyz2`` (B, H * s_H, W * s_W, 3) of every ``xyz1`` (B, H, W, 3) pixel,
+        the window centred on pixel (h * s_H, w * s_W)."""
         H, W = xyz1.shape[1:3]
         return group_window(
             xyz1,
             xyz2,
-            strided_centres(H, 1, xyz1.device),
-            strided_centres(W, 1, xyz1.device),
+            strided_centres(H, stride[0], xyz1.device),
+            strided_centres(W, stride[1], xyz1.device),
             window,
             k,
             radius,
@@ -76,27 +84,53 @@ class AttentiveCostVolume(nn.Module):
             randomise=self.training,
         )
 
-    def forward(
+    def _point_to_point(
         self, xyz1: torch.Tensor, feat1: torch.Tensor, xyz2: torch.Tensor, feat2: torch.Tensor
-    ) -> torch.Tensor:
-        """xyz1/xyz2 (B, H, W, 3), feat1 (B, H, W, C1), feat2 (B, H, W, C2) -> E (B, H, W, D)."""
-        B, H, W, _ = xyz1.shape
-        N = H * W
-        p = xyz1.reshape(B, N, 3)
-        f1 = feat1.reshape(B, N, -1)
-        # stage 1: point-to-point, nearest K_q frame-2 points around the same pixel
-        nb = self._group(xyz1, xyz2, self.query_window, self.query_k, self.query_radius, nearest=True)
-        eu = relative_encoding(p, gather_neighbours(xyz2, nb.index))  # (B, N, Kq, 10)
-        K = nb.index.shape[-1]
+    ) -> tuple[torch.Tensor, torch.Tensor, Neighbours, torch.Tensor]:
+        """Stage 1: e (B, N, D), h (B, N, Kq, D), the frame-2 neighbours and their xyz (B, N, Kq, 3)."""
+        B = xyz1.shape[0]
+        p = xyz1.reshape(B, -1, 3)
+        f1 = feat1.reshape(B, p.shape[1], -1)
+        nb = self._group(xyz1, xyz2, self.query_window, self.query_k, self.query_radius, nearest=True,
+                         stride=self.target_stride)
+        q = gather_neighbours(xyz2, nb.index)  # (B, N, Kq, 3)
+        eu = relative_encoding(p, q)  # (B, N, Kq, 10)
+        N, K = nb.index.shape[1:]
         h = self.mlp1(torch.cat([eu, f1.unsqueeze(2).expand(B, N, K, f1.shape[-1]), gather_neighbours(feat2, nb.index)], -1))
         w = masked_softmax(self.mlp2(torch.cat([self.pos1(eu), h], -1)), nb.mask.unsqueeze(-1), dim=2)
-        e = (w * h).sum(2)  # (B, N, D)
-        # stage 2: patch-to-patch, random K frame-1 neighbours
+        return (w * h).sum(2), h, nb, q
+
+    def _patch_to_patch(self, xyz1: torch.Tensor, feat1: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
+        """Stage 2: E (B, H, W, D) from the stage-1 embedding e (B, N, D) of random frame-1 neighbours."""
+        B, H, W, _ = xyz1.shape
+        p = xyz1.reshape(B, H * W, 3)
+        f1 = feat1.reshape(B, H * W, -1)
         nb = self._group(xyz1, xyz1, self.patch_window, self.patch_k, self.patch_radius, nearest=False)
         eu = relative_encoding(p, gather_neighbours(xyz1, nb.index))  # (B, N, K, 10)
-        K = nb.index.shape[-1]
+        N, K = nb.index.shape[1:]
         e_k = gather_neighbours(e, nb.index)  # (B, N, K, D)
         x = torch.cat([self.pos2(eu), f1.unsqueeze(2).expand(B, N, K, f1.shape[-1]), e_k], -1)
         x = x * nb.mask.unsqueeze(-1)  # the reference masks the input of MLP3
         w = masked_softmax(self.mlp3(x), nb.mask.unsqueeze(-1), dim=2)
         return (w * e_k).sum(2).reshape(B, H, W, -1)
+
+    def forward(
+        self, xyz1: torch.Tensor, feat1: torch.Tensor, xyz2: torch.Tensor, feat2: torch.Tensor
+    ) -> torch.Tensor:
+        """xyz1 (B, H, W, 3), feat1 (B, H, W, C1), xyz2 (B, H2, W2, 3), feat2 (B, H2, W2, C2)
+        -> E (B, H, W, D); (H2, W2) is (H, W) times ``target_stride`` (rounded up)."""
+        e, _, _, _ = self._point_to_point(xyz1, feat1, xyz2, feat2)
+        return self._patch_to_patch(xyz1, feat1, e)
+
+    def match(
+        self, xyz1: torch.Tensor, feat1: torch.Tensor, xyz2: torch.Tensor, feat2: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """As :meth:`forward`, and the soft correspondence of every frame-1 point
+        (``model.pose_solver: procrustes``, :mod:`dvlo4d.model.pose_solver`):
+        ``y_i = sum_j softmax_j(FC(h_ij)) q_j`` over its valid stage-1 neighbours.
+        Returns E (B, H, W, D), y (B, N, 3) and matched (B, N) bool (a neighbour was found)."""
+        if self.match_logit is None:
+            raise RuntimeError("this cost volume was built without correspondences=True")
+        e, h, nb, q = self._point_to_point(xyz1, feat1, xyz2, feat2)
+        a = masked_softmax(self.match_logit(h), nb.mask.unsqueeze(-1), dim=2)  # (B, N, Kq, 1)
+        return self._patch_to_patch(xyz1, feat1, e), (a * q).sum(2), nb.mask.any(-1)

@@ -24,9 +24,11 @@ from torch import nn
 from dvlo4d.model.config import ModelConfig
 from dvlo4d.model.cost_volume import AttentiveCostVolume
 from dvlo4d.model.fusion import LevelFusion, local_fusion
+from dvlo4d.model.grouping import valid_points
 from dvlo4d.model.image_encoder import ImageEncoder
 from dvlo4d.model.layers import maybe_checkpoint, rename_legacy_keys
 from dvlo4d.model.point_encoder import PointEncoder, SetConv
+from dvlo4d.model.pose_solver import ProcrustesPoseSolver
 from dvlo4d.model.refinement import (
     CoarseEmbedding,
     EmbeddingUpsampler,
@@ -45,12 +47,24 @@ class FrameEncoding:
 
     xyz: per level l0..l(L-1), (B, H_l, W_l, 3) points of the level grid (zeros = empty).
     features: per level, (B, H_l, W_l, C_l).
-    input_rows: H of the input grid (the level grids' vertical FOV derives from it).
+    input_xyz: (B, H, W, 3) the input grid (``model.fine_cost_target: input`` searches it).
     """
 
     xyz: list[torch.Tensor]
     features: list[torch.Tensor]
-    input_rows: int
+    input_xyz: torch.Tensor
+
+    @property
+    def input_rows(self) -> int:
+        """H of the input grid (the level grids' vertical FOV derives from it)."""
+        return self.input_xyz.shape[1]
+
+    def input_level(self, stride: tuple[int, int] | list[int]) -> tuple[torch.Tensor, torch.Tensor]:
+        """The input grid (B, H, W, 3) with the level-0 feature of each pixel's cell (B, H, W, C0):
+        level-0 point (h, w) is input pixel (h * s_H, w * s_W), its cell the s_H x s_W block there."""
+        H, W = self.input_xyz.shape[1:3]
+        f0 = self.features[0].repeat_interleave(stride[0], 1).repeat_interleave(stride[1], 2)[:, :H, :W]
+        return self.input_xyz, f0 * valid_points(self.input_xyz).unsqueeze(-1)
 
 
 @dataclass
@@ -121,7 +135,7 @@ class FrameEncoder(nn.Module):
     ) -> FrameEncoding:
         """grid (B, 3, H, W); image (B, N_c, 3, h, w), lidar_to_image (B, N_c, 3, 4),
         image_size (B, N_c, 2) (ignored, may be None, when fusion is "none")."""
-        B, _, H, _ = grid.shape
+        B = grid.shape[0]
         xyz = grid.permute(0, 2, 3, 1)  # (B, H, W, 3)
         features = None
         image_levels: list[torch.Tensor | None] = [None] * self.cfg.num_levels
@@ -141,7 +155,7 @@ class FrameEncoder(nn.Module):
             )
             xyzs.append(xyz)
             feats.append(features)
-        return FrameEncoding(xyzs, feats, H)
+        return FrameEncoding(xyzs, feats, grid.permute(0, 2, 3, 1))
 
 
 def _legacy_keys_hook(state_dict: dict, prefix: str, *args: Any) -> None:
@@ -161,15 +175,25 @@ class DVLO4D(nn.Module):
         self.cfg = cfg
         L, D, hid = cfg.num_levels, cfg.cost_dim, cfg.cost_hidden
         identity = cfg.pose_init == "identity"
+        self.fine_input_target = cfg.fine_cost_target == "input"
         self.encoder = FrameEncoder(cfg)
 
-        def cost_volume(level: int, window: list[int], k: int) -> AttentiveCostVolume:
+        solves = cfg.pose_solver == "procrustes"
+
+        def cost_volume(level: int, window: list[int], k: int, target_stride: list[int] = (1, 1),
+                        correspondences: bool = False) -> AttentiveCostVolume:
             c = cfg.channels[level]
             return AttentiveCostVolume(
                 channels1=c, channels2=c, dim=D, hidden=hid, query_window=window, query_k=k,
                 query_radius=cfg.cost_query_radius, patch_window=cfg.cost_patch_window, patch_k=cfg.cost_patch_k,
-                patch_radius=cfg.cost_radius[level], wrap=cfg.wrap_azimuth,
+                patch_radius=cfg.cost_radius[level], wrap=cfg.wrap_azimuth, target_stride=target_stride,
+                correspondences=correspondences,
             )
+
+        def refinement_cost_volume(level: int) -> AttentiveCostVolume:
+            if level == 0 and self.fine_input_target:
+                return cost_volume(0, cfg.fine_cost_window, cfg.cost_k, cfg.strides[0], correspondences=solves)
+            return cost_volume(level, cfg.cost_windows[level], cfg.cost_k, correspondences=solves)
 
         def upsampler(level: int) -> EmbeddingUpsampler:
             return EmbeddingUpsampler(
@@ -188,8 +212,9 @@ class DVLO4D(nn.Module):
         # refinement levels, coarsest first: L-2, ..., 0
         self.refine = nn.ModuleList(
             RefinementLevel(
-                channels=cfg.channels[l], dim=D, hidden=hid, cost_volume=cost_volume(l, cfg.cost_windows[l], cfg.cost_k),
-                up_embedding=upsampler(l), up_mask=upsampler(l), head=pose_head(),
+                channels=cfg.channels[l], dim=D, hidden=hid, cost_volume=refinement_cost_volume(l),
+                up_embedding=upsampler(l), up_mask=upsampler(l), head=None if solves else pose_head(),
+                solver=ProcrustesPoseSolver(dim=D, damping=cfg.solver_damping) if solves else None,
             )
             for l in reversed(range(L - 1))
         )
@@ -232,6 +257,8 @@ class DVLO4D(nn.Module):
         ckpt = self.cfg.activation_checkpointing
         f1 = list(zip(cur.xyz, cur.features))  # frame 1 = current
         f2 = list(zip(prev.xyz, prev.features))  # frame 2 = previous
+        if self.fine_input_target:
+            f2[0] = prev.input_level(self.cfg.strides[0])  # (B, H, W, 3), (B, H, W, C0)
         embedding, mask, e_ego = maybe_checkpoint(self.coarse, f1[L - 2], f2[L - 2], f1[L - 1], enabled=ckpt)
         if self.cfg.use_tiu:
             q_enc, t_enc = self.interaction.encode_history(memory)

@@ -14,6 +14,8 @@ Each finer level l: warp the level's frame-1 points with the current pose
 cost volume against frame 2, up-sample the coarser embedding and mask, predict the new
 embedding ``E'_l`` and mask ``M_l``, pool ``softmax(M_l) (.) E'_l`` over the valid points, and
 compose the head's residual: ``q^l = dq q^{l+1}``, ``[0, t^l] = dq [0, t^{l+1}] dq^-1 + [0, dt]``.
+With ``model.pose_solver: procrustes`` the residual comes from soft correspondences and learned
+confidences instead of the head (:mod:`dvlo4d.model.pose_solver`).
 """
 from __future__ import annotations
 
@@ -27,6 +29,7 @@ from dvlo4d.model.cost_volume import AttentiveCostVolume
 from dvlo4d.model.grouping import coarse_centres, gather_neighbours, group_window, valid_points
 from dvlo4d.model.layers import init_pose_output, masked_max, masked_softmax_pool, shared_mlp
 from dvlo4d.model.point_encoder import SetConv
+from dvlo4d.model.pose_solver import ProcrustesPoseSolver
 from dvlo4d.projection import project_to_grid
 
 
@@ -184,7 +187,8 @@ class CoarseEmbedding(nn.Module):
 
 
 class RefinementLevel(nn.Module):
-    """One warp-refinement step at level l < L-1 (network_anchors.md 1.10)."""
+    """One warp-refinement step at level l < L-1 (network_anchors.md 1.10). The residual pose
+    comes from ``head`` (the paper's) or, when it is None, from ``solver``."""
 
     def __init__(
         self,
@@ -195,15 +199,19 @@ class RefinementLevel(nn.Module):
         cost_volume: AttentiveCostVolume,
         up_embedding: EmbeddingUpsampler,
         up_mask: EmbeddingUpsampler,
-        head: PoseHead,
+        head: PoseHead | None = None,
+        solver: ProcrustesPoseSolver | None = None,
     ) -> None:
         super().__init__()
+        if (head is None) == (solver is None):
+            raise ValueError("a refinement level needs exactly one of a pose head and a pose solver")
         self.cost_volume = cost_volume
         self.up_embedding = up_embedding
         self.up_mask = up_mask
         self.predict_embedding = shared_mlp(channels + 2 * dim, [hidden, dim])  # flow_predictor
         self.predict_mask = shared_mlp(channels + 2 * dim, [hidden, dim])  # flow_predictor_w
         self.head = head
+        self.solver = solver
 
     def forward(
         self,
@@ -217,7 +225,10 @@ class RefinementLevel(nn.Module):
         """Refine ``(q, t)`` (B, 4), (B, 3) from level l+1 with the (xyz, features) of level l of
         frames 1 and 2 ((B, H, W, 3), (B, H, W, C)); returns ``(q^l, t^l)`` and the level state."""
         xyz1, feat1 = warp_and_reproject(frame1[0], frame1[1], q, t, fov)  # (B, H, W, 3), (B, H, W, C)
-        cost = self.cost_volume(xyz1, feat1, frame2[0], frame2[1])  # (B, H, W, D)
+        if self.solver is None:
+            cost = self.cost_volume(xyz1, feat1, frame2[0], frame2[1])  # (B, H, W, D)
+        else:
+            cost, matches, matched = self.cost_volume.match(xyz1, feat1, frame2[0], frame2[1])  # +(B, N, 3), (B, N)
         coarse_xyz = warp_points(coarse.xyz, coarse.pending_q, coarse.pending_t)  # into the frame of this warp
         up_e = self.up_embedding(xyz1, feat1, coarse_xyz, coarse.embedding)
         up_m = self.up_mask(xyz1, feat1, coarse_xyz, coarse.mask)
@@ -225,7 +236,10 @@ class RefinementLevel(nn.Module):
         mask = self.predict_mask(torch.cat([feat1, up_m, cost], -1))  # M_l
         B, H, W, D = embedding.shape
         valid = valid_points(xyz1).reshape(B, H * W)
-        pooled = masked_softmax_pool(embedding.reshape(B, H * W, D), mask.reshape(B, H * W, D), valid)
-        dq, dt = self.head(pooled)
+        if self.solver is None:
+            dq, dt = self.head(masked_softmax_pool(embedding.reshape(B, H * W, D), mask.reshape(B, H * W, D), valid))
+        else:
+            dq, dt = self.solver(xyz1.reshape(B, H * W, 3), matches, matched & valid,
+                                 embedding.reshape(B, H * W, D), mask.reshape(B, H * W, D))
         q_l, t_l = qt_compose(dq, dt, q, t)
         return quat_normalize(q_l), t_l, LevelState(xyz1, embedding, mask, dq, dt)
