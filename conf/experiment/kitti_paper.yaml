@@ -26,11 +26,13 @@ model:
   cost_patch_k: 4
   cost_radius: [1.0, 2.0, 4.5]
   cost_query_radius: 100.0
+  fine_cost_target: level  # level 0 searches frame 2's level 0, as ELO (demo: the input grid)
   up_window: [7, 15]
   up_k: 8
   up_radius: [3.0, 6.0, 9.0]
   head_hidden: 256
   head_dropout: 0.5
+  pose_solver: regression  # the paper's FC pose heads (demo: procrustes)
   pose_init: identity  # [ours] pose outputs start at the identity (the paper and ELO leave it to the default init)
   use_tiu: true
   history_len: 30  # T_h

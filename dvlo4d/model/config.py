@@ -78,10 +78,10 @@ class ModelConfig:
         cost_query_radius: stage-1 radius (effectively unbounded) [ELO].
         fine_cost_target: what frame-1 level-0 points search in frame 2 at the finest refinement:
             ``"level"``, frame 2's level-0 points [ELO]; ``"input"``, every point of frame 2's
-            input grid, each carrying the level-0 feature of the cell it falls in [ours; a
+            input grid, each carrying the level-0 feature of the cell it falls in [ours]. A
             coarse level 0 (the tiny 8 x 64) samples the surfaces too sparsely to measure a
-            turn: point-to-point ICP from level-0 points registers yaw against the input grid
-            (correlation 0.84-0.97) but not against level 0 (0.25)].
+            turn; point-to-point ICP from level-0 points registers yaw against the input grid
+            (correlation 0.84-0.97) and not against level 0 (0.25).
         fine_cost_window: the stage-1 window (rows, cols) on frame 2's input grid of
             ``fine_cost_target: input`` (``cost_windows[0]`` is on the level-0 grid) [ours].
         up_window, up_k, up_radius: up-convolution of embeddings and masks from level l+1 onto
