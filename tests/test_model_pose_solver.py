@@ -12,7 +12,7 @@ import torch
 from dvlo4d.geometry import qt_compose, qt_to_matrix, quat_to_matrix, transform_points
 from dvlo4d.model.cost_volume import AttentiveCostVolume
 from dvlo4d.model.dvlo4d import FrameEncoding
-from dvlo4d.model.pose_solver import axis_angle_to_quat, skew, weighted_point_to_point
+from dvlo4d.model.pose_solver import ProcrustesPoseSolver, axis_angle_to_quat, skew, weighted_point_to_point
 from dvlo4d.model.refinement import RefinementLevel
 from tests.test_model_dvlo4d import _filled_memory, _inputs, _perturb_zero_initialised, _tiny
 from tests.test_model_refinement import _ring_scan, _upsampler
@@ -74,6 +74,34 @@ def test_gauss_newton_steps_converge_to_the_closed_form_kabsch():
     assert errors[1] < 1e-6 and errors[2] < 1e-9
 
 
+def test_solver_iterations_compose_their_steps_into_the_closed_form_motion():
+    p = _ring_scan(8, 64, seed=7).reshape(1, -1, 3).double()
+    T = _motion(math.radians(-2.0), math.radians(0.5), (1.1, 0.2, -0.03))
+    y = transform_points(T, p)
+    N, D = p.shape[1], 4
+    embedding, mask = torch.randn(1, N, D, dtype=torch.float64), torch.randn(1, N, D, dtype=torch.float64)
+    matched = torch.ones(1, N, dtype=torch.bool)
+    calls = []
+
+    def rematch(moved: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # exact matches: the same targets
+        calls.append(moved)
+        return y, matched
+
+    errors = {}
+    for iterations in (1, 3):
+        solver = ProcrustesPoseSolver(dim=D, damping=1e-9, iterations=iterations).double()
+        torch.manual_seed(0)
+        solver.confidence.reset_parameters()
+        w = torch.softmax(solver.confidence(torch.cat([embedding, mask], -1)).squeeze(-1), dim=1)
+        expected = _kabsch(p[0].numpy(), y[0].numpy(), w[0].detach().numpy())
+        dq, dt = solver(p, y, matched, embedding, mask, rematch)
+        errors[iterations] = np.abs(qt_to_matrix(dq, dt)[0].detach().numpy() - expected).max()
+    assert len(calls) == 2  # the second and third steps match again
+    assert errors[1] < 3e-3 and errors[3] < 1e-8
+    with pytest.raises(ValueError, match="rematch"):
+        ProcrustesPoseSolver(dim=D, damping=1e-3, iterations=2).double()(p, y, matched, embedding, mask)
+
+
 def test_gauss_newton_ignores_zero_weights_and_damping_bounds_a_degenerate_step():
     p = _ring_scan(4, 32, seed=4).reshape(1, -1, 3).double()
     T = _motion(math.radians(1.0), 0.0, (0.5, 0.0, 0.0))
@@ -123,7 +151,7 @@ def test_input_level_gives_every_input_pixel_the_feature_of_its_level0_cell():
 
 
 def test_procrustes_levels_replace_the_refinement_heads_and_train_every_parameter():
-    net, args = _tiny(pose_solver="procrustes", fine_cost_target="input")
+    net, args = _tiny(pose_solver="procrustes", fine_cost_target="input", solver_iterations=2)
     names = [n for n, _ in net.named_parameters()]
     assert not any(n.startswith("refine.") and ".head." in n for n in names)
     assert sum(n.endswith("solver.confidence.weight") for n in names) == 3
@@ -164,6 +192,8 @@ def test_solver_switches_are_validated():
         _tiny(fine_cost_window="[5]")
     with pytest.raises(ValueError, match="solver_damping"):
         _tiny(solver_damping=0)
+    with pytest.raises(ValueError, match="solver_iterations"):
+        _tiny(solver_iterations=0)
     cv = AttentiveCostVolume(channels1=6, channels2=6, dim=8, hidden=16, query_window=[3, 7], query_k=4,
                              query_radius=100.0, patch_window=[3, 5], patch_k=4, patch_radius=2.0, wrap=True)
     with pytest.raises(ValueError, match="exactly one"):

@@ -93,6 +93,9 @@ class ModelConfig:
             (dvlo4d/model/pose_solver.py; DMLO's learned matching + geometric pose) [ours]. The
             coarsest pose still comes from the TIU (or its head).
         solver_damping: lambda of that step's normal equations (m^2; confidences sum to 1) [ours].
+        solver_iterations: Gauss-Newton steps per refinement level, each on matches found again
+            around the points moved by the steps before (ICP-like; stage 1 of the cost volume
+            only, the confidences kept) [ours].
         pose_init: ``"identity"``: every pose output layer (refinement heads, TIU heads) starts
             at the identity pose (zero weights, bias q = (1, 0, 0, 0)) [ours]; ``"default"``:
             PyTorch's default init, as the [ELO] code (random rotations of 70-170 deg at first).
@@ -155,6 +158,7 @@ class ModelConfig:
     head_dropout: float = 0.5
     pose_solver: str = "regression"
     solver_damping: float = 1.0e-3
+    solver_iterations: int = 1
     pose_init: str = "identity"
     # temporal interaction and update (switches of Table VI's TIU row and Table VIII's T_h)
     use_tiu: bool = True
@@ -218,6 +222,8 @@ class ModelConfig:
             raise ValueError(f"model.pose_solver: 'regression' or 'procrustes', got {self.pose_solver!r}")
         if self.solver_damping <= 0:
             raise ValueError(f"model.solver_damping: must be > 0, got {self.solver_damping}")
+        if self.solver_iterations < 1:
+            raise ValueError(f"model.solver_iterations: must be >= 1, got {self.solver_iterations}")
         if self.fine_cost_target not in ("level", "input"):
             raise ValueError(f"model.fine_cost_target: 'level' or 'input', got {self.fine_cost_target!r}")
         if len(self.fine_cost_window) != 2 or min(self.fine_cost_window) < 1:

@@ -87,7 +87,8 @@ class AttentiveCostVolume(nn.Module):
     def _point_to_point(
         self, xyz1: torch.Tensor, feat1: torch.Tensor, xyz2: torch.Tensor, feat2: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, Neighbours, torch.Tensor]:
-        """Stage 1: e (B, N, D), h (B, N, Kq, D), the frame-2 neighbours and their xyz (B, N, Kq, 3)."""
+        """Stage 1 up to ``h``: h (B, N, Kq, D), Eu (B, N, Kq, 10), the frame-2 neighbours and their
+        xyz (B, N, Kq, 3)."""
         B = xyz1.shape[0]
         p = xyz1.reshape(B, -1, 3)
         f1 = feat1.reshape(B, p.shape[1], -1)
@@ -97,8 +98,12 @@ class AttentiveCostVolume(nn.Module):
         eu = relative_encoding(p, q)  # (B, N, Kq, 10)
         N, K = nb.index.shape[1:]
         h = self.mlp1(torch.cat([eu, f1.unsqueeze(2).expand(B, N, K, f1.shape[-1]), gather_neighbours(feat2, nb.index)], -1))
+        return h, eu, nb, q
+
+    def _attend(self, h: torch.Tensor, eu: torch.Tensor, nb: Neighbours) -> torch.Tensor:
+        """The rest of stage 1: e (B, N, D) = sum_j softmax_j(MLP2([FC(Eu_ij), h_ij])) h_ij."""
         w = masked_softmax(self.mlp2(torch.cat([self.pos1(eu), h], -1)), nb.mask.unsqueeze(-1), dim=2)
-        return (w * h).sum(2), h, nb, q
+        return (w * h).sum(2)
 
     def _patch_to_patch(self, xyz1: torch.Tensor, feat1: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
         """Stage 2: E (B, H, W, D) from the stage-1 embedding e (B, N, D) of random frame-1 neighbours."""
@@ -119,8 +124,8 @@ class AttentiveCostVolume(nn.Module):
     ) -> torch.Tensor:
         """xyz1 (B, H, W, 3), feat1 (B, H, W, C1), xyz2 (B, H2, W2, 3), feat2 (B, H2, W2, C2)
         -> E (B, H, W, D); (H2, W2) is (H, W) times ``target_stride`` (rounded up)."""
-        e, _, _, _ = self._point_to_point(xyz1, feat1, xyz2, feat2)
-        return self._patch_to_patch(xyz1, feat1, e)
+        h, eu, nb, _ = self._point_to_point(xyz1, feat1, xyz2, feat2)
+        return self._patch_to_patch(xyz1, feat1, self._attend(h, eu, nb))
 
     def match(
         self, xyz1: torch.Tensor, feat1: torch.Tensor, xyz2: torch.Tensor, feat2: torch.Tensor
@@ -129,8 +134,21 @@ class AttentiveCostVolume(nn.Module):
         (``model.pose_solver: procrustes``, :mod:`dvlo4d.model.pose_solver`):
         ``y_i = sum_j softmax_j(FC(h_ij)) q_j`` over its valid stage-1 neighbours.
         Returns E (B, H, W, D), y (B, N, 3) and matched (B, N) bool (a neighbour was found)."""
+        h, eu, nb, q = self._point_to_point(xyz1, feat1, xyz2, feat2)
+        y, matched = self._soft_correspondence(h, nb, q)
+        return self._patch_to_patch(xyz1, feat1, self._attend(h, eu, nb)), y, matched
+
+    def rematch(
+        self, xyz1: torch.Tensor, feat1: torch.Tensor, xyz2: torch.Tensor, feat2: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The soft correspondences of :meth:`match` only (stage 1, no embedding): y (B, N, 3),
+        matched (B, N) for frame-1 points xyz1 (B, H, W, 3) moved off their pixels by a small step."""
+        h, _, nb, q = self._point_to_point(xyz1, feat1, xyz2, feat2)
+        return self._soft_correspondence(h, nb, q)
+
+    def _soft_correspondence(self, h: torch.Tensor, nb: Neighbours, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``sum_j softmax_j(FC(h_ij)) q_j`` (B, N, 3) and whether point i has a neighbour (B, N)."""
         if self.match_logit is None:
             raise RuntimeError("this cost volume was built without correspondences=True")
-        e, h, nb, q = self._point_to_point(xyz1, feat1, xyz2, feat2)
         a = masked_softmax(self.match_logit(h), nb.mask.unsqueeze(-1), dim=2)  # (B, N, Kq, 1)
-        return self._patch_to_patch(xyz1, feat1, e), (a * q).sum(2), nb.mask.any(-1)
+        return (a * q).sum(2), nb.mask.any(-1)

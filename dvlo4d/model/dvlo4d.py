@@ -214,7 +214,8 @@ class DVLO4D(nn.Module):
             RefinementLevel(
                 channels=cfg.channels[l], dim=D, hidden=hid, cost_volume=refinement_cost_volume(l),
                 up_embedding=upsampler(l), up_mask=upsampler(l), head=None if solves else pose_head(),
-                solver=ProcrustesPoseSolver(dim=D, damping=cfg.solver_damping) if solves else None,
+                solver=ProcrustesPoseSolver(dim=D, damping=cfg.solver_damping,
+                                            iterations=cfg.solver_iterations) if solves else None,
             )
             for l in reversed(range(L - 1))
         )

@@ -25,9 +25,12 @@ steps on resampled scans for the tiny network).
 """
 from __future__ import annotations
 
+from typing import Callable
+
 import torch
 from torch import nn
 
+from dvlo4d.geometry import qt_compose, quat_rotate
 from dvlo4d.model.layers import masked_softmax
 
 
@@ -65,11 +68,19 @@ def weighted_point_to_point(
 
 
 class ProcrustesPoseSolver(nn.Module):
-    """The pose of a refinement level from soft correspondences and learned confidences."""
+    """The pose of a refinement level from soft correspondences and learned confidences.
 
-    def __init__(self, *, dim: int, damping: float) -> None:
+    ``iterations`` > 1 iterates like ICP: warp the points with the step so far, match them again
+    (stage 1 of the cost volume only, :meth:`AttentiveCostVolume.rematch`) and take another step
+    with the same confidences; each step is composed onto the last. One step removes only part of
+    a coarse pose's error (its linearisation and the matches' window); the rest would be carried
+    to the next frame as drift.
+    """
+
+    def __init__(self, *, dim: int, damping: float, iterations: int = 1) -> None:
         super().__init__()
         self.damping = damping
+        self.iterations = iterations
         self.confidence = nn.Linear(2 * dim, 1)
 
     def forward(
@@ -79,10 +90,20 @@ class ProcrustesPoseSolver(nn.Module):
         matched: torch.Tensor,
         embedding: torch.Tensor,
         mask: torch.Tensor,
+        rematch: Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]] | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """xyz (B, N, 3) warped frame-1 points, matches (B, N, 3) their soft correspondences,
         matched (B, N) bool (a valid point with at least one candidate), embedding/mask (B, N, D)
-        the level's ``E'`` and ``M`` -> residual (dq (B, 4), dt (B, 3))."""
+        the level's ``E'`` and ``M``; ``rematch(xyz (B, N, 3)) -> (matches, matched)`` matches moved
+        points again (needed when ``iterations`` > 1) -> residual (dq (B, 4), dt (B, 3))."""
         logits = self.confidence(torch.cat([embedding, mask], -1)).squeeze(-1)  # (B, N)
-        weights = masked_softmax(logits, matched, dim=1)  # (B, N), zeros where unmatched
-        return weighted_point_to_point(xyz, matches, weights, self.damping)
+        dq, dt = weighted_point_to_point(xyz, matches, masked_softmax(logits, matched, dim=1), self.damping)
+        for _ in range(self.iterations - 1):
+            if rematch is None:
+                raise ValueError("solver iterations > 1 need a rematch function")
+            moved = quat_rotate(dq[:, None], xyz) + dt[:, None]  # (B, N, 3)
+            matches, matched = rematch(moved)
+            step_q, step_t = weighted_point_to_point(moved, matches, masked_softmax(logits, matched, dim=1),
+                                                     self.damping)
+            dq, dt = qt_compose(step_q, step_t, dq, dt)
+        return dq, dt

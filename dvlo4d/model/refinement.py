@@ -239,7 +239,12 @@ class RefinementLevel(nn.Module):
         if self.solver is None:
             dq, dt = self.head(masked_softmax_pool(embedding.reshape(B, H * W, D), mask.reshape(B, H * W, D), valid))
         else:
+            def rematch(moved: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # (B, N, 3), empty pixels kept empty
+                moved = torch.where(valid.unsqueeze(-1), moved, torch.zeros_like(moved)).reshape(B, H, W, 3)
+                again, found = self.cost_volume.rematch(moved, feat1, frame2[0], frame2[1])
+                return again, found & valid
+
             dq, dt = self.solver(xyz1.reshape(B, H * W, 3), matches, matched & valid,
-                                 embedding.reshape(B, H * W, D), mask.reshape(B, H * W, D))
+                                 embedding.reshape(B, H * W, D), mask.reshape(B, H * W, D), rematch)
         q_l, t_l = qt_compose(dq, dt, q, t)
         return quat_normalize(q_l), t_l, LevelState(xyz1, embedding, mask, dq, dt)
