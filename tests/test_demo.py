@@ -63,9 +63,12 @@ def test_demo_config_trains_the_tiny_network():
     from dvlo4d.demo import REPO_CONF
 
     demo, tiny = (to_dict(load_config(p))["model"] for p in (REPO_CONF, REPO_CONF.parent / "tiny.yaml"))
-    assert REPO_CONF.name == "demo.yaml" and demo.pop("head_dropout") == 0.0
-    tiny.pop("head_dropout")
-    assert demo == tiny  # the network is tiny's: only schedule, data order and batch differ
+    assert REPO_CONF.name == "demo.yaml"
+    switches = {"head_dropout": 0.0, "pose_solver": "procrustes", "fine_cost_target": "input", "solver_iterations": 3}
+    assert {k: demo.pop(k) for k in switches} == switches
+    assert {k: tiny.pop(k) for k in switches} == {"head_dropout": 0.5, "pose_solver": "regression",
+                                                   "fine_cost_target": "level", "solver_iterations": 1}
+    assert demo == tiny  # the network is tiny's but for the two refinement switches (and no dropout)
 
 
 def test_the_anneal_scales_with_the_budget():
