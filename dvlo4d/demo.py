@@ -32,7 +32,6 @@ from dvlo4d.errors import ConfigError
 
 REPO_CONF = Path(__file__).resolve().parent.parent / "conf" / "experiment" / "demo.yaml"
 DONE_MARKER = "training_done.json"
-MEANINGFUL_STEPS = 500  # fewer optimizer steps: the network has barely begun to learn (10 minutes: ~650)
 
 
 @dataclass
@@ -244,7 +243,7 @@ def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0,
     probe = run_probes(plan, ckpt)
     summary = summarize(methods, plan, root, time.monotonic() - start, probe.as_dict(), trained)
     print("\n" + format_table(methods) + "\n")
-    print(trained_note(trained))
+    print(trained_note(trained, probe.registers and probe.registers_yaw))
     print(f"mean t_rel: DVLO4D {summary['t_rel_mean']:.2f} %  vs  mean velocity {summary['mean_velocity_t_rel_mean']:.2f} %"
           f"  (ratio {summary['ratio_to_mean_velocity']:.3f}; the target is <= 0.2"
           f"{'' if summary['passed'] else ': NOT reached'})")
@@ -269,15 +268,17 @@ def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0,
     return summary
 
 
-def trained_note(trained: dict) -> str:
-    """The console line beside the table: how much was trained, and whether that can mean anything."""
+def trained_note(trained: dict, registered: bool) -> str:
+    """The console line beside the table: how much was trained, and whether that can mean anything
+    (``registered``: the pair probes found translation and yaw measured from the pair)."""
     if not trained:
         return "trained: unknown (a run from before the demo counted its training; --retrain trains again)"
     line = (f"trained: {trained['optimizer_steps']} optimizer steps, {trained['epochs']:.2f} epochs, "
             f"{trained['pairs']} frame pairs in {trained['train_s'] / 60:.1f} min")
-    if trained["optimizer_steps"] < MEANINGFUL_STEPS:
-        line += (f"  -- TOO SHORT TO MEAN MUCH: under {MEANINGFUL_STEPS} steps the network has barely begun to "
-                 f"learn, so the DVLO4D row shows an almost untrained network (give more --minutes)")
+    if not registered:
+        line += ("  -- TOO SHORT TO MEAN MUCH: the pair probes below find that the network does not yet measure "
+                 "the motion of a pair (translation and yaw), so the DVLO4D row shows what it guesses "
+                 "(give more --minutes)")
     return line
 
 

@@ -71,6 +71,15 @@ def test_demo_config_trains_the_tiny_network():
     assert demo == tiny  # the network is tiny's but for the two refinement switches (and no dropout)
 
 
+def test_the_short_run_flag_follows_the_probes_not_the_step_count():
+    from dvlo4d.demo import trained_note
+
+    trained = {"optimizer_steps": 327, "epochs": 6.06, "pairs": 6976, "train_s": 390.0}
+    assert trained_note(trained, True) == "trained: 327 optimizer steps, 6.06 epochs, 6976 frame pairs in 6.5 min"
+    assert "TOO SHORT TO MEAN MUCH" in trained_note({**trained, "optimizer_steps": 5000}, False)
+    assert trained_note({}, True).startswith("trained: unknown")
+
+
 def test_the_anneal_scales_with_the_budget():
     from dvlo4d.demo import decay_interval
 
