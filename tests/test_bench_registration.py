@@ -1,6 +1,6 @@
 """``dvlo4d bench registration``: its pairs are what they claim (exact counterparts for moved
 pairs, the sequence's own motion for real ones), its scores are the textbook figures, and a fresh
-network trained on moved pairs measures their motion within tens of steps."""
+network trained on moved pairs measures their motion within tens of steps (its error falls by half)."""
 from __future__ import annotations
 
 import json
@@ -83,7 +83,13 @@ def test_a_fresh_network_learns_moved_pairs_and_the_curve_counts_its_steps(setup
     assert [p["pairs_seen"] for p in pts] == [0, 160, 320]
     assert 0 == pts[0]["train_s"] < pts[1]["train_s"] < pts[2]["train_s"]
     assert all(np.isfinite(p["real"]["forward_nrmse"]) for p in pts)
-    assert pts[-1]["moved"]["forward_corr"] > 0.6, pts  # measured 0.9+ (seed 0); an untrained network: about 0
+    start, end = pts[0]["moved"], pts[-1]["moved"]
+    # the demo recipe's solver already points the right way untrained (correlation ~0.8 with the
+    # correspondences and confidences at their initial values); training must bring the size of
+    # the motion: measured (seed 0) forward corr 0.78 -> 0.92, nRMSE 0.79 -> 0.44, yaw nRMSE
+    # 0.94 -> 0.61 (eval-mode BatchNorm statistics lag a fast-moving network: 0.34 at step 60)
+    assert end["forward_corr"] > 0.85 and end["forward_nrmse"] < 0.6 * start["forward_nrmse"], pts
+    assert end["yaw_nrmse"] < 0.75 * start["yaw_nrmse"], pts
 
 
 def test_compare_plots_saved_runs_named_by_their_overrides(tmp_path):
