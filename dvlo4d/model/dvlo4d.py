@@ -136,7 +136,7 @@ class FrameEncoder(nn.Module):
         """grid (B, 3, H, W); image (B, N_c, 3, h, w), lidar_to_image (B, N_c, 3, 4),
         image_size (B, N_c, 2) (ignored, may be None, when fusion is "none")."""
         B = grid.shape[0]
-        xyz = grid.permute(0, 2, 3, 1)  # (B, H, W, 3)
+        xyz = input_xyz = grid.permute(0, 2, 3, 1)  # (B, H, W, 3)
         features = None
         image_levels: list[torch.Tensor | None] = [None] * self.cfg.num_levels
         padded_hw = (0, 0)
@@ -155,7 +155,7 @@ class FrameEncoder(nn.Module):
             )
             xyzs.append(xyz)
             feats.append(features)
-        return FrameEncoding(xyzs, feats, grid.permute(0, 2, 3, 1))
+        return FrameEncoding(xyzs, feats, input_xyz)
 
 
 def _legacy_keys_hook(state_dict: dict, prefix: str, *args: Any) -> None:
