@@ -38,7 +38,8 @@ def test_curve_charges_training_time_only_and_stops_at_the_budget(tiny_world, tm
     assert len(pts) == 3 and all(calls)  # the start and two marks, each scored in training mode
     assert module.training
     minutes = [p["minutes"] * 60 for p in pts]
-    assert minutes[0] < 0.5 and minutes[1] >= budget_s / 2 and minutes[2] >= budget_s
+    rounding = 0.0005 * 60  # points store minutes rounded to 3 decimals: up to 0.03 s off
+    assert minutes[0] < 0.5 and minutes[1] >= budget_s / 2 - rounding and minutes[2] >= budget_s - rounding
     assert minutes[2] < budget_s + 3.0  # stopped right after the budget was spent
     assert wall >= budget_s + 3 * 1.5  # the scoring ran on top of the training budget
     assert [p["steps"] for p in pts] == sorted(p["steps"] for p in pts) and pts[-1]["steps"] == trainer.global_step > 0
