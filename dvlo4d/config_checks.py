@@ -2,7 +2,13 @@
 
 ``check_values(cfg)`` runs inside :func:`dvlo4d.config.load_config`, so ``dvlo4d config``,
 ``fit`` and every other command refuse e.g. ``data.batch_size=-3`` or ``data.sub_clip_len=0``
-with a :class:`dvlo4d.errors.ConfigError` naming the key, before any work starts.
+with a :class:`dvlo4d.errors.ConfigError` naming the key, before any work starts. Besides the
+per-key :data:`RULES` it checks what ``fit`` would otherwise refuse later: the names Lightning
+accepts (``trainer.precision``, ``trainer.devices``, ``trainer.accelerator``), the model section
+as the network reads it (:meth:`dvlo4d.model.config.ModelConfig.validate`: names such as
+``model.fusion``, per-level list lengths), and keys that must agree (``data.sub_clip_len <=
+data.clip_len``, ``loss.alpha`` per level, ``data.cache_mb``'s needs, ``pipe:`` sources only
+with ``data.allow_pipe``).
 """
 from __future__ import annotations
 
@@ -10,9 +16,10 @@ import math
 from datetime import timedelta
 from typing import Any, Callable
 
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from dvlo4d.errors import ConfigError
+from dvlo4d.model.config import ModelConfig
 
 Rule = tuple[Callable[[Any], bool], str]
 
@@ -63,6 +70,58 @@ def _one_of(*values: Any) -> Rule:
     return (lambda v: v in values), f"must be one of {', '.join(map(str, values))}"
 
 
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _devices_ok(v: Any) -> bool:
+    """Lightning's ``devices``: a count >= 1, -1 (all), "auto", or a non-empty list of distinct
+    device indices (also as a string: "2", "-1", "0,1")."""
+    if isinstance(v, str) and v != "auto":
+        parts = [p.strip() for p in v.strip().strip(",").split(",")]
+        if not all(p.lstrip("-").isdigit() for p in parts):
+            return False
+        v = int(parts[0]) if len(parts) == 1 else [int(p) for p in parts]
+    if _is_int(v):
+        return v >= 1 or v == -1
+    if isinstance(v, list):
+        return bool(v) and all(_is_int(i) and i >= 0 for i in v) and len(set(v)) == len(v)
+    return v == "auto"
+
+
+def _devices() -> Rule:
+    return _devices_ok, 'must be a device count >= 1, -1 (all), "auto" or a non-empty list of device indices'
+
+
+def _is_pair(p: Any) -> bool:
+    return isinstance(p, list) and len(p) == 2 and all(_is_int(x) and x >= 1 for x in p)
+
+
+def _pair() -> Rule:
+    return _is_pair, "must be [rows, cols], two integers >= 1"
+
+
+def _pair_list() -> Rule:
+    return (lambda v: isinstance(v, list) and all(_is_pair(p) for p in v)), \
+        "must be a list of [rows, cols] pairs of integers >= 1"
+
+
+def _all(ok: Callable[[Any], bool], what: str) -> Rule:
+    """A list whose every entry (of nested lists too) passes ``ok``."""
+    def each(v: Any) -> bool:
+        return all(each(x) for x in v) if isinstance(v, list) else ok(v)
+
+    return (lambda v: isinstance(v, list) and each(v)), f"must be a list of {what}"
+
+
+# trainer.precision: every setting Lightning 2.x accepts, less Transformer Engine's (needs its own package)
+PRECISIONS = ("32-true", "32", "16-mixed", "16", "bf16-mixed", "bf16", "16-true", "bf16-true", "64-true", "64")
+ACCELERATORS = ("auto", "cpu", "gpu", "cuda", "mps", "tpu")
+AUG_PER = ("frame", "clip")  # dvlo4d.data.transforms.AUG_PER (not imported: it pulls in torch)
+LR_SCALINGS = ("none", "linear", "sqrt")  # dvlo4d.training.schedule.LR_SCALINGS
+SPLITS = ("train", "val", "test")
+
+
 RULES: dict[str, Rule] = {
     "data.clip_len": _at_least(1),
     "data.sub_clip_len": _at_least(1),
@@ -81,6 +140,12 @@ RULES: dict[str, Rule] = {
     "data.reverse_prob": _fraction(),
     "data.corrupt_warn_interval_s": _at_least(0),
     "data.max_corrupt_fraction": _fraction(),
+    "data.aug_per": _one_of(*AUG_PER),
+    "data.cache_mb": _at_least(0),
+    "data.shuffle_buffer": _at_least(0),
+    "data.remote_retries": _at_least(0),
+    "data.remote_timeout_s": _positive(),
+    "data.global_batch_size": _at_least(1),  # null: batch_size x devices x nodes (skipped)
     "loss.beta": _at_least(0),
     "optim.lr": _positive(),
     "optim.eps": _positive(),
@@ -91,9 +156,16 @@ RULES: dict[str, Rule] = {
     "optim.grad_clip_norm": _at_least(0),
     "optim.offset_lr_mult": _at_least(0),
     "optim.memory_warmup_epochs": _at_least(0),
+    "optim.sub_clips_per_step": _at_least(1),
+    "optim.lr_scaling": _one_of(*LR_SCALINGS),
+    "optim.base_batch_size": _at_least(1),
+    "loss.alpha": _all(lambda a: a >= 0, "weights >= 0"),
     "trainer.max_epochs": _at_least(1),
     "trainer.num_nodes": _at_least(1),
     "trainer.strategy": _one_of("auto", "ddp", "ddp_spawn"),
+    "trainer.precision": _one_of(*PRECISIONS),
+    "trainer.accelerator": _one_of(*ACCELERATORS),
+    "trainer.devices": _devices(),
     "trainer.log_every_n_steps": _at_least(1),
     "trainer.check_val_every_n_epoch": _at_least(1),
     "trainer.limit_train_batches": _limit_batches(),
@@ -107,15 +179,80 @@ RULES: dict[str, Rule] = {
     "model.num_cameras": _at_least(1),
     "model.history_len": _at_least(1),
     "model.head_dropout": ((lambda v: 0 <= v < 1), "must be in [0, 1)"),
+    "model.strides": _pair_list(),
+    "model.sa_windows": _pair_list(),
+    "model.image_strides": _pair_list(),
+    "model.cost_windows": _pair_list(),
+    "model.cost_init_window": _pair(),
+    "model.cost_patch_window": _pair(),
+    "model.fine_cost_window": _pair(),
+    "model.up_window": _pair(),
+    "model.cluster_region": _pair(),
+    "model.channels": _all(lambda c: _is_int(c) and c >= 1, "integers >= 1"),
+    "model.sa_hidden": _all(lambda c: _is_int(c) and c >= 1, "integers >= 1"),
+    "model.image_channels": _all(lambda c: _is_int(c) and c >= 1, "integers >= 1"),
+    "model.sa_k": _all(lambda c: _is_int(c) and c >= 1, "integers >= 1"),
+    "model.sa_radius": _all(lambda r: r > 0, "radii > 0"),
+    "model.cost_radius": _all(lambda r: r > 0, "radii > 0"),
+    "model.up_radius": _all(lambda r: r > 0, "radii > 0"),
+    "model.cost_init_k": _at_least(1),
+    "model.cost_k": _at_least(1),
+    "model.cost_patch_k": _at_least(1),
+    "model.up_k": _at_least(1),
+    "model.sqf_heads": _at_least(1),
+    "model.sqf_points": _at_least(1),
+    "model.tiu_heads": _at_least(1),
+    "model.cost_dim": _at_least(1),
+    "model.tiu_dim": _at_least(1),
 }
 
 
 def _lookup(cfg: DictConfig, key: str) -> Any:
-    return OmegaConf.select(cfg, key, default=None)
+    """The value at ``key`` (None if absent), lists as plain lists."""
+    value = OmegaConf.select(cfg, key, default=None)
+    return OmegaConf.to_container(value) if isinstance(value, (ListConfig, DictConfig)) else value
+
+
+def _agreement_problems(cfg: DictConfig) -> list[str]:
+    """Keys that are each in range but disagree with each other (``fit`` would refuse them)."""
+    problems = []
+    clip_len, sub = _lookup(cfg, "data.clip_len"), _lookup(cfg, "data.sub_clip_len")
+    if _is_int(clip_len) and _is_int(sub) and sub > clip_len:
+        problems.append(f"data.sub_clip_len={sub} must be <= data.clip_len={clip_len} (a sub-clip is cut from "
+                        f"one clip)")
+    alpha, strides = _lookup(cfg, "loss.alpha"), _lookup(cfg, "model.strides")
+    if isinstance(alpha, list) and isinstance(strides, list) and len(alpha) != len(strides):
+        problems.append(f"loss.alpha has {len(alpha)} weights, the model {len(strides)} pose levels "
+                        f"(model.strides); one weight per level, coarsest first")
+    if (_lookup(cfg, "data.cache_mb") or 0) > 0:
+        for key, needed in (("data.augment", False), ("data.lidar_noise_sigma", 0), ("data.num_workers", 0)):
+            if _lookup(cfg, key) != needed:
+                problems.append(f"data.cache_mb > 0 needs {key}={str(needed).lower()} (cached clips must be the "
+                                f"same every epoch and live in the training process), got {_lookup(cfg, key)!r}")
+    if not _lookup(cfg, "data.allow_pipe"):
+        for split in SPLITS:
+            spec = _lookup(cfg, f"data.{split}_shards")
+            if isinstance(spec, str) and spec.startswith("pipe:"):
+                problems.append(f"data.{split}_shards={spec!r} is a pipe: command, run by the shell; set "
+                                f"data.allow_pipe=true to allow it (only for a config you trust)")
+    return problems
+
+
+def _model_problems(cfg: DictConfig) -> list[str]:
+    """What the network's own validation (:meth:`ModelConfig.validate`) refuses in ``model``."""
+    model = _lookup(cfg, "model")
+    if not isinstance(model, dict):
+        return []
+    try:
+        ModelConfig.from_any(model)
+    except (ValueError, TypeError) as exc:
+        return [str(exc) if str(exc).startswith("model.") else f"model: {exc}"]
+    return []
 
 
 def check_values(cfg: DictConfig) -> None:
-    """Raise :class:`ConfigError` naming every key whose value is out of range."""
+    """Raise :class:`ConfigError` naming every key whose value is out of range, and every
+    disagreement of :func:`_agreement_problems` and :func:`_model_problems`."""
     problems = []
     for key, (ok, what) in RULES.items():
         value = _lookup(cfg, key)
@@ -133,5 +270,8 @@ def check_values(cfg: DictConfig) -> None:
     betas = _lookup(cfg, "optim.betas")
     if betas is not None and (len(betas) != 2 or not all(0 <= b < 1 for b in betas)):
         problems.append(f"optim.betas={list(betas)} must be two values in [0, 1)")
+    problems += _agreement_problems(cfg)
+    if not any(p.startswith("model.") for p in problems):  # the network's checks assume sane shapes
+        problems += _model_problems(cfg)
     if problems:
         raise ConfigError("bad config value(s): " + "; ".join(problems))

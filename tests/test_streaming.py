@@ -282,7 +282,7 @@ def test_setup_errors_name_the_url(world, tmp_path):
 
 def test_pipe_command_with_a_brace_pattern_streams_the_chosen_shards(world):
     train = world["root"] / "train"
-    dm = module(world, train_shards=f"pipe:cat {train}/train-{{000000..000003}}.tar")
+    dm = module(world, allow_pipe="true", train_shards=f"pipe:cat {train}/train-{{000000..000003}}.tar")
     chosen = {c.key for c in S.ShardSet(train).clips if c.shard <= "train-000003.tar"}
     assert {c.key for c in dm.train_shards.clips} == chosen and len(chosen) == 12
     batches = run_epoch(dm, 0)
