@@ -51,6 +51,8 @@ class OptimConfig:
     grad_clip_norm: float = 0.0  # 0 disables clipping
     offset_lr_mult: float = 0.1  # SQF sampling-offset layers (Deformable DETR lr_linear_proj_mult)
     sub_clips_per_step: int = 1  # one optimizer step per this many sub-clips (their CAL averaged); 1 = the paper, >1 holds steps equal across T_s (Table VIII)
+    lr_scaling: str = "none"  # none, linear or sqrt: lr x (global batch / base_batch_size)^(1 or 1/2), applied once at set-up (min_lr scales with it)
+    base_batch_size: int = 8  # the global batch that optim.lr belongs to (the paper's batch 8, Section IV-B)
     memory_warmup_epochs: int = 0  # first epochs train with empty MFB/MPB at every pair (TIU sees no history); 0 = off, as the paper
 
 
@@ -63,7 +65,8 @@ class TrainerConfig:
     devices: Any = "auto"  # devices per node (int, list or "auto")
     num_nodes: int = 1  # nodes (SLURM: --nodes)
     strategy: str = "auto"  # auto, ddp, ddp_spawn
-    precision: str = "32-true"  # 32-true, bf16-mixed, 16-mixed
+    precision: str = "32-true"  # 32-true, bf16-mixed, 16-mixed (pose solver, SE(3) composition, warp and losses stay float32)
+    sync_batchnorm: bool = False  # BatchNorm statistics over the batch of all ranks (DDP); for small per-rank batches
     deterministic: bool = False  # torch deterministic algorithms (exact reproducibility)
     log_every_n_steps: int = 10  # logging interval in optimizer steps (one per sub-clip)
     check_val_every_n_epoch: int = 1  # validation interval in epochs

@@ -53,7 +53,8 @@ data:
   test_sequences: ["07", "08", "09", "10"]
   clip_len: 60
   sub_clip_len: 3
-  batch_size: 8
+  batch_size: 8  # per rank at most; on N GPUs each rank takes 8 / N clips (data.global_batch_size)
+  global_batch_size: 8  # the paper's batch 8 (one RTX 4090) on any number of GPUs: 620 optimizer steps per epoch
   num_workers: 8
   grid_h: 64
   grid_w: 1800
@@ -77,6 +78,8 @@ optim:
   decay_every_epochs: 13
   decay_factor: 0.7
   min_lr: 1.0e-5
+  lr_scaling: none  # a bigger global batch keeps lr 1e-3 unless linear or sqrt is chosen
+  base_batch_size: 8
 trainer:
   max_epochs: 300
   accelerator: gpu

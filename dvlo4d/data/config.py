@@ -16,7 +16,8 @@ class DataConfig:
     test_sequences: list[str] = field(default_factory=lambda: ["07", "08", "09", "10"])  # test sequences
     clip_len: int = 60  # T_C: frame pairs per training clip (Section IV-B)
     sub_clip_len: int = 3  # T_s: frames per sub-clip of the Collective Average Loss
-    batch_size: int = 8  # clips per batch, per rank
+    batch_size: int = 8  # clips per batch of one rank (Lightning's convention); with global_batch_size: the micro-batch of gradient accumulation
+    global_batch_size: int | None = None  # clips per optimizer step over all ranks (null: batch_size x devices x nodes); per rank = global / world, accumulated in micro-batches of batch_size (data/batch_plan.py)
     num_workers: int = 4  # data-loader worker processes per rank
     # batches each loader worker prepares ahead; a full-size batch is several GB, so keep it small
     prefetch_factor: int = 1  # batches each worker prepares ahead (a full-size batch is several GB)

@@ -54,6 +54,7 @@ import lightning as L
 import numpy as np
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
+from dvlo4d.data.batch_plan import BatchPlan, plan_batches
 from dvlo4d.data.clip_cache import ClipCache
 from dvlo4d.data.remote import RemoteShardSet, open_shard_set
 from dvlo4d.data.shards import ClipEntry, RawClip, ShardSet
@@ -345,6 +346,8 @@ class ClipDataModule(L.LightningDataModule):
         trainer = self.trainer
         self.rank = self._rank_arg if self._rank_arg is not None else (trainer.global_rank if trainer else 0)
         self.world_size = self._world_arg if self._world_arg is not None else (trainer.world_size if trainer else 1)
+        self.batch_plan: BatchPlan = plan_batches(int(self.cfg.batch_size), self.cfg.get("global_batch_size"),
+                                                  self.world_size)
         self.transform = ClipTransform.from_config(self.cfg, self.seed)
         if stage in (None, "fit"):
             self.train_shards = open_shard_set(self.cfg.train_shards, self.cfg)
@@ -405,10 +408,18 @@ class ClipDataModule(L.LightningDataModule):
             from dvlo4d.data.streaming import streaming_dataset  # (it imports this module)
 
             return streaming_dataset(self.train_shards, clips, self.transform, self.cfg, self.seed, self.rank,
-                                     self.world_size)
-        return TrainClipDataset(self.train_shards.read_clip, clips, self.transform, self.cfg.batch_size,
+                                     self.world_size, self.batch_plan.rank_step_clips)
+        # one loader batch = the clips of one optimizer step of this rank (all its micro-batches)
+        return TrainClipDataset(self.train_shards.read_clip, clips, self.transform, self.batch_plan.rank_step_clips,
                                 self.cfg.sub_clip_len, self.seed, self.rank, self.world_size,
                                 bool(self.cfg.augment), float(self.cfg.corrupt_warn_interval_s), self._clip_cache())
+
+    @property
+    def train_clip_count(self) -> int:
+        """Training clips of the configured sequences (0 before ``setup('fit')``)."""
+        if self.train_shards is None:
+            return 0
+        return len(self.train_shards.clips_of(sequence_ids(self.cfg.train_sequences)))
 
     def _clip_cache(self) -> ClipCache | None:
         """One in-memory clip cache per datamodule (kept across epochs), or None (``data.cache_mb``)."""

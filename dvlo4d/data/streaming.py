@@ -212,8 +212,9 @@ class StreamingTrainDataset(TrainClipDataset):
 
 
 def streaming_dataset(shards: RemoteShardSet, clips: Sequence[ClipEntry], transform: ClipTransform, cfg: Any,
-                      seed: int, rank: int, world_size: int) -> StreamingTrainDataset:
-    """The streaming training dataset of the ``data`` config ``cfg``."""
-    return StreamingTrainDataset(shards, clips, transform, int(cfg.batch_size), int(cfg.sub_clip_len), seed, rank,
+                      seed: int, rank: int, world_size: int, batch_size: int) -> StreamingTrainDataset:
+    """The streaming training dataset of the ``data`` config ``cfg``; ``batch_size`` is the clips of
+    one rank's optimizer step (:class:`dvlo4d.data.batch_plan.BatchPlan`)."""
+    return StreamingTrainDataset(shards, clips, transform, int(batch_size), int(cfg.sub_clip_len), seed, rank,
                                  world_size, bool(cfg.augment), float(cfg.corrupt_warn_interval_s),
                                  int(cfg.num_workers), int(cfg.shuffle_buffer))

@@ -7,6 +7,9 @@ optimizer step per sub-clip on the Collective Average Loss (manual optimization)
 batches, so DDP and resume stay clean (framework_pitfalls.md 3.4). ``optim.sub_clips_per_step`` > 1
 averages the CAL of that many consecutive sub-clips into one optimizer step (the T_s ablation
 with the number of optimizer steps held equal, conf/experiment/ablation/ts1_th30_equal_steps.yaml).
+With ``data.global_batch_size`` a batch holds several micro-batches (gradient accumulation,
+:mod:`dvlo4d.data.batch_plan`): each optimizer step then averages their gradients, exactly the
+step of one batch of all their clips.
 
 Randomness of the model (dropout, random-K grouping) comes from the global torch RNG, which is
 re-seeded at every training step from (seed, global step, rank): a resumed run draws exactly what
@@ -25,9 +28,11 @@ from omegaconf import DictConfig
 
 from dvlo4d.training.callbacks import epoch_finished_in_batch_loop, normalize_epoch_end_checkpoint
 from dvlo4d.config import from_dict, to_dict
+from dvlo4d.data.batch_plan import BatchPlan, micro_batches, plan_batches
 from dvlo4d.errors import TrainingError
 from dvlo4d.geometry import qt_to_matrix
 from dvlo4d.training.losses import FrameLosses, PoseLoss, collective_average_loss, frame_loss
+from dvlo4d.training.schedule import lr_scale
 from dvlo4d.model.config import LEGACY_MODEL_VALUES, with_legacy_defaults
 from dvlo4d.model.dvlo4d import DVLO4D
 
@@ -72,25 +77,41 @@ class DVLO4DModule(L.LightningModule):
         self.pose_loss = PoseLoss(cfg.loss.k_t_init, cfg.loss.k_q_init)
         self.automatic_optimization = False
         self.nonfinite_steps = 0
+        self.batch_plan: BatchPlan | None = None  # set in setup(), when the world size is known
+        self.lr_scale = 1.0
         self._val_memory = None
         self._val_metric = None  # created lazily on the module's device
 
     # ------------------------------------------------------------------ optimisation
 
+    def setup(self, stage: str) -> None:
+        """The batch plan on this world (``data.global_batch_size``) and the lr it implies
+        (``optim.lr_scaling``, once, here: :mod:`dvlo4d.training.schedule`)."""
+        world = self.trainer.world_size if self._trainer is not None else 1
+        self.batch_plan = plan_batches(int(self.cfg.data.batch_size), self.cfg.data.global_batch_size, world)
+        self.lr_scale = lr_scale(self.cfg.optim.lr_scaling, self.batch_plan.global_batch,
+                                 int(self.cfg.optim.base_batch_size))
+        if self.lr_scale != 1.0:
+            log.info("optim.lr_scaling=%s: lr %.3g x %.3g = %.3g for the global batch %d (base %d)",
+                     self.cfg.optim.lr_scaling, self.cfg.optim.lr, self.lr_scale, self.cfg.optim.lr * self.lr_scale,
+                     self.batch_plan.global_batch, self.cfg.optim.base_batch_size)
+
     def configure_optimizers(self) -> torch.optim.Optimizer:
         o = self.cfg.optim
+        lr = o.lr * self.lr_scale
         offsets = [p for n, p in self.named_parameters() if "sampling_offsets" in n]
         offset_ids = {id(p) for p in offsets}
         rest = [p for p in self.parameters() if id(p) not in offset_ids]
-        groups = [{"params": rest, "lr": o.lr, "initial_lr": o.lr}]
+        groups = [{"params": rest, "lr": lr, "initial_lr": lr}]
         if offsets:  # Deformable DETR trains its offset projections at 0.1x the lr (anchors 5.1)
-            groups.append({"params": offsets, "lr": o.lr * o.offset_lr_mult, "initial_lr": o.lr * o.offset_lr_mult})
-        return torch.optim.Adam(groups, lr=o.lr, betas=tuple(o.betas), eps=o.eps, weight_decay=o.weight_decay)
+            groups.append({"params": offsets, "lr": lr * o.offset_lr_mult, "initial_lr": lr * o.offset_lr_mult})
+        return torch.optim.Adam(groups, lr=lr, betas=tuple(o.betas), eps=o.eps, weight_decay=o.weight_decay)
 
     def lr_factor(self, epoch: int) -> float:
         """"Exponential decay every 13 epochs until it reached 0.00001" (Section IV-B): StepLR(13,
         0.7) with the lr floored at 1e-5, as EfficientLO-Net's train.py. A pure function of the
-        epoch (no scheduler state), so a resumed run gets the same lr wherever it stopped."""
+        epoch (no scheduler state), so a resumed run gets the same lr wherever it stopped. The
+        floor is a fraction of the initial lr, so ``optim.lr_scaling`` scales both."""
         o = self.cfg.optim
         return max(o.decay_factor ** (epoch // o.decay_every_epochs), o.min_lr / o.lr)
 
@@ -138,33 +159,39 @@ class DVLO4DModule(L.LightningModule):
         return collective_average_loss(frames), frames, memory
 
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+        """One batch = the clips of one optimizer step of this rank: ``accumulation`` micro-batches
+        (:func:`dvlo4d.data.batch_plan.micro_batches`). Each sub-clip group is one optimizer step
+        on the mean CAL over its sub-clips and the micro-batches, i.e. the step of one batch of
+        all those clips (every loss is a batch mean); each micro-batch carries its own memory."""
         torch.manual_seed(step_seed(self.cfg.run.seed, self.global_step, self.global_rank))
         opt = self.optimizers()
         t0 = time.perf_counter()
         rel = batch["rel_poses"]
         B, T = rel.shape[:2]
         T_s = int(batch.get("sub_clip_len", self.cfg.data.sub_clip_len))
-        memory = self.net.init_memory(B, rel.device)  # reset: every clip starts at its first frame
+        parts = micro_batches(batch, self.batch_plan.accumulation if self.batch_plan else 1)
+        # reset: every clip starts at its first frame
+        memories = [self.net.init_memory(p["rel_poses"].shape[0], rel.device) for p in parts]
         logs: list[dict[str, float]] = []
         starts = list(range(0, T, T_s))
         per_step = self.cfg.optim.sub_clips_per_step  # sub-clips whose mean CAL makes one optimizer step
-        group: list[tuple[torch.Tensor, list[FrameLosses]]] = []
-        for n, start in enumerate(starts):
-            if not group:
-                opt.zero_grad(set_to_none=True)
-                group_size, group_ok = min(per_step, len(starts) - n), True
-            loss, frames, memory = self.run_sub_clip(batch, start, min(start + T_s, T), memory)
-            memory = memory.detach()  # truncated BPTT: no gradient into the previous sub-clip
-            group.append((loss, frames))
-            # collective: under DDP a rank that skipped its backward alone would hang the others
-            if not self.trainer.strategy.reduce_boolean_decision(bool(torch.isfinite(loss)), all=True):
-                self._skip_nonfinite("loss", batch)
-                group_ok = False
-            elif group_ok:
-                self.manual_backward(loss / group_size if group_size > 1 else loss)
-            if len(group) < group_size:
-                continue
-            done, group = group, []
+        for first in range(0, len(starts), per_step):
+            group = starts[first:first + per_step]
+            weight = 1.0 / (len(group) * len(parts))
+            opt.zero_grad(set_to_none=True)
+            done: list[tuple[torch.Tensor, list[FrameLosses]]] = []
+            group_ok = True
+            for start in group:
+                for a, part in enumerate(parts):
+                    loss, frames, memory = self.run_sub_clip(part, start, min(start + T_s, T), memories[a])
+                    memories[a] = memory.detach()  # truncated BPTT: no gradient into the previous sub-clip
+                    done.append((loss, frames))
+                    # collective: under DDP a rank that skipped its backward alone would hang the others
+                    if not self.trainer.strategy.reduce_boolean_decision(bool(torch.isfinite(loss)), all=True):
+                        self._skip_nonfinite("loss", part)
+                        group_ok = False
+                    elif group_ok:
+                        self.manual_backward(loss * weight if weight != 1.0 else loss)
             if not group_ok:
                 opt.zero_grad(set_to_none=True)
                 continue

@@ -29,6 +29,7 @@ from dvlo4d.data.datamodule import ClipDataModule
 from dvlo4d.errors import ConfigError
 from dvlo4d.training.lit import DVLO4DModule
 from dvlo4d.training.quiet import silence_known_noise
+from dvlo4d.training.schedule import ScheduleReport
 from dvlo4d.training.resume import check_start, resolve_ckpt_path, save_start_config
 
 log = logging.getLogger(__name__)
@@ -98,6 +99,7 @@ def build_trainer(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = No
         # trainer.max_time is handled here, not by Lightning's Timer: it stops inside the epoch
         # (an exact resume) and is one start's budget (Lightning's carries over across resumes)
         PreemptionHandler(last, max_time=parse_duration(t.max_time)),
+        ScheduleReport(root),
     ]
     if t.early_stopping_patience > 0:
         # check_finite=False: validation sequences shorter than 100 m have no KITTI segment and a
