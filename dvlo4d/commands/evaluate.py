@@ -26,7 +26,7 @@ def _run(args: argparse.Namespace) -> int:
     methods = evaluate(args.ckpt, sequences, args.out, kitti_root=args.kitti_root,
                        shards=args.shards, setting=args.setting, noise_sigma=args.noise_sigma,
                        baselines=args.baselines, device=args.device, progress=not args.no_progress,
-                       protocol=protocol)
+                       protocol=protocol, trust_checkpoint=args.trust_checkpoint)
     print(format_table(methods, protocol))
     print(f"\nwritten to {args.out}: poses/, metrics.json, metrics.csv, table.md, plots/")
     return 0
@@ -55,4 +55,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1, ...")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads, 0 = torch's own choice; 1 is fastest for tiny models")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--trust-checkpoint", action="store_true",
+                   help="load a checkpoint that needs full unpickling (it can run code from the file); "
+                        "only for files you trust")
     p.set_defaults(func=_run)

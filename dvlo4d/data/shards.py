@@ -26,6 +26,11 @@ refused at set-up, by file name); every read verifies the members' CRC-32s and t
 a damaged member is a :class:`DataFormatError` naming the shard and member, which training skips
 and counts.
 
+Untrusted manifests: every field must have its JSON type, shard names must be plain file names
+and sequence ids plain ids (:func:`shard_name_problem`), or the set is refused naming the manifest
+and the entry, so that no name reads outside the set's folder, writes outside an output folder
+(evaluation names its files after the sequences) or adds syntax to a ``pipe:`` command.
+
 Shards are plain USTAR tar files (one 512-byte header per member), so ``wds.WebDataset`` reads
 them as they are. Beside them, ``manifest.json`` holds the format version, the creation config,
 every sequence with its frame count, every shard with its size, and every clip with its shard,
@@ -57,7 +62,7 @@ import tarfile
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
+from typing import Iterator, NoReturn
 
 import numpy as np
 
@@ -74,6 +79,8 @@ PARTIAL_MANIFEST = "manifest.partial.json"
 KINDS = ("clips", "sequences")
 _BLOCK = 512
 _SEQ_RE = re.compile(r"^[A-Za-z0-9-]+$")
+# a shard file name: no path separator, no shell metacharacter, not starting with '.' or '-'
+_SHARD_NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9._-]*$")
 _SIZE_RE = re.compile(r"^\s*([0-9]*\.?[0-9]+(?:[eE][0-9]+)?)\s*([KMGT]?i?B?)?\s*$", re.IGNORECASE)
 _UNITS = {"": 1, "B": 1, "K": 1e3, "M": 1e6, "G": 1e9, "T": 1e12}
 MAX_PAIR_TRANSLATION_M = 100.0  # |t| of one frame pair's relative pose (1000 km/h at 10 Hz is 28 m)
@@ -372,6 +379,9 @@ class WriteConfig:
             raise ConfigError("sequence shards need stride == clip_len (chunks share their boundary frame)")
         if self.clip_len > 999:
             raise ConfigError("clip_len must be < 1000 (3-digit frame members)")
+        if shard_name_problem(f"{Path(self.out).name}-000000.tar"):
+            raise ConfigError(f"output folder {self.out}: its name starts every shard file name, so it must be "
+                              f"letters, digits, '.', '_' or '-' (not starting with '.' or '-')")
 
 
 def write_shards(cfg: WriteConfig, overwrite: bool = False, progress: bool = True, log=None) -> dict:
@@ -485,6 +495,117 @@ def _resume_state(out: Path, created: dict, overwrite: bool) -> dict:
     return {"shards": [], "clips": []}
 
 
+# ----------------------------------------------------------------------------- manifest checks
+
+
+def shard_name_problem(name: str) -> str | None:
+    """None for a plain shard file name, else why it is not one: the name is joined to the set's
+    folder (or URL, or ``pipe:`` command), so it must not leave it or carry shell syntax."""
+    if not _SHARD_NAME_RE.match(name) or ".." in name:
+        return (f"{name!r} is not a plain file name (letters, digits, '.', '_', '-'; not starting with '.' or '-'; "
+                f"no '/', no '..', no spaces or shell characters)")
+    return None
+
+
+_JSON_KINDS: dict[str, type | tuple[type, ...]] = {
+    "an object": dict, "a list": list, "a string": str, "an integer": int, "a boolean": bool, "a number": (int, float),
+}
+
+
+def _is(value: object, kind: str) -> bool:
+    """Whether a JSON value is of ``kind`` (a key of :data:`_JSON_KINDS`; true/false are no numbers)."""
+    if kind in ("an integer", "a number") and isinstance(value, bool):
+        return False
+    return isinstance(value, _JSON_KINDS[kind])
+
+
+class _ManifestCheck:
+    """Type checks of a parsed manifest: a wrong JSON type or a missing field is a
+    :class:`DataFormatError` naming the manifest file and the field (e.g. ``clips[3].offset``)."""
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = path
+
+    def fail(self, where: str, problem: str) -> NoReturn:
+        raise DataFormatError(self.path, f"{where}: {problem}")
+
+    def value(self, value: object, kind: str, where: str) -> object:
+        if not _is(value, kind):
+            self.fail(where, f"must be {kind}, got {type(value).__name__} {json.dumps(value)[:60]}")
+        return value
+
+    def field(self, record: dict, key: str, kind: str, where: str, optional: bool = False) -> object:
+        if key not in record:
+            if not optional:
+                self.fail(f"{where}.{key}" if where else key, "missing")
+            return None
+        return self.value(record[key], kind, f"{where}.{key}" if where else key)
+
+    def matrix(self, record: dict, key: str, shape: tuple[int, int], where: str) -> None:
+        rows = self.field(record, key, "a list", where)
+        if len(rows) != shape[0] or not all(isinstance(r, list) and len(r) == shape[1] and all(_is(v, "a number")
+                                                                                              for v in r) for r in rows):
+            self.fail(f"{where}.{key}", f"must be a {shape[0]} x {shape[1]} list of numbers")
+
+    def manifest(self, m: object, version: int) -> None:
+        self.value(m, "an object", "the manifest")
+        for key, kind in (("kind", "a string"), ("clip_len", "an integer"), ("sequences", "an object"),
+                          ("shards", "a list"), ("clips", "a list")):
+            self.field(m, key, kind, "")
+        self.field(m, "created", "an object", "", optional=True)
+        self.field(m, "notes", "a list", "", optional=True)
+        for seq, info in m["sequences"].items():
+            self.sequence(seq, info, version)
+        for i, shard in enumerate(m["shards"]):
+            self.shard(shard, f"shards[{i}]")
+        for i, clip in enumerate(m["clips"]):
+            self.clip(clip, f"clips[{i}]")
+
+    def sequence(self, seq: str, info: object, version: int) -> None:
+        where = f"sequences[{seq!r}]"
+        if not _SEQ_RE.match(seq):
+            self.fail(where, "the sequence id must be letters, digits or '-' (it names output files)")
+        self.value(info, "an object", where)
+        self.field(info, "num_frames", "an integer", where)
+        self.field(info, "labeled", "a boolean", where)
+        self.matrix(info, "Tr", (4, 4), where)
+        if version == 1:
+            self.matrix(info, "P2", (3, 4), where)
+            return
+        for k, cam in enumerate(self.field(info, "cameras", "a list", where)):
+            at = f"{where}.cameras[{k}]"
+            self.value(cam, "an object", at)
+            self.field(cam, "name", "a string", at)
+            self.matrix(cam, "lidar_to_image", (3, 4), at)
+            if self.field(cam, "image_ext", "a string", at) not in ("png", "jpg"):
+                self.fail(f"{at}.image_ext", f"must be 'png' or 'jpg', got {cam['image_ext']!r}")
+            size = self.field(cam, "image_size", "a list", at, optional=True)
+            if size is not None and (len(size) != 2 or not all(_is(v, "an integer") for v in size)):
+                self.fail(f"{at}.image_size", f"must be [height, width] integers, got {size}")
+
+    def shard(self, shard: object, where: str) -> None:
+        self.value(shard, "an object", where)
+        problem = shard_name_problem(self.field(shard, "name", "a string", where))
+        if problem:
+            self.fail(f"{where}.name", f"{problem}: refused")
+        self.field(shard, "num_clips", "an integer", where)
+        self.field(shard, "bytes", "an integer", where, optional=True)
+
+    def clip(self, clip: object, where: str) -> None:
+        self.value(clip, "an object", where)
+        for key in ("key", "shard", "sequence"):
+            self.field(clip, key, "a string", where)
+        for key in ("first_frame", "num_frames", "offset", "bytes"):
+            self.field(clip, key, "an integer", where)
+        for j, member in enumerate(self.field(clip, "members", "a list", where)):
+            if not (isinstance(member, list) and len(member) == 3 and _is(member[0], "a string")
+                    and _is(member[1], "an integer") and _is(member[2], "an integer")):
+                self.fail(f"{where}.members[{j}]", f"must be [suffix, offset, size], got {json.dumps(member)[:60]}")
+        crc = self.field(clip, "crc32", "a list", where, optional=True)
+        if crc is not None and not all(_is(c, "an integer") for c in crc):
+            self.fail(f"{where}.crc32", "must be a list of integers")
+
+
 # ----------------------------------------------------------------------------- reader
 
 
@@ -501,14 +622,19 @@ class ShardSet:
         self._load(path.read_text(), path)
 
     def _load(self, text: str, path: str | os.PathLike) -> None:
-        """Parse and validate the manifest ``text`` read from ``path`` (also used by remote sets)."""
+        """Parse and validate the manifest ``text`` read from ``path`` (also used by remote sets):
+        every field of its JSON type (:class:`_ManifestCheck`), shard names plain file names and
+        sequence ids plain ids, so no entry reaches outside the set's folder (or into a command)."""
         try:
             self.manifest = json.loads(text)
         except json.JSONDecodeError as exc:
             raise DataFormatError(path, f"not valid JSON ({exc})") from None
+        if not isinstance(self.manifest, dict):
+            raise DataFormatError(path, f"the manifest must be a JSON object, got {type(self.manifest).__name__}")
         fmt, version = self.manifest.get("format"), self.manifest.get("format_version")
-        if fmt != FORMAT or version not in READABLE_VERSIONS:
+        if fmt != FORMAT or not _is(version, "an integer") or version not in READABLE_VERSIONS:
             raise DataFormatError(path, f"not a {FORMAT} manifest of version {READABLE_VERSIONS} (format {fmt!r} v{version})")
+        _ManifestCheck(path).manifest(self.manifest, version)
         if version == 1:  # single camera: image_2 with P2 @ Tr
             for info in self.manifest["sequences"].values():
                 l2i = np.asarray(info["P2"], np.float64) @ np.asarray(info["Tr"], np.float64)

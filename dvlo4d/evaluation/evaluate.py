@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from dvlo4d.checkpoint import require_checkpoint
 from dvlo4d.evaluation.baselines import KISS_ICP, iter_scans, kiss_icp_available, kiss_icp_poses, parse_baselines
 from dvlo4d.data import kitti
 from dvlo4d.data.shards import RawClip, ShardSet, read_kitti_clip
@@ -133,13 +134,13 @@ def kiss_icp_trajectory(source: SequenceSource, frame_step: int, start: np.ndarr
     return lidar_relative_to_cam_trajectory(relative_poses(lidar), source.Tr, start=start)
 
 
-def load_module(ckpt: str | Path, device: str | torch.device = "cpu") -> DVLO4DModule:
+def load_module(ckpt: str | Path, device: str | torch.device = "cpu", trust: bool = False,
+                opt_in: str = "--trust-checkpoint") -> DVLO4DModule:
     """A trained module from a checkpoint of ``dvlo4d fit``; a missing or damaged file is a
-    :class:`DataFormatError` naming it."""
-    from dvlo4d.training.resume import require_checkpoint
-
-    require_checkpoint(Path(ckpt))
-    module = DVLO4DModule.load_from_checkpoint(str(ckpt), map_location=device, weights_only=False)
+    :class:`DataFormatError` naming it. A file that needs full unpickling (it could run code)
+    is refused, naming ``opt_in``, unless ``trust`` (:mod:`dvlo4d.checkpoint`)."""
+    require_checkpoint(Path(ckpt), opt_in, trust)
+    module = DVLO4DModule.load_from_checkpoint(str(ckpt), map_location=device, weights_only=not trust)
     return module.to(device).eval()
 
 
@@ -156,6 +157,7 @@ def evaluate(
     device: str = "cpu",
     progress: bool = True,
     protocol: str | None = None,
+    trust_checkpoint: bool = False,
 ) -> list:
     """Run and score a checkpoint; writes poses/, metrics.json/.csv, table.md and plots to ``out``.
 
@@ -165,11 +167,15 @@ def evaluate(
     with one warning when the package is absent. The mean velocity's step is
     ``baseline_translation`` (e.g. the training sequences' mean, camera-0 frame) or, if None,
     each sequence's own mean (an oracle: it knows the average speed). ``protocol`` (default:
-    :func:`detect_protocol`) picks the table layout: KITTI t_rel/r_rel or Argoverse ATE/RPE."""
-    from dvlo4d.evaluation.report import lidar_relative_to_cam_trajectory, reference_baselines, write_run_outputs
+    :func:`detect_protocol`) picks the table layout: KITTI t_rel/r_rel or Argoverse ATE/RPE.
+    ``trust_checkpoint`` (``--trust-checkpoint``) loads a checkpoint that needs full unpickling."""
+    from dvlo4d.evaluation.report import (check_output_name, lidar_relative_to_cam_trajectory, reference_baselines,
+                                          write_run_outputs)
 
     if (kitti_root is None) == (shards is None):
         raise ConfigError("give exactly one of --kitti-root or --shards")
+    for seq in sequences:
+        check_output_name(seq)
     wanted = parse_baselines(baselines)
     kiss = "kiss-icp" in wanted and kiss_icp_row_possible()
     shard_set = ShardSet(shards) if shards is not None else None
@@ -178,7 +184,7 @@ def evaluate(
     else:
         for seq in sequences:
             kitti.open_sequence(kitti_root, seq)
-    module = load_module(ckpt, device)
+    module = load_module(ckpt, device, trust_checkpoint)
     transform = eval_transform(module, setting, noise_sigma)
     results, gts, kiss_ests = {}, {}, {}
     for seq in sequences:

@@ -26,6 +26,7 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 from dvlo4d.data.kitti import write_poses
+from dvlo4d.errors import ConfigError
 from dvlo4d.geometry import accumulate_poses, lidar_to_cam, relative_poses
 from dvlo4d.metrics import (
     ArrayLike,
@@ -337,6 +338,16 @@ def write_metrics_csv(path: str | os.PathLike, methods: Sequence[MethodMetrics])
     return path
 
 
+_OUTPUT_NAME = re.compile(r"^[A-Za-z0-9_-]+$")
+
+
+def check_output_name(sequence: str) -> None:
+    """A sequence id names output files (``poses/<seq>.txt``, ``plots/trajectory_<seq>.png``): it
+    must be letters, digits, '_' or '-', so that no file lands outside the output folder."""
+    if not _OUTPUT_NAME.match(str(sequence)):
+        raise ConfigError(f"sequence id {sequence!r} cannot name an output file (letters, digits, '_' or '-' only)")
+
+
 def _slug(name: str) -> str:
     return re.sub(r"[^a-z0-9]+", "_", name.lower()).strip("_") or "baseline"
 
@@ -360,6 +371,8 @@ def write_run_outputs(
     and ``plots/sequences.png``. ``protocol`` "argoverse" leads ``table.md`` with the ATE / RPE
     table of the paper's Table II. Returns the scores, the method first then the baselines.
     """
+    for s in results:
+        check_output_name(s)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     gts = {s: g for s, (g, _) in results.items()}
