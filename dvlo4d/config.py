@@ -89,6 +89,7 @@ class RunConfig:
     seed: int = 42  # seed of data order, augmentation and model randomness
     ckpt_path: str | None = None  # "last" resumes runs/<name>/checkpoints/last.ckpt
     allow_config_change: bool = False  # resume even if the config differs from the checkpoint's in keys the exact resume depends on
+    trust_checkpoint: bool = False  # resume from a checkpoint that needs full unpickling (it can run code from the file); only for files you trust
 
 
 @dataclass

@@ -3,6 +3,8 @@
 * :func:`resolve_ckpt_path`: ``run.ckpt_path`` (None, ``last`` or a path) to the checkpoint to
   resume. A truncated, empty or unreadable ``last.ckpt`` is named in a warning and the newest
   good checkpoint of the run is taken instead; an explicit path that does not load is an error.
+  A checkpoint that would run code when loaded is refused unless ``run.trust_checkpoint=true``
+  (:mod:`dvlo4d.checkpoint`).
 * :func:`check_start`: a start without a checkpoint to resume refuses a run directory that already
   holds a run's results (checkpoints or metrics), so a forgotten ``run.ckpt_path=last`` never
   overwrites ``last.ckpt`` nor mixes two runs' curves; a resume refuses a configuration that
@@ -21,9 +23,9 @@ import logging
 from pathlib import Path
 from typing import Any
 
-import torch
 from omegaconf import DictConfig
 
+from dvlo4d.checkpoint import checkpoint_problem, load_checkpoint, require_checkpoint
 from dvlo4d.config import from_dict, save_config, to_dict
 from dvlo4d.errors import ConfigError, DataFormatError
 
@@ -33,7 +35,7 @@ log = logging.getLogger(__name__)
 # goes on, how often it logs/checkpoints/validates, loader tuning, and the guards. Everything
 # else shapes the data order, the optimisation or the network.
 SAFE_TO_CHANGE = (
-    "run.ckpt_path", "run.allow_config_change", "run.root", "run.name",
+    "run.ckpt_path", "run.allow_config_change", "run.trust_checkpoint", "run.root", "run.name",
     "trainer.max_epochs", "trainer.max_time", "trainer.enable_progress_bar", "trainer.log_every_n_steps",
     "trainer.checkpoint_every_n_steps", "trainer.save_top_k", "trainer.early_stopping_patience",
     "trainer.max_nonfinite_steps", "trainer.cpu_threads", "trainer.check_val_every_n_epoch",
@@ -43,34 +45,14 @@ SAFE_TO_CHANGE = (
 )
 
 
-def require_checkpoint(path: Path, what: str = "") -> Path:
-    """``path`` if it is a loadable checkpoint, else a :class:`DataFormatError` naming it
-    (``what`` prefixes the "not found" message, e.g. the config key that named the file)."""
-    if not path.is_file():
-        raise DataFormatError(path, f"{what}checkpoint not found")
-    problem = checkpoint_problem(path)
-    if problem:
-        raise DataFormatError(path, problem)
-    return path
+# the opt-in a refused resume checkpoint names (dvlo4d/checkpoint.py)
+TRUST_KEY = "run.trust_checkpoint=true"
 
 
-def checkpoint_problem(path: Path) -> str | None:
-    """None if ``path`` loads as a training checkpoint, else what is wrong with it (memory-mapped
-    load: the tensors are not read)."""
-    try:
-        if path.stat().st_size == 0:
-            return "empty file (0 bytes)"
-        ckpt = torch.load(path, map_location="cpu", weights_only=False, mmap=True)
-    except Exception as exc:  # zip, EOF, unpickling errors come in many types
-        return f"unreadable checkpoint, probably truncated ({type(exc).__name__}: {exc})"
-    if not isinstance(ckpt, dict) or "state_dict" not in ckpt or "loops" not in ckpt:
-        return "not a training checkpoint (no state_dict / loop state)"
-    return None
-
-
-def checkpoint_config(path: str | Path) -> dict[str, Any]:
-    """The resolved config stored in a checkpoint written by ``dvlo4d fit``."""
-    ckpt = torch.load(path, map_location="cpu", weights_only=False, mmap=True)
+def checkpoint_config(path: str | Path, trust: bool = False) -> dict[str, Any]:
+    """The resolved config stored in a checkpoint written by ``dvlo4d fit`` (``trust``:
+    ``run.trust_checkpoint``, see :mod:`dvlo4d.checkpoint`)."""
+    ckpt = load_checkpoint(path, TRUST_KEY, trust, mmap=True)
     config = ckpt.get("hyper_parameters", {}).get("config")
     if not isinstance(config, dict):
         raise DataFormatError(path, "checkpoint holds no dvlo4d config (hyper_parameters.config)")
@@ -80,11 +62,11 @@ def checkpoint_config(path: str | Path) -> dict[str, Any]:
 def resolve_ckpt_path(cfg: DictConfig, run_root: Path) -> str | None:
     """``run.ckpt_path``: None (fresh), ``last`` (this run's last.ckpt, or the newest good
     checkpoint if it is damaged; None if the run has no checkpoint yet), or a path."""
-    ckpt = cfg.run.ckpt_path
+    ckpt, trust = cfg.run.ckpt_path, bool(cfg.run.trust_checkpoint)
     if ckpt in (None, "", "none"):
         return None
     if ckpt != "last":
-        return str(require_checkpoint(Path(ckpt), "run.ckpt_path: "))
+        return str(require_checkpoint(Path(ckpt), TRUST_KEY, trust, "run.ckpt_path: "))
     folder = run_root / "checkpoints"
     last = folder / "last.ckpt"
     candidates = sorted(folder.glob("*.ckpt"), key=lambda p: (p != last, -p.stat().st_mtime))
@@ -93,7 +75,7 @@ def resolve_ckpt_path(cfg: DictConfig, run_root: Path) -> str | None:
         return None
     problems = []
     for path in candidates:
-        problem = checkpoint_problem(path)
+        problem = checkpoint_problem(path, TRUST_KEY, trust)
         if problem is None:
             if problems:
                 log.warning("%s; resuming from the newest good checkpoint %s instead", "; ".join(problems), path)
@@ -140,8 +122,8 @@ def check_start(cfg: DictConfig, run_root: Path, ckpt_path: str | None) -> None:
                               f"{', ...' if len(found) > 3 else ''}); {hint}, or choose another run.name, or delete "
                               f"the folder: a fresh start would overwrite last.ckpt and mix the curves")
         return
-    changes = {k: v for k, v in config_changes(checkpoint_config(ckpt_path), to_dict(cfg)).items()
-               if k not in SAFE_TO_CHANGE}
+    stored = checkpoint_config(ckpt_path, bool(cfg.run.trust_checkpoint))
+    changes = {k: v for k, v in config_changes(stored, to_dict(cfg)).items() if k not in SAFE_TO_CHANGE}
     if not changes:
         return
     listing = "; ".join(f"{k}: {old!r} -> {new!r}" for k, (old, new) in changes.items())

@@ -157,5 +157,6 @@ def fit(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = None) -> tup
     datamodule = ClipDataModule(cfg.data, seed=cfg.run.seed, num_cameras=cfg.model.num_cameras)
     handler = next(c for c in trainer.callbacks if isinstance(c, PreemptionHandler))
     with handler.installed():
-        trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path, weights_only=False)
+        trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path,
+                    weights_only=not cfg.run.trust_checkpoint)
     return trainer, module
