@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except DVLO4DError as exc:
         print(f"dvlo4d {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+        return exc.exit_status  # 2, or a status a batch script acts on (dvlo4d/errors.py)
 
 
 if __name__ == "__main__":

@@ -1,11 +1,33 @@
-"""The package's exception types. Every data error names the file and what is wrong with it."""
+"""The package's exception types and the exit statuses of ``dvlo4d`` commands.
+
+Every data error names the file and what is wrong with it. Each error class carries the exit
+status the command line returns for it (``exit_status``), so that a batch script can tell a
+job to requeue from a job whose data, config or storage needs a person (docs/FAULT_TOLERANCE.md):
+
+* :data:`EXIT_OK` 0: done, or stopped by a signal / ``trainer.max_time`` with ``last.ckpt`` saved;
+* :data:`EXIT_ERROR` 2: the config or the data is wrong: fix it, then resubmit (never requeued);
+* :data:`EXIT_RUN_LOCKED` 73: another ``dvlo4d fit`` holds the run directory;
+* :data:`EXIT_CHECKPOINT_WRITE` 74: a checkpoint could not be written (full disk, I/O error);
+* :data:`EXIT_REQUEUE` 75: a transient failure (the shard server was unreachable for
+  ``data.remote_retry_window_s``); ``last.ckpt`` is saved, requeue the job as it is.
+
+73-75 are sysexits.h's EX_CANTCREAT, EX_IOERR and EX_TEMPFAIL.
+"""
 from __future__ import annotations
 
 import os
 
+EXIT_OK = 0
+EXIT_ERROR = 2
+EXIT_RUN_LOCKED = 73
+EXIT_CHECKPOINT_WRITE = 74
+EXIT_REQUEUE = 75
+
 
 class DVLO4DError(Exception):
     """Base class of every error dvlo4d raises on purpose."""
+
+    exit_status = EXIT_ERROR
 
 
 class DataFormatError(DVLO4DError, ValueError):
@@ -20,9 +42,37 @@ class DataFormatError(DVLO4DError, ValueError):
         super().__init__(f"{self.path}: {problem}")
 
 
+class RemoteUnavailableError(DataFormatError):
+    """A remote shard server could not be reached for ``data.remote_retry_window_s``: a network
+    failure, not a damaged file (it is counted apart from corrupt clips, and a training run that
+    meets it saves ``last.ckpt`` and exits :data:`EXIT_REQUEUE`).
+
+    ``problem`` may be left out so that the error survives a DataLoader worker, which re-raises
+    an exception from its message alone."""
+
+    exit_status = EXIT_REQUEUE
+
+    def __init__(self, path: str | os.PathLike, problem: str = ""):
+        self.path, self.problem = os.fspath(path), problem
+        DVLO4DError.__init__(self, f"{self.path}: {problem}" if problem else self.path)
+
+
 class ConfigError(DVLO4DError, ValueError):
     """A configuration key is unknown or has a value of the wrong type."""
 
 
 class TrainingError(DVLO4DError, RuntimeError):
     """A training run cannot give a meaningful result (e.g. it made no optimizer step)."""
+
+
+class CheckpointWriteError(TrainingError):
+    """Checkpoints could not be written (``trainer.max_failed_*_saves`` consecutive failures);
+    the message names the file and the OS error (ENOSPC, EIO, ...)."""
+
+    exit_status = EXIT_CHECKPOINT_WRITE
+
+
+class RunLockedError(DVLO4DError):
+    """The run directory is held by another ``dvlo4d fit`` (its lock file names the holder)."""
+
+    exit_status = EXIT_RUN_LOCKED
