@@ -14,11 +14,23 @@ A source spec (``data.train_shards`` / ``val_shards`` / ``test_shards``) is one 
 :class:`RemoteShardSet` is a :class:`ShardSet` whose bytes come through a :class:`ShardReader`:
 one forward-only connection at a time (HTTP ``Range`` requests start at the first byte needed;
 a ``pipe:`` command is read from the shard's start and the bytes before are dropped), so reads
-in stream order cost one request per run of clips. A connection that drops or stalls longer
-than ``timeout_s`` is reopened where it stopped, at most ``retries`` times per shard; then the
-rest of that shard is skipped (every later read of it raises a :class:`DataFormatError`, which
-the loaders skip and count). At set-up, the manifest and every HTTP shard are checked (``HEAD``:
-exists, has the manifest's size), so a 404 or an unreachable host is an error naming the URL.
+in stream order cost one request per run of clips. Failures are of two kinds:
+
+* a transfer that breaks after bytes arrived (the connection drops, or stalls longer than
+  ``timeout_s``) while the server answers: it is reopened where it stopped, at most ``retries``
+  times per shard; then the rest of that shard is skipped like a damaged file (every later read
+  of it raises a :class:`DataFormatError`, which the loaders skip and count as corrupt);
+* a server that cannot be reached (connection refused or timed out, DNS, HTTP 5xx, a ``pipe:``
+  command that fails before its first byte): an outage. It is retried with capped exponential
+  backoff (0.1 s doubling, at most :data:`BACKOFF_CAP_S`) for ``retry_window_s`` seconds (and at
+  least ``retries`` times); after that the read raises :class:`RemoteUnavailableError`, a network
+  failure that the streaming loader counts apart from corrupt clips and that stops a training
+  run with ``last.ckpt`` saved and exit status 75 (docs/FAULT_TOLERANCE.md). Until a read
+  succeeds again, later reads try once each instead of waiting another window.
+
+HTTP 403/404/410 mean the file is not there: the shard is skipped at once (a data problem). At
+set-up, the manifest and every HTTP shard are checked (``HEAD``: exists, has the manifest's size)
+with the same outage retries, so a 404 or an unreachable host is an error naming the URL.
 """
 from __future__ import annotations
 
@@ -32,12 +44,14 @@ import urllib.error
 import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, TypeVar
 
 from dvlo4d.data.shards import MANIFEST, ShardSet
-from dvlo4d.errors import ConfigError, DataFormatError
+from dvlo4d.errors import ConfigError, DataFormatError, RemoteUnavailableError
 
 SCHEMES = ("http://", "https://", "pipe:")
+BACKOFF_CAP_S = 10.0  # the longest wait between two tries of an unreachable server
+T = TypeVar("T")
 _CHUNK = 1 << 20  # bytes per socket / pipe read
 _SKIP_READ_MAX = 4 << 20  # an HTTP gap up to this size is read through; a longer one is a new request
 
@@ -108,6 +122,7 @@ class _Connection:
 
     def __init__(self, url: str, offset: int, end: int, timeout_s: float):
         self.url, self.timeout_s = url, timeout_s
+        self.received = 0  # bytes read on this connection (0: the server never answered with data)
         self._resp: http.client.HTTPResponse | None = None
         self._pipe = None
         if url.startswith("pipe:"):
@@ -135,10 +150,11 @@ class _Connection:
             if not data:
                 status = self._pipe.proc.poll()
                 raise ConnectionError(f"the command ended (exit status {status})")
-            return data
-        data = self._resp.read1(n)
-        if not data:
-            raise ConnectionError("the server closed the connection")
+        else:
+            data = self._resp.read1(n)
+            if not data:
+                raise ConnectionError("the server closed the connection")
+        self.received += len(data)
         return data
 
     def drop(self, n: int) -> None:
@@ -156,6 +172,51 @@ class _Connection:
 
 
 _NETWORK_ERRORS = (OSError, http.client.HTTPException)  # URLError, timeouts and ConnectionError are OSErrors
+_MISSING = (403, 404, 410)  # HTTP statuses that say the file is not there (not an outage)
+
+
+def _missing(exc: BaseException) -> bool:
+    return isinstance(exc, urllib.error.HTTPError) and exc.code in _MISSING
+
+
+def _unreachable(exc: BaseException) -> bool:
+    """Whether a failure before the first byte says the server is unreachable (an outage):
+    anything but an HTTP 4xx answer."""
+    return not (isinstance(exc, urllib.error.HTTPError) and exc.code < 500)
+
+
+class Outage:
+    """Tries of an unreachable server: capped exponential backoff (0.1 s doubling, at most
+    :data:`BACKOFF_CAP_S`) for ``window_s`` seconds from the first failure and at least
+    ``retries`` retries. After a window ran out the server counts as offline: until a try
+    succeeds, the next failure gives up at once (one try per read, not one window each)."""
+
+    def __init__(self, retries: int, window_s: float):
+        self.retries, self.window_s = int(retries), float(window_s)
+        self.since: float | None = None
+        self.tries = 0
+        self.offline = False
+        self.clock = time.monotonic  # seconds; replaceable (tests)
+
+    def failed(self) -> float | None:
+        """Count one failed try: the seconds to wait before the next one, or None: give up."""
+        now = self.clock()
+        self.since = now if self.since is None else self.since
+        self.tries += 1
+        waited = now - self.since
+        if self.offline or (waited >= self.window_s and self.tries > self.retries):
+            self.offline = True
+            return None
+        delay = min(0.1 * 2 ** (self.tries - 1), BACKOFF_CAP_S)
+        return min(delay, self.window_s - waited) if waited < self.window_s else delay
+
+    def succeeded(self) -> None:
+        self.since, self.tries, self.offline = None, 0, False
+
+    def describe(self) -> str:
+        waited = 0.0 if self.since is None else self.clock() - self.since
+        return (f"unreachable for {waited:.1f} s over {self.tries} tries, "
+                f"data.remote_retry_window_s={self.window_s:g}")
 
 
 class ShardReader:
@@ -163,12 +224,14 @@ class ShardReader:
 
     ``sizes``: shard name -> size in bytes (the manifest). Reads at increasing offsets of one
     shard continue on the open connection; anything else opens a new one. See the module
-    docstring for retries and skipped shard rests."""
+    docstring for retries, outages and skipped shard rests."""
 
-    def __init__(self, spec: RemoteSpec, sizes: dict[str, int], retries: int, timeout_s: float):
+    def __init__(self, spec: RemoteSpec, sizes: dict[str, int], retries: int, timeout_s: float,
+                 retry_window_s: float = 0.0):
         self.spec, self.sizes = spec, sizes
         self.retries, self.timeout_s = int(retries), float(timeout_s)
-        self.failures: dict[str, int] = {}  # connections lost, per shard
+        self.outage = Outage(self.retries, retry_window_s)
+        self.failures: dict[str, int] = {}  # broken transfers, per shard
         self.dead: set[str] = set()  # shards whose rest is skipped
         self._conn: _Connection | None = None
         self._shard, self._pos, self._end = "", 0, 0
@@ -198,19 +261,25 @@ class ShardReader:
                     continue
                 data = self._conn.read(min(size - len(out), _CHUNK))
             except _NETWORK_ERRORS as exc:
-                self._lost(url, shard, exc)
+                self._lost(url, shard, exc, self._conn.received if self._conn is not None else 0)
                 continue
+            self.outage.succeeded()
             out += data
             self._pos += len(data)
         return bytes(out)
 
-    def _lost(self, url: str, shard: str, exc: BaseException) -> None:
-        """A connection failed at ``self._pos``: retry later from there, or give the shard up."""
+    def _lost(self, url: str, shard: str, exc: BaseException, received: int) -> None:
+        """A connection failed at ``self._pos`` after ``received`` bytes: wait and retry from
+        there, or give the shard up (module docstring)."""
         self.close()
-        if isinstance(exc, urllib.error.HTTPError) and exc.code in (403, 404, 410):
-            self.failures[shard] = self.retries + 1
-        else:
-            self.failures[shard] = self.failures.get(shard, 0) + 1
+        if received == 0 and not _missing(exc) and _unreachable(exc):
+            delay = self.outage.failed()
+            if delay is None:
+                raise RemoteUnavailableError(url, f"network failure at byte {self._pos}: the server cannot be reached "
+                                                  f"({_reason(exc)}; {self.outage.describe()})") from None
+            time.sleep(delay)
+            return
+        self.failures[shard] = self.retries + 1 if _missing(exc) else self.failures.get(shard, 0) + 1
         n = self.failures[shard]
         if n > self.retries:
             self.dead.add(shard)
@@ -237,34 +306,55 @@ def _reason(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {exc}"
 
 
-def fetch_text(url: str, timeout_s: float) -> str:
-    """A small file (the manifest) through the same openers; a clear error naming ``url``."""
-    try:
-        conn = _Connection(url, 0, 0, timeout_s)
-    except _NETWORK_ERRORS as exc:
-        raise DataFormatError(url, f"cannot read ({_reason(exc)})") from None
+def _patiently(url: str, attempt: Callable[[], T], outage: Outage, problem: str) -> T:
+    """``attempt()``, retried while the server is unreachable (``outage``); a failure names
+    ``url`` and ``problem``: a :class:`RemoteUnavailableError` once the outage gives up, a
+    :class:`DataFormatError` for an answer that says the file is not there."""
+    while True:
+        try:
+            result = attempt()
+        except _NETWORK_ERRORS as exc:
+            if _missing(exc) or not _unreachable(exc):
+                raise DataFormatError(url, f"{problem} ({_reason(exc)})") from None
+            delay = outage.failed()
+            if delay is None:
+                raise RemoteUnavailableError(url, f"{problem} ({_reason(exc)}; {outage.describe()})") from None
+            time.sleep(delay)
+            continue
+        outage.succeeded()
+        return result
+
+
+def fetch_text(url: str, timeout_s: float, outage: Outage | None = None) -> str:
+    """A small file (the manifest) through the same openers, retried through an ``outage``
+    (default: no waiting); a clear error naming ``url``."""
+    return _patiently(url, lambda: _read_all(url, timeout_s), outage or Outage(0, 0.0), "cannot read")
+
+
+def _read_all(url: str, timeout_s: float) -> str:
+    conn = _Connection(url, 0, 0, timeout_s)
     chunks = []
     try:
         while True:
             chunks.append(conn.read(_CHUNK))
     except ConnectionError as exc:  # the end of the stream (a pipe: also when the command failed)
         if url.startswith("pipe:") and conn._pipe.proc.wait(timeout_s) != 0:
-            raise DataFormatError(url, f"cannot read ({exc})") from None
-    except _NETWORK_ERRORS as exc:
-        raise DataFormatError(url, f"cannot read ({_reason(exc)})") from None
+            raise ConnectionError(str(exc)) from None
     finally:
         conn.close()
     return b"".join(chunks).decode()
 
 
-def _head(url: str, timeout_s: float) -> int | None:
+def _head(url: str, timeout_s: float, outage: Outage) -> int | None:
     """The size the server reports for ``url`` (None if it sends no Content-Length)."""
+    return _patiently(url, lambda: _head_once(url, timeout_s), outage,
+                      "shard listed in the manifest cannot be read")
+
+
+def _head_once(url: str, timeout_s: float) -> int | None:
     req = urllib.request.Request(url, method="HEAD")
-    try:
-        with urllib.request.urlopen(req, timeout=timeout_s) as resp:
-            length = resp.headers.get("Content-Length")
-    except _NETWORK_ERRORS as exc:
-        raise DataFormatError(url, f"shard listed in the manifest cannot be read ({_reason(exc)})") from None
+    with urllib.request.urlopen(req, timeout=timeout_s) as resp:
+        length = resp.headers.get("Content-Length")
     return int(length) if length is not None else None
 
 
@@ -290,19 +380,20 @@ class RemoteShardSet(ShardSet):
     """A shard set at a URL or behind a ``pipe:`` command (see the module docstring); the same
     manifest checks and clip decoding as a local set, its bytes read by a :class:`ShardReader`."""
 
-    def __init__(self, spec: str, retries: int = 3, timeout_s: float = 30.0):
+    def __init__(self, spec: str, retries: int = 3, timeout_s: float = 30.0, retry_window_s: float = 0.0):
         self.spec = parse_spec(spec)
         self.root = RemoteRoot(self.spec)  # type: ignore[assignment]
-        self.retries, self.timeout_s = int(retries), float(timeout_s)
-        if self.retries < 0 or not self.timeout_s > 0:
-            raise ConfigError(f"data.remote_retries must be >= 0 and data.remote_timeout_s > 0, "
-                              f"got {retries}, {timeout_s}")
+        self.retries, self.timeout_s, self.retry_window_s = int(retries), float(timeout_s), float(retry_window_s)
+        if self.retries < 0 or not self.timeout_s > 0 or self.retry_window_s < 0:
+            raise ConfigError(f"data.remote_retries and data.remote_retry_window_s must be >= 0 and "
+                              f"data.remote_timeout_s > 0, got {retries}, {retry_window_s}, {timeout_s}")
+        self._setup_outage = Outage(self.retries, self.retry_window_s)
         self._reader: ShardReader | None = None
         self._held: tuple[str, int, bytes] | None = None
         self._recent: dict[tuple[str, int], bytes] = {}  # the last clips read whole (random access)
         self._index: dict[str, tuple[list[int], list[Any]]] | None = None  # shard -> clip offsets, clips
         url = self.spec.url(MANIFEST)
-        self._load(self._selected(fetch_text(url, self.timeout_s), url), url)
+        self._load(self._selected(fetch_text(url, self.timeout_s, self._setup_outage), url), url)
 
     def _selected(self, text: str, url: str) -> str:
         """The manifest text, restricted to the shards of a brace pattern."""
@@ -326,7 +417,7 @@ class RemoteShardSet(ShardSet):
         if self.spec.is_pipe:  # a command cannot be asked cheaply; failures show when streaming
             return
         for name, record in shards.items():
-            size = _head(self.spec.url(name), self.timeout_s)
+            size = _head(self.spec.url(name), self.timeout_s, self._setup_outage)
             if size is not None and "bytes" in record and size != int(record["bytes"]):
                 raise DataFormatError(self.spec.url(name), f"the server has {size} bytes, the manifest says "
                                                            f"{record['bytes']}")
@@ -339,7 +430,7 @@ class RemoteShardSet(ShardSet):
     def reader(self) -> ShardReader:
         """This process's reader (made on first use, so that every loader worker has its own)."""
         if self._reader is None:
-            self._reader = ShardReader(self.spec, self.sizes, self.retries, self.timeout_s)
+            self._reader = ShardReader(self.spec, self.sizes, self.retries, self.timeout_s, self.retry_window_s)
         return self._reader
 
     def __getstate__(self) -> dict:
@@ -387,8 +478,9 @@ class RemoteShardSet(ShardSet):
 
 def open_shard_set(spec: Any, cfg: Any = None) -> ShardSet:
     """The shard set of a source spec: a local directory or a remote set (``cfg``: the data
-    config, for ``remote_retries`` / ``remote_timeout_s``)."""
+    config, for ``remote_retries`` / ``remote_timeout_s`` / ``remote_retry_window_s``)."""
     if not is_remote(spec):
         return ShardSet(Path(spec))
     return RemoteShardSet(str(spec), int(getattr(cfg, "remote_retries", 3)),
-                          float(getattr(cfg, "remote_timeout_s", 30.0)))
+                          float(getattr(cfg, "remote_timeout_s", 30.0)),
+                          float(getattr(cfg, "remote_retry_window_s", 300.0)))

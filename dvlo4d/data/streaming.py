@@ -24,6 +24,13 @@ clip it has already handed out. At most ``shuffle_buffer`` clips (their encoded 
 worker's memory. A clip that cannot be read (corrupt member, a shard given up after
 ``remote_retries``) is skipped and counted like a local one; its slot is filled with a good clip
 of the same batch (else the worker's previous good clip, else its next one).
+
+A clip lost to a network failure (the server unreachable for ``data.remote_retry_window_s``:
+:class:`~dvlo4d.errors.RemoteUnavailableError`) is not corrupt: its slot is filled the same way
+but the batch lists it under ``network_lost_keys`` (with the error under ``network_error``)
+instead of ``corrupt_keys``, and the training run stops at the end of that batch with
+``last.ckpt`` saved (:class:`dvlo4d.training.callbacks.PreemptionHandler`). A worker whose
+first batch has no clip to fill with raises the error instead.
 """
 from __future__ import annotations
 
@@ -36,7 +43,7 @@ from dvlo4d.data.datamodule import TrainClipDataset, _worker
 from dvlo4d.data.remote import RemoteShardSet
 from dvlo4d.data.shards import ClipEntry, RawClip
 from dvlo4d.data.transforms import ClipTransform, collate
-from dvlo4d.errors import ConfigError, DataFormatError
+from dvlo4d.errors import ConfigError, DataFormatError, RemoteUnavailableError
 
 
 def buffer_order(n: int, size: int, rng: np.random.Generator) -> list[int]:
@@ -120,12 +127,20 @@ class ClipStream:
                 last.pop(e.shard, None)
 
     def __call__(self, entry: ClipEntry) -> RawClip:
-        if entry.key not in self.held:
-            self._read_until(entry.key)
-        blob = self.held[entry.key]
+        blob = self._bytes(entry)
         if isinstance(blob, DataFormatError):
             raise blob
         return self.shards.decode(entry, blob)
+
+    def network_failure(self, entry: ClipEntry) -> RemoteUnavailableError | None:
+        """Reads on until ``entry``; the network failure that lost it, if one did."""
+        blob = self._bytes(entry)
+        return blob if isinstance(blob, RemoteUnavailableError) else None
+
+    def _bytes(self, entry: ClipEntry) -> bytes | DataFormatError:
+        if entry.key not in self.held:
+            self._read_until(entry.key)
+        return self.held[entry.key]
 
     def _read_until(self, key: str) -> None:
         while self.cursor < len(self.block):
@@ -161,6 +176,7 @@ class StreamingTrainDataset(TrainClipDataset):
             raise ConfigError(f"data.shuffle_buffer must be >= 0, got {shuffle_buffer}")
         self._ahead: dict[int, dict | None] = {}
         self._last_good: dict | None = None
+        self._network_error: RemoteUnavailableError | None = None  # the last clip lost to the network
 
     def plan(self, epoch: int | None = None) -> list[WorkerPlan]:
         e = self.epoch if epoch is None else epoch
@@ -187,28 +203,47 @@ class StreamingTrainDataset(TrainClipDataset):
         self.read_clip.reset([], set())
         self.read_clip.shards.reader.close()
 
-    def _take(self, i: int, bad: list[str]) -> dict | None:
-        return self._ahead.pop(i) if i in self._ahead else self._sample(i, bad)
+    def _draw(self, i: int, bad: list[str], lost: list[str]) -> dict | None:
+        """Clip ``i``'s sample; None if it is corrupt (key added to ``bad``) or lost to the
+        network (key added to ``lost``)."""
+        error = self.read_clip.network_failure(self.clips[i])
+        if error is None:
+            return self._sample(i, bad)
+        self._warn(f"network failure, clip {self.clips[i].key} not read: {error}")
+        self._network_error = error
+        lost.append(self.clips[i].key)
+        return None
+
+    def _take(self, i: int, bad: list[str], lost: list[str]) -> dict | None:
+        return self._ahead.pop(i) if i in self._ahead else self._draw(i, bad, lost)
 
     def _stream_batch(self, idx: list[int], later: Callable[[], Iterator[int]]) -> dict:
         bad: list[str] = []  # keys of the clips that failed (the datamodule counts distinct ones)
-        samples = [self._take(i, bad) for i in idx]
+        lost: list[str] = []  # keys of the clips the network lost (counted apart, stop the run)
+        samples = [self._take(i, bad, lost) for i in idx]
         good = [s for s in samples if s is not None]
-        skipped = len(samples) - len(good)
+        skipped = sum(s is None and self.clips[i].key not in lost for i, s in zip(idx, samples))
         if not good and self._last_good is not None:
             good = [self._last_good]
-        if not good:  # the worker's first batch is all corrupt: borrow its next good clip
+        if not good and not lost:  # the worker's first batch is all corrupt: borrow its next good clip
             for i in later():
                 if i not in self._ahead:
-                    self._ahead[i] = self._sample(i, bad)
+                    self._ahead[i] = self._draw(i, bad, lost)
                 if self._ahead[i] is not None:
                     good = [self._ahead[i]]
                     break
+                if lost:
+                    break
+        if not good and lost:
+            raise self._network_error
         if not good:
             raise DataFormatError(self.clips[idx[0]].key, "every clip of this worker's epoch is corrupt")
         self._last_good = good[-1]
         filled = [s if s is not None else good[k % len(good)] for k, s in enumerate(samples)]
-        return {**collate(filled, self.sub_clip_len, skipped), "corrupt_keys": bad}
+        batch = {**collate(filled, self.sub_clip_len, skipped), "corrupt_keys": bad}
+        if lost:
+            batch.update(network_lost_keys=lost, network_error=str(self._network_error))
+        return batch
 
 
 def streaming_dataset(shards: RemoteShardSet, clips: Sequence[ClipEntry], transform: ClipTransform, cfg: Any,
