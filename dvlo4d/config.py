@@ -73,6 +73,8 @@ class TrainerConfig:
     limit_train_batches: Any = 1.0  # fraction (float) or number (int) of train batches per epoch
     limit_val_batches: Any = 1.0  # fraction or number of validation chunks
     checkpoint_every_n_steps: int = 500  # write last.ckpt every this many training batches (0: epoch ends only)
+    max_failed_periodic_saves: int = 3  # the run stops (exit 74) when this many checkpoint writes in a row failed, at a periodic save (every n steps, epoch ends)
+    max_failed_final_saves: int = 1  # the same for the saves that end a start: the final one, on a signal, max_time or a data stop
     save_top_k: int = 3  # keep the k best checkpoints by val/t_rel_mean
     early_stopping_patience: int = 0  # epochs without val/t_rel_mean improvement; 0 disables
     max_nonfinite_steps: int = 100  # stop after this many skipped NaN/Inf steps; 0 = never stop

@@ -2,23 +2,34 @@
 
 * :class:`AtomicCheckpointIO` writes every checkpoint to a temporary file in the target folder,
   fsyncs it and renames it over the target, so a reader never sees half a checkpoint; a failed
-  write (full disk, I/O error) keeps the previous file, warns, counts and lets training go on.
-  The file gets the permissions of the process umask (as any other file the run writes).
+  write (full disk, I/O error) keeps the previous file (if there is one), logs the path and the
+  OS error, and counts the failures in a row. The file gets the permissions of the process umask
+  (as any other file the run writes).
 * :class:`LastCheckpoint` writes ``last.ckpt`` every N training batches (a batch = B whole clips,
   so checkpoints fall on clip boundaries and the memory banks are empty there), after the last
   batch of every epoch and when training ends. Lightning 2.6 resumes a checkpoint taken after an
   epoch's last batch without training the next epoch; :func:`normalize_epoch_end_checkpoint`
-  rewrites such a checkpoint's loop state into "epoch finished" on load.
+  rewrites such a checkpoint's loop state into "epoch finished" on load. After every save all
+  ranks agree whether the writes failed too often in a row (``trainer.max_failed_periodic_saves``
+  for the periodic saves, ``trainer.max_failed_final_saves`` for the final, signal and data-stop
+  saves) and then stop with a :class:`~dvlo4d.errors.CheckpointWriteError` (exit status 74). A
+  data error that ends training (more corrupt clips than ``data.max_corrupt_fraction``) first
+  writes ``last.ckpt`` at the batch it stopped at, where rank 0 is the one that met it (no
+  collective: the other ranks may be inside one).
 * :class:`PreemptionHandler` turns SIGUSR1/SIGUSR2/SIGTERM/SIGINT into a flag (never saves inside
-  the signal handler: framework_pitfalls.md 7.2), and so does the end of the time budget
+  the signal handler, which may interrupt any bytecode, a write included), and so does the end of the time budget
   ``trainer.max_time`` (one start's budget, counted from the first training batch). At the next
   batch boundary all ranks reduce the flag, save ``last.ckpt`` together (once), rank 0 asks
   SLURM to requeue the job where the signal was SLURM's warning signal (SIGUSR1/SIGUSR2 of
   ``#SBATCH --signal``), and training stops; the process exits 0. Because the save happens
-  inside the epoch, a resume continues at the exact next batch.
+  inside the epoch, a resume continues at the exact next batch. A batch whose clips the network
+  lost (the shard server unreachable for ``data.remote_retry_window_s``, see
+  :mod:`dvlo4d.data.streaming`) raises the same flag: all ranks save and stop at its end, and
+  ``dvlo4d fit`` then exits 75, the status the SLURM template requeues.
 """
 from __future__ import annotations
 
+import errno
 import logging
 import os
 import shutil
@@ -35,6 +46,8 @@ import lightning as L
 import torch
 from lightning.fabric.utilities.types import _PATH
 from lightning.pytorch.plugins.io import TorchCheckpointIO
+
+from dvlo4d.errors import CheckpointWriteError, ConfigError, DataFormatError, RemoteUnavailableError
 
 log = logging.getLogger(__name__)
 
@@ -55,30 +68,60 @@ def remove_stale_temporaries(folder: str | os.PathLike) -> list[Path]:
     return stale
 
 
+def os_error_text(exc: OSError) -> str:
+    """``ENOSPC: No space left on device``: the symbolic errno and the OS's words."""
+    name = errno.errorcode.get(exc.errno or 0, "")
+    words = exc.strerror or str(exc)
+    return f"{name}: {words}" if name else words
+
+
+def write_checkpoint_file(checkpoint: dict[str, Any], f: Any) -> None:
+    """The bytes of one checkpoint into the open file ``f`` (one place to fail, for tests)."""
+    torch.save(checkpoint, f)
+
+
 class AtomicCheckpointIO(TorchCheckpointIO):
-    """``torch.save`` to a temporary file, fsync, then ``os.replace`` onto the target."""
+    """``torch.save`` to a temporary file, fsync, then ``os.replace`` onto the target. A failed
+    write is logged and counted (``failed_saves`` in all, ``failures_in_a_row`` since the last
+    good write, ``last_failure`` the path and OS error), never raised: :class:`LastCheckpoint`
+    decides, on all ranks together, when the failures stop the run."""
 
     def __init__(self) -> None:
         super().__init__()
         self.failed_saves = 0
+        self.failures_in_a_row = 0
+        self.last_failure = ""
         self.mode = 0o666 & ~current_umask()  # mkstemp creates 0600: others on a cluster could not read it
 
     def save_checkpoint(self, checkpoint: dict[str, Any], path: _PATH, storage_options: Any | None = None) -> None:
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        tmp: str | None = None
         try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
             with os.fdopen(fd, "wb") as f:
-                torch.save(checkpoint, f)
+                write_checkpoint_file(checkpoint, f)
                 f.flush()
                 os.fsync(f.fileno())
             os.chmod(tmp, self.mode)
             os.replace(tmp, path)
         except OSError as exc:
-            self.failed_saves += 1
-            Path(tmp).unlink(missing_ok=True)
-            log.error("checkpoint write to %s failed (%s); the previous file is kept (%d failed saves)",
-                      path, exc, self.failed_saves)
+            self._failed(path, tmp, exc)
+            return
+        self.failures_in_a_row = 0
+
+    def _failed(self, path: Path, tmp: str | None, exc: OSError) -> None:
+        if tmp is not None:
+            try:
+                Path(tmp).unlink(missing_ok=True)
+            except OSError:  # the folder itself may be gone or read-only
+                pass
+        self.failed_saves += 1
+        self.failures_in_a_row += 1
+        kept = "the previous file is kept" if path.is_file() else "there is no previous file"
+        self.last_failure = f"{path}: {os_error_text(exc)}; {kept}"
+        log.error("checkpoint write failed: %s (%d failed in a row, %d in all)", self.last_failure,
+                  self.failures_in_a_row, self.failed_saves)
 
 
 def last_batch(trainer: L.Trainer) -> bool:
@@ -123,19 +166,42 @@ def normalize_epoch_end_checkpoint(checkpoint: dict[str, Any]) -> None:
 class LastCheckpoint(L.Callback):
     """Write ``dirpath/last.ckpt`` every ``every_n_batches`` training batches, after the last
     batch of every epoch, and at the end of training (all ranks call ``save_checkpoint``; only
-    rank 0 writes)."""
+    rank 0 writes). ``max_failed_periodic`` / ``max_failed_final``: the failed writes in a row
+    at which a periodic / a final (signal, data-stop) save stops the run (module docstring)."""
 
-    def __init__(self, dirpath: str | os.PathLike, every_n_batches: int = 0):
+    def __init__(self, dirpath: str | os.PathLike, every_n_batches: int = 0, max_failed_periodic: int = 3,
+                 max_failed_final: int = 1):
+        if min(max_failed_periodic, max_failed_final) < 1:
+            raise ConfigError(f"trainer.max_failed_periodic_saves and trainer.max_failed_final_saves must be >= 1, "
+                              f"got {max_failed_periodic}, {max_failed_final}")
         self.path = Path(dirpath) / "last.ckpt"
         self.every_n_batches = every_n_batches
+        self.max_failed_periodic, self.max_failed_final = int(max_failed_periodic), int(max_failed_final)
         self.frozen = False  # set after a pre-emption save: later hooks must not overwrite it
         self.saves = 0  # calls that wrote (or tried to write) last.ckpt
         self._batches = 0
 
-    def save(self, trainer: L.Trainer) -> None:
-        if not self.frozen:
-            trainer.save_checkpoint(self.path, weights_only=False)  # the full state: loops, optimizer
-            self.saves += 1
+    def save(self, trainer: L.Trainer, final: bool = False) -> None:
+        """Write ``last.ckpt`` (every rank calls this at the same point); ``final``: a save that
+        ends the start, held to ``max_failed_final``."""
+        if self.frozen:
+            return
+        trainer.save_checkpoint(self.path, weights_only=False)  # the full state: loops, optimizer
+        self.saves += 1
+        self._check_writes(trainer, self.max_failed_final if final else self.max_failed_periodic)
+
+    def _check_writes(self, trainer: L.Trainer, limit: int) -> None:
+        """Stop the run, on every rank, when rank 0's writes failed ``limit`` times in a row."""
+        io = trainer.strategy.checkpoint_io
+        failing = isinstance(io, AtomicCheckpointIO) and io.failures_in_a_row >= limit
+        if not trainer.strategy.reduce_boolean_decision(failing, all=False):
+            return
+        what = io.last_failure if isinstance(io, AtomicCheckpointIO) and io.last_failure else f"{self.path} (rank 0)"
+        count = io.failures_in_a_row if isinstance(io, AtomicCheckpointIO) else limit
+        raise CheckpointWriteError(
+            f"checkpoint writes failed {count} time(s) in a row (limit {limit}: trainer.max_failed_periodic_saves / "
+            f"trainer.max_failed_final_saves): {what}. Free space or fix the storage, then resume with "
+            f"run.ckpt_path=last")
 
     def on_train_batch_end(self, trainer: L.Trainer, *args: Any) -> None:
         self._batches += 1
@@ -144,7 +210,21 @@ class LastCheckpoint(L.Callback):
             self.save(trainer)
 
     def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        self.save(trainer)
+        self.save(trainer, final=True)
+
+    def on_exception(self, trainer: L.Trainer, pl_module: L.LightningModule, exception: BaseException) -> None:
+        """A data error ended training: write ``last.ckpt`` at this batch first (rank 0 alone,
+        without the barrier of ``trainer.save_checkpoint``: other ranks may be inside a
+        collective). Not during validation: the epoch's last batch already saved."""
+        if not isinstance(exception, DataFormatError) or self.frozen or self._batches == 0:
+            return
+        if not (trainer.training and trainer.is_global_zero):
+            return
+        log.warning("training stops for a data error: saving %s first", self.path)
+        checkpoint = trainer._checkpoint_connector.dump_checkpoint(weights_only=False)
+        trainer.strategy.checkpoint_io.save_checkpoint(checkpoint, self.path)
+        self.saves += 1
+        self.frozen = True
 
 
 PREEMPTION_SIGNALS = (signal.SIGUSR1, signal.SIGUSR2, signal.SIGTERM, signal.SIGINT)
@@ -155,7 +235,7 @@ REQUEUE_SIGNALS = (signal.SIGUSR1, signal.SIGUSR2)
 
 
 class PreemptionHandler(L.Callback):
-    """Flag-then-save pre-emption and time budget (framework_pitfalls.md 7.3, "hardened").
+    """Flag-then-save pre-emption, time budget and network stops.
 
     ``installed()`` (a context manager around ``trainer.fit``) installs the handlers for the whole
     fit, so a signal during set-up is not lost either; Lightning installs its own SIGTERM handler
@@ -171,8 +251,10 @@ class PreemptionHandler(L.Callback):
         self.max_time = max_time
         self.requested = False
         self.received: list[int] = []  # signal numbers, in order of arrival
-        self.reason: str | None = None  # why training stopped early ("signal SIGUSR2", "max_time")
+        self.reason: str | None = None  # why training stopped early ("signal SIGUSR2", "max_time", "network failure")
         self.wants_requeue = False  # a SIGUSR1/SIGUSR2 (or a direct request()) arrived
+        self.network_failure: str | None = None  # what lost a batch's clips (this rank), see the module docstring
+        self.stop_error: RemoteUnavailableError | None = None  # set on every rank after a network stop
         self._deadline: float | None = None
         self.clock = time.monotonic  # seconds; replaceable (tests)
 
@@ -215,18 +297,32 @@ class PreemptionHandler(L.Callback):
     def _out_of_time(self) -> bool:
         return self._deadline is not None and self.clock() >= self._deadline
 
+    def _note_network_loss(self, batch: Any) -> None:
+        if isinstance(batch, dict) and batch.get("network_lost_keys") and self.network_failure is None:
+            self.network_failure = str(batch.get("network_error") or "the shard server cannot be reached")
+
     def on_train_batch_end(self, trainer: L.Trainer, *args: Any) -> None:
         # every rank takes part in the reduction, so every rank saves and stops at the same batch
         if self.last.frozen:
             return
-        if not trainer.strategy.reduce_boolean_decision(self.requested or self._out_of_time(), all=False):
+        self._note_network_loss(args[2] if len(args) > 2 else None)
+        stop = self.requested or self._out_of_time() or self.network_failure is not None
+        if not trainer.strategy.reduce_boolean_decision(stop, all=False):
             return  # one collective per batch; the rest only when stopping
         signalled = trainer.strategy.reduce_boolean_decision(self.requested, all=False)
+        network = not signalled and trainer.strategy.reduce_boolean_decision(self.network_failure is not None,
+                                                                             all=False)
         names = [signal.Signals(s).name for s in self.received]
-        self.reason = f"signal {', '.join(names) or '(on another rank)'}" if signalled else "trainer.max_time"
+        self.reason = (f"signal {', '.join(names) or '(on another rank)'}" if signalled
+                       else "network failure" if network else "trainer.max_time")
         log.warning("stopping (%s): saving %s", self.reason, self.last.path)
-        self.last.save(trainer)
+        self.last.save(trainer, final=True)
         self.last.frozen = True  # later hooks (epoch end, train end) must not overwrite it
+        if network:
+            self.stop_error = RemoteUnavailableError(
+                f"{self.network_failure or 'the shard server cannot be reached (on another rank)'}; training "
+                f"stopped at global step {trainer.global_step} with {self.last.path} saved. Exit status 75: "
+                f"requeue the job as it is (conf/slurm/train.sbatch does), it resumes with run.ckpt_path=last")
         trainer.should_stop = True
         if not last_batch(trainer):
             # Lightning validates when a val epoch stops early: minutes of a grace period, and a
@@ -236,6 +332,11 @@ class PreemptionHandler(L.Callback):
             self._requeue(trainer)
         elif signalled and self.requeue:
             log.warning("stopped by %s: not requeueing (only SIGUSR1/SIGUSR2 ask for a requeue)", self.reason)
+
+    def raise_stop_error(self) -> None:
+        """After ``trainer.fit``: the error of a network stop, so that the command exits 75."""
+        if self.stop_error is not None:
+            raise self.stop_error
 
     def _requeue(self, trainer: L.Trainer) -> None:
         """``scontrol requeue`` (rank 0, after the checkpoint is on disk: requeueing a running job

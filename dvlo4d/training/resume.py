@@ -39,9 +39,9 @@ SAFE_TO_CHANGE = (
     "trainer.max_epochs", "trainer.max_time", "trainer.enable_progress_bar", "trainer.log_every_n_steps",
     "trainer.checkpoint_every_n_steps", "trainer.save_top_k", "trainer.early_stopping_patience",
     "trainer.max_nonfinite_steps", "trainer.cpu_threads", "trainer.check_val_every_n_epoch",
-    "trainer.limit_val_batches",
+    "trainer.limit_val_batches", "trainer.max_failed_periodic_saves", "trainer.max_failed_final_saves",
     "data.num_workers", "data.prefetch_factor", "data.corrupt_warn_interval_s", "data.max_corrupt_fraction",
-    "data.val_shards", "data.val_sequences", "data.test_shards", "data.test_sequences",
+    "data.val_shards", "data.val_sequences", "data.test_shards", "data.test_sequences", "data.remote_retry_window_s",
 )
 
 

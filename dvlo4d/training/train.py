@@ -31,6 +31,7 @@ from dvlo4d.training.lit import DVLO4DModule
 from dvlo4d.training.quiet import silence_known_noise
 from dvlo4d.training.schedule import ScheduleReport
 from dvlo4d.training.resume import check_start, resolve_ckpt_path, save_start_config
+from dvlo4d.training.run_lock import RunLock, holds_lock
 
 log = logging.getLogger(__name__)
 
@@ -90,7 +91,8 @@ def build_trainer(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = No
     root = run_dir(cfg)
     ckpt_dir = root / "checkpoints"
     t = cfg.trainer
-    last = LastCheckpoint(ckpt_dir, every_n_batches=t.checkpoint_every_n_steps)
+    last = LastCheckpoint(ckpt_dir, every_n_batches=t.checkpoint_every_n_steps,
+                          max_failed_periodic=t.max_failed_periodic_saves, max_failed_final=t.max_failed_final_saves)
     callbacks: list[L.Callback] = [
         ModelCheckpoint(dirpath=ckpt_dir, monitor=MONITOR, mode="min", save_top_k=t.save_top_k,
                         filename="epoch{epoch:03d}-trel{val/t_rel_mean:.3f}", auto_insert_metric_name=False,
@@ -140,6 +142,16 @@ def build_trainer(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = No
 
 
 def fit(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = None) -> tuple[L.Trainer, DVLO4DModule]:
+    """Train per ``cfg`` holding the run directory's lock (rank 0; :mod:`dvlo4d.training.run_lock`).
+    A stop for a network failure raises its :class:`~dvlo4d.errors.RemoteUnavailableError`
+    (exit status 75) after ``last.ckpt`` is saved."""
+    with RunLock(run_dir(cfg), enabled=holds_lock()):
+        trainer, module = _fit(cfg, extra_callbacks)
+    next(c for c in trainer.callbacks if isinstance(c, PreemptionHandler)).raise_stop_error()
+    return trainer, module
+
+
+def _fit(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = None) -> tuple[L.Trainer, DVLO4DModule]:
     """Train per ``cfg``; resumes when ``run.ckpt_path`` says so."""
     L.seed_everything(cfg.run.seed, workers=True)
     if cfg.trainer.cpu_threads > 0:
