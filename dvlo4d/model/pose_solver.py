@@ -30,8 +30,9 @@ from typing import Callable
 import torch
 from torch import nn
 
-from dvlo4d.geometry import qt_compose, quat_rotate
+from dvlo4d.geometry import quat_rotate
 from dvlo4d.model.layers import masked_softmax
+from dvlo4d.model.precision import compose_pose, float32_region
 
 
 def skew(v: torch.Tensor) -> torch.Tensor:
@@ -53,6 +54,7 @@ def axis_angle_to_quat(w: torch.Tensor) -> torch.Tensor:
     return torch.cat([real, w * scale], -1)
 
 
+@float32_region
 def weighted_point_to_point(
     p: torch.Tensor, y: torch.Tensor, weights: torch.Tensor, damping: float
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -105,5 +107,5 @@ class ProcrustesPoseSolver(nn.Module):
             matches, matched = rematch(moved)
             step_q, step_t = weighted_point_to_point(moved, matches, masked_softmax(logits, matched, dim=1),
                                                      self.damping)
-            dq, dt = qt_compose(step_q, step_t, dq, dt)
+            dq, dt = compose_pose(step_q, step_t, dq, dt)
         return dq, dt

@@ -24,12 +24,13 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
-from dvlo4d.geometry import qt_compose, quat_normalize, quat_rotate
+from dvlo4d.geometry import quat_normalize, quat_rotate
 from dvlo4d.model.cost_volume import AttentiveCostVolume
 from dvlo4d.model.grouping import coarse_centres, gather_neighbours, group_window, valid_points
 from dvlo4d.model.layers import init_pose_output, masked_max, masked_softmax_pool, shared_mlp
 from dvlo4d.model.point_encoder import SetConv
 from dvlo4d.model.pose_solver import ProcrustesPoseSolver
+from dvlo4d.model.precision import compose_pose, float32_region
 from dvlo4d.projection import project_to_grid
 
 
@@ -63,6 +64,7 @@ def level_fov(fov_up_deg: float, fov_down_deg: float, input_rows: int, row_strid
     return fov_up_deg, fov_up_deg - (level_rows - 1) * row_stride * dphi
 
 
+@float32_region
 def warp_points(xyz: torch.Tensor, q: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     """``q [0, p] q^-1 + t`` for grid points (B, H, W, 3) with q (B, 4), t (B, 3); empty stay 0."""
     B = xyz.shape[0]
@@ -96,8 +98,9 @@ class PoseHead(nn.Module):
         if identity_init:
             init_pose_output(self.fc_q, self.fc_t)
 
+    @float32_region
     def forward(self, pooled: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """pooled (B, D) -> q (B, 4) unit, t (B, 3)."""
+        """pooled (B, D) -> q (B, 4) unit, t (B, 3); float32 under autocast (model/precision.py)."""
         x = self.fc(pooled)
         return quat_normalize(self.fc_q(self.dropout_q(x))), self.fc_t(self.dropout_t(x))
 
@@ -246,5 +249,5 @@ class RefinementLevel(nn.Module):
 
             dq, dt = self.solver(xyz1.reshape(B, H * W, 3), matches, matched & valid,
                                  embedding.reshape(B, H * W, D), mask.reshape(B, H * W, D), rematch)
-        q_l, t_l = qt_compose(dq, dt, q, t)
+        q_l, t_l = compose_pose(dq, dt, q, t)
         return quat_normalize(q_l), t_l, LevelState(xyz1, embedding, mask, dq, dt)

@@ -22,6 +22,7 @@ from torch import nn
 from dvlo4d.geometry import qt_compose, quat_normalize
 from dvlo4d.model.layers import MaskedMultiheadAttention, init_pose_output, make_mlp
 from dvlo4d.model.memory import MemoryState
+from dvlo4d.model.precision import float32_region
 
 
 class TemporalEncoder(nn.Module):
@@ -41,8 +42,10 @@ class TemporalEncoder(nn.Module):
         self.norm = nn.LayerNorm(dim)
         self.lstm = nn.LSTM(dim + 1, dim, batch_first=True)
 
+    @float32_region
     def forward(self, history: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-        """history (B, T_h, C), valid (B, T_h) bool -> (B, dim)."""
+        """history (B, T_h, C), valid (B, T_h) bool -> (B, dim); float32 under autocast: the pose
+        history is geometry, and oneDNN's CPU LSTM has no bfloat16 kernel (model/precision.py)."""
         keep = valid.unsqueeze(-1).to(history.dtype)  # (B, T_h, 1)
         x = self.embed(history) + self.slot  # (B, T_h, dim)
         x = self.norm(x + self.attention(x, x, valid)) * keep
@@ -74,10 +77,11 @@ class TemporalInteraction(nn.Module):
         valid = memory.poses.valid
         return self.quat_encoder(memory.poses.q, valid), self.trans_encoder(memory.poses.t, valid)
 
+    @float32_region
     def forward(
         self, e_ego: torch.Tensor, memory: MemoryState, q_enc: torch.Tensor, t_enc: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """e_ego (B, D) -> q (B, 4) unit, t (B, 3)."""
+        """e_ego (B, D) -> q (B, 4) unit, t (B, 3); float32 under autocast (model/precision.py)."""
         bank = memory.features
         attended = self.cross_attention(e_ego.unsqueeze(1), bank.values, bank.valid).squeeze(1)
         e = e_ego + attended  # Eq. 3
@@ -103,10 +107,12 @@ class TemporalUpdate(nn.Module):
         if identity_init:
             init_pose_output(self.head_q[-1], self.head_t[-1])
 
+    @float32_region
     def forward(
         self, q0: torch.Tensor, t0: torch.Tensor, q_enc: torch.Tensor, t_enc: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """q0 (B, 4), t0 (B, 3), Q_enc/T_enc (B, dim) -> q^re (B, 4) unit, t^re (B, 3)."""
+        """q0 (B, 4), t0 (B, 3), Q_enc/T_enc (B, dim) -> q^re (B, 4) unit, t^re (B, 3); float32
+        under autocast (model/precision.py)."""
         q = quat_normalize(self.head_q(torch.cat([self.encode_q(q0), q_enc], -1)))
         t = self.head_t(torch.cat([self.encode_t(t0), t_enc], -1))
         if self.mode == "residual":

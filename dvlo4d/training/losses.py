@@ -8,6 +8,7 @@ import torch
 from torch import nn
 
 from dvlo4d.geometry import matrix_to_quat
+from dvlo4d.model.precision import float32_region
 
 
 def translation_error(t_gt: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
@@ -31,6 +32,7 @@ class PoseLoss(nn.Module):
         self.k_t = nn.Parameter(torch.tensor(float(k_t_init)))
         self.k_q = nn.Parameter(torch.tensor(float(k_q_init)))
 
+    @float32_region
     def forward(self, q_gt: torch.Tensor, t_gt: torch.Tensor, q: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         e_t = translation_error(t_gt, t)
         e_q = rotation_error(q_gt, q)
@@ -46,6 +48,7 @@ class FrameLosses:
     total: torch.Tensor
 
 
+@float32_region
 def pose_targets(rel_pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Canonical ground-truth quaternion (B, 4) and translation (B, 3) of (B, 4, 4) targets."""
     return matrix_to_quat(rel_pose[..., :3, :3]), rel_pose[..., :3, 3]
