@@ -204,3 +204,29 @@ def test_a_fit_that_loses_its_server_saves_last_ckpt_exits_75_and_resumes(tiny_w
             server.down()
     resumed_step, epochs = _progress(last)
     assert epochs == 1 and resumed_step > step
+
+
+# ----------------------------------------------------------------------------- a data error past the limit
+
+
+def test_corrupt_clips_past_the_limit_save_last_ckpt_first_and_exit_2(tiny_world, tmp_path, capsys):
+    from dvlo4d.config import load_config
+    from dvlo4d.data.datamodule import ClipDataModule
+    from dvlo4d.errors import EXIT_ERROR
+
+    from .test_faults import _copy, _flip, _member
+
+    shards = _copy(tiny_world["train"], tmp_path / "train")
+    over = tiny_overrides(tiny_world, tmp_path, **{
+        "data.train_shards": shards, "data.max_corrupt_fraction": 0.0, "trainer.check_val_every_n_epoch": 100,
+        "trainer.checkpoint_every_n_steps": 0, "run.name": "corrupt"})
+    cfg = load_config(TINY, over)
+    dm = ClipDataModule(cfg.data, seed=cfg.run.seed, rank=0, world_size=1)
+    dm.setup("fit")
+    key = dm.train_dataset().batch_keys(0)[-1][0]  # a clip of the epoch's last batch
+    path, offset, size = _member(ShardSet(shards), key, "001.bin")
+    _flip(path, offset + size // 2)
+    assert cli_main(["fit", "--config", str(TINY), *over]) == EXIT_ERROR
+    assert "data.max_corrupt_fraction" in capsys.readouterr().err
+    step, epochs = _progress(tmp_path / "corrupt" / "checkpoints" / "last.ckpt")
+    assert step > 0 and epochs == 0  # the batches before the stop are kept
