@@ -9,6 +9,16 @@
 # ranks agree, save runs/<name>/checkpoints/last.ckpt together (written atomically), rank 0 runs
 # `scontrol requeue $SLURM_JOB_ID`, and the job exits. The requeued job runs this same script
 # with run.ckpt_path=last and continues from the exact batch (same run directory, same logs).
+#
+# Exit statuses of `dvlo4d fit` (docs/FAULT_TOLERANCE.md):
+#   0   done, or stopped by a signal / trainer.max_time with last.ckpt saved (SIGUSR1/2 requeued above)
+#   75  requeue: the shard server was unreachable for data.remote_retry_window_s; last.ckpt is saved
+#       at the batch it stopped at. This script requeues the job (at most MAX_REQUEUES times).
+#   2   fix your config or data (corrupt shards past data.max_corrupt_fraction, bad keys): not requeued
+#   73  another dvlo4d fit holds runs/<name>/.lock (a double sbatch): not requeued
+#   74  checkpoints cannot be written (full disk, I/O error): free space, then resubmit; not requeued
+# The run directory's lock is taken by global rank 0 only; a requeued job (same SLURM job id)
+# takes over the lock its previous run left.
 #SBATCH --job-name=dvlo4d
 #SBATCH --nodes=2
 #SBATCH --ntasks-per-node=4          # must equal trainer.devices
@@ -34,7 +44,16 @@ export MASTER_PORT=${MASTER_PORT:-$((15000 + SLURM_JOB_ID % 20000))}
 # export NCCL_SOCKET_IFNAME=ib0 GLOO_SOCKET_IFNAME=ib0
 # export DVLO4D_DDP_TIMEOUT_S=1800
 # Loader workers: the task's CPUs minus one for the rank's own process.
+status=0
 srun dvlo4d fit --config "$CONFIG" \
   run.name="${SLURM_JOB_NAME}-${SLURM_JOB_ID}" run.ckpt_path=last \
   trainer.strategy=ddp trainer.num_nodes="$SLURM_NNODES" trainer.devices="$SLURM_NTASKS_PER_NODE" \
-  data.num_workers="$(( CPUS > 1 ? CPUS - 1 : 0 ))" "$@"
+  data.num_workers="$(( CPUS > 1 ? CPUS - 1 : 0 ))" "$@" || status=$?
+# 75 = "requeue" (a transient failure, last.ckpt saved); a URL that never works would requeue
+# forever, so stop after MAX_REQUEUES restarts (SLURM_RESTART_COUNT counts them).
+MAX_REQUEUES=${MAX_REQUEUES:-20}
+if [ "$status" -eq 75 ] && [ "${SLURM_RESTART_COUNT:-0}" -lt "$MAX_REQUEUES" ]; then
+  echo "dvlo4d fit exited 75 (transient failure, last.ckpt saved): scontrol requeue $SLURM_JOB_ID" >&2
+  scontrol requeue "$SLURM_JOB_ID"
+fi
+exit "$status"
