@@ -70,6 +70,15 @@ def test_the_crafted_checkpoint_runs_code_when_fully_unpickled_and_only_then(cra
     assert crafted["marker"].exists()
 
 
+def test_a_crafted_checkpoint_in_the_legacy_format_is_refused_too(tmp_path):
+    marker, ckpt = tmp_path / "planted.txt", tmp_path / "legacy.ckpt"
+    torch.save({"state_dict": {}, "payload": _Plant(marker)}, ckpt, _use_new_zipfile_serialization=False)
+    assert unsafe_globals(ckpt) == []  # the zip scan cannot read it: the weights-only load refuses it
+    with pytest.raises(UntrustedCheckpointError, match=r"legacy.ckpt: refused: this checkpoint needs (io|builtins)\.open"):
+        load_checkpoint(ckpt, "--x")
+    assert not marker.exists()
+
+
 def test_dvlo4d_evaluate_refuses_the_crafted_checkpoint_naming_the_flag(crafted, tiny_world, tmp_path, capsys):
     with pytest.raises(UntrustedCheckpointError, match="--trust-checkpoint"):
         load_module(crafted["ckpt"])
