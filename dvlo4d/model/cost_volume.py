@@ -97,12 +97,13 @@ class AttentiveCostVolume(nn.Module):
         q = gather_neighbours(xyz2, nb.index)  # (B, N, Kq, 3)
         eu = relative_encoding(p, q)  # (B, N, Kq, 10)
         N, K = nb.index.shape[1:]
-        h = self.mlp1(torch.cat([eu, f1.unsqueeze(2).expand(B, N, K, f1.shape[-1]), gather_neighbours(feat2, nb.index)], -1))
+        h = self.mlp1(torch.cat([eu, f1.unsqueeze(2).expand(B, N, K, f1.shape[-1]), gather_neighbours(feat2, nb.index)], -1),
+                      nb.mask)
         return h, eu, nb, q
 
     def _attend(self, h: torch.Tensor, eu: torch.Tensor, nb: Neighbours) -> torch.Tensor:
         """The rest of stage 1: e (B, N, D) = sum_j softmax_j(MLP2([FC(Eu_ij), h_ij])) h_ij."""
-        w = masked_softmax(self.mlp2(torch.cat([self.pos1(eu), h], -1)), nb.mask.unsqueeze(-1), dim=2)
+        w = masked_softmax(self.mlp2(torch.cat([self.pos1(eu), h], -1), nb.mask), nb.mask.unsqueeze(-1), dim=2)
         return (w * h).sum(2)
 
     def _patch_to_patch(self, xyz1: torch.Tensor, feat1: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
@@ -116,7 +117,7 @@ class AttentiveCostVolume(nn.Module):
         e_k = gather_neighbours(e, nb.index)  # (B, N, K, D)
         x = torch.cat([self.pos2(eu), f1.unsqueeze(2).expand(B, N, K, f1.shape[-1]), e_k], -1)
         x = x * nb.mask.unsqueeze(-1)  # the reference masks the input of MLP3
-        w = masked_softmax(self.mlp3(x), nb.mask.unsqueeze(-1), dim=2)
+        w = masked_softmax(self.mlp3(x, nb.mask), nb.mask.unsqueeze(-1), dim=2)
         return (w * e_k).sum(2).reshape(B, H, W, -1)
 
     def forward(

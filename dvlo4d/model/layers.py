@@ -15,10 +15,88 @@ from torch import nn
 
 
 class ChannelLastBatchNorm(nn.BatchNorm1d):
-    """BatchNorm over every leading position of a channel-last tensor (..., C)."""
+    """BatchNorm over the leading positions of a channel-last tensor (..., C).
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return super().forward(x.reshape(-1, x.shape[-1])).view(x.shape)
+    With ``valid`` (a bool mask of the leading shape, e.g. (B, N, K) neighbour slots) the batch
+    statistics are taken over the valid positions only: an empty neighbour slot carries whatever
+    its index happened to gather, and must not shift the mean and variance that every valid slot
+    is normalised with (EfficientLO-Net normalises its padded slots too; ours do not). With
+    ``sync`` (``trainer.sync_batchnorm`` under DDP) the sums are all-reduced over the ranks, so
+    the statistics are those of the global batch. Statistics are computed in float32.
+    """
+
+    sync: bool = False
+
+    def forward(self, x: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+        flat = x.reshape(-1, x.shape[-1])  # (P, C)
+        if not self.training or (valid is None and not self.sync):
+            return super().forward(flat).view(x.shape)
+        keep = torch.ones(flat.shape[0], 1, dtype=torch.bool, device=x.device) if valid is None else valid.reshape(-1, 1)
+        xf = torch.where(keep, flat.float(), torch.zeros((), device=x.device))  # invalid slots: 0, NaN-safe
+        w = keep.float()
+        count, total = self._reduce(w.sum(), xf.sum(0))
+        mean = total / count.clamp_min(1.0)  # (C,)
+        (sq,) = self._reduce(((xf - mean) * w).pow(2).sum(0))
+        var = sq / count.clamp_min(1.0)  # biased, as BatchNorm normalises with
+        self._track(mean, var, count)
+        out = (flat.float() - mean) * torch.rsqrt(var + self.eps)
+        if self.affine:
+            out = out * self.weight + self.bias
+        return out.to(x.dtype).view(x.shape)
+
+    def _reduce(self, *tensors: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Sums over the ranks when ``sync`` (differentiable all-reduce), else as they are."""
+        if not (self.sync and torch.distributed.is_available() and torch.distributed.is_initialized()):
+            return tensors
+        from torch.distributed.nn.functional import all_reduce
+
+        return tuple(all_reduce(t) for t in tensors)
+
+    @torch.no_grad()
+    def _track(self, mean: torch.Tensor, var: torch.Tensor, count: torch.Tensor) -> None:
+        """Running statistics as ``nn.BatchNorm1d`` keeps them (unbiased variance, momentum)."""
+        if not self.track_running_stats:
+            return
+        self.num_batches_tracked += 1
+        momentum = self.momentum if self.momentum is not None else 1.0 / float(self.num_batches_tracked)
+        unbiased = var * (count / (count - 1).clamp_min(1.0))
+        self.running_mean.lerp_(mean.to(self.running_mean.dtype), momentum)
+        self.running_var.lerp_(unbiased.to(self.running_var.dtype), momentum)
+
+
+class ChannelFirstBatchNorm(ChannelLastBatchNorm):
+    """:class:`ChannelLastBatchNorm` for channel-first maps (B, C, H, W): what a ``BatchNorm2d``
+    becomes under ``trainer.sync_batchnorm`` (``torch.nn.SyncBatchNorm`` runs on GPUs only)."""
+
+    def forward(self, x: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+        return super().forward(x.movedim(1, -1), valid).movedim(-1, 1)
+
+
+def synchronise_batchnorm(module: nn.Module) -> nn.Module:
+    """``module`` with every BatchNorm all-reducing its statistics over the DDP ranks (in place):
+    channel-last ones get ``sync``, ``BatchNorm2d`` layers become :class:`ChannelFirstBatchNorm`
+    with the same parameters and running statistics (state-dict keys unchanged)."""
+    for name, child in module.named_children():
+        if isinstance(child, ChannelLastBatchNorm):
+            child.sync = True
+        elif isinstance(child, nn.BatchNorm2d):
+            synced = ChannelFirstBatchNorm(child.num_features, child.eps, child.momentum, child.affine,
+                                           child.track_running_stats)
+            synced.load_state_dict(child.state_dict())
+            synced.sync = True
+            setattr(module, name, synced.to(next(child.buffers(), torch.zeros(())).device))
+        else:
+            synchronise_batchnorm(child)
+    return module
+
+
+class MaskedSequential(nn.Sequential):
+    """``nn.Sequential`` whose :class:`ChannelLastBatchNorm` layers receive the validity mask."""
+
+    def forward(self, x: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+        for layer in self:
+            x = layer(x, valid) if isinstance(layer, ChannelLastBatchNorm) else layer(x)
+        return x
 
 
 def make_mlp(
@@ -28,7 +106,7 @@ def make_mlp(
     activation: str = "relu",
     batch_norm: bool = False,
     activate_last: bool = False,
-) -> nn.Sequential:
+) -> MaskedSequential:
     """The one MLP builder of the network: ``Linear -> [BatchNorm] -> activation`` per width on
     channel-last tensors (..., C).
 
@@ -36,7 +114,8 @@ def make_mlp(
     network_anchors.md 3.5). ``batch_norm=True, activate_last=True`` is EfficientLO-Net's shared
     MLP (1x1 conv, no bias, + BN + ReLU after every layer, the last included; network_anchors.md
     1.7-1.9); the defaults give the two-layer ``Linear -> act -> Linear`` heads of the fusion and
-    the TIU. Layer indices are those of ``nn.Sequential`` (``0`` = first Linear).
+    the TIU. Layer indices are those of ``nn.Sequential`` (``0`` = first Linear). Called as
+    ``mlp(x, valid)``, its BatchNorm statistics skip the positions where ``valid`` is False.
     """
     if activation not in ("relu", "leaky_relu"):
         raise ValueError(f"activation: 'relu' or 'leaky_relu', got {activation!r}")
@@ -48,10 +127,10 @@ def make_mlp(
         if activate_last or i < len(widths) - 1:
             layers.append(nn.LeakyReLU(0.1) if activation == "leaky_relu" else nn.ReLU())
         in_dim = width
-    return nn.Sequential(*layers)
+    return MaskedSequential(*layers)
 
 
-def shared_mlp(in_dim: int, widths: list[int]) -> nn.Sequential:
+def shared_mlp(in_dim: int, widths: list[int]) -> MaskedSequential:
     """EfficientLO-Net's shared MLP: :func:`make_mlp` with BN and ReLU after every layer."""
     return make_mlp(in_dim, widths, batch_norm=True, activate_last=True)
 

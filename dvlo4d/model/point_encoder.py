@@ -63,7 +63,7 @@ class SetConv(nn.Module):
         )
         rel = gather_neighbours(xyz, nb.index) - query.reshape(B, Hq * Wq, 1, 3)  # (B, Nq, K, 3)
         grouped = rel if features is None else torch.cat([rel, gather_neighbours(features, nb.index)], -1)
-        h = self.mlp(grouped)  # (B, Nq, K, C_out)
+        h = self.mlp(grouped, nb.mask)  # (B, Nq, K, C_out); BatchNorm statistics over valid slots only
         out = masked_max(h, nb.mask, dim=-2)  # (B, Nq, C_out), zeros at empty queries
         return query, out.reshape(B, Hq, Wq, -1)
 

@@ -146,7 +146,7 @@ class EmbeddingUpsampler(nn.Module):
             randomise=self.training,
         )
         rel = gather_neighbours(coarse_xyz, nb.index) - dense_xyz.reshape(B, H * W, 1, 3)
-        up = masked_max(self.mlp1(torch.cat([rel, gather_neighbours(coarse_feat, nb.index)], -1)), nb.mask, dim=-2)
+        up = masked_max(self.mlp1(torch.cat([rel, gather_neighbours(coarse_feat, nb.index)], -1), nb.mask), nb.mask, dim=-2)
         out = self.mlp2(torch.cat([up, dense_feat.reshape(B, H * W, -1)], -1))  # (B, N, dim)
         out = out * valid_points(dense_xyz).reshape(B, H * W, 1)
         return out.reshape(B, H, W, -1)

@@ -35,6 +35,7 @@ from dvlo4d.training.losses import FrameLosses, PoseLoss, collective_average_los
 from dvlo4d.training.schedule import lr_scale
 from dvlo4d.model.config import LEGACY_MODEL_VALUES, with_legacy_defaults
 from dvlo4d.model.dvlo4d import DVLO4D
+from dvlo4d.model.layers import synchronise_batchnorm
 
 log = logging.getLogger(__name__)
 
@@ -91,10 +92,19 @@ class DVLO4DModule(L.LightningModule):
         self.batch_plan = plan_batches(int(self.cfg.data.batch_size), self.cfg.data.global_batch_size, world)
         self.lr_scale = lr_scale(self.cfg.optim.lr_scaling, self.batch_plan.global_batch,
                                  int(self.cfg.optim.base_batch_size))
+        if self.cfg.trainer.sync_batchnorm and world > 1:
+            self._sync_batchnorm()
         if self.lr_scale != 1.0:
             log.info("optim.lr_scaling=%s: lr %.3g x %.3g = %.3g for the global batch %d (base %d)",
                      self.cfg.optim.lr_scaling, self.cfg.optim.lr, self.lr_scale, self.cfg.optim.lr * self.lr_scale,
                      self.batch_plan.global_batch, self.cfg.optim.base_batch_size)
+
+    def _sync_batchnorm(self) -> None:
+        """``trainer.sync_batchnorm``: BatchNorm statistics over the global batch, every BatchNorm
+        of the network all-reducing its (masked) sums (:func:`~dvlo4d.model.layers.synchronise_batchnorm`).
+        Lightning's own ``sync_batchnorm`` is not used: ``torch.nn.SyncBatchNorm`` runs on GPUs
+        only and would drop the channel-last BatchNorms' reshape and validity mask."""
+        synchronise_batchnorm(self.net)
 
     def configure_optimizers(self) -> torch.optim.Optimizer:
         o = self.cfg.optim
