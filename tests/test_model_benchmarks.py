@@ -63,3 +63,18 @@ def test_bench_model_runs_a_camera_ring(capsys):
     assert main(args) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["cameras"] == 3 and out["infer_ms_per_pair"] > 0
+
+
+def test_bench_model_measures_bf16_mixed_beside_float32(capsys):
+    args = ["bench", "model", "--config", *TINY, "--batch-size", "1", "--iters", "1", "--warmup", "0",
+            "--frames", "1", "--checkpointing", "off", "--sub-clip-len", "1", "--threads", "1",
+            "--precision", "32-true", "bf16-mixed"]
+    assert main(args) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert [e["precision"] for e in out["training"]] == ["32-true", "bf16-mixed"]
+    (ratio,) = out["precision_ratios"]
+    fp32, bf16 = (e["runs"][0]["train_ms_per_sub_clip"] for e in out["training"])
+    assert ratio["precision"] == "bf16-mixed" and ratio["batch"] == 1
+    assert math.isclose(ratio["ms_ratio"], bf16 / fp32, rel_tol=1e-9)
+    with pytest.raises(SystemExit, match="16-mixed needs a CUDA"):
+        main(["bench", "model", "--config", *TINY, "--precision", "16-mixed"])

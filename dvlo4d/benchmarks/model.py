@@ -16,6 +16,10 @@ Figures (JSON):
   of the first step (library code, allocator pools), which the per-clip slope cancels. ``per_clip_mb`` is the
   increase from the smallest to the largest batch per added clip, and ``batch_8_estimate_mb``
   extrapolates to the paper's batch of 8 clips.
+* ``--precision 32-true bf16-mixed``: every training measurement per precision, the mixed ones
+  under ``torch.autocast`` as Lightning's ``bf16-mixed``/``16-mixed`` run it (the geometry stays
+  float32: dvlo4d/model/precision.py); ``precision_ratios`` gives each one's ms and peak memory
+  over float32's, measured in the same run.
 
 Inputs are synthetic (a walled street seen by a 64-beam-like LiDAR and the KITTI image_2
 camera), sized by the config's data section (grid_h, grid_w, image_h, image_w).
@@ -34,7 +38,9 @@ EXAMPLES = (
     "dvlo4d bench model --config conf/experiment/tiny.yaml --threads 1",
     "dvlo4d bench model --config conf/experiment/kitti_paper.yaml --threads 1 --batch-size 1",
     "dvlo4d bench model --config conf/experiment/kitti_paper.yaml --device cuda --batch-size 1 8",
+    "dvlo4d bench model --config conf/experiment/kitti_paper.yaml --device cuda --precision 32-true bf16-mixed",
 )
+PRECISIONS = {"32-true": None, "bf16-mixed": "bfloat16", "16-mixed": "float16"}  # trainer.precision -> autocast dtype
 
 # KITTI odometry image_2 projection and velodyne->cam0 of sequences 04-10 (calib.txt)
 _P2 = [[707.0912, 0.0, 601.8873, 46.88783], [0.0, 707.0912, 183.1104, 0.1178601], [0.0, 0.0, 1.0, 0.006203223]]
@@ -60,6 +66,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpointing", choices=["off", "on", "both"], default="both",
                         help="activation checkpointing settings to measure")
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads, 0 = torch's own choice")
+    parser.add_argument("--precision", nargs="+", choices=sorted(PRECISIONS), default=["32-true"],
+                        help="trainer.precision settings of the training measurements (16-mixed: CUDA only)")
 
 
 def synthetic_frames(n: int, B: int, H: int, W: int, h: int, w: int, seed: int = 0, cameras: int = 1) -> list[tuple]:
@@ -158,7 +166,8 @@ def measure_inference(config: str, overrides: list[str], device_name: str, frame
 
 
 def measure_training(config: str, overrides: list[str], device_name: str, batch: int, sub_clip_len: int,
-                     iters: int, warmup: int, checkpointing: bool, threads: int = 0) -> dict[str, float]:
+                     iters: int, warmup: int, checkpointing: bool, threads: int = 0,
+                     precision: str = "32-true") -> dict[str, float]:
     """One measurement: ms per training sub-clip and its peak memory (see the module doc)."""
     import resource
 
@@ -173,14 +182,17 @@ def measure_training(config: str, overrides: list[str], device_name: str, batch:
     data = [_move(f, device) for f in synthetic_frames(sub_clip_len + 1, batch, H, W, h, w, cameras=cfg.model.num_cameras)]
     opt = torch.optim.Adam(net.parameters(), lr=1e-4)
 
+    dtype = PRECISIONS[precision]
+
     def step() -> None:
-        encodings = [net.encode(*f) for f in data]  # each frame of the sub-clip once
-        mem = net.init_memory(batch, device)
-        outputs = []
-        for prev, cur in zip(encodings[:-1], encodings[1:]):
-            out = net.estimate(prev, cur, mem)
-            mem = out.memory
-            outputs.append(out)
+        with torch.autocast(device.type, dtype=getattr(torch, dtype or "float32"), enabled=dtype is not None):
+            encodings = [net.encode(*f) for f in data]  # each frame of the sub-clip once
+            mem = net.init_memory(batch, device)
+            outputs = []
+            for prev, cur in zip(encodings[:-1], encodings[1:]):
+                out = net.estimate(prev, cur, mem)
+                mem = out.memory
+                outputs.append(out)
         opt.zero_grad(set_to_none=True)
         (_surrogate_loss(outputs) / len(outputs)).backward()
         opt.step()
@@ -229,6 +241,8 @@ def run(args: argparse.Namespace) -> dict:
     n_params = sum(p.numel() for p in DVLO4D(cfg.model).parameters())
     sub_clip = args.sub_clip_len or cfg.data.sub_clip_len
     cuda = args.device.startswith("cuda")
+    if "16-mixed" in args.precision and not cuda:
+        raise SystemExit("bench model: --precision 16-mixed needs a CUDA device (float16 autocast)")
     result: dict[str, Any] = {
         "config": args.config,
         "overrides": list(args.overrides),
@@ -244,18 +258,40 @@ def run(args: argparse.Namespace) -> dict:
     result.update(measure_inference(args.config, args.overrides, args.device, args.frames))
     settings = {"off": [False], "on": [True], "both": [False, True]}[args.checkpointing]
     training = []
-    for ckpt in settings:
-        rows = []
-        for batch in sorted(args.batch_sizes):
-            call = (measure_training, args.config, args.overrides, args.device, batch, sub_clip, args.iters,
-                    args.warmup, ckpt, args.threads)
-            rows.append({"batch": batch, **(measure_training(*call[1:]) if cuda else _in_child(*call))})
-        entry: dict[str, Any] = {"activation_checkpointing": ckpt, "runs": rows}
-        if len(rows) > 1:
-            lo, hi = rows[0], rows[-1]
-            per_clip = (hi["train_peak_mb"] - lo["train_peak_mb"]) / (hi["batch"] - lo["batch"])
-            est8 = lo["train_peak_mb"] + (8 - lo["batch"]) * per_clip
-            entry.update(per_clip_mb=per_clip, batch_8_estimate_mb=est8, batch_8_fits_24gb=bool(est8 < _GB24))
-        training.append(entry)
+    for precision in args.precision:
+        for ckpt in settings:
+            rows = []
+            for batch in sorted(args.batch_sizes):
+                call = (measure_training, args.config, args.overrides, args.device, batch, sub_clip, args.iters,
+                        args.warmup, ckpt, args.threads, precision)
+                rows.append({"batch": batch, **(measure_training(*call[1:]) if cuda else _in_child(*call))})
+            training.append(_training_entry(precision, ckpt, rows))
     result["training"] = training
+    result["precision_ratios"] = precision_ratios(training)
     return result
+
+
+def precision_ratios(training: list[dict]) -> list[dict]:
+    """Per mixed precision, batch and checkpointing setting: ms and peak memory over float32's."""
+    base = {(e["activation_checkpointing"], r["batch"]): r for e in training if e["precision"] == "32-true"
+            for r in e["runs"]}
+    out = []
+    for e in training:
+        for r in e["runs"]:
+            ref = base.get((e["activation_checkpointing"], r["batch"]))
+            if e["precision"] != "32-true" and ref is not None:
+                out.append({"precision": e["precision"], "activation_checkpointing": e["activation_checkpointing"],
+                            "batch": r["batch"], "ms_ratio": r["train_ms_per_sub_clip"] / ref["train_ms_per_sub_clip"],
+                            "peak_mb_ratio": r["train_peak_mb"] / ref["train_peak_mb"] if ref["train_peak_mb"] > 0 else None})
+    return out
+
+
+def _training_entry(precision: str, ckpt: bool, rows: list[dict]) -> dict[str, Any]:
+    """One precision x checkpointing setting: its runs and the per-clip memory slope."""
+    entry: dict[str, Any] = {"precision": precision, "activation_checkpointing": ckpt, "runs": rows}
+    if len(rows) > 1:
+        lo, hi = rows[0], rows[-1]
+        per_clip = (hi["train_peak_mb"] - lo["train_peak_mb"]) / (hi["batch"] - lo["batch"])
+        est8 = lo["train_peak_mb"] + (8 - lo["batch"]) * per_clip
+        entry.update(per_clip_mb=per_clip, batch_8_estimate_mb=est8, batch_8_fits_24gb=bool(est8 < _GB24))
+    return entry
