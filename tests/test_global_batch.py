@@ -255,3 +255,15 @@ def test_lr_scaling_is_applied_once_at_set_up(tiny_world, tmp_path):
     assert module.lr_scale == pytest.approx(0.5)
     stored = json.loads(json.dumps(dict(trainer.loggers[0].hparams)))  # what the dashboards got
     assert stored["schedule"]["lr"] == pytest.approx(1e-3) and stored["schedule"]["lr_scaling"] == "linear"
+
+
+def test_clip_stride_writes_overlapping_training_clips(tiny_world, tmp_path):
+    from dvlo4d.cli import main
+    from dvlo4d.data.shards import ShardSet
+
+    out = tmp_path / "overlap"
+    assert main(["shards", "--kitti-root", str(tiny_world["kitti"]), "--sequences", "00", "--out", str(out),
+                 "--clip-len", "4", "--clip-stride", "2", "--no-progress"]) == 0
+    starts = [c.key for c in ShardSet(out).clips]
+    assert len(starts) == len(plan_clips(25, "00", 4, 2, "clips")[0]) == 11  # 6 without overlap
+    assert starts[:3] == ["00_000000", "00_000002", "00_000004"]

@@ -69,7 +69,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sequences", help='KITTI ids ("00-06", "07,09"; required with --kitti-root); Argoverse log indices or ids (default: all logs)')
     p.add_argument("--out", required=True, help="output folder shards/NAME (shards NAME-000000.tar, ...)")
     p.add_argument("--clip-len", type=int, default=60, help="frame pairs per clip")
-    p.add_argument("--stride", type=int, default=None, help="frames between clip starts (default: --clip-len, clips do not overlap)")
+    p.add_argument("--clip-stride", "--stride", dest="stride", type=int, default=None,
+                   help="frames between training clip starts (default: --clip-len, clips do not overlap); a "
+                        "smaller stride gives overlapping clips, ~clip_len/stride times the storage, e.g. so that "
+                        "the global batch divides the clip count (docs/TRAINING.md)")
     p.add_argument("--shard-size", default="1GB", help="target shard size, a clip is never split")
     p.add_argument("--kind", choices=("clips", "sequences"), default="clips",
                    help="clips for training, sequences for validation/test")
