@@ -80,7 +80,7 @@ class TrainerConfig:
     max_nonfinite_steps: int = 100  # stop after this many skipped NaN/Inf steps; 0 = never stop
     max_time: str | None = None  # wall-clock budget of one start, "DD:HH:MM:SS" from the first batch (stops inside the epoch, last.ckpt written; a resume gets a new budget)
     enable_progress_bar: bool = True  # Lightning's progress bar
-    cpu_threads: int = 0  # torch intra-op threads of the main process (0: torch's default); 1 is far faster for tiny CPU runs
+    cpu_threads: int = 0  # torch intra-op threads on a CPU (0: the rule of dvlo4d/threads.py from the model's input size, the batch and the cores free; tiny models get 1)
     callbacks: list[str] = field(default_factory=list)  # extra Lightning callbacks on every rank, as "package.module:Class" (constructed without arguments)
 
 

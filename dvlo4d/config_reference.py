@@ -3,7 +3,8 @@
 Each field's meaning is its entry in the class docstring (Google style, ``name: text`` or
 ``a, b: text``, continued on more-indented lines) or else the trailing ``# ...`` comment on its
 line in the dataclass source (comment lines above a field are section headings). ``dvlo4d config --reference``
-prints the Markdown; the README embeds it between markers and a test checks they agree.
+prints the Markdown; docs/CONFIG.md embeds it between markers (``dvlo4d config --update-reference
+docs/CONFIG.md``) and a test checks they agree.
 """
 from __future__ import annotations
 

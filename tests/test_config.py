@@ -52,14 +52,36 @@ def test_every_key_is_documented_and_reference_lists_it():
     assert all(f"`{key}`" in md for key, *_ in rows)
 
 
-def test_readme_config_reference_is_up_to_date():
+def test_config_reference_page_is_up_to_date():
+    from dvlo4d.commands.config import REFERENCE_PAGE
     from dvlo4d.config_reference import BEGIN, END
 
     from .conftest import REPO
 
-    readme = (REPO / "README.md").read_text()
-    block = readme.split(BEGIN, 1)[1].split(END, 1)[0].strip()
-    assert block == reference_markdown(), "run: dvlo4d config --update-readme README.md"
+    page = (REPO / REFERENCE_PAGE).read_text()
+    block = page.split(BEGIN, 1)[1].split(END, 1)[0].strip()
+    assert block == reference_markdown(), f"run: dvlo4d config --update-reference {REFERENCE_PAGE}"
+
+
+def test_packaged_configs_are_found_by_name_and_by_path(tmp_path, monkeypatch):
+    """``--config demo`` and ``--config conf/experiment/demo.yaml`` from any folder (issue 29)."""
+    from dvlo4d.config import EXPERIMENT_DIR, packaged_configs, resolve_config
+
+    monkeypatch.chdir(tmp_path)  # no conf/ here
+    configs = packaged_configs()
+    for name in ("demo", "tiny", "kitti_paper", "argoverse", "ablation/no_tiu", "no_tiu"):
+        assert name in configs, name
+    assert resolve_config("demo") == resolve_config("demo.yaml") == EXPERIMENT_DIR / "demo.yaml"
+    assert resolve_config("conf/experiment/ablation/no_tiu.yaml") == EXPERIMENT_DIR / "ablation" / "no_tiu.yaml"
+    assert resolve_config("/elsewhere/site-packages/conf/experiment/tiny.yaml") == EXPERIMENT_DIR / "tiny.yaml"
+    # extends: keeps working inside the package, and by name equals by path
+    assert load_config("demo").model.pose_solver == "procrustes"
+    assert to_dict(load_config("argoverse")) == to_dict(load_config(EXPERIMENT_DIR / "argoverse.yaml"))
+    # a file of the current folder wins over a packaged name
+    (tmp_path / "mine.yaml").write_text("extends: " + str(EXPERIMENT_DIR / "tiny.yaml") + "\nrun:\n  name: mine\n")
+    assert load_config("mine.yaml").run.name == "mine"
+    with pytest.raises(ConfigError, match="no packaged config has this name.*demo, kitti_paper, tiny"):
+        load_config("tinyy")
 
 
 def test_model_fov_follows_the_data_fov_and_a_mismatch_is_refused():

@@ -46,7 +46,7 @@ def dashboard_run(tiny_world, tmp_path_factory):
     finally:
         lightning_log.removeHandler(handler)
         torch.set_num_threads(before)
-    events = EventAccumulator(str(run_dir(cfg) / "tensorboard"), size_guidance={"scalars": 0, "images": 0})
+    events = EventAccumulator(str(run_dir(cfg)), size_guidance={"scalars": 0, "images": 0})
     events.Reload()
     return {"cfg": cfg, "trainer": trainer, "tally": tally.tally, "heldout": heldout, "said": said,
             "events": events, "warnings": [str(w.message) for w in caught],

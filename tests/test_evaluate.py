@@ -80,8 +80,8 @@ class Runs:
         return self.get("kiss", "--shards", str(self.world["val"]), "--baselines", "kiss-icp")
 
     @property
-    def shards(self) -> Path:  # 10 Hz from the sequences shard set
-        return self.get("shards", "--shards", str(self.world["val"]))
+    def shards(self) -> Path:  # 10 Hz from the sequences shard set, no reference rows
+        return self.get("shards", "--shards", str(self.world["val"]), "--baselines", "none")
 
     @property
     def hz5(self) -> Path:
@@ -200,7 +200,7 @@ def test_kitti_root_and_shards_give_the_same_poses(runs):
     # the ground truth rebuilt from the shards' relative poses scores the same
     assert jb["ate_se3"]["rmse"] == pytest.approx(ja["ate_se3"]["rmse"], abs=1e-6)
     assert jb["rpe"] == pytest.approx(ja["rpe"], abs=1e-6)
-    assert not (runs.shards / "baselines").exists()  # no --baselines, no reference rows
+    assert not (runs.shards / "baselines").exists()  # --baselines none: no reference rows
 
 
 def test_5hz_setting_scores_every_second_frame(runs, seq08, ckpt):

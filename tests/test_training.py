@@ -69,7 +69,7 @@ def test_fit_tiny_logs_and_checkpoints(tiny_world, tmp_path, capsys):
     assert len(rec.keys) == 6 and trainer.global_step == 12
     # one console line per validation with the mean t_rel (the held-out 08 is < 100 m: n/a -> nan)
     said = [line for line in capsys.readouterr().out.splitlines() if line.startswith("validation at step")]
-    assert said == ["validation at step 12 (epoch 0): mean t_rel nan % (08: nan), mean r_rel nan deg/100 m"]
+    assert said == ["validation at step 12 (batch 6, epoch 0): mean t_rel nan % (08: nan), mean r_rel nan deg/100 m"]
     ckpt = torch.load(root / "checkpoints" / "last.ckpt", weights_only=False)
     assert ckpt["hyper_parameters"]["config"]["data"]["clip_len"] == 4  # a plain dict
 

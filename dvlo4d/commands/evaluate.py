@@ -38,6 +38,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "dvlo4d evaluate --ckpt runs/kitti_paper/checkpoints/last.ckpt --kitti-root /data/kitti --sequences 07-10 --out eval",
         "dvlo4d evaluate --ckpt runs/kitti_paper/checkpoints/last.ckpt --shards shards/kitti_val --out eval_5hz --setting 5hz",
         "dvlo4d evaluate --ckpt runs/kitti_paper/checkpoints/last.ckpt --shards shards/kitti_val --out eval_noise --setting noise --noise-sigma 0.02",
+        "dvlo4d evaluate --ckpt runs/tiny/checkpoints/last.ckpt --shards shards/synth_tiny_val --out eval_all --baselines all",
     ))
     p.add_argument("--ckpt", required=True, help="checkpoint (.ckpt) written by dvlo4d fit")
     src = p.add_mutually_exclusive_group(required=True)
@@ -50,8 +51,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="output folder (poses/, metrics.json, metrics.csv, table.md, plots/)")
     p.add_argument("--setting", default="10hz", choices=["10hz", "5hz", "noise"], help="robustness setting (Table V)")
     p.add_argument("--noise-sigma", type=float, default=None, help="LiDAR noise sigma in metres for --setting noise (default: 0.02)")
-    add_baselines_option(p, "add reference rows, comma-separated from zero-motion,mean-velocity,kiss-icp "
-                            "(bare flag: zero-motion,mean-velocity; kiss-icp needs pip install 'dvlo4d[baselines]')")
+    add_baselines_option(p, "reference rows beside the network's, comma-separated from zero-motion,mean-velocity,"
+                            "kiss-icp, or all, or none (default: zero-motion,mean-velocity; kiss-icp needs "
+                            "pip install 'dvlo4d[baselines]')", default="zero-motion,mean-velocity")
     p.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1, ...")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads, 0 = torch's own choice; 1 is fastest for tiny models")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -60,10 +60,11 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_baselines_option(p: argparse.ArgumentParser, help_text: str) -> None:
-    """``--baselines [LIST]`` (the same flag in evaluate and metrics): absent -> no reference rows,
-    bare -> zero-motion,mean-velocity, else a comma-separated list (checked when the command runs)."""
-    p.add_argument("--baselines", nargs="?", const="zero-motion,mean-velocity", default="", metavar="LIST",
+def add_baselines_option(p: argparse.ArgumentParser, help_text: str, default: str = "") -> None:
+    """``--baselines [LIST]`` (the same flag in evaluate and metrics): absent -> ``default`` (metrics:
+    no reference rows; evaluate: zero-motion,mean-velocity), bare -> zero-motion,mean-velocity,
+    ``none``, ``all`` or a comma-separated list (checked when the command runs)."""
+    p.add_argument("--baselines", nargs="?", const="zero-motion,mean-velocity", default=default, metavar="LIST",
                    help=help_text)
 
 

@@ -617,7 +617,10 @@ class ShardSet:
         path = self.root / MANIFEST
         if not path.is_file():
             partial = (self.root / PARTIAL_MANIFEST).is_file()
-            hint = " (writing was interrupted; re-run `dvlo4d shards`)" if partial else ""
+            hint = (" (writing was interrupted; re-run the same `dvlo4d shards` command)" if partial else
+                    f": no shard set in {self.root}; write one with `dvlo4d shards --kitti-root DATA --sequences "
+                    f"00-03 --out {self.root}` (training clips; add `--kind sequences` for evaluation and "
+                    f"validation), DATA a KITTI folder or a `dvlo4d synth` world")
             raise DataFormatError(path, f"manifest not found{hint}")
         self._load(path.read_text(), path)
 
@@ -759,14 +762,24 @@ class ShardSet:
         expect = 0
         for c in chunks:
             if c.first_frame != expect:
-                raise DataFormatError(self.root / MANIFEST, f"sequence {sequence}: chunk {c.key} starts at frame "
-                                                            f"{c.first_frame}, expected {expect}")
+                raise DataFormatError(self.root / MANIFEST, self._not_whole(sequence)
+                                      or f"sequence {sequence}: chunk {c.key} starts at frame {c.first_frame}, "
+                                         f"expected {expect}")
             expect = c.first_frame + c.num_pairs
         frames = self.sequences[sequence]["num_frames"]
         if chunks and expect != frames - 1:
-            raise DataFormatError(self.root / MANIFEST, f"sequence {sequence}: chunks end at frame {expect}, "
-                                                        f"the sequence has {frames} frames")
+            raise DataFormatError(self.root / MANIFEST, self._not_whole(sequence)
+                                  or f"sequence {sequence}: chunks end at frame {expect}, the sequence has {frames} frames")
         return chunks
+
+    def _not_whole(self, sequence: str) -> str | None:
+        """The message for reading a clip shard set as whole sequences (None for a sequences set)."""
+        if self.manifest.get("kind") != "clips":
+            return None
+        return (f"these are clip shards (training clips of {self.clip_len} pairs, `dvlo4d shards --kind clips`), "
+                f"which do not hold sequence {sequence} whole; evaluation and validation read whole sequences: "
+                f"write them with `dvlo4d shards --kitti-root DATA --sequences {sequence} --out OUT "
+                f"--kind sequences` and pass that folder")
 
     def read_frames(self, sequence: str, first: int, last: int) -> RawClip:
         """Frames ``first .. last`` (inclusive) of a ``sequences`` shard set, across chunks."""

@@ -1,12 +1,15 @@
 """Reference rows of the evaluation table: ``--baselines zero-motion,mean-velocity,kiss-icp``.
 
+``dvlo4d evaluate`` prints the zero-motion and mean-velocity rows by default (``--baselines none``
+drops them, ``--baselines all`` adds KISS-ICP).
+
 * ``zero-motion`` and ``mean-velocity`` need only the ground truth (:func:`dvlo4d.evaluation.report.reference_baselines`);
 * ``kiss-icp`` is KISS-ICP (Vizzo et al., RA-L 2023), a classical LiDAR odometry, run on the same
   scans the network sees. It is the optional extra ``pip install dvlo4d[baselines]``; without
   the package the row is skipped with one warning line.
 
 KISS-ICP estimates LiDAR poses ``P_t`` (frame 0 = identity, the scanner's frame: KITTI velodyne
-x forward, y left, z up), the project's LiDAR convention (DESIGN.md section 2); the camera-0
+x forward, y left, z up), the project's LiDAR convention (docs/ARCHITECTURE.md); the camera-0
 trajectory of the table is ``C_t = C_0 @ Tr @ P_t @ inv(Tr)``, as for the network's estimate
 (:func:`dvlo4d.evaluation.report.lidar_relative_to_cam_trajectory`).
 """
@@ -25,12 +28,15 @@ KISS_ICP = "KISS-ICP"  # the row name in the table, metrics.json and the plots
 
 
 def parse_baselines(spec: str | Sequence[str] | bool | None) -> tuple[str, ...]:
-    """The baselines asked for, in :data:`BASELINES` order: ``None``/``False``/``""`` -> none,
-    ``True`` -> :data:`DEFAULT_BASELINES`, ``"zero-motion,kiss-icp"`` or a list -> those."""
-    if spec is None or spec is False or spec == "":
+    """The baselines asked for, in :data:`BASELINES` order: ``None``/``False``/``""``/``"none"``
+    -> none, ``True`` -> :data:`DEFAULT_BASELINES` (also ``dvlo4d evaluate``'s default), ``"all"``
+    -> every one, ``"zero-motion,kiss-icp"`` or a list -> those."""
+    if spec is None or spec is False or spec == "" or spec == "none":
         return ()
     if spec is True:
         return DEFAULT_BASELINES
+    if spec == "all":
+        return BASELINES
     names = [s.strip() for s in (spec.split(",") if isinstance(spec, str) else spec) if s.strip()]
     unknown = [n for n in names if n not in BASELINES]
     if unknown:

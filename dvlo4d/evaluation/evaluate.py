@@ -181,6 +181,8 @@ def evaluate(
     shard_set = ShardSet(shards) if shards is not None else None
     if shard_set is not None:
         shard_set.clips_of(list(sequences))  # an unknown sequence: a clear error before any work
+        for seq in sequences:  # clip shards (training clips) instead of whole sequences: the same
+            shard_set.sequence_clips(seq)
     else:
         for seq in sequences:
             kitti.open_sequence(kitti_root, seq)

@@ -3,7 +3,10 @@
 Figures are built on :class:`matplotlib.figure.Figure` with the Agg canvas directly (no pyplot,
 no global backend state, safe in worker threads). ``plot_*`` return the Figure; ``save_figure``
 writes a PNG of exactly ``figsize * dpi`` pixels. Trajectories are camera-0 poses (N, 4, 4):
-x right, y down, z forward, so the top view is z (forward) against x (right).
+x right, y down, z forward, so the top view is z (forward) against x (right), as the KITTI
+devkit draws them. Every trajectory picture of the project uses this frame (the evaluation PNGs,
+the TensorBoard ``val/trajectory/<seq>`` images of ``fit`` and the demo);
+:func:`camera_trajectory` converts LiDAR-frame poses first, and the axes say which frame.
 """
 from __future__ import annotations
 
@@ -21,6 +24,7 @@ __all__ = [
     "new_figure",
     "save_figure",
     "plot_trajectory",
+    "camera_trajectory",
     "plot_errors_per_length",
     "missing_lengths_note",
     "plot_sequence_bars",
@@ -30,6 +34,18 @@ __all__ = [
 ]
 
 DEFAULT_DPI = 100
+# KITTI's velodyne -> camera-0 axes without the lever arm: camera x = -LiDAR y, y = -LiDAR z, z = LiDAR x
+KITTI_AXES = np.array([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+
+
+def camera_trajectory(lidar_poses: ArrayLike, Tr: ArrayLike | None = None) -> np.ndarray:
+    """LiDAR-frame poses (N, 4, 4) as camera-0 poses ``Tr @ P @ inv(Tr)`` for the top view;
+    ``Tr`` (3, 4) or (4, 4) velodyne -> camera 0, or None for the KITTI axes (:data:`KITTI_AXES`)."""
+    P = as_poses(lidar_poses, "lidar_poses")
+    T = np.eye(4)
+    src = KITTI_AXES if Tr is None else np.asarray(Tr, dtype=np.float64)
+    T[: src.shape[0], :4] = src[:, :4]
+    return T @ P @ np.linalg.inv(T)
 
 
 def new_figure(figsize: tuple[float, float]) -> Figure:
@@ -53,8 +69,9 @@ def plot_trajectory(
     title: str = "",
     figsize: tuple[float, float] = (6.0, 6.0),
 ) -> Figure:
-    """Top view (x, z) of the ground truth (black) and each estimate ``{label: (N, 4, 4)}`` (or
-    one (N, 4, 4) estimate, labelled "estimate"); equal axes, start marked."""
+    """Top view (x, z) of camera-0 poses: the ground truth (black) and each estimate ``{label:
+    (N, 4, 4)}`` (or one (N, 4, 4) estimate, labelled "estimate"); equal axes, start marked, the
+    axes labelled with the frame (LiDAR-frame poses: :func:`camera_trajectory` first)."""
     if not isinstance(estimates, Mapping):
         estimates = {"estimate": estimates}
     fig = new_figure(figsize)
@@ -65,8 +82,8 @@ def plot_trajectory(
         e = as_poses(est, label)
         ax.plot(e[:, 0, 3], e[:, 2, 3], linewidth=1.2, label=label)
     ax.plot([g[0, 0, 3]], [g[0, 2, 3]], "o", color="black", markersize=5, label="start")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("z [m]")
+    ax.set_xlabel("x [m] (camera 0: right)")
+    ax.set_ylabel("z [m] (camera 0: forward)")
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(True, linewidth=0.3)
     ax.legend(loc="best", fontsize="small")

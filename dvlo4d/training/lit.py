@@ -218,6 +218,7 @@ class DVLO4DModule(L.LightningModule):
             mean = {k: float(np.mean([d[k] for d in logs])) for k in logs[0]}
             self.log_dict({f"train/{k}": v for k, v in mean.items()}, on_step=True, on_epoch=True,
                           batch_size=B, sync_dist=True)
+        self._log_step_axis(B)
         self.log("train/lr", opt.param_groups[0]["lr"], on_step=True, on_epoch=False, batch_size=B)
         self.log("train/pairs_per_s", B * T / (time.perf_counter() - t0), on_step=True, on_epoch=False, batch_size=B)
         self.log("train/nonfinite_steps", float(self.nonfinite_steps), on_step=True, on_epoch=False, batch_size=B)
@@ -225,6 +226,25 @@ class DVLO4DModule(L.LightningModule):
         # last value, the largest over the ranks
         self.log("data/corrupt_samples", float(batch.get("corrupt_total", 0)), on_step=False, on_epoch=True,
                  reduce_fx="max", sync_dist=True, batch_size=B)
+
+    def _batch_count(self) -> int:
+        """Training batches done in this run so far, the one ending now included."""
+        loop = self._trainer.fit_loop.epoch_loop if self._trainer is not None else None
+        return int(getattr(loop, "_batches_that_stepped", 0)) + 1 if loop is not None else 0
+
+    def _log_step_axis(self, batch_size: int) -> None:
+        """One step count everywhere: every logged point is keyed by the optimizer step
+        (``global_step``, as the checkpoints, the console, the held-out points and the trajectory
+        images). Lightning keys ``self.log`` from ``training_step`` by its batch counter unless a
+        metric named ``step`` is logged; under manual optimization one batch makes several
+        optimizer steps (one per sub-clip group), so both axes differ. The batch count is
+        logged beside it (``train/batch``)."""
+        self.log("step", float(self.global_step), on_step=True, on_epoch=False, batch_size=batch_size)
+        self.log("train/batch", float(self._batch_count()), on_step=True, on_epoch=False, batch_size=batch_size)
+
+    def on_train_epoch_end(self) -> None:
+        """The epoch means (``train/..._epoch``) at the optimizer step the epoch ended on."""
+        self.log("step", float(self.global_step), on_step=False, on_epoch=True, reduce_fx="max")
 
     def _sub_clip_log(self, loss: torch.Tensor, frames: list[FrameLosses], grad_norm: torch.Tensor) -> dict[str, float]:
         out = {"loss": loss.item(), "grad_norm": grad_norm.item(),
@@ -318,6 +338,8 @@ class DVLO4DModule(L.LightningModule):
         metric = self.val_metric
         results = metric.compute()
         self.log_dict({f"val/{k}": float(v) for k, v in results.items()}, sync_dist=False, rank_zero_only=False)
+        # keyed by the optimizer step, as the trajectory images below (see _log_step_axis)
+        self.log("step", float(self.global_step), sync_dist=False, rank_zero_only=False)
         if self.global_rank == 0 and not self.trainer.sanity_checking:
             self._log_trajectories(metric)
             self._say_validation(results)
@@ -325,19 +347,37 @@ class DVLO4DModule(L.LightningModule):
         self._val_memory = None
 
     def _say_validation(self, results: dict[str, torch.Tensor]) -> None:
-        """One console line per validation: the mean t_rel and each sequence's (the bar keeps the loss)."""
+        """One console line per validation: the mean t_rel and each sequence's (the bar keeps the loss),
+        at the optimizer step (the step of every logged point) with the batch count beside it."""
         per_seq = ", ".join(f"{k.split('/', 1)[1]}: {float(v):.1f}" for k, v in results.items() if k.startswith("t_rel/"))
-        line = (f"validation at step {self.global_step} (epoch {self.current_epoch}): mean t_rel "
+        line = (f"validation at step {self.global_step} (batch {self._batch_count() - 1}, "
+                f"epoch {self.current_epoch}): mean t_rel "
                 f"{float(results['t_rel_mean']):.2f} % ({per_seq}), mean r_rel {float(results['r_rel_mean']):.2f} deg/100 m")
         bar = self.trainer.progress_bar_callback
         (bar.print if bar is not None and bar.is_enabled else print)(line)
 
     def _log_trajectories(self, metric: Any) -> None:
-        from dvlo4d.evaluation.viz import plot_trajectory
+        """``val/trajectory/<seq>`` images at the optimizer step, drawn as every trajectory picture
+        of the project: the KITTI camera-0 top view, x/z (the metric chains LiDAR-frame poses:
+        converted with each sequence's ``Tr`` of the validation shards)."""
+        from dvlo4d.evaluation.viz import camera_trajectory, plot_trajectory
 
         tb = next((lg for lg in self.loggers if isinstance(lg, L.pytorch.loggers.TensorBoardLogger)), None)
         if tb is None:
             return
         for seq, (gt, est) in metric.trajectories().items():
-            tb.experiment.add_figure(f"val/trajectory/{seq}", plot_trajectory(gt, est, title=f"sequence {seq}"),
-                                     global_step=self.global_step)
+            Tr = self._val_tr(seq)
+            fig = plot_trajectory(camera_trajectory(gt, Tr), {"DVLO4D": camera_trajectory(est, Tr)},
+                                  title=f"sequence {seq}")
+            tb.experiment.add_figure(f"val/trajectory/{seq}", fig, global_step=self.global_step)
+
+    def _val_tr(self, seq: str) -> Any:
+        """The LiDAR -> camera-0 ``Tr`` of a validation sequence from its shard manifest (None
+        where it cannot be read: :func:`~dvlo4d.evaluation.viz.camera_trajectory` then uses the
+        KITTI axes)."""
+        try:
+            from dvlo4d.data.shards import ShardSet
+
+            return ShardSet(self.cfg.data.val_shards).sequences[seq]["Tr"]
+        except Exception:  # noqa: BLE001 - a picture is not worth failing validation for
+            return None

@@ -109,6 +109,9 @@ def build_trainer(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = No
         callbacks.append(EarlyStopping(monitor=MONITOR, mode="min", patience=t.early_stopping_patience,
                                        check_finite=False))
     callbacks.extend(import_callbacks(list(t.callbacks)))
+    from dvlo4d.training.progress import runtime_callbacks  # CPU thread rule, plain-text progress lines
+
+    callbacks.extend(runtime_callbacks(cfg))
     callbacks.extend(extra_callbacks or [])
     plugins: list[Any] = [AtomicCheckpointIO()]
     environment = cluster_environment()
