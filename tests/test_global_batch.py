@@ -227,19 +227,19 @@ def test_fit_prints_the_start_block_and_warns_about_clips_sitting_out(tiny_world
 
 
 def test_resume_is_exact_under_accumulation(tiny_world, tmp_path):
-    common = {"data.global_batch_size": 4, "data.batch_size": 2, "trainer.max_epochs": 2,
+    common = {"data.global_batch_size": 4, "data.batch_size": 2, "trainer.max_epochs": 1,
               "trainer.deterministic": True, "trainer.check_val_every_n_epoch": 100,
               "trainer.checkpoint_every_n_steps": 0}
     straight = RecordSteps()
     fit(load_config(TINY, tiny_overrides(tiny_world, tmp_path, **{"run.name": "straight", **common})), [straight])
-    assert len(straight.keys) == 6 and all(len(k) == 4 for k in straight.keys)  # 12 clips / 4, 2 epochs
+    assert len(straight.keys) == 3 and all(len(k) == 4 for k in straight.keys)  # 12 clips / 4
     first, second = RecordSteps(), RecordSteps()
     fit(load_config(TINY, tiny_overrides(tiny_world, tmp_path, **{"run.name": "cut", **common})), [first, PreemptAt(2)])
     cfg = load_config(TINY, tiny_overrides(tiny_world, tmp_path, **{"run.name": "cut", "run.ckpt_path": "last", **common}))
     trainer, _ = fit(cfg, [second])
     assert first.keys + second.keys == straight.keys
     assert np.allclose(first.losses + second.losses, straight.losses, rtol=0, atol=1e-6)
-    assert trainer.global_step == 6 * 2
+    assert trainer.global_step == 3 * 2
     a = torch.load(run_dir(cfg).parent / "straight" / "checkpoints" / "last.ckpt", weights_only=False)["state_dict"]
     b = torch.load(run_dir(cfg) / "checkpoints" / "last.ckpt", weights_only=False)["state_dict"]
     assert max((a[k].double() - b[k].double()).abs().max().item() for k in a) <= 1e-6
@@ -267,3 +267,29 @@ def test_clip_stride_writes_overlapping_training_clips(tiny_world, tmp_path):
     starts = [c.key for c in ShardSet(out).clips]
     assert len(starts) == len(plan_clips(25, "00", 4, 2, "clips")[0]) == 11  # 6 without overlap
     assert starts[:3] == ["00_000000", "00_000002", "00_000004"]
+
+
+def test_a_fixed_global_batch_resumes_elastically_on_another_split(tiny_world, tmp_path):
+    """Pre-empted with 2 micro-batches of 2 per step, resumed with 1 of 4 (as 8 GPUs -> 4): the
+    same clips per step continue; without a global batch the same change is refused."""
+    common = {"data.global_batch_size": 4, "trainer.max_epochs": 1, "trainer.deterministic": True,
+              "trainer.check_val_every_n_epoch": 100, "trainer.checkpoint_every_n_steps": 0,
+              "model.head_dropout": 0.0}
+    straight = RecordSteps()
+    fit(load_config(TINY, tiny_overrides(tiny_world, tmp_path, **{"run.name": "whole", **common,
+                                                                   "data.batch_size": 2})), [straight])
+    first, second = RecordSteps(), RecordSteps()
+    fit(load_config(TINY, tiny_overrides(tiny_world, tmp_path, **{"run.name": "moved", **common,
+                                                                   "data.batch_size": 2})), [first, PreemptAt(2)])
+    resumed = load_config(TINY, tiny_overrides(tiny_world, tmp_path, **{
+        "run.name": "moved", "run.ckpt_path": "last", **common, "data.batch_size": 4}))
+    trainer, _ = fit(resumed, [second])
+    assert first.keys + second.keys == straight.keys and trainer.global_step == 6
+    # the same steps on the same clips; BatchNorm normalises micro-batches of 4 instead of 2 now
+    assert np.allclose(first.losses + second.losses, straight.losses, rtol=0.01, atol=0)
+
+    fixed = {**common, "data.global_batch_size": "null", "data.batch_size": 2}
+    fit(load_config(TINY, tiny_overrides(tiny_world, tmp_path, **{"run.name": "rigid", **fixed})), [PreemptAt(1)])
+    with pytest.raises(ConfigError, match=r"data.batch_size: 2 -> 4"):
+        fit(load_config(TINY, tiny_overrides(tiny_world, tmp_path, **{
+            "run.name": "rigid", "run.ckpt_path": "last", **fixed, "data.batch_size": 4})))

@@ -44,6 +44,21 @@ SAFE_TO_CHANGE = (
     "data.val_shards", "data.val_sequences", "data.test_shards", "data.test_sequences", "data.remote_retry_window_s",
 )
 
+# With a fixed data.global_batch_size the clips of every optimizer step do not depend on how the
+# ranks and micro-batches split them (dvlo4d/data/batch_plan.py), and the loader position counts
+# global steps: a resume may change the number of GPUs and the micro-batch (an elastic resume:
+# pre-empted on 8 GPUs, continued on 4). Only BatchNorm's per-rank statistics and the per-rank
+# dropout draws change.
+ELASTIC_KEYS = ("trainer.devices", "trainer.num_nodes", "trainer.strategy", "trainer.sync_batchnorm", "data.batch_size")
+
+
+def resume_safe_keys(stored: dict[str, Any], new: dict[str, Any]) -> tuple[str, ...]:
+    """:data:`SAFE_TO_CHANGE`, plus :data:`ELASTIC_KEYS` when both configs fix the same global batch."""
+    old_global = (stored.get("data") or {}).get("global_batch_size")
+    if old_global is not None and old_global == (new.get("data") or {}).get("global_batch_size"):
+        return (*SAFE_TO_CHANGE, *ELASTIC_KEYS)
+    return SAFE_TO_CHANGE
+
 
 # the opt-in a refused resume checkpoint names (dvlo4d/checkpoint.py)
 TRUST_KEY = "run.trust_checkpoint=true"
@@ -123,7 +138,9 @@ def check_start(cfg: DictConfig, run_root: Path, ckpt_path: str | None) -> None:
                               f"the folder: a fresh start would overwrite last.ckpt and mix the curves")
         return
     stored = checkpoint_config(ckpt_path, bool(cfg.run.trust_checkpoint))
-    changes = {k: v for k, v in config_changes(stored, to_dict(cfg)).items() if k not in SAFE_TO_CHANGE}
+    new = to_dict(cfg)
+    safe = resume_safe_keys(stored, new)
+    changes = {k: v for k, v in config_changes(stored, new).items() if k not in safe}
     if not changes:
         return
     listing = "; ".join(f"{k}: {old!r} -> {new!r}" for k, (old, new) in changes.items())
