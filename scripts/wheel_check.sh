@@ -1,0 +1,75 @@
+#!/usr/bin/env bash
+# The package as a user installs it: build the wheel, install it (not editable) into a fresh
+# virtual environment, and from a folder outside the repository run the commands a newcomer
+# runs first, on tiny sizes: --help, the packaged configs by name, synth -> shards -> fit ->
+# evaluate, and the online API imported from a folder that holds a folder named dvlo4d.
+# Called by .ci/run after ./test.sh; alone: bash scripts/wheel_check.sh [WORK_DIR]
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+PY="${PYTHON:-python3}"
+WORK="${1:-$(mktemp -d "${TMPDIR:-/tmp}/dvlo4d-wheel.XXXXXX")}"
+mkdir -p "$WORK"
+case "$WORK" in "$ROOT"|"$ROOT"/*) echo "wheel_check: WORK_DIR must be outside the repository" >&2; exit 2;; esac
+say() { echo "[wheel_check] $*" >&2; }
+
+say "building the wheel of $ROOT"
+"$PY" -m pip wheel -q --no-deps -w "$WORK/dist" "$ROOT"
+WHEEL="$(ls "$WORK"/dist/dvlo4d-*.whl)"
+"$PY" - "$WHEEL" <<'PYEOF'
+import sys, zipfile
+names = zipfile.ZipFile(sys.argv[1]).namelist()
+need = ["dvlo4d/conf/experiment/demo.yaml", "dvlo4d/conf/experiment/tiny.yaml", "dvlo4d/conf/experiment/kitti_paper.yaml",
+        "dvlo4d/conf/experiment/argoverse.yaml", "dvlo4d/conf/experiment/ablation/no_tiu.yaml",
+        "dvlo4d/conf/slurm/train.sbatch"]
+missing = [n for n in need if n not in names]
+assert not missing, f"the wheel lacks {missing}"
+assert not [n for n in names if n.startswith(("tests/", "conf/"))], "the wheel ships files outside the package"
+PYEOF
+
+say "installing it into a clean virtual environment ($WORK/venv)"
+"$PY" -m venv "$WORK/venv"
+VPY="$WORK/venv/bin/python"
+# the pinned torch the set-up scripts use (a CPU wheel where one lies on disk), never an unpinned one
+"$VPY" -m pip install -q "torch==2.13.0"
+"$VPY" -m pip install -q "$WHEEL[synth]"
+export PATH="$WORK/venv/bin:$PATH" OMP_NUM_THREADS=1
+unset PYTHONPATH
+
+mkdir -p "$WORK/user"
+cd "$WORK/user"
+say "from $PWD: dvlo4d --help, dvlo4d config --config demo"
+dvlo4d --help >/dev/null
+dvlo4d config --config demo | grep -q "pose_solver: procrustes"
+dvlo4d config --config conf/experiment/kitti_paper.yaml >/dev/null   # a clone's path, read from the package
+case "$(dvlo4d config --path)" in "$WORK"/venv/*) ;; *) echo "the SLURM template is not the installed one" >&2; exit 1;; esac
+if dvlo4d fit >fit_noargs.txt 2>&1; then echo "dvlo4d fit without --config succeeded?" >&2; exit 1; fi
+grep -q "dvlo4d fit --config tiny" fit_noargs.txt
+
+say "synth -> shards -> fit -> evaluate on tiny sizes"
+dvlo4d synth --out data/synth --preset tiny --sequences 00-01,08 --frames 13 --seed 0 --no-progress
+dvlo4d shards --kitti-root data/synth --sequences 00-01 --out shards/train --clip-len 4 --no-progress
+dvlo4d shards --kitti-root data/synth --sequences 08 --out shards/val --clip-len 4 --kind sequences --no-progress
+dvlo4d fit --config tiny data.train_shards=shards/train data.val_shards=shards/val data.test_shards=shards/val \
+  "data.train_sequences=[00,01]" "data.val_sequences=[08]" "data.test_sequences=[08]" data.clip_len=4 \
+  data.sub_clip_len=2 data.batch_size=2 data.num_workers=0 trainer.max_epochs=1 trainer.enable_progress_bar=false \
+  run.name=wheel
+dvlo4d evaluate --ckpt runs/wheel/checkpoints/last.ckpt --shards shards/val --out eval --no-progress | tee evaluate.txt
+grep -q "| Zero motion" evaluate.txt && grep -q "| Mean velocity" evaluate.txt
+test -s eval/poses/08.txt
+
+say "the online API, from a folder that holds a folder named dvlo4d (a clone)"
+mkdir -p parent/dvlo4d && cd parent
+python - <<'PYEOF'
+import dvlo4d
+assert dvlo4d.__file__, f"'import dvlo4d' found the folder {list(dvlo4d.__path__)}, not the package"
+from dvlo4d import Odometry
+from dvlo4d.data.kitti import open_sequence
+
+seq = open_sequence("../data/synth", "08")
+odo = Odometry.from_checkpoint("../runs/wheel/checkpoints/last.ckpt", device="cpu")
+for i in range(len(seq)):
+    pose = odo.step(seq.scan(i), seq.image(i), seq.calib)
+assert odo.trajectory.shape == (len(seq), 4, 4)
+print("online odometry:", pose[:3, 3])
+PYEOF
+say "ok: the wheel works from $WORK/user"
