@@ -2,7 +2,9 @@
 
 Composition order (later wins): the schema's defaults, the YAML chain of the experiment file
 (a file may name a parent with ``extends: other.yaml``, relative to itself), then dotted
-overrides from the command line. An unknown key or a value of the wrong type raises
+overrides from the command line. The experiment file is a path or the name of a config that ships
+with the package (``demo``, ``tiny``, ``kitti_paper``, ``argoverse``, ``ablation/no_tiu``;
+:func:`resolve_config`), so the commands work from any folder of a plain (non-editable) install. An unknown key or a value of the wrong type raises
 :class:`dvlo4d.errors.ConfigError` naming the key.
 
 Each section's schema lives beside the code it configures (``dvlo4d/data/config.py``,
@@ -30,7 +32,7 @@ class LossConfig:
 
     # alpha per level, coarsest (l3) to finest (l0). The paper prints 1.6, 0.8, 0.4, 0.8; every
     # IRMVLab code base (EfficientLO-Net, PWCLO-Net, DVLO) uses 0.2 for the finest level, so the
-    # paper's last value is probably a typo. We keep the paper's value (network_anchors.md 1.11).
+    # paper's last value is probably a typo. We keep the paper's value (docs/PAPER_DIFFERENCES.md).
     alpha: list[float] = field(default_factory=lambda: [1.6, 0.8, 0.4, 0.8])  # alpha^l of Eq. 10, coarsest (l3) to finest (l0); paper values
     beta: float = 0.8  # weight of the refined (TIU update) loss L_re, Eq. 9
     k_t_init: float = 0.0  # learnable translation weight of Eq. 8
@@ -82,6 +84,10 @@ class TrainerConfig:
     enable_progress_bar: bool = True  # Lightning's progress bar
     cpu_threads: int = 0  # torch intra-op threads on a CPU (0: the rule of dvlo4d/threads.py from the model's input size, the batch and the cores free; tiny models get 1)
     callbacks: list[str] = field(default_factory=list)  # extra Lightning callbacks on every rank, as "package.module:Class" (constructed without arguments)
+    loggers: list[str] = field(default_factory=lambda: ["tensorboard", "csv"])  # run dashboards, any of tensorboard, csv, mlflow (pip install 'dvlo4d[mlflow]'), wandb ('dvlo4d[wandb]'; WANDB_MODE=offline works without a network); docs/DASHBOARDS.md
+    mlflow_tracking_uri: str | None = None  # MLflow tracking URI (null: $MLFLOW_TRACKING_URI, else file:<run.root>/mlruns, a local file store)
+    mlflow_experiment: str = "dvlo4d"  # MLflow experiment the runs are filed under (each run is named run.name)
+    wandb_project: str = "dvlo4d"  # Weights & Biases project (each run is named run.name)
 
 
 @dataclass
@@ -102,6 +108,55 @@ class Config:
     loss: LossConfig = field(default_factory=LossConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
+
+
+# The experiment configs and the SLURM template ship inside the package (package data); a clone
+# has a ``conf`` symlink at its root pointing here, so ``conf/experiment/X.yaml`` paths work too.
+CONF_DIR = Path(__file__).resolve().parent / "conf"
+EXPERIMENT_DIR = CONF_DIR / "experiment"
+SBATCH_TEMPLATE = CONF_DIR / "slurm" / "train.sbatch"
+
+
+def packaged_configs() -> dict[str, Path]:
+    """``{name: file}`` of the experiment configs shipped with the package: the path below
+    ``conf/experiment`` without ``.yaml`` (``tiny``, ``ablation/no_tiu``), and an ablation's bare
+    file name as well (``no_tiu``) when no other config has it."""
+    found = {p.relative_to(EXPERIMENT_DIR).with_suffix("").as_posix(): p
+             for p in sorted(EXPERIMENT_DIR.rglob("*.yaml"))}
+    stems: dict[str, list[Path]] = {}
+    for p in found.values():
+        stems.setdefault(p.stem, []).append(p)
+    out = dict(found)
+    for stem, paths in stems.items():
+        if stem not in out and len(paths) == 1:
+            out[stem] = paths[0]
+    return out
+
+
+def resolve_config(spec: str | os.PathLike) -> Path:
+    """The experiment file that ``--config spec`` means: an existing file as given; else a
+    packaged config by name (``demo``, ``kitti_paper.yaml``, ``ablation/no_tiu``); else a path
+    that names a packaged file below some ``conf/`` folder (``conf/experiment/tiny.yaml`` run
+    outside a clone) is that packaged file. Anything else is a :class:`ConfigError` that lists
+    the names."""
+    path = Path(spec)
+    if path.is_file():
+        return path
+    configs = packaged_configs()
+    text = str(spec)
+    name = text[:-5] if text.endswith(".yaml") else text[:-4] if text.endswith(".yml") else text
+    if name in configs:
+        return configs[name]
+    parts = path.parts
+    if "conf" in parts:
+        tail = parts[len(parts) - 1 - parts[::-1].index("conf") + 1:]
+        candidate = CONF_DIR.joinpath(*tail) if tail else None
+        if candidate is not None and candidate.is_file():
+            return candidate
+    names = sorted({p.relative_to(EXPERIMENT_DIR).with_suffix("").as_posix() for p in configs.values()})
+    raise ConfigError(f"{spec}: config file not found, and no packaged config has this name; give a "
+                      f"YAML path or one of: {', '.join(n for n in names if '/' not in n)} (ablations: "
+                      f"ablation/<name>; dvlo4d config --list)")
 
 
 def _yaml_chain(path: Path, seen: tuple[Path, ...] = ()) -> list[DictConfig]:
@@ -150,12 +205,13 @@ def _tie_fov(cfg: DictConfig, explicit: DictConfig | None, source: str) -> None:
 
 
 def load_config(path: str | os.PathLike | None = None, overrides: list[str] | None = None) -> DictConfig:
-    """Compose the schema, the YAML chain of ``path`` and ``key=value`` overrides; ``model.fov_*``
-    follows ``data.fov_*`` (:func:`_tie_fov`)."""
+    """Compose the schema, the YAML chain of ``path`` (a file or a packaged config's name,
+    :func:`resolve_config`) and ``key=value`` overrides; ``model.fov_*`` follows ``data.fov_*``
+    (:func:`_tie_fov`)."""
     cfg = OmegaConf.structured(Config)
     explicit: list[DictConfig] = []
     if path is not None:
-        for node in _yaml_chain(Path(path)):
+        for node in _yaml_chain(resolve_config(path)):
             cfg = _merge(cfg, node, str(path))
             explicit.append(node)
     if overrides:

@@ -57,7 +57,7 @@ def test_fit_tiny_logs_and_checkpoints(tiny_world, tmp_path, capsys):
     trainer, _ = fit(cfg, [rec])
     root = run_dir(cfg)
     assert (root / "checkpoints" / "last.ckpt").is_file()
-    assert any((root / "tensorboard").glob("events.out.tfevents.*"))
+    assert any(root.glob("events.out.tfevents.*"))  # TensorBoard names the run after run.name
     assert (root / "config.yaml").is_file() and load_config(root / "config.yaml").data.clip_len == 4
     rows = read_csv_metrics(root)
     logged = {k for r in rows for k, v in r.items() if v}

@@ -2,7 +2,7 @@
 
 The run directory is ``<run.root>/<run.name>``: a pure function of the config, so DDP children
 (which re-run the command line) and SLURM requeues land in the same folder, find ``last.ckpt``
-and append to the same TensorBoard/CSV logs. What a start may do there (resume, refuse a changed
+and append to the same TensorBoard/CSV logs (and MLflow / W&B runs: ``trainer.loggers``). What a start may do there (resume, refuse a changed
 config, refuse to overwrite) is :mod:`dvlo4d.training.resume`.
 """
 from __future__ import annotations
@@ -10,6 +10,7 @@ from __future__ import annotations
 import importlib
 import logging
 import os
+import uuid
 from datetime import timedelta
 from pathlib import Path
 from typing import Any
@@ -17,7 +18,7 @@ from typing import Any
 import lightning as L
 import torch
 from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
-from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
+from lightning.pytorch.loggers import CSVLogger, MLFlowLogger, TensorBoardLogger
 from lightning.pytorch.plugins.environments import ClusterEnvironment, SLURMEnvironment, TorchElasticEnvironment
 from lightning.pytorch.strategies import DDPStrategy
 from omegaconf import DictConfig
@@ -85,6 +86,103 @@ def import_callbacks(paths: list[str]) -> list[L.Callback]:
     return out
 
 
+LOGGERS = ("tensorboard", "csv", "mlflow", "wandb")
+RUN_ID_FILES = {"mlflow": "mlflow_run_id", "wandb": "wandb_run_id"}  # in the run directory
+
+
+def tensorboard_logger(root: str | Path) -> TensorBoardLogger:
+    """The run's TensorBoard writer: event files in the run directory itself, so that
+    ``tensorboard --logdir <run.root>`` lists every run under its name (and each start appends
+    to the same run)."""
+    root = Path(root)
+    return TensorBoardLogger(save_dir=str(root.parent), name=root.name, version="", default_hp_metric=False)
+
+
+def _saved_run_id(root: Path, kind: str) -> str | None:
+    path = root / RUN_ID_FILES[kind]
+    return path.read_text().strip() or None if path.is_file() else None
+
+
+class _MLFlowLogger(MLFlowLogger):
+    """Lightning's MLflow logger that may continue a run: MLflow refuses to change a logged
+    parameter, and a resumed start logs its (slightly different) config again, so parameters the
+    run already holds are left as they are."""
+
+    def log_hyperparams(self, params: Any) -> None:
+        from lightning.fabric.utilities.logger import _convert_params, _flatten_dict
+
+        flat = _flatten_dict(_convert_params(params))
+        if self._run_id is not None:
+            try:
+                known = set(self.experiment.get_run(self.run_id).data.params)
+            except Exception:  # noqa: BLE001 - a fresh run or an unreachable server: log everything
+                known = set()
+            flat = {k: v for k, v in flat.items() if k not in known}
+        if flat:
+            super().log_hyperparams(flat)
+
+
+def build_loggers(cfg: DictConfig, root: Path) -> list[Any]:
+    """``trainer.loggers``: Lightning's loggers by name. TensorBoard and MLflow / W&B runs carry on
+    across (re)starts (the MLflow and W&B run ids are kept in the run directory); Lightning's CSV
+    writer deletes an existing metrics.csv, so every (re)start writes csv/version_N/metrics.csv."""
+    t = cfg.trainer
+    names = list(t.loggers)
+    unknown = [n for n in names if n not in LOGGERS]
+    if unknown:
+        raise ConfigError(f"trainer.loggers: unknown {', '.join(map(str, unknown))}; choose from {', '.join(LOGGERS)}")
+    loggers: list[Any] = []
+    for name in dict.fromkeys(names):
+        if name == "tensorboard":
+            loggers.append(tensorboard_logger(root))
+        elif name == "csv":
+            loggers.append(CSVLogger(save_dir=str(root), name="csv"))
+        elif name == "mlflow":
+            try:
+                import mlflow  # noqa: F401
+            except ImportError:
+                raise ConfigError("trainer.loggers: mlflow needs the MLflow client: pip install 'dvlo4d[mlflow]'") from None
+            uri = t.mlflow_tracking_uri or os.environ.get("MLFLOW_TRACKING_URI") or \
+                f"file:{Path(cfg.run.root).resolve() / 'mlruns'}"
+            if uri.startswith("file:") or "://" not in uri:
+                # a local file store was asked for; recent MLflow refuses it unless told
+                os.environ.setdefault("MLFLOW_ALLOW_FILE_STORE", "true")
+            loggers.append(_MLFlowLogger(experiment_name=t.mlflow_experiment, run_name=cfg.run.name, tracking_uri=uri,
+                                         run_id=_saved_run_id(root, "mlflow")))
+        elif name == "wandb":
+            try:
+                import wandb  # noqa: F401
+            except ImportError:
+                raise ConfigError("trainer.loggers: wandb needs the W&B client: pip install 'dvlo4d[wandb]'") from None
+            from lightning.pytorch.loggers import WandbLogger
+
+            run_id = _saved_run_id(root, "wandb") or uuid.uuid4().hex[:12]
+            root.mkdir(parents=True, exist_ok=True)
+            loggers.append(WandbLogger(project=t.wandb_project, name=cfg.run.name, save_dir=str(root), id=run_id,
+                                       resume="allow"))
+    return loggers
+
+
+class RememberRunIds(L.Callback):
+    """Writes the MLflow / W&B run id into the run directory at the first start (global rank 0),
+    so a resume continues the same run in those dashboards."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = Path(root)
+
+    def on_fit_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if not trainer.is_global_zero:
+            return
+        for logger in trainer.loggers:
+            kind = "mlflow" if isinstance(logger, MLFlowLogger) else "wandb" if type(logger).__name__ == "WandbLogger" else None
+            if kind is None or (self.root / RUN_ID_FILES[kind]).is_file():
+                continue
+            run_id = logger.run_id if kind == "mlflow" else logger.version
+            if run_id:
+                self.root.mkdir(parents=True, exist_ok=True)
+                (self.root / RUN_ID_FILES[kind]).write_text(f"{run_id}\n")
+
+
 def build_trainer(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = None) -> L.Trainer:
     """A Trainer with the project's loggers, checkpoints and pre-emption handling."""
     silence_known_noise()
@@ -117,10 +215,8 @@ def build_trainer(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = No
     environment = cluster_environment()
     if environment is not None:
         plugins.append(environment)
-    # TensorBoard appends to one folder across resumes; Lightning's CSV writer deletes an existing
-    # metrics.csv, so every (re)start writes csv/version_N/metrics.csv and history is kept
-    loggers = [TensorBoardLogger(save_dir=str(root), name="", version="tensorboard", default_hp_metric=False),
-               CSVLogger(save_dir=str(root), name="csv")]
+    loggers = build_loggers(cfg, root)
+    callbacks.append(RememberRunIds(root))
     return L.Trainer(
         default_root_dir=str(root),
         max_epochs=t.max_epochs,
