@@ -115,3 +115,76 @@ def test_real_moved_pair_is_the_real_pair_with_its_current_frame_moved(setup):
     np.testing.assert_allclose(apply_transform(T_m, cur_m.xyz.astype(np.float64)),
                                apply_transform(T, cur.xyz.astype(np.float64)), atol=1e-3)
     assert not np.allclose(T_m, T, atol=1e-3)
+
+
+def test_lazy_frames_read_the_same_frames_and_keep_cached_ones(setup, tiny_world):
+    cfg, train, _ = setup
+    lazy = reg.load_sequence(tiny_world["kitti"], "00", cfg, lazy=True)
+    assert len(lazy.frames) == len(train[0].frames) and np.array_equal(lazy.rel, train[0].rel)
+    for i in (0, 7, len(lazy.frames) - 1):
+        np.testing.assert_array_equal(lazy.frames[i].xyz, train[0].frames[i].xyz)
+        assert lazy.frames[i].image.equal(train[0].frames[i].image)
+    assert lazy.frames[7] is lazy.frames[7]  # cached: the same object
+    small = reg.LazyFrames(5, lambda i: object(), cache=2)
+    first = small[0]
+    small[1], small[2]
+    assert small[0] is not first and len(small._kept) == 2  # evicted, read again
+    with pytest.raises(IndexError):
+        small[5]
+
+
+def test_a_checkpointed_curve_resumes_where_it_stopped_and_matches_an_unbroken_one(setup, tmp_path):
+    cfg, train, val = setup
+    batches = {"real": reg.validation_batches("real", val, cfg, pairs=4)}
+    meta = {"config": "demo", "overrides": []}
+    whole = reg.registration_curve(cfg, "real", train, batches, steps=4, every=2, seed=1)
+    state = tmp_path / "state_real.pt"
+    saved = []
+    first = reg.registration_curve(cfg, "real", train, batches, steps=2, every=2, seed=1, state_path=state,
+                                   checkpoint_every=1, meta=meta, on_save=lambda pts: saved.append(len(pts)))
+    assert [p["step"] for p in first] == [0, 2] and saved == [1, 2] and state.is_file()
+    resumed = reg.registration_curve(cfg, "real", train, batches, steps=4, every=2, seed=1, state_path=state,
+                                     checkpoint_every=2, resume=True, meta=meta)
+    assert [p["step"] for p in resumed] == [0, 2, 4]
+    assert resumed[2]["train_s"] > resumed[1]["train_s"] and resumed[2]["pairs_seen"] == 4 * cfg.data.batch_size
+    for a, b in zip(whole, resumed):  # the same pairs, the same network: the same scores
+        assert a["loss"] == pytest.approx(b["loss"], rel=1e-4, nan_ok=True)
+        assert a["real"]["forward_nrmse"] == pytest.approx(b["real"]["forward_nrmse"], rel=1e-3)
+        assert set(a["real"]["levels"]) == {"l3", "l2", "l1", "l0"}
+    done = reg.registration_curve(cfg, "real", train, batches, steps=4, every=2, seed=1, state_path=state,
+                                  checkpoint_every=2, resume=True, meta=meta)
+    assert done == json.loads(json.dumps(resumed))  # reached --steps: kept as it is
+    with pytest.raises(SystemExit, match="another run"):
+        reg.registration_curve(cfg, "real", train, batches, steps=6, every=2, seed=1, state_path=state,
+                               checkpoint_every=2, resume=True, meta={**meta, "overrides": ["optim.lr=1"]})
+
+
+def test_the_kitti_preset_path_checkpoints_and_resumes_through_run(tmp_path):
+    """``--preset kitti`` on a reduced world: its training and validation sequences are there
+    already (tiny-preset frames, so that the test stays cheap; a real run generates KITTI-size ones),
+    the curve is checkpointed, the partial JSON written, and ``--resume`` grows it."""
+    from dvlo4d.data.synth import generate_dataset
+
+    pytest.importorskip("embreex")
+    world = tmp_path / "world"
+    generate_dataset(world / "kitti", preset="tiny", sequences=("00",), frames=8, seed=0)
+    generate_dataset(world / "kitti", preset="tiny", sequences=(reg.KITTI_VALIDATION,), frames=6, seed=2000)
+    out = tmp_path / "out"
+
+    def args(steps: int, resume: bool) -> Namespace:
+        return Namespace(compare=None, preset="kitti", world=str(world), frames=8, train_sequences=["00"],
+                         validation_frames=6, validation_pairs=2, config=str(REPO / "conf/experiment/tiny.yaml"),
+                         kind=["real"], steps=steps, every=1, checkpoint_every=1, resume=resume, seed=0, threads=1,
+                         out=str(out), overrides=["data.batch_size=1", "data.reverse_prob=0.5"])
+
+    first = reg.run(args(2, False))
+    assert first["complete"] and first["preset"] == "kitti" and first["train_sequences"] == ["00"]
+    assert [p["step"] for p in first["curves"]["real"]] == [0, 1, 2]
+    assert (out / "state_real.pt").is_file() and (out / "registration.png").is_file()
+    grown = reg.run(args(3, True))
+    pts = grown["curves"]["real"]
+    assert [p["step"] for p in pts] == [0, 1, 2, 3] and pts[:3] == first["curves"]["real"]
+    assert pts[3]["pairs_per_s"] > 0 and pts[3]["wall_s"] >= pts[2]["wall_s"]
+    assert set(pts[3]["real"]) >= {"forward_corr", "forward_nrmse", "yaw_corr", "yaw_nrmse", "levels"}
+    saved = json.loads((out / "registration.json").read_text())
+    assert saved["complete"] and [p["step"] for p in saved["curves"]["real"]] == [0, 1, 2, 3]
