@@ -14,7 +14,15 @@
 
 Re-running reuses the world, the shards and a finished training run (``--retrain`` trains again).
 ``--minutes`` bounds the whole run (:mod:`dvlo4d.demo_budget`): it ends within the budget plus
-max(1 min, 10 %), or refuses at once, saying what it cannot fit.
+max(1 min, 10 %), or refuses at once, saying what it cannot fit. The plan follows the speed the
+run measures (:class:`dvlo4d.demo_budget.LiveBudget`): on a busy machine held-out points during
+training are shortened or dropped, training stops earlier, the final evaluation scores what fits;
+the last line says what was changed, and an overrun by how much and why.
+
+Threads: the demo trains and evaluates on the threads of :mod:`dvlo4d.threads` (``demo.yaml``'s
+``trainer.cpu_threads`` is replaced by 0, the rule; ``trainer.cpu_threads=N`` as an override of
+the command line sets N). Progress: Lightning's bar on a terminal, else a line every ~30 s of
+training (:class:`dvlo4d.training.progress.ProgressLines`) and every ~10 s of evaluation.
 """
 from __future__ import annotations
 
@@ -154,6 +162,7 @@ def demo_config(plan: DemoPlan, progress: bool = True, overrides: list[str] | No
         "trainer.max_epochs=1000", "trainer.check_val_every_n_epoch=1000", "trainer.log_every_n_steps=1",
         f"trainer.enable_progress_bar={progress}",
         f"optim.decay_every_epochs={decay_interval(plan.minutes)}",
+        "trainer.cpu_threads=0",  # the thread rule (dvlo4d/threads.py) for training and evaluation alike
         *(overrides or []),
     ])
 
@@ -163,11 +172,12 @@ def _hms(seconds: float) -> str:
     return f"00:{s // 3600:02d}:{s % 3600 // 60:02d}:{s % 60:02d}"
 
 
-def train_within(cfg, plan: DemoPlan, train_s: float, budget, progress: bool):
+def train_within(cfg, plan: DemoPlan, train_s: float, live, progress: bool):
     """``fit`` for ``train_s`` seconds (``trainer.max_time``) with the demo's dashboards: held-out
-    evaluation points, the budget on the progress bar, the tally of what was trained. Training
-    stops earlier when the held-out points show the machine evaluates slower than ``budget``
-    (a :class:`dvlo4d.demo_budget.BudgetPlan`) assumed, so that the final evaluation still fits."""
+    evaluation points, the budget on the progress bar, the tally of what was trained. ``live`` (a
+    :class:`dvlo4d.demo_budget.LiveBudget`) measures the machine as training runs: held-out
+    points are shortened or dropped, and training stops earlier when the final evaluation at the
+    measured speed would no longer fit."""
     from omegaconf import OmegaConf
 
     from dvlo4d.training.dashboard import BudgetProgressBar, BudgetStop, HeldoutEvaluation, TrainingTally
@@ -176,30 +186,33 @@ def train_within(cfg, plan: DemoPlan, train_s: float, budget, progress: bool):
 
     tally = TrainingTally()
     heldout = HeldoutEvaluation(plan.heldout_shards, plan.heldout_sequences, heldout_points_s(train_s, plan.minutes),
-                                train_s, tally, expected_eval_s=budget.network_eval_s)
-
-    def reserve_s() -> float:  # the final evaluation, its network part as measured at the held-out points
-        measured = heldout.last_eval_s if heldout.measured else budget.network_eval_s
-        return budget.final_s + max(measured - budget.network_eval_s, 0.0)
-
-    deadline = time.monotonic() + train_s + budget.final_s
-    callbacks = [tally, heldout, BudgetStop(deadline, reserve_s)]
+                                train_s, tally, expected_eval_s=live.plan.network_eval_s, live=live)
+    live.begin_training(train_s)
+    stop = BudgetStop(live.deadline, live.final_reserve_s, clock=live.clock)
+    callbacks = [tally, heldout, stop]
     callbacks += [BudgetProgressBar(time.monotonic() + train_s)] if progress else []
     cfg = OmegaConf.merge(cfg, {"trainer": {"max_time": _hms(train_s)}})
     trainer, _ = fit(cfg, extra_callbacks=callbacks)
+    live.end()
+    if stop.stopped_early and live.train_end is not None:
+        live.adapted.append(f"training stopped {max(live.train_end - stop.stopped_at, 0):.0f} s early (the final "
+                            f"evaluation at the measured {live.rate:.2f} s per pair needs ~{live.final_reserve_s():.0f} s)")
     return trainer, tally.tally
 
 
 def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0, retrain: bool = False,
-             overrides: list[str] | None = None, plan: DemoPlan | None = None, progress: bool = True) -> dict:
-    """Run the demo; returns (and writes to ``out/demo_summary.json``) the headline figures."""
+             overrides: list[str] | None = None, plan: DemoPlan | None = None, progress: bool = True,
+             clock=time.monotonic) -> dict:
+    """Run the demo; returns (and writes to ``out/demo_summary.json``) the headline figures.
+    ``clock``: the budget's clock (tests slow it down)."""
     from dvlo4d.evaluation.baselines import kiss_icp_available
-    from dvlo4d.demo_budget import check_left, margin_s, plan_budget
+    from dvlo4d.demo_budget import LiveBudget, check_left, plan_budget
     from dvlo4d.evaluation.evaluate import evaluate
     from dvlo4d.evaluation.report import format_table
+    from dvlo4d.training.progress import is_terminal
     from dvlo4d.training.train import run_dir
 
-    start = time.monotonic()
+    start = clock()
     plan = plan or DemoPlan(Path(out), minutes=minutes, seed=seed)
     plan.out.mkdir(parents=True, exist_ok=True)
     cfg = demo_config(plan, progress, overrides)
@@ -215,38 +228,68 @@ def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0,
     budget = plan_budget(plan.minutes, plan.world_frames_todo(), plan.shard_frames_todo(),
                          heldout_frames - len(plan.heldout_sequences), heldout_frames, kiss)
     print(f"[demo] {budget.summary()}" + ("" if training else "; training reused (--retrain trains again)"))
+    live = LiveBudget(budget, heldout_frames, len(plan.heldout_sequences), kiss, clock=clock, start=start)
+    if budget.world_s:
+        live.begin("the world", budget.world_s)
     make_world(plan, progress)
+    if budget.world_s:
+        live.end()
+    if budget.shards_s:
+        live.begin("the shards", budget.shards_s)
     make_shards(plan, int(cfg.data.clip_len))
-    if cfg.trainer.cpu_threads > 0:  # training and evaluation alike (see trainer.cpu_threads)
-        import torch
-
-        torch.set_num_threads(cfg.trainer.cpu_threads)
+    if budget.shards_s:
+        live.end()
     if training:
-        train_s = check_left(plan.minutes, time.monotonic() - start, budget.final_s)
+        train_s = check_left(plan.minutes, live.elapsed_s(), budget.final_s)
         print(f"[demo] training the tiny DVLO4D on CPU for {train_s / 60:.1f} min "
               f"(TensorBoard: tensorboard --logdir {root})")
         if root.exists():  # an earlier (re)train: fit refuses to overwrite a run, the demo starts over
             print(f"[demo] removing the earlier training run {root}")
             shutil.rmtree(root)
-        trainer, tally = train_within(cfg, plan, train_s, budget, progress)
+        trainer, tally = train_within(cfg, plan, train_s, live, progress)
         marker.write_text(json.dumps({"epochs": trainer.current_epoch, "global_step": trainer.global_step,
                                       "minutes": plan.minutes, "trained": tally.as_dict()}))
         print(f"[demo] trained {tally.sentence()}")
     trained = json.loads(marker.read_text()).get("trained", {})
     ckpt = root / "checkpoints" / "last.ckpt"
-    print(f"[demo] evaluating {ckpt} on the held-out sequences {', '.join(plan.heldout_sequences)}")
+    final = live.final_plan()
+    live.adapted.extend(final.notes(plan.heldout_frames))
+    print(f"[demo] evaluating {ckpt} on the held-out sequences {', '.join(plan.heldout_sequences)} "
+          f"(~{final.predicted_s:.0f} s at {live.rate:.3f} s per pair, {live.left_s():.0f} s left"
+          + (f"; {', '.join(final.notes(plan.heldout_frames))}" if final.notes(plan.heldout_frames) else "") + ")")
+    live.begin("the final evaluation", final.predicted_s)
     methods = evaluate(ckpt, plan.heldout_sequences, plan.eval_dir, shards=plan.heldout_shards,
                        baselines=("zero-motion", "mean-velocity", "kiss-icp"),
-                       baseline_translation=training_mean_translation(plan), progress=progress)
+                       baseline_translation=training_mean_translation(plan), progress=progress or not is_terminal(),
+                       threads=int(cfg.trainer.cpu_threads), frames=final.frames, kiss_icp=final.kiss_icp)
     if training:  # a re-run without training has logged its final point already
         log_final_point(root, methods[0], plan)
-    probe = run_probes(plan, ckpt)
-    summary = summarize(methods, plan, root, time.monotonic() - start, probe.as_dict(), trained)
+    probe = run_probes(plan, ckpt) if final.probes else None
+    live.end()
+    kept, budget_line = live.report()
+    summary = summarize(methods, plan, root, live.elapsed_s(), probe.as_dict() if probe else None, trained,
+                        {"kept": kept, "report": budget_line, "adapted": list(live.adapted),
+                         "phases": {p.name: {"planned_s": round(p.planned_s, 1), "actual_s": round(p.actual_s, 1)}
+                                    for p in live.phases}})
     print("\n" + format_table(methods) + "\n")
-    print(trained_note(trained, probe.registers and probe.registers_yaw))
+    print(trained_note(trained, probe is None or (probe.registers and probe.registers_yaw)))
     print(f"mean t_rel: DVLO4D {summary['t_rel_mean']:.2f} %  vs  mean velocity {summary['mean_velocity_t_rel_mean']:.2f} %"
           f"  (ratio {summary['ratio_to_mean_velocity']:.3f}; the target is <= 0.2"
           f"{'' if summary['passed'] else ': NOT reached'})")
+    if probe is None:
+        print("pair probes: left out (no time left in the budget)")
+    else:
+        _print_probes(probe)
+    print(f"\n[demo] {budget_line}")
+    print(f"plots and tables: {plan.eval_dir}   checkpoints: {root / 'checkpoints'}   "
+          f"TensorBoard: tensorboard --logdir {root}")
+    print("next, on real KITTI: dvlo4d shards --kitti-root /data/kitti --sequences 00-06 --out shards/kitti_train; "
+          "dvlo4d shards --kitti-root /data/kitti --sequences 07-10 --kind sequences --out shards/kitti_val; "
+          "dvlo4d fit --config conf/experiment/kitti_paper.yaml (see README)")
+    return summary
+
+
+def _print_probes(probe) -> None:
     print(f"pair probes ({probe.pairs} held-out pairs, each alone, LiDAR x): forward {probe.forward:+.2f} m "
           f"(truth {probe.true_forward:+.2f}, corr {probe.forward_corr:.2f}); the same pairs reversed "
           f"{probe.reversed_forward:+.2f} m (truth {-probe.true_forward:+.2f}); a frame paired with itself "
@@ -257,15 +300,6 @@ def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0,
           f"correlation with the truth {probe.yaw_corr:.2f}, reversed {probe.reversed_yaw_corr:.2f}; "
           f"a frame paired with itself turns {probe.identical_yaw:.2f} deg (truth 0)"
           + ("" if probe.registers_yaw else ": rotation is not measured from the pair"))
-    elapsed = time.monotonic() - start
-    print(f"\n[demo] {elapsed / 60:.1f} min end to end (budget {plan.minutes:g} min, +{margin_s(plan.minutes) / 60:.1f} "
-          f"min margin{'' if elapsed <= plan.minutes * 60 + margin_s(plan.minutes) else ': EXCEEDED'})")
-    print(f"plots and tables: {plan.eval_dir}   checkpoints: {root / 'checkpoints'}   "
-          f"TensorBoard: tensorboard --logdir {root}")
-    print("next, on real KITTI: dvlo4d shards --kitti-root /data/kitti --sequences 00-06 --out shards/kitti_train; "
-          "dvlo4d shards --kitti-root /data/kitti --sequences 07-10 --kind sequences --out shards/kitti_val; "
-          "dvlo4d fit --config conf/experiment/kitti_paper.yaml (see README)")
-    return summary
 
 
 def trained_note(trained: dict, registered: bool) -> str:
@@ -303,7 +337,7 @@ def log_final_point(root: Path, main, plan: DemoPlan) -> None:
 
 
 def summarize(methods: list, plan: DemoPlan, root: Path, elapsed_s: float, probe: dict | None = None,
-              trained: dict | None = None) -> dict:
+              trained: dict | None = None, budget: dict | None = None) -> dict:
     """Headline figures of the demo, written to ``out/demo_summary.json``."""
     by_name = {m.name: m for m in methods}
     main = methods[0]
@@ -320,6 +354,7 @@ def summarize(methods: list, plan: DemoPlan, root: Path, elapsed_s: float, probe
         "trained": trained or None,
         "kiss_icp_t_rel_mean": next((m.mean_t_rel for m in methods if m.name == "KISS-ICP"), None),
         "elapsed_s": round(elapsed_s, 1),
+        "budget": budget,
         "run_dir": str(root), "eval_dir": str(plan.eval_dir),
     }
     strict = json.loads(json.dumps(summary), parse_constant=lambda c: None)  # NaN -> null: strict JSON

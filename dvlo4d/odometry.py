@@ -21,6 +21,12 @@ Input conventions, checked on every call (a ``ValueError`` that says what is wro
   size, and its calibration must belong to that size: the principal point of the projection
   must lie in the middle of the image (a calibration for an image twice or half as large, or
   a resized image with the original calibration, fails this).
+
+Threads and progress: on a CPU the odometry sets torch's threads by the rule of
+:mod:`dvlo4d.threads` (one frame at a time: one thread for a tiny model, which is 5-10x faster
+than torch's default on a busy machine) unless the caller lowered torch's thread count before;
+``threads=N`` sets N, ``threads=0`` applies the rule in any case. ``progress=True`` prints a line every ~10 s (frames, frames/s); the default
+None does so when stderr is a terminal (an interactive session), never in a pipe.
 """
 from __future__ import annotations
 
@@ -122,8 +128,17 @@ class Odometry:
     """Stateful LiDAR-camera odometry around a trained :class:`DVLO4DModule` (input conventions:
     the module docstring)."""
 
-    def __init__(self, module: DVLO4DModule, calib: Calib | None = None):
+    def __init__(self, module: DVLO4DModule, calib: Calib | None = None, threads: int | None = None,
+                 progress: bool | None = None):
         self.module = module.eval()
+        self.threads = None
+        if self.device.type == "cpu":
+            from dvlo4d.threads import use_threads
+
+            self.threads = use_threads(module.cfg.data, 1, threads, cameras=int(module.cfg.model.num_cameras))
+        from dvlo4d.training.progress import Ticker, is_terminal
+
+        self._ticker = Ticker("[odometry]", None, "frames") if (is_terminal() if progress is None else progress) else None
         self.transform = dataclasses.replace(ClipTransform.from_config(module.cfg.data, module.cfg.run.seed),
                                              frame_step=1, lidar_noise_sigma=0.0)
         self.calib = calib
@@ -131,12 +146,14 @@ class Odometry:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str | torch.device = "cpu",
-                        calib: Calib | None = None, trust_checkpoint: bool = False) -> "Odometry":
+                        calib: Calib | None = None, trust_checkpoint: bool = False, threads: int | None = None,
+                        progress: bool | None = None) -> "Odometry":
         """The odometry of a ``dvlo4d fit`` checkpoint. A file that needs full unpickling (it could
-        run code) is refused unless ``trust_checkpoint=True`` (:mod:`dvlo4d.checkpoint`)."""
+        run code) is refused unless ``trust_checkpoint=True`` (:mod:`dvlo4d.checkpoint`).
+        ``threads``, ``progress``: the module docstring."""
         from dvlo4d.evaluation.evaluate import load_module
 
-        return cls(load_module(path, device, trust_checkpoint, "trust_checkpoint=True"), calib)
+        return cls(load_module(path, device, trust_checkpoint, "trust_checkpoint=True"), calib, threads, progress)
 
     @property
     def device(self) -> torch.device:
@@ -222,4 +239,6 @@ class Odometry:
             pose = self._poses[-1] @ predicted_pose(out)[0].double().cpu().numpy()
         self._previous = frame
         self._poses.append(pose)
+        if self._ticker is not None:
+            self._ticker.update(1)
         return pose

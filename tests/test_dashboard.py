@@ -65,8 +65,8 @@ def test_heldout_points_reach_tensorboard_and_the_console(dashboard_run, tiny_wo
     ckpt = run_dir(dashboard_run["cfg"]) / "checkpoints" / "last.ckpt"
     main = evaluate(ckpt, ["08"], tmp_path, shards=tiny_world["val"], progress=False)[0]
     assert ev.Scalars("val/rpe_t/08")[-1].value == pytest.approx(main.sequences["08"].rpe.trans_rmse, rel=1e-5)
-    said = dashboard_run["said"]
-    assert len(said) == 3 and all("held-out" in s and "mean t_rel" in s and "08:" in s for s in said)
+    said = [s for s in dashboard_run["said"] if "mean t_rel" in s]  # a slow point also says its progress
+    assert len(said) == 3 and all("held-out" in s and "08:" in s for s in said)
     # training scalars per step (log_every_n_steps=1): losses and the learnable weights
     assert {"train/loss_step", "train/loss_l0_step", "train/k_t_step", "train/k_q_step"} <= set(tags["scalars"])
     assert len(ev.Scalars("train/k_q_step")) == 3  # one per batch (the mean of its sub-clip steps)

@@ -80,3 +80,20 @@ def test_fit_on_a_cpu_applies_the_rule_when_cpu_threads_is_0():
         assert torch.get_num_threads() == 2 and len(said) == 1
     finally:
         torch.set_num_threads(before)
+
+
+def test_bench_threads_reports_each_count_against_one_thread_of_the_same_run():
+    import argparse
+    import multiprocessing
+
+    from dvlo4d.benchmarks import threads as bench
+
+    p = argparse.ArgumentParser()
+    bench.add_arguments(p)
+    args = p.parse_args(["--threads", "2", "--frames", "1", "--rounds", "1", "--no-train", "--load", "1",
+                         "data.grid_w=64", "data.image_w=64", "data.image_h=32"])
+    result = bench.run(args)
+    assert [r["threads"] for r in result["rows"]] == [1, 2]  # the 1-thread baseline first
+    assert result["rows"][0]["infer_ratio"] == 1.0 and result["rows"][1]["infer_ratio"] > 0
+    assert result["load"]["loaders"] == 1 and result["rule"]["inference"] == 1
+    assert not multiprocessing.active_children()  # the busy loop is stopped

@@ -5,6 +5,12 @@ Sources are a KITTI odometry root or a ``sequences`` shard set (``dvlo4d shards 
 sequences``). The robustness settings of Table V: ``10hz`` (as recorded), ``5hz`` (pairs
 t-2 -> t, every second scan dropped) and ``noise`` (Gaussian noise of ``noise_sigma`` metres on
 every LiDAR coordinate).
+
+Threads: ``threads`` (``dvlo4d evaluate --threads``) N > 0 uses N torch threads, 0 the rule of
+:mod:`dvlo4d.threads` (batch 1: one thread for a tiny model); the default None applies the rule
+unless the caller already lowered torch's thread count. Progress: a bar per sequence on a
+terminal; elsewhere (a log file) one line every ~10 s with pairs done, pairs/s and the time left
+(:class:`dvlo4d.training.progress.Ticker`), for the network and for KISS-ICP alike.
 """
 from __future__ import annotations
 
@@ -75,23 +81,50 @@ def _to_device(batch: dict, device: torch.device) -> dict:
     return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
 
 
+def truncated(source: SequenceSource, frames: int | None) -> SequenceSource:
+    """``source`` limited to its first ``frames`` frames (None: all)."""
+    if frames is None or frames >= source.num_frames:
+        return source
+    gt = source.gt_cam[:frames] if source.gt_cam is not None else None
+    return dataclasses.replace(source, num_frames=max(int(frames), 2), gt_cam=gt)
+
+
+def phase_ticker(what: str, total: int, unit: str = "pairs", progress: bool = True):
+    """A :class:`~dvlo4d.training.progress.Ticker` of a phase when ``progress`` and no terminal
+    shows a bar (stderr is not a terminal), else None."""
+    from dvlo4d.training.progress import Ticker, is_terminal
+
+    return Ticker(what, total, unit, say=lambda line: print(line, flush=True)) if progress and not is_terminal() else None
+
+
 @torch.no_grad()
 def predict_sequence(module: DVLO4DModule, source: SequenceSource, transform: ClipTransform,
-                     chunk_len: int = 60, progress: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+                     chunk_len: int = 60, progress: bool = True,
+                     tick: Callable[[int, int], None] | None = None) -> tuple[np.ndarray, np.ndarray | None]:
     """Predicted LiDAR-frame relative poses (P, 4, 4) of every pair of the sequence, and the
-    recorded float64 ground truth between consecutive source frames (10 Hz; None if unlabeled)."""
+    recorded float64 ground truth between consecutive source frames (10 Hz; None if unlabeled).
+    ``progress``: a bar on a terminal, else a line every ~10 s (module docstring). ``tick(done,
+    total)`` is called after every chunk with the pairs done (it may raise to stop the pass)."""
     module.eval()
     device = module.device
     step = transform.frame_step
     pairs = (source.num_frames - 1) // step
     memory = module.net.init_memory(1, device)
     out, gt = [], []
-    with tqdm(total=pairs, desc=f"sequence {source.sequence}", unit="pair", disable=not progress) as bar:
+    lines = phase_ticker(f"[evaluate] sequence {source.sequence}", pairs, progress=progress)
+    with tqdm(total=pairs, desc=f"sequence {source.sequence}", unit="pair",
+              disable=not progress or lines is not None) as bar:
         for batch, raw in sequence_chunks(source, transform, chunk_len):
             pred, memory = module.predict_chunk(_to_device(batch, device), memory)
             out.append(pred[0].double().cpu().numpy())
             gt.append(raw.rel_poses)
             bar.update(pred.shape[1])
+            if lines is not None:
+                lines.update(pred.shape[1])
+            if tick is not None:
+                tick(sum(len(o) for o in out), pairs)
+    if lines is not None:
+        lines.finish()
     empty = np.zeros((0, 4, 4))
     labeled = bool(gt) and all(g is not None for g in gt)
     return (np.concatenate(out) if out else empty), (np.concatenate(gt) if labeled else None)
@@ -124,13 +157,26 @@ def kiss_icp_row_possible() -> bool:
     return False
 
 
-def kiss_icp_trajectory(source: SequenceSource, frame_step: int, start: np.ndarray) -> np.ndarray:
+def kiss_icp_trajectory(source: SequenceSource, frame_step: int, start: np.ndarray,
+                        progress: bool = False) -> np.ndarray:
     """KISS-ICP on every ``frame_step``-th scan of ``source``, as a camera-0 trajectory
-    (M, 4, 4) starting at ``start`` (the scored frame, like the network's estimate)."""
+    (M, 4, 4) starting at ``start`` (the scored frame, like the network's estimate);
+    ``progress``: a line every ~10 s where no terminal shows a bar."""
     from dvlo4d.geometry import relative_poses
     from dvlo4d.evaluation.report import lidar_relative_to_cam_trajectory
 
-    lidar = kiss_icp_poses(iter_scans(source.read, source.num_frames, frame_step))  # (M, 4, 4), P_0 = I
+    lines = phase_ticker(f"[evaluate] KISS-ICP on sequence {source.sequence}",
+                         len(range(0, source.num_frames, frame_step)), "scans", progress)
+
+    def scans() -> Iterator[np.ndarray]:
+        for scan in iter_scans(source.read, source.num_frames, frame_step):
+            yield scan
+            if lines is not None:
+                lines.update(1)
+
+    lidar = kiss_icp_poses(scans())  # (M, 4, 4), P_0 = I
+    if lines is not None:
+        lines.finish()
     return lidar_relative_to_cam_trajectory(relative_poses(lidar), source.Tr, start=start)
 
 
@@ -158,6 +204,9 @@ def evaluate(
     progress: bool = True,
     protocol: str | None = None,
     trust_checkpoint: bool = False,
+    threads: int | None = None,
+    frames: int | None = None,
+    kiss_icp: bool = True,
 ) -> list:
     """Run and score a checkpoint; writes poses/, metrics.json/.csv, table.md and plots to ``out``.
 
@@ -168,7 +217,11 @@ def evaluate(
     ``baseline_translation`` (e.g. the training sequences' mean, camera-0 frame) or, if None,
     each sequence's own mean (an oracle: it knows the average speed). ``protocol`` (default:
     :func:`detect_protocol`) picks the table layout: KITTI t_rel/r_rel or Argoverse ATE/RPE.
-    ``trust_checkpoint`` (``--trust-checkpoint``) loads a checkpoint that needs full unpickling."""
+    ``trust_checkpoint`` (``--trust-checkpoint``) loads a checkpoint that needs full unpickling.
+    ``threads``: torch threads on a CPU (module docstring). ``frames``: score only the first
+    ``frames`` frames of each sequence (None: whole sequences; the demo's budget shortens them).
+    ``kiss_icp=False`` leaves the KISS-ICP row out even where ``baselines`` names it (the demo's
+    budget, when it does not fit)."""
     from dvlo4d.evaluation.report import (check_output_name, lidar_relative_to_cam_trajectory, reference_baselines,
                                           write_run_outputs)
 
@@ -177,7 +230,7 @@ def evaluate(
     for seq in sequences:
         check_output_name(seq)
     wanted = parse_baselines(baselines)
-    kiss = "kiss-icp" in wanted and kiss_icp_row_possible()
+    kiss = kiss_icp and "kiss-icp" in wanted and kiss_icp_row_possible()
     shard_set = ShardSet(shards) if shards is not None else None
     if shard_set is not None:
         shard_set.clips_of(list(sequences))  # an unknown sequence: a clear error before any work
@@ -187,10 +240,16 @@ def evaluate(
         for seq in sequences:
             kitti.open_sequence(kitti_root, seq)
     module = load_module(ckpt, device, trust_checkpoint)
+    if module.device.type == "cpu":
+        from dvlo4d.threads import use_threads
+
+        use_threads(module.cfg.data, 1, threads, cameras=int(module.cfg.model.num_cameras),
+                    say=(lambda line: print(f"[evaluate] {line}", flush=True)) if progress else None)
     transform = eval_transform(module, setting, noise_sigma)
     results, gts, kiss_ests = {}, {}, {}
     for seq in sequences:
         source = kitti_source(kitti_root, seq) if shard_set is None else shard_source(shard_set, seq)
+        source = truncated(source, frames)
         rel, gt_rel = predict_sequence(module, source, transform, int(module.cfg.data.clip_len), progress)
         gt_cam = source.gt_cam
         if gt_cam is None and gt_rel is not None:
@@ -201,7 +260,7 @@ def evaluate(
         est = lidar_relative_to_cam_trajectory(rel, source.Tr, start=gt[0])
         results[seq], gts[seq] = (gt, est), gt
         if kiss:
-            kiss_ests[seq] = kiss_icp_trajectory(source, transform.frame_step, gt[0])[: len(gt)]
+            kiss_ests[seq] = kiss_icp_trajectory(source, transform.frame_step, gt[0], progress)[: len(gt)]
     refs = reference_baselines(gts, baseline_translation) if wanted else {}
     refs = {n: refs[n] for n in (ZERO_MOTION, MEAN_VELOCITY) if n in refs and ROW_NAMES[n] in wanted}
     if kiss:

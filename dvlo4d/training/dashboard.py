@@ -6,7 +6,9 @@
   (whole sequences, memory banks carried over, the camera-0 devkit metric of ``dvlo4d evaluate``)
   and logs ``val/t_rel/<seq>``, ``val/r_rel/<seq>``, ``val/rpe_t/<seq>`` and their ``_mean`` to
   every logger and ``val/trajectory/<seq>`` figures to TensorBoard (the tag names of Lightning
-  validation in ``dvlo4d fit``), with one console line per evaluation;
+  validation in ``dvlo4d fit``), with one console line per evaluation (and a progress line every
+  ~10 s while one runs); with a :class:`dvlo4d.demo_budget.LiveBudget` it measures the
+  evaluation rate before the first batch and shortens, drops or stops points to keep the budget;
 * :class:`BudgetProgressBar` is Lightning's bar with the time left in the budget instead of an
   epoch ETA that knows nothing of the budget.
 """
@@ -104,32 +106,82 @@ class HeldoutScores:
         return f"[demo] held-out {when}: mean t_rel {self.t_rel_mean:.2f} % ({per_seq}), mean r_rel {self.r_rel_mean:.2f} deg/100 m"
 
 
-def score_heldout(module: L.LightningModule, shards: str | Path, sequences: Sequence[str]) -> HeldoutScores:
-    """The held-out sequences, whole, through ``module`` in eval mode (restored after), scored
-    with the devkit metric in camera 0 as :func:`dvlo4d.evaluation.evaluate.evaluate` scores them."""
+class PointStopped(Exception):
+    """A held-out point stopped part-way (it ran slower than its share of the budget)."""
+
+    def __init__(self, pairs: int, seconds: float):
+        super().__init__(f"stopped after {pairs} pairs in {seconds:.1f} s")
+        self.pairs, self.seconds = pairs, seconds
+
+
+class _EvalThreads:
+    """The evaluation's torch threads (batch 1: :mod:`dvlo4d.threads`) for a block inside
+    training, the training's count restored after."""
+
+    def __init__(self, module: L.LightningModule):
+        self.module = module
+
+    def __enter__(self) -> "_EvalThreads":
+        import torch
+
+        self.before = torch.get_num_threads()
+        if self.module.device.type == "cpu":
+            from dvlo4d.threads import use_threads
+
+            cfg = self.module.cfg
+            use_threads(cfg.data, 1, int(cfg.trainer.cpu_threads), cameras=int(cfg.model.num_cameras))
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        import torch
+
+        torch.set_num_threads(self.before)
+
+
+def score_heldout(module: L.LightningModule, shards: str | Path, sequences: Sequence[str],
+                  frames: int | None = None, tick: Callable[[int, int], None] | None = None) -> HeldoutScores:
+    """The held-out sequences (their first ``frames`` frames; None: whole) through ``module`` in
+    eval mode (restored after) on the evaluation's threads, scored with the devkit metric in
+    camera 0 as :func:`dvlo4d.evaluation.evaluate.evaluate` scores them. ``tick(done, total)``:
+    after every chunk, the pairs done over all sequences (it may raise to stop)."""
     from dvlo4d.data.shards import ShardSet
-    from dvlo4d.evaluation.evaluate import eval_transform, predict_sequence, shard_source
-    from dvlo4d.metrics import kitti_odometry_errors, mean_of_sequences, rpe
-    from dvlo4d.evaluation.report import lidar_relative_to_cam_trajectory
+    from dvlo4d.evaluation.evaluate import eval_transform, predict_sequence, shard_source, truncated
+    from dvlo4d.metrics import mean_of_sequences
 
     was_training = module.training
     shard_set = ShardSet(shards)
     transform = eval_transform(module, "10hz", None)
     errors, rpes, trajectories = {}, {}, {}
+    sources = [truncated(shard_source(shard_set, seq), frames) for seq in sequences]
+    total = sum(s.num_frames - 1 for s in sources)
+    before = [0]
     try:
-        for seq in sequences:
-            source = shard_source(shard_set, seq)
-            rel, gt_rel = predict_sequence(module, source, transform, int(module.cfg.data.clip_len), progress=False)
-            gt = lidar_relative_to_cam_trajectory(gt_rel, source.Tr)
-            est = lidar_relative_to_cam_trajectory(rel, source.Tr, start=gt[0])
-            errors[seq] = kitti_odometry_errors(gt, est)
-            rpes[seq] = rpe(gt, est).trans_rmse
-            trajectories[seq] = (gt, est)
+        with _EvalThreads(module):
+            for source in sources:
+                seq = source.sequence
+                on_chunk = None if tick is None else (lambda done, _n, b=before[0]: tick(b + done, total))
+                rel, gt_rel = predict_sequence(module, source, transform, int(module.cfg.data.clip_len),
+                                               progress=False, tick=on_chunk)
+                before[0] += len(rel)
+                _score(seq, source, rel, gt_rel, errors, rpes, trajectories)
     finally:
         module.train(was_training)
     t_mean, r_mean = mean_of_sequences(errors)
     return HeldoutScores(int(module.global_step), {s: e.t_rel for s, e in errors.items()},
                          {s: e.r_rel for s, e in errors.items()}, rpes, t_mean, r_mean, trajectories)
+
+
+def _score(seq: str, source: Any, rel: np.ndarray, gt_rel: np.ndarray, errors: dict, rpes: dict,
+           trajectories: dict) -> None:
+    """One sequence's devkit errors, RPE and camera-0 trajectories into the dicts."""
+    from dvlo4d.evaluation.report import lidar_relative_to_cam_trajectory
+    from dvlo4d.metrics import kitti_odometry_errors, rpe
+
+    gt = lidar_relative_to_cam_trajectory(gt_rel, source.Tr)
+    est = lidar_relative_to_cam_trajectory(rel, source.Tr, start=gt[0])
+    errors[seq] = kitti_odometry_errors(gt, est)
+    rpes[seq] = rpe(gt, est).trans_rmse
+    trajectories[seq] = (gt, est)
 
 
 def log_heldout(loggers: Sequence[Any], scores: HeldoutScores) -> None:
@@ -148,59 +200,122 @@ def log_heldout(loggers: Sequence[Any], scores: HeldoutScores) -> None:
 class HeldoutEvaluation(L.Callback):
     """Held-out evaluations at ``at_s`` seconds of the training phase (at most one per batch).
 
-    A point is skipped when less than ``1.5 x`` the last evaluation's duration (before the first:
-    ``expected_eval_s``) is left before ``phase_s`` (the training budget): an evaluation must not
-    push the run past its budget.
-    ``say`` prints the console line (the progress bar's ``print`` keeps the bar intact)."""
+    Without ``live``: a point is skipped when less than ``1.5 x`` the last evaluation's duration
+    (before the first: ``expected_eval_s``) is left before ``phase_s`` (the training budget).
+    With ``live`` (a :class:`dvlo4d.demo_budget.LiveBudget`): before the first batch one chunk of
+    held-out pairs measures the evaluation rate; every point is shortened, dropped or stopped
+    part-way as the budget decides (:meth:`~dvlo4d.demo_budget.LiveBudget.heldout_point`,
+    :meth:`~dvlo4d.demo_budget.LiveBudget.point_too_slow`) and its duration measures the rate again.
+    A point running longer than ``every_s`` says its progress every ``every_s`` seconds.
+    ``say`` prints the console lines (the progress bar's ``print`` keeps the bar intact)."""
 
     def __init__(self, shards: str | Path, sequences: Sequence[str], at_s: Sequence[float], phase_s: float,
                  tally: TrainingTally | None = None, say: Callable[[str], None] = print,
-                 expected_eval_s: float = 0.0):
+                 expected_eval_s: float = 0.0, live: Any = None, clock: Callable[[], float] | None = None,
+                 every_s: float = 10.0):
         self.shards, self.sequences = Path(shards), list(sequences)
         self.at_s, self.phase_s = sorted(at_s), phase_s
         self.tally, self.say = tally, say
+        self.live = live
+        self.clock = clock or (live.clock if live is not None else time.monotonic)
+        self.every_s = every_s
         self.points: list[HeldoutScores] = []
+        self.stopped: list[PointStopped] = []  # points stopped part-way
+        self.dropped = 0
         self.last_eval_s = expected_eval_s
         self.measured = False  # whether last_eval_s was measured (else the estimate)
         self._start = 0.0
 
+    def _say(self, trainer: L.Trainer, line: str) -> None:
+        bar = trainer.progress_bar_callback
+        (bar.print if isinstance(bar, TQDMProgressBar) and bar.is_enabled else self.say)(line)
+
     def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        self._start = time.monotonic()
+        self._start = self.clock()
+        if self.live is not None and self.at_s:
+            self._calibrate(pl_module)
+
+    def _calibrate(self, module: L.LightningModule) -> None:
+        """One chunk of the first held-out sequence: the evaluation rate on this machine, now."""
+        pairs = int(module.cfg.data.clip_len)
+        t0 = self.clock()
+        score_heldout(module, self.shards, self.sequences[:1], frames=pairs + 1)
+        self.live.measured_eval(pairs, self.clock() - t0)
+        self.live.heldout_spent(self.clock() - t0)
 
     def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any,
                            batch_idx: int) -> None:
-        elapsed = time.monotonic() - self._start
+        elapsed = self.clock() - self._start
         if not self.at_s or self.at_s[0] > elapsed:
             return
         self.at_s.pop(0)  # one point per batch at most: points that fell due together follow batch by batch
-        if self.phase_s - elapsed < 1.5 * self.last_eval_s:
+        frames = None
+        if self.live is not None:
+            frames = self.live.heldout_point(len(self.at_s) + 1)
+            if frames is None:
+                self.dropped += 1
+                return
+        elif self.phase_s - elapsed < 1.5 * self.last_eval_s:
             return  # no time left for it within the budget
-        t0 = time.monotonic()
-        scores = score_heldout(pl_module, self.shards, self.sequences)
-        self.last_eval_s, self.measured = time.monotonic() - t0, True
-        if self.tally is not None:
-            self.tally.tally.eval_s += self.last_eval_s
+        t0 = self.clock()
+        from dvlo4d.training.progress import Ticker
+
+        ticker = Ticker(f"[demo] held-out point at step {pl_module.global_step}", None, "pairs", self.every_s,
+                        say=lambda line: self._say(trainer, line), clock=self.clock)
+
+        def tick(done: int, total: int) -> None:
+            ticker.total = total
+            ticker.update(done - ticker.done)
+            if self.live is not None and self.live.point_too_slow(done, total, self.clock() - t0, frames or 0):
+                raise PointStopped(done, self.clock() - t0)
+
+        try:
+            scores = score_heldout(pl_module, self.shards, self.sequences, frames, tick)
+        except PointStopped as stop:
+            self._account(stop.seconds, stop.pairs)
+            self.stopped.append(stop)
+            self.live.adapted.append(f"a held-out point at step {pl_module.global_step} was stopped after "
+                                     f"{stop.pairs} pairs in {stop.seconds:.0f} s (slower than its share)")
+            self._say(trainer, f"[demo] held-out point at step {pl_module.global_step} stopped after {stop.pairs} "
+                               f"pairs ({stop.seconds:.0f} s): the machine evaluates slower than the budget allows")
+            return
+        pairs = sum(len(gt) - 1 for gt, _ in scores.trajectories.values())
+        self._account(self.clock() - t0, pairs)
         self.points.append(scores)
         if trainer.is_global_zero:
             log_heldout(trainer.loggers, scores)
-            bar = trainer.progress_bar_callback
-            say = bar.print if isinstance(bar, TQDMProgressBar) and bar.is_enabled else self.say
-            say(scores.line(f"at step {scores.step} (epoch {trainer.current_epoch}, {elapsed / 60:.1f} min; "
-                            f"evaluated in {self.last_eval_s:.0f} s)"))
+            part = f"first {frames} frames, " if frames is not None else ""
+            self._say(trainer, scores.line(f"at step {scores.step} (epoch {trainer.current_epoch}, "
+                                           f"{elapsed / 60:.1f} min; {part}evaluated in {self.last_eval_s:.0f} s)"))
+
+    def _account(self, seconds: float, pairs: int) -> None:
+        self.last_eval_s, self.measured = seconds, True
+        if self.tally is not None:
+            self.tally.tally.eval_s += seconds
+        if self.live is not None:
+            self.live.measured_eval(pairs, seconds)
+            self.live.heldout_spent(seconds)
 
 
 class BudgetStop(L.Callback):
-    """Stops training at the first batch end after which ``reserve_s()`` (the final evaluation,
-    re-estimated as the run measures the machine) would no longer fit before ``deadline`` (a
-    ``time.monotonic()`` value): a slow or busy machine shortens training, not the budget."""
+    """Stops training at the first batch end after which another batch (as long as the last one)
+    and ``reserve_s()`` (the final evaluation, re-estimated as the run measures the machine)
+    would no longer fit before ``deadline`` (a ``clock()`` value): a slow or busy machine
+    shortens training, not the budget."""
 
-    def __init__(self, deadline: float, reserve_s: Callable[[], float]):
-        self.deadline, self.reserve_s = deadline, reserve_s
+    def __init__(self, deadline: float, reserve_s: Callable[[], float], clock: Callable[[], float] = time.monotonic):
+        self.deadline, self.reserve_s, self.clock = deadline, reserve_s, clock
         self.stopped_early = False
+        self.stopped_at: float | None = None  # clock value
+        self._last: float | None = None
 
     def on_train_batch_end(self, trainer: L.Trainer, *args: Any) -> None:
-        if not trainer.should_stop and time.monotonic() + self.reserve_s() >= self.deadline:
+        now = self.clock()
+        batch_s = now - self._last if self._last is not None else 0.0
+        self._last = now
+        if not trainer.should_stop and now + batch_s + self.reserve_s() >= self.deadline:
             trainer.should_stop = self.stopped_early = True
+            self.stopped_at = now
 
 
 class BudgetProgressBar(TQDMProgressBar):

@@ -115,7 +115,8 @@ class ProgressLines(L.Callback):
         total = trainer.num_training_batches
         of = f"/{total}" if isinstance(total, int) else ""
         batches = getattr(trainer.fit_loop.epoch_loop, "_batches_that_stepped", None)
-        line = (f"[fit] step {step} (batch {batches if batches is not None else '?'}, epoch {trainer.current_epoch} "
+        # Lightning counts the batch after this hook: the one ending now is batches + 1
+        line = (f"[fit] step {step} (batch {batches + 1 if batches is not None else '?'}, epoch {trainer.current_epoch} "
                 f"batch {batch_idx + 1}{of}): loss {loss:.4f}, {rate:.1f} pairs/s, "
                 f"{_clock_text(now - self._start)} elapsed")
         print(line, file=self._out(), flush=True)
