@@ -1,13 +1,16 @@
-"""The README's commands run as written (issue 17, item 2).
+"""The commands of the README and the docs pages run as written (issues 17 and 29).
 
-``test_marked_readme_blocks_run`` runs every block marked ``<!-- readme-test -->`` in README
-order in one fresh folder (synthetic world -> shards -> fit -> resume -> TensorBoard ->
-evaluate -> online Odometry), with the small sizes the markers name. The other tests check the
-runner itself (a failing block fails) and that every ``dvlo4d`` line of any block parses.
+``test_marked_readme_blocks_run`` runs every block marked ``<!-- readme-test -->`` in the README
+and in ``docs/*.md`` (docs/STEP_BY_STEP.md first: synthetic world -> shards -> fit -> resume ->
+TensorBoard -> evaluate; then the README's online Odometry snippet; then the other pages) in one
+fresh folder outside the repository, with the small sizes the markers name. The other tests check
+the runner itself (a failing block fails), that every ``dvlo4d`` line of any block parses, and
+that every relative link of the README and the docs resolves.
 """
 from __future__ import annotations
 
 import os
+import re
 import shlex
 import shutil
 import sys
@@ -19,18 +22,31 @@ from tests.readme_blocks import Block, extract_blocks, run_block
 
 REPO = Path(__file__).resolve().parents[1]
 README = REPO / "README.md"
+FIRST = ("docs/STEP_BY_STEP.md", "README.md")  # the rest of docs/*.md follows, by name
+
+
+def pages() -> list[Path]:
+    """The README and every docs page, in the order their marked blocks run."""
+    rest = sorted(p for p in (REPO / "docs").glob("*.md") if p.relative_to(REPO).as_posix() not in FIRST)
+    return [REPO / f for f in FIRST] + rest
 
 
 def _blocks() -> list[Block]:
-    return extract_blocks(README.read_text())
+    out = []
+    for page in pages():
+        try:
+            out += extract_blocks(page.read_text())
+        except ValueError as exc:
+            raise ValueError(f"{page.relative_to(REPO)}: {exc}") from None
+    return out
 
 
 def _env() -> dict[str, str]:
     """The test's interpreter and its console scripts (dvlo4d, tensorboard) first on PATH;
     one thread per process, as the README's tiny runs use."""
     bindir = str(Path(sys.executable).parent)
-    return {"PATH": bindir + os.pathsep + os.environ.get("PATH", ""), "OMP_NUM_THREADS": "1",
-            "PYTHONPATH": str(REPO)}
+    env = {"PATH": bindir + os.pathsep + os.environ.get("PATH", ""), "OMP_NUM_THREADS": "1"}
+    return env
 
 
 @pytest.mark.timeout(900)  # ~30 s of CPU in 10 processes; on a crowded shared machine far longer
@@ -40,11 +56,15 @@ def test_marked_readme_blocks_run(tmp_path):
     text = "\n".join(b.code for b in marked)
     # every workflow of the README is among the tested blocks
     for needle in ("dvlo4d synth", "dvlo4d shards", "dvlo4d fit", "run.ckpt_path=last", "tensorboard",
-                   "dvlo4d evaluate", "dvlo4d metrics", "Odometry.from_checkpoint"):
-        assert needle in text, f"no marked README block runs {needle!r}"
-    shutil.copytree(REPO / "conf", tmp_path / "conf")  # the commands name conf/experiment/*.yaml
+                   "dvlo4d evaluate", "dvlo4d metrics", "Odometry.from_checkpoint", "MlflowClient"):
+        assert needle in text, f"no marked block of the README or the docs runs {needle!r}"
+    # a folder outside the repository, holding a folder named dvlo4d as a clone's parent does: the
+    # commands find the packaged configs (conf/experiment/tiny.yaml, tiny) and the snippets the
+    # installed package, not that folder (issue 33, item 7)
+    (tmp_path / "dvlo4d").mkdir()
+    env = {k: v for k, v in {**os.environ, **_env()}.items() if k != "PYTHONPATH"}
     for block in marked:
-        run_block(block, tmp_path, _env(), timeout=480)
+        run_block(block, tmp_path, env, timeout=480)
     # what the sequence must have left behind, checked independently of the blocks' exit codes
     assert (tmp_path / "runs/tiny/checkpoints/last.ckpt").is_file()
     assert (tmp_path / "eval_tiny/table.md").is_file()
@@ -109,5 +129,61 @@ def test_every_readme_command_parses_and_its_config_loads():
         except SystemExit:
             pytest.fail(f"README command does not parse: {line}")
         if getattr(args, "config", None) and args.command in ("fit", "config", "bench"):
-            assert (REPO / args.config).is_file(), f"{line}: no {args.config}"
-            load_config(REPO / args.config, list(getattr(args, "overrides", []) or []))
+            path = args.config if Path(args.config).is_absolute() else REPO / args.config
+            load_config(path if path.is_file() else args.config, list(getattr(args, "overrides", []) or []))
+
+
+LINK = re.compile(r"!?\[[^\]]*\]\(([^)\s]+)\)")
+ANCHOR = re.compile(r'<a id="([^"]+)"')
+
+
+def _slug(heading: str) -> str:
+    """GitHub's anchor of a Markdown heading."""
+    text = re.sub(r"[`*_]|<[^>]+>", "", heading.strip().lower())
+    return re.sub(r"[^\w\- ]", "", text).replace(" ", "-")
+
+
+def _anchors(page: Path) -> set[str]:
+    text = page.read_text()
+    heads = [ln.lstrip("#").strip() for ln in text.splitlines() if re.match(r"^#{1,6} ", ln)]
+    return {_slug(h) for h in heads} | set(ANCHOR.findall(text))
+
+
+def _outside_code(text: str) -> str:
+    """The page without its fenced code blocks (a link-like line of code is not a link)."""
+    return re.sub(r"^```.*?^```", "", text, flags=re.S | re.M)
+
+
+def test_every_relative_link_resolves():
+    bad = []
+    checked = 0
+    for page in pages():
+        for target in LINK.findall(_outside_code(page.read_text())):
+            if re.match(r"^[a-z][a-z0-9+.-]*:", target):  # https:, mailto:
+                continue
+            path, _, anchor = target.partition("#")
+            dest = (page.parent / path).resolve() if path else page
+            checked += 1
+            if not dest.exists():
+                bad.append(f"{page.relative_to(REPO)}: {target} (no such file)")
+            elif anchor and dest.suffix == ".md" and anchor not in _anchors(dest):
+                bad.append(f"{page.relative_to(REPO)}: {target} (no such heading)")
+    assert checked > 30
+    assert not bad, "broken links:\n" + "\n".join(bad)
+
+
+def test_the_link_check_sees_headings_and_anchors(tmp_path):
+    assert _slug("Why the regression network's first ~600 steps learn nothing (`dvlo4d bench registration`)") == \
+        "why-the-regression-networks-first-600-steps-learn-nothing-dvlo4d-bench-registration"
+    page = tmp_path / "p.md"
+    page.write_text('# A page\n\n## Set-up: two commands\n\n<a id="here"></a>text\n')
+    assert _anchors(page) == {"a-page", "set-up-two-commands", "here"}
+    assert LINK.findall("see [x](docs/TRAINING.md#b) and ![img](p.png) not [y] (z)") == ["docs/TRAINING.md#b", "p.png"]
+
+
+def test_readme_is_a_door():
+    """At most ~250 lines: what it is, set-up, the demo, KITTI and training in brief, links."""
+    lines = README.read_text().splitlines()
+    assert len(lines) <= 250, len(lines)
+    head = "\n".join(lines[:10])
+    assert "./setup.sh" in head and "./demo.sh" in head and "./test.sh" in head

@@ -49,3 +49,33 @@ def test_the_kitti_metric_fixture_is_in_the_repo(kitti_fixture):
     for rel in ("poses/09.txt", "poses/10.txt", "estimates/example_1/09.txt", "estimates/example_1/10.txt",
                 "SOURCE.txt"):
         assert (kitti_fixture / rel).is_file(), rel
+
+
+# Pages the code and docs may cite: a docs page by path (``docs/TRAINING.md``) or a note by name
+# (``FAULT_TOLERANCE.md``, ``some_notes.md``; output files such as ``table.md`` are not citations).
+# Each must be in the repository; a citation of a note that was never published (issue 29) names
+# the paper, the public reference code or a docs page instead.
+CITED_MD = re.compile(r"(?<![\w/.-])(docs/[\w./-]+\.md|[A-Z][A-Z0-9_]+\.md|[a-z]+_[a-z_]+\.md)\b")
+RETIRED = ("network_" + "anchors", "framework_" + "pitfalls", "DES" + "IGN.md")
+
+
+def test_every_cited_page_is_in_the_repository():
+    files = [p for p in _project_files() if p != Path(__file__).resolve()]  # this file names them on purpose
+    names = {p.name for p in REPO.rglob("*.md") if ".venv" not in p.parts and ".git" not in p.parts}
+    dangling = []
+    for path in files:
+        for n, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
+            dangling += [f"{path.relative_to(REPO)}:{n}: {r}" for r in RETIRED if r in line]
+            for cited in CITED_MD.findall(line):
+                found = (REPO / cited).is_file() or (path.parent / cited).is_file() or \
+                    ("/" not in cited and cited in names)
+                if not found:
+                    dangling.append(f"{path.relative_to(REPO)}:{n}: {cited}")
+    assert not dangling, "citations of files that are not in the repository:\n" + "\n".join(dangling)
+
+
+def test_the_citation_check_catches_a_missing_page():
+    retired = "DES" + "IGN.md"
+    assert CITED_MD.findall(f"see docs/TRAINING.md and {retired} section 2, not table.md") == \
+        ["docs/TRAINING.md", retired]
+    assert CITED_MD.findall("(network_" + "anchors.md 1.4)") == ["network_" + "anchors.md"]
