@@ -1,4 +1,4 @@
-"""Rotations, rigid transforms and the KITTI frame conventions (DESIGN.md section 2).
+"""Rotations, rigid transforms and the KITTI frame conventions (docs/ARCHITECTURE.md, "Frames and conventions").
 
 Every function accepts torch tensors *or* numpy arrays with any leading batch shape and returns
 the same kind it was given (numpy in, numpy out; dtype preserved). The torch path is
@@ -296,5 +296,5 @@ def lidar_to_cam(P: Array, Tr: Array) -> Array:
 @_numpy_compatible
 def kitti_relative_lidar_poses(C: Array, Tr: Array) -> Array:
     """Training targets (N-1, 4, 4) from KITTI camera poses (N, 4, 4):
-    ``T_rel = inv(Tr) @ inv(C_{t-1}) @ C_t @ Tr`` (DESIGN.md section 2)."""
+    ``T_rel = inv(Tr) @ inv(C_{t-1}) @ C_t @ Tr`` (docs/ARCHITECTURE.md, "Frames and conventions")."""
     return cam_to_lidar(relative_poses(C), Tr)

@@ -1,6 +1,6 @@
 """Cylindrical projection of LiDAR scans onto the H x W grid, and camera projection.
 
-The cylindrical ("spherical ring") grid of EfficientLO-Net (network_anchors.md 1.4): column
+The cylindrical ("spherical ring") grid of EfficientLO-Net (IRMVLab/EfficientLO-Net): column
 ``floor((pi - atan2(y, x)) / dtheta)`` with ``dtheta = 2 pi / W`` (column 0 looks backwards, +x is
 column W/2), row from the elevation over the fixed vertical FOV. Each pixel keeps the NEAREST
 point (TensorFlow EfficientLO-Net; the PyTorch port's plain scatter is undefined on duplicates),

@@ -27,7 +27,7 @@ class DataConfig:
     remote_timeout_s: float = 30.0  # seconds a remote connect or read may stall before it counts as dropped
     remote_retry_window_s: float = 300.0  # seconds an unreachable shard server is retried (capped exponential backoff) before the run saves last.ckpt and exits 75 (requeue; docs/FAULT_TOLERANCE.md)
     allow_pipe: bool = False  # data.*_shards may be a pipe: command (run by the shell); off, so that a config from elsewhere cannot run commands unasked
-    # cylindrical grid (EfficientLO-Net; DESIGN.md section 2)
+    # cylindrical grid (EfficientLO-Net, IRMVLab/EfficientLO-Net; docs/ARCHITECTURE.md)
     grid_h: int = 64  # rows of the cylindrical grid (EfficientLO-Net: 64)
     grid_w: int = 1800  # columns of the cylindrical grid (EfficientLO-Net: 1800 = 0.2 deg)
     fov_up_deg: float = 2.0  # upper vertical FOV limit [deg] (HDL-64E)

@@ -50,7 +50,7 @@ class KittiCalib:
 
     @property
     def lidar_to_image2(self) -> np.ndarray:
-        """(3, 4) projection of LiDAR points into image_2: ``P2 @ Tr`` (DESIGN.md section 2)."""
+        """(3, 4) projection of LiDAR points into image_2: ``P2 @ Tr`` (docs/ARCHITECTURE.md, "Frames and conventions")."""
         return self.P2 @ self.Tr
 
     def as_dict(self) -> dict[str, list[float]]:

@@ -7,7 +7,7 @@ effect, so before anything else) -> augmentation ``A_t`` -> horizontal range cro
 never holds a point beyond the crop radius, whatever the augmentation did) -> projection to the
 grid (nearest point per pixel).
 
-Augmentation (EfficientLO-Net, network_anchors.md 1.3, generalised to clips): the reference
+Augmentation (EfficientLO-Net, IRMVLab/EfficientLO-Net, generalised to clips): the reference
 augments ONE of the two frames of a pair. In a clip every frame belongs to two pairs, so we
 draw an independent ``A_t`` per frame: the identity with probability ``1 - aug_prob`` (0.5),
 else the EfficientLO-Net distribution (roll/pitch ``clip(0.01 n, +-0.02) pi/4``, yaw

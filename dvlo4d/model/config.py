@@ -3,8 +3,8 @@
 Per-level lists run from the finest level l0 to the coarsest l(L-1), as in EfficientLO-Net's
 code; the network's pose outputs run the other way (coarsest first, INTERFACES.md). Where a value
 is marked [paper] it is printed in the DVLO4D paper; [ELO] is EfficientLO-Net's PyTorch code
-(network_anchors.md section 1), [DVLO] the DVLO code (section 3), [DETR] Deformable DETR
-(section 5.1) and [ours] is a choice the paper and the references leave open.
+(IRMVLab/EfficientLO-Net), [DVLO] the DVLO code (IRMVLab/DVLO), [DETR] Deformable DETR
+(fundamentalvision/Deformable-DETR) and [ours] is a choice the paper and the references leave open.
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Attentive cost volume (Section III-C; EfficientLO-Net / PWCLO-Net, network_anchors.md 1.8).
+"""Attentive cost volume (Section III-C; EfficientLO-Net / PWCLO-Net: IRMVLab/EfficientLO-Net, IRMVLab/PWCLO-Net).
 
 Frame 1 is the current frame (warped and re-projected during refinement), frame 2 the previous
 one. Both are on the same level grid, except where frame 2 is a ``target_stride`` times finer

@@ -87,7 +87,7 @@ class DVLO4DOutput:
 
 class FrameEncoder(nn.Module):
     """Point encoder interleaved with fusion (SQF, or a Table VII alternative): level l's fused
-    features feed level l+1's set conv (DVLO's order, network_anchors.md 3.6)."""
+    features feed level l+1's set conv (DVLO's order, IRMVLab/DVLO)."""
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()

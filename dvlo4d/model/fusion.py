@@ -5,7 +5,7 @@ The LiDAR points of a level are the queries: their features plus an embedding of
 Each query's reference point is its projection ``T_k(P_i)`` into every camera k (``P2 @ Tr``
 for KITTI), normalised to [0, 1] of the (padded) image so the same reference serves every
 feature level. Linear layers on the query give, per head, camera and sampling point j = 1..M,
-an offset ``du`` (in pixels of the level, Deformable DETR, network_anchors.md 5.1) and a weight
+an offset ``du`` (in pixels of the level, Deformable DETR, fundamentalvision/Deformable-DETR) and a weight
 ``alpha``; features are bilinearly sampled there (``grid_sample``).
 
 Eq. 2 applies a multi-head cross-attention of the query over the sampled features. Taken
@@ -18,7 +18,7 @@ when the content term is zero, as it is at initialisation (zero query projection
 runs jointly over cameras and points, restricted to the cameras that see the point (the sum over
 k of Eq. 1); a point seen by no camera is outside the fusion mask and stays LiDAR-only.
 
-The global adaptive fusion follows the DVLO paper's formula (network_anchors.md 3.5),
+The global adaptive fusion follows the DVLO paper's formula (code: IRMVLab/DVLO),
 ``F_G = (A_P F_P + A_L F_L) / (A_P + A_L)`` with sigmoid gates, not the DELFlow code's softmax
 of summed gates. Unlike the DVLO code (3.6) nothing is detached: the image branch is trained
 through the fused features of both frames.
@@ -95,7 +95,7 @@ class SparseQueryFusion(nn.Module):
         self._reset_parameters()
 
     def _reset_parameters(self) -> None:
-        """Deformable DETR initialisation (network_anchors.md 5.1): zero offset weights and a
+        """Deformable DETR initialisation (fundamentalvision/Deformable-DETR): zero offset weights and a
         "star" of biases, head h pointing at angle 2 pi h / H, point j at (j + 1) pixels; zero
         attention weights (uniform sampling at first); xavier value/output projections. The
         query projection starts at zero so that the attention starts as Eq. 1."""
@@ -165,7 +165,7 @@ class SparseQueryFusion(nn.Module):
 
 class GlobalAdaptiveFusion(nn.Module):
     """``F_G = (A_P * F_P + A_L * F_L) / (A_P + A_L)``, ``A_* = sigmoid(MLP(F_*))`` per channel
-    (DVLO paper; network_anchors.md 3.5)."""
+    (DVLO paper; IRMVLab/DVLO)."""
 
     def __init__(self, channels: int) -> None:
         super().__init__()

@@ -1,4 +1,4 @@
-"""Projection-aware neighbour grouping on the cylindrical grid (network_anchors.md 1.6).
+"""Projection-aware neighbour grouping on the cylindrical grid (EfficientLO-Net, IRMVLab/EfficientLO-Net).
 
 A pure-PyTorch, vectorised form of EfficientLO-Net's ``fused_conv_random_k`` /
 ``fused_conv_select_k`` CUDA kernels: each query pixel looks only at a kH x kW window of the

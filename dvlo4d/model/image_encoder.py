@@ -1,7 +1,7 @@
 """Convolutional image feature pyramid (Section III-A), one image level per LiDAR level.
 
 The paper cites EPNet's "convolutional feature pyramid"; we follow DVLO's form of it
-(network_anchors.md 3.3): four blocks conv3x3(stride s1) -> BN -> ReLU -> conv3x3(stride s2),
+(IRMVLab/DVLO): four blocks conv3x3(stride s1) -> BN -> ReLU -> conv3x3(stride s2),
 no residual and nothing after the second conv, channels equal to the LiDAR channels of the level
 so that no extra projection is needed. Weights are shared by both frames and all cameras.
 """

@@ -1,7 +1,7 @@
 """Small building blocks shared by the network's modules: the MLP builder and masked reductions.
 
 Every reduction over a neighbour set or a memory bank is masked: empty pixels, empty windows
-and empty banks must never leak into a max, a softmax or an attention (network_anchors.md 1.14),
+and empty banks must never leak into a max, a softmax or an attention (as in EfficientLO-Net, IRMVLab/EfficientLO-Net),
 and an all-invalid set gives zeros, never NaN.
 """
 from __future__ import annotations
@@ -111,9 +111,9 @@ def make_mlp(
     channel-last tensors (..., C).
 
     ``activation``: ``"relu"`` or ``"leaky_relu"`` (slope 0.1, DVLO's fusion MLPs,
-    network_anchors.md 3.5). ``batch_norm=True, activate_last=True`` is EfficientLO-Net's shared
-    MLP (1x1 conv, no bias, + BN + ReLU after every layer, the last included; network_anchors.md
-    1.7-1.9); the defaults give the two-layer ``Linear -> act -> Linear`` heads of the fusion and
+    IRMVLab/DVLO). ``batch_norm=True, activate_last=True`` is EfficientLO-Net's shared
+    MLP (1x1 conv, no bias, + BN + ReLU after every layer, the last included;
+    IRMVLab/EfficientLO-Net); the defaults give the two-layer ``Linear -> act -> Linear`` heads of the fusion and
     the TIU. Layer indices are those of ``nn.Sequential`` (``0`` = first Linear). Called as
     ``mlp(x, valid)``, its BatchNorm statistics skip the positions where ``valid`` is False.
     """
@@ -169,7 +169,7 @@ def masked_max(x: torch.Tensor, mask: torch.Tensor, dim: int) -> torch.Tensor:
 
 def masked_softmax_pool(embedding: torch.Tensor, logits: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """``sum_i softmax_i(M_i) * E_i`` per channel over the valid points only
-    (EfficientLO-Net ``softmax_valid``, network_anchors.md 1.9; the paper's ``E (.) M``).
+    (EfficientLO-Net ``softmax_valid``, IRMVLab/EfficientLO-Net; the paper's ``E (.) M``).
 
     Args:
         embedding: (B, N, D) E; logits: (B, N, D) learnable mask M; valid: (B, N) bool.

@@ -1,8 +1,8 @@
 """Hierarchical point encoder on the cylindrical grid (Section III-A, EfficientLO-Net).
 
 Each level keeps the strided pixels of the previous level's grid as its points (projection-aware
-"stride sampling", network_anchors.md 1.5) and describes each with a set conv over random-K
-neighbours inside a window and a radius (1.7). Empty pixels stay empty at every level: their
+"stride sampling" of EfficientLO-Net, IRMVLab/EfficientLO-Net) and describes each with a set conv over random-K
+neighbours inside a window and a radius (its set conv). Empty pixels stay empty at every level: their
 features are zeros.
 """
 from __future__ import annotations
@@ -15,7 +15,7 @@ from dvlo4d.model.layers import masked_max, shared_mlp
 
 
 class SetConv(nn.Module):
-    """EfficientLO-Net set conv (``PointNetSaModule``, network_anchors.md 1.7).
+    """EfficientLO-Net set conv (``PointNetSaModule``, IRMVLab/EfficientLO-Net).
 
     Queries are the pixels ``(h * s_H, w * s_W)`` of the support grid; each groups K random
     neighbours in a ``window`` of the support grid within ``radius``, encodes

@@ -1,5 +1,5 @@
 """Iterative pose estimation (Section III-C): coarse embedding, learnable masks, pose heads, and
-the warp-refinement over the levels (EfficientLO-Net, network_anchors.md 1.8-1.10).
+the warp-refinement over the levels (EfficientLO-Net, IRMVLab/EfficientLO-Net).
 
 Frame 1 is the current frame and frame 2 the previous one: the pose ``(q, t)`` maps points of
 the current frame into the previous frame, so warping frame 1 with it brings it onto frame 2.
@@ -57,8 +57,8 @@ def level_fov(fov_up_deg: float, fov_down_deg: float, input_rows: int, row_strid
 
     Row i of a level is input row ``i * row_stride``, so its bottom row is at
     ``up - (level_rows - 1) * row_stride * dphi``. EfficientLO-Net re-projects onto the full
-    input FOV instead, which shifts the coarse rows against the strided ones (network_anchors.md
-    1.4, last point); we keep the re-projected grid aligned with the encoder's grid.
+    input FOV instead, which shifts the coarse rows against the strided ones (its
+    re-projection, IRMVLab/EfficientLO-Net); we keep the re-projected grid aligned with the encoder's grid.
     """
     dphi = (fov_up_deg - fov_down_deg) / max(input_rows - 1, 1)
     return fov_up_deg, fov_up_deg - (level_rows - 1) * row_stride * dphi
@@ -84,7 +84,7 @@ def warp_and_reproject(
 
 
 class PoseHead(nn.Module):
-    """EfficientLO-Net pose head (network_anchors.md 1.9): FC D -> hidden (no activation),
+    """EfficientLO-Net pose head (IRMVLab/EfficientLO-Net): FC D -> hidden (no activation),
     dropout, then FC -> 4 (normalised quaternion) and FC -> 3 (translation). ``identity_init``
     starts the output at the identity pose (:func:`~dvlo4d.model.layers.init_pose_output`)."""
 
@@ -106,7 +106,7 @@ class PoseHead(nn.Module):
 
 
 class EmbeddingUpsampler(nn.Module):
-    """EfficientLO-Net ``set_upconv_module`` (network_anchors.md 1.9): for every dense pixel,
+    """EfficientLO-Net ``set_upconv_module`` (IRMVLab/EfficientLO-Net): for every dense pixel,
     K random coarse neighbours in a window around ``(h // s_H, w // s_W)``;
     ``[xyz_k - xyz_i, f_k]`` -> MLP -> max over K -> concat dense features -> MLP."""
 
@@ -190,7 +190,7 @@ class CoarseEmbedding(nn.Module):
 
 
 class RefinementLevel(nn.Module):
-    """One warp-refinement step at level l < L-1 (network_anchors.md 1.10). The residual pose
+    """One warp-refinement step at level l < L-1 (Section III-C; IRMVLab/EfficientLO-Net). The residual pose
     comes from ``head`` (the paper's) or, when it is None, from ``solver``."""
 
     def __init__(

@@ -4,7 +4,7 @@ A training batch is B whole clips of T frame pairs (docs/INTERFACES.md). ``train
 the clip's sub-clips of T_s pairs in order. The memory banks are a local variable: empty at the
 clip's first frame, carried across sub-clips and detached between them (truncated BPTT); one
 optimizer step per sub-clip on the Collective Average Loss (manual optimization). Nothing crosses
-batches, so DDP and resume stay clean (framework_pitfalls.md 3.4). ``optim.sub_clips_per_step`` > 1
+batches, so DDP and resume stay clean (Lightning docs, "Manual Optimization"). ``optim.sub_clips_per_step`` > 1
 averages the CAL of that many consecutive sub-clips into one optimizer step (the T_s ablation
 with the number of optimizer steps held equal, conf/experiment/ablation/ts1_th30_equal_steps.yaml).
 With ``data.global_batch_size`` a batch holds several micro-batches (gradient accumulation,

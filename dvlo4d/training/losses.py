@@ -13,7 +13,7 @@ from dvlo4d.model.precision import float32_region
 
 def translation_error(t_gt: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     """Mean over batch and components of ``sqrt((t - t_gt)^2 + 1e-10)``: the element-wise L1 of
-    Eq. 8, smoothed at 0 exactly as EfficientLO-Net's ``get_loss`` (network_anchors.md 1.11)."""
+    Eq. 8, smoothed at 0 exactly as EfficientLO-Net's ``get_loss`` (IRMVLab/EfficientLO-Net)."""
     return torch.sqrt((t - t_gt) ** 2 + 1e-10).mean()
 
 
@@ -84,7 +84,7 @@ def frame_loss(
 def collective_average_loss(frames: list[FrameLosses]) -> torch.Tensor:
     """Eq. 10: ``L_CAL = (1 / T_s) sum_t (sum_l alpha^l L^l_t + beta L_re,t)`` over the T_s frames
     of a sub-clip. One pose per frame, so MOTR's clip-wide normalisation reduces to 1/T_s
-    (network_anchors.md 5.3)."""
+    (MOTR, megvii-research/MOTR)."""
     if not frames:
         raise ValueError("a sub-clip needs at least one frame")
     return torch.stack([f.total for f in frames]).mean()

@@ -131,7 +131,7 @@ class SynthSequence:
         return {cam.name: t + int(j) for cam, j in zip(self.cameras, jitter)}
 
     def lidar_pose(self, i: int) -> np.ndarray:
-        """P_i: LiDAR pose of frame ``i`` relative to frame 0 (DESIGN.md section 2)."""
+        """P_i: LiDAR pose of frame ``i`` relative to frame 0 (docs/ARCHITECTURE.md, "Frames and conventions")."""
         return np.linalg.solve(self._origin, self.world_pose(i))
 
     def _cast(self, moving: tuple[RayCaster, np.ndarray, np.ndarray], origin: np.ndarray,
