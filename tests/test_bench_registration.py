@@ -188,3 +188,9 @@ def test_the_kitti_preset_path_checkpoints_and_resumes_through_run(tmp_path):
     assert set(pts[3]["real"]) >= {"forward_corr", "forward_nrmse", "yaw_corr", "yaw_nrmse", "levels"}
     saved = json.loads((out / "registration.json").read_text())
     assert saved["complete"] and [p["step"] for p in saved["curves"]["real"]] == [0, 1, 2, 3]
+    probed = reg.run(Namespace(**{**vars(args(3, True)), "probe": True, "probe_pairs": 3}))
+    state = probed["states"]["real"]
+    assert state["step"] == 3 and state["pairs"] == 3 and json.loads((out / "probe.json").read_text()) == probed
+    assert set(state) >= {"refined", "l0", "l3", "true_forward"}
+    assert set(state["refined"]) == {"forward", "reversed_forward", "identical_translation", "identical_abs_yaw",
+                                     "abs_yaw"}

@@ -75,6 +75,7 @@ FRAME_CACHE = 48  # KITTI-size frames kept in memory per process
 KINDS = ("moved", "real", "real-moved")
 MAX_YAW_DEG, MAX_X, MAX_Y = 3.0, 1.5, 0.3  # the random motion of a moved pair
 VALIDATION_PAIRS = 64
+PROBE_PAIRS = 8
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -100,6 +101,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="save <out>/state_<kind>.pt and the partial JSON every this many steps (0: never)")
     p.add_argument("--resume", action="store_true",
                    help="continue each curve from <out>/state_<kind>.pt when it is there (default: start afresh)")
+    p.add_argument("--probe", action="store_true",
+                   help="no training: probe the saved states of --out (identical, normal and reversed validation "
+                        "pairs, per level) into <out>/probe.json")
+    p.add_argument("--probe-pairs", type=int, default=PROBE_PAIRS, help="validation pairs per --probe")
     p.add_argument("--compare", nargs="+", default=None, metavar="JSON",
                    help="plot saved registration.json files together into <out>/compare.png; no training "
                         "(default: train)")
@@ -483,6 +488,76 @@ def summarise(runs: list[tuple[Any, list[dict]]]) -> list[dict]:
     return rows
 
 
+def probe_module(module: Any, seq: Sequence, cfg: Any, pairs: int = PROBE_PAIRS) -> dict:
+    """The pair probes of :mod:`dvlo4d.evaluation.probe` on ``pairs`` evenly spaced pairs of
+    ``seq`` (empty banks, eval mode), for the refined pose and every level: mean forward motion
+    [m] of normal and reversed pairs (a network that registers flips its sign), mean |t| [m] and
+    |yaw| [deg] of a frame paired with itself (truth 0), and the truth of the normal pairs."""
+    import torch
+
+    from dvlo4d.evaluation.probe import yaw_deg
+    from dvlo4d.geometry import quat_to_matrix
+
+    idx = np.linspace(0, len(seq.rel) - 1, pairs).astype(int)
+    was_training = module.training
+    module.eval()
+
+    def poses(prev: list[Frame], cur: list[Frame]) -> dict:
+        a, b, _ = batch_of([(p, c, np.eye(4)) for p, c in zip(prev, cur)], cfg)
+        with torch.no_grad():
+            out = estimate_pairs(module, a, b)
+        qs, ts = [*out.q, out.q_re], [*out.t, out.t_re]
+        names = [f"l{len(out.q) - 1 - l}" for l in range(len(out.q))] + ["refined"]
+        return {n: (t.numpy(), yaw_deg(quat_to_matrix(q).numpy())) for n, q, t in zip(names, qs, ts)}
+
+    try:
+        frames = [(seq.frames[i], seq.frames[i + 1]) for i in idx]
+        normal = poses([f for f, _ in frames], [g for _, g in frames])
+        reverse = poses([g for _, g in frames], [f for f, _ in frames])
+        same = poses([f for f, _ in frames], [f for f, _ in frames])
+    finally:
+        module.train(was_training)
+    truth = seq.rel[idx]
+    result = {"pairs": int(pairs), "true_forward": float(truth[:, 0, 3].mean()),
+              "true_abs_yaw": float(np.abs(np.degrees(np.arctan2(truth[:, 1, 0], truth[:, 0, 0]))).mean())}
+    for name in normal:
+        result[name] = {"forward": float(normal[name][0][:, 0].mean()),
+                        "reversed_forward": float(reverse[name][0][:, 0].mean()),
+                        "identical_translation": float(np.linalg.norm(same[name][0], axis=1).mean()),
+                        "identical_abs_yaw": float(np.abs(same[name][1]).mean()),
+                        "abs_yaw": float(np.abs(normal[name][1]).mean())}
+    return result
+
+
+def probe_states(args: argparse.Namespace) -> dict:
+    """``--probe``: every ``<out>/state_*.pt`` probed on the validation sequence of its world."""
+    import torch
+
+    from dvlo4d.training.lit import DVLO4DModule
+
+    out = Path(args.out)
+    states = sorted(out.glob("state_*.pt"))
+    if not states:
+        raise SystemExit(f"bench registration --probe: no state_*.pt in {out}")
+    cfg, _, val, _ = _world(args)
+    torch.set_num_threads(int(args.threads or cfg.trainer.cpu_threads))
+    result = {"benchmark": NAME, "probe": True, "validation_sequence": KITTI_VALIDATION if args.preset == "kitti"
+              else "32", "states": {}}
+    for path in states:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        saved = json.loads(state["meta"])
+        if saved.get("overrides") != list(args.overrides):
+            raise SystemExit(f"bench registration --probe: {path} was trained with overrides {saved.get('overrides')}, "
+                             f"not {list(args.overrides)}: give the same ones")
+        torch.manual_seed(0)
+        module = DVLO4DModule(cfg)
+        module.load_state_dict(state["net"])
+        result["states"][path.stem.removeprefix("state_")] = {"step": int(state["step"]), "meta": saved,
+                                                             **probe_module(module, val[0], cfg, args.probe_pairs)}
+    (out / "probe.json").write_text(json.dumps(result, indent=2))
+    return result
+
+
 def kitti_world(root: Path, frames: int, progress: bool = False, train: list[str] | None = None,
                 validation_frames: int = KITTI_VALIDATION_FRAMES) -> Path:
     """The KITTI-size world of ``--preset kitti`` under ``root`` (``root/kitti``): training sequences
@@ -533,6 +608,9 @@ def run(args: argparse.Namespace) -> dict:
     for key, value in defaults.items():
         if not hasattr(args, key):
             setattr(args, key, value)
+    if getattr(args, "probe", False):
+        args.probe_pairs = getattr(args, "probe_pairs", PROBE_PAIRS)
+        return probe_states(args)
     if args.steps < 1 or args.every < 1 or args.validation_pairs < 1 or args.checkpoint_every < 0:
         raise SystemExit("bench registration: --steps, --every and --validation-pairs must be >= 1, "
                          "--checkpoint-every >= 0")
