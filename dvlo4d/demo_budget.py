@@ -255,7 +255,9 @@ class LiveBudget:
         per_seq = self.heldout_frames // max(self.sequences, 1)
         f = per_seq if frames is None else min(frames, per_seq)
         kiss = self.kiss_icp if kiss_icp is None else kiss_icp and self.kiss_icp
-        return (self.costs.fixed_s * self.slowdown + self.sequences * (f - 1) * self.rate
+        # fixed_s is not scaled: measured on the busy machine already, and mostly file work (a run
+        # 9.5x slower than Costs per pair spent ~10 s on it)
+        return (self.costs.fixed_s + self.sequences * (f - 1) * self.rate
                 + (self.sequences * f * self.costs.kiss_icp_s_per_frame * self.slowdown if kiss else 0.0)
                 + (self.sequences * PROBE_PAIRS_PER_SEQUENCE * self.rate if probes else 0.0))
 
@@ -314,8 +316,9 @@ class LiveBudget:
         fits = int(share / (self.sequences * self.rate)) + 1 if self.rate > 0 else per_seq
         want = self.point_frames or per_seq
         if fits < min(want, MIN_POINT_FRAMES) or fits < 2:
+            room = f"{share:.0f} s left for it" if share > 0 else "no time left for it before the final evaluation"
             self.adapted.append(f"a held-out point at {self.elapsed_s() / 60:.1f} min was dropped "
-                                f"({share:.0f} s left for it, {self.sequences * (want - 1) * self.rate:.0f} s needed)")
+                                f"({room}, {self.sequences * (want - 1) * self.rate:.0f} s needed)")
             return None
         frames = min(want, fits)
         if self.point_frames is None:

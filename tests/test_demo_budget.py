@@ -35,7 +35,7 @@ def final_cost(final, slow: float, costs: Costs, final_slow: float | None = None
     """What the final evaluation the plan chose really costs on a machine ``slow`` times the plan's."""
     s = slow if final_slow is None else final_slow
     frames = final.frames or FRAMES
-    return (costs.fixed_s * s + len(SEQS) * (frames - 1) * costs.eval_s_per_pair * s
+    return (costs.fixed_s * min(s, 2.0) + len(SEQS) * (frames - 1) * costs.eval_s_per_pair * s
             + (len(SEQS) * frames * costs.kiss_icp_s_per_frame * s if final.kiss_icp else 0.0)
             + (len(SEQS) * 60 * costs.eval_s_per_pair * s if final.probes else 0.0))
 
