@@ -1,6 +1,8 @@
-"""Every config under conf/experiment/ablation/ reproduces its paper table row: it cites the right
-table, loads at paper size with the keys its row changes, and builds and trains (one batch at
-tiny size, with its own keys on top of tiny.yaml)."""
+"""Every config under conf/experiment/ablation/ is a row of dvlo4d/study/rows.py on the paper
+config: it cites its row's table, equals kitti_paper.yaml plus the row's overrides (so the files
+and the rows ``dvlo4d study`` trains cannot drift apart), and every row builds and trains (one
+batch at tiny size, with the row's overrides on top of tiny.yaml, as the study applies them to
+any base)."""
 from __future__ import annotations
 
 import math
@@ -9,8 +11,9 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from dvlo4d.config import _yaml_chain, load_config, to_dict
+from dvlo4d.config import load_config, resolve_config, to_dict
 from dvlo4d.data.datamodule import ClipDataModule
+from dvlo4d.study.rows import AXES, BY_NAME, ROWS, row_overrides, yaml_overrides
 from dvlo4d.training.lit import DVLO4DModule
 
 from .conftest import REPO, first_clip, tiny_overrides, train_on
@@ -18,57 +21,41 @@ from .conftest import REPO, first_clip, tiny_overrides, train_on
 ABLATION = REPO / "conf" / "experiment" / "ablation"
 PAPER = REPO / "conf" / "experiment" / "kitti_paper.yaml"
 TINY = REPO / "conf" / "experiment" / "tiny.yaml"
-
-# config -> (the table its first line must cite, the keys its row changes at paper size)
-ROWS = {
-    "no_sqf": ("Table VI", {"model.fusion": "none"}),
-    "no_tiu": ("Table VI", {"model.use_tiu": False}),
-    "no_cal": ("Table VI", {"data.sub_clip_len": 1}),
-    "fusion_query": ("Table VII", {"model.fusion": "query"}),
-    "fusion_attention": ("Table VII", {"model.fusion": "attention"}),
-    "fusion_cnn": ("Table VII", {"model.fusion": "cnn"}),
-    "fusion_clustering": ("Table VII", {"model.fusion": "clustering"}),
-    "ts1_th30": ("Table VIII", {"data.sub_clip_len": 1, "model.history_len": 30}),
-    "ts1_th30_equal_steps": ("Table VIII", {"data.sub_clip_len": 1, "optim.sub_clips_per_step": 3}),
-    "ts3_th15": ("Table VIII", {"data.sub_clip_len": 3, "model.history_len": 15}),
-    "ts3_th45": ("Table VIII", {"data.sub_clip_len": 3, "model.history_len": 45}),
-    "robust_5hz": ("Table V", {"data.frame_step": 2}),
-}
+WITH_YAML = sorted(r.name for r in ROWS if r.name != "full")  # full is kitti_paper.yaml itself
 
 
-def test_every_ablation_config_is_listed_here():
-    assert sorted(p.stem for p in ABLATION.glob("*.yaml")) == sorted(ROWS)
+def test_every_ablation_config_is_a_row_and_every_row_has_one():
+    assert sorted(p.stem for p in ABLATION.glob("*.yaml")) == WITH_YAML
 
 
-@pytest.mark.parametrize("name", sorted(ROWS))
-def test_ablation_config_cites_its_table_and_changes_its_row_only(name):
-    table, changed = ROWS[name]
+def test_the_full_row_is_the_paper_config():
+    paper = load_config(PAPER)
+    for key, value in AXES.items():
+        assert OmegaConf.select(paper, key) == value, key
+    assert to_dict(load_config(PAPER, row_overrides("full"))) == to_dict(paper)
+
+
+@pytest.mark.parametrize("name", WITH_YAML)
+def test_ablation_yaml_is_the_paper_config_plus_its_row(name):
+    row = BY_NAME[name]
     path = ABLATION / f"{name}.yaml"
     first = path.read_text().splitlines()[0]
-    assert first.startswith(f"# {table} "), first
-    cfg, paper = load_config(path), load_config(PAPER)
-    for key, value in changed.items():
-        assert OmegaConf.select(cfg, key) == value, key
-    # every other model / loss / optim value is the paper model's
-    for section in ("model", "loss", "optim"):
-        for key, value in to_dict(paper[section]).items():
-            if f"{section}.{key}" not in changed and not (name.startswith("fusion_") and key in ("fusion_window",
-                                                                                                 "cluster_region")):
-                assert to_dict(cfg[section])[key] == value, f"{section}.{key}"
+    assert first.startswith(f"# {row.table} "), first
+    assert resolve_config(f"ablation/{name}").resolve() == path.resolve()
+    assert to_dict(load_config(path)) == to_dict(load_config(PAPER, yaml_overrides(row)))
+    # and the row changes something of the paper model, or says which row it trains as
+    paper = load_config(PAPER)
+    changed = [k for k, v in row.changes.items() if OmegaConf.select(paper, k) != v]
+    assert changed or row.same_as or name.startswith("fusion_"), name
 
 
-def _row_overrides(name: str) -> dict[str, object]:
-    """The keys the ablation's own YAML chain sets on top of kitti_paper.yaml (run names and shard
-    paths left out), as dotted overrides for tiny.yaml."""
-    chain = _yaml_chain(ABLATION / f"{name}.yaml")[1:]  # [0] is kitti_paper.yaml
-    own = OmegaConf.to_container(OmegaConf.merge(*chain))
-    own.pop("run", None)
-    flat = {}
-    for section, values in own.items():
-        for key, value in values.items():
-            if not key.endswith("_shards"):
-                flat[f"{section}.{key}"] = value
-    return flat
+def test_rows_carry_the_papers_figures():
+    assert BY_NAME["no_sqf"].paper_change == pytest.approx(0.342, abs=0.001)
+    assert BY_NAME["no_tiu"].paper_change == pytest.approx(0.26, abs=0.005)
+    assert BY_NAME["no_cal"].paper_change == pytest.approx(0.137, abs=0.001)
+    for r in ROWS:
+        if r.same_as:
+            assert r.overrides == BY_NAME[r.same_as].overrides and r.paper_t_rel == BY_NAME[r.same_as].paper_t_rel
 
 
 @pytest.fixture(scope="module")
@@ -79,16 +66,15 @@ def tiny_batch(tiny_world, tmp_path_factory):
     return next(iter(dm.train_dataloader()))
 
 
-@pytest.mark.parametrize("name", sorted(ROWS))
-def test_ablation_config_builds_and_takes_a_training_step(name, tiny_world, tiny_batch, tmp_path, one_thread):
-    own = _row_overrides(name)
-    assert own, f"{name} changes nothing"
-    fit_shards = {"data.clip_len": 4 // own.get("data.frame_step", 1)}  # tiny_world's clips hold 4 pairs
-    overrides = tiny_overrides(tiny_world, tmp_path, **fit_shards, **{k: str(v).replace(" ", "").replace("'", "")
-                                                                      for k, v in own.items()})
-    cfg = load_config(TINY, overrides)
-    for key, value in own.items():
-        assert OmegaConf.select(cfg, key) == value, key
+@pytest.mark.parametrize("name", sorted(BY_NAME))
+def test_row_builds_and_takes_a_training_step_on_the_tiny_base(name, tiny_world, tiny_batch, tmp_path, one_thread):
+    row = BY_NAME[name]
+    fit_shards = {"data.clip_len": 4 // int(row.overrides.get("data.frame_step", 1))}  # tiny_world's clips: 4 pairs
+    short = ["data.sub_clip_len=2"] if fit_shards["data.clip_len"] < 3 else []  # 5 Hz: clips of 2 pairs here
+    cfg = load_config(TINY, tiny_overrides(tiny_world, tmp_path, **fit_shards) + row_overrides(row) + short)
+    for key, value in row.overrides.items():
+        if not (short and key == "data.sub_clip_len"):
+            assert OmegaConf.select(cfg, key) == value, key
     module = DVLO4DModule(to_dict(cfg))
     before = {n: p.detach().clone() for n, p in module.named_parameters()}
     batch = tiny_batch

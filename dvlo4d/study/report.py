@@ -1,0 +1,135 @@
+"""The study's table (Markdown) and plot (PNG), computed from the results JSON alone.
+
+Per row: the seeds finished, mean and spread (sample SD) over seeds of t_rel and r_rel on the
+held-out sequences; the paired difference to ``full`` (per seed, the row's t_rel minus the full
+model's of the same seed) with its 95 % t-interval, the relative change (mean difference / the
+full model's mean over the same seeds) and a two-sided sign test; beside it the paper's t_rel and
+relative change. The validation figures (decisions) get the same table below the reported one.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+from dvlo4d.study.rows import BY_NAME, PAPER_FULL_T_REL
+from dvlo4d.study.stats import mean_sd, paired
+
+WHICH = {"heldout": "held-out sequences (reported)", "validation": "validation world (decisions)"}
+
+
+def _value(record: dict, which: str, key: str) -> float | None:
+    src = record if which == "heldout" else record.get("validation") or {}
+    return src.get(key)
+
+
+def summarize(data: dict, order: list[str] | None = None, which: str = "heldout") -> list[dict]:
+    """One dict per row that has records, in ``order`` (then any other row of the file)."""
+    records = data["records"]
+    names = list(dict.fromkeys([*(order or []), *(r["row"] for r in records)]))
+    per = {n: {r["seed"]: r for r in records if r["row"] == n} for n in names}
+    full_t = {s: _value(r, which, "t_rel_mean") for s, r in per.get("full", {}).items()}
+    full_r = {s: _value(r, which, "r_rel_mean") for s, r in per.get("full", {}).items()}
+    out = []
+    for name in names:
+        if not per[name]:
+            continue
+        t = {s: _value(r, which, "t_rel_mean") for s, r in per[name].items()}
+        r_ = {s: _value(r, which, "r_rel_mean") for s, r in per[name].items()}
+        t_mean, t_sd = mean_sd([v for v in t.values() if _ok(v)])
+        r_mean, r_sd = mean_sd([v for v in r_.values() if _ok(v)])
+        row = BY_NAME.get(name)
+        d_t = paired(full_t, t) if name != "full" else None
+        d_r = paired(full_r, r_) if name != "full" else None
+        out.append({
+            "row": name, "table": row.table if row else "?", "seeds": sorted(per[name]),
+            "t_rel_mean": t_mean, "t_rel_sd": t_sd, "r_rel_mean": r_mean, "r_rel_sd": r_sd,
+            "paired_t_rel": d_t.as_dict() if d_t else None, "paired_r_rel": d_r.as_dict() if d_r else None,
+            "paper_t_rel": row.paper_t_rel if row else None,
+            "paper_change": (row.paper_change if row and name != "full" else None),
+            "steps_mean": sum(r["steps"] for r in per[name].values()) / len(per[name]),
+        })
+    return out
+
+
+def _ok(v: object) -> bool:
+    return isinstance(v, (int, float)) and math.isfinite(v)
+
+
+def _f(v: object, fmt: str = ".3f") -> str:
+    return format(v, fmt) if _ok(v) else "-"
+
+
+def markdown(summary: list[dict], title: str) -> str:
+    lines = [f"### {title}", "",
+             "| row | table | seeds | steps | t_rel % (mean ± sd) | r_rel deg/100m | Δ t_rel vs full [95 % CI] "
+             "| relative | sign test p (worse/n) | paper t_rel | paper change |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for s in summary:
+        d = s["paired_t_rel"]
+        if d:
+            delta = f"{_f(d['mean'], '+.3f')} [{_f(d['ci_low'], '+.3f')}, {_f(d['ci_high'], '+.3f')}]"
+            rel, sign = _f(d["relative"], "+.1%"), f"{d['sign_p']:.3f} ({d['positive']}/{len(d['diffs'])})"
+        else:
+            delta, rel, sign = ("(reference)", "", "") if s["row"] == "full" else ("no finite pair", "", "")
+        paper = _f(s["paper_t_rel"], ".2f")
+        change = _f(s["paper_change"], "+.1%") if s["row"] != "full" else "(reference)"
+        lines.append(f"| {s['row']} | {s['table']} | {len(s['seeds'])} | {s['steps_mean']:.0f} | "
+                     f"{_f(s['t_rel_mean'])} ± {_f(s['t_rel_sd'])} | {_f(s['r_rel_mean'])} ± {_f(s['r_rel_sd'])} | "
+                     f"{delta} | {rel} | {sign} | {paper} | {change} |")
+    return "\n".join(lines)
+
+
+def plot(summary: list[dict], data: dict, path: Path) -> Path:
+    """Left: t_rel per row, every seed a dot, the mean a bar. Right: the relative change of t_rel
+    against full (mean and 95 % interval) beside the paper's."""
+    from dvlo4d.evaluation.viz import new_figure, save_figure
+
+    fig = new_figure((12.0, 4.8))
+    ax, ax2 = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
+    names = [s["row"] for s in summary]
+    for i, s in enumerate(summary):
+        vals = [r["t_rel_mean"] for r in data["records"] if r["row"] == s["row"] and _ok(r["t_rel_mean"])]
+        ax.bar(i, s["t_rel_mean"] if _ok(s["t_rel_mean"]) else 0.0, color="C0", alpha=0.35)
+        ax.plot([i] * len(vals), vals, "o", color="C0", ms=4)
+    ax.set_xticks(range(len(names)), names, rotation=40, ha="right", fontsize=8)
+    ax.set_ylabel("held-out t_rel (%)")
+    ax.set_title("t_rel per row (dots: seeds)")
+    others = [s for s in summary if s["row"] != "full"]
+    for i, s in enumerate(others):
+        d = s["paired_t_rel"]
+        if d and _ok(d["relative"]):
+            yerr = None
+            if _ok(d["ci_low"]) and _ok(d["ci_high"]):
+                yerr = [[(d["mean"] - d["ci_low"]) / d["full_mean"] * 100], [(d["ci_high"] - d["mean"]) / d["full_mean"] * 100]]
+            ax2.errorbar(i - 0.12, d["relative"] * 100, yerr=yerr, fmt="o", color="C0", capsize=3,
+                         label="measured" if i == 0 else None)
+        if _ok(s["paper_change"]):
+            ax2.plot(i + 0.12, s["paper_change"] * 100, "s", color="C3", label="paper" if i == 0 else None)
+    ax2.axhline(0.0, color="grey", lw=0.8)
+    ax2.set_xticks(range(len(others)), [s["row"] for s in others], rotation=40, ha="right", fontsize=8)
+    ax2.set_ylabel(f"t_rel change vs full (%); paper full = {PAPER_FULL_T_REL}")
+    ax2.set_title("paired change vs full (95 % t-interval)")
+    if others:
+        ax2.legend(fontsize=8)
+    for a in (ax, ax2):
+        a.grid(alpha=0.3, axis="y")
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def write_report(out: Path, data: dict, order: list[str] | None = None) -> dict:
+    """``<out>/table.md`` and ``<out>/study.png`` from the results; returns the figures."""
+    out = Path(out)
+    summaries = {w: summarize(data, order, w) for w in WHICH}
+    study = data.get("study") or {}
+    budget = ", ".join(f"{k} {v}" for k, v in (study.get("budget") or {}).items())
+    head = [f"# dvlo4d study: {study.get('config', '?')}, {budget} per run", "",
+            f"{len(data['records'])} finished runs; overrides: {' '.join(study.get('overrides') or []) or 'none'}. "
+            "Δ = row minus full over the seeds both finished (paired); relative = mean Δ / full's mean over "
+            "those seeds; the paper's figures are KITTI 07-10 after 300 epochs.", ""]
+    text = "\n".join(head + [markdown(summaries[w], WHICH[w]) + "\n" for w in WHICH])
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "table.md").write_text(text)
+    png = plot(summaries["heldout"], data, out / "study.png") if data["records"] else None
+    return {"results": str(out / "results.json"), "table": str(out / "table.md"), "png": str(png) if png else None,
+            "rows": summaries["heldout"], "validation_rows": summaries["validation"]}

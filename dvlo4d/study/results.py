@@ -1,0 +1,88 @@
+"""The study's results JSON: what the study shares and one record per finished (row, seed).
+
+``{"format": "dvlo4d-study/1", "study": {...}, "records": [{...}, ...]}``. Every change is one
+read-modify-write under an exclusive ``flock`` on ``<file>.lock`` (SLURM array tasks of one study
+append to the same file), written to a temporary file and renamed over the old one, so a reader
+or a killed writer never sees half a file. NaN is stored as null (strict JSON).
+"""
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import os
+from pathlib import Path
+from typing import Iterator
+
+FORMAT = "dvlo4d-study/1"
+# a resumed study must agree on these (rows and seeds may be added)
+SHARED = ("config", "budget", "overrides")
+
+
+def strict(obj: object) -> object:
+    """``obj`` with NaN / Inf replaced by None."""
+    return json.loads(json.dumps(obj), parse_constant=lambda c: None)
+
+
+class Results:
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        self.lock_path = self.path.with_name(self.path.name + ".lock")
+
+    @contextlib.contextmanager
+    def _locked(self) -> Iterator[None]:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        with open(self.lock_path, "a") as fh:
+            fcntl.flock(fh, fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(fh, fcntl.LOCK_UN)
+
+    def load(self) -> dict:
+        if not self.path.is_file():
+            return {"format": FORMAT, "study": None, "records": []}
+        data = json.loads(self.path.read_text())
+        if data.get("format") != FORMAT:
+            from dvlo4d.errors import ConfigError
+
+            raise ConfigError(f"{self.path}: not a dvlo4d study results file (format {data.get('format')!r})")
+        return data
+
+    def _write(self, data: dict) -> None:
+        tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(strict(data), indent=1, allow_nan=False))
+        with open(tmp, "rb") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, self.path)
+
+    def begin(self, meta: dict) -> None:
+        """Store the study's shared settings, or check that a resumed study has the same ones."""
+        from dvlo4d.errors import ConfigError
+
+        with self._locked():
+            data = self.load()
+            if data["study"] is None:
+                data["study"] = strict(meta)
+                self._write(data)
+                return
+            stored = data["study"]
+            for key in SHARED:
+                if stored.get(key) != strict(meta).get(key):
+                    raise ConfigError(
+                        f"{self.path} holds a study with {key} = {stored.get(key)!r}, this one has "
+                        f"{meta.get(key)!r}: a resumed study keeps the base config, budget and overrides of "
+                        f"its runs (rows and seeds may be added); use another --out for another study")
+
+    def has(self, row: str, seed: int) -> bool:
+        return any(r["row"] == row and r["seed"] == seed for r in self.load()["records"])
+
+    def append(self, record: dict) -> bool:
+        """Add a record unless its (row, seed) is there already (False then)."""
+        with self._locked():
+            data = self.load()
+            if any(r["row"] == record["row"] and r["seed"] == record["seed"] for r in data["records"]):
+                return False
+            data["records"].append(strict(record))
+            self._write(data)
+            return True
