@@ -146,7 +146,7 @@ def test_help_names_rows_seeds_budget_config_resume_and_slurm(capsys):
     with pytest.raises(SystemExit):
         main(["study", "--help"])
     text = capsys.readouterr().out
-    for word in ("--rows", "--seeds", "--minutes", "--steps", "--config", "--emit-slurm", "resum", "no_sqf",
+    for word in ("--rows", "--seed", "--minutes", "--steps", "--config", "--emit-slurm", "resum", "no_sqf",
                  "fusion_clustering", "ts3_th45", "+34%"):
         assert word in text, word
 
@@ -175,7 +175,7 @@ printf '%s\n' "$@" > "$FAKE_SLURM_DIR/srun.args"
 
 def test_emit_slurm_array_job_runs_one_row_and_seed_per_task(tmp_path, capsys):
     script = tmp_path / "study.sbatch"
-    assert main(["study", "--rows", "table6", "--seeds", "0,1", "--steps", "186000", "--out", str(tmp_path / "s"),
+    assert main(["study", "--rows", "table6", "--seed", "0,1", "--steps", "186000", "--out", str(tmp_path / "s"),
                  "--emit-slurm", str(script), "trainer.precision=bf16-mixed"]) == 0
     text = script.read_text()
     assert "--array=0-7" in text and "kitti_paper" in text

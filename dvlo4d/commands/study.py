@@ -27,11 +27,11 @@ from dvlo4d.cli_help import command_parser
 
 EXAMPLES = (
     "dvlo4d study --list-rows",
-    "dvlo4d study --rows all --seeds 0,1,2 --minutes 10 --out study_demo        # demo recipe, CPU: ~6 h",
-    "dvlo4d study --rows table6 --seeds 0-4 --steps 2000 --out study_t6",
-    "dvlo4d study --rows all --seeds 0,1,2 --minutes 10 --out study_demo        # again: resumes",
+    "dvlo4d study --rows all --seed 0,1,2 --minutes 10 --out study_demo        # demo recipe, CPU: ~6 h",
+    "dvlo4d study --rows table6 --seed 0-4 --steps 2000 --out study_t6",
+    "dvlo4d study --rows all --seed 0,1,2 --minutes 10 --out study_demo        # again: resumes",
     "dvlo4d study --report --out study_demo                                      # table and plot only",
-    "dvlo4d study --config kitti_paper --seeds 0,1,2 --steps 186000 --out /shared/study --emit-slurm study.sbatch",
+    "dvlo4d study --config kitti_paper --seed 0,1,2 --steps 186000 --out /shared/study --emit-slurm study.sbatch",
 )
 
 
@@ -48,9 +48,9 @@ def parse_seeds(text: str) -> list[int]:
             else:
                 seeds.append(int(part))
     except ValueError:
-        raise ConfigError(f"--seeds: expected integers like 0,1,2 or 0-4, got {text!r}") from None
+        raise ConfigError(f"--seed: expected integers like 0,1,2 or 0-4, got {text!r}") from None
     if not seeds:
-        raise ConfigError("--seeds: no seed given")
+        raise ConfigError("--seed: no seed given")
     return list(dict.fromkeys(seeds))
 
 
@@ -109,11 +109,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                        + describe_rows(), examples=EXAMPLES)
     p.add_argument("--rows", default="all",
                    help="rows: all (the study's), every (aliases too), table6, table7, table8, or names, comma-separated")
-    p.add_argument("--seeds", default="0,1,2", help="training seeds (run.seed), e.g. 0,1,2 or 0-4")
+    p.add_argument("--seed", dest="seeds", default="0,1,2", help="training seeds (run.seed), one or a list: 0,1,2 or 0-4")
     p.add_argument("--minutes", type=float, default=None,
-                   help="budget per run: minutes of training time (scoring not counted); this or --steps")
+                   help="budget per run: minutes of training time, scoring not counted (no default: this or --steps)")
     p.add_argument("--steps", type=int, default=None,
-                   help="budget per run: optimizer steps (a killed run resumes from last.ckpt); this or --minutes")
+                   help="budget per run: optimizer steps, a killed run resumes from last.ckpt (no default: this or --minutes)")
     p.add_argument("--config", default=None,
                    help="base config, path or packaged name (default: demo; kitti_paper with --emit-slurm)")
     p.add_argument("--data", choices=("demo", "config"), default="demo",

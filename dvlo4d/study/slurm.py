@@ -50,7 +50,7 @@ CPUS=${{SLURM_CPUS_PER_TASK:-{cpus}}}
 export PYTHONFAULTHANDLER=1
 export OMP_NUM_THREADS=$CPUS
 export MASTER_PORT=${{MASTER_PORT:-$((15000 + ${{SLURM_JOB_ID:-0}} % 20000))}}
-srun dvlo4d study --config {config_q} --data config --rows "${{ROWS[$TASK]}}" --seeds "${{SEEDS[$TASK]}}" \\
+srun dvlo4d study --config {config_q} --data config --rows "${{ROWS[$TASK]}}" --seed "${{SEEDS[$TASK]}}" \\
   {budget_args} --out {out_q} --no-progress \\
   data.num_workers="$(( CPUS > 1 ? CPUS - 1 : 0 ))"{overrides}
 """
