@@ -13,7 +13,11 @@ case "$WORK" in "$ROOT"|"$ROOT"/*) echo "wheel_check: WORK_DIR must be outside t
 say() { echo "[wheel_check] $*" >&2; }
 
 say "building the wheel of $ROOT"
-"$PY" -m pip wheel -q --no-deps -w "$WORK/dist" "$ROOT"
+# from a copy of the files git knows (tracked, or new and not ignored), so that the build leaves
+# nothing (build/, *.egg-info) in the repository and nothing local slips into the wheel
+mkdir -p "$WORK/src"
+(cd "$ROOT" && git ls-files -z --cached --others --exclude-standard | xargs -0 tar -cf - --no-recursion) | tar -xf - -C "$WORK/src"
+"$PY" -m pip wheel -q --no-deps -w "$WORK/dist" "$WORK/src"
 WHEEL="$(ls "$WORK"/dist/dvlo4d-*.whl)"
 "$PY" - "$WHEEL" <<'PYEOF'
 import sys, zipfile

@@ -214,7 +214,7 @@ def test_start_block_is_said_and_stored(global_batch_runs):
         stored = (run_dir(cfg) / "schedule.yaml").read_text()
         assert "global_batch: 8" in stored and "optimizer_steps_per_epoch: 2" in stored and "clips_sitting_out: 4" in stored
     assert "world_size: 4" in (run_dir(global_batch_runs["4x2"]["cfg"]) / "schedule.yaml").read_text()
-    hparams = (run_dir(global_batch_runs["4x2"]["cfg"]) / "tensorboard" / "hparams.yaml").read_text()
+    hparams = (run_dir(global_batch_runs["4x2"]["cfg"]) / "hparams.yaml").read_text()  # TensorBoard writes into the run directory
     assert "accumulation: 1" in hparams and "per_rank_batch: 2" in hparams
 
 

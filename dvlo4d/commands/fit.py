@@ -86,7 +86,7 @@ def _run(args: argparse.Namespace) -> int:
 
     trainer, _ = fit(cfg)
     if trainer.is_global_zero:
-        print(f"run directory: {run_dir(cfg)}  (tensorboard --logdir {run_dir(cfg)})")
+        print(f"run directory: {run_dir(cfg)}  (tensorboard --logdir {cfg.run.root}: every run by its name)")
     return 0
 
 
