@@ -104,21 +104,26 @@ def _run(args: argparse.Namespace) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     from dvlo4d.study.rows import describe_rows
 
-    p = command_parser(sub, "study", help="the paper's ablations (Tables VI-VIII): rows x seeds, paired to the full model",
+    p = command_parser(sub, "study",
+                       help="the paper's ablations (Tables VI-VIII): rows x seeds, paired to the full model",
                        description=__doc__ + "\nrows (name, table, paper t_rel and change, the keys it changes):\n"
                        + describe_rows(), examples=EXAMPLES)
     p.add_argument("--rows", default="all",
-                   help="rows: all (the study's), every (aliases too), table6, table7, table8, or names, comma-separated")
-    p.add_argument("--seed", dest="seeds", default="0,1,2", help="training seeds (run.seed), one or a list: 0,1,2 or 0-4")
+                   help="rows: all (the study's), every (aliases too), table6, table7, table8, or names, "
+                        "comma-separated")
+    p.add_argument("--seed", dest="seeds", default="0,1,2",
+                   help="training seeds (run.seed), one or a list: 0,1,2 or 0-4")
     p.add_argument("--minutes", type=float, default=None,
                    help="budget per run: minutes of training time, scoring not counted (no default: this or --steps)")
     p.add_argument("--steps", type=int, default=None,
-                   help="budget per run: optimizer steps, a killed run resumes from last.ckpt (no default: this or --minutes)")
+                   help="budget per run: optimizer steps, a killed run resumes from last.ckpt "
+                        "(no default: this or --minutes)")
     p.add_argument("--config", default=None,
                    help="base config, path or packaged name (default: demo; kitti_paper with --emit-slurm)")
     p.add_argument("--data", choices=("demo", "config"), default="demo",
                    help="demo: the demo's synthetic world and its held-out sets; config: the config's own shards")
-    p.add_argument("--world", default="demo_world", help="folder of the demo world (--data demo), reused across runs")
+    p.add_argument("--world", default="demo_world",
+                   help="folder of the demo world (--data demo), reused across runs")
     p.add_argument("--out", default="study_out",
                    help="study folder: results.json, table.md, study.png, runs/ (the same --out resumes)")
     p.add_argument("--report", action="store_true", help="only rewrite table.md and study.png from results.json")

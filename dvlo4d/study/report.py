@@ -100,7 +100,8 @@ def plot(summary: list[dict], data: dict, path: Path) -> Path:
         if d and _ok(d["relative"]):
             yerr = None
             if _ok(d["ci_low"]) and _ok(d["ci_high"]):
-                yerr = [[(d["mean"] - d["ci_low"]) / d["full_mean"] * 100], [(d["ci_high"] - d["mean"]) / d["full_mean"] * 100]]
+                scale = 100 / d["full_mean"]
+                yerr = [[(d["mean"] - d["ci_low"]) * scale], [(d["ci_high"] - d["mean"]) * scale]]
             ax2.errorbar(i - 0.12, d["relative"] * 100, yerr=yerr, fmt="o", color="C0", capsize=3,
                          label="measured" if i == 0 else None)
         if _ok(s["paper_change"]):

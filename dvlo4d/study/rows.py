@@ -149,7 +149,8 @@ def describe_rows() -> str:
     lines = []
     for r in ROWS:
         paper = "-" if r.paper_t_rel is None else f"{r.paper_t_rel:.2f}"
-        change = "" if r.paper_change is None or r.name == "full" or r.same_as == "full" else f" ({r.paper_change:+.0%})"
+        plain = r.paper_change is None or "full" in (r.name, r.same_as)
+        change = "" if plain else f" ({r.paper_change:+.0%})"
         keys = " ".join(as_overrides(r.changes)) or "(the paper model)"
         extra = f"; same runs as {r.same_as}" if r.same_as else ("" if r.in_study else "; not in the default study")
         lines.append(f"{r.name:22s} {r.table:10s} t_rel {paper:>4s}{change:8s} {keys}{extra}")
