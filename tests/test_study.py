@@ -98,8 +98,8 @@ def _check_table_against_json(out: Path) -> None:
     table = (out / "table.md").read_text().split("### validation")[0]
     t = {(r["row"], r["seed"]): r["t_rel_mean"] for r in data["records"]}
     for row in {r["row"] for r in data["records"]} - {"full"}:
-        seeds = [s for (n, s) in t if n == row and ("full", s) in t and t[(n, s)] is not None
-                 and t[("full", s)] is not None]
+        seeds = sorted(s for (n, s) in t if n == row and ("full", s) in t and t[(n, s)] is not None
+                 and t[("full", s)] is not None)
         line = next(line for line in table.splitlines() if line.startswith(f"| {row} |"))
         if not seeds:
             assert "no finite pair" in line
@@ -107,6 +107,7 @@ def _check_table_against_json(out: Path) -> None:
         d = [t[(row, s)] - t[("full", s)] for s in seeds]
         mean = sum(d) / len(d)
         assert f"{mean:+.3f}" in line, (line, mean)
+        assert ", ".join(f"s{s}: {x:+.2f}" for s, x in zip(seeds, d)) in line, line  # each seed's difference
         rel = mean / (sum(t[("full", s)] for s in seeds) / len(seeds))
         assert f"{rel:+.1%}" in line
         if len(d) > 1:

@@ -59,23 +59,32 @@ def _f(v: object, fmt: str = ".3f") -> str:
     return format(v, fmt) if _ok(v) else "-"
 
 
+def _interval(d: dict | None) -> str:
+    if not d:
+        return ""
+    return f"{_f(d['mean'], '+.3f')} [{_f(d['ci_low'], '+.3f')}, {_f(d['ci_high'], '+.3f')}]"
+
+
 def markdown(summary: list[dict], title: str) -> str:
     lines = [f"### {title}", "",
-             "| row | table | seeds | steps | t_rel % (mean ± sd) | r_rel deg/100m | Δ t_rel vs full [95 % CI] "
-             "| relative | sign test p (worse/n) | paper t_rel | paper change |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| row | table | seeds | steps | t_rel % (mean ± sd) | r_rel deg/100m | Δ t_rel per seed "
+             "| Δ t_rel vs full [95 % CI] | relative | sign test p (worse/n) | Δ r_rel [95 % CI] | paper t_rel "
+             "| paper change |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in summary:
         d = s["paired_t_rel"]
         if d:
-            delta = f"{_f(d['mean'], '+.3f')} [{_f(d['ci_low'], '+.3f')}, {_f(d['ci_high'], '+.3f')}]"
-            rel, sign = _f(d["relative"], "+.1%"), f"{d['sign_p']:.3f} ({d['positive']}/{len(d['diffs'])})"
+            per_seed = ", ".join(f"s{seed}: {x:+.2f}" for seed, x in zip(d["seeds"], d["diffs"]))
+            delta, rel = _interval(d), _f(d["relative"], "+.1%")
+            sign = f"{d['sign_p']:.3f} ({d['positive']}/{len(d['diffs'])})"
         else:
-            delta, rel, sign = ("(reference)", "", "") if s["row"] == "full" else ("no finite pair", "", "")
+            per_seed, delta, rel, sign = ("", "(reference)", "", "") if s["row"] == "full" else \
+                ("", "no finite pair", "", "")
         paper = _f(s["paper_t_rel"], ".2f")
         change = _f(s["paper_change"], "+.1%") if s["row"] != "full" else "(reference)"
         lines.append(f"| {s['row']} | {s['table']} | {len(s['seeds'])} | {s['steps_mean']:.0f} | "
                      f"{_f(s['t_rel_mean'])} ± {_f(s['t_rel_sd'])} | {_f(s['r_rel_mean'])} ± {_f(s['r_rel_sd'])} | "
-                     f"{delta} | {rel} | {sign} | {paper} | {change} |")
+                     f"{per_seed} | {delta} | {rel} | {sign} | {_interval(s['paired_r_rel'])} | {paper} | {change} |")
     return "\n".join(lines)
 
 

@@ -151,8 +151,11 @@ def train_and_score(spec: StudySpec, world: World, row: Row, seed: int, progress
         if torch.cuda.is_available():
             module = module.cuda()  # Lightning hands the module back on the CPU
     tic = time.perf_counter()
-    scores = {name: make_scorer(held, world.probe_frames)(module)
-              for name, held in (("validation", world.validation), ("heldout", world.heldout))}
+    scores = {}
+    for name, held in (("validation", world.validation), ("heldout", world.heldout)):
+        print(f"[study] {row.name}, seed {seed}: trained {trainer.global_step} steps in {budget.train_s / 60:.1f} min; "
+              f"scoring the {name} sequences {', '.join(held.sequences)}", flush=True)
+        scores[name] = make_scorer(held, world.probe_frames)(module)
     eval_s = time.perf_counter() - tic
     held, val = scores["heldout"], scores["validation"]
     return {
