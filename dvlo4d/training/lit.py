@@ -350,7 +350,8 @@ class DVLO4DModule(L.LightningModule):
         """One console line per validation: the mean t_rel and each sequence's (the bar keeps the loss),
         at the optimizer step (the step of every logged point) with the batch count beside it."""
         per_seq = ", ".join(f"{k.split('/', 1)[1]}: {float(v):.1f}" for k, v in results.items() if k.startswith("t_rel/"))
-        line = (f"validation at step {self.global_step} (batch {self._batch_count() - 1}, "
+        # Lightning validates inside the loop of the batch that just ended, before counting it
+        line = (f"validation at step {self.global_step} (batch {self._batch_count()}, "
                 f"epoch {self.current_epoch}): mean t_rel "
                 f"{float(results['t_rel_mean']):.2f} % ({per_seq}), mean r_rel {float(results['r_rel_mean']):.2f} deg/100 m")
         bar = self.trainer.progress_bar_callback
