@@ -144,3 +144,11 @@ def test_a_held_out_point_slower_than_its_share_is_stopped_after_its_first_chunk
     # ... but the machine got 20x slower since: the point would eat far more than its share
     assert live.point_too_slow(8, 2 * (frames - 1), 8 * 0.8, frames)
     assert not live.point_too_slow(8, 2 * (frames - 1), 8 * 0.04, frames)
+
+
+def test_the_demo_trains_and_evaluates_on_the_thread_rule_unless_told(tmp_path):
+    from dvlo4d.demo import DemoPlan, demo_config
+
+    plan = DemoPlan(tmp_path / "demo", minutes=6)
+    assert demo_config(plan, progress=False).trainer.cpu_threads == 0  # demo.yaml's count gives way to the rule
+    assert demo_config(plan, progress=False, overrides=["trainer.cpu_threads=2"]).trainer.cpu_threads == 2
