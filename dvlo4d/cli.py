@@ -24,7 +24,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=examples_epilog(
             "dvlo4d synth --out data/synth --preset tiny --sequences 00-03,08-09 --frames 300",
             "dvlo4d shards --kitti-root data/synth --sequences 00-03 --out shards/synth_tiny_train --clip-len 8",
-            "dvlo4d fit --config conf/experiment/tiny.yaml",
+            "dvlo4d fit --config tiny                # a packaged config by name (dvlo4d config --list)",
             "dvlo4d evaluate --ckpt runs/tiny/checkpoints/last.ckpt --shards shards/synth_tiny_val --out eval_tiny",
             "dvlo4d COMMAND --help                # every command's options, defaults and examples",
         ),

@@ -66,7 +66,10 @@ def test_wandb_offline_gets_metrics_and_config(tiny_world, tmp_path, monkeypatch
     run_id = (root / "wandb_run_id").read_text().strip()
     runs = list((root / "wandb").glob(f"offline-run-*-{run_id}"))
     assert runs, sorted(p.name for p in (root / "wandb").iterdir())
-    assert any(runs[0].glob("run-*.wandb"))
+    # the offline run log (protobuf records, strings stored as they are) holds the metrics and the config
+    log = next(runs[0].glob("run-*.wandb")).read_bytes()
+    for needle in (b"train/loss_step", b"train/lr", b"clip_len"):
+        assert needle in log, needle
 
 
 def test_unknown_or_missing_logger_is_a_config_error(tmp_path, monkeypatch):

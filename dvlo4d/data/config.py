@@ -21,7 +21,7 @@ class DataConfig:
     num_workers: int = 4  # data-loader worker processes per rank
     # batches each loader worker prepares ahead; a full-size batch is several GB, so keep it small
     prefetch_factor: int = 1  # batches each worker prepares ahead (a full-size batch is several GB)
-    # remote shard sets (data.*_shards = http(s):// URL or pattern, or pipe: command; README "Remote shards")
+    # remote shard sets (data.*_shards = http(s):// URL or pattern, or pipe: command; docs/DATA.md "Remote shards")
     shuffle_buffer: int = 4  # clips per loader worker in the streaming shuffle buffer (remote training shards; <= 1: none)
     remote_retries: int = 3  # reconnections per shard after a dropped or stalled connection; then the rest of the shard is skipped
     remote_timeout_s: float = 30.0  # seconds a remote connect or read may stall before it counts as dropped

@@ -9,7 +9,7 @@
 #     in the ego frame (origin at the rear axle), so elevations are seen from there.
 # Shards: dvlo4d shards --argoverse-root DIR --split train --out shards/argoverse_train
 #         dvlo4d shards --argoverse-root DIR --split val --kind sequences --out shards/argoverse_val
-# Logs of a split are indexed 00.. in log-id order; "Mean on 00-23" = the 24 val logs (README).
+# Logs of a split are indexed 00.. in log-id order; "Mean on 00-23" = the 24 val logs (docs/DATA.md).
 extends: kitti_paper.yaml
 model:
   num_cameras: 7

@@ -1,7 +1,7 @@
 # The CPU demo (dvlo4d demo): the tiny DVLO4D network with its training compressed into minutes.
 # The network is conf/experiment/tiny.yaml's with two switches of the refinement levels, because
 # a 10-minute run on 2 cores sees ~10k frame pairs (~9 epochs of the demo world) instead of the
-# paper's 300 epochs (README "The learning curve"; dvlo4d bench registration measures both):
+# paper's 300 epochs (docs/BENCHMARKS.md "The learning curve"; dvlo4d bench registration measures both):
 #   - model.pose_solver=procrustes: each refinement level predicts soft correspondences and
 #     confidences and takes one weighted point-to-point Gauss-Newton step (dvlo4d/model/pose_solver.py)
 #     instead of regressing the residual pose with an FC head (the paper's); regression heads need

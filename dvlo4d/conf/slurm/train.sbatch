@@ -39,7 +39,7 @@ export OMP_NUM_THREADS=$CPUS
 # One rendezvous port per job (ranks find rank 0 at the first node of SLURM_NODELIST). Lightning's
 # own default, 15000 + the job id's last 4 digits, repeats every 10000 ids; this one every 20000.
 export MASTER_PORT=${MASTER_PORT:-$((15000 + SLURM_JOB_ID % 20000))}
-# Real clusters (README "Multi-node and SLURM"): name the interface the nodes reach each other on
+# Real clusters (docs/MULTINODE.md): name the interface the nodes reach each other on
 # when the default route is not it, and bound a hung collective (a dead rank) in seconds.
 # export NCCL_SOCKET_IFNAME=ib0 GLOO_SOCKET_IFNAME=ib0
 # export DVLO4D_DDP_TIMEOUT_S=1800
