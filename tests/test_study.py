@@ -19,7 +19,7 @@ from dvlo4d.errors import ConfigError
 from dvlo4d.study import report as study_report
 from dvlo4d.study.results import Results
 from dvlo4d.study.rows import BY_NAME, select_rows
-from dvlo4d.study.runner import Budget, StudySpec, World, run_study, train_and_score
+from dvlo4d.study.runner import Budget, StudyInterrupted, StudySpec, World, run_study, train_and_score
 
 from .conftest import REPO, tiny_overrides
 
@@ -85,6 +85,40 @@ def test_study_end_to_end_killed_after_the_first_run_and_resumed(tiny_world, tmp
     other = StudySpec(out, spec.rows, [2], Budget(steps=3), spec.overrides, "tiny")
     with pytest.raises(ConfigError, match="budget"):
         run_study(other, world, train=counting)
+
+
+def test_a_run_killed_part_way_is_trained_again_and_seeds_can_be_added(tmp_path):
+    """Without training (a stand-in for train_and_score): a run that dies is not recorded and is
+    the first one trained on resume; a run stopped by a signal ends the study unrecorded; a
+    later call with more seeds trains only the new ones."""
+    calls: list[tuple[str, int]] = []
+    fail: dict[int, type] = {}
+
+    def fake(spec, world, row, seed, progress=False):
+        calls.append((row.name, seed))
+        if len(calls) in fail:
+            raise fail[len(calls)]("stopped")
+        return {"row": row.name, "seed": seed, "t_rel_mean": 10.0 + seed + (row.name == "no_sqf"),
+                "r_rel_mean": 1.0, "steps": 5, "train_s": 60.0, "budget": spec.budget.as_dict(), "validation": {}}
+
+    world = World(lambda overrides: None, None, None, {"data": "none"})
+    spec = StudySpec(tmp_path, select_rows("no_sqf,full"), [0, 1], Budget(minutes=1.0), [], "demo")
+    fail[2] = Killed
+    with pytest.raises(Killed):
+        run_study(spec, world, train=fake)
+    fail.clear()
+    fail[4] = StudyInterrupted  # a signal during ("full", 1)
+    assert "interrupted" in run_study(spec, world, train=fake)
+    assert calls == [("full", 0), ("no_sqf", 0), ("no_sqf", 0), ("full", 1)]
+    fail.clear()
+    run_study(spec, world, train=fake)
+    more = StudySpec(tmp_path, spec.rows, [0, 1, 2], spec.budget, [], "demo")
+    out = run_study(more, world, train=fake)
+    assert calls[4:] == [("full", 1), ("no_sqf", 1), ("full", 2), ("no_sqf", 2)]
+    records = json.loads((tmp_path / "results.json").read_text())["records"]
+    assert len(records) == 6 and len({(r["row"], r["seed"]) for r in records}) == 6
+    paired = next(r for r in out["rows"] if r["row"] == "no_sqf")["paired_t_rel"]
+    assert paired["diffs"] == [1.0, 1.0, 1.0] and paired["sign_p"] == 0.25
 
 
 def _t975(df: int) -> float:
