@@ -171,7 +171,15 @@ def _yaml_chain(path: Path, seen: tuple[Path, ...] = ()) -> list[DictConfig]:
     except Exception as exc:  # yaml errors come in several types
         raise ConfigError(f"{path}: not valid YAML ({exc})") from None
     parent = node.pop("extends", None)
-    chain = _yaml_chain(path.parent / parent, (*seen, path)) if parent else []
+    if parent and not (path.parent / parent).is_file():
+        # a copy of a packaged config outside the package: its parent is the packaged one of that name
+        try:
+            parent_path = resolve_config(parent)
+        except ConfigError:
+            raise ConfigError(f"{path}: extends {parent}, which is neither beside it nor a packaged config") from None
+    else:
+        parent_path = path.parent / parent if parent else None
+    chain = _yaml_chain(parent_path, (*seen, path)) if parent_path is not None else []
     return [*chain, node]
 
 

@@ -82,6 +82,12 @@ def test_packaged_configs_are_found_by_name_and_by_path(tmp_path, monkeypatch):
     assert load_config("mine.yaml").run.name == "mine"
     with pytest.raises(ConfigError, match="no packaged config has this name.*demo, kitti_paper, tiny"):
         load_config("tinyy")
+    # a copy of a packaged config elsewhere: its relative `extends:` falls back to the packaged parent
+    (tmp_path / "argo.yaml").write_text((EXPERIMENT_DIR / "argoverse.yaml").read_text())
+    assert to_dict(load_config("argo.yaml")) == to_dict(load_config("argoverse"))
+    (tmp_path / "orphan.yaml").write_text("extends: nowhere.yaml\n")
+    with pytest.raises(ConfigError, match="extends nowhere.yaml, which is neither beside it nor a packaged config"):
+        load_config("orphan.yaml")
 
 
 def test_model_fov_follows_the_data_fov_and_a_mismatch_is_refused():
