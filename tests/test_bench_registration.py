@@ -168,17 +168,18 @@ def test_the_kitti_preset_path_checkpoints_and_resumes_through_run(tmp_path):
     pytest.importorskip("embreex")
     world = tmp_path / "world"
     generate_dataset(world / "kitti", preset="tiny", sequences=("00",), frames=8, seed=0)
-    generate_dataset(world / "kitti", preset="tiny", sequences=(reg.KITTI_VALIDATION,), frames=6, seed=2000)
+    generate_dataset(world / "kitti", preset="tiny", sequences=("32", "33"), frames=6, seed=2000)
     out = tmp_path / "out"
 
     def args(steps: int, resume: bool) -> Namespace:
         return Namespace(compare=None, preset="kitti", world=str(world), frames=8, train_sequences=["00"],
-                         validation_frames=6, validation_pairs=2, config=str(REPO / "conf/experiment/tiny.yaml"),
+                         validation_sequences=["32:6", "33:6"], validation_pairs=2, config=str(REPO / "conf/experiment/tiny.yaml"),
                          kind=["real"], steps=steps, every=1, checkpoint_every=1, resume=resume, seed=0, threads=1,
                          out=str(out), overrides=["data.batch_size=1", "data.reverse_prob=0.5"])
 
     first = reg.run(args(2, False))
     assert first["complete"] and first["preset"] == "kitti" and first["train_sequences"] == ["00"]
+    assert first["validation_sequence"] == ["32", "33"]
     assert [p["step"] for p in first["curves"]["real"]] == [0, 1, 2]
     assert (out / "state_real.pt").is_file() and (out / "registration.png").is_file()
     grown = reg.run(args(3, True))
@@ -190,7 +191,7 @@ def test_the_kitti_preset_path_checkpoints_and_resumes_through_run(tmp_path):
     assert saved["complete"] and [p["step"] for p in saved["curves"]["real"]] == [0, 1, 2, 3]
     probed = reg.run(Namespace(**{**vars(args(3, True)), "probe": True, "probe_pairs": 3}))
     state = probed["states"]["real"]
-    assert state["step"] == 3 and state["pairs"] == 3 and json.loads((out / "probe.json").read_text()) == probed
-    assert set(state) >= {"refined", "l0", "l3", "true_forward"}
-    assert set(state["refined"]) == {"forward", "reversed_forward", "identical_translation", "identical_abs_yaw",
+    assert state["step"] == 3 and state["33"]["pairs"] == 3 and json.loads((out / "probe.json").read_text()) == probed
+    assert set(state) >= {"step", "meta", "32", "33"} and set(state["33"]) >= {"refined", "l0", "l3", "true_forward"}
+    assert set(state["33"]["refined"]) == {"forward", "reversed_forward", "identical_translation", "identical_abs_yaw",
                                      "abs_yaw"}

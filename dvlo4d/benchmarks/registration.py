@@ -47,6 +47,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -70,7 +71,11 @@ EXAMPLES = (
     "--config conf/experiment/kitti_paper.yaml --out reg_paper data.batch_size=1 trainer.accelerator=cpu",
 )
 PRESETS = ("tiny", "kitti")
-KITTI_TRAIN, KITTI_VALIDATION, KITTI_VALIDATION_SEED, KITTI_VALIDATION_FRAMES = ["00", "01", "02", "03"], "32", 2000, 100
+KITTI_TRAIN, KITTI_VALIDATION_SEED = ["00", "01", "02", "03"], 2000
+# validation sequences of the kitti preset (seed 2000) and their frames: 32 (boulevard) varies its
+# speed on a straight road, 33 (urban) turns (|yaw| > 0.5 deg in 15 % of its pairs); pairs are drawn
+# from both, so that forward motion and yaw both have a spread to correlate with
+KITTI_VALIDATION = ["32:100", "33:120"]
 FRAME_CACHE = 48  # KITTI-size frames kept in memory per process
 KINDS = ("moved", "real", "real-moved")
 MAX_YAW_DEG, MAX_X, MAX_Y = 3.0, 1.5, 0.3  # the random motion of a moved pair
@@ -93,8 +98,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frames", type=int, default=200, help="frames per training sequence of the kitti preset")
     p.add_argument("--train-sequences", nargs="+", default=KITTI_TRAIN, metavar="ID",
                    help="training sequences of the kitti preset (seed 0)")
-    p.add_argument("--validation-frames", type=int, default=KITTI_VALIDATION_FRAMES,
-                   help="frames of the kitti preset's validation sequence 32 (seed 2000)")
+    p.add_argument("--validation-sequences", nargs="+", default=KITTI_VALIDATION, metavar="ID:FRAMES",
+                   help="validation sequences of the kitti preset (seed 2000) and their frames")
     p.add_argument("--validation-pairs", type=int, default=VALIDATION_PAIRS,
                    help="fixed validation pairs scored at every point")
     p.add_argument("--checkpoint-every", type=int, default=0,
@@ -353,7 +358,7 @@ def registration_curve(cfg: Any, kind: str, train: list[Sequence], validation: d
         torch.set_rng_state(state["torch_rng"])
         points, train_s, wall_s = json.loads(state["points"]), float(state["train_s"]), float(state["wall_s"])
         start = int(state["step"]) + 1
-        print(f"[bench registration] {kind}: resumed at step {start - 1} from {state_path}", flush=True)
+        print(f"[bench registration] {kind}: resumed at step {start - 1} from {state_path}", file=sys.stderr, flush=True)
     wall0 = time.perf_counter() - wall_s
 
     def record(step: int, loss: float) -> None:
@@ -364,7 +369,7 @@ def registration_curve(cfg: Any, kind: str, train: list[Sequence], validation: d
         shown = " ".join(f"{n} fwd {v['forward_corr'] if v['forward_corr'] is None else round(v['forward_corr'], 3)}"
                          f" yaw {v['yaw_corr'] if v['yaw_corr'] is None else round(v['yaw_corr'], 3)}"
                          for n, v in scores.items())
-        print(f"[bench registration] {kind} step {step}: loss {loss:.4g} {shown}", flush=True)
+        print(f"[bench registration] {kind} step {step}: loss {loss:.4g} {shown}", file=sys.stderr, flush=True)
 
     def save(step: int) -> None:
         _save_state(state_path, module, opt, rng, step, train_s, time.perf_counter() - wall0, points, meta)
@@ -541,8 +546,8 @@ def probe_states(args: argparse.Namespace) -> dict:
         raise SystemExit(f"bench registration --probe: no state_*.pt in {out}")
     cfg, _, val, _ = _world(args)
     torch.set_num_threads(int(args.threads or cfg.trainer.cpu_threads))
-    result = {"benchmark": NAME, "probe": True, "validation_sequence": KITTI_VALIDATION if args.preset == "kitti"
-              else "32", "states": {}}
+    names = list(parse_validation(args.validation_sequences)) if args.preset == "kitti" else ["32"]
+    result = {"benchmark": NAME, "probe": True, "validation_sequences": names, "states": {}}
     for path in states:
         state = torch.load(path, map_location="cpu", weights_only=True)
         saved = json.loads(state["meta"])
@@ -552,14 +557,26 @@ def probe_states(args: argparse.Namespace) -> dict:
         torch.manual_seed(0)
         module = DVLO4DModule(cfg)
         module.load_state_dict(state["net"])
-        result["states"][path.stem.removeprefix("state_")] = {"step": int(state["step"]), "meta": saved,
-                                                             **probe_module(module, val[0], cfg, args.probe_pairs)}
+        result["states"][path.stem.removeprefix("state_")] = {
+            "step": int(state["step"]), "meta": saved,
+            **{name: probe_module(module, seq, cfg, args.probe_pairs) for name, seq in zip(names, val)}}
     (out / "probe.json").write_text(json.dumps(result, indent=2))
     return result
 
 
+def parse_validation(entries: list[str]) -> dict[str, int]:
+    """``["32:100", ...]`` -> ``{"32": 100, ...}``."""
+    out = {}
+    for entry in entries:
+        seq, _, frames = str(entry).partition(":")
+        if not seq or not frames.isdigit() or int(frames) < 2:
+            raise SystemExit(f"bench registration --validation-sequences: expected ID:FRAMES (frames >= 2), got {entry!r}")
+        out[seq] = int(frames)
+    return out
+
+
 def kitti_world(root: Path, frames: int, progress: bool = False, train: list[str] | None = None,
-                validation_frames: int = KITTI_VALIDATION_FRAMES) -> Path:
+                validation: dict[str, int] | None = None) -> Path:
     """The KITTI-size world of ``--preset kitti`` under ``root`` (``root/kitti``): training sequences
     ``train`` (default 00-03) of ``frames`` frames (seed 0) and validation sequence 32 (seed 2000),
     generated when missing. Returns the KITTI root."""
@@ -567,11 +584,13 @@ def kitti_world(root: Path, frames: int, progress: bool = False, train: list[str
     from dvlo4d.demo import _have_sequence
 
     kitti_root = root / "kitti"
-    for seqs, n, seed in ((train or KITTI_TRAIN, frames, 0), ([KITTI_VALIDATION], validation_frames, KITTI_VALIDATION_SEED)):
+    jobs = [(train or KITTI_TRAIN, frames, 0)]
+    jobs += [([seq], n, KITTI_VALIDATION_SEED) for seq, n in (validation or parse_validation(KITTI_VALIDATION)).items()]
+    for seqs, n, seed in jobs:
         todo = [s for s in seqs if not _have_sequence(kitti_root, s, n)]
         if todo:
             print(f"[bench registration] generating kitti-preset sequences {', '.join(todo)} ({n} frames, seed {seed})",
-                  flush=True)
+                  file=sys.stderr, flush=True)
             generate_dataset(kitti_root, preset="kitti", sequences=tuple(todo), frames=n, seed=seed, progress=progress)
     return kitti_root
 
@@ -593,9 +612,9 @@ def _world(args: argparse.Namespace) -> tuple[Any, list[Sequence], list[Sequence
 
     cfg = load_config(config, list(args.overrides))
     root = kitti_world(Path(args.world), args.frames, train=list(args.train_sequences),
-                       validation_frames=args.validation_frames)
+                       validation=parse_validation(args.validation_sequences))
     train = [load_sequence(root, s, cfg, lazy=True) for s in args.train_sequences]
-    return cfg, train, [load_sequence(root, KITTI_VALIDATION, cfg, lazy=True)], config
+    return cfg, train, [load_sequence(root, s, cfg, lazy=True) for s in parse_validation(args.validation_sequences)], config
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -603,7 +622,7 @@ def run(args: argparse.Namespace) -> dict:
         return compare(args.compare, Path(args.out))
     preset = getattr(args, "preset", "tiny")
     defaults = {"preset": preset, "frames": 200, "train_sequences": KITTI_TRAIN,
-                "validation_frames": KITTI_VALIDATION_FRAMES, "validation_pairs": VALIDATION_PAIRS, "checkpoint_every": 0,
+                "validation_sequences": KITTI_VALIDATION, "validation_pairs": VALIDATION_PAIRS, "checkpoint_every": 0,
                 "resume": False}
     for key, value in defaults.items():
         if not hasattr(args, key):
@@ -623,7 +642,7 @@ def run(args: argparse.Namespace) -> dict:
     real = {"real": validation_batches("real", val, cfg, args.validation_pairs)}  # built once, shared by every curve
     moved = ({"moved": validation_batches("moved", val, cfg, args.validation_pairs), **real} if "moved" in args.kind
              else real)
-    validation_sequence = KITTI_VALIDATION if args.preset == "kitti" else "32"
+    validation_sequence = (list(parse_validation(args.validation_sequences)) if args.preset == "kitti" else "32")
     result = {"benchmark": NAME, "config": str(config), "overrides": list(args.overrides), "seed": args.seed,
               "preset": args.preset, "world": str(args.world),
               "train_sequences": list(args.train_sequences) if args.preset == "kitti" else None,
@@ -643,7 +662,8 @@ def run(args: argparse.Namespace) -> dict:
 
     meta = {"config": str(config), "overrides": list(args.overrides), "preset": args.preset,
             "train_sequences": list(args.train_sequences) if args.preset == "kitti" else None,
-            "world": str(Path(args.world).resolve()), "validation_pairs": args.validation_pairs}
+            "world": str(Path(args.world).resolve()), "validation_pairs": args.validation_pairs,
+            "validation_sequences": validation_sequence}
     for kind in args.kind:
         def on_save(points: list[dict], kind: str = kind) -> None:
             result["curves"][kind] = points
