@@ -284,7 +284,8 @@ class HeldoutEvaluation(L.Callback):
         self.points.append(scores)
         if trainer.is_global_zero:
             log_heldout(trainer.loggers, scores)
-            part = f"first {frames} frames, " if frames is not None else ""
+            whole = self.live is None or frames is None or frames >= self.live.heldout_frames // self.live.sequences
+            part = "" if whole else f"first {frames} frames, "
             self._say(trainer, scores.line(f"at step {scores.step} (epoch {trainer.current_epoch}, "
                                            f"{elapsed / 60:.1f} min; {part}evaluated in {self.last_eval_s:.0f} s)"))
 
