@@ -40,7 +40,10 @@ def test_curve_charges_training_time_only_and_stops_at_the_budget(tiny_world, tm
     minutes = [p["minutes"] * 60 for p in pts]
     rounding = 0.0005 * 60  # points store minutes rounded to 3 decimals: up to 0.03 s off
     assert minutes[0] < 0.5 and minutes[1] >= budget_s / 2 - rounding and minutes[2] >= budget_s - rounding
-    assert minutes[2] < budget_s + 3.0  # stopped right after the budget was spent
+    # stopped right after the budget was spent: within about one batch (2 optimizer steps) of
+    # training time past it, the batch time taken from the curve itself (a busy machine is slower)
+    step_s = (minutes[2] - minutes[1]) / max(pts[2]["steps"] - pts[1]["steps"], 1)
+    assert minutes[2] < budget_s + max(3.0, 3 * 2 * step_s)
     assert wall >= budget_s + 3 * 1.5  # the scoring ran on top of the training budget
     assert [p["steps"] for p in pts] == sorted(p["steps"] for p in pts) and pts[-1]["steps"] == trainer.global_step > 0
     assert pts[0]["pairs_seen"] == 0 and pts[-1]["pairs_seen"] > pts[1]["pairs_seen"] > 0

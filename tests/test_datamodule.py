@@ -117,7 +117,7 @@ def test_batch_contract_frames_in_order_and_ground_truth(data):
 def test_five_hz_training_clips(data):
     with pytest.raises(ConfigError, match="clip_len must be 2"):
         module(data, frame_step=2)
-    dm = module(data, frame_step=2, clip_len=2, augment=False)
+    dm = module(data, frame_step=2, clip_len=2, sub_clip_len=2, augment=False)  # a sub-clip fits in a clip
     batch = next(iter(dm.train_dataloader()))
     assert batch["rel_poses"].shape == (B, 2, 4, 4) and batch["grids"].shape[1] == 3
     for b, key in enumerate(batch["keys"]):
@@ -349,6 +349,5 @@ def test_clip_cache_serves_exactly_what_the_shards_give(data):
                                            ({"augment": False, "num_workers": 1}, "num_workers=0"),
                                            ({"augment": False, "lidar_noise_sigma": 0.02}, "lidar_noise_sigma=0")])
 def test_clip_cache_refuses_settings_it_would_get_wrong(data, over, message):
-    dm = module(data, cache_mb=64, **over)
-    with pytest.raises(ConfigError, match=message):
-        dm.train_dataloader()
+    with pytest.raises(ConfigError, match=message):  # refused with the config, before any data is read
+        module(data, cache_mb=64, **over).train_dataloader()

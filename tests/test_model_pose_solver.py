@@ -161,7 +161,12 @@ def test_procrustes_levels_replace_the_refinement_heads_and_train_every_paramete
     out = net(*args, _filled_memory(net, 2, 3))
     loss = sum(q.sum() * (i + 1) + t.sum() for i, (q, t) in enumerate(zip(out.q, out.t))) + out.q_re.sum() + out.t_re.sum()
     loss.backward()
-    assert [n for n, p in net.named_parameters() if p.grad is None or not (p.grad != 0).any()] == []
+    # a confidence bias shifts every point's logit alike: the softmax over points cancels it, so
+    # its gradient is zero up to rounding (it was ~1e-9 with other BatchNorm statistics)
+    shift_invariant = {f"refine.{i}.solver.confidence.bias" for i in range(3)}
+    dead = [n for n, p in net.named_parameters() if p.grad is None or not (p.grad != 0).any()]
+    assert [n for n in dead if n not in shift_invariant] == []
+    assert all(abs(float(dict(net.named_parameters())[n].grad.sum())) < 1e-5 for n in shift_invariant)
     paper_names = {n for n, _ in _tiny()[0].named_parameters()}  # the default keeps the paper's network
     assert not any("solver" in n or "match_logit" in n for n in paper_names)
 
