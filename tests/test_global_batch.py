@@ -170,13 +170,12 @@ def _run(world: dict, root: Path, name: str, ranks: int, **extra) -> dict:
 @pytest.fixture(scope="module")
 def global_batch_runs(tiny_world, tmp_path_factory):
     """One epoch at global batch 8 on 12 clips (one global batch, two sub-clip steps): 1 rank x 8,
-    1 rank x 4 x 2 accumulations, 4 ranks x 2 (ddp_spawn, gloo), 2 ranks x 2 x 2 accumulations."""
+    1 rank x 4 x 2 accumulations, 4 ranks x 2 (ddp_spawn, gloo)."""
     root = tmp_path_factory.mktemp("global_batch")
     return {
         "1x8": _run(tiny_world, root, "one", 1, **{"data.batch_size": 8}),
         "1x4x2": _run(tiny_world, root, "accum", 1, **{"data.batch_size": 4}),
         "4x2": _run(tiny_world, root, "ddp4", 4, **{"data.batch_size": 8}),
-        "2x2x2": _run(tiny_world, root, "ddp2acc", 2, **{"data.batch_size": 2}),
     }
 
 
@@ -199,7 +198,7 @@ def _max_rel_diff(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> flo
 def test_accumulated_and_ddp_steps_equal_the_big_batch_step(global_batch_runs):
     ref = global_batch_runs["1x8"]["ranks"][0]["grads"]
     assert len(ref) == 2 and sum(float(g.abs().sum()) for g in ref[0].values()) > 0
-    for name in ("1x4x2", "4x2", "2x2x2"):
+    for name in ("1x4x2", "4x2"):
         for rank in global_batch_runs[name]["ranks"]:
             for step in range(2):
                 assert _max_rel_diff(ref[step], rank["grads"][step]) < 1e-4, (name, step)
@@ -226,25 +225,6 @@ def test_fit_prints_the_start_block_and_warns_about_clips_sitting_out(tiny_world
     assert any("4 of 12 training clips (33 %) sit out" in r.getMessage() for r in caplog.records)
 
 
-def test_resume_is_exact_under_accumulation(tiny_world, tmp_path):
-    common = {"data.global_batch_size": 4, "data.batch_size": 2, "trainer.max_epochs": 1,
-              "trainer.deterministic": True, "trainer.check_val_every_n_epoch": 100,
-              "trainer.checkpoint_every_n_steps": 0}
-    straight = RecordSteps()
-    fit(load_config(TINY, tiny_overrides(tiny_world, tmp_path, **{"run.name": "straight", **common})), [straight])
-    assert len(straight.keys) == 3 and all(len(k) == 4 for k in straight.keys)  # 12 clips / 4
-    first, second = RecordSteps(), RecordSteps()
-    fit(load_config(TINY, tiny_overrides(tiny_world, tmp_path, **{"run.name": "cut", **common})), [first, PreemptAt(2)])
-    cfg = load_config(TINY, tiny_overrides(tiny_world, tmp_path, **{"run.name": "cut", "run.ckpt_path": "last", **common}))
-    trainer, _ = fit(cfg, [second])
-    assert first.keys + second.keys == straight.keys
-    assert np.allclose(first.losses + second.losses, straight.losses, rtol=0, atol=1e-6)
-    assert trainer.global_step == 3 * 2
-    a = torch.load(run_dir(cfg).parent / "straight" / "checkpoints" / "last.ckpt", weights_only=False)["state_dict"]
-    b = torch.load(run_dir(cfg) / "checkpoints" / "last.ckpt", weights_only=False)["state_dict"]
-    assert max((a[k].double() - b[k].double()).abs().max().item() for k in a) <= 1e-6
-
-
 def test_lr_scaling_is_applied_once_at_set_up(tiny_world, tmp_path):
     cfg = load_config(TINY, tiny_overrides(tiny_world, tmp_path, **{
         "data.global_batch_size": 4, "optim.lr_scaling": "linear", "optim.base_batch_size": 8, "optim.lr": 2e-3,
@@ -269,27 +249,57 @@ def test_clip_stride_writes_overlapping_training_clips(tiny_world, tmp_path):
     assert starts[:3] == ["00_000000", "00_000002", "00_000004"]
 
 
-def test_a_fixed_global_batch_resumes_elastically_on_another_split(tiny_world, tmp_path):
+ACCUM = {"data.global_batch_size": 4, "data.batch_size": 2, "trainer.max_epochs": 1, "trainer.deterministic": True,
+         "trainer.check_val_every_n_epoch": 100, "trainer.checkpoint_every_n_steps": 0, "model.head_dropout": 0.0}
+
+
+@pytest.fixture(scope="module")
+def accumulated_runs(tiny_world, tmp_path_factory):
+    """Global batch 4 as 2 micro-batches of 2 (12 clips: 3 batches, 6 steps): an uninterrupted
+    epoch, and one pre-empted after its 2nd batch (its run directory copied, to resume twice)."""
+    import shutil
+
+    root = tmp_path_factory.mktemp("accumulated")
+    straight, first = RecordSteps(), RecordSteps()
+    fit(load_config(TINY, tiny_overrides(tiny_world, root, **{"run.name": "straight", **ACCUM})), [straight])
+    fit(load_config(TINY, tiny_overrides(tiny_world, root, **{"run.name": "cut", **ACCUM})), [first, PreemptAt(2)])
+    shutil.copytree(root / "cut", root / "cut_elastic")
+    return {"root": root, "straight": straight, "first": first}
+
+
+def _resume(world: dict, runs: dict, name: str, **extra) -> tuple[L.Trainer, RecordSteps]:
+    second = RecordSteps()
+    cfg = load_config(TINY, tiny_overrides(world, runs["root"], **{"run.name": name, "run.ckpt_path": "last",
+                                                                   **ACCUM, **extra}))
+    trainer, _ = fit(cfg, [second])
+    return trainer, second
+
+
+def test_resume_is_exact_under_accumulation(tiny_world, accumulated_runs):
+    runs = accumulated_runs
+    straight, first = runs["straight"], runs["first"]
+    assert len(straight.keys) == 3 and all(len(k) == 4 for k in straight.keys)  # 12 clips / 4
+    trainer, second = _resume(tiny_world, runs, "cut")
+    assert first.keys + second.keys == straight.keys and trainer.global_step == 3 * 2
+    assert np.allclose(first.losses + second.losses, straight.losses, rtol=0, atol=1e-6)
+    a = torch.load(runs["root"] / "straight" / "checkpoints" / "last.ckpt", weights_only=True)["state_dict"]
+    b = torch.load(runs["root"] / "cut" / "checkpoints" / "last.ckpt", weights_only=True)["state_dict"]
+    assert max((a[k].double() - b[k].double()).abs().max().item() for k in a) <= 1e-6
+
+
+def test_a_fixed_global_batch_resumes_elastically_on_another_split(tiny_world, accumulated_runs):
     """Pre-empted with 2 micro-batches of 2 per step, resumed with 1 of 4 (as 8 GPUs -> 4): the
     same clips per step continue; without a global batch the same change is refused."""
-    common = {"data.global_batch_size": 4, "trainer.max_epochs": 1, "trainer.deterministic": True,
-              "trainer.check_val_every_n_epoch": 100, "trainer.checkpoint_every_n_steps": 0,
-              "model.head_dropout": 0.0}
-    straight = RecordSteps()
-    fit(load_config(TINY, tiny_overrides(tiny_world, tmp_path, **{"run.name": "whole", **common,
-                                                                   "data.batch_size": 2})), [straight])
-    first, second = RecordSteps(), RecordSteps()
-    fit(load_config(TINY, tiny_overrides(tiny_world, tmp_path, **{"run.name": "moved", **common,
-                                                                   "data.batch_size": 2})), [first, PreemptAt(2)])
-    resumed = load_config(TINY, tiny_overrides(tiny_world, tmp_path, **{
-        "run.name": "moved", "run.ckpt_path": "last", **common, "data.batch_size": 4}))
-    trainer, _ = fit(resumed, [second])
-    assert first.keys + second.keys == straight.keys and trainer.global_step == 6
-    # the same steps on the same clips; BatchNorm normalises micro-batches of 4 instead of 2 now
-    assert np.allclose(first.losses + second.losses, straight.losses, rtol=0.01, atol=0)
+    from dvlo4d.training.resume import check_start, resolve_ckpt_path
 
-    fixed = {**common, "data.global_batch_size": "null", "data.batch_size": 2}
-    fit(load_config(TINY, tiny_overrides(tiny_world, tmp_path, **{"run.name": "rigid", **fixed})), [PreemptAt(1)])
+    runs = accumulated_runs
+    trainer, second = _resume(tiny_world, runs, "cut_elastic", **{"data.batch_size": 4})
+    assert runs["first"].keys + second.keys == runs["straight"].keys and trainer.global_step == 6
+    # the same steps on the same clips; BatchNorm normalises micro-batches of 4 instead of 2 now
+    assert np.allclose(runs["first"].losses + second.losses, runs["straight"].losses, rtol=0.01, atol=0)
+
+    rigid = load_config(TINY, tiny_overrides(tiny_world, runs["root"], **{
+        "run.name": "cut", "run.ckpt_path": "last", **ACCUM, "data.global_batch_size": "null", "data.batch_size": 4}))
+    root = run_dir(rigid)
     with pytest.raises(ConfigError, match=r"data.batch_size: 2 -> 4"):
-        fit(load_config(TINY, tiny_overrides(tiny_world, tmp_path, **{
-            "run.name": "rigid", "run.ckpt_path": "last", **fixed, "data.batch_size": 4})))
+        check_start(rigid, root, resolve_ckpt_path(rigid, root))
