@@ -233,3 +233,12 @@ def test_dvlo4d_shards_refuses_an_output_folder_whose_name_cannot_name_shards(tm
     with pytest.raises(ConfigError, match="starts every shard file name"):
         WriteConfig(root=str(tmp_path), sequences=["00"], out=str(tmp_path / "my shards;x")).validate()
     WriteConfig(root=str(tmp_path), sequences=["00"], out=str(tmp_path / "kitti_train-v2")).validate()
+
+
+def test_a_pipe_command_quotes_the_shard_name_it_is_given():
+    from dvlo4d.data.remote import parse_spec
+
+    spec = parse_spec("pipe:cat /data/set/")
+    assert spec.url("train-000000.tar") == "pipe:cat /data/set/train-000000.tar"  # plain names unchanged
+    assert spec.url("x.tar; touch /tmp/owned") == "pipe:cat /data/set/'x.tar; touch /tmp/owned'"
+    assert parse_spec("http://h/set/").url("a b.tar") == "http://h/set/a b.tar"  # only commands are quoted

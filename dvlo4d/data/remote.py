@@ -39,6 +39,7 @@ import http.client
 import json
 import os
 import select
+import shlex
 import time
 import urllib.error
 import urllib.request
@@ -75,7 +76,10 @@ class RemoteSpec:
     names: tuple[str, ...] | None
 
     def url(self, name: str) -> str:
-        return f"{self.head}{name}{self.tail}"
+        """The location of file ``name``. In a ``pipe:`` command the name is shell-quoted as well
+        (manifest names are plain file names already, dvlo4d/data/shards.py; a name that is not
+        stays one word and never becomes shell syntax)."""
+        return f"{self.head}{shlex.quote(name) if self.is_pipe else name}{self.tail}"
 
     @property
     def is_pipe(self) -> bool:
