@@ -403,32 +403,40 @@ def validation_batches(kind: str, sequences: list[Sequence], cfg: Any, pairs: in
 
 
 def plot(curves: dict[str, list[dict]], path: Path, styles: dict[str, tuple[str, str]] | None = None) -> Path:
-    """Forward and yaw correlation (top) and nRMSE (bottom) vs optimizer steps, one line per
-    (training kind, scored kind); missing values (a constant prediction) are gaps. ``styles``:
-    curve name -> (colour, line style)."""
+    """Forward and yaw correlation (top) and nRMSE (bottom, log scale) vs optimizer steps, one line
+    per (training kind, scored kind); missing values (a constant prediction) are gaps. ``styles``:
+    curve name -> (colour, line style). One legend under the panels."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, 2, figsize=(11, 7.5), sharex=True)
-    panels = (("forward_corr", "forward motion", "correlation with the truth", (-1, 1)),
-              ("yaw_corr", "yaw", "correlation with the truth", (-1, 1)),
-              ("forward_nrmse", "forward motion", "nRMSE (1 = the mean)", (0, 2)),
-              ("yaw_nrmse", "yaw", "nRMSE (1 = the mean)", (0, 2)))
-    for ax, (key, title, ylabel, ylim) in zip(axes.flat, panels):
+    fig, axes = plt.subplots(2, 2, figsize=(11, 8), sharex=True)
+    panels = (("forward_corr", "forward motion", "correlation with the truth"),
+              ("yaw_corr", "yaw", "correlation with the truth"),
+              ("forward_nrmse", "forward motion", "nRMSE (1 = predicting the mean)"),
+              ("yaw_nrmse", "yaw", "nRMSE (1 = predicting the mean)"))
+    for ax, (key, title, ylabel) in zip(axes.flat, panels):
         for kind, pts in curves.items():
-            for scored in (k for k in pts[0] if isinstance(pts[0][k], dict)):
+            scored_kinds = [k for k in pts[0] if isinstance(pts[0][k], dict)]
+            for scored in scored_kinds:
                 values = [np.nan if p[scored].get(key) is None else p[scored][key] for p in pts]
                 colour, line = (styles or {}).get(kind, (None, "-"))
-                ax.plot([p["step"] for p in pts], values, marker="o", ms=3, color=colour, ls=line,
-                        label=f"trained on {kind}, scored on {scored} pairs")
-        ax.axhline(0.0 if key.endswith("corr") else 1.0, color="grey", lw=0.8)
-        ax.set(ylabel=ylabel, title=title, ylim=ylim)
-        ax.legend(fontsize=7)
+                label = f"trained on {kind}, scored on {scored} pairs" if len(scored_kinds) > 1 or scored != kind \
+                    else kind
+                ax.plot([p["step"] for p in pts], values, marker="o", ms=3, color=colour, ls=line, label=label)
+        if key.endswith("corr"):
+            ax.axhline(0.0, color="grey", lw=0.8)
+            ax.set_ylim(-1, 1)
+        else:
+            ax.axhline(1.0, color="grey", lw=0.8)
+            ax.set_yscale("log")
+        ax.set(ylabel=ylabel, title=title)
     for ax in axes[1]:
         ax.set_xlabel("optimizer steps")
-    fig.tight_layout()
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=2 if len(labels) > 3 else 1, fontsize=8)
+    fig.tight_layout(rect=(0, 0.04 + 0.025 * ((len(labels) + 1) // 2), 1, 1))
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -444,9 +452,10 @@ def compare(files: list[str], out: Path) -> dict:
     per group (the name without the seed) and step, the mean, min and max of each score over the
     seeds that reached that step, and their train time and pairs/s."""
     curves, groups = {}, {}
-    for f in files:
-        saved = json.loads(Path(f).read_text())
-        name = " ".join(saved.get("overrides") or []) or Path(f).parent.name
+    runs = [json.loads(Path(f).read_text()) for f in files]
+    common = set.intersection(*(set(r.get("overrides") or []) for r in runs)) if len(runs) > 1 else set()
+    for f, saved in zip(files, runs):  # each run named by the overrides the others do not share
+        name = " ".join(o for o in saved.get("overrides") or [] if o not in common) or Path(f).parent.name
         for kind, pts in saved["curves"].items():
             group = f"{name} ({kind})"
             label = f"{name} seed {saved['seed']} ({kind})" if "seed" in saved else group
