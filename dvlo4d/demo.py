@@ -120,8 +120,9 @@ def training_mean_translation(plan: DemoPlan) -> np.ndarray:
                     for s in plan.train_sequences], axis=0)
 
 
-def run_probes(plan: DemoPlan, ckpt: Path):
-    """:func:`dvlo4d.evaluation.probe.probe_pairs` on three stretches of every held-out sequence."""
+def run_probes(plan: DemoPlan, ckpt: Path, sequences: list[str] | None = None):
+    """:func:`dvlo4d.evaluation.probe.probe_pairs` on three stretches of every held-out sequence
+    (of ``sequences``, when given)."""
     from dvlo4d.data.shards import ShardSet
     from dvlo4d.evaluation.evaluate import eval_transform, load_module, shard_source
     from dvlo4d.evaluation.probe import probe_pairs
@@ -129,7 +130,7 @@ def run_probes(plan: DemoPlan, ckpt: Path):
     module = load_module(ckpt)
     shards = ShardSet(plan.heldout_shards)
     clips = []
-    for seq in plan.heldout_sequences:
+    for seq in sequences or plan.heldout_sequences:
         source = shard_source(shards, seq)
         n = plan.probe_frames
         for first in np.linspace(0, source.num_frames - n, 3).astype(int):
@@ -192,8 +193,9 @@ def train_within(cfg, plan: DemoPlan, train_s: float, live, progress: bool):
     callbacks = [tally, heldout, stop]
     callbacks += [BudgetProgressBar(time.monotonic() + train_s)] if progress else []
     cfg = OmegaConf.merge(cfg, {"trainer": {"max_time": _hms(train_s)}})
-    trainer, _ = fit(cfg, extra_callbacks=callbacks)
+    trainer, module = fit(cfg, extra_callbacks=callbacks)
     live.end()
+    heldout.calibrate(module)  # the machine's speed now, for the final evaluation's plan
     if stop.stopped_early and live.train_end is not None:
         live.adapted.append(f"training stopped {max(live.train_end - stop.stopped_at, 0):.0f} s early (the final "
                             f"evaluation at the measured {live.rate:.2f} s per pair needs ~{live.final_reserve_s():.0f} s)")
@@ -202,9 +204,10 @@ def train_within(cfg, plan: DemoPlan, train_s: float, live, progress: bool):
 
 def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0, retrain: bool = False,
              overrides: list[str] | None = None, plan: DemoPlan | None = None, progress: bool = True,
-             clock=time.monotonic) -> dict:
+             clock=time.monotonic, whole_process: bool = False) -> dict:
     """Run the demo; returns (and writes to ``out/demo_summary.json``) the headline figures.
-    ``clock``: the budget's clock (tests slow it down)."""
+    ``clock``: the budget's clock (tests slow it down); ``whole_process``: the budget started
+    with the process (``dvlo4d demo``: the imports and ``demo.sh``'s checks count too)."""
     from dvlo4d.evaluation.baselines import kiss_icp_available
     from dvlo4d.demo_budget import LiveBudget, check_left, plan_budget
     from dvlo4d.evaluation.evaluate import evaluate
@@ -213,6 +216,10 @@ def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0,
     from dvlo4d.training.train import run_dir
 
     start = clock()
+    if whole_process and clock is time.monotonic:  # the promise covers the whole command
+        from dvlo4d.threads import process_age_s
+
+        start -= process_age_s()
     plan = plan or DemoPlan(Path(out), minutes=minutes, seed=seed)
     plan.out.mkdir(parents=True, exist_ok=True)
     cfg = demo_config(plan, progress, overrides)
@@ -253,18 +260,20 @@ def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0,
     trained = json.loads(marker.read_text()).get("trained", {})
     ckpt = root / "checkpoints" / "last.ckpt"
     final = live.final_plan()
-    live.adapted.extend(final.notes(plan.heldout_frames))
-    print(f"[demo] evaluating {ckpt} on the held-out sequences {', '.join(plan.heldout_sequences)} "
+    notes = final.notes(plan.heldout_frames, len(plan.heldout_sequences))
+    live.adapted.extend(notes)
+    scored = plan.heldout_sequences[: final.sequences or len(plan.heldout_sequences)]
+    print(f"[demo] evaluating {ckpt} on the held-out sequences {', '.join(scored)} "
           f"(~{final.predicted_s:.0f} s at {live.rate:.3f} s per pair, {live.left_s():.0f} s left"
-          + (f"; {', '.join(final.notes(plan.heldout_frames))}" if final.notes(plan.heldout_frames) else "") + ")")
+          + (f"; {', '.join(notes)}" if notes else "") + ")")
     live.begin("the final evaluation", final.predicted_s)
-    methods = evaluate(ckpt, plan.heldout_sequences, plan.eval_dir, shards=plan.heldout_shards,
+    methods = evaluate(ckpt, scored, plan.eval_dir, shards=plan.heldout_shards,
                        baselines=("zero-motion", "mean-velocity", "kiss-icp"),
                        baseline_translation=training_mean_translation(plan), progress=progress or not is_terminal(),
                        threads=int(cfg.trainer.cpu_threads), frames=final.frames, kiss_icp=final.kiss_icp)
     if training:  # a re-run without training has logged its final point already
         log_final_point(root, methods[0], plan)
-    probe = run_probes(plan, ckpt) if final.probes else None
+    probe = run_probes(plan, ckpt, scored) if final.probes else None
     live.end()
     kept, budget_line = live.report()
     summary = summarize(methods, plan, root, live.elapsed_s(), probe.as_dict() if probe else None, trained,

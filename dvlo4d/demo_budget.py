@@ -166,9 +166,12 @@ class FinalPlan:
     kiss_icp: bool
     probes: bool
     predicted_s: float
+    sequences: int | None = None  # how many of the held-out sequences, in order (None: all)
 
-    def notes(self, heldout_frames: int) -> list[str]:
+    def notes(self, heldout_frames: int, of: int | None = None) -> list[str]:
         out = []
+        if self.sequences is not None and of is not None and self.sequences < of:
+            out.append(f"the final evaluation scored {self.sequences} of the {of} held-out sequences (whole)")
         if self.frames is not None:
             out.append(f"the held-out sequences were scored on their first {self.frames} of {heldout_frames} frames")
         if not self.kiss_icp:
@@ -250,28 +253,33 @@ class LiveBudget:
 
     # -------------------------------------------------------------- the final evaluation
 
-    def final_cost_s(self, frames: int | None = None, kiss_icp: bool | None = None, probes: bool = True) -> float:
-        """The final evaluation at the measured speed: ``frames`` per sequence (None: whole)."""
+    def final_cost_s(self, frames: int | None = None, kiss_icp: bool | None = None, probes: bool = True,
+                     sequences: int | None = None) -> float:
+        """The final evaluation at the measured speed: ``frames`` per sequence (None: whole) of
+        the first ``sequences`` held-out sequences (None: all)."""
         per_seq = self.heldout_frames // max(self.sequences, 1)
         f = per_seq if frames is None else min(frames, per_seq)
         kiss = self.kiss_icp if kiss_icp is None else kiss_icp and self.kiss_icp
+        n = self.sequences if sequences is None else min(sequences, self.sequences)
         # fixed_s is not scaled: measured on the busy machine already, and mostly file work (a run
         # 9.5x slower than Costs per pair spent ~10 s on it)
-        return (self.costs.fixed_s + self.sequences * (f - 1) * self.rate
-                + (self.sequences * f * self.costs.kiss_icp_s_per_frame * self.slowdown if kiss else 0.0)
-                + (self.sequences * PROBE_PAIRS_PER_SEQUENCE * self.rate if probes else 0.0))
+        return (self.costs.fixed_s + n * (f - 1) * self.rate
+                + (n * f * self.costs.kiss_icp_s_per_frame * self.slowdown if kiss else 0.0)
+                + (n * PROBE_PAIRS_PER_SEQUENCE * self.rate if probes else 0.0))
 
     def final_reserve_s(self) -> float:
         """What training leaves for the final evaluation: all of it at the measured speed, but at
         most :data:`FINAL_SHARE` of the time after the world and the shards (and never less than
         the shortest final evaluation)."""
         cap = FINAL_SHARE * max(self.plan.budget_s - self.plan.world_s - self.plan.shards_s, 0.0)
-        least = self.final_cost_s(MIN_FINAL_FRAMES, kiss_icp=False, probes=False)
+        least = self.final_cost_s(MIN_FINAL_FRAMES, kiss_icp=False, probes=False, sequences=1)
         return max(min(self.final_cost_s(), cap), least)
 
     def final_plan(self) -> FinalPlan:
-        """The fullest final evaluation that fits in the time left: whole sequences with KISS-ICP
-        and the probes; else without KISS-ICP; else fewer frames; the probes last to go."""
+        """The fullest final evaluation that fits in the time left: all held-out sequences whole
+        with KISS-ICP and the pair probes; else without KISS-ICP; else fewer whole sequences
+        (t_rel needs whole ones: a shortened path may hold no 100 m segment), with the probes,
+        then without; else the first frames of one sequence (at least :data:`MIN_FINAL_FRAMES`)."""
         left = self.left_s()
         per_seq = self.heldout_frames // max(self.sequences, 1)
         for kiss in ((True, False) if self.kiss_icp else (False,)):
@@ -279,16 +287,15 @@ class LiveBudget:
             if cost <= left:
                 return FinalPlan(None, kiss, True, cost)
         for probes in (True, False):
-            fixed = self.final_cost_s(1, False, probes) + self.sequences * self.rate  # all but the frames
-            per_frame = self.sequences * self.rate
-            frames = int((left - fixed) / per_frame) + 1 if per_frame > 0 else per_seq
-            if frames >= MIN_FINAL_FRAMES:
-                # within 10 % of whole sequences: whole ones (the margin absorbs the difference)
-                frames = per_seq if frames >= 0.9 * per_seq else frames
-                return FinalPlan(None if frames >= per_seq else frames, False, probes,
-                                 self.final_cost_s(frames, False, probes))
-        frames = min(MIN_FINAL_FRAMES, per_seq)
-        return FinalPlan(None if frames >= per_seq else frames, False, False, self.final_cost_s(frames, False, False))
+            for n in range(self.sequences - 1 if probes else self.sequences, 0, -1):
+                cost = self.final_cost_s(None, False, probes, n)
+                if cost <= left:
+                    return FinalPlan(None, False, probes, cost, n if n < self.sequences else None)
+        fixed = self.final_cost_s(1, False, False, 1) + self.rate  # all but the frames
+        frames = int((left - fixed) / self.rate) + 1 if self.rate > 0 else per_seq
+        frames = min(max(frames, MIN_FINAL_FRAMES), per_seq)
+        return FinalPlan(None if frames >= per_seq else frames, False, False, self.final_cost_s(frames, False, False, 1),
+                         1 if self.sequences > 1 else None)
 
     # -------------------------------------------------------------- training and its held-out points
 

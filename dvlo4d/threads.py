@@ -76,6 +76,18 @@ def own_load(clock: Callable[[], float] = time.time) -> float:
     return cpu_s / max(age_s, 60.0) if age_s > 0 else 0.0
 
 
+def process_age_s() -> float:
+    """Seconds since this process started (0 where ``/proc`` is not there)."""
+    try:
+        with open("/proc/self/stat") as f:
+            start = int(f.read().rsplit(")", 1)[1].split()[19])
+        with open("/proc/uptime") as f:
+            uptime = float(f.read().split()[0])
+    except (OSError, IndexError, ValueError):
+        return 0.0
+    return max(uptime - start / os.sysconf("SC_CLK_TCK"), 0.0)
+
+
 def busy_cores(load: float | None = None, own: float | None = None) -> float:
     """Cores other processes keep busy: the 1-minute load average less :func:`own_load`."""
     if load is None:

@@ -34,10 +34,10 @@ class SlowClock:
 def final_cost(final, slow: float, costs: Costs, final_slow: float | None = None) -> float:
     """What the final evaluation the plan chose really costs on a machine ``slow`` times the plan's."""
     s = slow if final_slow is None else final_slow
-    frames = final.frames or FRAMES
-    return (costs.fixed_s * min(s, 2.0) + len(SEQS) * (frames - 1) * costs.eval_s_per_pair * s
-            + (len(SEQS) * frames * costs.kiss_icp_s_per_frame * s if final.kiss_icp else 0.0)
-            + (len(SEQS) * 60 * costs.eval_s_per_pair * s if final.probes else 0.0))
+    frames, n = final.frames or FRAMES, final.sequences or len(SEQS)
+    return (costs.fixed_s * min(s, 2.0) + n * (frames - 1) * costs.eval_s_per_pair * s
+            + (n * frames * costs.kiss_icp_s_per_frame * s if final.kiss_icp else 0.0)
+            + (n * 60 * costs.eval_s_per_pair * s if final.probes else 0.0))
 
 
 def run_slowed(monkeypatch, slow: float, minutes: float, fresh: bool, final_slow: float | None = None):
@@ -85,7 +85,7 @@ def run_slowed(monkeypatch, slow: float, minutes: float, fresh: bool, final_slow
         stop.on_train_batch_end(trainer)
     live.end()
     final = live.final_plan()
-    live.adapted.extend(final.notes(FRAMES))
+    live.adapted.extend(final.notes(FRAMES, len(SEQS)))
     live.begin("the final evaluation", final.predicted_s)
     clock.advance(final_cost(final, slow, costs, final_slow))
     live.end()
@@ -131,6 +131,8 @@ def test_a_very_slow_machine_shortens_the_final_evaluation(monkeypatch):
     assert kept, text
     assert not final.kiss_icp and (final.frames is None or final.frames >= MIN_FINAL_FRAMES)
     assert "KISS-ICP was left out" in text
+    # whole sequences before shortened ones: a shortened path may hold no 100 m segment for t_rel
+    assert final.sequences == 1 and final.frames is None and "scored 1 of the 2 held-out sequences" in text
 
 
 def test_a_held_out_point_slower_than_its_share_is_stopped_after_its_first_chunk(monkeypatch):

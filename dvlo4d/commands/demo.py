@@ -10,7 +10,7 @@ def _run(args: argparse.Namespace) -> int:
     from dvlo4d.demo import run_demo
 
     summary = run_demo(args.out, minutes=args.minutes, seed=args.seed, retrain=args.retrain,
-                       overrides=args.overrides, progress=not args.no_progress)
+                       overrides=args.overrides, progress=not args.no_progress, whole_process=True)
     return 0 if summary["passed"] or not args.strict else 1
 
 

@@ -233,10 +233,11 @@ class HeldoutEvaluation(L.Callback):
     def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         self._start = self.clock()
         if self.live is not None and self.at_s:
-            self._calibrate(pl_module)
+            self.calibrate(pl_module)
 
-    def _calibrate(self, module: L.LightningModule) -> None:
-        """One chunk of the first held-out sequence: the evaluation rate on this machine, now."""
+    def calibrate(self, module: L.LightningModule) -> None:
+        """One chunk of the first held-out sequence: the evaluation rate on this machine, now
+        (before the first batch, and by the demo again after training: the load may change)."""
         pairs = int(module.cfg.data.clip_len)
         t0 = self.clock()
         score_heldout(module, self.shards, self.sequences[:1], frames=pairs + 1)
