@@ -105,3 +105,19 @@ def test_model_fov_follows_the_data_fov_and_a_mismatch_is_refused():
     stored["model"]["fov_down_deg"] = -30.0  # a checkpoint config whose network looked elsewhere
     with pytest.raises(ConfigError, match="checkpoint config: model.fov_down_deg"):
         from_dict(stored)
+
+
+def test_config_command_lists_and_locates_the_packaged_files(capsys):
+    from pathlib import Path
+
+    from dvlo4d import cli
+    from dvlo4d.config import EXPERIMENT_DIR, SBATCH_TEMPLATE
+
+    assert cli.main(["config", "--list"]) == 0
+    listed = dict(line.split(None, 1) for line in capsys.readouterr().out.splitlines())
+    assert {"demo", "tiny", "kitti_paper", "argoverse", "ablation/no_tiu", "slurm"} <= set(listed)
+    assert "no_tiu" not in listed  # the bare alias works for --config but is not listed twice
+    assert cli.main(["config", "--path"]) == 0 and Path(capsys.readouterr().out.strip()) == SBATCH_TEMPLATE
+    assert SBATCH_TEMPLATE.is_file()
+    assert cli.main(["config", "--config", "kitti_paper", "--path"]) == 0
+    assert Path(capsys.readouterr().out.strip()) == EXPERIMENT_DIR / "kitti_paper.yaml"
