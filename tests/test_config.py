@@ -80,7 +80,7 @@ def test_packaged_configs_are_found_by_name_and_by_path(tmp_path, monkeypatch):
     # a file of the current folder wins over a packaged name
     (tmp_path / "mine.yaml").write_text("extends: " + str(EXPERIMENT_DIR / "tiny.yaml") + "\nrun:\n  name: mine\n")
     assert load_config("mine.yaml").run.name == "mine"
-    with pytest.raises(ConfigError, match="no packaged config has this name.*demo, kitti_paper, tiny"):
+    with pytest.raises(ConfigError, match="no packaged config has this name.*demo, kitti_paper, .*tiny"):
         load_config("tinyy")
     # a copy of a packaged config elsewhere: its relative `extends:` falls back to the packaged parent
     (tmp_path / "argo.yaml").write_text((EXPERIMENT_DIR / "argoverse.yaml").read_text())
