@@ -169,7 +169,7 @@ def test_every_relative_link_resolves():
             elif anchor and dest.suffix == ".md" and anchor not in _anchors(dest):
                 bad.append(f"{page.relative_to(REPO)}: {target} (no such heading)")
     assert checked > 30
-    assert not bad, "broken links:\n" + "\n".join(bad)
+    assert not bad, "broken links:\n" + "\n".join(dict.fromkeys(bad))
 
 
 def test_the_link_check_sees_headings_and_anchors(tmp_path):

@@ -60,7 +60,11 @@ RETIRED = ("network_" + "anchors", "framework_" + "pitfalls", "DES" + "IGN.md")
 
 
 def test_every_cited_page_is_in_the_repository():
-    files = [p for p in _project_files() if p != Path(__file__).resolve()]  # this file names them on purpose
+    files, seen = [], set()
+    for p in _project_files():  # conf/ is a symlink into dvlo4d/: each file once
+        if p.resolve() not in seen and p.resolve() != Path(__file__).resolve():  # this file names them on purpose
+            seen.add(p.resolve())
+            files.append(p)
     names = {p.name for p in REPO.rglob("*.md") if ".venv" not in p.parts and ".git" not in p.parts}
     dangling = []
     for path in files:
@@ -71,7 +75,7 @@ def test_every_cited_page_is_in_the_repository():
                     ("/" not in cited and cited in names)
                 if not found:
                     dangling.append(f"{path.relative_to(REPO)}:{n}: {cited}")
-    assert not dangling, "citations of files that are not in the repository:\n" + "\n".join(dangling)
+    assert not dangling, "citations of files that are not in the repository:\n" + "\n".join(dict.fromkeys(dangling))
 
 
 def test_the_citation_check_catches_a_missing_page():
