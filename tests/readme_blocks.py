@@ -1,4 +1,4 @@
-"""Extract and run the README's code blocks that are marked for testing.
+"""Extract and run the code blocks of the README and the docs pages that are marked for testing.
 
 A block is marked by an HTML comment on the line right above its fence (invisible on GitHub):
 
@@ -34,29 +34,30 @@ class Block:
     code: str
     marked: bool = False
     substitutions: tuple[tuple[str, str], ...] = ()
+    page: str = "README"  # the Markdown file it came from, for messages
 
     def runnable_code(self) -> str:
         """The code with the marker's replacements applied."""
         code = self.code
         for old, new in self.substitutions:
             if old not in code:
-                raise ValueError(f"README line {self.line}: the marker replaces {old!r}, which is not in the block")
+                raise ValueError(f"{self.page} line {self.line}: the marker replaces {old!r}, which is not in the block")
             code = code.replace(old, new)
         return code
 
 
-def _parse_substitutions(text: str, line: int) -> tuple[tuple[str, str], ...]:
+def _parse_substitutions(text: str, line: int, page: str = "README") -> tuple[tuple[str, str], ...]:
     subs = []
     for part in filter(None, (p.strip() for p in text.split(";"))):
         m = SUBSTITUTION.match(part)
         if not m:
-            raise ValueError(f"README line {line}: bad readme-test replacement {part!r} (want \"old\" -> \"new\")")
+            raise ValueError(f"{page} line {line}: bad readme-test replacement {part!r} (want \"old\" -> \"new\")")
         subs.append((m["old"].replace('\\"', '"'), m["new"].replace('\\"', '"')))
     return tuple(subs)
 
 
-def extract_blocks(text: str) -> list[Block]:
-    """Every fenced block of a Markdown text, marked or not, in order."""
+def extract_blocks(text: str, page: str = "README") -> list[Block]:
+    """Every fenced block of a Markdown text (the file ``page``), marked or not, in order."""
     lines = text.splitlines()
     blocks: list[Block] = []
     i = 0
@@ -65,7 +66,7 @@ def extract_blocks(text: str) -> list[Block]:
         if not m:
             marker = MARKER.match(lines[i])
             if marker and not (i + 1 < len(lines) and FENCE.match(lines[i + 1]) and FENCE.match(lines[i + 1])["lang"]):
-                raise ValueError(f"README line {i + 1}: a readme-test marker must sit right above a code fence")
+                raise ValueError(f"{page} line {i + 1}: a readme-test marker must sit right above a code fence")
             i += 1
             continue
         start = i + 1
@@ -73,26 +74,26 @@ def extract_blocks(text: str) -> list[Block]:
         while end < len(lines) and not lines[end].startswith("```"):
             end += 1
         if end == len(lines):
-            raise ValueError(f"README line {i + 1}: code fence never closed")
+            raise ValueError(f"{page} line {i + 1}: code fence never closed")
         marker = MARKER.match(lines[i - 1]) if i > 0 else None
         lang = m["lang"]
         if marker and lang not in LANGUAGES:
-            raise ValueError(f"README line {i + 1}: a marked block must be one of {sorted(LANGUAGES)}, not {lang!r}")
-        subs = _parse_substitutions(marker["subs"] or "", i) if marker else ()
-        blocks.append(Block(lang, start + 1, "\n".join(lines[start:end]) + "\n", bool(marker), subs))
+            raise ValueError(f"{page} line {i + 1}: a marked block must be one of {sorted(LANGUAGES)}, not {lang!r}")
+        subs = _parse_substitutions(marker["subs"] or "", i, page) if marker else ()
+        blocks.append(Block(lang, start + 1, "\n".join(lines[start:end]) + "\n", bool(marker), subs, page))
         i = end + 1
     return blocks
 
 
 def run_block(block: Block, cwd: Path, env: dict[str, str] | None = None, timeout: float = 600) -> str:
     """Run one block in ``cwd``; returns its output, raises AssertionError naming the block's
-    README line and the tail of its output when it fails."""
+    page and line and the tail of its output when it fails."""
     code = block.runnable_code()
     argv = [sys.executable, "-c", code] if block.lang == "python" else ["bash", "-euo", "pipefail", "-c", code]
     proc = subprocess.run(argv, cwd=cwd, env={**os.environ, **(env or {})}, capture_output=True, text=True,
                           timeout=timeout)
     out = proc.stdout + proc.stderr
     if proc.returncode != 0:
-        raise AssertionError(f"README block at line {block.line} ({block.lang}) failed with exit code "
+        raise AssertionError(f"{block.page} block at line {block.line} ({block.lang}) failed with exit code "
                              f"{proc.returncode}:\n{code}\n--- output (tail) ---\n{out[-4000:]}")
     return out

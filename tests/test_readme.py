@@ -34,10 +34,7 @@ def pages() -> list[Path]:
 def _blocks() -> list[Block]:
     out = []
     for page in pages():
-        try:
-            out += extract_blocks(page.read_text())
-        except ValueError as exc:
-            raise ValueError(f"{page.relative_to(REPO)}: {exc}") from None
+        out += extract_blocks(page.read_text(), page.relative_to(REPO).as_posix())
     return out
 
 
@@ -85,7 +82,7 @@ def test_a_failing_marked_block_fails(tmp_path):
     blocks = extract_blocks(text)
     assert [b.marked for b in blocks] == [True, True, True, False]
     assert "fine" in run_block(blocks[0], tmp_path)
-    with pytest.raises(AssertionError, match="line 8 .bash. failed with exit code 1") as exc:
+    with pytest.raises(AssertionError, match="README block at line 8 .bash. failed with exit code 1") as exc:
         run_block(blocks[1], tmp_path)
     assert "going" in str(exc.value) and "never\n---" not in str(exc.value)
     with pytest.raises(AssertionError, match="python says no"):
