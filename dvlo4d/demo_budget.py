@@ -43,7 +43,10 @@ from dvlo4d.errors import ConfigError
 
 MIN_TRAIN_S = 30.0  # below this the run trains a handful of steps: refused (Lightning's max_time floor too)
 HELDOUT_SHARE = 0.2  # the held-out points during training take at most this share of the training phase
-MIN_POINT_FRAMES = 40  # a held-out point shorter than this per sequence is dropped instead
+# a held-out point shorter than this per sequence is dropped instead: the demo world's held-out paths
+# cover ~0.5-0.8 m per frame, so fewer frames hold no 100 m segment (t_rel NaN) and the point would
+# only take time from training
+MIN_POINT_FRAMES = 150
 MIN_FINAL_FRAMES = 100  # the final evaluation scores at least this many frames per sequence
 FINAL_SHARE = 0.4  # at most this share of the time after world and shards is held back for the final evaluation
 PROBE_PAIRS_PER_SEQUENCE = 60  # the pair probes: 3 stretches of 21 frames per held-out sequence
@@ -171,9 +174,11 @@ class FinalPlan:
     def notes(self, heldout_frames: int, of: int | None = None) -> list[str]:
         out = []
         if self.sequences is not None and of is not None and self.sequences < of:
-            out.append(f"the final evaluation scored {self.sequences} of the {of} held-out sequences (whole)")
+            out.append(f"the final evaluation scored {self.sequences} of the {of} held-out sequences"
+                       + (" (whole)" if self.frames is None else ""))
         if self.frames is not None:
-            out.append(f"the held-out sequences were scored on their first {self.frames} of {heldout_frames} frames")
+            out.append(f"{'it was' if self.sequences == 1 else 'they were'} scored on the first {self.frames} of "
+                       f"{heldout_frames} frames")
         if not self.kiss_icp:
             out.append("KISS-ICP was left out")
         if not self.probes:
