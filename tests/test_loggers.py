@@ -62,6 +62,9 @@ def test_wandb_offline_gets_metrics_and_config(tiny_world, tmp_path, monkeypatch
     over = tiny_overrides(tiny_world, tmp_path / "runs", **{"run.name": "wb", "trainer.loggers": "[csv,wandb]",
                                                           "trainer.limit_val_batches": 0})
     fit(load_config(TINY, over))
+    import wandb
+
+    wandb.finish()  # Lightning leaves the run open until the process exits; this flushes it now
     root = run_dir(load_config(TINY, over))
     run_id = (root / "wandb_run_id").read_text().strip()
     runs = list((root / "wandb").glob(f"offline-run-*-{run_id}"))
