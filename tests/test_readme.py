@@ -115,6 +115,7 @@ def _dvlo4d_lines() -> list[str]:
 def test_every_readme_command_parses_and_its_config_loads():
     from dvlo4d.cli import build_parser
     from dvlo4d.config import load_config
+    from dvlo4d.errors import ConfigError
 
     lines = _dvlo4d_lines()
     assert len(lines) >= 20
@@ -124,10 +125,16 @@ def test_every_readme_command_parses_and_its_config_loads():
         try:
             args = parser.parse_args(argv)
         except SystemExit:
-            pytest.fail(f"README command does not parse: {line}")
-        if getattr(args, "config", None) and args.command in ("fit", "config", "bench"):
+            pytest.fail(f"command line of the README or docs/ does not parse: {line}")
+        overrides = list(getattr(args, "overrides", []) or [])
+        if any("$" in o for o in overrides):  # a shell variable (a loop over values): no value to check
+            overrides = [o for o in overrides if "$" not in o]
+        if getattr(args, "config", None) and args.command in ("fit", "config", "bench") and "$" not in args.config:
             path = args.config if Path(args.config).is_absolute() else REPO / args.config
-            load_config(path if path.is_file() else args.config, list(getattr(args, "overrides", []) or []))
+            try:
+                load_config(path if path.is_file() else args.config, overrides)
+            except ConfigError as exc:
+                pytest.fail(f"command line of the README or docs/: {line}\n{exc}")
 
 
 LINK = re.compile(r"!?\[[^\]]*\]\(([^)\s]+)\)")
