@@ -303,3 +303,18 @@ def test_a_fixed_global_batch_resumes_elastically_on_another_split(tiny_world, a
     root = run_dir(rigid)
     with pytest.raises(ConfigError, match=r"data.batch_size: 2 -> 4"):
         check_start(rigid, root, resolve_ckpt_path(rigid, root))
+
+
+def test_dashboards_may_change_on_resume_but_the_optimisation_may_not(tiny_world, accumulated_runs):
+    from dvlo4d.training.resume import check_start, resolve_ckpt_path
+
+    runs = accumulated_runs
+    extra = {"trainer.loggers": "[tensorboard,csv,mlflow]", "trainer.mlflow_experiment": "other"}
+    cfg = load_config(TINY, tiny_overrides(tiny_world, runs["root"], **{"run.name": "cut_elastic", "run.ckpt_path": "last",
+                                                                       **ACCUM, **extra}))
+    root = run_dir(cfg)
+    check_start(cfg, root, resolve_ckpt_path(cfg, root))  # no refusal
+    lr = load_config(TINY, tiny_overrides(tiny_world, runs["root"], **{"run.name": "cut_elastic", "run.ckpt_path": "last",
+                                                                      **ACCUM, "optim.lr": 0.5}))
+    with pytest.raises(ConfigError, match=r"optim.lr"):
+        check_start(lr, root, resolve_ckpt_path(lr, root))

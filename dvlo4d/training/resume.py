@@ -42,6 +42,8 @@ SAFE_TO_CHANGE = (
     "trainer.limit_val_batches", "trainer.max_failed_periodic_saves", "trainer.max_failed_final_saves",
     "data.num_workers", "data.prefetch_factor", "data.corrupt_warn_interval_s", "data.max_corrupt_fraction",
     "data.val_shards", "data.val_sequences", "data.test_shards", "data.test_sequences", "data.remote_retry_window_s",
+    # where the metrics go does not change what is trained
+    "trainer.loggers", "trainer.mlflow_tracking_uri", "trainer.mlflow_experiment", "trainer.wandb_project",
 )
 
 # With a fixed data.global_batch_size the clips of every optimizer step do not depend on how the
