@@ -299,6 +299,7 @@ class LiveBudget:
         fixed = self.final_cost_s(1, False, False, 1) + self.rate  # all but the frames
         frames = int((left - fixed) / self.rate) + 1 if self.rate > 0 else per_seq
         frames = min(max(frames, MIN_FINAL_FRAMES), per_seq)
+        frames = per_seq if frames >= 0.9 * per_seq else frames  # within 10 %: whole (the margin absorbs it)
         return FinalPlan(None if frames >= per_seq else frames, False, False, self.final_cost_s(frames, False, False, 1),
                          1 if self.sequences > 1 else None)
 
