@@ -20,8 +20,8 @@ training are shortened or dropped, training stops earlier, the final evaluation 
 the last line says what was changed, and an overrun by how much and why.
 
 Threads: the demo trains and evaluates on the threads of :mod:`dvlo4d.threads` (``demo.yaml``'s
-``trainer.cpu_threads`` is replaced by 0, the rule; ``trainer.cpu_threads=N`` as an override of
-the command line sets N). Progress: Lightning's bar on a terminal, else a line every ~30 s of
+``trainer.cpu_threads: 0``, the rule; ``trainer.cpu_threads=N`` as an override of the command
+line sets N). Progress: Lightning's bar on a terminal, else a line every ~30 s of
 training (:class:`dvlo4d.training.progress.ProgressLines`) and every ~10 s of evaluation.
 """
 from __future__ import annotations
@@ -163,7 +163,6 @@ def demo_config(plan: DemoPlan, progress: bool = True, overrides: list[str] | No
         "trainer.max_epochs=1000", "trainer.check_val_every_n_epoch=1000", "trainer.log_every_n_steps=1",
         f"trainer.enable_progress_bar={progress}",
         f"optim.decay_every_epochs={decay_interval(plan.minutes)}",
-        "trainer.cpu_threads=0",  # the thread rule (dvlo4d/threads.py) for training and evaluation alike
         *(overrides or []),
     ])
 
@@ -327,9 +326,8 @@ def trained_note(trained: dict, registered: bool) -> str:
 
 def log_final_point(root: Path, main, plan: DemoPlan) -> None:
     """The final table's DVLO4D row as the last held-out point in TensorBoard (same tags)."""
-    from lightning.pytorch.loggers import TensorBoardLogger
-
     from dvlo4d.training.dashboard import HeldoutScores, log_heldout
+    from dvlo4d.training.train import tensorboard_logger
     from dvlo4d.data.kitti import read_poses
 
     step = json.loads((root / DONE_MARKER).read_text()).get("global_step", 0)
@@ -339,7 +337,7 @@ def log_final_point(root: Path, main, plan: DemoPlan) -> None:
                            {s: m.kitti.r_rel for s, m in main.sequences.items()},
                            {s: m.rpe.trans_rmse for s, m in main.sequences.items()}, main.mean_t_rel, main.mean_r_rel,
                            trajectories)
-    logger = TensorBoardLogger(save_dir=str(root), name="", version="tensorboard", default_hp_metric=False)
+    logger = tensorboard_logger(root)  # the run's own TensorBoard run, beside its training scalars
     log_heldout([logger], scores)
     logger.finalize("success")
     print(scores.line(f"final, step {step}"))

@@ -41,7 +41,7 @@ def test_short_demo_writes_consistent_outputs(tmp_path, capsys):
     # the final table's row is the last held-out point in TensorBoard, with its trajectory image
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    events = EventAccumulator(str(plan.out / "runs" / "demo" / "tensorboard"), size_guidance={"images": 0})
+    events = EventAccumulator(str(plan.out / "runs" / "demo"), size_guidance={"images": 0})
     events.Reload()
     assert events.Scalars("val/rpe_t/20")[-1].value == pytest.approx(
         metrics["sequences"]["20"]["rpe"]["trans_rmse"], rel=1e-6)

@@ -8,12 +8,7 @@ from dvlo4d.cli_help import command_parser
 
 
 def _run(args: argparse.Namespace) -> int:
-    import torch
-
     from dvlo4d.data.kitti import parse_sequence_list
-
-    if args.threads > 0:
-        torch.set_num_threads(args.threads)
     from dvlo4d.data.shards import ShardSet
     from dvlo4d.evaluation.evaluate import detect_protocol, evaluate
     from dvlo4d.evaluation.report import format_table
@@ -26,7 +21,7 @@ def _run(args: argparse.Namespace) -> int:
     methods = evaluate(args.ckpt, sequences, args.out, kitti_root=args.kitti_root,
                        shards=args.shards, setting=args.setting, noise_sigma=args.noise_sigma,
                        baselines=args.baselines, device=args.device, progress=not args.no_progress,
-                       protocol=protocol, trust_checkpoint=args.trust_checkpoint)
+                       protocol=protocol, trust_checkpoint=args.trust_checkpoint, threads=args.threads)
     print(format_table(methods, protocol))
     print(f"\nwritten to {args.out}: poses/, metrics.json, metrics.csv, table.md, plots/")
     return 0
@@ -55,7 +50,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                             "kiss-icp, or all, or none (default: zero-motion,mean-velocity; kiss-icp needs "
                             "pip install 'dvlo4d[baselines]')", default="zero-motion,mean-velocity")
     p.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1, ...")
-    p.add_argument("--threads", type=int, default=0, help="torch CPU threads, 0 = torch's own choice; 1 is fastest for tiny models")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads, 0 = the rule of dvlo4d/threads.py (model size and free cores; tiny models get 1)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--trust-checkpoint", action="store_true",
                    help="load a checkpoint that needs full unpickling (it can run code from the file); "
