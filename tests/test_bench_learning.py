@@ -6,6 +6,7 @@ import json
 import time
 from argparse import Namespace
 
+import lightning as L
 import numpy as np
 import pytest
 
@@ -16,6 +17,16 @@ from dvlo4d.training.train import fit
 from .conftest import REPO, tiny_overrides
 
 TINY = REPO / "conf" / "experiment" / "tiny.yaml"
+
+
+class TrainingClock(L.Callback):
+    """The curve's training time at every batch end, read just before the curve decides."""
+
+    def __init__(self, curve) -> None:
+        self.curve, self.seen = curve, []
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        self.seen.append(self.curve.training_s())
 
 
 def test_curve_charges_training_time_only_and_stops_at_the_budget(tiny_world, tmp_path):
@@ -30,9 +41,10 @@ def test_curve_charges_training_time_only_and_stops_at_the_budget(tiny_world, tm
 
     budget_s = 4.0
     curve = learning._lightning_callback()(budget_s, 2, slow_score)
+    clock = TrainingClock(curve)
     cfg = load_config(TINY, tiny_overrides(tiny_world, tmp_path, **{"trainer.max_epochs": 1000}))
     t0 = time.perf_counter()
-    trainer, module = fit(cfg, extra_callbacks=[curve])
+    trainer, module = fit(cfg, extra_callbacks=[clock, curve])
     wall = time.perf_counter() - t0
     pts = curve.points
     assert len(pts) == 3 and all(calls)  # the start and two marks, each scored in training mode
@@ -40,10 +52,8 @@ def test_curve_charges_training_time_only_and_stops_at_the_budget(tiny_world, tm
     minutes = [p["minutes"] * 60 for p in pts]
     rounding = 0.0005 * 60  # points store minutes rounded to 3 decimals: up to 0.03 s off
     assert minutes[0] < 0.5 and minutes[1] >= budget_s / 2 - rounding and minutes[2] >= budget_s - rounding
-    # stopped right after the budget was spent: within about one batch (2 optimizer steps) of
-    # training time past it, the batch time taken from the curve itself (a busy machine is slower)
-    step_s = (minutes[2] - minutes[1]) / max(pts[2]["steps"] - pts[1]["steps"], 1)
-    assert minutes[2] < budget_s + max(3.0, 3 * 2 * step_s)
+    # stopped at the first batch end past the budget: no earlier batch end had spent it
+    assert clock.seen and all(t < budget_s for t in clock.seen[:-1])
     assert wall >= budget_s + 3 * 1.5  # the scoring ran on top of the training budget
     assert [p["steps"] for p in pts] == sorted(p["steps"] for p in pts) and pts[-1]["steps"] == trainer.global_step > 0
     assert pts[0]["pairs_seen"] == 0 and pts[-1]["pairs_seen"] > pts[1]["pairs_seen"] > 0
