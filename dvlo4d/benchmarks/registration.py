@@ -304,6 +304,14 @@ def score(module: Any, batches: list[tuple[tuple, tuple, torch.Tensor]]) -> dict
     return pair_scores(np.concatenate(px), truth[0], np.concatenate(pyaw), truth[1]) | {"levels": per_level}
 
 
+def _set_threads(n: Any) -> None:
+    """torch intra-op threads: ``n`` > 0, else torch's own choice (``trainer.cpu_threads: 0``)."""
+    import torch
+
+    if int(n or 0) > 0:
+        torch.set_num_threads(int(n))
+
+
 def _save_state(path: Path, module: Any, opt: Any, rng: np.random.Generator, step: int, train_s: float,
                 wall_s: float, points: list[dict], meta: dict) -> None:
     """Everything a curve needs to go on (written to a temporary file, then renamed)."""
@@ -554,7 +562,7 @@ def probe_states(args: argparse.Namespace) -> dict:
     if not states:
         raise SystemExit(f"bench registration --probe: no state_*.pt in {out}")
     cfg, _, val, _ = _world(args)
-    torch.set_num_threads(int(args.threads or cfg.trainer.cpu_threads))
+    _set_threads(args.threads or cfg.trainer.cpu_threads)
     names = list(parse_validation(args.validation_sequences)) if args.preset == "kitti" else ["32"]
     result = {"benchmark": NAME, "probe": True, "validation_sequences": names, "states": {}}
     for path in states:
@@ -646,7 +654,7 @@ def run(args: argparse.Namespace) -> dict:
 
     out = Path(args.out)
     cfg, train, val, config = _world(args)
-    torch.set_num_threads(int(args.threads or cfg.trainer.cpu_threads))
+    _set_threads(args.threads or cfg.trainer.cpu_threads)
     t0 = time.perf_counter()
     real = {"real": validation_batches("real", val, cfg, args.validation_pairs)}  # built once, shared by every curve
     moved = ({"moved": validation_batches("moved", val, cfg, args.validation_pairs), **real} if "moved" in args.kind
