@@ -369,6 +369,7 @@ def test_two_node_validation_equals_the_single_process_run(two_nodes, multinode_
         [single] = trainer.validate(module, datamodule=ClipDataModule(cfg.data, seed=cfg.run.seed), verbose=False)
     finally:
         torch.set_num_threads(threads)
+    single = {k: v for k, v in single.items() if k.startswith("val/")}  # ("step" is logged beside them)
     assert set(single) == set(val0["metrics"])
     for key, value in single.items():
         assert _same(val0["metrics"][key], float(value)), (key, val0["metrics"][key], float(value))
