@@ -90,6 +90,7 @@ def test_ddp_validation_with_more_ranks_than_sequences_equals_the_single_process
     dm = ClipDataModule(cfg.data, seed=cfg.run.seed, num_cameras=cfg.model.num_cameras)
     single = L.Trainer(accelerator="cpu", devices=1, logger=False, enable_progress_bar=False,
                        enable_model_summary=False).validate(module, datamodule=dm, verbose=False)[0]
+    single = {k: v for k, v in single.items() if k.startswith("val/")}  # ("step" is logged beside them)
     keys = {f"val/{m}/{s}" for m in ("rpe_t", "rpe_r", "t_rel", "r_rel") for s in sequences}
     assert keys <= set(single) and single[f"val/rpe_t/{sequences[0]}"] > 0
     for r in ranks:
