@@ -23,7 +23,7 @@ Input conventions, checked on every call (a ``ValueError`` that says what is wro
   a resized image with the original calibration, fails this).
 
 Threads and progress: on a CPU the odometry sets torch's threads by the rule of
-:mod:`dvlo4d.threads` (one frame at a time: one thread for a tiny model, which is 5-10x faster
+:mod:`dvlo4d.runtime.threads` (one frame at a time: one thread for a tiny model, which is 5-10x faster
 than torch's default on a busy machine) unless the caller lowered torch's thread count before;
 ``threads=N`` sets N, ``threads=0`` applies the rule in any case. ``progress=True`` prints a line every ~10 s (frames, frames/s); the default
 None does so when stderr is a terminal (an interactive session), never in a pipe.
@@ -133,10 +133,10 @@ class Odometry:
         self.module = module.eval()
         self.threads = None
         if self.device.type == "cpu":
-            from dvlo4d.threads import use_threads
+            from dvlo4d.runtime.threads import use_threads
 
             self.threads = use_threads(module.cfg.data, 1, threads, cameras=int(module.cfg.model.num_cameras))
-        from dvlo4d.training.progress import Ticker, is_terminal
+        from dvlo4d.runtime.progress import Ticker, is_terminal
 
         self._ticker = Ticker("[odometry]", None, "frames") if (is_terminal() if progress is None else progress) else None
         self.transform = dataclasses.replace(ClipTransform.from_config(module.cfg.data, module.cfg.run.seed),

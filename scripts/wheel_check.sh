@@ -2,7 +2,8 @@
 # The package as a user installs it: build the wheel, install it (not editable) into a fresh
 # virtual environment, and from a folder outside the repository run the commands a newcomer
 # runs first, on tiny sizes: --help, the packaged configs by name, synth -> shards -> fit ->
-# evaluate, and the online API imported from a folder that holds a folder named dvlo4d.
+# evaluate, the online API imported from a folder that holds a folder named dvlo4d, and with
+# WHEEL_DEMO_MINUTES=M (CI: 6) the demo itself to its table.
 # Called by .ci/run after ./test.sh; alone: bash scripts/wheel_check.sh [WORK_DIR]
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -76,4 +77,10 @@ for i in range(len(seq)):
 assert odo.trajectory.shape == (len(seq), 4, 4)
 print("online odometry:", pose[:3, 3])
 PYEOF
+cd "$WORK/user"
+if [ "${WHEEL_DEMO_MINUTES:-0}" != "0" ]; then
+  say "the demo, as a user runs it from here: dvlo4d demo --out demo_out --minutes $WHEEL_DEMO_MINUTES"
+  dvlo4d demo --out demo_out --minutes "$WHEEL_DEMO_MINUTES" --no-progress | tee demo.txt
+  grep -q "^| DVLO4D " demo.txt && grep -q "^| KISS-ICP " demo.txt && grep -q "^mean t_rel: DVLO4D" demo.txt
+fi
 say "ok: the wheel works from $WORK/user"

@@ -9,7 +9,7 @@ import shlex
 import pytest
 
 from dvlo4d import cli
-from dvlo4d.cli_help import HelpFormatter, examples_epilog, plain_text
+from dvlo4d.cli.help import HelpFormatter, examples_epilog, plain_text
 
 # The agreed vocabulary: options whose help names the thing on the left must be spelled so.
 MEANING_TO_FLAG = {

@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 
 from dvlo4d.config import from_dict, load_config, save_config, to_dict
-from dvlo4d.config_reference import reference_markdown, reference_rows
+from dvlo4d.config.reference import reference_markdown, reference_rows
 from dvlo4d.errors import ConfigError
 
 
@@ -53,8 +53,8 @@ def test_every_key_is_documented_and_reference_lists_it():
 
 
 def test_config_reference_page_is_up_to_date():
-    from dvlo4d.commands.config import REFERENCE_PAGE
-    from dvlo4d.config_reference import BEGIN, END
+    from dvlo4d.cli.config import REFERENCE_PAGE
+    from dvlo4d.config.reference import BEGIN, END
 
     from .conftest import REPO
 

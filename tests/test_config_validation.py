@@ -9,7 +9,7 @@ import pytest
 
 from dvlo4d.cli import main as cli_main
 from dvlo4d.config import load_config
-from dvlo4d.config_checks import AUG_PER, LR_SCALINGS, PRECISIONS
+from dvlo4d.config.checks import AUG_PER, LR_SCALINGS, PRECISIONS
 from dvlo4d.errors import ConfigError
 
 from .conftest import REPO
@@ -66,7 +66,7 @@ def test_what_lightning_and_the_project_accept_passes(override):
 
 
 def test_a_key_the_schema_does_not_have_yet_is_skipped(monkeypatch):
-    from dvlo4d import config_checks
+    from dvlo4d.config import checks as config_checks
 
     monkeypatch.setitem(config_checks.RULES, "data.not_in_the_schema", config_checks._at_least(1))
     load_config(TINY)

@@ -1,4 +1,4 @@
-"""The demo's dashboards (dvlo4d/training/dashboard.py) and budget (dvlo4d/demo_budget.py): held-out points
+"""The demo's dashboards (dvlo4d/training/dashboard.py) and budget (dvlo4d/demo/budget.py): held-out points
 in TensorBoard, per-step training scalars, the tally of what was trained, the known-noise filters,
 and a budget that refuses at once what it cannot fit."""
 from __future__ import annotations
@@ -13,7 +13,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from dvlo4d import cli
 from dvlo4d.config import load_config
 from dvlo4d.training.dashboard import HeldoutEvaluation, TrainingTally
-from dvlo4d.demo_budget import MIN_TRAIN_S, BudgetError, Costs, check_left, heldout_points_s, margin_s, plan_budget
+from dvlo4d.demo.budget import MIN_TRAIN_S, BudgetError, Costs, check_left, heldout_points_s, margin_s, plan_budget
 from dvlo4d.evaluation.evaluate import evaluate
 from dvlo4d.training.train import fit, run_dir
 

@@ -60,10 +60,10 @@ def test_short_demo_writes_consistent_outputs(tmp_path, capsys):
 
 def test_demo_config_trains_the_tiny_network():
     from dvlo4d.config import load_config, to_dict
-    from dvlo4d.demo import REPO_CONF
+    from dvlo4d.demo import DEMO_CONFIG
 
-    demo, tiny = (to_dict(load_config(p))["model"] for p in (REPO_CONF, REPO_CONF.parent / "tiny.yaml"))
-    assert REPO_CONF.name == "demo.yaml"
+    demo, tiny = (to_dict(load_config(p))["model"] for p in (DEMO_CONFIG, DEMO_CONFIG.parent / "tiny.yaml"))
+    assert DEMO_CONFIG.name == "demo.yaml"
     switches = {"head_dropout": 0.0, "pose_solver": "procrustes", "fine_cost_target": "input", "solver_iterations": 3}
     assert {k: demo.pop(k) for k in switches} == switches
     assert {k: tiny.pop(k) for k in switches} == {"head_dropout": 0.5, "pose_solver": "regression",

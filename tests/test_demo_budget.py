@@ -1,4 +1,4 @@
-"""The demo's budget on a slow machine (dvlo4d/demo_budget.py LiveBudget with the demo's callbacks of
+"""The demo's budget on a slow machine (dvlo4d/demo/budget.py LiveBudget with the demo's callbacks of
 dvlo4d/training/dashboard.py), driven by a slowed clock: every unit of work advances the clock by
 the plan's cost times the slowdown, so no test waits or reads the wall clock."""
 from __future__ import annotations
@@ -8,7 +8,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from dvlo4d.demo_budget import (MIN_FINAL_FRAMES, Costs, LiveBudget, check_left, heldout_points_s, margin_s,
+from dvlo4d.demo.budget import (MIN_FINAL_FRAMES, Costs, LiveBudget, check_left, heldout_points_s, margin_s,
                                 plan_budget)
 from dvlo4d.training import dashboard
 from dvlo4d.training.dashboard import BudgetStop, HeldoutEvaluation, HeldoutScores
@@ -41,7 +41,7 @@ def final_cost(final, slow: float, costs: Costs, final_slow: float | None = None
 
 
 def run_slowed(monkeypatch, slow: float, minutes: float, fresh: bool, final_slow: float | None = None):
-    """The demo's sequence of phases (dvlo4d/demo.py run_demo) with every cost ``slow`` times the plan's."""
+    """The demo's sequence of phases (dvlo4d/demo/__init__.py run_demo) with every cost ``slow`` times the plan's."""
     costs, clock = Costs(), SlowClock()
     budget = plan_budget(minutes, 1800 if fresh else 0, 1800 if fresh else 0, len(SEQS) * (FRAMES - 1),
                          len(SEQS) * FRAMES, kiss_icp=True)

@@ -6,7 +6,8 @@ from types import SimpleNamespace
 
 import torch
 
-from dvlo4d.training.progress import ProgressLines, Ticker
+from dvlo4d.runtime.progress import Ticker
+from dvlo4d.training.progress import ProgressLines
 
 
 class Clock:

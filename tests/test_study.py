@@ -187,7 +187,7 @@ def test_help_names_rows_seeds_budget_config_resume_and_slurm(capsys):
 
 
 def test_seeds_and_rows_parse():
-    from dvlo4d.commands.study import parse_seeds
+    from dvlo4d.cli.study import parse_seeds
 
     assert parse_seeds("0-2,7") == [0, 1, 2, 7] and parse_seeds("3") == [3]
     with pytest.raises(ConfigError):

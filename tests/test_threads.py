@@ -1,9 +1,9 @@
-"""The thread rule (dvlo4d/threads.py): model size, free cores, overrides; and the CPU paths that use it."""
+"""The thread rule (dvlo4d/runtime/threads.py): model size, free cores, overrides; and the CPU paths that use it."""
 from __future__ import annotations
 
 import torch
 
-from dvlo4d.threads import WORK_PER_THREAD, ThreadChoice, busy_cores, choose_threads, frame_work, use_threads
+from dvlo4d.runtime.threads import WORK_PER_THREAD, ThreadChoice, busy_cores, choose_threads, frame_work, use_threads
 
 TINY = {"grid_h": 16, "grid_w": 256, "image_h": 64, "image_w": 192}
 PAPER = {"grid_h": 64, "grid_w": 1800, "image_h": 384, "image_w": 1296}

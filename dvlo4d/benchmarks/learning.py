@@ -30,6 +30,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from dvlo4d.runtime.files import json_ready, write_json
+
 NAME = "learning"
 HELP = "learning curve of the demo recipe: held-out t_rel ratio and probes vs training minutes and steps"
 
@@ -263,12 +265,12 @@ def run(args: argparse.Namespace) -> dict:
         raise SystemExit("bench learning: --points must be >= 1 and --minutes > 0")
     from omegaconf import OmegaConf
 
-    from dvlo4d.demo import REPO_CONF, DemoPlan, demo_config, make_shards, make_world
+    from dvlo4d.demo import DEMO_CONFIG, DemoPlan, demo_config, make_shards, make_world
     from dvlo4d.training.train import fit
 
     progress = not args.no_progress
     plan = DemoPlan(Path(args.world), minutes=args.minutes, seed=0)
-    config = args.config or REPO_CONF
+    config = args.config or DEMO_CONFIG
     cfg = demo_config(plan, progress, [f"run.root={out / 'runs'}", f"run.seed={args.seed}", *args.overrides],
                       config=config)
     make_world(plan, progress)
@@ -289,7 +291,6 @@ def run(args: argparse.Namespace) -> dict:
         "wall_s": round(time.perf_counter() - t0, 1), "points": curve.points,
     }
     out.mkdir(parents=True, exist_ok=True)
-    strict = json.loads(json.dumps(result), parse_constant=lambda c: None)  # NaN -> null
-    (out / "curve.json").write_text(json.dumps(strict, indent=2))
+    write_json(out / "curve.json", json_ready(result), indent=2)
     result["png"] = str(plot_curves({result["label"]: strict}, out / "curve.png"))
     return strict | {"png": result["png"]}

@@ -615,9 +615,9 @@ def kitti_world(root: Path, frames: int, progress: bool = False, train: list[str
 def _world(args: argparse.Namespace) -> tuple[Any, list[Sequence], list[Sequence], Any]:
     """(cfg, training sequences, validation sequences, config path) of the chosen preset."""
     from dvlo4d.benchmarks.learning import VALIDATION_SEQUENCES, heldout_set
-    from dvlo4d.demo import REPO_CONF, DemoPlan, demo_config, make_world
+    from dvlo4d.demo import DEMO_CONFIG, DemoPlan, demo_config, make_world
 
-    config = args.config or REPO_CONF
+    config = args.config or DEMO_CONFIG
     if args.preset == "tiny":
         plan = DemoPlan(Path(args.world), seed=0)
         cfg = demo_config(plan, False, list(args.overrides), config=config)

@@ -13,7 +13,7 @@ For each count of ``--threads`` (default 1 2) in the same process, rounds interl
 
 ``--load N`` starts N CPU-bound busy loops (nice 0) for the measurement and stops them after,
 so "on a busy machine" can be reproduced; ``load`` reports them with the 1-minute load average
-and the cores free at the start. ``rule`` gives what :mod:`dvlo4d.threads` chooses for both
+and the cores free at the start. ``rule`` gives what :mod:`dvlo4d.runtime.threads` chooses for both
 phases at the load seen at the start. Inputs are synthetic (:func:`dvlo4d.benchmarks.model.synthetic_frames`),
 sized by the config's data section.
 """
@@ -130,7 +130,7 @@ def measure(cfg: Any, counts: list[int], frames: int, rounds: int, batch: int | 
 
 def run(args: argparse.Namespace) -> dict:
     from dvlo4d.config import load_config
-    from dvlo4d.threads import busy_cores, choose_threads, frame_work, usable_cores
+    from dvlo4d.runtime.threads import busy_cores, choose_threads, frame_work, usable_cores
 
     cfg = load_config(args.config, list(args.overrides))
     counts = [1] + [n for n in dict.fromkeys(args.counts) if n != 1]

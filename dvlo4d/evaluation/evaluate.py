@@ -7,10 +7,10 @@ t-2 -> t, every second scan dropped) and ``noise`` (Gaussian noise of ``noise_si
 every LiDAR coordinate).
 
 Threads: ``threads`` (``dvlo4d evaluate --threads``) N > 0 uses N torch threads, 0 the rule of
-:mod:`dvlo4d.threads` (batch 1: one thread for a tiny model); the default None applies the rule
+:mod:`dvlo4d.runtime.threads` (batch 1: one thread for a tiny model); the default None applies the rule
 unless the caller already lowered torch's thread count. Progress: a bar per sequence on a
 terminal; elsewhere (a log file) one line every ~10 s with pairs done, pairs/s and the time left
-(:class:`dvlo4d.training.progress.Ticker`), for the network and for KISS-ICP alike.
+(:class:`dvlo4d.runtime.progress.Ticker`), for the network and for KISS-ICP alike.
 """
 from __future__ import annotations
 
@@ -90,9 +90,9 @@ def truncated(source: SequenceSource, frames: int | None) -> SequenceSource:
 
 
 def phase_ticker(what: str, total: int, unit: str = "pairs", progress: bool = True):
-    """A :class:`~dvlo4d.training.progress.Ticker` of a phase when ``progress`` and no terminal
+    """A :class:`~dvlo4d.runtime.progress.Ticker` of a phase when ``progress`` and no terminal
     shows a bar (stderr is not a terminal), else None."""
-    from dvlo4d.training.progress import Ticker, is_terminal
+    from dvlo4d.runtime.progress import Ticker, is_terminal
 
     return Ticker(what, total, unit, say=lambda line: print(line, flush=True)) if progress and not is_terminal() else None
 
@@ -241,7 +241,7 @@ def evaluate(
             kitti.open_sequence(kitti_root, seq)
     module = load_module(ckpt, device, trust_checkpoint)
     if module.device.type == "cpu":
-        from dvlo4d.threads import use_threads
+        from dvlo4d.runtime.threads import use_threads
 
         use_threads(module.cfg.data, 1, threads, cameras=int(module.cfg.model.num_cameras),
                     say=(lambda line: print(f"[evaluate] {line}", flush=True)) if progress else None)

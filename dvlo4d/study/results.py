@@ -14,14 +14,13 @@ import os
 from pathlib import Path
 from typing import Iterator
 
+from dvlo4d.runtime.files import json_ready, write_json
+
 FORMAT = "dvlo4d-study/1"
 # a resumed study must agree on these (rows and seeds may be added)
 SHARED = ("config", "budget", "overrides")
 
 
-def strict(obj: object) -> object:
-    """``obj`` with NaN / Inf replaced by None."""
-    return json.loads(json.dumps(obj), parse_constant=lambda c: None)
 
 
 class Results:
@@ -50,11 +49,7 @@ class Results:
         return data
 
     def _write(self, data: dict) -> None:
-        tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(strict(data), indent=1, allow_nan=False))
-        with open(tmp, "rb") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, self.path)
+        write_json(self.path, json_ready(data))
 
     def begin(self, meta: dict) -> None:
         """Store the study's shared settings, or check that a resumed study has the same ones."""
@@ -63,12 +58,12 @@ class Results:
         with self._locked():
             data = self.load()
             if data["study"] is None:
-                data["study"] = strict(meta)
+                data["study"] = json_ready(meta)
                 self._write(data)
                 return
             stored = data["study"]
             for key in SHARED:
-                if stored.get(key) != strict(meta).get(key):
+                if stored.get(key) != json_ready(meta).get(key):
                     raise ConfigError(
                         f"{self.path} holds a study with {key} = {stored.get(key)!r}, this one has "
                         f"{meta.get(key)!r}: a resumed study keeps the base config, budget and overrides of "
@@ -83,6 +78,6 @@ class Results:
             data = self.load()
             if any(r["row"] == record["row"] and r["seed"] == record["seed"] for r in data["records"]):
                 return False
-            data["records"].append(strict(record))
+            data["records"].append(json_ready(record))
             self._write(data)
             return True

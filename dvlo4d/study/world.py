@@ -21,11 +21,11 @@ from dvlo4d.study.runner import World
 def demo_world(config: str | None, world_dir: str | Path, progress: bool = True, minutes: float = 10.0) -> World:
     """The demo world (generated on first use, ~2 minutes) and its two scored sets."""
     from dvlo4d.benchmarks.learning import heldout_set
-    from dvlo4d.demo import REPO_CONF, DemoPlan, demo_config, make_shards, make_world
+    from dvlo4d.demo import DEMO_CONFIG, DemoPlan, demo_config, make_shards, make_world
 
     # minutes: the lr anneal of the demo recipe follows the budget (dvlo4d.demo.decay_interval)
     plan = DemoPlan(Path(world_dir), minutes=minutes, seed=0)
-    base = config or REPO_CONF
+    base = config or DEMO_CONFIG
     probe_cfg = demo_config(plan, progress, [], config=base)
     make_world(plan, progress)
     make_shards(plan, int(probe_cfg.data.clip_len))

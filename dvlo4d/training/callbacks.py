@@ -1,7 +1,8 @@
 """Checkpointing that survives pre-emption, full disks, time limits and DDP.
 
-* :class:`AtomicCheckpointIO` writes every checkpoint to a temporary file in the target folder,
-  fsyncs it and renames it over the target, so a reader never sees half a checkpoint; a failed
+* :class:`AtomicCheckpointIO` writes every checkpoint with :func:`dvlo4d.runtime.files.atomic_write`
+  (a temporary file in the target folder, fsynced and renamed over the target), so a reader never
+  sees half a checkpoint; a failed
   write (full disk, I/O error) keeps the previous file (if there is one), logs the path and the
   OS error, and counts the failures in a row. The file gets the permissions of the process umask
   (as any other file the run writes).
@@ -35,7 +36,6 @@ import os
 import shutil
 import signal
 import subprocess
-import tempfile
 import time
 from contextlib import contextmanager
 from datetime import timedelta
@@ -48,15 +48,9 @@ from lightning.fabric.utilities.types import _PATH
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 
 from dvlo4d.errors import CheckpointWriteError, ConfigError, DataFormatError, RemoteUnavailableError
+from dvlo4d.runtime.files import atomic_write
 
 log = logging.getLogger(__name__)
-
-
-def current_umask() -> int:
-    """The process umask (read by setting it and putting it back)."""
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
 
 
 def remove_stale_temporaries(folder: str | os.PathLike) -> list[Path]:
@@ -91,31 +85,18 @@ class AtomicCheckpointIO(TorchCheckpointIO):
         self.failed_saves = 0
         self.failures_in_a_row = 0
         self.last_failure = ""
-        self.mode = 0o666 & ~current_umask()  # mkstemp creates 0600: others on a cluster could not read it
 
     def save_checkpoint(self, checkpoint: dict[str, Any], path: _PATH, storage_options: Any | None = None) -> None:
         path = Path(path)
-        tmp: str | None = None
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-            with os.fdopen(fd, "wb") as f:
+            with atomic_write(path) as f:
                 write_checkpoint_file(checkpoint, f)
-                f.flush()
-                os.fsync(f.fileno())
-            os.chmod(tmp, self.mode)
-            os.replace(tmp, path)
         except OSError as exc:
-            self._failed(path, tmp, exc)
+            self._failed(path, exc)
             return
         self.failures_in_a_row = 0
 
-    def _failed(self, path: Path, tmp: str | None, exc: OSError) -> None:
-        if tmp is not None:
-            try:
-                Path(tmp).unlink(missing_ok=True)
-            except OSError:  # the folder itself may be gone or read-only
-                pass
+    def _failed(self, path: Path, exc: OSError) -> None:
         self.failed_saves += 1
         self.failures_in_a_row += 1
         kept = "the previous file is kept" if path.is_file() else "there is no previous file"

@@ -7,7 +7,7 @@
   and logs ``val/t_rel/<seq>``, ``val/r_rel/<seq>``, ``val/rpe_t/<seq>`` and their ``_mean`` to
   every logger and ``val/trajectory/<seq>`` figures to TensorBoard (the tag names of Lightning
   validation in ``dvlo4d fit``), with one console line per evaluation (and a progress line every
-  ~10 s while one runs); with a :class:`dvlo4d.demo_budget.LiveBudget` it measures the
+  ~10 s while one runs); with a :class:`dvlo4d.demo.budget.LiveBudget` it measures the
   evaluation rate before the first batch and shortens, drops or stops points to keep the budget;
 * :class:`BudgetProgressBar` is Lightning's bar with the time left in the budget instead of an
   epoch ETA that knows nothing of the budget.
@@ -115,7 +115,7 @@ class PointStopped(Exception):
 
 
 class _EvalThreads:
-    """The evaluation's torch threads (batch 1: :mod:`dvlo4d.threads`) for a block inside
+    """The evaluation's torch threads (batch 1: :mod:`dvlo4d.runtime.threads`) for a block inside
     training, the training's count restored after."""
 
     def __init__(self, module: L.LightningModule):
@@ -126,7 +126,7 @@ class _EvalThreads:
 
         self.before = torch.get_num_threads()
         if self.module.device.type == "cpu":
-            from dvlo4d.threads import use_threads
+            from dvlo4d.runtime.threads import use_threads
 
             cfg = self.module.cfg
             use_threads(cfg.data, 1, int(cfg.trainer.cpu_threads), cameras=int(cfg.model.num_cameras))
@@ -202,10 +202,10 @@ class HeldoutEvaluation(L.Callback):
 
     Without ``live``: a point is skipped when less than ``1.5 x`` the last evaluation's duration
     (before the first: ``expected_eval_s``) is left before ``phase_s`` (the training budget).
-    With ``live`` (a :class:`dvlo4d.demo_budget.LiveBudget`): before the first batch one chunk of
+    With ``live`` (a :class:`dvlo4d.demo.budget.LiveBudget`): before the first batch one chunk of
     held-out pairs measures the evaluation rate; every point is shortened, dropped or stopped
-    part-way as the budget decides (:meth:`~dvlo4d.demo_budget.LiveBudget.heldout_point`,
-    :meth:`~dvlo4d.demo_budget.LiveBudget.point_too_slow`) and its duration measures the rate again.
+    part-way as the budget decides (:meth:`~dvlo4d.demo.budget.LiveBudget.heldout_point`,
+    :meth:`~dvlo4d.demo.budget.LiveBudget.point_too_slow`) and its duration measures the rate again.
     A point running longer than ``every_s`` says its progress every ``every_s`` seconds.
     ``say`` prints the console lines (the progress bar's ``print`` keeps the bar intact)."""
 
@@ -259,7 +259,7 @@ class HeldoutEvaluation(L.Callback):
         elif self.phase_s - elapsed < 1.5 * self.last_eval_s:
             return  # no time left for it within the budget
         t0 = self.clock()
-        from dvlo4d.training.progress import Ticker
+        from dvlo4d.runtime.progress import Ticker
 
         ticker = Ticker(f"[demo] held-out point at step {pl_module.global_step}", None, "pairs", self.every_s,
                         say=lambda line: self._say(trainer, line), clock=self.clock)

@@ -1,14 +1,11 @@
-"""Progress that reaches a log file, and the CPU thread rule of ``dvlo4d fit``.
+"""Training progress that reaches a log file, and the CPU thread rule of ``dvlo4d fit``.
 
-* :class:`Ticker`: one plain line every ``every_s`` seconds (none for a phase shorter than that)
-  with the work done, the rate and the time left; evaluation, the demo's held-out scoring and the
-  online API use it where no terminal shows a bar;
 * :class:`ProgressLines`: while ``fit`` trains with its output not on a terminal (piped to a file,
   a SLURM log) or without a progress bar, a line at the first optimizer step and then every
   ``every_s`` seconds (30) and every ``every_n_steps`` optimizer steps (0: off): step, batch,
   epoch, loss, pairs/s;
 * :class:`CpuThreads`: ``trainer.cpu_threads=0`` on a CPU run sets torch's threads by the rule
-  of :mod:`dvlo4d.threads` for the batch it trains (a count > 0 is set by ``fit`` itself).
+  of :mod:`dvlo4d.runtime.threads` for the batch it trains (a count > 0 is set by ``fit`` itself).
 
 :func:`runtime_callbacks` gives both callbacks to :func:`dvlo4d.training.train.build_trainer`.
 """
@@ -21,53 +18,7 @@ from typing import Any, Callable, TextIO
 
 import lightning as L
 
-
-def _clock_text(seconds: float) -> str:
-    s = max(int(round(seconds)), 0)
-    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}" if s >= 3600 else f"{s // 60}:{s % 60:02d}"
-
-
-def is_terminal(stream: TextIO | None = None) -> bool:
-    stream = sys.stderr if stream is None else stream
-    try:
-        return bool(stream.isatty())
-    except (AttributeError, ValueError):
-        return False
-
-
-class Ticker:
-    """``done`` of ``total`` units of one phase, said every ``every_s`` seconds of ``clock``."""
-
-    def __init__(self, what: str, total: int | None, unit: str = "pairs", every_s: float = 10.0,
-                 say: Callable[[str], None] = print, clock: Callable[[], float] = time.monotonic):
-        self.what, self.total, self.unit, self.every_s = what, total, unit, every_s
-        self.say, self.clock = say, clock
-        self.done = 0
-        self.lines = 0
-        self._start = self._last = clock()
-
-    def line(self) -> str:
-        elapsed = self.clock() - self._start
-        rate = self.done / elapsed if elapsed > 0 else 0.0
-        if self.total:
-            left = (self.total - self.done) / rate if rate > 0 else math.inf
-            eta = f", ~{_clock_text(left)} left" if math.isfinite(left) else ""
-            return (f"{self.what}: {self.done}/{self.total} {self.unit} ({100 * self.done / self.total:.0f} %), "
-                    f"{rate:.2f} {self.unit}/s, {_clock_text(elapsed)} elapsed{eta}")
-        return f"{self.what}: {self.done} {self.unit}, {rate:.2f} {self.unit}/s, {_clock_text(elapsed)} elapsed"
-
-    def update(self, n: int = 1) -> None:
-        self.done += n
-        now = self.clock()
-        if now - self._last >= self.every_s:
-            self._last = now
-            self.lines += 1
-            self.say(self.line())
-
-    def finish(self) -> None:
-        """A last line, only when the phase said something before (a long phase's end)."""
-        if self.lines:
-            self.say(self.line())
+from dvlo4d.runtime.progress import clock_text, is_terminal
 
 
 class ProgressLines(L.Callback):
@@ -118,14 +69,14 @@ class ProgressLines(L.Callback):
         # Lightning counts the batch after this hook: the one ending now is batches + 1
         line = (f"[fit] step {step} (batch {batches + 1 if batches is not None else '?'}, epoch {trainer.current_epoch} "
                 f"batch {batch_idx + 1}{of}): loss {loss:.4f}, {rate:.1f} pairs/s, "
-                f"{_clock_text(now - self._start)} elapsed")
+                f"{clock_text(now - self._start)} elapsed")
         print(line, file=self._out(), flush=True)
         self.lines.append(line)
         self._said_first, self._last, self._pairs, self._last_step = True, now, 0, step
 
 
 class CpuThreads(L.Callback):
-    """``trainer.cpu_threads=0`` on a CPU: the :mod:`dvlo4d.threads` rule for the training batch,
+    """``trainer.cpu_threads=0`` on a CPU: the :mod:`dvlo4d.runtime.threads` rule for the training batch,
     set at the start of ``fit`` (the model and the ranks known), one line on rank 0."""
 
     def __init__(self, say: Callable[[str], None] | None = None):
@@ -138,7 +89,7 @@ class CpuThreads(L.Callback):
             return
         if trainer.strategy.root_device.type != "cpu":
             return
-        from dvlo4d.threads import use_threads
+        from dvlo4d.runtime.threads import use_threads
 
         ranks = max(1, trainer.world_size // max(1, trainer.num_nodes))
         say = self.say or (lambda line: print(f"[fit] {line}", flush=True))

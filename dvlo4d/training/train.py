@@ -24,7 +24,7 @@ from lightning.pytorch.strategies import DDPStrategy
 from omegaconf import DictConfig
 
 from dvlo4d.training.callbacks import AtomicCheckpointIO, LastCheckpoint, PreemptionHandler, remove_stale_temporaries
-from dvlo4d.config_checks import parse_duration
+from dvlo4d.config.checks import parse_duration
 from dvlo4d.config import to_dict
 from dvlo4d.data.datamodule import ClipDataModule
 from dvlo4d.errors import ConfigError

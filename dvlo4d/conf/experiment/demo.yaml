@@ -47,6 +47,6 @@ optim:
   decay_factor: 0.8
   memory_warmup_epochs: 2
 trainer:
-  cpu_threads: 0  # the thread rule of dvlo4d/threads.py (2 threads on a quiet 2-core machine, 1 when it is busy)
+  cpu_threads: 0  # the thread rule of dvlo4d/runtime/threads.py (2 threads on a quiet 2-core machine, 1 when it is busy)
 run:
   name: demo

@@ -1,7 +1,7 @@
 # Tiny DVLO4D for CPU tests and the demo: the paper's network with small numbers.
 # model: owned by the network (issue 5); data/optim/trainer sections are added separately.
 # The model section expects a 16 x 256 grid (data.grid_h/grid_w) and 64 x 192 images
-# (data.image_h/image_w); model.fov_* follows data.fov_* (dvlo4d/config.py).
+# (data.image_h/image_w); model.fov_* follows data.fov_* (dvlo4d/config/__init__.py).
 model:
   strides: [[2, 4], [2, 2], [1, 2], [1, 2]]  # 16x256 -> 8x64, 4x32, 4x16, 4x8 = 512/128/64/32 queries
   channels: [8, 16, 32, 64]

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import argparse
 
-from dvlo4d.cli_help import command_parser
+from dvlo4d.cli.help import command_parser
 import json
 
 

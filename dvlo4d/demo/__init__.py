@@ -13,13 +13,13 @@
 6. a summary: the table, where the plots, TensorBoard logs and checkpoints are, what next.
 
 Re-running reuses the world, the shards and a finished training run (``--retrain`` trains again).
-``--minutes`` bounds the whole run (:mod:`dvlo4d.demo_budget`): it ends within the budget plus
+``--minutes`` bounds the whole run (:mod:`dvlo4d.demo.budget`): it ends within the budget plus
 max(1 min, 10 %), or refuses at once, saying what it cannot fit. The plan follows the speed the
-run measures (:class:`dvlo4d.demo_budget.LiveBudget`): on a busy machine held-out points during
+run measures (:class:`dvlo4d.demo.budget.LiveBudget`): on a busy machine held-out points during
 training are shortened or dropped, training stops earlier, the final evaluation scores what fits;
 the last line says what was changed, and an overrun by how much and why.
 
-Threads: the demo trains and evaluates on the threads of :mod:`dvlo4d.threads` (``demo.yaml``'s
+Threads: the demo trains and evaluates on the threads of :mod:`dvlo4d.runtime.threads` (``demo.yaml``'s
 ``trainer.cpu_threads: 0``, the rule; ``trainer.cpu_threads=N`` as an override of the command
 line sets N). Progress: Lightning's bar on a terminal, else a line every ~30 s of
 training (:class:`dvlo4d.training.progress.ProgressLines`) and every ~10 s of evaluation.
@@ -38,7 +38,7 @@ from dvlo4d.data import kitti
 from dvlo4d.data.shards import MANIFEST, WriteConfig, write_shards
 from dvlo4d.errors import ConfigError
 
-REPO_CONF = Path(__file__).resolve().parent.parent / "conf" / "experiment" / "demo.yaml"
+DEMO_CONFIG = Path(__file__).resolve().parent.parent / "conf" / "experiment" / "demo.yaml"  # packaged
 DONE_MARKER = "training_done.json"
 
 
@@ -146,7 +146,7 @@ def decay_interval(minutes: float) -> int:
 
 
 def demo_config(plan: DemoPlan, progress: bool = True, overrides: list[str] | None = None,
-                config: str | Path = REPO_CONF):
+                config: str | Path = DEMO_CONFIG):
     """The demo's training config (``config``, by default ``conf/experiment/demo.yaml``) on the
     plan's world: its shards and sequences, run folder, seed and the budget's lr anneal
     (:func:`decay_interval`), then the user's ``overrides``. Lightning's validation is off: the
@@ -175,13 +175,13 @@ def _hms(seconds: float) -> str:
 def train_within(cfg, plan: DemoPlan, train_s: float, live, progress: bool):
     """``fit`` for ``train_s`` seconds (``trainer.max_time``) with the demo's dashboards: held-out
     evaluation points, the budget on the progress bar, the tally of what was trained. ``live`` (a
-    :class:`dvlo4d.demo_budget.LiveBudget`) measures the machine as training runs: held-out
+    :class:`dvlo4d.demo.budget.LiveBudget`) measures the machine as training runs: held-out
     points are shortened or dropped, and training stops earlier when the final evaluation at the
     measured speed would no longer fit."""
     from omegaconf import OmegaConf
 
     from dvlo4d.training.dashboard import BudgetProgressBar, BudgetStop, HeldoutEvaluation, TrainingTally
-    from dvlo4d.demo_budget import heldout_points_s
+    from dvlo4d.demo.budget import heldout_points_s
     from dvlo4d.training.train import fit
 
     tally = TrainingTally()
@@ -208,15 +208,15 @@ def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0,
     ``clock``: the budget's clock (tests slow it down); ``whole_process``: the budget started
     with the process (``dvlo4d demo``: the imports and ``demo.sh``'s checks count too)."""
     from dvlo4d.evaluation.baselines import kiss_icp_available
-    from dvlo4d.demo_budget import LiveBudget, check_left, plan_budget
+    from dvlo4d.demo.budget import LiveBudget, check_left, plan_budget
     from dvlo4d.evaluation.evaluate import evaluate
     from dvlo4d.evaluation.report import format_table
-    from dvlo4d.training.progress import is_terminal
+    from dvlo4d.runtime.progress import is_terminal
     from dvlo4d.training.train import run_dir
 
     start = clock()
     if whole_process and clock is time.monotonic:  # the promise covers the whole command
-        from dvlo4d.threads import process_age_s
+        from dvlo4d.runtime.threads import process_age_s
 
         start -= process_age_s()
     plan = plan or DemoPlan(Path(out), minutes=minutes, seed=seed)
@@ -364,6 +364,7 @@ def summarize(methods: list, plan: DemoPlan, root: Path, elapsed_s: float, probe
         "budget": budget,
         "run_dir": str(root), "eval_dir": str(plan.eval_dir),
     }
-    strict = json.loads(json.dumps(summary), parse_constant=lambda c: None)  # NaN -> null: strict JSON
-    (plan.out / "demo_summary.json").write_text(json.dumps(strict, indent=2, allow_nan=False))
+    from dvlo4d.runtime.files import json_ready, write_json
+
+    write_json(plan.out / "demo_summary.json", json_ready(summary), indent=2)
     return summary

@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import argparse
 
-from dvlo4d.commands.metrics import add_baselines_option
-from dvlo4d.cli_help import command_parser
+from dvlo4d.cli.metrics import add_baselines_option
+from dvlo4d.cli.help import command_parser
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -50,7 +50,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                             "kiss-icp, or all, or none (default: zero-motion,mean-velocity; kiss-icp needs "
                             "pip install 'dvlo4d[baselines]')", default="zero-motion,mean-velocity")
     p.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1, ...")
-    p.add_argument("--threads", type=int, default=0, help="torch CPU threads, 0 = the rule of dvlo4d/threads.py (model size and free cores; tiny models get 1)")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads, 0 = the rule of dvlo4d/runtime/threads.py (model size and free cores; tiny models get 1)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--trust-checkpoint", action="store_true",
                    help="load a checkpoint that needs full unpickling (it can run code from the file); "

@@ -23,7 +23,7 @@ import argparse
 import json
 from pathlib import Path
 
-from dvlo4d.cli_help import command_parser
+from dvlo4d.cli.help import command_parser
 
 EXAMPLES = (
     "dvlo4d study --list-rows",

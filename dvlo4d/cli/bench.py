@@ -7,7 +7,7 @@ import json
 import pkgutil
 
 from dvlo4d import benchmarks
-from dvlo4d.cli_help import command_parser
+from dvlo4d.cli.help import command_parser
 
 
 def _run(args: argparse.Namespace) -> int:

@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from dvlo4d.cli_help import command_parser
+from dvlo4d.cli.help import command_parser
 
 EXAMPLES = (
     "dvlo4d fit --config tiny                                  # CPU, minutes (shards: see below)",

@@ -370,7 +370,7 @@ class LiveBudget:
             causes = ", ".join(f"{p.name} took {p.actual_s:.0f} s instead of {p.planned_s:.0f} s ({p.over:.1f}x)"
                                for p in slow) or "every phase kept its plan, the margins did not hold"
             text += (f": EXCEEDED by {(elapsed - self.plan.budget_s - margin) / 60:.1f} min; {causes}; the machine ran "
-                     f"{self.slowdown:.1f}x slower than the plan's rates (Costs, dvlo4d/demo_budget.py))")
+                     f"{self.slowdown:.1f}x slower than the plan's rates (Costs, dvlo4d/demo/budget.py))")
         if self.adapted:
             text += "; to keep the budget: " + "; ".join(self.adapted)
         return kept, text

@@ -46,7 +46,7 @@ class ThreadChoice:
     def line(self) -> str:
         if self.reason != "rule":
             return f"torch threads: {self.threads} ({self.reason})"
-        return (f"torch threads: {self.threads} (dvlo4d/threads.py rule: the model's work wants {self.wanted}, "
+        return (f"torch threads: {self.threads} (dvlo4d/runtime/threads.py rule: the model's work wants {self.wanted}, "
                 f"{self.free} of {self.usable} cores free at load {self.busy:.1f}; override with "
                 f"trainer.cpu_threads / --threads)")
 

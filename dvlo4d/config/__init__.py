@@ -20,7 +20,7 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from dvlo4d.config_checks import check_values
+from dvlo4d.config.checks import check_values
 from dvlo4d.data.config import DataConfig
 from dvlo4d.errors import ConfigError
 from dvlo4d.model.config import ModelConfig
@@ -82,7 +82,7 @@ class TrainerConfig:
     max_nonfinite_steps: int = 100  # stop after this many skipped NaN/Inf steps; 0 = never stop
     max_time: str | None = None  # wall-clock budget of one start, "DD:HH:MM:SS" from the first batch (stops inside the epoch, last.ckpt written; a resume gets a new budget)
     enable_progress_bar: bool = True  # Lightning's progress bar
-    cpu_threads: int = 0  # torch intra-op threads on a CPU (0: the rule of dvlo4d/threads.py from the model's input size, the batch and the cores free; tiny models get 1)
+    cpu_threads: int = 0  # torch intra-op threads on a CPU (0: the rule of dvlo4d/runtime/threads.py from the model's input size, the batch and the cores free; tiny models get 1)
     callbacks: list[str] = field(default_factory=list)  # extra Lightning callbacks on every rank, as "package.module:Class" (constructed without arguments)
     loggers: list[str] = field(default_factory=lambda: ["tensorboard", "csv"])  # run dashboards, any of tensorboard, csv, mlflow (pip install 'dvlo4d[mlflow]'), wandb ('dvlo4d[wandb]'; WANDB_MODE=offline works without a network); docs/DASHBOARDS.md
     mlflow_tracking_uri: str | None = None  # MLflow tracking URI (null: $MLFLOW_TRACKING_URI, else file:<run.root>/mlruns, a local file store)
@@ -112,7 +112,7 @@ class Config:
 
 # The experiment configs and the SLURM template ship inside the package (package data); a clone
 # has a ``conf`` symlink at its root pointing here, so ``conf/experiment/X.yaml`` paths work too.
-CONF_DIR = Path(__file__).resolve().parent / "conf"
+CONF_DIR = Path(__file__).resolve().parent.parent / "conf"  # dvlo4d/conf, package data
 EXPERIMENT_DIR = CONF_DIR / "experiment"
 SBATCH_TEMPLATE = CONF_DIR / "slurm" / "train.sbatch"
 
@@ -251,8 +251,6 @@ def from_dict(d: dict[str, Any]) -> DictConfig:
 
 def save_config(cfg: DictConfig, path: str | os.PathLike) -> None:
     """Write the resolved config as YAML (atomically)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(OmegaConf.to_yaml(cfg, resolve=True))
-    os.replace(tmp, path)
+    from dvlo4d.runtime.files import write_text
+
+    write_text(path, OmegaConf.to_yaml(cfg, resolve=True))

@@ -1,7 +1,8 @@
 """The ``dvlo4d`` command.
 
-Sub-commands live in :mod:`dvlo4d.commands`, one module each, exposing
-``register(subparsers)``; they are discovered here so that adding a command touches one file.
+Every other module of this package is one sub-command exposing ``register(subparsers)``
+(:mod:`dvlo4d.cli.help` is the help formatter they share); they are discovered here, so that
+adding a command touches one file.
 Heavy imports (torch, Lightning) happen inside each command's handler, so ``--help`` is fast.
 """
 from __future__ import annotations
@@ -11,8 +12,8 @@ import importlib
 import pkgutil
 import sys
 
-from dvlo4d import __version__, commands
-from dvlo4d.cli_help import HelpFormatter, examples_epilog
+from dvlo4d import __version__
+from dvlo4d.cli.help import HelpFormatter, examples_epilog
 from dvlo4d.errors import DVLO4DError
 
 
@@ -31,8 +32,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"dvlo4d {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
-        importlib.import_module(f"{commands.__name__}.{info.name}").register(sub)
+    for info in sorted(pkgutil.iter_modules(__path__), key=lambda m: m.name):
+        if info.name != "help":
+            importlib.import_module(f"{__name__}.{info.name}").register(sub)
     return parser
 
 

@@ -8,14 +8,14 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from dvlo4d.cli_help import command_parser
+from dvlo4d.cli.help import command_parser
 
 REFERENCE_PAGE = "docs/CONFIG.md"  # the page that embeds the generated reference (a test keeps it current)
 
 
 def _run(args: argparse.Namespace) -> int:
     if args.reference or args.update_reference:
-        from dvlo4d.config_reference import embed_in, reference_markdown
+        from dvlo4d.config.reference import embed_in, reference_markdown
 
         if args.update_reference:
             path = Path(args.update_reference)

@@ -1,1 +1,0 @@
-"""Sub-commands of ``dvlo4d``: one module each, with ``register(subparsers)``."""
