@@ -13,6 +13,7 @@ import pytest
 
 from dvlo4d.data import kitti as K
 from dvlo4d.data import shards as S
+from dvlo4d.data.shards import writer as shard_writer
 from dvlo4d.errors import ConfigError, DataFormatError
 from dvlo4d.geometry import se3_inverse
 
@@ -176,7 +177,7 @@ def test_interrupted_write_resumes_and_never_looks_complete(kitti_root, tmp_path
             raise KeyboardInterrupt  # killed while writing the 4th clip
         return real(seq, plan, cameras)
 
-    monkeypatch.setattr(S, "clip_members", failing)
+    monkeypatch.setattr(shard_writer, "clip_members", failing)
     with pytest.raises(KeyboardInterrupt):
         write(root, out, ["00", "01"], shard_size=40_000)
     assert not (out / "manifest.json").exists()
@@ -186,7 +187,7 @@ def test_interrupted_write_resumes_and_never_looks_complete(kitti_root, tmp_path
     done = {s["name"] for s in partial["shards"]}
     assert all((out / n).is_file() for n in done)
     assert {p.name for p in out.glob("*.tar")} == done  # the half-written shard is only a .tmp
-    monkeypatch.setattr(S, "clip_members", real)
+    monkeypatch.setattr(shard_writer, "clip_members", real)
     calls["n"] = 0
     resumed = write(root, out, ["00", "01"], shard_size=40_000)
     rename = {"shard": lambda v: v.split("-")[-1]}
