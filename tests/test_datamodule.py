@@ -14,7 +14,8 @@ import torch
 
 from dvlo4d.config import load_config
 from dvlo4d.data import shards as S
-from dvlo4d.data.datamodule import ClipDataModule, assign_sequences, epoch_batches
+from dvlo4d.data.datamodule import ClipDataModule, assign_sequences
+from dvlo4d.data.datasets import epoch_batches
 from dvlo4d.errors import ConfigError, DataFormatError
 from dvlo4d.geometry import se3_inverse
 

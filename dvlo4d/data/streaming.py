@@ -1,6 +1,6 @@
 """Training clips streamed from a remote shard set (:mod:`dvlo4d.data.remote`), shard by shard.
 
-Locally every clip is one seek away, so :class:`~dvlo4d.data.datamodule.TrainClipDataset`
+Locally every clip is one seek away, so :class:`~dvlo4d.data.datasets.TrainClipDataset`
 shuffles clips exactly. A remote set is read front to back instead, and the epoch's order is:
 
 1. the shards holding the training clips are permuted with ``(seed, epoch)``, the same
@@ -39,7 +39,7 @@ from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
-from dvlo4d.data.datamodule import TrainClipDataset, _worker
+from dvlo4d.data.datasets import TrainClipDataset, worker_slot
 from dvlo4d.data.remote import RemoteShardSet
 from dvlo4d.data.shards import ClipEntry, RawClip
 from dvlo4d.data.transforms import ClipTransform, collate
@@ -189,7 +189,7 @@ class StreamingTrainDataset(TrainClipDataset):
                 for j in range(self.num_batches)]
 
     def __iter__(self) -> Iterator[dict]:
-        wid, nw = _worker()
+        wid, nw = worker_slot()
         if nw != self.streams:
             raise ConfigError(f"the streaming dataset was planned for {self.streams} loader worker(s), runs in {nw}")
         plan = self.plan()[wid]
