@@ -6,9 +6,9 @@ clip shards, for many GPUs.
   length and frame step, the model's camera count, ground truth where a split needs it, whole
   clips for training and whole ``sequences`` sets for evaluation.
 * Training: one loader batch holds the clips of one optimizer step of this rank
-  (:class:`dvlo4d.data.batch_plan.BatchPlan`), from a :class:`~dvlo4d.data.datasets.TrainClipDataset`
-  (local shards: per-clip shuffle) or a :class:`~dvlo4d.data.streaming.StreamingTrainDataset`
-  (remote shards: shard by shard).
+  (:class:`dvlo4d.data.batch_plan.BatchPlan`), from a
+  :class:`~dvlo4d.data.datasets.TrainClipDataset` (local shards: per-clip shuffle) or a
+  :class:`~dvlo4d.data.streaming.StreamingTrainDataset` (remote shards: shard by shard).
 * Validation/test: whole sequences, assigned to ranks by greedy longest-processing-time on their
   pair counts (:func:`assign_sequences`), read by a
   :class:`~dvlo4d.data.datasets.SequenceChunkDataset`. Ranks may get different numbers of
