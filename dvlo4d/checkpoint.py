@@ -11,8 +11,10 @@ so no extra type is allowlisted. A file that needs more is refused with an
 entry point that read it (``--trust-checkpoint``, ``trust_checkpoint=True``,
 ``run.trust_checkpoint=true``), which loads it with full unpickling.
 
-Lightning's own loads (``trainer.fit(ckpt_path=...)``, ``load_from_checkpoint``) follow after
-:func:`require_checkpoint` and get ``weights_only=not trust``.
+Lightning's own load (``trainer.fit(ckpt_path=...)``) follows after :func:`require_checkpoint`
+and gets ``weights_only=not trust``. :func:`load_trained` is the one place that builds a trained
+network from a checkpoint (for evaluation, the online API, the demo), below both
+:mod:`dvlo4d.training` and :mod:`dvlo4d.evaluation`.
 """
 from __future__ import annotations
 
@@ -20,12 +22,15 @@ import os
 import pickle
 import re
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch.serialization import get_unsafe_globals_in_checkpoint
 
 from dvlo4d.errors import DataFormatError
+
+if TYPE_CHECKING:
+    from dvlo4d.model.predict import TrainedNetwork
 
 _GLOBAL_IN_MESSAGE = re.compile(r"GLOBAL ([\w.]+)")
 
@@ -102,3 +107,26 @@ def require_checkpoint(path: Path, opt_in: str, trust: bool = False, what: str =
     if problem:
         raise DataFormatError(path, problem)
     return path
+
+
+def load_trained(path: str | os.PathLike, device: str | torch.device = "cpu", trust: bool = False,
+                 opt_in: str = "--trust-checkpoint") -> "TrainedNetwork":
+    """The network of a ``dvlo4d fit`` checkpoint with the config it was trained with, in eval
+    mode on ``device``; a missing or damaged file is a :class:`DataFormatError` naming it, one
+    that needs full unpickling is refused naming ``opt_in`` unless ``trust``."""
+    from dvlo4d.config import from_dict
+    from dvlo4d.model.dvlo4d import DVLO4D
+    from dvlo4d.model.predict import TrainedNetwork
+
+    path = require_checkpoint(Path(path), opt_in, trust)
+    ckpt = load_checkpoint(path, opt_in, trust, map_location=device)
+    stored = ckpt.get("hyper_parameters", {}).get("config")
+    if not isinstance(stored, dict):
+        raise DataFormatError(path, "checkpoint holds no training config (hyper_parameters.config): "
+                                    "not written by dvlo4d fit")
+    cfg = from_dict(stored)
+    net = DVLO4D(cfg.model)
+    prefix = "net."
+    net.load_state_dict({k[len(prefix):]: v for k, v in ckpt["state_dict"].items() if k.startswith(prefix)})
+    return TrainedNetwork(cfg, net.to(device).eval())
+

@@ -40,7 +40,7 @@ import torch
 from dvlo4d.data.kitti import KittiCalib
 from dvlo4d.data.shards import RawClip
 from dvlo4d.data.transforms import ClipTransform, scaled_size
-from dvlo4d.training.lit import DVLO4DModule, predicted_pose
+from dvlo4d.model.predict import WithNetwork, predicted_pose
 
 Calib = KittiCalib | np.ndarray  # KittiCalib, or (3, 4) / (N_c, 3, 4) LiDAR -> image projections
 
@@ -125,12 +125,13 @@ def check_calib_fits(P: np.ndarray, hw: tuple[int, int], camera: int) -> None:
 
 
 class Odometry:
-    """Stateful LiDAR-camera odometry around a trained :class:`DVLO4DModule` (input conventions:
+    """Stateful LiDAR-camera odometry around a trained network (:class:`~dvlo4d.model.predict.TrainedNetwork`, or the LightningModule) (input conventions:
     the module docstring)."""
 
-    def __init__(self, module: DVLO4DModule, calib: Calib | None = None, threads: int | None = None,
+    def __init__(self, module: WithNetwork, calib: Calib | None = None, threads: int | None = None,
                  progress: bool | None = None):
-        self.module = module.eval()
+        self.module = module
+        module.net.eval()
         self.threads = None
         if self.device.type == "cpu":
             from dvlo4d.runtime.threads import use_threads
@@ -151,13 +152,13 @@ class Odometry:
         """The odometry of a ``dvlo4d fit`` checkpoint. A file that needs full unpickling (it could
         run code) is refused unless ``trust_checkpoint=True`` (:mod:`dvlo4d.checkpoint`).
         ``threads``, ``progress``: the module docstring."""
-        from dvlo4d.evaluation.evaluate import load_module
+        from dvlo4d.checkpoint import load_trained
 
-        return cls(load_module(path, device, trust_checkpoint, "trust_checkpoint=True"), calib, threads, progress)
+        return cls(load_trained(path, device, trust_checkpoint, "trust_checkpoint=True"), calib, threads, progress)
 
     @property
     def device(self) -> torch.device:
-        return self.module.device
+        return next(self.module.net.parameters()).device
 
     def reset(self) -> None:
         """Forget the past: empty memory banks, the next frame becomes the origin."""

@@ -21,7 +21,7 @@ import torch
 from dvlo4d.config import load_config
 from dvlo4d.data.datamodule import TrainClipDataset, sequence_ids
 from dvlo4d.data.shards import ShardSet
-from dvlo4d.evaluation.evaluate import load_module
+from dvlo4d.checkpoint import load_trained
 from dvlo4d.training.train import csv_metrics_files, fit, run_dir
 
 from .conftest import REPO, tiny_overrides
@@ -166,8 +166,9 @@ def test_rank_zero_writes_one_loadable_checkpoint(ddp_run):
     trained = module.state_dict()
     assert ckpt["state_dict"].keys() == trained.keys()
     assert all(torch.equal(ckpt["state_dict"][k], trained[k].cpu()) for k in trained)
-    fresh = load_module(ckpt_dir / "last.ckpt")
+    fresh = load_trained(ckpt_dir / "last.ckpt")
     assert fresh.cfg.data.clip_len == 4
-    params = dict(fresh.named_parameters())
+    params = dict(fresh.net.named_parameters())
+    assert all(torch.equal(p.cpu(), ckpt["state_dict"][f"net.{k}"]) for k, p in params.items())
     assert all(torch.isfinite(p).all() for p in params.values())
     assert any(not torch.equal(p, torch.zeros_like(p)) for p in params.values())

@@ -20,7 +20,7 @@ import torch
 from dvlo4d.config import load_config
 from dvlo4d.data.datamodule import ClipDataModule
 from dvlo4d.data.shards import WriteConfig, write_shards
-from dvlo4d.evaluation.evaluate import load_module
+from dvlo4d.training.lit import DVLO4DModule
 from dvlo4d.training.train import fit, run_dir
 
 from .conftest import REPO, tiny_overrides
@@ -86,7 +86,7 @@ def test_ddp_validation_with_more_ranks_than_sequences_equals_the_single_process
     assert [r["batches"] for r in ranks[len(sequences):]] == [["padding"]] * (world - len(sequences))
 
     # the same weights validated in one process
-    module = load_module(run_dir(cfg) / "checkpoints" / "last.ckpt")
+    module = DVLO4DModule.load_from_checkpoint(str(run_dir(cfg) / "checkpoints" / "last.ckpt"), map_location="cpu", weights_only=True)
     dm = ClipDataModule(cfg.data, seed=cfg.run.seed, num_cameras=cfg.model.num_cameras)
     single = L.Trainer(accelerator="cpu", devices=1, logger=False, enable_progress_bar=False,
                        enable_model_summary=False).validate(module, datamodule=dm, verbose=False)[0]

@@ -36,7 +36,7 @@ import torch
 from dvlo4d.config import load_config
 from dvlo4d.data.datamodule import ClipDataModule, TrainClipDataset, sequence_ids
 from dvlo4d.data.shards import ShardSet
-from dvlo4d.evaluation.evaluate import load_module
+from dvlo4d.training.lit import DVLO4DModule
 from dvlo4d.training.train import csv_metrics_files
 
 from .conftest import REPO, tiny_overrides
@@ -360,7 +360,7 @@ def test_two_node_validation_equals_the_single_process_run(two_nodes, multinode_
     assert len(logged) == 1
     # one process validating both sequences with the checkpoint the two nodes validated
     cfg = load_config(TINY, _overrides(two_nodes["overrides"]))
-    module = load_module(run_dir / "checkpoints" / "last.ckpt")
+    module = DVLO4DModule.load_from_checkpoint(str(run_dir / "checkpoints" / "last.ckpt"), map_location="cpu", weights_only=True)
     trainer = L.Trainer(accelerator="cpu", devices=1, logger=False, enable_progress_bar=False,
                         enable_model_summary=False, enable_checkpointing=False)
     threads = torch.get_num_threads()

@@ -11,6 +11,7 @@ import torch
 from dvlo4d.data import kitti as K
 from dvlo4d.data.shards import read_kitti_clip
 from dvlo4d.data.transforms import ClipTransform
+from dvlo4d.evaluation import probe as P
 from dvlo4d.evaluation.probe import probe_pairs
 
 from .test_shards import make_kitti
@@ -18,8 +19,10 @@ from .test_shards import make_kitti
 REPO = Path(__file__).resolve().parent.parent
 
 
-class _Net:
+class _Net(torch.nn.Module):
     def __init__(self, guess: float | None, order_blind_yaw: bool):
+        super().__init__()
+        self.weight = torch.nn.Parameter(torch.zeros(1))
         self.guess, self.order_blind_yaw = guess, order_blind_yaw
 
     def init_memory(self, batch_size, device=None):
@@ -36,22 +39,26 @@ class _Net:
         return SimpleNamespace(q_re=q, t_re=t)
 
 
-class _Module(torch.nn.Module):
-    """Encodes frame i as its true position along LiDAR x and its heading; estimates by
-    differencing (an ideal registration) or returns a fixed forward motion and no turn whatever
-    the frames (a pure guess); ``order_blind_yaw``: the yaw of the unordered pair (the fixture
-    turns left only), as a network that reads the bend of the road off the scene."""
+class _Module:
+    """Encodes frame i as its true position along LiDAR x and its heading (:func:`_encode_truth`);
+    estimates by differencing (an ideal registration) or returns a fixed forward motion and no turn
+    whatever the frames (a pure guess); ``order_blind_yaw``: the yaw of the unordered pair (the
+    fixture turns left only), as a network that reads the bend of the road off the scene."""
 
     def __init__(self, guess: float | None = None, order_blind_yaw: bool = False):
-        super().__init__()
-        self.weight = torch.nn.Parameter(torch.zeros(1))
         self.net = _Net(guess, order_blind_yaw)
 
-    def _encode_frame(self, batch, i):
-        # p_prev = R p_cur + t: frame i+1 sits at t_i in frame i (straight, near-zero rotation)
-        rel = batch["rel_poses"].double()
-        steps = torch.stack([rel[..., 0, 3], torch.rad2deg(torch.atan2(rel[..., 1, 0], rel[..., 0, 0]))], -1)
-        return torch.cat([torch.zeros_like(steps[:, :1]), steps.cumsum(1)], 1)[:, i].float()  # (B, 2)
+
+def _encode_truth(net, batch, i):
+    # p_prev = R p_cur + t: frame i+1 sits at t_i in frame i (straight, near-zero rotation)
+    rel = batch["rel_poses"].double()
+    steps = torch.stack([rel[..., 0, 3], torch.rad2deg(torch.atan2(rel[..., 1, 0], rel[..., 0, 0]))], -1)
+    return torch.cat([torch.zeros_like(steps[:, :1]), steps.cumsum(1)], 1)[:, i].float()  # (B, 2)
+
+
+@pytest.fixture
+def truth_encoding(monkeypatch):
+    monkeypatch.setattr(P, "encode_frame", _encode_truth)
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +73,7 @@ def _transform():
     return ClipTransform(16, 128, 2.0, -24.8, 30.0, 32, 96)
 
 
-def test_an_ideal_registration_flips_reversed_pairs_and_keeps_identical_ones_still(clips):
+def test_an_ideal_registration_flips_reversed_pairs_and_keeps_identical_ones_still(clips, truth_encoding):
     truth = np.concatenate([c.rel_poses[:, 0, 3] for c in clips])
     yaw = np.degrees(np.concatenate([np.arctan2(c.rel_poses[:, 1, 0], c.rel_poses[:, 0, 0]) for c in clips]))
     p = probe_pairs(_Module(), clips, _transform())
@@ -83,7 +90,7 @@ def test_an_ideal_registration_flips_reversed_pairs_and_keeps_identical_ones_sti
     assert p.registers and p.registers_yaw
 
 
-def test_a_guess_from_single_frames_is_flagged(clips):
+def test_a_guess_from_single_frames_is_flagged(clips, truth_encoding):
     p = probe_pairs(_Module(guess=0.6), clips, _transform())
     assert p.forward == p.reversed_forward == pytest.approx(0.6)
     assert p.identical_translation == pytest.approx(0.6)
@@ -95,7 +102,7 @@ def test_a_guess_from_single_frames_is_flagged(clips):
                                 "identical_yaw"}
 
 
-def test_a_yaw_read_off_the_scene_keeps_its_sign_when_the_pair_is_reversed(clips):
+def test_a_yaw_read_off_the_scene_keeps_its_sign_when_the_pair_is_reversed(clips, truth_encoding):
     p = probe_pairs(_Module(order_blind_yaw=True), clips, _transform())
     assert p.registers  # the translation is registered ...
     assert p.yaw_corr == pytest.approx(1.0, abs=1e-4)  # ... and the yaw of normal pairs looks right,
@@ -113,7 +120,7 @@ def test_the_tiny_network_is_probed_in_eval_mode_and_left_as_it_was(clips):
                        "model.strides=[[2,2],[2,2],[1,2],[1,2]]"])
     module = DVLO4DModule(to_dict(cfg)).train()
     p = probe_pairs(module, clips, ClipTransform.from_config(cfg.data, seed=0))
-    assert module.training and p.pairs == 10
+    assert module.net.training and p.pairs == 10
     assert all(np.isfinite(v) for v in (p.forward, p.reversed_forward, p.identical_translation, p.yaw_std))
     with pytest.raises(ValueError, match="at least one clip"):
         probe_pairs(module, [], _transform())

@@ -15,6 +15,7 @@ from dvlo4d.config import load_config, to_dict
 from dvlo4d.data.datamodule import ClipDataModule
 from dvlo4d.training.lit import DVLO4DModule
 from dvlo4d.model.dvlo4d import DVLO4D
+from dvlo4d.model.predict import encode_frame
 from dvlo4d.training.train import csv_metrics_files, fit, run_dir
 
 from .conftest import REPO, first_clip, tiny_overrides, train_on
@@ -249,9 +250,9 @@ def test_memory_warmup_hides_the_banks_from_every_training_pair(tiny_world, tmp_
     B, T = batch["rel_poses"].shape[:2]
 
     def fresh_memory_each_pair() -> list:
-        outs, prev = [], module._encode_frame(batch, 0)
+        outs, prev = [], encode_frame(module.net, batch, 0)
         for i in range(T):
-            cur = module._encode_frame(batch, i + 1)
+            cur = encode_frame(module.net, batch, i + 1)
             outs.append(module.net.estimate(prev, cur, module.net.init_memory(B)))
             prev = cur
         return outs
@@ -273,7 +274,7 @@ def test_memory_warmup_hides_the_banks_from_every_training_pair(tiny_world, tmp_
 
 
 def test_a_checkpoint_config_without_later_keys_keeps_its_trained_behaviour():
-    from dvlo4d.training.lit import legacy_defaults
+    from dvlo4d.config import legacy_defaults
 
     cfg = to_dict(load_config(TINY))
     old = {**cfg, "model": {k: v for k, v in cfg["model"].items() if k not in ("tiu_update", "tiu_activation")}}

@@ -17,12 +17,13 @@ import pytest
 import torch
 
 from dvlo4d import cli
-from dvlo4d.checkpoint import UntrustedCheckpointError, checkpoint_problem, load_checkpoint, unsafe_globals
+from dvlo4d.checkpoint import UntrustedCheckpointError, checkpoint_problem, load_checkpoint, load_trained, unsafe_globals
 from dvlo4d.config import load_config, to_dict
 from dvlo4d.data.remote import RemoteShardSet
 from dvlo4d.data.shards import FORMAT, FORMAT_VERSION, ShardSet, WriteConfig
 from dvlo4d.errors import ConfigError, DataFormatError
-from dvlo4d.evaluation.evaluate import evaluate, load_module
+from dvlo4d.evaluation.evaluate import evaluate
+from dvlo4d.model.predict import TrainedNetwork
 from dvlo4d.odometry import Odometry
 from dvlo4d.training.lit import DVLO4DModule
 from dvlo4d.training.resume import resolve_ckpt_path
@@ -81,7 +82,7 @@ def test_a_crafted_checkpoint_in_the_legacy_format_is_refused_too(tmp_path):
 
 def test_dvlo4d_evaluate_refuses_the_crafted_checkpoint_naming_the_flag(crafted, tiny_world, tmp_path, capsys):
     with pytest.raises(UntrustedCheckpointError, match="--trust-checkpoint"):
-        load_module(crafted["ckpt"])
+        load_trained(crafted["ckpt"])
     assert cli.main(["evaluate", "--ckpt", str(crafted["ckpt"]), "--shards", str(tiny_world["val"]),
                      "--out", str(tmp_path / "out"), "--no-progress"]) == 2
     err = capsys.readouterr().err
@@ -112,11 +113,11 @@ def test_resume_refuses_the_crafted_checkpoint_explicit_or_as_last(crafted, tmp_
 def test_a_plain_checkpoint_loads_weights_only_and_an_extra_type_needs_the_opt_in(tmp_path):
     plain = _plain_checkpoint(tmp_path / "plain.ckpt")
     assert unsafe_globals(plain) == [] and checkpoint_problem(plain, "--x") is None
-    assert isinstance(load_module(plain), DVLO4DModule)
+    assert isinstance(load_trained(plain), TrainedNetwork)
     odd = _plain_checkpoint(tmp_path / "odd.ckpt", extra=fractions.Fraction(1, 3))
     with pytest.raises(UntrustedCheckpointError, match=r"fractions\.Fraction.*--trust-checkpoint"):
-        load_module(odd)
-    assert isinstance(load_module(odd, trust=True), DVLO4DModule)
+        load_trained(odd)
+    assert isinstance(load_trained(odd, trust=True), TrainedNetwork)
     with pytest.raises(UntrustedCheckpointError, match=r"fractions\.Fraction.*trust_checkpoint=True"):
         Odometry.from_checkpoint(odd)
     assert isinstance(Odometry.from_checkpoint(odd, trust_checkpoint=True), Odometry)

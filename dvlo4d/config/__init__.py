@@ -236,13 +236,32 @@ def load_config(path: str | os.PathLike | None = None, overrides: list[str] | No
     return cfg
 
 
+def is_composed(cfg: Any) -> bool:
+    """``cfg`` came out of :func:`load_config` or :func:`from_dict` (validated, read-only)."""
+    return isinstance(cfg, DictConfig) and OmegaConf.get_type(cfg) is Config and OmegaConf.is_readonly(cfg)
+
+
 def to_dict(cfg: DictConfig) -> dict[str, Any]:
     """Plain, resolved dict (for checkpoints and ``save_hyperparameters``)."""
     return OmegaConf.to_container(cfg, resolve=True)  # type: ignore[return-value]
 
 
+def legacy_defaults(config: dict[str, Any]) -> dict[str, Any]:
+    """A stored full config whose ``model`` section lacks a later-added key gets the behaviour it
+    was trained with (:func:`dvlo4d.model.config.with_legacy_defaults`, the one place that
+    :class:`~dvlo4d.model.dvlo4d.DVLO4D` also reads), not the schema's new default."""
+    from dvlo4d.model.config import LEGACY_MODEL_VALUES, with_legacy_defaults
+
+    model = config.get("model")
+    if not isinstance(model, dict) or all(k in model for k in LEGACY_MODEL_VALUES):
+        return config
+    return {**config, "model": with_legacy_defaults(model)}
+
+
 def from_dict(d: dict[str, Any]) -> DictConfig:
-    """Re-validate a plain dict (e.g. from a checkpoint) against the schema."""
+    """Re-validate a plain dict (a checkpoint's, a stored run's) against the schema, the model
+    keys it predates filled in with the values it was trained with (:func:`legacy_defaults`)."""
+    d = legacy_defaults(d)
     cfg = _merge(OmegaConf.structured(Config), d, "checkpoint config")
     _tie_fov(cfg, OmegaConf.create(d), "checkpoint config")
     OmegaConf.set_readonly(cfg, True)

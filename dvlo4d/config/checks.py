@@ -5,8 +5,8 @@
 with a :class:`dvlo4d.errors.ConfigError` naming the key, before any work starts. Besides the
 per-key :data:`RULES` it checks what ``fit`` would otherwise refuse later: the names Lightning
 accepts (``trainer.precision``, ``trainer.devices``, ``trainer.accelerator``), the model section
-as the network reads it (:meth:`dvlo4d.model.config.ModelConfig.validate`: names such as
-``model.fusion``, per-level list lengths), and keys that must agree (``data.sub_clip_len <=
+as the network reads it (:meth:`dvlo4d.model.config.ModelConfig.validate`, the one place that
+checks ``model.*`` keys: ranges, names such as ``model.fusion``, per-level list lengths), and keys that must agree (``data.sub_clip_len <=
 data.clip_len``, ``loss.alpha`` per level, ``data.cache_mb``'s needs, ``pipe:`` sources only
 with ``data.allow_pipe``).
 """
@@ -93,19 +93,6 @@ def _devices() -> Rule:
     return _devices_ok, 'must be a device count >= 1, -1 (all), "auto" or a non-empty list of device indices'
 
 
-def _is_pair(p: Any) -> bool:
-    return isinstance(p, list) and len(p) == 2 and all(_is_int(x) and x >= 1 for x in p)
-
-
-def _pair() -> Rule:
-    return _is_pair, "must be [rows, cols], two integers >= 1"
-
-
-def _pair_list() -> Rule:
-    return (lambda v: isinstance(v, list) and all(_is_pair(p) for p in v)), \
-        "must be a list of [rows, cols] pairs of integers >= 1"
-
-
 def _all(ok: Callable[[Any], bool], what: str) -> Rule:
     """A list whose every entry (of nested lists too) passes ``ok``."""
     def each(v: Any) -> bool:
@@ -176,34 +163,6 @@ RULES: dict[str, Rule] = {
     "trainer.max_nonfinite_steps": _at_least(0),
     "trainer.max_time": _duration_or_none(),
     "trainer.cpu_threads": _at_least(0),
-    "model.num_cameras": _at_least(1),
-    "model.history_len": _at_least(1),
-    "model.head_dropout": ((lambda v: 0 <= v < 1), "must be in [0, 1)"),
-    "model.strides": _pair_list(),
-    "model.sa_windows": _pair_list(),
-    "model.image_strides": _pair_list(),
-    "model.cost_windows": _pair_list(),
-    "model.cost_init_window": _pair(),
-    "model.cost_patch_window": _pair(),
-    "model.fine_cost_window": _pair(),
-    "model.up_window": _pair(),
-    "model.cluster_region": _pair(),
-    "model.channels": _all(lambda c: _is_int(c) and c >= 1, "integers >= 1"),
-    "model.sa_hidden": _all(lambda c: _is_int(c) and c >= 1, "integers >= 1"),
-    "model.image_channels": _all(lambda c: _is_int(c) and c >= 1, "integers >= 1"),
-    "model.sa_k": _all(lambda c: _is_int(c) and c >= 1, "integers >= 1"),
-    "model.sa_radius": _all(lambda r: r > 0, "radii > 0"),
-    "model.cost_radius": _all(lambda r: r > 0, "radii > 0"),
-    "model.up_radius": _all(lambda r: r > 0, "radii > 0"),
-    "model.cost_init_k": _at_least(1),
-    "model.cost_k": _at_least(1),
-    "model.cost_patch_k": _at_least(1),
-    "model.up_k": _at_least(1),
-    "model.sqf_heads": _at_least(1),
-    "model.sqf_points": _at_least(1),
-    "model.tiu_heads": _at_least(1),
-    "model.cost_dim": _at_least(1),
-    "model.tiu_dim": _at_least(1),
 }
 
 

@@ -124,10 +124,11 @@ def run_probes(plan: DemoPlan, ckpt: Path, sequences: list[str] | None = None):
     """:func:`dvlo4d.evaluation.probe.probe_pairs` on three stretches of every held-out sequence
     (of ``sequences``, when given)."""
     from dvlo4d.data.shards import ShardSet
-    from dvlo4d.evaluation.evaluate import eval_transform, load_module, shard_source
+    from dvlo4d.checkpoint import load_trained
+    from dvlo4d.evaluation.evaluate import eval_transform, shard_source
     from dvlo4d.evaluation.probe import probe_pairs
 
-    module = load_module(ckpt)
+    module = load_trained(ckpt)
     shards = ShardSet(plan.heldout_shards)
     clips = []
     for seq in sequences or plan.heldout_sequences:

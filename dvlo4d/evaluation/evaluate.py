@@ -23,13 +23,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from dvlo4d.checkpoint import require_checkpoint
+from dvlo4d.checkpoint import load_trained
 from dvlo4d.evaluation.baselines import KISS_ICP, iter_scans, kiss_icp_available, kiss_icp_poses, parse_baselines
 from dvlo4d.data import kitti
 from dvlo4d.data.shards import RawClip, ShardSet, read_kitti_clip
 from dvlo4d.data.transforms import ClipTransform, collate
 from dvlo4d.errors import ConfigError
-from dvlo4d.training.lit import DVLO4DModule
+from dvlo4d.model.predict import WithNetwork, predict_chunk
 from dvlo4d.evaluation.report import MEAN_VELOCITY, ZERO_MOTION
 
 log = logging.getLogger(__name__)
@@ -98,24 +98,24 @@ def phase_ticker(what: str, total: int, unit: str = "pairs", progress: bool = Tr
 
 
 @torch.no_grad()
-def predict_sequence(module: DVLO4DModule, source: SequenceSource, transform: ClipTransform,
+def predict_sequence(module: WithNetwork, source: SequenceSource, transform: ClipTransform,
                      chunk_len: int = 60, progress: bool = True,
                      tick: Callable[[int, int], None] | None = None) -> tuple[np.ndarray, np.ndarray | None]:
     """Predicted LiDAR-frame relative poses (P, 4, 4) of every pair of the sequence, and the
     recorded float64 ground truth between consecutive source frames (10 Hz; None if unlabeled).
     ``progress``: a bar on a terminal, else a line every ~10 s (module docstring). ``tick(done,
     total)`` is called after every chunk with the pairs done (it may raise to stop the pass)."""
-    module.eval()
-    device = module.device
+    net = module.net.eval()
+    device = next(net.parameters()).device
     step = transform.frame_step
     pairs = (source.num_frames - 1) // step
-    memory = module.net.init_memory(1, device)
+    memory = net.init_memory(1, device)
     out, gt = [], []
     lines = phase_ticker(f"[evaluate] sequence {source.sequence}", pairs, progress=progress)
     with tqdm(total=pairs, desc=f"sequence {source.sequence}", unit="pair",
               disable=not progress or lines is not None) as bar:
         for batch, raw in sequence_chunks(source, transform, chunk_len):
-            pred, memory = module.predict_chunk(_to_device(batch, device), memory)
+            pred, memory = predict_chunk(net, _to_device(batch, device), memory)
             out.append(pred[0].double().cpu().numpy())
             gt.append(raw.rel_poses)
             bar.update(pred.shape[1])
@@ -130,7 +130,7 @@ def predict_sequence(module: DVLO4DModule, source: SequenceSource, transform: Cl
     return (np.concatenate(out) if out else empty), (np.concatenate(gt) if labeled else None)
 
 
-def eval_transform(module: DVLO4DModule, setting: str, noise_sigma: float | None) -> ClipTransform:
+def eval_transform(module: WithNetwork, setting: str, noise_sigma: float | None) -> ClipTransform:
     """The model's own data settings (grid, crop, image size) with the robustness setting."""
     if setting not in SETTINGS:
         raise ConfigError(f"--setting must be one of {SETTINGS}, got {setting!r}")
@@ -178,16 +178,6 @@ def kiss_icp_trajectory(source: SequenceSource, frame_step: int, start: np.ndarr
     if lines is not None:
         lines.finish()
     return lidar_relative_to_cam_trajectory(relative_poses(lidar), source.Tr, start=start)
-
-
-def load_module(ckpt: str | Path, device: str | torch.device = "cpu", trust: bool = False,
-                opt_in: str = "--trust-checkpoint") -> DVLO4DModule:
-    """A trained module from a checkpoint of ``dvlo4d fit``; a missing or damaged file is a
-    :class:`DataFormatError` naming it. A file that needs full unpickling (it could run code)
-    is refused, naming ``opt_in``, unless ``trust`` (:mod:`dvlo4d.checkpoint`)."""
-    require_checkpoint(Path(ckpt), opt_in, trust)
-    module = DVLO4DModule.load_from_checkpoint(str(ckpt), map_location=device, weights_only=not trust)
-    return module.to(device).eval()
 
 
 def evaluate(
@@ -239,7 +229,7 @@ def evaluate(
     else:
         for seq in sequences:
             kitti.open_sequence(kitti_root, seq)
-    module = load_module(ckpt, device, trust_checkpoint)
+    module = load_trained(ckpt, device, trust_checkpoint)
     if module.device.type == "cpu":
         from dvlo4d.runtime.threads import use_threads
 

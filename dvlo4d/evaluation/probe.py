@@ -26,6 +26,7 @@ import torch
 from dvlo4d.data.shards import RawClip
 from dvlo4d.data.transforms import ClipTransform, collate
 from dvlo4d.geometry import quat_to_matrix
+from dvlo4d.model.predict import WithNetwork, encode_frame
 
 
 @dataclass
@@ -74,12 +75,11 @@ def correlation(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.corrcoef(a, b)[0, 1]) if a.std() > 0 and b.std() > 0 else float("nan")
 
 
-def _single_pair_poses(module: Any, frames: list[Any], order: list[tuple[int, int]], batch_size: int,
+def _single_pair_poses(net: Any, frames: list[Any], order: list[tuple[int, int]], batch_size: int,
                        device: torch.device) -> tuple[np.ndarray, np.ndarray]:
     """Predicted yaw [deg] (len(order), B) and translations (len(order), B, 3) of the pairs
     (previous, current) of ``order``, from the encodings ``frames`` of every frame, each pair with
     empty memory banks."""
-    net = module.net
     yaws, ts = [], []
     for prev, cur in order:
         out = net.estimate(frames[prev], frames[cur], net.init_memory(batch_size, device))
@@ -89,25 +89,26 @@ def _single_pair_poses(module: Any, frames: list[Any], order: list[tuple[int, in
 
 
 @torch.no_grad()
-def probe_pairs(module: Any, clips: list[RawClip], transform: ClipTransform) -> PairProbe:
-    """Run both probes on every pair of ``clips`` (labelled, equal length) with ``module`` (a
-    :class:`~dvlo4d.training.lit.DVLO4DModule`) in eval mode."""
+def probe_pairs(module: WithNetwork, clips: list[RawClip], transform: ClipTransform) -> PairProbe:
+    """Run both probes on every pair of ``clips`` (labelled, equal length) with ``module.net``
+    (a :class:`~dvlo4d.model.predict.TrainedNetwork` or the LightningModule) in eval mode."""
     if not clips:
         raise ValueError("probe_pairs needs at least one clip")
-    was_training = module.training
-    module.eval()
+    net = module.net
+    was_training = net.training
+    net.eval()
     try:
-        device = next(module.parameters()).device
+        device = next(net.parameters()).device
         batch = collate([transform(c) for c in clips], sub_clip_len=1)
         batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
-        frames = [module._encode_frame(batch, i) for i in range(batch["grids"].shape[1])]  # each once
+        frames = [encode_frame(net, batch, i) for i in range(batch["grids"].shape[1])]  # each once
         pairs = range(len(frames) - 1)
         B = len(clips)
-        yaw, normal = _single_pair_poses(module, frames, [(i, i + 1) for i in pairs], B, device)
-        yaw_back, backwards = _single_pair_poses(module, frames, [(i + 1, i) for i in pairs], B, device)
-        yaw_same, same = _single_pair_poses(module, frames, [(i, i) for i in pairs], B, device)
+        yaw, normal = _single_pair_poses(net, frames, [(i, i + 1) for i in pairs], B, device)
+        yaw_back, backwards = _single_pair_poses(net, frames, [(i + 1, i) for i in pairs], B, device)
+        yaw_same, same = _single_pair_poses(net, frames, [(i, i) for i in pairs], B, device)
     finally:
-        module.train(was_training)
+        net.train(was_training)
     rel = batch["rel_poses"].transpose(0, 1).cpu().numpy()  # (F-1, B, 4, 4)
     truth, true_yaw = rel[..., 0, 3], yaw_deg(rel[..., :3, :3])  # (F-1, B)
     fwd = normal[..., 0]

@@ -28,6 +28,52 @@ def with_legacy_defaults(model: Mapping[str, Any]) -> dict[str, Any]:
     return {**LEGACY_MODEL_VALUES, **model}
 
 
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_pair(p: Any) -> bool:
+    return isinstance(p, (list, tuple)) and len(p) == 2 and all(_is_int(x) and x >= 1 for x in p)
+
+
+def _every(ok: Any, v: Any) -> bool:
+    """``v`` is a list whose every entry (of nested lists too) passes ``ok``."""
+    return isinstance(v, (list, tuple)) and all(_every(ok, x) if isinstance(x, (list, tuple)) else ok(x) for x in v)
+
+
+_POSITIVE_INTS = ("num_cameras", "history_len", "cost_init_k", "cost_k", "cost_patch_k", "up_k", "sqf_heads",
+                  "sqf_points", "tiu_heads", "cost_dim", "tiu_dim")
+_PAIRS = ("cost_init_window", "cost_patch_window", "fine_cost_window", "up_window", "cluster_region")
+_PAIR_LISTS = ("strides", "sa_windows", "image_strides", "cost_windows")
+_INT_LISTS = ("channels", "sa_hidden", "image_channels", "sa_k")
+_RADIUS_LISTS = ("sa_radius", "cost_radius", "up_radius")
+
+
+def range_problems(model: Mapping[str, Any]) -> list[str]:
+    """Every ``model.*`` value out of its range, as ``model.key=value must be ...`` (all of them,
+    so that ``dvlo4d config`` names every bad key at once)."""
+    checks: list[tuple[str, Any, str]] = [(k, lambda v: v >= 1, "must be >= 1") for k in _POSITIVE_INTS]
+    checks += [("head_dropout", lambda v: 0 <= v < 1, "must be in [0, 1)")]
+    checks += [(k, _is_pair, "must be [rows, cols], two integers >= 1") for k in _PAIRS]
+    checks += [(k, lambda v: isinstance(v, (list, tuple)) and all(_is_pair(p) for p in v),
+                "must be a list of [rows, cols] pairs of integers >= 1") for k in _PAIR_LISTS]
+    checks += [(k, lambda v: _every(lambda c: _is_int(c) and c >= 1, v), "must be a list of integers >= 1")
+               for k in _INT_LISTS]
+    checks += [(k, lambda v: _every(lambda r: r > 0, v), "must be a list of radii > 0") for k in _RADIUS_LISTS]
+    problems = []
+    for key, ok, what in checks:
+        if key not in model:
+            continue
+        value = model[key]
+        try:
+            good = bool(ok(value))
+        except TypeError:  # a list where a number belongs, or the other way round
+            good = False
+        if not good:
+            problems.append(f"model.{key}={value!r} {what}")
+    return problems
+
+
 @dataclass
 class ModelConfig:
     """Every hyper-parameter of :class:`dvlo4d.model.dvlo4d.DVLO4D`.
@@ -199,7 +245,12 @@ class ModelConfig:
         return cfg
 
     def validate(self) -> None:
-        """Raise ``ValueError`` naming the first inconsistent field."""
+        """Raise ``ValueError`` naming every value out of range (:func:`range_problems`), else the
+        first inconsistent field. The one place that checks the ``model`` keys: ``dvlo4d config``
+        and ``load_config`` report through it (:mod:`dvlo4d.config.checks`)."""
+        problems = range_problems({f.name: getattr(self, f.name) for f in fields(self)})
+        if problems:
+            raise ValueError("; ".join(problems))
         L = self.num_levels
         if L < 2:
             raise ValueError("model.strides: at least two levels are needed")

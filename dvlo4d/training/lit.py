@@ -27,39 +27,20 @@ import torch
 from omegaconf import DictConfig
 
 from dvlo4d.training.callbacks import epoch_finished_in_batch_loop, normalize_epoch_end_checkpoint
-from dvlo4d.config import from_dict, to_dict
+from dvlo4d.config import from_dict, is_composed, to_dict
 from dvlo4d.data.batch_plan import BatchPlan, micro_batches, plan_batches
 from dvlo4d.errors import TrainingError
-from dvlo4d.geometry import qt_to_matrix
 from dvlo4d.training.losses import FrameLosses, PoseLoss, collective_average_loss, frame_loss
 from dvlo4d.training.schedule import lr_scale
-from dvlo4d.model.config import LEGACY_MODEL_VALUES, with_legacy_defaults
 from dvlo4d.model.dvlo4d import DVLO4D
 from dvlo4d.model.layers import synchronise_batchnorm
+from dvlo4d.model.predict import predicted_pose, walk_pairs
 
 log = logging.getLogger(__name__)
-
-FRAME_KEYS = ("grids", "images", "lidar_to_image")
-
 
 def step_seed(seed: int, step: int, rank: int) -> int:
     """A 63-bit seed, a pure function of (seed, step, rank)."""
     return int(np.random.SeedSequence([seed, step, rank]).generate_state(2, np.uint64)[0] >> np.uint64(1))
-
-
-def legacy_defaults(config: dict[str, Any]) -> dict[str, Any]:
-    """A stored full config whose ``model`` section lacks a later-added key gets the behaviour it
-    was trained with (:func:`dvlo4d.model.config.with_legacy_defaults`, the one place that
-    :class:`DVLO4D` also reads), not the schema's new default."""
-    model = config.get("model")
-    if not isinstance(model, dict) or all(k in model for k in LEGACY_MODEL_VALUES):
-        return config
-    return {**config, "model": with_legacy_defaults(model)}
-
-
-def predicted_pose(out: Any) -> torch.Tensor:
-    """The network's final estimate (q^re, t^re) as (B, 4, 4)."""
-    return qt_to_matrix(out.q_re, out.t_re)
 
 
 class DVLO4DModule(L.LightningModule):
@@ -67,8 +48,8 @@ class DVLO4DModule(L.LightningModule):
 
     def __init__(self, config: dict[str, Any] | DictConfig):
         super().__init__()
-        config = legacy_defaults(config if isinstance(config, dict) else to_dict(config))
-        cfg = from_dict(config)
+        # the composed config as it is; a plain dict (a stored run's) is validated by the schema first
+        cfg = config if is_composed(config) else from_dict(config if isinstance(config, dict) else to_dict(config))
         # plain containers only: OmegaConf objects break torch>=2.6 weights_only loading
         self.save_hyperparameters({"config": to_dict(cfg)})
         if cfg.optim.sub_clips_per_step < 1:
@@ -131,11 +112,6 @@ class DVLO4DModule(L.LightningModule):
 
     # ------------------------------------------------------------------ clip walking
 
-    def _encode_frame(self, batch: dict[str, Any], i: int) -> Any:
-        """Encoding of frame i of every clip of the batch (point + image pyramids, fused)."""
-        g, im, l2i = (batch[k] for k in FRAME_KEYS)
-        return self.net.encode(g[:, i], im[:, i], l2i[:, i], batch["image_size"])
-
     def _frame_losses(self, out: Any, rel_pose: torch.Tensor) -> FrameLosses:
         use_re = self.cfg.model.use_tiu
         return frame_loss(self.pose_loss, rel_pose, out.q, out.t, out.q_re if use_re else None,
@@ -146,21 +122,10 @@ class DVLO4DModule(L.LightningModule):
         return self.training and self.current_epoch < self.cfg.optim.memory_warmup_epochs
 
     def walk_pairs(self, batch: dict[str, Any], start: int, stop: int, memory: Any) -> tuple[list[Any], Any]:
-        """Network outputs of pairs ``start..stop-1``, the memory carried through; each frame is
-        encoded once (a frame is the current frame of one pair and the previous of the next).
+        """Network outputs of pairs ``start..stop-1`` (:func:`dvlo4d.model.predict.walk_pairs`).
         During the memory warm-up every pair sees empty banks: the pose must come from the pair
         itself before the TIU may lean on the pose history (a short-run shortcut otherwise)."""
-        outs = []
-        warmup = self.memory_warmup()
-        prev = self._encode_frame(batch, start)
-        for i in range(start, stop):
-            cur = self._encode_frame(batch, i + 1)
-            if warmup:
-                memory = memory.reset(torch.ones(memory.batch_size, dtype=torch.bool, device=memory.device))
-            out = self.net.estimate(prev, cur, memory)
-            outs.append(out)
-            memory, prev = out.memory, cur
-        return outs, memory
+        return walk_pairs(self.net, batch, start, stop, memory, hide_memory=self.memory_warmup())
 
     def run_sub_clip(self, batch: dict[str, Any], start: int, stop: int, memory: Any):
         """Forward pairs ``start..stop-1``; returns (CAL loss, per-frame losses, memory)."""

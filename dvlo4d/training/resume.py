@@ -115,9 +115,7 @@ def config_changes(old: dict[str, Any], new: dict[str, Any]) -> dict[str, tuple[
     """``{dotted key: (old value, new value)}`` of every key that differs; both configs are
     completed with the schema's defaults first (a key added since the checkpoint is no change
     unless set), model keys of old checkpoints with their legacy behaviour."""
-    from dvlo4d.training.lit import legacy_defaults
-
-    a, b = _flat(to_dict(from_dict(legacy_defaults(old)))), _flat(new)
+    a, b = _flat(to_dict(from_dict(old))), _flat(new)
     return {k: (a.get(k), b.get(k)) for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)}
 
 
