@@ -80,7 +80,9 @@ PYEOF
 cd "$WORK/user"
 if [ "${WHEEL_DEMO_MINUTES:-0}" != "0" ]; then
   say "the demo, as a user runs it from here: dvlo4d demo --out demo_out --minutes $WHEEL_DEMO_MINUTES"
-  dvlo4d demo --out demo_out --minutes "$WHEEL_DEMO_MINUTES" --no-progress | tee demo.txt
-  grep -q "^| DVLO4D " demo.txt && grep -q "^| KISS-ICP " demo.txt && grep -q "^mean t_rel: DVLO4D" demo.txt
+  # the thread rule of a user's run, not the check's OMP_NUM_THREADS=1; on a busy machine the demo
+  # may leave out the KISS-ICP row and the probes to keep its budget (it says so), never its table
+  env -u OMP_NUM_THREADS dvlo4d demo --out demo_out --minutes "$WHEEL_DEMO_MINUTES" --no-progress | tee demo.txt
+  grep -q "^| DVLO4D " demo.txt && grep -q "^| Mean velocity " demo.txt && grep -q "^mean t_rel: DVLO4D" demo.txt
 fi
 say "ok: the wheel works from $WORK/user"
