@@ -75,7 +75,8 @@ def test_clip_shards_transform_to_the_multi_camera_batch_contract(argo_root, tmp
     write(root, tmp_path / "train", kind="clips", clip_len=2)
     shards = S.ShardSet(tmp_path / "train")
     raw = shards.read_clip(shards.clips[0])
-    T = ClipTransform(16, 128, 15.0, -25.0, 0.0, 32, 48, image_scale=0.5)
+    T = ClipTransform(grid_h=16, grid_w=128, fov_up_deg=15.0, fov_down_deg=-25.0, crop_radius=0.0, image_h=32,
+                      image_w=48, image_scale=0.5)
     x = T(raw, epoch=0, augment=True)
     Nc = len(CAMERAS)
     assert x["images"].shape == (3, Nc, 3, 32, 48) and x["lidar_to_image"].shape == (3, Nc, 3, 4)

@@ -70,7 +70,7 @@ def clips(tmp_path_factory):
 
 
 def _transform():
-    return ClipTransform(16, 128, 2.0, -24.8, 30.0, 32, 96)
+    return ClipTransform(grid_h=16, grid_w=128, fov_up_deg=2.0, fov_down_deg=-24.8, crop_radius=30.0, image_h=32, image_w=96)
 
 
 def test_an_ideal_registration_flips_reversed_pairs_and_keeps_identical_ones_still(clips, truth_encoding):

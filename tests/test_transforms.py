@@ -13,6 +13,8 @@ from dvlo4d.errors import ConfigError
 from dvlo4d.geometry import se3_inverse
 from dvlo4d.projection import project_to_grid, project_to_image
 
+from .conftest import REPO
+
 from .test_shards import IMAGE_HW, make_kitti
 
 
@@ -86,11 +88,13 @@ def test_per_clip_augmentation_keeps_the_motion_history_smooth(clip):
     assert 0.9 < forward["clip"].mean() < 1.0 + 1e-9  # conjugation by A keeps |t| = 1 m
 
 
-def test_aug_per_rejects_unknown_modes():
-    from dvlo4d.data.config import DataConfig
+def test_aug_per_rejects_unknown_modes_in_a_stored_config_too():
+    from dvlo4d.config import from_dict, load_config, to_dict
 
-    with pytest.raises(ConfigError, match="aug_per"):
-        X.ClipTransform.from_config(DataConfig(aug_per="pair"), seed=0)
+    stored = to_dict(load_config(REPO / "conf" / "experiment" / "tiny.yaml"))
+    stored["data"]["aug_per"] = "pair"  # e.g. a checkpoint's config edited by hand
+    with pytest.raises(ConfigError, match="data.aug_per='pair' must be one of frame, clip"):
+        from_dict(stored)
 
 
 def _grid_points(grid: torch.Tensor) -> np.ndarray:

@@ -33,7 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"dvlo4d {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for info in sorted(pkgutil.iter_modules(__path__), key=lambda m: m.name):
-        if info.name != "help":
+        if info.name not in ("help", "__main__"):  # the shared formatter; python -m dvlo4d.cli
             importlib.import_module(f"{__name__}.{info.name}").register(sub)
     return parser
 
@@ -50,6 +50,3 @@ def main(argv: list[str] | None = None) -> int:
         print(f"dvlo4d {args.command}: error: {exc}", file=sys.stderr)
         return exc.exit_status  # 2, or a status a batch script acts on (dvlo4d/errors.py)
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -259,11 +259,13 @@ def legacy_defaults(config: dict[str, Any]) -> dict[str, Any]:
 
 
 def from_dict(d: dict[str, Any]) -> DictConfig:
-    """Re-validate a plain dict (a checkpoint's, a stored run's) against the schema, the model
-    keys it predates filled in with the values it was trained with (:func:`legacy_defaults`)."""
+    """Re-validate a plain dict (a checkpoint's, a stored run's) against the schema and the value
+    checks of :func:`load_config`, the model keys it predates filled in with the values it was
+    trained with (:func:`legacy_defaults`)."""
     d = legacy_defaults(d)
     cfg = _merge(OmegaConf.structured(Config), d, "checkpoint config")
     _tie_fov(cfg, OmegaConf.create(d), "checkpoint config")
+    check_values(cfg)
     OmegaConf.set_readonly(cfg, True)
     return cfg
 

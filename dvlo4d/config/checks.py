@@ -104,7 +104,7 @@ def _all(ok: Callable[[Any], bool], what: str) -> Rule:
 # trainer.precision: every setting Lightning 2.x accepts, less Transformer Engine's (needs its own package)
 PRECISIONS = ("32-true", "32", "16-mixed", "16", "bf16-mixed", "bf16", "16-true", "bf16-true", "64-true", "64")
 ACCELERATORS = ("auto", "cpu", "gpu", "cuda", "mps", "tpu")
-AUG_PER = ("frame", "clip")  # dvlo4d.data.transforms.AUG_PER (not imported: it pulls in torch)
+AUG_PER = ("frame", "clip")  # data.aug_per: the modes of dvlo4d.data.transforms.ClipTransform.augmentations
 LR_SCALINGS = ("none", "linear", "sqrt")  # dvlo4d.training.schedule.LR_SCALINGS
 SPLITS = ("train", "val", "test")
 

@@ -39,7 +39,8 @@ epoch 0, so every validation run sees the same noise (comparable metrics); it ne
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from typing import Any
 
 import numpy as np
 import torch
@@ -52,7 +53,6 @@ from dvlo4d.projection import project_to_grid
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
 _AUG, _NOISE, _REVERSE, _AUG_CLIP = 0, 1, 2, 3  # purposes of the generators
-AUG_PER = ("frame", "clip")
 
 
 def stream_id(name: str) -> int:
@@ -184,9 +184,10 @@ def prepare_image(image: np.ndarray, h: int, w: int) -> torch.Tensor:
 # ----------------------------------------------------------------------------- the clip transform
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class ClipTransform:
-    """Raw clip -> one sample of the batch contract (all but the batch dimension)."""
+    """Raw clip -> one sample of the batch contract (all but the batch dimension). The fields are
+    the ``data`` keys of the same names (docs/CONFIG.md)."""
 
     grid_h: int
     grid_w: int
@@ -204,20 +205,10 @@ class ClipTransform:
     aug_per: str = "frame"
 
     @classmethod
-    def from_config(cls, cfg, seed: int) -> "ClipTransform":
-        """From a ``DataConfig`` (or the ``data`` section of the composed config)."""
-        if int(cfg.frame_step) < 1:
-            raise ConfigError(f"data.frame_step must be >= 1, got {cfg.frame_step}")
-        if not float(cfg.image_scale) > 0:
-            raise ConfigError(f"data.image_scale must be > 0, got {cfg.image_scale}")
-        if not 0.0 <= float(cfg.reverse_prob) <= 1.0:
-            raise ConfigError(f"data.reverse_prob must be in [0, 1], got {cfg.reverse_prob}")
-        if cfg.aug_per not in AUG_PER:
-            raise ConfigError(f"data.aug_per must be one of {AUG_PER}, got {cfg.aug_per!r}")
-        return cls(int(cfg.grid_h), int(cfg.grid_w), float(cfg.fov_up_deg), float(cfg.fov_down_deg),
-                   float(cfg.crop_radius), int(cfg.image_h), int(cfg.image_w), int(cfg.frame_step),
-                   float(cfg.lidar_noise_sigma), float(cfg.aug_prob), int(seed), float(cfg.image_scale),
-                   float(cfg.reverse_prob), str(cfg.aug_per))
+    def from_config(cls, cfg: Any, seed: int) -> "ClipTransform":
+        """From the ``data`` section of the composed config (validated there,
+        :mod:`dvlo4d.config.checks`) or a ``DataConfig``."""
+        return cls(seed=int(seed), **{f.name: getattr(cfg, f.name) for f in fields(cls) if f.name != "seed"})
 
     def augmentations(self, stream: str, frames: np.ndarray, epoch: int) -> np.ndarray:
         """(F, 4, 4) augmentations of the frames: one draw per frame, or with ``aug_per="clip"``
