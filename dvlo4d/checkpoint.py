@@ -110,7 +110,7 @@ def require_checkpoint(path: Path, opt_in: str, trust: bool = False, what: str =
 
 
 def load_trained(path: str | os.PathLike, device: str | torch.device = "cpu", trust: bool = False,
-                 opt_in: str = "--trust-checkpoint") -> "TrainedNetwork":
+                 opt_in: str = "--trust-checkpoint") -> TrainedNetwork:
     """The network of a ``dvlo4d fit`` checkpoint with the config it was trained with, in eval
     mode on ``device``; a missing or damaged file is a :class:`DataFormatError` naming it, one
     that needs full unpickling is refused naming ``opt_in`` unless ``trust``."""

@@ -31,13 +31,14 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Literal, Mapping, Sequence, Union
+from typing import Literal
 
 import numpy as np
 import torch
 
-ArrayLike = Union[np.ndarray, torch.Tensor]
+ArrayLike = np.ndarray | torch.Tensor
 
 __all__ = [
     "SEGMENT_LENGTHS",
@@ -120,7 +121,7 @@ class SegmentErrors:
         return int(self.t_err.shape[0])
 
     @staticmethod
-    def concatenate(parts: Sequence["SegmentErrors"]) -> "SegmentErrors":
+    def concatenate(parts: Sequence[SegmentErrors]) -> SegmentErrors:
         """All segments of several sequences in one table (frame indices stay per sequence)."""
         names = ("first_frame", "last_frame", "length", "t_err", "r_err", "speed")
         if not parts:

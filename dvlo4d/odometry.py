@@ -148,7 +148,7 @@ class Odometry:
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str | torch.device = "cpu",
                         calib: Calib | None = None, trust_checkpoint: bool = False, threads: int | None = None,
-                        progress: bool | None = None) -> "Odometry":
+                        progress: bool | None = None) -> Odometry:
         """The odometry of a ``dvlo4d fit`` checkpoint. A file that needs full unpickling (it could
         run code) is refused unless ``trust_checkpoint=True`` (:mod:`dvlo4d.checkpoint`).
         ``threads``, ``progress``: the module docstring."""

@@ -20,8 +20,8 @@ from pathlib import Path
 
 import lightning as L
 
-from dvlo4d.training.callbacks import LastCheckpoint, PreemptionHandler
 from dvlo4d.config import load_config
+from dvlo4d.training.callbacks import LastCheckpoint, PreemptionHandler
 from dvlo4d.training.train import fit
 
 TINY = Path(__file__).resolve().parents[1] / "conf" / "experiment" / "tiny.yaml"

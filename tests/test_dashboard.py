@@ -12,9 +12,9 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from dvlo4d import cli
 from dvlo4d.config import load_config
-from dvlo4d.training.dashboard import HeldoutEvaluation, TrainingTally
 from dvlo4d.demo.budget import MIN_TRAIN_S, BudgetError, Costs, check_left, heldout_points_s, margin_s, plan_budget
 from dvlo4d.evaluation.evaluate import evaluate
+from dvlo4d.training.dashboard import HeldoutEvaluation, TrainingTally
 from dvlo4d.training.train import fit, run_dir
 
 from .conftest import REPO, tiny_overrides
@@ -91,7 +91,7 @@ def test_known_framework_noise_is_silenced(dashboard_run):
 
     silence_known_noise()
     with pytest.warns(UserWarning, match="something else"):
-        warnings.warn("something else", UserWarning)
+        warnings.warn("something else", UserWarning, stacklevel=1)
 
 
 def test_budget_refuses_at_once_what_it_cannot_fit():

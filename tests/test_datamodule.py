@@ -3,7 +3,6 @@ evaluation sequences, set-up errors, and a Lightning fit/resume round."""
 from __future__ import annotations
 
 import json
-
 import logging
 import shutil
 from pathlib import Path
@@ -187,7 +186,7 @@ def test_corrupt_members_are_skipped_counted_and_warned(data, tmp_path, caplog, 
     # set up first: a shard truncated while the job runs (a fresh set-up refuses it by its size)
     dm = module(data, train_shards=tmp_path / "train", num_workers=workers, max_corrupt_fraction=0.1)
     paths = [_truncate_member(tmp_path / "train", v) for v in (v1, v2)]
-    with caplog.at_level(logging.WARNING, logger="dvlo4d.data.datamodule"):
+    with caplog.at_level(logging.WARNING, logger="dvlo4d.data.datasets"):
         batches = list(dm.train_dataloader())
     assert len(batches) == len(dm.train_dataloader()) and all(len(b["keys"]) == B for b in batches)
     assert dm.corrupt_samples == 2 and [b["corrupt_skipped"] for b in batches].count(1) == 2

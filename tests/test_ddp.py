@@ -18,10 +18,10 @@ import numpy as np
 import pytest
 import torch
 
+from dvlo4d.checkpoint import load_trained
 from dvlo4d.config import load_config
 from dvlo4d.data.datamodule import TrainClipDataset, sequence_ids
 from dvlo4d.data.shards import ShardSet
-from dvlo4d.checkpoint import load_trained
 from dvlo4d.training.train import csv_metrics_files, fit, run_dir
 
 from .conftest import REPO, tiny_overrides

@@ -8,8 +8,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from dvlo4d.demo.budget import (MIN_FINAL_FRAMES, Costs, LiveBudget, check_left, heldout_points_s, margin_s,
-                                plan_budget)
+from dvlo4d.demo.budget import MIN_FINAL_FRAMES, Costs, LiveBudget, check_left, heldout_points_s, margin_s, plan_budget
 from dvlo4d.training import dashboard
 from dvlo4d.training.dashboard import BudgetStop, HeldoutEvaluation, HeldoutScores
 

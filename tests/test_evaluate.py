@@ -23,9 +23,9 @@ from dvlo4d.data import kitti
 from dvlo4d.data.shards import WriteConfig, write_shards
 from dvlo4d.errors import ConfigError
 from dvlo4d.evaluation.evaluate import evaluate
+from dvlo4d.evaluation.report import CSV_COLUMNS
 from dvlo4d.geometry import lidar_to_cam, relative_poses
 from dvlo4d.odometry import Odometry
-from dvlo4d.evaluation.report import CSV_COLUMNS
 from dvlo4d.training.train import fit, run_dir
 
 from .conftest import REPO, tiny_overrides

@@ -17,7 +17,6 @@ import numpy as np
 import pytest
 import torch
 
-from dvlo4d.training.callbacks import AtomicCheckpointIO
 from dvlo4d.cli import main as cli_main
 from dvlo4d.config import load_config
 from dvlo4d.data import kitti as K
@@ -25,6 +24,7 @@ from dvlo4d.data import shards as S
 from dvlo4d.data.datamodule import ClipDataModule
 from dvlo4d.data.transforms import TENSOR_KEYS
 from dvlo4d.errors import ConfigError, DataFormatError, TrainingError
+from dvlo4d.training.callbacks import AtomicCheckpointIO
 from dvlo4d.training.resume import resolve_ckpt_path
 from dvlo4d.training.train import fit, run_dir
 

@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from dvlo4d.data.kitti import read_poses
+from dvlo4d.evaluation.metrics_torch import OdometryMetric, decode_sequence, encode_sequence
 from dvlo4d.geometry import cam_to_lidar, relative_poses
 from dvlo4d.metrics import (
     SEGMENT_LENGTHS,
@@ -26,7 +27,6 @@ from dvlo4d.metrics import (
     trajectory_distances,
     umeyama_alignment,
 )
-from dvlo4d.evaluation.metrics_torch import OdometryMetric, decode_sequence, encode_sequence
 from tests.conftest import KITTI_METRIC_FIXTURE, KITTI_TR_04_10
 
 LENGTHS = [100, 200, 300, 400, 500, 600, 700, 800]

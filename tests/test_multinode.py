@@ -435,8 +435,7 @@ def test_cluster_environment_choice(monkeypatch, tmp_path):
     """srun -> SLURM (without Lightning's own requeue: ours saves first); torchrun inside an
     allocation (``srun torchrun``) -> TorchElastic, whose RANK numbers the ranks (SLURM_PROCID
     numbers the torchrun agents there); plain variables -> Lightning's own."""
-    from lightning.pytorch.plugins.environments import (LightningEnvironment, SLURMEnvironment,
-                                                        TorchElasticEnvironment)
+    from lightning.pytorch.plugins.environments import LightningEnvironment, SLURMEnvironment, TorchElasticEnvironment
 
     slurm = _environment_of(monkeypatch, tmp_path, SRUN_TASK)
     assert isinstance(slurm, SLURMEnvironment) and not slurm.auto_requeue
@@ -524,7 +523,7 @@ def test_sigusr2_saves_once_requeues_and_exits_zero(slurm_job):
     job_id, [first, second] = slurm_job["job_id"], slurm_job["legs"]
     assert first["code"] == 0 and first["task_codes"] == [0] * NODES, _tails(first["logs"])
     assert sorted(first["signalled"]) == sorted(rec["info"]["pid"] for rec in first["ranks"].values())
-    for r, rec in first["ranks"].items():
+    for rec in first["ranks"].values():
         # paused after batch 1 with the signal pending; the flag is reduced at the end of batch 2
         assert len(rec["batches"]) == 2 and rec["finished"]
         assert [(Path(s["path"]).name, s["global_step"]) for s in rec["saves"]] == [("last.ckpt", 4)]

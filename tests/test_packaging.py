@@ -4,8 +4,9 @@ into a clean environment and run from outside the repository by scripts/wheel_ch
 from __future__ import annotations
 
 import fnmatch
-import tomllib
 from pathlib import Path
+
+import tomllib
 
 REPO = Path(__file__).resolve().parents[1]
 

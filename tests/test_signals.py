@@ -21,10 +21,10 @@ import numpy as np
 import pytest
 import torch
 
-from dvlo4d.training.callbacks import PreemptionHandler
 from dvlo4d.config import load_config
 from dvlo4d.data.datamodule import TrainClipDataset, sequence_ids
 from dvlo4d.data.shards import ShardSet
+from dvlo4d.training.callbacks import PreemptionHandler
 from dvlo4d.training.train import fit, run_dir
 
 from . import fault_job

@@ -15,8 +15,11 @@ pytest.importorskip("embreex")
 
 from dvlo4d import cli  # noqa: E402
 from dvlo4d.data import kitti as K  # noqa: E402
-from dvlo4d.data.synth import SynthSequence, generate_dataset  # noqa: E402
-from dvlo4d.data.synth import raycast  # noqa: E402
+from dvlo4d.data.synth import (  # noqa: E402
+    SynthSequence,
+    generate_dataset,
+    raycast,  # noqa: E402
+)
 from dvlo4d.data.synth.mesh import boxes  # noqa: E402
 from dvlo4d.errors import DVLO4DError  # noqa: E402
 from dvlo4d.geometry import kitti_relative_lidar_poses, transform_points  # noqa: E402

@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 import torch
 
-from dvlo4d.training.callbacks import AtomicCheckpointIO, PreemptionHandler
 from dvlo4d.config import load_config, to_dict
 from dvlo4d.data.datamodule import ClipDataModule
-from dvlo4d.training.lit import DVLO4DModule
 from dvlo4d.model.dvlo4d import DVLO4D
 from dvlo4d.model.predict import encode_frame
+from dvlo4d.training.callbacks import AtomicCheckpointIO, PreemptionHandler
+from dvlo4d.training.lit import DVLO4DModule
 from dvlo4d.training.train import csv_metrics_files, fit, run_dir
 
 from .conftest import REPO, first_clip, tiny_overrides, train_on

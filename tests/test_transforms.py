@@ -14,7 +14,6 @@ from dvlo4d.geometry import se3_inverse
 from dvlo4d.projection import project_to_grid, project_to_image
 
 from .conftest import REPO
-
 from .test_shards import IMAGE_HW, make_kitti
 
 

@@ -17,7 +17,13 @@ import pytest
 import torch
 
 from dvlo4d import cli
-from dvlo4d.checkpoint import UntrustedCheckpointError, checkpoint_problem, load_checkpoint, load_trained, unsafe_globals
+from dvlo4d.checkpoint import (
+    UntrustedCheckpointError,
+    checkpoint_problem,
+    load_checkpoint,
+    load_trained,
+    unsafe_globals,
+)
 from dvlo4d.config import load_config, to_dict
 from dvlo4d.data.remote import RemoteShardSet
 from dvlo4d.data.shards import FORMAT, FORMAT_VERSION, ShardSet, WriteConfig

@@ -13,8 +13,6 @@ import pytest
 
 from dvlo4d.cli import main
 from dvlo4d.data.kitti import read_poses, write_poses
-from dvlo4d.geometry import kitti_relative_lidar_poses
-from dvlo4d.metrics import kitti_odometry_errors, kitti_odometry_errors_pooled
 from dvlo4d.evaluation.report import (
     lidar_relative_to_cam_trajectory,
     mean_relative_translation,
@@ -24,7 +22,15 @@ from dvlo4d.evaluation.report import (
     write_run_outputs,
     zero_motion_trajectory,
 )
-from dvlo4d.evaluation.viz import plot_errors_per_length, plot_sequence_bars, plot_trajectory, save_figure, save_trajectory_plot
+from dvlo4d.evaluation.viz import (
+    plot_errors_per_length,
+    plot_sequence_bars,
+    plot_trajectory,
+    save_figure,
+    save_trajectory_plot,
+)
+from dvlo4d.geometry import kitti_relative_lidar_poses
+from dvlo4d.metrics import kitti_odometry_errors, kitti_odometry_errors_pooled
 from tests.conftest import KITTI_TR_04_10
 
 

@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import argparse
 
-from dvlo4d.cli.metrics import add_baselines_option
 from dvlo4d.cli.help import command_parser
+from dvlo4d.cli.metrics import add_baselines_option
 
 
 def _run(args: argparse.Namespace) -> int:

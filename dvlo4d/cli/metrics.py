@@ -16,10 +16,16 @@ def _run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from dvlo4d.data.kitti import parse_sequence_list, read_poses
-    from dvlo4d.evaluation.baselines import parse_baselines
     from dvlo4d.errors import ConfigError, DataFormatError
-    from dvlo4d.evaluation.report import (MEAN_VELOCITY, ZERO_MOTION, evaluate_method, format_table, reference_baselines,
-                               write_run_outputs)
+    from dvlo4d.evaluation.baselines import parse_baselines
+    from dvlo4d.evaluation.report import (
+        MEAN_VELOCITY,
+        ZERO_MOTION,
+        evaluate_method,
+        format_table,
+        reference_baselines,
+        write_run_outputs,
+    )
 
     wanted = parse_baselines(args.baselines)
     if "kiss-icp" in wanted:

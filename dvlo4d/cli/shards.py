@@ -12,9 +12,9 @@ Re-running the same command resumes after the last complete shard.
 from __future__ import annotations
 
 import argparse
+import json
 
 from dvlo4d.cli.help import command_parser
-import json
 
 
 def _run(args: argparse.Namespace) -> int:

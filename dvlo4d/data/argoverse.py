@@ -36,8 +36,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from dvlo4d.data.argoverse_files import (CALIB_KEY_PREFIX, CameraCalib, read_ply, read_pose, read_vehicle_calibration,
-                                         write_ply, write_pose, write_vehicle_calibration)
+from dvlo4d.data.argoverse_files import (
+    CALIB_KEY_PREFIX,
+    CameraCalib,
+    read_ply,
+    read_pose,
+    read_vehicle_calibration,
+    write_ply,
+    write_pose,
+    write_vehicle_calibration,
+)
 from dvlo4d.data.kitti import read_image
 from dvlo4d.errors import DataFormatError
 from dvlo4d.geometry import relative_poses
@@ -269,7 +277,7 @@ class ArgoverseLogWriter:
         if self._poses not in (0, self._sweeps):
             raise ValueError(f"log {self.folder}: {self._poses} of {self._sweeps} sweeps have a pose (all or none)")
 
-    def __enter__(self) -> "ArgoverseLogWriter":
+    def __enter__(self) -> ArgoverseLogWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:

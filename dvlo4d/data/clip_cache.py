@@ -13,7 +13,8 @@ the memory budget are transformed on every read, as without the cache.
 """
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import torch

@@ -25,7 +25,8 @@ clip shards, for many GPUs.
 from __future__ import annotations
 
 import functools
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import lightning as L
 
@@ -37,7 +38,6 @@ from dvlo4d.data.shards import ClipEntry, ShardSet
 from dvlo4d.data.streaming import streaming_dataset
 from dvlo4d.data.transforms import ClipTransform
 from dvlo4d.errors import ConfigError, DataFormatError
-
 
 # ----------------------------------------------------------------------------- sequences
 

@@ -396,7 +396,7 @@ class KittiSequenceWriter:
             (self.root / "poses").mkdir(parents=True, exist_ok=True)
             write_poses(self.root / "poses" / f"{self.seq}.txt", np.stack(self._poses))
 
-    def __enter__(self) -> "KittiSequenceWriter":
+    def __enter__(self) -> KittiSequenceWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:

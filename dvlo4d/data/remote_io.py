@@ -29,7 +29,8 @@ import select
 import time
 import urllib.error
 import urllib.request
-from typing import Callable, TypeVar
+from collections.abc import Callable
+from typing import TypeVar
 
 from dvlo4d.errors import DataFormatError, RemoteUnavailableError
 

@@ -205,7 +205,7 @@ class ClipTransform:
     aug_per: str = "frame"
 
     @classmethod
-    def from_config(cls, cfg: Any, seed: int) -> "ClipTransform":
+    def from_config(cls, cfg: Any, seed: int) -> ClipTransform:
         """From the ``data`` section of the composed config (validated there,
         :mod:`dvlo4d.config.checks`) or a ``DataConfig``."""
         return cls(seed=int(seed), **{f.name: getattr(cfg, f.name) for f in fields(cls) if f.name != "seed"})

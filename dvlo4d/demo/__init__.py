@@ -123,8 +123,8 @@ def training_mean_translation(plan: DemoPlan) -> np.ndarray:
 def run_probes(plan: DemoPlan, ckpt: Path, sequences: list[str] | None = None):
     """:func:`dvlo4d.evaluation.probe.probe_pairs` on three stretches of every held-out sequence
     (of ``sequences``, when given)."""
-    from dvlo4d.data.shards import ShardSet
     from dvlo4d.checkpoint import load_trained
+    from dvlo4d.data.shards import ShardSet
     from dvlo4d.evaluation.evaluate import eval_transform, shard_source
     from dvlo4d.evaluation.probe import probe_pairs
 
@@ -181,8 +181,8 @@ def train_within(cfg, plan: DemoPlan, train_s: float, live, progress: bool):
     measured speed would no longer fit."""
     from omegaconf import OmegaConf
 
-    from dvlo4d.training.dashboard import BudgetProgressBar, BudgetStop, HeldoutEvaluation, TrainingTally
     from dvlo4d.demo.budget import heldout_points_s
+    from dvlo4d.training.dashboard import BudgetProgressBar, BudgetStop, HeldoutEvaluation, TrainingTally
     from dvlo4d.training.train import fit
 
     tally = TrainingTally()
@@ -208,8 +208,8 @@ def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0,
     """Run the demo; returns (and writes to ``out/demo_summary.json``) the headline figures.
     ``clock``: the budget's clock (tests slow it down); ``whole_process``: the budget started
     with the process (``dvlo4d demo``: the imports and ``demo.sh``'s checks count too)."""
-    from dvlo4d.evaluation.baselines import kiss_icp_available
     from dvlo4d.demo.budget import LiveBudget, check_left, plan_budget
+    from dvlo4d.evaluation.baselines import kiss_icp_available
     from dvlo4d.evaluation.evaluate import evaluate
     from dvlo4d.evaluation.report import format_table
     from dvlo4d.runtime.progress import is_terminal
@@ -327,9 +327,9 @@ def trained_note(trained: dict, registered: bool) -> str:
 
 def log_final_point(root: Path, main, plan: DemoPlan) -> None:
     """The final table's DVLO4D row as the last held-out point in TensorBoard (same tags)."""
+    from dvlo4d.data.kitti import read_poses
     from dvlo4d.training.dashboard import HeldoutScores, log_heldout
     from dvlo4d.training.train import tensorboard_logger
-    from dvlo4d.data.kitti import read_poses
 
     step = json.loads((root / DONE_MARKER).read_text()).get("global_step", 0)
     trajectories = {s: (kitti.open_sequence(plan.kitti_root, s).poses, read_poses(plan.eval_dir / "poses" / f"{s}.txt"))

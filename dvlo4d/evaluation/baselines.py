@@ -15,8 +15,8 @@ trajectory of the table is ``C_t = C_0 @ Tr @ P_t @ inv(Tr)``, as for the networ
 """
 from __future__ import annotations
 
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
-from typing import Iterable, Iterator, Sequence
 
 import numpy as np
 

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import math
 import warnings
-from typing import Any, Callable, Mapping
+from collections.abc import Callable, Mapping
+from typing import Any
 
 import numpy as np
 import torch
@@ -65,7 +66,7 @@ class OdometryMetric(Metric):
             self.add_state(name, default=[], dist_reduce_fx="cat")
         self._scored: dict[str, tuple[np.ndarray, np.ndarray]] | None = None  # of the last compute()
 
-    def _apply(self, fn: Callable, *args: Any, **kwargs: Any) -> "OdometryMetric":
+    def _apply(self, fn: Callable, *args: Any, **kwargs: Any) -> OdometryMetric:
         """``.to(device)`` resets torchmetrics' dtype to that of a float32 dummy; the idle rank's
         empty state must stay float64 (a float32 one breaks the gather: "Received data size
         doesn't match expected size", seen with more DDP ranks than validation sequences)."""

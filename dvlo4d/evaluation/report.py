@@ -19,14 +19,15 @@ import json
 import math
 import os
 import re
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
 from dvlo4d.data.kitti import write_poses
 from dvlo4d.errors import ConfigError
+from dvlo4d.evaluation.viz import save_errors_per_length_plot, save_sequence_bars_plot, save_trajectory_plot
 from dvlo4d.geometry import accumulate_poses, lidar_to_cam, relative_poses
 from dvlo4d.metrics import (
     ArrayLike,
@@ -40,7 +41,6 @@ from dvlo4d.metrics import (
     mean_of_sequences,
     rpe,
 )
-from dvlo4d.evaluation.viz import save_errors_per_length_plot, save_sequence_bars_plot, save_trajectory_plot
 
 __all__ = [
     "UNITS",

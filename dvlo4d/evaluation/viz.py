@@ -11,8 +11,8 @@ the TensorBoard ``val/trajectory/<seq>`` images of ``fit`` and the demo);
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Mapping
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg

@@ -8,8 +8,9 @@ is marked [paper] it is printed in the DVLO4D paper; [ELO] is EfficientLO-Net's 
 """
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
-from typing import Any, Mapping
+from typing import Any
 
 FUSION_STRATEGIES = ("query", "attention", "cnn", "clustering", "none")  # model.fusion, Table VII (+ Table VI)
 
@@ -222,7 +223,7 @@ class ModelConfig:
         return len(self.strides)
 
     @classmethod
-    def from_any(cls, cfg: "ModelConfig | Mapping[str, Any]") -> "ModelConfig":
+    def from_any(cls, cfg: ModelConfig | Mapping[str, Any]) -> ModelConfig:
         """A validated :class:`ModelConfig` from itself, an omegaconf node or a plain mapping.
 
         A mapping missing keys is read as a stored (checkpoint) config: the keys of

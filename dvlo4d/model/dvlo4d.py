@@ -15,8 +15,9 @@ Two entry points share one code path:
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 import torch
 from torch import nn
@@ -27,6 +28,7 @@ from dvlo4d.model.fusion import LevelFusion, local_fusion
 from dvlo4d.model.grouping import valid_points
 from dvlo4d.model.image_encoder import ImageEncoder
 from dvlo4d.model.layers import maybe_checkpoint, rename_legacy_keys
+from dvlo4d.model.memory import MemoryState
 from dvlo4d.model.point_encoder import PointEncoder, SetConv
 from dvlo4d.model.pose_solver import ProcrustesPoseSolver
 from dvlo4d.model.refinement import (
@@ -37,7 +39,6 @@ from dvlo4d.model.refinement import (
     RefinementLevel,
     level_fov,
 )
-from dvlo4d.model.memory import MemoryState
 from dvlo4d.model.temporal import TemporalInteraction, TemporalUpdate
 
 

@@ -7,7 +7,8 @@ and an all-invalid set gives zeros, never NaN.
 from __future__ import annotations
 
 import re
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import torch
 import torch.utils.checkpoint

@@ -27,25 +27,25 @@ class SlidingWindowBank:
 
     @classmethod
     def empty(cls, batch_size: int, length: int, dim: int,
-              device: torch.device | str | None = None) -> "SlidingWindowBank":
+              device: torch.device | str | None = None) -> SlidingWindowBank:
         """An all-invalid bank of zeros (B, T_h, C): the banks at T = 0."""
         return cls(
             torch.zeros(batch_size, length, dim, device=device),
             torch.zeros(batch_size, length, dtype=torch.bool, device=device),
         )
 
-    def push(self, value: torch.Tensor) -> "SlidingWindowBank":
+    def push(self, value: torch.Tensor) -> SlidingWindowBank:
         """A new bank with ``value`` (B, C) appended as newest and the oldest entry dropped."""
         values = torch.cat([self.values[:, 1:], value.unsqueeze(1).to(self.values.dtype)], 1)
         valid = torch.cat([self.valid[:, 1:], torch.ones_like(self.valid[:, :1])], 1)
         return type(self)(values, valid)
 
-    def reset(self, mask: torch.Tensor) -> "SlidingWindowBank":
+    def reset(self, mask: torch.Tensor) -> SlidingWindowBank:
         """A new bank with the batch elements selected by ``mask`` (B,) bool emptied."""
         keep = ~mask.to(self.valid.device)
         return type(self)(self.values * keep[:, None, None].to(self.values.dtype), self.valid & keep[:, None])
 
-    def detach(self) -> "SlidingWindowBank":
+    def detach(self) -> SlidingWindowBank:
         """The same bank cut from the autograd graph (truncated BPTT between sub-clips)."""
         return type(self)(self.values.detach(), self.valid)
 
@@ -79,7 +79,7 @@ class MemoryState:
 
     @classmethod
     def empty(cls, batch_size: int, history_len: int, feature_dim: int,
-              device: torch.device | str | None = None) -> "MemoryState":
+              device: torch.device | str | None = None) -> MemoryState:
         """Empty MFB (B, T_h, feature_dim) and MPB (B, T_h, 7)."""
         return cls(
             MemoryFeatureBank.empty(batch_size, history_len, feature_dim, device),
@@ -103,14 +103,14 @@ class MemoryState:
     def device(self) -> torch.device:
         return self.valid.device
 
-    def push(self, e_ego: torch.Tensor, q: torch.Tensor, t: torch.Tensor) -> "MemoryState":
+    def push(self, e_ego: torch.Tensor, q: torch.Tensor, t: torch.Tensor) -> MemoryState:
         """Append one frame: e_ego (B, D), q (B, 4), t (B, 3)."""
         return MemoryState(self.features.push(e_ego), self.poses.push(torch.cat([q, t], -1)))
 
-    def reset(self, mask: torch.Tensor) -> "MemoryState":
+    def reset(self, mask: torch.Tensor) -> MemoryState:
         """A new state with the batch elements selected by ``mask`` (B,) bool emptied."""
         return MemoryState(self.features.reset(mask), self.poses.reset(mask))
 
-    def detach(self) -> "MemoryState":
+    def detach(self) -> MemoryState:
         """A new state cut from the autograd graph."""
         return MemoryState(self.features.detach(), self.poses.detach())

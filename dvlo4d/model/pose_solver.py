@@ -25,7 +25,7 @@ steps on resampled scans for the tiny network).
 """
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 from torch import nn

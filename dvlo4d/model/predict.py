@@ -38,7 +38,7 @@ class TrainedNetwork:
     def device(self) -> torch.device:
         return next(self.net.parameters()).device
 
-    def eval(self) -> "TrainedNetwork":
+    def eval(self) -> TrainedNetwork:
         self.net.eval()
         return self
 

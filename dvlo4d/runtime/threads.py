@@ -26,8 +26,9 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 WORK_PER_THREAD = 65_536  # grid cells + image pixels forwarded per extra thread worth having
 

@@ -11,8 +11,8 @@ import contextlib
 import fcntl
 import json
 import os
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 from dvlo4d.runtime.files import json_ready, write_json
 

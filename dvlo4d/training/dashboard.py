@@ -16,9 +16,10 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import lightning as L
 import numpy as np
@@ -121,7 +122,7 @@ class _EvalThreads:
     def __init__(self, module: L.LightningModule):
         self.module = module
 
-    def __enter__(self) -> "_EvalThreads":
+    def __enter__(self) -> _EvalThreads:
         import torch
 
         self.before = torch.get_num_threads()

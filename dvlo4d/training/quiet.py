@@ -6,7 +6,7 @@ Each filter matches one message from one framework module, so every other warnin
 * ``lightning.pytorch.utilities._pytree`` building a ``LeafSpec``, which torch >= 2.10 deprecates
   (Lightning's own code, nothing a user can change);
 * "Your `IterableDataset` has `__len__` defined": the project's clip datasets split their clips
-  by rank and worker themselves (:mod:`dvlo4d.data.datamodule`), so ``__len__`` is exact.
+  by rank and worker themselves (:mod:`dvlo4d.data.datasets`), so ``__len__`` is exact.
 
 (The "`weights_only` was not set" line is fixed where it arose: ``LastCheckpoint`` passes it.)
 """
@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import logging
 import warnings
-
 
 
 class _DropLitLoggerTip(logging.Filter):

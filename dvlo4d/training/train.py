@@ -23,16 +23,16 @@ from lightning.pytorch.plugins.environments import ClusterEnvironment, SLURMEnvi
 from lightning.pytorch.strategies import DDPStrategy
 from omegaconf import DictConfig
 
-from dvlo4d.training.callbacks import AtomicCheckpointIO, LastCheckpoint, PreemptionHandler, remove_stale_temporaries
-from dvlo4d.config.checks import parse_duration
 from dvlo4d.config import to_dict
+from dvlo4d.config.checks import parse_duration
 from dvlo4d.data.datamodule import ClipDataModule
 from dvlo4d.errors import ConfigError
+from dvlo4d.training.callbacks import AtomicCheckpointIO, LastCheckpoint, PreemptionHandler, remove_stale_temporaries
 from dvlo4d.training.lit import DVLO4DModule
 from dvlo4d.training.quiet import silence_known_noise
-from dvlo4d.training.schedule import ScheduleReport
 from dvlo4d.training.resume import check_start, resolve_ckpt_path, save_start_config
 from dvlo4d.training.run_lock import RunLock, holds_lock
+from dvlo4d.training.schedule import ScheduleReport
 
 log = logging.getLogger(__name__)
 

@@ -181,7 +181,7 @@ class ClipEntry:
         }
 
     @classmethod
-    def from_dict(cls, d: dict) -> "ClipEntry":
+    def from_dict(cls, d: dict) -> ClipEntry:
         members = tuple((str(s), int(o), int(n)) for s, o, n in d["members"])
         crc = tuple(int(c) for c in d["crc32"]) if "crc32" in d else None
         return cls(d["key"], d["shard"], d["sequence"], int(d["first_frame"]), int(d["num_frames"]),

@@ -7,7 +7,8 @@ from __future__ import annotations
 
 import json
 import os
-from typing import NoReturn, Sequence
+from collections.abc import Sequence
+from typing import NoReturn
 
 import numpy as np
 

@@ -6,14 +6,23 @@ from __future__ import annotations
 import os
 import tarfile
 import zlib
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
 from dvlo4d.data import kitti
-from dvlo4d.data.shards.format import (BLOCK, MANIFEST, PARTIAL_MANIFEST, ClipEntry, RawClip, check_image_size,
-                                       decode_pose, frame_suffixes, image_suffix)
+from dvlo4d.data.shards.format import (
+    BLOCK,
+    MANIFEST,
+    PARTIAL_MANIFEST,
+    ClipEntry,
+    RawClip,
+    check_image_size,
+    decode_pose,
+    frame_suffixes,
+    image_suffix,
+)
 from dvlo4d.data.shards.manifest import check_references, parse_manifest
 from dvlo4d.data.sources import CameraModel
 from dvlo4d.errors import DataFormatError

@@ -16,16 +16,28 @@ import json
 import sys
 import tarfile
 import zlib
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator
 
 import numpy as np
 
 from dvlo4d.data import kitti
-from dvlo4d.data.shards.format import (BLOCK, FORMAT, FORMAT_VERSION, KINDS, MANIFEST, PARTIAL_MANIFEST, ClipEntry,
-                                       check_image_size, encode_pose, image_ext, image_suffix, member_bytes,
-                                       shard_name_problem)
+from dvlo4d.data.shards.format import (
+    BLOCK,
+    FORMAT,
+    FORMAT_VERSION,
+    KINDS,
+    MANIFEST,
+    PARTIAL_MANIFEST,
+    ClipEntry,
+    check_image_size,
+    encode_pose,
+    image_ext,
+    image_suffix,
+    member_bytes,
+    shard_name_problem,
+)
 from dvlo4d.data.shards.plan import ClipPlan, plan_clips
 from dvlo4d.data.sources import FrameSource, KittiSource
 from dvlo4d.errors import ConfigError, DataFormatError

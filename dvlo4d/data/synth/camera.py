@@ -70,7 +70,7 @@ class Camera:
         self.ray_length = np.linalg.norm(self.directions, axis=1)  # (H*W,) metres per unit of depth
 
     @classmethod
-    def from_kitti(cls, spec: CameraSpec, calib: KittiCalib) -> "Camera":
+    def from_kitti(cls, spec: CameraSpec, calib: KittiCalib) -> Camera:
         """image_2 of a KITTI calibration: ``K`` of ``P2``, extrinsic cam2 <- velodyne
         (``Tr`` followed by image_2's offset from cam0)."""
         K = calib.P2[:, :3]
@@ -80,7 +80,7 @@ class Camera:
         return cls(K, T, spec.width, spec.height, "image_2")
 
     @classmethod
-    def from_rig(cls, spec: RigCameraSpec) -> "Camera":
+    def from_rig(cls, spec: RigCameraSpec) -> Camera:
         """One camera of a multi-camera rig."""
         return cls(spec.K, spec.camera_SE3_lidar, spec.width, spec.height, spec.name)
 

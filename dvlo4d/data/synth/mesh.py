@@ -54,11 +54,11 @@ class TriMesh:
         return len(self.tris)
 
     @staticmethod
-    def empty() -> "TriMesh":
+    def empty() -> TriMesh:
         return TriMesh(np.zeros((0, 3, 3), np.float32), np.zeros(0, np.uint8), np.zeros((0, 3), np.uint8))
 
     @staticmethod
-    def concat(meshes: list["TriMesh"]) -> "TriMesh":
+    def concat(meshes: list[TriMesh]) -> TriMesh:
         meshes = [m for m in meshes if len(m)]
         if not meshes:
             return TriMesh.empty()

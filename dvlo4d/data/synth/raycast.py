@@ -45,7 +45,7 @@ class Hits:
     def hit(self) -> np.ndarray:
         return np.isfinite(self.t)
 
-    def update(self, rays: np.ndarray, other: "Hits") -> None:
+    def update(self, rays: np.ndarray, other: Hits) -> None:
         """Keep, for the rays ``rays`` (K,) indices, the closer of this hit and ``other`` (K rays)."""
         closer = other.t < self.t[rays]
         sel, src = rays[closer], np.flatnonzero(closer)

@@ -39,7 +39,7 @@ class Road:
         left = np.stack([-np.sin(heading), np.cos(heading)], 1)
         return xy + left * np.asarray(lateral, np.float64).reshape(-1, 1), heading
 
-    def truncated(self, length: float) -> "Road":
+    def truncated(self, length: float) -> Road:
         n = min(len(self.xy), int(np.ceil(length / DS)) + 1)
         return Road(self.xy[:n], self.heading[:n])
 
@@ -64,7 +64,7 @@ class RoadNetwork:
     def roads(self) -> tuple[Road, ...]:
         return (self.main, *self.side)
 
-    def truncated(self, length: float) -> "RoadNetwork":
+    def truncated(self, length: float) -> RoadNetwork:
         """The network with the main road cut at ``length`` metres (and the side roads beyond dropped)."""
         keep = [i for i, s in enumerate(self.junctions) if s < length]
         return RoadNetwork(self.main.truncated(length), tuple(self.side[i] for i in keep),

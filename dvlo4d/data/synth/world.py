@@ -48,7 +48,7 @@ class _Boxes:
     colour: list
 
     @staticmethod
-    def new() -> "_Boxes":
+    def new() -> _Boxes:
         return _Boxes([], [], [], [], [], [])
 
     def add(self, xy, yaw, size, base, material, colour) -> None:

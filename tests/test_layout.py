@@ -1,0 +1,118 @@
+"""The package's layout rules (docs/ARCHITECTURE.md): one way down from the commands to the
+geometry, no import circle, small modules. Read from the source (every import, at module level
+or inside a function), so a new import that breaks a rule fails here, not in a reviewer's head."""
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+PACKAGE = Path(__file__).resolve().parents[1] / "dvlo4d"
+MAX_LINES = 450
+MAX_TOP_LEVEL_MODULES = 8  # .py files directly under dvlo4d/, __init__.py included
+
+
+def _modules() -> dict[str, Path]:
+    found = {}
+    for path in PACKAGE.rglob("*.py"):
+        parts = path.relative_to(PACKAGE.parent).with_suffix("").parts
+        name = ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+        found[name] = path
+    return found
+
+
+def _imports(modules: dict[str, Path]) -> dict[str, set[str]]:
+    """``{module: the package modules it imports}``; ``from pkg import name`` counts as the
+    submodule ``pkg.name`` where there is one, else as ``pkg``."""
+    graph: dict[str, set[str]] = {}
+    for name, path in modules.items():
+        package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        targets = set()
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                candidates = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    anchor = package.split(".")[: len(package.split(".")) - node.level + 1]
+                    base = ".".join([*anchor, base] if base else anchor)
+                candidates = [f"{base}.{alias.name}" for alias in node.names] + [base]
+                candidates = [c for c in candidates[:-1] if c in modules] or [base]
+            else:
+                continue
+            for target in candidates:
+                while target not in modules and "." in target:
+                    target = target.rpartition(".")[0]
+                if target in modules and target != name:
+                    targets.add(target)
+        graph[name] = targets
+    return graph
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected components of more than one module (Tarjan)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    found: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in graph[v]:
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                found.append(sorted(component))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return found
+
+
+def test_the_checker_sees_a_circle_and_a_lazy_import():
+    graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}
+    assert _cycles(graph) == [["a", "b", "c"]]
+    modules = _modules()
+    imports = _imports(modules)
+    # a function-local import counts: odometry imports the checkpoint loader inside a classmethod
+    assert "dvlo4d.checkpoint" in imports["dvlo4d.odometry"]
+
+
+def test_no_import_circle_inside_the_package():
+    assert _cycles(_imports(_modules())) == []
+
+
+def test_evaluation_and_the_network_do_not_reach_up_into_training_or_the_commands():
+    imports = _imports(_modules())
+    rules = {  # a layer never imports the layers above it
+        "dvlo4d.evaluation": ("dvlo4d.training", "dvlo4d.cli", "dvlo4d.demo", "dvlo4d.benchmarks", "dvlo4d.study"),
+        "dvlo4d.model": ("dvlo4d.data", "dvlo4d.training", "dvlo4d.evaluation", "dvlo4d.cli"),
+        "dvlo4d.data": ("dvlo4d.model", "dvlo4d.training", "dvlo4d.evaluation", "dvlo4d.cli"),
+        "dvlo4d.training": ("dvlo4d.cli", "dvlo4d.demo", "dvlo4d.benchmarks", "dvlo4d.study"),
+        "dvlo4d.runtime": ("dvlo4d.data", "dvlo4d.model", "dvlo4d.training", "dvlo4d.evaluation", "dvlo4d.cli"),
+    }
+    broken = [f"{m} imports {t}" for layer, above in rules.items() for m, targets in imports.items()
+              if m == layer or m.startswith(layer + ".") for t in targets if t.startswith(above)]
+    assert broken == []
+
+
+def test_modules_are_small_and_few_at_the_top():
+    long = {str(p.relative_to(PACKAGE.parent)): n for p in PACKAGE.rglob("*.py")
+            if (n := len(p.read_text().splitlines())) > MAX_LINES}
+    assert long == {}
+    top = sorted(p.name for p in PACKAGE.glob("*.py"))
+    assert len(top) <= MAX_TOP_LEVEL_MODULES, top
