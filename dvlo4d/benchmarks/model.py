@@ -119,6 +119,44 @@ def _surrogate_loss(outputs) -> Any:
     return total
 
 
+def online_seconds_per_pair(net, data: list[tuple], device) -> float:
+    """Seconds per frame pair of the online path (``dvlo4d evaluate``, :class:`dvlo4d.Odometry`):
+    evaluation mode, no gradients, batch 1, each frame of ``data`` encoded once and paired with
+    the previous one, the memory carried. The first frame's encoding is not timed."""
+    import torch
+
+    with torch.no_grad():
+        mem = net.init_memory(1, device)
+        prev = net.encode(*data[0])
+        _sync(device)
+        t0 = time.perf_counter()
+        for f in data[1:]:
+            cur = net.encode(*f)
+            mem = net.estimate(prev, cur, mem).memory
+            prev = cur
+        _sync(device)
+    return (time.perf_counter() - t0) / (len(data) - 1)
+
+
+def sub_clip_step(net, opt, data: list[tuple], batch: int, device, dtype: str | None = None) -> None:
+    """One training step on a sub-clip of ``batch`` clips: every frame encoded once, the pairs
+    estimated in order with the memory carried, the mean :func:`_surrogate_loss` per pair
+    back-propagated, an optimizer step; under ``torch.autocast`` to ``dtype`` (None: float32)."""
+    import torch
+
+    with torch.autocast(device.type, dtype=getattr(torch, dtype or "float32"), enabled=dtype is not None):
+        encodings = [net.encode(*f) for f in data]  # each frame of the sub-clip once
+        mem = net.init_memory(batch, device)
+        outputs = []
+        for prev, cur in zip(encodings[:-1], encodings[1:]):
+            out = net.estimate(prev, cur, mem)
+            mem = out.memory
+            outputs.append(out)
+    opt.zero_grad(set_to_none=True)
+    (_surrogate_loss(outputs) / len(outputs)).backward()
+    opt.step()
+
+
 def _build(config: str, overrides: list[str], checkpointing: bool, device_name: str):
     import torch
 
@@ -148,14 +186,8 @@ def measure_inference(config: str, overrides: list[str], device_name: str, frame
         prev = net.encode(*data[0])
         for _ in range(2):  # warm-up
             net.estimate(prev, net.encode(*data[1]), mem)
-        _sync(device)
-        t0 = time.perf_counter()
-        for f in data[1:]:
-            cur = net.encode(*f)
-            mem = net.estimate(prev, cur, mem).memory
-            prev = cur
-        _sync(device)
-        online = (time.perf_counter() - t0) / frames
+    online = online_seconds_per_pair(net, data, device)
+    with torch.no_grad():
         mem = net.init_memory(1, device)
         t0 = time.perf_counter()
         for a, b in zip(data[:-1], data[1:]):
@@ -185,17 +217,7 @@ def measure_training(config: str, overrides: list[str], device_name: str, batch:
     dtype = PRECISIONS[precision]
 
     def step() -> None:
-        with torch.autocast(device.type, dtype=getattr(torch, dtype or "float32"), enabled=dtype is not None):
-            encodings = [net.encode(*f) for f in data]  # each frame of the sub-clip once
-            mem = net.init_memory(batch, device)
-            outputs = []
-            for prev, cur in zip(encodings[:-1], encodings[1:]):
-                out = net.estimate(prev, cur, mem)
-                mem = out.memory
-                outputs.append(out)
-        opt.zero_grad(set_to_none=True)
-        (_surrogate_loss(outputs) / len(outputs)).backward()
-        opt.step()
+        sub_clip_step(net, opt, data, batch, device, dtype)
 
     if device.type == "cuda":
         torch.cuda.synchronize(device)

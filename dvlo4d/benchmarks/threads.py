@@ -52,40 +52,11 @@ def _spin() -> None:  # a CPU-bound loader
         pass
 
 
-def _inference(net, data, device) -> float:
-    import torch
-
-    with torch.no_grad():
-        mem = net.init_memory(1, device)
-        prev = net.encode(*data[0])
-        t0 = time.perf_counter()
-        for f in data[1:]:
-            cur = net.encode(*f)
-            mem = net.estimate(prev, cur, mem).memory
-            prev = cur
-        return (time.perf_counter() - t0) / (len(data) - 1)
-
-
-def _training(net, opt, data, batch: int, device) -> float:
-    t0 = time.perf_counter()
-    encodings = [net.encode(*f) for f in data]
-    mem = net.init_memory(batch, device)
-    total = 0.0
-    for prev, cur in zip(encodings[:-1], encodings[1:]):
-        out = net.estimate(prev, cur, mem)
-        mem = out.memory
-        total = total + sum(q.sum() + t.sum() for q, t in zip(out.q, out.t)) + out.q_re.sum() + out.t_re.sum()
-    opt.zero_grad(set_to_none=True)
-    (total / (len(data) - 1)).backward()
-    opt.step()
-    return time.perf_counter() - t0
-
-
 def measure(cfg: Any, counts: list[int], frames: int, rounds: int, batch: int | None, train: bool) -> list[dict]:
     """Rows of the module docstring, one per thread count, the 1-thread row first."""
     import torch
 
-    from dvlo4d.benchmarks.model import synthetic_frames
+    from dvlo4d.benchmarks.model import online_seconds_per_pair, sub_clip_step, synthetic_frames
     from dvlo4d.model.dvlo4d import DVLO4D
 
     torch.manual_seed(0)
@@ -104,14 +75,15 @@ def measure(cfg: Any, counts: list[int], frames: int, rounds: int, batch: int | 
             for n in counts:
                 torch.set_num_threads(n)
                 net.eval()
-                infer = _inference(net, infer_data, device)
+                infer = online_seconds_per_pair(net, infer_data, device)
                 if r:
                     times[n]["infer"].append(infer)
                 if train:
                     net.train()
-                    step = _training(net, opt, train_data, B, device)
+                    t0 = time.perf_counter()
+                    sub_clip_step(net, opt, train_data, B, device)
                     if r:
-                        times[n]["train"].append(step)
+                        times[n]["train"].append(time.perf_counter() - t0)
     finally:
         torch.set_num_threads(before)
     rows = []
