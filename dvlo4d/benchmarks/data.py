@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import re
 import subprocess
 import sys
@@ -29,6 +28,7 @@ from typing import TYPE_CHECKING, Iterator
 import numpy as np
 
 from dvlo4d.data import kitti
+from dvlo4d.runtime.files import write_json
 
 if TYPE_CHECKING:  # the shard module imports torch: not at ``dvlo4d --help`` time
     from dvlo4d.data.shards import ClipPlan, RawClip
@@ -122,7 +122,7 @@ def _download(remote, clips, folder: Path) -> float:
     manifest["shards"] = [s for s in manifest["shards"] if s["name"] in names]
     manifest["clips"] = [c for c in manifest["clips"] if c["shard"] in names]
     folder.mkdir(parents=True)
-    (folder / "manifest.json").write_text(json.dumps(manifest))
+    write_json(folder / "manifest.json", manifest, indent=None)
     t0, total = time.perf_counter(), 0
     for s in manifest["shards"]:
         with open(folder / s["name"], "wb") as f:

@@ -34,6 +34,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from dvlo4d.runtime.files import json_ready, write_json
+
 NAME = "gpu-figures"
 HELP = "the paper network on a GPU: bench model (batch x precision), grouping, online ms/frame, a short fit (JSON)"
 EXAMPLES = (
@@ -113,11 +115,11 @@ def _loader_wait_class() -> type:
             if not path or self.first is None or not trainer.is_global_zero:
                 return
             train_s = (self.end or time.perf_counter()) - self.first
-            Path(path).write_text(json.dumps({
+            write_json(path, {
                 "batches": self.batches, "optimizer_steps": int(trainer.global_step), "train_s": round(train_s, 3),
                 "wait_s": round(self.wait_s, 3),
                 "wait_fraction": round(self.wait_s / train_s, 4) if train_s > 0 else None,
-                "first_batch_wait_s": round(self.first_wait, 3)}))
+                "first_batch_wait_s": round(self.first_wait, 3)}, indent=None)
 
     LoaderWait.__module__ = __name__
     LoaderWait.__qualname__ = "LoaderWait"
@@ -364,8 +366,7 @@ def run(args: argparse.Namespace) -> dict:
             result[name] = {"error": f"{type(exc).__name__}: {exc}"[-800:]}
         result["parts_s"][name] = round(time.perf_counter() - t0, 1)
         result["total_s"] = round(time.perf_counter() - t_all, 1)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(result, indent=2))
+        write_json(out, json_ready(result), indent=2)  # whole, so that a run cut short leaves a readable file
         print(f"[gpu-figures] {name}: {result['parts_s'][name]} s", file=sys.stderr, flush=True)
         return result[name]
 
@@ -386,5 +387,5 @@ def run(args: argparse.Namespace) -> dict:
                 else:
                     part("fit", part_fit, args, world, work, seconds)
     result["finished"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-    out.write_text(json.dumps(result, indent=2))
+    write_json(out, json_ready(result), indent=2)
     return result
