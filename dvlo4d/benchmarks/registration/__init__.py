@@ -47,20 +47,44 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-# the package's parts, importable from here as before the split:
 from dvlo4d.benchmarks.registration.compare import compare, summarise
 from dvlo4d.benchmarks.registration.curve import load_state, registration_curve, save_state
 from dvlo4d.benchmarks.registration.frames import FRAME_CACHE, Frame, LazyFrames, Sequence, load_sequence
-from dvlo4d.benchmarks.registration.pairs import (KINDS, MAX_X, MAX_Y, MAX_YAW_DEG, VALIDATION_PAIRS, batch_of,
-                                                  moved_frame, random_motion, sample_pair, validation_batches)
+from dvlo4d.benchmarks.registration.pairs import (
+    KINDS,
+    MAX_X,
+    MAX_Y,
+    MAX_YAW_DEG,
+    VALIDATION_PAIRS,
+    batch_of,
+    moved_frame,
+    random_motion,
+    sample_pair,
+    validation_batches,
+)
 from dvlo4d.benchmarks.registration.plot import plot
 from dvlo4d.benchmarks.registration.probe import PROBE_PAIRS, probe_module, probe_states
 from dvlo4d.benchmarks.registration.results import NAME
 from dvlo4d.benchmarks.registration.scores import METRICS, estimate_pairs, pair_scores, score
 from dvlo4d.benchmarks.registration.train import train_curves
-from dvlo4d.benchmarks.registration.world import (KITTI_TRAIN, KITTI_VALIDATION, KITTI_VALIDATION_SEED, PRESETS,
-                                                  kitti_world, load_world, parse_validation)
+from dvlo4d.benchmarks.registration.world import (
+    KITTI_TRAIN,
+    KITTI_VALIDATION,
+    KITTI_VALIDATION_SEED,
+    PRESETS,
+    kitti_world,
+    load_world,
+    parse_validation,
+)
 
+__all__ = [  # the benchmark's entry (dvlo4d.cli.bench) and its parts, importable from here
+    "EXAMPLES", "FRAME_CACHE", "HELP", "KINDS", "KITTI_TRAIN", "KITTI_VALIDATION", "KITTI_VALIDATION_SEED",
+    "MAX_X", "MAX_Y", "MAX_YAW_DEG", "METRICS", "NAME", "PRESETS", "PROBE_PAIRS", "VALIDATION_PAIRS", "Frame",
+    "LazyFrames", "Sequence", "add_arguments", "batch_of", "compare", "estimate_pairs", "kitti_world", "load_sequence",
+    "load_state", "load_world", "moved_frame", "pair_scores", "parse_validation", "plot", "probe_module",
+    "probe_states", "random_motion", "registration_curve", "run", "sample_pair", "save_state", "score", "summarise",
+    "train_curves", "validation_batches",
+]
 HELP = "steps the pair path needs to measure motion: moved copies of a scan vs real consecutive pairs"
 EXAMPLES = (
     "dvlo4d bench registration --steps 300 --out bench_registration",

@@ -32,8 +32,8 @@ def compare(files: list[str], out: Path) -> dict:
     colours = {g: f"C{i}" for i, g in enumerate(groups)}
     styles = {}
     for g, runs in groups.items():
-        for j, (seed, _) in enumerate(runs):
-            label = next(k for k, v in curves.items() if v is runs[j][1])
+        for j, (_, pts) in enumerate(runs):
+            label = next(k for k, v in curves.items() if v is pts)
             styles[label] = (colours[g], ("-", "--", ":", "-.")[j % 4])
     summary = {g: summarise(runs) for g, runs in groups.items()}
     out.mkdir(parents=True, exist_ok=True)
