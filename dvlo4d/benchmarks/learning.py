@@ -24,9 +24,10 @@ import json
 import os
 import shutil
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -78,10 +79,10 @@ class HeldOut:
 
 def heldout_set(plan: Any, which: str, progress: bool) -> HeldOut:
     """The demo's held-out sequences, or the validation world (generated on first use)."""
+    from dvlo4d.data import kitti
     from dvlo4d.data.shards import WriteConfig, write_shards
     from dvlo4d.data.synth import generate_dataset
     from dvlo4d.demo import _have_sequence, training_mean_translation
-    from dvlo4d.data import kitti
     from dvlo4d.evaluation.report import MEAN_VELOCITY, ZERO_MOTION, evaluate_method, reference_baselines
 
     if which == "demo":
@@ -291,6 +292,7 @@ def run(args: argparse.Namespace) -> dict:
         "wall_s": round(time.perf_counter() - t0, 1), "points": curve.points,
     }
     out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "curve.json", json_ready(result), indent=2)
-    result["png"] = str(plot_curves({result["label"]: strict}, out / "curve.png"))
-    return strict | {"png": result["png"]}
+    strict = json_ready(result)
+    write_json(out / "curve.json", strict, indent=2)
+    png = str(plot_curves({result["label"]: strict}, out / "curve.png"))
+    return strict | {"png": png}
