@@ -16,6 +16,7 @@ and gets ``weights_only=not trust``. :func:`load_trained` is the one place that 
 network from a checkpoint (for evaluation, the online API, the demo), below both
 :mod:`dvlo4d.training` and :mod:`dvlo4d.evaluation`.
 """
+
 from __future__ import annotations
 
 import os
@@ -41,9 +42,12 @@ class UntrustedCheckpointError(DataFormatError):
 
     def __init__(self, path: str | os.PathLike, needs: list[str], opt_in: str):
         self.needs, self.opt_in = needs, opt_in
-        super().__init__(path, f"refused: this checkpoint needs {', '.join(needs)}, which a checkpoint of "
-                               f"`dvlo4d fit` never holds; loading it would run code from the file. Only if "
-                               f"you trust where it came from, load it anyway with {opt_in}")
+        super().__init__(
+            path,
+            f"refused: this checkpoint needs {', '.join(needs)}, which a checkpoint of "
+            f"`dvlo4d fit` never holds; loading it would run code from the file. Only if "
+            f"you trust where it came from, load it anyway with {opt_in}",
+        )
 
 
 def unsafe_globals(path: str | os.PathLike) -> list[str]:
@@ -63,8 +67,9 @@ def refuse_untrusted(path: str | os.PathLike, opt_in: str) -> None:
         raise UntrustedCheckpointError(path, needs, opt_in)
 
 
-def load_checkpoint(path: str | os.PathLike, opt_in: str, trust: bool = False,
-                    map_location: Any = "cpu", mmap: bool = False) -> Any:
+def load_checkpoint(
+    path: str | os.PathLike, opt_in: str, trust: bool = False, map_location: Any = "cpu", mmap: bool = False
+) -> Any:
     """``torch.load`` of a checkpoint: weights-only, or (``trust``) full unpickling.
 
     ``opt_in`` is how the caller's user trusts a file (named in the refusal). Errors other
@@ -109,8 +114,9 @@ def require_checkpoint(path: Path, opt_in: str, trust: bool = False, what: str =
     return path
 
 
-def load_trained(path: str | os.PathLike, device: str | torch.device = "cpu", trust: bool = False,
-                 opt_in: str = "--trust-checkpoint") -> TrainedNetwork:
+def load_trained(
+    path: str | os.PathLike, device: str | torch.device = "cpu", trust: bool = False, opt_in: str = "--trust-checkpoint"
+) -> TrainedNetwork:
     """The network of a ``dvlo4d fit`` checkpoint with the config it was trained with, in eval
     mode on ``device``; a missing or damaged file is a :class:`DataFormatError` naming it, one
     that needs full unpickling is refused naming ``opt_in`` unless ``trust``."""
@@ -122,11 +128,11 @@ def load_trained(path: str | os.PathLike, device: str | torch.device = "cpu", tr
     ckpt = load_checkpoint(path, opt_in, trust, map_location=device)
     stored = ckpt.get("hyper_parameters", {}).get("config")
     if not isinstance(stored, dict):
-        raise DataFormatError(path, "checkpoint holds no training config (hyper_parameters.config): "
-                                    "not written by dvlo4d fit")
+        raise DataFormatError(
+            path, "checkpoint holds no training config (hyper_parameters.config): not written by dvlo4d fit"
+        )
     cfg = from_dict(stored)
     net = DVLO4D(cfg.model)
     prefix = "net."
-    net.load_state_dict({k[len(prefix):]: v for k, v in ckpt["state_dict"].items() if k.startswith(prefix)})
+    net.load_state_dict({k[len(prefix) :]: v for k, v in ckpt["state_dict"].items() if k.startswith(prefix)})
     return TrainedNetwork(cfg, net.to(device).eval())
-

@@ -13,6 +13,7 @@ job to requeue from a job whose data, config or storage needs a person (docs/FAU
 
 73-75 are sysexits.h's EX_CANTCREAT, EX_IOERR and EX_TEMPFAIL.
 """
+
 from __future__ import annotations
 
 import os

@@ -14,6 +14,7 @@ Conventions:
 * KITTI stores camera-0 poses ``C_t``; with ``Tr`` the 4x4 velodyne->cam0 matrix of the sequence,
   LiDAR poses are ``P_t = inv(Tr) @ C_t @ Tr`` and ``C_t = Tr @ P_t @ inv(Tr)``.
 """
+
 from __future__ import annotations
 
 import functools
@@ -134,9 +135,15 @@ def quat_to_matrix(q: Array) -> Array:
     """Rotation matrix (..., 3, 3) of a quaternion (..., 4) (normalised first)."""
     w, x, y, z = quat_normalize(q).unbind(-1)
     rows = [
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+        1 - 2 * (y * y + z * z),
+        2 * (x * y - w * z),
+        2 * (x * z + w * y),
+        2 * (x * y + w * z),
+        1 - 2 * (x * x + z * z),
+        2 * (y * z - w * x),
+        2 * (x * z - w * y),
+        2 * (y * z + w * x),
+        1 - 2 * (x * x + y * y),
     ]
     return torch.stack(rows, dim=-1).reshape(*q.shape[:-1], 3, 3)
 

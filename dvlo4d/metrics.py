@@ -27,6 +27,7 @@ Deviation from the devkit: it stores distances and errors in single precision; t
 uses float64 throughout (a segment end can differ only when a distance lies within float32
 rounding, ~1e-5 m, of ``dist[first] + length``).
 """
+
 from __future__ import annotations
 
 import math
@@ -171,10 +172,7 @@ def trajectory_distances(poses: ArrayLike) -> np.ndarray:
 
 
 def kitti_segment_errors(
-    gt: ArrayLike,
-    est: ArrayLike,
-    lengths: Sequence[float] = SEGMENT_LENGTHS,
-    step: int = SEGMENT_STEP,
+    gt: ArrayLike, est: ArrayLike, lengths: Sequence[float] = SEGMENT_LENGTHS, step: int = SEGMENT_STEP
 ) -> SegmentErrors:
     """The devkit's segment errors of one sequence, ordered by first frame then length.
 
@@ -204,7 +202,9 @@ def kitti_segment_errors(
     )
 
 
-def summarize_segments(segments: SegmentErrors, lengths: Sequence[float] = SEGMENT_LENGTHS, what: str = "trajectory") -> OdometryErrors:
+def summarize_segments(
+    segments: SegmentErrors, lengths: Sequence[float] = SEGMENT_LENGTHS, what: str = "trajectory"
+) -> OdometryErrors:
     """Mean t_rel (%) / r_rel (deg/100 m) of a set of segments, overall and per length.
 
     No segment at all gives NaN figures and a ``RuntimeWarning`` naming ``what``.
@@ -236,10 +236,7 @@ def summarize_segments(segments: SegmentErrors, lengths: Sequence[float] = SEGME
 
 
 def kitti_odometry_errors(
-    gt: ArrayLike,
-    est: ArrayLike,
-    lengths: Sequence[float] = SEGMENT_LENGTHS,
-    step: int = SEGMENT_STEP,
+    gt: ArrayLike, est: ArrayLike, lengths: Sequence[float] = SEGMENT_LENGTHS, step: int = SEGMENT_STEP
 ) -> OdometryErrors:
     """KITTI t_rel (%) and r_rel (deg/100 m) of one sequence, exactly as the devkit averages them.
 
@@ -290,7 +287,14 @@ class AteResult:
     alignment: np.ndarray  # (4, 4) [sR | t] applied to the estimate
 
     def as_dict(self) -> dict:
-        return {"rmse": self.rmse, "mean": self.mean, "median": self.median, "max": self.max, "align": self.align, "scale": self.scale}
+        return {
+            "rmse": self.rmse,
+            "mean": self.mean,
+            "median": self.median,
+            "max": self.max,
+            "align": self.align,
+            "scale": self.scale,
+        }
 
 
 @dataclass(frozen=True)
@@ -401,7 +405,9 @@ def rpe(gt: ArrayLike, est: ArrayLike, delta: int = 1) -> RpeResult:
     g, e = _check_pair(gt, est)
     n = g.shape[0] - delta
     if n <= 0:
-        warnings.warn(f"rpe: {g.shape[0]} poses give no pair {delta} frames apart; figures are NaN", RuntimeWarning, stacklevel=2)
+        warnings.warn(
+            f"rpe: {g.shape[0]} poses give no pair {delta} frames apart; figures are NaN", RuntimeWarning, stacklevel=2
+        )
         return RpeResult(delta, 0, math.nan, math.nan, math.nan, math.nan)
     i = np.arange(n)
     err = np.linalg.solve(_delta(e, i, i + delta), _delta(g, i, i + delta))  # (n, 4, 4)

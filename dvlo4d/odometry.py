@@ -28,6 +28,7 @@ than torch's default on a busy machine) unless the caller lowered torch's thread
 ``threads=N`` sets N, ``threads=0`` applies the rule in any case. ``progress=True`` prints a line every ~10 s (frames, frames/s); the default
 None does so when stderr is a terminal (an interactive session), never in a pipe.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -60,19 +61,24 @@ def scan_points(scan: np.ndarray) -> np.ndarray:
     if not isinstance(scan, np.ndarray):
         raise ValueError(f"scan must be a numpy array (N, 3) or (N, 4), got {type(scan).__name__}")
     if scan.dtype not in SCAN_DTYPES:
-        raise ValueError(f"scan dtype {scan.dtype}: pass float32 (or float64) x, y, z metres; integer or other "
-                         f"dtypes are not read as coordinates")
+        raise ValueError(
+            f"scan dtype {scan.dtype}: pass float32 (or float64) x, y, z metres; integer or other "
+            f"dtypes are not read as coordinates"
+        )
     if scan.ndim != 2 or scan.shape[1] not in (3, 4):
         hint = " (a flat buffer? reshape it: scan.reshape(-1, 4))" if scan.ndim == 1 else ""
         raise ValueError(f"scan must be (N, 3) x, y, z or (N, 4) x, y, z, intensity, got shape {scan.shape}{hint}")
     finite = np.isfinite(scan).all(axis=1)
     dropped = int(len(scan) - finite.sum())
     if dropped == len(scan):
-        raise NoEstimateError(f"scan has no finite point ({len(scan)} given): no motion can be estimated; "
-                              f"skip this frame (the odometry state is unchanged)")
+        raise NoEstimateError(
+            f"scan has no finite point ({len(scan)} given): no motion can be estimated; "
+            f"skip this frame (the odometry state is unchanged)"
+        )
     if dropped:
-        warnings.warn(f"{dropped} of {len(scan)} scan points have NaN/Inf values and were dropped", RuntimeWarning,
-                      stacklevel=3)
+        warnings.warn(
+            f"{dropped} of {len(scan)} scan points have NaN/Inf values and were dropped", RuntimeWarning, stacklevel=3
+        )
     pts = scan[finite].astype(np.float32)
     return pts if pts.shape[1] == 4 else np.concatenate([pts, np.zeros_like(pts[:, :1])], axis=1)
 
@@ -84,11 +90,12 @@ def check_image(image: np.ndarray, camera: int) -> np.ndarray:
         raise ValueError(f"{where} must be a numpy uint8 (H, W, 3) RGB array, got {type(image).__name__}")
     shape = image.shape
     if image.ndim == 3 and shape[0] in (1, 3) and shape[2] not in (1, 3, 4):
-        raise ValueError(f"{where} has shape {shape}: channel-first; pass (H, W, 3), e.g. "
-                         f"image.transpose(1, 2, 0)")
+        raise ValueError(f"{where} has shape {shape}: channel-first; pass (H, W, 3), e.g. image.transpose(1, 2, 0)")
     if image.ndim == 2 or (image.ndim == 3 and shape[2] == 1):
-        raise ValueError(f"{where} has shape {shape}: grayscale; the model takes RGB (H, W, 3) "
-                         f"(e.g. np.repeat(gray.reshape(H, W, 1), 3, axis=2))")
+        raise ValueError(
+            f"{where} has shape {shape}: grayscale; the model takes RGB (H, W, 3) "
+            f"(e.g. np.repeat(gray.reshape(H, W, 1), 3, axis=2))"
+        )
     if image.ndim != 3 or shape[2] != 3:
         hint = " (RGBA? drop the alpha channel: image[..., :3])" if image.ndim == 3 and shape[2] == 4 else ""
         raise ValueError(f"{where} has shape {shape}: expected (H, W, 3) RGB{hint}")
@@ -119,17 +126,20 @@ def check_calib_fits(P: np.ndarray, hw: tuple[int, int], camera: int) -> None:
     h, w = hw
     lo, hi = PRINCIPAL_POINT_RANGE
     if not (lo * w <= u <= hi * w and lo * h <= v <= hi * h):
-        raise ValueError(f"camera {camera}: the calib's principal point ({u:.1f}, {v:.1f}) is not near the middle of "
-                         f"the {h} x {w} image: the calibration belongs to an image of another size (resized or "
-                         f"cropped images need their own projection)")
+        raise ValueError(
+            f"camera {camera}: the calib's principal point ({u:.1f}, {v:.1f}) is not near the middle of "
+            f"the {h} x {w} image: the calibration belongs to an image of another size (resized or "
+            f"cropped images need their own projection)"
+        )
 
 
 class Odometry:
     """Stateful LiDAR-camera odometry around a trained network (:class:`~dvlo4d.model.predict.TrainedNetwork`, or the LightningModule) (input conventions:
     the module docstring)."""
 
-    def __init__(self, module: WithNetwork, calib: Calib | None = None, threads: int | None = None,
-                 progress: bool | None = None):
+    def __init__(
+        self, module: WithNetwork, calib: Calib | None = None, threads: int | None = None, progress: bool | None = None
+    ):
         self.module = module
         module.net.eval()
         self.threads = None
@@ -139,16 +149,25 @@ class Odometry:
             self.threads = use_threads(module.cfg.data, 1, threads, cameras=int(module.cfg.model.num_cameras))
         from dvlo4d.runtime.progress import Ticker, is_terminal
 
-        self._ticker = Ticker("[odometry]", None, "frames") if (is_terminal() if progress is None else progress) else None
-        self.transform = dataclasses.replace(ClipTransform.from_config(module.cfg.data, module.cfg.run.seed),
-                                             frame_step=1, lidar_noise_sigma=0.0)
+        self._ticker = (
+            Ticker("[odometry]", None, "frames") if (is_terminal() if progress is None else progress) else None
+        )
+        self.transform = dataclasses.replace(
+            ClipTransform.from_config(module.cfg.data, module.cfg.run.seed), frame_step=1, lidar_noise_sigma=0.0
+        )
         self.calib = calib
         self.reset()
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, device: str | torch.device = "cpu",
-                        calib: Calib | None = None, trust_checkpoint: bool = False, threads: int | None = None,
-                        progress: bool | None = None) -> Odometry:
+    def from_checkpoint(
+        cls,
+        path: str | Path,
+        device: str | torch.device = "cpu",
+        calib: Calib | None = None,
+        trust_checkpoint: bool = False,
+        threads: int | None = None,
+        progress: bool | None = None,
+    ) -> Odometry:
         """The odometry of a ``dvlo4d fit`` checkpoint. A file that needs full unpickling (it could
         run code) is refused unless ``trust_checkpoint=True`` (:mod:`dvlo4d.checkpoint`).
         ``threads``, ``progress``: the module docstring."""
@@ -194,15 +213,19 @@ class Odometry:
             raise ValueError(f"{len(images)} image(s) for {len(P)} camera(s) of the calib")
         sizes = [check_image(im, k).shape[:2] for k, im in enumerate(images)]
         if self._image_sizes is not None and sizes != self._image_sizes:
-            raise ValueError(f"image size(s) {sizes} differ from the first frame's {self._image_sizes}; the "
-                             f"calibration belongs to one size (call reset() for another camera setup)")
+            raise ValueError(
+                f"image size(s) {sizes} differ from the first frame's {self._image_sizes}; the "
+                f"calibration belongs to one size (call reset() for another camera setup)"
+            )
         t = self.transform
         for k, hw in enumerate(sizes):
             scaled = scaled_size(hw, t.image_scale)
             if scaled[0] > t.image_h or scaled[1] > t.image_w:
-                raise ValueError(f"image of camera {k} is {hw[0]} x {hw[1]} ({scaled[0]} x {scaled[1]} after "
-                                 f"data.image_scale={t.image_scale:g}), larger than the model's {t.image_h} x "
-                                 f"{t.image_w} input (data.image_h / image_w of the checkpoint)")
+                raise ValueError(
+                    f"image of camera {k} is {hw[0]} x {hw[1]} ({scaled[0]} x {scaled[1]} after "
+                    f"data.image_scale={t.image_scale:g}), larger than the model's {t.image_h} x "
+                    f"{t.image_w} input (data.image_h / image_w of the checkpoint)"
+                )
             check_calib_fits(P[k], hw, k)
 
     def _encode(self, scan: np.ndarray, images: list[np.ndarray], calib: Calib | None):
@@ -215,12 +238,15 @@ class Odometry:
         raw = RawClip("online", "online", np.zeros(1, np.int64), [pts], [images], None, P, np.eye(4))
         x = self.transform(raw)
         if not torch.any(x["grids"] != 0):
-            raise NoEstimateError(f"no point of the scan ({len(pts)} finite) lies within data.crop_radius="
-                                  f"{self.transform.crop_radius:g} m: no motion can be estimated; skip this frame "
-                                  f"(the odometry state is unchanged)")
+            raise NoEstimateError(
+                f"no point of the scan ({len(pts)} finite) lies within data.crop_radius="
+                f"{self.transform.crop_radius:g} m: no motion can be estimated; skip this frame "
+                f"(the odometry state is unchanged)"
+            )
         d = self.device
-        return self.module.net.encode(x["grids"][:1].to(d), x["images"][:1].to(d),
-                                      x["lidar_to_image"][:1].to(d), x["image_size"][None].to(d))
+        return self.module.net.encode(
+            x["grids"][:1].to(d), x["images"][:1].to(d), x["lidar_to_image"][:1].to(d), x["image_size"][None].to(d)
+        )
 
     @torch.no_grad()
     def step(self, scan: np.ndarray, image: np.ndarray | list[np.ndarray], calib: Calib | None = None) -> np.ndarray:

@@ -11,6 +11,7 @@ leaves row 0 empty and folds two rings into the bottom row. We use ``row = (H - 
 with ``t = (elevation - fov_down) / dphi`` and ``dphi = (fov_up - fov_down) / (H - 1)``, so rows
 0..H-1 are all usable and the +2.0 deg / -24.8 deg limits are row centres.
 """
+
 from __future__ import annotations
 
 import math

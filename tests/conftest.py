@@ -1,4 +1,5 @@
 """Shared fixtures: paths to the real KITTI ground truth and a KITTI extrinsic."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -26,7 +27,9 @@ KITTI_TR_04_10 = np.array(
 @pytest.fixture(scope="session")
 def kitti_fixture() -> Path:
     if not KITTI_METRIC_FIXTURE.is_dir():
-        pytest.fail(f"KITTI metric fixture missing at {KITTI_METRIC_FIXTURE} (tests/fixtures/kitti_odom_metric in the repo)")
+        pytest.fail(
+            f"KITTI metric fixture missing at {KITTI_METRIC_FIXTURE} (tests/fixtures/kitti_odom_metric in the repo)"
+        )
     return KITTI_METRIC_FIXTURE
 
 
@@ -42,20 +45,29 @@ def tiny_world(tmp_path_factory) -> dict[str, Path]:
     generate_dataset(kitti_root, preset="tiny", sequences=("00", "01"), frames=25, seed=3)
     generate_dataset(kitti_root, preset="tiny", sequences=("08",), frames=21, seed=4)
     train, val = root / "shards_train", root / "shards_val"
-    write_shards(WriteConfig(root=str(kitti_root), sequences=["00", "01"], out=str(train), clip_len=4),
-                 progress=False)
-    write_shards(WriteConfig(root=str(kitti_root), sequences=["08"], out=str(val), clip_len=4,
-                             kind="sequences"), progress=False)
+    write_shards(WriteConfig(root=str(kitti_root), sequences=["00", "01"], out=str(train), clip_len=4), progress=False)
+    write_shards(
+        WriteConfig(root=str(kitti_root), sequences=["08"], out=str(val), clip_len=4, kind="sequences"), progress=False
+    )
     return {"kitti": kitti_root, "train": train, "val": val}
 
 
 def tiny_overrides(world: dict[str, Path], run_root: Path, **extra: object) -> list[str]:
     """Overrides of conf/experiment/tiny.yaml for fast CPU tests on ``tiny_world``."""
     base = {
-        "data.train_shards": world["train"], "data.val_shards": world["val"], "data.test_shards": world["val"],
-        "data.train_sequences": "[00,01]", "data.val_sequences": "[08]", "data.test_sequences": "[08]",
-        "data.clip_len": 4, "data.sub_clip_len": 2, "data.batch_size": 2, "data.num_workers": 0,
-        "run.root": run_root, "trainer.max_epochs": 1, "trainer.log_every_n_steps": 1,
+        "data.train_shards": world["train"],
+        "data.val_shards": world["val"],
+        "data.test_shards": world["val"],
+        "data.train_sequences": "[00,01]",
+        "data.val_sequences": "[08]",
+        "data.test_sequences": "[08]",
+        "data.clip_len": 4,
+        "data.sub_clip_len": 2,
+        "data.batch_size": 2,
+        "data.num_workers": 0,
+        "run.root": run_root,
+        "trainer.max_epochs": 1,
+        "trainer.log_every_n_steps": 1,
         "trainer.enable_progress_bar": False,
     }
     base.update(extra)
@@ -75,12 +87,19 @@ def first_clip(batch: dict, sub_clip_len: int, pairs: int | None = None) -> dict
     """A training batch cut to its first clip (B = 1 keeps a step cheap) and, with ``pairs``, to
     its first ``pairs`` pairs, with sub-clips of T_s."""
     B, T = batch["rel_poses"].shape[:2]
-    cut = {k: v[:1] if (torch.is_tensor(v) or isinstance(v, (list, tuple))) and len(v) == B else v
-           for k, v in batch.items()}
+    cut = {
+        k: v[:1] if (torch.is_tensor(v) or isinstance(v, (list, tuple))) and len(v) == B else v
+        for k, v in batch.items()
+    }
     if pairs is not None:  # per-frame tensors have T + 1 entries on dim 1, per-pair ones T
-        cut = {k: v[:, : pairs + 1] if torch.is_tensor(v) and v.dim() > 1 and v.shape[1] == T + 1
-               else v[:, :pairs] if torch.is_tensor(v) and v.dim() > 1 and v.shape[1] == T else v
-               for k, v in cut.items()}
+        cut = {
+            k: v[:, : pairs + 1]
+            if torch.is_tensor(v) and v.dim() > 1 and v.shape[1] == T + 1
+            else v[:, :pairs]
+            if torch.is_tensor(v) and v.dim() > 1 and v.shape[1] == T
+            else v
+            for k, v in cut.items()
+        }
     return {**cut, "sub_clip_len": sub_clip_len}
 
 
@@ -100,7 +119,14 @@ def train_on(module, batches: list[dict]):
     CPU, no logger, checkpoint or validation); returns the trainer."""
     import lightning as L
 
-    trainer = L.Trainer(max_epochs=1, accelerator="cpu", logger=False, enable_checkpointing=False,
-                        enable_progress_bar=False, enable_model_summary=False, limit_val_batches=0)
+    trainer = L.Trainer(
+        max_epochs=1,
+        accelerator="cpu",
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        limit_val_batches=0,
+    )
     trainer.fit(module, train_dataloaders=torch.utils.data.DataLoader(_Batches(batches), batch_size=None))
     return trainer

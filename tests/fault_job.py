@@ -10,6 +10,7 @@ begins; with ``FINAL=yes`` a last ``fit`` resumes and runs to the end.
 a scheduler does) or ``self`` (this process only). Rank 0 writes, per start, the clip keys and
 logged losses of every batch, how often ``last.ckpt`` was written and why training stopped.
 """
+
 from __future__ import annotations
 
 import json
@@ -63,11 +64,21 @@ def main(argv: list[str]) -> int:
         trainer, _ = fit(cfg, [rec])
         last = next(c for c in trainer.callbacks if isinstance(c, LastCheckpoint))
         handler = next(c for c in trainer.callbacks if isinstance(c, PreemptionHandler))
-        starts.append({"signal": signal.Signals(sig).name if sig else None, "keys": rec.keys, "losses": rec.losses,
-                       "saves": last.saves, "frozen": last.frozen, "val_batches": rec.val_batches, "reason": handler.reason,
-                       "received": [signal.Signals(s).name for s in handler.received],
-                       "global_step": trainer.global_step, "rank": trainer.global_rank,
-                       "world_size": trainer.world_size})
+        starts.append(
+            {
+                "signal": signal.Signals(sig).name if sig else None,
+                "keys": rec.keys,
+                "losses": rec.losses,
+                "saves": last.saves,
+                "frozen": last.frozen,
+                "val_batches": rec.val_batches,
+                "reason": handler.reason,
+                "received": [signal.Signals(s).name for s in handler.received],
+                "global_step": trainer.global_step,
+                "rank": trainer.global_rank,
+                "world_size": trainer.world_size,
+            }
+        )
         out.with_name(f"{out.stem}.rank{trainer.global_rank}.json").write_text(json.dumps(starts))
     return 0
 

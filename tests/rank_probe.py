@@ -19,6 +19,7 @@ until ``$DVLO4D_PROBE_DIR/release`` exists (at most ``DVLO4D_PROBE_PAUSE_S``, de
 after writing ``paused<rank>``: the test signals the ranks while they wait, so the signal lands
 at a known batch.
 """
+
 from __future__ import annotations
 
 import json
@@ -43,8 +44,14 @@ class RankProbe(L.Callback):
         self.dir = Path(os.environ["DVLO4D_PROBE_DIR"])
         self.pause_at = int(os.environ.get("DVLO4D_PROBE_PAUSE_AT", 0))
         self.pause_s = float(os.environ.get("DVLO4D_PROBE_PAUSE_S", 60))
-        self.record: dict[str, Any] = {"info": {}, "batches": [], "saves": [], "writes": [], "val": [],
-                                       "finished": False}
+        self.record: dict[str, Any] = {
+            "info": {},
+            "batches": [],
+            "saves": [],
+            "writes": [],
+            "val": [],
+            "finished": False,
+        }
         self._local: float | None = None
         self._rank = 0
 
@@ -58,11 +65,17 @@ class RankProbe(L.Callback):
         env = trainer.strategy.cluster_environment
         self._rank = trainer.global_rank
         self.record["info"] = {
-            "environment": type(env).__name__, "global_rank": trainer.global_rank,
-            "local_rank": trainer.local_rank, "node_rank": trainer.node_rank, "world_size": trainer.world_size,
-            "num_nodes": trainer.num_nodes, "devices_per_node": trainer.num_devices,
-            "main_address": env.main_address, "main_port": env.main_port,
-            "default_root_dir": str(Path(trainer.default_root_dir).resolve()), "pid": os.getpid(),
+            "environment": type(env).__name__,
+            "global_rank": trainer.global_rank,
+            "local_rank": trainer.local_rank,
+            "node_rank": trainer.node_rank,
+            "world_size": trainer.world_size,
+            "num_nodes": trainer.num_nodes,
+            "devices_per_node": trainer.num_devices,
+            "main_address": env.main_address,
+            "main_port": env.main_port,
+            "default_root_dir": str(Path(trainer.default_root_dir).resolve()),
+            "pid": os.getpid(),
         }
         save = trainer.save_checkpoint
 
@@ -92,13 +105,19 @@ class RankProbe(L.Callback):
 
         pl_module.log_dict = log_dict
 
-    def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any,
-                           batch_idx: int) -> None:
-        self.record["batches"].append({
-            "epoch": trainer.current_epoch, "batch_idx": batch_idx, "keys": list(batch["keys"]),
-            "local_loss": self._local, "logged_step_loss": float(trainer.callback_metrics["train/loss_step"]),
-            "global_step": trainer.global_step,
-        })
+    def on_train_batch_end(
+        self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any, batch_idx: int
+    ) -> None:
+        self.record["batches"].append(
+            {
+                "epoch": trainer.current_epoch,
+                "batch_idx": batch_idx,
+                "keys": list(batch["keys"]),
+                "local_loss": self._local,
+                "logged_step_loss": float(trainer.callback_metrics["train/loss_step"]),
+                "global_step": trainer.global_step,
+            }
+        )
         self._local = None
         self._dump()
         if len(self.record["batches"]) == self.pause_at:

@@ -10,6 +10,7 @@ error). ``bash`` blocks run with ``bash -euo pipefail``, ``python`` blocks with 
 interpreter; all marked blocks run in README order in one working folder, so a later block uses
 what an earlier one wrote (world -> shards -> fit -> evaluate), as a user pasting them would.
 """
+
 from __future__ import annotations
 
 import os
@@ -41,7 +42,9 @@ class Block:
         code = self.code
         for old, new in self.substitutions:
             if old not in code:
-                raise ValueError(f"{self.page} line {self.line}: the marker replaces {old!r}, which is not in the block")
+                raise ValueError(
+                    f"{self.page} line {self.line}: the marker replaces {old!r}, which is not in the block"
+                )
             code = code.replace(old, new)
         return code
 
@@ -51,7 +54,7 @@ def _parse_substitutions(text: str, line: int, page: str = "README") -> tuple[tu
     for part in filter(None, (p.strip() for p in text.split(";"))):
         m = SUBSTITUTION.match(part)
         if not m:
-            raise ValueError(f"{page} line {line}: bad readme-test replacement {part!r} (want \"old\" -> \"new\")")
+            raise ValueError(f'{page} line {line}: bad readme-test replacement {part!r} (want "old" -> "new")')
         subs.append((m["old"].replace('\\"', '"'), m["new"].replace('\\"', '"')))
     return tuple(subs)
 
@@ -90,10 +93,13 @@ def run_block(block: Block, cwd: Path, env: dict[str, str] | None = None, timeou
     page and line and the tail of its output when it fails."""
     code = block.runnable_code()
     argv = [sys.executable, "-c", code] if block.lang == "python" else ["bash", "-euo", "pipefail", "-c", code]
-    proc = subprocess.run(argv, cwd=cwd, env={**os.environ, **(env or {})}, capture_output=True, text=True,
-                          timeout=timeout)
+    proc = subprocess.run(
+        argv, cwd=cwd, env={**os.environ, **(env or {})}, capture_output=True, text=True, timeout=timeout
+    )
     out = proc.stdout + proc.stderr
     if proc.returncode != 0:
-        raise AssertionError(f"{block.page} block at line {block.line} ({block.lang}) failed with exit code "
-                             f"{proc.returncode}:\n{code}\n--- output (tail) ---\n{out[-4000:]}")
+        raise AssertionError(
+            f"{block.page} block at line {block.line} ({block.lang}) failed with exit code "
+            f"{proc.returncode}:\n{code}\n--- output (tail) ---\n{out[-4000:]}"
+        )
     return out

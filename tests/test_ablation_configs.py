@@ -3,6 +3,7 @@ config: it cites its row's table, equals kitti_paper.yaml plus the row's overrid
 and the rows ``dvlo4d study`` trains cannot drift apart), and every row builds and trains (one
 batch at tiny size, with the row's overrides on top of tiny.yaml, as the study applies them to
 any base)."""
+
 from __future__ import annotations
 
 import math

@@ -3,6 +3,7 @@
 Expected values are computed here independently of the module (Rodrigues rotations, explicit
 quaternion formulas, hand-built extrinsics), never by calling the module's helpers twice.
 """
+
 from __future__ import annotations
 
 import json
@@ -97,8 +98,14 @@ def write_log(split_dir: Path, log_id: str = LOG_ID, labeled: bool = True) -> di
         for c, (name, _, _) in enumerate(CAMERAS):
             for j, t in enumerate(image_times(c)):
                 w.add_image(name, int(t), np.full((H, W, 3), colour(c, j), np.uint8))
-    return {"folder": split_dir / log_id, "scans": scans, "poses": poses, "quats": quats,
-            "sweep_times": sweep_times, "calibs": calibs}
+    return {
+        "folder": split_dir / log_id,
+        "scans": scans,
+        "poses": poses,
+        "quats": quats,
+        "sweep_times": sweep_times,
+        "calibs": calibs,
+    }
 
 
 @pytest.fixture
@@ -120,11 +127,13 @@ def test_ply_binary_round_trip_has_argoverse_layout(tmp_path):
     path = tmp_path / "PC_1.ply"
     A.write_ply(path, pts, lasers)
     assert np.array_equal(A.read_ply(path), pts) and A.read_ply(path).dtype == np.float32
-    header = (b"ply\nformat binary_little_endian 1.0\nelement vertex 123\nproperty float x\nproperty float y\n"
-              b"property float z\nproperty float intensity\nproperty float laser_number\nend_header\n")
+    header = (
+        b"ply\nformat binary_little_endian 1.0\nelement vertex 123\nproperty float x\nproperty float y\n"
+        b"property float z\nproperty float intensity\nproperty float laser_number\nend_header\n"
+    )
     raw = path.read_bytes()
     assert raw.startswith(header) and len(raw) == len(header) + 123 * 5 * 4
-    body = np.frombuffer(raw[len(header):], "<f4").reshape(123, 5)
+    body = np.frombuffer(raw[len(header) :], "<f4").reshape(123, 5)
     assert np.array_equal(body[:, :4], pts) and np.array_equal(body[:, 4], lasers)
 
 
@@ -141,25 +150,39 @@ def test_ply_ascii_hand_written(tmp_path):
 
 
 def test_ply_reordered_double_and_extra_properties(tmp_path):
-    dtype = np.dtype([("intensity", "<f8"), ("ring", "<u2"), ("z", "<f8"), ("laser_number", "u1"),
-                      ("x", "<f8"), ("y", "<f8"), ("t", "<i4")])
+    dtype = np.dtype(
+        [
+            ("intensity", "<f8"),
+            ("ring", "<u2"),
+            ("z", "<f8"),
+            ("laser_number", "u1"),
+            ("x", "<f8"),
+            ("y", "<f8"),
+            ("t", "<i4"),
+        ]
+    )
     rec = np.zeros(4, dtype)
     rec["x"], rec["y"], rec["z"] = [1, 2, 3, 4], [-1, -2, -3, -4], [0.5, 0.25, 0.125, 8]
     rec["intensity"], rec["ring"], rec["laser_number"], rec["t"] = [9, 8, 7, 6], 65535, 3, -5
     types = {"<f8": "double", "<u2": "ushort", "|u1": "uchar", "<i4": "int"}
     props = "".join(f"property {types[rec.dtype[n].str]} {n}\n" for n in rec.dtype.names)
     path = tmp_path / "b.ply"
-    path.write_bytes(f"ply\nformat binary_little_endian 1.0\nelement vertex 4\n{props}end_header\n".encode()
-                     + rec.tobytes())
+    path.write_bytes(
+        f"ply\nformat binary_little_endian 1.0\nelement vertex 4\n{props}end_header\n".encode() + rec.tobytes()
+    )
     got = A.read_ply(path)
     expected = np.stack([rec["x"], rec["y"], rec["z"], rec["intensity"]], 1).astype(np.float32)
     assert np.array_equal(got, expected)
-    path.write_bytes(f"ply\nformat binary_big_endian 1.0\nelement vertex 4\n{props}end_header\n".encode()
-                     + rec.astype(rec.dtype.newbyteorder(">")).tobytes())
+    path.write_bytes(
+        f"ply\nformat binary_big_endian 1.0\nelement vertex 4\n{props}end_header\n".encode()
+        + rec.astype(rec.dtype.newbyteorder(">")).tobytes()
+    )
     assert np.array_equal(A.read_ply(path), expected)
     # no intensity property: intensity reads as 0
-    path.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 2\nproperty double z\n"
-                     b"property double x\nproperty double y\nend_header\n" + np.arange(6, dtype="<f8").tobytes())
+    path.write_bytes(
+        b"ply\nformat binary_little_endian 1.0\nelement vertex 2\nproperty double z\n"
+        b"property double x\nproperty double y\nend_header\n" + np.arange(6, dtype="<f8").tobytes()
+    )
     assert np.array_equal(A.read_ply(path), np.array([[1, 2, 0, 0], [4, 5, 3, 0]], np.float32))
 
 
@@ -219,8 +242,9 @@ def test_read_pose_of_hand_written_json(tmp_path):
     path = tmp_path / "city_SE3_egovehicle_1.json"
     yaw = 0.7  # about z: q = (cos(yaw/2), 0, 0, sin(yaw/2))
     path.write_text(json.dumps({"rotation": [math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)], "translation": [1, 2, 3]}))
-    expected = np.array([[math.cos(yaw), -math.sin(yaw), 0, 1], [math.sin(yaw), math.cos(yaw), 0, 2],
-                         [0, 0, 1, 3], [0, 0, 0, 1]])
+    expected = np.array(
+        [[math.cos(yaw), -math.sin(yaw), 0, 1], [math.sin(yaw), math.cos(yaw), 0, 2], [0, 0, 1, 3], [0, 0, 0, 1]]
+    )
     np.testing.assert_allclose(A.read_pose(path), expected, atol=1e-15)
     path.write_text(json.dumps({"rotation": [1, 0, 0], "translation": [1, 2, 3]}))
     with pytest.raises(DataFormatError, match="rotation: expected 4 finite numbers"):
@@ -354,8 +378,10 @@ def test_split_dirs_and_list_logs(tmp_path):
 def test_logs_of_a_split_open(tmp_path):
     write_log(tmp_path / "val", log_id="bbbb-2")
     write_log(tmp_path / "val", log_id="aaaa-1", labeled=False)
-    logs = [A.ArgoverseLog(p, seq=f"{i:02d}", cameras=["ring_front_center"])
-            for i, p in enumerate(A.list_logs(tmp_path, "val"))]
+    logs = [
+        A.ArgoverseLog(p, seq=f"{i:02d}", cameras=["ring_front_center"])
+        for i, p in enumerate(A.list_logs(tmp_path, "val"))
+    ]
     assert [(s.seq, s.log_id, s.labeled) for s in logs] == [("00", "aaaa-1", False), ("01", "bbbb-2", True)]
     shutil.rmtree(tmp_path / "val" / "aaaa-1" / "ring_front_center")
     with pytest.raises(DataFormatError, match="camera folder not found"):

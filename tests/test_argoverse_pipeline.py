@@ -1,5 +1,6 @@
 """Multi-camera end to end: synthetic ring-camera logs (Argoverse layout) -> shards -> training with
 SQF over 7 cameras -> evaluation with the Argoverse ATE/RPE protocol -> the online API."""
+
 from __future__ import annotations
 
 import json
@@ -26,14 +27,17 @@ def ring_world(tmp_path_factory) -> dict[str, Path]:
     from dvlo4d.data.synth import generate_dataset
 
     root = tmp_path_factory.mktemp("ring") / "argoverse"
-    generate_dataset(root, preset="ring-tiny", sequences=("00", "01"), frames=FRAMES, seed=1, layout="argoverse",
-                     split="train1")
-    generate_dataset(root, preset="ring-tiny", sequences=("05",), frames=FRAMES, seed=2, layout="argoverse",
-                     split="val")
+    generate_dataset(
+        root, preset="ring-tiny", sequences=("00", "01"), frames=FRAMES, seed=1, layout="argoverse", split="train1"
+    )
+    generate_dataset(
+        root, preset="ring-tiny", sequences=("05",), frames=FRAMES, seed=2, layout="argoverse", split="val"
+    )
     train, val = root.parent / "shards_train", root.parent / "shards_val"
     write_shards(WriteConfig(str(root), [], str(train), 4, dataset="argoverse", split="train"), progress=False)
-    write_shards(WriteConfig(str(root), [], str(val), 4, kind="sequences", dataset="argoverse", split="val"),
-                 progress=False)
+    write_shards(
+        WriteConfig(str(root), [], str(val), 4, kind="sequences", dataset="argoverse", split="val"), progress=False
+    )
     return {"root": root, "train": train, "val": val}
 
 
@@ -44,9 +48,21 @@ def ring_ckpt(ring_world, tmp_path_factory) -> Path:
     before = torch.get_num_threads()
     torch.set_num_threads(1)
     world = {"train": ring_world["train"], "val": ring_world["val"]}
-    cfg = load_config(TINY, tiny_overrides(world, tmp_path_factory.mktemp("ring_fit"), **{
-        "run.name": "ring", "model.num_cameras": 7, "data.image_w": 96,
-        "data.val_sequences": "[00]", "data.test_sequences": "[00]", "trainer.check_val_every_n_epoch": 100}))
+    cfg = load_config(
+        TINY,
+        tiny_overrides(
+            world,
+            tmp_path_factory.mktemp("ring_fit"),
+            **{
+                "run.name": "ring",
+                "model.num_cameras": 7,
+                "data.image_w": 96,
+                "data.val_sequences": "[00]",
+                "data.test_sequences": "[00]",
+                "trainer.check_val_every_n_epoch": 100,
+            },
+        ),
+    )
     fit(cfg)
     torch.set_num_threads(before)
     return run_dir(cfg) / "checkpoints" / "last.ckpt"
@@ -69,7 +85,9 @@ def test_training_with_seven_cameras_then_argoverse_evaluation(ring_world, ring_
     assert table.startswith("## Argoverse odometry: ATE [m] / RPE [m]") and "Mean on 00 ATE" in table
     metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
     # the figures are those of the written trajectory against the log's own poses
-    log = A.ArgoverseLog(ring_world["root"] / "val" / "synth-2-05", cameras=list(A.RING_CAMERAS), max_sync_offset_ms=16.7)
+    log = A.ArgoverseLog(
+        ring_world["root"] / "val" / "synth-2-05", cameras=list(A.RING_CAMERAS), max_sync_offset_ms=16.7
+    )
     gt = np.linalg.inv(log.poses[0]) @ log.poses  # ego poses relative to the first sweep (Tr = identity)
     est = np.loadtxt(tmp_path / "eval" / "poses" / "00.txt").reshape(-1, 3, 4)
     est = np.concatenate([est, np.tile([0.0, 0.0, 0.0, 1.0], (len(est), 1, 1))], 1)
@@ -86,7 +104,9 @@ def test_online_api_with_seven_images_matches_evaluate(ring_world, ring_ckpt, tm
 
     evaluate(ring_ckpt, ["00"], tmp_path / "eval", shards=ring_world["val"], progress=False)
     offline = np.loadtxt(tmp_path / "eval" / "poses" / "00.txt").reshape(-1, 3, 4)
-    log = A.ArgoverseLog(ring_world["root"] / "val" / "synth-2-05", cameras=list(A.RING_CAMERAS), max_sync_offset_ms=16.7)
+    log = A.ArgoverseLog(
+        ring_world["root"] / "val" / "synth-2-05", cameras=list(A.RING_CAMERAS), max_sync_offset_ms=16.7
+    )
     odo = Odometry.from_checkpoint(ring_ckpt)
     calib = np.stack([c.lidar_to_image for c in log.camera_calibs])  # (7, 3, 4)
     for i in range(len(log)):
@@ -101,8 +121,9 @@ def test_model_refuses_shards_with_another_camera_count(ring_world, tmp_path):
     from dvlo4d.training.train import fit
 
     world = {"train": ring_world["train"], "val": ring_world["val"]}
-    cfg = load_config(TINY, tiny_overrides(world, tmp_path, **{"data.val_sequences": "[00]",
-                                                                "data.test_sequences": "[00]"}))
+    cfg = load_config(
+        TINY, tiny_overrides(world, tmp_path, **{"data.val_sequences": "[00]", "data.test_sequences": "[00]"})
+    )
     with pytest.raises(ConfigError, match="7 camera"):
         fit(cfg)
 
@@ -119,16 +140,22 @@ def test_argoverse_paper_config_builds_and_runs_a_seven_camera_forward_pass():
     az = torch.linspace(-np.pi, np.pi, W)
     el = torch.deg2rad(torch.linspace(cfg.data.fov_up_deg, cfg.data.fov_down_deg, H))
     r = 12.0
-    grid = torch.stack([r * el.cos()[:, None] * az.cos()[None], r * el.cos()[:, None] * az.sin()[None],
-                        r * el.sin()[:, None].expand(H, W)])[None]  # (1, 3, H, W)
+    grid = torch.stack(
+        [
+            r * el.cos()[:, None] * az.cos()[None],
+            r * el.cos()[:, None] * az.sin()[None],
+            r * el.sin()[:, None].expand(H, W),
+        ]
+    )[None]  # (1, 3, H, W)
     log_h, log_w = 300, 480  # 1920 x 1200 ring images at image_scale 0.25
     images = torch.zeros(B, 7, 3, cfg.data.image_h, cfg.data.image_w)
     K = torch.tensor([[350.0, 0.0, 239.5], [0.0, 350.0, 149.5], [0.0, 0.0, 1.0]])
     l2i = []
     for k in range(7):
         yaw = 2 * np.pi * k / 7
-        R = torch.tensor([[np.sin(yaw), -np.cos(yaw), 0.0], [0.0, 0.0, -1.0], [np.cos(yaw), np.sin(yaw), 0.0]],
-                         dtype=torch.float32)  # ego -> camera (x right, y down, z forward)
+        R = torch.tensor(
+            [[np.sin(yaw), -np.cos(yaw), 0.0], [0.0, 0.0, -1.0], [np.cos(yaw), np.sin(yaw), 0.0]], dtype=torch.float32
+        )  # ego -> camera (x right, y down, z forward)
         l2i.append(K @ torch.cat([R, torch.zeros(3, 1)], 1))
     l2i = torch.stack(l2i)[None]  # (1, 7, 3, 4)
     size = torch.tensor([[[log_h, log_w]] * 7])

@@ -1,4 +1,5 @@
 """Argoverse logs -> multi-camera clip shards -> transforms: round trips against the logs."""
+
 from __future__ import annotations
 
 import json
@@ -29,8 +30,9 @@ def argo_root(tmp_path):
 
 
 def write(root, out, kind="sequences", clip_len=2, **kw) -> dict:
-    cfg = S.WriteConfig(str(root), [], str(out), clip_len, kind=kind, dataset="argoverse", split="val",
-                        cameras=NAMES, **kw)
+    cfg = S.WriteConfig(
+        str(root), [], str(out), clip_len, kind=kind, dataset="argoverse", split="val", cameras=NAMES, **kw
+    )
     return S.write_shards(cfg, progress=False, log=lambda m: None)
 
 
@@ -41,7 +43,9 @@ def test_logs_are_indexed_in_log_id_order_and_recorded(argo_root, tmp_path):
     seqs = manifest["sequences"]
     assert sorted(seqs) == ["00", "01"]
     assert seqs["00"]["source"].endswith(first) and seqs["01"]["source"].endswith(second)
-    assert [c["name"] for c in seqs["00"]["cameras"]] == NAMES and all(c["image_ext"] == "jpg" for c in seqs["00"]["cameras"])
+    assert [c["name"] for c in seqs["00"]["cameras"]] == NAMES and all(
+        c["image_ext"] == "jpg" for c in seqs["00"]["cameras"]
+    )
     assert np.array_equal(np.asarray(seqs["00"]["Tr"]), np.eye(4))
     assert manifest["created"]["dataset"] == "argoverse" and manifest["created"]["cameras"] == NAMES
     # a multi-camera clip: camera 0 keeps the single-camera member name, the others are cam<k>
@@ -75,8 +79,16 @@ def test_clip_shards_transform_to_the_multi_camera_batch_contract(argo_root, tmp
     write(root, tmp_path / "train", kind="clips", clip_len=2)
     shards = S.ShardSet(tmp_path / "train")
     raw = shards.read_clip(shards.clips[0])
-    T = ClipTransform(grid_h=16, grid_w=128, fov_up_deg=15.0, fov_down_deg=-25.0, crop_radius=0.0, image_h=32,
-                      image_w=48, image_scale=0.5)
+    T = ClipTransform(
+        grid_h=16,
+        grid_w=128,
+        fov_up_deg=15.0,
+        fov_down_deg=-25.0,
+        crop_radius=0.0,
+        image_h=32,
+        image_w=48,
+        image_scale=0.5,
+    )
     x = T(raw, epoch=0, augment=True)
     Nc = len(CAMERAS)
     assert x["images"].shape == (3, Nc, 3, 32, 48) and x["lidar_to_image"].shape == (3, Nc, 3, 4)
@@ -103,28 +115,57 @@ def test_image_scale_matrix_keeps_pixel_centres():
 def test_bad_argoverse_requests_are_clear_errors(argo_root, tmp_path):
     root, _ = argo_root
     with pytest.raises(ConfigError, match="no log 07"):
-        S.write_shards(S.WriteConfig(str(root), ["07"], str(tmp_path / "x"), 2, dataset="argoverse", split="val",
-                                     cameras=NAMES), progress=False)
+        S.write_shards(
+            S.WriteConfig(str(root), ["07"], str(tmp_path / "x"), 2, dataset="argoverse", split="val", cameras=NAMES),
+            progress=False,
+        )
     with pytest.raises(ConfigError, match="needs a split"):
         S.write_shards(S.WriteConfig(str(root), [], str(tmp_path / "y"), 2, dataset="argoverse"), progress=False)
     from dvlo4d.errors import DataFormatError
 
     with pytest.raises(DataFormatError, match="image_raw_ring_front_left"):  # the fixture has 3 of the 7 ring cameras
-        S.write_shards(S.WriteConfig(str(root), [], str(tmp_path / "z"), 2, dataset="argoverse", split="val"),
-                       progress=False)
+        S.write_shards(
+            S.WriteConfig(str(root), [], str(tmp_path / "z"), 2, dataset="argoverse", split="val"), progress=False
+        )
 
 
 def test_cli_writes_argoverse_shards_by_log_id(argo_root, tmp_path):
     root, _ = argo_root
     out = tmp_path / "cli"
-    res = subprocess.run([sys.executable, "-m", "dvlo4d.cli", "shards", "--argoverse-root", str(root), "--split",
-                          "val", "--sequences", max(LOG_IDS), "--cameras", ",".join(NAMES), "--kind", "sequences",
-                          "--clip-len", "2", "--out", str(out), "--no-progress"],
-                         capture_output=True, text=True, timeout=120)
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "dvlo4d.cli",
+            "shards",
+            "--argoverse-root",
+            str(root),
+            "--split",
+            "val",
+            "--sequences",
+            max(LOG_IDS),
+            "--cameras",
+            ",".join(NAMES),
+            "--kind",
+            "sequences",
+            "--clip-len",
+            "2",
+            "--out",
+            str(out),
+            "--no-progress",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert res.returncode == 0, res.stderr
     summary = json.loads(res.stdout)
     assert list(summary["sequences"]) == ["01"] and summary["sequences"]["01"]["cameras"] == len(CAMERAS)
     assert summary["sequences"]["01"]["num_frames"] == N_SWEEPS
-    bad = subprocess.run([sys.executable, "-m", "dvlo4d.cli", "shards", "--argoverse-root", str(root), "--out",
-                          str(tmp_path / "bad")], capture_output=True, text=True, timeout=120)
+    bad = subprocess.run(
+        [sys.executable, "-m", "dvlo4d.cli", "shards", "--argoverse-root", str(root), "--out", str(tmp_path / "bad")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert bad.returncode != 0 and "--split" in bad.stderr

@@ -1,5 +1,6 @@
 """``dvlo4d bench learning``: the curve callback charges training time only, scores at its marks,
 stops at the budget, and its scorer reads the held-out sequences like ``dvlo4d evaluate``."""
+
 from __future__ import annotations
 
 import json
@@ -64,14 +65,26 @@ def test_curve_charges_training_time_only_and_stops_at_the_budget(tiny_world, tm
 
 
 def test_compare_plots_saved_curves(tmp_path):
-    point = {"minutes": 1.0, "steps": 10, "pairs_per_s": 5.0, "ratio": 0.8,
-             "probe": {"forward_corr": 0.1, "yaw_corr": -0.2}}
+    point = {
+        "minutes": 1.0,
+        "steps": 10,
+        "pairs_per_s": 5.0,
+        "ratio": 0.8,
+        "probe": {"forward_corr": 0.1, "yaw_corr": -0.2},
+    }
     files = []
     for name, ratio in (("main", 0.8), ("new", 0.5)):
         f = tmp_path / name / "curve.json"
         f.parent.mkdir()
-        f.write_text(json.dumps({"label": name, "heldout": "validation",
-                                 "points": [point, {**point, "minutes": 2.0, "steps": 20, "ratio": ratio}]}))
+        f.write_text(
+            json.dumps(
+                {
+                    "label": name,
+                    "heldout": "validation",
+                    "points": [point, {**point, "minutes": 2.0, "steps": 20, "ratio": ratio}],
+                }
+            )
+        )
         files.append(str(f))
     out = learning.run(Namespace(compare=files, out=str(tmp_path / "cmp")))
     assert out["compare"] == ["main", "new"] and (tmp_path / "cmp" / "compare.png").stat().st_size > 10_000

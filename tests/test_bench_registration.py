@@ -1,6 +1,7 @@
 """``dvlo4d bench registration``: its pairs are what they claim (exact counterparts for moved
 pairs, the sequence's own motion for real ones), its scores are the textbook figures, and a fresh
 network trained on moved pairs measures their motion within tens of steps (its error falls by half)."""
+
 from __future__ import annotations
 
 import json
@@ -40,8 +41,9 @@ def test_moved_pair_has_exact_counterparts_and_keeps_every_pixel(setup):
     assert not np.allclose(cur.xyz, prev.xyz, atol=0.05)  # it did move
     np.testing.assert_allclose(apply_transform(M, cur.xyz.astype(np.float64)), prev.xyz, atol=1e-4)
     front = prev.xyz[:, 0] > 2.0  # points in front of the camera project in both frames alike
-    np.testing.assert_allclose(_pixels(cur.lidar_to_image[0], cur.xyz[front]),
-                               _pixels(prev.lidar_to_image[0], prev.xyz[front]), atol=1e-2)
+    np.testing.assert_allclose(
+        _pixels(cur.lidar_to_image[0], cur.xyz[front]), _pixels(prev.lidar_to_image[0], prev.xyz[front]), atol=1e-2
+    )
     yaw = np.degrees(np.arctan2(M[1, 0], M[0, 0]))
     assert abs(yaw) <= reg.MAX_YAW_DEG and abs(M[0, 3]) <= reg.MAX_X and abs(M[1, 3]) <= reg.MAX_Y
 
@@ -76,8 +78,10 @@ def test_pair_scores_are_pearson_and_normalised_rmse():
 
 def test_a_fresh_network_learns_moved_pairs_and_the_curve_counts_its_steps(setup):
     cfg, train, val = setup
-    batches = {"moved": reg.validation_batches("moved", val, cfg, pairs=32),
-               "real": reg.validation_batches("real", val, cfg, pairs=8)}
+    batches = {
+        "moved": reg.validation_batches("moved", val, cfg, pairs=32),
+        "real": reg.validation_batches("real", val, cfg, pairs=8),
+    }
     pts = reg.registration_curve(cfg, "moved", train, batches, steps=80, every=40, seed=0)
     assert [p["step"] for p in pts] == [0, 40, 80]
     assert [p["pairs_seen"] for p in pts] == [0, 160, 320]
@@ -112,8 +116,9 @@ def test_real_moved_pair_is_the_real_pair_with_its_current_frame_moved(setup):
     prev_m, cur_m, T_m = reg.sample_pair("real-moved", train, np.random.default_rng(9), reverse_prob=0.0)
     assert prev_m is prev and cur_m.xyz.shape == cur.xyz.shape
     # T_m maps the moved current points where T maps the original ones: into the previous frame
-    np.testing.assert_allclose(apply_transform(T_m, cur_m.xyz.astype(np.float64)),
-                               apply_transform(T, cur.xyz.astype(np.float64)), atol=1e-3)
+    np.testing.assert_allclose(
+        apply_transform(T_m, cur_m.xyz.astype(np.float64)), apply_transform(T, cur.xyz.astype(np.float64)), atol=1e-3
+    )
     assert not np.allclose(T_m, T, atol=1e-3)
 
 
@@ -140,23 +145,67 @@ def test_a_checkpointed_curve_resumes_where_it_stopped_and_matches_an_unbroken_o
     whole = reg.registration_curve(cfg, "real", train, batches, steps=4, every=2, seed=1)
     state = tmp_path / "state_real.pt"
     saved = []
-    first = reg.registration_curve(cfg, "real", train, batches, steps=2, every=2, seed=1, state_path=state,
-                                   checkpoint_every=1, meta=meta, on_save=lambda pts: saved.append(len(pts)))
+    first = reg.registration_curve(
+        cfg,
+        "real",
+        train,
+        batches,
+        steps=2,
+        every=2,
+        seed=1,
+        state_path=state,
+        checkpoint_every=1,
+        meta=meta,
+        on_save=lambda pts: saved.append(len(pts)),
+    )
     assert [p["step"] for p in first] == [0, 2] and saved == [1, 2] and state.is_file()
-    resumed = reg.registration_curve(cfg, "real", train, batches, steps=4, every=2, seed=1, state_path=state,
-                                     checkpoint_every=2, resume=True, meta=meta)
+    resumed = reg.registration_curve(
+        cfg,
+        "real",
+        train,
+        batches,
+        steps=4,
+        every=2,
+        seed=1,
+        state_path=state,
+        checkpoint_every=2,
+        resume=True,
+        meta=meta,
+    )
     assert [p["step"] for p in resumed] == [0, 2, 4]
     assert resumed[2]["train_s"] > resumed[1]["train_s"] and resumed[2]["pairs_seen"] == 4 * cfg.data.batch_size
     for a, b in zip(whole, resumed):  # the same pairs, the same network: the same scores
         assert a["loss"] == pytest.approx(b["loss"], rel=1e-4, nan_ok=True)
         assert a["real"]["forward_nrmse"] == pytest.approx(b["real"]["forward_nrmse"], rel=1e-3)
         assert set(a["real"]["levels"]) == {"l3", "l2", "l1", "l0"}
-    done = reg.registration_curve(cfg, "real", train, batches, steps=4, every=2, seed=1, state_path=state,
-                                  checkpoint_every=2, resume=True, meta=meta)
+    done = reg.registration_curve(
+        cfg,
+        "real",
+        train,
+        batches,
+        steps=4,
+        every=2,
+        seed=1,
+        state_path=state,
+        checkpoint_every=2,
+        resume=True,
+        meta=meta,
+    )
     assert done == json.loads(json.dumps(resumed))  # reached --steps: kept as it is
     with pytest.raises(SystemExit, match="another run"):
-        reg.registration_curve(cfg, "real", train, batches, steps=6, every=2, seed=1, state_path=state,
-                               checkpoint_every=2, resume=True, meta={**meta, "overrides": ["optim.lr=1"]})
+        reg.registration_curve(
+            cfg,
+            "real",
+            train,
+            batches,
+            steps=6,
+            every=2,
+            seed=1,
+            state_path=state,
+            checkpoint_every=2,
+            resume=True,
+            meta={**meta, "overrides": ["optim.lr=1"]},
+        )
 
 
 def test_the_kitti_preset_path_checkpoints_and_resumes_through_run(tmp_path):
@@ -172,10 +221,25 @@ def test_the_kitti_preset_path_checkpoints_and_resumes_through_run(tmp_path):
     out = tmp_path / "out"
 
     def args(steps: int, resume: bool) -> Namespace:
-        return Namespace(compare=None, preset="kitti", world=str(world), frames=8, train_sequences=["00"],
-                         validation_sequences=["32:6", "33:6"], validation_pairs=2, config=str(REPO / "conf/experiment/tiny.yaml"),
-                         kind=["real"], steps=steps, every=1, checkpoint_every=1, resume=resume, seed=0, threads=1,
-                         out=str(out), overrides=["data.batch_size=1", "data.reverse_prob=0.5"])
+        return Namespace(
+            compare=None,
+            preset="kitti",
+            world=str(world),
+            frames=8,
+            train_sequences=["00"],
+            validation_sequences=["32:6", "33:6"],
+            validation_pairs=2,
+            config=str(REPO / "conf/experiment/tiny.yaml"),
+            kind=["real"],
+            steps=steps,
+            every=1,
+            checkpoint_every=1,
+            resume=resume,
+            seed=0,
+            threads=1,
+            out=str(out),
+            overrides=["data.batch_size=1", "data.reverse_prob=0.5"],
+        )
 
     first = reg.run(args(2, False))
     assert first["complete"] and first["preset"] == "kitti" and first["train_sequences"] == ["00"]
@@ -193,5 +257,10 @@ def test_the_kitti_preset_path_checkpoints_and_resumes_through_run(tmp_path):
     state = probed["states"]["real"]
     assert state["step"] == 3 and state["33"]["pairs"] == 3 and json.loads((out / "probe.json").read_text()) == probed
     assert set(state) >= {"step", "meta", "32", "33"} and set(state["33"]) >= {"refined", "l0", "l3", "true_forward"}
-    assert set(state["33"]["refined"]) == {"forward", "reversed_forward", "identical_translation", "identical_abs_yaw",
-                                     "abs_yaw"}
+    assert set(state["33"]["refined"]) == {
+        "forward",
+        "reversed_forward",
+        "identical_translation",
+        "identical_abs_yaw",
+        "abs_yaw",
+    }

@@ -2,6 +2,7 @@
 write): a few failed periodic saves are tolerated, more in a row (or one failed final save) stop
 the run with exit status 74 naming the file and the OS error, and the message says whether a
 previous file is kept."""
+
 from __future__ import annotations
 
 import errno
@@ -42,6 +43,7 @@ def disk(monkeypatch):
         fake = FullDisk(fail)
         monkeypatch.setattr(C, "write_checkpoint_file", fake)
         return fake
+
     return install
 
 
@@ -73,7 +75,9 @@ def test_a_failed_write_names_the_error_and_says_whether_a_previous_file_is_kept
 
 def test_periodic_saves_failing_past_the_limit_stop_the_run_with_exit_74(tiny_world, tmp_path, disk, capsys):
     fake = disk()  # the disk is full from the start
-    status = _fit(tiny_world, tmp_path, **{"trainer.checkpoint_every_n_steps": 1, "trainer.max_failed_periodic_saves": 3})
+    status = _fit(
+        tiny_world, tmp_path, **{"trainer.checkpoint_every_n_steps": 1, "trainer.max_failed_periodic_saves": 3}
+    )
     err = capsys.readouterr().err
     assert status == EXIT_CHECKPOINT_WRITE and fake.calls == 3  # stopped at the third failed save in a row
     last = tmp_path / "disk" / "checkpoints" / "last.ckpt"

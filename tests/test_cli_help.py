@@ -1,5 +1,6 @@
 """One CLI vocabulary: every sub-command's ``--help`` is plain text, ends with examples that parse,
 shows every option's help and default, and no flag is spelled two ways (issue 17, item 6)."""
+
 from __future__ import annotations
 
 import argparse
@@ -20,8 +21,18 @@ MEANING_TO_FLAG = {
     "torch cpu threads": "--threads",
 }
 # Spellings that the vocabulary replaced; none may come back.
-RETIRED = {"--quiet", "--output", "--out-dir", "--output-dir", "--cfg", "--gpu", "--random-seed", "--set",
-           "--batch-sizes", "--sequence"}
+RETIRED = {
+    "--quiet",
+    "--output",
+    "--out-dir",
+    "--output-dir",
+    "--cfg",
+    "--gpu",
+    "--random-seed",
+    "--set",
+    "--batch-sizes",
+    "--sequence",
+}
 
 
 def _commands(parser: argparse.ArgumentParser, path: tuple[str, ...] = ()):
@@ -74,8 +85,9 @@ def test_help_is_plain_text_and_ends_with_examples_that_parse(path, capsys):
     assert sep, f"dvlo4d {' '.join(path)} --help has no 'examples:' epilog"
     lines = [ln.strip() for ln in tail.splitlines() if ln.strip()]
     assert lines and all(ln.startswith("dvlo4d ") for ln in lines), tail
-    assert any(ln.startswith("dvlo4d " + " ".join(path)) for ln in lines), \
+    assert any(ln.startswith("dvlo4d " + " ".join(path)) for ln in lines), (
         f"no example of dvlo4d {' '.join(path)} itself"
+    )
     parser = cli.build_parser()
     for line in lines:  # each example is a valid command line of this CLI
         argv = shlex.split(line, comments=True)[1:]
@@ -127,8 +139,10 @@ def test_no_flag_is_spelled_two_ways():
 
 def test_the_vocabulary_check_catches_a_second_spelling():
     """The normalisation above is not vacuous: it maps the old pairs onto one key."""
+
     def key(flag):
         return "-".join(w.rstrip("s") for w in flag.lstrip("-").lower().replace("_", "-").split("-"))
+
     assert key("--baseline") == key("--baselines")
     assert key("--batch-size") == key("--batch_sizes")
     assert key("--no-progress") != key("--progress")
@@ -150,5 +164,7 @@ def test_formatter_shows_defaults_and_keeps_epilog_lines():
 
 
 def test_plain_text_strips_rest_markup():
-    assert plain_text("``dvlo4d shards`` writes :class:`~dvlo4d.data.shards.ShardSet` and `x`") == \
-        "dvlo4d shards writes dvlo4d.data.shards.ShardSet and x"
+    assert (
+        plain_text("``dvlo4d shards`` writes :class:`~dvlo4d.data.shards.ShardSet` and `x`")
+        == "dvlo4d shards writes dvlo4d.data.shards.ShardSet and x"
+    )

@@ -1,4 +1,5 @@
 """Config composition: schema + YAML chain + overrides; errors name the key."""
+
 from __future__ import annotations
 
 import pytest

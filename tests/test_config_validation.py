@@ -3,6 +3,7 @@
 Everything ``fit`` would refuse later (or train with silently), ``load_config`` refuses first, so
 ``dvlo4d config`` does too: the message names the key and what it may be.
 """
+
 from __future__ import annotations
 
 import pytest
@@ -25,12 +26,15 @@ REFUSED = [
     ("model.tiu_activation=gelu", "model.tiu_activation: 'leaky_relu' or 'relu'"),
     ("model.channels=[8,16]", "model.channels: 2 entries for 4 levels"),
     ("model.cost_radius=[1.0]", "model.cost_radius: needs 3 entries"),
-    ("model.strides=[[2],[2,2],[1,2],[1,2]]", "model.strides=[[2], [2, 2], [1, 2], [1, 2]] must be a list of [rows, cols]"),
+    (
+        "model.strides=[[2],[2,2],[1,2],[1,2]]",
+        "model.strides=[[2], [2, 2], [1, 2], [1, 2]] must be a list of [rows, cols]",
+    ),
     ("model.sa_k=[8,0,8,8]", "model.sa_k=[8, 0, 8, 8] must be a list of integers >= 1"),
     ("model.sqf_heads=3", "model.sqf_heads: 3 does not divide 8 channels"),
     ("loss.alpha=[1.0,1.0]", "loss.alpha has 2 weights, the model 4 pose levels"),
     ("trainer.precision=nonsense", "trainer.precision='nonsense' must be one of 32-true, 32, 16-mixed"),
-    ("trainer.devices=0", "trainer.devices=0 must be a device count >= 1, -1 (all), \"auto\""),
+    ("trainer.devices=0", 'trainer.devices=0 must be a device count >= 1, -1 (all), "auto"'),
     ("trainer.devices=[]", "trainer.devices=[] must be"),
     ("trainer.devices=[0,0]", "trainer.devices=[0, 0] must be"),
     ("trainer.devices=two", "trainer.devices='two' must be"),
@@ -55,12 +59,25 @@ def test_dvlo4d_config_refuses_what_fit_would_refuse_naming_the_key(override, me
     assert message in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("override", ["trainer.devices=1", "trainer.devices=-1", "trainer.devices=auto",
-                                      "trainer.devices=[0,1]", "trainer.devices='0,1'", "trainer.devices='2'",
-                                      "trainer.precision=bf16-mixed", "trainer.precision=16-mixed",
-                                      "trainer.precision=32", "trainer.precision=64-true",
-                                      "data.sub_clip_len=8", "data.global_batch_size=null", "optim.lr_scaling=sqrt",
-                                      "data.cache_mb=64 data.augment=false data.num_workers=0"])
+@pytest.mark.parametrize(
+    "override",
+    [
+        "trainer.devices=1",
+        "trainer.devices=-1",
+        "trainer.devices=auto",
+        "trainer.devices=[0,1]",
+        "trainer.devices='0,1'",
+        "trainer.devices='2'",
+        "trainer.precision=bf16-mixed",
+        "trainer.precision=16-mixed",
+        "trainer.precision=32",
+        "trainer.precision=64-true",
+        "data.sub_clip_len=8",
+        "data.global_batch_size=null",
+        "optim.lr_scaling=sqrt",
+        "data.cache_mb=64 data.augment=false data.num_workers=0",
+    ],
+)
 def test_what_lightning_and_the_project_accept_passes(override):
     load_config(TINY, override.split(" "))
 
@@ -79,7 +96,12 @@ def test_the_name_lists_match_the_code_that_dispatches_on_them():
 
     schedule = pytest.importorskip("dvlo4d.training.schedule")
     assert AUG_PER == ("frame", "clip") and LR_SCALINGS == schedule.LR_SCALINGS  # the modes transforms.py knows
-    accepted = {str(p) for p in (*get_args(lightning_precision._PRECISION_INPUT_STR),
-                                 *get_args(lightning_precision._PRECISION_INPUT_STR_ALIAS),
-                                 *get_args(lightning_precision._PRECISION_INPUT_INT))}
+    accepted = {
+        str(p)
+        for p in (
+            *get_args(lightning_precision._PRECISION_INPUT_STR),
+            *get_args(lightning_precision._PRECISION_INPUT_STR_ALIAS),
+            *get_args(lightning_precision._PRECISION_INPUT_INT),
+        )
+    }
     assert set(PRECISIONS) <= accepted

@@ -1,6 +1,7 @@
 """The demo's dashboards (dvlo4d/training/dashboard.py) and budget (dvlo4d/demo/budget.py): held-out points
 in TensorBoard, per-step training scalars, the tally of what was trained, the known-noise filters,
 and a budget that refuses at once what it cannot fit."""
+
 from __future__ import annotations
 
 import logging
@@ -27,13 +28,19 @@ def dashboard_run(tiny_world, tmp_path_factory):
     """Three training batches of the tiny net with a held-out point due at every batch."""
     before = torch.get_num_threads()
     torch.set_num_threads(1)
-    cfg = load_config(REPO / "conf" / "experiment" / "tiny.yaml", tiny_overrides(
-        tiny_world, tmp_path_factory.mktemp("dash"), **{"run.name": "dash", "trainer.limit_train_batches": 3,
-                                                        "trainer.check_val_every_n_epoch": 100}))
+    cfg = load_config(
+        REPO / "conf" / "experiment" / "tiny.yaml",
+        tiny_overrides(
+            tiny_world,
+            tmp_path_factory.mktemp("dash"),
+            **{"run.name": "dash", "trainer.limit_train_batches": 3, "trainer.check_val_every_n_epoch": 100},
+        ),
+    )
     said: list[str] = []
     tally = TrainingTally()
-    heldout = HeldoutEvaluation(tiny_world["val"], ["08"], at_s=[0.0, 0.0, 0.0], phase_s=1e9, tally=tally,
-                                say=said.append)
+    heldout = HeldoutEvaluation(
+        tiny_world["val"], ["08"], at_s=[0.0, 0.0, 0.0], phase_s=1e9, tally=tally, say=said.append
+    )
     records: list[logging.LogRecord] = []
     handler = logging.Handler(logging.INFO)
     handler.emit = records.append  # every Lightning log line of the run
@@ -48,9 +55,16 @@ def dashboard_run(tiny_world, tmp_path_factory):
         torch.set_num_threads(before)
     events = EventAccumulator(str(run_dir(cfg)), size_guidance={"scalars": 0, "images": 0})
     events.Reload()
-    return {"cfg": cfg, "trainer": trainer, "tally": tally.tally, "heldout": heldout, "said": said,
-            "events": events, "warnings": [str(w.message) for w in caught],
-            "log": [r.getMessage() for r in records]}
+    return {
+        "cfg": cfg,
+        "trainer": trainer,
+        "tally": tally.tally,
+        "heldout": heldout,
+        "said": said,
+        "events": events,
+        "warnings": [str(w.message) for w in caught],
+        "log": [r.getMessage() for r in records],
+    }
 
 
 def test_heldout_points_reach_tensorboard_and_the_console(dashboard_run, tiny_world, tmp_path):

@@ -1,5 +1,6 @@
 """ClipDataModule: rank/worker splits, epoch orders, batch contract, 5 Hz, resume, corrupt members,
 evaluation sequences, set-up errors, and a Lightning fit/resume round."""
+
 from __future__ import annotations
 
 import json
@@ -33,10 +34,22 @@ def data(tmp_path_factory) -> dict:
 
 
 def config(data: dict, **over):
-    base = {"train_shards": data["root"] / "train", "val_shards": data["root"] / "val",
-            "test_shards": data["root"] / "val", "train_sequences": "[00,01]", "val_sequences": "[07,08,09]",
-            "test_sequences": "[09]", "clip_len": 4, "batch_size": B, "num_workers": 0, "grid_h": 16,
-            "grid_w": 128, "image_h": 32, "image_w": 96, "corrupt_warn_interval_s": 30.0}
+    base = {
+        "train_shards": data["root"] / "train",
+        "val_shards": data["root"] / "val",
+        "test_shards": data["root"] / "val",
+        "train_sequences": "[00,01]",
+        "val_sequences": "[07,08,09]",
+        "test_sequences": "[09]",
+        "clip_len": 4,
+        "batch_size": B,
+        "num_workers": 0,
+        "grid_h": 16,
+        "grid_w": 128,
+        "image_h": 32,
+        "image_w": 96,
+        "corrupt_warn_interval_s": 30.0,
+    }
     base.update(over)
     return load_config(None, [f"data.{k}={v}" for k, v in base.items()]).data
 
@@ -107,7 +120,7 @@ def test_batch_contract_frames_in_order_and_ground_truth(data):
         seq, first = key.split("_")
         assert batch["sequence"][b] == seq and "." not in key
         assert batch["frame_index"][b].tolist() == list(range(int(first), int(first) + T + 1))
-        P = data["truth"][seq]["P"][int(first):int(first) + T + 1]
+        P = data["truth"][seq]["P"][int(first) : int(first) + T + 1]
         assert torch.allclose(batch["rel_poses"][b].double(), torch.from_numpy(se3_inverse(P[:-1]) @ P[1:]), atol=1e-5)
     T_s = batch["sub_clip_len"]
     walked = [i for s in range(0, T, T_s) for i in range(s, min(s + T_s, T))]  # the module's sub-clip walk
@@ -289,9 +302,19 @@ class _StopAt(L.Callback):
 
 
 def _trainer(callbacks=()) -> L.Trainer:
-    return L.Trainer(max_epochs=2, accelerator="cpu", devices=1, logger=False, enable_checkpointing=False,
-                     enable_progress_bar=False, enable_model_summary=False, use_distributed_sampler=False,
-                     limit_val_batches=0, num_sanity_val_steps=0, callbacks=list(callbacks))
+    return L.Trainer(
+        max_epochs=2,
+        accelerator="cpu",
+        devices=1,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        use_distributed_sampler=False,
+        limit_val_batches=0,
+        num_sanity_val_steps=0,
+        callbacks=list(callbacks),
+    )
 
 
 def test_lightning_fit_resumes_mid_epoch_at_the_next_batch(data, tmp_path):
@@ -305,10 +328,10 @@ def test_lightning_fit_resumes_mid_epoch_at_the_next_batch(data, tmp_path):
     trainer = _trainer([_StopAt(1, 4, tmp_path / "mid.ckpt")])
     with pytest.raises(SystemExit):  # Lightning's graceful shutdown on an interrupt
         trainer.fit(first, datamodule=ClipDataModule(cfg, seed=3))
-    assert first.seen == straight.seen[:n + 5]
+    assert first.seen == straight.seen[: n + 5]
     resumed = _Recorder()
     _trainer().fit(resumed, datamodule=ClipDataModule(cfg, seed=3), ckpt_path=tmp_path / "mid.ckpt", weights_only=False)
-    assert resumed.seen == straight.seen[n + 5:]
+    assert resumed.seen == straight.seen[n + 5 :]
 
 
 def _batches(dm: ClipDataModule, epoch: int) -> list[dict]:
@@ -345,9 +368,14 @@ def test_clip_cache_serves_exactly_what_the_shards_give(data):
     assert len(small._cache) == 0 and small._cache.bytes == 0
 
 
-@pytest.mark.parametrize("over, message", [({"augment": True}, "augment=false"),
-                                           ({"augment": False, "num_workers": 1}, "num_workers=0"),
-                                           ({"augment": False, "lidar_noise_sigma": 0.02}, "lidar_noise_sigma=0")])
+@pytest.mark.parametrize(
+    "over, message",
+    [
+        ({"augment": True}, "augment=false"),
+        ({"augment": False, "num_workers": 1}, "num_workers=0"),
+        ({"augment": False, "lidar_noise_sigma": 0.02}, "lidar_noise_sigma=0"),
+    ],
+)
 def test_clip_cache_refuses_settings_it_would_get_wrong(data, over, message):
     with pytest.raises(ConfigError, match=message):  # refused with the config, before any data is read
         module(data, cache_mb=64, **over).train_dataloader()

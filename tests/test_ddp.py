@@ -6,6 +6,7 @@ unpickle the Trainer with its callbacks, so :class:`RecordRankSteps` (module lev
 writes what each rank saw to ``<out>/rank<r>.json``; the parent reads them after the fit.
 ``DVLO4D_DDP_TIMEOUT_S`` bounds every collective, so a hang fails fast instead of blocking.
 """
+
 from __future__ import annotations
 
 import csv
@@ -51,13 +52,20 @@ class RecordRankSteps(L.Callback):
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
         dm = trainer.datamodule
-        self.rows.append({
-            "global_rank": trainer.global_rank, "world_size": trainer.world_size,
-            "dm_rank": dm.rank, "dm_world_size": dm.world_size,
-            "epoch": trainer.current_epoch, "batch_idx": batch_idx, "keys": list(batch["keys"]),
-            "local_loss": self._local, "logged_step_loss": float(trainer.callback_metrics["train/loss_step"]),
-            "global_step": trainer.global_step,
-        })
+        self.rows.append(
+            {
+                "global_rank": trainer.global_rank,
+                "world_size": trainer.world_size,
+                "dm_rank": dm.rank,
+                "dm_world_size": dm.world_size,
+                "epoch": trainer.current_epoch,
+                "batch_idx": batch_idx,
+                "keys": list(batch["keys"]),
+                "local_loss": self._local,
+                "logged_step_loss": float(trainer.callback_metrics["train/loss_step"]),
+                "global_step": trainer.global_step,
+            }
+        )
         self._local = None
         path = Path(self.out) / f"rank{trainer.global_rank}.json"
         path.write_text(json.dumps(self.rows))  # rewritten every batch: what got done before a hang shows
@@ -75,10 +83,22 @@ def ddp_run(tiny_world, tmp_path_factory):
     root = tmp_path_factory.mktemp("ddp")
     out = root / "ranks"
     out.mkdir()
-    cfg = load_config(TINY, tiny_overrides(tiny_world, root / "runs", **{
-        "run.name": "ddp", "trainer.devices": WORLD, "trainer.strategy": "ddp_spawn",
-        "trainer.accelerator": "cpu", "trainer.max_epochs": 1, "trainer.check_val_every_n_epoch": 100,
-        "trainer.checkpoint_every_n_steps": 0}))
+    cfg = load_config(
+        TINY,
+        tiny_overrides(
+            tiny_world,
+            root / "runs",
+            **{
+                "run.name": "ddp",
+                "trainer.devices": WORLD,
+                "trainer.strategy": "ddp_spawn",
+                "trainer.accelerator": "cpu",
+                "trainer.max_epochs": 1,
+                "trainer.check_val_every_n_epoch": 100,
+                "trainer.checkpoint_every_n_steps": 0,
+            },
+        ),
+    )
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("DVLO4D_DDP_TIMEOUT_S", "60")
         mp.setenv("OMP_NUM_THREADS", "1")
@@ -123,8 +143,16 @@ def test_each_rank_sees_disjoint_clips_covering_the_epoch(ddp_run):
     assert set(flat[0]) | set(flat[1]) == all_keys
     # and exactly the pure function of (seed, epoch, rank, world size)
     for r in range(WORLD):
-        ds = TrainClipDataset(shards.read_clip, clips, transform=None, batch_size=B, sub_clip_len=2,
-                              seed=cfg.run.seed, rank=r, world_size=WORLD)
+        ds = TrainClipDataset(
+            shards.read_clip,
+            clips,
+            transform=None,
+            batch_size=B,
+            sub_clip_len=2,
+            seed=cfg.run.seed,
+            rank=r,
+            world_size=WORLD,
+        )
         assert seen[r] == ds.batch_keys(0)
 
 

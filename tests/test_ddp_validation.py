@@ -6,6 +6,7 @@ rank reaches the epoch-end gather, and the metric equals the single-process one.
 2 gloo ranks with 1 sequence and 3 ranks with 2 sequences (``ddp_spawn``, validation on), then
 the same checkpoint validated in one process.
 """
+
 from __future__ import annotations
 
 import json
@@ -53,8 +54,10 @@ def _free_port() -> int:
 @pytest.fixture(scope="module")
 def two_sequence_val(tiny_world, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("val2") / "shards"
-    write_shards(WriteConfig(root=str(tiny_world["kitti"]), sequences=["00", "08"], out=str(out), clip_len=4,
-                             kind="sequences"), progress=False)
+    write_shards(
+        WriteConfig(root=str(tiny_world["kitti"]), sequences=["00", "08"], out=str(out), clip_len=4, kind="sequences"),
+        progress=False,
+    )
     return out
 
 
@@ -65,12 +68,26 @@ def _same(a: float, b: float) -> bool:
 @pytest.mark.timeout(900)  # 3 interpreters on a shared 2-core machine can take minutes to start
 @pytest.mark.parametrize("world,sequences", [(2, ["08"]), (3, ["00", "08"])])
 def test_ddp_validation_with_more_ranks_than_sequences_equals_the_single_process_metric(
-        tiny_world, two_sequence_val, tmp_path, monkeypatch, world, sequences):
+    tiny_world, two_sequence_val, tmp_path, monkeypatch, world, sequences
+):
     val = tiny_world["val"] if sequences == ["08"] else two_sequence_val
-    cfg = load_config(TINY, tiny_overrides(tiny_world, tmp_path / "runs", **{
-        "run.name": f"val{world}", "trainer.devices": world, "trainer.strategy": "ddp_spawn",
-        "trainer.accelerator": "cpu", "trainer.limit_train_batches": 1, "trainer.checkpoint_every_n_steps": 0,
-        "data.val_shards": val, "data.val_sequences": f"[{','.join(sequences)}]"}))
+    cfg = load_config(
+        TINY,
+        tiny_overrides(
+            tiny_world,
+            tmp_path / "runs",
+            **{
+                "run.name": f"val{world}",
+                "trainer.devices": world,
+                "trainer.strategy": "ddp_spawn",
+                "trainer.accelerator": "cpu",
+                "trainer.limit_train_batches": 1,
+                "trainer.checkpoint_every_n_steps": 0,
+                "data.val_shards": val,
+                "data.val_sequences": f"[{','.join(sequences)}]",
+            },
+        ),
+    )
     out = tmp_path / "ranks"
     out.mkdir()
     monkeypatch.setenv("DVLO4D_DDP_TIMEOUT_S", "300")  # a loaded 2-core machine is slow
@@ -83,13 +100,16 @@ def test_ddp_validation_with_more_ranks_than_sequences_equals_the_single_process
     # whole sequences per rank; the ranks beyond the sequence count ran one padding batch
     owners = [sorted(set(r["batches"]) - {"padding"}) for r in ranks]
     assert sorted(s for o in owners for s in o) == sorted(sequences)
-    assert [r["batches"] for r in ranks[len(sequences):]] == [["padding"]] * (world - len(sequences))
+    assert [r["batches"] for r in ranks[len(sequences) :]] == [["padding"]] * (world - len(sequences))
 
     # the same weights validated in one process
-    module = DVLO4DModule.load_from_checkpoint(str(run_dir(cfg) / "checkpoints" / "last.ckpt"), map_location="cpu", weights_only=True)
+    module = DVLO4DModule.load_from_checkpoint(
+        str(run_dir(cfg) / "checkpoints" / "last.ckpt"), map_location="cpu", weights_only=True
+    )
     dm = ClipDataModule(cfg.data, seed=cfg.run.seed, num_cameras=cfg.model.num_cameras)
-    single = L.Trainer(accelerator="cpu", devices=1, logger=False, enable_progress_bar=False,
-                       enable_model_summary=False).validate(module, datamodule=dm, verbose=False)[0]
+    single = L.Trainer(
+        accelerator="cpu", devices=1, logger=False, enable_progress_bar=False, enable_model_summary=False
+    ).validate(module, datamodule=dm, verbose=False)[0]
     single = {k: v for k, v in single.items() if k.startswith("val/")}  # ("step" is logged beside them)
     keys = {f"val/{m}/{s}" for m in ("rpe_t", "rpe_r", "t_rel", "r_rel") for s in sequences}
     assert keys <= set(single) and single[f"val/rpe_t/{sequences[0]}"] > 0

@@ -1,4 +1,5 @@
 """A short demo run: every file the demo promises exists and the summary agrees with the table."""
+
 from __future__ import annotations
 
 import json
@@ -12,8 +13,14 @@ from dvlo4d.demo import DemoPlan, run_demo
 
 def test_short_demo_writes_consistent_outputs(tmp_path, capsys):
     pytest.importorskip("embreex")
-    plan = DemoPlan(tmp_path / "demo", minutes=30, train_sequences=["00", "01"], heldout_sequences=["20"],
-                    frames=29, heldout_frames=25)
+    plan = DemoPlan(
+        tmp_path / "demo",
+        minutes=30,
+        train_sequences=["00", "01"],
+        heldout_sequences=["20"],
+        frames=29,
+        heldout_frames=25,
+    )
     quick = ["trainer.max_epochs=1", "trainer.limit_train_batches=2", "data.clip_len=4"]
     summary = run_demo(plan=plan, overrides=quick, progress=False)
     out = capsys.readouterr().out
@@ -35,7 +42,10 @@ def test_short_demo_writes_consistent_outputs(tmp_path, capsys):
     # full batch), far too short to mean much
     trained = on_disk["trained"]
     assert trained["batches"] == 1 and trained["pairs"] == 8 * 4 and trained["epochs"] == 1.0
-    assert trained["optimizer_steps"] == json.loads((plan.out / "runs" / "demo" / "training_done.json").read_text())["global_step"]
+    assert (
+        trained["optimizer_steps"]
+        == json.loads((plan.out / "runs" / "demo" / "training_done.json").read_text())["global_step"]
+    )
     assert f"trained: {trained['optimizer_steps']} optimizer steps" in out and "TOO SHORT TO MEAN MUCH" in out
     assert "[demo] budget 30 min" in out and "min end to end (budget 30 min" in out
     # the final table's row is the last held-out point in TensorBoard, with its trajectory image
@@ -44,7 +54,8 @@ def test_short_demo_writes_consistent_outputs(tmp_path, capsys):
     events = EventAccumulator(str(plan.out / "runs" / "demo"), size_guidance={"images": 0})
     events.Reload()
     assert events.Scalars("val/rpe_t/20")[-1].value == pytest.approx(
-        metrics["sequences"]["20"]["rpe"]["trans_rmse"], rel=1e-6)
+        metrics["sequences"]["20"]["rpe"]["trans_rmse"], rel=1e-6
+    )
     assert len(events.Images("val/trajectory/20")) >= 1
     # the held-out sequence here is shorter than 100 m: no KITTI segment, t_rel is null (NaN)
     assert metrics["baselines"]["Mean velocity"]["mean_of_sequences"]["t_rel"] == on_disk["mean_velocity_t_rel_mean"]
@@ -66,8 +77,12 @@ def test_demo_config_trains_the_tiny_network():
     assert DEMO_CONFIG.name == "demo.yaml"
     switches = {"head_dropout": 0.0, "pose_solver": "procrustes", "fine_cost_target": "input", "solver_iterations": 3}
     assert {k: demo.pop(k) for k in switches} == switches
-    assert {k: tiny.pop(k) for k in switches} == {"head_dropout": 0.5, "pose_solver": "regression",
-                                                   "fine_cost_target": "level", "solver_iterations": 1}
+    assert {k: tiny.pop(k) for k in switches} == {
+        "head_dropout": 0.5,
+        "pose_solver": "regression",
+        "fine_cost_target": "level",
+        "solver_iterations": 1,
+    }
     assert demo == tiny  # the network is tiny's but for the two refinement switches (and no dropout)
 
 

@@ -1,6 +1,7 @@
 """The demo's budget on a slow machine (dvlo4d/demo/budget.py LiveBudget with the demo's callbacks of
 dvlo4d/training/dashboard.py), driven by a slowed clock: every unit of work advances the clock by
 the plan's cost times the slowdown, so no test waits or reads the wall clock."""
+
 from __future__ import annotations
 
 from types import SimpleNamespace
@@ -34,16 +35,20 @@ def final_cost(final, slow: float, costs: Costs, final_slow: float | None = None
     """What the final evaluation the plan chose really costs on a machine ``slow`` times the plan's."""
     s = slow if final_slow is None else final_slow
     frames, n = final.frames or FRAMES, final.sequences or len(SEQS)
-    return (costs.fixed_s * min(s, 2.0) + n * (frames - 1) * costs.eval_s_per_pair * s
-            + (n * frames * costs.kiss_icp_s_per_frame * s if final.kiss_icp else 0.0)
-            + (n * 60 * costs.eval_s_per_pair * s if final.probes else 0.0))
+    return (
+        costs.fixed_s * min(s, 2.0)
+        + n * (frames - 1) * costs.eval_s_per_pair * s
+        + (n * frames * costs.kiss_icp_s_per_frame * s if final.kiss_icp else 0.0)
+        + (n * 60 * costs.eval_s_per_pair * s if final.probes else 0.0)
+    )
 
 
 def run_slowed(monkeypatch, slow: float, minutes: float, fresh: bool, final_slow: float | None = None):
     """The demo's sequence of phases (dvlo4d/demo/__init__.py run_demo) with every cost ``slow`` times the plan's."""
     costs, clock = Costs(), SlowClock()
-    budget = plan_budget(minutes, 1800 if fresh else 0, 1800 if fresh else 0, len(SEQS) * (FRAMES - 1),
-                         len(SEQS) * FRAMES, kiss_icp=True)
+    budget = plan_budget(
+        minutes, 1800 if fresh else 0, 1800 if fresh else 0, len(SEQS) * (FRAMES - 1), len(SEQS) * FRAMES, kiss_icp=True
+    )
     live = LiveBudget(budget, len(SEQS) * FRAMES, len(SEQS), True, clock=clock)
     for name, planned in (("the world", budget.world_s), ("the shards", budget.shards_s)):
         if planned:
@@ -64,16 +69,18 @@ def run_slowed(monkeypatch, slow: float, minutes: float, fresh: bool, final_slow
                 tick(done, total)
         poses = np.repeat(np.eye(4)[None], per_seq, axis=0)
         nan = {s: float("nan") for s in sequences}
-        return HeldoutScores(module.global_step, nan, nan, nan, float("nan"), float("nan"),
-                             {s: (poses, poses) for s in sequences})
+        return HeldoutScores(
+            module.global_step, nan, nan, nan, float("nan"), float("nan"), {s: (poses, poses) for s in sequences}
+        )
 
     monkeypatch.setattr(dashboard, "score_heldout", score)
     said: list[str] = []
     heldout = HeldoutEvaluation("unused", SEQS, heldout_points_s(train_s, minutes), train_s, say=said.append, live=live)
     live.begin_training(train_s)
     stop = BudgetStop(live.deadline, live.final_reserve_s, clock=clock)
-    trainer = SimpleNamespace(should_stop=False, is_global_zero=True, loggers=[], progress_bar_callback=None,
-                              current_epoch=0)
+    trainer = SimpleNamespace(
+        should_stop=False, is_global_zero=True, loggers=[], progress_bar_callback=None, current_epoch=0
+    )
     module = SimpleNamespace(global_step=0, cfg=SimpleNamespace(data=SimpleNamespace(clip_len=8)))
     heldout.on_train_start(trainer, module)
     max_time = clock() + train_s  # trainer.max_time

@@ -4,6 +4,7 @@ settings, and the online :class:`Odometry` API reproducing ``evaluate`` frame by
 One short fit (module scope) gives the checkpoint; every evaluation of sequence 08 (21 frames)
 runs once and is shared by the tests that read it (the tiny network costs ~0.05 s a pair on one CPU thread).
 """
+
 from __future__ import annotations
 
 import csv
@@ -47,8 +48,14 @@ def one_torch_thread():
 
 @pytest.fixture(scope="module")
 def ckpt(tiny_world, tmp_path_factory) -> Path:
-    cfg = load_config(TINY, tiny_overrides(tiny_world, tmp_path_factory.mktemp("eval_fit"), **{
-        "run.name": "eval", "trainer.limit_train_batches": 2, "trainer.check_val_every_n_epoch": 100}))
+    cfg = load_config(
+        TINY,
+        tiny_overrides(
+            tiny_world,
+            tmp_path_factory.mktemp("eval_fit"),
+            **{"run.name": "eval", "trainer.limit_train_batches": 2, "trainer.check_val_every_n_epoch": 100},
+        ),
+    )
     fit(cfg)
     path = run_dir(cfg) / "checkpoints" / "last.ckpt"
     assert path.is_file()
@@ -65,8 +72,9 @@ class Runs:
     def get(self, name: str, *args: str) -> Path:
         if name not in self._done:
             out = self.root / name
-            rc = cli.main(["evaluate", "--ckpt", str(self.ckpt), "--sequences", SEQ, "--out", str(out),
-                           "--no-progress", *args])
+            rc = cli.main(
+                ["evaluate", "--ckpt", str(self.ckpt), "--sequences", SEQ, "--out", str(out), "--no-progress", *args]
+            )
             assert rc == 0, name
             self._done[name] = out
         return self._done[name]
@@ -163,7 +171,7 @@ def test_evaluate_writes_metrics_table_and_baselines(runs, seq08):
     cells = [c.strip() for c in table[header].strip("|").split("|")]
     assert cells == ["Method", f"{SEQ} t_rel", f"{SEQ} r_rel", "Mean t_rel", "Mean r_rel"]
     assert table[header + 1].startswith("|---|")
-    methods = [line.split("|")[1].strip() for line in table[header + 2:header + 5]]
+    methods = [line.split("|")[1].strip() for line in table[header + 2 : header + 5]]
     assert methods == ["DVLO4D", "Zero motion", "Mean velocity"]
     ate_rows = [line for line in table if line.startswith("| DVLO4D | 08 |")]
     assert len(ate_rows) == 1 and f"{ate:.3f}" in ate_rows[0]
@@ -182,8 +190,11 @@ def test_evaluate_writes_metrics_table_and_baselines(runs, seq08):
 
 def test_evaluate_plots_open_as_png_images(runs):
     plots = runs.kitti / "plots"
-    assert sorted(p.name for p in plots.iterdir()) == ["errors_per_length.png", "sequences.png",
-                                                      f"trajectory_{SEQ}.png"]
+    assert sorted(p.name for p in plots.iterdir()) == [
+        "errors_per_length.png",
+        "sequences.png",
+        f"trajectory_{SEQ}.png",
+    ]
     for p in plots.iterdir():
         assert_png_with_content(p)
     img = mpimg.imread(plots / f"trajectory_{SEQ}.png")
@@ -282,13 +293,27 @@ def test_evaluate_on_an_unlabeled_sequence_is_a_config_error(ckpt, tiny_world, t
         evaluate(ckpt, ["18"], tmp_path / "out", kitti_root=root, progress=False)
     assert not (tmp_path / "out" / "metrics.json").exists()
     # the same from a sequences shard set of the unlabeled sequence
-    write_shards(WriteConfig(root=str(root), sequences=["18"], out=str(tmp_path / "shards"), clip_len=4,
-                             kind="sequences"), progress=False)
+    write_shards(
+        WriteConfig(root=str(root), sequences=["18"], out=str(tmp_path / "shards"), clip_len=4, kind="sequences"),
+        progress=False,
+    )
     with pytest.raises(ConfigError, match="no ground truth"):
         evaluate(ckpt, ["18"], tmp_path / "out2", shards=tmp_path / "shards", progress=False)
     # the CLI reports it as an error (exit status 2), no traceback
-    rc = cli.main(["evaluate", "--ckpt", str(ckpt), "--kitti-root", str(root), "--sequences", "18",
-                   "--out", str(tmp_path / "out3"), "--no-progress"])
+    rc = cli.main(
+        [
+            "evaluate",
+            "--ckpt",
+            str(ckpt),
+            "--kitti-root",
+            str(root),
+            "--sequences",
+            "18",
+            "--out",
+            str(tmp_path / "out3"),
+            "--no-progress",
+        ]
+    )
     assert rc == 2 and "no ground truth" in capsys.readouterr().err
 
 
@@ -317,8 +342,9 @@ def direct_kiss_icp_camera_poses(seq: kitti.KittiSequence, root: Path) -> np.nda
     from kiss_icp.config.config import DataConfig, MappingConfig
     from kiss_icp.kiss_icp import KissICP
 
-    odo = KissICP(KISSConfig(data=DataConfig(max_range=100.0, min_range=2.0, deskew=False),
-                             mapping=MappingConfig(voxel_size=1.0)))
+    odo = KissICP(
+        KISSConfig(data=DataConfig(max_range=100.0, min_range=2.0, deskew=False), mapping=MappingConfig(voxel_size=1.0))
+    )
     lidar = []
     for path in sorted((root / "sequences" / SEQ / "velodyne").glob("*.bin")):
         xyz = np.fromfile(path, dtype=np.float32).reshape(-1, 4)[:, :3].astype(np.float64)
@@ -353,8 +379,9 @@ def test_kiss_icp_row_is_skipped_with_one_line_without_the_package(ckpt, tiny_wo
 
     monkeypatch.setitem(sys.modules, "kiss_icp", None)  # import kiss_icp now raises ImportError
     with caplog.at_level("WARNING", logger="dvlo4d.evaluation.evaluate"):
-        methods = evaluate(ckpt, [SEQ], tmp_path, shards=tiny_world["val"], baselines="zero-motion,kiss-icp",
-                           progress=False)
+        methods = evaluate(
+            ckpt, [SEQ], tmp_path, shards=tiny_world["val"], baselines="zero-motion,kiss-icp", progress=False
+        )
     assert [m.name for m in methods] == ["DVLO4D", "Zero motion"]
     lines = [r.getMessage() for r in caplog.records if "KISS-ICP" in r.getMessage()]
     assert len(lines) == 1 and "dvlo4d[baselines]" in lines[0]

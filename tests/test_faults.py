@@ -1,6 +1,7 @@
 """Issue 16, cases 3-8 (1 is tests/test_ddp_validation.py, 2 and 7 tests/test_signals.py): shard
 integrity, content checks, unlabeled training data, resume that refuses a changed run, damaged
 checkpoints, checkpoint permissions, config values, evaluate's errors."""
+
 from __future__ import annotations
 
 import io
@@ -148,8 +149,11 @@ def test_past_max_corrupt_fraction_the_run_stops_naming_the_shard(tiny_world, tm
         path, offset, size = _member(shards, clip.key, "001.bin")
         _flip(path, offset + 5, 0x01)
     dm = _datamodule(tiny_world, tmp_path, **{"data.train_shards": train, "data.max_corrupt_fraction": 0.1})
-    with pytest.raises(DataFormatError, match=r"2 of 12 clips of the train split are corrupt, more than "
-                                              r"data.max_corrupt_fraction=0.1") as exc:
+    with pytest.raises(
+        DataFormatError,
+        match=r"2 of 12 clips of the train split are corrupt, more than "
+        r"data.max_corrupt_fraction=0.1",
+    ) as exc:
         _epochs(dm, 1)
     assert str(train / shards.clips[0].shard) in str(exc.value)
 
@@ -215,16 +219,21 @@ def test_dvlo4d_shards_refuses_non_rigid_poses_and_an_image_of_another_size(tiny
     poses[4, :3, :3] *= 7.0
     K.write_poses(root / "poses" / "00.txt", poses)
     with pytest.raises(DataFormatError, match="line 5: not a rigid pose") as exc:
-        S.write_shards(S.WriteConfig(root=str(root), sequences=["00"], out=str(tmp_path / "a"), clip_len=4),
-                       progress=False)
+        S.write_shards(
+            S.WriteConfig(root=str(root), sequences=["00"], out=str(tmp_path / "a"), clip_len=4), progress=False
+        )
     assert "poses/00.txt" in str(exc.value)
     image = root / "sequences" / "01" / "image_2" / "000007.png"
     h, w = K.read_image(image).shape[:2]
     K.write_image(image, np.zeros((h + 8, w, 3), np.uint8))
-    with pytest.raises(DataFormatError, match=rf"image of {w} x {h + 8} px, but camera image_2's images are "
-                                              rf"{w} x {h} px") as exc:
-        S.write_shards(S.WriteConfig(root=str(root), sequences=["01"], out=str(tmp_path / "b"), clip_len=4),
-                       progress=False)
+    with pytest.raises(
+        DataFormatError,
+        match=rf"image of {w} x {h + 8} px, but camera image_2's images are "
+        rf"{w} x {h} px",
+    ) as exc:
+        S.write_shards(
+            S.WriteConfig(root=str(root), sequences=["01"], out=str(tmp_path / "b"), clip_len=4), progress=False
+        )
     assert str(image) in str(exc.value)
 
 
@@ -234,10 +243,15 @@ def test_dvlo4d_shards_refuses_non_rigid_poses_and_an_image_of_another_size(tiny
 def test_an_unlabeled_training_sequence_is_an_error_at_fit_setup(tiny_world, tmp_path):
     root = _copy(tiny_world["kitti"], tmp_path / "kitti")
     (root / "poses" / "00.txt").unlink()
-    S.write_shards(S.WriteConfig(root=str(root), sequences=["00", "01"], out=str(tmp_path / "s"), clip_len=4),
-                   progress=False)
-    cfg = load_config(TINY, tiny_overrides(tiny_world, tmp_path, **{"data.train_shards": tmp_path / "s",
-                                                                     "run.name": "unlabeled", **NO_VAL}))
+    S.write_shards(
+        S.WriteConfig(root=str(root), sequences=["00", "01"], out=str(tmp_path / "s"), clip_len=4), progress=False
+    )
+    cfg = load_config(
+        TINY,
+        tiny_overrides(
+            tiny_world, tmp_path, **{"data.train_shards": tmp_path / "s", "run.name": "unlabeled", **NO_VAL}
+        ),
+    )
     with pytest.raises(ConfigError, match=r"train sequence\(s\) 00 have no ground-truth poses"):
         fit(cfg)
     assert not (run_dir(cfg) / "checkpoints" / "last.ckpt").exists()
@@ -248,8 +262,10 @@ def test_a_run_that_ends_without_an_optimizer_step_is_an_error(tiny_world, tmp_p
         def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
             batch["rel_poses"][:] = float("nan")
 
-    cfg = load_config(TINY, tiny_overrides(tiny_world, tmp_path, **{"run.name": "nosteps", "trainer.limit_train_batches": 1,
-                                                                     **NO_VAL}))
+    cfg = load_config(
+        TINY,
+        tiny_overrides(tiny_world, tmp_path, **{"run.name": "nosteps", "trainer.limit_train_batches": 1, **NO_VAL}),
+    )
     with pytest.raises(TrainingError, match=r"without a single optimizer step \(2 non-finite"):
         fit(cfg, [NoTargets()])
 
@@ -281,16 +297,22 @@ def _cfg(trained, **extra):
 
 def test_a_fresh_start_into_an_existing_run_is_refused(trained):
     before = (trained["root"] / "checkpoints" / "last.ckpt").read_bytes()
-    with pytest.raises(ConfigError, match=r"already holds a run \(.*checkpoints/last.ckpt.*resume it with "
-                                          r"run.ckpt_path=last"):
+    with pytest.raises(
+        ConfigError,
+        match=r"already holds a run \(.*checkpoints/last.ckpt.*resume it with "
+        r"run.ckpt_path=last",
+    ):
         fit(_cfg(trained))
     assert (trained["root"] / "checkpoints" / "last.ckpt").read_bytes() == before  # not overwritten
 
 
 def test_resume_refuses_a_changed_config_unless_allowed_and_keeps_each_starts_config(trained):
     root = trained["root"]
-    with pytest.raises(ConfigError, match=r"differs from the checkpoint's in 2 key\(s\): data.batch_size: 2 -> 4; "
-                                          r"optim.lr: 0.001 -> 0.002"):
+    with pytest.raises(
+        ConfigError,
+        match=r"differs from the checkpoint's in 2 key\(s\): data.batch_size: 2 -> 4; "
+        r"optim.lr: 0.001 -> 0.002",
+    ):
         fit(_cfg(trained, **{"run.ckpt_path": "last", "data.batch_size": 4, "optim.lr": 0.002}))
     (root / "checkpoints" / ".last.ckpt.x1y2.tmp").write_bytes(b"half a checkpoint")  # left by a kill
     # a safe key (more epochs) resumes without the flag; the stale temporary is cleaned
@@ -298,8 +320,12 @@ def test_resume_refuses_a_changed_config_unless_allowed_and_keeps_each_starts_co
     assert trainer.current_epoch == 2 and trainer.global_step == 4
     assert not list((root / "checkpoints").glob("*.tmp"))
     # the user says so: resumes with the changed key
-    trainer, _ = fit(_cfg(trained, **{"run.ckpt_path": "last", "trainer.max_epochs": 3, "optim.lr": 0.002,
-                                      "run.allow_config_change": True}))
+    trainer, _ = fit(
+        _cfg(
+            trained,
+            **{"run.ckpt_path": "last", "trainer.max_epochs": 3, "optim.lr": 0.002, "run.allow_config_change": True},
+        )
+    )
     assert trainer.global_step == 6
     starts = sorted((root / "configs").glob("start-*.yaml"))
     assert [p.name for p in starts] == ["start-000.yaml", "start-001.yaml", "start-002.yaml"]
@@ -348,20 +374,24 @@ def test_evaluate_names_a_missing_checkpoint_and_an_unknown_sequence(trained, ca
     assert cli_main(["evaluate", "--ckpt", "nope/last.ckpt", "--shards", val, "--out", out, "--no-progress"]) == 2
     assert "nope/last.ckpt: checkpoint not found" in capsys.readouterr().err
     ckpt = str(trained["root"] / "checkpoints" / "last.ckpt")
-    assert cli_main(["evaluate", "--ckpt", ckpt, "--shards", val, "--sequences", "99", "--out", out,
-                     "--no-progress"]) == 2
+    assert (
+        cli_main(["evaluate", "--ckpt", ckpt, "--shards", val, "--sequences", "99", "--out", out, "--no-progress"]) == 2
+    )
     assert "sequence(s) 99 not in this shard set (it has 08)" in capsys.readouterr().err
 
 
 # ----------------------------------------------------------------------------- 8: config values
 
 
-@pytest.mark.parametrize("override,message", [
-    ("data.batch_size=-3", "data.batch_size=-3 must be >= 1"),
-    ("data.sub_clip_len=0", "data.sub_clip_len=0 must be >= 1"),
-    ("data.max_corrupt_fraction=1.5", "data.max_corrupt_fraction=1.5 must be in [0, 1]"),
-    ("trainer.max_time=10min", "trainer.max_time='10min' must be \"DD:HH:MM:SS\""),
-])
+@pytest.mark.parametrize(
+    "override,message",
+    [
+        ("data.batch_size=-3", "data.batch_size=-3 must be >= 1"),
+        ("data.sub_clip_len=0", "data.sub_clip_len=0 must be >= 1"),
+        ("data.max_corrupt_fraction=1.5", "data.max_corrupt_fraction=1.5 must be in [0, 1]"),
+        ("trainer.max_time=10min", "trainer.max_time='10min' must be \"DD:HH:MM:SS\""),
+    ],
+)
 def test_out_of_range_config_values_are_refused_by_dvlo4d_config(override, message, capsys):
     with pytest.raises(ConfigError, match=message.replace("[", r"\[").replace("]", r"\]")):
         load_config(TINY, [override])

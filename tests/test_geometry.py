@@ -1,4 +1,5 @@
 """Geometry conventions: quaternions, SE(3), trajectories and the KITTI camera/LiDAR frames."""
+
 from __future__ import annotations
 
 import numpy as np

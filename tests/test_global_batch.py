@@ -6,6 +6,7 @@ The gradient comparisons run the network in eval mode (no dropout, no random-K g
 BatchNorm on its running statistics), so that a clip's loss depends on that clip alone and the
 three ways of computing one step must agree to float tolerance.
 """
+
 from __future__ import annotations
 
 import json
@@ -53,8 +54,14 @@ def test_plan_splits_the_global_batch_over_ranks_and_micro_batches():
 
 
 def test_micro_batches_split_per_clip_entries_and_share_the_rest():
-    batch = {"rel_poses": torch.arange(6 * 2).reshape(6, 2), "keys": list("abcdef"), "sequence": list("xxyyzz"),
-             "sub_clip_len": 3, "corrupt_keys": ["q", "r", "s"], "corrupt_skipped": 1}
+    batch = {
+        "rel_poses": torch.arange(6 * 2).reshape(6, 2),
+        "keys": list("abcdef"),
+        "sequence": list("xxyyzz"),
+        "sub_clip_len": 3,
+        "corrupt_keys": ["q", "r", "s"],
+        "corrupt_skipped": 1,
+    }
     parts = micro_batches(batch, 3)
     assert [p["keys"] for p in parts] == [["a", "b"], ["c", "d"], ["e", "f"]]
     assert torch.equal(torch.cat([p["rel_poses"] for p in parts]), batch["rel_poses"])
@@ -131,12 +138,16 @@ class GradRecorder(L.Callback):
 
     def on_before_optimizer_step(self, trainer, pl_module, optimizer) -> None:
         if len(self.grads) < 2:
-            self.grads.append({n: p.grad.detach().clone() for n, p in pl_module.named_parameters() if p.grad is not None})
+            self.grads.append(
+                {n: p.grad.detach().clone() for n, p in pl_module.named_parameters() if p.grad is not None}
+            )
 
     def on_train_end(self, trainer, pl_module) -> None:
         self.global_steps.append(trainer.global_step)
-        torch.save({"grads": self.grads, "keys": self.keys, "global_step": trainer.global_step},
-                   Path(self.out) / f"rank{trainer.global_rank}.pt")
+        torch.save(
+            {"grads": self.grads, "keys": self.keys, "global_step": trainer.global_step},
+            Path(self.out) / f"rank{trainer.global_rank}.pt",
+        )
 
 
 def _free_port() -> int:
@@ -145,9 +156,14 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-COMMON = {"data.global_batch_size": 8, "data.augment": False, "trainer.max_epochs": 1,
-          "trainer.check_val_every_n_epoch": 100, "trainer.checkpoint_every_n_steps": 0,
-          "model.head_dropout": 0.0}
+COMMON = {
+    "data.global_batch_size": 8,
+    "data.augment": False,
+    "trainer.max_epochs": 1,
+    "trainer.check_val_every_n_epoch": 100,
+    "trainer.checkpoint_every_n_steps": 0,
+    "model.head_dropout": 0.0,
+}
 
 
 def _run(world: dict, root: Path, name: str, ranks: int, **extra) -> dict:
@@ -211,24 +227,45 @@ def test_start_block_is_said_and_stored(global_batch_runs):
     for name in ("1x8", "4x2"):
         cfg = global_batch_runs[name]["cfg"]
         stored = (run_dir(cfg) / "schedule.yaml").read_text()
-        assert "global_batch: 8" in stored and "optimizer_steps_per_epoch: 2" in stored and "clips_sitting_out: 4" in stored
+        assert (
+            "global_batch: 8" in stored
+            and "optimizer_steps_per_epoch: 2" in stored
+            and "clips_sitting_out: 4" in stored
+        )
     assert "world_size: 4" in (run_dir(global_batch_runs["4x2"]["cfg"]) / "schedule.yaml").read_text()
-    hparams = (run_dir(global_batch_runs["4x2"]["cfg"]) / "hparams.yaml").read_text()  # TensorBoard writes into the run directory
+    hparams = (
+        run_dir(global_batch_runs["4x2"]["cfg"]) / "hparams.yaml"
+    ).read_text()  # TensorBoard writes into the run directory
     assert "accumulation: 1" in hparams and "per_rank_batch: 2" in hparams
 
 
 def test_fit_prints_the_start_block_and_warns_about_clips_sitting_out(tiny_world, tmp_path, capfd, caplog):
     _run(tiny_world, tmp_path, "said", 1, **{"data.batch_size": 4, "trainer.limit_train_batches": 1})
     out = capfd.readouterr().out
-    assert "[dvlo4d] schedule: world size 1: 4 clip(s) per rank x 2 accumulation step(s) x 1 rank(s) = global batch 8" in out
+    assert (
+        "[dvlo4d] schedule: world size 1: 4 clip(s) per rank x 2 accumulation step(s) x 1 rank(s) = global batch 8"
+        in out
+    )
     assert "4 clip(s) (33 %) sit out every epoch" in out
     assert any("4 of 12 training clips (33 %) sit out" in r.getMessage() for r in caplog.records)
 
 
 def test_lr_scaling_is_applied_once_at_set_up(tiny_world, tmp_path):
-    cfg = load_config(TINY, tiny_overrides(tiny_world, tmp_path, **{
-        "data.global_batch_size": 4, "optim.lr_scaling": "linear", "optim.base_batch_size": 8, "optim.lr": 2e-3,
-        "trainer.limit_train_batches": 1, "trainer.check_val_every_n_epoch": 100}))
+    cfg = load_config(
+        TINY,
+        tiny_overrides(
+            tiny_world,
+            tmp_path,
+            **{
+                "data.global_batch_size": 4,
+                "optim.lr_scaling": "linear",
+                "optim.base_batch_size": 8,
+                "optim.lr": 2e-3,
+                "trainer.limit_train_batches": 1,
+                "trainer.check_val_every_n_epoch": 100,
+            },
+        ),
+    )
     trainer, module = fit(cfg)
     groups = trainer.optimizers[0].param_groups
     assert groups[0]["initial_lr"] == pytest.approx(1e-3) and groups[0]["lr"] == pytest.approx(1e-3)
@@ -242,15 +279,39 @@ def test_clip_stride_writes_overlapping_training_clips(tiny_world, tmp_path):
     from dvlo4d.data.shards import ShardSet
 
     out = tmp_path / "overlap"
-    assert main(["shards", "--kitti-root", str(tiny_world["kitti"]), "--sequences", "00", "--out", str(out),
-                 "--clip-len", "4", "--clip-stride", "2", "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "shards",
+                "--kitti-root",
+                str(tiny_world["kitti"]),
+                "--sequences",
+                "00",
+                "--out",
+                str(out),
+                "--clip-len",
+                "4",
+                "--clip-stride",
+                "2",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     starts = [c.key for c in ShardSet(out).clips]
     assert len(starts) == len(plan_clips(25, "00", 4, 2, "clips")[0]) == 11  # 6 without overlap
     assert starts[:3] == ["00_000000", "00_000002", "00_000004"]
 
 
-ACCUM = {"data.global_batch_size": 4, "data.batch_size": 2, "trainer.max_epochs": 1, "trainer.deterministic": True,
-         "trainer.check_val_every_n_epoch": 100, "trainer.checkpoint_every_n_steps": 0, "model.head_dropout": 0.0}
+ACCUM = {
+    "data.global_batch_size": 4,
+    "data.batch_size": 2,
+    "trainer.max_epochs": 1,
+    "trainer.deterministic": True,
+    "trainer.check_val_every_n_epoch": 100,
+    "trainer.checkpoint_every_n_steps": 0,
+    "model.head_dropout": 0.0,
+}
 
 
 @pytest.fixture(scope="module")
@@ -269,8 +330,9 @@ def accumulated_runs(tiny_world, tmp_path_factory):
 
 def _resume(world: dict, runs: dict, name: str, **extra) -> tuple[L.Trainer, RecordSteps]:
     second = RecordSteps()
-    cfg = load_config(TINY, tiny_overrides(world, runs["root"], **{"run.name": name, "run.ckpt_path": "last",
-                                                                   **ACCUM, **extra}))
+    cfg = load_config(
+        TINY, tiny_overrides(world, runs["root"], **{"run.name": name, "run.ckpt_path": "last", **ACCUM, **extra})
+    )
     trainer, _ = fit(cfg, [second])
     return trainer, second
 
@@ -298,8 +360,20 @@ def test_a_fixed_global_batch_resumes_elastically_on_another_split(tiny_world, a
     # the same steps on the same clips; BatchNorm normalises micro-batches of 4 instead of 2 now
     assert np.allclose(runs["first"].losses + second.losses, runs["straight"].losses, rtol=0.01, atol=0)
 
-    rigid = load_config(TINY, tiny_overrides(tiny_world, runs["root"], **{
-        "run.name": "cut", "run.ckpt_path": "last", **ACCUM, "data.global_batch_size": "null", "data.batch_size": 4}))
+    rigid = load_config(
+        TINY,
+        tiny_overrides(
+            tiny_world,
+            runs["root"],
+            **{
+                "run.name": "cut",
+                "run.ckpt_path": "last",
+                **ACCUM,
+                "data.global_batch_size": "null",
+                "data.batch_size": 4,
+            },
+        ),
+    )
     root = run_dir(rigid)
     with pytest.raises(ConfigError, match=r"data.batch_size: 2 -> 4"):
         check_start(rigid, root, resolve_ckpt_path(rigid, root))
@@ -310,11 +384,19 @@ def test_dashboards_may_change_on_resume_but_the_optimisation_may_not(tiny_world
 
     runs = accumulated_runs
     extra = {"trainer.loggers": "[tensorboard,csv,mlflow]", "trainer.mlflow_experiment": "other"}
-    cfg = load_config(TINY, tiny_overrides(tiny_world, runs["root"], **{"run.name": "cut_elastic", "run.ckpt_path": "last",
-                                                                       **ACCUM, **extra}))
+    cfg = load_config(
+        TINY,
+        tiny_overrides(
+            tiny_world, runs["root"], **{"run.name": "cut_elastic", "run.ckpt_path": "last", **ACCUM, **extra}
+        ),
+    )
     root = run_dir(cfg)
     check_start(cfg, root, resolve_ckpt_path(cfg, root))  # no refusal
-    lr = load_config(TINY, tiny_overrides(tiny_world, runs["root"], **{"run.name": "cut_elastic", "run.ckpt_path": "last",
-                                                                      **ACCUM, "optim.lr": 0.5}))
+    lr = load_config(
+        TINY,
+        tiny_overrides(
+            tiny_world, runs["root"], **{"run.name": "cut_elastic", "run.ckpt_path": "last", **ACCUM, "optim.lr": 0.5}
+        ),
+    )
     with pytest.raises(ConfigError, match=r"optim.lr"):
         check_start(lr, root, resolve_ckpt_path(lr, root))

@@ -1,5 +1,6 @@
 """scripts/gpu_figures.sh in its CPU check mode (``--device cpu``, the tiny config and world, one
 measurement of each kind): every part runs and the JSON has the keys the GPU run reports."""
+
 from __future__ import annotations
 
 import json
@@ -18,18 +19,68 @@ SCRIPT = REPO / "scripts" / "gpu_figures.sh"
 def test_gpu_figures_script_writes_every_part_on_cpu(tmp_path):
     pytest.importorskip("embreex")
     out = tmp_path / "figures.json"
-    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}",
-           "OMP_NUM_THREADS": "1"}
+    env = {
+        **os.environ,
+        "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}",
+        "OMP_NUM_THREADS": "1",
+    }
     proc = subprocess.run(
-        ["bash", str(SCRIPT), str(out), "--device", "cpu", "--config", "conf/experiment/tiny.yaml", "--preset", "tiny",
-         "--batch-size", "1", "--precision", "32-true", "bf16-mixed", "--iters", "1", "--warmup", "0",
-         "--infer-frames", "1", "--threads", "1", "--sequences", "2", "--frames", "5", "--online-frames", "3",
-         "--fit-seconds", "2", "--work", str(tmp_path / "work"), "data.batch_size=1", "data.num_workers=0"],
-        cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
+        [
+            "bash",
+            str(SCRIPT),
+            str(out),
+            "--device",
+            "cpu",
+            "--config",
+            "conf/experiment/tiny.yaml",
+            "--preset",
+            "tiny",
+            "--batch-size",
+            "1",
+            "--precision",
+            "32-true",
+            "bf16-mixed",
+            "--iters",
+            "1",
+            "--warmup",
+            "0",
+            "--infer-frames",
+            "1",
+            "--threads",
+            "1",
+            "--sequences",
+            "2",
+            "--frames",
+            "5",
+            "--online-frames",
+            "3",
+            "--fit-seconds",
+            "2",
+            "--work",
+            str(tmp_path / "work"),
+            "data.batch_size=1",
+            "data.num_workers=0",
+        ],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     got = json.loads(out.read_text())
-    assert {"device", "device_name", "model", "grouping", "world", "online", "fit", "parts_s", "total_s",
-            "finished"} <= set(got)
+    assert {
+        "device",
+        "device_name",
+        "model",
+        "grouping",
+        "world",
+        "online",
+        "fit",
+        "parts_s",
+        "total_s",
+        "finished",
+    } <= set(got)
     model = got["model"]
     assert model["precision_option"] is True  # dvlo4d bench model takes --precision
     table = {(row["precision"], row["batch_size"]): row for row in model["table"]}

@@ -1,4 +1,5 @@
 """KITTI odometry reader/writer: exact round trips and errors that name the file."""
+
 from __future__ import annotations
 
 import shutil

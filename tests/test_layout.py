@@ -1,6 +1,7 @@
 """The package's layout rules (docs/ARCHITECTURE.md): one way down from the commands to the
 geometry, no import circle, small modules. Read from the source (every import, at module level
 or inside a function), so a new import that breaks a rule fails here, not in a reviewer's head."""
+
 from __future__ import annotations
 
 import ast
@@ -105,14 +106,23 @@ def test_evaluation_and_the_network_do_not_reach_up_into_training_or_the_command
         "dvlo4d.training": ("dvlo4d.cli", "dvlo4d.demo", "dvlo4d.benchmarks", "dvlo4d.study"),
         "dvlo4d.runtime": ("dvlo4d.data", "dvlo4d.model", "dvlo4d.training", "dvlo4d.evaluation", "dvlo4d.cli"),
     }
-    broken = [f"{m} imports {t}" for layer, above in rules.items() for m, targets in imports.items()
-              if m == layer or m.startswith(layer + ".") for t in targets if t.startswith(above)]
+    broken = [
+        f"{m} imports {t}"
+        for layer, above in rules.items()
+        for m, targets in imports.items()
+        if m == layer or m.startswith(layer + ".")
+        for t in targets
+        if t.startswith(above)
+    ]
     assert broken == []
 
 
 def test_modules_are_small_and_few_at_the_top():
-    long = {str(p.relative_to(PACKAGE.parent)): n for p in PACKAGE.rglob("*.py")
-            if (n := len(p.read_text().splitlines())) > MAX_LINES}
+    long = {
+        str(p.relative_to(PACKAGE.parent)): n
+        for p in PACKAGE.rglob("*.py")
+        if (n := len(p.read_text().splitlines())) > MAX_LINES
+    }
     assert long == {}
     top = sorted(p.name for p in PACKAGE.glob("*.py"))
     assert len(top) <= MAX_TOP_LEVEL_MODULES, top

@@ -1,6 +1,7 @@
 """Run dashboards (issue 29, item 4): ``trainer.loggers`` adds MLflow and W&B to TensorBoard and
 CSV; every metric and the run's config reach each of them, TensorBoard names the run, and a
 resumed start appends to the same run in each dashboard."""
+
 from __future__ import annotations
 
 import pytest
@@ -22,8 +23,11 @@ def test_tiny_fit_reaches_a_real_mlflow_file_store_and_a_resume_appends(tiny_wor
     store = f"file:{tmp_path / 'mlruns'}"
     monkeypatch.setenv("MLFLOW_TRACKING_URI", store)
     monkeypatch.delenv("MLFLOW_ALLOW_FILE_STORE", raising=False)
-    over = tiny_overrides(tiny_world, tmp_path / "runs", **{"run.name": "mlf", "trainer.loggers": "[tensorboard,mlflow]",
-                                                          "trainer.limit_val_batches": 0})
+    over = tiny_overrides(
+        tiny_world,
+        tmp_path / "runs",
+        **{"run.name": "mlf", "trainer.loggers": "[tensorboard,mlflow]", "trainer.limit_val_batches": 0},
+    )
     trainer, _ = fit(load_config(TINY, over))
     root = run_dir(load_config(TINY, over))
     run_id = (root / "mlflow_run_id").read_text().strip()
@@ -59,8 +63,11 @@ def test_wandb_offline_gets_metrics_and_config(tiny_world, tmp_path, monkeypatch
     pytest.importorskip("wandb")
     monkeypatch.setenv("WANDB_MODE", "offline")
     monkeypatch.setenv("WANDB_SILENT", "true")
-    over = tiny_overrides(tiny_world, tmp_path / "runs", **{"run.name": "wb", "trainer.loggers": "[csv,wandb]",
-                                                          "trainer.limit_val_batches": 0})
+    over = tiny_overrides(
+        tiny_world,
+        tmp_path / "runs",
+        **{"run.name": "wb", "trainer.loggers": "[csv,wandb]", "trainer.limit_val_batches": 0},
+    )
     fit(load_config(TINY, over))
     import wandb
 

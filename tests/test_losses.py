@@ -1,4 +1,5 @@
 """Eq. 8-10 against a direct, loop-based computation."""
+
 from __future__ import annotations
 
 import math
@@ -37,13 +38,23 @@ def test_collective_average_loss_matches_direct_computation():
         qs = [rng.normal(size=(B, 4)) * 0.1 + [1, 0, 0, 0] for _ in range(L)]
         ts = [rng.normal(size=(B, 3)) for _ in range(L)]
         q_re, t_re = rng.normal(size=(B, 4)) + [2, 0, 0, 0], rng.normal(size=(B, 3))
-        f = frame_loss(loss_fn, rel, [torch.tensor(q) for q in qs], [torch.tensor(t) for t in ts],
-                       torch.tensor(q_re), torch.tensor(t_re), alpha, beta)
+        f = frame_loss(
+            loss_fn,
+            rel,
+            [torch.tensor(q) for q in qs],
+            [torch.tensor(t) for t in ts],
+            torch.tensor(q_re),
+            torch.tensor(t_re),
+            alpha,
+            beta,
+        )
         frames.append(f)
         per_frame = sum(a * direct_level_loss(q_gt, t_gt, q, t, k_t, k_q) for a, q, t in zip(alpha, qs, ts))
         per_frame += beta * direct_level_loss(q_gt, t_gt, q_re, t_re, k_t, k_q)
         expected += per_frame / T_s
-        assert math.isclose(f.levels[2].item(), direct_level_loss(q_gt, t_gt, qs[2], ts[2], k_t, k_q), rel_tol=1e-6)  # exp(-k) is float32
+        assert math.isclose(
+            f.levels[2].item(), direct_level_loss(q_gt, t_gt, qs[2], ts[2], k_t, k_q), rel_tol=1e-6
+        )  # exp(-k) is float32
     assert math.isclose(collective_average_loss(frames).item(), expected, rel_tol=1e-6)  # exp(-k) is float32
 
 
@@ -72,6 +83,7 @@ def test_perfect_prediction_leaves_only_the_k_terms():
     loss_fn = PoseLoss()
     rel = qt_to_matrix(torch.tensor([[0.99, 0.0, 0.1, 0.0]]), torch.tensor([[1.0, 0.2, 0.0]]))
     from dvlo4d.training.losses import pose_targets
+
     q, t = pose_targets(rel)
     value = loss_fn(q, t, q, t).item()
     # e_t = sqrt(1e-10) = 1e-5 per component, e_q = 1e-5

@@ -1,6 +1,7 @@
 """Issue 26: BatchNorm statistics ignore invalid neighbour slots. An empty slot carries whatever
 its index gathered; in training mode it must not move the mean and variance that the valid
 slots are normalised with, so a set conv's or a cost volume's output does not depend on it."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -29,7 +30,9 @@ def test_statistics_are_those_of_the_valid_positions_only():
     poisoned = torch.where(valid.unsqueeze(-1), x, torch.full_like(x, float("nan")))
     assert torch.allclose(ChannelLastBatchNorm(5).train()(poisoned, valid)[valid], expected, atol=1e-5)
     # without a mask it is the plain BatchNorm over every position, and eval uses running statistics
-    assert torch.allclose(ChannelLastBatchNorm(5).train()(x), torch.nn.BatchNorm1d(5).train()(x.reshape(-1, 5)).view(x.shape), atol=1e-5)
+    assert torch.allclose(
+        ChannelLastBatchNorm(5).train()(x), torch.nn.BatchNorm1d(5).train()(x.reshape(-1, 5)).view(x.shape), atol=1e-5
+    )
     assert torch.allclose(bn.eval()(x, valid), ref.eval()(x.reshape(-1, 5)).view(x.shape), atol=1e-5)
 
 
@@ -85,8 +88,10 @@ class RecordBatchNorm(L.Callback):
         if batch_idx == 0:
             bn = next(m for m in pl_module.net.modules() if isinstance(m, ChannelLastBatchNorm))
             kinds = sorted({type(m).__name__ for m in pl_module.net.modules() if "BatchNorm" in type(m).__name__})
-            torch.save({"mean": bn.running_mean.clone(), "sync": bn.sync, "kinds": kinds},
-                       Path(self.out) / f"rank{trainer.global_rank}.pt")
+            torch.save(
+                {"mean": bn.running_mean.clone(), "sync": bn.sync, "kinds": kinds},
+                Path(self.out) / f"rank{trainer.global_rank}.pt",
+            )
 
 
 def test_sync_batchnorm_gives_every_rank_the_global_statistics(tiny_world, tmp_path):
@@ -100,10 +105,22 @@ def test_sync_batchnorm_gives_every_rank_the_global_statistics(tiny_world, tmp_p
 
     out = tmp_path / "ranks"
     out.mkdir()
-    cfg = load_config(REPO / "conf" / "experiment" / "tiny.yaml", tiny_overrides(tiny_world, tmp_path / "runs", **{
-        "trainer.sync_batchnorm": True, "trainer.devices": 2, "trainer.strategy": "ddp_spawn",
-        "trainer.accelerator": "cpu", "trainer.limit_train_batches": 1, "trainer.check_val_every_n_epoch": 100,
-        "trainer.checkpoint_every_n_steps": 0}))
+    cfg = load_config(
+        REPO / "conf" / "experiment" / "tiny.yaml",
+        tiny_overrides(
+            tiny_world,
+            tmp_path / "runs",
+            **{
+                "trainer.sync_batchnorm": True,
+                "trainer.devices": 2,
+                "trainer.strategy": "ddp_spawn",
+                "trainer.accelerator": "cpu",
+                "trainer.limit_train_batches": 1,
+                "trainer.check_val_every_n_epoch": 100,
+                "trainer.checkpoint_every_n_steps": 0,
+            },
+        ),
+    )
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("DVLO4D_DDP_TIMEOUT_S", "60")
         mp.setenv("MASTER_ADDR", "127.0.0.1")

@@ -1,4 +1,5 @@
 """KITTI t_rel / r_rel, ATE, RPE and the torchmetrics wrapper against independent loop code."""
+
 from __future__ import annotations
 
 import math
@@ -71,7 +72,11 @@ def ref_summary(segs):
 
 def rot(axis: str, a: float) -> np.ndarray:
     c, s = math.cos(a), math.sin(a)
-    R = {"x": [[1, 0, 0], [0, c, -s], [0, s, c]], "y": [[c, 0, s], [0, 1, 0], [-s, 0, c]], "z": [[c, -s, 0], [s, c, 0], [0, 0, 1]]}[axis]
+    R = {
+        "x": [[1, 0, 0], [0, c, -s], [0, s, c]],
+        "y": [[c, 0, s], [0, 1, 0], [-s, 0, c]],
+        "z": [[c, -s, 0], [s, c, 0], [0, 0, 1]],
+    }[axis]
     return np.array(R, dtype=np.float64)
 
 
@@ -88,7 +93,10 @@ def random_drive(n: int, seed: int, stop_every: int = 0) -> np.ndarray:
     P = [np.eye(4)]
     for i in range(1, n):
         step = 0.0 if stop_every and i % stop_every == 0 else rng.uniform(0.5, 1.5)
-        d = se3(rot("y", rng.normal(0, 0.02)) @ rot("x", rng.normal(0, 0.002)), [rng.normal(0, 0.02), rng.normal(0, 0.01), step])
+        d = se3(
+            rot("y", rng.normal(0, 0.02)) @ rot("x", rng.normal(0, 0.002)),
+            [rng.normal(0, 0.02), rng.normal(0, 0.01), step],
+        )
         P.append(P[-1] @ d)
     return np.stack(P)
 
@@ -106,7 +114,13 @@ def perturb(P: np.ndarray, seed: int, sigma_t: float = 0.02, sigma_r: float = 0.
 
 @pytest.fixture(scope="module")
 def kitti_pairs(kitti_fixture: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    return {s: (read_poses(kitti_fixture / "poses" / f"{s}.txt"), read_poses(kitti_fixture / "estimates" / "example_1" / f"{s}.txt")) for s in ("09", "10")}
+    return {
+        s: (
+            read_poses(kitti_fixture / "poses" / f"{s}.txt"),
+            read_poses(kitti_fixture / "estimates" / "example_1" / f"{s}.txt"),
+        )
+        for s in ("09", "10")
+    }
 
 
 @pytest.fixture(scope="module")
@@ -127,7 +141,9 @@ def test_kitti_matches_reference_on_real_sequences(kitti_pairs, kitti_ref, seq):
     assert res.num_segments == len(kitti_ref[seq])
     assert {int(k): v.num_segments for k, v in res.per_length.items()} == counts
     segs = res.segments
-    assert [(int(a), int(b), float(c)) for a, b, c in zip(segs.first_frame, segs.last_frame, segs.length)] == [s[:3] for s in kitti_ref[seq]]
+    assert [(int(a), int(b), float(c)) for a, b, c in zip(segs.first_frame, segs.last_frame, segs.length)] == [
+        s[:3] for s in kitti_ref[seq]
+    ]
     np.testing.assert_allclose(segs.t_err, [s[3] for s in kitti_ref[seq]], rtol=0, atol=1e-12)
     np.testing.assert_allclose(segs.r_err, [s[4] for s in kitti_ref[seq]], rtol=0, atol=1e-12)
     for L in LENGTHS:
@@ -230,7 +246,9 @@ def test_ate_pure_offset():
     est[:, :3, 3] += np.array([3.0, -1.0, 2.0])
     assert ate(gt, est, "se3").rmse == pytest.approx(0.0, abs=1e-9)
     res = ate(gt, est, "none")
-    assert res.rmse == pytest.approx(math.sqrt(14.0), abs=1e-12) and res.max == pytest.approx(math.sqrt(14.0), abs=1e-12)
+    assert res.rmse == pytest.approx(math.sqrt(14.0), abs=1e-12) and res.max == pytest.approx(
+        math.sqrt(14.0), abs=1e-12
+    )
 
 
 def test_ate_pure_rotation():
@@ -254,7 +272,9 @@ def test_ate_known_sim3():
     assert sim.scale == pytest.approx(1 / s, rel=1e-10)
     aligned = align_trajectory(gt, est, "sim3")
     np.testing.assert_allclose(aligned[:, :3, 3], gt[:, :3, 3], atol=1e-8)
-    np.testing.assert_allclose(aligned[:, :3, :3], R.T @ est[:, :3, :3], atol=1e-9)  # orientations turned by the alignment
+    np.testing.assert_allclose(
+        aligned[:, :3, :3], R.T @ est[:, :3, :3], atol=1e-9
+    )  # orientations turned by the alignment
     se = ate(gt, est, "se3")
     assert se.rmse > 1.0 and se.scale == 1.0
     # the se3 optimum: no rigid motion beats it (perturbations increase the error)
@@ -296,7 +316,9 @@ def test_rpe_hand_built():
     for i in range(1, len(gt)):
         est.append(est[-1] @ np.linalg.inv(gt[i - 1]) @ gt[i] @ d)
     r = rpe(gt, np.stack(est))
-    assert r.trans_mean == pytest.approx(math.sqrt(0.05), abs=1e-9) and r.trans_rmse == pytest.approx(math.sqrt(0.05), abs=1e-9)
+    assert r.trans_mean == pytest.approx(math.sqrt(0.05), abs=1e-9) and r.trans_rmse == pytest.approx(
+        math.sqrt(0.05), abs=1e-9
+    )
     assert r.rot_rmse == pytest.approx(0.0, abs=1e-5) and r.num_pairs == 149
     # an extra yaw of 0.5 deg per pair: rotation error 0.5 deg, no translation error
     q = se3(rot("z", math.radians(0.5)), [0, 0, 0])
@@ -318,8 +340,12 @@ def test_rpe_delta_matches_loop(kitti_pairs):
         a.append(math.degrees(math.acos(max(min(0.5 * (np.trace(e[:3, :3]) - 1), 1.0), -1.0))))
     r = rpe(gt, est, delta)
     assert r.num_pairs == len(t)
-    assert r.trans_mean == pytest.approx(np.mean(t), abs=1e-9) and r.trans_rmse == pytest.approx(math.sqrt(np.mean(np.square(t))), abs=1e-9)
-    assert r.rot_mean == pytest.approx(np.mean(a), abs=1e-9) and r.rot_rmse == pytest.approx(math.sqrt(np.mean(np.square(a))), abs=1e-9)
+    assert r.trans_mean == pytest.approx(np.mean(t), abs=1e-9) and r.trans_rmse == pytest.approx(
+        math.sqrt(np.mean(np.square(t))), abs=1e-9
+    )
+    assert r.rot_mean == pytest.approx(np.mean(a), abs=1e-9) and r.rot_rmse == pytest.approx(
+        math.sqrt(np.mean(np.square(a))), abs=1e-9
+    )
     with pytest.warns(RuntimeWarning):
         assert math.isnan(rpe(gt[:3], est[:3], 5).trans_mean)
 
@@ -336,7 +362,7 @@ def _batches(pairs, rng, batch=37, duplicates=50):
     order = rng.permutation(len(rows))
     order = np.concatenate([order, rng.choice(len(rows), duplicates)])
     for k in range(0, len(order), batch):
-        chunk = [rows[j] for j in order[k:k + batch]]
+        chunk = [rows[j] for j in order[k : k + batch]]
         yield (
             [c[0] for c in chunk],
             torch.tensor([c[1] for c in chunk]),
@@ -363,7 +389,9 @@ def test_metric_matches_functions(kitti_pairs):
         assert out[f"t_rel/{s}"].item() == pytest.approx(ref.t_rel, abs=1e-9)
         assert out[f"r_rel/{s}"].item() == pytest.approx(ref.r_rel, abs=1e-9)
         assert out[f"rpe_t/{s}"].item() == pytest.approx(rpe(g, e).trans_rmse, abs=1e-9)
-    assert out["t_rel_mean"].item() == pytest.approx(np.mean([out["t_rel/09"].item(), out["t_rel/10"].item()]), abs=1e-12)
+    assert out["t_rel_mean"].item() == pytest.approx(
+        np.mean([out["t_rel/09"].item(), out["t_rel/10"].item()]), abs=1e-12
+    )
     trajs = m.trajectories()
     assert list(trajs) == ["09", "10"]
     m.update(["11"], torch.tensor([0]), torch.eye(4)[None].double(), torch.eye(4)[None].double())
@@ -412,8 +440,13 @@ def _ddp_worker(rank: int, world: int, port: int, out_dir: str) -> None:
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
     torch.distributed.init_process_group("gloo", rank=rank, world_size=world, timeout=timedelta(seconds=30))
     try:
-        pairs = {s: (read_poses(KITTI_METRIC_FIXTURE / "poses" / f"{s}.txt")[:700],
-                     read_poses(KITTI_METRIC_FIXTURE / "estimates" / "example_1" / f"{s}.txt")[:700]) for s in ("09", "10")}
+        pairs = {
+            s: (
+                read_poses(KITTI_METRIC_FIXTURE / "poses" / f"{s}.txt")[:700],
+                read_poses(KITTI_METRIC_FIXTURE / "estimates" / "example_1" / f"{s}.txt")[:700],
+            )
+            for s in ("09", "10")
+        }
         batches = list(_batches(pairs, np.random.default_rng(1)))
         split, idle = OdometryMetric(), OdometryMetric()
         for k, b in enumerate(batches):
@@ -430,7 +463,9 @@ def _ddp_worker(rank: int, world: int, port: int, out_dir: str) -> None:
 
 def test_metric_gathers_across_two_gloo_ranks(kitti_fixture):
     with tempfile.TemporaryDirectory() as tmp:
-        ctx = torch.multiprocessing.start_processes(_ddp_worker, args=(2, _free_port(), tmp), nprocs=2, join=False, start_method="spawn")
+        ctx = torch.multiprocessing.start_processes(
+            _ddp_worker, args=(2, _free_port(), tmp), nprocs=2, join=False, start_method="spawn"
+        )
         deadline = time.monotonic() + 60
         while not ctx.join(timeout=1):
             if time.monotonic() > deadline:

@@ -2,6 +2,7 @@
 pose solver, the SE(3) composition, the warp, the pose heads, the TIU and the losses run in
 float32 (dvlo4d/model/precision.py), and a training step of every recipe gives finite losses
 and gradients close to float32's."""
+
 from __future__ import annotations
 
 import pytest
@@ -57,8 +58,13 @@ def _batch(B: int, H: int, W: int, h: int, w: int) -> dict:
     s0, s1, i0, i1, l0, l1, size = _inputs(B, H, W, h, w)
     rel = torch.eye(4).repeat(B, 1, 1, 1)
     rel[..., 0, 3] = 0.8  # the second scan is 0.8 m further along x
-    return {"grids": torch.stack([s0, s1], 1), "images": torch.stack([i0, i1], 1),
-            "lidar_to_image": torch.stack([l0, l1], 1), "image_size": size, "rel_poses": rel}
+    return {
+        "grids": torch.stack([s0, s1], 1),
+        "images": torch.stack([i0, i1], 1),
+        "lidar_to_image": torch.stack([l0, l1], 1),
+        "image_size": size,
+        "rel_poses": rel,
+    }
 
 
 def _loss_and_grads(module: DVLO4DModule, batch: dict, bf16: bool) -> tuple[torch.Tensor, torch.Tensor]:
@@ -97,9 +103,21 @@ def test_a_bf16_training_step_of_every_recipe_is_finite_and_close_to_float32(rec
 def test_bf16_mixed_trains_the_demo_recipe_for_five_steps(tiny_world, tmp_path):
     from dvlo4d.training.train import fit
 
-    cfg = load_config(EXP / "demo.yaml", tiny_overrides(tiny_world, tmp_path, **{
-        "trainer.precision": "bf16-mixed", "trainer.accelerator": "cpu", "trainer.limit_train_batches": 3,
-        "trainer.check_val_every_n_epoch": 100, "data.cache_mb": 0, "trainer.cpu_threads": 1}))
+    cfg = load_config(
+        EXP / "demo.yaml",
+        tiny_overrides(
+            tiny_world,
+            tmp_path,
+            **{
+                "trainer.precision": "bf16-mixed",
+                "trainer.accelerator": "cpu",
+                "trainer.limit_train_batches": 3,
+                "trainer.check_val_every_n_epoch": 100,
+                "data.cache_mb": 0,
+                "trainer.cpu_threads": 1,
+            },
+        ),
+    )
     steps = RecordSteps()
     trainer, _ = fit(cfg, [steps])
     assert trainer.global_step == 6 >= 5  # 3 batches x 2 sub-clips

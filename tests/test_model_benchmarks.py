@@ -1,4 +1,5 @@
 """``dvlo4d bench model`` and ``dvlo4d bench grouping`` run and report their figures (tiny sizes)."""
+
 from __future__ import annotations
 
 import json
@@ -36,8 +37,27 @@ def test_bench_grouping_reports_speedup_and_recall(capsys):
 
 
 def test_bench_model_reports_speed_and_memory(capsys):
-    args = ["bench", "model", "--config", *TINY, "--batch-size", "1", "2", "--iters", "1", "--warmup", "0",
-            "--frames", "1", "--checkpointing", "off", "--sub-clip-len", "1", "--threads", "1"]
+    args = [
+        "bench",
+        "model",
+        "--config",
+        *TINY,
+        "--batch-size",
+        "1",
+        "2",
+        "--iters",
+        "1",
+        "--warmup",
+        "0",
+        "--frames",
+        "1",
+        "--checkpointing",
+        "off",
+        "--sub-clip-len",
+        "1",
+        "--threads",
+        "1",
+    ]
     assert main(args) == 0
     out = json.loads(capsys.readouterr().out)
     cfg = load_config(TINY[0], TINY[1:])
@@ -58,17 +78,56 @@ def test_bench_model_reports_speed_and_memory(capsys):
 
 
 def test_bench_model_runs_a_camera_ring(capsys):
-    args = ["bench", "model", "--config", *TINY, "model.num_cameras=3", "--batch-size", "1", "--iters", "1",
-            "--warmup", "0", "--frames", "1", "--checkpointing", "off", "--sub-clip-len", "1", "--threads", "1"]
+    args = [
+        "bench",
+        "model",
+        "--config",
+        *TINY,
+        "model.num_cameras=3",
+        "--batch-size",
+        "1",
+        "--iters",
+        "1",
+        "--warmup",
+        "0",
+        "--frames",
+        "1",
+        "--checkpointing",
+        "off",
+        "--sub-clip-len",
+        "1",
+        "--threads",
+        "1",
+    ]
     assert main(args) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["cameras"] == 3 and out["infer_ms_per_pair"] > 0
 
 
 def test_bench_model_measures_bf16_mixed_beside_float32(capsys):
-    args = ["bench", "model", "--config", *TINY, "--batch-size", "1", "--iters", "1", "--warmup", "0",
-            "--frames", "1", "--checkpointing", "off", "--sub-clip-len", "1", "--threads", "1",
-            "--precision", "32-true", "bf16-mixed"]
+    args = [
+        "bench",
+        "model",
+        "--config",
+        *TINY,
+        "--batch-size",
+        "1",
+        "--iters",
+        "1",
+        "--warmup",
+        "0",
+        "--frames",
+        "1",
+        "--checkpointing",
+        "off",
+        "--sub-clip-len",
+        "1",
+        "--threads",
+        "1",
+        "--precision",
+        "32-true",
+        "bf16-mixed",
+    ]
     assert main(args) == 0
     out = json.loads(capsys.readouterr().out)
     assert [e["precision"] for e in out["training"]] == ["32-true", "bf16-mixed"]

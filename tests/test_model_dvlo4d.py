@@ -1,4 +1,5 @@
 """The whole network: shapes at both sizes, gradients, determinism, switches, checkpointing."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -68,9 +69,12 @@ def test_configs_load_and_validate():
         assert dataclasses.asdict(m) == OmegaConf.to_container(cfg.model)  # every key carried over as loaded
         net = DVLO4D(m)
         assert len(net.refine) == m.num_levels - 1 == len(m.strides) - 1  # one refinement per finer level
-    three = {k: v[:3] for k, v in dataclasses.asdict(ModelConfig()).items()
-             if k in ("strides", "channels", "sa_hidden", "sa_windows", "sa_k", "sa_radius", "image_channels",
-                      "image_strides")}
+    three = {
+        k: v[:3]
+        for k, v in dataclasses.asdict(ModelConfig()).items()
+        if k
+        in ("strides", "channels", "sa_hidden", "sa_windows", "sa_k", "sa_radius", "image_channels", "image_strides")
+    }
     three.update(cost_windows=[[11, 41], [7, 25]], cost_radius=[1.0, 2.0], up_radius=[3.0, 6.0])
     assert ModelConfig.from_any(three).num_levels == 3
     assert ModelConfig.from_any(load_config(PAPER).model) == ModelConfig()  # paper = the defaults
@@ -90,12 +94,16 @@ def test_checkpoints_with_the_old_parameter_names_load_exactly():
 
     def old_name(key: str) -> str:
         key = key.replace(".local.", ".sqf.")
-        return re.sub(r"\.(mlp1?|mlp2|mlp3|mlp|predict_mask|predict_embedding)\.(\d+)\.",
-                      lambda m: f".{m.group(1)}.{'norms' if int(m.group(2)) % 3 else 'linears'}.{int(m.group(2)) // 3}.",
-                      key)
+        return re.sub(
+            r"\.(mlp1?|mlp2|mlp3|mlp|predict_mask|predict_embedding)\.(\d+)\.",
+            lambda m: f".{m.group(1)}.{'norms' if int(m.group(2)) % 3 else 'linears'}.{int(m.group(2)) // 3}.",
+            key,
+        )
 
     old = {old_name(k): v.clone() + 1.0 for k, v in new.items()}
-    assert any(".linears.0." in k for k in old) and any(".norms.1." in k for k in old) and any(".sqf." in k for k in old)
+    assert (
+        any(".linears.0." in k for k in old) and any(".norms.1." in k for k in old) and any(".sqf." in k for k in old)
+    )
     fresh, _ = _tiny()
     fresh.load_state_dict(old, strict=True)
     assert all(torch.equal(fresh.state_dict()[k], v + 1.0) for k, v in new.items())
@@ -155,7 +163,9 @@ def test_gradients_reach_every_parameter_including_the_image_encoder():
     net.train()
     _perturb_zero_initialised(net)
     out = net(*args, _filled_memory(net, 2, 3))
-    loss = sum(q.sum() * (i + 1) + t.sum() for i, (q, t) in enumerate(zip(out.q, out.t))) + out.q_re.sum() + out.t_re.sum()
+    loss = (
+        sum(q.sum() * (i + 1) + t.sum() for i, (q, t) in enumerate(zip(out.q, out.t))) + out.q_re.sum() + out.t_re.sum()
+    )
     loss.backward()
     dead = [n for n, p in net.named_parameters() if p.grad is None or not (p.grad != 0).any()]
     assert dead == []

@@ -1,4 +1,5 @@
 """Sparse Query Fusion: fusion mask, reference-point alignment, LiDAR-only points, Eq. 1 at init."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -54,7 +55,9 @@ def test_reference_point_samples_the_projected_pixel():
     image = torch.arange(h * w, dtype=torch.float32).reshape(1, 1, h, w)
     l2i = torch.tensor([[[[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0]]]])  # uv = (x, y) / z
     xyz = torch.tensor([[[3.0, 2.0, 1.0], [7.0, 5.0, 1.0], [0.0, 0.0, 1.0]]])
-    ref, in_view = camera_references(xyz, torch.ones(1, 3, dtype=torch.bool), l2i, torch.tensor([[[h, w]]]), (h, w), 70.0)
+    ref, in_view = camera_references(
+        xyz, torch.ones(1, 3, dtype=torch.bool), l2i, torch.tensor([[[h, w]]]), (h, w), 70.0
+    )
     assert in_view.all()
     got = F.grid_sample(image, 2 * ref - 1, align_corners=False)[0, 0, 0]
     assert torch.allclose(got, torch.tensor([image[0, 0, 2, 3], image[0, 0, 5, 7], image[0, 0, 0, 0]]), atol=1e-4)
@@ -83,14 +86,17 @@ def test_initial_fusion_is_eq1_and_picks_only_cameras_that_see_the_point():
 
 def test_points_outside_every_camera_stay_lidar_only_and_image_changes_the_others():
     torch.manual_seed(0)
-    fusion = LevelFusion(local=SparseQueryFusion(channels=8, image_channels=4, heads=2, points=2, cameras=1),
-                         channels=8, max_depth=70.4)
+    fusion = LevelFusion(
+        local=SparseQueryFusion(channels=8, image_channels=4, heads=2, points=2, cameras=1), channels=8, max_depth=70.4
+    )
     xyz = _points(64, 1).reshape(1, 8, 8, 3)
     feats = torch.randn(1, 8, 8, 8) * (xyz != 0).any(-1, keepdim=True)
     image = torch.randn(1, 1, 4, 12, 40)
     size = torch.tensor([[[370, 1226]]])
     out = fusion(feats, xyz, image, L2I[None, None], size, (384, 1296))
-    _, in_view = camera_references(xyz.reshape(1, 64, 3), (xyz != 0).any(-1).reshape(1, 64), L2I[None, None], size, (384, 1296), 70.4)
+    _, in_view = camera_references(
+        xyz.reshape(1, 64, 3), (xyz != 0).any(-1).reshape(1, 64), L2I[None, None], size, (384, 1296), 70.4
+    )
     inside = in_view[0, 0].reshape(8, 8)
     assert inside.any() and (~inside).any()
     assert torch.equal(out[0][~inside], feats[0][~inside])

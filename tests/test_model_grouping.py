@@ -1,4 +1,5 @@
 """Window grouping on the grid against independent brute-force references."""
+
 from __future__ import annotations
 
 import itertools
@@ -7,13 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from dvlo4d.model.grouping import (
-    coarse_centres,
-    gather_neighbours,
-    group_window,
-    strided_centres,
-    window_offsets,
-)
+from dvlo4d.model.grouping import coarse_centres, gather_neighbours, group_window, strided_centres, window_offsets
 from dvlo4d.model.layers import masked_max, masked_softmax
 
 

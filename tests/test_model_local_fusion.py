@@ -1,4 +1,5 @@
 """The Table VII local fusers (model.fusion attention / cnn / clustering) against direct computations."""
+
 from __future__ import annotations
 
 import math
@@ -58,8 +59,11 @@ def test_cluster_fusion_matches_a_loop_over_regions_and_pixels():
                     den += s[i, y, x]
             assert torch.allclose(out[0, i], fuser.proj(num / den), atol=1e-5), i
         # the two points of region 0 split its 6 pixels between them: each pixel counted once
-        assert sorted(owner[(y, x)] for y in range(2) for x in range(3)).count(0) + \
-            sorted(owner[(y, x)] for y in range(2) for x in range(3)).count(1) == 6
+        assert (
+            sorted(owner[(y, x)] for y in range(2) for x in range(3)).count(0)
+            + sorted(owner[(y, x)] for y in range(2) for x in range(3)).count(1)
+            == 6
+        )
 
 
 def test_point_sampling_fusion_is_epnet_li_fusion_at_the_projection():

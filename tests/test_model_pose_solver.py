@@ -1,6 +1,7 @@
 """The Procrustes pose solver (model.pose_solver: procrustes) and the input-grid cost target
 (model.fine_cost_target: input): the Gauss-Newton step against a closed-form Kabsch, soft
 correspondences, the cell features of the input grid, and the network switches."""
+
 from __future__ import annotations
 
 import math
@@ -34,7 +35,8 @@ def _kabsch(p: np.ndarray, y: np.ndarray, w: np.ndarray) -> np.ndarray:
 def _motion(yaw: float, pitch: float, t: tuple[float, float, float]) -> torch.Tensor:
     cy, sy, cp, sp = math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch)
     R = torch.tensor([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]]) @ torch.tensor(
-        [[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+        [[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]]
+    )
     T = torch.eye(4, dtype=torch.float64)
     T[:3, :3], T[:3, 3] = R, torch.tensor(t)
     return T
@@ -122,17 +124,40 @@ def test_gauss_newton_ignores_zero_weights_and_damping_bounds_a_degenerate_step(
 def test_soft_correspondences_with_one_candidate_are_the_nearest_point_of_the_finer_grid():
     dense = _ring_scan(8, 64, B=2, seed=5)  # (B, 8, 64, 3) frame 2 at the input resolution
     sparse = dense[:, ::2, ::4]  # (B, 4, 16, 3) frame 1: the strided points, exactly on frame 2's
-    cv = AttentiveCostVolume(channels1=4, channels2=4, dim=8, hidden=8, query_window=[3, 9], query_k=1,
-                             query_radius=100.0, patch_window=[3, 5], patch_k=4, patch_radius=2.0, wrap=True,
-                             target_stride=[2, 4], correspondences=True).eval()
+    cv = AttentiveCostVolume(
+        channels1=4,
+        channels2=4,
+        dim=8,
+        hidden=8,
+        query_window=[3, 9],
+        query_k=1,
+        query_radius=100.0,
+        patch_window=[3, 5],
+        patch_k=4,
+        patch_radius=2.0,
+        wrap=True,
+        target_stride=[2, 4],
+        correspondences=True,
+    ).eval()
     E, y, matched = cv.match(sparse, torch.randn(2, 4, 16, 4), dense, torch.randn(2, 8, 64, 4))
     assert E.shape == (2, 4, 16, 8) and matched.all()
     assert torch.equal(y, sparse.reshape(2, -1, 3))  # a point's nearest frame-2 point is itself
     shifted = sparse + torch.tensor([0.05, 0.0, 0.0])
     _, y, _ = cv.match(shifted, torch.randn(2, 4, 16, 4), dense, torch.randn(2, 8, 64, 4))
     assert torch.equal(y, sparse.reshape(2, -1, 3))  # moved a little: the same nearest point
-    plain = AttentiveCostVolume(channels1=4, channels2=4, dim=8, hidden=8, query_window=[3, 9], query_k=1,
-                                query_radius=100.0, patch_window=[3, 5], patch_k=4, patch_radius=2.0, wrap=True)
+    plain = AttentiveCostVolume(
+        channels1=4,
+        channels2=4,
+        dim=8,
+        hidden=8,
+        query_window=[3, 9],
+        query_k=1,
+        query_radius=100.0,
+        patch_window=[3, 5],
+        patch_k=4,
+        patch_radius=2.0,
+        wrap=True,
+    )
     with pytest.raises(RuntimeError, match="correspondences"):
         plain.match(sparse, torch.randn(2, 4, 16, 4), dense, torch.randn(2, 8, 64, 4))
 
@@ -159,7 +184,9 @@ def test_procrustes_levels_replace_the_refinement_heads_and_train_every_paramete
     net.train()
     _perturb_zero_initialised(net)
     out = net(*args, _filled_memory(net, 2, 3))
-    loss = sum(q.sum() * (i + 1) + t.sum() for i, (q, t) in enumerate(zip(out.q, out.t))) + out.q_re.sum() + out.t_re.sum()
+    loss = (
+        sum(q.sum() * (i + 1) + t.sum() for i, (q, t) in enumerate(zip(out.q, out.t))) + out.q_re.sum() + out.t_re.sum()
+    )
     loss.backward()
     # a confidence bias shifts every point's logit alike: the softmax over points cancels it, so
     # its gradient is zero up to rounding (it was ~1e-9 with other BatchNorm statistics)
@@ -199,7 +226,18 @@ def test_solver_switches_are_validated():
         _tiny(solver_damping=0)
     with pytest.raises(ValueError, match="solver_iterations"):
         _tiny(solver_iterations=0)
-    cv = AttentiveCostVolume(channels1=6, channels2=6, dim=8, hidden=16, query_window=[3, 7], query_k=4,
-                             query_radius=100.0, patch_window=[3, 5], patch_k=4, patch_radius=2.0, wrap=True)
+    cv = AttentiveCostVolume(
+        channels1=6,
+        channels2=6,
+        dim=8,
+        hidden=16,
+        query_window=[3, 7],
+        query_k=4,
+        query_radius=100.0,
+        patch_window=[3, 5],
+        patch_k=4,
+        patch_radius=2.0,
+        wrap=True,
+    )
     with pytest.raises(ValueError, match="exactly one"):
         RefinementLevel(channels=6, dim=8, hidden=16, cost_volume=cv, up_embedding=_upsampler(), up_mask=_upsampler())

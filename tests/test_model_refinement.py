@@ -1,4 +1,5 @@
 """Warp, re-projection, composition and the refinement step."""
+
 from __future__ import annotations
 
 import math
@@ -64,15 +65,34 @@ def test_level_fov_keeps_strided_rows_in_their_rows():
 
 
 def _refinement_level(C: int = 6, D: int = 8) -> RefinementLevel:
-    cv = AttentiveCostVolume(channels1=C, channels2=C, dim=D, hidden=16, query_window=[3, 7], query_k=4,
-                             query_radius=100.0, patch_window=[3, 5], patch_k=4, patch_radius=2.0, wrap=True)
-    return RefinementLevel(channels=C, dim=D, hidden=16, cost_volume=cv, up_embedding=_upsampler(C, D),
-                           up_mask=_upsampler(C, D), head=PoseHead(dim=D, hidden=32, dropout=0.5))
+    cv = AttentiveCostVolume(
+        channels1=C,
+        channels2=C,
+        dim=D,
+        hidden=16,
+        query_window=[3, 7],
+        query_k=4,
+        query_radius=100.0,
+        patch_window=[3, 5],
+        patch_k=4,
+        patch_radius=2.0,
+        wrap=True,
+    )
+    return RefinementLevel(
+        channels=C,
+        dim=D,
+        hidden=16,
+        cost_volume=cv,
+        up_embedding=_upsampler(C, D),
+        up_mask=_upsampler(C, D),
+        head=PoseHead(dim=D, hidden=32, dropout=0.5),
+    )
 
 
 def _upsampler(C: int = 6, D: int = 8) -> EmbeddingUpsampler:
-    return EmbeddingUpsampler(dense_channels=C, coarse_channels=D, dim=D, hidden=16, stride=[1, 2], window=[3, 5],
-                              k=4, radius=6.0, wrap=True)
+    return EmbeddingUpsampler(
+        dense_channels=C, coarse_channels=D, dim=D, hidden=16, stride=[1, 2], window=[3, 5], k=4, radius=6.0, wrap=True
+    )
 
 
 def _level_inputs(C: int = 6, D: int = 8):
@@ -81,8 +101,13 @@ def _level_inputs(C: int = 6, D: int = 8):
     xyz2 = _ring_scan(4, 32, B=2, seed=2)
     f1, f2 = torch.randn(2, 4, 32, C), torch.randn(2, 4, 32, C)
     coarse_xyz = xyz1[:, :, ::2]
-    coarse = LevelState(coarse_xyz, torch.randn(2, 4, 16, D), torch.randn(2, 4, 16, D),
-                        quat_normalize(torch.randn(2, 4)), torch.randn(2, 3) * 0.1)
+    coarse = LevelState(
+        coarse_xyz,
+        torch.randn(2, 4, 16, D),
+        torch.randn(2, 4, 16, D),
+        quat_normalize(torch.randn(2, 4)),
+        torch.randn(2, 3) * 0.1,
+    )
     q = quat_normalize(torch.tensor([[1.0, 0.01, -0.02, 0.03], [1.0, 0.0, 0.0, -0.05]]))
     t = torch.tensor([[0.5, 0.0, 0.1], [1.0, -0.2, 0.0]])
     return (xyz1, f1), (xyz2, f2), coarse, q, t

@@ -1,4 +1,5 @@
 """Memory banks (sliding windows, resets) and the Temporal Interaction and Update modules."""
+
 from __future__ import annotations
 
 import torch
@@ -25,7 +26,9 @@ def test_reset_empties_only_the_selected_batch_elements():
     before_f, before_p, before_valid = mem.features.values.clone(), mem.poses.values.clone(), mem.valid.clone()
     out = mem.reset(torch.tensor([False, True, False]))
     assert out.valid.sum(1).tolist() == [2, 0, 2]
-    assert torch.equal(out.features.values[1], torch.zeros(4, 5)) and torch.equal(out.poses.values[1], torch.zeros(4, 7))
+    assert torch.equal(out.features.values[1], torch.zeros(4, 5)) and torch.equal(
+        out.poses.values[1], torch.zeros(4, 7)
+    )
     assert torch.equal(out.features.values[0], before_f[0]) and torch.equal(out.features.values[2], before_f[2])
     # pure, like push and detach: the state it was called on is unchanged
     assert torch.equal(mem.valid, before_valid) and torch.equal(mem.features.values, before_f)
@@ -49,8 +52,11 @@ def test_push_and_detach_keep_content_and_cut_the_graph():
 def _filled(mem: MemoryState, n: int, seed: int = 0) -> MemoryState:
     g = torch.Generator().manual_seed(seed)
     for _ in range(n):
-        mem = mem.push(torch.randn(mem.batch_size, 8, generator=g), torch.randn(mem.batch_size, 4, generator=g),
-                       torch.randn(mem.batch_size, 3, generator=g))
+        mem = mem.push(
+            torch.randn(mem.batch_size, 8, generator=g),
+            torch.randn(mem.batch_size, 4, generator=g),
+            torch.randn(mem.batch_size, 3, generator=g),
+        )
     return mem
 
 
@@ -69,7 +75,9 @@ def test_tiu_ignores_the_content_of_empty_slots_and_is_finite_when_empty():
     # two valid frames; garbage written into the empty slots must not matter
     mem = _filled(empty, 2)
     garbage = MemoryState(
-        MemoryFeatureBank(torch.where(mem.valid[..., None], mem.features.values, torch.randn(2, 5, 8) * 100), mem.valid),
+        MemoryFeatureBank(
+            torch.where(mem.valid[..., None], mem.features.values, torch.randn(2, 5, 8) * 100), mem.valid
+        ),
         MemoryPoseBank(torch.where(mem.valid[..., None], mem.poses.values, torch.randn(2, 5, 7) * 100), mem.valid),
     )
     with torch.no_grad():

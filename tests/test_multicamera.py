@@ -6,6 +6,7 @@ fusion mask and keeps its LiDAR feature. Everything is checked against hand geom
 loop implementation of Eq. 1-2, or observable behaviour (gradients, invariances), never against
 the module re-run.
 """
+
 from __future__ import annotations
 
 import copy
@@ -48,14 +49,7 @@ POINTS = np.array(
 )
 VALID = np.array([True, True, True, True, True, True, False, True])
 # hand-written fusion mask (camera x point), derived in the comments above
-EXPECTED_IN_VIEW = np.array(
-    [
-        [1, 0, 0, 0, 0, 0, 0, 1],
-        [1, 0, 0, 0, 0, 1, 0, 0],
-        [0, 1, 0, 0, 0, 0, 0, 1],
-    ],
-    dtype=bool,
-)
+EXPECTED_IN_VIEW = np.array([[1, 0, 0, 0, 0, 0, 0, 1], [1, 0, 0, 0, 0, 1, 0, 0], [0, 1, 0, 0, 0, 0, 0, 1]], dtype=bool)
 TWO_CAM, CAM2_ONLY, UNSEEN = 0, 1, [2, 3, 4, 6]
 
 
@@ -116,8 +110,12 @@ def test_camera_references_match_hand_projection_for_three_cameras():
     valid = torch.tensor(VALID)
     # batch of 2: the second element holds the points in reverse order
     ref, in_view = camera_references(
-        torch.stack([xyz, xyz.flip(0)]), torch.stack([valid, valid.flip(0)]),
-        l2i.expand(2, -1, -1, -1), size.expand(2, -1, -1), PADDED, MAX_DEPTH,
+        torch.stack([xyz, xyz.flip(0)]),
+        torch.stack([valid, valid.flip(0)]),
+        l2i.expand(2, -1, -1, -1),
+        size.expand(2, -1, -1),
+        PADDED,
+        MAX_DEPTH,
     )
     assert ref.shape == (2, 3, 8, 2) and in_view.shape == (2, 3, 8) and in_view.dtype == torch.bool
     assert np.array_equal(in_view[0].numpy(), EXPECTED_IN_VIEW)
@@ -295,9 +293,12 @@ def naive_sqf(sqf: SparseQueryFusion, feats, xyz, image, ref, in_view) -> torch.
                     if not in_view[b, k, i]:
                         continue
                     for j in range(Mp):
-                        s = _bilinear(kv[b, k], float(ref[b, k, i, 0]) * w - 0.5 + float(offsets[hh, k, j, 0]),
-                                      float(ref[b, k, i, 1]) * h - 0.5 + float(offsets[hh, k, j, 1]))
-                        key, val = s[hh * d:(hh + 1) * d], s[Cq + hh * d:Cq + (hh + 1) * d]
+                        s = _bilinear(
+                            kv[b, k],
+                            float(ref[b, k, i, 0]) * w - 0.5 + float(offsets[hh, k, j, 0]),
+                            float(ref[b, k, i, 1]) * h - 0.5 + float(offsets[hh, k, j, 1]),
+                        )
+                        key, val = s[hh * d : (hh + 1) * d], s[Cq + hh * d : Cq + (hh + 1) * d]
                         logits.append(torch.dot(q[hh], key) / math.sqrt(d) + prior[hh, k, j])
                         values.append(val)
                 if logits:
@@ -331,8 +332,11 @@ def test_sqf_equals_a_naive_loop_implementation_of_eq1_eq2():
 
 # ----------------------------------------------------------------------------------- LevelFusion
 def query_fusion(cameras: int) -> LevelFusion:
-    return LevelFusion(local=SparseQueryFusion(channels=C, image_channels=CI, heads=HEADS, points=M, cameras=cameras),
-                       channels=C, max_depth=MAX_DEPTH)
+    return LevelFusion(
+        local=SparseQueryFusion(channels=C, image_channels=CI, heads=HEADS, points=M, cameras=cameras),
+        channels=C,
+        max_depth=MAX_DEPTH,
+    )
 
 
 def perturbed_query_fusion(cameras: int = 3, seed: int = 0) -> LevelFusion:
@@ -453,8 +457,10 @@ def street_scan(B: int, shift: float, g: torch.Generator) -> torch.Tensor:
     el = torch.deg2rad(torch.linspace(2.0, -24.8, GRID_H))
     az = math.pi - (torch.arange(GRID_W) + 0.5) * 2 * math.pi / GRID_W
     d = torch.stack([el.cos()[:, None] * az.cos(), el.cos()[:, None] * az.sin(), el.sin()[:, None].expand(-1, GRID_W)])
-    r = torch.minimum(torch.minimum(7.0 / d[1].abs().clamp_min(1e-3), 1.73 / (-d[2]).clamp_min(1e-3)),
-                      torch.full((GRID_H, GRID_W), 25.0))
+    r = torch.minimum(
+        torch.minimum(7.0 / d[1].abs().clamp_min(1e-3), 1.73 / (-d[2]).clamp_min(1e-3)),
+        torch.full((GRID_H, GRID_W), 25.0),
+    )
     r = r + 0.05 * torch.rand(B, GRID_H, GRID_W, generator=g)
     xyz = d[None] * r[:, None] + torch.tensor([shift, 0.0, 0.0]).view(1, 3, 1, 1)
     drop = (torch.rand(B, 1, GRID_H, GRID_W, generator=g) < 0.1).expand(B, 3, GRID_H, GRID_W)
@@ -467,8 +473,9 @@ def ring_batch(B: int, frames: int, cameras: int = 3, seed: int = 0) -> dict:
     grids = torch.stack([street_scan(B, -0.8 * t, g) for t in range(frames)], 1)
     images = torch.zeros(B, frames, cameras, 3, IMG_H, IMG_W)
     images[..., :CAM_H, :CAM_W] = torch.randn(B, frames, cameras, 3, CAM_H, CAM_W, generator=g)
-    l2i = torch.tensor(np.stack([pinhole(y, p, f=40.0, cx=47.5, cy=31.5) for y, p in RING[:cameras]]),
-                       dtype=torch.float32)
+    l2i = torch.tensor(
+        np.stack([pinhole(y, p, f=40.0, cx=47.5, cy=31.5) for y, p in RING[:cameras]]), dtype=torch.float32
+    )
     rel = torch.eye(4).repeat(B, frames - 1, 1, 1)
     rel[..., 0, 3] = 0.8
     return {
@@ -493,15 +500,24 @@ def test_tiny_dvlo4d_forward_with_three_cameras_and_wrong_camera_count():
     batch = ring_batch(2, 2)
     # the ring cameras do see the scan at every level (so the fusion is exercised)
     with torch.no_grad():
-        enc = net.encode(batch["grids"][:, 1], batch["images"][:, 1], batch["lidar_to_image"][:, 1],
-                         batch["image_size"])
+        enc = net.encode(
+            batch["grids"][:, 1], batch["images"][:, 1], batch["lidar_to_image"][:, 1], batch["image_size"]
+        )
         for xyz_l in enc.xyz:
             pts = xyz_l.reshape(2, -1, 3)
-            _, in_view = camera_references(pts, (pts != 0).any(-1), batch["lidar_to_image"][:, 1],
-                                           batch["image_size"], (IMG_H, IMG_W), MAX_DEPTH)
+            _, in_view = camera_references(
+                pts, (pts != 0).any(-1), batch["lidar_to_image"][:, 1], batch["image_size"], (IMG_H, IMG_W), MAX_DEPTH
+            )
             assert in_view.any(-1).all()  # every camera sees points
-        args = [batch["grids"][:, 0], batch["grids"][:, 1], batch["images"][:, 0], batch["images"][:, 1],
-                batch["lidar_to_image"][:, 0], batch["lidar_to_image"][:, 1], batch["image_size"]]
+        args = [
+            batch["grids"][:, 0],
+            batch["grids"][:, 1],
+            batch["images"][:, 0],
+            batch["images"][:, 1],
+            batch["lidar_to_image"][:, 0],
+            batch["lidar_to_image"][:, 1],
+            batch["image_size"],
+        ]
         out = net(*args, net.init_memory(2))
     assert len(out.q) == len(out.t) == 4
     for q, t in zip([*out.q, out.q_re], [*out.t, out.t_re]):
@@ -516,11 +532,9 @@ def test_tiny_dvlo4d_forward_with_three_cameras_and_wrong_camera_count():
     for n in (1, 2):
         bad = ring_batch(2, 2, cameras=n)
         with pytest.raises(ValueError, match="camera"):
-            net.encode(batch["grids"][:, 0], batch["images"][:, 0], bad["lidar_to_image"][:, 0],
-                       batch["image_size"])
+            net.encode(batch["grids"][:, 0], batch["images"][:, 0], bad["lidar_to_image"][:, 0], batch["image_size"])
         with pytest.raises(ValueError, match="camera"):
-            net.encode(batch["grids"][:, 0], batch["images"][:, 0], batch["lidar_to_image"][:, 0],
-                       bad["image_size"])
+            net.encode(batch["grids"][:, 0], batch["images"][:, 0], batch["lidar_to_image"][:, 0], bad["image_size"])
 
 
 def test_training_step_gives_gradients_to_every_camera_block():

@@ -15,6 +15,7 @@ interface (gloo, ``GLOO_SOCKET_IFNAME=lo``):
 :mod:`tests.rank_probe` records what every rank saw. Every process runs under a wall-clock limit
 (its whole session is killed past it) and every collective under ``DVLO4D_DDP_TIMEOUT_S``.
 """
+
 from __future__ import annotations
 
 import csv
@@ -53,8 +54,11 @@ VAL_SEQUENCES = ["01", "08"]  # as many validation sequences as ranks
 JOB_NAME = "dvlo4d"
 
 TRAIN = {  # what both runs train: 2 epochs of 3 batches per rank, nothing written mid-epoch
-    "trainer.accelerator": "cpu", "trainer.max_epochs": 2, "trainer.deterministic": True,
-    "trainer.checkpoint_every_n_steps": 0, "trainer.callbacks": "[tests.rank_probe:RankProbe]",
+    "trainer.accelerator": "cpu",
+    "trainer.max_epochs": 2,
+    "trainer.deterministic": True,
+    "trainer.checkpoint_every_n_steps": 0,
+    "trainer.callbacks": "[tests.rank_probe:RankProbe]",
 }
 
 FAKE_SRUN = r"""#!/usr/bin/env bash
@@ -110,13 +114,28 @@ def _free_port(low: int = 15000, high: int = 34999) -> int:
 
 def _clean_env(**extra: str) -> dict[str, str]:
     """This process's environment without any cluster / rendezvous variable, plus ``extra``."""
-    drop = ("SLURM_", "MASTER_", "TORCHELASTIC_", "PL_", "NODE_RANK", "GROUP_RANK", "LOCAL_RANK", "RANK",
-            "WORLD_SIZE", "LOCAL_WORLD_SIZE")
+    drop = (
+        "SLURM_",
+        "MASTER_",
+        "TORCHELASTIC_",
+        "PL_",
+        "NODE_RANK",
+        "GROUP_RANK",
+        "LOCAL_RANK",
+        "RANK",
+        "WORLD_SIZE",
+        "LOCAL_WORLD_SIZE",
+    )
     env = {k: v for k, v in os.environ.items() if not k.startswith(drop)}
-    env.update(PYTHONPATH=os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")]).rstrip(os.pathsep),
-               OMP_NUM_THREADS="1", DVLO4D_DDP_TIMEOUT_S="120", GLOO_SOCKET_IFNAME="lo",
-               CUDA_VISIBLE_DEVICES="", PYTHONFAULTHANDLER="1",
-               PATH=os.pathsep.join([str(BIN), env.get("PATH", "")]))
+    env.update(
+        PYTHONPATH=os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")]).rstrip(os.pathsep),
+        OMP_NUM_THREADS="1",
+        DVLO4D_DDP_TIMEOUT_S="120",
+        GLOO_SOCKET_IFNAME="lo",
+        CUDA_VISIBLE_DEVICES="",
+        PYTHONFAULTHANDLER="1",
+        PATH=os.pathsep.join([str(BIN), env.get("PATH", "")]),
+    )
     env.update(extra)
     return env
 
@@ -124,8 +143,7 @@ def _clean_env(**extra: str) -> dict[str, str]:
 def _start(cmd: list[str], env: dict[str, str], log: Path, cwd: Path = REPO) -> subprocess.Popen:
     """``cmd`` in its own session (so that a timeout can kill it with all its children)."""
     with open(log, "wb") as out:
-        return subprocess.Popen(cmd, env=env, cwd=cwd, stdout=out, stderr=subprocess.STDOUT,
-                                start_new_session=True)
+        return subprocess.Popen(cmd, env=env, cwd=cwd, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
 
 
 def _tails(logs: list[Path]) -> str:
@@ -176,8 +194,10 @@ def multinode_data(tiny_world, tmp_path_factory) -> dict[str, Path]:
     from dvlo4d.data.shards import WriteConfig, write_shards
 
     val = tmp_path_factory.mktemp("val2") / "shards"
-    write_shards(WriteConfig(root=str(tiny_world["kitti"]), sequences=VAL_SEQUENCES, out=str(val), clip_len=4,
-                             kind="sequences"), progress=False)
+    write_shards(
+        WriteConfig(root=str(tiny_world["kitti"]), sequences=VAL_SEQUENCES, out=str(val), clip_len=4, kind="sequences"),
+        progress=False,
+    )
     return {**tiny_world, "val": val}
 
 
@@ -194,19 +214,44 @@ def two_nodes(multinode_data, tmp_path_factory) -> dict:
     """Two ``dvlo4d fit`` processes, "nodes" 0 and 1, joined through the plain environment."""
     root = tmp_path_factory.mktemp("two_nodes")
     probe, port = root / "probe", _free_port()
-    overrides = _data_overrides(multinode_data, root / "runs", **TRAIN, **{
-        "run.name": "nodes", "trainer.strategy": "ddp", "trainer.num_nodes": NODES, "trainer.devices": 1,
-        "trainer.check_val_every_n_epoch": 2})
+    overrides = _data_overrides(
+        multinode_data,
+        root / "runs",
+        **TRAIN,
+        **{
+            "run.name": "nodes",
+            "trainer.strategy": "ddp",
+            "trainer.num_nodes": NODES,
+            "trainer.devices": 1,
+            "trainer.check_val_every_n_epoch": 2,
+        },
+    )
     cmd = [str(BIN / "dvlo4d"), "fit", "--config", str(TINY), *_overrides(overrides)]
     logs = [root / f"node{n}.log" for n in range(NODES)]
     deadline = time.monotonic() + LIMIT_S
-    procs = [_start(cmd, _clean_env(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), NODE_RANK=str(n),
-                                    WORLD_SIZE=str(NODES), DVLO4D_PROBE_DIR=str(probe)), logs[n])
-             for n in range(NODES)]
+    procs = [
+        _start(
+            cmd,
+            _clean_env(
+                MASTER_ADDR="127.0.0.1",
+                MASTER_PORT=str(port),
+                NODE_RANK=str(n),
+                WORLD_SIZE=str(NODES),
+                DVLO4D_PROBE_DIR=str(probe),
+            ),
+            logs[n],
+        )
+        for n in range(NODES)
+    ]
     codes = _finish(procs, logs, deadline)
     assert codes == [0] * NODES, _tails(logs)
-    return {"port": port, "ranks": _probe(probe), "run_dir": root / "runs" / "nodes", "overrides": overrides,
-            "logs": logs}
+    return {
+        "port": port,
+        "ranks": _probe(probe),
+        "run_dir": root / "runs" / "nodes",
+        "overrides": overrides,
+        "logs": logs,
+    }
 
 
 @pytest.fixture(scope="module")
@@ -216,16 +261,43 @@ def torchrun_nodes(multinode_data, tmp_path_factory) -> dict:
     is not run: its workers leave the agent's session, so a hung run could not be bounded."""
     root = tmp_path_factory.mktemp("torchrun")
     probe, port = root / "probe", _free_port()
-    overrides = _data_overrides(multinode_data, root / "runs", **{
-        **TRAIN, "run.name": "torchrun", "trainer.strategy": "ddp", "trainer.num_nodes": NODES, "trainer.devices": 1,
-        "trainer.max_epochs": 1, "trainer.limit_train_batches": 1, "trainer.check_val_every_n_epoch": 100})
+    overrides = _data_overrides(
+        multinode_data,
+        root / "runs",
+        **{
+            **TRAIN,
+            "run.name": "torchrun",
+            "trainer.strategy": "ddp",
+            "trainer.num_nodes": NODES,
+            "trainer.devices": 1,
+            "trainer.max_epochs": 1,
+            "trainer.limit_train_batches": 1,
+            "trainer.check_val_every_n_epoch": 100,
+        },
+    )
     cmd = [sys.executable, "-m", "dvlo4d.cli", "fit", "--config", str(TINY), *_overrides(overrides)]
     logs = [root / f"node{n}.log" for n in range(NODES)]
     deadline = time.monotonic() + LIMIT_S
-    procs = [_start(cmd, _clean_env(
-        MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(n), LOCAL_RANK="0", GROUP_RANK=str(n),
-        ROLE_RANK=str(n), WORLD_SIZE=str(NODES), LOCAL_WORLD_SIZE="1", ROLE_WORLD_SIZE=str(NODES),
-        TORCHELASTIC_RUN_ID="test", DVLO4D_PROBE_DIR=str(probe)), logs[n]) for n in range(NODES)]
+    procs = [
+        _start(
+            cmd,
+            _clean_env(
+                MASTER_ADDR="127.0.0.1",
+                MASTER_PORT=str(port),
+                RANK=str(n),
+                LOCAL_RANK="0",
+                GROUP_RANK=str(n),
+                ROLE_RANK=str(n),
+                WORLD_SIZE=str(NODES),
+                LOCAL_WORLD_SIZE="1",
+                ROLE_WORLD_SIZE=str(NODES),
+                TORCHELASTIC_RUN_ID="test",
+                DVLO4D_PROBE_DIR=str(probe),
+            ),
+            logs[n],
+        )
+        for n in range(NODES)
+    ]
     codes = _finish(procs, logs, deadline)
     assert codes == [0] * NODES, _tails(logs)
     return {"port": port, "ranks": _probe(probe), "run_dir": root / "runs" / "torchrun"}
@@ -248,17 +320,28 @@ def slurm_job(multinode_data, tmp_path_factory) -> dict:
         overrides.pop(key, None)
     cmd = ["bash", str(SBATCH), str(TINY), *_overrides(overrides)]
     allocation = {  # what sbatch sets for `--nodes=2 --ntasks-per-node=1 --cpus-per-task=1`
-        "SLURM_JOB_ID": str(job_id), "SLURM_JOBID": str(job_id), "SLURM_JOB_NAME": JOB_NAME,
-        "SLURM_NNODES": str(NODES), "SLURM_JOB_NUM_NODES": str(NODES), "SLURM_NTASKS": str(NODES),
-        "SLURM_NTASKS_PER_NODE": "1", "SLURM_CPUS_PER_TASK": "1", "SLURM_NODELIST": "localhost",
-        "SLURM_JOB_NODELIST": "localhost", "FAKE_SCONTROL_LOG": str(root / "scontrol.calls"),
+        "SLURM_JOB_ID": str(job_id),
+        "SLURM_JOBID": str(job_id),
+        "SLURM_JOB_NAME": JOB_NAME,
+        "SLURM_NNODES": str(NODES),
+        "SLURM_JOB_NUM_NODES": str(NODES),
+        "SLURM_NTASKS": str(NODES),
+        "SLURM_NTASKS_PER_NODE": "1",
+        "SLURM_CPUS_PER_TASK": "1",
+        "SLURM_NODELIST": "localhost",
+        "SLURM_JOB_NODELIST": "localhost",
+        "FAKE_SCONTROL_LOG": str(root / "scontrol.calls"),
     }
     legs = []
     for leg in (1, 2):
         slurm_dir, probe = root / f"leg{leg}", root / f"leg{leg}" / "probe"
         slurm_dir.mkdir()
-        env = _clean_env(**allocation, FAKE_SLURM_DIR=str(slurm_dir), DVLO4D_PROBE_DIR=str(probe),
-                         DVLO4D_PROBE_PAUSE_AT="1" if leg == 1 else "0")
+        env = _clean_env(
+            **allocation,
+            FAKE_SLURM_DIR=str(slurm_dir),
+            DVLO4D_PROBE_DIR=str(probe),
+            DVLO4D_PROBE_PAUSE_AT="1" if leg == 1 else "0",
+        )
         env["PATH"] = os.pathsep.join([str(fake), env["PATH"]])
         logs = [slurm_dir / "sbatch.log", *(slurm_dir / f"task{i}.log" for i in range(NODES))]
         deadline = time.monotonic() + LIMIT_S
@@ -281,12 +364,28 @@ def slurm_job(multinode_data, tmp_path_factory) -> dict:
         [code] = _finish([job], logs, deadline)
         task_codes = [int((slurm_dir / f"task{i}.rc").read_text()) for i in range(NODES)]
         calls = (root / "scontrol.calls").read_text().splitlines() if (root / "scontrol.calls").is_file() else []
-        legs.append({"code": code, "task_codes": task_codes, "ranks": _probe(probe), "signalled": signalled,
-                     "scontrol": calls, "dir": slurm_dir, "logs": logs,
-                     "last": torch.load(root / "runs" / f"{JOB_NAME}-{job_id}" / "checkpoints" / "last.ckpt",
-                                        weights_only=False)})
-    return {"job_id": job_id, "port": port, "legs": legs, "root": root, "overrides": overrides,
-            "run_dir": root / "runs" / f"{JOB_NAME}-{job_id}"}
+        legs.append(
+            {
+                "code": code,
+                "task_codes": task_codes,
+                "ranks": _probe(probe),
+                "signalled": signalled,
+                "scontrol": calls,
+                "dir": slurm_dir,
+                "logs": logs,
+                "last": torch.load(
+                    root / "runs" / f"{JOB_NAME}-{job_id}" / "checkpoints" / "last.ckpt", weights_only=False
+                ),
+            }
+        )
+    return {
+        "job_id": job_id,
+        "port": port,
+        "legs": legs,
+        "root": root,
+        "overrides": overrides,
+        "run_dir": root / "runs" / f"{JOB_NAME}-{job_id}",
+    }
 
 
 # ----------------------------------------------------------------------------- 1. two simulated nodes
@@ -318,8 +417,9 @@ def test_two_nodes_see_disjoint_clips_and_equal_batch_counts(two_nodes, multinod
         assert not set(flat[0]) & set(flat[1])
         assert sorted(flat[0] + flat[1]) == sorted(c.key for c in clips)
         for r in range(NODES):  # exactly the rank's share of the epoch's global order
-            ds = TrainClipDataset(shards.read_clip, clips, transform=None, batch_size=2, sub_clip_len=2,
-                                  seed=42, rank=r, world_size=NODES)
+            ds = TrainClipDataset(
+                shards.read_clip, clips, transform=None, batch_size=2, sub_clip_len=2, seed=42, rank=r, world_size=NODES
+            )
             assert seen[r] == ds.batch_keys(epoch)
     # every step's logged loss is the mean over the two nodes' own losses: gradients were shared
     local = [[b["local_loss"] for b in ranks[r]["batches"]] for r in range(NODES)]
@@ -360,9 +460,17 @@ def test_two_node_validation_equals_the_single_process_run(two_nodes, multinode_
     assert len(logged) == 1
     # one process validating both sequences with the checkpoint the two nodes validated
     cfg = load_config(TINY, _overrides(two_nodes["overrides"]))
-    module = DVLO4DModule.load_from_checkpoint(str(run_dir / "checkpoints" / "last.ckpt"), map_location="cpu", weights_only=True)
-    trainer = L.Trainer(accelerator="cpu", devices=1, logger=False, enable_progress_bar=False,
-                        enable_model_summary=False, enable_checkpointing=False)
+    module = DVLO4DModule.load_from_checkpoint(
+        str(run_dir / "checkpoints" / "last.ckpt"), map_location="cpu", weights_only=True
+    )
+    trainer = L.Trainer(
+        accelerator="cpu",
+        devices=1,
+        logger=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        enable_checkpointing=False,
+    )
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # as the nodes ran (trainer.cpu_threads=1); many small ops
     try:
@@ -406,8 +514,16 @@ def _environment_of(monkeypatch, tmp_path, env: dict[str, str]) -> object:
         monkeypatch.setenv(key, value)
     from dvlo4d.training.train import build_trainer
 
-    cfg = load_config(TINY, [f"run.root={tmp_path}", "trainer.strategy=ddp", f"trainer.num_nodes={NODES}",
-                             "trainer.devices=1", "trainer.enable_progress_bar=false"])
+    cfg = load_config(
+        TINY,
+        [
+            f"run.root={tmp_path}",
+            "trainer.strategy=ddp",
+            f"trainer.num_nodes={NODES}",
+            "trainer.devices=1",
+            "trainer.enable_progress_bar=false",
+        ],
+    )
     return build_trainer(cfg).strategy.cluster_environment
 
 
@@ -419,16 +535,27 @@ def test_trainer_callbacks_by_import_path():
 
     [monitor] = import_callbacks(["lightning.pytorch.callbacks:LearningRateMonitor"])
     assert isinstance(monitor, LearningRateMonitor)
-    for bad, why in (("lightning.pytorch.callbacks.LearningRateMonitor", "not of the form"),
-                     ("dvlo4d.no_such_module:X", "cannot import"), ("dvlo4d.training.train:NoSuchClass", "cannot import"),
-                     ("dvlo4d.training.train:fit", "not a lightning Callback class")):
+    for bad, why in (
+        ("lightning.pytorch.callbacks.LearningRateMonitor", "not of the form"),
+        ("dvlo4d.no_such_module:X", "cannot import"),
+        ("dvlo4d.training.train:NoSuchClass", "cannot import"),
+        ("dvlo4d.training.train:fit", "not a lightning Callback class"),
+    ):
         with pytest.raises(ConfigError, match=why) as info:
             import_callbacks([bad])
         assert bad in str(info.value) and "trainer.callbacks" in str(info.value)
 
 
-SRUN_TASK = {"SLURM_NTASKS": "2", "SLURM_NTASKS_PER_NODE": "1", "SLURM_NNODES": "2", "SLURM_PROCID": "1",
-             "SLURM_LOCALID": "0", "SLURM_NODEID": "1", "SLURM_JOB_ID": "77", "SLURM_NODELIST": "localhost"}
+SRUN_TASK = {
+    "SLURM_NTASKS": "2",
+    "SLURM_NTASKS_PER_NODE": "1",
+    "SLURM_NNODES": "2",
+    "SLURM_PROCID": "1",
+    "SLURM_LOCALID": "0",
+    "SLURM_NODEID": "1",
+    "SLURM_JOB_ID": "77",
+    "SLURM_NODELIST": "localhost",
+}
 
 
 def test_cluster_environment_choice(monkeypatch, tmp_path):
@@ -440,16 +567,27 @@ def test_cluster_environment_choice(monkeypatch, tmp_path):
     slurm = _environment_of(monkeypatch, tmp_path, SRUN_TASK)
     assert isinstance(slurm, SLURMEnvironment) and not slurm.auto_requeue
     assert (slurm.global_rank(), slurm.world_size(), slurm.node_rank()) == (1, 2, 1)
-    elastic = _environment_of(monkeypatch, tmp_path, {
-        **SRUN_TASK, "SLURM_NTASKS": "2", "TORCHELASTIC_RUN_ID": "x", "RANK": "0", "LOCAL_RANK": "0",
-        "GROUP_RANK": "0", "LOCAL_WORLD_SIZE": "1", "WORLD_SIZE": "2", "MASTER_ADDR": "127.0.0.1",
-        "MASTER_PORT": "29500"})
+    elastic = _environment_of(
+        monkeypatch,
+        tmp_path,
+        {
+            **SRUN_TASK,
+            "SLURM_NTASKS": "2",
+            "TORCHELASTIC_RUN_ID": "x",
+            "RANK": "0",
+            "LOCAL_RANK": "0",
+            "GROUP_RANK": "0",
+            "LOCAL_WORLD_SIZE": "1",
+            "WORLD_SIZE": "2",
+            "MASTER_ADDR": "127.0.0.1",
+            "MASTER_PORT": "29500",
+        },
+    )
     assert isinstance(elastic, TorchElasticEnvironment) and elastic.global_rank() == 0
-    plain = _environment_of(monkeypatch, tmp_path, {"MASTER_ADDR": "127.0.0.1", "MASTER_PORT": "29500",
-                                                    "NODE_RANK": "1", "WORLD_SIZE": "2"})
+    plain = _environment_of(
+        monkeypatch, tmp_path, {"MASTER_ADDR": "127.0.0.1", "MASTER_PORT": "29500", "NODE_RANK": "1", "WORLD_SIZE": "2"}
+    )
     assert isinstance(plain, LightningEnvironment) and plain.node_rank() == 1
-
-
 
 
 def test_slurm_allocation_gives_ranks_world_and_run_dir_as_on_a_cluster(slurm_job):
@@ -481,8 +619,14 @@ def test_sbatch_script_hands_the_allocation_to_dvlo4d(slurm_job):
     for leg in slurm_job["legs"]:
         args = _srun_args(leg["dir"])
         assert args[:4] == ["dvlo4d", "fit", "--config", str(TINY)]
-        for expected in (f"run.name={JOB_NAME}-{job_id}", "run.ckpt_path=last", "trainer.strategy=ddp",
-                         f"trainer.num_nodes={NODES}", "trainer.devices=1", "data.num_workers=0"):
+        for expected in (
+            f"run.name={JOB_NAME}-{job_id}",
+            "run.ckpt_path=last",
+            "trainer.strategy=ddp",
+            f"trainer.num_nodes={NODES}",
+            "trainer.devices=1",
+            "data.num_workers=0",
+        ):
             assert expected in args, (expected, args)
         env = dict(line.split("=", 1) for line in (leg["dir"] / "srun.env").read_text().splitlines())
         assert env["MASTER_PORT"] == str(15000 + job_id % 20000) and env["OMP_NUM_THREADS"] == "1"
@@ -491,23 +635,49 @@ def test_sbatch_script_hands_the_allocation_to_dvlo4d(slurm_job):
     assert stored.run.name == f"{JOB_NAME}-{job_id}" and stored.trainer.strategy == "ddp"
 
 
-@pytest.mark.parametrize("allocation, expected", [
-    ({"SLURM_NNODES": "3", "SLURM_NTASKS_PER_NODE": "4", "SLURM_CPUS_PER_TASK": "8"},
-     {"trainer.num_nodes=3", "trainer.devices=4", "data.num_workers=7", "MASTER_PORT=17345", "OMP_NUM_THREADS=8"}),
-    ({"SLURM_NNODES": "1", "SLURM_NTASKS_PER_NODE": "2", "MASTER_PORT": "29500"},  # no --cpus-per-task
-     {"trainer.num_nodes=1", "trainer.devices=2", "data.num_workers=7", "MASTER_PORT=29500", "OMP_NUM_THREADS=8"}),
-])
+@pytest.mark.parametrize(
+    "allocation, expected",
+    [
+        (
+            {"SLURM_NNODES": "3", "SLURM_NTASKS_PER_NODE": "4", "SLURM_CPUS_PER_TASK": "8"},
+            {
+                "trainer.num_nodes=3",
+                "trainer.devices=4",
+                "data.num_workers=7",
+                "MASTER_PORT=17345",
+                "OMP_NUM_THREADS=8",
+            },
+        ),
+        (
+            {"SLURM_NNODES": "1", "SLURM_NTASKS_PER_NODE": "2", "MASTER_PORT": "29500"},  # no --cpus-per-task
+            {
+                "trainer.num_nodes=1",
+                "trainer.devices=2",
+                "data.num_workers=7",
+                "MASTER_PORT=29500",
+                "OMP_NUM_THREADS=8",
+            },
+        ),
+    ],
+)
 def test_sbatch_script_variable_handling(tmp_path, allocation, expected):
     """The script's arithmetic for other allocations (a fake srun that only records)."""
     fake = tmp_path / "bin"
     fake.mkdir()
     (fake / "srun").write_text(FAKE_SRUN)
     (fake / "srun").chmod(0o755)
-    env = _clean_env(SLURM_JOB_ID="4242345", SLURM_JOB_NAME="exp", FAKE_SLURM_DIR=str(tmp_path), FAKE_SRUN_DRY="1",
-                     **allocation)
+    env = _clean_env(
+        SLURM_JOB_ID="4242345", SLURM_JOB_NAME="exp", FAKE_SLURM_DIR=str(tmp_path), FAKE_SRUN_DRY="1", **allocation
+    )
     env["PATH"] = os.pathsep.join([str(fake), env["PATH"]])
-    res = subprocess.run(["bash", str(SBATCH), str(TINY), "optim.lr=0.002"], env=env, cwd=REPO, timeout=60,
-                         capture_output=True, text=True)
+    res = subprocess.run(
+        ["bash", str(SBATCH), str(TINY), "optim.lr=0.002"],
+        env=env,
+        cwd=REPO,
+        timeout=60,
+        capture_output=True,
+        text=True,
+    )
     assert res.returncode == 0, res.stderr
     args = _srun_args(tmp_path)
     assert args[:4] == ["dvlo4d", "fit", "--config", str(TINY)] and args[-1] == "optim.lr=0.002"

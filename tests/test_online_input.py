@@ -5,6 +5,7 @@ must leave the odometry as it was): scans of the wrong dtype or shape, NaN/Inf p
 or unusable scans, images that are channel-first, 0..1 floats, grayscale, RGBA, of another size
 than the first frame, too large for the model, or not of the calibration's size.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -62,8 +63,11 @@ def test_good_frames_give_poses_and_a_refused_frame_changes_nothing(odo):
     assert pose.shape == (4, 4) and np.all(np.isfinite(pose)) and len(odo.trajectory) == 2
 
 
-@pytest.mark.parametrize("points", [np.zeros((0, 4), np.float32), np.full((500, 4), np.nan, np.float32),
-                                    np.full((10, 3), np.inf)], ids=["empty", "all-nan", "all-inf"])
+@pytest.mark.parametrize(
+    "points",
+    [np.zeros((0, 4), np.float32), np.full((500, 4), np.nan, np.float32), np.full((10, 3), np.inf)],
+    ids=["empty", "all-nan", "all-inf"],
+)
 def test_an_empty_or_all_invalid_scan_has_no_estimate_never_an_invented_motion(odo, points):
     odo.step(scan(), image())
     with pytest.raises(NoEstimateError, match="no finite point .*no motion can be estimated; skip this frame"):
@@ -86,13 +90,17 @@ def test_nan_and_inf_points_are_dropped_with_a_count(odo):
     assert len(odo.trajectory) == 1
 
 
-@pytest.mark.parametrize("points,message", [
-    (scan().astype(np.int32), "scan dtype int32: pass float32"),
-    (scan().astype(np.float16), "scan dtype float16"),
-    (scan().reshape(-1), r"got shape \(8000,\) \(a flat buffer\? reshape it"),
-    (np.zeros((10, 5), np.float32), r"\(N, 3\) x, y, z or \(N, 4\) .* got shape \(10, 5\)"),
-    (scan().tolist(), "scan must be a numpy array"),
-], ids=["int32", "float16", "flat", "five-columns", "list"])
+@pytest.mark.parametrize(
+    "points,message",
+    [
+        (scan().astype(np.int32), "scan dtype int32: pass float32"),
+        (scan().astype(np.float16), "scan dtype float16"),
+        (scan().reshape(-1), r"got shape \(8000,\) \(a flat buffer\? reshape it"),
+        (np.zeros((10, 5), np.float32), r"\(N, 3\) x, y, z or \(N, 4\) .* got shape \(10, 5\)"),
+        (scan().tolist(), "scan must be a numpy array"),
+    ],
+    ids=["int32", "float16", "flat", "five-columns", "list"],
+)
 def test_a_scan_of_the_wrong_dtype_or_shape_is_a_clear_value_error(odo, points, message):
     with pytest.raises(ValueError, match=message):
         odo.step(points, image())
@@ -103,14 +111,18 @@ def test_float64_and_three_column_scans_are_accepted(odo):
     assert len(odo.trajectory) == 1
 
 
-@pytest.mark.parametrize("picture,message", [
-    (image().transpose(2, 0, 1).copy(), r"shape \(3, 64, 192\): channel-first; pass \(H, W, 3\)"),
-    (image().astype(np.float32) / 255.0, r"dtype float32: pass uint8 RGB with values 0..255 \(its values are 0..1"),
-    (image().astype(np.float32), "dtype float32: pass uint8 RGB with values 0..255$"),
-    (image()[:, :, 0].copy(), r"shape \(64, 192\): grayscale"),
-    (image()[:, :, :1].copy(), r"shape \(64, 192, 1\): grayscale"),
-    (np.concatenate([image(), image()[:, :, :1]], 2), r"RGBA\? drop the alpha channel"),
-], ids=["channel-first", "float-0-1", "float-0-255", "gray-2d", "gray-1-channel", "rgba"])
+@pytest.mark.parametrize(
+    "picture,message",
+    [
+        (image().transpose(2, 0, 1).copy(), r"shape \(3, 64, 192\): channel-first; pass \(H, W, 3\)"),
+        (image().astype(np.float32) / 255.0, r"dtype float32: pass uint8 RGB with values 0..255 \(its values are 0..1"),
+        (image().astype(np.float32), "dtype float32: pass uint8 RGB with values 0..255$"),
+        (image()[:, :, 0].copy(), r"shape \(64, 192\): grayscale"),
+        (image()[:, :, :1].copy(), r"shape \(64, 192, 1\): grayscale"),
+        (np.concatenate([image(), image()[:, :, :1]], 2), r"RGBA\? drop the alpha channel"),
+    ],
+    ids=["channel-first", "float-0-1", "float-0-255", "gray-2d", "gray-1-channel", "rgba"],
+)
 def test_an_image_not_uint8_rgb_hwc_is_a_clear_value_error(odo, picture, message):
     with pytest.raises(ValueError, match=message):
         odo.step(scan(), picture)
@@ -120,7 +132,9 @@ def test_an_image_that_does_not_match_the_calibration_is_refused(odo):
     with pytest.raises(ValueError, match=r"principal point \(96.0, 32.0\) is not near the middle of the 32 x 96 image"):
         odo.step(scan(), image(32, 96))  # half size, the full-size calibration
     odo.step(scan(), image(32, 96), calib(32, 96))  # with its own calibration it is fine
-    with pytest.raises(ValueError, match=r"image size\(s\) \[\(64, 192\)\] differ from the first frame's \[\(32, 96\)\]"):
+    with pytest.raises(
+        ValueError, match=r"image size\(s\) \[\(64, 192\)\] differ from the first frame's \[\(32, 96\)\]"
+    ):
         odo.step(scan(), image(), calib())
     odo.reset()
     with pytest.raises(ValueError, match="larger than the model's 64 x 192 input"):

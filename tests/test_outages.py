@@ -5,6 +5,7 @@ An outage longer than the old retry budget (3 tries, 0.1 + 0.2 + 0.4 s) is waite
 from corrupt clips; a ``dvlo4d fit`` that meets it saves ``last.ckpt`` at that batch, exits 75
 (the SLURM template's "requeue" status) and resumes from there once the server is back.
 """
+
 from __future__ import annotations
 
 import http.server
@@ -66,7 +67,7 @@ class OutageServer:
                 for start in range(lo, hi if body else lo, CHUNK):
                     if not server.serving.is_set():
                         return  # the outage: the connection closes mid-body
-                    self.wfile.write(data[start:min(start + CHUNK, hi)])
+                    self.wfile.write(data[start : min(start + CHUNK, hi)])
 
         return Handler
 
@@ -125,8 +126,9 @@ def test_an_outage_longer_than_the_old_retries_is_waited_out(world, server, wait
 
 
 def test_an_outage_longer_than_the_window_is_a_network_failure_not_corruption(world, server, waits):
-    dm = module(world, train_shards=server.url("train/"), remote_retries=1, remote_retry_window_s=0.5,
-                max_corrupt_fraction=0.0)  # a single corrupt clip would stop the epoch
+    dm = module(
+        world, train_shards=server.url("train/"), remote_retries=1, remote_retry_window_s=0.5, max_corrupt_fraction=0.0
+    )  # a single corrupt clip would stop the epoch
     dm.set_epoch(0)
     batches = iter(dm.train_dataloader())
     first = next(batches)
@@ -156,8 +158,10 @@ def test_setup_waits_for_an_unreachable_manifest_then_names_a_network_failure(se
 def one_clip_shards(tiny_world, tmp_path_factory) -> Path:
     """The tiny world's training clips, one clip per shard (each new shard is a new request)."""
     out = tmp_path_factory.mktemp("outage") / "train"
-    write_shards(WriteConfig(root=str(tiny_world["kitti"]), sequences=["00", "01"], out=str(out), clip_len=4,
-                             shard_size=1), progress=False)
+    write_shards(
+        WriteConfig(root=str(tiny_world["kitti"]), sequences=["00", "01"], out=str(out), clip_len=4, shard_size=1),
+        progress=False,
+    )
     assert len({c.shard for c in ShardSet(out).clips}) == len(ShardSet(out).clips) >= 8
     return out
 
@@ -179,15 +183,26 @@ def _progress(ckpt: Path) -> tuple[int, int]:
     return int(state["global_step"]), int(state["loops"]["fit_loop"]["epoch_progress"]["current"]["completed"])
 
 
-def test_a_fit_that_loses_its_server_saves_last_ckpt_exits_75_and_resumes(tiny_world, one_clip_shards, tmp_path,
-                                                                         capsys):
+def test_a_fit_that_loses_its_server_saves_last_ckpt_exits_75_and_resumes(
+    tiny_world, one_clip_shards, tmp_path, capsys
+):
     global SERVER
     SERVER = server = OutageServer(one_clip_shards.parent)
-    over = tiny_overrides(tiny_world, tmp_path, **{
-        "data.train_shards": server.url("train/"), "data.val_sequences": "[]", "data.num_workers": 0,
-        "data.shuffle_buffer": 0, "data.remote_retries": 1, "data.remote_retry_window_s": 0.5,
-        "trainer.checkpoint_every_n_steps": 0,
-        "trainer.callbacks": "[tests.test_outages:TakeServerDown]", "run.name": "outage"})
+    over = tiny_overrides(
+        tiny_world,
+        tmp_path,
+        **{
+            "data.train_shards": server.url("train/"),
+            "data.val_sequences": "[]",
+            "data.num_workers": 0,
+            "data.shuffle_buffer": 0,
+            "data.remote_retries": 1,
+            "data.remote_retry_window_s": 0.5,
+            "trainer.checkpoint_every_n_steps": 0,
+            "trainer.callbacks": "[tests.test_outages:TakeServerDown]",
+            "run.name": "outage",
+        },
+    )
     last = tmp_path / "outage" / "checkpoints" / "last.ckpt"
     try:
         assert cli_main(["fit", "--config", str(TINY), *over]) == EXIT_REQUEUE
@@ -217,9 +232,17 @@ def test_corrupt_clips_past_the_limit_save_last_ckpt_first_and_exit_2(tiny_world
     from .test_faults import _copy, _flip, _member
 
     shards = _copy(tiny_world["train"], tmp_path / "train")
-    over = tiny_overrides(tiny_world, tmp_path, **{
-        "data.train_shards": shards, "data.max_corrupt_fraction": 0.0, "trainer.check_val_every_n_epoch": 100,
-        "trainer.checkpoint_every_n_steps": 0, "run.name": "corrupt"})
+    over = tiny_overrides(
+        tiny_world,
+        tmp_path,
+        **{
+            "data.train_shards": shards,
+            "data.max_corrupt_fraction": 0.0,
+            "trainer.check_val_every_n_epoch": 100,
+            "trainer.checkpoint_every_n_steps": 0,
+            "run.name": "corrupt",
+        },
+    )
     cfg = load_config(TINY, over)
     dm = ClipDataModule(cfg.data, seed=cfg.run.seed, rank=0, world_size=1)
     dm.setup("fit")

@@ -1,6 +1,7 @@
 """The package as a user installs it (issue 29): every config file ships as package data, the
 root scripts and CI call the set-up and the wheel check. The wheel itself is built, installed
 into a clean environment and run from outside the repository by scripts/wheel_check.sh (.ci/run)."""
+
 from __future__ import annotations
 
 import fnmatch
@@ -15,8 +16,11 @@ def test_every_packaged_config_file_is_package_data():
     data = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]["dvlo4d"]
     files = [p.relative_to(REPO / "dvlo4d").as_posix() for p in (REPO / "dvlo4d" / "conf").rglob("*") if p.is_file()]
     assert len(files) > 10
-    missing = [f for f in files if not any(fnmatch.fnmatchcase(f, pattern) and f.count("/") == pattern.count("/")
-                                           for pattern in data)]
+    missing = [
+        f
+        for f in files
+        if not any(fnmatch.fnmatchcase(f, pattern) and f.count("/") == pattern.count("/") for pattern in data)
+    ]
     assert not missing, f"add to [tool.setuptools.package-data] in pyproject.toml: {missing}"
 
 

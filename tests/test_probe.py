@@ -1,4 +1,5 @@
 """Pair probes: a network that registers and one that guesses from single frames are told apart."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -70,7 +71,9 @@ def clips(tmp_path_factory):
 
 
 def _transform():
-    return ClipTransform(grid_h=16, grid_w=128, fov_up_deg=2.0, fov_down_deg=-24.8, crop_radius=30.0, image_h=32, image_w=96)
+    return ClipTransform(
+        grid_h=16, grid_w=128, fov_up_deg=2.0, fov_down_deg=-24.8, crop_radius=30.0, image_h=32, image_w=96
+    )
 
 
 def test_an_ideal_registration_flips_reversed_pairs_and_keeps_identical_ones_still(clips, truth_encoding):
@@ -97,9 +100,19 @@ def test_a_guess_from_single_frames_is_flagged(clips, truth_encoding):
     assert not p.registers
     assert p.yaw_std == 0.0 and np.isnan(p.yaw_corr)  # a constant yaw has no correlation with the truth
     assert not p.registers_yaw
-    assert set(p.as_dict()) == {"pairs", "true_forward", "forward", "reversed_forward", "identical_translation",
-                                "forward_corr", "true_yaw_std", "yaw_std", "yaw_corr", "reversed_yaw_corr",
-                                "identical_yaw"}
+    assert set(p.as_dict()) == {
+        "pairs",
+        "true_forward",
+        "forward",
+        "reversed_forward",
+        "identical_translation",
+        "forward_corr",
+        "true_yaw_std",
+        "yaw_std",
+        "yaw_corr",
+        "reversed_yaw_corr",
+        "identical_yaw",
+    }
 
 
 def test_a_yaw_read_off_the_scene_keeps_its_sign_when_the_pair_is_reversed(clips, truth_encoding):
@@ -115,9 +128,16 @@ def test_the_tiny_network_is_probed_in_eval_mode_and_left_as_it_was(clips):
     from dvlo4d.config import load_config, to_dict
     from dvlo4d.training.lit import DVLO4DModule
 
-    cfg = load_config(REPO / "conf" / "experiment" / "tiny.yaml",
-                      ["data.grid_w=128", "data.image_h=32", "data.image_w=96", "model.pose_init=default",
-                       "model.strides=[[2,2],[2,2],[1,2],[1,2]]"])
+    cfg = load_config(
+        REPO / "conf" / "experiment" / "tiny.yaml",
+        [
+            "data.grid_w=128",
+            "data.image_h=32",
+            "data.image_w=96",
+            "model.pose_init=default",
+            "model.strides=[[2,2],[2,2],[1,2],[1,2]]",
+        ],
+    )
     module = DVLO4DModule(to_dict(cfg)).train()
     p = probe_pairs(module, clips, ClipTransform.from_config(cfg.data, seed=0))
     assert module.net.training and p.pairs == 10

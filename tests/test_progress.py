@@ -1,4 +1,5 @@
 """Progress lines where no terminal shows a bar (dvlo4d/training/progress.py), with an injected clock."""
+
 from __future__ import annotations
 
 import io
@@ -40,9 +41,15 @@ def test_fit_piped_to_a_file_gets_a_line_at_the_first_step_and_every_30_s():
     clock, out = Clock(), io.StringIO()  # a StringIO is no terminal
     lines = ProgressLines(every_s=30.0, stream=out, clock=clock)
     loop = SimpleNamespace(_batches_that_stepped=0)
-    trainer = SimpleNamespace(progress_bar_callback=None, is_global_zero=True, global_step=0, current_epoch=0,
-                              num_training_batches=18, callback_metrics={"train/loss_step": torch.tensor(0.25)},
-                              fit_loop=SimpleNamespace(epoch_loop=loop))
+    trainer = SimpleNamespace(
+        progress_bar_callback=None,
+        is_global_zero=True,
+        global_step=0,
+        current_epoch=0,
+        num_training_batches=18,
+        callback_metrics={"train/loss_step": torch.tensor(0.25)},
+        fit_loop=SimpleNamespace(epoch_loop=loop),
+    )
     lines.on_train_start(trainer, None)
     batch = {"rel_poses": torch.zeros(8, 8, 4, 4)}  # 8 clips of 8 pairs
     for i in range(10):

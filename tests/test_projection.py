@@ -1,4 +1,5 @@
 """Cylindrical projection: nearest point wins, deterministic, every row reachable."""
+
 from __future__ import annotations
 
 import math
@@ -55,7 +56,7 @@ def test_deterministic_under_permutation_and_batched():
     # brute force: per pixel the minimum range
     row, col = cylindrical_pixels(xyz[0], 16, 90)
     r = xyz[0].norm(dim=-1)
-    for (i, j) in [(row[k].item(), col[k].item()) for k in range(0, 3000, 97)]:
+    for i, j in [(row[k].item(), col[k].item()) for k in range(0, 3000, 97)]:
         sel = (row == i) & (col == j)
         assert torch.isclose(g1[0, i, j].norm(), r[sel].min())
 

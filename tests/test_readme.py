@@ -7,6 +7,7 @@ fresh folder outside the repository, with the small sizes the markers name. The 
 the runner itself (a failing block fails), that every ``dvlo4d`` line of any block parses, and
 that every relative link of the README and the docs resolves.
 """
+
 from __future__ import annotations
 
 import os
@@ -51,8 +52,17 @@ def test_marked_readme_blocks_run(tmp_path):
     marked = [b for b in _blocks() if b.marked]
     text = "\n".join(b.code for b in marked)
     # every workflow of the README is among the tested blocks
-    for needle in ("dvlo4d synth", "dvlo4d shards", "dvlo4d fit", "run.ckpt_path=last", "tensorboard",
-                   "dvlo4d evaluate", "dvlo4d metrics", "Odometry.from_checkpoint", "MlflowClient"):
+    for needle in (
+        "dvlo4d synth",
+        "dvlo4d shards",
+        "dvlo4d fit",
+        "run.ckpt_path=last",
+        "tensorboard",
+        "dvlo4d evaluate",
+        "dvlo4d metrics",
+        "Odometry.from_checkpoint",
+        "MlflowClient",
+    ):
         assert needle in text, f"no marked block of the README or the docs runs {needle!r}"
     # a folder outside the repository, holding a folder named dvlo4d as a clone's parent does: the
     # commands find the packaged configs (conf/experiment/tiny.yaml, tiny) and the snippets the
@@ -67,17 +77,34 @@ def test_marked_readme_blocks_run(tmp_path):
     poses = (tmp_path / "eval_tiny/poses/08.txt").read_text().splitlines()
     assert len(poses) == len(list((tmp_path / "data/synth/sequences/08/velodyne").glob("*.bin")))
     import torch
+
     ckpt = torch.load(tmp_path / "runs/tiny/checkpoints/last.ckpt", map_location="cpu", weights_only=False)
     assert ckpt["epoch"] >= 1, "the resume block trained no second epoch"
 
 
 def test_a_failing_marked_block_fails(tmp_path):
-    text = "\n".join([
-        "<!-- readme-test -->", "```bash", "echo fine", "```", "",
-        "<!-- readme-test -->", "```bash", "echo going; false; echo never", "```", "",
-        "<!-- readme-test -->", "```python", "raise SystemExit('python says no')", "```", "",
-        "```bash", "not marked, never run", "```",
-    ])
+    text = "\n".join(
+        [
+            "<!-- readme-test -->",
+            "```bash",
+            "echo fine",
+            "```",
+            "",
+            "<!-- readme-test -->",
+            "```bash",
+            "echo going; false; echo never",
+            "```",
+            "",
+            "<!-- readme-test -->",
+            "```python",
+            "raise SystemExit('python says no')",
+            "```",
+            "",
+            "```bash",
+            "not marked, never run",
+            "```",
+        ]
+    )
     blocks = extract_blocks(text)
     assert [b.marked for b in blocks] == [True, True, True, False]
     assert "fine" in run_block(blocks[0], tmp_path)
@@ -90,16 +117,16 @@ def test_a_failing_marked_block_fails(tmp_path):
 
 def test_marker_replacements_apply_and_a_stale_one_is_an_error(tmp_path):
     text = '<!-- readme-test: "300" -> "3"; "x=\\"a\\"" -> "x=b" -->\n```bash\necho 300 x="a"\n```\n'
-    block, = extract_blocks(text)
+    (block,) = extract_blocks(text)
     assert block.substitutions == (("300", "3"), ('x="a"', "x=b"))
     assert run_block(block, tmp_path).strip() == "3 x=b"
-    stale, = extract_blocks('<!-- readme-test: "--frames 300" -> "--frames 9" -->\n```bash\necho hi\n```\n')
+    (stale,) = extract_blocks('<!-- readme-test: "--frames 300" -> "--frames 9" -->\n```bash\necho hi\n```\n')
     with pytest.raises(ValueError, match="not in the block"):
         stale.runnable_code()
     with pytest.raises(ValueError, match="right above a code fence"):
         extract_blocks("<!-- readme-test -->\n\n```bash\necho hi\n```\n")
     with pytest.raises(ValueError, match="bad readme-test replacement"):
-        extract_blocks('<!-- readme-test: 300 -> 3 -->\n```bash\necho\n```\n')
+        extract_blocks("<!-- readme-test: 300 -> 3 -->\n```bash\necho\n```\n")
 
 
 def _dvlo4d_lines() -> list[str]:
@@ -176,8 +203,10 @@ def test_every_relative_link_resolves():
 
 
 def test_the_link_check_sees_headings_and_anchors(tmp_path):
-    assert _slug("Why the regression network's first ~600 steps learn nothing (`dvlo4d bench registration`)") == \
-        "why-the-regression-networks-first-600-steps-learn-nothing-dvlo4d-bench-registration"
+    assert (
+        _slug("Why the regression network's first ~600 steps learn nothing (`dvlo4d bench registration`)")
+        == "why-the-regression-networks-first-600-steps-learn-nothing-dvlo4d-bench-registration"
+    )
     page = tmp_path / "p.md"
     page.write_text('# A page\n\n## Set-up: two commands\n\n<a id="here"></a>text\n')
     assert _anchors(page) == {"a-page", "set-up-two-commands", "here"}

@@ -2,6 +2,7 @@
 live process holds is refused naming the holder (exit 73, nothing written); a stale lock (dead
 PID on this host, the same SLURM job after a requeue, an unreadable leftover) is taken over with
 a warning; only global rank 0 takes the lock; the lock is released on success and on error."""
+
 from __future__ import annotations
 
 import json
@@ -21,11 +22,26 @@ from dvlo4d.training import run_lock as RL
 from .conftest import REPO, tiny_overrides
 from .test_training import TINY
 
-HOLD = ("import sys, time\nfrom dvlo4d.training.run_lock import RunLock\n"
-        "RunLock(sys.argv[1]).acquire()\nprint('held', flush=True)\ntime.sleep(120)\n")
-RANK_ENV = ("RANK", "LOCAL_RANK", "NODE_RANK", "GROUP_RANK", "LOCAL_WORLD_SIZE", "WORLD_SIZE", "MASTER_ADDR",
-            "MASTER_PORT", "TORCHELASTIC_RUN_ID", "SLURM_NTASKS", "SLURM_PROCID", "SLURM_JOB_NAME", "SLURM_JOB_ID",
-            "SLURM_RESTART_COUNT")
+HOLD = (
+    "import sys, time\nfrom dvlo4d.training.run_lock import RunLock\n"
+    "RunLock(sys.argv[1]).acquire()\nprint('held', flush=True)\ntime.sleep(120)\n"
+)
+RANK_ENV = (
+    "RANK",
+    "LOCAL_RANK",
+    "NODE_RANK",
+    "GROUP_RANK",
+    "LOCAL_WORLD_SIZE",
+    "WORLD_SIZE",
+    "MASTER_ADDR",
+    "MASTER_PORT",
+    "TORCHELASTIC_RUN_ID",
+    "SLURM_NTASKS",
+    "SLURM_PROCID",
+    "SLURM_JOB_NAME",
+    "SLURM_JOB_ID",
+    "SLURM_RESTART_COUNT",
+)
 
 
 @pytest.fixture
@@ -38,8 +54,9 @@ def clean_env(monkeypatch):
 @pytest.fixture
 def holder(tmp_path):
     """A live process on this host that holds ``tmp_path/run``'s lock."""
-    proc = subprocess.Popen([sys.executable, "-c", HOLD, str(tmp_path / "run")], cwd=REPO, stdout=subprocess.PIPE,
-                            text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", HOLD, str(tmp_path / "run")], cwd=REPO, stdout=subprocess.PIPE, text=True
+    )
     try:
         assert proc.stdout.readline().strip() == "held"
         yield proc
@@ -49,13 +66,17 @@ def holder(tmp_path):
 
 
 def _fit(world, root: Path, **extra) -> int:
-    over = tiny_overrides(world, root, **{"run.name": "run", "trainer.check_val_every_n_epoch": 100,
-                                          "trainer.limit_train_batches": 2, **extra})
+    over = tiny_overrides(
+        world,
+        root,
+        **{"run.name": "run", "trainer.check_val_every_n_epoch": 100, "trainer.limit_train_batches": 2, **extra},
+    )
     return cli_main(["fit", "--config", str(TINY), *over])
 
 
 def test_a_fit_is_refused_while_a_live_process_holds_the_run_and_takes_the_lock_once_it_died(
-        tiny_world, tmp_path, holder, clean_env, capsys, caplog):
+    tiny_world, tmp_path, holder, clean_env, capsys, caplog
+):
     assert _fit(tiny_world, tmp_path) == EXIT_RUN_LOCKED
     err = capsys.readouterr().err
     assert f"pid {holder.pid} on {socket.gethostname()}" in err and "in use by another dvlo4d fit" in err
@@ -81,7 +102,10 @@ def test_the_record_names_the_holder_and_a_second_lock_is_refused(tmp_path, clea
     with RL.RunLock(tmp_path) as lock:
         record = json.loads((tmp_path / ".lock").read_text())
         assert {k: record[k] for k in ("host", "pid", "slurm_job_id")} == {
-            "host": socket.gethostname(), "pid": os.getpid(), "slurm_job_id": "4242"}
+            "host": socket.gethostname(),
+            "pid": os.getpid(),
+            "slurm_job_id": "4242",
+        }
         assert record["started"] and record["token"] == lock.record["token"]
         with pytest.raises(RunLockedError, match=f"pid {os.getpid()} on .* \\(SLURM job 4242\\)"):
             RL.RunLock(tmp_path).acquire(attempts=1)
@@ -91,15 +115,22 @@ def test_the_record_names_the_holder_and_a_second_lock_is_refused(tmp_path, clea
 
 
 def _record(**kw) -> dict:
-    base = {"host": socket.gethostname(), "pid": os.getpid(), "pid_start": RL._pid_start(os.getpid()),
-            "slurm_job_id": None, "slurm_restart_count": 0, "started": "then", "token": "t"}
+    base = {
+        "host": socket.gethostname(),
+        "pid": os.getpid(),
+        "pid_start": RL._pid_start(os.getpid()),
+        "slurm_job_id": None,
+        "slurm_restart_count": 0,
+        "started": "then",
+        "token": "t",
+    }
     return {**base, **kw}
 
 
 def test_which_locks_are_stale():
     me = _record(slurm_job_id="7", slurm_restart_count=1, token="me")
     assert RL.stale_reason(_record(), me) is None  # a live process here
-    assert "not running" in RL.stale_reason(_record(pid=2 ** 22 + 12345), me)
+    assert "not running" in RL.stale_reason(_record(pid=2**22 + 12345), me)
     assert "not running" in RL.stale_reason(_record(pid_start="1"), me)  # the PID now belongs to another process
     assert "requeued" in RL.stale_reason(_record(slurm_job_id="7"), me)  # this job's run before the requeue
     assert "requeued" in RL.stale_reason(_record(host="node-b", slurm_job_id="7"), me)
@@ -108,7 +139,7 @@ def test_which_locks_are_stale():
 
 
 def test_a_stale_or_unreadable_lock_is_taken_over(tmp_path, clean_env, caplog):
-    (tmp_path / ".lock").write_text(json.dumps(_record(pid=2 ** 22 + 12345, token="old")))
+    (tmp_path / ".lock").write_text(json.dumps(_record(pid=2**22 + 12345, token="old")))
     with caplog.at_level(logging.WARNING, logger=RL.__name__), RL.RunLock(tmp_path) as lock:
         assert json.loads((tmp_path / ".lock").read_text())["token"] == lock.record["token"] != "old"
     assert "took over the stale lock" in caplog.text
@@ -120,15 +151,29 @@ def test_a_stale_or_unreadable_lock_is_taken_over(tmp_path, clean_env, caplog):
     assert not list(tmp_path.iterdir())
 
 
-@pytest.mark.parametrize("env, holds", [
-    ({}, True),
-    ({"LOCAL_RANK": "1"}, False),  # a Lightning DDP child
-    ({"NODE_RANK": "1"}, False),  # node 1 of a MASTER_ADDR/NODE_RANK launch
-    ({"SLURM_NTASKS": "2", "SLURM_PROCID": "0", "SLURM_JOB_NAME": "j"}, True),
-    ({"SLURM_NTASKS": "2", "SLURM_PROCID": "1", "SLURM_JOB_NAME": "j"}, False),  # an srun task
-    ({"TORCHELASTIC_RUN_ID": "x", "RANK": "1", "LOCAL_RANK": "0", "GROUP_RANK": "1", "LOCAL_WORLD_SIZE": "1",
-      "WORLD_SIZE": "2", "MASTER_ADDR": "h", "MASTER_PORT": "1"}, False),  # torchrun, node 1
-])
+@pytest.mark.parametrize(
+    "env, holds",
+    [
+        ({}, True),
+        ({"LOCAL_RANK": "1"}, False),  # a Lightning DDP child
+        ({"NODE_RANK": "1"}, False),  # node 1 of a MASTER_ADDR/NODE_RANK launch
+        ({"SLURM_NTASKS": "2", "SLURM_PROCID": "0", "SLURM_JOB_NAME": "j"}, True),
+        ({"SLURM_NTASKS": "2", "SLURM_PROCID": "1", "SLURM_JOB_NAME": "j"}, False),  # an srun task
+        (
+            {
+                "TORCHELASTIC_RUN_ID": "x",
+                "RANK": "1",
+                "LOCAL_RANK": "0",
+                "GROUP_RANK": "1",
+                "LOCAL_WORLD_SIZE": "1",
+                "WORLD_SIZE": "2",
+                "MASTER_ADDR": "h",
+                "MASTER_PORT": "1",
+            },
+            False,
+        ),  # torchrun, node 1
+    ],
+)
 def test_only_global_rank_zero_takes_the_lock(clean_env, env, holds):
     for key, value in env.items():
         clean_env.setenv(key, value)

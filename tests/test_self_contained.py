@@ -1,6 +1,7 @@
 """The project carries every file its tests and commands need: nothing in it may read a folder
 beside the repository (the development workspace's ``shared/`` does not exist on a user's clone;
 issue 17, item 1)."""
+
 from __future__ import annotations
 
 import re
@@ -12,16 +13,21 @@ SCANNED_FILES = ("pyproject.toml", "README.md")
 # Built from parts so that this file does not match itself. Caught: the folder beside the repo,
 # its absolute path, a path built with the folder's name as a string, and its sub-folders.
 WORKSPACE = "sha" + "red"
-FORBIDDEN = re.compile(r"\.\./" + WORKSPACE + r"\b|/work/" + WORKSPACE + r"\b|[\"']" + WORKSPACE + r"[\"']"
-                       r"|\b" + WORKSPACE + r"/(fixtures|paper|reference)\b")
+FORBIDDEN = re.compile(
+    r"\.\./" + WORKSPACE + r"\b|/work/" + WORKSPACE + r"\b|[\"']" + WORKSPACE + r"[\"']"
+    r"|\b" + WORKSPACE + r"/(fixtures|paper|reference)\b"
+)
 TEXT_SUFFIXES = {".py", ".sh", ".md", ".txt", ".yaml", ".yml", ".toml", ".cfg", ".ini", ".json", ".sbatch", ""}
 
 
 def _project_files() -> list[Path]:
     files = [REPO / f for f in SCANNED_FILES] + sorted(REPO.glob("*.sh"))
     for d in SCANNED_DIRS:
-        files += [p for p in sorted((REPO / d).rglob("*"))
-                  if p.is_file() and "__pycache__" not in p.parts and p.suffix in TEXT_SUFFIXES]
+        files += [
+            p
+            for p in sorted((REPO / d).rglob("*"))
+            if p.is_file() and "__pycache__" not in p.parts and p.suffix in TEXT_SUFFIXES
+        ]
     return [p for p in files if p.is_file()]
 
 
@@ -37,8 +43,12 @@ def test_nothing_in_the_project_names_the_workspace_folder():
 
 
 def test_the_pattern_catches_the_ways_of_naming_it():
-    for bad in ("../" + WORKSPACE + "/fixtures/kitti_odom_metric", "/work/" + WORKSPACE + "/paper/x.tex",
-                'REPO.parent / "' + WORKSPACE + '" / "fixtures"', WORKSPACE + "/fixtures/kitti"):
+    for bad in (
+        "../" + WORKSPACE + "/fixtures/kitti_odom_metric",
+        "/work/" + WORKSPACE + "/paper/x.tex",
+        'REPO.parent / "' + WORKSPACE + '" / "fixtures"',
+        WORKSPACE + "/fixtures/kitti",
+    ):
         assert FORBIDDEN.search(bad), bad
     for fine in ("shared MLPs", "weights are shared by both frames", "tests/fixtures/kitti_odom_metric"):
         assert not FORBIDDEN.search(fine), fine
@@ -46,8 +56,13 @@ def test_the_pattern_catches_the_ways_of_naming_it():
 
 def test_the_kitti_metric_fixture_is_in_the_repo(kitti_fixture):
     assert kitti_fixture.is_relative_to(REPO)
-    for rel in ("poses/09.txt", "poses/10.txt", "estimates/example_1/09.txt", "estimates/example_1/10.txt",
-                "SOURCE.txt"):
+    for rel in (
+        "poses/09.txt",
+        "poses/10.txt",
+        "estimates/example_1/09.txt",
+        "estimates/example_1/10.txt",
+        "SOURCE.txt",
+    ):
         assert (kitti_fixture / rel).is_file(), rel
 
 
@@ -71,8 +86,9 @@ def test_every_cited_page_is_in_the_repository():
         for n, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
             dangling += [f"{path.relative_to(REPO)}:{n}: {r}" for r in RETIRED if r in line]
             for cited in CITED_MD.findall(line):
-                found = (REPO / cited).is_file() or (path.parent / cited).is_file() or \
-                    ("/" not in cited and cited in names)
+                found = (
+                    (REPO / cited).is_file() or (path.parent / cited).is_file() or ("/" not in cited and cited in names)
+                )
                 if not found:
                     dangling.append(f"{path.relative_to(REPO)}:{n}: {cited}")
     assert not dangling, "citations of files that are not in the repository:\n" + "\n".join(dict.fromkeys(dangling))
@@ -80,6 +96,8 @@ def test_every_cited_page_is_in_the_repository():
 
 def test_the_citation_check_catches_a_missing_page():
     retired = "DES" + "IGN.md"
-    assert CITED_MD.findall(f"see docs/TRAINING.md and {retired} section 2, not table.md") == \
-        ["docs/TRAINING.md", retired]
+    assert CITED_MD.findall(f"see docs/TRAINING.md and {retired} section 2, not table.md") == [
+        "docs/TRAINING.md",
+        retired,
+    ]
     assert CITED_MD.findall("(network_" + "anchors.md 1.4)") == ["network_" + "anchors.md"]

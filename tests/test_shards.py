@@ -1,5 +1,6 @@
 """Clip shards: exact round trip against the KITTI source, manifest, resume, webdataset compatibility,
 sequence shards, and errors for missing/mismatched files."""
+
 from __future__ import annotations
 
 import json
@@ -87,8 +88,9 @@ def test_round_trip_is_exact_and_manifest_matches_files(kitti_root, tmp_path):
     root, truth = kitti_root
     out = tmp_path / "train"
     notes = []
-    manifest = S.write_shards(S.WriteConfig(str(root), ["00", "01", "02"], str(out), 4, shard_size=40_000),
-                              progress=False, log=notes.append)
+    manifest = S.write_shards(
+        S.WriteConfig(str(root), ["00", "01", "02"], str(out), 4, shard_size=40_000), progress=False, log=notes.append
+    )
     # 00: 14 frames -> clips at 0, 4, 8 (frame 13 uncovered); 01: 9 frames -> 0, 4; 02: too short
     assert [c["key"] for c in manifest["clips"]] == ["00_000000", "00_000004", "00_000008", "01_000000", "01_000004"]
     assert any("02" in n and "shorter than one clip" in n for n in notes)
@@ -112,7 +114,7 @@ def test_round_trip_is_exact_and_manifest_matches_files(kitti_root, tmp_path):
         for i, f in enumerate(frames):
             assert np.array_equal(raw.scans[i], t["scans"][f]) and raw.scans[i].dtype == np.float32
             assert len(raw.images[i]) == 1 and np.array_equal(raw.images[i][0], t["images"][f])
-        expect = se3_inverse(t["P"][frames.start:frames.stop - 1]) @ t["P"][frames.start + 1:frames.stop]
+        expect = se3_inverse(t["P"][frames.start : frames.stop - 1]) @ t["P"][frames.start + 1 : frames.stop]
         assert np.abs(raw.rel_poses - expect).max() < 1e-6
         assert np.array_equal(raw.lidar_to_image, (make_calib().P2 @ KITTI_TR_04_10)[None])
         assert np.array_equal(raw.Tr, KITTI_TR_04_10)
@@ -143,7 +145,11 @@ def test_stride_and_sequence_shards(kitti_root, tmp_path):
     seqs = write(root, tmp_path / "seq", ["00", "01"], clip_len=4, kind="sequences")
     # 00: 13 pairs -> chunks of 4, 4, 4, 1 pairs; 01: 8 pairs -> 4, 4
     assert [(c["first_frame"], c["num_frames"]) for c in seqs["clips"] if c["sequence"] == "00"] == [
-        (0, 5), (4, 5), (8, 5), (12, 2)]
+        (0, 5),
+        (4, 5),
+        (8, 5),
+        (12, 2),
+    ]
     shards = S.ShardSet(tmp_path / "seq")
     whole = shards.read_frames("00", 0, 13)  # across all four chunks
     assert list(whole.frame_index) == list(range(14))
@@ -192,7 +198,8 @@ def test_interrupted_write_resumes_and_never_looks_complete(kitti_root, tmp_path
     resumed = write(root, out, ["00", "01"], shard_size=40_000)
     rename = {"shard": lambda v: v.split("-")[-1]}
     assert [{k: rename.get(k, lambda v: v)(v) for k, v in c.items()} for c in resumed["clips"]] == [
-        {k: rename.get(k, lambda v: v)(v) for k, v in c.items()} for c in reference["clips"]]
+        {k: rename.get(k, lambda v: v)(v) for k, v in c.items()} for c in reference["clips"]
+    ]
     for s in resumed["shards"]:
         assert (out / s["name"]).read_bytes() == (tmp_path / "ref" / s["name"].replace("r-", "ref-")).read_bytes()
     assert write(root, out, ["00", "01"], shard_size=40_000) == {**resumed, "complete": True}
@@ -249,19 +256,44 @@ def test_truncated_shard_member_raises_data_format_error(kitti_root, tmp_path):
 def test_cli_writes_shards(kitti_root, tmp_path):
     root, _ = kitti_root
     out = tmp_path / "cli"
-    res = subprocess.run([sys.executable, "-m", "dvlo4d.cli", "shards", "--kitti-root", str(root), "--sequences",
-                          "00-02", "--out", str(out), "--clip-len", "4", "--shard-size", "50kB", "--no-progress"],
-                         capture_output=True, text=True, timeout=120)
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "dvlo4d.cli",
+            "shards",
+            "--kitti-root",
+            str(root),
+            "--sequences",
+            "00-02",
+            "--out",
+            str(out),
+            "--clip-len",
+            "4",
+            "--shard-size",
+            "50kB",
+            "--no-progress",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert res.returncode == 0, res.stderr
     summary = json.loads(res.stdout)
     assert summary["clips"] == 5 and summary["shards"] == len(list(out.glob("cli-*.tar")))
     assert "02" in res.stderr and "shorter than one clip" in res.stderr
-    assert summary["sequences"]["02"] == {"num_frames": 3, "num_clips": 0, "cameras": 1,
-                                          "source": str(root / "sequences" / "02")}
+    assert summary["sequences"]["02"] == {
+        "num_frames": 3,
+        "num_clips": 0,
+        "cameras": 1,
+        "source": str(root / "sequences" / "02"),
+    }
 
 
-@pytest.mark.parametrize("text,value", [("1GB", 10**9), ("500MB", 5 * 10**8), ("2e9", 2 * 10**9), ("64KiB", 65536),
-                                        ("50kB", 50_000), ("123", 123)])
+@pytest.mark.parametrize(
+    "text,value",
+    [("1GB", 10**9), ("500MB", 5 * 10**8), ("2e9", 2 * 10**9), ("64KiB", 65536), ("50kB", 50_000), ("123", 123)],
+)
 def test_parse_size(text, value):
     assert S.parse_size(text) == value
 

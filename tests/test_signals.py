@@ -7,6 +7,7 @@ Each job is :mod:`tests.fault_job`: one process runs a chain of starts, each sto
 signal of the plan, each a resume of the previous, and a last start runs to the end; the
 concatenated per-step losses, clip keys and final weights must equal an uninterrupted run's.
 """
+
 from __future__ import annotations
 
 import json
@@ -33,8 +34,13 @@ from .test_training import TINY, RecordSteps
 
 SIGNALS = ("SIGTERM", "SIGUSR1", "SIGUSR2", "SIGINT")
 # 6 batches of 2 clips in the epoch; workers on, so a group signal reaches a loader worker too
-COMMON = {"trainer.max_epochs": 1, "trainer.deterministic": True, "trainer.check_val_every_n_epoch": 100,
-          "trainer.checkpoint_every_n_steps": 0, "data.num_workers": 1}
+COMMON = {
+    "trainer.max_epochs": 1,
+    "trainer.deterministic": True,
+    "trainer.check_val_every_n_epoch": 100,
+    "trainer.checkpoint_every_n_steps": 0,
+    "data.num_workers": 1,
+}
 
 
 def overrides(world, root: Path, name: str, **extra) -> list[str]:
@@ -72,9 +78,23 @@ def test_each_signal_to_the_process_group_saves_once_stops_cleanly_and_resumes_e
     """killpg (the job, its loader worker): before the fix the worker died of SIGTERM, exit 1."""
     out = tmp_path / "group.json"
     plan = ",".join(f"{s}@1" for s in SIGNALS)
-    proc = subprocess.run([sys.executable, "-m", "tests.fault_job", str(out), plan, "group", "yes",
-                           *overrides(tiny_world, tmp_path, "group")],
-                          cwd=REPO, start_new_session=True, capture_output=True, text=True, timeout=420)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "tests.fault_job",
+            str(out),
+            plan,
+            "group",
+            "yes",
+            *overrides(tiny_world, tmp_path, "group"),
+        ],
+        cwd=REPO,
+        start_new_session=True,
+        capture_output=True,
+        text=True,
+        timeout=420,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "killed by signal" not in proc.stderr
     starts = json.loads(out.with_name("group.rank0.json").read_text())
@@ -107,18 +127,31 @@ def test_ddp_group_sigusr2_saves_once_requeues_once_and_resumes_at_the_next_batc
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir()
     calls = tmp_path / "scontrol.log"
-    (bin_dir / "scontrol").write_text(f"#!/bin/sh\necho \"$@\" >> {calls}\n")
+    (bin_dir / "scontrol").write_text(f'#!/bin/sh\necho "$@" >> {calls}\n')
     (bin_dir / "scontrol").chmod(0o755)
-    env = {**os.environ, "PATH": f"{bin_dir}:{os.environ['PATH']}", "SLURM_JOB_ID": "4242",
-           "DVLO4D_DDP_TIMEOUT_S": "60", "OMP_NUM_THREADS": "1", "MASTER_ADDR": "127.0.0.1"}
-    ddp = overrides(tiny_world, tmp_path, "ddp", **{"trainer.devices": 2, "trainer.strategy": "ddp",
-                                                    "trainer.accelerator": "cpu"})
+    env = {
+        **os.environ,
+        "PATH": f"{bin_dir}:{os.environ['PATH']}",
+        "SLURM_JOB_ID": "4242",
+        "DVLO4D_DDP_TIMEOUT_S": "60",
+        "OMP_NUM_THREADS": "1",
+        "MASTER_ADDR": "127.0.0.1",
+    }
+    ddp = overrides(
+        tiny_world, tmp_path, "ddp", **{"trainer.devices": 2, "trainer.strategy": "ddp", "trainer.accelerator": "cpu"}
+    )
 
     def job(name: str, plan: str, final: str) -> list[list[dict]]:
         out = tmp_path / f"{name}.json"
-        proc = subprocess.run([sys.executable, "-m", "tests.fault_job", str(out), plan, "group", final, *ddp],
-                              cwd=REPO, start_new_session=True, capture_output=True, text=True, timeout=420,
-                              env={**env, "MASTER_PORT": str(_free_port())})
+        proc = subprocess.run(
+            [sys.executable, "-m", "tests.fault_job", str(out), plan, "group", final, *ddp],
+            cwd=REPO,
+            start_new_session=True,
+            capture_output=True,
+            text=True,
+            timeout=420,
+            env={**env, "MASTER_PORT": str(_free_port())},
+        )
         assert proc.returncode == 0, proc.stderr[-3000:]
         return [json.loads(out.with_name(f"{name}.rank{r}.json").read_text()) for r in range(2)]
 
@@ -138,8 +171,16 @@ def test_ddp_group_sigusr2_saves_once_requeues_once_and_resumes_at_the_next_batc
     clips = shards.clips_of(sequence_ids(cfg.data.train_sequences))
     for r in range(2):
         (start,) = resumed[r]
-        ds = TrainClipDataset(shards.read_clip, clips, transform=None, batch_size=2, sub_clip_len=2,
-                              seed=cfg.run.seed, rank=r, world_size=2)
+        ds = TrainClipDataset(
+            shards.read_clip,
+            clips,
+            transform=None,
+            batch_size=2,
+            sub_clip_len=2,
+            seed=cfg.run.seed,
+            rank=r,
+            world_size=2,
+        )
         assert cut[r][0]["keys"] + start["keys"] == ds.batch_keys(0)  # the exact next batch, no clip twice
         assert start["global_step"] == 6 and start["reason"] is None
     assert calls.read_text().count("requeue") == 1
@@ -164,8 +205,10 @@ def test_max_time_stops_inside_the_epoch_resumes_exactly_and_is_each_starts_budg
     clock = FakeClock()  # shared by the starts: 1 s per batch over the whole run
     starts = []
     for _ in range(3):
-        cfg = load_config(TINY, overrides(tiny_world, tmp_path, "timed", **{"trainer.max_time": "00:00:00:02",
-                                                                           "run.ckpt_path": "last"}))
+        cfg = load_config(
+            TINY,
+            overrides(tiny_world, tmp_path, "timed", **{"trainer.max_time": "00:00:00:02", "run.ckpt_path": "last"}),
+        )
         rec = RecordSteps()
         trainer, _ = fit(cfg, [rec, clock])
         handler = next(c for c in trainer.callbacks if isinstance(c, PreemptionHandler))

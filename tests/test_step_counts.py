@@ -1,4 +1,5 @@
 """One step count everywhere (optimizer steps) and one frame for every trajectory picture (camera 0, x/z)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -18,8 +19,12 @@ def two_steps_per_batch(tiny_world, tmp_path_factory):
 
     before = torch.get_num_threads()
     torch.set_num_threads(1)
-    cfg = load_config(REPO / "conf" / "experiment" / "tiny.yaml", tiny_overrides(
-        tiny_world, tmp_path_factory.mktemp("steps"), **{"run.name": "steps", "trainer.limit_train_batches": 3}))
+    cfg = load_config(
+        REPO / "conf" / "experiment" / "tiny.yaml",
+        tiny_overrides(
+            tiny_world, tmp_path_factory.mktemp("steps"), **{"run.name": "steps", "trainer.limit_train_batches": 3}
+        ),
+    )
     try:
         trainer, _ = fit(cfg)
     finally:

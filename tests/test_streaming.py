@@ -1,6 +1,7 @@
 """Remote shard sets streamed over a real loopback HTTP server (and a pipe: command): the same
 clips and bytes as the local loader, rank/worker splits, exact resume, dropped connections,
 set-up errors, and a tiny `dvlo4d fit` from a URL."""
+
 from __future__ import annotations
 
 import http.server
@@ -73,7 +74,7 @@ class ShardServer:
                         send, stall = min(send, fault[1]), (fault[2] if len(fault) > 2 else 0.0)
                         server.cut[path.name] = (None if fault[0] is None else fault[0] - 1, *fault[1:])
                     server.log.append((path.relative_to(server.root).as_posix(), lo, lo + send))
-                self.wfile.write(data[lo:lo + send])
+                self.wfile.write(data[lo : lo + send])
                 self.wfile.flush()
                 time.sleep(stall)
                 self.close_connection = True
@@ -105,10 +106,23 @@ def world(tmp_path_factory) -> dict:
 
 
 def config(world: dict, **over):
-    base = {"train_shards": world["root"] / "train", "val_shards": world["root"] / "val",
-            "test_shards": world["root"] / "val", "train_sequences": "[00,01]", "val_sequences": "[07]",
-            "test_sequences": "[07]", "clip_len": 4, "batch_size": B, "num_workers": 0, "grid_h": 16,
-            "grid_w": 128, "image_h": 32, "image_w": 96, "remote_retries": 2, "remote_timeout_s": 5.0}
+    base = {
+        "train_shards": world["root"] / "train",
+        "val_shards": world["root"] / "val",
+        "test_shards": world["root"] / "val",
+        "train_sequences": "[00,01]",
+        "val_sequences": "[07]",
+        "test_sequences": "[07]",
+        "clip_len": 4,
+        "batch_size": B,
+        "num_workers": 0,
+        "grid_h": 16,
+        "grid_w": 128,
+        "image_h": 32,
+        "image_w": 96,
+        "remote_retries": 2,
+        "remote_timeout_s": 5.0,
+    }
     base.update(over)
     return load_config(None, [f"data.{k}={v}" for k, v in base.items()]).data
 
@@ -129,14 +143,20 @@ ALL_KEYS = sorted(f"{s}_{f:06d}" for s in ("00", "01") for f in range(0, 17, 2))
 
 def test_source_specs_are_parsed_into_manifest_and_shard_locations():
     p = parse_spec("https://h/kitti/train/")
-    assert (p.url("manifest.json"), p.url("a-000001.tar"), p.names) == \
-        ("https://h/kitti/train/manifest.json", "https://h/kitti/train/a-000001.tar", None)
+    assert (p.url("manifest.json"), p.url("a-000001.tar"), p.names) == (
+        "https://h/kitti/train/manifest.json",
+        "https://h/kitti/train/a-000001.tar",
+        None,
+    )
     p = parse_spec("https://h/kitti/train/shard-{000000..000002}.tar")
     assert p.names == ("shard-000000.tar", "shard-000001.tar", "shard-000002.tar")
     assert p.url("manifest.json") == "https://h/kitti/train/manifest.json"
     p = parse_spec("pipe:aws s3 cp s3://bucket/t/x-{0..1}.tar -")
-    assert (p.url("manifest.json"), p.url("x-0.tar"), p.names) == \
-        ("pipe:aws s3 cp s3://bucket/t/manifest.json -", "pipe:aws s3 cp s3://bucket/t/x-0.tar -", ("x-0.tar", "x-1.tar"))
+    assert (p.url("manifest.json"), p.url("x-0.tar"), p.names) == (
+        "pipe:aws s3 cp s3://bucket/t/manifest.json -",
+        "pipe:aws s3 cp s3://bucket/t/x-0.tar -",
+        ("x-0.tar", "x-1.tar"),
+    )
     assert parse_spec("pipe:gsutil cat gs://b/t/").url("m.json") == "pipe:gsutil cat gs://b/t/m.json"
     with pytest.raises(ConfigError, match="exactly one word"):
         parse_spec("pipe:cat a.tar b.tar")
@@ -165,7 +185,7 @@ def test_one_http_epoch_sees_the_local_clips_with_the_same_bytes(world):
         assert all(torch.equal(b["grids"][i], by_key[k]) for i, k in enumerate(b["keys"]))
     entry = remote.train_shards.clips[5]
     blob = remote.train_shards.read_range(entry.shard, entry.offset, entry.nbytes)
-    assert blob == (world["root"] / "train" / entry.shard).read_bytes()[entry.offset:entry.offset + entry.nbytes]
+    assert blob == (world["root"] / "train" / entry.shard).read_bytes()[entry.offset : entry.offset + entry.nbytes]
     assert [b["keys"] for b in got] == remote.train_dataset().batch_keys(0)
     # validation over HTTP: the same chunks, in frame order, with the memory reset flags
     val_remote = module(world, stage="validate", val_shards=server.url("val/"))
@@ -185,8 +205,9 @@ def test_two_ranks_two_workers_disjoint_equal_and_pure(world):
         dm = module(world, rank=rank, size=2, num_workers=2, train_shards=url)
         keys = [b["keys"] for b in run_epoch(dm, 3)]
         assert keys == dm.train_dataset().batch_keys(3)  # what the pure plan says, in order
-        assert keys == [b["keys"] for b in run_epoch(module(world, rank=rank, size=2, num_workers=2,
-                                                             train_shards=url), 3)]
+        assert keys == [
+            b["keys"] for b in run_epoch(module(world, rank=rank, size=2, num_workers=2, train_shards=url), 3)
+        ]
         assert len(keys) == len(dm.train_dataloader()) == len(ALL_KEYS) // (2 * B)
         per_rank.append([k for b in keys for k in b])
     assert not set(per_rank[0]) & set(per_rank[1])
@@ -250,8 +271,16 @@ def test_a_stalled_connection_times_out_and_the_shard_rest_is_skipped(world):
     server.cut[entry.shard] = (None, 40_000, 60.0)  # sends 40 kB, then nothing for 60 s
     try:
         t0 = time.monotonic()
-        batches = run_epoch(module(world, train_shards=server.url("train/"), remote_timeout_s=0.3, remote_retries=1,
-                                  max_corrupt_fraction=1.0), 0)  # skip-and-count only
+        batches = run_epoch(
+            module(
+                world,
+                train_shards=server.url("train/"),
+                remote_timeout_s=0.3,
+                remote_retries=1,
+                max_corrupt_fraction=1.0,
+            ),
+            0,
+        )  # skip-and-count only
         took = time.monotonic() - t0
     finally:
         server.cut.clear()
@@ -301,8 +330,14 @@ def test_tiny_fit_streams_its_training_clips_over_http(tiny_world, tmp_path):
     server = ShardServer(tiny_world["train"].parent)
     try:
         url = server.url(f"{tiny_world['train'].name}/")
-        cfg = load_config(REPO / "conf/experiment/tiny.yaml", tiny_overrides(tiny_world, tmp_path, **{
-            "data.train_shards": url, "data.train_sequences": "[00]", "data.val_sequences": "[]"}))
+        cfg = load_config(
+            REPO / "conf/experiment/tiny.yaml",
+            tiny_overrides(
+                tiny_world,
+                tmp_path,
+                **{"data.train_shards": url, "data.train_sequences": "[00]", "data.val_sequences": "[]"},
+            ),
+        )
         fit(cfg)
         assert server.bytes_of(tiny_world["train"].name) > 0
     finally:
@@ -316,11 +351,30 @@ def test_bench_data_streams_a_url_beside_local_random_access(world, capsys):
     from dvlo4d.cli import main
 
     sets = ["data.grid_h=16", "data.grid_w=128", "data.image_h=32", "data.image_w=96"]
-    assert main(["bench", "data", "--shards", world["server"].url("train/"), "--sequences", "00", "--batch-size", "2",
-                 "--batches", "2", "--workers", "0", *sets]) == 0
+    assert (
+        main(
+            [
+                "bench",
+                "data",
+                "--shards",
+                world["server"].url("train/"),
+                "--sequences",
+                "00",
+                "--batch-size",
+                "2",
+                "--batches",
+                "2",
+                "--workers",
+                "0",
+                *sets,
+            ]
+        )
+        == 0
+    )
     out = json.loads(capsys.readouterr().out)
     assert out["clips"] == 4 and out["download_mb_per_s"] > 0
     (stream,), (local,) = out["streaming"], out["local_random_access"]
     assert stream["clips"] == local["clips"] == 4 and stream["batches"] == local["batches"] == 2
     assert stream["mb_per_s"] > 0 and out["streaming_vs_local_clips_per_s"][0] == pytest.approx(
-        stream["clips_per_s"] / local["clips_per_s"], abs=1e-3)
+        stream["clips_per_s"] / local["clips_per_s"], abs=1e-3
+    )

@@ -1,6 +1,7 @@
 """``dvlo4d study``: a 2-row x 2-seed study trained end to end on the tiny world, killed after its
 first run and resumed without training anything twice; the table's paired statistics
 recomputed from the results JSON alone; the SLURM array job run under a fake ``srun``."""
+
 from __future__ import annotations
 
 import json
@@ -34,8 +35,9 @@ def _tiny_world(world: dict[str, Path], tmp: Path) -> World:
     # validation and held-out: the tiny world's sequence 08 (the study scores both sets)
     val = HeldOut("validation", world["val"], ["08"], mean_velocity_t_rel=50.0, zero_motion_t_rel=80.0)
     held = HeldOut("heldout", world["val"], ["08"], mean_velocity_t_rel=50.0, zero_motion_t_rel=80.0)
-    base = tiny_overrides(world, tmp, **{"trainer.max_epochs": 50, "trainer.checkpoint_every_n_steps": 0,
-                                         "trainer.loggers": "[csv]"})
+    base = tiny_overrides(
+        world, tmp, **{"trainer.max_epochs": 50, "trainer.checkpoint_every_n_steps": 0, "trainer.loggers": "[csv]"}
+    )
     return World(lambda overrides: load_config(TINY, base + overrides), val, held, {"data": "tiny"}, probe_frames=5)
 
 
@@ -98,8 +100,16 @@ def test_a_run_killed_part_way_is_trained_again_and_seeds_can_be_added(tmp_path)
         calls.append((row.name, seed))
         if len(calls) in fail:
             raise fail[len(calls)]("stopped")
-        return {"row": row.name, "seed": seed, "t_rel_mean": 10.0 + seed + (row.name == "no_sqf"),
-                "r_rel_mean": 1.0, "steps": 5, "train_s": 60.0, "budget": spec.budget.as_dict(), "validation": {}}
+        return {
+            "row": row.name,
+            "seed": seed,
+            "t_rel_mean": 10.0 + seed + (row.name == "no_sqf"),
+            "r_rel_mean": 1.0,
+            "steps": 5,
+            "train_s": 60.0,
+            "budget": spec.budget.as_dict(),
+            "validation": {},
+        }
 
     world = World(lambda overrides: None, None, None, {"data": "none"})
     spec = StudySpec(tmp_path, select_rows("no_sqf,full"), [0, 1], Budget(minutes=1.0), [], "demo")
@@ -132,8 +142,9 @@ def _check_table_against_json(out: Path) -> None:
     table = (out / "table.md").read_text().split("### validation")[0]
     t = {(r["row"], r["seed"]): r["t_rel_mean"] for r in data["records"]}
     for row in {r["row"] for r in data["records"]} - {"full"}:
-        seeds = sorted(s for (n, s) in t if n == row and ("full", s) in t and t[(n, s)] is not None
-                 and t[("full", s)] is not None)
+        seeds = sorted(
+            s for (n, s) in t if n == row and ("full", s) in t and t[(n, s)] is not None and t[("full", s)] is not None
+        )
         line = next(line for line in table.splitlines() if line.startswith(f"| {row} |"))
         if not seeds:
             assert "no finite pair" in line
@@ -150,21 +161,33 @@ def _check_table_against_json(out: Path) -> None:
             assert f"[{mean - half:+.3f}, {mean + half:+.3f}]" in line, line
         worse, better = sum(x > 0 for x in d), sum(x < 0 for x in d)
         n = worse + better
-        p = min(1.0, 2 * sum(math.comb(n, k) for k in range(min(worse, better) + 1)) / 2 ** n) if n else 1.0
+        p = min(1.0, 2 * sum(math.comb(n, k) for k in range(min(worse, better) + 1)) / 2**n) if n else 1.0
         assert f"{p:.3f} ({worse}/{len(d)})" in line
 
 
 def test_table_recomputed_from_the_json(tmp_path):
     """A results file with known numbers (a missing seed, a NaN) -> the same table from the JSON."""
     full = {0: 10.0, 1: 12.0, 2: 11.0, 3: 9.5, 4: 10.5}
-    rows = {"no_sqf": {0: 12.0, 1: 13.5, 2: 13.0, 3: 9.0, 4: 12.5}, "no_tiu": {0: 11.0, 2: 10.0, 3: float("nan")},
-            "fusion_cnn": {1: 12.5}}
+    rows = {
+        "no_sqf": {0: 12.0, 1: 13.5, 2: 13.0, 3: 9.0, 4: 12.5},
+        "no_tiu": {0: 11.0, 2: 10.0, 3: float("nan")},
+        "fusion_cnn": {1: 12.5},
+    }
     results = Results(tmp_path / "results.json")
     results.begin({"config": "demo", "budget": {"minutes": 1.0}, "overrides": []})
     for name, values in {"full": full, **rows}.items():
         for seed, v in values.items():
-            assert results.append({"row": name, "seed": seed, "t_rel_mean": v, "r_rel_mean": v / 10, "steps": 7,
-                                   "budget": {"minutes": 1.0}, "validation": {"t_rel_mean": v + 1, "r_rel_mean": 1.0}})
+            assert results.append(
+                {
+                    "row": name,
+                    "seed": seed,
+                    "t_rel_mean": v,
+                    "r_rel_mean": v / 10,
+                    "steps": 7,
+                    "budget": {"minutes": 1.0},
+                    "validation": {"t_rel_mean": v + 1, "r_rel_mean": 1.0},
+                }
+            )
     assert not results.append({"row": "full", "seed": 0, "t_rel_mean": 0.0})  # a (row, seed) is kept once
     out = study_report.write_report(tmp_path, results.load(), ["full", "no_sqf", "no_tiu", "fusion_cnn"])
     _check_table_against_json(tmp_path)
@@ -181,8 +204,19 @@ def test_help_names_rows_seeds_budget_config_resume_and_slurm(capsys):
     with pytest.raises(SystemExit):
         main(["study", "--help"])
     text = capsys.readouterr().out
-    for word in ("--rows", "--seed", "--minutes", "--steps", "--config", "--emit-slurm", "resum", "no_sqf",
-                 "fusion_clustering", "ts3_th45", "+34%"):
+    for word in (
+        "--rows",
+        "--seed",
+        "--minutes",
+        "--steps",
+        "--config",
+        "--emit-slurm",
+        "resum",
+        "no_sqf",
+        "fusion_clustering",
+        "ts3_th45",
+        "+34%",
+    ):
         assert word in text, word
 
 
@@ -210,8 +244,25 @@ printf '%s\n' "$@" > "$FAKE_SLURM_DIR/srun.args"
 
 def test_emit_slurm_array_job_runs_one_row_and_seed_per_task(tmp_path, capsys):
     script = tmp_path / "study.sbatch"
-    assert main(["study", "--rows", "table6", "--seed", "0,1", "--steps", "186000", "--out", str(tmp_path / "s"),
-                 "--emit-slurm", str(script), "trainer.precision=bf16-mixed"]) == 0
+    assert (
+        main(
+            [
+                "study",
+                "--rows",
+                "table6",
+                "--seed",
+                "0,1",
+                "--steps",
+                "186000",
+                "--out",
+                str(tmp_path / "s"),
+                "--emit-slurm",
+                str(script),
+                "trainer.precision=bf16-mixed",
+            ]
+        )
+        == 0
+    )
     text = script.read_text()
     assert "--array=0-7" in text and "kitti_paper" in text
     fake = tmp_path / "bin"
@@ -219,8 +270,12 @@ def test_emit_slurm_array_job_runs_one_row_and_seed_per_task(tmp_path, capsys):
     (fake / "srun").write_text(FAKE_SRUN)
     (fake / "srun").chmod(0o755)
     env = {k: v for k, v in os.environ.items() if not k.startswith("SLURM_")}
-    env.update(PATH=os.pathsep.join([str(fake), env["PATH"]]), FAKE_SLURM_DIR=str(tmp_path),
-               SLURM_JOB_ID="4242", SLURM_CPUS_PER_TASK="4")
+    env.update(
+        PATH=os.pathsep.join([str(fake), env["PATH"]]),
+        FAKE_SLURM_DIR=str(tmp_path),
+        SLURM_JOB_ID="4242",
+        SLURM_CPUS_PER_TASK="4",
+    )
     seen = []
     for task in range(8):
         subprocess.run(["bash", str(script)], env={**env, "SLURM_ARRAY_TASK_ID": str(task)}, check=True, timeout=60)
@@ -233,7 +288,8 @@ def test_emit_slurm_array_job_runs_one_row_and_seed_per_task(tmp_path, capsys):
         assert len(rows) == 1 and len(seeds) == 1
         seen.append((rows[0].name, seeds[0]))
     assert seen == [(r, s) for s in (0, 1) for r in ("full", "no_sqf", "no_tiu", "no_cal")]
-    bad = subprocess.run(["bash", str(script)], env={**env, "SLURM_ARRAY_TASK_ID": "8"}, capture_output=True,
-                         text=True, timeout=60)
+    bad = subprocess.run(
+        ["bash", str(script)], env={**env, "SLURM_ARRAY_TASK_ID": "8"}, capture_output=True, text=True, timeout=60
+    )
     assert bad.returncode == 2 and "8 tasks" in bad.stderr
     assert re.search(r"sbatch --dependency=afterany:\$jobid --wrap \"dvlo4d study --report", text)

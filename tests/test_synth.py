@@ -1,5 +1,6 @@
 """The synthetic world: KITTI layout, determinism, sensor models agreeing with each other and
 with the ground truth, non-degenerate structure (ICP tracks it), CLI and benchmark."""
+
 from __future__ import annotations
 
 import json
@@ -39,7 +40,9 @@ def tiny_root(tmp_path_factory) -> Path:
 
 
 def _tree_files(root: Path, seq: str) -> dict[str, bytes]:
-    files = {p.relative_to(root).as_posix(): p.read_bytes() for p in (root / "sequences" / seq).rglob("*") if p.is_file()}
+    files = {
+        p.relative_to(root).as_posix(): p.read_bytes() for p in (root / "sequences" / seq).rglob("*") if p.is_file()
+    }
     files[f"poses/{seq}.txt"] = (root / "poses" / f"{seq}.txt").read_bytes()
     return files
 
@@ -284,8 +287,23 @@ def test_cli_writes_a_dataset_and_bench_prints_json(tmp_path, capsys):
     assert cli.main(["synth", "--out", str(out), "--sequences", "04-05", "--frames", "3", "--no-progress"]) == 0
     assert K.list_sequences(out) == ["04", "05"] and len(K.open_sequence(out, "05")) == 3
     # --style overrides the id's style (05 is suburban by id): a different world
-    assert cli.main(["synth", "--out", str(tmp_path / "u"), "--sequences", "05", "--frames", "3", "--style", "urban",
-                     "--no-progress"]) == 0
+    assert (
+        cli.main(
+            [
+                "synth",
+                "--out",
+                str(tmp_path / "u"),
+                "--sequences",
+                "05",
+                "--frames",
+                "3",
+                "--style",
+                "urban",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     assert not np.array_equal(K.open_sequence(tmp_path / "u", "05").scan(2), K.open_sequence(out, "05").scan(2))
     capsys.readouterr()
     assert cli.main(["bench", "synth", "--preset", "tiny", "--frames", "3"]) == 0

@@ -1,6 +1,7 @@
 """The synthetic multi-camera rig (``ring-tiny``, ``ring``) and its Argoverse-1 tracking layout:
 the log reads back with :class:`dvlo4d.data.argoverse.ArgoverseLog`, every camera agrees with
 the LiDAR, neighbouring cameras overlap, the ring sees all around, and runs are deterministic."""
+
 from __future__ import annotations
 
 import math
@@ -143,8 +144,12 @@ def test_neighbouring_cameras_overlap_and_the_ring_sees_all_around(log):
     per_point = visible.sum(0)
     assert (per_point >= 2).sum() > 100  # seen by two cameras at the edges of their images
     names = [c.name for c in log.camera_calibs]
-    for a, b in (("ring_front_center", "ring_front_left"), ("ring_side_left", "ring_rear_left"),
-                 ("ring_rear_left", "ring_rear_right"), ("ring_side_right", "ring_rear_right")):
+    for a, b in (
+        ("ring_front_center", "ring_front_left"),
+        ("ring_side_left", "ring_rear_left"),
+        ("ring_rear_left", "ring_rear_right"),
+        ("ring_side_right", "ring_rear_right"),
+    ):
         assert (visible[names.index(a)] & visible[names.index(b)]).any(), (a, b)
     # together the cameras see the points all around: every 10 degree azimuth sector, and almost all points
     azimuth = np.degrees(np.arctan2(points[:, 1], points[:, 0])) % 360
@@ -184,8 +189,9 @@ def test_ring_rig_is_argoverse_like(name):
         np.testing.assert_allclose(np.linalg.det(T[:3, :3]), 1.0, atol=1e-12)
         a, p = math.radians(cam.yaw_deg), math.radians(cam.pitch_deg)
         assert 0 <= cam.pitch_deg <= 5  # level or tilted a little down
-        np.testing.assert_allclose(T[2, :3], [math.cos(a) * math.cos(p), math.sin(a) * math.cos(p), -math.sin(p)],
-                                   atol=1e-12)  # optical axis
+        np.testing.assert_allclose(
+            T[2, :3], [math.cos(a) * math.cos(p), math.sin(a) * math.cos(p), -math.sin(p)], atol=1e-12
+        )  # optical axis
         np.testing.assert_allclose(T[0, :3], [math.sin(a), -math.cos(a), 0.0], atol=1e-12)  # image right: level
         assert T[1, 2] < -0.99  # image down ~ LiDAR -z
         np.testing.assert_allclose(-T[:3, :3].T @ T[:3, 3], cam.mount, atol=1e-12)
@@ -212,12 +218,46 @@ def test_layout_and_preset_must_match(tmp_path):
 
 def test_cli_writes_an_argoverse_log(tmp_path, capsys):
     out = tmp_path / "av"
-    assert cli.main(["synth", "--out", str(out), "--preset", "ring-tiny", "--sequences", "07", "--frames", "2",
-                     "--split", "train1", "--seed", "9", "--no-progress"]) == 0
+    assert (
+        cli.main(
+            [
+                "synth",
+                "--out",
+                str(out),
+                "--preset",
+                "ring-tiny",
+                "--sequences",
+                "07",
+                "--frames",
+                "2",
+                "--split",
+                "train1",
+                "--seed",
+                "9",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     assert capsys.readouterr().out.strip() == str(out / "train1" / "synth-9-07")
     assert list_logs(out, "train") == [out / "train1" / "synth-9-07"]
     log = ArgoverseLog(out / "train1" / "synth-9-07")
     assert len(log) == 2 and len(log.camera_calibs) == 7
-    assert cli.main(["synth", "--out", str(tmp_path / "k"), "--preset", "ring-tiny", "--layout", "kitti",
-                     "--frames", "2", "--no-progress"]) == 2
+    assert (
+        cli.main(
+            [
+                "synth",
+                "--out",
+                str(tmp_path / "k"),
+                "--preset",
+                "ring-tiny",
+                "--layout",
+                "kitti",
+                "--frames",
+                "2",
+                "--no-progress",
+            ]
+        )
+        == 2
+    )
     assert "KITTI layout holds one image_2" in capsys.readouterr().err

@@ -1,4 +1,5 @@
 """The thread rule (dvlo4d/runtime/threads.py): model size, free cores, overrides; and the CPU paths that use it."""
+
 from __future__ import annotations
 
 import torch
@@ -65,10 +66,14 @@ def test_fit_on_a_cpu_applies_the_rule_when_cpu_threads_is_0():
     from dvlo4d.training.progress import CpuThreads
 
     before = torch.get_num_threads()
-    cfg = SimpleNamespace(trainer=SimpleNamespace(cpu_threads=0), data=SimpleNamespace(batch_size=1, **TINY),
-                          model=SimpleNamespace(num_cameras=1))
-    trainer = SimpleNamespace(strategy=SimpleNamespace(root_device=torch.device("cpu")), world_size=1, num_nodes=1,
-                              is_global_zero=True)
+    cfg = SimpleNamespace(
+        trainer=SimpleNamespace(cpu_threads=0),
+        data=SimpleNamespace(batch_size=1, **TINY),
+        model=SimpleNamespace(num_cameras=1),
+    )
+    trainer = SimpleNamespace(
+        strategy=SimpleNamespace(root_device=torch.device("cpu")), world_size=1, num_nodes=1, is_global_zero=True
+    )
     said: list[str] = []
     try:
         torch.set_num_threads(2)
@@ -90,8 +95,22 @@ def test_bench_threads_reports_each_count_against_one_thread_of_the_same_run():
 
     p = argparse.ArgumentParser()
     bench.add_arguments(p)
-    args = p.parse_args(["--threads", "2", "--frames", "1", "--rounds", "1", "--no-train", "--load", "1",
-                         "data.grid_w=64", "data.image_w=64", "data.image_h=32"])
+    args = p.parse_args(
+        [
+            "--threads",
+            "2",
+            "--frames",
+            "1",
+            "--rounds",
+            "1",
+            "--no-train",
+            "--load",
+            "1",
+            "data.grid_w=64",
+            "data.image_w=64",
+            "data.image_h=32",
+        ]
+    )
     result = bench.run(args)
     assert [r["threads"] for r in result["rows"]] == [1, 2]  # the 1-thread baseline first
     assert result["rows"][0]["infer_ratio"] == 1.0 and result["rows"][1]["infer_ratio"] > 0

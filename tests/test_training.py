@@ -1,4 +1,5 @@
 """Training: dvlo4d fit end to end, exact resume, memory reset/detach, NaN guard, checkpoints."""
+
 from __future__ import annotations
 
 import csv
@@ -62,9 +63,20 @@ def test_fit_tiny_logs_and_checkpoints(tiny_world, tmp_path, capsys):
     assert (root / "config.yaml").is_file() and load_config(root / "config.yaml").data.clip_len == 4
     rows = read_csv_metrics(root)
     logged = {k for r in rows for k, v in r.items() if v}
-    for key in ("train/loss_step", "train/loss_l0_step", "train/loss_l3_step", "train/loss_refined_step",
-                "train/k_t_step", "train/k_q_step", "train/grad_norm_step", "train/lr", "train/pairs_per_s",
-                "val/t_rel_mean", "val/rpe_t/08", "data/corrupt_samples"):
+    for key in (
+        "train/loss_step",
+        "train/loss_l0_step",
+        "train/loss_l3_step",
+        "train/loss_refined_step",
+        "train/k_t_step",
+        "train/k_q_step",
+        "train/grad_norm_step",
+        "train/lr",
+        "train/pairs_per_s",
+        "val/t_rel_mean",
+        "val/rpe_t/08",
+        "data/corrupt_samples",
+    ):
         assert key in logged, key
     # 2 sequences x 6 clips of 4 pairs, batch 2 -> 6 batches of 2 sub-clips: 12 optimizer steps
     assert len(rec.keys) == 6 and trainer.global_step == 12
@@ -80,10 +92,21 @@ def test_training_loss_falls_and_the_model_tells_motions_apart(tiny_world, tmp_p
     the trained model must tell the pairs' different motions apart: its forward translations
     follow the truth across the 48 training pairs. A fit of the output biases alone (one constant
     pose, which also lowers the loss) has no spread and no correlation, and fails."""
-    cfg = load_config(TINY, tiny_overrides(
-        tiny_world, tmp_path, **{"run.name": "overfit", "trainer.max_epochs": 12, "trainer.limit_train_batches": 1,
-                                 "trainer.check_val_every_n_epoch": 100, "data.augment": False,
-                                 "optim.lr": 3e-3}))
+    cfg = load_config(
+        TINY,
+        tiny_overrides(
+            tiny_world,
+            tmp_path,
+            **{
+                "run.name": "overfit",
+                "trainer.max_epochs": 12,
+                "trainer.limit_train_batches": 1,
+                "trainer.check_val_every_n_epoch": 100,
+                "data.augment": False,
+                "optim.lr": 3e-3,
+            },
+        ),
+    )
     rec = RecordSteps()
     _, module = fit(cfg, [rec])
     first, last = np.mean(rec.losses[:2]), np.mean(rec.losses[-2:])
@@ -110,8 +133,12 @@ def _weights(path: Path) -> dict[str, torch.Tensor]:
 
 @pytest.mark.parametrize("stop_after", [3, 6])  # mid-epoch, and exactly at the epoch boundary
 def test_exact_resume_reproduces_the_uninterrupted_run(tiny_world, tmp_path, stop_after):
-    common = {"trainer.max_epochs": 2, "trainer.deterministic": True, "trainer.check_val_every_n_epoch": 100,
-              "trainer.checkpoint_every_n_steps": 0}
+    common = {
+        "trainer.max_epochs": 2,
+        "trainer.deterministic": True,
+        "trainer.check_val_every_n_epoch": 100,
+        "trainer.checkpoint_every_n_steps": 0,
+    }
     straight_cfg = load_config(TINY, tiny_overrides(tiny_world, tmp_path, **{"run.name": "straight", **common}))
     straight = RecordSteps()
     fit(straight_cfg, [straight])
@@ -120,8 +147,9 @@ def test_exact_resume_reproduces_the_uninterrupted_run(tiny_world, tmp_path, sto
     first = RecordSteps()
     trainer, _ = fit(cut_cfg, [first, PreemptAt(stop_after)])
     assert len(first.keys) == stop_after and trainer.should_stop
-    resumed_cfg = load_config(TINY, tiny_overrides(tiny_world, tmp_path,
-                                                   **{"run.name": "cut", "run.ckpt_path": "last", **common}))
+    resumed_cfg = load_config(
+        TINY, tiny_overrides(tiny_world, tmp_path, **{"run.name": "cut", "run.ckpt_path": "last", **common})
+    )
     second = RecordSteps()
     fit(resumed_cfg, [second])
 
@@ -180,8 +208,14 @@ def test_a_fresh_clip_gives_the_same_output_whatever_came_before(tiny_world, tmp
 
 
 def test_nonfinite_loss_skips_the_step_and_counts(tiny_world, tmp_path):
-    cfg = load_config(TINY, tiny_overrides(tiny_world, tmp_path, **{"run.name": "nan", "trainer.max_nonfinite_steps": 0,
-                                                                  "trainer.limit_train_batches": 2}))
+    cfg = load_config(
+        TINY,
+        tiny_overrides(
+            tiny_world,
+            tmp_path,
+            **{"run.name": "nan", "trainer.max_nonfinite_steps": 0, "trainer.limit_train_batches": 2},
+        ),
+    )
 
     class PoisonTargets(L.Callback):  # the first batch only: the second trains (a run needs one step)
         def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
@@ -240,8 +274,9 @@ def test_lr_schedule_is_the_papers_step_decay(tiny_world, tmp_path):
 
 
 def test_memory_warmup_hides_the_banks_from_every_training_pair(tiny_world, tmp_path):
-    module, batch = _module_and_batch(tiny_world, tmp_path, **{"optim.memory_warmup_epochs": 1,
-                                                                "model.head_dropout": 0.0})
+    module, batch = _module_and_batch(
+        tiny_world, tmp_path, **{"optim.memory_warmup_epochs": 1, "model.head_dropout": 0.0}
+    )
     module.train()
     with torch.no_grad():  # the identity-initialised pose layers ignore their input until trained
         for p in module.parameters():
@@ -290,7 +325,15 @@ def test_a_checkpoint_config_without_later_keys_keeps_its_trained_behaviour():
     new = DVLO4DModule(cfg).net
     assert new.update.mode == cfg["model"]["tiu_update"] == "residual"
     assert cfg["model"]["tiu_activation"] == "leaky_relu"
-    assert all(isinstance(mlp[1], torch.nn.LeakyReLU) and mlp[1].negative_slope == 0.1
-               for mlp in (new.interaction.head_q, new.interaction.head_t, new.update.encode_q,
-                           new.update.encode_t, new.update.head_q, new.update.head_t))
+    assert all(
+        isinstance(mlp[1], torch.nn.LeakyReLU) and mlp[1].negative_slope == 0.1
+        for mlp in (
+            new.interaction.head_q,
+            new.interaction.head_t,
+            new.update.encode_q,
+            new.update.encode_t,
+            new.update.head_q,
+            new.update.head_t,
+        )
+    )
     assert legacy_defaults(cfg) is cfg

@@ -1,5 +1,6 @@
 """Per-clip transforms: augmentation consistency, 5 Hz composition, noise, crop, projection, images,
 and determinism of every random draw."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -18,8 +19,9 @@ from .test_shards import IMAGE_HW, make_kitti
 
 
 def transform(**kw) -> X.ClipTransform:
-    base = dict(grid_h=16, grid_w=128, fov_up_deg=2.0, fov_down_deg=-24.8, crop_radius=30.0, image_h=32,
-                image_w=96, seed=7)
+    base = dict(
+        grid_h=16, grid_w=128, fov_up_deg=2.0, fov_down_deg=-24.8, crop_radius=30.0, image_h=32, image_w=96, seed=7
+    )
     return X.ClipTransform(**{**base, **kw})
 
 
@@ -78,8 +80,9 @@ def test_per_clip_augmentation_keeps_the_motion_history_smooth(clip):
     forward = {}
     for per in ("frame", "clip"):
         Tp = transform(aug_prob=1.0, aug_per=per)
-        targets = [X.augmented_targets(straight[:20], Tp.augmentations(f"c{i}", frames[:21], 0))[:, 0, 3]
-                   for i in range(20)]
+        targets = [
+            X.augmented_targets(straight[:20], Tp.augmentations(f"c{i}", frames[:21], 0))[:, 0, 3] for i in range(20)
+        ]
         forward[per] = np.stack(targets)  # (clips, pairs)
     lag1 = np.corrcoef(forward["frame"][:, :-1].ravel(), forward["frame"][:, 1:].ravel())[0, 1]
     assert forward["frame"].std() > 0.3 and lag1 < -0.4
@@ -148,13 +151,19 @@ def test_reversed_clip_plays_the_frames_backwards_with_inverted_poses(clip):
         assert rev.scans[i + 1] is raw.scans[F - 2 - i]
         moved = X.apply_transform(rev.rel_poses[i], X.apply_transform(raw.rel_poses[F - 2 - i], dst))
         assert np.allclose(moved, dst, atol=1e-4)  # float32 points
-        assert np.allclose(X.apply_transform(rev.rel_poses[i], src),
-                           X.apply_transform(np.linalg.inv(raw.rel_poses[F - 2 - i]), src), atol=1e-4)
+        assert np.allclose(
+            X.apply_transform(rev.rel_poses[i], src),
+            X.apply_transform(np.linalg.inv(raw.rel_poses[F - 2 - i]), src),
+            atol=1e-4,
+        )
     whole = np.linalg.multi_dot(list(raw.rel_poses))  # first frame <- last frame
     whole_rev = np.linalg.multi_dot(list(rev.rel_poses))  # last frame <- first frame
     assert np.allclose(whole_rev @ whole, np.eye(4), atol=1e-9)
     twice = X.reverse_clip(rev)
-    assert np.allclose(twice.rel_poses, raw.rel_poses, atol=1e-12) and twice.frame_index.tolist() == raw.frame_index.tolist()
+    assert (
+        np.allclose(twice.rel_poses, raw.rel_poses, atol=1e-12)
+        and twice.frame_index.tolist() == raw.frame_index.tolist()
+    )
 
 
 def test_training_clips_are_reversed_with_reverse_prob_and_evaluation_never(clip):
@@ -244,7 +253,9 @@ def test_sample_contract_and_determinism(clip):
     assert not torch.equal(a["rel_poses"], other["rel_poses"])
     plain = T(raw, 2, False)
     assert torch.allclose(plain["rel_poses"], torch.from_numpy(raw.rel_poses).float())
-    unlabeled = T(RawClip(raw.key, raw.sequence, raw.frame_index, raw.scans, raw.images, None, raw.lidar_to_image, raw.Tr))
+    unlabeled = T(
+        RawClip(raw.key, raw.sequence, raw.frame_index, raw.scans, raw.images, None, raw.lidar_to_image, raw.Tr)
+    )
     assert torch.isnan(unlabeled["rel_poses"]).all()
     batch = X.collate([a, b], sub_clip_len=3, corrupt_skipped=1)
     assert batch["grids"].shape == (2, 9, 3, 16, 128) and batch["keys"] == [raw.key] * 2

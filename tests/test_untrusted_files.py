@@ -6,6 +6,7 @@ created; the opt-ins load it. A manifest whose shard names or sequence ids are n
 is refused naming the manifest and the entry (locally, and behind a ``pipe:`` command, which
 needs ``data.allow_pipe``); wrong JSON types name the file and the field.
 """
+
 from __future__ import annotations
 
 import fractions
@@ -63,8 +64,18 @@ def crafted(tmp_path) -> dict[str, Path]:
 def _plain_checkpoint(path: Path, **extra: object) -> Path:
     """A loadable checkpoint of the tiny model (weights and config, no training), plus ``extra``."""
     module = DVLO4DModule(to_dict(load_config(TINY)))
-    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams), "loops": {},
-                "epoch": 0, "global_step": 0, "pytorch-lightning_version": "2.6.0", **extra}, path)
+    torch.save(
+        {
+            "state_dict": module.state_dict(),
+            "hyper_parameters": dict(module.hparams),
+            "loops": {},
+            "epoch": 0,
+            "global_step": 0,
+            "pytorch-lightning_version": "2.6.0",
+            **extra,
+        },
+        path,
+    )
     return path
 
 
@@ -81,7 +92,9 @@ def test_a_crafted_checkpoint_in_the_legacy_format_is_refused_too(tmp_path):
     marker, ckpt = tmp_path / "planted.txt", tmp_path / "legacy.ckpt"
     torch.save({"state_dict": {}, "payload": _Plant(marker)}, ckpt, _use_new_zipfile_serialization=False)
     assert unsafe_globals(ckpt) == []  # the zip scan cannot read it: the weights-only load refuses it
-    with pytest.raises(UntrustedCheckpointError, match=r"legacy.ckpt: refused: this checkpoint needs (io|builtins)\.open"):
+    with pytest.raises(
+        UntrustedCheckpointError, match=r"legacy.ckpt: refused: this checkpoint needs (io|builtins)\.open"
+    ):
         load_checkpoint(ckpt, "--x")
     assert not marker.exists()
 
@@ -89,8 +102,21 @@ def test_a_crafted_checkpoint_in_the_legacy_format_is_refused_too(tmp_path):
 def test_dvlo4d_evaluate_refuses_the_crafted_checkpoint_naming_the_flag(crafted, tiny_world, tmp_path, capsys):
     with pytest.raises(UntrustedCheckpointError, match="--trust-checkpoint"):
         load_trained(crafted["ckpt"])
-    assert cli.main(["evaluate", "--ckpt", str(crafted["ckpt"]), "--shards", str(tiny_world["val"]),
-                     "--out", str(tmp_path / "out"), "--no-progress"]) == 2
+    assert (
+        cli.main(
+            [
+                "evaluate",
+                "--ckpt",
+                str(crafted["ckpt"]),
+                "--shards",
+                str(tiny_world["val"]),
+                "--out",
+                str(tmp_path / "out"),
+                "--no-progress",
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err
     assert "evil.ckpt: refused" in err and "--trust-checkpoint" in err
     assert not crafted["marker"].exists() and not (tmp_path / "out").exists()
@@ -146,14 +172,36 @@ def _manifest(folder: Path, shard: str = "set-000000.tar", seq: str = "08") -> P
     folder.mkdir(parents=True, exist_ok=True)
     eye = [[float(i == j) for j in range(4)] for i in range(4)]
     manifest = {
-        "format": FORMAT, "format_version": FORMAT_VERSION, "kind": "sequences", "clip_len": 1, "stride": 1,
-        "created": {"dataset": "kitti"}, "notes": [],
-        "sequences": {seq: {"num_frames": 2, "labeled": True, "num_clips": 1, "Tr": eye,
-                            "cameras": [{"name": "image_2", "lidar_to_image": eye[:3], "image_ext": "png",
-                                         "image_size": [4, 4]}]}},
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "kind": "sequences",
+        "clip_len": 1,
+        "stride": 1,
+        "created": {"dataset": "kitti"},
+        "notes": [],
+        "sequences": {
+            seq: {
+                "num_frames": 2,
+                "labeled": True,
+                "num_clips": 1,
+                "Tr": eye,
+                "cameras": [{"name": "image_2", "lidar_to_image": eye[:3], "image_ext": "png", "image_size": [4, 4]}],
+            }
+        },
         "shards": [{"name": shard, "bytes": 2048, "num_clips": 1}],
-        "clips": [{"key": f"{seq}_000000", "shard": shard, "sequence": seq, "first_frame": 0, "num_frames": 2,
-                   "offset": 0, "bytes": 2048, "members": [["meta.json", 512, 10]], "crc32": [0]}],
+        "clips": [
+            {
+                "key": f"{seq}_000000",
+                "shard": shard,
+                "sequence": seq,
+                "first_frame": 0,
+                "num_frames": 2,
+                "offset": 0,
+                "bytes": 2048,
+                "members": [["meta.json", 512, 10]],
+                "crc32": [0],
+            }
+        ],
     }
     path = folder / "manifest.json"
     path.write_text(json.dumps(manifest))
@@ -166,8 +214,20 @@ def test_a_well_formed_manifest_passes_the_checks_and_only_misses_its_tar(tmp_pa
         ShardSet(tmp_path / "set")
 
 
-@pytest.mark.parametrize("name", ["../outside.tar", "/etc/passwd", "a|touch x.tar", "a;rm -rf x.tar", "a b.tar",
-                                  "$(id).tar", "sub/dir.tar", "-flag.tar", ".."])
+@pytest.mark.parametrize(
+    "name",
+    [
+        "../outside.tar",
+        "/etc/passwd",
+        "a|touch x.tar",
+        "a;rm -rf x.tar",
+        "a b.tar",
+        "$(id).tar",
+        "sub/dir.tar",
+        "-flag.tar",
+        "..",
+    ],
+)
 def test_a_shard_name_that_is_not_a_plain_file_name_is_refused_naming_the_entry(tmp_path, name):
     path = _manifest(tmp_path / "set", shard=name)
     with pytest.raises(DataFormatError, match="not a plain file name") as err:
@@ -181,8 +241,21 @@ def test_a_sequence_id_with_a_path_is_refused_before_evaluate_writes_anything(tm
         ShardSet(tmp_path / "set")
     assert str(err.value).startswith(str(path))
     out = tmp_path / "deep" / "er" / "out"
-    assert cli.main(["evaluate", "--ckpt", str(tmp_path / "none.ckpt"), "--shards", str(tmp_path / "set"),
-                     "--out", str(out), "--no-progress"]) == 2  # every sequence of the set
+    assert (
+        cli.main(
+            [
+                "evaluate",
+                "--ckpt",
+                str(tmp_path / "none.ckpt"),
+                "--shards",
+                str(tmp_path / "set"),
+                "--out",
+                str(out),
+                "--no-progress",
+            ]
+        )
+        == 2
+    )  # every sequence of the set
     assert f"{path}: sequences['../../escaped']" in capsys.readouterr().err
     for source in ({"shards": tmp_path / "set"}, {"kitti_root": tmp_path}):
         with pytest.raises(ConfigError, match="cannot name an output file"):
@@ -207,18 +280,24 @@ def test_pipe_sources_need_data_allow_pipe(tmp_path, capsys):
     assert load_config(TINY, [spec, "data.allow_pipe=true"]).data.allow_pipe
 
 
-@pytest.mark.parametrize("edit,field,kind", [
-    (lambda m: m["clips"][0].update(offset="0"), "clips[0].offset", "an integer"),
-    (lambda m: m["clips"][0].update(members=[["meta.json", 512]]), "clips[0].members[0]", "[suffix, offset, size]"),
-    (lambda m: m["sequences"]["08"].update(labeled="yes"), "sequences['08'].labeled", "a boolean"),
-    (lambda m: m["sequences"]["08"].update(num_frames=2.5), "sequences['08'].num_frames", "an integer"),
-    (lambda m: m["sequences"]["08"]["cameras"][0].update(lidar_to_image=[[1, 2]]),
-     "sequences['08'].cameras[0].lidar_to_image", "a 3 x 4 list of numbers"),
-    (lambda m: m.update(shards={}), "shards", "a list"),
-    (lambda m: m["shards"][0].update(name=7), "shards[0].name", "a string"),
-    (lambda m: m["shards"][0].pop("num_clips"), "shards[0].num_clips", "missing"),
-    (lambda m: m["clips"].append("08_000001"), "clips[1]", "an object"),
-])
+@pytest.mark.parametrize(
+    "edit,field,kind",
+    [
+        (lambda m: m["clips"][0].update(offset="0"), "clips[0].offset", "an integer"),
+        (lambda m: m["clips"][0].update(members=[["meta.json", 512]]), "clips[0].members[0]", "[suffix, offset, size]"),
+        (lambda m: m["sequences"]["08"].update(labeled="yes"), "sequences['08'].labeled", "a boolean"),
+        (lambda m: m["sequences"]["08"].update(num_frames=2.5), "sequences['08'].num_frames", "an integer"),
+        (
+            lambda m: m["sequences"]["08"]["cameras"][0].update(lidar_to_image=[[1, 2]]),
+            "sequences['08'].cameras[0].lidar_to_image",
+            "a 3 x 4 list of numbers",
+        ),
+        (lambda m: m.update(shards={}), "shards", "a list"),
+        (lambda m: m["shards"][0].update(name=7), "shards[0].name", "a string"),
+        (lambda m: m["shards"][0].pop("num_clips"), "shards[0].num_clips", "missing"),
+        (lambda m: m["clips"].append("08_000001"), "clips[1]", "an object"),
+    ],
+)
 def test_wrong_json_types_in_a_manifest_name_the_file_and_the_field(tmp_path, edit, field, kind):
     path = _manifest(tmp_path / "set")
     manifest = json.loads(path.read_text())

@@ -1,5 +1,6 @@
 """Plots (real PNGs of the right size), run outputs (pose files, metrics.json/csv, table.md),
 baselines, the LiDAR->camera trajectory writer and the ``dvlo4d metrics`` command."""
+
 from __future__ import annotations
 
 import csv
@@ -36,7 +37,13 @@ from tests.conftest import KITTI_TR_04_10
 
 @pytest.fixture(scope="module")
 def pairs(kitti_fixture: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    return {s: (read_poses(kitti_fixture / "poses" / f"{s}.txt"), read_poses(kitti_fixture / "estimates" / "example_1" / f"{s}.txt")) for s in ("09", "10")}
+    return {
+        s: (
+            read_poses(kitti_fixture / "poses" / f"{s}.txt"),
+            read_poses(kitti_fixture / "estimates" / "example_1" / f"{s}.txt"),
+        )
+        for s in ("09", "10")
+    }
 
 
 def assert_png(path: Path, width: int, height: int) -> None:
@@ -85,8 +92,9 @@ def test_errors_per_length_plot_says_which_lengths_are_missing(pairs):
     short = kitti_odometry_errors(gt[:n], est[:n])
     fig = plot_errors_per_length({"10 (250 m)": short})
     notes = [t.get_text() for t in fig.texts]
-    assert notes == ["only 100, 200 m segments exist here; none of 300, 400, 500, 600, 700, 800 m "
-                     "(the trajectories are shorter)"]
+    assert notes == [
+        "only 100, 200 m segments exist here; none of 300, 400, 500, 600, 700, 800 m (the trajectories are shorter)"
+    ]
     assert [t.get_text() for t in plot_errors_per_length({"10": kitti_odometry_errors(gt, est)}).texts] == []
     with pytest.warns(RuntimeWarning, match="no KITTI segment"):
         tiny = kitti_odometry_errors(gt[:20], est[:20])
@@ -102,6 +110,7 @@ def test_run_plots_show_every_method_of_the_table(pairs, tmp_path, monkeypatch):
         def save(path, *args, **kwargs):
             drawn[Path(path).name] = args
             return real(path, *args, **kwargs)
+
         return save
 
     for name in ("save_trajectory_plot", "save_sequence_bars_plot"):
@@ -117,7 +126,8 @@ def test_run_plots_show_every_method_of_the_table(pairs, tmp_path, monkeypatch):
     assert [t.get_text() for t in legend] == ["ground truth", *names, "start"]
     bars = drawn["sequences.png"][0]
     assert list(bars) == names and bars["Mean velocity"]["10"] == pytest.approx(
-        (scores[2].sequences["10"].kitti.t_rel, scores[2].sequences["10"].kitti.r_rel))
+        (scores[2].sequences["10"].kitti.t_rel, scores[2].sequences["10"].kitti.r_rel)
+    )
     fig = plot_sequence_bars(bars)
     assert len(fig.axes[0].patches) == 4 * 3  # four methods over 09, 10, mean
     assert [t.get_text() for t in fig.axes[0].get_legend().get_texts()] == names
@@ -159,7 +169,10 @@ def test_baselines(pairs):
     # zero motion: each segment error is the GT chord over the nominal length
     res = kitti_odometry_errors(gt, z)
     seg = res.segments
-    chords = [np.linalg.norm((np.linalg.inv(gt[a]) @ gt[b])[:3, 3]) / L for a, b, L in zip(seg.first_frame, seg.last_frame, seg.length)]
+    chords = [
+        np.linalg.norm((np.linalg.inv(gt[a]) @ gt[b])[:3, 3]) / L
+        for a, b, L in zip(seg.first_frame, seg.last_frame, seg.length)
+    ]
     assert res.t_rel == pytest.approx(100 * np.mean(chords), abs=1e-9)
 
 
@@ -175,7 +188,9 @@ def test_write_run_outputs(pairs, tmp_path):
     assert [m.name for m in scores] == ["Example", "Zero motion", "Mean velocity"]
     for s, (_, e) in results.items():
         np.testing.assert_array_equal(read_poses(tmp_path / "poses" / f"{s}.txt"), e)
-        np.testing.assert_array_equal(read_poses(tmp_path / "baselines" / "zero_motion" / f"{s}.txt"), baselines["Zero motion"][s])
+        np.testing.assert_array_equal(
+            read_poses(tmp_path / "baselines" / "zero_motion" / f"{s}.txt"), baselines["Zero motion"][s]
+        )
     doc = json.loads((tmp_path / "metrics.json").read_text())  # strict JSON: NaN became null
     ref09 = kitti_odometry_errors(*pairs["09"])
     assert doc["method"] == "Example"
@@ -192,7 +207,10 @@ def test_write_run_outputs(pairs, tmp_path):
     assert next(r for r in rows if r["method"] == "Example" and r["sequence"] == "S1")["t_rel"] == ""
     assert len(rows) == 3 * (3 + 2)
     table = (tmp_path / "table.md").read_text()
-    assert "| Method | 09 t_rel | 09 r_rel | 10 t_rel | 10 r_rel | S1 t_rel | S1 r_rel | Mean t_rel | Mean r_rel |" in table
+    assert (
+        "| Method | 09 t_rel | 09 r_rel | 10 t_rel | 10 r_rel | S1 t_rel | S1 r_rel | Mean t_rel | Mean r_rel |"
+        in table
+    )
     assert f"| Example | {ref09.t_rel:.2f} | {ref09.r_rel:.2f} |" in table and "n/a" in table
     for name in ("trajectory_09", "trajectory_10", "trajectory_S1"):
         assert_png(tmp_path / "plots" / f"{name}.png", 600, 600)
@@ -204,12 +222,30 @@ def test_write_run_outputs(pairs, tmp_path):
 
 
 def test_metrics_command(kitti_fixture, tmp_path, capsys):
-    rc = main(["metrics", "--gt", str(kitti_fixture / "poses"), "--est", str(kitti_fixture / "estimates" / "example_1"),
-               "--sequences", "09,10", "--out", str(tmp_path / "out"), "--method", "ex1"])
+    rc = main(
+        [
+            "metrics",
+            "--gt",
+            str(kitti_fixture / "poses"),
+            "--est",
+            str(kitti_fixture / "estimates" / "example_1"),
+            "--sequences",
+            "09,10",
+            "--out",
+            str(tmp_path / "out"),
+            "--method",
+            "ex1",
+        ]
+    )
     assert rc == 0
     printed = capsys.readouterr().out
-    ref = {s: kitti_odometry_errors(read_poses(kitti_fixture / "poses" / f"{s}.txt"),
-                                    read_poses(kitti_fixture / "estimates" / "example_1" / f"{s}.txt")) for s in ("09", "10")}
+    ref = {
+        s: kitti_odometry_errors(
+            read_poses(kitti_fixture / "poses" / f"{s}.txt"),
+            read_poses(kitti_fixture / "estimates" / "example_1" / f"{s}.txt"),
+        )
+        for s in ("09", "10")
+    }
     mean_t = (ref["09"].t_rel + ref["10"].t_rel) / 2
     mean_r = (ref["09"].r_rel + ref["10"].r_rel) / 2
     row = f"| ex1 | {ref['09'].t_rel:.2f} | {ref['09'].r_rel:.2f} | {ref['10'].t_rel:.2f} | {ref['10'].r_rel:.2f} | {mean_t:.2f} | {mean_r:.2f} |"

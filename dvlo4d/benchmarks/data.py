@@ -13,6 +13,7 @@ of their shards into a temporary folder, read by local random access, in the sam
 MB/s of clip bytes and the download's MB/s are reported side by side (the two alternate,
 ``--repeats`` times each, and each reports its fastest run).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -44,14 +45,29 @@ EXAMPLES = (
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", default=None, help="experiment YAML, its data section is used (default: the schema's defaults)")
-    p.add_argument("--kitti-root", default=None, help="KITTI odometry root (default: write a synthetic one to a temporary folder)")
-    p.add_argument("--shards", default=None, help="train shard set: a folder (of --kitti-root), or a URL / pipe: command to stream "
-                        "(default: write one to a temporary folder)")
-    p.add_argument("--repeats", type=int, default=2,
-                   help="streaming vs local: alternate this many runs of each, report the fastest")
-    p.add_argument("--serve", action="store_true",
-                   help="also serve the local shards over a loopback HTTP server and stream them from there")
+    p.add_argument(
+        "--config", default=None, help="experiment YAML, its data section is used (default: the schema's defaults)"
+    )
+    p.add_argument(
+        "--kitti-root", default=None, help="KITTI odometry root (default: write a synthetic one to a temporary folder)"
+    )
+    p.add_argument(
+        "--shards",
+        default=None,
+        help="train shard set: a folder (of --kitti-root), or a URL / pipe: command to stream "
+        "(default: write one to a temporary folder)",
+    )
+    p.add_argument(
+        "--repeats",
+        type=int,
+        default=2,
+        help="streaming vs local: alternate this many runs of each, report the fastest",
+    )
+    p.add_argument(
+        "--serve",
+        action="store_true",
+        help="also serve the local shards over a loopback HTTP server and stream them from there",
+    )
     p.add_argument("--sequences", default="00", help="sequences to use")
     p.add_argument("--clip-len", type=int, default=10, help="pairs per clip when writing shards")
     p.add_argument("--batch-size", type=int, default=2, help="clips per batch")
@@ -87,8 +103,9 @@ def synthetic_kitti(root: Path, seq: str, frames: int, points: int, seed: int = 
             az = rng.uniform(-np.pi, np.pi, points)
             el = ring[rng.integers(0, 64, points)]
             r = rng.uniform(3.0, 60.0, points)
-            scan = np.c_[r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el),
-                         rng.uniform(0, 1, points)].astype(np.float32)
+            scan = np.c_[
+                r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el), rng.uniform(0, 1, points)
+            ].astype(np.float32)
             image = np.repeat(rng.integers(0, 256, (376, 1241 // 17 + 1, 3), dtype=np.uint8), 17, axis=1)[:, :1241]
             pose = np.eye(4)
             pose[2, 3] = 0.8 * t
@@ -105,14 +122,20 @@ def _measure(dataset, workers: int, prefetch: int) -> dict:
         clips += len(batch["keys"])
         frames += int(batch["frame_index"].numel())
     dt = time.perf_counter() - t0
-    return {"workers": workers, "batches": len(loader), "clips": clips, "seconds": round(dt, 3),
-            "clips_per_s": round(clips / dt, 3), "frames_per_s": round(frames / dt, 2)}
+    return {
+        "workers": workers,
+        "batches": len(loader),
+        "clips": clips,
+        "seconds": round(dt, 3),
+        "clips_per_s": round(clips / dt, 3),
+        "frames_per_s": round(frames / dt, 2),
+    }
 
 
 def _measure_stream(make, clips, workers: int, prefetch: int) -> dict:
     """``_measure`` plus MB/s of the clip bytes handed out (every clip is read once)."""
     out = _measure(make(workers), workers, prefetch)
-    mb = sum(c.nbytes for c in clips[:out["clips"]]) / 1e6
+    mb = sum(c.nbytes for c in clips[: out["clips"]]) / 1e6
     return {**out, "mb_per_s": round(mb / out["seconds"], 2)}
 
 
@@ -140,8 +163,12 @@ def _serve(folder: Path) -> Iterator[int]:
     """``python -m http.server`` on 127.0.0.1 for ``folder`` in its own process (so that serving
     does not share the loader's interpreter); yields its port. It ignores Range requests: a
     worker that starts mid-shard reads through from the shard's start."""
-    proc = subprocess.Popen([sys.executable, "-u", "-m", "http.server", "0", "--bind", "127.0.0.1",
-                             "--directory", str(folder)], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-u", "-m", "http.server", "0", "--bind", "127.0.0.1", "--directory", str(folder)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+    )
     try:
         line = proc.stdout.readline()  # "Serving HTTP on 127.0.0.1 port N (http://...) ..."
         match = re.search(r"port (\d+)", line)
@@ -161,31 +188,56 @@ def _streaming(args, data, transform, url: str, seqs: list[str], tmp: Path) -> d
     from dvlo4d.data.streaming import StreamingTrainDataset
 
     remote = RemoteShardSet(url, int(data.remote_retries), float(data.remote_timeout_s))
-    clips = remote.clips_of(seqs)[:args.batch_size * args.batches]
+    clips = remote.clips_of(seqs)[: args.batch_size * args.batches]
     copy = tmp / "downloaded"
     download = _download(remote, clips, copy)
     local = ShardSet(copy)
-    local_clips = local.clips_of(seqs)[:len(clips)]
+    local_clips = local.clips_of(seqs)[: len(clips)]
 
     def streamed(workers: int):
-        return StreamingTrainDataset(remote, clips, transform, args.batch_size, data.sub_clip_len, seed=0,
-                                     augment=bool(data.augment), num_workers=workers,
-                                     shuffle_buffer=int(data.shuffle_buffer))
+        return StreamingTrainDataset(
+            remote,
+            clips,
+            transform,
+            args.batch_size,
+            data.sub_clip_len,
+            seed=0,
+            augment=bool(data.augment),
+            num_workers=workers,
+            shuffle_buffer=int(data.shuffle_buffer),
+        )
 
     def random_access(workers: int):
-        return TrainClipDataset(local.read_clip, local_clips, transform, args.batch_size, data.sub_clip_len,
-                                seed=0, augment=bool(data.augment))
+        return TrainClipDataset(
+            local.read_clip,
+            local_clips,
+            transform,
+            args.batch_size,
+            data.sub_clip_len,
+            seed=0,
+            augment=bool(data.augment),
+        )
 
     stream, rand = [], []
     for w in [int(w) for w in args.workers.split(",")]:  # alternate, keep each one's fastest run
-        runs = [(_measure_stream(streamed, clips, w, data.prefetch_factor),
-                 _measure_stream(random_access, local_clips, w, data.prefetch_factor)) for _ in range(args.repeats)]
+        runs = [
+            (
+                _measure_stream(streamed, clips, w, data.prefetch_factor),
+                _measure_stream(random_access, local_clips, w, data.prefetch_factor),
+            )
+            for _ in range(args.repeats)
+        ]
         stream.append(min((a for a, _ in runs), key=lambda m: m["seconds"]))
         rand.append(min((b for _, b in runs), key=lambda m: m["seconds"]))
-    return {"url": url, "clips": len(clips), "clip_mb": round(sum(c.nbytes for c in clips) / 1e6 / len(clips), 2),
-            "download_mb_per_s": download, "streaming": stream, "local_random_access": rand,
-            "streaming_vs_local_clips_per_s": [round(a["clips_per_s"] / b["clips_per_s"], 3)
-                                               for a, b in zip(stream, rand)]}
+    return {
+        "url": url,
+        "clips": len(clips),
+        "clip_mb": round(sum(c.nbytes for c in clips) / 1e6 / len(clips), 2),
+        "download_mb_per_s": download,
+        "streaming": stream,
+        "local_random_access": rand,
+        "streaming_vs_local_clips_per_s": [round(a["clips_per_s"] / b["clips_per_s"], 3) for a, b in zip(stream, rand)],
+    }
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -200,8 +252,14 @@ def run(args: argparse.Namespace) -> dict:
         if args.serve:
             raise SystemExit("bench data: --serve serves local shards; --shards is already a URL")
         with tempfile.TemporaryDirectory(prefix="dvlo4d-bench-") as tmp:
-            return _streaming(args, data, ClipTransform.from_config(data, seed=0), args.shards,
-                              kitti.parse_sequence_list(args.sequences), Path(tmp))
+            return _streaming(
+                args,
+                data,
+                ClipTransform.from_config(data, seed=0),
+                args.shards,
+                kitti.parse_sequence_list(args.sequences),
+                Path(tmp),
+            )
     seqs = kitti.parse_sequence_list(args.sequences)
     tmp = tempfile.TemporaryDirectory(prefix="dvlo4d-bench-")
     root = Path(args.kitti_root or Path(tmp.name) / "kitti")
@@ -218,18 +276,24 @@ def run(args: argparse.Namespace) -> dict:
     transform = ClipTransform.from_config(data, seed=0)
 
     def dataset(read, entries):
-        return TrainClipDataset(read, entries, transform, args.batch_size, data.sub_clip_len, seed=0,
-                                augment=bool(data.augment))
+        return TrainClipDataset(
+            read, entries, transform, args.batch_size, data.sub_clip_len, seed=0, augment=bool(data.augment)
+        )
 
     workers = [int(w) for w in args.workers.split(",")]
     result = {
-        "clip_len": shards.clip_len, "batch_size": args.batch_size, "batches": args.batches,
-        "grid": [data.grid_h, data.grid_w], "image": [data.image_h, data.image_w],
-        "frame_step": data.frame_step, "lidar_noise_sigma": data.lidar_noise_sigma,
+        "clip_len": shards.clip_len,
+        "batch_size": args.batch_size,
+        "batches": args.batches,
+        "grid": [data.grid_h, data.grid_w],
+        "image": [data.image_h, data.image_w],
+        "frame_step": data.frame_step,
+        "lidar_noise_sigma": data.lidar_noise_sigma,
         "points_per_scan": len(shards.read_clip(clips[0], 0, 1).scans[0]),
         "shards": [_measure(dataset(shards.read_clip, clips), w, data.prefetch_factor) for w in workers],
-        "kitti_folder": [_measure(dataset(KittiClipReader(str(root)), plans), w, data.prefetch_factor)
-                         for w in workers],
+        "kitti_folder": [
+            _measure(dataset(KittiClipReader(str(root)), plans), w, data.prefetch_factor) for w in workers
+        ],
     }
     if args.serve:
         folder = Path(shard_dir).resolve()

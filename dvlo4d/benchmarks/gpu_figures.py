@@ -23,6 +23,7 @@ what it measured:
 ``--device cpu`` with a tiny config and world (``--config conf/experiment/tiny.yaml --preset
 tiny``) runs every part in seconds; tests/test_gpu_figures_script.py does so.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -53,25 +54,41 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="cuda", help="torch device: cuda, cuda:1, cpu (the check mode)")
     p.add_argument("--out", default="gpu_figures.json", help="the JSON written")
     p.add_argument("--work", default=None, help="folder for the world, shards and run (default: <out>.work)")
-    p.add_argument("--batch-size", dest="batch_sizes", type=int, nargs="+", default=[1, 2, 4, 8],
-                   help="training batch sizes of bench model")
-    p.add_argument("--precision", nargs="+", default=["32-true", "bf16-mixed"],
-                   help="trainer.precision settings of bench model")
+    p.add_argument(
+        "--batch-size",
+        dest="batch_sizes",
+        type=int,
+        nargs="+",
+        default=[1, 2, 4, 8],
+        help="training batch sizes of bench model",
+    )
+    p.add_argument(
+        "--precision", nargs="+", default=["32-true", "bf16-mixed"], help="trainer.precision settings of bench model"
+    )
     p.add_argument("--iters", type=int, default=3, help="bench model: timed training steps per measurement")
     p.add_argument("--warmup", type=int, default=2, help="bench model: untimed training steps first")
     p.add_argument("--infer-frames", type=int, default=10, help="bench model: frames of its inference run")
     p.add_argument("--threads", type=int, default=0, help="bench model/grouping: torch CPU threads (0: torch's choice)")
-    p.add_argument("--budget-s", type=float, default=450.0,
-                   help="seconds the whole run may take: the fit is shortened to end inside it")
+    p.add_argument(
+        "--budget-s",
+        type=float,
+        default=450.0,
+        help="seconds the whole run may take: the fit is shortened to end inside it",
+    )
     p.add_argument("--preset", choices=("tiny", "kitti"), default="kitti", help="synthetic world of the fit")
     p.add_argument("--sequences", type=int, default=8, help="synthetic sequences of the fit, one process each")
-    p.add_argument("--frames", type=int, default=None,
-                   help="frames per sequence (default: data.clip_len + 1, one clip per sequence)")
+    p.add_argument(
+        "--frames",
+        type=int,
+        default=None,
+        help="frames per sequence (default: data.clip_len + 1, one clip per sequence)",
+    )
     p.add_argument("--fit-seconds", type=float, default=120.0, help="trainer.max_time of the fit")
     p.add_argument("--online-frames", type=int, default=20, help="frames of the online odometry timing")
     p.add_argument("--part-timeout", type=float, default=300.0, help="seconds one part may take before it is killed")
-    p.add_argument("--skip", nargs="*", default=[], choices=("model", "grouping", "online", "fit"),
-                   help="parts to leave out")
+    p.add_argument(
+        "--skip", nargs="*", default=[], choices=("model", "grouping", "online", "fit"), help="parts to leave out"
+    )
     p.add_argument("overrides", nargs="*", help="dotted key=value overrides of every part, e.g. data.num_workers=4")
 
 
@@ -115,11 +132,18 @@ def _loader_wait_class() -> type:
             if not path or self.first is None or not trainer.is_global_zero:
                 return
             train_s = (self.end or time.perf_counter()) - self.first
-            write_json(path, {
-                "batches": self.batches, "optimizer_steps": int(trainer.global_step), "train_s": round(train_s, 3),
-                "wait_s": round(self.wait_s, 3),
-                "wait_fraction": round(self.wait_s / train_s, 4) if train_s > 0 else None,
-                "first_batch_wait_s": round(self.first_wait, 3)}, indent=None)
+            write_json(
+                path,
+                {
+                    "batches": self.batches,
+                    "optimizer_steps": int(trainer.global_step),
+                    "train_s": round(train_s, 3),
+                    "wait_s": round(self.wait_s, 3),
+                    "wait_fraction": round(self.wait_s / train_s, 4) if train_s > 0 else None,
+                    "first_batch_wait_s": round(self.first_wait, 3),
+                },
+                indent=None,
+            )
 
     LoaderWait.__module__ = __name__
     LoaderWait.__qualname__ = "LoaderWait"
@@ -139,11 +163,19 @@ def __getattr__(name: str) -> Any:
 def _dvlo4d(args: list[str], timeout: float, env: dict | None = None) -> tuple[int, str, str]:
     """Run ``dvlo4d ARGS`` with this Python: (status, stdout, stderr tail)."""
     try:
-        proc = subprocess.run([sys.executable, "-c", CLI, *args], capture_output=True, text=True,
-                              timeout=timeout, env={**os.environ, **(env or {})})
+        proc = subprocess.run(
+            [sys.executable, "-c", CLI, *args],
+            capture_output=True,
+            text=True,
+            timeout=timeout,
+            env={**os.environ, **(env or {})},
+        )
     except subprocess.TimeoutExpired as exc:
-        return 124, (exc.stdout or b"").decode() if isinstance(exc.stdout, bytes) else (exc.stdout or ""), \
-            f"timed out after {timeout:g} s"
+        return (
+            124,
+            (exc.stdout or b"").decode() if isinstance(exc.stdout, bytes) else (exc.stdout or ""),
+            f"timed out after {timeout:g} s",
+        )
     return proc.returncode, proc.stdout, proc.stderr[-3000:]
 
 
@@ -164,16 +196,33 @@ def part_model(args: argparse.Namespace) -> dict:
     has_precision = precision_option()
     precisions = args.precision if has_precision else ["32-true"]
     result: dict[str, Any] = {"precision_option": has_precision, "runs": []}
-    base = ["bench", "model", "--config", args.config, "--device", args.device, "--checkpointing", "off",
-            "--iters", str(args.iters), "--warmup", str(args.warmup), "--frames", str(args.infer_frames),
-            "--threads", str(args.threads), *args.overrides]
+    base = [
+        "bench",
+        "model",
+        "--config",
+        args.config,
+        "--device",
+        args.device,
+        "--checkpointing",
+        "off",
+        "--iters",
+        str(args.iters),
+        "--warmup",
+        str(args.warmup),
+        "--frames",
+        str(args.infer_frames),
+        "--threads",
+        str(args.threads),
+        *args.overrides,
+    ]
     for precision in precisions:
         flag = ["--precision", precision] if has_precision else []
         status, out, err = _dvlo4d([*base, *flag, "--batch-size", *map(str, args.batch_sizes)], args.part_timeout)
         attempts = [(args.batch_sizes, status, out, err)]
         if status != 0 and len(args.batch_sizes) > 1:  # e.g. the largest batch ran out of memory
-            attempts = [([b], *_dvlo4d([*base, *flag, "--batch-size", str(b)], args.part_timeout))
-                        for b in args.batch_sizes]
+            attempts = [
+                ([b], *_dvlo4d([*base, *flag, "--batch-size", str(b)], args.part_timeout)) for b in args.batch_sizes
+            ]
         for batches, status, out, err in attempts:
             run = {"precision": precision, "batch_sizes": batches, "status": status}
             if status == 0:
@@ -198,16 +247,35 @@ def _model_table(runs: list[dict]) -> list[dict]:
             if entry.get("activation_checkpointing"):
                 continue
             for r in entry.get("runs", []):
-                rows.append({"precision": entry.get("precision", run["precision"]), "batch_size": r.get("batch"),
-                             "train_ms_per_sub_clip": r.get("train_ms_per_sub_clip"),
-                             "train_peak_mb": r.get("train_peak_mb"),
-                             "infer_ms_per_pair": res.get("infer_ms_per_pair")})
+                rows.append(
+                    {
+                        "precision": entry.get("precision", run["precision"]),
+                        "batch_size": r.get("batch"),
+                        "train_ms_per_sub_clip": r.get("train_ms_per_sub_clip"),
+                        "train_peak_mb": r.get("train_peak_mb"),
+                        "infer_ms_per_pair": res.get("infer_ms_per_pair"),
+                    }
+                )
     return rows
 
 
 def part_grouping(args: argparse.Namespace) -> dict:
-    status, out, err = _dvlo4d(["bench", "grouping", "--config", args.config, "--device", args.device,
-                                "--iters", "10", "--threads", str(args.threads), *args.overrides], args.part_timeout)
+    status, out, err = _dvlo4d(
+        [
+            "bench",
+            "grouping",
+            "--config",
+            args.config,
+            "--device",
+            args.device,
+            "--iters",
+            "10",
+            "--threads",
+            str(args.threads),
+            *args.overrides,
+        ],
+        args.part_timeout,
+    )
     return _json_of(out) if status == 0 else {"status": status, "error": err.strip()[-500:]}
 
 
@@ -243,11 +311,21 @@ def part_world(args: argparse.Namespace, work: Path) -> dict:
     shards = work / "shards"
     t0 = time.perf_counter()
     write_shards(WriteConfig(str(root), seqs, str(shards / "train"), clip_len=min(clip, frames - 1)), progress=False)
-    write_shards(WriteConfig(str(root), seqs[:1], str(shards / "val"), clip_len=min(clip, frames - 1),
-                             kind="sequences"), progress=False)
-    return {"preset": args.preset, "sequences": seqs, "frames": frames, "clip_len": min(clip, frames - 1),
-            "world_s": round(world_s, 1), "shards_s": round(time.perf_counter() - t0, 1),
-            "kitti_root": str(root), "train_shards": str(shards / "train"), "val_shards": str(shards / "val")}
+    write_shards(
+        WriteConfig(str(root), seqs[:1], str(shards / "val"), clip_len=min(clip, frames - 1), kind="sequences"),
+        progress=False,
+    )
+    return {
+        "preset": args.preset,
+        "sequences": seqs,
+        "frames": frames,
+        "clip_len": min(clip, frames - 1),
+        "world_s": round(world_s, 1),
+        "shards_s": round(time.perf_counter() - t0, 1),
+        "kitti_root": str(root),
+        "train_shards": str(shards / "train"),
+        "val_shards": str(shards / "val"),
+    }
 
 
 def _online(config: str, overrides: list[str], device: str, root: str, frames: int) -> dict:
@@ -278,10 +356,13 @@ def _online(config: str, overrides: list[str], device: str, root: str, frames: i
         sync()
         times.append(time.perf_counter() - t0)
     steady = times[1:]  # the first frame of a run only encodes
-    return {"frames": n, "ms_per_frame": round(1e3 * float(np.mean(steady)), 2),
-            "ms_per_frame_median": round(1e3 * float(np.median(steady)), 2),
-            "first_frame_ms": round(1e3 * times[0], 2),
-            "peak_mb": round(torch.cuda.max_memory_allocated() / 2**20, 1) if device.startswith("cuda") else None}
+    return {
+        "frames": n,
+        "ms_per_frame": round(1e3 * float(np.mean(steady)), 2),
+        "ms_per_frame_median": round(1e3 * float(np.median(steady)), 2),
+        "first_frame_ms": round(1e3 * times[0], 2),
+        "peak_mb": round(torch.cuda.max_memory_allocated() / 2**20, 1) if device.startswith("cuda") else None,
+    }
 
 
 def part_online(args: argparse.Namespace, world: dict) -> dict:
@@ -295,10 +376,15 @@ def part_online(args: argparse.Namespace, world: dict) -> dict:
 
 def _world_overrides(world: dict) -> list[str]:
     seqs = ",".join(world["sequences"])
-    return [f"data.train_shards={world['train_shards']}", f"data.val_shards={world['val_shards']}",
-            f"data.test_shards={world['val_shards']}", f"data.train_sequences=[{seqs}]",
-            f"data.val_sequences=[{world['sequences'][0]}]", f"data.test_sequences=[{world['sequences'][0]}]",
-            f"data.clip_len={world['clip_len']}"]
+    return [
+        f"data.train_shards={world['train_shards']}",
+        f"data.val_shards={world['val_shards']}",
+        f"data.test_shards={world['val_shards']}",
+        f"data.train_sequences=[{seqs}]",
+        f"data.val_sequences=[{world['sequences'][0]}]",
+        f"data.test_sequences=[{world['sequences'][0]}]",
+        f"data.clip_len={world['clip_len']}",
+    ]
 
 
 def _hms(seconds: float) -> str:
@@ -312,22 +398,38 @@ def part_fit(args: argparse.Namespace, world: dict, work: Path, seconds: float) 
     accelerator = "cpu" if args.device == "cpu" else "gpu"
     wait = work / "loader_wait.json"
     wait.unlink(missing_ok=True)
-    overrides = [*args.overrides, *_world_overrides(world), f"run.root={work / 'runs'}", "run.name=gpu_figures_fit",
-                 f"trainer.accelerator={accelerator}", "trainer.devices=1", "trainer.max_epochs=100000",
-                 f"trainer.max_time={_hms(seconds)}", "trainer.check_val_every_n_epoch=100000",
-                 "trainer.limit_val_batches=0", "trainer.enable_progress_bar=false", "trainer.log_every_n_steps=1",
-                 "trainer.checkpoint_every_n_steps=0",
-                 f"trainer.callbacks=[{__name__}:LoaderWait]"]
+    overrides = [
+        *args.overrides,
+        *_world_overrides(world),
+        f"run.root={work / 'runs'}",
+        "run.name=gpu_figures_fit",
+        f"trainer.accelerator={accelerator}",
+        "trainer.devices=1",
+        "trainer.max_epochs=100000",
+        f"trainer.max_time={_hms(seconds)}",
+        "trainer.check_val_every_n_epoch=100000",
+        "trainer.limit_val_batches=0",
+        "trainer.enable_progress_bar=false",
+        "trainer.log_every_n_steps=1",
+        "trainer.checkpoint_every_n_steps=0",
+        f"trainer.callbacks=[{__name__}:LoaderWait]",
+    ]
     if args.device.startswith("cuda:"):
         overrides.append(f"trainer.devices=[{args.device.split(':')[1]}]")
     t0 = time.perf_counter()
-    status, _, err = _dvlo4d(["fit", "--config", args.config, *overrides], seconds + args.part_timeout,
-                             env={WAIT_ENV: str(wait)})
-    result: dict[str, Any] = {"status": status, "wall_s": round(time.perf_counter() - t0, 1),
-                              "max_time": _hms(seconds), "batch_size": int(cfg.data.batch_size),
-                              "global_batch_size": cfg.data.get("global_batch_size"),
-                              "sub_clip_len": int(cfg.data.sub_clip_len), "num_workers": int(cfg.data.num_workers),
-                              "precision": str(cfg.trainer.precision)}
+    status, _, err = _dvlo4d(
+        ["fit", "--config", args.config, *overrides], seconds + args.part_timeout, env={WAIT_ENV: str(wait)}
+    )
+    result: dict[str, Any] = {
+        "status": status,
+        "wall_s": round(time.perf_counter() - t0, 1),
+        "max_time": _hms(seconds),
+        "batch_size": int(cfg.data.batch_size),
+        "global_batch_size": cfg.data.get("global_batch_size"),
+        "sub_clip_len": int(cfg.data.sub_clip_len),
+        "num_workers": int(cfg.data.num_workers),
+        "precision": str(cfg.trainer.precision),
+    }
     if wait.is_file():
         result.update(json.loads(wait.read_text()))
         if result.get("train_s"):
@@ -350,9 +452,14 @@ def run(args: argparse.Namespace) -> dict:
     if cuda and not torch.cuda.is_available():
         raise SystemExit("bench gpu-figures: no CUDA device here (use --device cpu for the check mode)")
     result: dict[str, Any] = {
-        "benchmark": NAME, "config": args.config, "overrides": list(args.overrides), "device": args.device,
+        "benchmark": NAME,
+        "config": args.config,
+        "overrides": list(args.overrides),
+        "device": args.device,
         "device_name": torch.cuda.get_device_name(args.device) if cuda else "cpu",
-        "torch": torch.__version__, "cpu_count": os.cpu_count(), "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "torch": torch.__version__,
+        "cpu_count": os.cpu_count(),
+        "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "parts_s": {},
     }
     t_all = time.perf_counter()

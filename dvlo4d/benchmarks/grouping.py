@@ -9,6 +9,7 @@ the same radius. ``speedup`` = brute-force time / window random-K time. ``window
 the share of the brute-force K nearest that the window's nearest-K also finds (how much the
 window limit changes the neighbourhood).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -17,14 +18,15 @@ import time
 
 NAME = "grouping"
 HELP = "window grouping vs brute-force kNN (torch.cdist + topk) on a paper-size scan (JSON)"
-EXAMPLES = (
-    "dvlo4d bench grouping --threads 1",
-    "dvlo4d bench grouping --device cuda --iters 20",
-)
+EXAMPLES = ("dvlo4d bench grouping --threads 1", "dvlo4d bench grouping --device cuda --iters 20")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", default="conf/experiment/kitti_paper.yaml", help="experiment YAML (its model and data grid are used)")
+    parser.add_argument(
+        "--config",
+        default="conf/experiment/kitti_paper.yaml",
+        help="experiment YAML (its model and data grid are used)",
+    )
     parser.add_argument("overrides", nargs="*", help="dotted key=value config overrides, e.g. data.grid_w=900")
     parser.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1, ...")
     parser.add_argument("--batch-size", type=int, default=1, help="scans grouped at once")
@@ -91,8 +93,9 @@ def run(args: argparse.Namespace) -> dict:
         cols = strided_centres(query.shape[2], sw, device)
 
         def window_group(nearest: bool, randomise: bool):
-            return group_window(query, support, rows, cols, window, k, radius, nearest=nearest,
-                                wrap=m.wrap_azimuth, randomise=randomise)
+            return group_window(
+                query, support, rows, cols, window, k, radius, nearest=nearest, wrap=m.wrap_azimuth, randomise=randomise
+            )
 
         q_flat = query.reshape(args.batch_size, -1, 3)
         s_flat = support.reshape(args.batch_size, -1, 3)
@@ -103,23 +106,27 @@ def run(args: argparse.Namespace) -> dict:
         b_idx, b_mask = brute_force_knn(q_flat, s_flat, k, radius, args.chunk)
         found = (b_idx.unsqueeze(-1) == torch.where(win.mask, win.index, -1).unsqueeze(-2)).any(-1)
         recall = float((found & b_mask).sum() / b_mask.sum().clamp_min(1))
-        levels.append({
-            "level": l,
-            "queries": int(q_flat.shape[1]),
-            "support_points": int(s_flat.shape[1]),
-            "window": list(window),
-            "k": k,
-            "radius_m": radius,
-            "window_random_k_ms": t_random,
-            "window_nearest_k_ms": t_nearest,
-            "brute_force_cdist_topk_ms": t_brute,
-            "speedup": t_brute / t_random,
-            "window_recall": recall,
-        })
+        levels.append(
+            {
+                "level": l,
+                "queries": int(q_flat.shape[1]),
+                "support_points": int(s_flat.shape[1]),
+                "window": list(window),
+                "k": k,
+                "radius_m": radius,
+                "window_random_k_ms": t_random,
+                "window_nearest_k_ms": t_nearest,
+                "brute_force_cdist_topk_ms": t_brute,
+                "speedup": t_brute / t_random,
+                "window_recall": recall,
+            }
+        )
         support = query
     return {
         "config": args.config,
-        "device": torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu ({torch.get_num_threads()} threads)",
+        "device": torch.cuda.get_device_name(device)
+        if device.type == "cuda"
+        else f"cpu ({torch.get_num_threads()} threads)",
         "grid": [H, W],
         "batch_size": args.batch_size,
         "levels": levels,

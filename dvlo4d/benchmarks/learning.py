@@ -17,6 +17,7 @@ Writes ``<out>/curve.json`` and ``<out>/curve.png`` and prints the JSON. ``--com
 ...`` draws saved curves on one PNG instead of training (e.g. the final recipe against main's).
 The world (``--world``, reused across runs) costs ~2 minutes to generate the first time.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -53,12 +54,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default=None, help="experiment YAML (default: conf/experiment/demo.yaml)")
     p.add_argument("--out", default="bench_learning", help="output folder")
     p.add_argument("--world", default="demo_world", help="folder of the synthetic worlds, reused across runs")
-    p.add_argument("--heldout", choices=("validation", "demo"), default="validation",
-                   help="scored sequences: the validation world (decisions) or the demo's held-out ones")
+    p.add_argument(
+        "--heldout",
+        choices=("validation", "demo"),
+        default="validation",
+        help="scored sequences: the validation world (decisions) or the demo's held-out ones",
+    )
     p.add_argument("--seed", type=int, default=0, help="training seed run.seed (the worlds keep seed 0)")
     p.add_argument("--label", default=None, help="name of the curve in plots (default: the --out folder's name)")
-    p.add_argument("--compare", nargs="+", default=None, metavar="JSON",
-                   help="plot saved curve.json files together into <out>/compare.png; no training (default: train)")
+    p.add_argument(
+        "--compare",
+        nargs="+",
+        default=None,
+        metavar="JSON",
+        help="plot saved curve.json files together into <out>/compare.png; no training (default: train)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("overrides", nargs="*", help="dotted key=value config overrides, e.g. data.batch_size=4")
 
@@ -94,14 +104,22 @@ def heldout_set(plan: Any, which: str, progress: bool) -> HeldOut:
         if todo:
             seed = plan.seed + VALIDATION_SEED_OFFSET
             print(f"[bench learning] generating validation sequences {', '.join(todo)} (seed {seed})")
-            generate_dataset(plan.kitti_root, preset="tiny", sequences=tuple(todo), frames=plan.heldout_frames,
-                             seed=seed, progress=progress)
+            generate_dataset(
+                plan.kitti_root,
+                preset="tiny",
+                sequences=tuple(todo),
+                frames=plan.heldout_frames,
+                seed=seed,
+                progress=progress,
+            )
         if not (shards / "manifest.json").is_file():
             write_shards(WriteConfig(str(plan.kitti_root), sequences, str(shards), kind="sequences"), progress=False)
     gts = {s: kitti.open_sequence(plan.kitti_root, s).poses for s in sequences}
     refs = reference_baselines(gts, training_mean_translation(plan))
-    scores = {name: evaluate_method(name, {s: (gts[s], refs[name][s]) for s in sequences})
-              for name in (MEAN_VELOCITY, ZERO_MOTION)}
+    scores = {
+        name: evaluate_method(name, {s: (gts[s], refs[name][s]) for s in sequences})
+        for name in (MEAN_VELOCITY, ZERO_MOTION)
+    }
     return HeldOut(which, shards, sequences, scores[MEAN_VELOCITY].mean_t_rel, scores[ZERO_MOTION].mean_t_rel)
 
 
@@ -116,8 +134,11 @@ def make_scorer(held: HeldOut, probe_frames: int = 21) -> Callable[[Any], dict]:
 
     shards = ShardSet(held.shards)
     sources = {s: shard_source(shards, s) for s in held.sequences}
-    clips = [src.read(int(a), int(a) + probe_frames - 1) for src in sources.values()
-             for a in np.linspace(0, src.num_frames - probe_frames, 3).astype(int)]
+    clips = [
+        src.read(int(a), int(a) + probe_frames - 1)
+        for src in sources.values()
+        for a in np.linspace(0, src.num_frames - probe_frames, 3).astype(int)
+    ]
 
     def score(module: Any) -> dict:
         was_training = module.training
@@ -135,7 +156,8 @@ def make_scorer(held: HeldOut, probe_frames: int = 21) -> Callable[[Any], dict]:
         return {
             "t_rel": {s: q.kitti.t_rel for s, q in m.sequences.items()},
             "r_rel": {s: q.kitti.r_rel for s, q in m.sequences.items()},
-            "t_rel_mean": m.mean_t_rel, "r_rel_mean": m.mean_r_rel,
+            "t_rel_mean": m.mean_t_rel,
+            "r_rel_mean": m.mean_r_rel,
             "ratio": m.mean_t_rel / held.mean_velocity_t_rel,
             "probe": probe.as_dict(),
         }
@@ -202,10 +224,13 @@ def _lightning_callback():
             self.points.append(point)
             self._paused += time.perf_counter() - tic
             probe = point["probe"]
-            print(f"[bench learning] {point['minutes']:.2f} min, {point['steps']} steps, {self._pairs} pairs: "
-                  f"t_rel {point['t_rel_mean']:.2f} % (ratio {point['ratio']:.3f}), probes forward corr "
-                  f"{probe['forward_corr']:.2f} reversed {probe['reversed_forward']:+.2f} m, yaw corr "
-                  f"{probe['yaw_corr']:.2f}", flush=True)
+            print(
+                f"[bench learning] {point['minutes']:.2f} min, {point['steps']} steps, {self._pairs} pairs: "
+                f"t_rel {point['t_rel_mean']:.2f} % (ratio {point['ratio']:.3f}), probes forward corr "
+                f"{probe['forward_corr']:.2f} reversed {probe['reversed_forward']:+.2f} m, yaw corr "
+                f"{probe['yaw_corr']:.2f}",
+                flush=True,
+            )
 
     return LearningCurve
 
@@ -227,8 +252,11 @@ def plot_curves(curves: dict[str, dict], path: Path) -> Path:
             axes[0][c].plot(x, [p["ratio"] for p in pts], "o-", color=color, label=label)
             axes[1][c].plot(x, [p["probe"]["forward_corr"] for p in pts], "o-", color=color, label=f"{label}: forward")
             axes[1][c].plot(x, [p["probe"]["yaw_corr"] for p in pts], "s--", color=color, label=f"{label}: yaw")
-    zero = {round(c["zero_motion_t_rel"] / c["mean_velocity_t_rel"], 3) for c in curves.values()
-            if c.get("zero_motion_t_rel") and c.get("mean_velocity_t_rel")}
+    zero = {
+        round(c["zero_motion_t_rel"] / c["mean_velocity_t_rel"], 3)
+        for c in curves.values()
+        if c.get("zero_motion_t_rel") and c.get("mean_velocity_t_rel")
+    }
     for c, xlabel in enumerate(("training minutes", "optimizer steps")):
         axes[0][c].axhline(1.0, color="grey", lw=0.8, label="mean velocity")
         for z in sorted(zero):
@@ -259,9 +287,15 @@ def run(args: argparse.Namespace) -> dict:
             c = json.loads(Path(f).read_text())
             curves[c.get("label") or Path(f).parent.name] = c
         png = plot_curves(curves, out / "compare.png")
-        return {"benchmark": NAME, "compare": list(curves), "png": str(png),
-                "points": {k: [{x: p[x] for x in ("minutes", "steps", "pairs_per_s", "ratio")} for p in c["points"]]
-                           for k, c in curves.items()}}
+        return {
+            "benchmark": NAME,
+            "compare": list(curves),
+            "png": str(png),
+            "points": {
+                k: [{x: p[x] for x in ("minutes", "steps", "pairs_per_s", "ratio")} for p in c["points"]]
+                for k, c in curves.items()
+            },
+        }
     if args.points < 1 or args.minutes <= 0:
         raise SystemExit("bench learning: --points must be >= 1 and --minutes > 0")
     from omegaconf import OmegaConf
@@ -272,8 +306,9 @@ def run(args: argparse.Namespace) -> dict:
     progress = not args.no_progress
     plan = DemoPlan(Path(args.world), minutes=args.minutes, seed=0)
     config = args.config or DEMO_CONFIG
-    cfg = demo_config(plan, progress, [f"run.root={out / 'runs'}", f"run.seed={args.seed}", *args.overrides],
-                      config=config)
+    cfg = demo_config(
+        plan, progress, [f"run.root={out / 'runs'}", f"run.seed={args.seed}", *args.overrides], config=config
+    )
     make_world(plan, progress)
     make_shards(plan, int(cfg.data.clip_len))
     held = heldout_set(plan, args.heldout, progress)
@@ -286,10 +321,18 @@ def run(args: argparse.Namespace) -> dict:
     if trainer.global_rank != 0:  # a DDP child re-ran this command: rank 0 reports
         return {}
     result = {
-        "benchmark": NAME, "label": args.label or out.name, "config": str(config), "overrides": list(args.overrides),
-        "seed": args.seed, "minutes": args.minutes, "heldout": held.name, "sequences": held.sequences,
-        "mean_velocity_t_rel": held.mean_velocity_t_rel, "zero_motion_t_rel": held.zero_motion_t_rel,
-        "wall_s": round(time.perf_counter() - t0, 1), "points": curve.points,
+        "benchmark": NAME,
+        "label": args.label or out.name,
+        "config": str(config),
+        "overrides": list(args.overrides),
+        "seed": args.seed,
+        "minutes": args.minutes,
+        "heldout": held.name,
+        "sequences": held.sequences,
+        "mean_velocity_t_rel": held.mean_velocity_t_rel,
+        "zero_motion_t_rel": held.zero_motion_t_rel,
+        "wall_s": round(time.perf_counter() - t0, 1),
+        "points": curve.points,
     }
     out.mkdir(parents=True, exist_ok=True)
     strict = json_ready(result)

@@ -24,6 +24,7 @@ Figures (JSON):
 Inputs are synthetic (a walled street seen by a 64-beam-like LiDAR and the KITTI image_2
 camera), sized by the config's data section (grid_h, grid_w, image_h, image_w).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -57,17 +58,33 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", default="conf/experiment/tiny.yaml", help="experiment YAML")
     parser.add_argument("overrides", nargs="*", help="dotted key=value config overrides, e.g. data.grid_h=16")
     parser.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1, ...")
-    parser.add_argument("--batch-size", dest="batch_sizes", metavar="N", type=int, nargs="+", default=[1, 2],
-                        help="training batch sizes to measure, clips per batch (one or more)")
+    parser.add_argument(
+        "--batch-size",
+        dest="batch_sizes",
+        metavar="N",
+        type=int,
+        nargs="+",
+        default=[1, 2],
+        help="training batch sizes to measure, clips per batch (one or more)",
+    )
     parser.add_argument("--sub-clip-len", type=int, default=None, help="T_s (default: data.sub_clip_len)")
     parser.add_argument("--frames", type=int, default=5, help="frames of the inference run")
     parser.add_argument("--iters", type=int, default=3, help="timed training steps per measurement (median)")
     parser.add_argument("--warmup", type=int, default=2, help="untimed training steps first")
-    parser.add_argument("--checkpointing", choices=["off", "on", "both"], default="both",
-                        help="activation checkpointing settings to measure")
+    parser.add_argument(
+        "--checkpointing",
+        choices=["off", "on", "both"],
+        default="both",
+        help="activation checkpointing settings to measure",
+    )
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads, 0 = torch's own choice")
-    parser.add_argument("--precision", nargs="+", choices=sorted(PRECISIONS), default=["32-true"],
-                        help="trainer.precision settings of the training measurements (16-mixed: CUDA only)")
+    parser.add_argument(
+        "--precision",
+        nargs="+",
+        choices=sorted(PRECISIONS),
+        default=["32-true"],
+        help="trainer.precision settings of the training measurements (16-mixed: CUDA only)",
+    )
 
 
 def synthetic_frames(n: int, B: int, H: int, W: int, h: int, w: int, seed: int = 0, cameras: int = 1) -> list[tuple]:
@@ -82,7 +99,11 @@ def synthetic_frames(n: int, B: int, H: int, W: int, h: int, w: int, seed: int =
     az = math.pi - (torch.arange(W) + 0.5) * 2 * math.pi / W
     d = torch.stack([el.cos()[:, None] * az.cos(), el.cos()[:, None] * az.sin(), el.sin()[:, None].expand(H, W)], 0)
     r = torch.minimum(7.0 / d[1].abs().clamp_min(1e-3), 1.73 / (-d[2]).clamp_min(1e-3)).clamp_max(25.0)
-    l2i = torch.diag(torch.tensor([w / 1296, h / 384, 1.0])).double() @ torch.tensor(_P2).double() @ torch.tensor(_TR).double()
+    l2i = (
+        torch.diag(torch.tensor([w / 1296, h / 384, 1.0])).double()
+        @ torch.tensor(_P2).double()
+        @ torch.tensor(_TR).double()
+    )
     ring = []
     for k in range(cameras):
         c, s = math.cos(2 * math.pi * k / cameras), math.sin(2 * math.pi * k / cameras)
@@ -197,9 +218,18 @@ def measure_inference(config: str, overrides: list[str], device_name: str, frame
     return {"infer_ms_per_pair": 1e3 * online, "infer_forward_ms_per_pair": 1e3 * full}
 
 
-def measure_training(config: str, overrides: list[str], device_name: str, batch: int, sub_clip_len: int,
-                     iters: int, warmup: int, checkpointing: bool, threads: int = 0,
-                     precision: str = "32-true") -> dict[str, float]:
+def measure_training(
+    config: str,
+    overrides: list[str],
+    device_name: str,
+    batch: int,
+    sub_clip_len: int,
+    iters: int,
+    warmup: int,
+    checkpointing: bool,
+    threads: int = 0,
+    precision: str = "32-true",
+) -> dict[str, float]:
     """One measurement: ms per training sub-clip and its peak memory (see the module doc)."""
     import resource
 
@@ -211,7 +241,9 @@ def measure_training(config: str, overrides: list[str], device_name: str, batch:
     cfg, net, device = _build(config, overrides, checkpointing, device_name)
     net.train()
     H, W, h, w = _sizes(cfg)
-    data = [_move(f, device) for f in synthetic_frames(sub_clip_len + 1, batch, H, W, h, w, cameras=cfg.model.num_cameras)]
+    data = [
+        _move(f, device) for f in synthetic_frames(sub_clip_len + 1, batch, H, W, h, w, cameras=cfg.model.num_cameras)
+    ]
     opt = torch.optim.Adam(net.parameters(), lr=1e-4)
 
     dtype = PRECISIONS[precision]
@@ -274,7 +306,8 @@ def run(args: argparse.Namespace) -> dict:
         "cameras": cfg.model.num_cameras,
         "parameters": n_params,
         "sub_clip_len": sub_clip,
-        "memory_measure": "cuda max_memory_allocated - allocated before the step" if cuda
+        "memory_measure": "cuda max_memory_allocated - allocated before the step"
+        if cuda
         else "CPU peak RSS increase during the step (ru_maxrss, fresh process per measurement)",
     }
     result.update(measure_inference(args.config, args.overrides, args.device, args.frames))
@@ -284,8 +317,19 @@ def run(args: argparse.Namespace) -> dict:
         for ckpt in settings:
             rows = []
             for batch in sorted(args.batch_sizes):
-                call = (measure_training, args.config, args.overrides, args.device, batch, sub_clip, args.iters,
-                        args.warmup, ckpt, args.threads, precision)
+                call = (
+                    measure_training,
+                    args.config,
+                    args.overrides,
+                    args.device,
+                    batch,
+                    sub_clip,
+                    args.iters,
+                    args.warmup,
+                    ckpt,
+                    args.threads,
+                    precision,
+                )
                 rows.append({"batch": batch, **(measure_training(*call[1:]) if cuda else _in_child(*call))})
             training.append(_training_entry(precision, ckpt, rows))
     result["training"] = training
@@ -295,16 +339,28 @@ def run(args: argparse.Namespace) -> dict:
 
 def precision_ratios(training: list[dict]) -> list[dict]:
     """Per mixed precision, batch and checkpointing setting: ms and peak memory over float32's."""
-    base = {(e["activation_checkpointing"], r["batch"]): r for e in training if e["precision"] == "32-true"
-            for r in e["runs"]}
+    base = {
+        (e["activation_checkpointing"], r["batch"]): r
+        for e in training
+        if e["precision"] == "32-true"
+        for r in e["runs"]
+    }
     out = []
     for e in training:
         for r in e["runs"]:
             ref = base.get((e["activation_checkpointing"], r["batch"]))
             if e["precision"] != "32-true" and ref is not None:
-                out.append({"precision": e["precision"], "activation_checkpointing": e["activation_checkpointing"],
-                            "batch": r["batch"], "ms_ratio": r["train_ms_per_sub_clip"] / ref["train_ms_per_sub_clip"],
-                            "peak_mb_ratio": r["train_peak_mb"] / ref["train_peak_mb"] if ref["train_peak_mb"] > 0 else None})
+                out.append(
+                    {
+                        "precision": e["precision"],
+                        "activation_checkpointing": e["activation_checkpointing"],
+                        "batch": r["batch"],
+                        "ms_ratio": r["train_ms_per_sub_clip"] / ref["train_ms_per_sub_clip"],
+                        "peak_mb_ratio": r["train_peak_mb"] / ref["train_peak_mb"]
+                        if ref["train_peak_mb"] > 0
+                        else None,
+                    }
+                )
     return out
 
 

@@ -1,4 +1,5 @@
 """``dvlo4d bench synth``: frames per second of the synthetic world (LiDAR + camera per frame)."""
+
 from __future__ import annotations
 
 import argparse
@@ -13,8 +14,12 @@ EXAMPLES = (
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--preset", choices=("tiny", "kitti", "ring-tiny", "ring"), default="kitti",
-                        help="sensor sizes, as dvlo4d synth --preset")
+    parser.add_argument(
+        "--preset",
+        choices=("tiny", "kitti", "ring-tiny", "ring"),
+        default="kitti",
+        help="sensor sizes, as dvlo4d synth --preset",
+    )
     parser.add_argument("--frames", type=int, default=10, help="frames to simulate (after one warm-up frame)")
     parser.add_argument("--sequences", default="00", help="one sequence id (picks the style)")
     parser.add_argument("--seed", type=int, default=0, help="world seed")

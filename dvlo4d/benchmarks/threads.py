@@ -17,6 +17,7 @@ and the cores free at the start. ``rule`` gives what :mod:`dvlo4d.runtime.thread
 phases at the load seen at the start. Inputs are synthetic (:func:`dvlo4d.benchmarks.model.synthetic_frames`),
 sized by the config's data section.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -36,13 +37,24 @@ EXAMPLES = (
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", default="demo", help="experiment config: a YAML path or a packaged name (default: demo)")
+    parser.add_argument(
+        "--config", default="demo", help="experiment config: a YAML path or a packaged name (default: demo)"
+    )
     parser.add_argument("overrides", nargs="*", help="dotted key=value config overrides")
-    parser.add_argument("--threads", dest="counts", metavar="N", type=int, nargs="+", default=[1, 2],
-                        help="torch thread counts to compare (the first 1 is the baseline; 1 is added if absent)")
+    parser.add_argument(
+        "--threads",
+        dest="counts",
+        metavar="N",
+        type=int,
+        nargs="+",
+        default=[1, 2],
+        help="torch thread counts to compare (the first 1 is the baseline; 1 is added if absent)",
+    )
     parser.add_argument("--frames", type=int, default=8, help="frame pairs per inference round")
     parser.add_argument("--rounds", type=int, default=3, help="timed rounds per thread count (median)")
-    parser.add_argument("--batch-size", type=int, default=None, help="training clips per batch (default: data.batch_size)")
+    parser.add_argument(
+        "--batch-size", type=int, default=None, help="training clips per batch (default: data.batch_size)"
+    )
     parser.add_argument("--no-train", action="store_true", help="inference only")
     parser.add_argument("--load", type=int, default=0, help="CPU-bound busy loops to run beside the measurement")
 
@@ -115,8 +127,10 @@ def run(args: argparse.Namespace) -> dict:
         busy = busy_cores() + len(loaders)  # the load average lags: the loaders counted at once
         work = frame_work(cfg.data, int(cfg.model.num_cameras))
         batch = int(args.batch_size or cfg.data.batch_size)
-        rule = {"inference": choose_threads(work, busy=busy).threads,
-                "training": choose_threads(work * batch, busy=busy).threads}
+        rule = {
+            "inference": choose_threads(work, busy=busy).threads,
+            "training": choose_threads(work * batch, busy=busy).threads,
+        }
         rows = measure(cfg, counts, args.frames, args.rounds, args.batch_size, not args.no_train)
     finally:
         for p in loaders:
@@ -124,9 +138,17 @@ def run(args: argparse.Namespace) -> dict:
         for p in loaders:
             p.join(5)
     return {
-        "config": str(args.config), "overrides": list(args.overrides),
-        "load": {"loaders": len(loaders), "loadavg_1min": round(os.getloadavg()[0], 2),
-                 "busy_cores_at_start": round(busy, 2), "usable_cores": usable_cores()},
-        "rule": rule, "frames": args.frames, "rounds": args.rounds, "batch_size": batch,
+        "config": str(args.config),
+        "overrides": list(args.overrides),
+        "load": {
+            "loaders": len(loaders),
+            "loadavg_1min": round(os.getloadavg()[0], 2),
+            "busy_cores_at_start": round(busy, 2),
+            "usable_cores": usable_cores(),
+        },
+        "rule": rule,
+        "frames": args.frames,
+        "rounds": args.rounds,
+        "batch_size": batch,
         "rows": rows,
     }

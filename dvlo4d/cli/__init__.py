@@ -5,6 +5,7 @@ Every other module of this package is one sub-command exposing ``register(subpar
 adding a command touches one file.
 Heavy imports (torch, Lightning) happen inside each command's handler, so ``--help`` is fast.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -49,4 +50,3 @@ def main(argv: list[str] | None = None) -> int:
     except DVLO4DError as exc:
         print(f"dvlo4d {args.command}: error: {exc}", file=sys.stderr)
         return exc.exit_status  # 2, or a status a batch script acts on (dvlo4d/errors.py)
-

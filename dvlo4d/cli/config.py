@@ -3,6 +3,7 @@
 ``--config`` takes a YAML path or the name of a config that ships with the package (``demo``,
 ``tiny``, ``kitti_paper``, ``argoverse``, ``ablation/no_tiu``; ``--list`` shows them all with
 their files, and the SLURM template's)."""
+
 from __future__ import annotations
 
 import argparse
@@ -28,8 +29,7 @@ def _run(args: argparse.Namespace) -> int:
 
     if args.list:
         configs = packaged_configs()
-        canonical = {name: path for name, path in configs.items()
-                     if "/" in name or not path.parent.name == "ablation"}
+        canonical = {name: path for name, path in configs.items() if "/" in name or not path.parent.name == "ablation"}
         width = max(map(len, canonical))
         for name, path in canonical.items():
             print(f"{name:<{width}}  {path}")
@@ -45,23 +45,38 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = command_parser(sub, "config", help="print a resolved config, the packaged configs or the config reference",
-                       description=__doc__, examples=(
-                           "dvlo4d config --config tiny trainer.max_epochs=2",
-                           "dvlo4d config --config conf/experiment/kitti_paper.yaml",
-                           "dvlo4d config --list                 # the packaged configs and their files",
-                           "dvlo4d config --path                 # the SLURM template's file (copy it to edit)",
-                           "dvlo4d config --reference",
-                           f"dvlo4d config --update-reference {REFERENCE_PAGE}",
-                       ))
-    p.add_argument("--config", help="experiment YAML or packaged config name, e.g. tiny, demo, kitti_paper "
-                                    "(default: the schema's defaults)")
+    p = command_parser(
+        sub,
+        "config",
+        help="print a resolved config, the packaged configs or the config reference",
+        description=__doc__,
+        examples=(
+            "dvlo4d config --config tiny trainer.max_epochs=2",
+            "dvlo4d config --config conf/experiment/kitti_paper.yaml",
+            "dvlo4d config --list                 # the packaged configs and their files",
+            "dvlo4d config --path                 # the SLURM template's file (copy it to edit)",
+            "dvlo4d config --reference",
+            f"dvlo4d config --update-reference {REFERENCE_PAGE}",
+        ),
+    )
+    p.add_argument(
+        "--config",
+        help="experiment YAML or packaged config name, e.g. tiny, demo, kitti_paper (default: the schema's defaults)",
+    )
     p.add_argument("--list", action="store_true", help="list the packaged configs (names for --config) and their files")
-    p.add_argument("--path", action="store_true",
-                   help="print the file of --config (without --config: the SLURM template train.sbatch)")
+    p.add_argument(
+        "--path",
+        action="store_true",
+        help="print the file of --config (without --config: the SLURM template train.sbatch)",
+    )
     p.add_argument("--reference", action="store_true", help="print every key, default and meaning as Markdown")
-    p.add_argument("--update-reference", "--update-readme", dest="update_reference", metavar="FILE",
-                   help=f"write the reference between the config-reference markers of FILE ({REFERENCE_PAGE}; "
-                        "default: none, print only)")
+    p.add_argument(
+        "--update-reference",
+        "--update-readme",
+        dest="update_reference",
+        metavar="FILE",
+        help=f"write the reference between the config-reference markers of FILE ({REFERENCE_PAGE}; "
+        "default: none, print only)",
+    )
     p.add_argument("overrides", nargs="*", help="dotted key=value overrides")
     p.set_defaults(func=_run)

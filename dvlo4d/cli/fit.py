@@ -3,6 +3,7 @@
 ``--config`` is an experiment YAML or a packaged config's name (``tiny``, ``demo``,
 ``kitti_paper``; ``dvlo4d config --list``). The shard sets the config names are checked before
 the Trainer is built, so a missing set says at once how to write it."""
+
 from __future__ import annotations
 
 import argparse
@@ -28,8 +29,14 @@ def compact_sequences(ids: list[str]) -> str:
     out: list[str] = []
     run: list[str] = []
     for s in list(ids) + [None]:  # type: ignore[list-item]
-        if s is not None and run and s.isdigit() and run[-1].isdigit() and int(s) == int(run[-1]) + 1 \
-                and len(s) == len(run[-1]):
+        if (
+            s is not None
+            and run
+            and s.isdigit()
+            and run[-1].isdigit()
+            and int(s) == int(run[-1]) + 1
+            and len(s) == len(run[-1])
+        ):
             run.append(s)
             continue
         if run:
@@ -60,15 +67,21 @@ def check_shard_sets(cfg) -> None:
         if (root / PARTIAL_MANIFEST).is_file():
             raise DataFormatError(root, "writing these shards was interrupted: re-run the same `dvlo4d shards` command")
         clip_len = int(d.clip_len) * int(d.frame_step)
-        command = (f"dvlo4d shards --kitti-root DATA --sequences {compact_sequences(sequences)} --out {spec} "
-                   f"--clip-len {clip_len}" + (" --kind sequences" if kind == "sequences" else ""))
-        raise DataFormatError(root, (
-            f"no shard set here (no {MANIFEST}), and data.{key} of this config names it. Write it with:\n"
-            f"  {command}\n"
-            f"where DATA is a KITTI odometry folder; none at hand? a synthetic one in the same layout first:\n"
-            f"  dvlo4d synth --out data/synth --preset tiny --sequences {all_sequences} --frames 300   "
-            f"(then DATA = data/synth)\n"
-            f"or point data.{key}=... at shards you already have"))
+        command = (
+            f"dvlo4d shards --kitti-root DATA --sequences {compact_sequences(sequences)} --out {spec} "
+            f"--clip-len {clip_len}" + (" --kind sequences" if kind == "sequences" else "")
+        )
+        raise DataFormatError(
+            root,
+            (
+                f"no shard set here (no {MANIFEST}), and data.{key} of this config names it. Write it with:\n"
+                f"  {command}\n"
+                f"where DATA is a KITTI odometry folder; none at hand? a synthetic one in the same layout first:\n"
+                f"  dvlo4d synth --out data/synth --preset tiny --sequences {all_sequences} --frames 300   "
+                f"(then DATA = data/synth)\n"
+                f"or point data.{key}=... at shards you already have"
+            ),
+        )
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -76,10 +89,12 @@ def _run(args: argparse.Namespace) -> int:
     from dvlo4d.errors import ConfigError
 
     if not args.config:
-        raise ConfigError("no --config: name an experiment (dvlo4d config --list shows the packaged ones), e.g.\n  "
-                          + "\n  ".join(EXAMPLES[:3])
-                          + "\nthe tiny config trains on synthetic shards; write them first with:\n  "
-                          + "\n  ".join(SHARDS_FIRST))
+        raise ConfigError(
+            "no --config: name an experiment (dvlo4d config --list shows the packaged ones), e.g.\n  "
+            + "\n  ".join(EXAMPLES[:3])
+            + "\nthe tiny config trains on synthetic shards; write them first with:\n  "
+            + "\n  ".join(SHARDS_FIRST)
+        )
     cfg = load_config(args.config, args.overrides)
     check_shard_sets(cfg)  # before any Lightning output
     from dvlo4d.training.train import fit, run_dir
@@ -91,10 +106,14 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = command_parser(sub, "fit", help="train a model (DDP, resume, SLURM)", description=__doc__,
-                       examples=(*EXAMPLES, *SHARDS_FIRST))
-    p.add_argument("--config", default=None,
-                   help="experiment YAML or packaged config name: tiny, demo, kitti_paper, argoverse, ablation/no_tiu "
-                        "(required, no default; dvlo4d config --list)")
+    p = command_parser(
+        sub, "fit", help="train a model (DDP, resume, SLURM)", description=__doc__, examples=(*EXAMPLES, *SHARDS_FIRST)
+    )
+    p.add_argument(
+        "--config",
+        default=None,
+        help="experiment YAML or packaged config name: tiny, demo, kitti_paper, argoverse, ablation/no_tiu "
+        "(required, no default; dvlo4d config --list)",
+    )
     p.add_argument("overrides", nargs="*", help="dotted key=value overrides, e.g. trainer.devices=4 run.ckpt_path=last")
     p.set_defaults(func=_run)

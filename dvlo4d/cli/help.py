@@ -9,6 +9,7 @@ that its help
 
 ``tests/test_cli_help.py`` walks every sub-command's ``--help`` and checks all of this.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -41,15 +42,26 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter):
 
     def _get_help_string(self, action: argparse.Action) -> str:
         text = action.help or ""
-        if (not action.option_strings or action.required or action.nargs == 0
-                or action.default in (None, argparse.SUPPRESS) or "default" in text):
+        if (
+            not action.option_strings
+            or action.required
+            or action.nargs == 0
+            or action.default in (None, argparse.SUPPRESS)
+            or "default" in text
+        ):
             return text
         return f"{text} (default: %(default)s)"
 
 
-def command_parser(sub: argparse._SubParsersAction, name: str, *, help: str, description: str | None,
-                   examples: Iterable[str]) -> argparse.ArgumentParser:
+def command_parser(
+    sub: argparse._SubParsersAction, name: str, *, help: str, description: str | None, examples: Iterable[str]
+) -> argparse.ArgumentParser:
     """A sub-command parser with the project's formatter, a plain-text description (a docstring
     is fine) and an ``examples:`` epilog."""
-    return sub.add_parser(name, help=help, description=plain_text(description) or help,
-                          epilog=examples_epilog(*examples), formatter_class=HelpFormatter)
+    return sub.add_parser(
+        name,
+        help=help,
+        description=plain_text(description) or help,
+        epilog=examples_epilog(*examples),
+        formatter_class=HelpFormatter,
+    )

@@ -17,6 +17,7 @@ the base config after the command line's overrides; --list-rows shows them. The 
 recipe on the demo's synthetic world (--data demo, default) or a config's own shards
 (--data config, e.g. kitti_paper on a cluster; --emit-slurm writes that as an sbatch array job).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -58,8 +59,14 @@ def _spec(args: argparse.Namespace, config: str):
     from dvlo4d.study.rows import select_rows
     from dvlo4d.study.runner import Budget, StudySpec
 
-    return StudySpec(Path(args.out), select_rows(args.rows), parse_seeds(args.seeds),
-                     Budget(args.minutes, args.steps), list(args.overrides), config)
+    return StudySpec(
+        Path(args.out),
+        select_rows(args.rows),
+        parse_seeds(args.seeds),
+        Budget(args.minutes, args.steps),
+        list(args.overrides),
+        config,
+    )
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -81,10 +88,13 @@ def _run(args: argparse.Namespace) -> int:
         from dvlo4d.study.slurm import write_sbatch
 
         spec = _spec(args, args.config or "kitti_paper")
-        path = write_sbatch(spec, args.emit_slurm, time=args.slurm_time, cpus=args.slurm_cpus,
-                            parallel=args.slurm_parallel)
-        print(f"wrote {path}: {len(spec.runs())} array tasks (rows {', '.join(r.name for r in spec.rows)} x seeds "
-              f"{', '.join(map(str, spec.seeds))}); submit with: sbatch {path}")
+        path = write_sbatch(
+            spec, args.emit_slurm, time=args.slurm_time, cpus=args.slurm_cpus, parallel=args.slurm_parallel
+        )
+        print(
+            f"wrote {path}: {len(spec.runs())} array tasks (rows {', '.join(r.name for r in spec.rows)} x seeds "
+            f"{', '.join(map(str, spec.seeds))}); submit with: sbatch {path}"
+        )
         return 0
     from dvlo4d.study.runner import run_study
     from dvlo4d.study.world import config_world, demo_world
@@ -104,32 +114,58 @@ def _run(args: argparse.Namespace) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     from dvlo4d.study.rows import describe_rows
 
-    p = command_parser(sub, "study",
-                       help="the paper's ablations (Tables VI-VIII): rows x seeds, paired to the full model",
-                       description=__doc__ + "\nrows (name, table, paper t_rel and change, the keys it changes):\n"
-                       + describe_rows(), examples=EXAMPLES)
-    p.add_argument("--rows", default="all",
-                   help="rows: all (the study's), every (aliases too), table6, table7, table8, or names, "
-                        "comma-separated")
-    p.add_argument("--seed", dest="seeds", default="0,1,2",
-                   help="training seeds (run.seed), one or a list: 0,1,2 or 0-4")
-    p.add_argument("--minutes", type=float, default=None,
-                   help="budget per run: minutes of training time, scoring not counted (no default: this or --steps)")
-    p.add_argument("--steps", type=int, default=None,
-                   help="budget per run: optimizer steps, a killed run resumes from last.ckpt "
-                        "(no default: this or --minutes)")
-    p.add_argument("--config", default=None,
-                   help="base config, path or packaged name (default: demo; kitti_paper with --emit-slurm)")
-    p.add_argument("--data", choices=("demo", "config"), default="demo",
-                   help="demo: the demo's synthetic world and its held-out sets; config: the config's own shards")
-    p.add_argument("--world", default="demo_world",
-                   help="folder of the demo world (--data demo), reused across runs")
-    p.add_argument("--out", default="study_out",
-                   help="study folder: results.json, table.md, study.png, runs/ (the same --out resumes)")
+    p = command_parser(
+        sub,
+        "study",
+        help="the paper's ablations (Tables VI-VIII): rows x seeds, paired to the full model",
+        description=__doc__ + "\nrows (name, table, paper t_rel and change, the keys it changes):\n" + describe_rows(),
+        examples=EXAMPLES,
+    )
+    p.add_argument(
+        "--rows",
+        default="all",
+        help="rows: all (the study's), every (aliases too), table6, table7, table8, or names, comma-separated",
+    )
+    p.add_argument(
+        "--seed", dest="seeds", default="0,1,2", help="training seeds (run.seed), one or a list: 0,1,2 or 0-4"
+    )
+    p.add_argument(
+        "--minutes",
+        type=float,
+        default=None,
+        help="budget per run: minutes of training time, scoring not counted (no default: this or --steps)",
+    )
+    p.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help="budget per run: optimizer steps, a killed run resumes from last.ckpt (no default: this or --minutes)",
+    )
+    p.add_argument(
+        "--config",
+        default=None,
+        help="base config, path or packaged name (default: demo; kitti_paper with --emit-slurm)",
+    )
+    p.add_argument(
+        "--data",
+        choices=("demo", "config"),
+        default="demo",
+        help="demo: the demo's synthetic world and its held-out sets; config: the config's own shards",
+    )
+    p.add_argument("--world", default="demo_world", help="folder of the demo world (--data demo), reused across runs")
+    p.add_argument(
+        "--out",
+        default="study_out",
+        help="study folder: results.json, table.md, study.png, runs/ (the same --out resumes)",
+    )
     p.add_argument("--report", action="store_true", help="only rewrite table.md and study.png from results.json")
     p.add_argument("--list-rows", action="store_true", help="print the rows and their overrides")
-    p.add_argument("--emit-slurm", default=None, metavar="FILE",
-                   help="write an sbatch array job (one task per row x seed) instead of training (default: train here)")
+    p.add_argument(
+        "--emit-slurm",
+        default=None,
+        metavar="FILE",
+        help="write an sbatch array job (one task per row x seed) instead of training (default: train here)",
+    )
     p.add_argument("--slurm-time", default="48:00:00", help="--emit-slurm: time limit of each task")
     p.add_argument("--slurm-cpus", type=int, default=8, help="--emit-slurm: CPUs per task")
     p.add_argument("--slurm-parallel", type=int, default=0, help="--emit-slurm: tasks at once (0: no limit)")

@@ -10,6 +10,7 @@ with the package (``demo``, ``tiny``, ``kitti_paper``, ``argoverse``, ``ablation
 Each section's schema lives beside the code it configures (``dvlo4d/data/config.py``,
 ``dvlo4d/model/config.py``); this module composes them with the training sections.
 """
+
 from __future__ import annotations
 
 import os
@@ -26,6 +27,8 @@ from dvlo4d.errors import ConfigError
 from dvlo4d.model.config import ModelConfig
 
 
+# one line per field, not formatted: its trailing comment is its docs/CONFIG.md entry (dvlo4d.config.reference)
+# fmt: off
 @dataclass
 class LossConfig:
     """Collective Average Loss (Eq. 8-10)."""
@@ -108,6 +111,7 @@ class Config:
     loss: LossConfig = field(default_factory=LossConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
+# fmt: on
 
 
 # The experiment configs and the SLURM template ship inside the package (package data); a clone
@@ -121,8 +125,9 @@ def packaged_configs() -> dict[str, Path]:
     """``{name: file}`` of the experiment configs shipped with the package: the path below
     ``conf/experiment`` without ``.yaml`` (``tiny``, ``ablation/no_tiu``), and an ablation's bare
     file name as well (``no_tiu``) when no other config has it."""
-    found = {p.relative_to(EXPERIMENT_DIR).with_suffix("").as_posix(): p
-             for p in sorted(EXPERIMENT_DIR.rglob("*.yaml"))}
+    found = {
+        p.relative_to(EXPERIMENT_DIR).with_suffix("").as_posix(): p for p in sorted(EXPERIMENT_DIR.rglob("*.yaml"))
+    }
     stems: dict[str, list[Path]] = {}
     for p in found.values():
         stems.setdefault(p.stem, []).append(p)
@@ -149,14 +154,16 @@ def resolve_config(spec: str | os.PathLike) -> Path:
         return configs[name]
     parts = path.parts
     if "conf" in parts:
-        tail = parts[len(parts) - 1 - parts[::-1].index("conf") + 1:]
+        tail = parts[len(parts) - 1 - parts[::-1].index("conf") + 1 :]
         candidate = CONF_DIR.joinpath(*tail) if tail else None
         if candidate is not None and candidate.is_file():
             return candidate
     names = sorted({p.relative_to(EXPERIMENT_DIR).with_suffix("").as_posix() for p in configs.values()})
-    raise ConfigError(f"{spec}: config file not found, and no packaged config has this name; give a "
-                      f"YAML path or one of: {', '.join(n for n in names if '/' not in n)} (ablations: "
-                      f"ablation/<name>; dvlo4d config --list)")
+    raise ConfigError(
+        f"{spec}: config file not found, and no packaged config has this name; give a "
+        f"YAML path or one of: {', '.join(n for n in names if '/' not in n)} (ablations: "
+        f"ablation/<name>; dvlo4d config --list)"
+    )
 
 
 def _yaml_chain(path: Path, seen: tuple[Path, ...] = ()) -> list[DictConfig]:

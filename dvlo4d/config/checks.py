@@ -10,6 +10,7 @@ checks ``model.*`` keys: ranges, names such as ``model.fusion``, per-level list 
 data.clip_len``, ``loss.alpha`` per level, ``data.cache_mb``'s needs, ``pipe:`` sources only
 with ``data.allow_pipe``).
 """
+
 from __future__ import annotations
 
 import math
@@ -63,8 +64,9 @@ def _duration_or_none() -> Rule:
 
 
 def _limit_batches() -> Rule:
-    return (lambda v: (isinstance(v, int) and v >= 0) or (isinstance(v, float) and 0.0 <= v <= 1.0)), \
-        "must be a number of batches (int >= 0) or a fraction in [0, 1] (float)"
+    return (
+        lambda v: (isinstance(v, int) and v >= 0) or (isinstance(v, float) and 0.0 <= v <= 1.0)
+    ), "must be a number of batches (int >= 0) or a fraction in [0, 1] (float)"
 
 
 def _one_of(*values: Any) -> Rule:
@@ -96,6 +98,7 @@ def _devices() -> Rule:
 
 def _all(ok: Callable[[Any], bool], what: str) -> Rule:
     """A list whose every entry (of nested lists too) passes ``ok``."""
+
     def each(v: Any) -> bool:
         return all(each(x) for x in v) if isinstance(v, list) else ok(v)
 
@@ -178,23 +181,30 @@ def _agreement_problems(cfg: DictConfig) -> list[str]:
     problems = []
     clip_len, sub = _lookup(cfg, "data.clip_len"), _lookup(cfg, "data.sub_clip_len")
     if _is_int(clip_len) and _is_int(sub) and sub > clip_len:
-        problems.append(f"data.sub_clip_len={sub} must be <= data.clip_len={clip_len} (a sub-clip is cut from "
-                        f"one clip)")
+        problems.append(
+            f"data.sub_clip_len={sub} must be <= data.clip_len={clip_len} (a sub-clip is cut from one clip)"
+        )
     alpha, strides = _lookup(cfg, "loss.alpha"), _lookup(cfg, "model.strides")
     if isinstance(alpha, list) and isinstance(strides, list) and len(alpha) != len(strides):
-        problems.append(f"loss.alpha has {len(alpha)} weights, the model {len(strides)} pose levels "
-                        f"(model.strides); one weight per level, coarsest first")
+        problems.append(
+            f"loss.alpha has {len(alpha)} weights, the model {len(strides)} pose levels "
+            f"(model.strides); one weight per level, coarsest first"
+        )
     if (_lookup(cfg, "data.cache_mb") or 0) > 0:
         for key, needed in (("data.augment", False), ("data.lidar_noise_sigma", 0), ("data.num_workers", 0)):
             if _lookup(cfg, key) != needed:
-                problems.append(f"data.cache_mb > 0 needs {key}={str(needed).lower()} (cached clips must be the "
-                                f"same every epoch and live in the training process), got {_lookup(cfg, key)!r}")
+                problems.append(
+                    f"data.cache_mb > 0 needs {key}={str(needed).lower()} (cached clips must be the "
+                    f"same every epoch and live in the training process), got {_lookup(cfg, key)!r}"
+                )
     if not _lookup(cfg, "data.allow_pipe"):
         for split in SPLITS:
             spec = _lookup(cfg, f"data.{split}_shards")
             if isinstance(spec, str) and spec.startswith("pipe:"):
-                problems.append(f"data.{split}_shards={spec!r} is a pipe: command, run by the shell; set "
-                                f"data.allow_pipe=true to allow it (only for a config you trust)")
+                problems.append(
+                    f"data.{split}_shards={spec!r} is a pipe: command, run by the shell; set "
+                    f"data.allow_pipe=true to allow it (only for a config you trust)"
+                )
     return problems
 
 

@@ -6,6 +6,7 @@ line in the dataclass source (comment lines above a field are section headings).
 prints the Markdown; docs/CONFIG.md embeds it between markers (``dvlo4d config --update-reference
 docs/CONFIG.md``) and a test checks they agree.
 """
+
 from __future__ import annotations
 
 import dataclasses

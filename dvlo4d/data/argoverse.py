@@ -26,6 +26,7 @@ Frames and conventions:
 
 Every malformed input raises :class:`dvlo4d.errors.DataFormatError` naming the file.
 """
+
 from __future__ import annotations
 
 import os
@@ -74,9 +75,7 @@ def split_dirs(root: str | os.PathLike, split: str) -> list[Path]:
     bases = (root, root / "argoverse-tracking")
     found = [base / n for base in bases for n in names if (base / n).is_dir()]
     if not found:
-        raise DataFormatError(
-            root, f"no {split!r} split folder ({', '.join(names)}) here or under argoverse-tracking/"
-        )
+        raise DataFormatError(root, f"no {split!r} split folder ({', '.join(names)}) here or under argoverse-tracking/")
     return found
 
 

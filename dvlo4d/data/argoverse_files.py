@@ -14,6 +14,7 @@ Conventions (argoverse-api):
 
 Every malformed file raises :class:`dvlo4d.errors.DataFormatError` naming it.
 """
+
 from __future__ import annotations
 
 import json
@@ -35,10 +36,22 @@ CALIB_KEY_PREFIX = "image_raw_"  # a camera's key in the calibration file: image
 # ----------------------------------------------------------------------------- PLY point clouds
 
 _PLY_TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
-    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
-    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
 }
 _PLY_FORMATS = {"ascii": None, "binary_little_endian": "<", "binary_big_endian": ">"}
 
@@ -276,7 +289,7 @@ def read_vehicle_calibration(path: str | os.PathLike) -> dict[str, CameraCalib]:
     for k, entry in enumerate(entries):
         key = _field(path, entry, "key", f"camera_data_[{k}]")
         if isinstance(key, str) and key.startswith(CALIB_KEY_PREFIX):
-            name = key[len(CALIB_KEY_PREFIX):]
+            name = key[len(CALIB_KEY_PREFIX) :]
             calibs[name] = _camera_calib(path, name, _field(path, entry, "value", f"camera {key}"))
     return calibs
 
@@ -291,8 +304,11 @@ def write_vehicle_calibration(path: str | os.PathLike, cameras: Sequence[CameraC
             raise ValueError(f"camera {cam.name}: K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}")
         q, t = matrix_to_qt(se3_inverse(np.asarray(cam.camera_SE3_ego, np.float64)))
         value = {
-            "focal_length_x_px_": K[0, 0], "focal_length_y_px_": K[1, 1],
-            "focal_center_x_px_": K[0, 2], "focal_center_y_px_": K[1, 2], "skew_": K[0, 1],
+            "focal_length_x_px_": K[0, 0],
+            "focal_length_y_px_": K[1, 1],
+            "focal_center_x_px_": K[0, 2],
+            "focal_center_y_px_": K[1, 2],
+            "skew_": K[0, 1],
             "distortion_coefficients_": [0.0, 0.0, 0.0],
             "vehicle_SE3_camera_": {"rotation": {"coefficients": q.tolist()}, "translation": t.tolist()},
         }

@@ -13,6 +13,7 @@ The paper trains batch 8 on one GPU (Section IV-B); ``global_batch_size: 8`` in
 ``conf/experiment/kitti_paper.yaml`` gives the same optimizer steps per epoch, and the same clips
 per step, on 1, 2, 4 or 8 GPUs.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -55,14 +56,16 @@ def plan_batches(batch_size: int, global_batch_size: int | None, world_size: int
     if global_batch_size % world_size:
         raise ConfigError(
             f"data.global_batch_size={global_batch_size} is not divisible by the world size {world_size} "
-            f"(devices x nodes): choose a global batch that is a multiple of {world_size}, or another number of GPUs")
+            f"(devices x nodes): choose a global batch that is a multiple of {world_size}, or another number of GPUs"
+        )
     rank_clips = global_batch_size // world_size
     per_rank = min(int(batch_size), rank_clips)
     if rank_clips % per_rank:
         raise ConfigError(
             f"data.global_batch_size={global_batch_size} on {world_size} rank(s) is {rank_clips} clips per rank, "
             f"not a multiple of data.batch_size={batch_size} (the micro-batch of gradient accumulation): set "
-            f"data.batch_size to a divisor of {rank_clips}")
+            f"data.batch_size to a divisor of {rank_clips}"
+        )
     return BatchPlan(per_rank, rank_clips // per_rank, int(world_size))
 
 
@@ -79,7 +82,7 @@ def micro_batches(batch: dict[str, Any], accumulation: int) -> list[dict[str, An
 
     def part(key: str, value: Any, a: int) -> Any:
         if (torch.is_tensor(value) and value.dim() > 0 and value.shape[0] == clips) or key in PER_CLIP_LISTS:
-            return value[a * b:(a + 1) * b]
+            return value[a * b : (a + 1) * b]
         return value
 
     return [{k: part(k, v, a) for k, v in batch.items()} for a in range(accumulation)]

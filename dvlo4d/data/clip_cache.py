@@ -11,6 +11,7 @@ reverse_clip` applies it to a raw clip (frames in reverse order, ``inv`` of the 
 a served sample equals, bit for bit, what the transform computes from the shards. Clips beyond
 the memory budget are transformed on every read, as without the cache.
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable

@@ -1,9 +1,12 @@
 """Schema of the ``data`` config section (shards, clips, transforms, loaders)."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
 
+# one line per field, not formatted: its trailing comment is its docs/CONFIG.md entry (dvlo4d.config.reference)
+# fmt: off
 @dataclass
 class DataConfig:
     # where the shards are (written by `dvlo4d shards`)
@@ -52,3 +55,4 @@ class DataConfig:
     # corrupt shard members are skipped and counted; at most one warning per this many seconds
     corrupt_warn_interval_s: float = 30.0  # at most one corrupt-sample warning per this many seconds
     max_corrupt_fraction: float = 0.01  # stop with an error naming the shards once more than this fraction of the training clips (distinct, per rank) is corrupt
+# fmt: on

@@ -22,6 +22,7 @@ clip shards, for many GPUs.
 * Exact resume: Lightning saves and restores the training loader's ``{"epoch",
   "batches_done"}`` with the fit loop, and the datamodule's own ``state_dict`` carries the same.
 """
+
 from __future__ import annotations
 
 import functools
@@ -71,8 +72,14 @@ class ClipDataModule(L.LightningDataModule):
     in :meth:`setup` (``rank``/``world_size`` override them, for tests and tools). With
     ``num_cameras`` (the model's N_c) every shard set must hold that many cameras."""
 
-    def __init__(self, cfg: Any, seed: int = 0, rank: int | None = None, world_size: int | None = None,
-                 num_cameras: int | None = None):
+    def __init__(
+        self,
+        cfg: Any,
+        seed: int = 0,
+        rank: int | None = None,
+        world_size: int | None = None,
+        num_cameras: int | None = None,
+    ):
         super().__init__()
         self.cfg, self.seed = cfg, int(seed)
         self.num_cameras = num_cameras
@@ -93,8 +100,9 @@ class ClipDataModule(L.LightningDataModule):
         trainer = self.trainer
         self.rank = self._rank_arg if self._rank_arg is not None else (trainer.global_rank if trainer else 0)
         self.world_size = self._world_arg if self._world_arg is not None else (trainer.world_size if trainer else 1)
-        self.batch_plan: BatchPlan = plan_batches(int(self.cfg.batch_size), self.cfg.get("global_batch_size"),
-                                                  self.world_size)
+        self.batch_plan: BatchPlan = plan_batches(
+            int(self.cfg.batch_size), self.cfg.get("global_batch_size"), self.world_size
+        )
         self.transform = ClipTransform.from_config(self.cfg, self.seed)
         if stage in (None, "fit"):
             self.train_shards = open_shard_set(self.cfg.train_shards, self.cfg)
@@ -106,8 +114,11 @@ class ClipDataModule(L.LightningDataModule):
             if want and sequences:
                 shards = open_shard_set(getattr(self.cfg, f"{split}_shards"), self.cfg)
                 if shards.kind != "sequences":
-                    raise DataFormatError(shards.root, f"{split} needs a 'sequences' shard set (dvlo4d shards "
-                                                       f"--kind sequences), this one holds '{shards.kind}'")
+                    raise DataFormatError(
+                        shards.root,
+                        f"{split} needs a 'sequences' shard set (dvlo4d shards "
+                        f"--kind sequences), this one holds '{shards.kind}'",
+                    )
                 shards.clips_of(sequences)
                 self._check_cameras(shards)
                 for s in sequences:
@@ -118,8 +129,10 @@ class ClipDataModule(L.LightningDataModule):
 
     def _check_cameras(self, shards: ShardSet) -> None:
         if self.num_cameras is not None and shards.num_cameras != self.num_cameras:
-            raise ConfigError(f"{shards.root}: the shards hold {shards.num_cameras} camera(s) per frame, the model "
-                              f"model.num_cameras={self.num_cameras}")
+            raise ConfigError(
+                f"{shards.root}: the shards hold {shards.num_cameras} camera(s) per frame, the model "
+                f"model.num_cameras={self.num_cameras}"
+            )
 
     @staticmethod
     def _check_labeled(shards: ShardSet, sequences: list[str], split: str) -> None:
@@ -127,10 +140,12 @@ class ClipDataModule(L.LightningDataModule):
         unlabeled = [s for s in sequences if not shards.sequences[s].get("labeled", True)]
         if unlabeled:
             sources = ", ".join(str(shards.sequences[s].get("source", "?")) for s in unlabeled)
-            raise ConfigError(f"{shards.root}: {split} sequence(s) {', '.join(unlabeled)} have no ground-truth poses "
-                              f"(written from {sources} without a poses file): {split} needs labeled sequences; "
-                              f"add the poses (KITTI poses/<seq>.txt) and re-run `dvlo4d shards`, or drop them "
-                              f"from data.{split}_sequences")
+            raise ConfigError(
+                f"{shards.root}: {split} sequence(s) {', '.join(unlabeled)} have no ground-truth poses "
+                f"(written from {sources} without a poses file): {split} needs labeled sequences; "
+                f"add the poses (KITTI poses/<seq>.txt) and re-run `dvlo4d shards`, or drop them "
+                f"from data.{split}_sequences"
+            )
 
     def _check_train_shards(self, shards: ShardSet) -> None:
         step, T = int(self.cfg.frame_step), int(self.cfg.clip_len)
@@ -138,7 +153,8 @@ class ClipDataModule(L.LightningDataModule):
             raise ConfigError(
                 f"{shards.root}: shards hold clips of {shards.clip_len} pairs; with data.frame_step={step} "
                 f"data.clip_len must be {shards.clip_len // step} (got {T}); or write shards with "
-                f"--clip-len {T * step}")
+                f"--clip-len {T * step}"
+            )
         short = [c.key for c in shards.clips if c.num_pairs != shards.clip_len]
         if short:
             raise DataFormatError(shards.root, f"training needs whole clips; {short[0]} is shorter")
@@ -152,12 +168,30 @@ class ClipDataModule(L.LightningDataModule):
         if isinstance(self.train_shards, RemoteShardSet):  # shard-level streaming (streaming.py)
             if float(self.cfg.cache_mb) > 0:
                 raise ConfigError("data.cache_mb works on local shard folders only; remote shards stream")
-            return streaming_dataset(self.train_shards, clips, self.transform, self.cfg, self.seed, self.rank,
-                                     self.world_size, self.batch_plan.rank_step_clips)
+            return streaming_dataset(
+                self.train_shards,
+                clips,
+                self.transform,
+                self.cfg,
+                self.seed,
+                self.rank,
+                self.world_size,
+                self.batch_plan.rank_step_clips,
+            )
         # one loader batch = the clips of one optimizer step of this rank (all its micro-batches)
-        return TrainClipDataset(self.train_shards.read_clip, clips, self.transform, self.batch_plan.rank_step_clips,
-                                self.cfg.sub_clip_len, self.seed, self.rank, self.world_size,
-                                bool(self.cfg.augment), float(self.cfg.corrupt_warn_interval_s), self._clip_cache())
+        return TrainClipDataset(
+            self.train_shards.read_clip,
+            clips,
+            self.transform,
+            self.batch_plan.rank_step_clips,
+            self.cfg.sub_clip_len,
+            self.seed,
+            self.rank,
+            self.world_size,
+            bool(self.cfg.augment),
+            float(self.cfg.corrupt_warn_interval_s),
+            self._clip_cache(),
+        )
 
     @property
     def train_clip_count(self) -> int:
@@ -171,8 +205,10 @@ class ClipDataModule(L.LightningDataModule):
         if float(self.cfg.cache_mb) <= 0:
             return None
         if int(self.cfg.num_workers) != 0:
-            raise ConfigError(f"data.cache_mb={self.cfg.cache_mb} needs data.num_workers=0: the cache lives in the "
-                              f"training process (loader workers restart every epoch and would lose it)")
+            raise ConfigError(
+                f"data.cache_mb={self.cfg.cache_mb} needs data.num_workers=0: the cache lives in the "
+                f"training process (loader workers restart every epoch and would lose it)"
+            )
         if self._cache is None:
             self._cache = ClipCache(self.train_shards.read_clip, self.transform, float(self.cfg.cache_mb))
         return self._cache
@@ -180,9 +216,14 @@ class ClipDataModule(L.LightningDataModule):
     def train_dataloader(self) -> ClipLoader:
         dataset = self.train_dataset()
         self._totals["train"] = len(dataset.clips)
-        loader = ClipLoader(dataset, int(self.cfg.num_workers), int(self.cfg.prefetch_factor),
-                            epoch_fn=self._current_epoch, on_batch=functools.partial(self._count, "train"),
-                            rank=self.rank)
+        loader = ClipLoader(
+            dataset,
+            int(self.cfg.num_workers),
+            int(self.cfg.prefetch_factor),
+            epoch_fn=self._current_epoch,
+            on_batch=functools.partial(self._count, "train"),
+            rank=self.rank,
+        )
         if self._resume is not None:
             loader.load_state_dict(self._resume)
             self._resume = None
@@ -210,10 +251,12 @@ class ClipDataModule(L.LightningDataModule):
         batch["corrupt_total"] = len(seen)
         total, limit = self._totals.get(split, 0), float(self.cfg.max_corrupt_fraction)
         if split == "train" and new and total and len(seen) > limit * total:  # evaluation only counts
-            raise DataFormatError(self._shard_names(seen),
-                                  f"{len(seen)} of {total} clips of the train split are corrupt, more than "
-                                  f"data.max_corrupt_fraction={limit:g} (e.g. {', '.join(sorted(seen)[:5])}); check the shards (dvlo4d shards "
-                                  f"re-writes them) or raise the limit")
+            raise DataFormatError(
+                self._shard_names(seen),
+                f"{len(seen)} of {total} clips of the train split are corrupt, more than "
+                f"data.max_corrupt_fraction={limit:g} (e.g. {', '.join(sorted(seen)[:5])}); check the shards (dvlo4d shards "
+                f"re-writes them) or raise the limit",
+            )
 
     def _shard_names(self, keys: set[str]) -> str:
         """The training shard file(s) holding clips ``keys``, for the error message."""
@@ -230,12 +273,24 @@ class ClipDataModule(L.LightningDataModule):
             step = int(self.cfg.frame_step)
             pairs = {s: (int(shards.sequences[s]["num_frames"]) - 1) // step for s in sequences}
             mine = assign_sequences(pairs, self.world_size)[self.rank]
-        dataset = SequenceChunkDataset(shards, mine, self.transform, int(self.cfg.clip_len), int(self.cfg.sub_clip_len),
-                                       float(self.cfg.corrupt_warn_interval_s), padding=bool(sequences))
+        dataset = SequenceChunkDataset(
+            shards,
+            mine,
+            self.transform,
+            int(self.cfg.clip_len),
+            int(self.cfg.sub_clip_len),
+            float(self.cfg.corrupt_warn_interval_s),
+            padding=bool(sequences),
+        )
         self._totals[split] = len(dataset.plan)
         workers = min(int(self.cfg.num_workers), 1)  # one worker keeps the chunks in frame order
-        return ClipLoader(dataset, workers, int(self.cfg.prefetch_factor), on_batch=functools.partial(self._count, split),
-                          rank=self.rank)
+        return ClipLoader(
+            dataset,
+            workers,
+            int(self.cfg.prefetch_factor),
+            on_batch=functools.partial(self._count, split),
+            rank=self.rank,
+        )
 
     def val_dataloader(self) -> ClipLoader:
         return self._eval_loader("val")

@@ -38,6 +38,7 @@ skipped and counted, and the next chunk of that sequence is flagged ``is_first_c
 memory restarts there); the count travels with the rank's next evaluation batch (skips after its
 last batch go uncounted, but are still warned about).
 """
+
 from __future__ import annotations
 
 import functools
@@ -82,15 +83,16 @@ class RateLimitedWarning:
 # ----------------------------------------------------------------------------- orderings and workers
 
 
-def epoch_batches(num_clips: int, batch_size: int, seed: int, epoch: int, rank: int,
-                  world_size: int) -> list[list[int]]:
+def epoch_batches(
+    num_clips: int, batch_size: int, seed: int, epoch: int, rank: int, world_size: int
+) -> list[list[int]]:
     """Clip indices of every batch of ``rank`` in ``epoch``: a pure function of its arguments."""
     if not 0 <= rank < world_size:
         raise ValueError(f"rank {rank} outside world size {world_size}")
     order = np.random.default_rng([seed & 0xFFFFFFFF, epoch, 0xC11F]).permutation(num_clips)
     n = num_clips // (batch_size * world_size)
     starts = (np.arange(n) * world_size + rank) * batch_size
-    return [order[s:s + batch_size].tolist() for s in starts]
+    return [order[s : s + batch_size].tolist() for s in starts]
 
 
 def worker_init(worker_id: int, rank: int = 0) -> None:
@@ -120,9 +122,20 @@ class TrainClipDataset(IterableDataset):
     ``read_clip(entry) -> RawClip`` reads a clip (``ShardSet.read_clip`` or any other source);
     ``clips`` are the entries (objects with ``.key``) in a fixed order."""
 
-    def __init__(self, read_clip: Callable[[Any], RawClip], clips: Sequence[Any], transform: ClipTransform,
-                 batch_size: int, sub_clip_len: int, seed: int, rank: int = 0, world_size: int = 1,
-                 augment: bool = True, warn_interval_s: float = 30.0, cache: ClipCache | None = None):
+    def __init__(
+        self,
+        read_clip: Callable[[Any], RawClip],
+        clips: Sequence[Any],
+        transform: ClipTransform,
+        batch_size: int,
+        sub_clip_len: int,
+        seed: int,
+        rank: int = 0,
+        world_size: int = 1,
+        augment: bool = True,
+        warn_interval_s: float = 30.0,
+        cache: ClipCache | None = None,
+    ):
         super().__init__()
         if cache is not None and augment:
             raise ConfigError("data.cache_mb needs data.augment=false: augmented clips differ every epoch")
@@ -132,8 +145,10 @@ class TrainClipDataset(IterableDataset):
         self.epoch, self.start_batch = 0, 0
         self._warn = RateLimitedWarning(warn_interval_s)
         if self.num_batches == 0:
-            raise ConfigError(f"{len(self.clips)} training clips are fewer than one global batch of "
-                              f"{self.batch_size} x {self.world_size} ranks")
+            raise ConfigError(
+                f"{len(self.clips)} training clips are fewer than one global batch of "
+                f"{self.batch_size} x {self.world_size} ranks"
+            )
 
     @property
     def num_batches(self) -> int:
@@ -160,7 +175,7 @@ class TrainClipDataset(IterableDataset):
         batches = epoch_batches(len(self.clips), self.batch_size, self.seed, self.epoch, self.rank, self.world_size)
         flat = [i for b in batches for i in b]
         for j in range(self.start_batch + wid, len(batches), nw):
-            yield self._batch(batches[j], flat[(j + 1) * self.batch_size:] + flat[:j * self.batch_size])
+            yield self._batch(batches[j], flat[(j + 1) * self.batch_size :] + flat[: j * self.batch_size])
 
     def _sample(self, i: int, bad: list[str]) -> dict | None:
         entry = self.clips[i]
@@ -196,8 +211,16 @@ class TrainClipDataset(IterableDataset):
 class SequenceChunkDataset(IterableDataset):
     """Chunks of ``chunk_len`` pairs (after frame skipping) of whole sequences, in frame order."""
 
-    def __init__(self, shards: ShardSet | None, sequences: Sequence[str], transform: ClipTransform, chunk_len: int,
-                 sub_clip_len: int, warn_interval_s: float = 30.0, padding: bool = False):
+    def __init__(
+        self,
+        shards: ShardSet | None,
+        sequences: Sequence[str],
+        transform: ClipTransform,
+        chunk_len: int,
+        sub_clip_len: int,
+        warn_interval_s: float = 30.0,
+        padding: bool = False,
+    ):
         super().__init__()
         self.shards, self.sequences, self.transform = shards, list(sequences), transform
         self.chunk_len, self.sub_clip_len = int(chunk_len), int(sub_clip_len)
@@ -211,8 +234,10 @@ class SequenceChunkDataset(IterableDataset):
         step = self.transform.frame_step
         pairs = (int(self.shards.sequences[seq]["num_frames"]) - 1) // step
         starts = range(0, pairs, self.chunk_len)
-        return [(seq, k, s * step, min(s + self.chunk_len, pairs) * step, s + self.chunk_len >= pairs)
-                for k, s in enumerate(starts)]
+        return [
+            (seq, k, s * step, min(s + self.chunk_len, pairs) * step, s + self.chunk_len >= pairs)
+            for k, s in enumerate(starts)
+        ]
 
     def __len__(self) -> int:
         return 1 if self.padding else len(self.plan)
@@ -250,12 +275,22 @@ class ClipLoader(DataLoader):
     ``state_dict()``/``load_state_dict()`` make it a stateful loader for Lightning's fit loop
     (training resume); ``on_batch(batch)`` runs in the main process for every batch."""
 
-    def __init__(self, dataset: IterableDataset, num_workers: int, prefetch_factor: int,
-                 epoch_fn: Callable[[], int] | None = None, on_batch: Callable[[dict], None] | None = None,
-                 rank: int = 0):
-        super().__init__(dataset, batch_size=None, num_workers=num_workers,
-                         prefetch_factor=prefetch_factor if num_workers > 0 else None,
-                         worker_init_fn=functools.partial(worker_init, rank=rank))
+    def __init__(
+        self,
+        dataset: IterableDataset,
+        num_workers: int,
+        prefetch_factor: int,
+        epoch_fn: Callable[[], int] | None = None,
+        on_batch: Callable[[dict], None] | None = None,
+        rank: int = 0,
+    ):
+        super().__init__(
+            dataset,
+            batch_size=None,
+            num_workers=num_workers,
+            prefetch_factor=prefetch_factor if num_workers > 0 else None,
+            worker_init_fn=functools.partial(worker_init, rank=rank),
+        )
         self._epoch_fn, self._on_batch = epoch_fn, on_batch
         self._resume: dict | None = None
         self._epoch, self._done = 0, 0

@@ -14,6 +14,7 @@ Sequences 11-21 come without ``poses/XX.txt``: they are read as *unlabeled*.
 
 Every malformed input raises :class:`dvlo4d.errors.DataFormatError` naming the file.
 """
+
 from __future__ import annotations
 
 import os
@@ -127,17 +128,18 @@ def decode_velodyne(raw: bytes, path: str | os.PathLike = "<bytes>") -> np.ndarr
     if len(raw) == 0:
         raise DataFormatError(path, "empty scan (0 bytes)")
     if len(raw) % 16:
-        raise DataFormatError(
-            path, f"truncated scan: {len(raw)} bytes is not a multiple of 16 (float32 x, y, z, r)"
-        )
+        raise DataFormatError(path, f"truncated scan: {len(raw)} bytes is not a multiple of 16 (float32 x, y, z, r)")
     points = np.frombuffer(raw, dtype=np.float32).reshape(-1, 4)
     bad = ~np.isfinite(points).all(axis=1)
     if bad.any():
         raise DataFormatError(path, f"{int(bad.sum())} point(s) with NaN or Inf, first at index {int(np.argmax(bad))}")
     far = (np.abs(points[:, :3]) > MAX_POINT_COORD_M).any(axis=1)
     if far.any():
-        raise DataFormatError(path, f"{int(far.sum())} point(s) farther than {MAX_POINT_COORD_M:g} m, first at index "
-                                    f"{int(np.argmax(far))} ({np.abs(points[far][0, :3]).max():.3g} m): corrupt scan")
+        raise DataFormatError(
+            path,
+            f"{int(far.sum())} point(s) farther than {MAX_POINT_COORD_M:g} m, first at index "
+            f"{int(np.argmax(far))} ({np.abs(points[far][0, :3]).max():.3g} m): corrupt scan",
+        )
     return points
 
 
@@ -219,10 +221,12 @@ def rigid_problem(poses: np.ndarray, max_translation: float, tol: float = RIGID_
         det = np.linalg.det(R)
     bottom = np.abs(poses[:, 3] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=1)
     reach = np.abs(t).max(axis=1)  # largest translation component (a norm could overflow)
-    checks = ((~(ortho <= tol), lambda i: f"rotation is not orthonormal (max |R^T R - I| = {ortho[i]:.3g})"),
-              (~(np.abs(det - 1) <= tol), lambda i: f"rotation has determinant {det[i]:.3g}, not +1"),
-              (bottom > 0, lambda i: f"bottom row {poses[i, 3].tolist()} is not 0 0 0 1"),
-              (reach > max_translation, lambda i: f"translation of {reach[i]:.3g} m exceeds {max_translation:g} m"))
+    checks = (
+        (~(ortho <= tol), lambda i: f"rotation is not orthonormal (max |R^T R - I| = {ortho[i]:.3g})"),
+        (~(np.abs(det - 1) <= tol), lambda i: f"rotation has determinant {det[i]:.3g}, not +1"),
+        (bottom > 0, lambda i: f"bottom row {poses[i, 3].tolist()} is not 0 0 0 1"),
+        (reach > max_translation, lambda i: f"translation of {reach[i]:.3g} m exceeds {max_translation:g} m"),
+    )
     for bad, message in checks:
         if bad.any():
             i = int(np.argmax(bad))
@@ -321,7 +325,9 @@ class KittiSequence:
 
     def image_path(self, i: int) -> Path:
         if self._images is None:
-            raise DataFormatError(self.folder / "image_2", "image_2 folder not found (unpack data_odometry_color.zip here)")
+            raise DataFormatError(
+                self.folder / "image_2", "image_2 folder not found (unpack data_odometry_color.zip here)"
+            )
         return self._images[i]
 
     def scan(self, i: int) -> np.ndarray:

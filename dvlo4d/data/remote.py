@@ -17,6 +17,7 @@ outages and skipped shards: :mod:`dvlo4d.data.remote_io`). At set-up, the manife
 HTTP shard are checked (``HEAD``: exists, has the manifest's size) with the same outage retries,
 so a 404 or an unreachable host is an error naming the URL.
 """
+
 from __future__ import annotations
 
 import bisect
@@ -66,15 +67,17 @@ def parse_spec(text: str) -> RemoteSpec:
     """Split a remote source spec into its location and (for a pattern) its shard names."""
     text = str(text)
     if text.startswith("pipe:"):
-        words = text[len("pipe:"):].split(" ")
+        words = text[len("pipe:") :].split(" ")
         hits = [i for i, w in enumerate(words) if "/" in w and (w.endswith("/") or w.endswith(".tar"))]
         if len(hits) != 1:
-            raise ConfigError(f"{text}: a pipe: source needs exactly one word naming the shards, ending in "
-                              f"'.tar' (a brace pattern) or '/' (the folder of the shards and manifest.json)")
+            raise ConfigError(
+                f"{text}: a pipe: source needs exactly one word naming the shards, ending in "
+                f"'.tar' (a brace pattern) or '/' (the folder of the shards and manifest.json)"
+            )
         i = hits[0]
         folder, _, last = words[i].rpartition("/")
         head = "pipe:" + " ".join(words[:i] + [folder + "/"])
-        rest = " ".join(words[i + 1:]).strip()
+        rest = " ".join(words[i + 1 :]).strip()
         return RemoteSpec(text, head, f" {rest}" if rest else "", _names(last, text))
     folder, _, last = text.rpartition("/")
     if last.endswith(".tar"):
@@ -121,8 +124,10 @@ class RemoteShardSet(ShardSet):
         self.root = RemoteRoot(self.spec)  # type: ignore[assignment]
         self.retries, self.timeout_s, self.retry_window_s = int(retries), float(timeout_s), float(retry_window_s)
         if self.retries < 0 or not self.timeout_s > 0 or self.retry_window_s < 0:
-            raise ConfigError(f"data.remote_retries and data.remote_retry_window_s must be >= 0 and "
-                              f"data.remote_timeout_s > 0, got {retries}, {retry_window_s}, {timeout_s}")
+            raise ConfigError(
+                f"data.remote_retries and data.remote_retry_window_s must be >= 0 and "
+                f"data.remote_timeout_s > 0, got {retries}, {retry_window_s}, {timeout_s}"
+            )
         self._setup_outage = Outage(self.retries, self.retry_window_s)
         self._reader: ShardReader | None = None
         self._held: tuple[str, int, bytes] | None = None
@@ -142,8 +147,11 @@ class RemoteShardSet(ShardSet):
             return text  # _load names the problem
         unknown = [n for n in self.spec.names if n not in listed]
         if unknown:
-            raise DataFormatError(url, f"the pattern {self.spec.text} names {unknown[0]}, which the manifest "
-                                       f"does not list ({len(unknown)} such)")
+            raise DataFormatError(
+                url,
+                f"the pattern {self.spec.text} names {unknown[0]}, which the manifest "
+                f"does not list ({len(unknown)} such)",
+            )
         keep = set(self.spec.names)
         manifest["shards"] = [s for s in manifest["shards"] if s["name"] in keep]
         manifest["clips"] = [c for c in manifest["clips"] if c["shard"] in keep]
@@ -155,8 +163,9 @@ class RemoteShardSet(ShardSet):
         for name, record in shards.items():
             size = head_size(self.spec.url(name), self.timeout_s, self._setup_outage)
             if size is not None and "bytes" in record and size != int(record["bytes"]):
-                raise DataFormatError(self.spec.url(name), f"the server has {size} bytes, the manifest says "
-                                                           f"{record['bytes']}")
+                raise DataFormatError(
+                    self.spec.url(name), f"the server has {size} bytes, the manifest says {record['bytes']}"
+                )
 
     @property
     def sizes(self) -> dict[str, int]:
@@ -192,7 +201,7 @@ class RemoteShardSet(ShardSet):
         if self._held is not None and self._held[0] == shard:
             base, blob = self._held[1], self._held[2]
             if base <= offset and offset + size <= base + len(blob):
-                return blob[offset - base:offset - base + size]
+                return blob[offset - base : offset - base + size]
         if self._index is None:
             self._index = {}
             for c in sorted(self.clips, key=lambda c: c.offset):
@@ -209,7 +218,7 @@ class RemoteShardSet(ShardSet):
             while len(self._recent) > 2:
                 self._recent.pop(next(iter(self._recent)))
         blob = self._recent[(shard, base)]
-        return blob[offset - base:offset - base + size]
+        return blob[offset - base : offset - base + size]
 
 
 def open_shard_set(spec: Any, cfg: Any = None) -> ShardSet:
@@ -217,6 +226,9 @@ def open_shard_set(spec: Any, cfg: Any = None) -> ShardSet:
     config, for ``remote_retries`` / ``remote_timeout_s`` / ``remote_retry_window_s``)."""
     if not is_remote(spec):
         return ShardSet(Path(spec))
-    return RemoteShardSet(str(spec), int(getattr(cfg, "remote_retries", 3)),
-                          float(getattr(cfg, "remote_timeout_s", 30.0)),
-                          float(getattr(cfg, "remote_retry_window_s", 300.0)))
+    return RemoteShardSet(
+        str(spec),
+        int(getattr(cfg, "remote_retries", 3)),
+        float(getattr(cfg, "remote_timeout_s", 30.0)),
+        float(getattr(cfg, "remote_retry_window_s", 300.0)),
+    )

@@ -21,6 +21,7 @@ HTTP 403/404/410 mean the file is not there: the shard is skipped at once (a dat
 small reads of a set's set-up (:func:`fetch_text` of the manifest, :func:`head_size` of every HTTP
 shard) take the same outage retries, so a 404 or an unreachable host is an error naming the URL.
 """
+
 from __future__ import annotations
 
 import http.client
@@ -154,8 +155,7 @@ class Outage:
 
     def describe(self) -> str:
         waited = 0.0 if self.since is None else self.clock() - self.since
-        return (f"unreachable for {waited:.1f} s over {self.tries} tries, "
-                f"data.remote_retry_window_s={self.window_s:g}")
+        return f"unreachable for {waited:.1f} s over {self.tries} tries, data.remote_retry_window_s={self.window_s:g}"
 
 
 # ----------------------------------------------------------------------------- reads
@@ -169,8 +169,14 @@ class ShardReader:
     connection; anything else opens a new one. See the module docstring for retries, outages and
     skipped shard rests."""
 
-    def __init__(self, url: Callable[[str], str], sizes: dict[str, int], retries: int, timeout_s: float,
-                 retry_window_s: float = 0.0):
+    def __init__(
+        self,
+        url: Callable[[str], str],
+        sizes: dict[str, int],
+        retries: int,
+        timeout_s: float,
+        retry_window_s: float = 0.0,
+    ):
         self.url, self.sizes = url, sizes
         self.retries, self.timeout_s = int(retries), float(timeout_s)
         self.outage = Outage(self.retries, retry_window_s)
@@ -184,12 +190,18 @@ class ShardReader:
         that byte (the end of the range to request), default the end of the shard."""
         url = self.url(shard)
         if shard in self.dead:
-            raise DataFormatError(url, "skipped: the connection to this shard failed "
-                                       f"{self.failures[shard]} time(s) earlier")
+            raise DataFormatError(
+                url, f"skipped: the connection to this shard failed {self.failures[shard]} time(s) earlier"
+            )
         end = max(offset + size, until if until is not None else self.sizes[shard])
         gap = offset - self._pos
-        keep = (self._conn is not None and shard == self._shard and 0 <= gap and offset + size <= self._end
-                and (url.startswith("pipe:") or gap <= _SKIP_READ_MAX))
+        keep = (
+            self._conn is not None
+            and shard == self._shard
+            and 0 <= gap
+            and offset + size <= self._end
+            and (url.startswith("pipe:") or gap <= _SKIP_READ_MAX)
+        )
         if not keep:
             self.close()
             self._shard, self._pos, self._end = shard, offset, end
@@ -218,16 +230,22 @@ class ShardReader:
         if received == 0 and not _missing(exc) and _unreachable(exc):
             delay = self.outage.failed()
             if delay is None:
-                raise RemoteUnavailableError(url, f"network failure at byte {self._pos}: the server cannot be reached "
-                                                  f"({_reason(exc)}; {self.outage.describe()})") from None
+                raise RemoteUnavailableError(
+                    url,
+                    f"network failure at byte {self._pos}: the server cannot be reached "
+                    f"({_reason(exc)}; {self.outage.describe()})",
+                ) from None
             time.sleep(delay)
             return
         self.failures[shard] = self.retries + 1 if _missing(exc) else self.failures.get(shard, 0) + 1
         n = self.failures[shard]
         if n > self.retries:
             self.dead.add(shard)
-            raise DataFormatError(url, f"connection lost at byte {self._pos} ({_reason(exc)}), {n - 1} "
-                                       f"retry(ies) failed; the rest of the shard is skipped") from None
+            raise DataFormatError(
+                url,
+                f"connection lost at byte {self._pos} ({_reason(exc)}), {n - 1} "
+                f"retry(ies) failed; the rest of the shard is skipped",
+            ) from None
         time.sleep(min(0.1 * 2 ** (n - 1), 2.0))
 
     def close(self) -> None:
@@ -280,8 +298,7 @@ def _read_all(url: str, timeout_s: float) -> str:
 
 def head_size(url: str, timeout_s: float, outage: Outage) -> int | None:
     """The size the server reports for ``url`` (None if it sends no Content-Length)."""
-    return _patiently(url, lambda: _head_once(url, timeout_s), outage,
-                      "shard listed in the manifest cannot be read")
+    return _patiently(url, lambda: _head_once(url, timeout_s), outage, "shard listed in the manifest cannot be read")
 
 
 def _head_once(url: str, timeout_s: float) -> int | None:

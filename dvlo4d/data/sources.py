@@ -6,6 +6,7 @@ N_c cameras with a fixed projection each, and optionally the ground-truth poses.
 (:mod:`dvlo4d.data.shards`) only talks to this protocol, so every dataset ends in the same clip
 format and everything downstream (transforms, network, evaluation) is dataset-agnostic.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass

@@ -32,6 +32,7 @@ instead of ``corrupt_keys``, and the training run stops at the end of that batch
 ``last.ckpt`` saved (:class:`dvlo4d.training.callbacks.PreemptionHandler`). A worker whose
 first batch has no clip to fill with raises the error instead.
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Sequence
@@ -76,8 +77,16 @@ class WorkerPlan:
     batches: list[list[int]]
 
 
-def stream_plan(clips: Sequence[ClipEntry], batch_size: int, seed: int, epoch: int, rank: int, world_size: int,
-                num_workers: int, shuffle_buffer: int) -> list[WorkerPlan]:
+def stream_plan(
+    clips: Sequence[ClipEntry],
+    batch_size: int,
+    seed: int,
+    epoch: int,
+    rank: int,
+    world_size: int,
+    num_workers: int,
+    shuffle_buffer: int,
+) -> list[WorkerPlan]:
     """Every worker's plan for ``rank`` in ``epoch`` (module docstring, steps 1-4); indices
     into ``clips``. A pure function of its arguments."""
     if not 0 <= rank < world_size:
@@ -89,15 +98,15 @@ def stream_plan(clips: Sequence[ClipEntry], batch_size: int, seed: int, epoch: i
     perm = np.random.default_rng([seed & 0xFFFFFFFF, epoch, 0x5A4D]).permutation(len(names))
     stream = [i for p in perm for i in sorted(by_shard[names[p]], key=lambda i: clips[i].offset)]
     n = len(clips) // (batch_size * world_size)
-    mine = stream[rank * n * batch_size:(rank + 1) * n * batch_size]
+    mine = stream[rank * n * batch_size : (rank + 1) * n * batch_size]
     plans, start = [], 0
     for w in range(num_workers):
         count = len(range(w, n, num_workers))
-        block = mine[start:start + count * batch_size]
+        block = mine[start : start + count * batch_size]
         start += len(block)
         rng = np.random.default_rng([seed & 0xFFFFFFFF, epoch, rank, world_size, w, num_workers, 0xB0F])
         order = [block[k] for k in buffer_order(len(block), shuffle_buffer, rng)]
-        plans.append(WorkerPlan(w, block, [order[k * batch_size:(k + 1) * batch_size] for k in range(count)]))
+        plans.append(WorkerPlan(w, block, [order[k * batch_size : (k + 1) * batch_size] for k in range(count)]))
     return plans
 
 
@@ -166,12 +175,33 @@ class StreamingTrainDataset(TrainClipDataset):
     docstring; the same batch contract, ``__len__``, epoch and resume interface. ``num_workers``
     must be the DataLoader's."""
 
-    def __init__(self, shards: RemoteShardSet, clips: Sequence[ClipEntry], transform: ClipTransform,
-                 batch_size: int, sub_clip_len: int, seed: int, rank: int = 0, world_size: int = 1,
-                 augment: bool = True, warn_interval_s: float = 30.0, num_workers: int = 0,
-                 shuffle_buffer: int = 4):
-        super().__init__(ClipStream(shards), clips, transform, batch_size, sub_clip_len, seed, rank, world_size,
-                         augment, warn_interval_s)
+    def __init__(
+        self,
+        shards: RemoteShardSet,
+        clips: Sequence[ClipEntry],
+        transform: ClipTransform,
+        batch_size: int,
+        sub_clip_len: int,
+        seed: int,
+        rank: int = 0,
+        world_size: int = 1,
+        augment: bool = True,
+        warn_interval_s: float = 30.0,
+        num_workers: int = 0,
+        shuffle_buffer: int = 4,
+    ):
+        super().__init__(
+            ClipStream(shards),
+            clips,
+            transform,
+            batch_size,
+            sub_clip_len,
+            seed,
+            rank,
+            world_size,
+            augment,
+            warn_interval_s,
+        )
         self.streams, self.shuffle_buffer = max(1, int(num_workers)), int(shuffle_buffer)
         if self.shuffle_buffer < 0:
             raise ConfigError(f"data.shuffle_buffer must be >= 0, got {shuffle_buffer}")
@@ -181,13 +211,16 @@ class StreamingTrainDataset(TrainClipDataset):
 
     def plan(self, epoch: int | None = None) -> list[WorkerPlan]:
         e = self.epoch if epoch is None else epoch
-        return stream_plan(self.clips, self.batch_size, self.seed, e, self.rank, self.world_size, self.streams,
-                           self.shuffle_buffer)
+        return stream_plan(
+            self.clips, self.batch_size, self.seed, e, self.rank, self.world_size, self.streams, self.shuffle_buffer
+        )
 
     def batch_keys(self, epoch: int | None = None) -> list[list[str]]:
         plans = self.plan(epoch)
-        return [[self.clips[i].key for i in plans[j % self.streams].batches[j // self.streams]]
-                for j in range(self.num_batches)]
+        return [
+            [self.clips[i].key for i in plans[j % self.streams].batches[j // self.streams]]
+            for j in range(self.num_batches)
+        ]
 
     def __iter__(self) -> Iterator[dict]:
         wid, nw = worker_slot()
@@ -199,7 +232,7 @@ class StreamingTrainDataset(TrainClipDataset):
         self.read_clip.reset([self.clips[i] for i in plan.block], needed)
         self._ahead, self._last_good = {}, None
         for k in range(k0, len(plan.batches)):
-            yield self._stream_batch(plan.batches[k], lambda k=k: (i for b in plan.batches[k + 1:] for i in b))
+            yield self._stream_batch(plan.batches[k], lambda k=k: (i for b in plan.batches[k + 1 :] for i in b))
             self.read_clip.release([self.clips[i].key for i in plan.batches[k]])
         self.read_clip.reset([], set())
         self.read_clip.shards.reader.close()
@@ -247,10 +280,29 @@ class StreamingTrainDataset(TrainClipDataset):
         return batch
 
 
-def streaming_dataset(shards: RemoteShardSet, clips: Sequence[ClipEntry], transform: ClipTransform, cfg: Any,
-                      seed: int, rank: int, world_size: int, batch_size: int) -> StreamingTrainDataset:
+def streaming_dataset(
+    shards: RemoteShardSet,
+    clips: Sequence[ClipEntry],
+    transform: ClipTransform,
+    cfg: Any,
+    seed: int,
+    rank: int,
+    world_size: int,
+    batch_size: int,
+) -> StreamingTrainDataset:
     """The streaming training dataset of the ``data`` config ``cfg``; ``batch_size`` is the clips of
     one rank's optimizer step (:class:`dvlo4d.data.batch_plan.BatchPlan`)."""
-    return StreamingTrainDataset(shards, clips, transform, int(batch_size), int(cfg.sub_clip_len), seed, rank,
-                                 world_size, bool(cfg.augment), float(cfg.corrupt_warn_interval_s),
-                                 int(cfg.num_workers), int(cfg.shuffle_buffer))
+    return StreamingTrainDataset(
+        shards,
+        clips,
+        transform,
+        int(batch_size),
+        int(cfg.sub_clip_len),
+        seed,
+        rank,
+        world_size,
+        bool(cfg.augment),
+        float(cfg.corrupt_warn_interval_s),
+        int(cfg.num_workers),
+        int(cfg.shuffle_buffer),
+    )

@@ -36,6 +36,7 @@ so a clip is transformed identically whatever the worker count, the rank layout 
 point, and a frame shared by two evaluation chunks gets the same noise in both. Evaluation uses
 epoch 0, so every validation run sees the same noise (comparable metrics); it never augments.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -81,8 +82,9 @@ def efficientlo_augmentation(rng: np.random.Generator) -> np.ndarray:
     sigma = np.array([0.01, 0.01, 0.05])
     bound = np.array([0.02, 0.02, 0.1])
     roll, pitch, yaw = np.clip(sigma * rng.standard_normal(3), -bound, bound) * (np.pi / 4)
-    t = np.clip(np.array([0.5, 0.1, 0.05]) * rng.standard_normal(3), -np.array([1.0, 0.2, 0.15]),
-                np.array([1.0, 0.2, 0.15]))
+    t = np.clip(
+        np.array([0.5, 0.1, 0.05]) * rng.standard_normal(3), -np.array([1.0, 0.2, 0.15]), np.array([1.0, 0.2, 0.15])
+    )
     A = np.eye(4)
     A[:3, :3] = _rot(0, roll) @ _rot(1, pitch) @ _rot(2, yaw)
     A[:3, 3] = t
@@ -118,9 +120,17 @@ def subsample(raw: RawClip, step: int) -> RawClip:
     if raw.rel_poses is not None:
         rel = np.zeros((pairs, 4, 4))
         for k in range(pairs):
-            rel[k] = np.linalg.multi_dot(list(raw.rel_poses[k * step:(k + 1) * step]))
-    return RawClip(raw.key, raw.sequence, raw.frame_index[keep], [raw.scans[i] for i in keep],
-                   [raw.images[i] for i in keep], rel, raw.lidar_to_image, raw.Tr)
+            rel[k] = np.linalg.multi_dot(list(raw.rel_poses[k * step : (k + 1) * step]))
+    return RawClip(
+        raw.key,
+        raw.sequence,
+        raw.frame_index[keep],
+        [raw.scans[i] for i in keep],
+        [raw.images[i] for i in keep],
+        rel,
+        raw.lidar_to_image,
+        raw.Tr,
+    )
 
 
 def reverse_clip(raw: RawClip) -> RawClip:
@@ -128,8 +138,16 @@ def reverse_clip(raw: RawClip) -> RawClip:
     pair F-2-i run the other way, so its pose is ``inv(rel[F-2-i])`` (a general inverse: poses
     read from KITTI's printed files are only nearly orthonormal)."""
     rel = None if raw.rel_poses is None else np.linalg.inv(raw.rel_poses[::-1])
-    return RawClip(raw.key, raw.sequence, raw.frame_index[::-1].copy(), raw.scans[::-1], raw.images[::-1], rel,
-                   raw.lidar_to_image, raw.Tr)
+    return RawClip(
+        raw.key,
+        raw.sequence,
+        raw.frame_index[::-1].copy(),
+        raw.scans[::-1],
+        raw.images[::-1],
+        rel,
+        raw.lidar_to_image,
+        raw.Tr,
+    )
 
 
 def range_crop(xyz: np.ndarray, radius: float) -> np.ndarray:
@@ -172,8 +190,10 @@ def prepare_image(image: np.ndarray, h: int, w: int) -> torch.Tensor:
     (bottom/right, never resized). An image larger than (h, w) is a config error."""
     h0, w0 = image.shape[:2]
     if h0 > h or w0 > w:
-        raise ConfigError(f"data.image_h/image_w = {h}x{w} is smaller than an image of {h0}x{w0}; "
-                          f"images are padded after data.image_scale, never resized to fit")
+        raise ConfigError(
+            f"data.image_h/image_w = {h}x{w} is smaller than an image of {h0}x{w0}; "
+            f"images are padded after data.image_scale, never resized to fit"
+        )
     out = np.zeros((3, h, w), np.float32)
     scale, shift = 1.0 / (255.0 * IMAGENET_STD), IMAGENET_MEAN / IMAGENET_STD
     for c in range(3):  # (x / 255 - mean) / std, one channel plane at a time
@@ -251,8 +271,9 @@ class ClipTransform:
         """Whether training clip ``stream`` is played backwards in ``epoch`` (``reverse_prob``)."""
         return self.reverse_prob > 0 and frame_rng(self.seed, epoch, stream, 0, _REVERSE).random() < self.reverse_prob
 
-    def __call__(self, raw: RawClip, epoch: int = 0, augment: bool = False, stream: str | None = None,
-                 reverse: bool = False) -> dict:
+    def __call__(
+        self, raw: RawClip, epoch: int = 0, augment: bool = False, stream: str | None = None, reverse: bool = False
+    ) -> dict:
         """Sample dict: grids (F, 3, H, W), images (F, N_c, 3, h, w), lidar_to_image (F, N_c, 3, 4),
         image_size (N_c, 2), rel_poses (F-1, 4, 4) (NaN when unlabeled), frame_index (F,), key, sequence.
         ``reverse`` (training): the clip may be played backwards (``reverse_prob``)."""
@@ -262,13 +283,22 @@ class ClipTransform:
             clip = reverse_clip(clip)
         F = len(clip)
         A = self.augmentations(stream, clip.frame_index, epoch) if augment else np.tile(np.eye(4), (F, 1, 1))
-        grids = torch.stack([
-            project_scan(self.frame_points(s, A[t], stream, int(clip.frame_index[t]), epoch),
-                         self.grid_h, self.grid_w, self.fov_up_deg, self.fov_down_deg)
-            for t, s in enumerate(clip.scans)])
+        grids = torch.stack(
+            [
+                project_scan(
+                    self.frame_points(s, A[t], stream, int(clip.frame_index[t]), epoch),
+                    self.grid_h,
+                    self.grid_w,
+                    self.fov_up_deg,
+                    self.fov_down_deg,
+                )
+                for t, s in enumerate(clip.scans)
+            ]
+        )
         frames, P, sizes = self.cameras(clip)
-        images = torch.stack([torch.stack([prepare_image(im, self.image_h, self.image_w) for im in frame])
-                              for frame in frames])  # (F, N_c, 3, h, w)
+        images = torch.stack(
+            [torch.stack([prepare_image(im, self.image_h, self.image_w) for im in frame]) for frame in frames]
+        )  # (F, N_c, 3, h, w)
         l2i = P[None] @ se3_inverse(A)[:, None]  # (F, N_c, 3, 4): frame t's points are A_t p
         rel = np.full((F - 1, 4, 4), np.nan) if clip.rel_poses is None else augmented_targets(clip.rel_poses, A)
         return {

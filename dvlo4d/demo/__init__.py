@@ -24,6 +24,7 @@ Threads: the demo trains and evaluates on the threads of :mod:`dvlo4d.runtime.th
 line sets N). Progress: Lightning's bar on a terminal, else a line every ~30 s of
 training (:class:`dvlo4d.training.progress.ProgressLines`) and every ~10 s of evaluation.
 """
+
 from __future__ import annotations
 
 import json
@@ -73,13 +74,18 @@ class DemoPlan:
 
     def world_frames_todo(self) -> int:
         """Frames of the synthetic world still to generate."""
-        return sum(n for seqs, n in ((self.train_sequences, self.frames), (self.heldout_sequences, self.heldout_frames))
-                   for s in seqs if not _have_sequence(self.kitti_root, s, n))
+        return sum(
+            n
+            for seqs, n in ((self.train_sequences, self.frames), (self.heldout_sequences, self.heldout_frames))
+            for s in seqs
+            if not _have_sequence(self.kitti_root, s, n)
+        )
 
     def shard_frames_todo(self) -> int:
         """Frames still to write into shards."""
-        return ((0 if (self.train_shards / MANIFEST).is_file() else len(self.train_sequences) * self.frames)
-                + (0 if (self.heldout_shards / MANIFEST).is_file() else len(self.heldout_sequences) * self.heldout_frames))
+        return (0 if (self.train_shards / MANIFEST).is_file() else len(self.train_sequences) * self.frames) + (
+            0 if (self.heldout_shards / MANIFEST).is_file() else len(self.heldout_sequences) * self.heldout_frames
+        )
 
 
 def _have_sequence(root: Path, seq: str, frames: int) -> bool:
@@ -93,22 +99,28 @@ def make_world(plan: DemoPlan, progress: bool = True) -> None:
     """Synthetic sequences (reused when already there); held-out ones from another seed."""
     from dvlo4d.data.synth import generate_dataset
 
-    for seqs, frames, seed in ((plan.train_sequences, plan.frames, plan.seed),
-                               (plan.heldout_sequences, plan.heldout_frames, plan.seed + 1000)):
+    for seqs, frames, seed in (
+        (plan.train_sequences, plan.frames, plan.seed),
+        (plan.heldout_sequences, plan.heldout_frames, plan.seed + 1000),
+    ):
         todo = [s for s in seqs if not _have_sequence(plan.kitti_root, s, frames)]
         if todo:
             print(f"[demo] generating synthetic sequences {', '.join(todo)} ({frames} frames, seed {seed})")
-            generate_dataset(plan.kitti_root, preset="tiny", sequences=tuple(todo), frames=frames, seed=seed,
-                             progress=progress)
+            generate_dataset(
+                plan.kitti_root, preset="tiny", sequences=tuple(todo), frames=frames, seed=seed, progress=progress
+            )
 
 
 def make_shards(plan: DemoPlan, clip_len: int) -> None:
-    for out, seqs, kind in ((plan.train_shards, plan.train_sequences, "clips"),
-                            (plan.heldout_shards, plan.heldout_sequences, "sequences")):
+    for out, seqs, kind in (
+        (plan.train_shards, plan.train_sequences, "clips"),
+        (plan.heldout_shards, plan.heldout_sequences, "sequences"),
+    ):
         if not (out / MANIFEST).is_file():
             print(f"[demo] writing {kind} shards to {out}")
-            write_shards(WriteConfig(str(plan.kitti_root), list(seqs), str(out), clip_len=clip_len, kind=kind),
-                         progress=False)
+            write_shards(
+                WriteConfig(str(plan.kitti_root), list(seqs), str(out), clip_len=clip_len, kind=kind), progress=False
+            )
 
 
 def training_mean_translation(plan: DemoPlan) -> np.ndarray:
@@ -116,8 +128,9 @@ def training_mean_translation(plan: DemoPlan) -> np.ndarray:
     mean-velocity baseline (it never sees the held-out sequences)."""
     from dvlo4d.evaluation.report import mean_relative_translation
 
-    return np.mean([mean_relative_translation(kitti.open_sequence(plan.kitti_root, s).poses)
-                    for s in plan.train_sequences], axis=0)
+    return np.mean(
+        [mean_relative_translation(kitti.open_sequence(plan.kitti_root, s).poses) for s in plan.train_sequences], axis=0
+    )
 
 
 def run_probes(plan: DemoPlan, ckpt: Path, sequences: list[str] | None = None):
@@ -146,26 +159,35 @@ def decay_interval(minutes: float) -> int:
     return max(1, round(minutes / 20))
 
 
-def demo_config(plan: DemoPlan, progress: bool = True, overrides: list[str] | None = None,
-                config: str | Path = DEMO_CONFIG):
+def demo_config(
+    plan: DemoPlan, progress: bool = True, overrides: list[str] | None = None, config: str | Path = DEMO_CONFIG
+):
     """The demo's training config (``config``, by default ``conf/experiment/demo.yaml``) on the
     plan's world: its shards and sequences, run folder, seed and the budget's lr anneal
     (:func:`decay_interval`), then the user's ``overrides``. Lightning's validation is off: the
     demo and ``dvlo4d bench learning`` score the held-out sequences themselves."""
     from dvlo4d.config import load_config
 
-    return load_config(config, [
-        f"data.train_shards={plan.train_shards}", f"data.val_shards={plan.heldout_shards}",
-        f"data.test_shards={plan.heldout_shards}",
-        f"data.train_sequences=[{','.join(plan.train_sequences)}]",
-        f"data.val_sequences=[{','.join(plan.heldout_sequences)}]",
-        f"data.test_sequences=[{','.join(plan.heldout_sequences)}]",
-        f"run.root={plan.out / 'runs'}", "run.name=demo", f"run.seed={plan.seed}",
-        "trainer.max_epochs=1000", "trainer.check_val_every_n_epoch=1000", "trainer.log_every_n_steps=1",
-        f"trainer.enable_progress_bar={progress}",
-        f"optim.decay_every_epochs={decay_interval(plan.minutes)}",
-        *(overrides or []),
-    ])
+    return load_config(
+        config,
+        [
+            f"data.train_shards={plan.train_shards}",
+            f"data.val_shards={plan.heldout_shards}",
+            f"data.test_shards={plan.heldout_shards}",
+            f"data.train_sequences=[{','.join(plan.train_sequences)}]",
+            f"data.val_sequences=[{','.join(plan.heldout_sequences)}]",
+            f"data.test_sequences=[{','.join(plan.heldout_sequences)}]",
+            f"run.root={plan.out / 'runs'}",
+            "run.name=demo",
+            f"run.seed={plan.seed}",
+            "trainer.max_epochs=1000",
+            "trainer.check_val_every_n_epoch=1000",
+            "trainer.log_every_n_steps=1",
+            f"trainer.enable_progress_bar={progress}",
+            f"optim.decay_every_epochs={decay_interval(plan.minutes)}",
+            *(overrides or []),
+        ],
+    )
 
 
 def _hms(seconds: float) -> str:
@@ -186,8 +208,15 @@ def train_within(cfg, plan: DemoPlan, train_s: float, live, progress: bool):
     from dvlo4d.training.train import fit
 
     tally = TrainingTally()
-    heldout = HeldoutEvaluation(plan.heldout_shards, plan.heldout_sequences, heldout_points_s(train_s, plan.minutes),
-                                train_s, tally, expected_eval_s=live.plan.network_eval_s, live=live)
+    heldout = HeldoutEvaluation(
+        plan.heldout_shards,
+        plan.heldout_sequences,
+        heldout_points_s(train_s, plan.minutes),
+        train_s,
+        tally,
+        expected_eval_s=live.plan.network_eval_s,
+        live=live,
+    )
     live.begin_training(train_s)
     stop = BudgetStop(live.deadline, live.final_reserve_s, clock=live.clock)
     callbacks = [tally, heldout, stop]
@@ -197,14 +226,24 @@ def train_within(cfg, plan: DemoPlan, train_s: float, live, progress: bool):
     live.end()
     heldout.calibrate(module)  # the machine's speed now, for the final evaluation's plan
     if stop.stopped_early and live.train_end is not None:
-        live.adapted.append(f"training stopped {max(live.train_end - stop.stopped_at, 0):.0f} s early (the final "
-                            f"evaluation at the measured {live.rate:.2f} s per pair needs ~{live.final_reserve_s():.0f} s)")
+        live.adapted.append(
+            f"training stopped {max(live.train_end - stop.stopped_at, 0):.0f} s early (the final "
+            f"evaluation at the measured {live.rate:.2f} s per pair needs ~{live.final_reserve_s():.0f} s)"
+        )
     return trainer, tally.tally
 
 
-def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0, retrain: bool = False,
-             overrides: list[str] | None = None, plan: DemoPlan | None = None, progress: bool = True,
-             clock=time.monotonic, whole_process: bool = False) -> dict:
+def run_demo(
+    out: str | Path = "demo_out",
+    minutes: float = 10.0,
+    seed: int = 0,
+    retrain: bool = False,
+    overrides: list[str] | None = None,
+    plan: DemoPlan | None = None,
+    progress: bool = True,
+    clock=time.monotonic,
+    whole_process: bool = False,
+) -> dict:
     """Run the demo; returns (and writes to ``out/demo_summary.json``) the headline figures.
     ``clock``: the budget's clock (tests slow it down); ``whole_process``: the budget started
     with the process (``dvlo4d demo``: the imports and ``demo.sh``'s checks count too)."""
@@ -225,15 +264,23 @@ def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0,
     cfg = demo_config(plan, progress, overrides)
     if str(cfg.trainer.devices) not in ("1", "auto") or str(cfg.trainer.strategy).startswith("ddp"):
         # a DDP child re-runs this command from the top (world, run folder, evaluation): not for the demo
-        raise ConfigError("the demo trains in one process; train on several ranks with dvlo4d fit or "
-                          "dvlo4d bench learning (trainer.devices=2 trainer.strategy=ddp)")
+        raise ConfigError(
+            "the demo trains in one process; train on several ranks with dvlo4d fit or "
+            "dvlo4d bench learning (trainer.devices=2 trainer.strategy=ddp)"
+        )
     root = run_dir(cfg)
     marker = root / DONE_MARKER
     training = retrain or not marker.is_file()
     kiss = kiss_icp_available()
     heldout_frames = len(plan.heldout_sequences) * plan.heldout_frames
-    budget = plan_budget(plan.minutes, plan.world_frames_todo(), plan.shard_frames_todo(),
-                         heldout_frames - len(plan.heldout_sequences), heldout_frames, kiss)
+    budget = plan_budget(
+        plan.minutes,
+        plan.world_frames_todo(),
+        plan.shard_frames_todo(),
+        heldout_frames - len(plan.heldout_sequences),
+        heldout_frames,
+        kiss,
+    )
     print(f"[demo] {budget.summary()}" + ("" if training else "; training reused (--retrain trains again)"))
     live = LiveBudget(budget, heldout_frames, len(plan.heldout_sequences), kiss, clock=clock, start=start)
     if budget.world_s:
@@ -248,14 +295,24 @@ def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0,
         live.end()
     if training:
         train_s = check_left(plan.minutes, live.elapsed_s(), budget.final_s)
-        print(f"[demo] training the tiny DVLO4D on CPU for {train_s / 60:.1f} min "
-              f"(TensorBoard: tensorboard --logdir {root})")
+        print(
+            f"[demo] training the tiny DVLO4D on CPU for {train_s / 60:.1f} min "
+            f"(TensorBoard: tensorboard --logdir {root})"
+        )
         if root.exists():  # an earlier (re)train: fit refuses to overwrite a run, the demo starts over
             print(f"[demo] removing the earlier training run {root}")
             shutil.rmtree(root)
         trainer, tally = train_within(cfg, plan, train_s, live, progress)
-        marker.write_text(json.dumps({"epochs": trainer.current_epoch, "global_step": trainer.global_step,
-                                      "minutes": plan.minutes, "trained": tally.as_dict()}))
+        marker.write_text(
+            json.dumps(
+                {
+                    "epochs": trainer.current_epoch,
+                    "global_step": trainer.global_step,
+                    "minutes": plan.minutes,
+                    "trained": tally.as_dict(),
+                }
+            )
+        )
         print(f"[demo] trained {tally.sentence()}")
     trained = json.loads(marker.read_text()).get("trained", {})
     ckpt = root / "checkpoints" / "last.ckpt"
@@ -263,52 +320,89 @@ def run_demo(out: str | Path = "demo_out", minutes: float = 10.0, seed: int = 0,
     notes = final.notes(plan.heldout_frames, len(plan.heldout_sequences))
     live.adapted.extend(notes)
     scored = plan.heldout_sequences[: final.sequences or len(plan.heldout_sequences)]
-    print(f"[demo] evaluating {ckpt} on the held-out sequences {', '.join(scored)} "
-          f"(~{final.predicted_s:.0f} s at {live.rate:.3f} s per pair, {live.left_s():.0f} s left"
-          + (f"; {', '.join(notes)}" if notes else "") + ")")
+    print(
+        f"[demo] evaluating {ckpt} on the held-out sequences {', '.join(scored)} "
+        f"(~{final.predicted_s:.0f} s at {live.rate:.3f} s per pair, {live.left_s():.0f} s left"
+        + (f"; {', '.join(notes)}" if notes else "")
+        + ")"
+    )
     live.begin("the final evaluation", final.predicted_s)
-    methods = evaluate(ckpt, scored, plan.eval_dir, shards=plan.heldout_shards,
-                       baselines=("zero-motion", "mean-velocity", "kiss-icp"),
-                       baseline_translation=training_mean_translation(plan), progress=progress or not is_terminal(),
-                       threads=int(cfg.trainer.cpu_threads), frames=final.frames, kiss_icp=final.kiss_icp)
+    methods = evaluate(
+        ckpt,
+        scored,
+        plan.eval_dir,
+        shards=plan.heldout_shards,
+        baselines=("zero-motion", "mean-velocity", "kiss-icp"),
+        baseline_translation=training_mean_translation(plan),
+        progress=progress or not is_terminal(),
+        threads=int(cfg.trainer.cpu_threads),
+        frames=final.frames,
+        kiss_icp=final.kiss_icp,
+    )
     if training:  # a re-run without training has logged its final point already
         log_final_point(root, methods[0], plan)
     probe = run_probes(plan, ckpt, scored) if final.probes else None
     live.end()
     kept, budget_line = live.report()
-    summary = summarize(methods, plan, root, live.elapsed_s(), probe.as_dict() if probe else None, trained,
-                        {"kept": kept, "report": budget_line, "adapted": list(live.adapted),
-                         "phases": {p.name: {"planned_s": round(p.planned_s, 1), "actual_s": round(p.actual_s, 1)}
-                                    for p in live.phases}})
+    summary = summarize(
+        methods,
+        plan,
+        root,
+        live.elapsed_s(),
+        probe.as_dict() if probe else None,
+        trained,
+        {
+            "kept": kept,
+            "report": budget_line,
+            "adapted": list(live.adapted),
+            "phases": {
+                p.name: {"planned_s": round(p.planned_s, 1), "actual_s": round(p.actual_s, 1)} for p in live.phases
+            },
+        },
+    )
     print("\n" + format_table(methods) + "\n")
     print(trained_note(trained, probe is None or (probe.registers and probe.registers_yaw)))
-    print(f"mean t_rel: DVLO4D {summary['t_rel_mean']:.2f} %  vs  mean velocity {summary['mean_velocity_t_rel_mean']:.2f} %"
-          f"  (ratio {summary['ratio_to_mean_velocity']:.3f}; the target is <= 0.2"
-          f"{'' if summary['passed'] else ': NOT reached'})")
+    print(
+        f"mean t_rel: DVLO4D {summary['t_rel_mean']:.2f} %  vs  mean velocity {summary['mean_velocity_t_rel_mean']:.2f} %"
+        f"  (ratio {summary['ratio_to_mean_velocity']:.3f}; the target is <= 0.2"
+        f"{'' if summary['passed'] else ': NOT reached'})"
+    )
     if probe is None:
         print("pair probes: left out (no time left in the budget)")
     else:
         _print_probes(probe)
     print(f"\n[demo] {budget_line}")
-    print(f"plots and tables: {plan.eval_dir}   checkpoints: {root / 'checkpoints'}   "
-          f"TensorBoard: tensorboard --logdir {root}")
-    print("next, on real KITTI: dvlo4d shards --kitti-root /data/kitti --sequences 00-06 --out shards/kitti_train; "
-          "dvlo4d shards --kitti-root /data/kitti --sequences 07-10 --kind sequences --out shards/kitti_val; "
-          "dvlo4d fit --config conf/experiment/kitti_paper.yaml (see README)")
+    print(
+        f"plots and tables: {plan.eval_dir}   checkpoints: {root / 'checkpoints'}   "
+        f"TensorBoard: tensorboard --logdir {root}"
+    )
+    print(
+        "next, on real KITTI: dvlo4d shards --kitti-root /data/kitti --sequences 00-06 --out shards/kitti_train; "
+        "dvlo4d shards --kitti-root /data/kitti --sequences 07-10 --kind sequences --out shards/kitti_val; "
+        "dvlo4d fit --config conf/experiment/kitti_paper.yaml (see README)"
+    )
     return summary
 
 
 def _print_probes(probe) -> None:
-    print(f"pair probes ({probe.pairs} held-out pairs, each alone, LiDAR x): forward {probe.forward:+.2f} m "
-          f"(truth {probe.true_forward:+.2f}, corr {probe.forward_corr:.2f}); the same pairs reversed "
-          f"{probe.reversed_forward:+.2f} m (truth {-probe.true_forward:+.2f}); a frame paired with itself "
-          f"|t| = {probe.identical_translation:.2f} m (truth 0)"
-          + ("" if probe.registers else ": the network guesses motion from single frames rather than "
-             "measuring it (see dvlo4d/evaluation/probe.py)"))
-    print(f"yaw of the same pairs: spread {probe.yaw_std:.2f} deg/frame (truth {probe.true_yaw_std:.2f}), "
-          f"correlation with the truth {probe.yaw_corr:.2f}, reversed {probe.reversed_yaw_corr:.2f}; "
-          f"a frame paired with itself turns {probe.identical_yaw:.2f} deg (truth 0)"
-          + ("" if probe.registers_yaw else ": rotation is not measured from the pair"))
+    print(
+        f"pair probes ({probe.pairs} held-out pairs, each alone, LiDAR x): forward {probe.forward:+.2f} m "
+        f"(truth {probe.true_forward:+.2f}, corr {probe.forward_corr:.2f}); the same pairs reversed "
+        f"{probe.reversed_forward:+.2f} m (truth {-probe.true_forward:+.2f}); a frame paired with itself "
+        f"|t| = {probe.identical_translation:.2f} m (truth 0)"
+        + (
+            ""
+            if probe.registers
+            else ": the network guesses motion from single frames rather than "
+            "measuring it (see dvlo4d/evaluation/probe.py)"
+        )
+    )
+    print(
+        f"yaw of the same pairs: spread {probe.yaw_std:.2f} deg/frame (truth {probe.true_yaw_std:.2f}), "
+        f"correlation with the truth {probe.yaw_corr:.2f}, reversed {probe.reversed_yaw_corr:.2f}; "
+        f"a frame paired with itself turns {probe.identical_yaw:.2f} deg (truth 0)"
+        + ("" if probe.registers_yaw else ": rotation is not measured from the pair")
+    )
 
 
 def trained_note(trained: dict, registered: bool) -> str:
@@ -316,12 +410,16 @@ def trained_note(trained: dict, registered: bool) -> str:
     (``registered``: the pair probes found translation and yaw measured from the pair)."""
     if not trained:
         return "trained: unknown (a run from before the demo counted its training; --retrain trains again)"
-    line = (f"trained: {trained['optimizer_steps']} optimizer steps, {trained['epochs']:.2f} epochs, "
-            f"{trained['pairs']} frame pairs in {trained['train_s'] / 60:.1f} min")
+    line = (
+        f"trained: {trained['optimizer_steps']} optimizer steps, {trained['epochs']:.2f} epochs, "
+        f"{trained['pairs']} frame pairs in {trained['train_s'] / 60:.1f} min"
+    )
     if not registered:
-        line += ("  -- TOO SHORT TO MEAN MUCH: the pair probes below find that the network does not yet measure "
-                 "the motion of a pair (translation and yaw), so the DVLO4D row shows what it guesses "
-                 "(give more --minutes)")
+        line += (
+            "  -- TOO SHORT TO MEAN MUCH: the pair probes below find that the network does not yet measure "
+            "the motion of a pair (translation and yaw), so the DVLO4D row shows what it guesses "
+            "(give more --minutes)"
+        )
     return line
 
 
@@ -332,28 +430,44 @@ def log_final_point(root: Path, main, plan: DemoPlan) -> None:
     from dvlo4d.training.train import tensorboard_logger
 
     step = json.loads((root / DONE_MARKER).read_text()).get("global_step", 0)
-    trajectories = {s: (kitti.open_sequence(plan.kitti_root, s).poses, read_poses(plan.eval_dir / "poses" / f"{s}.txt"))
-                    for s in main.sequences}
-    scores = HeldoutScores(int(step), {s: m.kitti.t_rel for s, m in main.sequences.items()},
-                           {s: m.kitti.r_rel for s, m in main.sequences.items()},
-                           {s: m.rpe.trans_rmse for s, m in main.sequences.items()}, main.mean_t_rel, main.mean_r_rel,
-                           trajectories)
+    trajectories = {
+        s: (kitti.open_sequence(plan.kitti_root, s).poses, read_poses(plan.eval_dir / "poses" / f"{s}.txt"))
+        for s in main.sequences
+    }
+    scores = HeldoutScores(
+        int(step),
+        {s: m.kitti.t_rel for s, m in main.sequences.items()},
+        {s: m.kitti.r_rel for s, m in main.sequences.items()},
+        {s: m.rpe.trans_rmse for s, m in main.sequences.items()},
+        main.mean_t_rel,
+        main.mean_r_rel,
+        trajectories,
+    )
     logger = tensorboard_logger(root)  # the run's own TensorBoard run, beside its training scalars
     log_heldout([logger], scores)
     logger.finalize("success")
     print(scores.line(f"final, step {step}"))
 
 
-def summarize(methods: list, plan: DemoPlan, root: Path, elapsed_s: float, probe: dict | None = None,
-              trained: dict | None = None, budget: dict | None = None) -> dict:
+def summarize(
+    methods: list,
+    plan: DemoPlan,
+    root: Path,
+    elapsed_s: float,
+    probe: dict | None = None,
+    trained: dict | None = None,
+    budget: dict | None = None,
+) -> dict:
     """Headline figures of the demo, written to ``out/demo_summary.json``."""
     by_name = {m.name: m for m in methods}
     main = methods[0]
     mv = next(m for n, m in by_name.items() if "velocity" in n.lower())
     zero = next(m for n, m in by_name.items() if "zero" in n.lower())
     summary = {
-        "t_rel_mean": main.mean_t_rel, "r_rel_mean": main.mean_r_rel,
-        "mean_velocity_t_rel_mean": mv.mean_t_rel, "zero_motion_t_rel_mean": zero.mean_t_rel,
+        "t_rel_mean": main.mean_t_rel,
+        "r_rel_mean": main.mean_r_rel,
+        "mean_velocity_t_rel_mean": mv.mean_t_rel,
+        "zero_motion_t_rel_mean": zero.mean_t_rel,
         "ratio_to_mean_velocity": main.mean_t_rel / mv.mean_t_rel,
         "target_ratio": 0.2,
         "passed": bool(main.mean_t_rel <= 0.2 * mv.mean_t_rel),
@@ -363,7 +477,8 @@ def summarize(methods: list, plan: DemoPlan, root: Path, elapsed_s: float, probe
         "kiss_icp_t_rel_mean": next((m.mean_t_rel for m in methods if m.name == "KISS-ICP"), None),
         "elapsed_s": round(elapsed_s, 1),
         "budget": budget,
-        "run_dir": str(root), "eval_dir": str(plan.eval_dir),
+        "run_dir": str(root),
+        "eval_dir": str(plan.eval_dir),
     }
     from dvlo4d.runtime.files import json_ready, write_json
 

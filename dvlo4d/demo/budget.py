@@ -32,6 +32,7 @@ so :class:`LiveBudget` follows the plan with the speed it measures as the run go
 
 All of it reads one injected clock (``clock``), so tests drive it with a slowed clock.
 """
+
 from __future__ import annotations
 
 import math
@@ -84,22 +85,37 @@ class BudgetPlan:
     network_eval_s: float = 0.0  # the network's part of final_s (one pass over the held-out pairs)
 
     def summary(self) -> str:
-        parts = [f"world {self.world_s:.0f} s" if self.world_s else "world reused",
-                 f"shards {self.shards_s:.0f} s" if self.shards_s else "shards reused",
-                 f"training {self.train_s:.0f} s", f"final evaluation {self.final_s:.0f} s"]
-        return (f"budget {self.budget_s / 60:g} min (ends within +{margin_s(self.budget_s / 60) / 60:.1f} min): "
-                + ", ".join(parts))
+        parts = [
+            f"world {self.world_s:.0f} s" if self.world_s else "world reused",
+            f"shards {self.shards_s:.0f} s" if self.shards_s else "shards reused",
+            f"training {self.train_s:.0f} s",
+            f"final evaluation {self.final_s:.0f} s",
+        ]
+        return (
+            f"budget {self.budget_s / 60:g} min (ends within +{margin_s(self.budget_s / 60) / 60:.1f} min): "
+            + ", ".join(parts)
+        )
 
 
 def final_eval_s(heldout_pairs: int, heldout_frames: int, kiss_icp: bool, costs: Costs = Costs()) -> float:
     """Reserve for the final evaluation: the network over the held-out pairs, KISS-ICP over their
     frames when it runs, and :attr:`Costs.fixed_s`."""
-    return (costs.fixed_s + heldout_pairs * costs.eval_s_per_pair
-            + (heldout_frames * costs.kiss_icp_s_per_frame if kiss_icp else 0.0))
+    return (
+        costs.fixed_s
+        + heldout_pairs * costs.eval_s_per_pair
+        + (heldout_frames * costs.kiss_icp_s_per_frame if kiss_icp else 0.0)
+    )
 
 
-def plan_budget(minutes: float, world_frames_todo: int, shard_frames_todo: int, heldout_pairs: int,
-                heldout_frames: int, kiss_icp: bool, costs: Costs = Costs()) -> BudgetPlan:
+def plan_budget(
+    minutes: float,
+    world_frames_todo: int,
+    shard_frames_todo: int,
+    heldout_pairs: int,
+    heldout_frames: int,
+    kiss_icp: bool,
+    costs: Costs = Costs(),
+) -> BudgetPlan:
     """The plan of a run of ``minutes`` that still has to generate ``world_frames_todo`` frames
     and shard ``shard_frames_todo``; :class:`BudgetError` (saying what does not fit and the
     smallest budget that would) when less than :data:`MIN_TRAIN_S` would be left to train."""
@@ -107,8 +123,9 @@ def plan_budget(minutes: float, world_frames_todo: int, shard_frames_todo: int, 
     world = world_frames_todo * costs.world_s_per_frame
     shards = shard_frames_todo * costs.shards_s_per_frame
     final = final_eval_s(heldout_pairs, heldout_frames, kiss_icp, costs)
-    plan = BudgetPlan(budget, world, shards, final, budget - world - shards - final,
-                      heldout_pairs * costs.eval_s_per_pair)
+    plan = BudgetPlan(
+        budget, world, shards, final, budget - world - shards - final, heldout_pairs * costs.eval_s_per_pair
+    )
     if plan.train_s < MIN_TRAIN_S:
         need = (world + shards + final + MIN_TRAIN_S) / 60.0
         again = (final + MIN_TRAIN_S) / 60.0
@@ -118,7 +135,8 @@ def plan_budget(minutes: float, world_frames_todo: int, shard_frames_todo: int, 
             + (f"its shards ~{shards:.0f} s, " if shards else "")
             + f"the final evaluation ~{final:.0f} s, and training needs at least {MIN_TRAIN_S:.0f} s: "
             f"use --minutes {_ceil_half(need):g} or more"
-            + (f" (later runs reuse the world: --minutes {_ceil_half(again):g} fits them)" if world or shards else ""))
+            + (f" (later runs reuse the world: --minutes {_ceil_half(again):g} fits them)" if world or shards else "")
+        )
     return plan
 
 
@@ -130,7 +148,8 @@ def check_left(minutes: float, elapsed_s: float, final_s: float) -> float:
         raise BudgetError(
             f"--minutes {minutes:g}: the world and the shards took {elapsed_s:.0f} s (more than planned: a busy "
             f"machine?), leaving {max(left, 0):.0f} s to train after the final evaluation's ~{final_s:.0f} s. "
-            f"They are kept; run again (they are reused) or give more --minutes")
+            f"They are kept; run again (they are reused) or give more --minutes"
+        )
     return left
 
 
@@ -174,11 +193,15 @@ class FinalPlan:
     def notes(self, heldout_frames: int, of: int | None = None) -> list[str]:
         out = []
         if self.sequences is not None and of is not None and self.sequences < of:
-            out.append(f"the final evaluation scored {self.sequences} of the {of} held-out sequences"
-                       + (" (whole)" if self.frames is None else ""))
+            out.append(
+                f"the final evaluation scored {self.sequences} of the {of} held-out sequences"
+                + (" (whole)" if self.frames is None else "")
+            )
         if self.frames is not None:
-            out.append(f"{'it was' if self.sequences == 1 else 'they were'} scored on the first {self.frames} of "
-                       f"{heldout_frames} frames")
+            out.append(
+                f"{'it was' if self.sequences == 1 else 'they were'} scored on the first {self.frames} of "
+                f"{heldout_frames} frames"
+            )
         if not self.kiss_icp:
             out.append("KISS-ICP was left out")
         if not self.probes:
@@ -258,8 +281,9 @@ class LiveBudget:
 
     # -------------------------------------------------------------- the final evaluation
 
-    def final_cost_s(self, frames: int | None = None, kiss_icp: bool | None = None, probes: bool = True,
-                     sequences: int | None = None) -> float:
+    def final_cost_s(
+        self, frames: int | None = None, kiss_icp: bool | None = None, probes: bool = True, sequences: int | None = None
+    ) -> float:
         """The final evaluation at the measured speed: ``frames`` per sequence (None: whole) of
         the first ``sequences`` held-out sequences (None: all)."""
         per_seq = self.heldout_frames // max(self.sequences, 1)
@@ -268,9 +292,12 @@ class LiveBudget:
         n = self.sequences if sequences is None else min(sequences, self.sequences)
         # fixed_s is not scaled: measured on the busy machine already, and mostly file work (a run
         # 9.5x slower than Costs per pair spent ~10 s on it)
-        return (self.costs.fixed_s + n * (f - 1) * self.rate
-                + (n * f * self.costs.kiss_icp_s_per_frame * self.slowdown if kiss else 0.0)
-                + (n * PROBE_PAIRS_PER_SEQUENCE * self.rate if probes else 0.0))
+        return (
+            self.costs.fixed_s
+            + n * (f - 1) * self.rate
+            + (n * f * self.costs.kiss_icp_s_per_frame * self.slowdown if kiss else 0.0)
+            + (n * PROBE_PAIRS_PER_SEQUENCE * self.rate if probes else 0.0)
+        )
 
     def final_reserve_s(self) -> float:
         """What training leaves for the final evaluation: all of it at the measured speed, but at
@@ -287,7 +314,7 @@ class LiveBudget:
         then without; else the first frames of one sequence (at least :data:`MIN_FINAL_FRAMES`)."""
         left = self.left_s()
         per_seq = self.heldout_frames // max(self.sequences, 1)
-        for kiss in ((True, False) if self.kiss_icp else (False,)):
+        for kiss in (True, False) if self.kiss_icp else (False,):
             cost = self.final_cost_s(None, kiss)
             if cost <= left:
                 return FinalPlan(None, kiss, True, cost)
@@ -300,8 +327,13 @@ class LiveBudget:
         frames = int((left - fixed) / self.rate) + 1 if self.rate > 0 else per_seq
         frames = min(max(frames, MIN_FINAL_FRAMES), per_seq)
         frames = per_seq if frames >= 0.9 * per_seq else frames  # within 10 %: whole (the margin absorbs it)
-        return FinalPlan(None if frames >= per_seq else frames, False, False, self.final_cost_s(frames, False, False, 1),
-                         1 if self.sequences > 1 else None)
+        return FinalPlan(
+            None if frames >= per_seq else frames,
+            False,
+            False,
+            self.final_cost_s(frames, False, False, 1),
+            1 if self.sequences > 1 else None,
+        )
 
     # -------------------------------------------------------------- training and its held-out points
 
@@ -330,15 +362,18 @@ class LiveBudget:
         want = self.point_frames or per_seq
         if fits < min(want, MIN_POINT_FRAMES) or fits < 2:
             room = f"{share:.0f} s left for it" if share > 0 else "no time left for it before the final evaluation"
-            self.adapted.append(f"a held-out point at {self.elapsed_s() / 60:.1f} min was dropped "
-                                f"({room}, {self.sequences * (want - 1) * self.rate:.0f} s needed)")
+            self.adapted.append(
+                f"a held-out point at {self.elapsed_s() / 60:.1f} min was dropped "
+                f"({room}, {self.sequences * (want - 1) * self.rate:.0f} s needed)"
+            )
             return None
         frames = min(want, fits)
         if self.point_frames is None:
             self.point_frames = frames
             if frames < per_seq:
-                self.adapted.append(f"held-out points during training score the first {frames} of {per_seq} "
-                                    f"frames per sequence")
+                self.adapted.append(
+                    f"held-out points during training score the first {frames} of {per_seq} frames per sequence"
+                )
         return frames
 
     def heldout_spent(self, seconds: float) -> None:
@@ -361,16 +396,23 @@ class LiveBudget:
         margin = margin_s(self.plan.budget_s / 60) if margin is None else margin
         elapsed = self.elapsed_s()
         kept = elapsed <= self.plan.budget_s + margin
-        text = (f"{elapsed / 60:.1f} min end to end (budget {self.plan.budget_s / 60:g} min, "
-                f"+{margin / 60:.1f} min margin")
+        text = (
+            f"{elapsed / 60:.1f} min end to end (budget {self.plan.budget_s / 60:g} min, +{margin / 60:.1f} min margin"
+        )
         if kept:
             text += ")"
         else:
             slow = [p for p in self.phases if math.isfinite(p.over) and p.over > 1.2 and p.actual_s - p.planned_s > 5]
-            causes = ", ".join(f"{p.name} took {p.actual_s:.0f} s instead of {p.planned_s:.0f} s ({p.over:.1f}x)"
-                               for p in slow) or "every phase kept its plan, the margins did not hold"
-            text += (f": EXCEEDED by {(elapsed - self.plan.budget_s - margin) / 60:.1f} min; {causes}; the machine ran "
-                     f"{self.slowdown:.1f}x slower than the plan's rates (Costs, dvlo4d/demo/budget.py))")
+            causes = (
+                ", ".join(
+                    f"{p.name} took {p.actual_s:.0f} s instead of {p.planned_s:.0f} s ({p.over:.1f}x)" for p in slow
+                )
+                or "every phase kept its plan, the margins did not hold"
+            )
+            text += (
+                f": EXCEEDED by {(elapsed - self.plan.budget_s - margin) / 60:.1f} min; {causes}; the machine ran "
+                f"{self.slowdown:.1f}x slower than the plan's rates (Costs, dvlo4d/demo/budget.py))"
+            )
         if self.adapted:
             text += "; to keep the budget: " + "; ".join(self.adapted)
         return kept, text

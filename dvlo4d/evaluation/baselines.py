@@ -13,6 +13,7 @@ x forward, y left, z up), the project's LiDAR convention (docs/ARCHITECTURE.md);
 trajectory of the table is ``C_t = C_0 @ Tr @ P_t @ inv(Tr)``, as for the network's estimate
 (:func:`dvlo4d.evaluation.report.lidar_relative_to_cam_trajectory`).
 """
+
 from __future__ import annotations
 
 from collections.abc import Iterable, Iterator, Sequence

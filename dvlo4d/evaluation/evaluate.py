@@ -12,6 +12,7 @@ unless the caller already lowered torch's thread count. Progress: a bar per sequ
 terminal; elsewhere (a log file) one line every ~10 s with pairs done, pairs/s and the time left
 (:class:`dvlo4d.runtime.progress.Ticker`), for the network and for KISS-ICP alike.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -52,16 +53,16 @@ class SequenceSource:
 
 def kitti_source(root: str | Path, seq: str) -> SequenceSource:
     s = kitti.open_sequence(root, seq)
-    return SequenceSource(seq, len(s), s.calib.Tr, s.poses,
-                          lambda a, b: read_kitti_clip(s, a, b - a + 1))
+    return SequenceSource(seq, len(s), s.calib.Tr, s.poses, lambda a, b: read_kitti_clip(s, a, b - a + 1))
 
 
 def shard_source(shards: ShardSet, seq: str) -> SequenceSource:
     """A sequence of a ``sequences`` shard set; its ground truth is rebuilt while streaming from
     the stored float64 LiDAR-frame relative poses (see :func:`predict_sequence`)."""
     first = shards.read_frames(seq, 0, 0)
-    return SequenceSource(seq, int(shards.sequences[seq]["num_frames"]), first.Tr, None,
-                          lambda a, b: shards.read_frames(seq, a, b))
+    return SequenceSource(
+        seq, int(shards.sequences[seq]["num_frames"]), first.Tr, None, lambda a, b: shards.read_frames(seq, a, b)
+    )
 
 
 def sequence_chunks(source: SequenceSource, transform: ClipTransform, chunk_len: int) -> Iterator[tuple[dict, RawClip]]:
@@ -94,13 +95,20 @@ def phase_ticker(what: str, total: int, unit: str = "pairs", progress: bool = Tr
     shows a bar (stderr is not a terminal), else None."""
     from dvlo4d.runtime.progress import Ticker, is_terminal
 
-    return Ticker(what, total, unit, say=lambda line: print(line, flush=True)) if progress and not is_terminal() else None
+    return (
+        Ticker(what, total, unit, say=lambda line: print(line, flush=True)) if progress and not is_terminal() else None
+    )
 
 
 @torch.no_grad()
-def predict_sequence(module: WithNetwork, source: SequenceSource, transform: ClipTransform,
-                     chunk_len: int = 60, progress: bool = True,
-                     tick: Callable[[int, int], None] | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+def predict_sequence(
+    module: WithNetwork,
+    source: SequenceSource,
+    transform: ClipTransform,
+    chunk_len: int = 60,
+    progress: bool = True,
+    tick: Callable[[int, int], None] | None = None,
+) -> tuple[np.ndarray, np.ndarray | None]:
     """Predicted LiDAR-frame relative poses (P, 4, 4) of every pair of the sequence, and the
     recorded float64 ground truth between consecutive source frames (10 Hz; None if unlabeled).
     ``progress``: a bar on a terminal, else a line every ~10 s (module docstring). ``tick(done,
@@ -112,8 +120,9 @@ def predict_sequence(module: WithNetwork, source: SequenceSource, transform: Cli
     memory = net.init_memory(1, device)
     out, gt = [], []
     lines = phase_ticker(f"[evaluate] sequence {source.sequence}", pairs, progress=progress)
-    with tqdm(total=pairs, desc=f"sequence {source.sequence}", unit="pair",
-              disable=not progress or lines is not None) as bar:
+    with tqdm(
+        total=pairs, desc=f"sequence {source.sequence}", unit="pair", disable=not progress or lines is not None
+    ) as bar:
         for batch, raw in sequence_chunks(source, transform, chunk_len):
             pred, memory = predict_chunk(net, _to_device(batch, device), memory)
             out.append(pred[0].double().cpu().numpy())
@@ -138,12 +147,14 @@ def eval_transform(module: WithNetwork, setting: str, noise_sigma: float | None)
     return dataclasses.replace(
         base,
         frame_step=2 if setting == "5hz" else 1,
-        lidar_noise_sigma=(noise_sigma if noise_sigma is not None else DEFAULT_NOISE_SIGMA) if setting == "noise" else 0.0,
+        lidar_noise_sigma=(noise_sigma if noise_sigma is not None else DEFAULT_NOISE_SIGMA)
+        if setting == "noise"
+        else 0.0,
     )
 
 
 def detect_protocol(shards: str | Path | None) -> str:
-    """"argoverse" for shards written from Argoverse logs (Table II: ATE / RPE), else "kitti"."""
+    """ "argoverse" for shards written from Argoverse logs (Table II: ATE / RPE), else "kitti"."""
     if shards is None:
         return "kitti"
     return "argoverse" if ShardSet(shards).manifest["created"].get("dataset") == "argoverse" else "kitti"
@@ -157,16 +168,21 @@ def kiss_icp_row_possible() -> bool:
     return False
 
 
-def kiss_icp_trajectory(source: SequenceSource, frame_step: int, start: np.ndarray,
-                        progress: bool = False) -> np.ndarray:
+def kiss_icp_trajectory(
+    source: SequenceSource, frame_step: int, start: np.ndarray, progress: bool = False
+) -> np.ndarray:
     """KISS-ICP on every ``frame_step``-th scan of ``source``, as a camera-0 trajectory
     (M, 4, 4) starting at ``start`` (the scored frame, like the network's estimate);
     ``progress``: a line every ~10 s where no terminal shows a bar."""
     from dvlo4d.evaluation.report import lidar_relative_to_cam_trajectory
     from dvlo4d.geometry import relative_poses
 
-    lines = phase_ticker(f"[evaluate] KISS-ICP on sequence {source.sequence}",
-                         len(range(0, source.num_frames, frame_step)), "scans", progress)
+    lines = phase_ticker(
+        f"[evaluate] KISS-ICP on sequence {source.sequence}",
+        len(range(0, source.num_frames, frame_step)),
+        "scans",
+        progress,
+    )
 
     def scans() -> Iterator[np.ndarray]:
         for scan in iter_scans(source.read, source.num_frames, frame_step):
@@ -237,8 +253,13 @@ def evaluate(
     if module.device.type == "cpu":
         from dvlo4d.runtime.threads import use_threads
 
-        use_threads(module.cfg.data, 1, threads, cameras=int(module.cfg.model.num_cameras),
-                    say=(lambda line: print(f"[evaluate] {line}", flush=True)) if progress else None)
+        use_threads(
+            module.cfg.data,
+            1,
+            threads,
+            cameras=int(module.cfg.model.num_cameras),
+            say=(lambda line: print(f"[evaluate] {line}", flush=True)) if progress else None,
+        )
     transform = eval_transform(module, setting, noise_sigma)
     results, gts, kiss_ests = {}, {}, {}
     for seq in sequences:

@@ -7,6 +7,7 @@ which is why every state is 1-D and of one dtype. ``compute`` sorts by (sequence
 drops duplicates (a DistributedSampler repeats samples to even out the ranks), chains the
 relative poses into trajectories and scores them with :mod:`dvlo4d.metrics`.
 """
+
 from __future__ import annotations
 
 import math
@@ -74,13 +75,20 @@ class OdometryMetric(Metric):
         out._dtype = torch.float64
         return out
 
-    def update(self, seq_ids: list[str] | torch.Tensor, frame_idx: torch.Tensor, pred: torch.Tensor, gt: torch.Tensor) -> None:
+    def update(
+        self, seq_ids: list[str] | torch.Tensor, frame_idx: torch.Tensor, pred: torch.Tensor, gt: torch.Tensor
+    ) -> None:
         """Store one batch of B pairs; ``pred``, ``gt`` (B, 4, 4)."""
         self._scored = None
         if not isinstance(seq_ids, torch.Tensor):
             seq_ids = torch.tensor([encode_sequence(s) for s in seq_ids], dtype=torch.int64)
         b = pred.shape[0]
-        if pred.shape != (b, 4, 4) or gt.shape != (b, 4, 4) or seq_ids.shape != (b,) or frame_idx.reshape(-1).shape != (b,):
+        if (
+            pred.shape != (b, 4, 4)
+            or gt.shape != (b, 4, 4)
+            or seq_ids.shape != (b,)
+            or frame_idx.reshape(-1).shape != (b,)
+        ):
             raise ValueError(
                 f"update: expected seq_ids (B,), frame_idx (B,), pred and gt (B, 4, 4); got {tuple(seq_ids.shape)}, "
                 f"{tuple(frame_idx.shape)}, {tuple(pred.shape)}, {tuple(gt.shape)}"
@@ -119,15 +127,23 @@ class OdometryMetric(Metric):
         pred = self._cat(self.rel_pred).reshape(-1, 4, 4)  # (M, 4, 4)
         gt = self._cat(self.rel_gt).reshape(-1, 4, 4)
         order = np.lexsort((frame, seq))
-        keep = order[np.concatenate([[True], (np.diff(seq[order]) != 0) | (np.diff(frame[order]) != 0)])] if order.size else order
+        keep = (
+            order[np.concatenate([[True], (np.diff(seq[order]) != 0) | (np.diff(frame[order]) != 0)])]
+            if order.size
+            else order
+        )
         out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         for code in np.unique(seq[keep]):
             idx = keep[seq[keep] == code]
             name = decode_sequence(int(code))
             steps = np.unique(np.diff(frame[idx]))
             if steps.size > 1:
-                warnings.warn(f"sequence {name}: frame pairs are not evenly spaced (steps {steps.tolist()}); "
-                              "the trajectory chains the pairs present", RuntimeWarning, stacklevel=2)
+                warnings.warn(
+                    f"sequence {name}: frame pairs are not evenly spaced (steps {steps.tolist()}); "
+                    "the trajectory chains the pairs present",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
             ti = torch.from_numpy(idx)
             traj_gt, traj_pred = accumulate_poses(gt[ti]), accumulate_poses(pred[ti])  # (n+1, 4, 4)
             if name in self._tr:
@@ -139,7 +155,9 @@ class OdometryMetric(Metric):
         trajs = self._trajectories()  # compute() has synced the states already
         self._scored = trajs
         if not trajs:
-            warnings.warn("OdometryMetric.compute: no pair was seen on any rank; the means are NaN", RuntimeWarning, stacklevel=2)
+            warnings.warn(
+                "OdometryMetric.compute: no pair was seen on any rank; the means are NaN", RuntimeWarning, stacklevel=2
+            )
         values: dict[str, float] = {}
         kitti = {}
         rpes = {}

@@ -15,6 +15,7 @@ normal and reversed pairs is compared with the truth as well, and identical pair
 scene shows where the road bends, so yaw can be guessed from one frame too (then it keeps its sign
 when the pair is reversed), and a network may measure translation long before rotation.
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
@@ -60,8 +61,7 @@ class PairProbe:
     def registers_yaw(self) -> bool:
         """Rotation registered: the yaw follows the truth in both orders (correlation > 0.5) and a
         frame paired with itself turns less than half the true spread."""
-        return (self.yaw_corr > 0.5 and self.reversed_yaw_corr > 0.5
-                and self.identical_yaw < 0.5 * self.true_yaw_std)
+        return self.yaw_corr > 0.5 and self.reversed_yaw_corr > 0.5 and self.identical_yaw < 0.5 * self.true_yaw_std
 
 
 def yaw_deg(R: np.ndarray) -> np.ndarray:
@@ -75,8 +75,9 @@ def correlation(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.corrcoef(a, b)[0, 1]) if a.std() > 0 and b.std() > 0 else float("nan")
 
 
-def _single_pair_poses(net: Any, frames: list[Any], order: list[tuple[int, int]], batch_size: int,
-                       device: torch.device) -> tuple[np.ndarray, np.ndarray]:
+def _single_pair_poses(
+    net: Any, frames: list[Any], order: list[tuple[int, int]], batch_size: int, device: torch.device
+) -> tuple[np.ndarray, np.ndarray]:
     """Predicted yaw [deg] (len(order), B) and translations (len(order), B, 3) of the pairs
     (previous, current) of ``order``, from the encodings ``frames`` of every frame, each pair with
     empty memory banks."""

@@ -12,6 +12,7 @@ Typical use (``evaluate`` / ``demo``)::
     baselines = reference_baselines({seq: gt for seq, (gt, _) in results.items()})
     write_run_outputs(out_dir, results, baselines=baselines, method="DVLO4D")
 """
+
 from __future__ import annotations
 
 import csv
@@ -118,9 +119,17 @@ class MethodMetrics:
     def as_dict(self) -> dict:
         return {
             "sequences": {s: m.as_dict() for s, m in self.sequences.items()},
-            "mean_of_sequences": {"t_rel": self.mean_t_rel, "r_rel": self.mean_r_rel,
-                                  "ate_se3": self.mean_ate, "rpe_trans": self.mean_rpe},
-            "pooled": {"t_rel": self.pooled.t_rel, "r_rel": self.pooled.r_rel, "num_segments": self.pooled.num_segments},
+            "mean_of_sequences": {
+                "t_rel": self.mean_t_rel,
+                "r_rel": self.mean_r_rel,
+                "ate_se3": self.mean_ate,
+                "rpe_trans": self.mean_rpe,
+            },
+            "pooled": {
+                "t_rel": self.pooled.t_rel,
+                "r_rel": self.pooled.r_rel,
+                "num_segments": self.pooled.num_segments,
+            },
         }
 
 
@@ -158,7 +167,9 @@ def lidar_relative_to_cam_trajectory(rel_lidar: ArrayLike, Tr: ArrayLike, start:
     return cam
 
 
-def write_lidar_relative_poses(path: str | os.PathLike, rel_lidar: ArrayLike, Tr: ArrayLike, start: ArrayLike | None = None) -> np.ndarray:
+def write_lidar_relative_poses(
+    path: str | os.PathLike, rel_lidar: ArrayLike, Tr: ArrayLike, start: ArrayLike | None = None
+) -> np.ndarray:
     """Write :func:`lidar_relative_to_cam_trajectory` as a KITTI poses file; returns it."""
     cam = lidar_relative_to_cam_trajectory(rel_lidar, Tr, start)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
@@ -182,7 +193,9 @@ def mean_relative_translation(gt: ArrayLike) -> np.ndarray:
     return relative_poses(g)[:, :3, 3].mean(axis=0)
 
 
-def mean_velocity_trajectory(num_frames: int, mean_translation: ArrayLike, start: ArrayLike | None = None) -> np.ndarray:
+def mean_velocity_trajectory(
+    num_frames: int, mean_translation: ArrayLike, start: ArrayLike | None = None
+) -> np.ndarray:
     """The mean-velocity baseline (num_frames, 4, 4): every relative pose is
     ``[I | mean_translation]`` (no rotation), i.e. a constant-velocity straight line from
     ``start`` (identity by default) along ``R_start @ mean_translation``."""
@@ -226,9 +239,14 @@ def _sequence_ids(methods: Sequence[MethodMetrics]) -> list[str]:
     return seqs
 
 
-def _paired_table(title: str, methods: Sequence[MethodMetrics], names: tuple[str, str], mean_head: list[str],
-                  per_sequence: Callable[[SequenceMetrics], list[str]],
-                  mean: Callable[[MethodMetrics], list[str]]) -> list[str]:
+def _paired_table(
+    title: str,
+    methods: Sequence[MethodMetrics],
+    names: tuple[str, str],
+    mean_head: list[str],
+    per_sequence: Callable[[SequenceMetrics], list[str]],
+    mean: Callable[[MethodMetrics], list[str]],
+) -> list[str]:
     """Markdown lines: one row per method, two cells per sequence, then the two mean cells."""
     seqs = _sequence_ids(methods)
     head = ["Method"] + [f"{s} {k}" for s in seqs for k in names] + mean_head
@@ -246,12 +264,20 @@ def format_argoverse_table(methods: Sequence[MethodMetrics]) -> str:
     ("Mean on 00-23" over the 24 evaluation logs; here over the logs evaluated)."""
     seqs = _sequence_ids(methods)
     span = f"{seqs[0]}-{seqs[-1]}" if len(seqs) > 1 else seqs[0]
-    lines = _paired_table("## Argoverse odometry: ATE [m] / RPE [m]", methods, ("ATE", "RPE"),
-                          [f"Mean on {span} ATE", "RPE"],
-                          lambda sm: [_fmt(sm.ate_se3.rmse, 3), _fmt(sm.rpe.trans_rmse, 3)],
-                          lambda m: [_fmt(m.mean_ate, 3), _fmt(m.mean_rpe, 3)])
-    lines += ["", "ATE: RMSE of the positions after an SE(3) Umeyama alignment of the whole log; RPE: RMSE "
-              "of the translation error of consecutive sweeps (10 Hz). Mean: plain mean over the logs.", ""]
+    lines = _paired_table(
+        "## Argoverse odometry: ATE [m] / RPE [m]",
+        methods,
+        ("ATE", "RPE"),
+        [f"Mean on {span} ATE", "RPE"],
+        lambda sm: [_fmt(sm.ate_se3.rmse, 3), _fmt(sm.rpe.trans_rmse, 3)],
+        lambda m: [_fmt(m.mean_ate, 3), _fmt(m.mean_rpe, 3)],
+    )
+    lines += [
+        "",
+        "ATE: RMSE of the positions after an SE(3) Umeyama alignment of the whole log; RPE: RMSE "
+        "of the translation error of consecutive sweeps (10 Hz). Mean: plain mean over the logs.",
+        "",
+    ]
     return "\n".join(lines)
 
 
@@ -261,17 +287,24 @@ def format_table(methods: Sequence[MethodMetrics], protocol: str = "kitti") -> s
     puts the Table II layout (:func:`format_argoverse_table`) first."""
     if protocol not in PROTOCOLS:
         raise ValueError(f"protocol must be one of {PROTOCOLS}, got {protocol!r}")
-    lines = _paired_table("## KITTI odometry: t_rel [%] / r_rel [deg/100 m]", methods, ("t_rel", "r_rel"),
-                          ["Mean t_rel", "Mean r_rel"], lambda sm: [_fmt(sm.kitti.t_rel), _fmt(sm.kitti.r_rel)],
-                          lambda m: [_fmt(m.mean_t_rel), _fmt(m.mean_r_rel)])
+    lines = _paired_table(
+        "## KITTI odometry: t_rel [%] / r_rel [deg/100 m]",
+        methods,
+        ("t_rel", "r_rel"),
+        ["Mean t_rel", "Mean r_rel"],
+        lambda sm: [_fmt(sm.kitti.t_rel), _fmt(sm.kitti.r_rel)],
+        lambda m: [_fmt(m.mean_t_rel), _fmt(m.mean_r_rel)],
+    )
     lines += [
         "",
-        "Mean: plain mean of the per-sequence values (the paper's \"mean\" column). "
+        'Mean: plain mean of the per-sequence values (the paper\'s "mean" column). '
         "Pooled over all segments of all sequences (the KITTI leaderboard figure):",
         "",
     ]
     for m in methods:
-        lines.append(f"- {m.name}: t_rel {_fmt(m.pooled.t_rel)} %, r_rel {_fmt(m.pooled.r_rel)} deg/100 m ({m.pooled.num_segments} segments)")
+        lines.append(
+            f"- {m.name}: t_rel {_fmt(m.pooled.t_rel)} %, r_rel {_fmt(m.pooled.r_rel)} deg/100 m ({m.pooled.num_segments} segments)"
+        )
     lines += [
         "",
         "## ATE / RPE",
@@ -313,8 +346,16 @@ def write_metrics_json(path: str | os.PathLike, main: MethodMetrics, baselines: 
 
 
 CSV_COLUMNS = (
-    "method", "sequence", "num_frames", "num_segments", "t_rel", "r_rel",
-    "ate_se3_rmse", "ate_sim3_rmse", "rpe_trans_rmse", "rpe_rot_rmse",
+    "method",
+    "sequence",
+    "num_frames",
+    "num_segments",
+    "t_rel",
+    "r_rel",
+    "ate_se3_rmse",
+    "ate_sim3_rmse",
+    "rpe_trans_rmse",
+    "rpe_rot_rmse",
 )
 
 
@@ -331,10 +372,43 @@ def write_metrics_csv(path: str | os.PathLike, methods: Sequence[MethodMetrics])
         w.writerow(CSV_COLUMNS)
         for m in methods:
             for s, sm in m.sequences.items():
-                w.writerow([cell(v) for v in (m.name, s, sm.num_frames, sm.kitti.num_segments, sm.kitti.t_rel, sm.kitti.r_rel,
-                                             sm.ate_se3.rmse, sm.ate_sim3.rmse, sm.rpe.trans_rmse, sm.rpe.rot_rmse)])
-            w.writerow([cell(v) for v in (m.name, "mean_of_sequences", "", "", m.mean_t_rel, m.mean_r_rel, "", "", "", "")])
-            w.writerow([cell(v) for v in (m.name, "pooled", "", m.pooled.num_segments, m.pooled.t_rel, m.pooled.r_rel, "", "", "", "")])
+                w.writerow(
+                    [
+                        cell(v)
+                        for v in (
+                            m.name,
+                            s,
+                            sm.num_frames,
+                            sm.kitti.num_segments,
+                            sm.kitti.t_rel,
+                            sm.kitti.r_rel,
+                            sm.ate_se3.rmse,
+                            sm.ate_sim3.rmse,
+                            sm.rpe.trans_rmse,
+                            sm.rpe.rot_rmse,
+                        )
+                    ]
+                )
+            w.writerow(
+                [cell(v) for v in (m.name, "mean_of_sequences", "", "", m.mean_t_rel, m.mean_r_rel, "", "", "", "")]
+            )
+            w.writerow(
+                [
+                    cell(v)
+                    for v in (
+                        m.name,
+                        "pooled",
+                        "",
+                        m.pooled.num_segments,
+                        m.pooled.t_rel,
+                        m.pooled.r_rel,
+                        "",
+                        "",
+                        "",
+                        "",
+                    )
+                ]
+            )
     return path
 
 
@@ -400,8 +474,12 @@ def write_run_outputs(
     return [main, *others]
 
 
-def write_plots(folder: Path, results: Mapping[str, tuple[ArrayLike, ArrayLike]],
-                baselines: Mapping[str, Mapping[str, ArrayLike]], scores: Sequence[MethodMetrics]) -> None:
+def write_plots(
+    folder: Path,
+    results: Mapping[str, tuple[ArrayLike, ArrayLike]],
+    baselines: Mapping[str, Mapping[str, ArrayLike]],
+    scores: Sequence[MethodMetrics],
+) -> None:
     """``trajectory_<seq>.png`` (ground truth and every method of the table), ``sequences.png``
     (t_rel / r_rel bars of every method per sequence and their mean) and
     ``errors_per_length.png`` (the first method per sequence and pooled; it names the segment
@@ -413,6 +491,11 @@ def write_plots(folder: Path, results: Mapping[str, tuple[ArrayLike, ArrayLike]]
     per_length = {s: sm.kitti for s, sm in main.sequences.items()}
     per_length["pooled"] = main.pooled
     save_errors_per_length_plot(folder / "errors_per_length.png", per_length, title=main.name)
-    bars = {m.name: {**{s: (sm.kitti.t_rel, sm.kitti.r_rel) for s, sm in m.sequences.items()},
-                     "mean": (m.mean_t_rel, m.mean_r_rel)} for m in scores}
+    bars = {
+        m.name: {
+            **{s: (sm.kitti.t_rel, sm.kitti.r_rel) for s, sm in m.sequences.items()},
+            "mean": (m.mean_t_rel, m.mean_r_rel),
+        }
+        for m in scores
+    }
     save_sequence_bars_plot(folder / "sequences.png", bars, title="KITTI t_rel / r_rel per sequence")

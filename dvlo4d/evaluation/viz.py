@@ -8,6 +8,7 @@ devkit draws them. Every trajectory picture of the project uses this frame (the 
 the TensorBoard ``val/trajectory/<seq>`` images of ``fit`` and the demo);
 :func:`camera_trajectory` converts LiDAR-frame poses first, and the axes say which frame.
 """
+
 from __future__ import annotations
 
 import os
@@ -94,9 +95,7 @@ def plot_trajectory(
 
 
 def plot_errors_per_length(
-    results: Mapping[str, OdometryErrors],
-    title: str = "",
-    figsize: tuple[float, float] = (10.0, 4.0),
+    results: Mapping[str, OdometryErrors], title: str = "", figsize: tuple[float, float] = (10.0, 4.0)
 ) -> Figure:
     """t_rel (%) and r_rel (deg/100 m) against segment length, one line per ``{label: result}``
     (e.g. one per sequence or method); lengths without segments are left out, and the figure
@@ -128,10 +127,12 @@ def _metres(lengths: list[float]) -> str:
 
 
 def missing_lengths_note(results: Mapping[str, OdometryErrors]) -> str:
-    """"" when every segment length has segments in some result, else a line naming the
+    """ "" when every segment length has segments in some result, else a line naming the
     lengths shown and those without any segment (trajectories shorter than them)."""
     lengths = sorted({le.length for res in results.values() for le in res.per_length.values()})
-    shown = [x for x in lengths if any(res.per_length[x].num_segments for res in results.values() if x in res.per_length)]
+    shown = [
+        x for x in lengths if any(res.per_length[x].num_segments for res in results.values() if x in res.per_length)
+    ]
     absent = [x for x in lengths if x not in shown]
     if not absent:
         return ""
@@ -141,9 +142,7 @@ def missing_lengths_note(results: Mapping[str, OdometryErrors]) -> str:
 
 
 def plot_sequence_bars(
-    table: Mapping[str, Mapping[str, tuple[float, float]]],
-    title: str = "",
-    figsize: tuple[float, float] = (10.0, 4.0),
+    table: Mapping[str, Mapping[str, tuple[float, float]]], title: str = "", figsize: tuple[float, float] = (10.0, 4.0)
 ) -> Figure:
     """Grouped bars of t_rel (%) and r_rel (deg/100 m) per sequence.
 
@@ -176,16 +175,29 @@ def plot_sequence_bars(
     return fig
 
 
-def save_trajectory_plot(path: str | os.PathLike, gt: ArrayLike, estimates: ArrayLike | Mapping[str, ArrayLike], title: str = "", dpi: int = DEFAULT_DPI) -> Path:
+def save_trajectory_plot(
+    path: str | os.PathLike,
+    gt: ArrayLike,
+    estimates: ArrayLike | Mapping[str, ArrayLike],
+    title: str = "",
+    dpi: int = DEFAULT_DPI,
+) -> Path:
     """:func:`plot_trajectory` written as PNG."""
     return save_figure(plot_trajectory(gt, estimates, title), path, dpi)
 
 
-def save_errors_per_length_plot(path: str | os.PathLike, results: Mapping[str, OdometryErrors], title: str = "", dpi: int = DEFAULT_DPI) -> Path:
+def save_errors_per_length_plot(
+    path: str | os.PathLike, results: Mapping[str, OdometryErrors], title: str = "", dpi: int = DEFAULT_DPI
+) -> Path:
     """:func:`plot_errors_per_length` written as PNG."""
     return save_figure(plot_errors_per_length(results, title), path, dpi)
 
 
-def save_sequence_bars_plot(path: str | os.PathLike, table: Mapping[str, Mapping[str, tuple[float, float]]], title: str = "", dpi: int = DEFAULT_DPI) -> Path:
+def save_sequence_bars_plot(
+    path: str | os.PathLike,
+    table: Mapping[str, Mapping[str, tuple[float, float]]],
+    title: str = "",
+    dpi: int = DEFAULT_DPI,
+) -> Path:
     """:func:`plot_sequence_bars` written as PNG."""
     return save_figure(plot_sequence_bars(table, title), path, dpi)

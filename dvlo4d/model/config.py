@@ -6,6 +6,7 @@ is marked [paper] it is printed in the DVLO4D paper; [ELO] is EfficientLO-Net's 
 (IRMVLab/EfficientLO-Net), [DVLO] the DVLO code (IRMVLab/DVLO), [DETR] Deformable DETR
 (fundamentalvision/Deformable-DETR) and [ours] is a choice the paper and the references leave open.
 """
+
 from __future__ import annotations
 
 from collections.abc import Mapping
@@ -42,8 +43,19 @@ def _every(ok: Any, v: Any) -> bool:
     return isinstance(v, (list, tuple)) and all(_every(ok, x) if isinstance(x, (list, tuple)) else ok(x) for x in v)
 
 
-_POSITIVE_INTS = ("num_cameras", "history_len", "cost_init_k", "cost_k", "cost_patch_k", "up_k", "sqf_heads",
-                  "sqf_points", "tiu_heads", "cost_dim", "tiu_dim")
+_POSITIVE_INTS = (
+    "num_cameras",
+    "history_len",
+    "cost_init_k",
+    "cost_k",
+    "cost_patch_k",
+    "up_k",
+    "sqf_heads",
+    "sqf_points",
+    "tiu_heads",
+    "cost_dim",
+    "tiu_dim",
+)
 _PAIRS = ("cost_init_window", "cost_patch_window", "fine_cost_window", "up_window", "cluster_region")
 _PAIR_LISTS = ("strides", "sa_windows", "image_strides", "cost_windows")
 _INT_LISTS = ("channels", "sa_hidden", "image_channels", "sa_k")
@@ -56,10 +68,17 @@ def range_problems(model: Mapping[str, Any]) -> list[str]:
     checks: list[tuple[str, Any, str]] = [(k, lambda v: v >= 1, "must be >= 1") for k in _POSITIVE_INTS]
     checks += [("head_dropout", lambda v: 0 <= v < 1, "must be in [0, 1)")]
     checks += [(k, _is_pair, "must be [rows, cols], two integers >= 1") for k in _PAIRS]
-    checks += [(k, lambda v: isinstance(v, (list, tuple)) and all(_is_pair(p) for p in v),
-                "must be a list of [rows, cols] pairs of integers >= 1") for k in _PAIR_LISTS]
-    checks += [(k, lambda v: _every(lambda c: _is_int(c) and c >= 1, v), "must be a list of integers >= 1")
-               for k in _INT_LISTS]
+    checks += [
+        (
+            k,
+            lambda v: isinstance(v, (list, tuple)) and all(_is_pair(p) for p in v),
+            "must be a list of [rows, cols] pairs of integers >= 1",
+        )
+        for k in _PAIR_LISTS
+    ]
+    checks += [
+        (k, lambda v: _every(lambda c: _is_int(c) and c >= 1, v), "must be a list of integers >= 1") for k in _INT_LISTS
+    ]
     checks += [(k, lambda v: _every(lambda r: r > 0, v), "must be a list of radii > 0") for k in _RADIUS_LISTS]
     problems = []
     for key, ok, what in checks:
@@ -164,6 +183,9 @@ class ModelConfig:
             (``torch.utils.checkpoint``) to fit batch 8 at paper size on a 24 GB card.
     """
 
+    # one line per field, not formatted: its trailing comment is its docs/CONFIG.md entry (dvlo4d.config.reference)
+    # fmt: off
+
     # point encoder
     strides: list[list[int]] = field(default_factory=lambda: [[4, 8], [2, 2], [2, 2], [1, 2]])
     channels: list[int] = field(default_factory=lambda: [16, 32, 64, 128])
@@ -217,6 +239,7 @@ class ModelConfig:
     tiu_activation: str = "leaky_relu"
     # memory
     activation_checkpointing: bool = False
+    # fmt: on
 
     @property
     def num_levels(self) -> int:

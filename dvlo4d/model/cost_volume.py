@@ -15,6 +15,7 @@ grid (``model.fine_cost_target: input``): frame-1 pixel (h, w) then searches fra
 ``Eu = [p, q, q - p, |q - p|]`` (10 values). Every MLP layer has BN + ReLU, the last one before
 each softmax included (as the reference). Softmaxes run over valid neighbours only.
 """
+
 from __future__ import annotations
 
 import torch
@@ -65,7 +66,13 @@ class AttentiveCostVolume(nn.Module):
         self.match_logit = nn.Linear(dim, 1) if correspondences else None  # soft correspondences (match)
 
     def _group(
-        self, xyz1: torch.Tensor, xyz2: torch.Tensor, window: tuple[int, int], k: int, radius: float, nearest: bool,
+        self,
+        xyz1: torch.Tensor,
+        xyz2: torch.Tensor,
+        window: tuple[int, int],
+        k: int,
+        radius: float,
+        nearest: bool,
         stride: tuple[int, int] = (1, 1),
     ) -> Neighbours:
         """Neighbours in ``xyz2`` (B, H * s_H, W * s_W, 3) of every ``xyz1`` (B, H, W, 3) pixel,
@@ -92,13 +99,16 @@ class AttentiveCostVolume(nn.Module):
         B = xyz1.shape[0]
         p = xyz1.reshape(B, -1, 3)
         f1 = feat1.reshape(B, p.shape[1], -1)
-        nb = self._group(xyz1, xyz2, self.query_window, self.query_k, self.query_radius, nearest=True,
-                         stride=self.target_stride)
+        nb = self._group(
+            xyz1, xyz2, self.query_window, self.query_k, self.query_radius, nearest=True, stride=self.target_stride
+        )
         q = gather_neighbours(xyz2, nb.index)  # (B, N, Kq, 3)
         eu = relative_encoding(p, q)  # (B, N, Kq, 10)
         N, K = nb.index.shape[1:]
-        h = self.mlp1(torch.cat([eu, f1.unsqueeze(2).expand(B, N, K, f1.shape[-1]), gather_neighbours(feat2, nb.index)], -1),
-                      nb.mask)
+        h = self.mlp1(
+            torch.cat([eu, f1.unsqueeze(2).expand(B, N, K, f1.shape[-1]), gather_neighbours(feat2, nb.index)], -1),
+            nb.mask,
+        )
         return h, eu, nb, q
 
     def _attend(self, h: torch.Tensor, eu: torch.Tensor, nb: Neighbours) -> torch.Tensor:
@@ -120,9 +130,7 @@ class AttentiveCostVolume(nn.Module):
         w = masked_softmax(self.mlp3(x, nb.mask), nb.mask.unsqueeze(-1), dim=2)
         return (w * e_k).sum(2).reshape(B, H, W, -1)
 
-    def forward(
-        self, xyz1: torch.Tensor, feat1: torch.Tensor, xyz2: torch.Tensor, feat2: torch.Tensor
-    ) -> torch.Tensor:
+    def forward(self, xyz1: torch.Tensor, feat1: torch.Tensor, xyz2: torch.Tensor, feat2: torch.Tensor) -> torch.Tensor:
         """xyz1 (B, H, W, 3), feat1 (B, H, W, C1), xyz2 (B, H2, W2, 3), feat2 (B, H2, W2, C2)
         -> E (B, H, W, D); (H2, W2) is (H, W) times ``target_stride`` (rounded up)."""
         h, eu, nb, _ = self._point_to_point(xyz1, feat1, xyz2, feat2)
@@ -147,7 +155,9 @@ class AttentiveCostVolume(nn.Module):
         h, _, nb, q = self._point_to_point(xyz1, feat1, xyz2, feat2)
         return self._soft_correspondence(h, nb, q)
 
-    def _soft_correspondence(self, h: torch.Tensor, nb: Neighbours, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _soft_correspondence(
+        self, h: torch.Tensor, nb: Neighbours, q: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """``sum_j softmax_j(FC(h_ij)) q_j`` (B, N, 3) and whether point i has a neighbour (B, N)."""
         if self.match_logit is None:
             raise RuntimeError("this cost volume was built without correspondences=True")

@@ -12,6 +12,7 @@ Two entry points share one code path:
   A training loop encodes each of the T_s + 1 frames of a sub-clip once and calls ``estimate``
   per pair.
 """
+
 from __future__ import annotations
 
 import math
@@ -94,17 +95,29 @@ class FrameEncoder(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.points = PointEncoder(
-            strides=cfg.strides, channels=cfg.channels, hidden=cfg.sa_hidden, windows=cfg.sa_windows, ks=cfg.sa_k,
-            radii=cfg.sa_radius, wrap=cfg.wrap_azimuth,
+            strides=cfg.strides,
+            channels=cfg.channels,
+            hidden=cfg.sa_hidden,
+            windows=cfg.sa_windows,
+            ks=cfg.sa_k,
+            radii=cfg.sa_radius,
+            wrap=cfg.wrap_azimuth,
         )
         self.fuses = cfg.fusion != "none"
         if self.fuses:
             self.image = ImageEncoder(cfg.image_channels, cfg.image_strides)
             self.fusion = nn.ModuleList(
                 LevelFusion(
-                    local=local_fusion(cfg.fusion, channels=c, image_channels=ci, cameras=cfg.num_cameras,
-                                       heads=cfg.sqf_heads, points=cfg.sqf_points, window=cfg.fusion_window,
-                                       region=cfg.cluster_region),
+                    local=local_fusion(
+                        cfg.fusion,
+                        channels=c,
+                        image_channels=ci,
+                        cameras=cfg.num_cameras,
+                        heads=cfg.sqf_heads,
+                        points=cfg.sqf_points,
+                        window=cfg.fusion_window,
+                        region=cfg.cluster_region,
+                    ),
                     channels=c,
                     max_depth=cfg.fusion_max_depth,
                 )
@@ -151,7 +164,14 @@ class FrameEncoder(nn.Module):
         xyzs, feats = [], []
         for l in range(self.cfg.num_levels):
             xyz, features = maybe_checkpoint(
-                self._level, l, xyz, features, image_levels[l], lidar_to_image, image_size, padded_hw,
+                self._level,
+                l,
+                xyz,
+                features,
+                image_levels[l],
+                lidar_to_image,
+                image_size,
+                padded_hw,
                 enabled=self.cfg.activation_checkpointing,
             )
             xyzs.append(xyz)
@@ -181,13 +201,23 @@ class DVLO4D(nn.Module):
 
         solves = cfg.pose_solver == "procrustes"
 
-        def cost_volume(level: int, window: list[int], k: int, target_stride: list[int] = (1, 1),
-                        correspondences: bool = False) -> AttentiveCostVolume:
+        def cost_volume(
+            level: int, window: list[int], k: int, target_stride: list[int] = (1, 1), correspondences: bool = False
+        ) -> AttentiveCostVolume:
             c = cfg.channels[level]
             return AttentiveCostVolume(
-                channels1=c, channels2=c, dim=D, hidden=hid, query_window=window, query_k=k,
-                query_radius=cfg.cost_query_radius, patch_window=cfg.cost_patch_window, patch_k=cfg.cost_patch_k,
-                patch_radius=cfg.cost_radius[level], wrap=cfg.wrap_azimuth, target_stride=target_stride,
+                channels1=c,
+                channels2=c,
+                dim=D,
+                hidden=hid,
+                query_window=window,
+                query_k=k,
+                query_radius=cfg.cost_query_radius,
+                patch_window=cfg.cost_patch_window,
+                patch_k=cfg.cost_patch_k,
+                patch_radius=cfg.cost_radius[level],
+                wrap=cfg.wrap_azimuth,
+                target_stride=target_stride,
                 correspondences=correspondences,
             )
 
@@ -198,35 +228,69 @@ class DVLO4D(nn.Module):
 
         def upsampler(level: int) -> EmbeddingUpsampler:
             return EmbeddingUpsampler(
-                dense_channels=cfg.channels[level], coarse_channels=D, dim=D, hidden=hid,
-                stride=cfg.strides[level + 1], window=cfg.up_window, k=cfg.up_k, radius=cfg.up_radius[level],
+                dense_channels=cfg.channels[level],
+                coarse_channels=D,
+                dim=D,
+                hidden=hid,
+                stride=cfg.strides[level + 1],
+                window=cfg.up_window,
+                k=cfg.up_k,
+                radius=cfg.up_radius[level],
                 wrap=cfg.wrap_azimuth,
             )
 
         def pose_head() -> PoseHead:
             return PoseHead(dim=D, hidden=cfg.head_hidden, dropout=cfg.head_dropout, identity_init=identity)
 
-        pool = SetConv(in_channels=D, widths=[hid, D, D], stride=cfg.strides[L - 1], window=cfg.sa_windows[L - 1],
-                       k=cfg.sa_k[L - 1], radius=cfg.sa_radius[L - 1], wrap=cfg.wrap_azimuth)
-        self.coarse = CoarseEmbedding(coarse_channels=cfg.channels[L - 1], dim=D, hidden=hid,
-                                      cost_volume=cost_volume(L - 2, cfg.cost_init_window, cfg.cost_init_k), pool=pool)
+        pool = SetConv(
+            in_channels=D,
+            widths=[hid, D, D],
+            stride=cfg.strides[L - 1],
+            window=cfg.sa_windows[L - 1],
+            k=cfg.sa_k[L - 1],
+            radius=cfg.sa_radius[L - 1],
+            wrap=cfg.wrap_azimuth,
+        )
+        self.coarse = CoarseEmbedding(
+            coarse_channels=cfg.channels[L - 1],
+            dim=D,
+            hidden=hid,
+            cost_volume=cost_volume(L - 2, cfg.cost_init_window, cfg.cost_init_k),
+            pool=pool,
+        )
         # refinement levels, coarsest first: L-2, ..., 0
         self.refine = nn.ModuleList(
             RefinementLevel(
-                channels=cfg.channels[l], dim=D, hidden=hid, cost_volume=refinement_cost_volume(l),
-                up_embedding=upsampler(l), up_mask=upsampler(l), head=None if solves else pose_head(),
-                solver=ProcrustesPoseSolver(dim=D, damping=cfg.solver_damping,
-                                            iterations=cfg.solver_iterations) if solves else None,
+                channels=cfg.channels[l],
+                dim=D,
+                hidden=hid,
+                cost_volume=refinement_cost_volume(l),
+                up_embedding=upsampler(l),
+                up_mask=upsampler(l),
+                head=None if solves else pose_head(),
+                solver=ProcrustesPoseSolver(dim=D, damping=cfg.solver_damping, iterations=cfg.solver_iterations)
+                if solves
+                else None,
             )
             for l in reversed(range(L - 1))
         )
         if cfg.use_tiu:
             self.interaction = TemporalInteraction(
-                feature_dim=D, dim=cfg.tiu_dim, heads=cfg.tiu_heads, hidden=cfg.tiu_hidden,
-                history_len=cfg.history_len, identity_init=identity, activation=cfg.tiu_activation,
+                feature_dim=D,
+                dim=cfg.tiu_dim,
+                heads=cfg.tiu_heads,
+                hidden=cfg.tiu_hidden,
+                history_len=cfg.history_len,
+                identity_init=identity,
+                activation=cfg.tiu_activation,
             )
-            self.update = TemporalUpdate(dim=cfg.tiu_dim, hidden=cfg.tiu_hidden, mode=cfg.tiu_update,
-                                         identity_init=identity, activation=cfg.tiu_activation)
+            self.update = TemporalUpdate(
+                dim=cfg.tiu_dim,
+                hidden=cfg.tiu_hidden,
+                mode=cfg.tiu_update,
+                identity_init=identity,
+                activation=cfg.tiu_activation,
+            )
         else:
             self.coarse_head = pose_head()
         self._register_load_state_dict_pre_hook(_legacy_keys_hook)
@@ -270,8 +334,9 @@ class DVLO4D(nn.Module):
         qs, ts = [q], [t]
         state = LevelState(cur.xyz[L - 1], embedding, mask, q, t)  # un-warped grid: the whole pose is pending
         for step, level in zip(self.refine, reversed(range(L - 1))):
-            q, t, state = maybe_checkpoint(step, f1[level], f2[level], state, q, t,
-                                           self._level_fov(cur, level), enabled=ckpt)
+            q, t, state = maybe_checkpoint(
+                step, f1[level], f2[level], state, q, t, self._level_fov(cur, level), enabled=ckpt
+            )
             qs.append(q)
             ts.append(t)
         if self.cfg.use_tiu:

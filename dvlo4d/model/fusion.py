@@ -23,6 +23,7 @@ The global adaptive fusion follows the DVLO paper's formula (code: IRMVLab/DVLO)
 of summed gates. Unlike the DVLO code (3.6) nothing is detached: the image branch is trained
 through the fused features of both frames.
 """
+
 from __future__ import annotations
 
 import math
@@ -59,9 +60,7 @@ def camera_references(
         ``max_depth`` and inside the valid image area (DVLO ``pts_valid``, 3.2).
     """
     if image_size.shape[-2] != lidar_to_image.shape[-3]:  # no silent broadcast of one camera's size
-        raise ValueError(
-            f"image_size has {image_size.shape[-2]} cameras, lidar_to_image {lidar_to_image.shape[-3]}"
-        )
+        raise ValueError(f"image_size has {image_size.shape[-2]} cameras, lidar_to_image {lidar_to_image.shape[-3]}")
     uv, depth = project_to_image(xyz[:, None], lidar_to_image)  # (B, Nc, N, 2), (B, Nc, N)
     size = image_size.to(uv.dtype)  # (B, Nc, 2) as (h, w)
     u, v = uv.unbind(-1)
@@ -179,16 +178,27 @@ class GlobalAdaptiveFusion(nn.Module):
         return (a_p * lidar + a_l * fused) / (a_p + a_l).clamp_min(1e-6)
 
 
-def local_fusion(strategy: str, *, channels: int, image_channels: int, cameras: int, heads: int, points: int,
-                 window: int, region: list[int]) -> nn.Module:
+def local_fusion(
+    strategy: str,
+    *,
+    channels: int,
+    image_channels: int,
+    cameras: int,
+    heads: int,
+    points: int,
+    window: int,
+    region: list[int],
+) -> nn.Module:
     """The local fuser of ``model.fusion`` (Table VII): ``"query"`` (SQF, the paper's), or one of
     the compared strategies of :mod:`dvlo4d.model.local_fusion`."""
     if strategy == "query":
-        return SparseQueryFusion(channels=channels, image_channels=image_channels, heads=heads, points=points,
-                                 cameras=cameras)
+        return SparseQueryFusion(
+            channels=channels, image_channels=image_channels, heads=heads, points=points, cameras=cameras
+        )
     if strategy == "attention":
-        return WindowAttentionFusion(channels=channels, image_channels=image_channels, heads=heads, window=window,
-                                     cameras=cameras)
+        return WindowAttentionFusion(
+            channels=channels, image_channels=image_channels, heads=heads, window=window, cameras=cameras
+        )
     if strategy == "cnn":
         return PointSamplingFusion(channels=channels, image_channels=image_channels, cameras=cameras)
     if strategy == "clustering":

@@ -15,6 +15,7 @@ it lies inside the grid in rows (columns wrap around in azimuth when ``wrap``), 
 Slots beyond the number of candidates are masked out (the reference's ``flag_copy`` duplicates
 the first hit instead; with masked reductions the result is the same).
 """
+
 from __future__ import annotations
 
 from typing import NamedTuple
@@ -32,7 +33,9 @@ class Neighbours(NamedTuple):
     mask: torch.Tensor
 
 
-def window_offsets(window: tuple[int, int] | list[int], device: torch.device | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def window_offsets(
+    window: tuple[int, int] | list[int], device: torch.device | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Row and column offsets (P,) of a kH x kW window centred on its middle pixel, row-major."""
     kh, kw = window
     dh = torch.arange(kh, device=device) - kh // 2

@@ -5,6 +5,7 @@ The paper cites EPNet's "convolutional feature pyramid"; we follow DVLO's form o
 no residual and nothing after the second conv, channels equal to the LiDAR channels of the level
 so that no extra projection is needed. Weights are shared by both frames and all cameras.
 """
+
 from __future__ import annotations
 
 import torch

@@ -4,6 +4,7 @@ Every reduction over a neighbour set or a memory bank is masked: empty pixels, e
 and empty banks must never leak into a max, a softmax or an attention (as in EfficientLO-Net, IRMVLab/EfficientLO-Net),
 and an all-invalid set gives zeros, never NaN.
 """
+
 from __future__ import annotations
 
 import re
@@ -32,7 +33,9 @@ class ChannelLastBatchNorm(nn.BatchNorm1d):
         flat = x.reshape(-1, x.shape[-1])  # (P, C)
         if not self.training or (valid is None and not self.sync):
             return super().forward(flat).view(x.shape)
-        keep = torch.ones(flat.shape[0], 1, dtype=torch.bool, device=x.device) if valid is None else valid.reshape(-1, 1)
+        keep = (
+            torch.ones(flat.shape[0], 1, dtype=torch.bool, device=x.device) if valid is None else valid.reshape(-1, 1)
+        )
         xf = torch.where(keep, flat.float(), torch.zeros((), device=x.device))  # invalid slots: 0, NaN-safe
         w = keep.float()
         count, total = self._reduce(w.sum(), xf.sum(0))
@@ -81,8 +84,9 @@ def synchronise_batchnorm(module: nn.Module) -> nn.Module:
         if isinstance(child, ChannelLastBatchNorm):
             child.sync = True
         elif isinstance(child, nn.BatchNorm2d):
-            synced = ChannelFirstBatchNorm(child.num_features, child.eps, child.momentum, child.affine,
-                                           child.track_running_stats)
+            synced = ChannelFirstBatchNorm(
+                child.num_features, child.eps, child.momentum, child.affine, child.track_running_stats
+            )
             synced.load_state_dict(child.state_dict())
             synced.sync = True
             setattr(module, name, synced.to(next(child.buffers(), torch.zeros(())).device))
@@ -101,12 +105,7 @@ class MaskedSequential(nn.Sequential):
 
 
 def make_mlp(
-    in_dim: int,
-    widths: list[int],
-    *,
-    activation: str = "relu",
-    batch_norm: bool = False,
-    activate_last: bool = False,
+    in_dim: int, widths: list[int], *, activation: str = "relu", batch_norm: bool = False, activate_last: bool = False
 ) -> MaskedSequential:
     """The one MLP builder of the network: ``Linear -> [BatchNorm] -> activation`` per width on
     channel-last tensors (..., C).

@@ -29,6 +29,7 @@ see the point (the sum over k of Eq. 1, normalised).
   linear projection. [ours] vectorised without DVLO's per-region capacity caps and Python loops;
   ties of ``s`` (measure zero) assign a pixel to every tied centre.
 """
+
 from __future__ import annotations
 
 import math
@@ -58,8 +59,10 @@ def _check(image_features: torch.Tensor, ref: torch.Tensor, in_view: torch.Tenso
     if Nc != cameras:
         raise ValueError(f"local fusion built for {cameras} cameras, got image features of {Nc}")
     if ref.shape[:3] != (B, Nc, N) or in_view.shape != (B, Nc, N):
-        raise ValueError(f"references {tuple(ref.shape)} / fusion mask {tuple(in_view.shape)} do not match "
-                         f"(B, N_c, N) = {(B, Nc, N)}")
+        raise ValueError(
+            f"references {tuple(ref.shape)} / fusion mask {tuple(in_view.shape)} do not match "
+            f"(B, N_c, N) = {(B, Nc, N)}"
+        )
 
 
 class WindowAttentionFusion(nn.Module):
@@ -81,8 +84,14 @@ class WindowAttentionFusion(nn.Module):
         dy, dx = torch.meshgrid(r, r, indexing="ij")
         self.register_buffer("cells", torch.stack([dx, dy], -1).reshape(-1, 2), persistent=False)  # (S, 2) pixels
 
-    def forward(self, features: torch.Tensor, xyz: torch.Tensor, image_features: torch.Tensor,
-                ref: torch.Tensor, in_view: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self,
+        features: torch.Tensor,
+        xyz: torch.Tensor,
+        image_features: torch.Tensor,
+        ref: torch.Tensor,
+        in_view: torch.Tensor,
+    ) -> torch.Tensor:
         """features (B, N, C), xyz (B, N, 3), image_features (B, N_c, C_img, h, w), ref (B, N_c, N, 2),
         in_view (B, N_c, N) -> (B, N, C)."""
         B, N, C = features.shape
@@ -115,8 +124,14 @@ class PointSamplingFusion(nn.Module):
         self.gate_out = nn.Linear(channels, 1)
         self.fuse = nn.Linear(2 * channels, channels)
 
-    def forward(self, features: torch.Tensor, xyz: torch.Tensor, image_features: torch.Tensor,
-                ref: torch.Tensor, in_view: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self,
+        features: torch.Tensor,
+        xyz: torch.Tensor,
+        image_features: torch.Tensor,
+        ref: torch.Tensor,
+        in_view: torch.Tensor,
+    ) -> torch.Tensor:
         """features (B, N, C), image_features (B, N_c, C_img, h, w), ref (B, N_c, N, 2),
         in_view (B, N_c, N) -> (B, N, C); ``xyz`` is unused (the projection is in ``ref``)."""
         B, N, _ = features.shape
@@ -150,8 +165,14 @@ class ClusterFusion(nn.Module):
         x = x.view(Bp, C, Hr, rh, Wr, rw).permute(0, 2, 4, 3, 5, 1)  # (B', Hr, Wr, rh, rw, C)
         return x.reshape(Bp, Hr * Wr, rh * rw, C)
 
-    def forward(self, features: torch.Tensor, xyz: torch.Tensor, image_features: torch.Tensor,
-                ref: torch.Tensor, in_view: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self,
+        features: torch.Tensor,
+        xyz: torch.Tensor,
+        image_features: torch.Tensor,
+        ref: torch.Tensor,
+        in_view: torch.Tensor,
+    ) -> torch.Tensor:
         """features (B, N, C), image_features (B, N_c, C_img, h, w), ref (B, N_c, N, 2),
         in_view (B, N_c, N) -> (B, N, C); ``xyz`` is unused."""
         B, N, C = features.shape

@@ -7,6 +7,7 @@ frame into a full bank drops the oldest one. The state is a plain, immutable val
 out of the network (no module state): every method returns a new object, so training,
 evaluation and an online API can all drive it without aliasing surprises.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -26,8 +27,9 @@ class SlidingWindowBank:
     valid: torch.Tensor
 
     @classmethod
-    def empty(cls, batch_size: int, length: int, dim: int,
-              device: torch.device | str | None = None) -> SlidingWindowBank:
+    def empty(
+        cls, batch_size: int, length: int, dim: int, device: torch.device | str | None = None
+    ) -> SlidingWindowBank:
         """An all-invalid bank of zeros (B, T_h, C): the banks at T = 0."""
         return cls(
             torch.zeros(batch_size, length, dim, device=device),
@@ -78,8 +80,9 @@ class MemoryState:
     poses: MemoryPoseBank
 
     @classmethod
-    def empty(cls, batch_size: int, history_len: int, feature_dim: int,
-              device: torch.device | str | None = None) -> MemoryState:
+    def empty(
+        cls, batch_size: int, history_len: int, feature_dim: int, device: torch.device | str | None = None
+    ) -> MemoryState:
         """Empty MFB (B, T_h, feature_dim) and MPB (B, T_h, 7)."""
         return cls(
             MemoryFeatureBank.empty(batch_size, history_len, feature_dim, device),

@@ -5,6 +5,7 @@ Each level keeps the strided pixels of the previous level's grid as its points (
 neighbours inside a window and a radius (its set conv). Empty pixels stay empty at every level: their
 features are zeros.
 """
+
 from __future__ import annotations
 
 import torch
@@ -41,9 +42,7 @@ class SetConv(nn.Module):
         self.wrap = wrap
         self.mlp = shared_mlp(3 + in_channels, widths)
 
-    def forward(
-        self, xyz: torch.Tensor, features: torch.Tensor | None
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, xyz: torch.Tensor, features: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
         """xyz (B, Hs, Ws, 3), features (B, Hs, Ws, C) or None (raw scan: xyz only)
         -> query xyz (B, Hq, Wq, 3) and features (B, Hq, Wq, C_out), Hq = ceil(Hs / s_H)."""
         sh, sw = self.stride
@@ -92,4 +91,3 @@ class PointEncoder(nn.ModuleList):
             SetConv(in_channels=c_in, widths=[*h, c_out], stride=s, window=w, k=k, radius=r, wrap=wrap)
             for c_in, c_out, h, s, w, k, r in zip(in_ch, channels, hidden, strides, windows, ks, radii)
         )
-

@@ -23,6 +23,7 @@ LiDAR Odometry", IROS 2020) and DCP/DeepVCP's; it builds in that a turn moves fa
 than near ones, which an FC head must learn from data (``dvlo4d bench registration``: thousands of
 steps on resampled scans for the tiny network).
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable
@@ -105,7 +106,8 @@ class ProcrustesPoseSolver(nn.Module):
                 raise ValueError("solver iterations > 1 need a rematch function")
             moved = quat_rotate(dq[:, None], xyz) + dt[:, None]  # (B, N, 3)
             matches, matched = rematch(moved)
-            step_q, step_t = weighted_point_to_point(moved, matches, masked_softmax(logits, matched, dim=1),
-                                                     self.damping)
+            step_q, step_t = weighted_point_to_point(
+                moved, matches, masked_softmax(logits, matched, dim=1), self.damping
+            )
             dq, dt = compose_pose(step_q, step_t, dq, dt)
         return dq, dt

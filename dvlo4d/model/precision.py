@@ -8,6 +8,7 @@ autocast off inside a function and lifts its half-precision tensor arguments to 
 ``torch.amp.custom_fwd(cast_inputs=torch.float32)`` does for one device type (PyTorch AMP docs,
 "Autocast and Custom Autograd Functions"); float64 inputs stay float64.
 """
+
 from __future__ import annotations
 
 import contextlib

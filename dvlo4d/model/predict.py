@@ -6,6 +6,7 @@ Below both :mod:`dvlo4d.training` (the LightningModule trains through :func:`wal
 ``net``). A batch holds B clips of T pairs (docs/INTERFACES.md): ``grids`` (B, T+1, ...),
 ``images``, ``lidar_to_image``, ``image_size`` and ``rel_poses`` (B, T, 4, 4).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -57,8 +58,9 @@ def encode_frame(net: DVLO4D, batch: dict[str, Any], i: int) -> Any:
     return net.encode(g[:, i], im[:, i], l2i[:, i], batch["image_size"])
 
 
-def walk_pairs(net: DVLO4D, batch: dict[str, Any], start: int, stop: int, memory: Any,
-               hide_memory: bool = False) -> tuple[list[Any], Any]:
+def walk_pairs(
+    net: DVLO4D, batch: dict[str, Any], start: int, stop: int, memory: Any, hide_memory: bool = False
+) -> tuple[list[Any], Any]:
     """Network outputs of pairs ``start..stop-1``, the memory carried through; each frame is
     encoded once (a frame is the current frame of one pair and the previous of the next).
     ``hide_memory``: every pair sees empty banks (the memory warm-up of training)."""

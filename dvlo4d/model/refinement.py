@@ -17,6 +17,7 @@ compose the head's residual: ``q^l = dq q^{l+1}``, ``[0, t^l] = dq [0, t^{l+1}] 
 With ``model.pose_solver: procrustes`` the residual comes from soft correspondences and learned
 confidences instead of the head (:mod:`dvlo4d.model.pose_solver`).
 """
+
 from __future__ import annotations
 
 from typing import NamedTuple
@@ -52,7 +53,9 @@ class LevelState(NamedTuple):
     pending_t: torch.Tensor
 
 
-def level_fov(fov_up_deg: float, fov_down_deg: float, input_rows: int, row_stride: int, level_rows: int) -> tuple[float, float]:
+def level_fov(
+    fov_up_deg: float, fov_down_deg: float, input_rows: int, row_stride: int, level_rows: int
+) -> tuple[float, float]:
     """Vertical FOV (up, down) in degrees whose ``level_rows`` rows sit on the strided input rows.
 
     Row i of a level is input row ``i * row_stride``, so its bottom row is at
@@ -146,7 +149,9 @@ class EmbeddingUpsampler(nn.Module):
             randomise=self.training,
         )
         rel = gather_neighbours(coarse_xyz, nb.index) - dense_xyz.reshape(B, H * W, 1, 3)
-        up = masked_max(self.mlp1(torch.cat([rel, gather_neighbours(coarse_feat, nb.index)], -1), nb.mask), nb.mask, dim=-2)
+        up = masked_max(
+            self.mlp1(torch.cat([rel, gather_neighbours(coarse_feat, nb.index)], -1), nb.mask), nb.mask, dim=-2
+        )
         out = self.mlp2(torch.cat([up, dense_feat.reshape(B, H * W, -1)], -1))  # (B, N, dim)
         out = out * valid_points(dense_xyz).reshape(B, H * W, 1)
         return out.reshape(B, H, W, -1)
@@ -158,13 +163,7 @@ class CoarseEmbedding(nn.Module):
     ``M = MLP([f1, E])`` (``flow_predictor0``). ``E_ego`` is the mask-pooled embedding."""
 
     def __init__(
-        self,
-        *,
-        coarse_channels: int,
-        dim: int,
-        hidden: int,
-        cost_volume: AttentiveCostVolume,
-        pool: SetConv,
+        self, *, coarse_channels: int, dim: int, hidden: int, cost_volume: AttentiveCostVolume, pool: SetConv
     ) -> None:
         super().__init__()
         self.cost_volume = cost_volume
@@ -185,7 +184,9 @@ class CoarseEmbedding(nn.Module):
         B = xyz_c.shape[0]
         mask = self.predict_mask(torch.cat([feat_c, embedding], -1))
         valid = valid_points(xyz_c).reshape(B, -1)
-        e_ego = masked_softmax_pool(embedding.reshape(B, -1, embedding.shape[-1]), mask.reshape(B, -1, mask.shape[-1]), valid)
+        e_ego = masked_softmax_pool(
+            embedding.reshape(B, -1, embedding.shape[-1]), mask.reshape(B, -1, mask.shape[-1]), valid
+        )
         return embedding, mask, e_ego
 
 
@@ -242,12 +243,19 @@ class RefinementLevel(nn.Module):
         if self.solver is None:
             dq, dt = self.head(masked_softmax_pool(embedding.reshape(B, H * W, D), mask.reshape(B, H * W, D), valid))
         else:
+
             def rematch(moved: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # (B, N, 3), empty pixels kept empty
                 moved = torch.where(valid.unsqueeze(-1), moved, torch.zeros_like(moved)).reshape(B, H, W, 3)
                 again, found = self.cost_volume.rematch(moved, feat1, frame2[0], frame2[1])
                 return again, found & valid
 
-            dq, dt = self.solver(xyz1.reshape(B, H * W, 3), matches, matched & valid,
-                                 embedding.reshape(B, H * W, D), mask.reshape(B, H * W, D), rematch)
+            dq, dt = self.solver(
+                xyz1.reshape(B, H * W, 3),
+                matches,
+                matched & valid,
+                embedding.reshape(B, H * W, D),
+                mask.reshape(B, H * W, D),
+                rematch,
+            )
         q_l, t_l = compose_pose(dq, dt, q, t)
         return quat_normalize(q_l), t_l, LevelState(xyz1, embedding, mask, dq, dt)

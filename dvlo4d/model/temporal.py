@@ -14,6 +14,7 @@ composed onto ``(q^0, t^0)`` like a refinement level (``q^re = dq q^0``,
 ``t^re = dq t^0 dq^-1 + dt``), so an untrained update passes the finest pose through instead of
 having to learn the identity map to 0.01-radian precision first.
 """
+
 from __future__ import annotations
 
 import torch
@@ -60,13 +61,23 @@ class TemporalInteraction(nn.Module):
     bank the current feature passes unchanged; the paper's Eq. 3 writes the attention alone).
     """
 
-    def __init__(self, *, feature_dim: int, dim: int, heads: int, hidden: int, history_len: int,
-                 identity_init: bool = False, activation: str = "leaky_relu") -> None:
+    def __init__(
+        self,
+        *,
+        feature_dim: int,
+        dim: int,
+        heads: int,
+        hidden: int,
+        history_len: int,
+        identity_init: bool = False,
+        activation: str = "leaky_relu",
+    ) -> None:
         super().__init__()
         self.quat_encoder = TemporalEncoder(in_dim=4, dim=dim, heads=heads, history_len=history_len)
         self.trans_encoder = TemporalEncoder(in_dim=3, dim=dim, heads=heads, history_len=history_len)
-        self.cross_attention = MaskedMultiheadAttention(query_dim=feature_dim, key_dim=feature_dim,
-                                                        embed_dim=feature_dim, heads=heads)
+        self.cross_attention = MaskedMultiheadAttention(
+            query_dim=feature_dim, key_dim=feature_dim, embed_dim=feature_dim, heads=heads
+        )
         self.head_q = make_mlp(feature_dim + dim, [hidden, 4], activation=activation)
         self.head_t = make_mlp(feature_dim + dim, [hidden, 3], activation=activation)
         if identity_init:
@@ -94,8 +105,15 @@ class TemporalUpdate(nn.Module):
     """Eq. 6-7: ``(q^re, t^re)`` from the finest-level ``(q^0, t^0)`` and the pose history,
     ``mode`` "direct" or "residual" (module docstring)."""
 
-    def __init__(self, *, dim: int, hidden: int, mode: str = "direct", identity_init: bool = False,
-                 activation: str = "leaky_relu") -> None:
+    def __init__(
+        self,
+        *,
+        dim: int,
+        hidden: int,
+        mode: str = "direct",
+        identity_init: bool = False,
+        activation: str = "leaky_relu",
+    ) -> None:
         super().__init__()
         if mode not in ("direct", "residual"):
             raise ValueError(f"TemporalUpdate mode must be 'direct' or 'residual', got {mode!r}")

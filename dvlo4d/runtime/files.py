@@ -8,6 +8,7 @@ one; a write that fails (a full disk, a killed process) leaves the old file as i
 temporary file behind. Every file the package writes for others to read back (configs, shard
 tars and manifests, checkpoints, study results) goes through here.
 """
+
 from __future__ import annotations
 
 import contextlib

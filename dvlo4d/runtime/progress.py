@@ -2,6 +2,7 @@
 seconds (none for a phase shorter than that) with the work done, the rate and the time left.
 Evaluation, the demo's held-out scoring, the online API and :mod:`dvlo4d.training.progress` use
 it where no terminal shows a bar (:func:`is_terminal`)."""
+
 from __future__ import annotations
 
 import math
@@ -27,8 +28,15 @@ def is_terminal(stream: TextIO | None = None) -> bool:
 class Ticker:
     """``done`` of ``total`` units of one phase, said every ``every_s`` seconds of ``clock``."""
 
-    def __init__(self, what: str, total: int | None, unit: str = "pairs", every_s: float = 10.0,
-                 say: Callable[[str], None] = print, clock: Callable[[], float] = time.monotonic):
+    def __init__(
+        self,
+        what: str,
+        total: int | None,
+        unit: str = "pairs",
+        every_s: float = 10.0,
+        say: Callable[[str], None] = print,
+        clock: Callable[[], float] = time.monotonic,
+    ):
         self.what, self.total, self.unit, self.every_s = what, total, unit, every_s
         self.say, self.clock = say, clock
         self.done = 0
@@ -41,8 +49,10 @@ class Ticker:
         if self.total:
             left = (self.total - self.done) / rate if rate > 0 else math.inf
             eta = f", ~{clock_text(left)} left" if math.isfinite(left) else ""
-            return (f"{self.what}: {self.done}/{self.total} {self.unit} ({100 * self.done / self.total:.0f} %), "
-                    f"{rate:.2f} {self.unit}/s, {clock_text(elapsed)} elapsed{eta}")
+            return (
+                f"{self.what}: {self.done}/{self.total} {self.unit} ({100 * self.done / self.total:.0f} %), "
+                f"{rate:.2f} {self.unit}/s, {clock_text(elapsed)} elapsed{eta}"
+            )
         return f"{self.what}: {self.done} {self.unit}, {rate:.2f} {self.unit}/s, {clock_text(elapsed)} elapsed"
 
     def update(self, n: int = 1) -> None:

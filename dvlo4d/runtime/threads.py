@@ -22,6 +22,7 @@ small ops per pair; with more threads than free cores every op waits at its thre
 thread the scheduler has parked behind another job (measured on 2 busy cores: 8-40x slower
 inference with 2 threads than with 1; ``dvlo4d bench threads`` measures a machine).
 """
+
 from __future__ import annotations
 
 import os
@@ -47,9 +48,11 @@ class ThreadChoice:
     def line(self) -> str:
         if self.reason != "rule":
             return f"torch threads: {self.threads} ({self.reason})"
-        return (f"torch threads: {self.threads} (dvlo4d/runtime/threads.py rule: the model's work wants {self.wanted}, "
-                f"{self.free} of {self.usable} cores free at load {self.busy:.1f}; override with "
-                f"trainer.cpu_threads / --threads)")
+        return (
+            f"torch threads: {self.threads} (dvlo4d/runtime/threads.py rule: the model's work wants {self.wanted}, "
+            f"{self.free} of {self.usable} cores free at load {self.busy:.1f}; override with "
+            f"trainer.cpu_threads / --threads)"
+        )
 
 
 def usable_cores() -> int:
@@ -105,8 +108,14 @@ def frame_work(data: Any, cameras: int = 1) -> int:
     return int(get("grid_h")) * int(get("grid_w")) + max(1, int(cameras)) * int(get("image_h")) * int(get("image_w"))
 
 
-def choose_threads(work: int, requested: int = 0, ranks: int = 1, usable: int | None = None,
-                   busy: float | None = None, environ: dict | None = None) -> ThreadChoice:
+def choose_threads(
+    work: int,
+    requested: int = 0,
+    ranks: int = 1,
+    usable: int | None = None,
+    busy: float | None = None,
+    environ: dict | None = None,
+) -> ThreadChoice:
     """The thread count for ``work`` (:func:`frame_work` x frames forwarded together) by the
     module's rule; ``requested`` > 0 (or ``OMP_NUM_THREADS`` in ``environ``) wins. ``ranks``:
     processes of this job sharing the machine's cores (CPU DDP)."""
@@ -131,8 +140,14 @@ def apply_threads(choice: ThreadChoice) -> ThreadChoice:
     return choice
 
 
-def use_threads(data: Any, frames_together: int = 1, requested: int | None = 0, ranks: int = 1,
-                say: Callable[[str], None] | None = None, cameras: int = 1) -> ThreadChoice | None:
+def use_threads(
+    data: Any,
+    frames_together: int = 1,
+    requested: int | None = 0,
+    ranks: int = 1,
+    say: Callable[[str], None] | None = None,
+    cameras: int = 1,
+) -> ThreadChoice | None:
     """Choose and set the threads of a CPU phase forwarding ``frames_together`` frames of the
     ``data`` config at once. ``requested``: N > 0 that many; 0 the rule; None leaves torch as
     the caller set it unless that is still every usable core (torch's start value: the rule

@@ -6,6 +6,7 @@ model's of the same seed) with its 95 % t-interval, the relative change (mean di
 full model's mean over the same seeds) and a two-sided sign test; beside it the paper's t_rel and
 relative change. The validation figures (decisions) get the same table below the reported one.
 """
+
 from __future__ import annotations
 
 import math
@@ -40,14 +41,22 @@ def summarize(data: dict, order: list[str] | None = None, which: str = "heldout"
         row = BY_NAME.get(name)
         d_t = paired(full_t, t) if name != "full" else None
         d_r = paired(full_r, r_) if name != "full" else None
-        out.append({
-            "row": name, "table": row.table if row else "?", "seeds": sorted(per[name]),
-            "t_rel_mean": t_mean, "t_rel_sd": t_sd, "r_rel_mean": r_mean, "r_rel_sd": r_sd,
-            "paired_t_rel": d_t.as_dict() if d_t else None, "paired_r_rel": d_r.as_dict() if d_r else None,
-            "paper_t_rel": row.paper_t_rel if row else None,
-            "paper_change": (row.paper_change if row and name != "full" else None),
-            "steps_mean": sum(r["steps"] for r in per[name].values()) / len(per[name]),
-        })
+        out.append(
+            {
+                "row": name,
+                "table": row.table if row else "?",
+                "seeds": sorted(per[name]),
+                "t_rel_mean": t_mean,
+                "t_rel_sd": t_sd,
+                "r_rel_mean": r_mean,
+                "r_rel_sd": r_sd,
+                "paired_t_rel": d_t.as_dict() if d_t else None,
+                "paired_r_rel": d_r.as_dict() if d_r else None,
+                "paper_t_rel": row.paper_t_rel if row else None,
+                "paper_change": (row.paper_change if row and name != "full" else None),
+                "steps_mean": sum(r["steps"] for r in per[name].values()) / len(per[name]),
+            }
+        )
     return out
 
 
@@ -66,11 +75,14 @@ def _interval(d: dict | None) -> str:
 
 
 def markdown(summary: list[dict], title: str) -> str:
-    lines = [f"### {title}", "",
-             "| row | table | seeds | steps | t_rel % (mean ± sd) | r_rel deg/100m | Δ t_rel per seed "
-             "| Δ t_rel vs full [95 % CI] | relative | sign test p (worse/n) | Δ r_rel [95 % CI] | paper t_rel "
-             "| paper change |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"### {title}",
+        "",
+        "| row | table | seeds | steps | t_rel % (mean ± sd) | r_rel deg/100m | Δ t_rel per seed "
+        "| Δ t_rel vs full [95 % CI] | relative | sign test p (worse/n) | Δ r_rel [95 % CI] | paper t_rel "
+        "| paper change |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for s in summary:
         d = s["paired_t_rel"]
         if d:
@@ -78,13 +90,16 @@ def markdown(summary: list[dict], title: str) -> str:
             delta, rel = _interval(d), _f(d["relative"], "+.1%")
             sign = f"{d['sign_p']:.3f} ({d['positive']}/{len(d['diffs'])})"
         else:
-            per_seed, delta, rel, sign = ("", "(reference)", "", "") if s["row"] == "full" else \
-                ("", "no finite pair", "", "")
+            per_seed, delta, rel, sign = (
+                ("", "(reference)", "", "") if s["row"] == "full" else ("", "no finite pair", "", "")
+            )
         paper = _f(s["paper_t_rel"], ".2f")
         change = _f(s["paper_change"], "+.1%") if s["row"] != "full" else "(reference)"
-        lines.append(f"| {s['row']} | {s['table']} | {len(s['seeds'])} | {s['steps_mean']:.0f} | "
-                     f"{_f(s['t_rel_mean'])} ± {_f(s['t_rel_sd'])} | {_f(s['r_rel_mean'])} ± {_f(s['r_rel_sd'])} | "
-                     f"{per_seed} | {delta} | {rel} | {sign} | {_interval(s['paired_r_rel'])} | {paper} | {change} |")
+        lines.append(
+            f"| {s['row']} | {s['table']} | {len(s['seeds'])} | {s['steps_mean']:.0f} | "
+            f"{_f(s['t_rel_mean'])} ± {_f(s['t_rel_sd'])} | {_f(s['r_rel_mean'])} ± {_f(s['r_rel_sd'])} | "
+            f"{per_seed} | {delta} | {rel} | {sign} | {_interval(s['paired_r_rel'])} | {paper} | {change} |"
+        )
     return "\n".join(lines)
 
 
@@ -111,8 +126,15 @@ def plot(summary: list[dict], data: dict, path: Path) -> Path:
             if _ok(d["ci_low"]) and _ok(d["ci_high"]):
                 scale = 100 / d["full_mean"]
                 yerr = [[(d["mean"] - d["ci_low"]) * scale], [(d["ci_high"] - d["mean"]) * scale]]
-            ax2.errorbar(i - 0.12, d["relative"] * 100, yerr=yerr, fmt="o", color="C0", capsize=3,
-                         label="measured" if i == 0 else None)
+            ax2.errorbar(
+                i - 0.12,
+                d["relative"] * 100,
+                yerr=yerr,
+                fmt="o",
+                color="C0",
+                capsize=3,
+                label="measured" if i == 0 else None,
+            )
         if _ok(s["paper_change"]):
             ax2.plot(i + 0.12, s["paper_change"] * 100, "s", color="C3", label="paper" if i == 0 else None)
     ax2.axhline(0.0, color="grey", lw=0.8)
@@ -133,13 +155,22 @@ def write_report(out: Path, data: dict, order: list[str] | None = None) -> dict:
     summaries = {w: summarize(data, order, w) for w in WHICH}
     study = data.get("study") or {}
     budget = ", ".join(f"{k} {v}" for k, v in (study.get("budget") or {}).items())
-    head = [f"# dvlo4d study: {study.get('config', '?')}, {budget} per run", "",
-            f"{len(data['records'])} finished runs; overrides: {' '.join(study.get('overrides') or []) or 'none'}. "
-            "Δ = row minus full over the seeds both finished (paired); relative = mean Δ / full's mean over "
-            "those seeds; the paper's figures are KITTI 07-10 after 300 epochs.", ""]
+    head = [
+        f"# dvlo4d study: {study.get('config', '?')}, {budget} per run",
+        "",
+        f"{len(data['records'])} finished runs; overrides: {' '.join(study.get('overrides') or []) or 'none'}. "
+        "Δ = row minus full over the seeds both finished (paired); relative = mean Δ / full's mean over "
+        "those seeds; the paper's figures are KITTI 07-10 after 300 epochs.",
+        "",
+    ]
     text = "\n".join(head + [markdown(summaries[w], WHICH[w]) + "\n" for w in WHICH])
     out.mkdir(parents=True, exist_ok=True)
     (out / "table.md").write_text(text)
     png = plot(summaries["heldout"], data, out / "study.png") if data["records"] else None
-    return {"results": str(out / "results.json"), "table": str(out / "table.md"), "png": str(png) if png else None,
-            "rows": summaries["heldout"], "validation_rows": summaries["validation"]}
+    return {
+        "results": str(out / "results.json"),
+        "table": str(out / "table.md"),
+        "png": str(png) if png else None,
+        "rows": summaries["heldout"],
+        "validation_rows": summaries["validation"],
+    }

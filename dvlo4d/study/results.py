@@ -5,6 +5,7 @@ read-modify-write under an exclusive ``flock`` on ``<file>.lock`` (SLURM array t
 append to the same file), written to a temporary file and renamed over the old one, so a reader
 or a killed writer never sees half a file. NaN is stored as null (strict JSON).
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -19,8 +20,6 @@ from dvlo4d.runtime.files import json_ready, write_json
 FORMAT = "dvlo4d-study/1"
 # a resumed study must agree on these (rows and seeds may be added)
 SHARED = ("config", "budget", "overrides")
-
-
 
 
 class Results:
@@ -67,7 +66,8 @@ class Results:
                     raise ConfigError(
                         f"{self.path} holds a study with {key} = {stored.get(key)!r}, this one has "
                         f"{meta.get(key)!r}: a resumed study keeps the base config, budget and overrides of "
-                        f"its runs (rows and seeds may be added); use another --out for another study")
+                        f"its runs (rows and seeds may be added); use another --out for another study"
+                    )
 
     def has(self, row: str, seed: int) -> bool:
         return any(r["row"] == row and r["seed"] == seed for r in self.load()["records"])

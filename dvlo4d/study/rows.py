@@ -14,6 +14,7 @@ must equal, and ``tests/test_ablation_configs.py`` checks every file against it.
 Each row carries the paper's figures: the table, its mean t_rel / r_rel over KITTI 07-10 and the
 relative change of t_rel against the full model (0.73 %).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -58,28 +59,76 @@ class Row:
 
 
 ROWS: tuple[Row, ...] = (
-    Row("full", "Table VI", "SQF + TIU + CAL (the paper model)", {}, 0.73, 0.37,
-        note="also Table VII 'Query-based' and Table VIII T_s = 3, T_h = 30"),
+    Row(
+        "full",
+        "Table VI",
+        "SQF + TIU + CAL (the paper model)",
+        {},
+        0.73,
+        0.37,
+        note="also Table VII 'Query-based' and Table VIII T_s = 3, T_h = 30",
+    ),
     Row("no_sqf", "Table VI", "TIU + CAL, no SQF (LiDAR only)", {"model.fusion": "none"}, 0.98, 0.57),
     Row("no_tiu", "Table VI", "SQF + CAL, no TIU", {"model.use_tiu": False}, 0.92, 0.54),
-    Row("no_cal", "Table VI", "SQF + TIU, no CAL (T_s = 1)", {"data.sub_clip_len": 1}, 0.83, 0.49,
-        note="frame-to-frame loss; 3x the optimizer steps of T_s = 3 per clip"),
+    Row(
+        "no_cal",
+        "Table VI",
+        "SQF + TIU, no CAL (T_s = 1)",
+        {"data.sub_clip_len": 1},
+        0.83,
+        0.49,
+        note="frame-to-frame loss; 3x the optimizer steps of T_s = 3 per clip",
+    ),
     Row("fusion_query", "Table VII", "Query-based", {}, 0.73, 0.37, same_as="full", in_study=False),
-    Row("fusion_attention", "Table VII", "Attention", {"model.fusion": "attention", "model.fusion_window": 7},
-        0.88, 0.43),
+    Row(
+        "fusion_attention",
+        "Table VII",
+        "Attention",
+        {"model.fusion": "attention", "model.fusion_window": 7},
+        0.88,
+        0.43,
+    ),
     Row("fusion_cnn", "Table VII", "CNN", {"model.fusion": "cnn"}, 0.87, 0.46),
-    Row("fusion_clustering", "Table VII", "Clustering", {"model.fusion": "clustering", "model.cluster_region": [8, 27]},
-        0.80, 0.41),
-    Row("ts1_th30", "Table VIII", "T_s = 1, T_h = 30", {"data.sub_clip_len": 1}, 0.83, 0.49, same_as="no_cal",
-        in_study=False),
-    Row("ts1_th30_equal_steps", "Table VIII", "T_s = 1, T_h = 30, optimizer steps held equal [ours]",
-        {"data.sub_clip_len": 1, "optim.sub_clips_per_step": 3}, None, None,
-        note="not in the paper: T_s = 1 with the gradients of 3 pairs per step, the steps of T_s = 3"),
+    Row(
+        "fusion_clustering",
+        "Table VII",
+        "Clustering",
+        {"model.fusion": "clustering", "model.cluster_region": [8, 27]},
+        0.80,
+        0.41,
+    ),
+    Row(
+        "ts1_th30",
+        "Table VIII",
+        "T_s = 1, T_h = 30",
+        {"data.sub_clip_len": 1},
+        0.83,
+        0.49,
+        same_as="no_cal",
+        in_study=False,
+    ),
+    Row(
+        "ts1_th30_equal_steps",
+        "Table VIII",
+        "T_s = 1, T_h = 30, optimizer steps held equal [ours]",
+        {"data.sub_clip_len": 1, "optim.sub_clips_per_step": 3},
+        None,
+        None,
+        note="not in the paper: T_s = 1 with the gradients of 3 pairs per step, the steps of T_s = 3",
+    ),
     Row("ts3_th15", "Table VIII", "T_s = 3, T_h = 15", {"model.history_len": 15}, 0.76, 0.40),
     Row("ts3_th45", "Table VIII", "T_s = 3, T_h = 45", {"model.history_len": 45}, 0.75, 0.39),
-    Row("robust_5hz", "Table V", "DVLO4D, 5Hz", {"data.frame_step": 2}, 0.75, 0.39, in_study=False,
+    Row(
+        "robust_5hz",
+        "Table V",
+        "DVLO4D, 5Hz",
+        {"data.frame_step": 2},
+        0.75,
+        0.39,
+        in_study=False,
         note="trained and scored on pairs t-2 -> t (clips of twice the frames, dvlo4d evaluate --setting 5hz); "
-             "not a paired row of the study, whose scoring is at 10 Hz"),
+        "not a paired row of the study, whose scoring is at 10 Hz",
+    ),
 )
 
 BY_NAME: dict[str, Row] = {r.name: r for r in ROWS}
@@ -138,8 +187,10 @@ def select_rows(spec: str | None) -> list[Row]:
         elif part in BY_NAME:
             picked.append(BY_NAME[part])
         else:
-            raise ConfigError(f"--rows: unknown row or group '{part}'; rows: {', '.join(BY_NAME)}; groups: all, "
-                              f"every, {', '.join(TABLES)}")
+            raise ConfigError(
+                f"--rows: unknown row or group '{part}'; rows: {', '.join(BY_NAME)}; groups: all, "
+                f"every, {', '.join(TABLES)}"
+            )
     unique = list(dict.fromkeys(picked))
     return sorted(unique, key=lambda r: r.name != "full")
 

@@ -12,6 +12,7 @@ Each run is scored twice after training, with the memory banks carried over whol
 sequences (a world of its own seed; for decisions) and on the held-out sequences (the reported
 table). The time spent scoring is not charged to the budget.
 """
+
 from __future__ import annotations
 
 import math
@@ -76,8 +77,12 @@ class StudySpec:
 
     def meta(self, world: World) -> dict:
         """What every run of the study shares; a resumed study must match it."""
-        return {"config": self.config, "budget": self.budget.as_dict(), "overrides": list(self.overrides),
-                "world": world.describe}
+        return {
+            "config": self.config,
+            "budget": self.budget.as_dict(),
+            "overrides": list(self.overrides),
+            "world": world.describe,
+        }
 
     def runs(self) -> list[tuple[Row, int]]:
         return [(row, seed) for seed in self.seeds for row in self.rows]
@@ -128,8 +133,14 @@ def train_and_score(spec: StudySpec, world: World, row: Row, seed: int, progress
     from dvlo4d.training.train import fit, run_dir
 
     t0 = time.perf_counter()
-    overrides = [f"run.root={spec.out / 'runs'}", f"run.name={run_name(row, seed)}", f"run.seed={seed}",
-                 f"trainer.enable_progress_bar={progress}", *spec.overrides, *row_overrides(row)]
+    overrides = [
+        f"run.root={spec.out / 'runs'}",
+        f"run.name={run_name(row, seed)}",
+        f"run.seed={seed}",
+        f"trainer.enable_progress_bar={progress}",
+        *spec.overrides,
+        *row_overrides(row),
+    ]
     if spec.budget.steps is not None:
         overrides.append("run.ckpt_path=last")  # an interrupted run goes on from its last checkpoint
     cfg = world.make_config(overrides)
@@ -142,10 +153,12 @@ def train_and_score(spec: StudySpec, world: World, row: Row, seed: int, progress
 
     handler = next((c for c in trainer.callbacks if isinstance(c, PreemptionHandler)), None)
     if handler is not None and handler.reason is not None:  # a signal or trainer.max_time, last.ckpt saved
-        raise StudyInterrupted(f"{row.name}, seed {seed}: training stopped by {handler.reason} at step "
-                               f"{trainer.global_step} before its budget; not recorded (run the same command "
-                               f"again: " + ("it resumes from last.ckpt)" if spec.budget.steps else "it trains "
-                                             "this run again from the start)"))
+        raise StudyInterrupted(
+            f"{row.name}, seed {seed}: training stopped by {handler.reason} at step "
+            f"{trainer.global_step} before its budget; not recorded (run the same command "
+            f"again: "
+            + ("it resumes from last.ckpt)" if spec.budget.steps else "it trains this run again from the start)")
+        )
     if str(cfg.trainer.accelerator) != "cpu":
         import torch
 
@@ -154,31 +167,47 @@ def train_and_score(spec: StudySpec, world: World, row: Row, seed: int, progress
     tic = time.perf_counter()
     scores = {}
     for name, held in (("validation", world.validation), ("heldout", world.heldout)):
-        print(f"[study] {row.name}, seed {seed}: trained {trainer.global_step} steps in {budget.train_s / 60:.1f} min; "
-              f"scoring the {name} sequences {', '.join(held.sequences)}", flush=True)
+        print(
+            f"[study] {row.name}, seed {seed}: trained {trainer.global_step} steps in {budget.train_s / 60:.1f} min; "
+            f"scoring the {name} sequences {', '.join(held.sequences)}",
+            flush=True,
+        )
         scores[name] = make_scorer(held, world.probe_frames)(module)
     eval_s = time.perf_counter() - tic
     held, val = scores["heldout"], scores["validation"]
     return {
-        "row": row.name, "seed": seed,
+        "row": row.name,
+        "seed": seed,
         # the reported figures: the held-out sequences
-        "t_rel_mean": held["t_rel_mean"], "r_rel_mean": held["r_rel_mean"],
-        "t_rel": held["t_rel"], "r_rel": held["r_rel"], "ratio_to_mean_velocity": held["ratio"],
+        "t_rel_mean": held["t_rel_mean"],
+        "r_rel_mean": held["r_rel_mean"],
+        "t_rel": held["t_rel"],
+        "r_rel": held["r_rel"],
+        "ratio_to_mean_velocity": held["ratio"],
         # for decisions: the validation world
         "validation": {k: val[k] for k in ("t_rel_mean", "r_rel_mean", "t_rel", "r_rel")}
-                      | {"ratio_to_mean_velocity": val["ratio"]},
+        | {"ratio_to_mean_velocity": val["ratio"]},
         "probe": held["probe"],
         "budget": spec.budget.as_dict(),
-        "steps": int(trainer.global_step), "epochs": int(trainer.current_epoch), "pairs_seen": budget.pairs,
-        "train_s": round(budget.train_s, 1), "eval_s": round(eval_s, 1), "wall_s": round(time.perf_counter() - t0, 1),
-        "overrides": row_overrides(row), "run_dir": str(root),
+        "steps": int(trainer.global_step),
+        "epochs": int(trainer.current_epoch),
+        "pairs_seen": budget.pairs,
+        "train_s": round(budget.train_s, 1),
+        "eval_s": round(eval_s, 1),
+        "wall_s": round(time.perf_counter() - t0, 1),
+        "overrides": row_overrides(row),
+        "run_dir": str(root),
         "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
 
 
-def run_study(spec: StudySpec, world: World, progress: bool = False,
-              after_run: Callable[[dict], None] | None = None,
-              train: Callable[..., dict] = train_and_score) -> dict:
+def run_study(
+    spec: StudySpec,
+    world: World,
+    progress: bool = False,
+    after_run: Callable[[dict], None] | None = None,
+    train: Callable[..., dict] = train_and_score,
+) -> dict:
     """Train every (row, seed) of ``spec`` not yet in ``<out>/results.json``, appending each record
     as it finishes; returns the report's figures (:func:`dvlo4d.study.report.write_report`).
     ``after_run(record)`` is called after each new record (tests stop the study there)."""
@@ -188,8 +217,11 @@ def run_study(spec: StudySpec, world: World, progress: bool = False,
     results.begin(spec.meta(world))
     todo = [(row, seed) for row, seed in spec.runs() if not results.has(row.name, seed)]
     done = len(spec.runs()) - len(todo)
-    print(f"[study] {len(spec.rows)} rows x {len(spec.seeds)} seeds at {spec.budget.label()} each: "
-          f"{done} finished, {len(todo)} to train -> {results.path}", flush=True)
+    print(
+        f"[study] {len(spec.rows)} rows x {len(spec.seeds)} seeds at {spec.budget.label()} each: "
+        f"{done} finished, {len(todo)} to train -> {results.path}",
+        flush=True,
+    )
     for i, (row, seed) in enumerate(todo):
         if results.has(row.name, seed):  # another process (an array task) finished it meanwhile
             continue
@@ -200,9 +232,12 @@ def run_study(spec: StudySpec, world: World, progress: bool = False,
             print(f"[study] stopped: {exc}", flush=True)
             return write_report(spec.out, results.load(), [r.name for r in spec.rows]) | {"interrupted": str(exc)}
         if results.append(record):
-            print(f"[study] {row.name} seed {seed}: held-out t_rel {_fmt(record['t_rel_mean'])} %, r_rel "
-                  f"{_fmt(record['r_rel_mean'])} deg/100m after {record['steps']} steps "
-                  f"({record['train_s'] / 60:.1f} min)", flush=True)
+            print(
+                f"[study] {row.name} seed {seed}: held-out t_rel {_fmt(record['t_rel_mean'])} %, r_rel "
+                f"{_fmt(record['r_rel_mean'])} deg/100m after {record['steps']} steps "
+                f"({record['train_s'] / 60:.1f} min)",
+                flush=True,
+            )
         write_report(spec.out, results.load(), [r.name for r in spec.rows])
         if after_run is not None:
             after_run(record)

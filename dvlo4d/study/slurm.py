@@ -9,6 +9,7 @@ with working ``flock``. A pre-empted task (SIGUSR2 180 s before its time limit) 
 checkpoint. When every task has finished, ``dvlo4d study --report --out OUT`` (or the dependent
 job printed in the script's header) writes the table and the plot.
 """
+
 from __future__ import annotations
 
 import shlex
@@ -56,20 +57,41 @@ srun dvlo4d study --config {config_q} --data config --rows "${{ROWS[$TASK]}}" --
 """
 
 
-def sbatch_text(spec: StudySpec, script: str | Path, *, time: str = "48:00:00", cpus: int = 8, gpus: int = 1,
-                parallel: int = 0, job_name: str = "dvlo4d-study") -> str:
+def sbatch_text(
+    spec: StudySpec,
+    script: str | Path,
+    *,
+    time: str = "48:00:00",
+    cpus: int = 8,
+    gpus: int = 1,
+    parallel: int = 0,
+    job_name: str = "dvlo4d-study",
+) -> str:
     """The array job of ``spec`` (``parallel`` > 0: at most that many tasks at once)."""
     runs = spec.runs()
     budget: Budget = spec.budget
     budget_args = f"--minutes {budget.minutes:g}" if budget.minutes is not None else f"--steps {budget.steps}"
     return TEMPLATE.format(
-        n=len(runs), rows=",".join(r.name for r in spec.rows), seeds=",".join(map(str, spec.seeds)),
-        budget=budget.label(), config=spec.config, config_q=shlex.quote(spec.config), script=script,
-        out=spec.out, out_q=shlex.quote(str(spec.out)), job_name=job_name, last=len(runs) - 1,
-        throttle=f"%{parallel}" if parallel > 0 else "", gpus=gpus, cpus=cpus, time=time,
-        row_list=" ".join(r.name for r, _ in runs), seed_list=" ".join(str(s) for _, s in runs),
+        n=len(runs),
+        rows=",".join(r.name for r in spec.rows),
+        seeds=",".join(map(str, spec.seeds)),
+        budget=budget.label(),
+        config=spec.config,
+        config_q=shlex.quote(spec.config),
+        script=script,
+        out=spec.out,
+        out_q=shlex.quote(str(spec.out)),
+        job_name=job_name,
+        last=len(runs) - 1,
+        throttle=f"%{parallel}" if parallel > 0 else "",
+        gpus=gpus,
+        cpus=cpus,
+        time=time,
+        row_list=" ".join(r.name for r, _ in runs),
+        seed_list=" ".join(str(s) for _, s in runs),
         budget_args=budget_args,
-        overrides="".join(f" {shlex.quote(o)}" for o in spec.overrides))
+        overrides="".join(f" {shlex.quote(o)}" for o in spec.overrides),
+    )
 
 
 def write_sbatch(spec: StudySpec, path: str | Path, **kwargs) -> Path:

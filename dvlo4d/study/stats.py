@@ -1,15 +1,45 @@
 """The study's statistics: mean and spread over seeds, paired differences to the full model with a
 95 % t-interval and a two-sided sign test. Plain Python (no SciPy), so that anyone can recompute
 the table from the results JSON with the same few lines."""
+
 from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
 
 # Student's t, 97.5 % quantile, 1..30 degrees of freedom (two-sided 95 % interval)
-_T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
-         2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048,
-         2.045, 2.042)
+_T975 = (
+    12.706,
+    4.303,
+    3.182,
+    2.776,
+    2.571,
+    2.447,
+    2.365,
+    2.306,
+    2.262,
+    2.228,
+    2.201,
+    2.179,
+    2.160,
+    2.145,
+    2.131,
+    2.120,
+    2.110,
+    2.101,
+    2.093,
+    2.086,
+    2.080,
+    2.074,
+    2.069,
+    2.064,
+    2.060,
+    2.056,
+    2.052,
+    2.048,
+    2.045,
+    2.042,
+)
 _Z975 = 1.959964
 
 
@@ -21,7 +51,7 @@ def t975(df: int) -> float:
     if df <= len(_T975):
         return _T975[df - 1]
     z = _Z975
-    return z + (z ** 3 + z) / (4 * df) + (5 * z ** 5 + 16 * z ** 3 + 3 * z) / (96 * df ** 2)
+    return z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
 
 
 def mean_sd(values: list[float]) -> tuple[float, float]:
@@ -42,7 +72,7 @@ def sign_test_p(diffs: list[float]) -> float:
     if n == 0:
         return 1.0
     k = min(pos, neg)
-    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2 ** n
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2**n
     return min(1.0, 2 * tail)
 
 
@@ -74,8 +104,18 @@ def paired(full: dict[int, float], row: dict[int, float]) -> Paired | None:
     m, sd = mean_sd(diffs)
     half = t975(len(diffs) - 1) * sd / math.sqrt(len(diffs)) if len(diffs) > 1 else math.nan
     base = sum(full[s] for s in seeds) / len(seeds)
-    return Paired(seeds, diffs, m, sd, m - half, m + half, sign_test_p(diffs), sum(d > 0 for d in diffs),
-                  base, m / base if base else math.nan)
+    return Paired(
+        seeds,
+        diffs,
+        m,
+        sd,
+        m - half,
+        m + half,
+        sign_test_p(diffs),
+        sum(d > 0 for d in diffs),
+        base,
+        m / base if base else math.nan,
+    )
 
 
 def _finite(x: object) -> bool:

@@ -10,6 +10,7 @@
   ``data.test_sequences`` (for kitti_paper both are 07-10, the paper's own protocol). No
   mean-velocity baseline is known there (its ratio is null).
 """
+
 from __future__ import annotations
 
 import math
@@ -35,10 +36,22 @@ def demo_world(config: str | None, world_dir: str | Path, progress: bool = True,
     def make_config(overrides: list[str]):
         return demo_config(plan, progress, overrides, config=base)
 
-    return World(make_config, validation, heldout, {
-        "data": "demo", "world": str(plan.out), "validation": validation.sequences, "heldout": heldout.sequences,
-        "mean_velocity_t_rel": {"validation": validation.mean_velocity_t_rel, "heldout": heldout.mean_velocity_t_rel},
-    }, probe_frames=plan.probe_frames)
+    return World(
+        make_config,
+        validation,
+        heldout,
+        {
+            "data": "demo",
+            "world": str(plan.out),
+            "validation": validation.sequences,
+            "heldout": heldout.sequences,
+            "mean_velocity_t_rel": {
+                "validation": validation.mean_velocity_t_rel,
+                "heldout": heldout.mean_velocity_t_rel,
+            },
+        },
+        probe_frames=plan.probe_frames,
+    )
 
 
 def config_world(config: str, overrides: list[str] | None = None) -> World:
@@ -54,7 +67,13 @@ def config_world(config: str, overrides: list[str] | None = None) -> World:
     def make_config(more: list[str]):
         return load_config(config, more)
 
-    return World(make_config, validation, heldout, {
-        "data": "config", "validation": [str(validation.shards), validation.sequences],
-        "heldout": [str(heldout.shards), heldout.sequences],
-    })
+    return World(
+        make_config,
+        validation,
+        heldout,
+        {
+            "data": "config",
+            "validation": [str(validation.shards), validation.sequences],
+            "heldout": [str(heldout.shards), heldout.sequences],
+        },
+    )

@@ -28,6 +28,7 @@
   :mod:`dvlo4d.data.streaming`) raises the same flag: all ranks save and stop at its end, and
   ``dvlo4d fit`` then exits 75, the status the SLURM template requeues.
 """
+
 from __future__ import annotations
 
 import errno
@@ -102,8 +103,12 @@ class AtomicCheckpointIO(TorchCheckpointIO):
         self.failures_in_a_row += 1
         kept = "the previous file is kept" if path.is_file() else "there is no previous file"
         self.last_failure = f"{path}: {os_error_text(exc)}; {kept}"
-        log.error("checkpoint write failed: %s (%d failed in a row, %d in all)", self.last_failure,
-                  self.failures_in_a_row, self.failed_saves)
+        log.error(
+            "checkpoint write failed: %s (%d failed in a row, %d in all)",
+            self.last_failure,
+            self.failures_in_a_row,
+            self.failed_saves,
+        )
 
 
 def last_batch(trainer: L.Trainer) -> bool:
@@ -130,8 +135,12 @@ def normalize_epoch_end_checkpoint(checkpoint: dict[str, Any]) -> None:
     epochs["current"] = {k: done for k in epochs["current"]}
     epochs["total"] = {k: epochs["total"]["completed"] + 1 for k in epochs["total"]}
     for key, value in fit_loop.items():
-        if key.startswith("epoch_loop.") and not key.startswith("epoch_loop.val_loop") \
-                and isinstance(value, dict) and "current" in value:
+        if (
+            key.startswith("epoch_loop.")
+            and not key.startswith("epoch_loop.val_loop")
+            and isinstance(value, dict)
+            and "current" in value
+        ):
             value["current"] = {k: 0 for k in value["current"]}
             if "is_last_batch" in value:
                 value["is_last_batch"] = False
@@ -151,11 +160,18 @@ class LastCheckpoint(L.Callback):
     rank 0 writes). ``max_failed_periodic`` / ``max_failed_final``: the failed writes in a row
     at which a periodic / a final (signal, data-stop) save stops the run (module docstring)."""
 
-    def __init__(self, dirpath: str | os.PathLike, every_n_batches: int = 0, max_failed_periodic: int = 3,
-                 max_failed_final: int = 1):
+    def __init__(
+        self,
+        dirpath: str | os.PathLike,
+        every_n_batches: int = 0,
+        max_failed_periodic: int = 3,
+        max_failed_final: int = 1,
+    ):
         if min(max_failed_periodic, max_failed_final) < 1:
-            raise ConfigError(f"trainer.max_failed_periodic_saves and trainer.max_failed_final_saves must be >= 1, "
-                              f"got {max_failed_periodic}, {max_failed_final}")
+            raise ConfigError(
+                f"trainer.max_failed_periodic_saves and trainer.max_failed_final_saves must be >= 1, "
+                f"got {max_failed_periodic}, {max_failed_final}"
+            )
         self.path = Path(dirpath) / "last.ckpt"
         self.every_n_batches = every_n_batches
         self.max_failed_periodic, self.max_failed_final = int(max_failed_periodic), int(max_failed_final)
@@ -183,7 +199,8 @@ class LastCheckpoint(L.Callback):
         raise CheckpointWriteError(
             f"checkpoint writes failed {count} time(s) in a row (limit {limit}: trainer.max_failed_periodic_saves / "
             f"trainer.max_failed_final_saves): {what}. Free space or fix the storage, then resume with "
-            f"run.ckpt_path=last")
+            f"run.ckpt_path=last"
+        )
 
     def on_train_batch_end(self, trainer: L.Trainer, *args: Any) -> None:
         self._batches += 1
@@ -225,8 +242,13 @@ class PreemptionHandler(L.Callback):
     collective that can deadlock), so ``on_train_start`` puts ours back. A second SIGINT raises
     KeyboardInterrupt (Ctrl-C twice: stop without waiting for the batch)."""
 
-    def __init__(self, last: LastCheckpoint, signals: tuple[int, ...] = PREEMPTION_SIGNALS,
-                 requeue: bool | None = None, max_time: timedelta | None = None):
+    def __init__(
+        self,
+        last: LastCheckpoint,
+        signals: tuple[int, ...] = PREEMPTION_SIGNALS,
+        requeue: bool | None = None,
+        max_time: timedelta | None = None,
+    ):
         self.last = last
         self.signals = signals
         self.requeue = ("SLURM_JOB_ID" in os.environ) if requeue is None else requeue
@@ -292,11 +314,17 @@ class PreemptionHandler(L.Callback):
         if not trainer.strategy.reduce_boolean_decision(stop, all=False):
             return  # one collective per batch; the rest only when stopping
         signalled = trainer.strategy.reduce_boolean_decision(self.requested, all=False)
-        network = not signalled and trainer.strategy.reduce_boolean_decision(self.network_failure is not None,
-                                                                             all=False)
+        network = not signalled and trainer.strategy.reduce_boolean_decision(
+            self.network_failure is not None, all=False
+        )
         names = [signal.Signals(s).name for s in self.received]
-        self.reason = (f"signal {', '.join(names) or '(on another rank)'}" if signalled
-                       else "network failure" if network else "trainer.max_time")
+        self.reason = (
+            f"signal {', '.join(names) or '(on another rank)'}"
+            if signalled
+            else "network failure"
+            if network
+            else "trainer.max_time"
+        )
         log.warning("stopping (%s): saving %s", self.reason, self.last.path)
         self.last.save(trainer, final=True)
         self.last.frozen = True  # later hooks (epoch end, train end) must not overwrite it
@@ -304,7 +332,8 @@ class PreemptionHandler(L.Callback):
             self.stop_error = RemoteUnavailableError(
                 f"{self.network_failure or 'the shard server cannot be reached (on another rank)'}; training "
                 f"stopped at global step {trainer.global_step} with {self.last.path} saved. Exit status 75: "
-                f"requeue the job as it is (conf/slurm/train.sbatch does), it resumes with run.ckpt_path=last")
+                f"requeue the job as it is (conf/slurm/train.sbatch does), it resumes with run.ckpt_path=last"
+            )
         trainer.should_stop = True
         if not last_batch(trainer):
             # Lightning validates when a val epoch stops early: minutes of a grace period, and a

@@ -12,6 +12,7 @@
 * :class:`BudgetProgressBar` is Lightning's bar with the time left in the budget instead of an
   epoch ETA that knows nothing of the budget.
 """
+
 from __future__ import annotations
 
 import math
@@ -48,9 +49,11 @@ class Tally:
         return {k: round(v, 3) if isinstance(v, float) else v for k, v in asdict(self).items()}
 
     def sentence(self) -> str:
-        return (f"{self.optimizer_steps} optimizer steps, {self.epochs:.2f} epochs, {self.pairs} frame pairs "
-                f"({self.clips} clips) in {self.train_s / 60:.1f} min of training"
-                + (f" (+{self.eval_s:.0f} s of held-out evaluation)" if self.eval_s else ""))
+        return (
+            f"{self.optimizer_steps} optimizer steps, {self.epochs:.2f} epochs, {self.pairs} frame pairs "
+            f"({self.clips} clips) in {self.train_s / 60:.1f} min of training"
+            + (f" (+{self.eval_s:.0f} s of held-out evaluation)" if self.eval_s else "")
+        )
 
 
 class TrainingTally(L.Callback):
@@ -63,8 +66,9 @@ class TrainingTally(L.Callback):
     def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         self._start = time.monotonic()
 
-    def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any,
-                           batch_idx: int) -> None:
+    def on_train_batch_end(
+        self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any, batch_idx: int
+    ) -> None:
         B, T = batch["rel_poses"].shape[:2]  # (B, T, 4, 4): B clips of T pairs
         t = self.tally
         t.batches += 1
@@ -98,8 +102,13 @@ class HeldoutScores:
         out = {f"val/t_rel/{s}": v for s, v in self.t_rel.items()}
         out.update({f"val/r_rel/{s}": v for s, v in self.r_rel.items()})
         out.update({f"val/rpe_t/{s}": v for s, v in self.rpe_t.items()})
-        out.update({"val/t_rel_mean": self.t_rel_mean, "val/r_rel_mean": self.r_rel_mean,
-                    "val/rpe_t_mean": float(np.mean(list(self.rpe_t.values()))) if self.rpe_t else math.nan})
+        out.update(
+            {
+                "val/t_rel_mean": self.t_rel_mean,
+                "val/r_rel_mean": self.r_rel_mean,
+                "val/rpe_t_mean": float(np.mean(list(self.rpe_t.values()))) if self.rpe_t else math.nan,
+            }
+        )
         return out
 
     def line(self, when: str) -> str:
@@ -139,8 +148,13 @@ class _EvalThreads:
         torch.set_num_threads(self.before)
 
 
-def score_heldout(module: L.LightningModule, shards: str | Path, sequences: Sequence[str],
-                  frames: int | None = None, tick: Callable[[int, int], None] | None = None) -> HeldoutScores:
+def score_heldout(
+    module: L.LightningModule,
+    shards: str | Path,
+    sequences: Sequence[str],
+    frames: int | None = None,
+    tick: Callable[[int, int], None] | None = None,
+) -> HeldoutScores:
     """The held-out sequences (their first ``frames`` frames; None: whole) through ``module`` in
     eval mode (restored after) on the evaluation's threads, scored with the devkit metric in
     camera 0 as :func:`dvlo4d.evaluation.evaluate.evaluate` scores them. ``tick(done, total)``:
@@ -161,19 +175,28 @@ def score_heldout(module: L.LightningModule, shards: str | Path, sequences: Sequ
             for source in sources:
                 seq = source.sequence
                 on_chunk = None if tick is None else (lambda done, _n, b=before[0]: tick(b + done, total))
-                rel, gt_rel = predict_sequence(module, source, transform, int(module.cfg.data.clip_len),
-                                               progress=False, tick=on_chunk)
+                rel, gt_rel = predict_sequence(
+                    module, source, transform, int(module.cfg.data.clip_len), progress=False, tick=on_chunk
+                )
                 before[0] += len(rel)
                 _score(seq, source, rel, gt_rel, errors, rpes, trajectories)
     finally:
         module.train(was_training)
     t_mean, r_mean = mean_of_sequences(errors)
-    return HeldoutScores(int(module.global_step), {s: e.t_rel for s, e in errors.items()},
-                         {s: e.r_rel for s, e in errors.items()}, rpes, t_mean, r_mean, trajectories)
+    return HeldoutScores(
+        int(module.global_step),
+        {s: e.t_rel for s, e in errors.items()},
+        {s: e.r_rel for s, e in errors.items()},
+        rpes,
+        t_mean,
+        r_mean,
+        trajectories,
+    )
 
 
-def _score(seq: str, source: Any, rel: np.ndarray, gt_rel: np.ndarray, errors: dict, rpes: dict,
-           trajectories: dict) -> None:
+def _score(
+    seq: str, source: Any, rel: np.ndarray, gt_rel: np.ndarray, errors: dict, rpes: dict, trajectories: dict
+) -> None:
     """One sequence's devkit errors, RPE and camera-0 trajectories into the dicts."""
     from dvlo4d.evaluation.report import lidar_relative_to_cam_trajectory
     from dvlo4d.metrics import kitti_odometry_errors, rpe
@@ -193,8 +216,11 @@ def log_heldout(loggers: Sequence[Any], scores: HeldoutScores) -> None:
         logger.log_metrics(scores.metrics(), step=scores.step)
         if isinstance(logger, TensorBoardLogger):
             for seq, (gt, est) in scores.trajectories.items():
-                logger.experiment.add_figure(f"val/trajectory/{seq}", plot_trajectory(gt, {"DVLO4D": est}, title=f"sequence {seq}"),
-                                             global_step=scores.step)
+                logger.experiment.add_figure(
+                    f"val/trajectory/{seq}",
+                    plot_trajectory(gt, {"DVLO4D": est}, title=f"sequence {seq}"),
+                    global_step=scores.step,
+                )
             logger.experiment.flush()
 
 
@@ -210,10 +236,19 @@ class HeldoutEvaluation(L.Callback):
     A point running longer than ``every_s`` says its progress every ``every_s`` seconds.
     ``say`` prints the console lines (the progress bar's ``print`` keeps the bar intact)."""
 
-    def __init__(self, shards: str | Path, sequences: Sequence[str], at_s: Sequence[float], phase_s: float,
-                 tally: TrainingTally | None = None, say: Callable[[str], None] = print,
-                 expected_eval_s: float = 0.0, live: Any = None, clock: Callable[[], float] | None = None,
-                 every_s: float = 10.0):
+    def __init__(
+        self,
+        shards: str | Path,
+        sequences: Sequence[str],
+        at_s: Sequence[float],
+        phase_s: float,
+        tally: TrainingTally | None = None,
+        say: Callable[[str], None] = print,
+        expected_eval_s: float = 0.0,
+        live: Any = None,
+        clock: Callable[[], float] | None = None,
+        every_s: float = 10.0,
+    ):
         self.shards, self.sequences = Path(shards), list(sequences)
         self.at_s, self.phase_s = sorted(at_s), phase_s
         self.tally, self.say = tally, say
@@ -245,8 +280,9 @@ class HeldoutEvaluation(L.Callback):
         self.live.measured_eval(pairs, self.clock() - t0)
         self.live.heldout_spent(self.clock() - t0)
 
-    def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any,
-                           batch_idx: int) -> None:
+    def on_train_batch_end(
+        self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any, batch_idx: int
+    ) -> None:
         elapsed = self.clock() - self._start
         if not self.at_s or self.at_s[0] > elapsed:
             return
@@ -262,8 +298,14 @@ class HeldoutEvaluation(L.Callback):
         t0 = self.clock()
         from dvlo4d.runtime.progress import Ticker
 
-        ticker = Ticker(f"[demo] held-out point at step {pl_module.global_step}", None, "pairs", self.every_s,
-                        say=lambda line: self._say(trainer, line), clock=self.clock)
+        ticker = Ticker(
+            f"[demo] held-out point at step {pl_module.global_step}",
+            None,
+            "pairs",
+            self.every_s,
+            say=lambda line: self._say(trainer, line),
+            clock=self.clock,
+        )
 
         def tick(done: int, total: int) -> None:
             ticker.total = total
@@ -276,10 +318,15 @@ class HeldoutEvaluation(L.Callback):
         except PointStopped as stop:
             self._account(stop.seconds, stop.pairs)
             self.stopped.append(stop)
-            self.live.adapted.append(f"a held-out point at step {pl_module.global_step} was stopped after "
-                                     f"{stop.pairs} pairs in {stop.seconds:.0f} s (slower than its share)")
-            self._say(trainer, f"[demo] held-out point at step {pl_module.global_step} stopped after {stop.pairs} "
-                               f"pairs ({stop.seconds:.0f} s): the machine evaluates slower than the budget allows")
+            self.live.adapted.append(
+                f"a held-out point at step {pl_module.global_step} was stopped after "
+                f"{stop.pairs} pairs in {stop.seconds:.0f} s (slower than its share)"
+            )
+            self._say(
+                trainer,
+                f"[demo] held-out point at step {pl_module.global_step} stopped after {stop.pairs} "
+                f"pairs ({stop.seconds:.0f} s): the machine evaluates slower than the budget allows",
+            )
             return
         pairs = sum(len(gt) - 1 for gt, _ in scores.trajectories.values())
         self._account(self.clock() - t0, pairs)
@@ -288,8 +335,13 @@ class HeldoutEvaluation(L.Callback):
             log_heldout(trainer.loggers, scores)
             whole = self.live is None or frames is None or frames >= self.live.heldout_frames // self.live.sequences
             part = "" if whole else f"first {frames} frames, "
-            self._say(trainer, scores.line(f"at step {scores.step} (epoch {trainer.current_epoch}, "
-                                           f"{elapsed / 60:.1f} min; {part}evaluated in {self.last_eval_s:.0f} s)"))
+            self._say(
+                trainer,
+                scores.line(
+                    f"at step {scores.step} (epoch {trainer.current_epoch}, "
+                    f"{elapsed / 60:.1f} min; {part}evaluated in {self.last_eval_s:.0f} s)"
+                ),
+            )
 
     def _account(self, seconds: float, pairs: int) -> None:
         self.last_eval_s, self.measured = seconds, True

@@ -15,6 +15,7 @@ Randomness of the model (dropout, random-K grouping) comes from the global torch
 re-seeded at every training step from (seed, global step, rank): a resumed run draws exactly what
 the uninterrupted run drew, whatever else touched the RNG in between.
 """
+
 from __future__ import annotations
 
 import logging
@@ -37,6 +38,7 @@ from dvlo4d.training.losses import FrameLosses, PoseLoss, collective_average_los
 from dvlo4d.training.schedule import lr_scale
 
 log = logging.getLogger(__name__)
+
 
 def step_seed(seed: int, step: int, rank: int) -> int:
     """A 63-bit seed, a pure function of (seed, step, rank)."""
@@ -71,14 +73,21 @@ class DVLO4DModule(L.LightningModule):
         (``optim.lr_scaling``, once, here: :mod:`dvlo4d.training.schedule`)."""
         world = self.trainer.world_size if self._trainer is not None else 1
         self.batch_plan = plan_batches(int(self.cfg.data.batch_size), self.cfg.data.global_batch_size, world)
-        self.lr_scale = lr_scale(self.cfg.optim.lr_scaling, self.batch_plan.global_batch,
-                                 int(self.cfg.optim.base_batch_size))
+        self.lr_scale = lr_scale(
+            self.cfg.optim.lr_scaling, self.batch_plan.global_batch, int(self.cfg.optim.base_batch_size)
+        )
         if self.cfg.trainer.sync_batchnorm and world > 1:
             self._sync_batchnorm()
         if self.lr_scale != 1.0:
-            log.info("optim.lr_scaling=%s: lr %.3g x %.3g = %.3g for the global batch %d (base %d)",
-                     self.cfg.optim.lr_scaling, self.cfg.optim.lr, self.lr_scale, self.cfg.optim.lr * self.lr_scale,
-                     self.batch_plan.global_batch, self.cfg.optim.base_batch_size)
+            log.info(
+                "optim.lr_scaling=%s: lr %.3g x %.3g = %.3g for the global batch %d (base %d)",
+                self.cfg.optim.lr_scaling,
+                self.cfg.optim.lr,
+                self.lr_scale,
+                self.cfg.optim.lr * self.lr_scale,
+                self.batch_plan.global_batch,
+                self.cfg.optim.base_batch_size,
+            )
 
     def _sync_batchnorm(self) -> None:
         """``trainer.sync_batchnorm``: BatchNorm statistics over the global batch, every BatchNorm
@@ -99,7 +108,7 @@ class DVLO4DModule(L.LightningModule):
         return torch.optim.Adam(groups, lr=lr, betas=tuple(o.betas), eps=o.eps, weight_decay=o.weight_decay)
 
     def lr_factor(self, epoch: int) -> float:
-        """"Exponential decay every 13 epochs until it reached 0.00001" (Section IV-B): StepLR(13,
+        """ "Exponential decay every 13 epochs until it reached 0.00001" (Section IV-B): StepLR(13,
         0.7) with the lr floored at 1e-5, as EfficientLO-Net's train.py. A pure function of the
         epoch (no scheduler state), so a resumed run gets the same lr wherever it stopped. The
         floor is a fraction of the initial lr, so ``optim.lr_scaling`` scales both."""
@@ -114,8 +123,16 @@ class DVLO4DModule(L.LightningModule):
 
     def _frame_losses(self, out: Any, rel_pose: torch.Tensor) -> FrameLosses:
         use_re = self.cfg.model.use_tiu
-        return frame_loss(self.pose_loss, rel_pose, out.q, out.t, out.q_re if use_re else None,
-                          out.t_re if use_re else None, list(self.cfg.loss.alpha), self.cfg.loss.beta)
+        return frame_loss(
+            self.pose_loss,
+            rel_pose,
+            out.q,
+            out.t,
+            out.q_re if use_re else None,
+            out.t_re if use_re else None,
+            list(self.cfg.loss.alpha),
+            self.cfg.loss.beta,
+        )
 
     def memory_warmup(self) -> bool:
         """True while ``optim.memory_warmup_epochs`` hides the memory from training pairs."""
@@ -151,7 +168,7 @@ class DVLO4DModule(L.LightningModule):
         starts = list(range(0, T, T_s))
         per_step = self.cfg.optim.sub_clips_per_step  # sub-clips whose mean CAL makes one optimizer step
         for first in range(0, len(starts), per_step):
-            group = starts[first:first + per_step]
+            group = starts[first : first + per_step]
             weight = 1.0 / (len(group) * len(parts))
             opt.zero_grad(set_to_none=True)
             done: list[tuple[torch.Tensor, list[FrameLosses]]] = []
@@ -176,21 +193,31 @@ class DVLO4DModule(L.LightningModule):
                 self._skip_nonfinite("gradient", batch)
                 continue
             if self.cfg.optim.grad_clip_norm > 0:
-                self.clip_gradients(opt, gradient_clip_val=self.cfg.optim.grad_clip_norm, gradient_clip_algorithm="norm")
+                self.clip_gradients(
+                    opt, gradient_clip_val=self.cfg.optim.grad_clip_norm, gradient_clip_algorithm="norm"
+                )
             opt.step()
             logs.extend(self._sub_clip_log(loss, frames, grad_norm) for loss, frames in done)
         if logs:
             mean = {k: float(np.mean([d[k] for d in logs])) for k in logs[0]}
-            self.log_dict({f"train/{k}": v for k, v in mean.items()}, on_step=True, on_epoch=True,
-                          batch_size=B, sync_dist=True)
+            self.log_dict(
+                {f"train/{k}": v for k, v in mean.items()}, on_step=True, on_epoch=True, batch_size=B, sync_dist=True
+            )
         self._log_step_axis(B)
         self.log("train/lr", opt.param_groups[0]["lr"], on_step=True, on_epoch=False, batch_size=B)
         self.log("train/pairs_per_s", B * T / (time.perf_counter() - t0), on_step=True, on_epoch=False, batch_size=B)
         self.log("train/nonfinite_steps", float(self.nonfinite_steps), on_step=True, on_epoch=False, batch_size=B)
         # distinct corrupt clips this rank met so far in this start (ClipDataModule): the epoch's
         # last value, the largest over the ranks
-        self.log("data/corrupt_samples", float(batch.get("corrupt_total", 0)), on_step=False, on_epoch=True,
-                 reduce_fx="max", sync_dist=True, batch_size=B)
+        self.log(
+            "data/corrupt_samples",
+            float(batch.get("corrupt_total", 0)),
+            on_step=False,
+            on_epoch=True,
+            reduce_fx="max",
+            sync_dist=True,
+            batch_size=B,
+        )
 
     def _batch_count(self) -> int:
         """Training batches done in this run so far, the one ending now included."""
@@ -212,8 +239,12 @@ class DVLO4DModule(L.LightningModule):
         self.log("step", float(self.global_step), on_step=False, on_epoch=True, reduce_fx="max")
 
     def _sub_clip_log(self, loss: torch.Tensor, frames: list[FrameLosses], grad_norm: torch.Tensor) -> dict[str, float]:
-        out = {"loss": loss.item(), "grad_norm": grad_norm.item(),
-               "k_t": self.pose_loss.k_t.item(), "k_q": self.pose_loss.k_q.item()}
+        out = {
+            "loss": loss.item(),
+            "grad_norm": grad_norm.item(),
+            "k_t": self.pose_loss.k_t.item(),
+            "k_q": self.pose_loss.k_q.item(),
+        }
         levels = len(frames[0].levels)
         for j in range(levels):  # level names l3 (coarsest) .. l0 (finest), as in the paper
             out[f"loss_l{levels - 1 - j}"] = float(np.mean([f.levels[j].item() for f in frames]))
@@ -234,20 +265,28 @@ class DVLO4DModule(L.LightningModule):
         """NaN/Inf guard: the step is skipped (weights untouched), counted, and after
         ``trainer.max_nonfinite_steps`` such steps training stops with an error."""
         self.nonfinite_steps += 1
-        log.warning("non-finite %s in a sub-clip of clips %s: step skipped (%d so far)",
-                    what, list(batch.get("keys", [])), self.nonfinite_steps)
+        log.warning(
+            "non-finite %s in a sub-clip of clips %s: step skipped (%d so far)",
+            what,
+            list(batch.get("keys", [])),
+            self.nonfinite_steps,
+        )
         limit = self.cfg.trainer.max_nonfinite_steps
         if limit and self.nonfinite_steps >= limit:
-            raise FloatingPointError(f"{self.nonfinite_steps} non-finite training steps (limit "
-                                     f"trainer.max_nonfinite_steps={limit}); last clips {list(batch.get('keys', []))}")
+            raise FloatingPointError(
+                f"{self.nonfinite_steps} non-finite training steps (limit "
+                f"trainer.max_nonfinite_steps={limit}); last clips {list(batch.get('keys', []))}"
+            )
 
     def on_train_end(self) -> None:
         """A run that ends without one optimizer step has trained nothing: an error, not a
         result (unless it was stopped on purpose, by a signal or the time budget)."""
         if self.trainer.global_step == 0 and not self.trainer.should_stop:
-            raise TrainingError(f"training ended without a single optimizer step ({self.nonfinite_steps} "
-                                f"non-finite step(s) skipped): are the training targets valid (labeled "
-                                f"sequences, finite poses)? The checkpoint written holds untrained weights")
+            raise TrainingError(
+                f"training ended without a single optimizer step ({self.nonfinite_steps} "
+                f"non-finite step(s) skipped): are the training targets valid (labeled "
+                f"sequences, finite poses)? The checkpoint written holds untrained weights"
+            )
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """Never write a poisoned checkpoint."""
@@ -314,11 +353,15 @@ class DVLO4DModule(L.LightningModule):
     def _say_validation(self, results: dict[str, torch.Tensor]) -> None:
         """One console line per validation: the mean t_rel and each sequence's (the bar keeps the loss),
         at the optimizer step (the step of every logged point) with the batch count beside it."""
-        per_seq = ", ".join(f"{k.split('/', 1)[1]}: {float(v):.1f}" for k, v in results.items() if k.startswith("t_rel/"))
+        per_seq = ", ".join(
+            f"{k.split('/', 1)[1]}: {float(v):.1f}" for k, v in results.items() if k.startswith("t_rel/")
+        )
         # Lightning validates inside the loop of the batch that just ended, before counting it
-        line = (f"validation at step {self.global_step} (batch {self._batch_count()}, "
-                f"epoch {self.current_epoch}): mean t_rel "
-                f"{float(results['t_rel_mean']):.2f} % ({per_seq}), mean r_rel {float(results['r_rel_mean']):.2f} deg/100 m")
+        line = (
+            f"validation at step {self.global_step} (batch {self._batch_count()}, "
+            f"epoch {self.current_epoch}): mean t_rel "
+            f"{float(results['t_rel_mean']):.2f} % ({per_seq}), mean r_rel {float(results['r_rel_mean']):.2f} deg/100 m"
+        )
         bar = self.trainer.progress_bar_callback
         (bar.print if bar is not None and bar.is_enabled else print)(line)
 
@@ -333,8 +376,9 @@ class DVLO4DModule(L.LightningModule):
             return
         for seq, (gt, est) in metric.trajectories().items():
             Tr = self._val_tr(seq)
-            fig = plot_trajectory(camera_trajectory(gt, Tr), {"DVLO4D": camera_trajectory(est, Tr)},
-                                  title=f"sequence {seq}")
+            fig = plot_trajectory(
+                camera_trajectory(gt, Tr), {"DVLO4D": camera_trajectory(est, Tr)}, title=f"sequence {seq}"
+            )
             tb.experiment.add_figure(f"val/trajectory/{seq}", fig, global_step=self.global_step)
 
     def _val_tr(self, seq: str) -> Any:

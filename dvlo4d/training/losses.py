@@ -1,5 +1,6 @@
 """The supervised pose losses of Section III-E: per level (Eq. 8), refined (Eq. 9) and the
 Collective Average Loss over the frames of a sub-clip (Eq. 10)."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass

@@ -9,6 +9,7 @@
 
 :func:`runtime_callbacks` gives both callbacks to :func:`dvlo4d.training.train.build_trainer`.
 """
+
 from __future__ import annotations
 
 import math
@@ -26,8 +27,14 @@ class ProgressLines(L.Callback):
     """Plain training progress lines (module docstring), rank 0 only; ``force`` prints them even
     on a terminal with a bar."""
 
-    def __init__(self, every_s: float = 30.0, every_n_steps: int = 0, stream: TextIO | None = None,
-                 clock: Callable[[], float] = time.monotonic, force: bool = False):
+    def __init__(
+        self,
+        every_s: float = 30.0,
+        every_n_steps: int = 0,
+        stream: TextIO | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        force: bool = False,
+    ):
         self.every_s, self.every_n_steps = every_s, every_n_steps
         self.stream, self.clock, self.force = stream, clock, force
         self.enabled = True
@@ -47,16 +54,20 @@ class ProgressLines(L.Callback):
         self._start = self._last = self.clock()
         self._last_step = int(trainer.global_step)
 
-    def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any,
-                           batch_idx: int) -> None:
+    def on_train_batch_end(
+        self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any, batch_idx: int
+    ) -> None:
         if not self.enabled:
             return
         rel = batch.get("rel_poses") if isinstance(batch, dict) else None
         if rel is not None:
             self._pairs += int(rel.shape[0]) * int(rel.shape[1])
         now, step = self.clock(), int(trainer.global_step)
-        due = (not self._said_first or now - self._last >= self.every_s
-               or (self.every_n_steps > 0 and step // self.every_n_steps > self._last_step // self.every_n_steps))
+        due = (
+            not self._said_first
+            or now - self._last >= self.every_s
+            or (self.every_n_steps > 0 and step // self.every_n_steps > self._last_step // self.every_n_steps)
+        )
         if due and step > 0:
             self._say(trainer, now, step, batch_idx)
 
@@ -68,9 +79,11 @@ class ProgressLines(L.Callback):
         of = f"/{total}" if isinstance(total, int) else ""
         batches = getattr(trainer.fit_loop.epoch_loop, "_batches_that_stepped", None)
         # Lightning counts the batch after this hook: the one ending now is batches + 1
-        line = (f"[fit] step {step} (batch {batches + 1 if batches is not None else '?'}, epoch {trainer.current_epoch} "
-                f"batch {batch_idx + 1}{of}): loss {loss:.4f}, {rate:.1f} pairs/s, "
-                f"{clock_text(now - self._start)} elapsed")
+        line = (
+            f"[fit] step {step} (batch {batches + 1 if batches is not None else '?'}, epoch {trainer.current_epoch} "
+            f"batch {batch_idx + 1}{of}): loss {loss:.4f}, {rate:.1f} pairs/s, "
+            f"{clock_text(now - self._start)} elapsed"
+        )
         print(line, file=self._out(), flush=True)
         self.lines.append(line)
         self._said_first, self._last, self._pairs, self._last_step = True, now, 0, step
@@ -94,9 +107,14 @@ class CpuThreads(L.Callback):
 
         ranks = max(1, trainer.world_size // max(1, trainer.num_nodes))
         say = self.say or (lambda line: print(f"[fit] {line}", flush=True))
-        self.choice = use_threads(cfg.data, int(cfg.data.batch_size), 0, ranks,
-                                  say=say if trainer.is_global_zero else None,
-                                  cameras=int(cfg.model.num_cameras))
+        self.choice = use_threads(
+            cfg.data,
+            int(cfg.data.batch_size),
+            0,
+            ranks,
+            say=say if trainer.is_global_zero else None,
+            cameras=int(cfg.model.num_cameras),
+        )
 
 
 def runtime_callbacks(cfg: Any) -> list[L.Callback]:

@@ -10,6 +10,7 @@ Each filter matches one message from one framework module, so every other warnin
 
 (The "`weights_only` was not set" line is fixed where it arose: ``LastCheckpoint`` passes it.)
 """
+
 from __future__ import annotations
 
 import logging
@@ -27,7 +28,9 @@ _TIP_FILTER = _DropLitLoggerTip()
 def silence_known_noise() -> None:
     """Install the filters (idempotent: ``warnings`` drops a duplicate filter, ``logging`` too)."""
     logging.getLogger("lightning.pytorch.utilities.rank_zero").addFilter(_TIP_FILTER)
-    warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\)",
-                            module=r"lightning\.pytorch\.utilities\._pytree")
-    warnings.filterwarnings("ignore", message=r"Your `IterableDataset` has `__len__` defined",
-                            module=r"lightning\.pytorch\.utilities\.data")
+    warnings.filterwarnings(
+        "ignore", message=r".*isinstance\(treespec, LeafSpec\)", module=r"lightning\.pytorch\.utilities\._pytree"
+    )
+    warnings.filterwarnings(
+        "ignore", message=r"Your `IterableDataset` has `__len__` defined", module=r"lightning\.pytorch\.utilities\.data"
+    )

@@ -17,6 +17,7 @@
 Every rank runs these checks itself before the Trainer starts (all ranks see the same files, so
 they reach the same verdict and exit together instead of waiting for each other).
 """
+
 from __future__ import annotations
 
 import logging
@@ -35,15 +36,38 @@ log = logging.getLogger(__name__)
 # goes on, how often it logs/checkpoints/validates, loader tuning, and the guards. Everything
 # else shapes the data order, the optimisation or the network.
 SAFE_TO_CHANGE = (
-    "run.ckpt_path", "run.allow_config_change", "run.trust_checkpoint", "run.root", "run.name",
-    "trainer.max_epochs", "trainer.max_time", "trainer.enable_progress_bar", "trainer.log_every_n_steps",
-    "trainer.checkpoint_every_n_steps", "trainer.save_top_k", "trainer.early_stopping_patience",
-    "trainer.max_nonfinite_steps", "trainer.cpu_threads", "trainer.check_val_every_n_epoch",
-    "trainer.limit_val_batches", "trainer.max_failed_periodic_saves", "trainer.max_failed_final_saves",
-    "data.num_workers", "data.prefetch_factor", "data.corrupt_warn_interval_s", "data.max_corrupt_fraction",
-    "data.val_shards", "data.val_sequences", "data.test_shards", "data.test_sequences", "data.remote_retry_window_s",
+    "run.ckpt_path",
+    "run.allow_config_change",
+    "run.trust_checkpoint",
+    "run.root",
+    "run.name",
+    "trainer.max_epochs",
+    "trainer.max_time",
+    "trainer.enable_progress_bar",
+    "trainer.log_every_n_steps",
+    "trainer.checkpoint_every_n_steps",
+    "trainer.save_top_k",
+    "trainer.early_stopping_patience",
+    "trainer.max_nonfinite_steps",
+    "trainer.cpu_threads",
+    "trainer.check_val_every_n_epoch",
+    "trainer.limit_val_batches",
+    "trainer.max_failed_periodic_saves",
+    "trainer.max_failed_final_saves",
+    "data.num_workers",
+    "data.prefetch_factor",
+    "data.corrupt_warn_interval_s",
+    "data.max_corrupt_fraction",
+    "data.val_shards",
+    "data.val_sequences",
+    "data.test_shards",
+    "data.test_sequences",
+    "data.remote_retry_window_s",
     # where the metrics go does not change what is trained
-    "trainer.loggers", "trainer.mlflow_tracking_uri", "trainer.mlflow_experiment", "trainer.wandb_project",
+    "trainer.loggers",
+    "trainer.mlflow_tracking_uri",
+    "trainer.mlflow_experiment",
+    "trainer.wandb_project",
 )
 
 # With a fixed data.global_batch_size the clips of every optimizer step do not depend on how the
@@ -131,11 +155,16 @@ def check_start(cfg: DictConfig, run_root: Path, ckpt_path: str | None) -> None:
     if ckpt_path is None:
         found = previous_results(run_root)
         if found:
-            hint = ("run.ckpt_path=last found no loadable checkpoint" if cfg.run.ckpt_path == "last"
-                    else "resume it with run.ckpt_path=last")
-            raise ConfigError(f"{run_root} already holds a run ({', '.join(str(p.relative_to(run_root)) for p in found[:3])}"
-                              f"{', ...' if len(found) > 3 else ''}); {hint}, or choose another run.name, or delete "
-                              f"the folder: a fresh start would overwrite last.ckpt and mix the curves")
+            hint = (
+                "run.ckpt_path=last found no loadable checkpoint"
+                if cfg.run.ckpt_path == "last"
+                else "resume it with run.ckpt_path=last"
+            )
+            raise ConfigError(
+                f"{run_root} already holds a run ({', '.join(str(p.relative_to(run_root)) for p in found[:3])}"
+                f"{', ...' if len(found) > 3 else ''}); {hint}, or choose another run.name, or delete "
+                f"the folder: a fresh start would overwrite last.ckpt and mix the curves"
+            )
         return
     stored = checkpoint_config(ckpt_path, bool(cfg.run.trust_checkpoint))
     new = to_dict(cfg)
@@ -147,9 +176,11 @@ def check_start(cfg: DictConfig, run_root: Path, ckpt_path: str | None) -> None:
     if cfg.run.allow_config_change:
         log.warning("resuming %s with a changed config (run.allow_config_change=true): %s", ckpt_path, listing)
         return
-    raise ConfigError(f"resuming {ckpt_path} with a config that differs from the checkpoint's in {len(changes)} "
-                      f"key(s): {listing}. The exact resume depends on them; put them back, or pass "
-                      f"run.allow_config_change=true to resume anyway")
+    raise ConfigError(
+        f"resuming {ckpt_path} with a config that differs from the checkpoint's in {len(changes)} "
+        f"key(s): {listing}. The exact resume depends on them; put them back, or pass "
+        f"run.allow_config_change=true to resume anyway"
+    )
 
 
 def save_start_config(cfg: DictConfig, run_root: Path) -> Path:

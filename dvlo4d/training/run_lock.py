@@ -23,6 +23,7 @@ behind; the next start on the same host, or the requeued job, takes it over.
 Under DDP only the process that will be global rank 0 takes the lock (:func:`holds_lock`): the
 other ranks run the same command line and must not be refused.
 """
+
 from __future__ import annotations
 
 import json
@@ -93,9 +94,15 @@ def _alive(pid: int, start: str | None) -> bool:
 def own_record() -> dict[str, Any]:
     """This process's holder record."""
     env = os.environ
-    return {"host": socket.gethostname(), "pid": os.getpid(), "pid_start": _pid_start(os.getpid()),
-            "slurm_job_id": env.get("SLURM_JOB_ID"), "slurm_restart_count": int(env.get("SLURM_RESTART_COUNT", 0)),
-            "started": datetime.now(timezone.utc).isoformat(timespec="seconds"), "token": uuid.uuid4().hex}
+    return {
+        "host": socket.gethostname(),
+        "pid": os.getpid(),
+        "pid_start": _pid_start(os.getpid()),
+        "slurm_job_id": env.get("SLURM_JOB_ID"),
+        "slurm_restart_count": int(env.get("SLURM_RESTART_COUNT", 0)),
+        "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "token": uuid.uuid4().hex,
+    }
 
 
 def describe(record: dict[str, Any]) -> str:
@@ -150,7 +157,8 @@ class RunLock:
             if reason is None:
                 raise RunLockedError(
                     f"{self.path.parent} is in use by another dvlo4d fit: {describe(holder)} (lock file {self.path}). "
-                    f"Wait for it to end, or pick another run.name; if that process is gone, delete the lock file")
+                    f"Wait for it to end, or pick another run.name; if that process is gone, delete the lock file"
+                )
             if self._take_over(holder, me):
                 log.warning("took over the stale lock %s of %s: %s", self.path, describe(holder), reason)
                 return

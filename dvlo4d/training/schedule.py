@@ -10,6 +10,7 @@ Learning-rate scaling (``optim.lr_scaling``) follows mmengine's ``auto_scale_lr`
 global batch over ``optim.base_batch_size``; Goyal et al. 2017) or its square root (Krizhevsky
 2014, common with Adam); ``none`` keeps ``optim.lr`` at any batch.
 """
+
 from __future__ import annotations
 
 import logging
@@ -99,7 +100,9 @@ def min_lr_epoch(lr: float, min_lr: float, decay_every: int, factor: float) -> i
     return decays * decay_every
 
 
-def training_schedule(cfg: Any, world_size: int, train_clips: int, batches_per_epoch: int | None = None) -> TrainingSchedule:
+def training_schedule(
+    cfg: Any, world_size: int, train_clips: int, batches_per_epoch: int | None = None
+) -> TrainingSchedule:
     """The schedule of ``cfg`` (the composed config) on ``world_size`` ranks with ``train_clips``
     training clips; ``batches_per_epoch`` overrides the count (``trainer.limit_train_batches``)."""
     plan: BatchPlan = plan_batches(int(cfg.data.batch_size), cfg.data.global_batch_size, world_size)
@@ -111,23 +114,36 @@ def training_schedule(cfg: Any, world_size: int, train_clips: int, batches_per_e
     lr, min_lr = float(o.lr) * scale, float(o.min_lr) * scale
     epochs = int(cfg.trainer.max_epochs)
     return TrainingSchedule(
-        world_size=plan.world_size, per_rank_batch=plan.per_rank, accumulation=plan.accumulation,
-        global_batch=plan.global_batch, train_clips=train_clips, batches_per_epoch=batches,
-        clips_sitting_out=train_clips - full * plan.global_batch, optimizer_steps_per_batch=per_batch,
-        optimizer_steps_per_epoch=batches * per_batch, epochs=epochs, total_optimizer_steps=batches * per_batch * epochs,
-        lr_scaling=str(o.lr_scaling), lr=lr, min_lr=min_lr, decay_every_epochs=int(o.decay_every_epochs),
+        world_size=plan.world_size,
+        per_rank_batch=plan.per_rank,
+        accumulation=plan.accumulation,
+        global_batch=plan.global_batch,
+        train_clips=train_clips,
+        batches_per_epoch=batches,
+        clips_sitting_out=train_clips - full * plan.global_batch,
+        optimizer_steps_per_batch=per_batch,
+        optimizer_steps_per_epoch=batches * per_batch,
+        epochs=epochs,
+        total_optimizer_steps=batches * per_batch * epochs,
+        lr_scaling=str(o.lr_scaling),
+        lr=lr,
+        min_lr=min_lr,
+        decay_every_epochs=int(o.decay_every_epochs),
         decay_factor=float(o.decay_factor),
-        min_lr_from_epoch=min_lr_epoch(lr, min_lr, int(o.decay_every_epochs), float(o.decay_factor)))
+        min_lr_from_epoch=min_lr_epoch(lr, min_lr, int(o.decay_every_epochs), float(o.decay_factor)),
+    )
 
 
 def sit_out_warning(s: TrainingSchedule) -> str | None:
     """The warning for a run where more than 10 % of the training clips sit out every epoch."""
     if s.sit_out_fraction <= SIT_OUT_WARN_FRACTION:
         return None
-    return (f"{s.clips_sitting_out} of {s.train_clips} training clips ({100 * s.sit_out_fraction:.0f} %) sit out "
-            f"every epoch: the global batch {s.global_batch} does not divide the clip count. Use a smaller "
-            f"data.global_batch_size, or more clips: overlapping training clips (dvlo4d shards --clip-stride, "
-            f"docs/TRAINING.md)")
+    return (
+        f"{s.clips_sitting_out} of {s.train_clips} training clips ({100 * s.sit_out_fraction:.0f} %) sit out "
+        f"every epoch: the global batch {s.global_batch} does not divide the clip count. Use a smaller "
+        f"data.global_batch_size, or more clips: overlapping training clips (dvlo4d shards --clip-stride, "
+        f"docs/TRAINING.md)"
+    )
 
 
 class ScheduleReport(L.Callback):

@@ -5,6 +5,7 @@ The run directory is ``<run.root>/<run.name>``: a pure function of the config, s
 and append to the same TensorBoard/CSV logs (and MLflow / W&B runs: ``trainer.loggers``). What a start may do there (resume, refuse a changed
 config, refuse to overwrite) is :mod:`dvlo4d.training.resume`.
 """
+
 from __future__ import annotations
 
 import importlib
@@ -53,8 +54,10 @@ def _strategy(cfg: DictConfig) -> Any:
     if cfg.trainer.strategy in ("ddp", "ddp_spawn"):
         # every parameter takes part in every step (masked empty memory), so no unused-parameter
         # search; buffers (BatchNorm statistics) are broadcast from rank 0 as usual
-        return DDPStrategy(start_method="spawn" if cfg.trainer.strategy == "ddp_spawn" else "popen",
-                           timeout=timedelta(seconds=int(os.environ.get("DVLO4D_DDP_TIMEOUT_S", 1800))))
+        return DDPStrategy(
+            start_method="spawn" if cfg.trainer.strategy == "ddp_spawn" else "popen",
+            timeout=timedelta(seconds=int(os.environ.get("DVLO4D_DDP_TIMEOUT_S", 1800))),
+        )
     return cfg.trainer.strategy
 
 
@@ -141,14 +144,25 @@ def build_loggers(cfg: DictConfig, root: Path) -> list[Any]:
             try:
                 import mlflow  # noqa: F401
             except ImportError:
-                raise ConfigError("trainer.loggers: mlflow needs the MLflow client: pip install 'dvlo4d[mlflow]'") from None
-            uri = t.mlflow_tracking_uri or os.environ.get("MLFLOW_TRACKING_URI") or \
-                f"file:{Path(cfg.run.root).resolve() / 'mlruns'}"
+                raise ConfigError(
+                    "trainer.loggers: mlflow needs the MLflow client: pip install 'dvlo4d[mlflow]'"
+                ) from None
+            uri = (
+                t.mlflow_tracking_uri
+                or os.environ.get("MLFLOW_TRACKING_URI")
+                or f"file:{Path(cfg.run.root).resolve() / 'mlruns'}"
+            )
             if uri.startswith("file:") or "://" not in uri:
                 # a local file store was asked for; recent MLflow refuses it unless told
                 os.environ.setdefault("MLFLOW_ALLOW_FILE_STORE", "true")
-            loggers.append(_MLFlowLogger(experiment_name=t.mlflow_experiment, run_name=cfg.run.name, tracking_uri=uri,
-                                         run_id=_saved_run_id(root, "mlflow")))
+            loggers.append(
+                _MLFlowLogger(
+                    experiment_name=t.mlflow_experiment,
+                    run_name=cfg.run.name,
+                    tracking_uri=uri,
+                    run_id=_saved_run_id(root, "mlflow"),
+                )
+            )
         elif name == "wandb":
             try:
                 import wandb  # noqa: F401
@@ -158,8 +172,9 @@ def build_loggers(cfg: DictConfig, root: Path) -> list[Any]:
 
             run_id = _saved_run_id(root, "wandb") or uuid.uuid4().hex[:12]
             root.mkdir(parents=True, exist_ok=True)
-            loggers.append(WandbLogger(project=t.wandb_project, name=cfg.run.name, save_dir=str(root), id=run_id,
-                                       resume="allow"))
+            loggers.append(
+                WandbLogger(project=t.wandb_project, name=cfg.run.name, save_dir=str(root), id=run_id, resume="allow")
+            )
     return loggers
 
 
@@ -174,7 +189,13 @@ class RememberRunIds(L.Callback):
         if not trainer.is_global_zero:
             return
         for logger in trainer.loggers:
-            kind = "mlflow" if isinstance(logger, MLFlowLogger) else "wandb" if type(logger).__name__ == "WandbLogger" else None
+            kind = (
+                "mlflow"
+                if isinstance(logger, MLFlowLogger)
+                else "wandb"
+                if type(logger).__name__ == "WandbLogger"
+                else None
+            )
             if kind is None or (self.root / RUN_ID_FILES[kind]).is_file():
                 continue
             run_id = logger.run_id if kind == "mlflow" else logger.version
@@ -189,12 +210,22 @@ def build_trainer(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = No
     root = run_dir(cfg)
     ckpt_dir = root / "checkpoints"
     t = cfg.trainer
-    last = LastCheckpoint(ckpt_dir, every_n_batches=t.checkpoint_every_n_steps,
-                          max_failed_periodic=t.max_failed_periodic_saves, max_failed_final=t.max_failed_final_saves)
+    last = LastCheckpoint(
+        ckpt_dir,
+        every_n_batches=t.checkpoint_every_n_steps,
+        max_failed_periodic=t.max_failed_periodic_saves,
+        max_failed_final=t.max_failed_final_saves,
+    )
     callbacks: list[L.Callback] = [
-        ModelCheckpoint(dirpath=ckpt_dir, monitor=MONITOR, mode="min", save_top_k=t.save_top_k,
-                        filename="epoch{epoch:03d}-trel{val/t_rel_mean:.3f}", auto_insert_metric_name=False,
-                        save_last=False),
+        ModelCheckpoint(
+            dirpath=ckpt_dir,
+            monitor=MONITOR,
+            mode="min",
+            save_top_k=t.save_top_k,
+            filename="epoch{epoch:03d}-trel{val/t_rel_mean:.3f}",
+            auto_insert_metric_name=False,
+            save_last=False,
+        ),
         last,
         # trainer.max_time is handled here, not by Lightning's Timer: it stops inside the epoch
         # (an exact resume) and is one start's budget (Lightning's carries over across resumes)
@@ -204,8 +235,9 @@ def build_trainer(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = No
     if t.early_stopping_patience > 0:
         # check_finite=False: validation sequences shorter than 100 m have no KITTI segment and a
         # NaN t_rel, which must not end the run
-        callbacks.append(EarlyStopping(monitor=MONITOR, mode="min", patience=t.early_stopping_patience,
-                                       check_finite=False))
+        callbacks.append(
+            EarlyStopping(monitor=MONITOR, mode="min", patience=t.early_stopping_patience, check_finite=False)
+        )
     callbacks.extend(import_callbacks(list(t.callbacks)))
     from dvlo4d.training.progress import runtime_callbacks  # CPU thread rule, plain-text progress lines
 
@@ -268,6 +300,5 @@ def _fit(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = None) -> tu
     datamodule = ClipDataModule(cfg.data, seed=cfg.run.seed, num_cameras=cfg.model.num_cameras)
     handler = next(c for c in trainer.callbacks if isinstance(c, PreemptionHandler))
     with handler.installed():
-        trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path,
-                    weights_only=not cfg.run.trust_checkpoint)
+        trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path, weights_only=not cfg.run.trust_checkpoint)
     return trainer, module

@@ -42,6 +42,7 @@ generators and the curve so far go to ``<out>/state_<kind>.pt`` and the partial 
 it is), so a paper-size curve can grow over several sessions. The config, overrides, seed and
 world of a resumed curve must match the saved ones.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -78,12 +79,47 @@ from dvlo4d.benchmarks.registration.world import (
 )
 
 __all__ = [  # the benchmark's entry (dvlo4d.cli.bench) and its parts, importable from here
-    "EXAMPLES", "FRAME_CACHE", "HELP", "KINDS", "KITTI_TRAIN", "KITTI_VALIDATION", "KITTI_VALIDATION_SEED",
-    "MAX_X", "MAX_Y", "MAX_YAW_DEG", "METRICS", "NAME", "PRESETS", "PROBE_PAIRS", "VALIDATION_PAIRS", "Frame",
-    "LazyFrames", "Sequence", "add_arguments", "batch_of", "compare", "estimate_pairs", "kitti_world", "load_sequence",
-    "load_state", "load_world", "moved_frame", "pair_scores", "parse_validation", "plot", "probe_module",
-    "probe_states", "random_motion", "registration_curve", "run", "sample_pair", "save_state", "score", "summarise",
-    "train_curves", "validation_batches",
+    "EXAMPLES",
+    "FRAME_CACHE",
+    "HELP",
+    "KINDS",
+    "KITTI_TRAIN",
+    "KITTI_VALIDATION",
+    "KITTI_VALIDATION_SEED",
+    "MAX_X",
+    "MAX_Y",
+    "MAX_YAW_DEG",
+    "METRICS",
+    "NAME",
+    "PRESETS",
+    "PROBE_PAIRS",
+    "VALIDATION_PAIRS",
+    "Frame",
+    "LazyFrames",
+    "Sequence",
+    "add_arguments",
+    "batch_of",
+    "compare",
+    "estimate_pairs",
+    "kitti_world",
+    "load_sequence",
+    "load_state",
+    "load_world",
+    "moved_frame",
+    "pair_scores",
+    "parse_validation",
+    "plot",
+    "probe_module",
+    "probe_states",
+    "random_motion",
+    "registration_curve",
+    "run",
+    "sample_pair",
+    "save_state",
+    "score",
+    "summarise",
+    "train_curves",
+    "validation_batches",
 ]
 HELP = "steps the pair path needs to measure motion: moved copies of a scan vs real consecutive pairs"
 EXAMPLES = (
@@ -100,33 +136,63 @@ EXAMPLES = (
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int, default=300, help="optimizer steps per pair kind")
     p.add_argument("--every", type=int, default=50, help="score every this many steps")
-    p.add_argument("--kind", nargs="+", choices=KINDS, default=["moved", "real"],
-                   help="pair kinds to train on, one curve each")
+    p.add_argument(
+        "--kind", nargs="+", choices=KINDS, default=["moved", "real"], help="pair kinds to train on, one curve each"
+    )
     p.add_argument("--config", default=None, help="experiment YAML (default: conf/experiment/demo.yaml)")
     p.add_argument("--out", default="bench_registration", help="output folder")
     p.add_argument("--world", default="demo_world", help="folder of the synthetic worlds (as bench learning)")
     p.add_argument("--seed", type=int, default=0, help="seed of the network and of the training pairs")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: trainer.cpu_threads)")
-    p.add_argument("--preset", choices=PRESETS, default="tiny",
-                   help="world: the demo's tiny one or a KITTI-size one (64 beams, 1241 x 376 images)")
+    p.add_argument(
+        "--preset",
+        choices=PRESETS,
+        default="tiny",
+        help="world: the demo's tiny one or a KITTI-size one (64 beams, 1241 x 376 images)",
+    )
     p.add_argument("--frames", type=int, default=200, help="frames per training sequence of the kitti preset")
-    p.add_argument("--train-sequences", nargs="+", default=KITTI_TRAIN, metavar="ID",
-                   help="training sequences of the kitti preset (seed 0)")
-    p.add_argument("--validation-sequences", nargs="+", default=KITTI_VALIDATION, metavar="ID:FRAMES",
-                   help="validation sequences of the kitti preset (seed 2000) and their frames")
-    p.add_argument("--validation-pairs", type=int, default=VALIDATION_PAIRS,
-                   help="fixed validation pairs scored at every point")
-    p.add_argument("--checkpoint-every", type=int, default=0,
-                   help="save <out>/state_<kind>.pt and the partial JSON every this many steps (0: never)")
-    p.add_argument("--resume", action="store_true",
-                   help="continue each curve from <out>/state_<kind>.pt when it is there (default: start afresh)")
-    p.add_argument("--probe", action="store_true",
-                   help="no training: probe the saved states of --out (identical, normal and reversed validation "
-                        "pairs, per level) into <out>/probe.json")
+    p.add_argument(
+        "--train-sequences",
+        nargs="+",
+        default=KITTI_TRAIN,
+        metavar="ID",
+        help="training sequences of the kitti preset (seed 0)",
+    )
+    p.add_argument(
+        "--validation-sequences",
+        nargs="+",
+        default=KITTI_VALIDATION,
+        metavar="ID:FRAMES",
+        help="validation sequences of the kitti preset (seed 2000) and their frames",
+    )
+    p.add_argument(
+        "--validation-pairs", type=int, default=VALIDATION_PAIRS, help="fixed validation pairs scored at every point"
+    )
+    p.add_argument(
+        "--checkpoint-every",
+        type=int,
+        default=0,
+        help="save <out>/state_<kind>.pt and the partial JSON every this many steps (0: never)",
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue each curve from <out>/state_<kind>.pt when it is there (default: start afresh)",
+    )
+    p.add_argument(
+        "--probe",
+        action="store_true",
+        help="no training: probe the saved states of --out (identical, normal and reversed validation "
+        "pairs, per level) into <out>/probe.json",
+    )
     p.add_argument("--probe-pairs", type=int, default=PROBE_PAIRS, help="validation pairs per --probe")
-    p.add_argument("--compare", nargs="+", default=None, metavar="JSON",
-                   help="plot saved registration.json files together into <out>/compare.png; no training "
-                        "(default: train)")
+    p.add_argument(
+        "--compare",
+        nargs="+",
+        default=None,
+        metavar="JSON",
+        help="plot saved registration.json files together into <out>/compare.png; no training (default: train)",
+    )
     p.add_argument("overrides", nargs="*", help="dotted key=value config overrides, e.g. optim.lr=1e-3")
 
 
@@ -136,9 +202,15 @@ def run(args: argparse.Namespace) -> dict:
     if args.compare:
         return compare(args.compare, Path(args.out))
     preset = getattr(args, "preset", "tiny")
-    defaults = {"preset": preset, "frames": 200, "train_sequences": KITTI_TRAIN,
-                "validation_sequences": KITTI_VALIDATION, "validation_pairs": VALIDATION_PAIRS, "checkpoint_every": 0,
-                "resume": False}
+    defaults = {
+        "preset": preset,
+        "frames": 200,
+        "train_sequences": KITTI_TRAIN,
+        "validation_sequences": KITTI_VALIDATION,
+        "validation_pairs": VALIDATION_PAIRS,
+        "checkpoint_every": 0,
+        "resume": False,
+    }
     for key, value in defaults.items():
         if not hasattr(args, key):
             setattr(args, key, value)
@@ -146,6 +218,7 @@ def run(args: argparse.Namespace) -> dict:
         args.probe_pairs = getattr(args, "probe_pairs", PROBE_PAIRS)
         return probe_states(args)
     if args.steps < 1 or args.every < 1 or args.validation_pairs < 1 or args.checkpoint_every < 0:
-        raise SystemExit("bench registration: --steps, --every and --validation-pairs must be >= 1, "
-                         "--checkpoint-every >= 0")
+        raise SystemExit(
+            "bench registration: --steps, --every and --validation-pairs must be >= 1, --checkpoint-every >= 0"
+        )
     return train_curves(args)

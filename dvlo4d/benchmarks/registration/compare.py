@@ -1,6 +1,7 @@
 """``--compare``: several saved ``registration.json`` files in one plot (``compare.png``) and,
 per group of runs that differ only in the seed, the spread of each score over the seeds
 (``compare.json``). No training."""
+
 from __future__ import annotations
 
 import json
@@ -38,8 +39,12 @@ def compare(files: list[str], out: Path) -> dict:
     summary = {g: summarise(runs) for g, runs in groups.items()}
     out.mkdir(parents=True, exist_ok=True)
     write_result(out / "compare.json", {"benchmark": NAME, "files": list(files), "groups": summary})
-    return {"benchmark": NAME, "compare": list(curves), "png": str(plot(curves, out / "compare.png", styles)),
-            "json": str(out / "compare.json")}
+    return {
+        "benchmark": NAME,
+        "compare": list(curves),
+        "png": str(plot(curves, out / "compare.png", styles)),
+        "json": str(out / "compare.json"),
+    }
 
 
 def summarise(runs: list[tuple[Any, list[dict]]]) -> list[dict]:
@@ -48,8 +53,11 @@ def summarise(runs: list[tuple[Any, list[dict]]]) -> list[dict]:
     steps = sorted({p["step"] for _, pts in runs for p in pts})
     rows = []
     for step in steps:
-        at = [(seed, next(p for p in pts if p["step"] == step)) for seed, pts in runs
-              if any(p["step"] == step for p in pts)]
+        at = [
+            (seed, next(p for p in pts if p["step"] == step))
+            for seed, pts in runs
+            if any(p["step"] == step for p in pts)
+        ]
         row: dict[str, Any] = {"step": step, "seeds": [seed for seed, _ in at]}
         scored = [k for k, v in at[0][1].items() if isinstance(v, dict)]
 
@@ -60,8 +68,10 @@ def summarise(runs: list[tuple[Any, list[dict]]]) -> list[dict]:
         for kind in scored:
             row[kind] = {m: spread([p[kind].get(m) for _, p in at]) for m in METRICS}
             levels = at[0][1][kind].get("levels") or {}
-            row[kind]["levels"] = {lvl: {m: spread([(p[kind].get("levels") or {}).get(lvl, {}).get(m) for _, p in at])
-                                         for m in METRICS} for lvl in levels}
+            row[kind]["levels"] = {
+                lvl: {m: spread([(p[kind].get("levels") or {}).get(lvl, {}).get(m) for _, p in at]) for m in METRICS}
+                for lvl in levels
+            }
         row["train_s"] = spread([p.get("train_s") for _, p in at])
         row["pairs_per_s"] = spread([p.get("pairs_per_s") for _, p in at])
         rows.append(row)

@@ -4,6 +4,7 @@ A :class:`Frame` is one frame through the data config's transform (range crop, i
 padding); a :class:`Sequence` its frames and relative poses, read at once or, for KITTI-size
 frames (6 MB once the image is padded), when drawn (:class:`LazyFrames`, a small cache).
 """
+
 from __future__ import annotations
 
 from collections import OrderedDict
@@ -54,8 +55,9 @@ def _frame_reader(root: Path, seq: str, cfg: Any):
         new = scaled_size(raw.shape[:2], float(d.image_scale))
         image = prepare_image(resize_image(raw, float(d.image_scale)), int(d.image_h), int(d.image_w))
         P = image_scale_matrix(raw.shape[:2], new) @ source.cameras[0].lidar_to_image
-        return Frame(range_crop(source.sequence.scan(i)[:, :3], float(d.crop_radius)), image[None],
-                     P[None], np.array([new]))
+        return Frame(
+            range_crop(source.sequence.scan(i)[:, :3], float(d.crop_radius)), image[None], P[None], np.array([new])
+        )
 
     return len(source), read, source.relative_poses(0, len(source))
 

@@ -5,6 +5,7 @@ A pair is (previous frame, current frame, target): the target (4, 4) maps the cu
 points into the previous frame (docs/INTERFACES.md). A moved frame is a frame seen from a sensor
 moved by a random motion ``M`` (yaw U(+-3 deg), x U(+-1.5 m), y U(+-0.3 m)).
 """
+
 from __future__ import annotations
 
 import math
@@ -40,8 +41,9 @@ def moved_frame(frame: Frame, M: np.ndarray) -> Frame:
     return Frame(xyz, frame.image, frame.lidar_to_image @ M, frame.image_size)
 
 
-def sample_pair(kind: str, sequences: list[Sequence], rng: np.random.Generator,
-                reverse_prob: float = 0.5) -> tuple[Frame, Frame, np.ndarray]:
+def sample_pair(
+    kind: str, sequences: list[Sequence], rng: np.random.Generator, reverse_prob: float = 0.5
+) -> tuple[Frame, Frame, np.ndarray]:
     """(previous, current, target): the target (4, 4) maps the current frame's points into the
     previous frame (docs/INTERFACES.md)."""
     seq = sequences[rng.integers(len(sequences))]
@@ -71,20 +73,28 @@ def batch_of(pairs: list[tuple[Frame, Frame, np.ndarray]], cfg: Any) -> tuple[tu
     d = cfg.data
 
     def inputs(frames: list[Frame]) -> tuple:
-        grids = torch.stack([project_scan(f.xyz, int(d.grid_h), int(d.grid_w), float(d.fov_up_deg),
-                                          float(d.fov_down_deg)) for f in frames])
-        return (grids, torch.stack([f.image for f in frames]),
-                torch.tensor(np.stack([f.lidar_to_image for f in frames]), dtype=torch.float32),
-                torch.tensor(np.stack([f.image_size for f in frames]), dtype=torch.int64))
+        grids = torch.stack(
+            [
+                project_scan(f.xyz, int(d.grid_h), int(d.grid_w), float(d.fov_up_deg), float(d.fov_down_deg))
+                for f in frames
+            ]
+        )
+        return (
+            grids,
+            torch.stack([f.image for f in frames]),
+            torch.tensor(np.stack([f.lidar_to_image for f in frames]), dtype=torch.float32),
+            torch.tensor(np.stack([f.image_size for f in frames]), dtype=torch.int64),
+        )
 
     prev, cur, T = zip(*pairs)
     return inputs(list(prev)), inputs(list(cur)), torch.tensor(np.stack(T), dtype=torch.float32)
 
 
-def validation_batches(kind: str, sequences: list[Sequence], cfg: Any, pairs: int = VALIDATION_PAIRS,
-                       seed: int = 123) -> list:
+def validation_batches(
+    kind: str, sequences: list[Sequence], cfg: Any, pairs: int = VALIDATION_PAIRS, seed: int = 123
+) -> list:
     """Fixed batches of ``pairs`` validation pairs of ``kind`` (the same for every curve)."""
     rng = np.random.default_rng(seed)
     B = int(cfg.data.batch_size)
     drawn = [sample_pair(kind, sequences, rng) for _ in range(pairs)]
-    return [batch_of(drawn[i:i + B], cfg) for i in range(0, pairs, B)]
+    return [batch_of(drawn[i : i + B], cfg) for i in range(0, pairs, B)]

@@ -1,6 +1,7 @@
 """``--probe``: no training; the saved states of ``--out`` put through the pair probes of
 :mod:`dvlo4d.evaluation.probe` (identical, normal and reversed validation pairs, per level) into
 ``<out>/probe.json``."""
+
 from __future__ import annotations
 
 import argparse
@@ -49,14 +50,19 @@ def probe_module(module: Any, seq: Sequence, cfg: Any, pairs: int = PROBE_PAIRS)
     finally:
         module.train(was_training)
     truth = seq.rel[idx]
-    result = {"pairs": int(pairs), "true_forward": float(truth[:, 0, 3].mean()),
-              "true_abs_yaw": float(np.abs(np.degrees(np.arctan2(truth[:, 1, 0], truth[:, 0, 0]))).mean())}
+    result = {
+        "pairs": int(pairs),
+        "true_forward": float(truth[:, 0, 3].mean()),
+        "true_abs_yaw": float(np.abs(np.degrees(np.arctan2(truth[:, 1, 0], truth[:, 0, 0]))).mean()),
+    }
     for name in normal:
-        result[name] = {"forward": float(normal[name][0][:, 0].mean()),
-                        "reversed_forward": float(reverse[name][0][:, 0].mean()),
-                        "identical_translation": float(np.linalg.norm(same[name][0], axis=1).mean()),
-                        "identical_abs_yaw": float(np.abs(same[name][1]).mean()),
-                        "abs_yaw": float(np.abs(normal[name][1]).mean())}
+        result[name] = {
+            "forward": float(normal[name][0][:, 0].mean()),
+            "reversed_forward": float(reverse[name][0][:, 0].mean()),
+            "identical_translation": float(np.linalg.norm(same[name][0], axis=1).mean()),
+            "identical_abs_yaw": float(np.abs(same[name][1]).mean()),
+            "abs_yaw": float(np.abs(normal[name][1]).mean()),
+        }
     return result
 
 
@@ -77,13 +83,17 @@ def probe_states(args: argparse.Namespace) -> dict:
         state = torch.load(path, map_location="cpu", weights_only=True)
         saved = json.loads(state["meta"])
         if saved.get("overrides") != list(args.overrides):
-            raise SystemExit(f"bench registration --probe: {path} was trained with overrides {saved.get('overrides')}, "
-                             f"not {list(args.overrides)}: give the same ones")
+            raise SystemExit(
+                f"bench registration --probe: {path} was trained with overrides {saved.get('overrides')}, "
+                f"not {list(args.overrides)}: give the same ones"
+            )
         torch.manual_seed(0)
         module = DVLO4DModule(cfg)
         module.load_state_dict(state["net"])
         result["states"][path.stem.removeprefix("state_")] = {
-            "step": int(state["step"]), "meta": saved,
-            **{name: probe_module(module, seq, cfg, args.probe_pairs) for name, seq in zip(names, val)}}
+            "step": int(state["step"]),
+            "meta": saved,
+            **{name: probe_module(module, seq, cfg, args.probe_pairs) for name, seq in zip(names, val)},
+        }
     write_result(out / "probe.json", result)
     return result

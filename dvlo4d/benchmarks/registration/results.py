@@ -4,6 +4,7 @@
 a constant prediction is, becomes ``null``), indented by 2, and written whole
 (:mod:`dvlo4d.runtime.files`): a curve that is being checkpointed can be read at any time.
 """
+
 from __future__ import annotations
 
 from pathlib import Path

@@ -2,6 +2,7 @@
 forward motion (LiDAR x) and yaw, and the normalised RMSE (RMSE / spread of the truth: 1 is no
 better than predicting the mean), of the refined pose and of every level's pose.
 """
+
 from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
@@ -17,8 +18,9 @@ METRICS = ("forward_corr", "forward_nrmse", "yaw_corr", "yaw_nrmse")
 def estimate_pairs(module: Any, prev: tuple, cur: tuple) -> Any:
     """The network's output for batched pairs (:func:`~dvlo4d.benchmarks.registration.pairs.batch_of`),
     each with empty memory banks."""
-    return module.net(prev[0], cur[0], prev[1], cur[1], prev[2], cur[2], prev[3],
-                      module.net.init_memory(prev[0].shape[0]))
+    return module.net(
+        prev[0], cur[0], prev[1], cur[1], prev[2], cur[2], prev[3], module.net.init_memory(prev[0].shape[0])
+    )
 
 
 def pair_scores(pred_x: np.ndarray, true_x: np.ndarray, pred_yaw: np.ndarray, true_yaw: np.ndarray) -> dict:
@@ -28,8 +30,12 @@ def pair_scores(pred_x: np.ndarray, true_x: np.ndarray, pred_yaw: np.ndarray, tr
     def nrmse(p: np.ndarray, t: np.ndarray) -> float:
         return float(np.sqrt(np.mean((p - t) ** 2)) / t.std()) if t.std() > 0 else float("nan")
 
-    return {"forward_corr": correlation(pred_x, true_x), "forward_nrmse": nrmse(pred_x, true_x),
-            "yaw_corr": correlation(pred_yaw, true_yaw), "yaw_nrmse": nrmse(pred_yaw, true_yaw)}
+    return {
+        "forward_corr": correlation(pred_x, true_x),
+        "forward_nrmse": nrmse(pred_x, true_x),
+        "yaw_corr": correlation(pred_yaw, true_yaw),
+        "yaw_nrmse": nrmse(pred_yaw, true_yaw),
+    }
 
 
 def score(module: Any, batches: list[tuple[tuple, tuple, torch.Tensor]]) -> dict:
@@ -57,7 +63,10 @@ def score(module: Any, batches: list[tuple[tuple, tuple, torch.Tensor]]) -> dict
         module.train(was_training)
     truth = [np.concatenate(a) for a in (tx, tyaw)]
     levels = len(lx[0])
-    per_level = {f"l{levels - 1 - l}": pair_scores(np.concatenate([b[l] for b in lx]), truth[0],
-                                                   np.concatenate([b[l] for b in lyaw]), truth[1])
-                 for l in range(levels)}
+    per_level = {
+        f"l{levels - 1 - l}": pair_scores(
+            np.concatenate([b[l] for b in lx]), truth[0], np.concatenate([b[l] for b in lyaw]), truth[1]
+        )
+        for l in range(levels)
+    }
     return pair_scores(np.concatenate(px), truth[0], np.concatenate(pyaw), truth[1]) | {"levels": per_level}

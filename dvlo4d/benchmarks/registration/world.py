@@ -5,6 +5,7 @@ KITTI-size one (generated on first use), loaded as training and validation seque
 seed 2000); ``kitti`` has training sequences 00-03 of ``--frames`` frames (seed 0) and the
 validation sequences of ``--validation-sequences`` (seed 2000) under ``--world``, read lazily.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -28,13 +29,20 @@ def parse_validation(entries: list[str]) -> dict[str, int]:
     for entry in entries:
         seq, _, frames = str(entry).partition(":")
         if not seq or not frames.isdigit() or int(frames) < 2:
-            raise SystemExit(f"bench registration --validation-sequences: expected ID:FRAMES (frames >= 2), got {entry!r}")
+            raise SystemExit(
+                f"bench registration --validation-sequences: expected ID:FRAMES (frames >= 2), got {entry!r}"
+            )
         out[seq] = int(frames)
     return out
 
 
-def kitti_world(root: Path, frames: int, progress: bool = False, train: list[str] | None = None,
-                validation: dict[str, int] | None = None) -> Path:
+def kitti_world(
+    root: Path,
+    frames: int,
+    progress: bool = False,
+    train: list[str] | None = None,
+    validation: dict[str, int] | None = None,
+) -> Path:
     """The KITTI-size world of ``--preset kitti`` under ``root`` (``root/kitti``): training sequences
     ``train`` (default 00-03) of ``frames`` frames (seed 0) and validation sequence 32 (seed 2000),
     generated when missing. Returns the KITTI root."""
@@ -47,8 +55,11 @@ def kitti_world(root: Path, frames: int, progress: bool = False, train: list[str
     for seqs, n, seed in jobs:
         todo = [s for s in seqs if not _have_sequence(kitti_root, s, n)]
         if todo:
-            print(f"[bench registration] generating kitti-preset sequences {', '.join(todo)} ({n} frames, seed {seed})",
-                  file=sys.stderr, flush=True)
+            print(
+                f"[bench registration] generating kitti-preset sequences {', '.join(todo)} ({n} frames, seed {seed})",
+                file=sys.stderr,
+                flush=True,
+            )
             generate_dataset(kitti_root, preset="kitti", sequences=tuple(todo), frames=n, seed=seed, progress=progress)
     return kitti_root
 
@@ -71,8 +82,12 @@ def load_world(args: argparse.Namespace) -> tuple[Any, list[Sequence], list[Sequ
         from dvlo4d.config import load_config
 
         cfg = load_config(config, list(args.overrides))
-        root = kitti_world(Path(args.world), args.frames, train=list(args.train_sequences),
-                           validation=parse_validation(args.validation_sequences))
+        root = kitti_world(
+            Path(args.world),
+            args.frames,
+            train=list(args.train_sequences),
+            validation=parse_validation(args.validation_sequences),
+        )
         train = [load_sequence(root, s, cfg, lazy=True) for s in args.train_sequences]
         val = [load_sequence(root, s, cfg, lazy=True) for s in parse_validation(args.validation_sequences)]
     _set_threads(args.threads or cfg.trainer.cpu_threads)

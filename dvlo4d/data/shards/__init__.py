@@ -14,23 +14,37 @@ One module per job:
 The names that other modules and the tests use are importable from here; the rest from their
 module.
 """
+
 from dvlo4d.data.shards.format import (
-                                       FORMAT,
-                                       FORMAT_VERSION,
-                                       MANIFEST,
-                                       PARTIAL_MANIFEST,
-                                       ClipEntry,
-                                       RawClip,
-                                       clip_key,
-                                       parse_size,
+    FORMAT,
+    FORMAT_VERSION,
+    MANIFEST,
+    PARTIAL_MANIFEST,
+    ClipEntry,
+    RawClip,
+    clip_key,
+    parse_size,
 )
 from dvlo4d.data.shards.plan import ClipPlan, plan_clips, read_kitti_clip, read_source_clip
 from dvlo4d.data.shards.reader import ShardSet, iter_clip_keys
 from dvlo4d.data.shards.writer import WriteConfig, clip_members, write_shards
 
 __all__ = [
-    "FORMAT", "FORMAT_VERSION", "MANIFEST", "PARTIAL_MANIFEST", "ClipEntry", "RawClip", "clip_key", "parse_size",
-    "ClipPlan", "plan_clips", "read_source_clip", "read_kitti_clip",
-    "ShardSet", "iter_clip_keys",
-    "WriteConfig", "clip_members", "write_shards",
+    "FORMAT",
+    "FORMAT_VERSION",
+    "MANIFEST",
+    "PARTIAL_MANIFEST",
+    "ClipEntry",
+    "RawClip",
+    "clip_key",
+    "parse_size",
+    "ClipPlan",
+    "plan_clips",
+    "read_source_clip",
+    "read_kitti_clip",
+    "ShardSet",
+    "iter_clip_keys",
+    "WriteConfig",
+    "clip_members",
+    "write_shards",
 ]

@@ -57,6 +57,7 @@ This module holds the format itself: its names and constants, the member names o
 manifest's clip record (:class:`ClipEntry`), the decoded clip (:class:`RawClip`) and the checks
 and codecs of single members that the writer and the reader share.
 """
+
 from __future__ import annotations
 
 import io
@@ -117,8 +118,10 @@ def shard_name_problem(name: str) -> str | None:
     """None for a plain shard file name, else why it is not one: the name is joined to the set's
     folder (or URL, or ``pipe:`` command), so it must not leave it or carry shell syntax."""
     if not _SHARD_NAME_RE.match(name) or ".." in name:
-        return (f"{name!r} is not a plain file name (letters, digits, '.', '_', '-'; not starting with '.' or '-'; "
-                f"no '/', no '..', no spaces or shell characters)")
+        return (
+            f"{name!r} is not a plain file name (letters, digits, '.', '_', '-'; not starting with '.' or '-'; "
+            f"no '/', no '..', no spaces or shell characters)"
+        )
     return None
 
 
@@ -174,9 +177,14 @@ class ClipEntry:
 
     def as_dict(self) -> dict:
         return {
-            "key": self.key, "shard": self.shard, "sequence": self.sequence,
-            "first_frame": self.first_frame, "num_frames": self.num_frames,
-            "offset": self.offset, "bytes": self.nbytes, "members": [list(m) for m in self.members],
+            "key": self.key,
+            "shard": self.shard,
+            "sequence": self.sequence,
+            "first_frame": self.first_frame,
+            "num_frames": self.num_frames,
+            "offset": self.offset,
+            "bytes": self.nbytes,
+            "members": [list(m) for m in self.members],
             **({"crc32": list(self.crc32)} if self.crc32 is not None else {}),
         }
 
@@ -184,8 +192,17 @@ class ClipEntry:
     def from_dict(cls, d: dict) -> ClipEntry:
         members = tuple((str(s), int(o), int(n)) for s, o, n in d["members"])
         crc = tuple(int(c) for c in d["crc32"]) if "crc32" in d else None
-        return cls(d["key"], d["shard"], d["sequence"], int(d["first_frame"]), int(d["num_frames"]),
-                   int(d["offset"]), int(d["bytes"]), members, crc)
+        return cls(
+            d["key"],
+            d["shard"],
+            d["sequence"],
+            int(d["first_frame"]),
+            int(d["num_frames"]),
+            int(d["offset"]),
+            int(d["bytes"]),
+            members,
+            crc,
+        )
 
 
 @dataclass
@@ -220,8 +237,11 @@ def check_image_size(image: np.ndarray, camera: dict, where: str | os.PathLike) 
     """A camera's images all have the size of its first (manifest ``image_size``, if recorded)."""
     want = camera.get("image_size")
     if want is not None and list(image.shape[:2]) != list(want):
-        raise DataFormatError(where, f"image of {image.shape[1]} x {image.shape[0]} px, but camera {camera['name']}'s "
-                                     f"images are {want[1]} x {want[0]} px")
+        raise DataFormatError(
+            where,
+            f"image of {image.shape[1]} x {image.shape[0]} px, but camera {camera['name']}'s "
+            f"images are {want[1]} x {want[0]} px",
+        )
 
 
 def encode_pose(pose: np.ndarray) -> bytes:

@@ -3,6 +3,7 @@ version, every field of its JSON type, shard names plain file names, sequence id
 every clip naming a listed shard and sequence, so that no entry reaches outside the set's folder
 (or into a ``pipe:`` command). A failed check is a :class:`DataFormatError` naming the manifest
 and the field (e.g. ``clips[3].offset``)."""
+
 from __future__ import annotations
 
 import json
@@ -16,7 +17,12 @@ from dvlo4d.data.shards.format import FORMAT, READABLE_VERSIONS, ClipEntry, is_s
 from dvlo4d.errors import DataFormatError
 
 _JSON_KINDS: dict[str, type | tuple[type, ...]] = {
-    "an object": dict, "a list": list, "a string": str, "an integer": int, "a boolean": bool, "a number": (int, float),
+    "an object": dict,
+    "a list": list,
+    "a string": str,
+    "an integer": int,
+    "a boolean": bool,
+    "a number": (int, float),
 }
 
 
@@ -38,7 +44,9 @@ def parse_manifest(text: str, path: str | os.PathLike) -> dict:
         raise DataFormatError(path, f"the manifest must be a JSON object, got {type(manifest).__name__}")
     fmt, version = manifest.get("format"), manifest.get("format_version")
     if fmt != FORMAT or not _is(version, "an integer") or version not in READABLE_VERSIONS:
-        raise DataFormatError(path, f"not a {FORMAT} manifest of version {READABLE_VERSIONS} (format {fmt!r} v{version})")
+        raise DataFormatError(
+            path, f"not a {FORMAT} manifest of version {READABLE_VERSIONS} (format {fmt!r} v{version})"
+        )
     _ManifestCheck(path).manifest(manifest, version)
     if version == 1:  # single camera: image_2 with P2 @ Tr
         for info in manifest["sequences"].values():
@@ -60,8 +68,9 @@ def check_references(manifest: dict, clips: Sequence[ClipEntry], path: str | os.
         counts[c.shard] = counts.get(c.shard, 0) + 1
     for name, s in shards.items():
         if counts.get(name, 0) != s["num_clips"]:
-            raise DataFormatError(path, f"shard {name}: manifest lists {counts.get(name, 0)} clips, "
-                                        f"says {s['num_clips']}")
+            raise DataFormatError(
+                path, f"shard {name}: manifest lists {counts.get(name, 0)} clips, says {s['num_clips']}"
+            )
 
 
 class _ManifestCheck:
@@ -88,14 +97,20 @@ class _ManifestCheck:
 
     def matrix(self, record: dict, key: str, shape: tuple[int, int], where: str) -> None:
         rows = self.field(record, key, "a list", where)
-        if len(rows) != shape[0] or not all(isinstance(r, list) and len(r) == shape[1] and all(_is(v, "a number")
-                                                                                              for v in r) for r in rows):
+        if len(rows) != shape[0] or not all(
+            isinstance(r, list) and len(r) == shape[1] and all(_is(v, "a number") for v in r) for r in rows
+        ):
             self.fail(f"{where}.{key}", f"must be a {shape[0]} x {shape[1]} list of numbers")
 
     def manifest(self, m: object, version: int) -> None:
         self.value(m, "an object", "the manifest")
-        for key, kind in (("kind", "a string"), ("clip_len", "an integer"), ("sequences", "an object"),
-                          ("shards", "a list"), ("clips", "a list")):
+        for key, kind in (
+            ("kind", "a string"),
+            ("clip_len", "an integer"),
+            ("sequences", "an object"),
+            ("shards", "a list"),
+            ("clips", "a list"),
+        ):
             self.field(m, key, kind, "")
         self.field(m, "created", "an object", "", optional=True)
         self.field(m, "notes", "a list", "", optional=True)
@@ -143,8 +158,13 @@ class _ManifestCheck:
         for key in ("first_frame", "num_frames", "offset", "bytes"):
             self.field(clip, key, "an integer", where)
         for j, member in enumerate(self.field(clip, "members", "a list", where)):
-            if not (isinstance(member, list) and len(member) == 3 and _is(member[0], "a string")
-                    and _is(member[1], "an integer") and _is(member[2], "an integer")):
+            if not (
+                isinstance(member, list)
+                and len(member) == 3
+                and _is(member[0], "a string")
+                and _is(member[1], "an integer")
+                and _is(member[2], "an integer")
+            ):
                 self.fail(f"{where}.members[{j}]", f"must be [suffix, offset, size], got {json.dumps(member)[:60]}")
         crc = self.field(clip, "crc32", "a list", where, optional=True)
         if crc is not None and not all(_is(c, "an integer") for c in crc):

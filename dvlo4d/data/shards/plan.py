@@ -1,6 +1,7 @@
 """Which clips a shard set holds (:func:`plan_clips`: the ``clips`` and ``sequences`` kinds of
 :mod:`.format`), and a clip read straight from its dataset folder (:func:`read_source_clip`), the
 reference a shard read must reproduce exactly."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -34,8 +35,9 @@ def plan_clips(num_frames: int, seq: str, clip_len: int, stride: int, kind: str)
         return plans, note
     plans = [ClipPlan(seq, s, clip_len + 1) for s in range(0, num_frames - clip_len, stride)]
     if not plans:
-        return [], (f"sequence {seq}: {num_frames} frames is shorter than one clip of {clip_len + 1} "
-                    f"frames: no clip written")
+        return [], (
+            f"sequence {seq}: {num_frames} frames is shorter than one clip of {clip_len + 1} frames: no clip written"
+        )
     covered = plans[-1].first_frame + clip_len + 1
     note = None
     if covered < num_frames:
@@ -50,8 +52,16 @@ def read_source_clip(source: FrameSource, first: int, num_frames: int, key: str 
     # scan_bytes is validated by the source (FrameSource): parse without checking twice
     scans = [np.frombuffer(source.scan_bytes(int(i)), dtype="<f4").reshape(-1, 4) for i in idx]
     images = [[kitti.read_image(source.image_file(int(i), k)) for k in range(len(source.cameras))] for i in idx]
-    return RawClip(key or clip_key(source.seq, first), source.seq, idx, scans, images, rel,
-                   np.stack([c.lidar_to_image for c in source.cameras]), np.array(source.lidar_to_reference))
+    return RawClip(
+        key or clip_key(source.seq, first),
+        source.seq,
+        idx,
+        scans,
+        images,
+        rel,
+        np.stack([c.lidar_to_image for c in source.cameras]),
+        np.array(source.lidar_to_reference),
+    )
 
 
 def read_kitti_clip(seq: kitti.KittiSequence, first: int, num_frames: int, key: str | None = None) -> RawClip:

@@ -1,6 +1,7 @@
 """Reading a shard set (:mod:`.format`): :class:`ShardSet` opens and checks a set's manifest and
 shard files, and reads any clip, or any stretch of a sequence across chunks, with one seek and one
 contiguous read per clip; every member is checked (tar header, CRC-32, content) as it is decoded."""
+
 from __future__ import annotations
 
 import os
@@ -36,10 +37,13 @@ class ShardSet:
         path = self.root / MANIFEST
         if not path.is_file():
             partial = (self.root / PARTIAL_MANIFEST).is_file()
-            hint = (" (writing was interrupted; re-run the same `dvlo4d shards` command)" if partial else
-                    f": no shard set in {self.root}; write one with `dvlo4d shards --kitti-root DATA --sequences "
-                    f"00-03 --out {self.root}` (training clips; add `--kind sequences` for evaluation and "
-                    f"validation), DATA a KITTI folder or a `dvlo4d synth` world")
+            hint = (
+                " (writing was interrupted; re-run the same `dvlo4d shards` command)"
+                if partial
+                else f": no shard set in {self.root}; write one with `dvlo4d shards --kitti-root DATA --sequences "
+                f"00-03 --out {self.root}` (training clips; add `--kind sequences` for evaluation and "
+                f"validation), DATA a KITTI folder or a `dvlo4d synth` world"
+            )
             raise DataFormatError(path, f"manifest not found{hint}")
         self._load(path.read_text(), path)
 
@@ -67,9 +71,12 @@ class ShardSet:
             if size == 0:
                 raise DataFormatError(shard, "empty shard (0 bytes); re-write the set with `dvlo4d shards --overwrite`")
             if "bytes" in info and size != int(info["bytes"]):
-                raise DataFormatError(shard, f"{size} bytes, the manifest says {int(info['bytes'])}: the shard was "
-                                             f"changed, truncated or replaced after writing; re-write the set with "
-                                             f"`dvlo4d shards --overwrite`")
+                raise DataFormatError(
+                    shard,
+                    f"{size} bytes, the manifest says {int(info['bytes'])}: the shard was "
+                    f"changed, truncated or replaced after writing; re-write the set with "
+                    f"`dvlo4d shards --overwrite`",
+                )
 
     def _read_bytes(self, shard: str, offset: int, size: int) -> bytes:
         """``size`` bytes of shard ``shard`` from byte ``offset`` (remote sets override this)."""
@@ -85,8 +92,10 @@ class ShardSet:
 
     def cameras(self, sequence: str) -> list[CameraModel]:
         """The cameras of a sequence, in the order of the network's camera axis."""
-        return [CameraModel(c["name"], np.asarray(c["lidar_to_image"], np.float64))
-                for c in self.sequences[sequence]["cameras"]]
+        return [
+            CameraModel(c["name"], np.asarray(c["lidar_to_image"], np.float64))
+            for c in self.sequences[sequence]["cameras"]
+        ]
 
     @property
     def num_cameras(self) -> int:
@@ -107,8 +116,10 @@ class ShardSet:
         """Clips of the given sequences, sorted by key; a sequence not in the set is an error."""
         missing = [s for s in sequences if s not in self.sequences]
         if missing:
-            raise DataFormatError(self.root / MANIFEST, f"sequence(s) {', '.join(missing)} not in this shard set "
-                                                        f"(it has {', '.join(sorted(self.sequences))})")
+            raise DataFormatError(
+                self.root / MANIFEST,
+                f"sequence(s) {', '.join(missing)} not in this shard set (it has {', '.join(sorted(self.sequences))})",
+            )
         wanted = set(sequences)
         return sorted((c for c in self.clips if c.sequence in wanted), key=lambda c: c.key)
 
@@ -133,12 +144,25 @@ class ShardSet:
         data = {s: _member(blob, lo, path, entry.key, s, *table[s]) for s in names}
         where = f"{path}:{entry.key}"
         scans = [kitti.decode_velodyne(data[f"{p:03d}.bin"], f"{where}.{p:03d}.bin") for p in range(start, stop)]
-        images = [[self._image(data[image_suffix(p, k, e)], info["cameras"][k], f"{where}.{image_suffix(p, k, e)}")
-                   for k, e in enumerate(exts)] for p in range(start, stop)]
+        images = [
+            [
+                self._image(data[image_suffix(p, k, e)], info["cameras"][k], f"{where}.{image_suffix(p, k, e)}")
+                for k, e in enumerate(exts)
+            ]
+            for p in range(start, stop)
+        ]
         rel = None
         if labeled:
-            rel = np.stack([decode_pose(data[f"{p:03d}.pose.npy"], f"{where}.{p:03d}.pose.npy")
-                            for p in range(start + 1, stop)]) if stop - start > 1 else np.zeros((0, 4, 4))
+            rel = (
+                np.stack(
+                    [
+                        decode_pose(data[f"{p:03d}.pose.npy"], f"{where}.{p:03d}.pose.npy")
+                        for p in range(start + 1, stop)
+                    ]
+                )
+                if stop - start > 1
+                else np.zeros((0, 4, 4))
+            )
         idx = np.arange(entry.first_frame + start, entry.first_frame + stop, dtype=np.int64)
         l2i = np.stack([c.lidar_to_image for c in self.cameras(entry.sequence)])
         return RawClip(entry.key, entry.sequence, idx, scans, images, rel, l2i, np.asarray(info["Tr"], np.float64))
@@ -155,24 +179,31 @@ class ShardSet:
         expect = 0
         for c in chunks:
             if c.first_frame != expect:
-                raise DataFormatError(self.root / MANIFEST, self._not_whole(sequence)
-                                      or f"sequence {sequence}: chunk {c.key} starts at frame {c.first_frame}, "
-                                         f"expected {expect}")
+                raise DataFormatError(
+                    self.root / MANIFEST,
+                    self._not_whole(sequence)
+                    or f"sequence {sequence}: chunk {c.key} starts at frame {c.first_frame}, expected {expect}",
+                )
             expect = c.first_frame + c.num_pairs
         frames = self.sequences[sequence]["num_frames"]
         if chunks and expect != frames - 1:
-            raise DataFormatError(self.root / MANIFEST, self._not_whole(sequence)
-                                  or f"sequence {sequence}: chunks end at frame {expect}, the sequence has {frames} frames")
+            raise DataFormatError(
+                self.root / MANIFEST,
+                self._not_whole(sequence)
+                or f"sequence {sequence}: chunks end at frame {expect}, the sequence has {frames} frames",
+            )
         return chunks
 
     def _not_whole(self, sequence: str) -> str | None:
         """The message for reading a clip shard set as whole sequences (None for a sequences set)."""
         if self.manifest.get("kind") != "clips":
             return None
-        return (f"these are clip shards (training clips of {self.clip_len} pairs, `dvlo4d shards --kind clips`), "
-                f"which do not hold sequence {sequence} whole; evaluation and validation read whole sequences: "
-                f"write them with `dvlo4d shards --kitti-root DATA --sequences {sequence} --out OUT "
-                f"--kind sequences` and pass that folder")
+        return (
+            f"these are clip shards (training clips of {self.clip_len} pairs, `dvlo4d shards --kind clips`), "
+            f"which do not hold sequence {sequence} whole; evaluation and validation read whole sequences: "
+            f"write them with `dvlo4d shards --kitti-root DATA --sequences {sequence} --out OUT "
+            f"--kind sequences` and pass that folder"
+        )
 
     def read_frames(self, sequence: str, first: int, last: int) -> RawClip:
         """Frames ``first .. last`` (inclusive) of a ``sequences`` shard set, across chunks."""
@@ -192,8 +223,16 @@ def _concat(parts: list[RawClip], key: str) -> RawClip:
     for p in parts[1:]:
         skip = 1 if p.frame_index[0] == out.frame_index[-1] else 0
         rel = None if out.rel_poses is None else np.concatenate([out.rel_poses, p.rel_poses])
-        out = RawClip(out.key, out.sequence, np.concatenate([out.frame_index, p.frame_index[skip:]]),
-                      out.scans + p.scans[skip:], out.images + p.images[skip:], rel, out.lidar_to_image, out.Tr)
+        out = RawClip(
+            out.key,
+            out.sequence,
+            np.concatenate([out.frame_index, p.frame_index[skip:]]),
+            out.scans + p.scans[skip:],
+            out.images + p.images[skip:],
+            rel,
+            out.lidar_to_image,
+            out.Tr,
+        )
     return RawClip(key, out.sequence, out.frame_index, out.scans, out.images, out.rel_poses, out.lidar_to_image, out.Tr)
 
 
@@ -206,12 +245,13 @@ def _read_range(path: Path, offset: int, size: int) -> bytes:
         raise DataFormatError(path, f"cannot read ({exc.strerror})") from None
 
 
-def _member(blob: bytes, base: int, path: Path, key: str, suffix: str, offset: int, size: int,
-            crc: int | None = None) -> bytes:
+def _member(
+    blob: bytes, base: int, path: Path, key: str, suffix: str, offset: int, size: int, crc: int | None = None
+) -> bytes:
     """The data of one member, after checking its tar header names it and has its size, and its
     CRC-32 (when the manifest has one)."""
-    head = blob[offset - BLOCK - base: offset - base]
-    data = blob[offset - base: offset - base + size]
+    head = blob[offset - BLOCK - base : offset - base]
+    data = blob[offset - base : offset - base + size]
     where = f"{path}:{key}.{suffix}"
     if len(head) < BLOCK or len(data) < size:
         raise DataFormatError(where, f"truncated member ({len(data)} of {size} bytes)")
@@ -222,7 +262,9 @@ def _member(blob: bytes, base: int, path: Path, key: str, suffix: str, offset: i
     if info.name != f"{key}.{suffix}" or info.size != size:
         raise DataFormatError(where, f"tar header says {info.name!r} of {info.size} bytes: manifest mismatch")
     if crc is not None and zlib.crc32(data) != crc:
-        raise DataFormatError(where, f"CRC-32 {zlib.crc32(data):08x} differs from the manifest's {crc:08x}: corrupt member")
+        raise DataFormatError(
+            where, f"CRC-32 {zlib.crc32(data):08x} differs from the manifest's {crc:08x}: corrupt member"
+        )
     return data
 
 

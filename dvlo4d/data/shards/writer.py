@@ -8,6 +8,7 @@ shards and clips; ``manifest.json`` is written at the very end. Re-running the s
 same :meth:`WriteConfig.resolved`) continues after the last finished shard and writes the same
 bytes as an uninterrupted run.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -69,9 +70,17 @@ class WriteConfig:
 
     def resolved(self) -> dict:
         stride = self.stride or self.clip_len
-        return {"dataset": self.dataset, "root": str(Path(self.root).resolve()), "split": self.split,
-                "sequences": list(self.sequences), "cameras": self.cameras, "clip_len": self.clip_len, "stride": stride,
-                "shard_size": self.shard_size, "kind": self.kind}
+        return {
+            "dataset": self.dataset,
+            "root": str(Path(self.root).resolve()),
+            "split": self.split,
+            "sequences": list(self.sequences),
+            "cameras": self.cameras,
+            "clip_len": self.clip_len,
+            "stride": stride,
+            "shard_size": self.shard_size,
+            "kind": self.kind,
+        }
 
     def validate(self) -> None:
         if self.kind not in KINDS:
@@ -89,8 +98,10 @@ class WriteConfig:
         if self.clip_len > 999:
             raise ConfigError("clip_len must be < 1000 (3-digit frame members)")
         if shard_name_problem(f"{Path(self.out).name}-000000.tar"):
-            raise ConfigError(f"output folder {self.out}: its name starts every shard file name, so it must be "
-                              f"letters, digits, '.', '_' or '-' (not starting with '.' or '-')")
+            raise ConfigError(
+                f"output folder {self.out}: its name starts every shard file name, so it must be "
+                f"letters, digits, '.', '_' or '-' (not starting with '.' or '-')"
+            )
 
 
 def open_sources(cfg: WriteConfig) -> dict[str, FrameSource]:
@@ -111,8 +122,10 @@ def open_sources(cfg: WriteConfig) -> dict[str, FrameSource]:
     wanted = list(cfg.sequences) or list(ids)
     unknown = [s for s in wanted if s not in ids and s not in by_name]
     if unknown:
-        raise ConfigError(f"{cfg.root} ({cfg.split}): no log {', '.join(unknown)}; the split has {len(ids)} logs, "
-                          f"indices 00-{len(ids) - 1:02d} in log-id order")
+        raise ConfigError(
+            f"{cfg.root} ({cfg.split}): no log {', '.join(unknown)}; the split has {len(ids)} logs, "
+            f"indices 00-{len(ids) - 1:02d} in log-id order"
+        )
     chosen = [s if s in ids else by_name[s] for s in wanted]
     cameras = list(cfg.cameras or RING_CAMERAS)
     return {s: ArgoverseLog(ids[s], seq=s, cameras=cameras) for s in chosen}
@@ -122,10 +135,15 @@ def camera_records(source: FrameSource) -> list[dict]:
     """The manifest's description of a sequence's cameras (name, projection, image file type)."""
     if not source.cameras:
         raise DataFormatError(source.folder, "no camera")
-    return [{"name": c.name, "lidar_to_image": np.asarray(c.lidar_to_image, np.float64).tolist(),
-             "image_ext": image_ext(source.image_file(0, k)),
-             "image_size": list(kitti.read_image(source.image_file(0, k)).shape[:2])}  # (h, w) of frame 0
-            for k, c in enumerate(source.cameras)]
+    return [
+        {
+            "name": c.name,
+            "lidar_to_image": np.asarray(c.lidar_to_image, np.float64).tolist(),
+            "image_ext": image_ext(source.image_file(0, k)),
+            "image_size": list(kitti.read_image(source.image_file(0, k)).shape[:2]),
+        }  # (h, w) of frame 0
+        for k, c in enumerate(source.cameras)
+    ]
 
 
 def clip_members(source: FrameSource, plan: ClipPlan, cameras: list[dict]) -> list[tuple[str, bytes]]:
@@ -133,8 +151,12 @@ def clip_members(source: FrameSource, plan: ClipPlan, cameras: list[dict]) -> li
     frames = range(plan.first_frame, plan.first_frame + plan.num_frames)
     labeled = source.labeled
     meta = {
-        "sequence": plan.sequence, "first_frame": plan.first_frame, "num_frames": plan.num_frames,
-        "frame_index": list(frames), "labeled": labeled, "cameras": cameras,
+        "sequence": plan.sequence,
+        "first_frame": plan.first_frame,
+        "num_frames": plan.num_frames,
+        "frame_index": list(frames),
+        "labeled": labeled,
+        "cameras": cameras,
         "Tr": np.asarray(source.lidar_to_reference).tolist(),
     }
     members: list[tuple[str, bytes]] = [("meta.json", json.dumps(meta).encode())]
@@ -144,7 +166,9 @@ def clip_members(source: FrameSource, plan: ClipPlan, cameras: list[dict]) -> li
         for k, cam in enumerate(cameras):
             path = source.image_file(frame, k)
             if image_ext(path) != cam["image_ext"]:
-                raise DataFormatError(path, f"camera {cam['name']}: a .{image_ext(path)} among .{cam['image_ext']} images")
+                raise DataFormatError(
+                    path, f"camera {cam['name']}: a .{image_ext(path)} among .{cam['image_ext']} images"
+                )
             image = path.read_bytes()
             check_image_size(kitti.decode_image(image, path), cam, path)
             members.append((image_suffix(pos, k, cam["image_ext"]), image))
@@ -174,8 +198,17 @@ class _ShardTar:
             self._tar.addfile(info, io.BytesIO(data))
             records.append((suffix, header + BLOCK, len(data)))
             crcs.append(zlib.crc32(data))
-        entry = ClipEntry(plan.key, self.name, plan.sequence, plan.first_frame, plan.num_frames,
-                          start, self._tar.offset - start, tuple(records), tuple(crcs))
+        entry = ClipEntry(
+            plan.key,
+            self.name,
+            plan.sequence,
+            plan.first_frame,
+            plan.num_frames,
+            start,
+            self._tar.offset - start,
+            tuple(records),
+            tuple(crcs),
+        )
         self.clips.append(entry)
         return entry
 
@@ -188,8 +221,9 @@ def _shard_tar(path: Path) -> Iterator[_ShardTar]:
         yield _ShardTar(tar, path.name)
 
 
-def write_shards(cfg: WriteConfig, overwrite: bool = False, progress: bool = True,
-                 log: Callable[[str], None] | None = None) -> dict:
+def write_shards(
+    cfg: WriteConfig, overwrite: bool = False, progress: bool = True, log: Callable[[str], None] | None = None
+) -> dict:
     """Write (or resume writing) a shard set; returns the manifest. ``log`` gets notes (stderr)."""
     cfg.validate()
     log = log or (lambda msg: print(msg, file=sys.stderr))
@@ -205,21 +239,35 @@ def write_shards(cfg: WriteConfig, overwrite: bool = False, progress: bool = Tru
     for s, seq in seqs.items():
         p, note = plan_clips(len(seq), s, cfg.clip_len, created["stride"], cfg.kind)
         plans += p
-        seq_info[s] = {"num_frames": len(seq), "labeled": seq.labeled, "num_clips": len(p),
-                       "source": str(seq.folder), "cameras": camera_records(seq),
-                       "Tr": np.asarray(seq.lidar_to_reference).tolist()}
+        seq_info[s] = {
+            "num_frames": len(seq),
+            "labeled": seq.labeled,
+            "num_clips": len(p),
+            "source": str(seq.folder),
+            "cameras": camera_records(seq),
+            "Tr": np.asarray(seq.lidar_to_reference).tolist(),
+        }
         if note:
             notes.append(note)
             log(note)
     clips = [ClipEntry.from_dict(c) for c in done["clips"]]
     shards = list(done["shards"])
-    if [c.key for c in clips] != [p.key for p in plans[:len(clips)]]:
+    if [c.key for c in clips] != [p.key for p in plans[: len(clips)]]:
         raise DataFormatError(out / PARTIAL_MANIFEST, "the finished clips do not match the plan; use --overwrite")
-    manifest = {"format": FORMAT, "format_version": FORMAT_VERSION, "kind": cfg.kind,
-                "clip_len": cfg.clip_len, "stride": created["stride"], "created": created,
-                "sequences": seq_info, "notes": notes, "shards": shards, "clips": []}
+    manifest = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "kind": cfg.kind,
+        "clip_len": cfg.clip_len,
+        "stride": created["stride"],
+        "created": created,
+        "sequences": seq_info,
+        "notes": notes,
+        "shards": shards,
+        "clips": [],
+    }
     bar = _progress(len(plans), len(clips), progress)
-    todo = ((p, clip_members(seqs[p.sequence], p, seq_info[p.sequence]["cameras"])) for p in plans[len(clips):])
+    todo = ((p, clip_members(seqs[p.sequence], p, seq_info[p.sequence]["cameras"])) for p in plans[len(clips) :])
     clip = next(todo, None)
     while clip is not None:  # one shard: clips until the next one would pass cfg.shard_size
         path = out / f"{out.name}-{len(shards):06d}.tar"
@@ -253,7 +301,9 @@ def _resume_state(out: Path, created: dict, overwrite: bool) -> dict:
     """Finished shards/clips of an earlier run with the same config; removes the temporary files
     a killed run left (:func:`atomic_write` names them ``.<file name>.<random>.tmp``)."""
     base = out.name
-    stale = [p for p in out.glob(".*.tmp") if p.name.startswith((f".{base}-", f".{MANIFEST}.", f".{PARTIAL_MANIFEST}."))]
+    stale = [
+        p for p in out.glob(".*.tmp") if p.name.startswith((f".{base}-", f".{MANIFEST}.", f".{PARTIAL_MANIFEST}."))
+    ]
     if overwrite:
         stale += list(out.glob(f"{base}-*.tar")) + [out / MANIFEST, out / PARTIAL_MANIFEST]
     for p in stale:
@@ -264,8 +314,9 @@ def _resume_state(out: Path, created: dict, overwrite: bool) -> dict:
             continue
         old = json.loads(path.read_text())
         if old.get("created") != created:
-            raise ConfigError(f"{path}: written with a different config {old.get('created')}; "
-                              f"pass --overwrite to replace it")
+            raise ConfigError(
+                f"{path}: written with a different config {old.get('created')}; pass --overwrite to replace it"
+            )
         return {**old, "complete": complete} if complete else old
     if list(out.glob(f"{base}-*.tar")):
         raise ConfigError(f"{out}: holds shards but no manifest; pass --overwrite to replace them")

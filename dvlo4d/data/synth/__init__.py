@@ -7,8 +7,21 @@ Modules: :mod:`.presets` (sensor presets, camera rigs, sequence styles), :mod:`.
 traffic), :mod:`.trajectory` (motion), :mod:`.lidar`, :mod:`.camera`, :mod:`.textures`,
 :mod:`.raycast` (Embree, lazily imported), :mod:`.generate` (public API).
 """
+
 from .generate import LAYOUTS, SynthFrame, SynthSequence, argoverse_log_id, generate_dataset
 from .presets import PRESETS, STYLES, RigCameraSpec, argoverse_ring, get_preset, get_style, style_for
 
-__all__ = ["LAYOUTS", "SynthFrame", "SynthSequence", "argoverse_log_id", "generate_dataset", "PRESETS", "STYLES",
-           "RigCameraSpec", "argoverse_ring", "get_preset", "get_style", "style_for"]
+__all__ = [
+    "LAYOUTS",
+    "SynthFrame",
+    "SynthSequence",
+    "argoverse_log_id",
+    "generate_dataset",
+    "PRESETS",
+    "STYLES",
+    "RigCameraSpec",
+    "argoverse_ring",
+    "get_preset",
+    "get_style",
+    "style_for",
+]

@@ -9,6 +9,7 @@ origin, image_2 a colour camera ~6 cm to the left of it), ``Tr`` the velodyne ->
 a LiDAR mounted ~0.27 m behind and above the cameras. Smaller images scale the intrinsics, so the
 field of view stays KITTI's.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -23,8 +24,12 @@ from .world import World
 KITTI_SIZE = (1241, 376)  # (width, height)
 _K = np.array([[718.856, 0.0, 607.1928], [0.0, 718.856, 185.2157], [0.0, 0.0, 1.0]])
 # camera centre offsets b of P_i = K [I | b] (metres, cam0 coordinates)
-_BASELINES = {"P0": (0.0, 0.0, 0.0), "P1": (-0.5372, 0.0, 0.0), "P2": (0.0631, -0.0002, 0.0038),
-              "P3": (-0.4692, 0.0033, 0.0049)}
+_BASELINES = {
+    "P0": (0.0, 0.0, 0.0),
+    "P1": (-0.5372, 0.0, 0.0),
+    "P2": (0.0631, -0.0002, 0.0038),
+    "P3": (-0.4692, 0.0033, 0.0049),
+}
 _TR_ANGLES = (0.0072, -0.0081, 0.0004)  # small rotation [rad] of the LiDAR mount (x, y, z)
 _TR_T = (-0.012, -0.054, -0.292)  # LiDAR origin in cam0 coordinates [m]
 
@@ -94,8 +99,9 @@ class Camera:
         R, t = pose[:3, :3], pose[:3, 3]
         return R @ self.origin + t, rotate(self.directions, R)
 
-    def image(self, hits: Hits, origin: np.ndarray, dirs: np.ndarray, world: World,
-              seed: int) -> tuple[np.ndarray, np.ndarray]:
+    def image(
+        self, hits: Hits, origin: np.ndarray, dirs: np.ndarray, world: World, seed: int
+    ) -> tuple[np.ndarray, np.ndarray]:
         """RGB uint8 (H, W, 3) and depth float32 (H, W) (0 where nothing was hit) from the hits
         of the rays ``origin`` (3,), ``dirs`` (H*W, 3) of :meth:`rays`."""
         rgb = np.empty((len(dirs), 3), np.float32)
@@ -104,8 +110,9 @@ class Camera:
         t = hits.t[idx]
         points = origin.astype(np.float32) + dirs[idx] * t[:, None]
         distance = t * self.ray_length[idx]
-        rgb[idx] = textures.shade(points, hits.normal[idx], hits.material[idx], hits.colour[idx], distance,
-                                  world.ground, world.sun, seed)
+        rgb[idx] = textures.shade(
+            points, hits.normal[idx], hits.material[idx], hits.colour[idx], distance, world.ground, world.sun, seed
+        )
         miss = np.flatnonzero(~hit)
         rgb[miss] = textures.sky(dirs[miss], seed)
         image = (np.clip(rgb, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8).reshape(self.height, self.width, 3)

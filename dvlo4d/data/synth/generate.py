@@ -17,6 +17,7 @@ stamped at the sweep instant plus a deterministic jitter of at most ``IMAGE_JITT
 ring cameras run at 30 Hz, unsynchronised); the image is nevertheless rendered at the sweep
 pose, so it agrees exactly with the sweep.
 """
+
 from __future__ import annotations
 
 import os
@@ -79,8 +80,15 @@ class SynthSequence:
     the KITTI-like ``calib`` for single-camera presets, the rig's cameras for multi-camera presets
     (``calib`` is then ``None``); ``camera`` is the first of them."""
 
-    def __init__(self, preset: str | Preset, seq: str, frames: int, seed: int = 0,
-                 dynamic_objects: bool | None = None, style: str | None = None):
+    def __init__(
+        self,
+        preset: str | Preset,
+        seq: str,
+        frames: int,
+        seed: int = 0,
+        dynamic_objects: bool | None = None,
+        style: str | None = None,
+    ):
         self.preset = get_preset(preset) if isinstance(preset, str) else preset
         self.seq, self.frames, self.seed = seq, int(frames), int(seed)
         self.style: Style = style_for(seq) if style is None else get_style(style)
@@ -92,10 +100,12 @@ class SynthSequence:
         self.start_ns = ARGOVERSE_EPOCH_NS + start_s * 10**9 + start_ns  # sweep 0 [ns]
         duration = FRAME_PERIOD * max(self.frames - 1, 0)
         terrain = Terrain(rng["terrain"])
-        network = make_network(rng["roads"], self.style.cruise[1] * duration + 150.0, self.style,
-                               self.preset.straight_scale)
-        self.trajectory = make_trajectory(network.main, network.stops, terrain, self.style.cruise,
-                                          self.preset.lidar.height, rng["motion"])
+        network = make_network(
+            rng["roads"], self.style.cruise[1] * duration + 150.0, self.style, self.preset.straight_scale
+        )
+        self.trajectory = make_trajectory(
+            network.main, network.stops, terrain, self.style.cruise, self.preset.lidar.height, rng["motion"]
+        )
         reach = float(self.trajectory.arc_length(duration)) + self.preset.ground_margin + 30.0
         network = network.truncated(reach)
         self.network = network
@@ -126,7 +136,8 @@ class SynthSequence:
         deterministic jitter in [-IMAGE_JITTER_NS, IMAGE_JITTER_NS] (the image is rendered at the
         sweep pose all the same)."""
         jitter = np.random.default_rng([self._time_seed, int(i)]).integers(
-            -IMAGE_JITTER_NS, IMAGE_JITTER_NS + 1, len(self.cameras))
+            -IMAGE_JITTER_NS, IMAGE_JITTER_NS + 1, len(self.cameras)
+        )
         t = self.sweep_timestamp_ns(i)
         return {cam.name: t + int(j) for cam, j in zip(self.cameras, jitter)}
 
@@ -134,8 +145,9 @@ class SynthSequence:
         """P_i: LiDAR pose of frame ``i`` relative to frame 0 (docs/ARCHITECTURE.md, "Frames and conventions")."""
         return np.linalg.solve(self._origin, self.world_pose(i))
 
-    def _cast(self, moving: tuple[RayCaster, np.ndarray, np.ndarray], origin: np.ndarray,
-              directions: np.ndarray) -> Hits:
+    def _cast(
+        self, moving: tuple[RayCaster, np.ndarray, np.ndarray], origin: np.ndarray, directions: np.ndarray
+    ) -> Hits:
         """Hits in the static world, updated by the moving vehicles for the rays that can reach them."""
         hits = self._static.cast(origin, directions)
         caster, centres, radii = moving
@@ -155,27 +167,32 @@ class SynthSequence:
         images, depths = {}, {}
         for camera in self.cameras:
             origin, dirs = camera.rays(pose)
-            images[camera.name], depths[camera.name] = camera.image(self._cast(moving, origin, dirs), origin, dirs,
-                                                                    self.world, self._frame_seed % 9973)
+            images[camera.name], depths[camera.name] = camera.image(
+                self._cast(moving, origin, dirs), origin, dirs, self.world, self._frame_seed % 9973
+            )
         first = self.camera.name
-        return SynthFrame(scan, images[first], depths[first], np.linalg.solve(self._origin, pose), FRAME_PERIOD * i,
-                          images, depths)
+        return SynthFrame(
+            scan, images[first], depths[first], np.linalg.solve(self._origin, pose), FRAME_PERIOD * i, images, depths
+        )
 
     def write(self, root: str | os.PathLike, progress: bool = False) -> None:
         """Write all frames in the KITTI layout under ``root`` (cam0 poses, as KITTI)."""
         from tqdm import tqdm
 
         if self.calib is None:
-            raise DVLO4DError(f"synth preset {self.preset.name!r} has {len(self.cameras)} cameras; the KITTI layout "
-                              "holds one image_2: write it in the Argoverse layout (layout='argoverse')")
+            raise DVLO4DError(
+                f"synth preset {self.preset.name!r} has {len(self.cameras)} cameras; the KITTI layout "
+                "holds one image_2: write it in the Argoverse layout (layout='argoverse')"
+            )
         Tr = self.calib.Tr
         with KittiSequenceWriter(root, self.seq, self.calib) as writer:
             for i in tqdm(range(self.frames), desc=f"synth {self.seq}", unit="frame", disable=not progress):
                 f = self.frame(i)
                 writer.add_frame(f.scan, f.image, lidar_to_cam(f.pose, Tr), f.time)
 
-    def write_argoverse(self, split_dir: str | os.PathLike, log_id: str | None = None, quality: int = 95,
-                        progress: bool = False) -> Path:
+    def write_argoverse(
+        self, split_dir: str | os.PathLike, log_id: str | None = None, quality: int = 95, progress: bool = False
+    ) -> Path:
         """Write all frames as one Argoverse-1 tracking log ``split_dir/<log_id>/`` (default id
         :func:`argoverse_log_id`) and return its folder. Ego frame = LiDAR frame (module doc)."""
         from tqdm import tqdm
@@ -198,10 +215,18 @@ def argoverse_log_id(seed: int, seq: str) -> str:
     return f"synth-{int(seed)}-{seq}"
 
 
-def generate_dataset(out: str | os.PathLike, preset: str = "tiny", sequences: list[str] | tuple[str, ...] = ("00",),
-                     frames: int | None = None, seed: int = 0, dynamic_objects: bool | None = None,
-                     style: str | None = None, progress: bool = False, layout: str = "kitti",
-                     split: str = "val") -> list[Path]:
+def generate_dataset(
+    out: str | os.PathLike,
+    preset: str = "tiny",
+    sequences: list[str] | tuple[str, ...] = ("00",),
+    frames: int | None = None,
+    seed: int = 0,
+    dynamic_objects: bool | None = None,
+    style: str | None = None,
+    progress: bool = False,
+    layout: str = "kitti",
+    split: str = "val",
+) -> list[Path]:
     """Write synthetic sequences in the KITTI odometry layout (or, with ``layout="argoverse"``,
     as Argoverse-1 tracking logs) and return their folders.
 
@@ -229,12 +254,15 @@ def generate_dataset(out: str | os.PathLike, preset: str = "tiny", sequences: li
     if layout not in LAYOUTS:
         raise DVLO4DError(f"unknown synth layout {layout!r} (known: {', '.join(LAYOUTS)})")
     if layout == "kitti" and spec.multi_camera:
-        raise DVLO4DError(f"synth preset {spec.name!r} has {len(spec.rig)} cameras; the KITTI layout holds one "
-                          "image_2: use layout 'argoverse' (dvlo4d synth --layout argoverse)")
+        raise DVLO4DError(
+            f"synth preset {spec.name!r} has {len(spec.rig)} cameras; the KITTI layout holds one "
+            "image_2: use layout 'argoverse' (dvlo4d synth --layout argoverse)"
+        )
     if layout == "argoverse":
         if not spec.multi_camera:
-            raise DVLO4DError(f"the Argoverse layout needs a multi-camera synth preset (ring-tiny, ring), not "
-                              f"{spec.name!r}")
+            raise DVLO4DError(
+                f"the Argoverse layout needs a multi-camera synth preset (ring-tiny, ring), not {spec.name!r}"
+            )
         if not re.fullmatch(r"[A-Za-z0-9_-]+", split):
             raise DVLO4DError(f"bad Argoverse split name {split!r} (letters, digits, '_' and '-')")
         bad = [seq for seq in sequences if not re.fullmatch(r"[A-Za-z0-9-]+", seq)]

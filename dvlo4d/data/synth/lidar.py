@@ -7,6 +7,7 @@ row of the 64-row cylindrical grid. A scan is taken at one instant (no motion di
 Returns get Gaussian range noise, a range-dependent dropout, min/max range limits and a
 reflectance from the material and the incidence angle.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -28,17 +29,26 @@ class Lidar:
         azimuth = 2 * np.pi * (np.arange(spec.columns) + 0.5) / spec.columns  # (C,) column centres
         azimuth = azimuth[None] + np.radians(rng.normal(0.0, spec.azimuth_offset_deg, spec.beams))[:, None]
         ce = np.cos(self.elevation)[:, None]
-        self.directions = np.stack(
-            [ce * np.cos(azimuth), ce * np.sin(azimuth), np.broadcast_to(np.sin(self.elevation)[:, None], azimuth.shape)],
-            -1,
-        ).reshape(-1, 3).astype(np.float32)  # (B*C, 3) unit, sensor frame, beam-major
+        self.directions = (
+            np.stack(
+                [
+                    ce * np.cos(azimuth),
+                    ce * np.sin(azimuth),
+                    np.broadcast_to(np.sin(self.elevation)[:, None], azimuth.shape),
+                ],
+                -1,
+            )
+            .reshape(-1, 3)
+            .astype(np.float32)
+        )  # (B*C, 3) unit, sensor frame, beam-major
 
     def rays(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World ray origin (3,) and unit float32 directions (B*C, 3) for a sensor ``pose`` (4, 4)."""
         return pose[:3, 3], rotate(self.directions, pose[:3, :3])
 
-    def returns(self, hits: Hits, origin: np.ndarray, dirs: np.ndarray, world: World,
-                rng: np.random.Generator) -> np.ndarray:
+    def returns(
+        self, hits: Hits, origin: np.ndarray, dirs: np.ndarray, world: World, rng: np.random.Generator
+    ) -> np.ndarray:
         """KITTI float32 (N, 4) points x, y, z, reflectance in the sensor frame from the hits of
         the rays ``origin`` (3,), ``dirs`` (B*C, 3) of :meth:`rays`."""
         spec = self.spec

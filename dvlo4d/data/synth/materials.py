@@ -3,6 +3,7 @@
 The ground is one material whose sub-class (grass, sidewalk, asphalt, marking) comes from the
 ground map at the hit point (:class:`dvlo4d.data.synth.roads.GroundMap`).
 """
+
 from __future__ import annotations
 
 import numpy as np

@@ -10,6 +10,7 @@ tracking layout (``generate_dataset(..., layout="argoverse")``).
 A *style* fixes the character of one sequence (density of buildings, trees, turns, speeds,
 traffic); every sequence id gets one of the styles, see :func:`style_for`.
 """
+
 from __future__ import annotations
 
 import math
@@ -99,8 +100,9 @@ RING_YAWS: dict[str, float] = {
 }
 
 
-def argoverse_ring(width: int, height: int, hfov_deg: float = 68.0, radius: float = 0.15, drop: float = 0.2,
-                   pitch_deg: float = 2.0) -> tuple[RigCameraSpec, ...]:
+def argoverse_ring(
+    width: int, height: int, hfov_deg: float = 68.0, radius: float = 0.15, drop: float = 0.2, pitch_deg: float = 2.0
+) -> tuple[RigCameraSpec, ...]:
     """The seven Argoverse-1 ring cameras (in the order of ``argoverse.RING_CAMERAS``), each
     ``width`` x ``height`` px with a horizontal field of view ``hfov_deg``, mounted ``radius``
     metres out from the LiDAR axis along its yaw and ``drop`` metres below the LiDAR, tilted down
@@ -157,17 +159,63 @@ class Style:
 
 
 STYLES: tuple[Style, ...] = (
-    Style("urban", 0.85, (8.0, 22.0), (0.5, 2.5), 25.0, 28.0, 0.6, 0.55, (35.0, 110.0), 0.65, 0.5, 0.5,
-          (6.0, 12.0), 1.2, True),
-    Style("suburban", 0.55, (5.0, 9.0), (1.0, 5.0), 9.0, 35.0, 0.8, 0.3, (40.0, 130.0), 0.45, 0.4, 0.35,
-          (7.0, 13.0), 0.6, False),
-    Style("boulevard", 0.65, (10.0, 28.0), (0.5, 3.0), 12.0, 22.0, 0.5, 0.4, (60.0, 180.0), 0.3, 0.5, 0.25,
-          (9.0, 15.0), 1.5, True),
+    Style(
+        "urban",
+        0.85,
+        (8.0, 22.0),
+        (0.5, 2.5),
+        25.0,
+        28.0,
+        0.6,
+        0.55,
+        (35.0, 110.0),
+        0.65,
+        0.5,
+        0.5,
+        (6.0, 12.0),
+        1.2,
+        True,
+    ),
+    Style(
+        "suburban",
+        0.55,
+        (5.0, 9.0),
+        (1.0, 5.0),
+        9.0,
+        35.0,
+        0.8,
+        0.3,
+        (40.0, 130.0),
+        0.45,
+        0.4,
+        0.35,
+        (7.0, 13.0),
+        0.6,
+        False,
+    ),
+    Style(
+        "boulevard",
+        0.65,
+        (10.0, 28.0),
+        (0.5, 3.0),
+        12.0,
+        22.0,
+        0.5,
+        0.4,
+        (60.0, 180.0),
+        0.3,
+        0.5,
+        0.25,
+        (9.0, 15.0),
+        1.5,
+        True,
+    ),
 )
 
 PRESETS: dict[str, Preset] = {
-    "kitti": Preset("kitti", LidarSpec(), CameraSpec(), default_frames=500, ground_cell=2.0,
-                    ground_margin=70.0, straight_scale=1.0),
+    "kitti": Preset(
+        "kitti", LidarSpec(), CameraSpec(), default_frames=500, ground_cell=2.0, ground_margin=70.0, straight_scale=1.0
+    ),
     "tiny": Preset(
         "tiny",
         replace(LidarSpec(), beams=32, columns=512, beam_offset_deg=0.02, azimuth_offset_deg=0.0),
@@ -178,10 +226,12 @@ PRESETS: dict[str, Preset] = {
         straight_scale=0.5,
     ),
 }
-PRESETS["ring-tiny"] = replace(PRESETS["tiny"], name="ring-tiny", camera=CameraSpec(96, 60), default_frames=50,
-                               rig=argoverse_ring(96, 60))
-PRESETS["ring"] = replace(PRESETS["kitti"], name="ring", camera=CameraSpec(480, 300), default_frames=300,
-                          rig=argoverse_ring(480, 300))
+PRESETS["ring-tiny"] = replace(
+    PRESETS["tiny"], name="ring-tiny", camera=CameraSpec(96, 60), default_frames=50, rig=argoverse_ring(96, 60)
+)
+PRESETS["ring"] = replace(
+    PRESETS["kitti"], name="ring", camera=CameraSpec(480, 300), default_frames=300, rig=argoverse_ring(480, 300)
+)
 
 
 def get_preset(name: str) -> Preset:

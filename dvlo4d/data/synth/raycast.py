@@ -3,6 +3,7 @@
 Embree's single-ray queries are deterministic: the same rays against the same scene give the
 same hits, and ``embreex`` traces them one after another on one thread, so nothing is reordered.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -71,8 +72,7 @@ def dot(vectors: np.ndarray, w: np.ndarray) -> np.ndarray:
     return vectors[:, 0] * w[0] + vectors[:, 1] * w[1] + vectors[:, 2] * w[2]
 
 
-def rays_near_spheres(origin: np.ndarray, directions: np.ndarray, centres: np.ndarray,
-                      radii: np.ndarray) -> np.ndarray:
+def rays_near_spheres(origin: np.ndarray, directions: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
     """Indices of the rays from one ``origin`` (3,) along ``directions`` (N, 3) whose direction
     lies inside the cone of any sphere (centres (M, 3), radii (M,)) seen from the origin: the only
     rays that can hit what the spheres enclose."""
@@ -108,8 +108,12 @@ class RayCaster:
         units of the direction's length)."""
         n = len(directions)
         if self._scene is None:
-            return Hits(np.full(n, np.inf, np.float32), np.zeros((n, 3), np.float32),
-                        np.zeros(n, np.uint8), np.zeros((n, 3), np.uint8))
+            return Hits(
+                np.full(n, np.inf, np.float32),
+                np.zeros((n, 3), np.float32),
+                np.zeros(n, np.uint8),
+                np.zeros((n, 3), np.uint8),
+            )
         dirs = np.ascontiguousarray(directions, np.float32)
         org = np.ascontiguousarray(np.broadcast_to(np.asarray(origin, np.float32), (n, 3)))
         out = self._scene.run(org, dirs, output=1)

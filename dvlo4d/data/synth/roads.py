@@ -1,6 +1,7 @@
 """The road network (a main road the vehicle drives, cross streets, junction stubs) and the
 ground map: a raster of ground sub-classes (grass, sidewalk, asphalt, marking) and of the
 keep-out areas used to place objects off the roads."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -67,8 +68,12 @@ class RoadNetwork:
     def truncated(self, length: float) -> RoadNetwork:
         """The network with the main road cut at ``length`` metres (and the side roads beyond dropped)."""
         keep = [i for i, s in enumerate(self.junctions) if s < length]
-        return RoadNetwork(self.main.truncated(length), tuple(self.side[i] for i in keep),
-                           tuple(self.junctions[i] for i in keep), self.stops[self.stops < length])
+        return RoadNetwork(
+            self.main.truncated(length),
+            tuple(self.side[i] for i in keep),
+            tuple(self.junctions[i] for i in keep),
+            self.stops[self.stops < length],
+        )
 
 
 def _integrate(curvature: np.ndarray, heading0: float) -> Road:
@@ -151,7 +156,7 @@ class GroundMap:
         s = np.arange(len(road.xy)) * DS
         on = (s % 9.0) < 3.0
         starts = np.flatnonzero(on & ~np.concatenate([[False], on[:-1]]))
-        runs = [road.xy[a: a + int(3.0 / DS) + 1] for a in starts]
+        runs = [road.xy[a : a + int(3.0 / DS) + 1] for a in starts]
         runs = [self._pixels(r) for r in runs if len(r) > 1]
         thickness = max(1, int(round(0.15 / self.res)))
         cv2.polylines(self.classes, runs, False, MARKING, thickness, cv2.LINE_8, 3)

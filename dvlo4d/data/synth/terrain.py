@@ -1,4 +1,5 @@
 """Gentle ground relief: a sum of a few long-wavelength sinusoids (slopes of a few degrees)."""
+
 from __future__ import annotations
 
 import numpy as np

@@ -4,6 +4,7 @@ Every surface gets a texture with structure at several scales (bricks, tiles, wi
 joints, value noise, fine grain), computed from the world hit point, so image features move
 with the scene and carry motion information.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -73,9 +74,11 @@ def _material_rgb(m: int, u, v, vertical, base, ground_class, seed) -> np.ndarra
         rgb = GROUND_COLOURS[ground_class]
         patches = value_noise(u, v, 0.4, seed + 1)
         tiles = (_frac(u / 0.5) < 0.06) | (_frac(v / 0.5) < 0.06)
-        shade = np.select([ground_class == mat.GRASS, ground_class == mat.SIDEWALK, ground_class == mat.ASPHALT],
-                          [0.55 + 0.9 * patches * value_noise(u, v, 3.0, seed + 2), np.where(tiles, 0.65, 1.0),
-                           0.75 + 0.5 * patches], 1.0)
+        shade = np.select(
+            [ground_class == mat.GRASS, ground_class == mat.SIDEWALK, ground_class == mat.ASPHALT],
+            [0.55 + 0.9 * patches * value_noise(u, v, 3.0, seed + 2), np.where(tiles, 0.65, 1.0), 0.75 + 0.5 * patches],
+            1.0,
+        )
         return rgb * (shade * grain)[:, None]
     if m == mat.BRICK:
         row = np.floor(v / 0.3)
@@ -100,8 +103,16 @@ def _material_rgb(m: int, u, v, vertical, base, ground_class, seed) -> np.ndarra
     return base * grain[:, None]
 
 
-def shade(points: np.ndarray, normals: np.ndarray, material: np.ndarray, colour: np.ndarray, distance: np.ndarray,
-          ground: GroundMap, sun: np.ndarray, seed: int) -> np.ndarray:
+def shade(
+    points: np.ndarray,
+    normals: np.ndarray,
+    material: np.ndarray,
+    colour: np.ndarray,
+    distance: np.ndarray,
+    ground: GroundMap,
+    sun: np.ndarray,
+    seed: int,
+) -> np.ndarray:
     """Linear RGB (N, 3) in [0, 1] of N hits: procedural albedo x (ambient + Lambert sun), with
     distance haze. ``colour`` uint8 (N, 3) is the per-triangle base colour."""
     u, v, vertical = surface_coords(points, normals)

@@ -5,6 +5,7 @@ The LiDAR is simulated at a single instant per scan (no rolling-shutter motion d
 :meth:`Trajectory.pose` gives the sensor pose at the scan time and every ray of that scan
 starts there.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -17,8 +18,9 @@ DECELERATION = 2.5  # [m/s^2]
 LATERAL_ACCELERATION = 2.0  # comfortable limit in curves [m/s^2]
 
 
-def speed_profile(road: Road, stops: np.ndarray, cruise: tuple[float, float], rng: np.random.Generator,
-                  start_at_rest: bool) -> np.ndarray:
+def speed_profile(
+    road: Road, stops: np.ndarray, cruise: tuple[float, float], rng: np.random.Generator, start_at_rest: bool
+) -> np.ndarray:
     """Speed [m/s] (N,) at each road sample: a piecewise-constant cruise speed (changing every
     40-200 m), limited in curves, zero at the stops (and at the start when ``start_at_rest``),
     and reachable with the acceleration and deceleration limits (forward/backward passes)."""
@@ -81,8 +83,14 @@ class Trajectory:
         return pose
 
 
-def make_trajectory(road: Road, stops: np.ndarray, terrain: Terrain, cruise: tuple[float, float],
-                    height: float, rng: np.random.Generator) -> Trajectory:
+def make_trajectory(
+    road: Road,
+    stops: np.ndarray,
+    terrain: Terrain,
+    cruise: tuple[float, float],
+    height: float,
+    rng: np.random.Generator,
+) -> Trajectory:
     """A trajectory along ``road`` stopping 1-4 s at each of ``stops``; it starts either at
     cruise speed or from rest (accelerating at once)."""
     speed = speed_profile(road, stops, cruise, rng, start_at_rest=bool(rng.random() < 0.5))

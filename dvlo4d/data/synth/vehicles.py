@@ -1,4 +1,5 @@
 """Cars: the box model shared by parked and moving vehicles, and the moving traffic."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -9,8 +10,17 @@ from .roads import LANE_OFFSET, Road
 from .terrain import Terrain
 
 CAR_PALETTE = np.array(
-    [[180, 30, 30], [30, 60, 150], [220, 220, 215], [30, 30, 35], [120, 125, 130], [200, 160, 40],
-     [40, 110, 60], [150, 150, 160]], np.uint8
+    [
+        [180, 30, 30],
+        [30, 60, 150],
+        [220, 220, 215],
+        [30, 30, 35],
+        [120, 125, 130],
+        [200, 160, 40],
+        [40, 110, 60],
+        [150, 150, 160],
+    ],
+    np.uint8,
 )
 CAR_LENGTH, CAR_WIDTH = 4.3, 1.8
 BOUNDING_RADIUS = 2.6  # sphere around a car, centred 0.8 m over the ground [m]
@@ -58,4 +68,8 @@ class Traffic:
         xy, heading = xy[near], heading[near]
         ground = self.terrain.height(xy)
         spheres = np.column_stack([xy, ground + 0.8])
-        return car_meshes(xy, heading + np.pi, ground, self.colour[on][near]), spheres, np.full(len(xy), BOUNDING_RADIUS)
+        return (
+            car_meshes(xy, heading + np.pi, ground, self.colour[on][near]),
+            spheres,
+            np.full(len(xy), BOUNDING_RADIUS),
+        )

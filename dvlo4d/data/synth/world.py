@@ -4,6 +4,7 @@ walls, trees, lamp posts, signs and parked cars along every road.
 Objects are placed along each road side and dropped when their footprint touches a keep-out
 area of *any* road (so junctions, self-crossings and tight turns stay clear).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -19,8 +20,18 @@ from .terrain import Terrain
 from .vehicles import CAR_LENGTH, CAR_PALETTE, CAR_WIDTH, car_meshes
 
 FACADE_PALETTE = np.array(
-    [[150, 70, 55], [170, 90, 60], [205, 190, 160], [225, 220, 205], [160, 160, 165], [190, 170, 130],
-     [120, 95, 80], [200, 210, 215], [175, 130, 110]], np.uint8
+    [
+        [150, 70, 55],
+        [170, 90, 60],
+        [205, 190, 160],
+        [225, 220, 205],
+        [160, 160, 165],
+        [190, 170, 130],
+        [120, 95, 80],
+        [200, 210, 215],
+        [175, 130, 110],
+    ],
+    np.uint8,
 )
 _GRID = np.stack(np.meshgrid(np.linspace(-0.5, 0.5, 13), np.linspace(-0.5, 0.5, 9)), -1).reshape(-1, 2)
 
@@ -52,8 +63,10 @@ class _Boxes:
         return _Boxes([], [], [], [], [], [])
 
     def add(self, xy, yaw, size, base, material, colour) -> None:
-        for items, value in zip((self.xy, self.yaw, self.size, self.base, self.material, self.colour),
-                                (xy, yaw, size, base, material, colour)):
+        for items, value in zip(
+            (self.xy, self.yaw, self.size, self.base, self.material, self.colour),
+            (xy, yaw, size, base, material, colour),
+        ):
             items.append(value)
 
     def mesh(self, terrain: Terrain) -> TriMesh:
@@ -61,7 +74,9 @@ class _Boxes:
             return TriMesh.empty()
         xy, size = np.array(self.xy), np.array(self.size)
         centre = np.column_stack([xy, terrain.height(xy) + np.array(self.base) + size[:, 2] / 2])
-        return boxes(centre, size, np.array(self.yaw), np.array(self.material, np.uint8), np.array(self.colour, np.uint8))
+        return boxes(
+            centre, size, np.array(self.yaw), np.array(self.material, np.uint8), np.array(self.colour, np.uint8)
+        )
 
 
 def footprints(xy: np.ndarray, yaw: np.ndarray, size: np.ndarray) -> np.ndarray:
@@ -82,8 +97,7 @@ def _place(road: Road, s: float, lateral: float) -> tuple[np.ndarray, float]:
     return xy[0], float(heading[0])
 
 
-def _frontage(road: Road, side: float, rng: np.random.Generator, style: Style, ground: GroundMap,
-              out: _Boxes) -> None:
+def _frontage(road: Road, side: float, rng: np.random.Generator, style: Style, ground: GroundMap, out: _Boxes) -> None:
     """Buildings (1-3 stepped blocks with pilasters each) and walls along one side of a road."""
     front = HALF_WIDTH + SIDEWALK_WIDTH
     s = rng.uniform(0, 6)
@@ -94,8 +108,14 @@ def _frontage(road: Road, side: float, rng: np.random.Generator, style: Style, g
                 xy, h = _place(road, s + gap / 2, side * (front + rng.uniform(0.3, 1.5)))
                 if _clear(ground, ground.keepout, xy, h, (gap, 0.6)):
                     material = mat.CONCRETE if rng.random() < 0.6 else mat.BRICK
-                    out.add(xy, h, (gap - 0.2, 0.3, rng.uniform(1.0, 2.5) + 0.5), -0.5, material,
-                            FACADE_PALETTE[rng.integers(len(FACADE_PALETTE))])
+                    out.add(
+                        xy,
+                        h,
+                        (gap - 0.2, 0.3, rng.uniform(1.0, 2.5) + 0.5),
+                        -0.5,
+                        material,
+                        FACADE_PALETTE[rng.integers(len(FACADE_PALETTE))],
+                    )
             s += gap
             continue
         material = mat.BRICK if rng.random() < 0.45 else mat.PLASTER
@@ -115,8 +135,16 @@ def _frontage(road: Road, side: float, rng: np.random.Generator, style: Style, g
         s += rng.uniform(0.0, 3.0)
 
 
-def _furniture(road: Road, side: float, rng: np.random.Generator, style: Style, ground: GroundMap,
-               out: _Boxes, canopies: list, cars: list) -> None:
+def _furniture(
+    road: Road,
+    side: float,
+    rng: np.random.Generator,
+    style: Style,
+    ground: GroundMap,
+    out: _Boxes,
+    canopies: list,
+    cars: list,
+) -> None:
     """Trees, lamp posts, signs and parked cars along one side of a road."""
     if style.tree_spacing > 0:
         for s in np.cumsum(rng.uniform(0.5, 1.5, int(road.length / style.tree_spacing) + 1) * style.tree_spacing):
@@ -144,8 +172,13 @@ def _furniture(road: Road, side: float, rng: np.random.Generator, style: Style, 
         if rng.random() < style.parked_probability:
             xy, h = _place(road, s, side * (HALF_WIDTH - 1.0))
             if _clear(ground, ground.lanes, xy, h, (CAR_LENGTH, CAR_WIDTH)):
-                cars.append((xy, h + (np.pi if side > 0 and rng.random() < 0.8 else 0.0),
-                             CAR_PALETTE[rng.integers(len(CAR_PALETTE))]))
+                cars.append(
+                    (
+                        xy,
+                        h + (np.pi if side > 0 and rng.random() < 0.8 else 0.0),
+                        CAR_PALETTE[rng.integers(len(CAR_PALETTE))],
+                    )
+                )
 
 
 def _curbs(road: Road, ground: GroundMap, terrain: Terrain) -> TriMesh:
@@ -170,8 +203,11 @@ def _curbs(road: Road, ground: GroundMap, terrain: Terrain) -> TriMesh:
         ib0, ib1, it0, it1 = v(inner, zi, -0.1, 0), v(inner, zi, -0.1, 1), v(inner, zi, 0.15, 0), v(inner, zi, 0.15, 1)
         ob0, ob1, ot0, ot1 = v(outer, zo, -0.1, 0), v(outer, zo, -0.1, 1), v(outer, zo, 0.15, 0), v(outer, zo, 0.15, 1)
         colour = (175, 172, 165)
-        parts += [quads(ib0, ib1, it1, it0, mat.CONCRETE, colour), quads(it0, it1, ot1, ot0, mat.CONCRETE, colour),
-                  quads(ot0, ot1, ob1, ob0, mat.CONCRETE, colour)]
+        parts += [
+            quads(ib0, ib1, it1, it0, mat.CONCRETE, colour),
+            quads(it0, it1, ot1, ot0, mat.CONCRETE, colour),
+            quads(ot0, ot1, ob1, ob0, mat.CONCRETE, colour),
+        ]
     return TriMesh.concat(parts)
 
 
@@ -190,8 +226,9 @@ def _ground_mesh(roads: tuple[Road, ...], ground: GroundMap, terrain: Terrain, c
     return quads(a, b, cc, d, mat.GROUND, (128, 128, 128))
 
 
-def build_world(network: RoadNetwork, terrain: Terrain, style: Style, preset: Preset,
-                rng: np.random.Generator) -> World:
+def build_world(
+    network: RoadNetwork, terrain: Terrain, style: Style, preset: Preset, rng: np.random.Generator
+) -> World:
     """Everything static around ``network``."""
     ground = GroundMap(network.roads, preset.ground_margin + 5.0)
     out, canopies, cars = _Boxes.new(), [], []
@@ -199,8 +236,11 @@ def build_world(network: RoadNetwork, terrain: Terrain, style: Style, preset: Pr
         for side in (-1.0, 1.0):
             _frontage(road, side, rng, style, ground, out)
             _furniture(road, side, rng, style, ground, out, canopies, cars)
-    parts = [_ground_mesh(network.roads, ground, terrain, preset.ground_cell, preset.ground_margin),
-             TriMesh.concat([_curbs(r, ground, terrain) for r in network.roads]), out.mesh(terrain)]
+    parts = [
+        _ground_mesh(network.roads, ground, terrain, preset.ground_cell, preset.ground_margin),
+        TriMesh.concat([_curbs(r, ground, terrain) for r in network.roads]),
+        out.mesh(terrain),
+    ]
     if canopies:
         xy = np.array([c[0] for c in canopies])
         r = np.array([c[2] for c in canopies])
