@@ -92,15 +92,16 @@ def heldout_set(plan: Any, which: str, progress: bool) -> HeldOut:
     from dvlo4d.data import kitti
     from dvlo4d.data.shards import WriteConfig, write_shards
     from dvlo4d.data.synth import generate_dataset
-    from dvlo4d.demo import _have_sequence, training_mean_translation
-    from dvlo4d.evaluation.report import MEAN_VELOCITY, ZERO_MOTION, evaluate_method, reference_baselines
+    from dvlo4d.demo.world import have_sequence, training_mean_translation
+    from dvlo4d.evaluation.report import evaluate_method
+    from dvlo4d.evaluation.trajectories import MEAN_VELOCITY, ZERO_MOTION, reference_baselines
 
     if which == "demo":
         shards, sequences = plan.heldout_shards, list(plan.heldout_sequences)
     else:
         sequences = list(VALIDATION_SEQUENCES)
         shards = plan.out / "shards" / f"validation_{'_'.join(sequences)}"
-        todo = [s for s in sequences if not _have_sequence(plan.kitti_root, s, plan.heldout_frames)]
+        todo = [s for s in sequences if not have_sequence(plan.kitti_root, s, plan.heldout_frames)]
         if todo:
             seed = plan.seed + VALIDATION_SEED_OFFSET
             print(f"[bench learning] generating validation sequences {', '.join(todo)} (seed {seed})")
@@ -130,7 +131,8 @@ def make_scorer(held: HeldOut, probe_frames: int = 21) -> Callable[[Any], dict]:
     from dvlo4d.data.shards import ShardSet
     from dvlo4d.evaluation.evaluate import eval_transform, predict_sequence, shard_source
     from dvlo4d.evaluation.probe import probe_pairs
-    from dvlo4d.evaluation.report import evaluate_method, lidar_relative_to_cam_trajectory
+    from dvlo4d.evaluation.report import evaluate_method
+    from dvlo4d.evaluation.trajectories import lidar_relative_to_cam_trajectory
 
     shards = ShardSet(held.shards)
     sources = {s: shard_source(shards, s) for s in held.sequences}

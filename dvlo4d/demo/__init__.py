@@ -30,107 +30,15 @@ from __future__ import annotations
 import json
 import shutil
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from dvlo4d.data import kitti
-from dvlo4d.data.shards import MANIFEST, WriteConfig, write_shards
+from dvlo4d.demo.summary import log_final_point, print_probes, summarize, trained_note
+from dvlo4d.demo.world import DONE_MARKER, DemoPlan, make_shards, make_world, training_mean_translation
 from dvlo4d.errors import ConfigError
 
 DEMO_CONFIG = Path(__file__).resolve().parent.parent / "conf" / "experiment" / "demo.yaml"  # packaged
-DONE_MARKER = "training_done.json"
-
-
-@dataclass
-class DemoPlan:
-    """What the demo generates and how long each part may take."""
-
-    out: Path
-    minutes: float = 10.0
-    seed: int = 0
-    train_sequences: list[str] = field(default_factory=lambda: ["00", "01", "02", "03"])
-    heldout_sequences: list[str] = field(default_factory=lambda: ["20", "21"])
-    frames: int = 300
-    heldout_frames: int = 300
-    probe_frames: int = 21  # frames per probed stretch (3 stretches per held-out sequence)
-
-    @property
-    def kitti_root(self) -> Path:
-        return self.out / "kitti"
-
-    @property
-    def train_shards(self) -> Path:
-        return self.out / "shards" / "train"
-
-    @property
-    def heldout_shards(self) -> Path:
-        return self.out / "shards" / "heldout"
-
-    @property
-    def eval_dir(self) -> Path:
-        return self.out / "eval"
-
-    def world_frames_todo(self) -> int:
-        """Frames of the synthetic world still to generate."""
-        return sum(
-            n
-            for seqs, n in ((self.train_sequences, self.frames), (self.heldout_sequences, self.heldout_frames))
-            for s in seqs
-            if not _have_sequence(self.kitti_root, s, n)
-        )
-
-    def shard_frames_todo(self) -> int:
-        """Frames still to write into shards."""
-        return (0 if (self.train_shards / MANIFEST).is_file() else len(self.train_sequences) * self.frames) + (
-            0 if (self.heldout_shards / MANIFEST).is_file() else len(self.heldout_sequences) * self.heldout_frames
-        )
-
-
-def _have_sequence(root: Path, seq: str, frames: int) -> bool:
-    try:
-        return len(kitti.open_sequence(root, seq)) == frames
-    except Exception:  # absent or half-written: generate it again
-        return False
-
-
-def make_world(plan: DemoPlan, progress: bool = True) -> None:
-    """Synthetic sequences (reused when already there); held-out ones from another seed."""
-    from dvlo4d.data.synth import generate_dataset
-
-    for seqs, frames, seed in (
-        (plan.train_sequences, plan.frames, plan.seed),
-        (plan.heldout_sequences, plan.heldout_frames, plan.seed + 1000),
-    ):
-        todo = [s for s in seqs if not _have_sequence(plan.kitti_root, s, frames)]
-        if todo:
-            print(f"[demo] generating synthetic sequences {', '.join(todo)} ({frames} frames, seed {seed})")
-            generate_dataset(
-                plan.kitti_root, preset="tiny", sequences=tuple(todo), frames=frames, seed=seed, progress=progress
-            )
-
-
-def make_shards(plan: DemoPlan, clip_len: int) -> None:
-    for out, seqs, kind in (
-        (plan.train_shards, plan.train_sequences, "clips"),
-        (plan.heldout_shards, plan.heldout_sequences, "sequences"),
-    ):
-        if not (out / MANIFEST).is_file():
-            print(f"[demo] writing {kind} shards to {out}")
-            write_shards(
-                WriteConfig(str(plan.kitti_root), list(seqs), str(out), clip_len=clip_len, kind=kind), progress=False
-            )
-
-
-def training_mean_translation(plan: DemoPlan) -> np.ndarray:
-    """Mean camera-0 relative translation of the training sequences: the step of the fair
-    mean-velocity baseline (it never sees the held-out sequences)."""
-    from dvlo4d.evaluation.report import mean_relative_translation
-
-    return np.mean(
-        [mean_relative_translation(kitti.open_sequence(plan.kitti_root, s).poses) for s in plan.train_sequences], axis=0
-    )
 
 
 def run_probes(plan: DemoPlan, ckpt: Path, sequences: list[str] | None = None):
@@ -370,7 +278,7 @@ def run_demo(
     if probe is None:
         print("pair probes: left out (no time left in the budget)")
     else:
-        _print_probes(probe)
+        print_probes(probe)
     print(f"\n[demo] {budget_line}")
     print(
         f"plots and tables: {plan.eval_dir}   checkpoints: {root / 'checkpoints'}   "
@@ -381,106 +289,4 @@ def run_demo(
         "dvlo4d shards --kitti-root /data/kitti --sequences 07-10 --kind sequences --out shards/kitti_val; "
         "dvlo4d fit --config conf/experiment/kitti_paper.yaml (see README)"
     )
-    return summary
-
-
-def _print_probes(probe) -> None:
-    print(
-        f"pair probes ({probe.pairs} held-out pairs, each alone, LiDAR x): forward {probe.forward:+.2f} m "
-        f"(truth {probe.true_forward:+.2f}, corr {probe.forward_corr:.2f}); the same pairs reversed "
-        f"{probe.reversed_forward:+.2f} m (truth {-probe.true_forward:+.2f}); a frame paired with itself "
-        f"|t| = {probe.identical_translation:.2f} m (truth 0)"
-        + (
-            ""
-            if probe.registers
-            else ": the network guesses motion from single frames rather than "
-            "measuring it (see dvlo4d/evaluation/probe.py)"
-        )
-    )
-    print(
-        f"yaw of the same pairs: spread {probe.yaw_std:.2f} deg/frame (truth {probe.true_yaw_std:.2f}), "
-        f"correlation with the truth {probe.yaw_corr:.2f}, reversed {probe.reversed_yaw_corr:.2f}; "
-        f"a frame paired with itself turns {probe.identical_yaw:.2f} deg (truth 0)"
-        + ("" if probe.registers_yaw else ": rotation is not measured from the pair")
-    )
-
-
-def trained_note(trained: dict, registered: bool) -> str:
-    """The console line beside the table: how much was trained, and whether that can mean anything
-    (``registered``: the pair probes found translation and yaw measured from the pair)."""
-    if not trained:
-        return "trained: unknown (a run from before the demo counted its training; --retrain trains again)"
-    line = (
-        f"trained: {trained['optimizer_steps']} optimizer steps, {trained['epochs']:.2f} epochs, "
-        f"{trained['pairs']} frame pairs in {trained['train_s'] / 60:.1f} min"
-    )
-    if not registered:
-        line += (
-            "  -- TOO SHORT TO MEAN MUCH: the pair probes below find that the network does not yet measure "
-            "the motion of a pair (translation and yaw), so the DVLO4D row shows what it guesses "
-            "(give more --minutes)"
-        )
-    return line
-
-
-def log_final_point(root: Path, main, plan: DemoPlan) -> None:
-    """The final table's DVLO4D row as the last held-out point in TensorBoard (same tags)."""
-    from dvlo4d.data.kitti import read_poses
-    from dvlo4d.training.dashboard import HeldoutScores, log_heldout
-    from dvlo4d.training.train import tensorboard_logger
-
-    step = json.loads((root / DONE_MARKER).read_text()).get("global_step", 0)
-    trajectories = {
-        s: (kitti.open_sequence(plan.kitti_root, s).poses, read_poses(plan.eval_dir / "poses" / f"{s}.txt"))
-        for s in main.sequences
-    }
-    scores = HeldoutScores(
-        int(step),
-        {s: m.kitti.t_rel for s, m in main.sequences.items()},
-        {s: m.kitti.r_rel for s, m in main.sequences.items()},
-        {s: m.rpe.trans_rmse for s, m in main.sequences.items()},
-        main.mean_t_rel,
-        main.mean_r_rel,
-        trajectories,
-    )
-    logger = tensorboard_logger(root)  # the run's own TensorBoard run, beside its training scalars
-    log_heldout([logger], scores)
-    logger.finalize("success")
-    print(scores.line(f"final, step {step}"))
-
-
-def summarize(
-    methods: list,
-    plan: DemoPlan,
-    root: Path,
-    elapsed_s: float,
-    probe: dict | None = None,
-    trained: dict | None = None,
-    budget: dict | None = None,
-) -> dict:
-    """Headline figures of the demo, written to ``out/demo_summary.json``."""
-    by_name = {m.name: m for m in methods}
-    main = methods[0]
-    mv = next(m for n, m in by_name.items() if "velocity" in n.lower())
-    zero = next(m for n, m in by_name.items() if "zero" in n.lower())
-    summary = {
-        "t_rel_mean": main.mean_t_rel,
-        "r_rel_mean": main.mean_r_rel,
-        "mean_velocity_t_rel_mean": mv.mean_t_rel,
-        "zero_motion_t_rel_mean": zero.mean_t_rel,
-        "ratio_to_mean_velocity": main.mean_t_rel / mv.mean_t_rel,
-        "target_ratio": 0.2,
-        "passed": bool(main.mean_t_rel <= 0.2 * mv.mean_t_rel),
-        "sequences": {s: {"t_rel": m.kitti.t_rel, "r_rel": m.kitti.r_rel} for s, m in main.sequences.items()},
-        "pair_probe": probe,
-        "trained": trained or None,
-        "kiss_icp_t_rel_mean": next((m.mean_t_rel for m in methods if m.name == "KISS-ICP"), None),
-        "elapsed_s": round(elapsed_s, 1),
-        "budget": budget,
-        "run_dir": str(root),
-        "eval_dir": str(plan.eval_dir),
-    }
-    from dvlo4d.runtime.files import json_ready, write_json
-
-    write_json(plan.out / "demo_summary.json", json_ready(summary), indent=2)
     return summary

@@ -47,13 +47,13 @@ def kitti_world(
     ``train`` (default 00-03) of ``frames`` frames (seed 0) and validation sequence 32 (seed 2000),
     generated when missing. Returns the KITTI root."""
     from dvlo4d.data.synth import generate_dataset
-    from dvlo4d.demo import _have_sequence
+    from dvlo4d.demo.world import have_sequence
 
     kitti_root = root / "kitti"
     jobs = [(train or KITTI_TRAIN, frames, 0)]
     jobs += [([seq], n, KITTI_VALIDATION_SEED) for seq, n in (validation or parse_validation(KITTI_VALIDATION)).items()]
     for seqs, n, seed in jobs:
-        todo = [s for s in seqs if not _have_sequence(kitti_root, s, n)]
+        todo = [s for s in seqs if not have_sequence(kitti_root, s, n)]
         if todo:
             print(
                 f"[bench registration] generating kitti-preset sequences {', '.join(todo)} ({n} frames, seed {seed})",
