@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The paper network's GPU figures in one JSON (dvlo4d/benchmarks/gpu_figures.py), in under 8 minutes
+# The paper network's GPU figures in one JSON (dvlo4d/benchmarks/gpu_figures/), in under 8 minutes
 # on one CUDA device: bench model at batch 1/2/4/8 in fp32 and bf16-mixed, bench grouping, online
 # odometry ms/frame with the memory carried, and a 2-minute fit on kitti-preset shards made here.
 #

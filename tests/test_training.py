@@ -131,24 +131,33 @@ def _weights(path: Path) -> dict[str, torch.Tensor]:
     return torch.load(path, weights_only=False)["state_dict"]
 
 
-@pytest.mark.parametrize("stop_after", [3, 6])  # mid-epoch, and exactly at the epoch boundary
-def test_exact_resume_reproduces_the_uninterrupted_run(tiny_world, tmp_path, stop_after):
-    common = {
-        "trainer.max_epochs": 2,
-        "trainer.deterministic": True,
-        "trainer.check_val_every_n_epoch": 100,
-        "trainer.checkpoint_every_n_steps": 0,
-    }
-    straight_cfg = load_config(TINY, tiny_overrides(tiny_world, tmp_path, **{"run.name": "straight", **common}))
-    straight = RecordSteps()
-    fit(straight_cfg, [straight])
+RESUME_COMMON = {
+    "trainer.max_epochs": 2,
+    "trainer.deterministic": True,
+    "trainer.check_val_every_n_epoch": 100,
+    "trainer.checkpoint_every_n_steps": 0,
+}
 
-    cut_cfg = load_config(TINY, tiny_overrides(tiny_world, tmp_path, **{"run.name": "cut", **common}))
+
+@pytest.fixture(scope="module")
+def uninterrupted(tiny_world, tmp_path_factory):
+    """The reference run of the resume tests (trained once for both stopping points)."""
+    root = tmp_path_factory.mktemp("straight")
+    cfg = load_config(TINY, tiny_overrides(tiny_world, root, **{"run.name": "straight", **RESUME_COMMON}))
+    steps = RecordSteps()
+    fit(cfg, [steps])
+    return steps, _weights(run_dir(cfg) / "checkpoints" / "last.ckpt")
+
+
+@pytest.mark.parametrize("stop_after", [3, 6])  # mid-epoch, and exactly at the epoch boundary
+def test_exact_resume_reproduces_the_uninterrupted_run(tiny_world, tmp_path, stop_after, uninterrupted):
+    straight, a = uninterrupted
+    cut_cfg = load_config(TINY, tiny_overrides(tiny_world, tmp_path, **{"run.name": "cut", **RESUME_COMMON}))
     first = RecordSteps()
     trainer, _ = fit(cut_cfg, [first, PreemptAt(stop_after)])
     assert len(first.keys) == stop_after and trainer.should_stop
     resumed_cfg = load_config(
-        TINY, tiny_overrides(tiny_world, tmp_path, **{"run.name": "cut", "run.ckpt_path": "last", **common})
+        TINY, tiny_overrides(tiny_world, tmp_path, **{"run.name": "cut", "run.ckpt_path": "last", **RESUME_COMMON})
     )
     second = RecordSteps()
     fit(resumed_cfg, [second])
@@ -156,7 +165,6 @@ def test_exact_resume_reproduces_the_uninterrupted_run(tiny_world, tmp_path, sto
     assert first.keys + second.keys == straight.keys  # the data position continues
     assert len(csv_metrics_files(run_dir(resumed_cfg))) == 2  # the first run's CSV log survives the resume
     assert np.allclose(first.losses + second.losses, straight.losses, rtol=0, atol=1e-6)
-    a = _weights(run_dir(straight_cfg) / "checkpoints" / "last.ckpt")
     b = _weights(run_dir(resumed_cfg) / "checkpoints" / "last.ckpt")
     assert a.keys() == b.keys()
     assert max((a[k].double() - b[k].double()).abs().max().item() for k in a) <= 1e-6
