@@ -14,13 +14,13 @@ import pytest
 
 from dvlo4d.cli import main
 from dvlo4d.data.kitti import read_poses, write_poses
-from dvlo4d.evaluation.report import (
+from dvlo4d.evaluation.report import write_run_outputs
+from dvlo4d.evaluation.trajectories import (
     lidar_relative_to_cam_trajectory,
     mean_relative_translation,
     mean_velocity_trajectory,
     reference_baselines,
     write_lidar_relative_poses,
-    write_run_outputs,
     zero_motion_trajectory,
 )
 from dvlo4d.evaluation.viz import (

@@ -19,14 +19,8 @@ def _run(args: argparse.Namespace) -> int:
     from dvlo4d.data.kitti import parse_sequence_list, read_poses
     from dvlo4d.errors import ConfigError, DataFormatError
     from dvlo4d.evaluation.baselines import parse_baselines
-    from dvlo4d.evaluation.report import (
-        MEAN_VELOCITY,
-        ZERO_MOTION,
-        evaluate_method,
-        format_table,
-        reference_baselines,
-        write_run_outputs,
-    )
+    from dvlo4d.evaluation.report import evaluate_method, format_table, write_run_outputs
+    from dvlo4d.evaluation.trajectories import MEAN_VELOCITY, ZERO_MOTION, reference_baselines
 
     wanted = parse_baselines(args.baselines)
     if "kiss-icp" in wanted:

@@ -30,7 +30,7 @@ from dvlo4d.data.shards import RawClip, ShardSet, read_kitti_clip
 from dvlo4d.data.transforms import ClipTransform, collate
 from dvlo4d.errors import ConfigError
 from dvlo4d.evaluation.baselines import KISS_ICP, iter_scans, kiss_icp_available, kiss_icp_poses, parse_baselines
-from dvlo4d.evaluation.report import MEAN_VELOCITY, ZERO_MOTION
+from dvlo4d.evaluation.trajectories import MEAN_VELOCITY, ZERO_MOTION
 from dvlo4d.model.predict import WithNetwork, predict_chunk
 
 log = logging.getLogger(__name__)
@@ -174,7 +174,7 @@ def kiss_icp_trajectory(
     """KISS-ICP on every ``frame_step``-th scan of ``source``, as a camera-0 trajectory
     (M, 4, 4) starting at ``start`` (the scored frame, like the network's estimate);
     ``progress``: a line every ~10 s where no terminal shows a bar."""
-    from dvlo4d.evaluation.report import lidar_relative_to_cam_trajectory
+    from dvlo4d.evaluation.trajectories import lidar_relative_to_cam_trajectory
     from dvlo4d.geometry import relative_poses
 
     lines = phase_ticker(
@@ -228,12 +228,8 @@ def evaluate(
     ``frames`` frames of each sequence (None: whole sequences; the demo's budget shortens them).
     ``kiss_icp=False`` leaves the KISS-ICP row out even where ``baselines`` names it (the demo's
     budget, when it does not fit)."""
-    from dvlo4d.evaluation.report import (
-        check_output_name,
-        lidar_relative_to_cam_trajectory,
-        reference_baselines,
-        write_run_outputs,
-    )
+    from dvlo4d.evaluation.report import check_output_name, write_run_outputs
+    from dvlo4d.evaluation.trajectories import lidar_relative_to_cam_trajectory, reference_baselines
 
     if (kitti_root is None) == (shards is None):
         raise ConfigError("give exactly one of --kitti-root or --shards")

@@ -1,10 +1,9 @@
-"""Evaluation outputs of a run: KITTI pose files, metrics.json / metrics.csv / table.md, plots,
-and the zero-motion and mean-velocity reference trajectories.
+"""Scoring a run and writing its evaluation outputs: KITTI pose files, metrics.json /
+metrics.csv / table.md and plots.
 
 Everything here works on camera-0 trajectories (N, 4, 4), the frame of KITTI's pose files and
-the one the devkit scores in. The model predicts LiDAR-frame relative poses;
-:func:`lidar_relative_to_cam_trajectory` turns them into a camera-0 trajectory
-(``C_t = Tr @ P_t @ inv(Tr)`` with ``P_t`` the chained LiDAR poses).
+the one the devkit scores in; :mod:`dvlo4d.evaluation.trajectories` builds them (the model's
+estimate from its LiDAR-frame relative poses, and the zero-motion and mean-velocity references).
 
 Typical use (``evaluate`` / ``demo``)::
 
@@ -16,6 +15,7 @@ Typical use (``evaluate`` / ``demo``)::
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import os
@@ -29,7 +29,6 @@ import numpy as np
 from dvlo4d.data.kitti import write_poses
 from dvlo4d.errors import ConfigError
 from dvlo4d.evaluation.viz import save_errors_per_length_plot, save_sequence_bars_plot, save_trajectory_plot
-from dvlo4d.geometry import accumulate_poses, lidar_to_cam, relative_poses
 from dvlo4d.metrics import (
     ArrayLike,
     AteResult,
@@ -42,18 +41,13 @@ from dvlo4d.metrics import (
     mean_of_sequences,
     rpe,
 )
+from dvlo4d.runtime.files import atomic_write, json_ready, write_text
 
 __all__ = [
     "UNITS",
     "SequenceMetrics",
     "MethodMetrics",
     "evaluate_method",
-    "lidar_relative_to_cam_trajectory",
-    "write_lidar_relative_poses",
-    "zero_motion_trajectory",
-    "mean_relative_translation",
-    "mean_velocity_trajectory",
-    "reference_baselines",
     "format_table",
     "write_metrics_json",
     "write_metrics_csv",
@@ -68,8 +62,6 @@ UNITS = {
     "rpe_rot": "deg per frame pair",
 }
 PROTOCOLS = ("kitti", "argoverse")
-ZERO_MOTION = "Zero motion"
-MEAN_VELOCITY = "Mean velocity"
 
 # ----------------------------------------------------------------------------- scoring
 
@@ -148,81 +140,6 @@ def evaluate_method(name: str, results: Mapping[str, tuple[ArrayLike, ArrayLike]
         )
     t_mean, r_mean = mean_of_sequences({s: m.kitti for s, m in per_seq.items()})
     return MethodMetrics(name, per_seq, t_mean, r_mean, kitti_odometry_errors_pooled(pairs))
-
-
-# ----------------------------------------------------------------------------- trajectories
-
-
-def lidar_relative_to_cam_trajectory(rel_lidar: ArrayLike, Tr: ArrayLike, start: ArrayLike | None = None) -> np.ndarray:
-    """Camera-0 trajectory (N+1, 4, 4) from N LiDAR-frame relative poses ``inv(P_{t-1}) P_t``.
-
-    ``C_t = Tr @ P_t @ inv(Tr)`` with ``P_t`` the chained relative poses; ``start`` (4, 4) is
-    the camera-0 pose of frame 0 (identity, as in KITTI's files, by default). ``Tr``: the
-    velodyne->cam0 matrix, (3, 4) or (4, 4).
-    """
-    rel = as_poses(rel_lidar, "rel_lidar")
-    cam = lidar_to_cam(accumulate_poses(rel), np.asarray(Tr, dtype=np.float64))  # (N+1, 4, 4), cam[0] = I
-    if start is not None:
-        cam = as_poses(np.asarray(start, dtype=np.float64)[None], "start")[0] @ cam
-    return cam
-
-
-def write_lidar_relative_poses(
-    path: str | os.PathLike, rel_lidar: ArrayLike, Tr: ArrayLike, start: ArrayLike | None = None
-) -> np.ndarray:
-    """Write :func:`lidar_relative_to_cam_trajectory` as a KITTI poses file; returns it."""
-    cam = lidar_relative_to_cam_trajectory(rel_lidar, Tr, start)
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    write_poses(path, cam)
-    return cam
-
-
-def zero_motion_trajectory(num_frames: int, start: ArrayLike | None = None) -> np.ndarray:
-    """The zero-motion baseline (num_frames, 4, 4): every relative pose is the identity, so
-    every pose equals ``start`` (identity by default)."""
-    P0 = np.eye(4) if start is None else as_poses(np.asarray(start, dtype=np.float64)[None], "start")[0]
-    return np.repeat(P0[None], num_frames, axis=0)
-
-
-def mean_relative_translation(gt: ArrayLike) -> np.ndarray:
-    """Mean (3,) of the translations of the relative poses ``inv(gt_{t-1}) gt_t`` (N-1 of
-    them), i.e. the average per-frame motion expressed in the previous frame."""
-    g = as_poses(gt, "gt")
-    if g.shape[0] < 2:
-        raise ValueError("mean_relative_translation: needs at least two poses")
-    return relative_poses(g)[:, :3, 3].mean(axis=0)
-
-
-def mean_velocity_trajectory(
-    num_frames: int, mean_translation: ArrayLike, start: ArrayLike | None = None
-) -> np.ndarray:
-    """The mean-velocity baseline (num_frames, 4, 4): every relative pose is
-    ``[I | mean_translation]`` (no rotation), i.e. a constant-velocity straight line from
-    ``start`` (identity by default) along ``R_start @ mean_translation``."""
-    T = np.eye(4)
-    T[:3, 3] = np.asarray(mean_translation, dtype=np.float64).reshape(3)
-    rel = np.repeat(T[None], max(num_frames - 1, 0), axis=0)
-    P0 = zero_motion_trajectory(1, start)[0]
-    return P0 @ accumulate_poses(rel)[:num_frames]
-
-
-def reference_baselines(
-    gts: Mapping[str, ArrayLike], mean_translation: ArrayLike | None = None
-) -> dict[str, dict[str, np.ndarray]]:
-    """``{"Zero motion": {seq: traj}, "Mean velocity": {seq: traj}}`` for camera-0 GT ``{seq: (N, 4, 4)}``.
-
-    Both start at the ground truth's first pose. The mean-velocity step is ``mean_translation``
-    (3,) when given (e.g. the mean relative translation of the training sequences, a fair
-    baseline); otherwise each sequence's own GT mean (an oracle that knows the average speed).
-    """
-    zero: dict[str, np.ndarray] = {}
-    const: dict[str, np.ndarray] = {}
-    for seq, gt in sorted(gts.items()):
-        g = as_poses(gt, f"{seq} gt")
-        step = mean_relative_translation(g) if mean_translation is None else mean_translation
-        zero[seq] = zero_motion_trajectory(g.shape[0], g[0])
-        const[seq] = mean_velocity_trajectory(g.shape[0], step, g[0])
-    return {ZERO_MOTION: zero, MEAN_VELOCITY: const}
 
 
 # ----------------------------------------------------------------------------- tables and files
@@ -323,25 +240,12 @@ def format_table(methods: Sequence[MethodMetrics], protocol: str = "kitti") -> s
     return format_argoverse_table(methods) + "\n" + kitti_part if protocol == "argoverse" else kitti_part
 
 
-def _json_ready(obj: object) -> object:
-    """NaN/inf to None (strict JSON), numpy scalars to Python."""
-    if isinstance(obj, dict):
-        return {str(k): _json_ready(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_ready(v) for v in obj]
-    if isinstance(obj, (float, np.floating)):
-        return float(obj) if math.isfinite(obj) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    return obj
-
-
 def write_metrics_json(path: str | os.PathLike, main: MethodMetrics, baselines: Sequence[MethodMetrics] = ()) -> Path:
     """``{"method", "units", "sequences", "mean_of_sequences", "pooled", "baselines": {name: ...}}``;
     NaN is written as null."""
     doc = {"method": main.name, "units": UNITS, **main.as_dict(), "baselines": {b.name: b.as_dict() for b in baselines}}
     path = Path(path)
-    path.write_text(json.dumps(_json_ready(doc), indent=2, allow_nan=False) + "\n")
+    write_text(path, json.dumps(json_ready(doc), indent=2, allow_nan=False) + "\n")
     return path
 
 
@@ -366,49 +270,21 @@ def write_metrics_csv(path: str | os.PathLike, methods: Sequence[MethodMetrics])
     def cell(x: object) -> object:
         return "" if x is None or (isinstance(x, float) and not math.isfinite(x)) else x
 
+    rows: list[tuple] = [CSV_COLUMNS]
+    for m in methods:
+        for s, sm in m.sequences.items():
+            k = sm.kitti
+            rows.append(
+                (m.name, s, sm.num_frames, k.num_segments, k.t_rel, k.r_rel)
+                + (sm.ate_se3.rmse, sm.ate_sim3.rmse, sm.rpe.trans_rmse, sm.rpe.rot_rmse)
+            )
+        rows.append((m.name, "mean_of_sequences", "", "", m.mean_t_rel, m.mean_r_rel, "", "", "", ""))
+        rows.append((m.name, "pooled", "", m.pooled.num_segments, m.pooled.t_rel, m.pooled.r_rel, "", "", "", ""))
+    text = io.StringIO(newline="")
+    csv.writer(text).writerows([cell(v) for v in row] for row in rows)
     path = Path(path)
-    with path.open("w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(CSV_COLUMNS)
-        for m in methods:
-            for s, sm in m.sequences.items():
-                w.writerow(
-                    [
-                        cell(v)
-                        for v in (
-                            m.name,
-                            s,
-                            sm.num_frames,
-                            sm.kitti.num_segments,
-                            sm.kitti.t_rel,
-                            sm.kitti.r_rel,
-                            sm.ate_se3.rmse,
-                            sm.ate_sim3.rmse,
-                            sm.rpe.trans_rmse,
-                            sm.rpe.rot_rmse,
-                        )
-                    ]
-                )
-            w.writerow(
-                [cell(v) for v in (m.name, "mean_of_sequences", "", "", m.mean_t_rel, m.mean_r_rel, "", "", "", "")]
-            )
-            w.writerow(
-                [
-                    cell(v)
-                    for v in (
-                        m.name,
-                        "pooled",
-                        "",
-                        m.pooled.num_segments,
-                        m.pooled.t_rel,
-                        m.pooled.r_rel,
-                        "",
-                        "",
-                        "",
-                        "",
-                    )
-                ]
-            )
+    with atomic_write(path, "wb") as f:  # bytes: csv's own \r\n line ends, untranslated
+        f.write(text.getvalue().encode())
     return path
 
 
@@ -468,7 +344,7 @@ def write_run_outputs(
                 write_poses(folder / f"{s}.txt", as_poses(ests[s]))
     write_metrics_json(out / "metrics.json", main, others)
     write_metrics_csv(out / "metrics.csv", [main, *others])
-    (out / "table.md").write_text(format_table([main, *others], protocol))
+    write_text(out / "table.md", format_table([main, *others], protocol))
     if plots:
         write_plots(out / "plots", results, baselines or {}, [main, *others])
     return [main, *others]

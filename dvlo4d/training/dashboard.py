@@ -198,7 +198,7 @@ def _score(
     seq: str, source: Any, rel: np.ndarray, gt_rel: np.ndarray, errors: dict, rpes: dict, trajectories: dict
 ) -> None:
     """One sequence's devkit errors, RPE and camera-0 trajectories into the dicts."""
-    from dvlo4d.evaluation.report import lidar_relative_to_cam_trajectory
+    from dvlo4d.evaluation.trajectories import lidar_relative_to_cam_trajectory
     from dvlo4d.metrics import kitti_odometry_errors, rpe
 
     gt = lidar_relative_to_cam_trajectory(gt_rel, source.Tr)
