@@ -3,7 +3,7 @@
 ``dvlo4d evaluate`` prints the zero-motion and mean-velocity rows by default (``--baselines none``
 drops them, ``--baselines all`` adds KISS-ICP).
 
-* ``zero-motion`` and ``mean-velocity`` need only the ground truth (:func:`dvlo4d.evaluation.report.reference_baselines`);
+* ``zero-motion`` and ``mean-velocity`` need only the ground truth (:func:`dvlo4d.evaluation.trajectories.reference_baselines`);
 * ``kiss-icp`` is KISS-ICP (Vizzo et al., RA-L 2023), a classical LiDAR odometry, run on the same
   scans the network sees. It is the optional extra ``pip install dvlo4d[baselines]``; without
   the package the row is skipped with one warning line.
@@ -11,7 +11,7 @@ drops them, ``--baselines all`` adds KISS-ICP).
 KISS-ICP estimates LiDAR poses ``P_t`` (frame 0 = identity, the scanner's frame: KITTI velodyne
 x forward, y left, z up), the project's LiDAR convention (docs/ARCHITECTURE.md); the camera-0
 trajectory of the table is ``C_t = C_0 @ Tr @ P_t @ inv(Tr)``, as for the network's estimate
-(:func:`dvlo4d.evaluation.report.lidar_relative_to_cam_trajectory`).
+(:func:`dvlo4d.evaluation.trajectories.lidar_relative_to_cam_trajectory`).
 """
 
 from __future__ import annotations
