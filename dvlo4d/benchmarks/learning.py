@@ -124,18 +124,50 @@ def heldout_set(plan: Any, which: str, progress: bool) -> HeldOut:
     return HeldOut(which, shards, sequences, scores[MEAN_VELOCITY].mean_t_rel, scores[ZERO_MOTION].mean_t_rel)
 
 
-def make_scorer(held: HeldOut, probe_frames: int = 21) -> Callable[[Any], dict]:
-    """``score(module) -> figures`` of a module in training: held-out t_rel/r_rel (memory carried
-    over each whole sequence, as ``dvlo4d evaluate``), the ratio to mean velocity and the pair
-    probes on three stretches per sequence. Restores training mode."""
+def sequence_sources(held: HeldOut) -> dict[str, Any]:
+    """The shard source of each sequence of ``held``."""
     from dvlo4d.data.shards import ShardSet
-    from dvlo4d.evaluation.evaluate import eval_transform, predict_sequence, shard_source
-    from dvlo4d.evaluation.probe import probe_pairs
+    from dvlo4d.evaluation.evaluate import shard_source
+
+    shards = ShardSet(held.shards)
+    return {s: shard_source(shards, s) for s in held.sequences}
+
+
+def score_sequences(module: Any, held: HeldOut, sources: dict[str, Any] | None = None) -> dict:
+    """Held-out t_rel (%) / r_rel (deg/100 m) per sequence and their means, the memory carried
+    over each whole sequence as ``dvlo4d evaluate`` does, the ratio of the mean t_rel to mean
+    velocity's and the mean translation error per pair (m, LiDAR frame). ``module``: anything with ``cfg`` and ``net`` (the net is put in eval mode)."""
+    from dvlo4d.evaluation.evaluate import eval_transform, predict_sequence
     from dvlo4d.evaluation.report import evaluate_method
     from dvlo4d.evaluation.trajectories import lidar_relative_to_cam_trajectory
 
-    shards = ShardSet(held.shards)
-    sources = {s: shard_source(shards, s) for s in held.sequences}
+    transform = eval_transform(module, "10hz", None)
+    results, pair_err = {}, {}
+    for seq, src in (sources or sequence_sources(held)).items():
+        rel, gt_rel = predict_sequence(module, src, transform, int(module.cfg.data.clip_len), progress=False)
+        pair_err[seq] = float(np.linalg.norm(rel[:, :3, 3] - gt_rel[:, :3, 3], axis=1).mean())  # m per pair
+        gt = lidar_relative_to_cam_trajectory(gt_rel, src.Tr)
+        results[seq] = (gt, lidar_relative_to_cam_trajectory(rel, src.Tr, start=gt[0]))
+    m = evaluate_method("DVLO4D", results)
+    return {
+        "t_rel": {s: q.kitti.t_rel for s, q in m.sequences.items()},
+        "r_rel": {s: q.kitti.r_rel for s, q in m.sequences.items()},
+        "t_rel_mean": m.mean_t_rel,
+        "r_rel_mean": m.mean_r_rel,
+        "ratio": m.mean_t_rel / held.mean_velocity_t_rel,
+        # the mean translation error of a pair (m): short-range, defined on sequences under 100 m
+        "t_err_pair": pair_err,
+        "t_err_pair_mean": float(np.mean(list(pair_err.values()))),
+    }
+
+
+def make_scorer(held: HeldOut, probe_frames: int = 21) -> Callable[[Any], dict]:
+    """``score(module) -> figures`` of a module in training: :func:`score_sequences` and the pair
+    probes on three stretches per sequence. Restores training mode."""
+    from dvlo4d.evaluation.evaluate import eval_transform
+    from dvlo4d.evaluation.probe import probe_pairs
+
+    sources = sequence_sources(held)
     clips = [
         src.read(int(a), int(a) + probe_frames - 1)
         for src in sources.values()
@@ -145,24 +177,11 @@ def make_scorer(held: HeldOut, probe_frames: int = 21) -> Callable[[Any], dict]:
     def score(module: Any) -> dict:
         was_training = module.training
         try:
-            transform = eval_transform(module, "10hz", None)
-            results = {}
-            for seq, src in sources.items():
-                rel, gt_rel = predict_sequence(module, src, transform, int(module.cfg.data.clip_len), progress=False)
-                gt = lidar_relative_to_cam_trajectory(gt_rel, src.Tr)
-                results[seq] = (gt, lidar_relative_to_cam_trajectory(rel, src.Tr, start=gt[0]))
-            m = evaluate_method("DVLO4D", results)
-            probe = probe_pairs(module, clips, transform)
+            figures = score_sequences(module, held, sources)
+            probe = probe_pairs(module, clips, eval_transform(module, "10hz", None))
         finally:
             module.train(was_training)
-        return {
-            "t_rel": {s: q.kitti.t_rel for s, q in m.sequences.items()},
-            "r_rel": {s: q.kitti.r_rel for s, q in m.sequences.items()},
-            "t_rel_mean": m.mean_t_rel,
-            "r_rel_mean": m.mean_r_rel,
-            "ratio": m.mean_t_rel / held.mean_velocity_t_rel,
-            "probe": probe.as_dict(),
-        }
+        return figures | {"probe": probe.as_dict()}
 
     return score
 

@@ -32,6 +32,7 @@ EXAMPLES = (
     "dvlo4d study --rows table6 --seed 0-4 --steps 2000 --out study_t6",
     "dvlo4d study --rows all --seed 0,1,2 --minutes 10 --out study_demo        # again: resumes",
     "dvlo4d study --report --out study_demo                                      # table and plot only",
+    "dvlo4d study --diagnose full --out study_demo --world demo_world            # test-time interventions",
     "dvlo4d study --config kitti_paper --seed 0,1,2 --steps 186000 --out /shared/study --emit-slurm study.sbatch",
 )
 
@@ -100,6 +101,8 @@ def _run(args: argparse.Namespace) -> int:
     from dvlo4d.study.world import config_world, demo_world
 
     progress = not args.no_progress
+    if args.diagnose:
+        return _diagnose(args, progress)
     spec = _spec(args, args.config or "demo")
     if args.data == "demo":
         world = demo_world(args.config, args.world, progress, minutes=spec.budget.minutes or 10.0)
@@ -109,6 +112,35 @@ def _run(args: argparse.Namespace) -> int:
     print(Path(result["table"]).read_text())
     print(json.dumps({k: result.get(k) for k in ("results", "table", "png", "interrupted") if k in result}, indent=2))
     return 0
+
+
+def _diagnose(args: argparse.Namespace, progress: bool) -> int:
+    """``--diagnose``: the finished runs of the study in ``--out`` under test-time interventions,
+    on the study's own world (its base config and budget are read from results.json)."""
+    from dvlo4d.errors import ConfigError
+    from dvlo4d.evaluation.interventions import INTERVENTIONS
+    from dvlo4d.study.diagnose import diagnose_study
+    from dvlo4d.study.results import Results
+    from dvlo4d.study.rows import select_rows
+    from dvlo4d.study.world import config_world, demo_world
+
+    study = Results(Path(args.out) / "results.json").load()["study"]
+    if study is None:
+        raise ConfigError(f"{Path(args.out) / 'results.json'}: no study there to diagnose (run the study first)")
+    names = [n.strip() for n in args.interventions.split(",") if n.strip()]
+    unknown = [n for n in names if n not in INTERVENTIONS]
+    if unknown:
+        raise ConfigError(f"--interventions: unknown {', '.join(unknown)}; known: {', '.join(INTERVENTIONS)}")
+    if study["world"].get("data") == "demo":
+        minutes = study["budget"].get("minutes", 10.0)
+        world = demo_world(None if study["config"] == "demo" else study["config"], args.world, progress, minutes)
+    else:
+        world = config_world(study["config"], study["overrides"])
+    rows = [r.name for r in select_rows(args.diagnose)]
+    result = diagnose_study(Path(args.out), world, rows, names)
+    print(Path(result["table"]).read_text())
+    print(json.dumps(result, indent=2))
+    return 0 if result["mismatch"] == 0 else 1
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -169,6 +201,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--slurm-time", default="48:00:00", help="--emit-slurm: time limit of each task")
     p.add_argument("--slurm-cpus", type=int, default=8, help="--emit-slurm: CPUs per task")
     p.add_argument("--slurm-parallel", type=int, default=0, help="--emit-slurm: tasks at once (0: no limit)")
+    p.add_argument(
+        "--diagnose",
+        nargs="?",
+        const="full",
+        default=None,
+        metavar="ROWS",
+        help="score the finished runs of ROWS (default full) again under test-time interventions: "
+        "diagnosis.json and diagnosis.md in --out (default: train)",
+    )
+    p.add_argument(
+        "--interventions",
+        default="none,image_noise,memory_reset,finest_pose,coarse_pose",
+        help="--diagnose: which interventions, comma-separated (dvlo4d/evaluation/interventions.py)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("overrides", nargs="*", help="dotted key=value overrides for every row, e.g. data.batch_size=4")
     p.set_defaults(func=_run)

@@ -23,9 +23,14 @@ SHARED = ("config", "budget", "overrides")
 
 
 class Results:
-    def __init__(self, path: str | os.PathLike):
+    """One results file: ``format`` names its kind, ``key`` the fields that identify a record
+    (the study's (row, seed); the diagnosis adds the intervention)."""
+
+    def __init__(self, path: str | os.PathLike, format: str = FORMAT, key: tuple[str, ...] = ("row", "seed")):
         self.path = Path(path)
         self.lock_path = self.path.with_name(self.path.name + ".lock")
+        self.format = format
+        self.key = key
 
     @contextlib.contextmanager
     def _locked(self) -> Iterator[None]:
@@ -39,12 +44,12 @@ class Results:
 
     def load(self) -> dict:
         if not self.path.is_file():
-            return {"format": FORMAT, "study": None, "records": []}
+            return {"format": self.format, "study": None, "records": []}
         data = json.loads(self.path.read_text())
-        if data.get("format") != FORMAT:
+        if data.get("format") != self.format:
             from dvlo4d.errors import ConfigError
 
-            raise ConfigError(f"{self.path}: not a dvlo4d study results file (format {data.get('format')!r})")
+            raise ConfigError(f"{self.path}: not a {self.format} file (format {data.get('format')!r})")
         return data
 
     def _write(self, data: dict) -> None:
@@ -69,14 +74,18 @@ class Results:
                         f"its runs (rows and seeds may be added); use another --out for another study"
                     )
 
-    def has(self, row: str, seed: int) -> bool:
-        return any(r["row"] == row and r["seed"] == seed for r in self.load()["records"])
+    def _key(self, record: dict) -> tuple:
+        return tuple(record[k] for k in self.key)
+
+    def has(self, *key: object) -> bool:
+        """Whether a record with these values of :attr:`key` (in its order) is there."""
+        return any(self._key(r) == key for r in self.load()["records"])
 
     def append(self, record: dict) -> bool:
-        """Add a record unless its (row, seed) is there already (False then)."""
+        """Add a record unless one with its key is there already (False then)."""
         with self._locked():
             data = self.load()
-            if any(r["row"] == record["row"] and r["seed"] == record["seed"] for r in data["records"]):
+            if any(self._key(r) == self._key(record) for r in data["records"]):
                 return False
             data["records"].append(json_ready(record))
             self._write(data)

@@ -184,6 +184,7 @@ def train_and_score(spec: StudySpec, world: World, row: Row, seed: int, progress
         "t_rel": held["t_rel"],
         "r_rel": held["r_rel"],
         "ratio_to_mean_velocity": held["ratio"],
+        "t_err_pair_mean": held["t_err_pair_mean"],
         # for decisions: the validation world
         "validation": {k: val[k] for k in ("t_rel_mean", "r_rel_mean", "t_rel", "r_rel")}
         | {"ratio_to_mean_velocity": val["ratio"]},
