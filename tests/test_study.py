@@ -159,6 +159,10 @@ def _check_table_against_json(out: Path) -> None:
             sd = math.sqrt(sum((x - mean) ** 2 for x in d) / (len(d) - 1))
             half = _t975(len(d) - 1) * sd / math.sqrt(len(d))
             assert f"[{mean - half:+.3f}, {mean + half:+.3f}]" in line, line
+            word = "worse" if mean - half > 0 else "better" if mean + half < 0 else "no measurable effect"
+            assert f"| {word} |" in line, line
+        else:
+            assert "| too few seeds |" in line, line
         worse, better = sum(x > 0 for x in d), sum(x < 0 for x in d)
         n = worse + better
         p = min(1.0, 2 * sum(math.comb(n, k) for k in range(min(worse, better) + 1)) / 2**n) if n else 1.0

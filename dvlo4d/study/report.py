@@ -4,7 +4,8 @@ Per row: the seeds finished, mean and spread (sample SD) over seeds of t_rel and
 held-out sequences; the paired difference to ``full`` (per seed, the row's t_rel minus the full
 model's of the same seed) with its 95 % t-interval, the relative change (mean difference / the
 full model's mean over the same seeds) and a two-sided sign test; beside it the paper's t_rel and
-relative change. The validation figures (decisions) get the same table below the reported one.
+relative change; the verdict says whether the interval lies above 0 (the row is worse than
+the full model), below it (better) or holds it (no measurable effect). The validation figures (decisions) get the same table below the reported one.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+from dvlo4d.runtime.files import write_text
 from dvlo4d.study.rows import BY_NAME, PAPER_FULL_T_REL
 from dvlo4d.study.stats import mean_sd, paired
 
@@ -74,31 +76,44 @@ def _interval(d: dict | None) -> str:
     return f"{_f(d['mean'], '+.3f')} [{_f(d['ci_low'], '+.3f')}, {_f(d['ci_high'], '+.3f')}]"
 
 
+def verdict(d: dict | None) -> str:
+    """What the paired 95 % interval of Δ t_rel (row - full) says: ``worse`` than full when it
+    lies above 0 (what the row removes or changes helps here), ``better`` below 0, ``no measurable
+    effect`` when it holds 0, ``too few seeds`` without an interval (under 2 pairs)."""
+    if not d or not (_ok(d["ci_low"]) and _ok(d["ci_high"])):
+        return "too few seeds"
+    if d["ci_low"] > 0:
+        return "worse"
+    if d["ci_high"] < 0:
+        return "better"
+    return "no measurable effect"
+
+
 def markdown(summary: list[dict], title: str) -> str:
     lines = [
         f"### {title}",
         "",
         "| row | table | seeds | steps | t_rel % (mean ± sd) | r_rel deg/100m | Δ t_rel per seed "
-        "| Δ t_rel vs full [95 % CI] | relative | sign test p (worse/n) | Δ r_rel [95 % CI] | paper t_rel "
+        "| Δ t_rel vs full [95 % CI] | relative | verdict | sign test p (worse/n) | Δ r_rel [95 % CI] | paper t_rel "
         "| paper change |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for s in summary:
         d = s["paired_t_rel"]
         if d:
             per_seed = ", ".join(f"s{seed}: {x:+.2f}" for seed, x in zip(d["seeds"], d["diffs"]))
-            delta, rel = _interval(d), _f(d["relative"], "+.1%")
+            delta, rel, word = _interval(d), _f(d["relative"], "+.1%"), verdict(d)
             sign = f"{d['sign_p']:.3f} ({d['positive']}/{len(d['diffs'])})"
         else:
-            per_seed, delta, rel, sign = (
-                ("", "(reference)", "", "") if s["row"] == "full" else ("", "no finite pair", "", "")
+            per_seed, delta, rel, word, sign = (
+                ("", "(reference)", "", "", "") if s["row"] == "full" else ("", "no finite pair", "", "", "")
             )
         paper = _f(s["paper_t_rel"], ".2f")
         change = _f(s["paper_change"], "+.1%") if s["row"] != "full" else "(reference)"
         lines.append(
             f"| {s['row']} | {s['table']} | {len(s['seeds'])} | {s['steps_mean']:.0f} | "
             f"{_f(s['t_rel_mean'])} ± {_f(s['t_rel_sd'])} | {_f(s['r_rel_mean'])} ± {_f(s['r_rel_sd'])} | "
-            f"{per_seed} | {delta} | {rel} | {sign} | {_interval(s['paired_r_rel'])} | {paper} | {change} |"
+            f"{per_seed} | {delta} | {rel} | {word} | {sign} | {_interval(s['paired_r_rel'])} | {paper} | {change} |"
         )
     return "\n".join(lines)
 
@@ -165,7 +180,7 @@ def write_report(out: Path, data: dict, order: list[str] | None = None) -> dict:
     ]
     text = "\n".join(head + [markdown(summaries[w], WHICH[w]) + "\n" for w in WHICH])
     out.mkdir(parents=True, exist_ok=True)
-    (out / "table.md").write_text(text)
+    write_text(out / "table.md", text)
     png = plot(summaries["heldout"], data, out / "study.png") if data["records"] else None
     return {
         "results": str(out / "results.json"),
