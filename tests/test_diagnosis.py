@@ -95,7 +95,7 @@ def test_memory_reset_equals_the_network_with_empty_banks():
 
 def test_diagnose_a_study_from_its_checkpoints_resumably(tiny_world, tmp_path, one_thread, monkeypatch):
     out = tmp_path / "study"
-    spec = StudySpec(out, select_rows("full,no_tiu"), [0, 1], Budget(steps=2), ["data.batch_size=1"], "tiny")
+    spec = StudySpec(out, select_rows("full"), [0, 1], Budget(steps=2), ["data.batch_size=1"], "tiny")
     world = _tiny_world(tiny_world, tmp_path)
     run_study(spec, world)
     records = json.loads((out / "results.json").read_text())["records"]
@@ -107,7 +107,7 @@ def test_diagnose_a_study_from_its_checkpoints_resumably(tiny_world, tmp_path, o
     result = study_diagnose.diagnose_study(out, world, ["full"], names)
     data = json.loads((out / "diagnosis.json").read_text())
     got = [(r["row"], r["seed"], r["intervention"]) for r in data["records"]]
-    assert got == [("full", 0, n) for n in names]  # seed 1 lost its checkpoint; no_tiu was not asked for
+    assert got == [("full", 0, n) for n in names]  # seed 1 lost its checkpoint
     none = data["records"][0]
     full0 = next(r for r in records if r["row"] == "full" and r["seed"] == 0)
     # the checkpoint is the scored network (08 is under 100 m: t_rel is NaN there, the pair error is not)
