@@ -115,6 +115,8 @@ def test_diagnose_a_study_from_its_checkpoints_resumably(tiny_world, tmp_path, o
     assert data["records"][1]["t_err_pair_mean"] != none["t_err_pair_mean"]  # the tiny net fuses the image
     assert none["checkpoint_step"] == full0["steps"] == 2 and result["mismatch"] == 0
     assert set(data["records"][1]["validation"]) >= {"t_rel_mean", "r_rel_mean"}
+    dependence = data["records"][1]["image_dependence"]["08"]  # image_noise: the fused features' image share
+    assert len(dependence) == 4 and all(0 < lv["gate_image"] < 1 and lv["noise_change"] > 0 for lv in dependence)
     table = (out / "diagnosis.md").read_text()
     assert "| full | image_noise | 0 |" in table and "| full | none | 0 |" in table
 
@@ -137,3 +139,38 @@ def test_diagnose_command_names_a_missing_study_and_unknown_interventions(tmp_pa
     assert main(["study", "--diagnose", "--out", str(tmp_path / "s"), "--interventions", "none,blur"]) == 2
     err = capsys.readouterr().err
     assert "unknown blur" in err and "image_noise" in err
+
+
+def _batch(args) -> dict:
+    """The (B, F, ...) frame layout of a collated batch from _inputs' two frames."""
+    g1, g2, i1, i2, l1, l2, size = args
+    return {
+        "grids": torch.stack([g2, g1], 1),
+        "images": torch.stack([i2, i1], 1),
+        "lidar_to_image": torch.stack([l2, l1], 1),
+        "image_size": size,
+    }
+
+
+@pytest.mark.parametrize("image_bias, share", [(20.0, 1.0), (-20.0, 0.0)])
+def test_image_dependence_follows_the_gates(image_bias, share):
+    from dvlo4d.evaluation.fusion_probe import image_dependence
+    from dvlo4d.model.fusion import GlobalAdaptiveFusion
+
+    net, args = _tiny(fusion="query", pose_init="default")
+    for m in net.modules():
+        if isinstance(m, GlobalAdaptiveFusion):  # saturate the gates: A_L ~ 1, A_P ~ 0 or the reverse
+            with torch.no_grad():
+                m.gate_image[-1].bias.fill_(image_bias)
+                m.gate_lidar[-1].bias.fill_(-image_bias)
+    levels = image_dependence(net, _batch(args), seed=5)
+    assert len(levels) == net.cfg.num_levels
+    for level in levels:
+        assert 0.0 < level["points_seen"] < 1.0  # the camera sees part of the 360-degree scan
+        assert level["gate_image"] == pytest.approx(share, abs=1e-4)
+        assert level["image_term"] == pytest.approx(share, abs=1e-3)  # F_G is F_L, or F_P
+        assert level["noise_change"] > 0.01  # F_L is made of the image
+    assert net.training  # the probe leaves the mode as it found it
+
+    lidar_only, args2 = _tiny(fusion="none")
+    assert image_dependence(lidar_only, _batch(args2)) == []

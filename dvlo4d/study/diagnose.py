@@ -7,7 +7,9 @@ pair, the Temporal Update skipped, the coarsest pose alone), on the validation a
 sequences as the study scores them. ``none`` re-scores the network as trained: it must give the
 study's own figure, which checks that the checkpoint is the scored network.
 
-``<out>/diagnosis.json`` holds one record per (row, seed, intervention) and is resumable like
+The ``image_noise`` record also holds how much of the fused features comes from the image
+(:mod:`dvlo4d.evaluation.fusion_probe`), so that an unmoved pose can be told apart from an
+image branch that contributes nothing. ``<out>/diagnosis.json`` holds one record per (row, seed, intervention) and is resumable like
 ``results.json``; ``<out>/diagnosis.md`` gives, per row and intervention, the mean t_rel/r_rel
 over seeds and the paired difference to ``none`` with its 95 % t-interval.
 """
@@ -64,6 +66,11 @@ def diagnose_study(out: Path, world: World, rows: list[str], interventions: list
             module = intervene(trained, name, seed=int(record["seed"]))
             scores = {which: score_sequences(module, held_sets[which], sources[which]) for which in held_sets}
             held, val = scores["heldout"], scores["validation"]
+            extra = (
+                {"image_dependence": _image_dependence(trained, world.heldout, sources["heldout"])}
+                if name == "image_noise"
+                else {}
+            )
             diag.append(
                 {
                     "row": record["row"],
@@ -84,6 +91,7 @@ def diagnose_study(out: Path, world: World, rows: list[str], interventions: list
                     "study_t_err_pair_mean": record.get("t_err_pair_mean"),
                     "eval_s": round(time.perf_counter() - tic, 1),
                 }
+                | extra
             )
             print(
                 f"[diagnose] {record['row']}, seed {record['seed']}, {name}: held-out t_rel "
@@ -92,6 +100,20 @@ def diagnose_study(out: Path, world: World, rows: list[str], interventions: list
                 flush=True,
             )
     return write_diagnosis(out, diag.load(), interventions)
+
+
+def _image_dependence(trained, held, sources: dict) -> dict:
+    """:func:`dvlo4d.evaluation.fusion_probe.image_dependence` of the first frame of each held-out
+    sequence, per sequence."""
+    from dvlo4d.evaluation.evaluate import eval_transform, sequence_chunks
+    from dvlo4d.evaluation.fusion_probe import image_dependence
+
+    transform = eval_transform(trained, "10hz", None)
+    out = {}
+    for seq, src in sources.items():
+        batch, _ = next(sequence_chunks(src, transform, 2))
+        out[seq] = image_dependence(trained.net, batch)
+    return out
 
 
 def _same(a: float | None, b: float | None) -> bool:
@@ -180,6 +202,22 @@ def write_diagnosis(out: Path, data: dict, interventions: list[str] | None = Non
     lines += [f"* `{name}`: {text}" for name, text in INTERVENTIONS.items() if name in (interventions or INTERVENTIONS)]
     for which, title in (("heldout", "Held-out sequences (reported)"), ("validation", "Validation world (decisions)")):
         lines += ["", f"## {title}", "", *_table(summarize_diagnosis(data, which))]
+    dependence = [r for r in data["records"] if r.get("image_dependence")]
+    if dependence:
+        lines += [
+            "",
+            "## How much of the fused features comes from the image (first frame of each held-out sequence)",
+            "",
+            "| row | seed | sequence | level | points seen | image gate | image term of F_G | F_L change under noise |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for r in dependence:
+            for seq, levels in r["image_dependence"].items():
+                lines += [
+                    f"| {r['row']} | {r['seed']} | {seq} | {i} | {lv['points_seen']:.2f} | {lv['gate_image']:.2f} | "
+                    f"{lv['image_term']:.2f} | {lv['noise_change']:.2f} |"
+                    for i, lv in enumerate(levels)
+                ]
     mismatch = [r for r in data["records"] if r["intervention"] == "none" and not reproduces_study(r)]
     if mismatch:
         lines += [

@@ -1,0 +1,68 @@
+"""How much of a fused feature comes from the image, and how much of that depends on the image.
+
+Sparse Query Fusion ends in the global adaptive fusion ``F_G = (A_P F_P + A_L F_L) / (A_P + A_L)``
+(Section III-B; DVLO, IRMVLab/DVLO). For every level that fuses, :func:`image_dependence` reads
+``F_P`` (LiDAR) and ``F_L`` (the attended image features) as the network encodes a frame and
+reports, over the points some camera sees (``points_seen``: their share of the level's points)
+
+* ``gate_image``: the mean image gate ``A_L / (A_P + A_L)`` (0.5 = equal weight),
+* ``image_term``: ``|A_L F_L / (A_P + A_L)| / |F_G|``, the image term's share of the fused norm,
+* ``noise_change``: ``|F_L(noise) - F_L(image)| / |F_L(image)|`` with the images replaced by
+  noise of their own per-channel mean and SD (:mod:`dvlo4d.evaluation.interventions`).
+
+A level can give the image a large share of the feature and still leave the pose unmoved when the
+image is noise; ``dvlo4d study --diagnose`` reports both.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+from dvlo4d.evaluation.interventions import Intervened
+from dvlo4d.model.fusion import GlobalAdaptiveFusion
+
+
+@torch.no_grad()
+def image_dependence(net: torch.nn.Module, batch: dict[str, Any], frame: int = 0, seed: int = 0) -> list[dict]:
+    """Per fusing level, in the network's module order (empty for a LiDAR-only network): ``gate_image``,
+    ``image_term`` and ``noise_change`` of frame ``frame`` of ``batch`` (module docstring)."""
+    fusers = [m for m in net.modules() if isinstance(m, GlobalAdaptiveFusion)]
+    if not fusers:
+        return []
+    seen: dict[int, tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
+
+    def keep(module: GlobalAdaptiveFusion, inputs: tuple[torch.Tensor, torch.Tensor], out: torch.Tensor) -> None:
+        seen[id(module)] = (inputs[0], inputs[1], out)  # F_P, F_L, F_G: (B, N, C) or (B, H, W, C)
+
+    hooks = [m.register_forward_hook(keep) for m in fusers]
+    args = (batch["grids"][:, frame], batch["images"][:, frame], batch["lidar_to_image"][:, frame], batch["image_size"])
+    was_training = net.training
+    net.eval()
+    try:
+        net.encode(*args)
+        real = dict(seen)
+        Intervened(net, "image_noise", seed=seed).encode(*args)
+        noise = dict(seen)
+    finally:
+        for h in hooks:
+            h.remove()
+        net.train(was_training)
+    levels = []
+    for fuser in fusers:
+        (lidar, fused, out), fused_noise = real[id(fuser)], noise[id(fuser)][1]
+        seen_by_camera = fused.abs().amax(-1) > 0  # (B, N): points outside every camera get no F_L
+        lidar, fused, out, fused_noise = (x[seen_by_camera] for x in (lidar, fused, out, fused_noise))  # (n, C)
+        a_p = torch.sigmoid(fuser.gate_lidar(lidar))
+        a_l = torch.sigmoid(fuser.gate_image(fused))
+        share = a_l / (a_p + a_l).clamp_min(1e-6)  # (n, C)
+        levels.append(
+            {
+                "points_seen": float(seen_by_camera.float().mean()),
+                "gate_image": float(share.mean()),
+                "image_term": float((share * fused).norm() / out.norm().clamp_min(1e-12)),
+                "noise_change": float((fused_noise - fused).norm() / fused.norm().clamp_min(1e-12)),
+            }
+        )
+    return levels
