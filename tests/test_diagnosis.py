@@ -155,21 +155,23 @@ def _batch(args) -> dict:
 @pytest.mark.parametrize("image_bias, share", [(20.0, 1.0), (-20.0, 0.0)])
 def test_image_dependence_follows_the_gates(image_bias, share):
     from dvlo4d.evaluation.fusion_probe import image_dependence
-    from dvlo4d.model.fusion import GlobalAdaptiveFusion
+    from dvlo4d.model.fusion import GlobalAdaptiveFusion, LevelFusion
 
     net, args = _tiny(fusion="query", pose_init="default")
     for m in net.modules():
-        if isinstance(m, GlobalAdaptiveFusion):  # saturate the gates: A_L ~ 1, A_P ~ 0 or the reverse
-            with torch.no_grad():
+        with torch.no_grad():
+            if isinstance(m, GlobalAdaptiveFusion):  # saturate the gates: A_L ~ 1, A_P ~ 0 or the reverse
                 m.gate_image[-1].bias.fill_(image_bias)
                 m.gate_lidar[-1].bias.fill_(-image_bias)
+            if isinstance(m, LevelFusion):  # a trained SQF's output bias: F_L is not 0 outside the camera
+                m.local.output_proj.bias.fill_(0.1)
     levels = image_dependence(net, _batch(args), seed=5)
     assert len(levels) == net.cfg.num_levels
     for level in levels:
         assert 0.0 < level["points_seen"] < 1.0  # the camera sees part of the 360-degree scan
         assert level["gate_image"] == pytest.approx(share, abs=1e-4)
         assert level["image_term"] == pytest.approx(share, abs=1e-3)  # F_G is F_L, or F_P
-        assert level["noise_change"] > 0.01  # F_L is made of the image
+        assert level["noise_change"] > 1e-3  # F_L is made of the image (and the bias)
     assert net.training  # the probe leaves the mode as it found it
 
     lidar_only, args2 = _tiny(fusion="none")

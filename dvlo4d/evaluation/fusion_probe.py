@@ -21,22 +21,30 @@ from typing import Any
 import torch
 
 from dvlo4d.evaluation.interventions import Intervened
-from dvlo4d.model.fusion import GlobalAdaptiveFusion
+from dvlo4d.model.fusion import GlobalAdaptiveFusion, LevelFusion, camera_references
 
 
 @torch.no_grad()
 def image_dependence(net: torch.nn.Module, batch: dict[str, Any], frame: int = 0, seed: int = 0) -> list[dict]:
-    """Per fusing level, in the network's module order (empty for a LiDAR-only network): ``gate_image``,
-    ``image_term`` and ``noise_change`` of frame ``frame`` of ``batch`` (module docstring)."""
-    fusers = [m for m in net.modules() if isinstance(m, GlobalAdaptiveFusion)]
-    if not fusers:
+    """Per fusing level, in the network's module order (empty for a LiDAR-only network):
+    ``points_seen``, ``gate_image``, ``image_term`` and ``noise_change`` of frame ``frame`` of
+    ``batch`` (module docstring)."""
+    levels_ = [m for m in net.modules() if isinstance(m, LevelFusion)]
+    if not levels_:
         return []
-    seen: dict[int, tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
+    seen: dict[int, tuple[torch.Tensor, ...]] = {}
 
-    def keep(module: GlobalAdaptiveFusion, inputs: tuple[torch.Tensor, torch.Tensor], out: torch.Tensor) -> None:
-        seen[id(module)] = (inputs[0], inputs[1], out)  # F_P, F_L, F_G: (B, N, C) or (B, H, W, C)
+    def keep_mask(level: LevelFusion, inputs: tuple, out: torch.Tensor) -> None:
+        features, xyz, _, lidar_to_image, image_size, padded_hw = inputs
+        pts = xyz.reshape(xyz.shape[0], -1, 3)  # (B, N, 3)
+        _, in_view = camera_references(pts, (pts != 0).any(-1), lidar_to_image, image_size, padded_hw, level.max_depth)
+        seen[id(level)] = (in_view.any(1),)  # (B, N): the fusion mask of LevelFusion
 
-    hooks = [m.register_forward_hook(keep) for m in fusers]
+    def keep_inputs(fuser: GlobalAdaptiveFusion, inputs: tuple, out: torch.Tensor) -> None:
+        seen[id(fuser)] = (inputs[0], inputs[1], out)  # F_P, F_L, F_G: (B, N, C)
+
+    hooks = [m.register_forward_hook(keep_mask) for m in levels_]
+    hooks += [m.global_fusion.register_forward_hook(keep_inputs) for m in levels_]
     args = (batch["grids"][:, frame], batch["images"][:, frame], batch["lidar_to_image"][:, frame], batch["image_size"])
     was_training = net.training
     net.eval()
@@ -49,20 +57,20 @@ def image_dependence(net: torch.nn.Module, batch: dict[str, Any], frame: int = 0
         for h in hooks:
             h.remove()
         net.train(was_training)
-    levels = []
-    for fuser in fusers:
-        (lidar, fused, out), fused_noise = real[id(fuser)], noise[id(fuser)][1]
-        seen_by_camera = fused.abs().amax(-1) > 0  # (B, N): points outside every camera get no F_L
-        lidar, fused, out, fused_noise = (x[seen_by_camera] for x in (lidar, fused, out, fused_noise))  # (n, C)
+    out = []
+    for level in levels_:
+        fuser = level.global_fusion
+        (mask,), (lidar, fused, fused_g), fused_noise = real[id(level)], real[id(fuser)], noise[id(fuser)][1]
+        lidar, fused, fused_g, fused_noise = (x[mask] for x in (lidar, fused, fused_g, fused_noise))  # (n, C)
         a_p = torch.sigmoid(fuser.gate_lidar(lidar))
         a_l = torch.sigmoid(fuser.gate_image(fused))
         share = a_l / (a_p + a_l).clamp_min(1e-6)  # (n, C)
-        levels.append(
+        out.append(
             {
-                "points_seen": float(seen_by_camera.float().mean()),
+                "points_seen": float(mask.float().mean()),
                 "gate_image": float(share.mean()),
-                "image_term": float((share * fused).norm() / out.norm().clamp_min(1e-12)),
+                "image_term": float((share * fused).norm() / fused_g.norm().clamp_min(1e-12)),
                 "noise_change": float((fused_noise - fused).norm() / fused.norm().clamp_min(1e-12)),
             }
         )
-    return levels
+    return out
