@@ -118,7 +118,7 @@ def test_diagnose_a_study_from_its_checkpoints_resumably(tiny_world, tmp_path, o
     dependence = data["records"][1]["image_dependence"]["08"]  # image_noise: the fused features' image share
     assert len(dependence) == 4 and all(0 < lv["gate_image"] < 1 and lv["noise_change"] > 0 for lv in dependence)
     table = (out / "diagnosis.md").read_text()
-    assert "| full | image_noise | 0 |" in table and "| full | none | 0 |" in table
+    assert "| full | image_noise | 1 (s0) |" in table and "| full | none | 1 (s0) |" in table
 
     scored = []
     monkeypatch.setattr("dvlo4d.benchmarks.learning.score_sequences", lambda *a, **k: scored.append(a) or {})

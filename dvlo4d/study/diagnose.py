@@ -176,7 +176,7 @@ def summarize_diagnosis(data: dict, which: str = "heldout") -> list[dict]:
 
 def _table(rows: list[dict]) -> list[str]:
     lines = [
-        "| row | intervention | seeds | t_rel % (mean ± SD) | Δ t_rel vs none [95 % CI] | r_rel (mean ± SD) "
+        "| row | intervention | seeds (which) | t_rel % (mean ± SD) | Δ t_rel vs none [95 % CI] | r_rel (mean ± SD) "
         "| Δ r_rel vs none | pair error cm | Δ pair error cm |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
@@ -186,7 +186,7 @@ def _table(rows: list[dict]) -> list[str]:
         delta_r = _fmt(d_r["mean"]) if d_r else "-"
         delta_e = _fmt(100 * d_e["mean"], 1) if d_e else "-"
         lines.append(
-            f"| {s['row']} | {s['intervention']} | {','.join(map(str, s['seeds']))} | "
+            f"| {s['row']} | {s['intervention']} | {len(s['seeds'])} ({', '.join(f's{x}' for x in s['seeds'])}) | "
             f"{_fmt(s['t_rel_mean'])} ± {_fmt(s['t_rel_sd'])} | {delta_t} | "
             f"{_fmt(s['r_rel_mean'])} ± {_fmt(s['r_rel_sd'])} | {delta_r} | {_fmt(100 * s['t_err_pair_mean'], 1)} | {delta_e} |"
         )
