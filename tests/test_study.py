@@ -12,7 +12,9 @@ import subprocess
 from pathlib import Path
 
 import pytest
+import torch
 
+import dvlo4d
 from dvlo4d.benchmarks.learning import HeldOut
 from dvlo4d.cli import build_parser, main
 from dvlo4d.config import load_config
@@ -73,6 +75,9 @@ def test_study_end_to_end_killed_after_the_first_run_and_resumed(tiny_world, tmp
     for r in records:
         assert {"row", "seed", "t_rel_mean", "r_rel_mean", "budget", "steps", "validation", "pairs_seen"} <= set(r)
         assert r["budget"] == {"steps": 2} and r["steps"] >= 2 and r["pairs_seen"] > 0
+        assert r["resumed_at_step"] == 0  # each run trained in one start
+        assert r["code"]["version"] == dvlo4d.__version__ and r["code"]["torch"] == torch.__version__
+        assert r["code"]["commit"] is None or len(r["code"]["commit"]) == 40  # a git checkout: its commit
         assert set(r["t_rel"]) == {"08"} and "t_rel_mean" in r["validation"]
     assert data["study"]["budget"] == {"steps": 2} and data["study"]["overrides"] == ["data.batch_size=1"]
     no_tiu = next(r for r in records if r["row"] == "no_tiu")

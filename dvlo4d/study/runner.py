@@ -99,10 +99,12 @@ def _budget_callback():
             self.budget = budget
             self.pairs = 0
             self.train_s = 0.0
+            self.resumed_at_step = 0
             self._t0 = 0.0
 
         def on_train_start(self, trainer, pl_module) -> None:
             self._t0 = time.perf_counter()
+            self.resumed_at_step = int(trainer.global_step)  # > 0: this start went on from last.ckpt
             if self.budget.steps is not None and trainer.global_step >= self.budget.steps:
                 trainer.should_stop = True
 
@@ -130,6 +132,7 @@ def run_name(row: Row, seed: int) -> str:
 def train_and_score(spec: StudySpec, world: World, row: Row, seed: int, progress: bool = False) -> dict:
     """One run: train ``row`` with ``seed`` within the budget, score it, return its record."""
     from dvlo4d.benchmarks.learning import make_scorer
+    from dvlo4d.runtime.provenance import code_provenance
     from dvlo4d.training.train import fit, run_dir
 
     t0 = time.perf_counter()
@@ -192,12 +195,14 @@ def train_and_score(spec: StudySpec, world: World, row: Row, seed: int, progress
         "budget": spec.budget.as_dict(),
         "steps": int(trainer.global_step),
         "epochs": int(trainer.current_epoch),
-        "pairs_seen": budget.pairs,
+        "pairs_seen": budget.pairs,  # by this start (a resumed run: since resumed_at_step)
+        "resumed_at_step": budget.resumed_at_step,
         "train_s": round(budget.train_s, 1),
         "eval_s": round(eval_s, 1),
         "wall_s": round(time.perf_counter() - t0, 1),
         "overrides": row_overrides(row),
         "run_dir": str(root),
+        "code": code_provenance(),
         "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
 
