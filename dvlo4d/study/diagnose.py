@@ -22,7 +22,7 @@ from pathlib import Path
 
 from dvlo4d.study.results import Results
 from dvlo4d.study.runner import World
-from dvlo4d.study.stats import mean_sd, paired
+from dvlo4d.study.stats import mean_sd, paired, seed_figures
 
 FORMAT = "dvlo4d-study-diagnosis/1"
 KEY = ("row", "seed", "intervention")
@@ -150,23 +150,14 @@ def summarize_diagnosis(data: dict, which: str = "heldout") -> list[dict]:
         base = {key: {r["seed"]: value(r, key) for r in mine if r["intervention"] == "none"} for key in keys}
         for name in dict.fromkeys(r["intervention"] for r in mine):
             got = {key: {r["seed"]: value(r, key) for r in mine if r["intervention"] == name} for key in base}
-            t_mean, t_sd = mean_sd([v for v in got["t_rel_mean"].values() if v is not None])
-            r_mean, r_sd = mean_sd([v for v in got["r_rel_mean"].values() if v is not None])
             e_mean, _ = mean_sd([v for v in got["t_err_pair_mean"].values() if v is not None])
-            d_t = paired(base["t_rel_mean"], got["t_rel_mean"]) if name != "none" else None
-            d_r = paired(base["r_rel_mean"], got["r_rel_mean"]) if name != "none" else None
+            reference = (base["t_rel_mean"], base["r_rel_mean"]) if name != "none" else (None, None)
             d_e = paired(base["t_err_pair_mean"], got["t_err_pair_mean"]) if name != "none" else None
             out.append(
                 {
                     "row": row,
                     "intervention": name,
-                    "seeds": sorted(got["t_rel_mean"]),
-                    "t_rel_mean": t_mean,
-                    "t_rel_sd": t_sd,
-                    "r_rel_mean": r_mean,
-                    "r_rel_sd": r_sd,
-                    "paired_t_rel": d_t.as_dict() if d_t else None,
-                    "paired_r_rel": d_r.as_dict() if d_r else None,
+                    **seed_figures(got["t_rel_mean"], got["r_rel_mean"], *reference),
                     "t_err_pair_mean": e_mean,
                     "paired_t_err_pair": d_e.as_dict() if d_e else None,
                 }

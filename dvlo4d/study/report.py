@@ -15,7 +15,7 @@ from pathlib import Path
 
 from dvlo4d.runtime.files import write_text
 from dvlo4d.study.rows import BY_NAME, PAPER_FULL_T_REL
-from dvlo4d.study.stats import mean_sd, paired
+from dvlo4d.study.stats import seed_figures
 
 WHICH = {"heldout": "held-out sequences (reported)", "validation": "validation world (decisions)"}
 
@@ -38,22 +38,13 @@ def summarize(data: dict, order: list[str] | None = None, which: str = "heldout"
             continue
         t = {s: _value(r, which, "t_rel_mean") for s, r in per[name].items()}
         r_ = {s: _value(r, which, "r_rel_mean") for s, r in per[name].items()}
-        t_mean, t_sd = mean_sd([v for v in t.values() if _ok(v)])
-        r_mean, r_sd = mean_sd([v for v in r_.values() if _ok(v)])
         row = BY_NAME.get(name)
-        d_t = paired(full_t, t) if name != "full" else None
-        d_r = paired(full_r, r_) if name != "full" else None
+        reference = (full_t, full_r) if name != "full" else (None, None)
         out.append(
             {
                 "row": name,
                 "table": row.table if row else "?",
-                "seeds": sorted(per[name]),
-                "t_rel_mean": t_mean,
-                "t_rel_sd": t_sd,
-                "r_rel_mean": r_mean,
-                "r_rel_sd": r_sd,
-                "paired_t_rel": d_t.as_dict() if d_t else None,
-                "paired_r_rel": d_r.as_dict() if d_r else None,
+                **seed_figures(t, r_, *reference),
                 "paper_t_rel": row.paper_t_rel if row else None,
                 "paper_change": (row.paper_change if row and name != "full" else None),
                 "steps_mean": sum(r["steps"] for r in per[name].values()) / len(per[name]),

@@ -120,3 +120,27 @@ def paired(full: dict[int, float], row: dict[int, float]) -> Paired | None:
 
 def _finite(x: object) -> bool:
     return isinstance(x, (int, float)) and math.isfinite(x)
+
+
+def seed_figures(
+    t_rel: dict[int, float | None],
+    r_rel: dict[int, float | None],
+    ref_t_rel: dict[int, float | None] | None = None,
+    ref_r_rel: dict[int, float | None] | None = None,
+) -> dict:
+    """One group of runs (a study row, a diagnosis intervention), each dict keyed by seed: the
+    seeds, mean ± sample SD of t_rel and r_rel over the finite values, and the paired differences
+    to the reference group (None without a reference or a shared seed)."""
+    t_mean, t_sd = mean_sd([v for v in t_rel.values() if _finite(v)])
+    r_mean, r_sd = mean_sd([v for v in r_rel.values() if _finite(v)])
+    d_t = paired(ref_t_rel, t_rel) if ref_t_rel is not None else None
+    d_r = paired(ref_r_rel, r_rel) if ref_r_rel is not None else None
+    return {
+        "seeds": sorted(t_rel),
+        "t_rel_mean": t_mean,
+        "t_rel_sd": t_sd,
+        "r_rel_mean": r_mean,
+        "r_rel_sd": r_sd,
+        "paired_t_rel": d_t.as_dict() if d_t else None,
+        "paired_r_rel": d_r.as_dict() if d_r else None,
+    }
