@@ -18,6 +18,8 @@ import lightning as L
 import numpy as np
 import pytest
 import torch
+from torch.distributed.algorithms.ddp_comm_hooks import default_hooks
+from torch.nn.parallel import DistributedDataParallel
 
 from dvlo4d.config import load_config
 from dvlo4d.data.batch_plan import micro_batches, plan_batches
@@ -125,13 +127,28 @@ class NetEval(L.Callback):
 
 class GradRecorder(L.Callback):
     """Per optimizer step of this rank: the (all-reduced) gradients of the first two steps and
-    the clip keys of the step, written to ``<out>/rank<r>.pt``."""
+    the clip keys of the step; per backward, the gradient buckets DDP all-reduced in it (a
+    counting comm hook); written to ``<out>/rank<r>.pt``."""
 
     def __init__(self, out: str) -> None:
         self.out = out
         self.grads: list[dict[str, torch.Tensor]] = []
         self.keys: list[list[str]] = []
         self.global_steps: list[int] = []
+        self.syncs: list[int] = []  # buckets all-reduced by each backward, in order
+        self._reduced = 0
+
+    def on_train_start(self, trainer, pl_module) -> None:
+        if isinstance(trainer.strategy.model, DistributedDataParallel):
+            trainer.strategy.model.register_comm_hook(None, self._count_allreduce)
+
+    def _count_allreduce(self, state, bucket):
+        self._reduced += 1
+        return default_hooks.allreduce_hook(state, bucket)
+
+    def on_after_backward(self, trainer, pl_module) -> None:
+        self.syncs.append(self._reduced)
+        self._reduced = 0
 
     def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
         self.keys.append(list(batch["keys"]))
@@ -145,7 +162,7 @@ class GradRecorder(L.Callback):
     def on_train_end(self, trainer, pl_module) -> None:
         self.global_steps.append(trainer.global_step)
         torch.save(
-            {"grads": self.grads, "keys": self.keys, "global_step": trainer.global_step},
+            {"grads": self.grads, "keys": self.keys, "global_step": trainer.global_step, "syncs": self.syncs},
             Path(self.out) / f"rank{trainer.global_rank}.pt",
         )
 
@@ -186,12 +203,13 @@ def _run(world: dict, root: Path, name: str, ranks: int, **extra) -> dict:
 @pytest.fixture(scope="module")
 def global_batch_runs(tiny_world, tmp_path_factory):
     """One epoch at global batch 8 on 12 clips (one global batch, two sub-clip steps): 1 rank x 8,
-    1 rank x 4 x 2 accumulations, 4 ranks x 2 (ddp_spawn, gloo)."""
+    1 rank x 4 x 2 accumulations, 4 ranks x 2 and 2 ranks x 2 x 2 accumulations (ddp_spawn, gloo)."""
     root = tmp_path_factory.mktemp("global_batch")
     return {
         "1x8": _run(tiny_world, root, "one", 1, **{"data.batch_size": 8}),
         "1x4x2": _run(tiny_world, root, "accum", 1, **{"data.batch_size": 4}),
         "4x2": _run(tiny_world, root, "ddp4", 4, **{"data.batch_size": 8}),
+        "2x2x2": _run(tiny_world, root, "ddp2accum", 2, **{"data.batch_size": 2}),
     }
 
 
@@ -214,13 +232,24 @@ def _max_rel_diff(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> flo
 def test_accumulated_and_ddp_steps_equal_the_big_batch_step(global_batch_runs):
     ref = global_batch_runs["1x8"]["ranks"][0]["grads"]
     assert len(ref) == 2 and sum(float(g.abs().sum()) for g in ref[0].values()) > 0
-    for name in ("1x4x2", "4x2"):
+    for name in ("1x4x2", "4x2", "2x2x2"):
         for rank in global_batch_runs[name]["ranks"]:
             for step in range(2):
                 assert _max_rel_diff(ref[step], rank["grads"][step]) < 1e-4, (name, step)
     # the comparison can fail: a plan that averaged over the wrong count would be off by 2x
     half = {k: v / 2 for k, v in global_batch_runs["1x4x2"]["ranks"][0]["grads"][0].items()}
     assert _max_rel_diff(ref[0], half) > 0.4
+
+
+def test_ddp_all_reduces_once_per_optimizer_step(global_batch_runs):
+    """Accumulated micro-batches sum their gradients locally (DDP no_sync); only a step's last
+    backward all-reduces, so 2 micro-batches per step cost one all-reduce, not two."""
+    for rank in global_batch_runs["2x2x2"]["ranks"]:
+        syncs = rank["syncs"]  # 2 optimizer steps x 2 micro-batches (DDP rebuilds its buckets after step 1)
+        assert len(syncs) == 4 and syncs[0] == syncs[2] == 0 and min(syncs[1], syncs[3]) > 0, syncs
+    for rank in global_batch_runs["4x2"]["ranks"]:  # no accumulation: every backward ends a step
+        assert len(rank["syncs"]) == 2 and min(rank["syncs"]) > 0, rank["syncs"]
+    assert global_batch_runs["1x4x2"]["ranks"][0]["syncs"] == [0, 0, 0, 0]  # no DDP, no all-reduce
 
 
 def test_start_block_is_said_and_stored(global_batch_runs):

@@ -9,7 +9,8 @@ averages the CAL of that many consecutive sub-clips into one optimizer step (the
 with the number of optimizer steps held equal, conf/experiment/ablation/ts1_th30_equal_steps.yaml).
 With ``data.global_batch_size`` a batch holds several micro-batches (gradient accumulation,
 :mod:`dvlo4d.data.batch_plan`): each optimizer step then averages their gradients, exactly the
-step of one batch of all their clips.
+step of one batch of all their clips, and under DDP all-reduces them once, at the step's last
+backward.
 
 Randomness of the model (dropout, random-K grouping) comes from the global torch RNG, which is
 re-seeded at every training step from (seed, global step, rank): a resumed run draws exactly what
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import time
+from contextlib import AbstractContextManager, nullcontext
 from typing import Any
 
 import lightning as L
@@ -173,6 +175,7 @@ class DVLO4DModule(L.LightningModule):
             opt.zero_grad(set_to_none=True)
             done: list[tuple[torch.Tensor, list[FrameLosses]]] = []
             group_ok = True
+            backwards = len(group) * len(parts)  # only the last one of the step all-reduces (DDP)
             for start in group:
                 for a, part in enumerate(parts):
                     loss, frames, memory = self.run_sub_clip(part, start, min(start + T_s, T), memories[a])
@@ -183,7 +186,8 @@ class DVLO4DModule(L.LightningModule):
                         self._skip_nonfinite("loss", part)
                         group_ok = False
                     elif group_ok:
-                        self.manual_backward(loss * weight if weight != 1.0 else loss)
+                        with self._backward_sync(last=len(done) == backwards):
+                            self.manual_backward(loss * weight if weight != 1.0 else loss)
             if not group_ok:
                 opt.zero_grad(set_to_none=True)
                 continue
@@ -251,6 +255,15 @@ class DVLO4DModule(L.LightningModule):
         if frames[0].refined is not None:
             out["loss_refined"] = float(np.mean([f.refined.item() for f in frames]))
         return out
+
+    def _backward_sync(self, last: bool) -> AbstractContextManager[Any]:
+        """Gradient all-reduce only at the last backward of an optimizer step: the ones before
+        it (accumulated micro-batches, ``optim.sub_clips_per_step`` sub-clips) run under DDP's
+        ``no_sync`` (Lightning's ``block_backward_sync``) and sum into the local ``.grad``, which
+        the last one reduces as a whole: one all-reduce per step instead of one per backward
+        (Lightning docs, "Efficient Gradient Accumulation"). A no-op off DDP."""
+        block = getattr(self.trainer.strategy, "block_backward_sync", None) if self._trainer else None
+        return nullcontext() if last or block is None else block()
 
     def _grad_norm(self) -> torch.Tensor:
         grads = [p.grad.detach().norm() for p in self.parameters() if p.grad is not None]
