@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import math
+import re
 from pathlib import Path
 
 import lightning as L
@@ -81,8 +82,17 @@ def test_fit_tiny_logs_and_checkpoints(tiny_world, tmp_path, capsys):
     # 2 sequences x 6 clips of 4 pairs, batch 2 -> 6 batches of 2 sub-clips: 12 optimizer steps
     assert len(rec.keys) == 6 and trainer.global_step == 12
     # one console line per validation with the mean t_rel (the held-out 08 is < 100 m: n/a -> nan)
+    # and the per-pair RPE that is logged
     said = [line for line in capsys.readouterr().out.splitlines() if line.startswith("validation at step")]
-    assert said == ["validation at step 12 (batch 6, epoch 0): mean t_rel nan % (08: nan), mean r_rel nan deg/100 m"]
+    assert len(said) == 1
+    m = re.fullmatch(
+        r"validation at step 12 \(batch 6, epoch 0\): mean t_rel nan % \(08: nan\), mean r_rel nan deg/100 m "
+        r"\(no 100 m segment\); RPE per pair (\d+\.\d{3}) m, (\d+\.\d{3}) deg",
+        said[0],
+    )
+    assert m, said[0]
+    val = next(r for r in rows if r.get("val/rpe_t_mean"))
+    assert m.groups() == (f"{float(val['val/rpe_t_mean']):.3f}", f"{float(val['val/rpe_r_mean']):.3f}")
     ckpt = torch.load(root / "checkpoints" / "last.ckpt", weights_only=False)
     assert ckpt["hyper_parameters"]["config"]["data"]["clip_len"] == 4  # a plain dict
 

@@ -20,6 +20,7 @@ the uninterrupted run drew, whatever else touched the RNG in between.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from contextlib import AbstractContextManager, nullcontext
 from typing import Any
@@ -364,16 +365,21 @@ class DVLO4DModule(L.LightningModule):
         self._val_memory = None
 
     def _say_validation(self, results: dict[str, torch.Tensor]) -> None:
-        """One console line per validation: the mean t_rel and each sequence's (the bar keeps the loss),
-        at the optimizer step (the step of every logged point) with the batch count beside it."""
+        """One console line per validation: the mean t_rel and each sequence's (the bar keeps the loss)
+        and the mean per-pair RPE, at the optimizer step (the step of every logged point) with the
+        batch count beside it. Sequences shorter than KITTI's shortest segment (100 m) have no
+        t_rel: the line says so, and the RPE is then the figure to follow."""
         per_seq = ", ".join(
             f"{k.split('/', 1)[1]}: {float(v):.1f}" for k, v in results.items() if k.startswith("t_rel/")
         )
+        t_rel = float(results["t_rel_mean"])
         # Lightning validates inside the loop of the batch that just ended, before counting it
         line = (
             f"validation at step {self.global_step} (batch {self._batch_count()}, "
             f"epoch {self.current_epoch}): mean t_rel "
-            f"{float(results['t_rel_mean']):.2f} % ({per_seq}), mean r_rel {float(results['r_rel_mean']):.2f} deg/100 m"
+            f"{t_rel:.2f} % ({per_seq}), mean r_rel {float(results['r_rel_mean']):.2f} deg/100 m"
+            f"{' (no 100 m segment)' if math.isnan(t_rel) else ''}; RPE per pair "
+            f"{float(results['rpe_t_mean']):.3f} m, {float(results['rpe_r_mean']):.3f} deg"
         )
         bar = self.trainer.progress_bar_callback
         (bar.print if bar is not None and bar.is_enabled else print)(line)
