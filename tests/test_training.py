@@ -26,15 +26,18 @@ TINY = REPO / "conf" / "experiment" / "tiny.yaml"
 
 
 class RecordSteps(L.Callback):
-    """Per training batch: the clip keys and the logged sub-clip mean loss."""
+    """Per training batch: the clip keys, the logged sub-clip mean loss and the logged batch
+    count (``train/batch``)."""
 
     def __init__(self) -> None:
         self.keys: list[list[str]] = []
         self.losses: list[float] = []
+        self.batches: list[int] = []
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
         self.keys.append(list(batch["keys"]))
         self.losses.append(float(trainer.callback_metrics["train/loss_step"]))
+        self.batches.append(int(trainer.callback_metrics["train/batch"]))
 
 
 class PreemptAt(L.Callback):
@@ -173,6 +176,7 @@ def test_exact_resume_reproduces_the_uninterrupted_run(tiny_world, tmp_path, sto
     fit(resumed_cfg, [second])
 
     assert first.keys + second.keys == straight.keys  # the data position continues
+    assert first.batches + second.batches == straight.batches == list(range(1, 13))  # and the batch count
     assert len(csv_metrics_files(run_dir(resumed_cfg))) == 2  # the first run's CSV log survives the resume
     assert np.allclose(first.losses + second.losses, straight.losses, rtol=0, atol=1e-6)
     b = _weights(run_dir(resumed_cfg) / "checkpoints" / "last.ckpt")

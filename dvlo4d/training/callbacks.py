@@ -144,6 +144,11 @@ def normalize_epoch_end_checkpoint(checkpoint: dict[str, Any]) -> None:
             value["current"] = {k: 0 for k in value["current"]}
             if "is_last_batch" in value:
                 value["is_last_batch"] = False
+    # saved in on_train_batch_end, before Lightning counted that batch; Lightning adds it back on
+    # a mid-epoch restart but not at a finished epoch's (the logged train/batch lost one)
+    counters = fit_loop.get("epoch_loop.state_dict", {})
+    if "_batches_that_stepped" in counters:
+        counters["_batches_that_stepped"] += 1
     position = {"epoch": done, "batches_done": 0}
     loaders = fit_loop.get("state_dict", {}).get("combined_loader")
     if loaders:
