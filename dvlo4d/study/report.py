@@ -10,12 +10,11 @@ the full model), below it (better) or holds it (no measurable effect). The valid
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 from dvlo4d.runtime.files import write_text
 from dvlo4d.study.rows import BY_NAME, PAPER_FULL_T_REL
-from dvlo4d.study.stats import seed_figures
+from dvlo4d.study.stats import finite, seed_figures
 
 WHICH = {"heldout": "held-out sequences (reported)", "validation": "validation world (decisions)"}
 
@@ -53,12 +52,8 @@ def summarize(data: dict, order: list[str] | None = None, which: str = "heldout"
     return out
 
 
-def _ok(v: object) -> bool:
-    return isinstance(v, (int, float)) and math.isfinite(v)
-
-
 def _f(v: object, fmt: str = ".3f") -> str:
-    return format(v, fmt) if _ok(v) else "-"
+    return format(v, fmt) if finite(v) else "-"
 
 
 def _interval(d: dict | None) -> str:
@@ -71,7 +66,7 @@ def verdict(d: dict | None) -> str:
     """What the paired 95 % interval of Δ t_rel (row - full) says: ``worse`` than full when it
     lies above 0 (what the row removes or changes helps here), ``better`` below 0, ``no measurable
     effect`` when it holds 0, ``too few seeds`` without an interval (under 2 pairs)."""
-    if not d or not (_ok(d["ci_low"]) and _ok(d["ci_high"])):
+    if not d or not (finite(d["ci_low"]) and finite(d["ci_high"])):
         return "too few seeds"
     if d["ci_low"] > 0:
         return "worse"
@@ -118,8 +113,8 @@ def plot(summary: list[dict], data: dict, path: Path) -> Path:
     ax, ax2 = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
     names = [s["row"] for s in summary]
     for i, s in enumerate(summary):
-        vals = [r["t_rel_mean"] for r in data["records"] if r["row"] == s["row"] and _ok(r["t_rel_mean"])]
-        ax.bar(i, s["t_rel_mean"] if _ok(s["t_rel_mean"]) else 0.0, color="C0", alpha=0.35)
+        vals = [r["t_rel_mean"] for r in data["records"] if r["row"] == s["row"] and finite(r["t_rel_mean"])]
+        ax.bar(i, s["t_rel_mean"] if finite(s["t_rel_mean"]) else 0.0, color="C0", alpha=0.35)
         ax.plot([i] * len(vals), vals, "o", color="C0", ms=4)
     ax.set_xticks(range(len(names)), names, rotation=40, ha="right", fontsize=8)
     ax.set_ylabel("held-out t_rel (%)")
@@ -127,9 +122,9 @@ def plot(summary: list[dict], data: dict, path: Path) -> Path:
     others = [s for s in summary if s["row"] != "full"]
     for i, s in enumerate(others):
         d = s["paired_t_rel"]
-        if d and _ok(d["relative"]):
+        if d and finite(d["relative"]):
             yerr = None
-            if _ok(d["ci_low"]) and _ok(d["ci_high"]):
+            if finite(d["ci_low"]) and finite(d["ci_high"]):
                 scale = 100 / d["full_mean"]
                 yerr = [[(d["mean"] - d["ci_low"]) * scale], [(d["ci_high"] - d["mean"]) * scale]]
             ax2.errorbar(
@@ -141,7 +136,7 @@ def plot(summary: list[dict], data: dict, path: Path) -> Path:
                 capsize=3,
                 label="measured" if i == 0 else None,
             )
-        if _ok(s["paper_change"]):
+        if finite(s["paper_change"]):
             ax2.plot(i + 0.12, s["paper_change"] * 100, "s", color="C3", label="paper" if i == 0 else None)
     ax2.axhline(0.0, color="grey", lw=0.8)
     ax2.set_xticks(range(len(others)), [s["row"] for s in others], rotation=40, ha="right", fontsize=8)

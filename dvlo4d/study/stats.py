@@ -97,7 +97,7 @@ class Paired:
 
 def paired(full: dict[int, float], row: dict[int, float]) -> Paired | None:
     """Paired differences ``row[s] - full[s]`` over the seeds in both (None when none is shared)."""
-    seeds = sorted(s for s in row if s in full and _finite(row[s]) and _finite(full[s]))
+    seeds = sorted(s for s in row if s in full and finite(row[s]) and finite(full[s]))
     if not seeds:
         return None
     diffs = [row[s] - full[s] for s in seeds]
@@ -118,7 +118,8 @@ def paired(full: dict[int, float], row: dict[int, float]) -> Paired | None:
     )
 
 
-def _finite(x: object) -> bool:
+def finite(x: object) -> bool:
+    """A number that is neither NaN nor infinite (None and other types are not)."""
     return isinstance(x, (int, float)) and math.isfinite(x)
 
 
@@ -131,8 +132,8 @@ def seed_figures(
     """One group of runs (a study row, a diagnosis intervention), each dict keyed by seed: the
     seeds, mean ± sample SD of t_rel and r_rel over the finite values, and the paired differences
     to the reference group (None without a reference or a shared seed)."""
-    t_mean, t_sd = mean_sd([v for v in t_rel.values() if _finite(v)])
-    r_mean, r_sd = mean_sd([v for v in r_rel.values() if _finite(v)])
+    t_mean, t_sd = mean_sd([v for v in t_rel.values() if finite(v)])
+    r_mean, r_sd = mean_sd([v for v in r_rel.values() if finite(v)])
     d_t = paired(ref_t_rel, t_rel) if ref_t_rel is not None else None
     d_r = paired(ref_r_rel, r_rel) if ref_r_rel is not None else None
     return {
