@@ -14,6 +14,7 @@ from dataclasses import dataclass, field, fields
 from typing import Any
 
 FUSION_STRATEGIES = ("query", "attention", "cnn", "clustering", "none")  # model.fusion, Table VII (+ Table VI)
+POSE_SOLVERS = ("regression", "procrustes", "point_to_plane")  # model.pose_solver
 
 # Checkpoint compatibility: model keys added after checkpoints were written, with the behaviour
 # those checkpoints were trained with (not the new default). A stored model config that lacks
@@ -56,7 +57,15 @@ _POSITIVE_INTS = (
     "cost_dim",
     "tiu_dim",
 )
-_PAIRS = ("cost_init_window", "cost_patch_window", "fine_cost_window", "up_window", "cluster_region")
+_PAIRS = (
+    "cost_init_window",
+    "cost_patch_window",
+    "fine_cost_window",
+    "up_window",
+    "cluster_region",
+    "solver_window",
+    "solver_normal_window",
+)
 _PAIR_LISTS = ("strides", "sa_windows", "image_strides", "cost_windows")
 _INT_LISTS = ("channels", "sa_hidden", "image_channels", "sa_k")
 _RADIUS_LISTS = ("sa_radius", "cost_radius", "up_radius")
@@ -156,12 +165,23 @@ class ModelConfig:
         pose_solver: where the refinement levels' residual poses come from: ``"regression"``, the
             FC pose heads [paper, ELO]; ``"procrustes"``, a damped weighted point-to-point
             Gauss-Newton step on soft correspondences and learned confidences
-            (dvlo4d/model/pose_solver.py; DMLO's learned matching + geometric pose) [ours]. The
-            coarsest pose still comes from the TIU (or its head).
+            (dvlo4d/model/pose_solver.py; DMLO's learned matching + geometric pose) [ours];
+            ``"point_to_plane"``, re-matched point-to-plane Gauss-Newton steps of the level's
+            points onto frame 2's input grid, weighed by learned confidences and a Geman-McClure
+            kernel (dvlo4d/model/point_to_plane.py; Chen & Medioni's residual, Low's
+            linearisation, KISS-ICP's kernel) [ours]. The coarsest pose still comes from the TIU
+            (or its head).
         solver_damping: lambda of that step's normal equations (m^2; confidences sum to 1) [ours].
         solver_iterations: Gauss-Newton steps per refinement level, each on matches found again
             around the points moved by the steps before (ICP-like; stage 1 of the cost volume
-            only, the confidences kept) [ours].
+            only, the confidences kept) [ours]. With ``point_to_plane`` each step matches again.
+        solver_gate: ``point_to_plane``: the farthest match (m), also the radius of the plane fit
+            around a match; the kernel scale anneals from the gate to a third of it over a
+            level's steps (KISS-ICP: gate 3 sigma, kernel sigma) [ours].
+        solver_window: ``point_to_plane``: the window (rows, cols) of frame 2's input grid
+            searched around a point's own pixel [ours].
+        solver_normal_window: ``point_to_plane``: the window (rows, cols) of the input grid whose
+            points (within the gate) fit a match's plane [ours].
         pose_init: ``"identity"``: every pose output layer (refinement heads, TIU heads) starts
             at the identity pose (zero weights, bias q = (1, 0, 0, 0)) [ours]; ``"default"``:
             PyTorch's default init, as the [ELO] code (random rotations of 70-170 deg at first).
@@ -228,6 +248,9 @@ class ModelConfig:
     pose_solver: str = "regression"
     solver_damping: float = 1.0e-3
     solver_iterations: int = 1
+    solver_gate: float = 1.0
+    solver_window: list[int] = field(default_factory=lambda: [5, 17])
+    solver_normal_window: list[int] = field(default_factory=lambda: [3, 9])
     pose_init: str = "identity"
     # temporal interaction and update (switches of Table VI's TIU row and Table VIII's T_h)
     use_tiu: bool = True
@@ -293,8 +316,10 @@ class ModelConfig:
         for name in ("cost_windows", "cost_radius", "up_radius"):
             if len(getattr(self, name)) != L - 1:
                 raise ValueError(f"model.{name}: needs {L - 1} entries (levels 0..L-2)")
-        if self.pose_solver not in ("regression", "procrustes"):
-            raise ValueError(f"model.pose_solver: 'regression' or 'procrustes', got {self.pose_solver!r}")
+        if self.pose_solver not in POSE_SOLVERS:
+            raise ValueError(f"model.pose_solver: one of {', '.join(POSE_SOLVERS)}, got {self.pose_solver!r}")
+        if self.solver_gate <= 0:
+            raise ValueError(f"model.solver_gate: must be > 0 metres, got {self.solver_gate}")
         if self.solver_damping <= 0:
             raise ValueError(f"model.solver_damping: must be > 0, got {self.solver_damping}")
         if self.solver_iterations < 1:

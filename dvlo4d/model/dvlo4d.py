@@ -31,6 +31,7 @@ from dvlo4d.model.image_encoder import ImageEncoder
 from dvlo4d.model.layers import maybe_checkpoint, rename_legacy_keys
 from dvlo4d.model.memory import MemoryState
 from dvlo4d.model.point_encoder import PointEncoder, SetConv
+from dvlo4d.model.point_to_plane import PlaneTarget, PointToPlanePoseSolver
 from dvlo4d.model.pose_solver import ProcrustesPoseSolver
 from dvlo4d.model.refinement import (
     CoarseEmbedding,
@@ -199,7 +200,7 @@ class DVLO4D(nn.Module):
         self.fine_input_target = cfg.fine_cost_target == "input"
         self.encoder = FrameEncoder(cfg)
 
-        solves = cfg.pose_solver == "procrustes"
+        solves = cfg.pose_solver == "procrustes"  # soft correspondences from the cost volumes
 
         def cost_volume(
             level: int, window: list[int], k: int, target_stride: list[int] = (1, 1), correspondences: bool = False
@@ -242,6 +243,20 @@ class DVLO4D(nn.Module):
         def pose_head() -> PoseHead:
             return PoseHead(dim=D, hidden=cfg.head_hidden, dropout=cfg.head_dropout, identity_init=identity)
 
+        def pose_solver() -> ProcrustesPoseSolver | PointToPlanePoseSolver | None:
+            if cfg.pose_solver == "procrustes":
+                return ProcrustesPoseSolver(dim=D, damping=cfg.solver_damping, iterations=cfg.solver_iterations)
+            if cfg.pose_solver == "point_to_plane":
+                return PointToPlanePoseSolver(
+                    dim=D,
+                    damping=cfg.solver_damping,
+                    iterations=cfg.solver_iterations,
+                    gate=cfg.solver_gate,
+                    window=cfg.solver_window,
+                    normal_window=cfg.solver_normal_window,
+                )
+            return None
+
         pool = SetConv(
             in_channels=D,
             widths=[hid, D, D],
@@ -267,10 +282,8 @@ class DVLO4D(nn.Module):
                 cost_volume=refinement_cost_volume(l),
                 up_embedding=upsampler(l),
                 up_mask=upsampler(l),
-                head=None if solves else pose_head(),
-                solver=ProcrustesPoseSolver(dim=D, damping=cfg.solver_damping, iterations=cfg.solver_iterations)
-                if solves
-                else None,
+                head=pose_head() if cfg.pose_solver == "regression" else None,
+                solver=pose_solver(),
             )
             for l in reversed(range(L - 1))
         )
@@ -333,9 +346,10 @@ class DVLO4D(nn.Module):
             q, t = self.coarse_head(e_ego)
         qs, ts = [q], [t]
         state = LevelState(cur.xyz[L - 1], embedding, mask, q, t)  # un-warped grid: the whole pose is pending
+        planes = PlaneTarget(prev.input_xyz, (self.cfg.fov_up_deg, self.cfg.fov_down_deg))
         for step, level in zip(self.refine, reversed(range(L - 1))):
             q, t, state = maybe_checkpoint(
-                step, f1[level], f2[level], state, q, t, self._level_fov(cur, level), enabled=ckpt
+                step, f1[level], f2[level], state, q, t, self._level_fov(cur, level), planes, enabled=ckpt
             )
             qs.append(q)
             ts.append(t)

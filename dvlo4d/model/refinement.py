@@ -15,7 +15,9 @@ cost volume against frame 2, up-sample the coarser embedding and mask, predict t
 embedding ``E'_l`` and mask ``M_l``, pool ``softmax(M_l) (.) E'_l`` over the valid points, and
 compose the head's residual: ``q^l = dq q^{l+1}``, ``[0, t^l] = dq [0, t^{l+1}] dq^-1 + [0, dt]``.
 With ``model.pose_solver: procrustes`` the residual comes from soft correspondences and learned
-confidences instead of the head (:mod:`dvlo4d.model.pose_solver`).
+confidences instead of the head (:mod:`dvlo4d.model.pose_solver`); with ``point_to_plane`` from
+re-matched point-to-plane steps onto frame 2's input grid, weighed by learned confidences
+(:mod:`dvlo4d.model.point_to_plane`).
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from dvlo4d.model.cost_volume import AttentiveCostVolume
 from dvlo4d.model.grouping import coarse_centres, gather_neighbours, group_window, valid_points
 from dvlo4d.model.layers import init_pose_output, masked_max, masked_softmax_pool, shared_mlp
 from dvlo4d.model.point_encoder import SetConv
+from dvlo4d.model.point_to_plane import PlaneTarget, PointToPlanePoseSolver
 from dvlo4d.model.pose_solver import ProcrustesPoseSolver
 from dvlo4d.model.precision import compose_pose, float32_region
 from dvlo4d.projection import project_to_grid
@@ -192,7 +195,8 @@ class CoarseEmbedding(nn.Module):
 
 class RefinementLevel(nn.Module):
     """One warp-refinement step at level l < L-1 (Section III-C; IRMVLab/EfficientLO-Net). The residual pose
-    comes from ``head`` (the paper's) or, when it is None, from ``solver``."""
+    comes from ``head`` (the paper's) or, when it is None, from ``solver`` (soft correspondences
+    of the cost volume, or point-to-plane steps onto frame 2's input grid)."""
 
     def __init__(
         self,
@@ -204,7 +208,7 @@ class RefinementLevel(nn.Module):
         up_embedding: EmbeddingUpsampler,
         up_mask: EmbeddingUpsampler,
         head: PoseHead | None = None,
-        solver: ProcrustesPoseSolver | None = None,
+        solver: ProcrustesPoseSolver | PointToPlanePoseSolver | None = None,
     ) -> None:
         super().__init__()
         if (head is None) == (solver is None):
@@ -225,11 +229,14 @@ class RefinementLevel(nn.Module):
         q: torch.Tensor,
         t: torch.Tensor,
         fov: tuple[float, float],
+        planes: PlaneTarget | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, LevelState]:
         """Refine ``(q, t)`` (B, 4), (B, 3) from level l+1 with the (xyz, features) of level l of
-        frames 1 and 2 ((B, H, W, 3), (B, H, W, C)); returns ``(q^l, t^l)`` and the level state."""
+        frames 1 and 2 ((B, H, W, 3), (B, H, W, C)); ``planes``: frame 2's input grid, needed by a
+        point-to-plane solver. Returns ``(q^l, t^l)`` and the level state."""
         xyz1, feat1 = warp_and_reproject(frame1[0], frame1[1], q, t, fov)  # (B, H, W, 3), (B, H, W, C)
-        if self.solver is None:
+        soft_matches = isinstance(self.solver, ProcrustesPoseSolver)
+        if not soft_matches:
             cost = self.cost_volume(xyz1, feat1, frame2[0], frame2[1])  # (B, H, W, D)
         else:
             cost, matches, matched = self.cost_volume.match(xyz1, feat1, frame2[0], frame2[1])  # +(B, N, 3), (B, N)
@@ -242,6 +249,11 @@ class RefinementLevel(nn.Module):
         valid = valid_points(xyz1).reshape(B, H * W)
         if self.solver is None:
             dq, dt = self.head(masked_softmax_pool(embedding.reshape(B, H * W, D), mask.reshape(B, H * W, D), valid))
+        elif not soft_matches:
+            if planes is None:
+                raise ValueError("a point-to-plane level needs frame 2's input grid (planes)")
+            points = xyz1.reshape(B, H * W, 3)
+            dq, dt = self.solver(points, valid, embedding.reshape(B, H * W, D), mask.reshape(B, H * W, D), planes)
         else:
 
             def rematch(moved: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # (B, N, 3), empty pixels kept empty

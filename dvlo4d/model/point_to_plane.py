@@ -1,0 +1,220 @@
+"""Point-to-plane pose step of the refinement levels (``model.pose_solver: point_to_plane``; the
+paper and EfficientLO-Net regress ``(dq, dt)`` with an FC head, Section III-C).
+
+Why not point-to-point onto soft matches (:mod:`dvlo4d.model.pose_solver`): the frame-2 samples
+near a warped frame-1 point lie on the LiDAR rings of frame 2, which sample a surface at the
+sensor's own angles. A mean of nearby samples is pulled along the surface toward that pattern,
+so point-to-point steps settle on a biased pose (a few tenths of a degree of yaw on a straight
+pair, docs/PAPER_SCALE.md). The distance of a point to the *plane* through its match does not
+change when the match slides along the surface, which removes that bias: point-to-plane ICP
+(Chen & Medioni, "Object modelling by registration of multiple range images", 1992), linearised
+as in K.-L. Low, "Linear least-squares optimization for point-to-plane ICP surface
+registration" (TR04-004, UNC 2004), with projective data association on the range image
+(KinectFusion's) and a Geman-McClure kernel with its scale tied to the matching gate (KISS-ICP,
+PRBonn/kiss-icp, ``Registration.cpp``). The learned confidences weigh the points, as DeepVCP's
+and DMLO's learned weights do.
+
+Per refinement level, ``iterations`` times (each on matches found again, like ICP):
+
+* match: every warped frame-1 point ``p_i`` looks in a window of frame 2's *input* grid around
+  its own cylindrical pixel and takes the nearest point ``y_i`` within ``gate`` metres; its
+  normal ``n_i`` comes from a PCA of the frame-2 points around ``y_i`` (:func:`normals_at`, no
+  parameters; a point whose match has no plane is not used);
+* residual ``r_i = n_i . (y_i - p_i)``; robust weight ``k^2 / (k^2 + r_i^2)^2`` with
+  ``k = gate / 3`` (KISS-ICP: kernel = sigma / 3, gate = 3 sigma) times the learned confidence
+  ``c_i = softmax_i(FC([E'_i, M_i]))``, renormalised to sum to 1;
+* the damped Gauss-Newton step around the identity:
+
+      minimise  sum_i w_i (n_i . (p_i + w x p_i + dt - y_i))^2 + lambda |(w, dt)|^2
+      a_i = [p_i x n_i, n_i] (6,),  (sum_i w_i a_i a_i^T + lambda I) (w, dt) = sum_i w_i a_i r_i
+
+  and ``dq = exp(w / 2)``, composed onto the steps before.
+
+A scan with no usable match (no normals, nothing within the gate) gives the zero step, so the
+level keeps the coarser pose; directions no plane constrains (a single flat ground) stay where the
+damping holds them. Nothing here is NaN for any input.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import nn
+
+from dvlo4d.geometry import quat_rotate
+from dvlo4d.model.grouping import valid_points, window_offsets
+from dvlo4d.model.layers import masked_softmax
+from dvlo4d.model.pose_solver import axis_angle_to_quat
+from dvlo4d.model.precision import compose_pose, float32_region
+from dvlo4d.projection import cylindrical_pixels
+
+MIN_NORMAL_POINTS = 4  # a plane fit needs at least this many neighbours (itself included)
+MIN_SPREAD_RATIO = 1e-2  # middle / largest eigenvalue below this: the points lie on a line (one ring)
+
+
+class PlaneTarget(NamedTuple):
+    """Frame 2 as the point-to-plane step sees it: its input grid xyz (B, H, W, 3) (zeros =
+    empty) and the grid's vertical FOV (up, down) in degrees."""
+
+    xyz: torch.Tensor
+    fov: tuple[float, float]
+
+
+@torch.no_grad()
+@float32_region
+def normals_at(
+    xyz: torch.Tensor, index: torch.Tensor, window: tuple[int, int] | list[int], radius: float
+) -> torch.Tensor:
+    """Unit normals (B, M, 3) of a cylindrical grid xyz (B, H, W, 3) at the pixels ``index``
+    (B, M) (flattened): the eigenvector of the smallest eigenvalue of the covariance of the valid
+    points of the pixel's window (columns wrap) within ``radius`` metres of it, turned toward the
+    sensor. Zeros where the pixel is empty, has fewer than :data:`MIN_NORMAL_POINTS` such points,
+    or they lie on a line. Only the matched pixels are fitted (a pair matches ~14k of the paper
+    grid's 115k pixels), so no normal map of the whole frame is made."""
+    B, H, W, _ = xyz.shape
+    dh, dw = window_offsets(window, xyz.device)  # (P,)
+    pts = xyz.reshape(B, H * W, 3)
+    row, col = index // W, index % W  # (B, M)
+    rows = row[..., None] + dh  # (B, M, P)
+    flat = rows.clamp(0, H - 1) * W + (col[..., None] + dw) % W  # (B, M, P)
+    nb = pts.gather(1, flat.reshape(B, -1, 1).expand(-1, -1, 3)).reshape(*flat.shape, 3)  # (B, M, P, 3)
+    centre = pts.gather(1, index[..., None].expand(-1, -1, 3))  # (B, M, 3)
+    d = nb - centre[:, :, None]  # offsets from the pixel's point
+    ok = (rows >= 0) & (rows < H) & valid_points(nb) & (d.square().sum(-1) <= radius * radius)  # (B, M, P)
+    ok = ok & valid_points(centre)[..., None]
+    d = d * ok[..., None]
+    count = ok.sum(-1).to(xyz.dtype)[..., None, None].clamp_min(1)  # (B, M, 1, 1)
+    m = d.sum(2)[..., None] / count  # (B, M, 3, 1) mean offset
+    cov = torch.einsum("bmpi,bmpj->bmij", d, d) / count - m @ m.transpose(-1, -2)  # (B, M, 3, 3)
+    cov = cov.double() + 1e-12 * torch.eye(3, dtype=torch.float64, device=cov.device)  # a 0 matrix stays solvable
+    evals, evecs = torch.linalg.eigh(cov)  # ascending
+    normal = evecs[..., 0].to(xyz.dtype)  # (B, M, 3)
+    good = (count[..., 0, 0] >= MIN_NORMAL_POINTS) & (evals[..., 1] > MIN_SPREAD_RATIO * evals[..., 2])
+    facing = torch.where((normal * centre).sum(-1, keepdim=True) > 0, -normal, normal)  # n . p <= 0
+    return torch.where(good[..., None], facing, torch.zeros_like(facing))
+
+
+def grid_normals(xyz: torch.Tensor, window: tuple[int, int] | list[int], radius: float) -> torch.Tensor:
+    """:func:`normals_at` every pixel: (B, H, W, 3) normals of a grid (B, H, W, 3) (for plots
+    and checks; the pose step fits only its matches)."""
+    B, H, W, _ = xyz.shape
+    index = torch.arange(H * W, device=xyz.device).expand(B, -1)
+    return normals_at(xyz, index, window, radius).reshape(B, H, W, 3)
+
+
+@torch.no_grad()
+def projective_match(
+    points: torch.Tensor, target: PlaneTarget, window: tuple[int, int] | list[int], gate: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The nearest frame-2 point in a window of the input grid around each point's own
+    cylindrical pixel (projective association): points (B, N, 3) -> index (B, N) into the
+    flattened grid and found (B, N) bool (a point within ``gate`` metres; empty points find none)."""
+    B, N, _ = points.shape
+    H, W = target.xyz.shape[1:3]
+    row, col = cylindrical_pixels(points, H, W, target.fov[0], target.fov[1])  # (B, N)
+    dh, dw = window_offsets(window, points.device)  # (P,)
+    rows = row[..., None] + dh  # (B, N, P)
+    flat = rows.clamp(0, H - 1) * W + (col[..., None] + dw) % W  # (B, N, P)
+    grid = target.xyz.reshape(B, H * W, 3)
+    cand = grid.gather(1, flat.reshape(B, -1, 1).expand(-1, -1, 3)).reshape(B, N, -1, 3)  # (B, N, P, 3)
+    d2 = (cand - points[:, :, None]).square().sum(-1)  # (B, N, P)
+    ok = (rows >= 0) & (rows < H) & valid_points(cand) & (d2 <= gate * gate)
+    ok = ok & valid_points(points)[..., None]
+    best = torch.where(ok, d2, torch.full_like(d2, float("inf"))).argmin(-1, keepdim=True)  # (B, N, 1)
+    return flat.gather(-1, best)[..., 0], ok.any(-1)
+
+
+def geman_mcclure(residual: torch.Tensor, kernel: float) -> torch.Tensor:
+    """IRLS weight ``k^2 / (k^2 + r^2)^2`` (scaled to 1 at r = 0) of the Geman-McClure kernel, as
+    KISS-ICP weighs its residuals (PRBonn/kiss-icp)."""
+    k2 = kernel * kernel
+    return (k2 / (k2 + residual.square())).square()
+
+
+@float32_region
+def weighted_point_to_plane(
+    p: torch.Tensor, y: torch.Tensor, n: torch.Tensor, weights: torch.Tensor, damping: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The damped Gauss-Newton step ``(dq, dt)`` (B, 4), (B, 3) moving points p (B, N, 3) onto
+    the planes through y (B, N, 3) with normals n (B, N, 3), under weights (B, N) (summing to 1,
+    zeros where a point is not used): Low's linearisation ``a_i = [p_i x n_i, n_i]``."""
+    a = torch.cat([torch.linalg.cross(p, n, dim=-1), n], -1)  # (B, N, 6)
+    r = (n * (y - p)).sum(-1)  # (B, N)
+    wa = a * weights[..., None]
+    H = torch.einsum("bni,bnj->bij", wa, a) + damping * torch.eye(6, dtype=p.dtype, device=p.device)  # (B, 6, 6)
+    g = torch.einsum("bni,bn->bi", wa, r)  # (B, 6)
+    x = torch.linalg.solve(H, g)  # (B, 6)
+    return axis_angle_to_quat(x[:, :3]), x[:, 3:]
+
+
+def register_to_planes(
+    p: torch.Tensor,
+    confidence: torch.Tensor,
+    target: PlaneTarget,
+    *,
+    window: tuple[int, int] | list[int],
+    normal_window: tuple[int, int] | list[int],
+    gate: float,
+    damping: float,
+    iterations: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``iterations`` re-matched point-to-plane steps (module docstring) of points p (B, N, 3)
+    with confidences (B, N) (>= 0, zeros where a point is not used), composed -> (dq, dt). A
+    match's plane is fitted to the frame-2 points of ``normal_window`` within ``gate`` of it."""
+    B = p.shape[0]
+    dq = p.new_zeros(B, 4)
+    dq[:, 0] = 1.0
+    dt = p.new_zeros(B, 3)
+    flat_xyz = target.xyz.reshape(B, -1, 3)
+    for step in range(iterations):
+        moved = quat_rotate(dq[:, None], p) + dt[:, None]  # (B, N, 3)
+        moved = torch.where(valid_points(p)[..., None], moved, torch.zeros_like(moved))
+        index, found = projective_match(moved.detach(), target, window, gate)
+        y = flat_xyz.gather(1, index[..., None].expand(-1, -1, 3))  # (B, N, 3)
+        n = normals_at(target.xyz, index, normal_window, gate)  # (B, N, 3), zeros: no plane
+        found = found & valid_points(n)
+        r = (n * (y - moved)).sum(-1).detach()
+        w = confidence * geman_mcclure(r, gate / 3.0 ** (step / max(iterations - 1, 1))) * found
+        w = w / w.sum(1, keepdim=True).clamp_min(torch.finfo(w.dtype).tiny)  # all zero: the zero step
+        step_q, step_t = weighted_point_to_plane(moved, y, n, w, damping)
+        dq, dt = compose_pose(step_q, step_t, dq, dt)
+    return dq, dt
+
+
+class PointToPlanePoseSolver(nn.Module):
+    """The residual pose of a refinement level: re-matched point-to-plane steps onto frame 2's
+    input grid, the points weighed by learned confidences (module docstring)."""
+
+    def __init__(
+        self,
+        *,
+        dim: int,
+        damping: float,
+        iterations: int,
+        gate: float,
+        window: tuple[int, int] | list[int],
+        normal_window: tuple[int, int] | list[int],
+    ) -> None:
+        super().__init__()
+        self.damping, self.iterations, self.gate = damping, iterations, gate
+        self.window, self.normal_window = tuple(window), tuple(normal_window)
+        self.confidence = nn.Linear(2 * dim, 1)
+
+    def forward(
+        self, xyz: torch.Tensor, valid: torch.Tensor, embedding: torch.Tensor, mask: torch.Tensor, target: PlaneTarget
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """xyz (B, N, 3) warped frame-1 points, valid (B, N) bool, embedding/mask (B, N, D) the
+        level's ``E'`` and ``M`` -> residual (dq (B, 4), dt (B, 3))."""
+        logits = self.confidence(torch.cat([embedding, mask], -1)).squeeze(-1)  # (B, N)
+        confidence = masked_softmax(logits, valid, dim=1)
+        return register_to_planes(
+            xyz,
+            confidence,
+            target,
+            window=self.window,
+            normal_window=self.normal_window,
+            gate=self.gate,
+            damping=self.damping,
+            iterations=self.iterations,
+        )
