@@ -95,6 +95,17 @@ def _rotation_angle(R: np.ndarray) -> np.ndarray:
     return np.arccos(np.clip(d, -1.0, 1.0))
 
 
+def rotation_angle_deg(R: ArrayLike) -> np.ndarray:
+    """Rotation angle in degrees (...,) of rotation matrices (..., 3, 3) (or the rotation block of
+    4 x 4), in float64 by ``atan2(|vee(R - R^T)| / 2, (trace - 1) / 2)``. Unlike the devkit's
+    ``acos((trace - 1) / 2)``, whose slope is infinite at zero (float32 matrices alone give up to
+    ~0.01 deg there), it resolves small angles to the rounding of the matrix entries."""
+    R = np.asarray(R.detach().cpu() if isinstance(R, torch.Tensor) else R, dtype=np.float64)[..., :3, :3]
+    v = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    cos = 0.5 * (R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0)
+    return np.degrees(np.arctan2(0.5 * np.linalg.norm(v, axis=-1), cos))
+
+
 def _delta(P: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
     """``inv(P[i]) @ P[j]`` (K, 4, 4) with a general solve (KITTI matrices are not exactly rigid)."""
     return np.linalg.solve(P[i], P[j])
@@ -397,8 +408,9 @@ def rpe(gt: ArrayLike, est: ArrayLike, delta: int = 1) -> RpeResult:
     """Relative pose error over ``delta`` frames.
 
     For every ``i`` the error is ``E_i = inv(inv(est_i) est_{i+delta}) @ (inv(gt_i) gt_{i+delta})``
-    (the devkit's form); translation ``|t(E_i)|`` in m, rotation ``angle(E_i)`` in degrees; mean
-    and RMSE over ``i``. Too short a trajectory: NaN plus a warning.
+    (the devkit's form); translation ``|t(E_i)|`` in m, rotation ``angle(E_i)`` in degrees
+    (:func:`rotation_angle_deg`, float64 atan2: per-pair errors of 0.01 deg are real); mean and
+    RMSE over ``i``. Too short a trajectory: NaN plus a warning.
     """
     if delta < 1:
         raise ValueError(f"rpe: delta must be >= 1, got {delta}")
@@ -412,7 +424,7 @@ def rpe(gt: ArrayLike, est: ArrayLike, delta: int = 1) -> RpeResult:
     i = np.arange(n)
     err = np.linalg.solve(_delta(e, i, i + delta), _delta(g, i, i + delta))  # (n, 4, 4)
     tr = np.linalg.norm(err[:, :3, 3], axis=1)
-    rot = np.degrees(_rotation_angle(err))
+    rot = rotation_angle_deg(err)
     return RpeResult(
         delta=delta,
         num_pairs=n,

@@ -482,3 +482,43 @@ def test_metric_gathers_across_two_gloo_ranks(kitti_fixture):
             assert saved["res"][name][f"r_rel/{s}"].item() == pytest.approx(ref.r_rel, abs=1e-9)
         if s == "10":
             np.testing.assert_allclose(saved["traj10"][1], e, atol=1e-6)
+
+
+def test_rotation_angle_deg_resolves_hundredths_of_a_degree_that_acos_cannot():
+    """Float32 pose matrices of a 0.005-deg turn: the devkit's acos reads rounding as rotation
+    (its slope is infinite at zero); the float64 atan2 of the RPE gives the angle."""
+    from dvlo4d.metrics import _rotation_angle, rotation_angle_deg
+
+    rng = np.random.default_rng(0)
+    got_atan2, got_acos = [], []
+    for _ in range(200):
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+        a = math.radians(0.005)
+        R = (np.eye(3) + math.sin(a) * K + (1 - math.cos(a)) * K @ K).astype(np.float32)
+        got_atan2.append(float(rotation_angle_deg(R)))
+        got_acos.append(math.degrees(float(_rotation_angle(R.astype(np.float64)))))
+    assert np.max(np.abs(np.array(got_atan2) - 0.005)) < 2e-4
+    assert np.max(np.abs(np.array(got_acos) - 0.005)) > 5 * np.max(np.abs(np.array(got_atan2) - 0.005))
+    assert float(rotation_angle_deg(np.diag([1.0, -1.0, -1.0]))) == pytest.approx(180.0)
+    assert rotation_angle_deg(np.eye(4)[None].repeat(3, 0)).shape == (3,)
+
+
+def test_rpe_rotation_of_a_trajectory_with_a_known_per_pair_error():
+    """Every estimated step turns 0.01 deg more than the truth: the RPE rotation is 0.01 deg."""
+    from dvlo4d.metrics import rpe
+
+    def turn(deg: float, x: float) -> np.ndarray:
+        c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+        T = np.eye(4)
+        T[:2, :2] = [[c, -s], [s, c]]
+        T[0, 3] = x
+        return T
+
+    gt, est = [np.eye(4)], [np.eye(4)]
+    for i in range(50):
+        gt.append(gt[-1] @ turn(0.3 * math.sin(i / 5), 1.0))
+        est.append(est[-1] @ turn(0.3 * math.sin(i / 5) + 0.01, 1.0))
+    r = rpe(np.array(gt, dtype=np.float32), np.array(est, dtype=np.float32))
+    assert r.rot_mean == pytest.approx(0.01, abs=5e-4) and r.rot_rmse == pytest.approx(0.01, abs=5e-4)

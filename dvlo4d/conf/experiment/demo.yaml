@@ -2,14 +2,17 @@
 # The network is conf/experiment/tiny.yaml's with two switches of the refinement levels, because
 # a 10-minute run on 2 cores sees ~10k frame pairs (~9 epochs of the demo world) instead of the
 # paper's 300 epochs (docs/BENCHMARKS.md "The learning curve"; dvlo4d bench registration measures both):
-#   - model.pose_solver=procrustes: each refinement level predicts soft correspondences and
-#     confidences and takes one weighted point-to-point Gauss-Newton step (dvlo4d/model/pose_solver.py)
-#     instead of regressing the residual pose with an FC head (the paper's); regression heads need
-#     thousands of steps to learn that a turn moves far points further than near ones. Three steps
-#     per level (model.solver_iterations, each on matches found again): with one, ~40 % of the
-#     coarse pose's yaw error survived each level and drifted;
+#   - model.pose_solver=point_to_plane: each refinement level registers its points onto the planes
+#     of frame 2's input grid (re-matched point-to-plane Gauss-Newton steps weighed by learned
+#     confidences, dvlo4d/model/point_to_plane.py) instead of regressing the residual pose with an
+#     FC head (the paper's); regression heads need thousands of steps to learn that a turn moves far
+#     points further than near ones, and point-to-point steps onto soft matches of LiDAR samples
+#     (model.pose_solver=procrustes, the recipe before) are biased toward the sensor's own sampling
+#     pattern (0.28 deg of rotation RPE per pair against 0.08: docs/DEMO.md). Three steps per level
+#     (model.solver_iterations, each on matches found again);
 #   - model.fine_cost_target=input: the finest cost volume searches frame 2's whole 16 x 256 input
-#     grid, not its 8 x 64 level 0, which samples the surfaces too sparsely to measure a turn.
+#     grid, not its 8 x 64 level 0, which samples the surfaces too sparsely (its embedding feeds
+#     the finest level's confidences).
 # The schedule and the data order differ too:
 #   - clips played backwards half of the time (data.reverse_prob=0.5; the paper: 0): without it a
 #     short run learns the speed and the bend of the road from single frames instead of registering
@@ -29,7 +32,7 @@
 extends: tiny.yaml
 model:
   head_dropout: 0.0
-  pose_solver: procrustes
+  pose_solver: point_to_plane
   fine_cost_target: input
   solver_iterations: 3
 data:
