@@ -76,7 +76,7 @@ def test_packaged_configs_are_found_by_name_and_by_path(tmp_path, monkeypatch):
     assert resolve_config("conf/experiment/ablation/no_tiu.yaml") == EXPERIMENT_DIR / "ablation" / "no_tiu.yaml"
     assert resolve_config("/elsewhere/site-packages/conf/experiment/tiny.yaml") == EXPERIMENT_DIR / "tiny.yaml"
     # extends: keeps working inside the package, and by name equals by path
-    assert load_config("demo").model.pose_solver == "procrustes"
+    assert load_config("demo").model.pose_solver == "point_to_plane"
     assert to_dict(load_config("argoverse")) == to_dict(load_config(EXPERIMENT_DIR / "argoverse.yaml"))
     # a file of the current folder wins over a packaged name
     (tmp_path / "mine.yaml").write_text("extends: " + str(EXPERIMENT_DIR / "tiny.yaml") + "\nrun:\n  name: mine\n")

@@ -19,10 +19,10 @@ TINY = REPO / "conf" / "experiment" / "tiny.yaml"
 
 REFUSED = [
     ("model.fusion=nonsense", "model.fusion: one of query, attention, cnn, clustering, none, got 'nonsense'"),
-    ("model.pose_solver=svd", "model.pose_solver: 'regression' or 'procrustes', got 'svd'"),
+    ("model.pose_solver=svd", "model.pose_solver: one of regression, procrustes, point_to_plane, got 'svd'"),
     ("model.fine_cost_target=grid", "model.fine_cost_target: 'level' or 'input'"),
     ("model.pose_init=zeros", "model.pose_init: 'identity' or 'default'"),
-    ("model.tiu_update=sum", "model.tiu_update: 'direct' or 'residual'"),
+    ("model.tiu_update=sum", "model.tiu_update: 'direct', 'residual' or 'anchored'"),
     ("model.tiu_activation=gelu", "model.tiu_activation: 'leaky_relu' or 'relu'"),
     ("model.channels=[8,16]", "model.channels: 2 entries for 4 levels"),
     ("model.cost_radius=[1.0]", "model.cost_radius: needs 3 entries"),

@@ -75,15 +75,27 @@ def test_demo_config_trains_the_tiny_network():
 
     demo, tiny = (to_dict(load_config(p))["model"] for p in (DEMO_CONFIG, DEMO_CONFIG.parent / "tiny.yaml"))
     assert DEMO_CONFIG.name == "demo.yaml"
-    switches = {"head_dropout": 0.0, "pose_solver": "procrustes", "fine_cost_target": "input", "solver_iterations": 3}
+    switches = {
+        "head_dropout": 0.0,
+        "pose_solver": "point_to_plane",
+        "fine_cost_target": "input",
+        "solver_iterations": 3,
+        "history_len": 5,
+        "tiu_update": "anchored",
+    }
     assert {k: demo.pop(k) for k in switches} == switches
     assert {k: tiny.pop(k) for k in switches} == {
         "head_dropout": 0.5,
         "pose_solver": "regression",
         "fine_cost_target": "level",
         "solver_iterations": 1,
+        "history_len": 10,
+        "tiu_update": "residual",
     }
-    assert demo == tiny  # the network is tiny's but for the two refinement switches (and no dropout)
+    assert demo == tiny  # the network is tiny's but for the refinement and TIU switches (and no dropout)
+    # every bank slot is filled in training as at test: the last sub-clip of a clip sees T_h poses
+    data = load_config(DEMO_CONFIG).data
+    assert data.clip_len >= switches["history_len"] + data.sub_clip_len
 
 
 def test_the_short_run_flag_follows_the_probes_not_the_step_count():

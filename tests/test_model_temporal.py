@@ -110,3 +110,52 @@ def test_residual_update_passes_the_finest_pose_through_and_composes_like_matric
     expect = qt_to_matrix(dq, dt) @ qt_to_matrix(q0, t0)
     assert torch.allclose(qt_to_matrix(q, t), expect, atol=1e-5)
     assert not torch.allclose(expect, qt_to_matrix(q0, t0), atol=1e-3)
+
+
+def test_temporal_update_passes_the_finest_pose_through_without_history():
+    """A trained-like update (random weights, not the identity init) changes the finest pose when
+    the MPB holds poses, and leaves it exactly as it is, per sequence of the batch, when the MPB
+    is empty: an identical pair at the start of a sequence keeps the levels' zero motion."""
+    from tests.test_model_dvlo4d import _filled_memory, _perturb_zero_initialised, _tiny
+
+    net, args = _tiny(pose_solver="point_to_plane", solver_iterations=2)
+    _perturb_zero_initialised(net)
+    with torch.no_grad():
+        for p in net.update.parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=torch.Generator().manual_seed(3)))
+    net.eval()
+    empty = net.init_memory(2)
+    mixed = _filled_memory(net, 2, 3).reset(torch.tensor([True, False]))  # sequence 0 starts anew
+    with torch.no_grad():
+        alone = net(*args, empty)
+        same = net(args[0], args[0], *args[2:], empty)
+        half = net(*args, mixed)
+    assert torch.equal(alone.q_re, alone.q[-1]) and torch.equal(alone.t_re, alone.t[-1])
+    assert torch.equal(same.q_re, same.q[-1]) and torch.equal(same.t_re, same.t[-1])
+    assert torch.equal(half.q_re[0], half.q[-1][0])
+    assert (half.q_re[1] - half.q[-1][1]).abs().max() > 1e-4  # with history the update acts
+
+
+def test_anchored_update_cancels_what_the_mlps_add_to_every_pose_alike():
+    """tiu_update=anchored: a bias of the update's output layers, which "residual" adds to every
+    pose as a constant turn and shift, cancels; the input-dependent part stays."""
+    from dvlo4d.geometry import quat_angle
+
+    torch.manual_seed(0)
+    update = TemporalUpdate(dim=16, hidden=32, mode="anchored")
+    residual = TemporalUpdate(dim=16, hidden=32, mode="residual")
+    residual.load_state_dict(update.state_dict())
+    g = torch.Generator().manual_seed(1)
+    q0 = torch.nn.functional.normalize(
+        torch.tensor([[1.0, 0.0, 0.0, 0.0]]) + 0.01 * torch.randn(4, 4, generator=g), dim=-1
+    )
+    t0 = torch.randn(4, 3, generator=g)
+    q_enc, t_enc = torch.randn(4, 16, generator=g), torch.randn(4, 16, generator=g)
+    identity = torch.tensor([[1.0, 0.0, 0.0, 0.0]]).expand(4, 4)
+    with torch.no_grad():
+        q, t = update(identity, torch.zeros(4, 3), q_enc, t_enc)
+        assert torch.allclose(q, identity, atol=1e-6) and torch.allclose(t, torch.zeros(4, 3), atol=1e-6)
+        qr, tr = residual(identity, torch.zeros(4, 3), q_enc, t_enc)
+        assert quat_angle(qr).min() > 1e-3 and tr.norm(dim=-1).min() > 1e-3  # residual: a turn from nowhere
+        q, t = update(q0, t0, q_enc, t_enc)
+        assert (q - q0).abs().max() > 1e-5 and (t - t0).abs().max() > 1e-5  # the pose-dependent part acts

@@ -193,7 +193,9 @@ class ModelConfig:
         tiu_heads: heads of the MHSA and of the MHCA over the MFB [ours].
         tiu_hidden: hidden width of the TIU MLP heads [ours].
         tiu_update: Eq. 6-7 read ``"direct"`` (the MLPs output (q^re, t^re), as written) or
-            ``"residual"`` (they output a correction composed onto (q^0, t^0)) [ours].
+            ``"residual"`` (they output a correction composed onto (q^0, t^0)) or ``"anchored"``
+            (that correction less the MLPs' output for zero motion and the same history, so a
+            learned bias cancels; dvlo4d/model/temporal.py) [ours].
         tiu_activation: hidden activation of the TIU MLPs of Eq. 4-7, ``"leaky_relu"`` (slope
             0.1, DVLO's fusion MLPs) or ``"relu"``; with ReLU the rotation MLPs lost every hidden
             unit in short CPU runs (the coarsest rotation became a constant) [ours].
@@ -330,8 +332,8 @@ class ModelConfig:
             raise ValueError(f"model.fine_cost_window: [rows, cols] >= 1, got {self.fine_cost_window}")
         if self.pose_init not in ("identity", "default"):
             raise ValueError(f"model.pose_init: 'identity' or 'default', got {self.pose_init!r}")
-        if self.tiu_update not in ("direct", "residual"):
-            raise ValueError(f"model.tiu_update: 'direct' or 'residual', got {self.tiu_update!r}")
+        if self.tiu_update not in ("direct", "residual", "anchored"):
+            raise ValueError(f"model.tiu_update: 'direct', 'residual' or 'anchored', got {self.tiu_update!r}")
         if self.tiu_activation not in ("leaky_relu", "relu"):
             raise ValueError(f"model.tiu_activation: 'leaky_relu' or 'relu', got {self.tiu_activation!r}")
         if self.fusion not in FUSION_STRATEGIES:

@@ -354,7 +354,7 @@ class DVLO4D(nn.Module):
             qs.append(q)
             ts.append(t)
         if self.cfg.use_tiu:
-            q_re, t_re = self.update(q, t, q_enc, t_enc)
+            q_re, t_re = self.update(q, t, q_enc, t_enc, has_history=memory.poses.valid.any(-1))
         else:
             q_re, t_re = q, t
         return DVLO4DOutput(qs, ts, q_re, t_re, e_ego, memory.push(e_ego, q_re, t_re))

@@ -4,8 +4,8 @@ paper and EfficientLO-Net regress ``(dq, dt)`` with an FC head, Section III-C).
 Why not point-to-point onto soft matches (:mod:`dvlo4d.model.pose_solver`): the frame-2 samples
 near a warped frame-1 point lie on the LiDAR rings of frame 2, which sample a surface at the
 sensor's own angles. A mean of nearby samples is pulled along the surface toward that pattern,
-so point-to-point steps settle on a biased pose (a few tenths of a degree of yaw on a straight
-pair, docs/PAPER_SCALE.md). The distance of a point to the *plane* through its match does not
+so point-to-point steps settle on a biased pose (hundredths to tenths of a degree of yaw on a
+straight pair; tests/test_model_point_to_plane.py measures both steps on kitti-preset pairs). The distance of a point to the *plane* through its match does not
 change when the match slides along the surface, which removes that bias: point-to-plane ICP
 (Chen & Medioni, "Object modelling by registration of multiple range images", 1992), linearised
 as in K.-L. Low, "Linear least-squares optimization for point-to-plane ICP surface
@@ -20,9 +20,12 @@ Per refinement level, ``iterations`` times (each on matches found again, like IC
   its own cylindrical pixel and takes the nearest point ``y_i`` within ``gate`` metres; its
   normal ``n_i`` comes from a PCA of the frame-2 points around ``y_i`` (:func:`normals_at`, no
   parameters; a point whose match has no plane is not used);
-* residual ``r_i = n_i . (y_i - p_i)``; robust weight ``k^2 / (k^2 + r_i^2)^2`` with
-  ``k = gate / 3`` (KISS-ICP: kernel = sigma / 3, gate = 3 sigma) times the learned confidence
-  ``c_i = softmax_i(FC([E'_i, M_i]))``, renormalised to sum to 1;
+* residual ``r_i = n_i . (y_i - p_i)``; robust weight ``k^2 / (k^2 + r_i^2)^2`` (Geman-McClure)
+  times the learned confidence ``c_i = softmax_i(FC([E'_i, M_i]))``, renormalised to sum to 1.
+  The kernel scale ``k`` anneals from ``gate`` at the first step to ``gate / 3`` at the last
+  (KISS-ICP: gate 3 sigma, kernel sigma): a wide kernel lets the first step move far, the narrow
+  one keeps the last from being pulled by points off the surface (from 1 deg and 0.3 m off, the
+  fixed kernel ``gate / 3`` left 0.02-0.03 deg after 3 steps where the annealed one leaves < 0.015);
 * the damped Gauss-Newton step around the identity:
 
       minimise  sum_i w_i (n_i . (p_i + w x p_i + dt - y_i))^2 + lambda |(w, dt)|^2

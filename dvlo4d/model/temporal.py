@@ -13,6 +13,19 @@ equations are written; ``"residual"`` lets the same MLPs regress a correction ``
 composed onto ``(q^0, t^0)`` like a refinement level (``q^re = dq q^0``,
 ``t^re = dq t^0 dq^-1 + dt``), so an untrained update passes the finest pose through instead of
 having to learn the identity map to 0.01-radian precision first.
+
+``"anchored"`` is ``"residual"`` with the correction measured against the same MLPs' output for
+zero motion and the same history, ``dq = MLP(F_q0, Q_enc) MLP(F_id, Q_enc)^-1``, ``dt =
+MLP(F_t0, T_enc) - MLP(F_0, T_enc)`` [ours]: what the MLPs would add to any pose alike (a bias) cancels,
+so a frame paired with itself stays put. Trained demo checkpoints of ``"residual"`` added a
+near-constant turn (-0.014 and +0.061 deg per pair, std 0.0003-0.0035 deg over a held-out
+sequence), learned while the levels still under-measured turns, which became a drift of 2-8
+deg/100 m at test.
+
+With an empty MPB (the first pair of a sequence, the first pair of every training clip) there is
+no history to update with, and the Temporal Update passes ``(q^0, t^0)`` through [ours; the paper
+leaves this case open]: a trained update otherwise adds what it learned to add on average, e.g.
+a turn to a frame paired with itself.
 """
 
 from __future__ import annotations
@@ -20,7 +33,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from dvlo4d.geometry import qt_compose, quat_normalize
+from dvlo4d.geometry import qt_compose, quat_conjugate, quat_multiply, quat_normalize
 from dvlo4d.model.layers import MaskedMultiheadAttention, init_pose_output, make_mlp
 from dvlo4d.model.memory import MemoryState
 from dvlo4d.model.precision import float32_region
@@ -115,8 +128,8 @@ class TemporalUpdate(nn.Module):
         activation: str = "leaky_relu",
     ) -> None:
         super().__init__()
-        if mode not in ("direct", "residual"):
-            raise ValueError(f"TemporalUpdate mode must be 'direct' or 'residual', got {mode!r}")
+        if mode not in ("direct", "residual", "anchored"):
+            raise ValueError(f"TemporalUpdate mode must be 'direct', 'residual' or 'anchored', got {mode!r}")
         self.mode = mode
         self.encode_q = make_mlp(4, [hidden, dim], activation=activation)  # F_q0
         self.encode_t = make_mlp(3, [hidden, dim], activation=activation)  # F_t0
@@ -127,13 +140,31 @@ class TemporalUpdate(nn.Module):
 
     @float32_region
     def forward(
-        self, q0: torch.Tensor, t0: torch.Tensor, q_enc: torch.Tensor, t_enc: torch.Tensor
+        self,
+        q0: torch.Tensor,
+        t0: torch.Tensor,
+        q_enc: torch.Tensor,
+        t_enc: torch.Tensor,
+        has_history: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """q0 (B, 4), t0 (B, 3), Q_enc/T_enc (B, dim) -> q^re (B, 4) unit, t^re (B, 3); float32
-        under autocast (model/precision.py)."""
-        q = quat_normalize(self.head_q(torch.cat([self.encode_q(q0), q_enc], -1)))
-        t = self.head_t(torch.cat([self.encode_t(t0), t_enc], -1))
-        if self.mode == "residual":
+        """q0 (B, 4), t0 (B, 3), Q_enc/T_enc (B, dim), has_history (B,) bool (the MPB holds a
+        pose; None: all do) -> q^re (B, 4) unit, t^re (B, 3); ``(q0, t0)`` where there is no
+        history. Float32 under autocast (model/precision.py)."""
+        if self.mode == "anchored":  # the same MLPs at zero motion, in one batch with the pose
+            B = q0.shape[0]
+            q_id = torch.zeros_like(q0)
+            q_id[:, 0] = 1.0
+            q2 = quat_normalize(self.head_q(torch.cat([self.encode_q(torch.cat([q0, q_id])), q_enc.repeat(2, 1)], -1)))
+            t2 = self.head_t(torch.cat([self.encode_t(torch.cat([t0, torch.zeros_like(t0)])), t_enc.repeat(2, 1)], -1))
+            q = quat_multiply(q2[:B], quat_conjugate(q2[B:]))  # (B, 4) dq
+            t = t2[:B] - t2[B:]  # (B, 3) dt
+        else:
+            q = quat_normalize(self.head_q(torch.cat([self.encode_q(q0), q_enc], -1)))
+            t = self.head_t(torch.cat([self.encode_t(t0), t_enc], -1))
+        if self.mode in ("residual", "anchored"):
             q, t = qt_compose(q, t, q0, t0)
             q = quat_normalize(q)
+        if has_history is not None:
+            q = torch.where(has_history[:, None], q, q0)
+            t = torch.where(has_history[:, None], t, t0)
         return q, t

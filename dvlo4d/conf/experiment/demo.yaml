@@ -13,6 +13,14 @@
 #   - model.fine_cost_target=input: the finest cost volume searches frame 2's whole 16 x 256 input
 #     grid, not its 8 x 64 level 0, which samples the surfaces too sparsely (its embedding feeds
 #     the finest level's confidences).
+# and two of the Temporal Interaction and Update:
+#   - model.history_len=5 (tiny: 10): the demo's clips are 8 pairs and their memory starts empty, so
+#     with T_h = 10 the oldest bank slots were never filled in training and always at test; with 5
+#     the last sub-clip (pairs 6-8 of a clip) sees full banks, as every pair of a test sequence does;
+#   - model.tiu_update=anchored: the Temporal Update's correction less its output at zero motion
+#     (dvlo4d/model/temporal.py). With "residual" the trained update added a near-constant turn to
+#     every pair (-0.014 / +0.061 deg), and held-out r_rel of the refined pose was 2-6x the finest
+#     level's on the world of --seed 1 (docs/DEMO.md).
 # The schedule and the data order differ too:
 #   - clips played backwards half of the time (data.reverse_prob=0.5; the paper: 0): without it a
 #     short run learns the speed and the bend of the road from single frames instead of registering
@@ -35,6 +43,8 @@ model:
   pose_solver: point_to_plane
   fine_cost_target: input
   solver_iterations: 3
+  history_len: 5
+  tiu_update: anchored
 data:
   batch_size: 8
   augment: false
