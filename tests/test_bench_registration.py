@@ -9,6 +9,7 @@ from argparse import Namespace
 
 import numpy as np
 import pytest
+from omegaconf import OmegaConf
 
 from dvlo4d.benchmarks import registration as reg
 from dvlo4d.config import load_config
@@ -78,6 +79,9 @@ def test_pair_scores_are_pearson_and_normalised_rmse():
 
 def test_a_fresh_network_learns_moved_pairs_and_the_curve_counts_its_steps(setup):
     cfg, train, val = setup
+    # the point-to-point levels (the demo's recipe before), whose soft matches must be learned;
+    # the point-to-plane ones register moved pairs untrained (the next test)
+    cfg = OmegaConf.merge(cfg, {"model": {"pose_solver": "procrustes"}})
     batches = {
         "moved": reg.validation_batches("moved", val, cfg, pairs=32),
         "real": reg.validation_batches("real", val, cfg, pairs=8),
@@ -94,6 +98,19 @@ def test_a_fresh_network_learns_moved_pairs_and_the_curve_counts_its_steps(setup
     # 0.94 -> 0.61 (eval-mode BatchNorm statistics lag a fast-moving network: 0.34 at step 60)
     assert end["forward_corr"] > 0.85 and end["forward_nrmse"] < 0.6 * start["forward_nrmse"], pts
     assert end["yaw_nrmse"] < 0.75 * start["yaw_nrmse"], pts
+
+
+def test_point_to_plane_levels_register_moved_pairs_before_training(setup):
+    """The demo recipe, untrained: a scan and the same scan moved (yaw up to 3 deg, x up to
+    1.5 m) are registered to a few per cent of the motion's spread, and the per-pair rotation
+    error is a small part of zero rotation's."""
+    cfg, train, val = setup
+    assert cfg.model.pose_solver == "point_to_plane"
+    batches = {"moved": reg.validation_batches("moved", val, cfg, pairs=16)}
+    pts = reg.registration_curve(cfg, "moved", train, batches, steps=0, every=1, seed=0)
+    moved = pts[0]["moved"]
+    assert moved["forward_corr"] > 0.99 and moved["forward_nrmse"] < 0.1 and moved["yaw_nrmse"] < 0.1, moved
+    assert moved["rot_rmse_deg"] < 0.1 * moved["rot_rmse_zero_deg"], moved
 
 
 def test_compare_plots_saved_runs_named_by_their_overrides(tmp_path):

@@ -337,7 +337,8 @@ def test_rpe_delta_matches_loop(kitti_pairs):
     for i in range(len(gt) - delta):
         e = np.linalg.inv(np.linalg.inv(est[i]) @ est[i + delta]) @ (np.linalg.inv(gt[i]) @ gt[i + delta])
         t.append(np.linalg.norm(e[:3, 3]))
-        a.append(math.degrees(math.acos(max(min(0.5 * (np.trace(e[:3, :3]) - 1), 1.0), -1.0))))
+        v = (e[2, 1] - e[1, 2], e[0, 2] - e[2, 0], e[1, 0] - e[0, 1])  # the angle by atan2 (float64)
+        a.append(math.degrees(math.atan2(0.5 * math.hypot(*v), 0.5 * (np.trace(e[:3, :3]) - 1))))
     r = rpe(gt, est, delta)
     assert r.num_pairs == len(t)
     assert r.trans_mean == pytest.approx(np.mean(t), abs=1e-9) and r.trans_rmse == pytest.approx(
