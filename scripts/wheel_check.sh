@@ -44,7 +44,7 @@ mkdir -p "$WORK/user"
 cd "$WORK/user"
 say "from $PWD: dvlo4d --help, dvlo4d config --config demo"
 dvlo4d --help >/dev/null
-dvlo4d config --config demo | grep -q "pose_solver: procrustes"
+dvlo4d config --config demo | grep -q "pose_solver: point_to_plane"
 dvlo4d config --config conf/experiment/kitti_paper.yaml >/dev/null   # a clone's path, read from the package
 case "$(dvlo4d config --path)" in "$WORK"/venv/*) ;; *) echo "the SLURM template is not the installed one" >&2; exit 1;; esac
 if dvlo4d fit >fit_noargs.txt 2>&1; then echo "dvlo4d fit without --config succeeded?" >&2; exit 1; fi
