@@ -12,7 +12,6 @@ import pytest
 import torch
 
 from dvlo4d.geometry import matrix_to_quat, qt_compose, qt_to_matrix, transform_points
-from dvlo4d.model.dvlo4d import DVLO4D
 from dvlo4d.model.grouping import valid_points
 from dvlo4d.model.point_to_plane import (
     PlaneTarget,
@@ -120,7 +119,7 @@ def test_estimate_with_oracle_matches_ends_at_the_true_motion(monkeypatch):
         return E, oracle(xyz1), valid_points(xyz1).reshape(xyz1.shape[0], -1)
 
     def rematch(self, xyz1, feat1, xyz2, feat2):  # the same points in the same order: the same targets
-        return state["y"], valid_points(xyz1).reshape(xyz1.shape[0], -1) | True
+        return state["y"], valid_points(xyz1).reshape(xyz1.shape[0], -1)
 
     monkeypatch.setattr(RefinementLevel, "forward", forward)
     monkeypatch.setattr(type(net.refine[0].cost_volume), "match", match)
@@ -222,8 +221,8 @@ def test_projective_match_finds_the_nearest_point_of_the_window_within_the_gate(
     pts = flat[:, idx] + torch.tensor([0.03, -0.02, 0.01], dtype=torch.float64)
     index, found = projective_match(pts, target, (3, 7), 0.5)
     assert found.all() and torch.equal(index[0], idx)  # moved 4 cm: each finds its own point
-    far = flat[:, idx] + torch.tensor([0.0, 0.0, 3.0], dtype=torch.float64)
-    assert not projective_match(far[:, :5] * 0 + torch.tensor([0.0, 0.0, 200.0]), target, (3, 7), 0.5)[1].any()
+    far = torch.tensor([[[0.0, 0.0, 200.0], [150.0, 3.0, 1.0]]], dtype=torch.float64)  # nothing within the gate
+    assert not projective_match(far, target, (3, 7), 0.5)[1].any()
     assert not projective_match(torch.zeros(1, 4, 3, dtype=torch.float64), target, (3, 7), 0.5)[1].any()
 
 
@@ -348,7 +347,7 @@ def test_a_single_plane_gives_a_finite_pose_and_the_coarse_pose_without_planes()
     d = torch.stack([el.cos()[:, None] * az.cos(), el.cos()[:, None] * az.sin(), el.sin()[:, None].expand(H, W)], -1)
     r = torch.where(d[..., 2] < -0.05, 1.73 / (-d[..., 2]).clamp_min(0.05), torch.zeros(H, W))
     ground = (d * r[..., None])[None]  # (1, H, W, 3)
-    net = DVLO4D(_tiny(pose_solver="point_to_plane", solver_iterations=3, fusion="none", solver_gate=3.0)[0].cfg)
+    net, _ = _tiny(pose_solver="point_to_plane", solver_iterations=3, fusion="none", solver_gate=3.0)
     _perturb_zero_initialised(net)
     net.eval()
     lifted = ground + torch.tensor([0.0, 0.0, 0.1])

@@ -107,7 +107,7 @@ def range_problems(model: Mapping[str, Any]) -> list[str]:
 class ModelConfig:
     """Every hyper-parameter of :class:`dvlo4d.model.dvlo4d.DVLO4D`.
 
-    Point encoder (Section III-A, [ELO] 1.5 and 1.7):
+    Point encoder (Section III-A, [ELO]):
         strides: stride (rows, cols) of each level vs the previous one; 64 x 1800 ->
             16x225, 8x113, 4x57, 4x29 = 3600/904/228/116 queries [paper, ELO].
         channels: output channels of each level's set conv [ELO] (= the last MLP width).
@@ -121,7 +121,7 @@ class ModelConfig:
             points [ELO]; ``load_config`` copies ``data.fov_*`` here and refuses a different
             explicit value (set ``data.fov_*`` only).
 
-    Image encoder (Section III-A, [DVLO] 3.3):
+    Image encoder (Section III-A, [DVLO]):
         image_channels: channels of the four image levels [DVLO].
         image_strides: (first, second) conv stride of each block; (2, 3) then (1, 2) turns
             384 x 1296 into 64x216, 32x108, 16x54, 8x27 [DVLO].
@@ -142,7 +142,7 @@ class ModelConfig:
         fusion_max_depth: points deeper than this (metres along the optical axis) are outside
             the fusion mask [DVLO PC_AREA_SCOPE z <= 70.4].
 
-    Attentive cost volume and refinement (Section III-C, [ELO] 1.8-1.10):
+    Attentive cost volume and refinement (Section III-C, [ELO]):
         cost_dim: embedding width D of cost volumes, masks and up-convolutions [ELO].
         cost_hidden: first MLP width of those blocks [ELO].
         cost_init_window, cost_init_k: window and K_q of the initial (un-warped) cost volume,
