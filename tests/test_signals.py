@@ -15,6 +15,8 @@ import os
 import socket
 import subprocess
 import sys
+import time
+from datetime import timedelta
 from pathlib import Path
 
 import lightning as L
@@ -25,6 +27,7 @@ import torch
 from dvlo4d.config import load_config
 from dvlo4d.data.datamodule import TrainClipDataset, sequence_ids
 from dvlo4d.data.shards import ShardSet
+from dvlo4d.errors import ConfigError
 from dvlo4d.training.callbacks import PreemptionHandler
 from dvlo4d.training.train import fit, run_dir
 
@@ -219,3 +222,26 @@ def test_max_time_stops_inside_the_epoch_resumes_exactly_and_is_each_starts_budg
     assert [reason for _, reason in starts[:2]] == ["trainer.max_time"] * 2
     assert [k for rec, _ in starts for k in rec.keys] == straight["keys"]
     assert np.allclose([x for rec, _ in starts for x in rec.losses], straight["losses"], rtol=0, atol=1e-6)
+
+
+def test_process_clock_budget_counts_this_processs_cpu_time_not_elapsed_time():
+    """trainer.max_time_clock=process: time the process waits (other jobs on the cores, here a
+    sleep) is not charged; CPU time it spends is. Sized by CPU work, so a busy machine only makes
+    the test take longer."""
+    budget = 0.3  # CPU seconds
+    handlers = {
+        name: PreemptionHandler(None, max_time=timedelta(seconds=budget), clock=name) for name in ("wall", "process")
+    }
+    for h in handlers.values():
+        h.on_train_start(None, None)
+    time.sleep(budget + 0.1)  # elapsed, not CPU time
+    assert handlers["wall"]._out_of_time() and not handlers["process"]._out_of_time()
+    start = time.process_time()
+    while time.process_time() - start < budget + 0.05:  # burn CPU time
+        sum(i * i for i in range(1000))
+    assert handlers["process"]._out_of_time()
+
+
+def test_an_unknown_budget_clock_is_a_config_error():
+    with pytest.raises(ConfigError, match="trainer.max_time_clock"):
+        load_config(TINY, ["trainer.max_time_clock=cpu"])

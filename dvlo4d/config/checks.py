@@ -109,6 +109,10 @@ def _all(ok: Callable[[Any], bool], what: str) -> Rule:
 PRECISIONS = ("32-true", "32", "16-mixed", "16", "bf16-mixed", "bf16", "16-true", "bf16-true", "64-true", "64")
 ACCELERATORS = ("auto", "cpu", "gpu", "cuda", "mps", "tpu")
 AUG_PER = ("frame", "clip")  # data.aug_per: the modes of dvlo4d.data.transforms.ClipTransform.augmentations
+MAX_TIME_CLOCKS = (
+    "wall",
+    "process",
+)  # trainer.max_time_clock: the clocks of dvlo4d.training.callbacks.PreemptionHandler
 LR_SCALINGS = ("none", "linear", "sqrt")  # dvlo4d.training.schedule.LR_SCALINGS
 SPLITS = ("train", "val", "test")
 
@@ -166,6 +170,7 @@ RULES: dict[str, Rule] = {
     "trainer.early_stopping_patience": _at_least(0),
     "trainer.max_nonfinite_steps": _at_least(0),
     "trainer.max_time": _duration_or_none(),
+    "trainer.max_time_clock": _one_of(*MAX_TIME_CLOCKS),
     "trainer.cpu_threads": _at_least(0),
 }
 

@@ -19,7 +19,8 @@
   collective: the other ranks may be inside one).
 * :class:`PreemptionHandler` turns SIGUSR1/SIGUSR2/SIGTERM/SIGINT into a flag (never saves inside
   the signal handler, which may interrupt any bytecode, a write included), and so does the end of the time budget
-  ``trainer.max_time`` (one start's budget, counted from the first training batch). At the next
+  ``trainer.max_time`` (one start's budget, counted from the first training batch, in elapsed time
+  or, with ``trainer.max_time_clock=process``, in the training process's CPU time). At the next
   batch boundary all ranks reduce the flag, save ``last.ckpt`` together (once), rank 0 asks
   SLURM to requeue the job where the signal was SLURM's warning signal (SIGUSR1/SIGUSR2 of
   ``#SBATCH --signal``), and training stops; the process exits 0. Because the save happens
@@ -238,6 +239,9 @@ PREEMPTION_SIGNALS = (signal.SIGUSR1, signal.SIGUSR2, signal.SIGTERM, signal.SIG
 REQUEUE_SIGNALS = (signal.SIGUSR1, signal.SIGUSR2)
 
 
+CLOCKS = {"wall": time.monotonic, "process": time.process_time}  # trainer.max_time_clock
+
+
 class PreemptionHandler(L.Callback):
     """Flag-then-save pre-emption, time budget and network stops.
 
@@ -253,6 +257,7 @@ class PreemptionHandler(L.Callback):
         signals: tuple[int, ...] = PREEMPTION_SIGNALS,
         requeue: bool | None = None,
         max_time: timedelta | None = None,
+        clock: str = "wall",
     ):
         self.last = last
         self.signals = signals
@@ -265,7 +270,9 @@ class PreemptionHandler(L.Callback):
         self.network_failure: str | None = None  # what lost a batch's clips (this rank), see the module docstring
         self.stop_error: RemoteUnavailableError | None = None  # set on every rank after a network stop
         self._deadline: float | None = None
-        self.clock = time.monotonic  # seconds; replaceable (tests)
+        # seconds; "process" counts the CPU time of every thread of this process (not its loader
+        # workers), so that jobs sharing the cores do not eat the budget; replaceable (tests)
+        self.clock = CLOCKS[clock]
 
     def request(self, signum: int | None = None, *_: Any) -> None:
         """Signal handler body (also callable directly): only sets a flag."""

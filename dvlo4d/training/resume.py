@@ -43,6 +43,7 @@ SAFE_TO_CHANGE = (
     "run.name",
     "trainer.max_epochs",
     "trainer.max_time",
+    "trainer.max_time_clock",
     "trainer.enable_progress_bar",
     "trainer.log_every_n_steps",
     "trainer.checkpoint_every_n_steps",

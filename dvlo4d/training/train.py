@@ -229,7 +229,7 @@ def build_trainer(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = No
         last,
         # trainer.max_time is handled here, not by Lightning's Timer: it stops inside the epoch
         # (an exact resume) and is one start's budget (Lightning's carries over across resumes)
-        PreemptionHandler(last, max_time=parse_duration(t.max_time)),
+        PreemptionHandler(last, max_time=parse_duration(t.max_time), clock=t.max_time_clock),
         ScheduleReport(root),
     ]
     if t.early_stopping_patience > 0:
