@@ -11,6 +11,8 @@ import os
 import socket
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -132,8 +134,12 @@ def test_which_locks_are_stale():
     assert RL.stale_reason(_record(), me) is None  # a live process here
     assert "not running" in RL.stale_reason(_record(pid=2**22 + 12345), me)
     assert "not running" in RL.stale_reason(_record(pid_start="1"), me)  # the PID now belongs to another process
-    assert "requeued" in RL.stale_reason(_record(slurm_job_id="7"), me)  # this job's run before the requeue
-    assert "requeued" in RL.stale_reason(_record(host="node-b", slurm_job_id="7"), me)
+    # this job's run before the requeue, still alive here: never stale (acquire waits for it)
+    assert RL.stale_reason(_record(slurm_job_id="7"), me) is None
+    assert "not running" in RL.stale_reason(_record(slurm_job_id="7", pid=2**22 + 12345), me)
+    assert "requeue" in RL.stale_reason(_record(host="node-b", slurm_job_id="7"), me)
+    # the same job at the same restart count on another node: a live sibling start, refused
+    assert RL.stale_reason(_record(host="node-b", slurm_job_id="7", slurm_restart_count=1), me) is None
     assert RL.stale_reason(_record(host="node-b", slurm_job_id="8"), me) is None  # cannot tell: refused
     assert RL.stale_reason(_record(host="node-b"), me) is None
 
@@ -178,3 +184,35 @@ def test_only_global_rank_zero_takes_the_lock(clean_env, env, holds):
     for key, value in env.items():
         clean_env.setenv(key, value)
     assert RL.holds_lock() is holds
+
+
+def test_a_requeue_never_takes_over_its_jobs_live_previous_run(tmp_path, clean_env):
+    """Issue 44.1: with SLURM_JOB_ID=777, restart count 0 training, the same command at restart
+    count 1 took the lock over and both trained in one directory. Now it waits for the old
+    process, then is refused (exit 73) naming it; once that process is gone it takes over."""
+    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        record = _record(pid=holder.pid, pid_start=RL._pid_start(holder.pid), slurm_job_id="777", token="old")
+        (tmp_path / ".lock").write_text(json.dumps(record))
+        clean_env.setenv("SLURM_JOB_ID", "777")
+        clean_env.setenv("SLURM_RESTART_COUNT", "1")
+        start = time.monotonic()
+        with pytest.raises(RunLockedError, match=f"pid {holder.pid} .*SLURM job 777.*previous run") as err:
+            RL.RunLock(tmp_path).acquire(requeue_wait_s=1.5)
+        assert err.value.exit_status == 73 and time.monotonic() - start >= 1.5  # it waited first
+        assert json.loads((tmp_path / ".lock").read_text())["token"] == "old"
+        lock = RL.RunLock(tmp_path)
+        threading.Timer(1.0, lambda: (holder.kill(), holder.wait())).start()  # the old process ends (reaped) meanwhile
+        lock.acquire(requeue_wait_s=60)
+        assert json.loads((tmp_path / ".lock").read_text())["token"] == lock.record["token"]
+        lock.release()
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+def test_a_left_takeover_guard_is_named(tmp_path, clean_env):
+    (tmp_path / ".lock").write_text(json.dumps(_record(pid=2**22 + 12345, token="old")))
+    (tmp_path / ".lock.takeover").write_text("")
+    with pytest.raises(RunLockedError, match="lock.takeover"):
+        RL.RunLock(tmp_path).acquire(attempts=2)

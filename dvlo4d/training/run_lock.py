@@ -8,8 +8,13 @@ random token. A second ``dvlo4d fit`` on the same directory is refused with a
 :class:`~dvlo4d.errors.RunLockedError` naming the holder, unless the lock is stale:
 
 * its host is this host and its PID is not running (or is another process now), or
-* it names this job's SLURM job id (with a lower restart count, or from another host): the job
-  was requeued, and SLURM starts a requeued job only after the old one ended.
+* it names this job's SLURM job id with a lower restart count, from another host: the job was
+  requeued, and SLURM starts a requeued job only after the old one ended.
+
+A live holder on this host is never taken over, whatever its restart count. Where it is this
+SLURM job's previous run (a requeue that started while the old process still saves its last
+checkpoint), the start waits up to :data:`REQUEUE_WAIT_S` for it to end, then is refused (exit 73)
+naming the holder.
 
 A stale lock is taken over, with a warning naming the old holder. Two starts that find the same
 stale lock at once serialise on a second ``O_EXCL`` file (``.lock.takeover``), so one of them wins.
@@ -47,6 +52,7 @@ LOCK_NAME = ".lock"
 TAKEOVER_NAME = ".lock.takeover"
 TAKEOVER_STALE_S = 60.0  # a takeover file older than this was left by a start that died mid-takeover
 UNREADABLE_GRACE_S = 10.0  # an unreadable lock younger than this is being written by its holder
+REQUEUE_WAIT_S = 120.0  # how long a requeued start waits for its job's previous run, alive on this host, to end
 
 
 def launch_rank() -> int:
@@ -113,16 +119,17 @@ def describe(record: dict[str, Any]) -> str:
 
 def stale_reason(holder: dict[str, Any], me: dict[str, Any]) -> str | None:
     """Why ``holder``'s lock is stale for ``me``, or None if it may be alive (module docstring)."""
-    same_job = bool(holder.get("slurm_job_id")) and holder.get("slurm_job_id") == me["slurm_job_id"]
     if holder.get("host") == me["host"]:
-        if not _alive(int(holder.get("pid", -1)), holder.get("pid_start")):
-            return "its process is not running"
-        if same_job and int(holder.get("slurm_restart_count", 0)) < me["slurm_restart_count"]:
-            return "it is this SLURM job's previous run (requeued)"
-        return None
-    if same_job:
-        return "it is this SLURM job's run on another node (requeued)"
+        return None if _alive(int(holder.get("pid", -1)), holder.get("pid_start")) else "its process is not running"
+    if earlier_run_of_this_job(holder, me):
+        return "it is this SLURM job's run on another node before its requeue"
     return None
+
+
+def earlier_run_of_this_job(holder: dict[str, Any], me: dict[str, Any]) -> bool:
+    """Whether ``holder`` is this SLURM job before a requeue (the same job id, a lower restart count)."""
+    same_job = bool(holder.get("slurm_job_id")) and holder.get("slurm_job_id") == me["slurm_job_id"]
+    return same_job and int(holder.get("slurm_restart_count", 0)) < int(me["slurm_restart_count"])
 
 
 class RunLock:
@@ -142,28 +149,46 @@ class RunLock:
     def __exit__(self, kind: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None) -> None:
         self.release()
 
-    def acquire(self, attempts: int = 5) -> None:
-        """Take the lock, or raise :class:`RunLockedError` naming the live holder."""
+    def acquire(self, attempts: int = 5, requeue_wait_s: float = REQUEUE_WAIT_S) -> None:
+        """Take the lock, or raise :class:`RunLockedError` naming the live holder. A live holder
+        that is this SLURM job's previous run is waited for, up to ``requeue_wait_s`` seconds."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
         me = own_record()
-        for _ in range(attempts):
+        deadline = time.monotonic() + requeue_wait_s
+        tries = 0
+        while tries < attempts:
             if self._create(me):
                 return
             holder = self._read()
             if holder is None:
                 time.sleep(0.2)  # being written, or removed, just now
+                tries += 1
                 continue
             reason = stale_reason(holder, me)
             if reason is None:
+                if earlier_run_of_this_job(holder, me) and time.monotonic() < deadline:
+                    time.sleep(1.0)  # the requeued job's old process is still saving: not a try
+                    continue
+                waited = (
+                    f" It is this SLURM job's previous run and still ran after {requeue_wait_s:.0f} s."
+                    if earlier_run_of_this_job(holder, me)
+                    else ""
+                )
                 raise RunLockedError(
-                    f"{self.path.parent} is in use by another dvlo4d fit: {describe(holder)} (lock file {self.path}). "
+                    f"{self.path.parent} is in use by another dvlo4d fit: {describe(holder)} (lock file {self.path}).{waited} "
                     f"Wait for it to end, or pick another run.name; if that process is gone, delete the lock file"
                 )
             if self._take_over(holder, me):
                 log.warning("took over the stale lock %s of %s: %s", self.path, describe(holder), reason)
                 return
             time.sleep(0.2)
-        raise RunLockedError(f"{self.path}: cannot take the run directory's lock (other starts are contending for it)")
+            tries += 1
+        guard = self.path.with_name(TAKEOVER_NAME)
+        raise RunLockedError(
+            f"{self.path}: cannot take the run directory's lock: other starts are contending for it, or a start "
+            f"died while taking it over and left {guard} (removed automatically once it is {TAKEOVER_STALE_S:.0f} s "
+            f"old; delete it if no other dvlo4d fit is starting here)"
+        )
 
     def release(self) -> None:
         """Remove the lock file if it is still ours."""
