@@ -128,6 +128,23 @@ def test_model_refuses_shards_with_another_camera_count(ring_world, tmp_path):
         fit(cfg)
 
 
+def test_evaluate_refuses_a_checkpoint_of_another_camera_count_before_the_forward_pass(
+    ring_ckpt, tiny_world, tmp_path, capsys
+):
+    """Issue 44.5: a 7-camera checkpoint on 1-camera shards died in SparseQueryFusion's forward
+    (a traceback, exit 1); now one message names the checkpoint, the data and both counts."""
+    from dvlo4d.cli import main as cli_main
+    from dvlo4d.errors import EXIT_ERROR
+
+    args = ["evaluate", "--ckpt", str(ring_ckpt), "--sequences", "08", "--out", str(tmp_path / "e"), "--no-progress"]
+    for flag, data in (("--shards", tiny_world["val"]), ("--kitti-root", tiny_world["kitti"])):
+        assert cli_main([*args, flag, str(data)]) == EXIT_ERROR
+        err = capsys.readouterr().err
+        assert f"{ring_ckpt} was trained with model.num_cameras=7, but {data} holds 1 camera(s)" in err, err
+        assert "Traceback" not in err
+    assert not (tmp_path / "e" / "metrics.json").exists()
+
+
 def test_argoverse_paper_config_builds_and_runs_a_seven_camera_forward_pass():
     cfg = load_config(REPO / "conf" / "experiment" / "argoverse.yaml")
     assert cfg.model.num_cameras == 7 and cfg.data.image_scale == 0.25

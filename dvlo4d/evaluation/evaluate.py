@@ -196,6 +196,21 @@ def kiss_icp_trajectory(
     return lidar_relative_to_cam_trajectory(relative_poses(lidar), source.Tr, start=start)
 
 
+def check_cameras(
+    module: WithNetwork, ckpt: str | Path, shards: ShardSet | None, kitti_root: str | Path | None
+) -> None:
+    """The checkpoint's camera count N_c against the data's, before any forward pass (a KITTI
+    tree has one camera, image_2)."""
+    want = int(module.cfg.model.num_cameras)
+    have = shards.num_cameras if shards is not None else 1
+    if have != want:
+        data = shards.root if shards is not None else kitti_root
+        raise ConfigError(
+            f"{ckpt} was trained with model.num_cameras={want}, but {data} holds {have} camera(s) per frame: "
+            f"evaluate it on data with {want} camera(s), or train a checkpoint for {have}"
+        )
+
+
 def evaluate(
     ckpt: str | Path,
     sequences: list[str],
@@ -246,6 +261,7 @@ def evaluate(
         for seq in sequences:
             kitti.open_sequence(kitti_root, seq)
     module = load_trained(ckpt, device, trust_checkpoint)
+    check_cameras(module, ckpt, shard_set, kitti_root)
     if module.device.type == "cpu":
         from dvlo4d.runtime.threads import use_threads
 
