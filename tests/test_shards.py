@@ -95,7 +95,7 @@ def test_round_trip_is_exact_and_manifest_matches_files(kitti_root, tmp_path):
     assert [c["key"] for c in manifest["clips"]] == ["00_000000", "00_000004", "00_000008", "01_000000", "01_000004"]
     assert any("02" in n and "shorter than one clip" in n for n in notes)
     assert any("00" in n and "last 1 of 14" in n for n in notes)
-    assert manifest["sequences"]["02"]["num_clips"] == 0 and manifest["sequences"]["00"]["num_frames"] == 14
+    assert "02" not in manifest["sequences"] and manifest["sequences"]["00"]["num_frames"] == 14
     assert len(manifest["shards"]) > 1, "a small shard size must roll over to several shards"
     assert sorted(p.name for p in out.glob("*.tar")) == [s["name"] for s in manifest["shards"]]
     assert all(s["name"].startswith("train-") for s in manifest["shards"])
@@ -282,11 +282,13 @@ def test_cli_writes_shards(kitti_root, tmp_path):
     summary = json.loads(res.stdout)
     assert summary["clips"] == 5 and summary["shards"] == len(list(out.glob("cli-*.tar")))
     assert "02" in res.stderr and "shorter than one clip" in res.stderr
-    assert summary["sequences"]["02"] == {
-        "num_frames": 3,
-        "num_clips": 0,
+    # the manifest lists only what it holds: 02 is in the notes, not among the sequences
+    assert sorted(summary["sequences"]) == ["00", "01"] and any("02" in n for n in summary["notes"])
+    assert summary["sequences"]["01"] == {
+        "num_frames": 9,
+        "num_clips": 2,
         "cameras": 1,
-        "source": str(root / "sequences" / "02"),
+        "source": str(root / "sequences" / "01"),
     }
 
 
@@ -302,3 +304,30 @@ def test_clip_keys_have_no_dots():
     assert S.clip_key("05", 1200) == "05_001200"
     with pytest.raises(ValueError):
         S.clip_key("0.5", 0)
+
+
+def test_a_one_frame_sequence_is_left_out_of_the_manifest_and_an_old_listing_is_named(tmp_path):
+    """Issue 44.6: ``shards --kind sequences`` said "not written" for a one-frame sequence but
+    listed it in the manifest; reading it then died in read_frames."""
+    make_kitti(tmp_path / "k", {"03": 5, "04": 1})
+    notes = []
+    cfg = S.WriteConfig(str(tmp_path / "k"), ["03", "04"], str(tmp_path / "s"), 4, kind="sequences")
+    m = S.write_shards(cfg, progress=False, log=notes.append)
+    assert sorted(m["sequences"]) == ["03"] and {c["sequence"] for c in m["clips"]} == {"03"}
+    assert any("sequence 04: 1 frame(s), no frame pair" in n for n in notes) and m["notes"] == notes
+    with pytest.raises(DataFormatError, match="04 not in this shard set"):
+        S.ShardSet(tmp_path / "s").clips_of(["04"])
+    # a manifest written before the fix lists the sequence without chunks: named, not a crash
+    path = tmp_path / "s" / "manifest.json"
+    old = json.loads(path.read_text())
+    old["sequences"]["04"] = {**old["sequences"]["03"], "num_frames": 1, "num_clips": 0}
+    path.write_text(json.dumps(old))
+    with pytest.raises(DataFormatError, match="sequence 04: 1 frame\\(s\\) and no chunk: too short to pair"):
+        S.ShardSet(tmp_path / "s").sequence_clips("04")
+
+
+def test_a_set_with_nothing_to_write_is_an_error_and_leaves_no_folder(tmp_path):
+    make_kitti(tmp_path / "k", {"04": 1})
+    with pytest.raises(ConfigError, match="no clip to write for sequence\\(s\\) 04: sequence 04: 1 frame"):
+        write(tmp_path / "k", tmp_path / "s", ["04"], kind="sequences")
+    assert not (tmp_path / "s").exists()

@@ -176,6 +176,13 @@ class ShardSet:
     def sequence_clips(self, sequence: str) -> list[ClipEntry]:
         """The chunks of a sequence shard set in frame order (checked to chain without gaps)."""
         chunks = self._by_sequence.get(sequence, [])
+        if not chunks:
+            frames = self.sequences[sequence]["num_frames"]
+            raise DataFormatError(
+                self.root / MANIFEST,
+                f"sequence {sequence}: {frames} frame(s) and no chunk: too short to pair, nothing to read "
+                f"(shard sets written now leave such sequences out; drop it from the sequences asked for)",
+            )
         expect = 0
         for c in chunks:
             if c.first_frame != expect:

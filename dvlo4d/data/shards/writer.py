@@ -228,6 +228,7 @@ def write_shards(
     cfg.validate()
     log = log or (lambda msg: print(msg, file=sys.stderr))
     out = Path(cfg.out)
+    new_folder = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
     created = cfg.resolved()
     done = _resume_state(out, created, overwrite)
@@ -238,6 +239,11 @@ def write_shards(
     plans, seq_info, notes = [], {}, []
     for s, seq in seqs.items():
         p, note = plan_clips(len(seq), s, cfg.clip_len, created["stride"], cfg.kind)
+        if note:
+            notes.append(note)
+            log(note)
+        if not p:
+            continue  # nothing written: the manifest lists only what it holds
         plans += p
         seq_info[s] = {
             "num_frames": len(seq),
@@ -247,9 +253,10 @@ def write_shards(
             "cameras": camera_records(seq),
             "Tr": np.asarray(seq.lidar_to_reference).tolist(),
         }
-        if note:
-            notes.append(note)
-            log(note)
+    if not plans:
+        if new_folder:
+            out.rmdir()  # nothing was written: no empty shard folder left behind
+        raise ConfigError(f"{cfg.root}: no clip to write for sequence(s) {', '.join(seqs)}: {'; '.join(notes)}")
     clips = [ClipEntry.from_dict(c) for c in done["clips"]]
     shards = list(done["shards"])
     if [c.key for c in clips] != [p.key for p in plans[: len(clips)]]:
