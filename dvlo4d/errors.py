@@ -16,6 +16,7 @@ job to requeue from a job whose data, config or storage needs a person (docs/FAU
 
 from __future__ import annotations
 
+import errno
 import os
 
 EXIT_OK = 0
@@ -77,3 +78,29 @@ class RunLockedError(DVLO4DError):
     """The run directory is held by another ``dvlo4d fit`` (its lock file names the holder)."""
 
     exit_status = EXIT_RUN_LOCKED
+
+
+_CAUSES = {
+    errno.EROFS: "the file system is read-only",
+    errno.ENOSPC: "no space is left on the device",
+    errno.EDQUOT: "the disk quota is exceeded",
+    errno.EACCES: "permission denied",
+    errno.EPERM: "operation not permitted",
+}
+
+
+class StorageError(DVLO4DError):
+    """A path could not be written (a read-only file system, a full disk, no permission); the
+    message names the path, what was being done and the cause in words."""
+
+    def __init__(self, path: str | os.PathLike, doing: str, exc: OSError):
+        self.path = os.fspath(path)
+        self.cause = _CAUSES.get(exc.errno or -1, exc.strerror or str(exc))
+        super().__init__(
+            f"{self.path}: cannot {doing}: {self.cause} ({errno.errorcode.get(exc.errno or -1, 'OSError')})"
+        )
+
+
+def is_storage_error(exc: OSError) -> bool:
+    """Whether ``exc`` is the storage refusing a write (read-only, full, over quota, no permission)."""
+    return exc.errno in _CAUSES

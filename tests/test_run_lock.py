@@ -216,3 +216,39 @@ def test_a_left_takeover_guard_is_named(tmp_path, clean_env):
     (tmp_path / ".lock.takeover").write_text("")
     with pytest.raises(RunLockedError, match="lock.takeover"):
         RL.RunLock(tmp_path).acquire(attempts=2)
+
+
+@pytest.mark.parametrize("where", ["mkdir", "open", "fsync"])
+def test_a_run_root_that_cannot_be_written_is_one_message_and_leaves_no_empty_lock(
+    tiny_world, tmp_path, monkeypatch, capsys, where
+):
+    """Issue 44.2: a read-only run root was an OSError traceback (exit 1), and a full disk at
+    the lock left a 0-byte .lock. The faults are injected (this suite may run as root, which a
+    chmod does not stop)."""
+    import errno
+
+    code = {"mkdir": errno.EROFS, "open": errno.EROFS, "fsync": errno.ENOSPC}[where]
+
+    def fail(*args, **kwargs):
+        raise OSError(code, os.strerror(code))
+
+    real_open = os.open
+    if where == "mkdir":
+        monkeypatch.setattr(Path, "mkdir", fail)
+    elif where == "open":
+        monkeypatch.setattr(
+            os, "open", lambda p, *a, **k: fail() if str(p).endswith(".lock") else real_open(p, *a, **k)
+        )
+    else:
+        monkeypatch.setattr(os, "fsync", fail)
+    args = ["fit", "--config", str(TINY), *tiny_overrides(tiny_world, tmp_path)]
+    assert cli_main(args) == EXIT_ERROR
+    err = capsys.readouterr().err
+    run = tmp_path / "tiny"
+    want = {
+        "mkdir": f"{run}: cannot create the run directory: the file system is read-only (EROFS)",
+        "open": f"{run / '.lock'}: cannot create the run directory's lock: the file system is read-only (EROFS)",
+        "fsync": f"{run / '.lock'}: cannot write the run directory's lock: no space is left on the device (ENOSPC)",
+    }[where]
+    assert want in err and "Traceback" not in err, err
+    assert not list(tmp_path.rglob(".lock"))

@@ -4,6 +4,8 @@ sequence shards, and errors for missing/mismatched files."""
 from __future__ import annotations
 
 import json
+import os
+import re
 import subprocess
 import sys
 import tarfile
@@ -331,3 +333,28 @@ def test_a_set_with_nothing_to_write_is_an_error_and_leaves_no_folder(tmp_path):
     with pytest.raises(ConfigError, match="no clip to write for sequence\\(s\\) 04: sequence 04: 1 frame"):
         write(tmp_path / "k", tmp_path / "s", ["04"], kind="sequences")
     assert not (tmp_path / "s").exists()
+
+
+def test_a_full_disk_while_writing_shards_is_one_message(kitti_root, tmp_path, monkeypatch, capsys):
+    """Issue 44, minor: a full disk during ``dvlo4d shards`` was a traceback."""
+    import errno
+
+    from dvlo4d.cli import main as cli_main
+    from dvlo4d.runtime import files
+
+    root, _ = kitti_root
+    real = files.os.fsync
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))  # as a write() or fsync() raises it: no file
+
+    monkeypatch.setattr(files.os, "fsync", full)
+    code = cli_main(
+        ["shards", "--kitti-root", str(root), "--sequences", "01", "--clip-len", "4", "--out", str(tmp_path / "s")]
+    )
+    monkeypatch.setattr(files.os, "fsync", real)
+    err = capsys.readouterr().err
+    assert code == 2 and "Traceback" not in err, err
+    assert re.search(
+        f"error: {tmp_path / 's'}/[^ ]+: cannot write: no space is left on the device \\(ENOSPC\\)", err
+    ), err

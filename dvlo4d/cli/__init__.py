@@ -15,7 +15,7 @@ import sys
 
 from dvlo4d import __version__
 from dvlo4d.cli.help import HelpFormatter, examples_epilog
-from dvlo4d.errors import DVLO4DError
+from dvlo4d.errors import DVLO4DError, StorageError, is_storage_error
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -50,3 +50,11 @@ def main(argv: list[str] | None = None) -> int:
     except DVLO4DError as exc:
         print(f"dvlo4d {args.command}: error: {exc}", file=sys.stderr)
         return exc.exit_status  # 2, or a status a batch script acts on (dvlo4d/errors.py)
+    except OSError as exc:
+        if not is_storage_error(exc):
+            raise
+        # a read-only folder, a full disk or a quota met by any output (shards, evaluate, logs):
+        # one line naming the path, not a traceback; what was written before is valid
+        err = StorageError(exc.filename or "(an output file)", "write", exc)
+        print(f"dvlo4d {args.command}: error: {err}", file=sys.stderr)
+        return err.exit_status

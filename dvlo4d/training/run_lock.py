@@ -44,7 +44,7 @@ from typing import Any
 
 from lightning.fabric.plugins.environments import SLURMEnvironment, TorchElasticEnvironment
 
-from dvlo4d.errors import RunLockedError
+from dvlo4d.errors import RunLockedError, StorageError
 
 log = logging.getLogger(__name__)
 
@@ -152,7 +152,10 @@ class RunLock:
     def acquire(self, attempts: int = 5, requeue_wait_s: float = REQUEUE_WAIT_S) -> None:
         """Take the lock, or raise :class:`RunLockedError` naming the live holder. A live holder
         that is this SLURM job's previous run is waited for, up to ``requeue_wait_s`` seconds."""
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise StorageError(self.path.parent, "create the run directory", exc) from exc
         me = own_record()
         deadline = time.monotonic() + requeue_wait_s
         tries = 0
@@ -200,14 +203,22 @@ class RunLock:
         self.record = None
 
     def _create(self, me: dict[str, Any]) -> bool:
+        """Create the lock holding ``me``; False if it exists. A lock that cannot be written
+        whole (no space, a read-only file system) is removed, never left empty."""
         try:
             fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
         except FileExistsError:
             return False
-        with os.fdopen(fd, "w") as f:
-            json.dump(me, f)
-            f.flush()
-            os.fsync(f.fileno())
+        except OSError as exc:
+            raise StorageError(self.path, "create the run directory's lock", exc) from exc
+        try:
+            with os.fdopen(fd, "w") as f:
+                json.dump(me, f)
+                f.flush()
+                os.fsync(f.fileno())
+        except OSError as exc:
+            self.path.unlink(missing_ok=True)
+            raise StorageError(self.path, "write the run directory's lock", exc) from exc
         self.record = me
         return True
 
