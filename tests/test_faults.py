@@ -390,6 +390,14 @@ def test_evaluate_names_a_missing_checkpoint_and_an_unknown_sequence(trained, ca
         ("data.sub_clip_len=0", "data.sub_clip_len=0 must be >= 1"),
         ("data.max_corrupt_fraction=1.5", "data.max_corrupt_fraction=1.5 must be in [0, 1]"),
         ("trainer.max_time=10min", "trainer.max_time='10min' must be \"DD:HH:MM:SS\""),
+        # issue 44, minor: these wrote outside run.root, or were tracebacks
+        ("run.name=../x", "run.name='../x' must be a folder name under run.root"),
+        ("run.name=/abs", "run.name='/abs' must be a folder name under run.root"),
+        (
+            "trainer.max_time=${oc.env:DVLO4D_TEST_UNSET}",
+            "cannot resolve config key 'trainer.max_time': KeyError raised while resolving interpolation: "
+            "\"Environment variable 'DVLO4D_TEST_UNSET' not found\"",
+        ),
     ],
 )
 def test_out_of_range_config_values_are_refused_by_dvlo4d_config(override, message, capsys):
@@ -397,3 +405,11 @@ def test_out_of_range_config_values_are_refused_by_dvlo4d_config(override, messa
         load_config(TINY, [override])
     assert cli_main(["config", "--config", str(TINY), override]) == 2
     assert message in capsys.readouterr().err
+
+
+def test_a_value_where_a_section_belongs_names_the_section(tmp_path, capsys):
+    """Issue 44, minor: ``run: [1, 2]`` said "bad config key '': None"."""
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("run: [1, 2]\n")
+    assert cli_main(["config", "--config", str(bad)]) == 2
+    assert f"{bad}: bad config key 'run': must be a section (key: value lines), got list" in capsys.readouterr().err

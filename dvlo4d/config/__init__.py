@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from dvlo4d.config.checks import check_values
@@ -195,9 +195,24 @@ def _merge(base: DictConfig, other: Any, source: str) -> DictConfig:
     try:
         return OmegaConf.merge(base, other)
     except OmegaConfBaseException as exc:
-        key = getattr(exc, "full_key", None) or ""
-        reason = str(getattr(exc, "msg", exc)).splitlines()[0]
+        key = getattr(exc, "full_key", None) or _misplaced_section(base, other) or ""
+        reason = str(getattr(exc, "msg", None) or exc or type(exc).__name__).splitlines()[0]
+        if not getattr(exc, "full_key", None) and key:
+            reason = f"must be a section (key: value lines), got {type(_plain(other)[key]).__name__}"
         raise ConfigError(f"{source}: bad config key '{key}': {reason}") from None
+
+
+def _plain(node: Any) -> Any:
+    return OmegaConf.to_container(node) if isinstance(node, (DictConfig, ListConfig)) else node
+
+
+def _misplaced_section(base: DictConfig, other: Any) -> str | None:
+    """The top-level key of ``other`` that holds a value where the schema has a section
+    (``run: [1, 2]``), which OmegaConf reports without naming the key."""
+    plain = _plain(other)
+    if not isinstance(plain, dict):
+        return None
+    return next((k for k, v in plain.items() if isinstance(base.get(k), DictConfig) and not isinstance(v, dict)), None)
 
 
 # The network re-projects warped points onto the grid the data code projected the scan to, so
@@ -237,7 +252,12 @@ def load_config(path: str | os.PathLike | None = None, overrides: list[str] | No
         dotlist = OmegaConf.from_dotlist(list(overrides))
         cfg = _merge(cfg, dotlist, "command line")
         explicit.append(dotlist)
-    OmegaConf.resolve(cfg)
+    try:
+        OmegaConf.resolve(cfg)
+    except OmegaConfBaseException as exc:  # ${oc.env:UNSET}, ${missing.key}
+        key = getattr(exc, "full_key", None) or "?"
+        reason = str(getattr(exc, "msg", None) or exc).splitlines()[0]
+        raise ConfigError(f"{path or 'command line'}: cannot resolve config key '{key}': {reason}") from None
     _tie_fov(cfg, OmegaConf.merge(*explicit) if explicit else None, str(path or "command line"))
     check_values(cfg)
     OmegaConf.set_readonly(cfg, True)

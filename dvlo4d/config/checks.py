@@ -69,6 +69,16 @@ def _limit_batches() -> Rule:
     ), "must be a number of batches (int >= 0) or a fraction in [0, 1] (float)"
 
 
+def _inside_run_root() -> Rule:
+    """``run.name``: a folder under ``run.root`` (sub-folders allowed), never a path out of it."""
+
+    def ok(v: Any) -> bool:
+        parts = str(v).replace("\\", "/").split("/")
+        return bool(str(v).strip()) and not str(v).startswith("/") and all(p not in ("..", "") for p in parts)
+
+    return ok, "must be a folder name under run.root (no '..', no absolute path, no empty part)"
+
+
 def _one_of(*values: Any) -> Rule:
     return (lambda v: v in values), f"must be one of {', '.join(map(str, values))}"
 
@@ -172,6 +182,7 @@ RULES: dict[str, Rule] = {
     "trainer.max_time": _duration_or_none(),
     "trainer.max_time_clock": _one_of(*MAX_TIME_CLOCKS),
     "trainer.cpu_threads": _at_least(0),
+    "run.name": _inside_run_root(),
 }
 
 
