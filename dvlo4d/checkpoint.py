@@ -22,6 +22,7 @@ from __future__ import annotations
 import os
 import pickle
 import re
+import zipfile
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -93,11 +94,20 @@ def checkpoint_problem(path: Path, opt_in: str, trust: bool = False) -> str | No
     try:
         if path.stat().st_size == 0:
             return "empty file (0 bytes)"
-        ckpt = load_checkpoint(path, opt_in, trust, mmap=True)
+        with path.open("rb") as f:
+            head = f.read(2)
+        is_zip = zipfile.is_zipfile(path)
+        if head == b"PK" and not is_zip:
+            return "truncated checkpoint (a zip archive without its end: the write was cut short, e.g. by a full disk)"
+        # torch.save's zip format loads memory-mapped; a legacy (non-zip) file cannot, and loads whole
+        ckpt = load_checkpoint(path, opt_in, trust, mmap=is_zip)
     except UntrustedCheckpointError:
         raise
     except Exception as exc:  # zip, EOF, unpickling errors come in many types
-        return f"unreadable checkpoint, probably truncated ({type(exc).__name__}: {exc})"
+        kind = (
+            "damaged checkpoint" if is_zip else "unreadable file (neither torch.save's zip format nor its legacy one)"
+        )
+        return f"{kind} ({type(exc).__name__}: {exc})"
     if not isinstance(ckpt, dict) or "state_dict" not in ckpt or "loops" not in ckpt:
         return "not a training checkpoint (no state_dict / loop state)"
     return None

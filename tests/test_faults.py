@@ -342,7 +342,7 @@ def test_a_damaged_last_ckpt_is_named_and_the_newest_good_checkpoint_resumes(tra
     cfg = _cfg(trained, **{"run.ckpt_path": "last"})
     with caplog.at_level(logging.WARNING, logger="dvlo4d.training.resume"):
         assert resolve_ckpt_path(cfg, trained["root"]) == str(good)
-    assert f"{last}: unreadable checkpoint, probably truncated" in caplog.text and str(good) in caplog.text
+    assert f"{last}: truncated checkpoint (a zip archive without its end" in caplog.text and str(good) in caplog.text
     good.unlink()
     last.write_bytes(b"")
     with pytest.raises(DataFormatError, match=r"no checkpoint of this run loads: .*last.ckpt: empty file \(0 bytes\)"):

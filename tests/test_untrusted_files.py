@@ -142,6 +142,18 @@ def test_resume_refuses_the_crafted_checkpoint_explicit_or_as_last(crafted, tmp_
     assert not crafted["marker"].exists()
 
 
+def test_a_legacy_non_zip_checkpoint_is_no_truncated_one(tmp_path):
+    """Issue 44, minor: a legacy (non-zip) torch.save file was called "probably truncated"
+    (the memory-mapped load only reads the zip format); it loads now, and garbage is named as such."""
+    plain = _plain_checkpoint(tmp_path / "plain.ckpt")
+    legacy = tmp_path / "legacy.ckpt"
+    torch.save(torch.load(plain, weights_only=True), legacy, _use_new_zipfile_serialization=False)
+    assert legacy.read_bytes()[:2] != b"PK" and checkpoint_problem(legacy, "--x") is None
+    junk = tmp_path / "junk.ckpt"
+    junk.write_bytes(b"not a checkpoint at all")
+    assert checkpoint_problem(junk, "--x").startswith("unreadable file (neither torch.save's zip format")
+
+
 def test_a_plain_checkpoint_loads_weights_only_and_an_extra_type_needs_the_opt_in(tmp_path):
     plain = _plain_checkpoint(tmp_path / "plain.ckpt")
     assert unsafe_globals(plain) == [] and checkpoint_problem(plain, "--x") is None
