@@ -11,6 +11,7 @@ from __future__ import annotations
 import http.server
 import re
 import threading
+import time
 from pathlib import Path
 
 import lightning as L
@@ -20,7 +21,7 @@ import torch
 from dvlo4d.cli import main as cli_main
 from dvlo4d.data import remote as R
 from dvlo4d.data.shards import ShardSet, WriteConfig, write_shards
-from dvlo4d.errors import EXIT_REQUEUE, RemoteUnavailableError
+from dvlo4d.errors import EXIT_REQUEUE, DataFormatError, RemoteUnavailableError
 
 from .conftest import tiny_overrides
 from .test_streaming import ALL_KEYS, B, module, run_epoch, world  # noqa: F401 (world: the fixture)
@@ -36,6 +37,7 @@ class OutageServer:
     def __init__(self, root: Path):
         self.root = root
         self.serving = threading.Event()
+        self.trickle: tuple[int, float] | None = None  # (bytes per write, seconds between writes): a slow server
         self.port = 0
         self.up()
 
@@ -64,10 +66,13 @@ class OutageServer:
                 self.send_header("Content-Length", str(hi - lo))
                 self.end_headers()
                 self.close_connection = True
-                for start in range(lo, hi if body else lo, CHUNK):
+                step, pause = server.trickle or (CHUNK, 0.0)
+                for start in range(lo, hi if body else lo, step):
                     if not server.serving.is_set():
                         return  # the outage: the connection closes mid-body
-                    self.wfile.write(data[start : min(start + CHUNK, hi)])
+                    self.wfile.write(data[start : min(start + step, hi)])
+                    self.wfile.flush()
+                    time.sleep(pause)
 
         return Handler
 
@@ -253,3 +258,22 @@ def test_corrupt_clips_past_the_limit_save_last_ckpt_first_and_exit_2(tiny_world
     assert "data.max_corrupt_fraction" in capsys.readouterr().err
     step, epochs = _progress(tmp_path / "corrupt" / "checkpoints" / "last.ckpt")
     assert step > 0 and epochs == 0  # the batches before the stop are kept
+
+
+def test_a_trickling_server_counts_as_stalled_not_as_a_slow_success(world, server):
+    """Issue 44.4: a server trickling 1 KB at a time, each write well inside the stall timeout,
+    held a batch for minutes without a word. Below data.remote_min_bytes_per_s over a
+    remote_timeout_s window the transfer counts as stalled: retried, then the shard's rest is
+    skipped like a damaged one (counted by the loaders)."""
+    name = sorted(p.name for p in (world["root"] / "train").glob("*.tar"))[0]
+    size = (world["root"] / "train" / name).stat().st_size
+    assert size > 64 << 10, "the shard must take several windows to trickle"
+
+    def reader(floor: float) -> R.ShardReader:
+        return R.ShardReader(lambda n: server.url(f"train/{n}"), {name: size}, 1, 0.5, 0.0, floor)
+
+    whole = (world["root"] / "train" / name).read_bytes()
+    assert reader(64 << 10).read(name, 0, size) == whole  # at full speed the floor changes nothing
+    server.trickle = (1024, 0.05)  # at most 20 KB/s, one write every 50 ms
+    with pytest.raises(DataFormatError, match="bytes/s over .* below data.remote_min_bytes_per_s=65536"):
+        reader(64 << 10).read(name, 0, size)

@@ -245,3 +245,39 @@ def test_process_clock_budget_counts_this_processs_cpu_time_not_elapsed_time():
 def test_an_unknown_budget_clock_is_a_config_error():
     with pytest.raises(ConfigError, match="trainer.max_time_clock"):
         load_config(TINY, ["trainer.max_time_clock=cpu"])
+
+
+WATCHDOG_JOB = """
+import signal, sys, time
+from dvlo4d.training.callbacks import LastCheckpoint, PreemptionHandler
+from dvlo4d.training.watchdog import LoaderWatchdog
+ckpt_dir = sys.argv[1]
+last = LastCheckpoint(ckpt_dir, every_n_batches=0)
+dog = LoaderWatchdog(grace_s=1.0, checkpoint=last.path, poll_s=0.05)
+handler = PreemptionHandler(last, watchdog=dog)
+signal.signal(signal.SIGTERM, handler.request)
+dog.on_train_batch_start(None, None, None, 0)  # computing a batch: the boundary will come
+print("computing", flush=True)
+signal.raise_signal(signal.SIGTERM)
+time.sleep(3.0)  # a batch that computes 3 x the grace is waited for
+print("computed", flush=True)
+dog.on_train_batch_end(None, None, None, None, 0)  # the next fetch hangs (a stalled shard server)
+time.sleep(60)
+print("never", flush=True)
+"""
+
+
+def test_a_signal_during_a_stuck_fetch_exits_75_within_the_grace_but_a_long_batch_is_waited_for(tmp_path):
+    """Issue 44.4: a SIGTERM while a trickling shard server held the loader had no effect for
+    minutes (the flag is read at a batch boundary that never came); under SLURM the SIGKILL then
+    found nothing saved. Now the wait for a batch after a signal is bounded by
+    trainer.signal_grace_s; computing a batch is not a wait."""
+    (tmp_path / "last.ckpt").write_bytes(b"saved before")
+    start = time.monotonic()
+    res = subprocess.run(
+        [sys.executable, "-c", WATCHDOG_JOB, str(tmp_path)], capture_output=True, text=True, timeout=50
+    )
+    assert res.returncode == 75, (res.stdout, res.stderr)
+    assert res.stdout.split() == ["computing", "computed"] and time.monotonic() - start < 50
+    assert "signal SIGTERM: the data loader delivered no batch for" in res.stderr
+    assert f"a resume starts from {tmp_path / 'last.ckpt'} as last saved" in res.stderr

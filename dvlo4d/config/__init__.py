@@ -85,6 +85,7 @@ class TrainerConfig:
     max_nonfinite_steps: int = 100  # stop after this many skipped NaN/Inf steps; 0 = never stop
     max_time: str | None = None  # wall-clock budget of one start, "DD:HH:MM:SS" from the first batch (stops inside the epoch, last.ckpt written; a resume gets a new budget)
     max_time_clock: str = "wall"  # what trainer.max_time counts: "wall" (elapsed time) or "process" (CPU time of the training process, its threads included: a budget of compute that other jobs on a shared machine do not eat; loader workers, data.num_workers > 0, are not counted)
+    signal_grace_s: float = 60.0  # after a pre-emption signal, the longest wait for the data loader's next batch; past it the run exits 75 (requeue) with the last saved checkpoint (a stalled shard server must not make a job deaf to SIGTERM); 0: wait forever
     enable_progress_bar: bool = True  # Lightning's progress bar
     cpu_threads: int = 0  # torch intra-op threads on a CPU (0: the rule of dvlo4d/runtime/threads.py from the model's input size, the batch and the cores free; tiny models get 1)
     callbacks: list[str] = field(default_factory=list)  # extra Lightning callbacks on every rank, as "package.module:Class" (constructed without arguments)

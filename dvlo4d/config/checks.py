@@ -150,6 +150,7 @@ RULES: dict[str, Rule] = {
     "data.shuffle_buffer": _at_least(0),
     "data.remote_retries": _at_least(0),
     "data.remote_timeout_s": _positive(),
+    "data.remote_min_bytes_per_s": _at_least(0),
     "data.global_batch_size": _at_least(1),  # null: batch_size x devices x nodes (skipped)
     "loss.beta": _at_least(0),
     "optim.lr": _positive(),
@@ -182,6 +183,7 @@ RULES: dict[str, Rule] = {
     "trainer.max_time": _duration_or_none(),
     "trainer.max_time_clock": _one_of(*MAX_TIME_CLOCKS),
     "trainer.cpu_threads": _at_least(0),
+    "trainer.signal_grace_s": _at_least(0),
     "run.name": _inside_run_root(),
 }
 

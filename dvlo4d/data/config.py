@@ -28,6 +28,7 @@ class DataConfig:
     shuffle_buffer: int = 4  # clips per loader worker in the streaming shuffle buffer (remote training shards; <= 1: none)
     remote_retries: int = 3  # reconnections per shard after a dropped or stalled connection; then the rest of the shard is skipped
     remote_timeout_s: float = 30.0  # seconds a remote connect or read may stall before it counts as dropped
+    remote_min_bytes_per_s: float = 65536.0  # a remote transfer slower than this over any remote_timeout_s window counts as stalled (dropped and retried); 0: no floor
     remote_retry_window_s: float = 300.0  # seconds an unreachable shard server is retried (capped exponential backoff) before the run saves last.ckpt and exits 75 (requeue; docs/FAULT_TOLERANCE.md)
     allow_pipe: bool = False  # data.*_shards may be a pipe: command (run by the shell); off, so that a config from elsewhere cannot run commands unasked
     # cylindrical grid (EfficientLO-Net, IRMVLab/EfficientLO-Net; docs/ARCHITECTURE.md)

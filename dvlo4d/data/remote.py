@@ -119,8 +119,16 @@ class RemoteShardSet(ShardSet):
     """A shard set at a URL or behind a ``pipe:`` command (see the module docstring); the same
     manifest checks and clip decoding as a local set, its bytes read by a :class:`ShardReader`."""
 
-    def __init__(self, spec: str, retries: int = 3, timeout_s: float = 30.0, retry_window_s: float = 0.0):
+    def __init__(
+        self,
+        spec: str,
+        retries: int = 3,
+        timeout_s: float = 30.0,
+        retry_window_s: float = 0.0,
+        min_bytes_per_s: float = 0.0,
+    ):
         self.spec = parse_spec(spec)
+        self.min_bytes_per_s = float(min_bytes_per_s)
         self.root = RemoteRoot(self.spec)  # type: ignore[assignment]
         self.retries, self.timeout_s, self.retry_window_s = int(retries), float(timeout_s), float(retry_window_s)
         if self.retries < 0 or not self.timeout_s > 0 or self.retry_window_s < 0:
@@ -175,7 +183,9 @@ class RemoteShardSet(ShardSet):
     def reader(self) -> ShardReader:
         """This process's reader (made on first use, so that every loader worker has its own)."""
         if self._reader is None:
-            self._reader = ShardReader(self.spec.url, self.sizes, self.retries, self.timeout_s, self.retry_window_s)
+            self._reader = ShardReader(
+                self.spec.url, self.sizes, self.retries, self.timeout_s, self.retry_window_s, self.min_bytes_per_s
+            )
         return self._reader
 
     def __getstate__(self) -> dict:
@@ -223,7 +233,8 @@ class RemoteShardSet(ShardSet):
 
 def open_shard_set(spec: Any, cfg: Any = None) -> ShardSet:
     """The shard set of a source spec: a local directory or a remote set (``cfg``: the data
-    config, for ``remote_retries`` / ``remote_timeout_s`` / ``remote_retry_window_s``)."""
+    config, for ``remote_retries`` / ``remote_timeout_s`` / ``remote_retry_window_s`` /
+    ``remote_min_bytes_per_s``)."""
     if not is_remote(spec):
         return ShardSet(Path(spec))
     return RemoteShardSet(
@@ -231,4 +242,5 @@ def open_shard_set(spec: Any, cfg: Any = None) -> ShardSet:
         int(getattr(cfg, "remote_retries", 3)),
         float(getattr(cfg, "remote_timeout_s", 30.0)),
         float(getattr(cfg, "remote_retry_window_s", 300.0)),
+        float(getattr(cfg, "remote_min_bytes_per_s", 0.0)),
     )

@@ -4,8 +4,9 @@ forward-only connection at a time (HTTP ``Range`` requests start at the first by
 ``pipe:`` command is read from the shard's start and the bytes before are dropped), so reads in
 stream order cost one request per run of clips. Failures are of two kinds:
 
-* a transfer that breaks after bytes arrived (the connection drops, or stalls longer than
-  ``timeout_s``) while the server answers: it is reopened where it stopped, at most ``retries``
+* a transfer that breaks after bytes arrived (the connection drops, stalls longer than
+  ``timeout_s``, or trickles slower than ``min_bytes_per_s`` over a ``timeout_s`` window) while
+  the server answers: it is reopened where it stopped, at most ``retries``
   times per shard; then the rest of that shard is skipped like a damaged file (every later read
   of it raises a :class:`DataFormatError`, which the loaders skip and count as corrupt);
 * a server that cannot be reached (connection refused or timed out, DNS, HTTP 5xx, a ``pipe:``
@@ -47,9 +48,13 @@ _SKIP_READ_MAX = 4 << 20  # an HTTP gap up to this size is read through; a longe
 class _Connection:
     """One open byte stream of a shard from ``offset``: an HTTP response or a ``pipe:`` process."""
 
-    def __init__(self, url: str, offset: int, end: int, timeout_s: float):
-        self.url, self.timeout_s = url, timeout_s
+    def __init__(self, url: str, offset: int, end: int, timeout_s: float, min_bytes_per_s: float = 0.0):
+        self.url, self.timeout_s, self.min_bytes_per_s = url, timeout_s, min_bytes_per_s
         self.received = 0  # bytes read on this connection (0: the server never answered with data)
+        # seconds spent waiting inside read() (not between reads: the consumer may compute for
+        # minutes before it reads on), and the (seconds, bytes) at the start of the rate window
+        self._waited = 0.0
+        self._window = (0.0, 0)
         self._resp: http.client.HTTPResponse | None = None
         self._pipe = None
         if url.startswith("pipe:"):
@@ -68,7 +73,18 @@ class _Connection:
             self.drop(offset)
 
     def read(self, n: int) -> bytes:
-        """1..n bytes; ``ConnectionError`` when the stream ends, ``TimeoutError`` when it stalls."""
+        """1..n bytes; ``ConnectionError`` when the stream ends, ``TimeoutError`` when it stalls
+        or trickles (:meth:`_check_rate`)."""
+        start = time.monotonic()
+        try:
+            data = self._read(n)
+        finally:
+            self._waited += time.monotonic() - start
+        self.received += len(data)
+        self._check_rate()
+        return data
+
+    def _read(self, n: int) -> bytes:
         if self._pipe is not None:
             fd = self._pipe.stream.fileno()
             if not select.select([fd], [], [], self.timeout_s)[0]:
@@ -81,8 +97,24 @@ class _Connection:
             data = self._resp.read1(n)
             if not data:
                 raise ConnectionError("the server closed the connection")
-        self.received += len(data)
         return data
+
+    def _check_rate(self) -> None:
+        """``TimeoutError`` when the bytes of the last ``timeout_s`` window of waiting came slower
+        than ``min_bytes_per_s``: a trickling server (each byte inside the stall timeout) would
+        otherwise hold a batch for as long as it pleases."""
+        if self.min_bytes_per_s <= 0:
+            return
+        start, base = self._window
+        elapsed = self._waited - start
+        if elapsed < self.timeout_s:
+            return
+        rate = (self.received - base) / elapsed
+        if rate < self.min_bytes_per_s:
+            raise TimeoutError(
+                f"{rate:.0f} bytes/s over {elapsed:.1f} s, below data.remote_min_bytes_per_s={self.min_bytes_per_s:g}"
+            )
+        self._window = (self._waited, self.received)
 
     def drop(self, n: int) -> None:
         """Read and discard ``n`` bytes."""
@@ -176,8 +208,10 @@ class ShardReader:
         retries: int,
         timeout_s: float,
         retry_window_s: float = 0.0,
+        min_bytes_per_s: float = 0.0,
     ):
         self.url, self.sizes = url, sizes
+        self.min_bytes_per_s = float(min_bytes_per_s)
         self.retries, self.timeout_s = int(retries), float(timeout_s)
         self.outage = Outage(self.retries, retry_window_s)
         self.failures: dict[str, int] = {}  # broken transfers, per shard
@@ -209,7 +243,7 @@ class ShardReader:
         while len(out) < size or self._pos < offset:
             try:
                 if self._conn is None:
-                    self._conn = _Connection(url, self._pos, self._end, self.timeout_s)
+                    self._conn = _Connection(url, self._pos, self._end, self.timeout_s, self.min_bytes_per_s)
                 if self._pos < offset:
                     self._conn.drop(offset - self._pos)
                     self._pos = offset

@@ -52,6 +52,7 @@ from lightning.pytorch.plugins.io import TorchCheckpointIO
 
 from dvlo4d.errors import CheckpointWriteError, ConfigError, DataFormatError, RemoteUnavailableError
 from dvlo4d.runtime.files import atomic_write
+from dvlo4d.training.watchdog import LoaderWatchdog
 
 log = logging.getLogger(__name__)
 
@@ -258,8 +259,10 @@ class PreemptionHandler(L.Callback):
         requeue: bool | None = None,
         max_time: timedelta | None = None,
         clock: str = "wall",
+        watchdog: LoaderWatchdog | None = None,
     ):
         self.last = last
+        self.watchdog = watchdog  # armed by a signal: a loader stuck in a fetch cannot delay the exit forever
         self.signals = signals
         self.requeue = ("SLURM_JOB_ID" in os.environ) if requeue is None else requeue
         self.max_time = max_time
@@ -280,6 +283,8 @@ class PreemptionHandler(L.Callback):
             raise KeyboardInterrupt  # the second Ctrl-C
         if signum is not None:
             self.received.append(int(signum))
+            if self.watchdog is not None:
+                self.watchdog.arm(f"signal {signal.Signals(signum).name}")
         self.wants_requeue = self.wants_requeue or signum is None or signum in REQUEUE_SIGNALS
         self.requested = True
 
@@ -337,6 +342,8 @@ class PreemptionHandler(L.Callback):
             if network
             else "trainer.max_time"
         )
+        if self.watchdog is not None:
+            self.watchdog.disarm()  # the boundary is reached: the save may take its time
         log.warning("stopping (%s): saving %s", self.reason, self.last.path)
         self.last.save(trainer, final=True)
         self.last.frozen = True  # later hooks (epoch end, train end) must not overwrite it

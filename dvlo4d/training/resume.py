@@ -44,6 +44,7 @@ SAFE_TO_CHANGE = (
     "trainer.max_epochs",
     "trainer.max_time",
     "trainer.max_time_clock",
+    "trainer.signal_grace_s",
     "trainer.enable_progress_bar",
     "trainer.log_every_n_steps",
     "trainer.checkpoint_every_n_steps",

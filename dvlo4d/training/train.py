@@ -34,6 +34,7 @@ from dvlo4d.training.quiet import silence_known_noise
 from dvlo4d.training.resume import check_start, resolve_ckpt_path, save_start_config
 from dvlo4d.training.run_lock import RunLock, holds_lock
 from dvlo4d.training.schedule import ScheduleReport
+from dvlo4d.training.watchdog import LoaderWatchdog
 
 log = logging.getLogger(__name__)
 
@@ -216,6 +217,8 @@ def build_trainer(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = No
         max_failed_periodic=t.max_failed_periodic_saves,
         max_failed_final=t.max_failed_final_saves,
     )
+    # after a signal, a loader stuck in a fetch for trainer.signal_grace_s ends the process (exit 75)
+    watchdog = LoaderWatchdog(t.signal_grace_s, last.path)
     callbacks: list[L.Callback] = [
         ModelCheckpoint(
             dirpath=ckpt_dir,
@@ -229,7 +232,7 @@ def build_trainer(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = No
         last,
         # trainer.max_time is handled here, not by Lightning's Timer: it stops inside the epoch
         # (an exact resume) and is one start's budget (Lightning's carries over across resumes)
-        PreemptionHandler(last, max_time=parse_duration(t.max_time), clock=t.max_time_clock),
+        PreemptionHandler(last, max_time=parse_duration(t.max_time), clock=t.max_time_clock, watchdog=watchdog),
         ScheduleReport(root),
     ]
     if t.early_stopping_patience > 0:
@@ -249,6 +252,7 @@ def build_trainer(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = No
         plugins.append(environment)
     loggers = build_loggers(cfg, root)
     callbacks.append(RememberRunIds(root))
+    callbacks.append(watchdog)  # last: a batch end counts as waiting only after the others' work (saves)
     return L.Trainer(
         default_root_dir=str(root),
         max_epochs=t.max_epochs,
