@@ -379,3 +379,31 @@ def test_clip_cache_serves_exactly_what_the_shards_give(data):
 def test_clip_cache_refuses_settings_it_would_get_wrong(data, over, message):
     with pytest.raises(ConfigError, match=message):  # refused with the config, before any data is read
         module(data, cache_mb=64, **over).train_dataloader()
+
+
+def test_chunks_lost_after_a_sequences_last_batch_are_counted_too(data, tmp_path):
+    """Issue 44.3: skips after a rank's last evaluation batch went uncounted; they now travel
+    on a padding batch of their own (nothing to score), in the place of the lost chunk's."""
+    shutil.copytree(data["root"] / "val", tmp_path / "val")
+    dm = module(data, stage="validate", val_shards=tmp_path / "val", val_sequences="[09]", max_corrupt_fraction=0.5)
+    _truncate_member(tmp_path / "val", "09_000012", "001.png")  # the last stored chunk (frames 12..14)
+    loader = dm.val_dataloader()
+    chunks = list(loader)
+    assert [c.get("chunk_index") for c in chunks] == [0, 1, 2, None] and len(chunks) == len(loader)
+    assert chunks[-1]["padding"] and chunks[-1]["corrupt_keys"] == ["09/chunk3"] and dm.corrupt_samples == 1
+
+
+def test_an_unreachable_server_fails_an_evaluation_instead_of_shrinking_it(data, monkeypatch):
+    """Issue 44.3: an outage during validation dropped sequence 09 from val/*_mean silently."""
+    from dvlo4d.errors import RemoteUnavailableError
+
+    dm = module(data, stage="validate")
+
+    def offline(*args, **kwargs):
+        raise RemoteUnavailableError(
+            "http://shards/val/val-000001.tar", "network failure: the server cannot be reached"
+        )
+
+    monkeypatch.setattr(S.ShardSet, "read_frames", offline)
+    with pytest.raises(RemoteUnavailableError, match="cannot be reached"):
+        list(dm.val_dataloader())

@@ -277,3 +277,35 @@ def test_a_trickling_server_counts_as_stalled_not_as_a_slow_success(world, serve
     server.trickle = (1024, 0.05)  # at most 20 KB/s, one write every 50 ms
     with pytest.raises(DataFormatError, match="bytes/s over .* below data.remote_min_bytes_per_s=65536"):
         reader(64 << 10).read(name, 0, size)
+
+
+def test_a_validation_that_lost_a_chunk_says_so_and_never_ranks(tiny_world, tmp_path):
+    """Issue 44.3: with chunks lost, val/t_rel_mean was computed over what loaded and competed for
+    the top-k checkpoints with complete validations. Now the validation logs how many chunks it
+    lost and how many sequences it scored, and its t_rel_mean is inf: it never ranks."""
+    import csv
+    import json as _json
+    import shutil
+
+    from dvlo4d.config import load_config
+    from dvlo4d.training.train import csv_metrics_files, fit, run_dir
+
+    val = tmp_path / "val"
+    shutil.copytree(tiny_world["val"], val)
+    last = _json.loads((val / "manifest.json").read_text())["clips"][-1]  # 08's last chunk, its shard's end
+    name, offset, size = last["members"][-1]
+
+    class CutTheLastChunk(L.Callback):  # once the set is open (opening checks the shard sizes)
+        def on_train_start(self, trainer, pl_module) -> None:
+            with open(val / last["shard"], "r+b") as f:
+                f.truncate(offset + size // 2)
+
+    world = {**tiny_world, "val": val}
+    cfg = load_config(
+        TINY, tiny_overrides(world, tmp_path, **{"trainer.max_epochs": 1, "data.max_corrupt_fraction": 0.5})
+    )
+    fit(cfg, [CutTheLastChunk()])
+    with open(csv_metrics_files(run_dir(cfg))[-1]) as f:
+        row = next(r for r in csv.DictReader(f) if r.get("val/chunks_skipped"))
+    assert float(row["val/chunks_skipped"]) == 1 and float(row["val/sequences_scored"]) == 1
+    assert float(row["val/t_rel_mean"]) == float("inf")

@@ -36,7 +36,10 @@ skips: Lightning refuses an empty loader on one rank, and every rank must reach 
 gather. The chunks arrive in frame order with at most ONE loader worker. A corrupt chunk is
 skipped and counted, and the next chunk of that sequence is flagged ``is_first_chunk`` (the
 memory restarts there); the count travels with the rank's next evaluation batch (skips after its
-last batch go uncounted, but are still warned about).
+last batch on a padding batch of their own, which takes the place of a skipped chunk's). A shard
+server unreachable past ``data.remote_retry_window_s`` is no skip: the evaluation fails with the
+:class:`~dvlo4d.errors.RemoteUnavailableError` (exit 75), so that a validation never shrinks to
+the sequences that happened to load.
 """
 
 from __future__ import annotations
@@ -55,7 +58,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 from dvlo4d.data.clip_cache import ClipCache
 from dvlo4d.data.shards import RawClip, ShardSet
 from dvlo4d.data.transforms import ClipTransform, collate
-from dvlo4d.errors import ConfigError, DataFormatError
+from dvlo4d.errors import ConfigError, DataFormatError, RemoteUnavailableError
 
 WORKER_IGNORED_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGUSR1, signal.SIGUSR2)
 
@@ -255,6 +258,8 @@ class SequenceChunkDataset(IterableDataset):
             restart = restart and k > 0
             try:
                 raw = self.shards.read_frames(seq, first, last)
+            except RemoteUnavailableError:
+                raise  # an outage past the retry window: the evaluation fails visibly, never shrinks
             except DataFormatError as exc:
                 self._warn(f"skipping corrupt chunk {k} of sequence {seq}: {exc}")
                 skipped, restart = skipped + 1, True
@@ -264,6 +269,8 @@ class SequenceChunkDataset(IterableDataset):
             batch.update(chunk_index=k, is_first_chunk=k == 0 or restart, is_last_chunk=is_last, corrupt_keys=bad)
             skipped, restart, bad = 0, False, []
             yield batch
+        if bad:  # chunks skipped after the last batch: counted on a batch with nothing to score
+            yield {"padding": True, "corrupt_skipped": skipped, "corrupt_keys": bad}
 
 
 # ----------------------------------------------------------------------------- loader

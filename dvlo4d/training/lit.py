@@ -67,6 +67,7 @@ class DVLO4DModule(L.LightningModule):
         self.batch_plan: BatchPlan | None = None  # set in setup(), when the world size is known
         self.lr_scale = 1.0
         self._val_memory = None
+        self._val_skipped: list[str] = []  # chunks of this validation that could not be read (all ranks' after the end)
         self._val_metric = None  # created lazily on the module's device
 
     # ------------------------------------------------------------------ optimisation
@@ -342,6 +343,7 @@ class DVLO4DModule(L.LightningModule):
                 torch.distributed.broadcast(buffer.data, src=0)
 
     def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+        self._val_skipped += list(batch.get("corrupt_keys", []))
         if batch.get("padding", False):
             return  # a rank without a validation sequence: nothing to score (see ClipDataModule)
         B = batch["rel_poses"].shape[0]
@@ -355,6 +357,20 @@ class DVLO4DModule(L.LightningModule):
     def on_validation_epoch_end(self) -> None:
         metric = self.val_metric
         results = metric.compute()
+        skipped = self._skipped_chunks()
+        results["sequences_scored"] = torch.tensor(float(sum(k.startswith("t_rel/") for k in results)))
+        results["chunks_skipped"] = torch.tensor(float(skipped))
+        if skipped:
+            # scored on part of the set: a figure no other validation can be compared with, so
+            # it never ranks (top-k, early stopping) above one that read everything
+            log.warning(
+                "validation at step %d: %d chunk(s) could not be read (%s); val/%s is logged as inf",
+                self.global_step,
+                skipped,
+                ", ".join(self._val_skipped[:5]) or "on another rank",
+                "t_rel_mean",
+            )
+            results["t_rel_mean"] = torch.tensor(float("inf"))
         self.log_dict({f"val/{k}": float(v) for k, v in results.items()}, sync_dist=False, rank_zero_only=False)
         # keyed by the optimizer step, as the trajectory images below (see _log_step_axis)
         self.log("step", float(self.global_step), sync_dist=False, rank_zero_only=False)
@@ -363,6 +379,14 @@ class DVLO4DModule(L.LightningModule):
             self._say_validation(results)
         metric.reset()
         self._val_memory = None
+        self._val_skipped = []
+
+    def _skipped_chunks(self) -> int:
+        """Chunks of this validation skipped on any rank (summed over the ranks)."""
+        count = torch.tensor(float(len(self._val_skipped)), device=self.device)
+        if self.trainer.world_size > 1 and torch.distributed.is_available() and torch.distributed.is_initialized():
+            torch.distributed.all_reduce(count)
+        return int(count.item())
 
     def _say_validation(self, results: dict[str, torch.Tensor]) -> None:
         """One console line per validation: the mean t_rel and each sequence's (the bar keeps the loss)
