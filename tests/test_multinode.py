@@ -373,9 +373,7 @@ def slurm_job(multinode_data, tmp_path_factory) -> dict:
                 "scontrol": calls,
                 "dir": slurm_dir,
                 "logs": logs,
-                "last": torch.load(
-                    root / "runs" / f"{JOB_NAME}-{job_id}" / "checkpoints" / "last.ckpt", weights_only=False
-                ),
+                "last": torch.load(root / "runs" / JOB_NAME / "checkpoints" / "last.ckpt", weights_only=False),
             }
         )
     return {
@@ -384,7 +382,7 @@ def slurm_job(multinode_data, tmp_path_factory) -> dict:
         "legs": legs,
         "root": root,
         "overrides": overrides,
-        "run_dir": root / "runs" / f"{JOB_NAME}-{job_id}",
+        "run_dir": root / "runs" / JOB_NAME,
     }
 
 
@@ -602,9 +600,9 @@ def test_slurm_allocation_gives_ranks_world_and_run_dir_as_on_a_cluster(slurm_jo
             # rank 0's host from SLURM_NODELIST, the port the script derived from the job id
             assert info["main_address"] == "localhost"
             assert info["main_port"] == slurm_job["port"] == 15000 + job_id % 20000
-            # the run directory is a pure function of the job: the requeued job finds it again
+            # the run directory is the job's name: the requeued (or resubmitted) job finds it again
             assert info["default_root_dir"] == str(slurm_job["run_dir"].resolve())
-            assert slurm_job["run_dir"].name == f"{JOB_NAME}-{job_id}"
+            assert slurm_job["run_dir"].name == JOB_NAME
 
 
 # ----------------------------------------------------------------------------- 4. the sbatch script itself
@@ -620,7 +618,7 @@ def test_sbatch_script_hands_the_allocation_to_dvlo4d(slurm_job):
         args = _srun_args(leg["dir"])
         assert args[:4] == ["dvlo4d", "fit", "--config", str(TINY)]
         for expected in (
-            f"run.name={JOB_NAME}-{job_id}",
+            f"run.name={JOB_NAME}",
             "run.ckpt_path=last",
             "trainer.strategy=ddp",
             f"trainer.num_nodes={NODES}",
@@ -632,7 +630,7 @@ def test_sbatch_script_hands_the_allocation_to_dvlo4d(slurm_job):
         assert env["MASTER_PORT"] == str(15000 + job_id % 20000) and env["OMP_NUM_THREADS"] == "1"
     stored = load_config(slurm_job["run_dir"] / "config.yaml")
     assert (stored.trainer.num_nodes, stored.trainer.devices, stored.data.num_workers) == (NODES, 1, 0)
-    assert stored.run.name == f"{JOB_NAME}-{job_id}" and stored.trainer.strategy == "ddp"
+    assert stored.run.name == JOB_NAME and stored.trainer.strategy == "ddp"
 
 
 @pytest.mark.parametrize(
@@ -681,7 +679,7 @@ def test_sbatch_script_variable_handling(tmp_path, allocation, expected):
     assert res.returncode == 0, res.stderr
     args = _srun_args(tmp_path)
     assert args[:4] == ["dvlo4d", "fit", "--config", str(TINY)] and args[-1] == "optim.lr=0.002"
-    assert "run.name=exp-4242345" in args and "run.ckpt_path=last" in args
+    assert "run.name=exp" in args and "run.ckpt_path=last" in args
     recorded = set(args) | set((tmp_path / "srun.env").read_text().splitlines())
     assert expected <= recorded, expected - recorded
 
@@ -740,3 +738,38 @@ def test_requeued_job_resumes_exactly_as_an_uninterrupted_run(slurm_job, two_nod
     assert all(torch.allclose(a, b, rtol=0, atol=1e-6) for a, b in zip(opt_a, opt_b))
     steps = [g["step"] for g in resumed["optimizer_states"][0]["state"].values()]
     assert steps and all(float(s) == 12 for s in steps)  # Adam's own step counters continued too
+
+
+def test_a_resubmitted_job_resumes_its_run_and_activates_its_environment(tmp_path):
+    """Issue 41.2: the template named the run <job name>-<job id>, so a resubmit (a new job id,
+    after an exit 2 or 74 as docs/FAULT_TOLERANCE.md says) started a fresh run silently. Two
+    submissions of one job name now hand dvlo4d the same run and run.ckpt_path=last; RUN_NAME
+    overrides it, and DVLO4D_ENV is activated first."""
+    fake = tmp_path / "bin"
+    fake.mkdir()
+    (fake / "srun").write_text(FAKE_SRUN)
+    (fake / "srun").chmod(0o755)
+    venv = tmp_path / "venv"
+    (venv / "bin").mkdir(parents=True)
+    (venv / "bin" / "activate").write_text(f'echo activated >> "{tmp_path}/activations"\n')
+    names = []
+    for job_id, extra in (("111", {}), ("222", {}), ("333", {"RUN_NAME": "other"})):
+        allocation = {"SLURM_NNODES": "1", "SLURM_NTASKS_PER_NODE": "1", "SLURM_CPUS_PER_TASK": "1"}
+        env = _clean_env(
+            SLURM_JOB_ID=job_id,
+            SLURM_JOB_NAME="solver",
+            FAKE_SLURM_DIR=str(tmp_path),
+            FAKE_SRUN_DRY="1",
+            DVLO4D_ENV=str(venv),
+            **allocation,
+            **extra,
+        )
+        env["PATH"] = os.pathsep.join([str(fake), env["PATH"]])
+        res = subprocess.run(["bash", str(SBATCH)], env=env, cwd=REPO, timeout=60, capture_output=True, text=True)
+        assert res.returncode == 0, res.stderr
+        args = _srun_args(tmp_path)
+        assert args[:4] == ["dvlo4d", "fit", "--config", "conf/experiment/kitti_solver.yaml"]  # the recipe
+        assert "run.ckpt_path=last" in args
+        names.append(next(a for a in args if a.startswith("run.name=")))
+    assert names == ["run.name=solver", "run.name=solver", "run.name=other"]
+    assert (tmp_path / "activations").read_text().split() == ["activated"] * 3

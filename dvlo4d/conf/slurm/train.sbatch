@@ -1,8 +1,16 @@
 #!/bin/bash
 # Multi-node DVLO4D training on SLURM with pre-emption and requeue.
 #
-#   sbatch conf/slurm/train.sbatch                        # paper config, 2 nodes x 4 GPUs
-#   sbatch --nodes=1 conf/slurm/train.sbatch conf/experiment/ablation/no_tiu.yaml
+#   sbatch conf/slurm/train.sbatch                        # kitti_solver, 2 nodes x 4 GPUs
+#   sbatch --nodes=1 conf/slurm/train.sbatch conf/experiment/kitti_paper.yaml   # Table I's network as printed
+#   sbatch --job-name=solver-s1 conf/slurm/train.sbatch conf/experiment/kitti_solver.yaml run.seed=1
+#
+# Submit from the folder that holds conf/ and shards/ (or pass absolute paths): SLURM starts the
+# script there, every relative path is relative to it, and the log goes to <job name>-<job id>.out
+# in it (SLURM does not create folders for --output). The run is runs/<job name> (RUN_NAME to
+# override): a requeue, and a resubmit after an exit 2 or 74 with the same job name, resume it
+# (run.ckpt_path=last); another --job-name starts a new run. DVLO4D_ENV (below) names the virtual
+# environment to activate on every node.
 #
 # How pre-emption works: SLURM sends SIGUSR2 to every task 180 s before the time limit (or on
 # pre-emption). dvlo4d only sets a flag in the signal handler; at the next batch boundary all
@@ -17,8 +25,8 @@
 #   2   fix your config or data (corrupt shards past data.max_corrupt_fraction, bad keys): not requeued
 #   73  another dvlo4d fit holds runs/<name>/.lock (a double sbatch): not requeued
 #   74  checkpoints cannot be written (full disk, I/O error): free space, then resubmit; not requeued
-# The run directory's lock is taken by global rank 0 only; a requeued job (same SLURM job id)
-# takes over the lock its previous run left.
+# The run directory's lock is taken by global rank 0 only; a requeued job waits for its previous
+# run's process to end, and a start whose run another live job holds exits 73 naming it.
 #SBATCH --job-name=dvlo4d
 #SBATCH --nodes=2
 #SBATCH --ntasks-per-node=4          # must equal trainer.devices
@@ -29,10 +37,17 @@
 #SBATCH --signal=USR2@180            # to the srun tasks (no "B:"), 3 min before the limit
 #SBATCH --requeue
 #SBATCH --open-mode=append           # keep one log across requeues
-#SBATCH --output=logs/%x-%j.out
+#SBATCH --output=%x-%j.out            # in the submit folder (a logs/ folder would have to exist)
 set -euo pipefail
-CONFIG=${1:-conf/experiment/kitti_paper.yaml}
+CONFIG=${1:-conf/experiment/kitti_solver.yaml}
 shift || true
+# the environment dvlo4d is installed in (a virtual environment's folder; empty: the current one)
+DVLO4D_ENV=${DVLO4D_ENV:-}
+if [ -n "$DVLO4D_ENV" ]; then
+  # shellcheck disable=SC1091
+  source "$DVLO4D_ENV/bin/activate"
+fi
+RUN_NAME=${RUN_NAME:-$SLURM_JOB_NAME}  # runs/<name>: the same for a requeue and a resubmit
 CPUS=${SLURM_CPUS_PER_TASK:-8}
 export PYTHONFAULTHANDLER=1
 export OMP_NUM_THREADS=$CPUS
@@ -46,7 +61,7 @@ export MASTER_PORT=${MASTER_PORT:-$((15000 + SLURM_JOB_ID % 20000))}
 # Loader workers: the task's CPUs minus one for the rank's own process.
 status=0
 srun dvlo4d fit --config "$CONFIG" \
-  run.name="${SLURM_JOB_NAME}-${SLURM_JOB_ID}" run.ckpt_path=last \
+  run.name="$RUN_NAME" run.ckpt_path=last \
   trainer.strategy=ddp trainer.num_nodes="$SLURM_NNODES" trainer.devices="$SLURM_NTASKS_PER_NODE" \
   data.num_workers="$(( CPUS > 1 ? CPUS - 1 : 0 ))" "$@" || status=$?
 # 75 = "requeue" (a transient failure, last.ckpt saved); a URL that never works would requeue
