@@ -287,6 +287,6 @@ def run_demo(
     print(
         "next, on real KITTI: dvlo4d shards --kitti-root /data/kitti --sequences 00-06 --out shards/kitti_train; "
         "dvlo4d shards --kitti-root /data/kitti --sequences 07-10 --kind sequences --out shards/kitti_val; "
-        "dvlo4d fit --config conf/experiment/kitti_paper.yaml (see README)"
+        "dvlo4d fit --config kitti_solver (see README)"
     )
     return summary
