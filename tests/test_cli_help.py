@@ -168,3 +168,22 @@ def test_plain_text_strips_rest_markup():
         plain_text("``dvlo4d shards`` writes :class:`~dvlo4d.data.shards.ShardSet` and `x`")
         == "dvlo4d shards writes dvlo4d.data.shards.ShardSet and x"
     )
+
+
+def test_fit_takes_the_shared_flags_as_their_config_keys():
+    """Issue 41.5: ``dvlo4d fit --no-progress`` was rejected and fit had no --seed/--device/
+    --threads/--out, though the README says the flags mean the same everywhere."""
+    from dvlo4d.cli import build_parser
+    from dvlo4d.cli.help import resolve_device, run_flag_overrides
+    from dvlo4d.config import load_config
+
+    args = build_parser().parse_args(
+        ["fit", "--config", "tiny", "--seed", "3", "--device", "cuda", "--threads", "1", "--out", "/x", "--no-progress"]
+    )
+    flags = run_flag_overrides(args)
+    cfg = load_config(args.config, [*args.overrides, *flags])
+    assert (cfg.run.seed, cfg.trainer.accelerator, cfg.trainer.cpu_threads, cfg.run.root) == (3, "gpu", 1, "/x")
+    assert cfg.trainer.enable_progress_bar is False
+    assert run_flag_overrides(build_parser().parse_args(["fit", "--config", "tiny"])) == []
+    assert resolve_device("cpu") == "cpu" and resolve_device("auto") in ("cpu", "cuda")
+    assert build_parser().parse_args(["evaluate", "--ckpt", "c", "--shards", "s", "--out", "o"]).device == "auto"

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from dvlo4d.cli.help import command_parser
+from dvlo4d.cli.help import command_parser, resolve_device
 from dvlo4d.cli.metrics import add_baselines_option
 
 
@@ -28,7 +28,7 @@ def _run(args: argparse.Namespace) -> int:
         setting=args.setting,
         noise_sigma=args.noise_sigma,
         baselines=args.baselines,
-        device=args.device,
+        device=resolve_device(args.device),
         progress=not args.no_progress,
         protocol=protocol,
         trust_checkpoint=args.trust_checkpoint,
@@ -85,7 +85,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "pip install 'dvlo4d[baselines]')",
         default="zero-motion,mean-velocity",
     )
-    p.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1, ...")
+    p.add_argument(
+        "--device", default="auto", help="torch device: auto (cuda if there is one, else cpu), cpu, cuda, cuda:1, ..."
+    )
     p.add_argument(
         "--threads",
         type=int,

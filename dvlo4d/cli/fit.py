@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from dvlo4d.cli.help import command_parser
+from dvlo4d.cli.help import add_shared_run_flags, command_parser, run_flag_overrides
 
 EXAMPLES = (
     "dvlo4d fit --config tiny                                  # CPU, minutes (shards: see below)",
@@ -95,7 +95,7 @@ def _run(args: argparse.Namespace) -> int:
             + "\nthe tiny config trains on synthetic shards; write them first with:\n  "
             + "\n  ".join(SHARDS_FIRST)
         )
-    cfg = load_config(args.config, args.overrides)
+    cfg = load_config(args.config, [*args.overrides, *run_flag_overrides(args)])
     check_shard_sets(cfg)  # before any Lightning output
     from dvlo4d.training.train import fit, run_dir
 
@@ -115,5 +115,6 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="experiment YAML or packaged config name: tiny, demo, kitti_paper, argoverse, ablation/no_tiu "
         "(required, no default; dvlo4d config --list)",
     )
+    add_shared_run_flags(p)
     p.add_argument("overrides", nargs="*", help="dotted key=value overrides, e.g. trainer.devices=4 run.ckpt_path=last")
     p.set_defaults(func=_run)

@@ -65,3 +65,49 @@ def command_parser(
         epilog=examples_epilog(*examples),
         formatter_class=HelpFormatter,
     )
+
+
+def resolve_device(device: str) -> str:
+    """``--device auto``: ``cuda`` where torch sees a GPU, else ``cpu``; any other value as given."""
+    if device != "auto":
+        return device
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def add_shared_run_flags(p: argparse.ArgumentParser) -> None:
+    """The flags every training command shares, each the same as its config key (:func:`run_flag_overrides`)."""
+    p.add_argument("--seed", type=int, default=None, help="run.seed (default: the config's)")
+    p.add_argument(
+        "--device",
+        default=None,
+        choices=["auto", "cpu", "gpu", "cuda"],
+        help="trainer.accelerator (cuda = gpu; auto: a GPU if there is one; default: the config's)",
+    )
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="trainer.cpu_threads: torch threads on a CPU, 0 = the rule (default: the config's)",
+    )
+    p.add_argument(
+        "--out", default=None, help="run.root, the folder of the run folders <out>/<run.name>/ (default: the config's)"
+    )
+    p.add_argument("--no-progress", action="store_true", help="trainer.enable_progress_bar=false")
+
+
+def run_flag_overrides(args: argparse.Namespace) -> list[str]:
+    """The ``key=value`` overrides of the shared flags that were given (after the user's own, so a flag wins)."""
+    out = []
+    if args.seed is not None:
+        out.append(f"run.seed={args.seed}")
+    if args.device is not None:
+        out.append(f"trainer.accelerator={'gpu' if args.device == 'cuda' else args.device}")
+    if args.threads is not None:
+        out.append(f"trainer.cpu_threads={args.threads}")
+    if args.out is not None:
+        out.append(f"run.root={args.out}")
+    if args.no_progress:
+        out.append("trainer.enable_progress_bar=false")
+    return out
