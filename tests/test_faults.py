@@ -413,3 +413,18 @@ def test_a_value_where_a_section_belongs_names_the_section(tmp_path, capsys):
     bad.write_text("run: [1, 2]\n")
     assert cli_main(["config", "--config", str(bad)]) == 2
     assert f"{bad}: bad config key 'run': must be a section (key: value lines), got list" in capsys.readouterr().err
+
+
+def test_resuming_a_finished_run_says_so_and_how_to_train_on(trained, caplog):
+    """Issue 41.6: a resume of a run at its trainer.max_epochs exited 0 having trained nothing,
+    without a word."""
+    before = (trained["root"] / "checkpoints" / "last.ckpt").read_bytes()
+    with caplog.at_level(logging.WARNING, logger="dvlo4d.training.train"):
+        trainer, _ = fit(_cfg(trained, **{"run.ckpt_path": "last"}))
+    assert "nothing to train: " in caplog.text and "trainer.max_epochs=" in caplog.text
+    assert "resume with a larger trainer.max_epochs" in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="dvlo4d.training.train"):  # training on: no such line
+        fit(_cfg(trained, **{"run.ckpt_path": "last", "trainer.max_epochs": trainer.max_epochs + 1}))
+    assert "nothing to train" not in caplog.text
+    assert (trained["root"] / "checkpoints" / "last.ckpt").read_bytes() != before

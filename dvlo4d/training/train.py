@@ -12,6 +12,7 @@ import importlib
 import logging
 import os
 import uuid
+import zipfile
 from datetime import timedelta
 from pathlib import Path
 from typing import Any
@@ -303,6 +304,36 @@ def _fit(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = None) -> tu
     module = DVLO4DModule(to_dict(cfg))
     datamodule = ClipDataModule(cfg.data, seed=cfg.run.seed, num_cameras=cfg.model.num_cameras)
     handler = next(c for c in trainer.callbacks if isinstance(c, PreemptionHandler))
+    start_step = _checkpoint_step(ckpt_path, cfg)
     with handler.installed():
         trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path, weights_only=not cfg.run.trust_checkpoint)
+    if (
+        start_step is not None
+        and trainer.global_step == start_step
+        and handler.reason is None
+        and trainer.is_global_zero
+    ):
+        # a resume of a run that had reached its end: Lightning returns at once, without a word
+        log.warning(
+            "nothing to train: %s is at epoch %d (step %d) and trainer.max_epochs=%d is reached. To train on, "
+            "resume with a larger trainer.max_epochs (e.g. trainer.max_epochs=%d run.ckpt_path=last)",
+            ckpt_path,
+            trainer.current_epoch,
+            start_step,
+            cfg.trainer.max_epochs,
+            2 * cfg.trainer.max_epochs,
+        )
     return trainer, module
+
+
+def _checkpoint_step(ckpt_path: str | None, cfg: DictConfig) -> int | None:
+    """The optimizer step a resume starts from (None for a fresh start)."""
+    if ckpt_path is None:
+        return None
+    from dvlo4d.checkpoint import load_checkpoint
+
+    path = Path(ckpt_path)
+    ckpt = load_checkpoint(
+        path, "run.trust_checkpoint=true", bool(cfg.run.trust_checkpoint), mmap=zipfile.is_zipfile(path)
+    )
+    return int(ckpt.get("global_step", 0))
