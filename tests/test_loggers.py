@@ -4,6 +4,8 @@ resumed start appends to the same run in each dashboard."""
 
 from __future__ import annotations
 
+import importlib.util
+
 import pytest
 
 from dvlo4d.config import load_config
@@ -15,7 +17,9 @@ from .conftest import REPO, tiny_overrides
 TINY = REPO / "conf" / "experiment" / "tiny.yaml"
 
 
-def test_tiny_fit_reaches_a_real_mlflow_file_store_and_a_resume_appends(tiny_world, tmp_path, monkeypatch, one_thread):
+def test_tiny_fit_reaches_a_real_mlflow_file_store_and_a_resume_appends(
+    tiny_world, tmp_path, monkeypatch, one_thread, capsys
+):
     pytest.importorskip("mlflow")
     from mlflow.tracking import MlflowClient
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -31,6 +35,7 @@ def test_tiny_fit_reaches_a_real_mlflow_file_store_and_a_resume_appends(tiny_wor
     trainer, _ = fit(load_config(TINY, over))
     root = run_dir(load_config(TINY, over))
     run_id = (root / "mlflow_run_id").read_text().strip()
+    assert f"[dvlo4d] MLflow: run {run_id} of experiment 'dvlo4d' at {store}" in capsys.readouterr().out
     client = MlflowClient(tracking_uri=store)
     run = client.get_run(run_id)
     assert run.info.run_name == "mlf"
@@ -99,3 +104,18 @@ def test_unknown_or_missing_logger_is_a_config_error(tmp_path, monkeypatch):
     cfg = load_config(TINY, [f"run.root={tmp_path}", "trainer.loggers=[wandb]"])
     with pytest.raises(ConfigError, match=r"pip install 'dvlo4d\[wandb\]'"):
         build_loggers(cfg, run_dir(cfg))
+
+
+def test_a_database_store_without_full_mlflow_names_the_fix(tiny_world, tmp_path):
+    """Issue 41.4: the mlflow extra installs mlflow-skinny, and sqlite:/// (MLflow's recommended
+    store) then crashed with a 54-line traceback that never named `pip install mlflow`."""
+    pytest.importorskip("mlflow")
+    if importlib.util.find_spec("sqlalchemy") is not None:
+        pytest.skip("the full MLflow is installed: a database store works")
+    over = tiny_overrides(
+        tiny_world,
+        tmp_path / "runs",
+        **{"trainer.loggers": "[mlflow]", "trainer.mlflow_tracking_uri": f"sqlite:///{tmp_path}/mlflow.db"},
+    )
+    with pytest.raises(ConfigError, match="a database store needs the full MLflow \\(pip install mlflow\\)"):
+        fit(load_config(TINY, over))

@@ -9,6 +9,7 @@ config, refuse to overwrite) is :mod:`dvlo4d.training.resume`.
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import logging
 import os
 import uuid
@@ -92,6 +93,7 @@ def import_callbacks(paths: list[str]) -> list[L.Callback]:
 
 
 LOGGERS = ("tensorboard", "csv", "mlflow", "wandb")
+DATABASE_SCHEMES = ("sqlite", "postgresql", "mysql", "mssql")  # MLflow stores that need SQLAlchemy (full mlflow)
 RUN_ID_FILES = {"mlflow": "mlflow_run_id", "wandb": "wandb_run_id"}  # in the run directory
 
 
@@ -157,6 +159,13 @@ def build_loggers(cfg: DictConfig, root: Path) -> list[Any]:
             if uri.startswith("file:") or "://" not in uri:
                 # a local file store was asked for; recent MLflow refuses it unless told
                 os.environ.setdefault("MLFLOW_ALLOW_FILE_STORE", "true")
+            scheme = uri.split(":", 1)[0].split("+", 1)[0]
+            if scheme in DATABASE_SCHEMES and importlib.util.find_spec("sqlalchemy") is None:
+                raise ConfigError(
+                    f"trainer.mlflow_tracking_uri={uri}: a database store needs the full MLflow (pip install mlflow); "
+                    f"the client installed here (mlflow-skinny, the dvlo4d[mlflow] extra) reads file stores "
+                    f"(file:/path, the default <run.root>/mlruns) and tracking servers (http://host:5000)"
+                )
             loggers.append(
                 _MLFlowLogger(
                     experiment_name=t.mlflow_experiment,
@@ -198,9 +207,14 @@ class RememberRunIds(L.Callback):
                 if type(logger).__name__ == "WandbLogger"
                 else None
             )
-            if kind is None or (self.root / RUN_ID_FILES[kind]).is_file():
+            if kind is None:
                 continue
             run_id = logger.run_id if kind == "mlflow" else logger.version
+            if kind == "mlflow":  # where the dashboard is: the store and the run to open there
+                name, uri = getattr(logger, "_experiment_name", logger.name), getattr(logger, "_tracking_uri", "?")
+                print(f"[dvlo4d] MLflow: run {run_id} of experiment {name!r} at {uri}", flush=True)
+            if (self.root / RUN_ID_FILES[kind]).is_file():
+                continue
             if run_id:
                 self.root.mkdir(parents=True, exist_ok=True)
                 (self.root / RUN_ID_FILES[kind]).write_text(f"{run_id}\n")
