@@ -166,7 +166,10 @@ def test_stride_and_sequence_shards(kitti_root, tmp_path):
 
 def test_unlabeled_sequence_has_no_poses(tmp_path):
     make_kitti(tmp_path / "k", {"11": 6}, labeled=False)
-    write(tmp_path / "k", tmp_path / "u", ["11"])
+    notes = []
+    S.write_shards(S.WriteConfig(str(tmp_path / "k"), ["11"], str(tmp_path / "u"), 4), progress=False, log=notes.append)
+    # issue 41.6: written silently before; fit refused them only hours and gigabytes later
+    assert any("sequence 11 has no ground-truth poses" in n and "dvlo4d fit refuses them" in n for n in notes)
     shards = S.ShardSet(tmp_path / "u")
     raw = shards.read_clip(shards.clips[0])
     assert raw.rel_poses is None and not any(m[0].endswith("pose.npy") for m in shards.clips[0].members)
@@ -358,3 +361,14 @@ def test_a_full_disk_while_writing_shards_is_one_message(kitti_root, tmp_path, m
     assert re.search(
         f"error: {tmp_path / 's'}/[^ ]+: cannot write: no space is left on the device \\(ENOSPC\\)", err
     ), err
+
+
+def test_a_wrong_kitti_root_shows_the_expected_layout(kitti_root, tmp_path):
+    """Issue 41.6: a wrong --kitti-root said only "sequence folder not found"."""
+    root, _ = kitti_root
+    with pytest.raises(
+        DataFormatError, match=f"{tmp_path} has no sequences/ folder.*ROOT/sequences/00/.*ROOT/poses/00.txt"
+    ):
+        K.open_sequence(tmp_path, "00")
+    with pytest.raises(DataFormatError, match="sequences holds 00, 01, 02\\)"):
+        K.open_sequence(root, "07")

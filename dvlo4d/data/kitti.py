@@ -284,7 +284,22 @@ class KittiSequence:
         self.root = Path(self.root)
         folder = self.folder
         if not folder.is_dir():
-            raise DataFormatError(folder, "sequence folder not found")
+            here = (
+                sorted(p.name for p in (self.root / "sequences").iterdir())
+                if (self.root / "sequences").is_dir()
+                else []
+            )
+            found = (
+                f"{self.root / 'sequences'} holds {', '.join(here[:12]) or 'nothing'}"
+                if (self.root / "sequences").is_dir()
+                else f"{self.root} has no sequences/ folder"
+            )
+            raise DataFormatError(
+                folder,
+                f"sequence folder not found ({found}). A KITTI odometry root looks like ROOT/sequences/00/"
+                f"{{velodyne/000000.bin, image_2/000000.png, calib.txt, times.txt}} and ROOT/poses/00.txt "
+                f"(the four zips of the odometry benchmark unpacked into one folder); --kitti-root is ROOT",
+            )
         velo = folder / "velodyne"
         if not velo.is_dir():
             raise DataFormatError(velo, "velodyne folder not found (unpack data_odometry_velodyne.zip here)")

@@ -239,6 +239,12 @@ def write_shards(
     plans, seq_info, notes = [], {}, []
     for s, seq in seqs.items():
         p, note = plan_clips(len(seq), s, cfg.clip_len, created["stride"], cfg.kind)
+        if not seq.labeled and p:
+            note = (note + "; " if note else "") + (
+                f"sequence {s} has no ground-truth poses (for KITTI: no poses/{s}.txt under the root): its shards "
+                f"serve the online API only; dvlo4d fit refuses them for training and validation, and evaluate "
+                f"cannot score them"
+            )
         if note:
             notes.append(note)
             log(note)
