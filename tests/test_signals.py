@@ -281,3 +281,13 @@ def test_a_signal_during_a_stuck_fetch_exits_75_within_the_grace_but_a_long_batc
     assert res.stdout.split() == ["computing", "computed"] and time.monotonic() - start < 50
     assert "signal SIGTERM: the data loader delivered no batch for" in res.stderr
     assert f"a resume starts from {tmp_path / 'last.ckpt'} as last saved" in res.stderr
+
+
+def test_the_watchdog_survives_pickling_for_spawned_ranks():
+    """ddp_spawn pickles the callbacks; a thread lock in the watchdog broke every spawned fit."""
+    import pickle
+
+    from dvlo4d.training.watchdog import LoaderWatchdog
+
+    dog = pickle.loads(pickle.dumps(LoaderWatchdog(5.0, "x/last.ckpt")))
+    assert dog.grace_s == 5.0 and not dog._stop.is_set() and dog._thread is None

@@ -39,6 +39,13 @@ class LoaderWatchdog(L.Callback):
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
+    def __getstate__(self) -> dict[str, Any]:  # ddp_spawn pickles the callbacks: no thread, no event
+        return {**self.__dict__, "_stop": None, "_thread": None}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._stop = threading.Event()
+
     # the loop's state: waiting for a batch, or not
     def _waiting(self, *_: Any) -> None:
         self.waiting_since = time.monotonic()
