@@ -7,7 +7,8 @@ per frame pair (``rpe_trans_rmse`` [m], ``rpe_rot_rmse`` [deg, float64 atan2]). 
 (numbers, not strings) and prints the markdown table::
 
     python scripts/heldout_table.py --name kitti_solver --out docs/paper_scale/heldout/heldout_table.json \\
-        --eval 0:eval_heldout_s0 --eval 1:eval_heldout_s1 --steps 0:880 --steps 1:900
+        --eval 0:eval_heldout_s0 --eval 1:eval_heldout_s1 --steps 0:880 --steps 1:900 \\
+        --fit 0:runs/kitti_solver_s0/csv/version_0/metrics.csv --fit 1:... --curves training_curves.png
 """
 
 from __future__ import annotations
@@ -82,13 +83,51 @@ def markdown(table: dict, sequences: list[str]) -> str:
     return "\n".join(lines)
 
 
+def plot_fits(fits: list[tuple[str, Path]], out: Path) -> None:
+    """Training loss and validation RPE (rotation, translation) per optimizer step of each fit's
+    ``metrics.csv`` (Lightning's CSV logger), one line per seed, into ``out`` (PNG)."""
+    import csv
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+    for seed, path in fits:
+        with open(path) as f:
+            rows = list(csv.DictReader(f))
+
+        def series(key: str) -> tuple[list[float], list[float]]:
+            pts = [(float(r["step"]), float(r[key])) for r in rows if r.get(key)]
+            return [p[0] for p in pts], [p[1] for p in pts]
+
+        axes[0].plot(*series("train/loss_step"), lw=0.6, label=f"seed {seed}")
+        axes[1].plot(*series("val/rpe_r_mean"), "o-", label=f"seed {seed}")
+        axes[2].plot(*series("val/rpe_t_mean"), "o-", label=f"seed {seed}")
+    for ax, title in zip(
+        axes,
+        ("training loss (CAL, Eq. 8-9)", "validation RPE, rotation [deg/pair]", "validation RPE, translation [m/pair]"),
+    ):
+        ax.set_title(title)
+        ax.set_xlabel("optimizer step")
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--name", required=True, help="the config's name, for the rows")
     ap.add_argument("--eval", action="append", required=True, help="SEED:DIR of a dvlo4d evaluate --out")
     ap.add_argument("--steps", action="append", default=[], help="SEED:N optimizer steps of that seed's fit")
     ap.add_argument("--out", type=Path, required=True, help="the JSON to write")
+    ap.add_argument("--fit", action="append", default=[], help="SEED:metrics.csv of that seed's fit (for --curves)")
+    ap.add_argument("--curves", type=Path, default=None, help="a PNG of the fits' training loss and validation RPE")
     args = ap.parse_args()
+    if args.curves is not None:
+        plot_fits([(seed, Path(p)) for seed, p in (f.split(":", 1) for f in args.fit)], args.curves)
     steps = dict(s.split(":", 1) for s in args.steps)
     runs = [
         (seed, json.loads((Path(d) / "metrics.json").read_text())) for seed, d in (e.split(":", 1) for e in args.eval)

@@ -24,7 +24,7 @@ def _keep_torch_threads():
 
 def test_profile_accounts_for_the_whole_step_by_module_and_names_the_operators(capsys):
     args = ["bench", "profile", *SMALL, "model.pose_solver=point_to_plane", "--batch-size", "1"]
-    assert main([*args, "--iters", "1", "--warmup", "1", "--top", "5", "--threads", "1"]) == 0
+    assert main([*args, "--iters", "1", "--warmup", "0", "--top", "5", "--threads", "1"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["pose_solver"] == "point_to_plane" and out["batch"] == 1 and out["grid"] == [16, 128]
     assert out["roof"]["matmul_gflops_per_s"] > 0 and out["roof"]["copy_gb_per_s"] > 0
