@@ -9,6 +9,7 @@ Heavy imports (torch, Lightning) happen inside each command's handler, so ``--he
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import pkgutil
 import sys
@@ -55,6 +56,7 @@ def main(argv: list[str] | None = None) -> int:
             raise
         # a read-only folder, a full disk or a quota met by any output (shards, evaluate, logs):
         # one line naming the path, not a traceback; what was written before is valid
-        err = StorageError(exc.filename or "(an output file)", "write", exc)
+        writing = exc.errno in (errno.EROFS, errno.ENOSPC, errno.EDQUOT)  # EACCES/EPERM: a read too
+        err = StorageError(exc.filename or "(a file)", "write" if writing else "access", exc)
         print(f"dvlo4d {args.command}: error: {err}", file=sys.stderr)
         return err.exit_status
