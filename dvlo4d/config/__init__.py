@@ -77,7 +77,8 @@ class TrainerConfig:
     check_val_every_n_epoch: int = 1  # validation interval in epochs
     limit_train_batches: Any = 1.0  # fraction (float) or number (int) of train batches per epoch
     limit_val_batches: Any = 1.0  # fraction or number of validation chunks
-    checkpoint_every_n_steps: int = 500  # write last.ckpt every this many training batches (0: epoch ends only)
+    checkpoint_every_n_steps: int = 500  # write last.ckpt at the first batch end at or past every this many optimizer steps (one per sub-clip group; 0: off)
+    checkpoint_every_n_batches: int = 0  # write last.ckpt every this many training batches (clips), the meaning checkpoint_every_n_steps had before (0: off); epoch ends always save
     max_failed_periodic_saves: int = 3  # the run stops (exit 74) when this many checkpoint writes in a row failed, at a periodic save (every n steps, epoch ends)
     max_failed_final_saves: int = 1  # the same for the saves that end a start: the final one, on a signal, max_time or a data stop
     save_top_k: int = 3  # keep the k best checkpoints by val/t_rel_mean

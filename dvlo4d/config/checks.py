@@ -177,6 +177,7 @@ RULES: dict[str, Rule] = {
     "trainer.limit_train_batches": _limit_batches(),
     "trainer.limit_val_batches": _limit_batches(),
     "trainer.checkpoint_every_n_steps": _at_least(0),
+    "trainer.checkpoint_every_n_batches": _at_least(0),
     "trainer.save_top_k": _at_least(-1),
     "trainer.early_stopping_patience": _at_least(0),
     "trainer.max_nonfinite_steps": _at_least(0),

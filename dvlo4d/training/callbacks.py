@@ -162,14 +162,17 @@ def normalize_epoch_end_checkpoint(checkpoint: dict[str, Any]) -> None:
 
 
 class LastCheckpoint(L.Callback):
-    """Write ``dirpath/last.ckpt`` every ``every_n_batches`` training batches, after the last
-    batch of every epoch, and at the end of training (all ranks call ``save_checkpoint``; only
+    """Write ``dirpath/last.ckpt`` at the first batch end at or past every ``every_n_steps``
+    optimizer steps (a batch of one clip makes one step per sub-clip group, so a save can only
+    land between batches, where a resume is exact), every ``every_n_batches`` training batches,
+    after the last batch of every epoch, and at the end of training (all ranks call ``save_checkpoint``; only
     rank 0 writes). ``max_failed_periodic`` / ``max_failed_final``: the failed writes in a row
     at which a periodic / a final (signal, data-stop) save stops the run (module docstring)."""
 
     def __init__(
         self,
         dirpath: str | os.PathLike,
+        every_n_steps: int = 0,
         every_n_batches: int = 0,
         max_failed_periodic: int = 3,
         max_failed_final: int = 1,
@@ -180,11 +183,12 @@ class LastCheckpoint(L.Callback):
                 f"got {max_failed_periodic}, {max_failed_final}"
             )
         self.path = Path(dirpath) / "last.ckpt"
-        self.every_n_batches = every_n_batches
+        self.every_n_steps, self.every_n_batches = every_n_steps, every_n_batches
         self.max_failed_periodic, self.max_failed_final = int(max_failed_periodic), int(max_failed_final)
         self.frozen = False  # set after a pre-emption save: later hooks must not overwrite it
         self.saves = 0  # calls that wrote (or tried to write) last.ckpt
         self._batches = 0
+        self._saved_step = 0  # global_step of the last save, or of this start's first batch
 
     def save(self, trainer: L.Trainer, final: bool = False) -> None:
         """Write ``last.ckpt`` (every rank calls this at the same point); ``final``: a save that
@@ -192,6 +196,7 @@ class LastCheckpoint(L.Callback):
         if self.frozen:
             return
         trainer.save_checkpoint(self.path, weights_only=False)  # the full state: loops, optimizer
+        self._saved_step = trainer.global_step
         self.saves += 1
         self._check_writes(trainer, self.max_failed_final if final else self.max_failed_periodic)
 
@@ -209,9 +214,14 @@ class LastCheckpoint(L.Callback):
             f"run.ckpt_path=last"
         )
 
+    def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        self._saved_step = trainer.global_step  # a resume counts from the step it restored
+
     def on_train_batch_end(self, trainer: L.Trainer, *args: Any) -> None:
         self._batches += 1
         periodic = self.every_n_batches > 0 and self._batches % self.every_n_batches == 0
+        if self.every_n_steps > 0:  # a multiple of every_n_steps passed since the last save
+            periodic |= trainer.global_step // self.every_n_steps > self._saved_step // self.every_n_steps
         if periodic or last_batch(trainer):
             self.save(trainer)
 

@@ -48,6 +48,7 @@ SAFE_TO_CHANGE = (
     "trainer.enable_progress_bar",
     "trainer.log_every_n_steps",
     "trainer.checkpoint_every_n_steps",
+    "trainer.checkpoint_every_n_batches",
     "trainer.save_top_k",
     "trainer.early_stopping_patience",
     "trainer.max_nonfinite_steps",

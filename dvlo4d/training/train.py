@@ -228,7 +228,8 @@ def build_trainer(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = No
     t = cfg.trainer
     last = LastCheckpoint(
         ckpt_dir,
-        every_n_batches=t.checkpoint_every_n_steps,
+        every_n_steps=t.checkpoint_every_n_steps,
+        every_n_batches=t.checkpoint_every_n_batches,
         max_failed_periodic=t.max_failed_periodic_saves,
         max_failed_final=t.max_failed_final_saves,
     )
