@@ -107,6 +107,22 @@ def test_the_short_run_flag_follows_the_probes_not_the_step_count():
     assert trained_note({}, True).startswith("trained: unknown")
 
 
+def test_a_run_far_short_of_its_planned_steps_prints_the_command_that_reaches_them():
+    from dvlo4d.demo import trained_note
+    from dvlo4d.demo.budget import HELDOUT_SHARE, planned_steps
+
+    # a busy laptop: 33 of the ~280 steps a 10-minute budget plans (train_s 500 s at 0.7 steps/s)
+    planned = planned_steps(500.0)
+    assert planned == int(500 * (1 - HELDOUT_SHARE) * 0.7)
+    trained = {"optimizer_steps": 33, "epochs": 0.6, "pairs": 700, "train_s": 300.0, "planned_steps": planned}
+    note = trained_note(trained, True, "dvlo4d demo --out d --seed 1", 10.0)
+    # 247 more steps at 0.11 steps/s, training 80 % of its phase: 10 + 247 / 0.11 / 0.8 / 60 = 56.8 -> 57
+    assert f"SHORT: the budget planned ~{planned} steps (this machine trained 0.11 steps/s)" in note
+    assert note.endswith("for the planned result: dvlo4d demo --out d --seed 1 --retrain --minutes 57")
+    assert "SHORT" not in trained_note({**trained, "optimizer_steps": planned // 2 + 1}, True)
+    assert "--retrain" not in trained_note({**trained, "optimizer_steps": 0}, True)  # no rate to scale
+
+
 def test_the_anneal_scales_with_the_budget():
     from dvlo4d.demo import decay_interval
 

@@ -155,7 +155,7 @@ def run_demo(
     """Run the demo; returns (and writes to ``out/demo_summary.json``) the headline figures.
     ``clock``: the budget's clock (tests slow it down); ``whole_process``: the budget started
     with the process (``dvlo4d demo``: the imports and ``demo.sh``'s checks count too)."""
-    from dvlo4d.demo.budget import LiveBudget, check_left, plan_budget
+    from dvlo4d.demo.budget import LiveBudget, check_left, plan_budget, planned_steps
     from dvlo4d.evaluation.baselines import kiss_icp_available
     from dvlo4d.evaluation.evaluate import evaluate
     from dvlo4d.evaluation.report import format_table
@@ -217,7 +217,7 @@ def run_demo(
                     "epochs": trainer.current_epoch,
                     "global_step": trainer.global_step,
                     "minutes": plan.minutes,
-                    "trained": tally.as_dict(),
+                    "trained": {**tally.as_dict(), "planned_steps": planned_steps(budget.train_s)},
                 }
             )
         )
@@ -269,7 +269,8 @@ def run_demo(
         },
     )
     print("\n" + format_table(methods) + "\n")
-    print(trained_note(trained, probe is None or (probe.registers and probe.registers_yaw)))
+    again = f"dvlo4d demo --out {plan.out} --seed {plan.seed}"
+    print(trained_note(trained, probe is None or (probe.registers and probe.registers_yaw), again, plan.minutes))
     print(
         f"mean t_rel: DVLO4D {summary['t_rel_mean']:.2f} %  vs  mean velocity {summary['mean_velocity_t_rel_mean']:.2f} %"
         f"  (ratio {summary['ratio_to_mean_velocity']:.3f}; the target is <= 0.2"

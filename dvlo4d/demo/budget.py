@@ -66,6 +66,15 @@ class Costs:
     eval_s_per_pair: float = 0.04  # the network over a whole held-out sequence, batch 1
     kiss_icp_s_per_frame: float = 0.03  # KISS-ICP (only when the package is installed)
     fixed_s: float = 20.0  # loading a checkpoint, the pair probes, table, plots, Trainer start-up
+    # the demo recipe's optimizer steps per second of training, held-out points excluded (docs/DEMO.md's
+    # run on a quiet machine: 201 steps in 4.6 min); what a budget's training is planned to reach
+    train_steps_per_s: float = 0.7
+
+
+def planned_steps(train_s: float, costs: Costs = Costs()) -> int:
+    """The optimizer steps a training phase of ``train_s`` (held-out points included, at most
+    :data:`HELDOUT_SHARE` of it) reaches at :attr:`Costs.train_steps_per_s`."""
+    return int(train_s * (1.0 - HELDOUT_SHARE) * costs.train_steps_per_s)
 
 
 def margin_s(minutes: float) -> float:

@@ -4,9 +4,11 @@ trained, the final table as the last held-out point in TensorBoard, and ``demo_s
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 from dvlo4d.data import kitti
+from dvlo4d.demo.budget import HELDOUT_SHARE
 from dvlo4d.demo.world import DONE_MARKER, DemoPlan
 from dvlo4d.runtime.files import json_ready, write_json
 
@@ -32,15 +34,23 @@ def print_probes(probe) -> None:
     )
 
 
-def trained_note(trained: dict, registered: bool) -> str:
+def trained_note(trained: dict, registered: bool, again: str = "dvlo4d demo", minutes: float = 10.0) -> str:
     """The console line beside the table: how much was trained, and whether that can mean anything
-    (``registered``: the pair probes found translation and yaw measured from the pair)."""
+    (``registered``: the pair probes found translation and yaw measured from the pair). A run that
+    trained less than half of the steps its budget planned (``trained['planned_steps']``, a slow
+    or busy machine) says so and prints the command (``again`` with ``--retrain --minutes``,
+    ``minutes`` this run's) whose training would reach them at this run's rate."""
     if not trained:
         return "trained: unknown (a run from before the demo counted its training; --retrain trains again)"
-    line = (
-        f"trained: {trained['optimizer_steps']} optimizer steps, {trained['epochs']:.2f} epochs, "
-        f"{trained['pairs']} frame pairs in {trained['train_s'] / 60:.1f} min"
-    )
+    steps = trained["optimizer_steps"]
+    line = f"trained: {steps} optimizer steps, {trained['epochs']:.2f} epochs, {trained['pairs']} frame pairs in {trained['train_s'] / 60:.1f} min"
+    planned = trained.get("planned_steps", 0)
+    if steps < 0.5 * planned:
+        rate = steps / trained["train_s"] if steps and trained["train_s"] > 0 else 0.0
+        more = (planned - steps) / rate / (1.0 - HELDOUT_SHARE) / 60.0 if rate else math.inf
+        line += f"  -- SHORT: the budget planned ~{planned} steps (this machine trained {rate:.2f} steps/s)"
+        if math.isfinite(more):
+            line += f"; for the planned result: {again} --retrain --minutes {math.ceil(minutes + more)}"
     if not registered:
         line += (
             "  -- TOO SHORT TO MEAN MUCH: the pair probes below find that the network does not yet measure "
