@@ -374,3 +374,72 @@ def test_point_to_plane_config_is_validated():
         _tiny(pose_solver="point_to_plane", solver_window="[5]")
     with pytest.raises(ValueError, match="point_to_plane"):
         _tiny(pose_solver="plane")
+
+
+def _reference_normals_at(xyz: torch.Tensor, index: torch.Tensor, window, radius: float) -> torch.Tensor:
+    """The plane fit as it was before normals were kept per target (commit a19cf11): per batch
+    image, gathered with ``gather`` over (B, M, P) windows, every call fitting every pixel."""
+    from dvlo4d.model.grouping import window_offsets
+    from dvlo4d.model.point_to_plane import MIN_NORMAL_POINTS, MIN_SPREAD_RATIO
+
+    B, H, W, _ = xyz.shape
+    dh, dw = window_offsets(window)
+    pts = xyz.reshape(B, H * W, 3)
+    row, col = index // W, index % W
+    rows = row[..., None] + dh
+    flat = rows.clamp(0, H - 1) * W + (col[..., None] + dw) % W
+    nb = pts.gather(1, flat.reshape(B, -1, 1).expand(-1, -1, 3)).reshape(*flat.shape, 3)
+    centre = pts.gather(1, index[..., None].expand(-1, -1, 3))
+    d = nb - centre[:, :, None]
+    ok = (rows >= 0) & (rows < H) & valid_points(nb) & (d.square().sum(-1) <= radius * radius)
+    ok = ok & valid_points(centre)[..., None]
+    d = d * ok[..., None]
+    count = ok.sum(-1).to(xyz.dtype)[..., None, None].clamp_min(1)
+    m = d.sum(2)[..., None] / count
+    cov = torch.einsum("bmpi,bmpj->bmij", d, d) / count - m @ m.transpose(-1, -2)
+    cov = cov.double() + 1e-12 * torch.eye(3, dtype=torch.float64)
+    evals, evecs = torch.linalg.eigh(cov)
+    normal = evecs[..., 0].to(xyz.dtype)
+    good = (count[..., 0, 0] >= MIN_NORMAL_POINTS) & (evals[..., 1] > MIN_SPREAD_RATIO * evals[..., 2])
+    facing = torch.where((normal * centre).sum(-1, keepdim=True) > 0, -normal, normal)
+    return torch.where(good[..., None], facing, torch.zeros_like(facing))
+
+
+def test_normals_kept_per_target_equal_a_fit_at_every_call(kitti_pairs):
+    """The normals a PlaneTarget keeps (each matched pixel fitted once over all levels and steps)
+    are the ones the old per-call fit gives, over a batch of two frames and overlapping calls;
+    another window or radius is fitted afresh, and the pose of three re-matched steps is the same."""
+    grids, truth = kitti_pairs
+    xyz = torch.cat([grids[50], grids[115]])  # (2, 64, 1800, 3)
+    target = PlaneTarget(xyz, FOV)
+    g = torch.Generator().manual_seed(0)
+    for call in range(3):  # overlapping random pixel sets, the second call mostly kept ones
+        index = torch.randint(0, 64 * 1800, (2, 4000), generator=g)
+        if call == 1:
+            index[:, :3000] = index.roll(1, 0)[:, :3000]
+        expected = _reference_normals_at(xyz, index, (3, 9), 1.0)
+        assert torch.allclose(target.normals(index, (3, 9), 1.0), expected, atol=1e-5)
+        assert torch.allclose(normals_at(xyz, index, (3, 9), 1.0), expected, atol=1e-5)
+    assert torch.allclose(target.normals(index, (3, 5), 0.5), _reference_normals_at(xyz, index, (3, 5), 0.5), atol=1e-5)
+    # the whole step: the same pose as with normals fitted at every call
+    q, t = _qt(_motion(-1.0, (0.3, 0.0, 0.0)) @ truth[(115, 116)], torch.float32)
+    x1 = grids[116][:, ::4, ::8]
+    xyz1, _ = warp_and_reproject(x1, x1.clone(), q, t, level_fov(*FOV, 64, 4, 16))
+    p = xyz1.reshape(1, -1, 3)
+    conf = valid_points(p).float() / valid_points(p).sum()
+    kept = register_to_planes(
+        p,
+        conf,
+        PlaneTarget(grids[115], FOV),
+        window=(5, 17),
+        normal_window=(3, 9),
+        gate=1.0,
+        damping=1e-3,
+        iterations=3,
+    )
+    refit = PlaneTarget(grids[115], FOV)
+    refit.normals = lambda index, window, radius: _reference_normals_at(refit.xyz, index, window, radius)
+    again = register_to_planes(
+        p, conf, refit, window=(5, 17), normal_window=(3, 9), gate=1.0, damping=1e-3, iterations=3
+    )
+    assert torch.allclose(kept[0], again[0], atol=1e-6) and torch.allclose(kept[1], again[1], atol=1e-6)

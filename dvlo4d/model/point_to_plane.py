@@ -40,8 +40,6 @@ damping holds them. Nothing here is NaN for any input.
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import torch
 from torch import nn
 
@@ -56,16 +54,43 @@ MIN_NORMAL_POINTS = 4  # a plane fit needs at least this many neighbours (itself
 MIN_SPREAD_RATIO = 1e-2  # middle / largest eigenvalue below this: the points lie on a line (one ring)
 
 
-class PlaneTarget(NamedTuple):
-    """Frame 2 as the point-to-plane step sees it: its input grid xyz (B, H, W, 3) (zeros =
-    empty) and the grid's vertical FOV (up, down) in degrees."""
-
-    xyz: torch.Tensor
-    fov: tuple[float, float]
-
-
 @torch.no_grad()
 @float32_region
+def _fit_normals(
+    xyz: torch.Tensor, pixels: torch.Tensor, window: tuple[int, int] | list[int], radius: float
+) -> torch.Tensor:
+    """Unit normals (K, 3) of a cylindrical grid xyz (B, H, W, 3) at the pixels ``pixels`` (K,),
+    indices into the grid flattened over batch, rows and columns (see :func:`normals_at`)."""
+    B, H, W, _ = xyz.shape
+    dh, dw = window_offsets(window, xyz.device)  # (P,)
+    pts = xyz.reshape(B * H * W, 3)
+    image, pixel = pixels // (H * W), pixels % (H * W)  # (K,)
+    row, col = pixel // W, pixel % W
+    rows = row[:, None] + dh  # (K, P)
+    flat = image[:, None] * (H * W) + rows.clamp(0, H - 1) * W + (col[:, None] + dw) % W  # (K, P)
+    nb = pts[flat]  # (K, P, 3)
+    centre = pts[pixels]  # (K, 3)
+    d = nb - centre[:, None]  # offsets from the pixel's point
+    ok = (rows >= 0) & (rows < H) & valid_points(nb) & (d.square().sum(-1) <= radius * radius)  # (K, P)
+    ok = ok & valid_points(centre)[:, None]
+    d = d * ok[..., None]
+    count = ok.sum(-1).to(xyz.dtype)[:, None, None].clamp_min(1)  # (K, 1, 1)
+    m = d.sum(1)[..., None] / count  # (K, 3, 1) mean offset
+    cov = torch.einsum("kpi,kpj->kij", d, d) / count - m @ m.transpose(-1, -2)  # (K, 3, 3)
+    cov = cov.double() + 1e-12 * torch.eye(3, dtype=torch.float64, device=cov.device)  # a 0 matrix stays solvable
+    evals, evecs = torch.linalg.eigh(cov)  # ascending
+    normal = evecs[..., 0].to(xyz.dtype)  # (K, 3)
+    good = (count[:, 0, 0] >= MIN_NORMAL_POINTS) & (evals[..., 1] > MIN_SPREAD_RATIO * evals[..., 2])
+    facing = torch.where((normal * centre).sum(-1, keepdim=True) > 0, -normal, normal)  # n . p <= 0
+    return torch.where(good[:, None], facing, torch.zeros_like(facing))
+
+
+def _batch_pixels(index: torch.Tensor, H: int, W: int) -> torch.Tensor:
+    """Pixel indices (B, M) into each image's flattened grid -> (B * M,) into the batch's."""
+    offset = torch.arange(index.shape[0], device=index.device)[:, None] * (H * W)
+    return (index + offset).reshape(-1)
+
+
 def normals_at(
     xyz: torch.Tensor, index: torch.Tensor, window: tuple[int, int] | list[int], radius: float
 ) -> torch.Tensor:
@@ -76,26 +101,36 @@ def normals_at(
     or they lie on a line. Only the matched pixels are fitted (a pair matches ~14k of the paper
     grid's 115k pixels), so no normal map of the whole frame is made."""
     B, H, W, _ = xyz.shape
-    dh, dw = window_offsets(window, xyz.device)  # (P,)
-    pts = xyz.reshape(B, H * W, 3)
-    row, col = index // W, index % W  # (B, M)
-    rows = row[..., None] + dh  # (B, M, P)
-    flat = rows.clamp(0, H - 1) * W + (col[..., None] + dw) % W  # (B, M, P)
-    nb = pts.gather(1, flat.reshape(B, -1, 1).expand(-1, -1, 3)).reshape(*flat.shape, 3)  # (B, M, P, 3)
-    centre = pts.gather(1, index[..., None].expand(-1, -1, 3))  # (B, M, 3)
-    d = nb - centre[:, :, None]  # offsets from the pixel's point
-    ok = (rows >= 0) & (rows < H) & valid_points(nb) & (d.square().sum(-1) <= radius * radius)  # (B, M, P)
-    ok = ok & valid_points(centre)[..., None]
-    d = d * ok[..., None]
-    count = ok.sum(-1).to(xyz.dtype)[..., None, None].clamp_min(1)  # (B, M, 1, 1)
-    m = d.sum(2)[..., None] / count  # (B, M, 3, 1) mean offset
-    cov = torch.einsum("bmpi,bmpj->bmij", d, d) / count - m @ m.transpose(-1, -2)  # (B, M, 3, 3)
-    cov = cov.double() + 1e-12 * torch.eye(3, dtype=torch.float64, device=cov.device)  # a 0 matrix stays solvable
-    evals, evecs = torch.linalg.eigh(cov)  # ascending
-    normal = evecs[..., 0].to(xyz.dtype)  # (B, M, 3)
-    good = (count[..., 0, 0] >= MIN_NORMAL_POINTS) & (evals[..., 1] > MIN_SPREAD_RATIO * evals[..., 2])
-    facing = torch.where((normal * centre).sum(-1, keepdim=True) > 0, -normal, normal)  # n . p <= 0
-    return torch.where(good[..., None], facing, torch.zeros_like(facing))
+    return _fit_normals(xyz, _batch_pixels(index, H, W), window, radius).reshape(*index.shape, 3)
+
+
+class PlaneTarget:
+    """Frame 2 as the point-to-plane step sees it: its input grid ``xyz`` (B, H, W, 3) (zeros =
+    empty) and the grid's vertical FOV ``fov`` (up, down) in degrees. It keeps the normals it
+    fitted: a pixel's normal depends only on the grid, the window and the radius, so the steps of
+    all refinement levels of one pair (3 levels x ``solver_iterations``, matching mostly the same
+    pixels again) fit each matched pixel once (:meth:`normals`)."""
+
+    def __init__(self, xyz: torch.Tensor, fov: tuple[float, float]) -> None:
+        self.xyz, self.fov = xyz, fov
+        self._fit: tuple[tuple[int, ...], float] | None = None  # the (window, radius) of the kept normals
+        self._normals: torch.Tensor | None = None  # (B * H * W, 3), zeros where not fitted yet
+        self._known: torch.Tensor | None = None  # (B * H * W,) bool: fitted
+
+    def normals(self, index: torch.Tensor, window: tuple[int, int] | list[int], radius: float) -> torch.Tensor:
+        """:func:`normals_at` the pixels ``index`` (B, M), each pixel fitted once per target."""
+        B, H, W, _ = self.xyz.shape
+        fit = (tuple(window), float(radius))
+        if self._fit != fit or self._normals is None or self._known is None:
+            self._fit = fit
+            self._normals = self.xyz.new_zeros(B * H * W, 3)
+            self._known = torch.zeros(B * H * W, dtype=torch.bool, device=self.xyz.device)
+        pixels = _batch_pixels(index, H, W)  # (B * M,)
+        new = torch.unique(pixels[~self._known[pixels]])
+        if new.numel():
+            self._normals[new] = _fit_normals(self.xyz, new, window, radius).to(self._normals.dtype)
+            self._known[new] = True
+        return self._normals[pixels].reshape(B, -1, 3)
 
 
 def grid_normals(xyz: torch.Tensor, window: tuple[int, int] | list[int], radius: float) -> torch.Tensor:
@@ -175,7 +210,7 @@ def register_to_planes(
         moved = torch.where(valid_points(p)[..., None], moved, torch.zeros_like(moved))
         index, found = projective_match(moved.detach(), target, window, gate)
         y = flat_xyz.gather(1, index[..., None].expand(-1, -1, 3))  # (B, N, 3)
-        n = normals_at(target.xyz, index, normal_window, gate)  # (B, N, 3), zeros: no plane
+        n = target.normals(index, normal_window, gate)  # (B, N, 3), zeros: no plane
         found = found & valid_points(n)
         r = (n * (y - moved)).sum(-1).detach()
         w = confidence * geman_mcclure(r, gate / 3.0 ** (step / max(iterations - 1, 1))) * found
