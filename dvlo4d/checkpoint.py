@@ -91,6 +91,9 @@ def checkpoint_problem(path: Path, opt_in: str, trust: bool = False) -> str | No
     """None if ``path`` loads as a training checkpoint, else what is wrong with it (memory-mapped
     load: the tensors are not read). A checkpoint that needs trust is not "damaged": it raises
     :class:`UntrustedCheckpointError` instead of being passed over."""
+    if path.is_dir():
+        return "a folder, not a checkpoint file"
+    is_zip = False
     try:
         if path.stat().st_size == 0:
             return "empty file (0 bytes)"

@@ -67,6 +67,14 @@ class TrainingError(DVLO4DError, RuntimeError):
     """A training run cannot give a meaningful result (e.g. it made no optimizer step)."""
 
 
+class LoaderWorkerDiedError(TrainingError):
+    """A data-loader worker process was killed (most often by the kernel's out-of-memory killer):
+    ``last.ckpt`` is saved at the batch training stopped at, and the run exits
+    :data:`EXIT_REQUEUE` so that a batch script can resume it (with fewer ``data.num_workers``)."""
+
+    exit_status = EXIT_REQUEUE
+
+
 class CheckpointWriteError(TrainingError):
     """Checkpoints could not be written (``trainer.max_failed_*_saves`` consecutive failures);
     the message names the file and the OS error (ENOSPC, EIO, ...)."""
@@ -89,16 +97,29 @@ _CAUSES = {
 }
 
 
+# a path whose kind is wrong: a file where a folder must be made, a folder where a file is read
+_PATH_CONFLICTS = {
+    errno.EEXIST: "a file is in the way (a folder is needed there)",
+    errno.ENOTDIR: "a part of the path is a file, not a folder",
+    errno.EISDIR: "it is a folder, not a file",
+}
+
+
 class StorageError(DVLO4DError):
     """A path could not be written (a read-only file system, a full disk, no permission); the
     message names the path, what was being done and the cause in words."""
 
     def __init__(self, path: str | os.PathLike, doing: str, exc: OSError):
         self.path = os.fspath(path)
-        self.cause = _CAUSES.get(exc.errno or -1, exc.strerror or str(exc))
+        self.cause = {**_CAUSES, **_PATH_CONFLICTS}.get(exc.errno or -1, exc.strerror or str(exc))
         super().__init__(
             f"{self.path}: cannot {doing}: {self.cause} ({errno.errorcode.get(exc.errno or -1, 'OSError')})"
         )
+
+
+def is_path_conflict(exc: OSError) -> bool:
+    """Whether ``exc`` is a path of the wrong kind (a file where a folder must be, or the reverse)."""
+    return exc.errno in _PATH_CONFLICTS
 
 
 def is_storage_error(exc: OSError) -> bool:

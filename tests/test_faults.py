@@ -333,6 +333,27 @@ def test_resume_refuses_a_changed_config_unless_allowed_and_keeps_each_starts_co
     assert load_config(root / "config.yaml").optim.lr == 0.002  # config.yaml: the latest start
 
 
+def test_a_resume_that_changes_the_networks_sizes_is_refused_even_when_allowed(trained):
+    """run.allow_config_change lets a resume change keys, not the shapes of the weights: the
+    state_dict size mismatch was a traceback (exit 1) after Lightning had started."""
+    cfg = _cfg(trained, **{"run.ckpt_path": "last", "model.head_hidden": 32, "run.allow_config_change": True})
+    with pytest.raises(ConfigError, match=r"its network does not fit this config's \(size mismatch for net\.") as err:
+        fit(cfg)
+    assert "not even with run.allow_config_change=true" in str(err.value)
+
+
+def test_a_last_ckpt_that_is_a_folder_is_passed_over_for_the_newest_good_checkpoint(trained, caplog):
+    """It was an UnboundLocalError traceback: the file could not be opened before the zip check."""
+    ckpts = trained["root"] / "checkpoints"
+    (ckpts / "last.ckpt").rename(ckpts / "epoch000-good.ckpt")
+    (ckpts / "last.ckpt").mkdir()
+    with caplog.at_level(logging.WARNING):
+        assert resolve_ckpt_path(_cfg(trained, **{"run.ckpt_path": "last"}), trained["root"]) == str(
+            ckpts / "epoch000-good.ckpt"
+        )
+    assert f"{ckpts / 'last.ckpt'}: a folder, not a checkpoint file" in caplog.text
+
+
 def test_a_damaged_last_ckpt_is_named_and_the_newest_good_checkpoint_resumes(trained, caplog):
     ckpts = trained["root"] / "checkpoints"
     last = ckpts / "last.ckpt"

@@ -35,7 +35,7 @@ from . import fault_job
 from .conftest import REPO, tiny_overrides
 from .test_training import TINY, RecordSteps
 
-SIGNALS = ("SIGTERM", "SIGUSR1", "SIGUSR2", "SIGINT")
+SIGNALS = ("SIGTERM", "SIGUSR1", "SIGUSR2", "SIGINT", "SIGHUP")  # 5 stops + the last start: the 6 batches
 # 6 batches of 2 clips in the epoch; workers on, so a group signal reaches a loader worker too
 COMMON = {
     "trainer.max_epochs": 1,

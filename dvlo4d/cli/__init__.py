@@ -16,7 +16,7 @@ import sys
 
 from dvlo4d import __version__
 from dvlo4d.cli.help import HelpFormatter, examples_epilog
-from dvlo4d.errors import DVLO4DError, StorageError, is_storage_error
+from dvlo4d.errors import DVLO4DError, StorageError, is_path_conflict, is_storage_error
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -52,11 +52,21 @@ def main(argv: list[str] | None = None) -> int:
         print(f"dvlo4d {args.command}: error: {exc}", file=sys.stderr)
         return exc.exit_status  # 2, or a status a batch script acts on (dvlo4d/errors.py)
     except OSError as exc:
-        if not is_storage_error(exc):
+        if not (is_storage_error(exc) or is_path_conflict(exc)):
             raise
-        # a read-only folder, a full disk or a quota met by any output (shards, evaluate, logs):
-        # one line naming the path, not a traceback; what was written before is valid
+        # a read-only folder, a full disk or a quota met by any output (shards, evaluate, logs), or
+        # an output path that is a file where a folder must be made: one line naming the path, not
+        # a traceback; what was written before is valid
         writing = exc.errno in (errno.EROFS, errno.ENOSPC, errno.EDQUOT)  # EACCES/EPERM: a read too
-        err = StorageError(exc.filename or "(a file)", "write" if writing else "access", exc)
+        doing = (
+            "write"
+            if writing
+            else "access"
+            if not is_path_conflict(exc)
+            else "open"
+            if exc.errno == errno.EISDIR
+            else "create"
+        )
+        err = StorageError(exc.filename or "(a file)", doing, exc)
         print(f"dvlo4d {args.command}: error: {err}", file=sys.stderr)
         return err.exit_status

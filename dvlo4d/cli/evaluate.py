@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
-from dvlo4d.cli.help import command_parser, resolve_device
+from dvlo4d.cli.help import at_least, command_parser, resolve_device
 from dvlo4d.cli.metrics import add_baselines_option
 
 
 def _run(args: argparse.Namespace) -> int:
     from dvlo4d.data.kitti import parse_sequence_list
     from dvlo4d.data.shards import ShardSet
+    from dvlo4d.errors import ConfigError
     from dvlo4d.evaluation.evaluate import detect_protocol, evaluate
     from dvlo4d.evaluation.report import format_table
 
@@ -19,6 +21,10 @@ def _run(args: argparse.Namespace) -> int:
     else:  # a shard set: all its sequences; a KITTI root: the paper's 07-10
         sequences = sorted(ShardSet(args.shards).sequences) if args.shards else parse_sequence_list("07-10")
     protocol = args.protocol or detect_protocol(args.shards)
+    out = Path(args.out)
+    if out.exists() and not out.is_dir() or any(p.exists() and not p.is_dir() for p in out.parents):
+        # found now, not after the whole inference: a file where the output folder must be
+        raise ConfigError(f"--out {out}: {'it' if out.exists() else 'a part of its path'} is a file, not a folder")
     methods = evaluate(
         args.ckpt,
         sequences,
@@ -90,7 +96,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--threads",
-        type=int,
+        type=at_least(0),
         default=0,
         help="torch CPU threads, 0 = the rule of dvlo4d/runtime/threads.py (model size and free cores; tiny models get 1)",
     )

@@ -67,6 +67,22 @@ def command_parser(
     )
 
 
+def at_least(low: int):
+    """An argparse ``type``: an integer >= ``low`` (argparse names the flag in its error, exit 2)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be >= {low}, got {value}")
+        return value
+
+    parse.__name__ = f"integer >= {low}"
+    return parse
+
+
 def resolve_device(device: str) -> str:
     """``--device auto``: ``cuda`` where torch sees a GPU, else ``cpu``; any other value as given."""
     if device != "auto":

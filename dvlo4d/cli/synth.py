@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import argparse
 
-from dvlo4d.cli.help import command_parser
+from dvlo4d.cli.help import at_least, command_parser
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -65,7 +65,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--split", default="val", help="Argoverse split folder, e.g. train1 or val (default: val)")
     p.add_argument("--sequences", default="00", help="ids, e.g. 00,01 or 00-03 (default: 00)")
-    p.add_argument("--frames", type=int, default=None, help="frames per sequence (default: the preset's)")
+    p.add_argument("--frames", type=at_least(2), default=None, help="frames per sequence (default: the preset's)")
     p.add_argument("--seed", type=int, default=0, help="world seed; each sequence id gets its own sub-seed")
     p.add_argument(
         "--dynamic",

@@ -60,7 +60,7 @@ from dvlo4d.data.shards import RawClip, ShardSet
 from dvlo4d.data.transforms import ClipTransform, collate
 from dvlo4d.errors import ConfigError, DataFormatError, RemoteUnavailableError
 
-WORKER_IGNORED_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGUSR1, signal.SIGUSR2)
+WORKER_IGNORED_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGUSR1, signal.SIGUSR2, signal.SIGHUP)
 
 log = logging.getLogger(__name__)
 

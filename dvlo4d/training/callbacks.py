@@ -17,7 +17,7 @@
   data error that ends training (more corrupt clips than ``data.max_corrupt_fraction``) first
   writes ``last.ckpt`` at the batch it stopped at, where rank 0 is the one that met it (no
   collective: the other ranks may be inside one).
-* :class:`PreemptionHandler` turns SIGUSR1/SIGUSR2/SIGTERM/SIGINT into a flag (never saves inside
+* :class:`PreemptionHandler` turns SIGUSR1/SIGUSR2/SIGTERM/SIGINT/SIGHUP into a flag (never saves inside
   the signal handler, which may interrupt any bytecode, a write included), and so does the end of the time budget
   ``trainer.max_time`` (one start's budget, counted from the first training batch, in elapsed time
   or, with ``trainer.max_time_clock=process``, in the training process's CPU time). At the next
@@ -73,6 +73,24 @@ def os_error_text(exc: OSError) -> str:
     return f"{name}: {words}" if name else words
 
 
+def loader_worker_died(exc: BaseException) -> bool:
+    """Whether ``exc`` is torch's report of a DataLoader worker that died (killed by a signal,
+    e.g. the out-of-memory killer's SIGKILL, or exited without a word)."""
+    return isinstance(exc, RuntimeError) and "DataLoader worker (pid" in str(exc)
+
+
+def os_error_of(exc: BaseException) -> OSError | None:
+    """``exc`` if it is an OSError, else the OSError it was raised while handling, if any: a
+    write that fails inside torch.save (EFBIG past a file-size limit, EIO) surfaces as the zip
+    writer's ``RuntimeError: ... unexpected pos`` with the OSError as its context."""
+    seen: BaseException | None = exc
+    while seen is not None:
+        if isinstance(seen, OSError):
+            return seen
+        seen = seen.__cause__ or seen.__context__
+    return None
+
+
 def write_checkpoint_file(checkpoint: dict[str, Any], f: Any) -> None:
     """The bytes of one checkpoint into the open file ``f`` (one place to fail, for tests)."""
     torch.save(checkpoint, f)
@@ -95,8 +113,11 @@ class AtomicCheckpointIO(TorchCheckpointIO):
         try:
             with atomic_write(path) as f:
                 write_checkpoint_file(checkpoint, f)
-        except OSError as exc:
-            self._failed(path, exc)
+        except (OSError, RuntimeError) as exc:
+            cause = os_error_of(exc)
+            if cause is None:
+                raise
+            self._failed(path, cause)
             return
         self.failures_in_a_row = 0
 
@@ -229,24 +250,26 @@ class LastCheckpoint(L.Callback):
         self.save(trainer, final=True)
 
     def on_exception(self, trainer: L.Trainer, pl_module: L.LightningModule, exception: BaseException) -> None:
-        """A data error ended training: write ``last.ckpt`` at this batch first (rank 0 alone,
-        without the barrier of ``trainer.save_checkpoint``: other ranks may be inside a
-        collective). Not during validation: the epoch's last batch already saved."""
-        if not isinstance(exception, DataFormatError) or self.frozen or self._batches == 0:
+        """A data error or a killed loader worker ended training: write ``last.ckpt`` at this batch
+        first (rank 0 alone, without the barrier of ``trainer.save_checkpoint``: other ranks may
+        be inside a collective). Not during validation: the epoch's last batch already saved."""
+        data_stop = isinstance(exception, DataFormatError) or loader_worker_died(exception)
+        if not data_stop or self.frozen or self._batches == 0:
             return
         if not (trainer.training and trainer.is_global_zero):
             return
-        log.warning("training stops for a data error: saving %s first", self.path)
+        log.warning("training stops (%s): saving %s first", str(exception).splitlines()[0][:200], self.path)
         checkpoint = trainer._checkpoint_connector.dump_checkpoint(weights_only=False)
         trainer.strategy.checkpoint_io.save_checkpoint(checkpoint, self.path)
         self.saves += 1
         self.frozen = True
 
 
-PREEMPTION_SIGNALS = (signal.SIGUSR1, signal.SIGUSR2, signal.SIGTERM, signal.SIGINT)
+PREEMPTION_SIGNALS = (signal.SIGUSR1, signal.SIGUSR2, signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
 # SLURM's warning signals (``#SBATCH --signal=USR2@180``; USR1 is Lightning's and sbatch's usual
 # choice): the job is about to end and should come back. SIGTERM (scancel, pre-emption's own
-# kill) and SIGINT (Ctrl-C) mean "stop": save, but do not requeue.
+# kill), SIGINT (Ctrl-C) and SIGHUP (the terminal of an interactive fit closed, an ssh session
+# dropped) mean "stop": save, but do not requeue.
 REQUEUE_SIGNALS = (signal.SIGUSR1, signal.SIGUSR2)
 
 

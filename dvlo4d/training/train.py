@@ -29,8 +29,14 @@ from omegaconf import DictConfig
 from dvlo4d.config import to_dict
 from dvlo4d.config.checks import parse_duration
 from dvlo4d.data.datamodule import ClipDataModule
-from dvlo4d.errors import ConfigError
-from dvlo4d.training.callbacks import AtomicCheckpointIO, LastCheckpoint, PreemptionHandler, remove_stale_temporaries
+from dvlo4d.errors import ConfigError, LoaderWorkerDiedError
+from dvlo4d.training.callbacks import (
+    AtomicCheckpointIO,
+    LastCheckpoint,
+    PreemptionHandler,
+    loader_worker_died,
+    remove_stale_temporaries,
+)
 from dvlo4d.training.lit import DVLO4DModule
 from dvlo4d.training.quiet import silence_known_noise
 from dvlo4d.training.resume import check_start, resolve_ckpt_path, save_start_config
@@ -53,13 +59,33 @@ def csv_metrics_files(root: str | Path) -> list[Path]:
     return sorted(files, key=lambda p: int(p.parent.name.split("_")[1]))
 
 
+def env_int(name: str, default: int, low: int, high: int | None = None, what: str = "") -> int:
+    """The integer environment variable ``name`` (``default`` when unset) within [low, high]; a
+    :class:`ConfigError` naming the variable otherwise (Lightning and torch would raise a bare
+    ``ValueError`` deep inside the start-up)."""
+    raw = os.environ.get(name)
+    if raw is None or raw.strip() == "":
+        return default
+    try:
+        value = int(raw)
+    except ValueError:
+        value = None
+    if value is None or value < low or (high is not None and value > high):
+        bounds = f">= {low}" if high is None else f"{low}-{high}"
+        raise ConfigError(f"environment variable {name}={raw!r}: must be an integer {bounds}{what}")
+    return value
+
+
 def _strategy(cfg: DictConfig) -> Any:
     if cfg.trainer.strategy in ("ddp", "ddp_spawn"):
+        env_int("MASTER_PORT", 0, 1, 65535, " (the rendezvous port of rank 0)")
         # every parameter takes part in every step (masked empty memory), so no unused-parameter
         # search; buffers (BatchNorm statistics) are broadcast from rank 0 as usual
         return DDPStrategy(
             start_method="spawn" if cfg.trainer.strategy == "ddp_spawn" else "popen",
-            timeout=timedelta(seconds=int(os.environ.get("DVLO4D_DDP_TIMEOUT_S", 1800))),
+            timeout=timedelta(
+                seconds=env_int("DVLO4D_DDP_TIMEOUT_S", 1800, 1, what=" (seconds a collective may wait)")
+            ),
         )
     return cfg.trainer.strategy
 
@@ -321,7 +347,31 @@ def _fit(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = None) -> tu
     handler = next(c for c in trainer.callbacks if isinstance(c, PreemptionHandler))
     start_step = _checkpoint_step(ckpt_path, cfg)
     with handler.installed():
-        trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path, weights_only=not cfg.run.trust_checkpoint)
+        try:
+            trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path, weights_only=not cfg.run.trust_checkpoint)
+        except RuntimeError as exc:
+            if loader_worker_died(exc):
+                saved = next(c for c in trainer.callbacks if isinstance(c, LastCheckpoint)).frozen
+                raise LoaderWorkerDiedError(
+                    f"{exc} (the kernel's out-of-memory killer sends SIGKILL: each worker holds ~4 GB at paper "
+                    f"size, docs/TRAINING.md). "
+                    + (
+                        f"{root / 'checkpoints' / 'last.ckpt'} is saved at step {trainer.global_step}; "
+                        if saved
+                        else ""
+                    )
+                    + "resume with run.ckpt_path=last and fewer data.num_workers (or more memory)"
+                ) from None
+            if ckpt_path is None or not str(exc).startswith("Error(s) in loading state_dict"):
+                raise
+            # a resume with run.allow_config_change=true that changed the network's sizes or parts
+            lines = [line.strip() for line in str(exc).splitlines()[1:] if line.strip()]
+            raise ConfigError(
+                f"resuming {ckpt_path}: its network does not fit this config's ({'; '.join(lines[:2])}"
+                f"{'; ...' if len(lines) > 2 else ''}). A resume cannot change the network's sizes or parts, "
+                f"not even with run.allow_config_change=true: put the model keys back, or train a new run "
+                f"(another run.name)"
+            ) from None
     if (
         start_step is not None
         and trainer.global_step == start_step

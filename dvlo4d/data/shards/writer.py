@@ -12,8 +12,11 @@ bytes as an uninterrupted run.
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import io
 import json
+import os
+import socket
 import sys
 import tarfile
 import zlib
@@ -41,7 +44,7 @@ from dvlo4d.data.shards.format import (
 )
 from dvlo4d.data.shards.plan import ClipPlan, plan_clips
 from dvlo4d.data.sources import FrameSource, KittiSource
-from dvlo4d.errors import ConfigError, DataFormatError
+from dvlo4d.errors import ConfigError, DataFormatError, DVLO4DError, RunLockedError
 from dvlo4d.runtime.files import atomic_write, write_json
 
 DATASETS = ("kitti", "argoverse")
@@ -230,6 +233,44 @@ def write_shards(
     out = Path(cfg.out)
     new_folder = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
+    with writer_lock(out):
+        try:
+            return _write_shards(cfg, out, overwrite, progress, log)
+        except DVLO4DError:
+            if new_folder:  # a run that failed before writing leaves no empty shard folder behind
+                with contextlib.suppress(OSError):
+                    (out / WRITER_LOCK).unlink(missing_ok=True)
+                    out.rmdir()  # only if nothing else is in it
+            raise
+
+
+WRITER_LOCK = ".shards.lock"  # in the output folder while a dvlo4d shards writes into it
+
+
+@contextlib.contextmanager
+def writer_lock(out: Path) -> Iterator[None]:
+    """Hold ``out/.shards.lock`` (``flock``, released by the kernel when the process dies) while
+    writing: a second ``dvlo4d shards`` into the same folder would delete the first one's
+    temporary files as stale. Raises :class:`RunLockedError` (exit 73) when another holds it."""
+    with open(out / WRITER_LOCK, "a+") as f:
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            holder = f.read().strip() or "another process"
+            raise RunLockedError(
+                f"{out}: another dvlo4d shards ({holder}) is writing into this folder; wait for it to end "
+                f"(a later run resumes what it wrote) or choose another --out"
+            ) from None
+        f.seek(0)
+        f.truncate()
+        f.write(f"pid {os.getpid()} on {socket.gethostname()}\n")
+        f.flush()
+        yield
+
+
+def _write_shards(cfg: WriteConfig, out: Path, overwrite: bool, progress: bool, log: Callable[[str], None]) -> dict:
+    """:func:`write_shards` inside the folder's writer lock."""
     created = cfg.resolved()
     done = _resume_state(out, created, overwrite)
     if done.get("complete"):
@@ -260,8 +301,6 @@ def write_shards(
             "Tr": np.asarray(seq.lidar_to_reference).tolist(),
         }
     if not plans:
-        if new_folder:
-            out.rmdir()  # nothing was written: no empty shard folder left behind
         raise ConfigError(f"{cfg.root}: no clip to write for sequence(s) {', '.join(seqs)}: {'; '.join(notes)}")
     clips = [ClipEntry.from_dict(c) for c in done["clips"]]
     shards = list(done["shards"])
