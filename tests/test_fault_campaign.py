@@ -4,8 +4,10 @@ killed outright, and flags out of range. Each ends in one message and a document
 
 from __future__ import annotations
 
+import json
 import multiprocessing
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -16,8 +18,9 @@ import torch
 
 from dvlo4d.cli import main as cli_main
 from dvlo4d.config import load_config
+from dvlo4d.data.shards import ShardSet
 from dvlo4d.data.shards.writer import WRITER_LOCK, writer_lock
-from dvlo4d.errors import EXIT_REQUEUE, EXIT_RUN_LOCKED, ConfigError, LoaderWorkerDiedError
+from dvlo4d.errors import EXIT_REQUEUE, EXIT_RUN_LOCKED, ConfigError, DataFormatError, LoaderWorkerDiedError
 from dvlo4d.training.train import _strategy, fit, run_dir
 
 from .conftest import REPO, tiny_overrides
@@ -152,3 +155,19 @@ def test_flags_out_of_range_are_refused_by_the_parser(argv, message, capsys):
     with pytest.raises(SystemExit) as exit_:
         cli_main(argv)
     assert exit_.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_a_shard_that_is_a_folder_and_a_negative_clip_offset_are_named(tiny_world, tmp_path):
+    shards = shutil.copytree(tiny_world["val"], tmp_path / "val")
+    manifest = json.loads((shards / "manifest.json").read_text())
+    manifest["clips"][0]["offset"] = -5  # a byte range a remote read would take at face value
+    (shards / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(DataFormatError, match=r"clips\[0\]\.offset: must be >= 0"):
+        ShardSet(shards)
+    manifest["clips"][0]["offset"] = 0
+    (shards / "manifest.json").write_text(json.dumps(manifest))
+    first = shards / manifest["shards"][0]["name"]
+    first.unlink()
+    first.mkdir()
+    with pytest.raises(DataFormatError, match="shard listed in the manifest is a folder"):
+        ShardSet(shards)

@@ -156,7 +156,8 @@ class _ManifestCheck:
         for key in ("key", "shard", "sequence"):
             self.field(clip, key, "a string", where)
         for key in ("first_frame", "num_frames", "offset", "bytes"):
-            self.field(clip, key, "an integer", where)
+            if self.field(clip, key, "an integer", where) < 0:  # a byte range of a remote read
+                self.fail(f"{where}.{key}", "must be >= 0")
         for j, member in enumerate(self.field(clip, "members", "a list", where)):
             if not (
                 isinstance(member, list)
@@ -164,6 +165,7 @@ class _ManifestCheck:
                 and _is(member[0], "a string")
                 and _is(member[1], "an integer")
                 and _is(member[2], "an integer")
+                and min(member[1], member[2]) >= 0
             ):
                 self.fail(f"{where}.members[{j}]", f"must be [suffix, offset, size], got {json.dumps(member)[:60]}")
         crc = self.field(clip, "crc32", "a list", where, optional=True)

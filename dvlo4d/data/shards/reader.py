@@ -66,7 +66,14 @@ class ShardSet:
         for name, info in shards.items():
             shard = self.root / name
             if not shard.is_file():
-                raise DataFormatError(shard, "shard listed in the manifest is missing")
+                kind = (
+                    "is a folder"
+                    if shard.is_dir()
+                    else "is a symbolic link to nothing readable"
+                    if shard.is_symlink()
+                    else "is missing"
+                )
+                raise DataFormatError(shard, f"shard listed in the manifest {kind}")
             size = shard.stat().st_size
             if size == 0:
                 raise DataFormatError(shard, "empty shard (0 bytes); re-write the set with `dvlo4d shards --overwrite`")
