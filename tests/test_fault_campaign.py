@@ -4,7 +4,9 @@ killed outright, and flags out of range. Each ends in one message and a document
 
 from __future__ import annotations
 
+import errno
 import json
+import logging
 import multiprocessing
 import os
 import shutil
@@ -171,3 +173,18 @@ def test_a_shard_that_is_a_folder_and_a_negative_clip_offset_are_named(tiny_worl
     first.mkdir()
     with pytest.raises(DataFormatError, match="shard listed in the manifest is a folder"):
         ShardSet(shards)
+
+
+def test_a_full_disk_under_the_csv_logs_is_a_warning_and_training_goes_on(tiny_world, tmp_path, monkeypatch, caplog):
+    """It ended a finished, checkpointed fit with exit 2 naming '(a file)'."""
+    from lightning.fabric.loggers.csv_logs import _ExperimentWriter
+
+    def full(self) -> None:
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(_ExperimentWriter, "save", full)
+    cfg = load_config(TINY, tiny_overrides(tiny_world, tmp_path, **{"trainer.loggers": "[csv]", "run.name": "full"}))
+    with caplog.at_level(logging.WARNING):
+        trainer, _ = fit(cfg)
+    assert trainer.global_step > 0 and (run_dir(cfg) / "checkpoints" / "last.ckpt").is_file()
+    assert caplog.text.count("metrics not written to ") == 1 and "ENOSPC: No space left on device" in caplog.text

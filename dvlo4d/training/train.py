@@ -35,6 +35,7 @@ from dvlo4d.training.callbacks import (
     LastCheckpoint,
     PreemptionHandler,
     loader_worker_died,
+    os_error_text,
     remove_stale_temporaries,
 )
 from dvlo4d.training.lit import DVLO4DModule
@@ -136,6 +137,27 @@ def _saved_run_id(root: Path, kind: str) -> str | None:
     return path.read_text().strip() or None if path.is_file() else None
 
 
+class _CSVLogger(CSVLogger):
+    """Lightning's CSV logger whose failed writes (a full or read-only disk under the logs) are a
+    warning, not the end of a run whose checkpoints still save: the writer keeps the rows it could
+    not write and tries them again at its next save."""
+
+    _warned = False
+
+    def save(self) -> None:
+        try:
+            super().save()
+        except OSError as exc:
+            if not self._warned:
+                self._warned = True
+                log.warning(
+                    "metrics not written to %s: %s; training goes on (the checkpoints hold the run), the rows "
+                    "are kept for the next write",
+                    self.experiment.metrics_file_path,
+                    os_error_text(exc),
+                )
+
+
 class _MLFlowLogger(MLFlowLogger):
     """Lightning's MLflow logger that may continue a run: MLflow refuses to change a logged
     parameter, and a resumed start logs its (slightly different) config again, so parameters the
@@ -169,7 +191,7 @@ def build_loggers(cfg: DictConfig, root: Path) -> list[Any]:
         if name == "tensorboard":
             loggers.append(tensorboard_logger(root))
         elif name == "csv":
-            loggers.append(CSVLogger(save_dir=str(root), name="csv"))
+            loggers.append(_CSVLogger(save_dir=str(root), name="csv"))
         elif name == "mlflow":
             try:
                 import mlflow  # noqa: F401
