@@ -20,8 +20,9 @@
 #
 # Exit statuses of `dvlo4d fit` (docs/FAULT_TOLERANCE.md):
 #   0   done, or stopped by a signal / trainer.max_time with last.ckpt saved (SIGUSR1/2 requeued above)
-#   75  requeue: the shard server was unreachable for data.remote_retry_window_s; last.ckpt is saved
-#       at the batch it stopped at. This script requeues the job (at most MAX_REQUEUES times).
+#   75  requeue: the shard server was unreachable for data.remote_retry_window_s, or a loader worker
+#       was killed (out of memory: lower data.num_workers); last.ckpt is saved at the batch it
+#       stopped at. This script requeues the job (at most MAX_REQUEUES times).
 #   2   fix your config or data (corrupt shards past data.max_corrupt_fraction, bad keys): not requeued
 #   73  another dvlo4d fit holds runs/<name>/.lock (a double sbatch): not requeued
 #   74  checkpoints cannot be written (full disk, I/O error): free space, then resubmit; not requeued
