@@ -57,7 +57,8 @@ def test_curve_charges_training_time_only_and_stops_at_the_budget(tiny_world, tm
     assert clock.seen and all(t < budget_s for t in clock.seen[:-1])
     assert wall >= budget_s + 3 * 1.5  # the scoring ran on top of the training budget
     assert [p["steps"] for p in pts] == sorted(p["steps"] for p in pts) and pts[-1]["steps"] == trainer.global_step > 0
-    assert pts[0]["pairs_seen"] == 0 and pts[-1]["pairs_seen"] > pts[1]["pairs_seen"] > 0
+    # (on a busy machine one batch can outlast half the budget: the end may count no more pairs)
+    assert pts[0]["pairs_seen"] == 0 and pts[-1]["pairs_seen"] >= pts[1]["pairs_seen"] > 0
     assert pts[2]["pairs_per_s"] == pytest.approx(pts[2]["pairs_seen"] / minutes[2], rel=0.02)
     probe = pts[-1]["probe"]
     assert probe["pairs"] == 3 * 4 and np.isfinite(probe["forward"])

@@ -124,10 +124,12 @@ def test_a_checkpoint_write_past_the_file_size_limit_is_a_counted_failure_not_a_
 
 
 class KillTheWorker(L.Callback):
-    """SIGKILL the loader worker after the second training batch, as the out-of-memory killer would."""
+    """SIGKILL the loader worker as the third training batch starts, as the out-of-memory killer
+    would. torch's SIGCHLD handler may raise at once, inside this hook: at a batch start every
+    callback has seen the two finished batches."""
 
-    def on_train_batch_end(self, trainer, *args) -> None:
-        if trainer.fit_loop.epoch_loop.batch_progress.current.completed == 1:  # the hook of batch 2
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx: int) -> None:
+        if batch_idx == 2:
             for child in multiprocessing.active_children():
                 os.kill(child.pid, signal.SIGKILL)
 
