@@ -17,6 +17,9 @@
 #     sign of the motion cannot be read from one frame.
 # Everything else (lr 1e-3, StepLR(13, 0.7), batch 8, T_h = 30, T_s = 3, the finest cost volume on
 # frame 2's level-0 features) is the paper's.
+# Held-out (docs/PAPER_SCALE.md, 60 CPU minutes, 460 steps, 2 seeds): mean t_rel 3.63 +- 2.03 %
+# against KISS-ICP's 2.67 % on the same scans, 0.035 deg rotation error per pair (KISS-ICP 0.038);
+# the point-to-point levels before: 24.3 % and 0.32-0.41 deg after 95 minutes.
 extends: kitti_paper.yaml
 model:
   pose_solver: point_to_plane
