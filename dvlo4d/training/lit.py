@@ -107,7 +107,7 @@ class DVLO4DModule(L.LightningModule):
         offset_ids = {id(p) for p in offsets}
         rest = [p for p in self.parameters() if id(p) not in offset_ids]
         groups = [{"params": rest, "lr": lr, "initial_lr": lr}]
-        if offsets:  # Deformable DETR trains its offset projections at 0.1x the lr (anchors 5.1)
+        if offsets:  # Deformable DETR (fundamentalvision/Deformable-DETR, main.py lr_linear_proj_mult) trains its offset projections at 0.1x the lr
             groups.append({"params": offsets, "lr": lr * o.offset_lr_mult, "initial_lr": lr * o.offset_lr_mult})
         return torch.optim.Adam(groups, lr=lr, betas=tuple(o.betas), eps=o.eps, weight_decay=o.weight_decay)
 
