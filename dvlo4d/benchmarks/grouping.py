@@ -89,8 +89,8 @@ def run(args: argparse.Namespace) -> dict:
     for l in range(m.num_levels):
         (sh, sw), window, k, radius = m.strides[l], m.sa_windows[l], m.sa_k[l], m.sa_radius[l]
         query = support[:, ::sh, ::sw].contiguous()
-        rows = strided_centres(query.shape[1], sh, device)
-        cols = strided_centres(query.shape[2], sw, device)
+        rows = strided_centres(query.shape[1], sh)
+        cols = strided_centres(query.shape[2], sw)
 
         def window_group(nearest: bool, randomise: bool):
             return group_window(

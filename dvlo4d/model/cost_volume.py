@@ -81,8 +81,8 @@ class AttentiveCostVolume(nn.Module):
         return group_window(
             xyz1,
             xyz2,
-            strided_centres(H, stride[0], xyz1.device),
-            strided_centres(W, stride[1], xyz1.device),
+            strided_centres(H, stride[0]),
+            strided_centres(W, stride[1]),
             window,
             k,
             radius,

@@ -96,12 +96,30 @@ def synchronise_batchnorm(module: nn.Module) -> nn.Module:
 
 
 class MaskedSequential(nn.Sequential):
-    """``nn.Sequential`` whose :class:`ChannelLastBatchNorm` layers receive the validity mask."""
+    """``nn.Sequential`` of position-wise layers whose BatchNorm statistics skip invalid positions.
+
+    Called with ``valid`` (a bool mask of the leading shape of x (..., C)), the layers run on the
+    valid rows only and the invalid rows of the output are zeros: every layer is position-wise
+    and every BatchNorm takes its statistics over the valid rows, so the valid rows are those
+    of the whole tensor with masked statistics, without the work on empty neighbour slots
+    (~20 % of them) and with PyTorch's own BatchNorm kernel. Every reader of such an output
+    masks the invalid slots (masked max, masked softmax). Under ``trainer.sync_batchnorm``, or
+    with fewer than two valid rows in training (no batch statistics), the whole tensor runs
+    with the mask handed to each BatchNorm.
+    """
 
     def forward(self, x: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
-        for layer in self:
-            x = layer(x, valid) if isinstance(layer, ChannelLastBatchNorm) else layer(x)
-        return x
+        if valid is None:
+            return super().forward(x)
+        flat = x.reshape(-1, x.shape[-1])  # (P, C)
+        rows = valid.reshape(-1).nonzero().squeeze(1)  # (P_valid,)
+        if (self.training and rows.numel() < 2) or any(getattr(m, "sync", False) for m in self):
+            for layer in self:
+                x = layer(x, valid) if isinstance(layer, ChannelLastBatchNorm) else layer(x)
+            return x
+        y = super().forward(flat.index_select(0, rows))  # (P_valid, C_out)
+        out = y.new_zeros(flat.shape[0], y.shape[-1]).index_copy(0, rows, y)
+        return out.view(*x.shape[:-1], y.shape[-1])
 
 
 def make_mlp(

@@ -51,8 +51,8 @@ class SetConv(nn.Module):
         nb = group_window(
             query,
             xyz,
-            strided_centres(Hq, sh, xyz.device),
-            strided_centres(Wq, sw, xyz.device),
+            strided_centres(Hq, sh),
+            strided_centres(Wq, sw),
             self.window,
             self.k,
             self.radius,

@@ -142,8 +142,8 @@ class EmbeddingUpsampler(nn.Module):
         nb = group_window(
             dense_xyz,
             coarse_xyz,
-            coarse_centres(H, self.stride[0], dense_xyz.device),
-            coarse_centres(W, self.stride[1], dense_xyz.device),
+            coarse_centres(H, self.stride[0]),
+            coarse_centres(W, self.stride[1]),
             self.window,
             self.k,
             self.radius,

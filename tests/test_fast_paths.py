@@ -1,0 +1,237 @@
+"""The fast paths compute what the plain ones did: window grouping read as a strided view of the
+grid, and masked MLPs run on the valid rows only. The plain code paths are kept here as
+reference functions (not in the package); fixed inputs go through both and every output, every
+gradient and every BatchNorm statistic is compared. Each comparison is also shown to notice a
+path that computes something else (a neighbour from the wrong index, a dropped row)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from dvlo4d.model import grouping, layers
+from dvlo4d.model.grouping import (
+    Neighbours,
+    coarse_centres,
+    group_window,
+    scan_order,
+    strided_centres,
+    valid_points,
+    window_offsets,
+)
+from dvlo4d.model.layers import ChannelLastBatchNorm, MaskedSequential, masked_max, shared_mlp
+
+from .test_model_dvlo4d import _tiny
+
+
+@torch.no_grad()
+def _reference_group_window(
+    query_xyz, support_xyz, centre_rows, centre_cols, window, k, radius, nearest, wrap, randomise=False
+) -> Neighbours:
+    """The plain window grouping: every query gathers its (P, 3) window of candidates."""
+    B, Hq, Wq, _ = query_xyz.shape
+    Hs, Ws = support_xyz.shape[1:3]
+    dh, dw = window_offsets(window)
+    P = dh.numel()
+    if not nearest:
+        order = scan_order(P, randomise)
+        dh, dw = dh[order], dw[order]
+    rows = centre_rows[:, None, None] + dh  # (Hq, 1, P)
+    cols = centre_cols[None, :, None] + dw  # (1, Wq, P)
+    inside = (rows >= 0) & (rows < Hs)
+    if wrap:
+        cols = cols % Ws
+    else:
+        inside = inside & (cols >= 0) & (cols < Ws)
+    flat = rows.clamp(0, Hs - 1) * Ws + cols.clamp(0, Ws - 1)
+    Nq = Hq * Wq
+    flat = flat.expand(Hq, Wq, P).reshape(Nq, P)
+    inside = inside.expand(Hq, Wq, P).reshape(Nq, P)
+    candidates = support_xyz.reshape(B, Hs * Ws, 3)[:, flat]  # (B, Nq, P, 3)
+    d2 = (candidates - query_xyz.reshape(B, Nq, 1, 3)).square().sum(-1)
+    support_ok = valid_points(support_xyz).reshape(B, Hs * Ws)[:, flat]
+    query_ok = valid_points(query_xyz).reshape(B, Nq, 1)
+    valid = inside & support_ok & query_ok & (d2 <= radius * radius)
+    if nearest:
+        key = torch.where(valid, d2, torch.full_like(d2, float("inf")))
+    else:
+        position = torch.arange(P, dtype=d2.dtype)
+        key = torch.where(valid, position, position + P)
+    k_eff = min(k, P)
+    slot = key.topk(k_eff, dim=-1, largest=False, sorted=True).indices
+    index = flat.expand(B, Nq, P).gather(-1, slot)
+    mask = valid.gather(-1, slot)
+    if k_eff < k:
+        index = torch.nn.functional.pad(index, (0, k - k_eff))
+        mask = torch.nn.functional.pad(mask, (0, k - k_eff), value=False)
+    return Neighbours(index, mask)
+
+
+def _reference_masked_sequential(self: MaskedSequential, x: torch.Tensor, valid: torch.Tensor | None = None):
+    """The plain masked MLP: every row runs, each BatchNorm masks its statistics."""
+    for layer in self:
+        x = layer(x, valid) if isinstance(layer, ChannelLastBatchNorm) else layer(x)
+    return x
+
+
+def _scan(B: int, H: int, W: int, seed: int, empty: float = 0.25) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    xyz = torch.randn(B, H, W, 3, generator=g) * 2.0
+    xyz[torch.rand(B, H, W, generator=g) < empty] = 0.0
+    return xyz
+
+
+# (name, support (H, W), query of it: ("stride", sh, sw) | ("coarse", H, W, sh, sw) | ("any", rows, cols), window)
+CASES = [
+    ("same grid", (9, 31), ("stride", 1, 1), (5, 11)),
+    ("strided", (9, 31), ("stride", 2, 3), (3, 5)),
+    ("strided, even window", (8, 30), ("stride", 2, 4), (4, 6)),
+    ("coarse to dense", (5, 16), ("coarse", 9, 31, 2, 2), (3, 7)),
+    ("window wider than the grid", (3, 7), ("stride", 1, 1), (5, 9)),
+    ("any centres", (6, 10), ("any", [0, 3, 5, 2], [9, 0, 0, 4, 1]), (3, 5)),
+]
+
+
+def _case(support_hw, query, seed):
+    support = _scan(2, *support_hw, seed)
+    if query[0] == "stride":
+        _, sh, sw = query
+        q = support[:, ::sh, ::sw] + 0.2 * torch.randn(
+            support[:, ::sh, ::sw].shape, generator=torch.Generator().manual_seed(seed)
+        )
+        q = torch.where(valid_points(support[:, ::sh, ::sw]).unsqueeze(-1), q, torch.zeros_like(q))
+        return q, support, strided_centres(q.shape[1], sh), strided_centres(q.shape[2], sw)
+    if query[0] == "coarse":
+        _, H, W, sh, sw = query
+        q = _scan(2, H, W, seed + 100)
+        return q, support, coarse_centres(H, sh), coarse_centres(W, sw)
+    _, rows, cols = query
+    q = _scan(2, len(rows), len(cols), seed + 200)
+    return q, support, torch.tensor(rows), torch.tensor(cols)
+
+
+@pytest.mark.parametrize("name,support_hw,query,window", CASES, ids=[c[0] for c in CASES])
+def test_window_grouping_equals_the_gathered_reference(name, support_hw, query, window):
+    q, support, rows, cols = _case(support_hw, query, seed=len(name))
+    for nearest in (True, False):
+        for wrap in (True, False):
+            for randomise in (False, True):
+                for k, radius in ((4, 2.5), (100, float("inf"))):  # k beyond the window, no radius limit
+                    args = (q, support, rows, cols, window, k, radius, nearest, wrap, randomise)
+                    torch.manual_seed(7)
+                    expected = _reference_group_window(*args)
+                    torch.manual_seed(7)
+                    got = group_window(*args)
+                    assert torch.equal(got.index, expected.index), (nearest, wrap, randomise, k)
+                    assert torch.equal(got.mask, expected.mask), (nearest, wrap, randomise, k)
+                    assert got.mask.any()
+
+
+def test_the_grouping_comparison_notices_a_neighbour_from_the_wrong_index():
+    q, support, rows, cols = _case((9, 31), ("stride", 1, 1), seed=3)
+    args = (q, support, rows, cols, (5, 11), 4, 2.5, True, True)
+    shifted = _reference_group_window(q, support, rows, (cols + 1) % 31, *args[4:])  # windows one column off
+    got = group_window(*args)
+    assert not torch.equal(got.index, shifted.index)
+    off_by_one = got.index.clone()
+    off_by_one[0, 5, 0] += 1
+    assert not torch.equal(off_by_one, _reference_group_window(*args).index)
+
+
+def _masked_mlp_case(seed: int):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(2, 30, 6, 5, generator=g) * 2 + 1  # (B, N, K, C)
+    valid = torch.rand(2, 30, 6, generator=g) < 0.7
+    x = torch.where(valid.unsqueeze(-1), x, torch.full_like(x, 1e3))  # invalid slots hold junk
+    return x, valid
+
+
+def _run_masked_mlp(mlp: MaskedSequential, x, valid, forward):
+    """Output, input gradient, parameter gradients and running statistics through ``forward``."""
+    x = x.clone().requires_grad_(True)
+    mlp.zero_grad(set_to_none=True)
+    y = forward(mlp, x, valid)
+    pooled = masked_max(y, valid, dim=-2)  # (B, N, C): how every reader consumes the output
+    (pooled.square().sum() + pooled.sum()).backward()
+    grads = [p.grad.clone() for p in mlp.parameters()]
+    stats = [b.clone() for b in mlp.buffers()]
+    return y.detach(), x.grad[valid], grads, stats, pooled.detach()
+
+
+def test_masked_mlp_on_valid_rows_equals_the_whole_tensor_with_masked_statistics():
+    x, valid = _masked_mlp_case(0)
+    torch.manual_seed(0)
+    mlp = shared_mlp(5, [16, 8]).train()
+    state = {k: v.clone() for k, v in mlp.state_dict().items()}
+    y_ref, gx_ref, g_ref, s_ref, p_ref = _run_masked_mlp(mlp, x, valid, _reference_masked_sequential)
+    mlp.load_state_dict(state)
+    y, gx, g, s, p = _run_masked_mlp(mlp, x, valid, MaskedSequential.forward)
+    assert torch.allclose(y[valid], y_ref[valid], atol=1e-5)
+    assert (y[~valid] == 0).all()  # nothing runs on an invalid slot
+    assert torch.allclose(p, p_ref, atol=1e-5) and torch.allclose(gx, gx_ref, atol=1e-5)
+    for a, b in zip(g, g_ref):
+        assert torch.allclose(a, b, rtol=1e-4, atol=1e-5)
+    for a, b in zip(s, s_ref):
+        assert torch.equal(a, b) if a.dtype == torch.long else torch.allclose(a, b, atol=1e-6)
+    mlp.eval()  # running statistics: the valid rows are the same, with or without the mask
+    assert torch.allclose(mlp(x, valid)[valid], _reference_masked_sequential(mlp, x, valid)[valid], atol=1e-5)
+
+
+def test_the_masked_mlp_comparison_notices_a_dropped_row():
+    x, valid = _masked_mlp_case(1)
+    torch.manual_seed(0)
+    mlp = shared_mlp(5, [16, 8]).train()
+    expected = _reference_masked_sequential(mlp, x, valid)
+    dropped = valid.clone()
+    dropped[0, 0, dropped[0, 0].nonzero()[0]] = False  # one valid slot left out of the statistics
+    assert not torch.allclose(mlp(x, dropped)[valid & dropped], expected[valid & dropped], atol=1e-5)
+
+
+def test_few_valid_rows_and_synchronised_statistics_take_the_whole_tensor():
+    x, valid = _masked_mlp_case(2)
+    mlp = shared_mlp(5, [8]).train()
+    one = torch.zeros_like(valid)
+    one[0, 0, 0] = True  # a single valid row: no batch statistics of its own
+    assert torch.allclose(mlp(x, one)[one], _reference_masked_sequential(mlp, x, one)[one], atol=1e-5)
+    mlp[1].sync = True  # trainer.sync_batchnorm without a process group: the masked path, same numbers
+    assert torch.allclose(mlp(x, valid)[valid], _reference_masked_sequential(mlp, x, valid)[valid], atol=1e-5)
+
+
+def _training_step(net, args):
+    """A training pair and an online pair: every pose output and every parameter gradient."""
+    torch.manual_seed(11)  # the same random-K draws in both runs
+    net.train()
+    net.zero_grad(set_to_none=True)
+    out = net(*args, net.init_memory(args[0].shape[0]))
+    loss = sum(q.square().sum() + t.square().sum() for q, t in zip(out.q, out.t)) + out.t_re.sum()
+    loss.backward()
+    grads = {n: p.grad.clone() for n, p in net.named_parameters() if p.grad is not None}
+    net.eval()
+    with torch.no_grad():
+        online = net(*args, net.init_memory(args[0].shape[0]))
+    return [*out.q, *out.t, out.q_re, out.t_re, online.q_re, online.t_re], grads
+
+
+@pytest.mark.parametrize("solver", ["regression", "point_to_plane"])
+def test_network_outputs_and_gradients_equal_the_reference_paths(solver, monkeypatch):
+    net, args = _tiny(pose_solver=solver)
+    state = {k: v.clone() for k, v in net.state_dict().items()}
+    outs, grads = _training_step(net, args)
+    with monkeypatch.context() as m:
+        for module in (grouping, *_group_window_users()):
+            m.setattr(module, "group_window", _reference_group_window)
+        m.setattr(layers.MaskedSequential, "forward", _reference_masked_sequential)
+        net.load_state_dict(state)
+        ref_outs, ref_grads = _training_step(net, args)
+    for a, b in zip(outs, ref_outs):
+        assert torch.allclose(a, b, atol=1e-5), (a - b).abs().max()
+    assert grads.keys() == ref_grads.keys()
+    for name, g in grads.items():  # float32 sums in another order, through 4 levels and Gauss-Newton solves
+        err = float((g - ref_grads[name]).norm())
+        assert err <= 2e-3 * float(ref_grads[name].norm()) + 1e-6, (name, err)  # 1e-6: gradients that are 0
+
+
+def _group_window_users():
+    from dvlo4d.model import cost_volume, point_encoder, refinement
+
+    return cost_volume, point_encoder, refinement
