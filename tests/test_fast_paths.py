@@ -74,6 +74,18 @@ def _reference_masked_sequential(self: MaskedSequential, x: torch.Tensor, valid:
     return x
 
 
+def _reference_grouped(self: MaskedSequential, slots, tables, valid):
+    """The plain neighbour MLP: the concatenated input, every row."""
+    B, N, K = valid.shape
+    parts = [slots]
+    for table, index in tables:
+        if index is None:
+            parts.append(table.unsqueeze(2).expand(B, N, K, table.shape[-1]))
+        else:
+            parts.append(torch.stack([t[i] for t, i in zip(table, index)]))  # (B, N, K, C)
+    return _reference_masked_sequential(self, torch.cat(parts, -1), valid)
+
+
 def _scan(B: int, H: int, W: int, seed: int, empty: float = 0.25) -> torch.Tensor:
     g = torch.Generator().manual_seed(seed)
     xyz = torch.randn(B, H, W, 3, generator=g) * 2.0
@@ -198,17 +210,26 @@ def test_few_valid_rows_and_synchronised_statistics_take_the_whole_tensor():
 
 
 def _training_step(net, args):
-    """A training pair and an online pair: every pose output and every parameter gradient."""
-    torch.manual_seed(11)  # the same random-K draws in both runs
-    net.train()
-    net.zero_grad(set_to_none=True)
-    out = net(*args, net.init_memory(args[0].shape[0]))
-    loss = sum(q.square().sum() + t.square().sum() for q, t in zip(out.q, out.t)) + out.t_re.sum()
-    loss.backward()
-    grads = {n: p.grad.clone() for n, p in net.named_parameters() if p.grad is not None}
-    net.eval()
-    with torch.no_grad():
-        online = net(*args, net.init_memory(args[0].shape[0]))
+    """A training pair and an online pair in float64 (so that the comparison sees the computation,
+    not float32 rounding amplified by the Gauss-Newton solves): every pose output and every
+    parameter gradient."""
+    default = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)  # the memory banks too
+    try:
+        net.double()
+        args = tuple(a.double() if a.is_floating_point() else a for a in args)
+        torch.manual_seed(11)  # the same random-K draws in both runs
+        net.train()
+        net.zero_grad(set_to_none=True)
+        out = net(*args, net.init_memory(args[0].shape[0]))
+        loss = sum(q.square().sum() + t.square().sum() for q, t in zip(out.q, out.t)) + out.t_re.sum()
+        loss.backward()
+        grads = {n: p.grad.clone() for n, p in net.named_parameters() if p.grad is not None}
+        net.eval()
+        with torch.no_grad():
+            online = net(*args, net.init_memory(args[0].shape[0]))
+    finally:
+        torch.set_default_dtype(default)
     return [*out.q, *out.t, out.q_re, out.t_re, online.q_re, online.t_re], grads
 
 
@@ -221,14 +242,15 @@ def test_network_outputs_and_gradients_equal_the_reference_paths(solver, monkeyp
         for module in (grouping, *_group_window_users()):
             m.setattr(module, "group_window", _reference_group_window)
         m.setattr(layers.MaskedSequential, "forward", _reference_masked_sequential)
+        m.setattr(layers.MaskedSequential, "grouped", _reference_grouped)
         net.load_state_dict(state)
         ref_outs, ref_grads = _training_step(net, args)
     for a, b in zip(outs, ref_outs):
-        assert torch.allclose(a, b, atol=1e-5), (a - b).abs().max()
+        assert torch.allclose(a, b, atol=1e-10), (a - b).abs().max()
     assert grads.keys() == ref_grads.keys()
-    for name, g in grads.items():  # float32 sums in another order, through 4 levels and Gauss-Newton solves
+    for name, g in grads.items():
         err = float((g - ref_grads[name]).norm())
-        assert err <= 2e-3 * float(ref_grads[name].norm()) + 1e-6, (name, err)  # 1e-6: gradients that are 0
+        assert err <= 1e-8 * float(ref_grads[name].norm()) + 1e-12, (name, err)  # + 1e-12: gradients that are 0
 
 
 def _group_window_users():

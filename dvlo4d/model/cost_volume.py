@@ -104,11 +104,8 @@ class AttentiveCostVolume(nn.Module):
         )
         q = gather_neighbours(xyz2, nb.index)  # (B, N, Kq, 3)
         eu = relative_encoding(p, q)  # (B, N, Kq, 10)
-        N, K = nb.index.shape[1:]
-        h = self.mlp1(
-            torch.cat([eu, f1.unsqueeze(2).expand(B, N, K, f1.shape[-1]), gather_neighbours(feat2, nb.index)], -1),
-            nb.mask,
-        )
+        f2 = feat2.reshape(B, -1, feat2.shape[-1])  # (B, N2, C2)
+        h = self.mlp1.grouped(eu, [(f1, None), (f2, nb.index)], nb.mask)  # MLP1([Eu_ij, f1_i, f2_j])
         return h, eu, nb, q
 
     def _attend(self, h: torch.Tensor, eu: torch.Tensor, nb: Neighbours) -> torch.Tensor:
@@ -123,12 +120,10 @@ class AttentiveCostVolume(nn.Module):
         f1 = feat1.reshape(B, H * W, -1)
         nb = self._group(xyz1, xyz1, self.patch_window, self.patch_k, self.patch_radius, nearest=False)
         eu = relative_encoding(p, gather_neighbours(xyz1, nb.index))  # (B, N, K, 10)
-        N, K = nb.index.shape[1:]
-        e_k = gather_neighbours(e, nb.index)  # (B, N, K, D)
-        x = torch.cat([self.pos2(eu), f1.unsqueeze(2).expand(B, N, K, f1.shape[-1]), e_k], -1)
-        x = x * nb.mask.unsqueeze(-1)  # the reference masks the input of MLP3
-        w = masked_softmax(self.mlp3(x, nb.mask), nb.mask.unsqueeze(-1), dim=2)
-        return (w * e_k).sum(2).reshape(B, H, W, -1)
+        # MLP3([FC(Eu_ik), f1_i, e_k]) on the valid slots (the reference masks the input of MLP3)
+        logits = self.mlp3.grouped(self.pos2(eu), [(f1, None), (e, nb.index)], nb.mask)
+        w = masked_softmax(logits, nb.mask.unsqueeze(-1), dim=2)
+        return (w * gather_neighbours(e, nb.index)).sum(2).reshape(B, H, W, -1)
 
     def forward(self, xyz1: torch.Tensor, feat1: torch.Tensor, xyz2: torch.Tensor, feat2: torch.Tensor) -> torch.Tensor:
         """xyz1 (B, H, W, 3), feat1 (B, H, W, C1), xyz2 (B, H2, W2, 3), feat2 (B, H2, W2, C2)

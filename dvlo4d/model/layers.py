@@ -24,7 +24,7 @@ class ChannelLastBatchNorm(nn.BatchNorm1d):
     its index happened to gather, and must not shift the mean and variance that every valid slot
     is normalised with (EfficientLO-Net normalises its padded slots too; ours do not). With
     ``sync`` (``trainer.sync_batchnorm`` under DDP) the sums are all-reduced over the ranks, so
-    the statistics are those of the global batch. Statistics are computed in float32.
+    the statistics are those of the global batch. Statistics are computed in float32 (float64 input: float64).
     """
 
     sync: bool = False
@@ -36,14 +36,17 @@ class ChannelLastBatchNorm(nn.BatchNorm1d):
         keep = (
             torch.ones(flat.shape[0], 1, dtype=torch.bool, device=x.device) if valid is None else valid.reshape(-1, 1)
         )
-        xf = torch.where(keep, flat.float(), torch.zeros((), device=x.device))  # invalid slots: 0, NaN-safe
-        w = keep.float()
+        dtype = torch.promote_types(x.dtype, torch.float32)  # half types in float32, float64 kept
+        xf = torch.where(
+            keep, flat.to(dtype), torch.zeros((), device=x.device, dtype=dtype)
+        )  # invalid slots: 0, NaN-safe
+        w = keep.to(dtype)
         count, total = self._reduce(w.sum(), xf.sum(0))
         mean = total / count.clamp_min(1.0)  # (C,)
         (sq,) = self._reduce(((xf - mean) * w).pow(2).sum(0))
         var = sq / count.clamp_min(1.0)  # biased, as BatchNorm normalises with
         self._track(mean, var, count)
-        out = (flat.float() - mean) * torch.rsqrt(var + self.eps)
+        out = (flat.to(dtype) - mean) * torch.rsqrt(var + self.eps)
         if self.affine:
             out = out * self.weight + self.bias
         return out.to(x.dtype).view(x.shape)
@@ -120,6 +123,56 @@ class MaskedSequential(nn.Sequential):
         y = super().forward(flat.index_select(0, rows))  # (P_valid, C_out)
         out = y.new_zeros(flat.shape[0], y.shape[-1]).index_copy(0, rows, y)
         return out.view(*x.shape[:-1], y.shape[-1])
+
+    def grouped(
+        self, slots: torch.Tensor, tables: list[tuple[torch.Tensor, torch.Tensor | None]], valid: torch.Tensor
+    ) -> torch.Tensor:
+        """``self(cat([slots, t_1[i_1], t_2[i_2], ...], -1), valid)`` without building the concatenation.
+
+        A neighbour MLP's input is per-slot values (relative positions) beside features gathered
+        from a table (the neighbour's, or the query's own, the same for its K slots). The first
+        Linear is linear in each part, so each table goes through its columns of the weight once
+        per table row (M rows, instead of once per slot: B N K) and the products are gathered:
+        ``W [s; t_1[i_1]] = W_s s + (W_1 t_1)[i_1]``, on the valid slots only. Equal to the
+        concatenated call within float rounding (``tests/test_fast_paths.py``).
+
+        Args:
+            slots: (B, N, K, C_s) per-slot inputs.
+            tables: (table (B, M, C_t), index (B, N, K) into its M rows, or None for the
+                query's own row: table (B, N, C_t)).
+            valid: (B, N, K) bool.
+        Returns:
+            (B, N, K, C_out), zeros at invalid slots.
+        """
+        B, N, K = valid.shape
+        first = self[0]
+        if not isinstance(first, nn.Linear):
+            raise TypeError("grouped() needs an MLP that starts with a Linear layer")
+        flat = valid.reshape(-1)
+        rows = flat.nonzero().squeeze(1)  # (P_valid,) slot ids in B * N * K
+        if (self.training and rows.numel() < 2) or any(getattr(m, "sync", False) for m in self):
+            parts = [slots]
+            for table, index in tables:
+                if index is None:
+                    parts.append(table.unsqueeze(2).expand(B, N, K, table.shape[-1]))
+                else:
+                    picked = table.gather(1, index.reshape(B, N * K, 1).expand(B, N * K, table.shape[-1]))
+                    parts.append(picked.reshape(B, N, K, -1))
+            return self(torch.cat(parts, -1), valid)
+        weights = first.weight.split([slots.shape[-1], *(t.shape[-1] for t, _ in tables)], dim=1)
+        h = nn.functional.linear(slots.reshape(-1, slots.shape[-1]).index_select(0, rows), weights[0], first.bias)
+        for (table, index), w in zip(tables, weights[1:]):
+            projected = nn.functional.linear(table.reshape(-1, table.shape[-1]), w)  # (B * M, C_1)
+            if index is None:
+                at = rows // K  # the query's row b * N + n
+            else:
+                at = rows // (N * K) * table.shape[1] + index.reshape(-1).index_select(0, rows)
+            h = h + projected.index_select(0, at)
+        for layer in list(self)[1:]:
+            h = layer(h)
+        y = h  # (P_valid, C_out)
+        out = y.new_zeros(flat.shape[0], y.shape[-1]).index_copy(0, rows, y)
+        return out.view(B, N, K, y.shape[-1])
 
 
 def make_mlp(

@@ -61,8 +61,10 @@ class SetConv(nn.Module):
             randomise=self.training,
         )
         rel = gather_neighbours(xyz, nb.index) - query.reshape(B, Hq * Wq, 1, 3)  # (B, Nq, K, 3)
-        grouped = rel if features is None else torch.cat([rel, gather_neighbours(features, nb.index)], -1)
-        h = self.mlp(grouped, nb.mask)  # (B, Nq, K, C_out); BatchNorm statistics over valid slots only
+        if features is None:
+            h = self.mlp(rel, nb.mask)  # (B, Nq, K, C_out); BatchNorm statistics over valid slots only
+        else:  # MLP([rel, f_k]) with f_k gathered after the first layer (layers.MaskedSequential.grouped)
+            h = self.mlp.grouped(rel, [(features.reshape(B, -1, features.shape[-1]), nb.index)], nb.mask)
         out = masked_max(h, nb.mask, dim=-2)  # (B, Nq, C_out), zeros at empty queries
         return query, out.reshape(B, Hq, Wq, -1)
 

@@ -151,10 +151,9 @@ class EmbeddingUpsampler(nn.Module):
             wrap=self.wrap,
             randomise=self.training,
         )
-        rel = gather_neighbours(coarse_xyz, nb.index) - dense_xyz.reshape(B, H * W, 1, 3)
-        up = masked_max(
-            self.mlp1(torch.cat([rel, gather_neighbours(coarse_feat, nb.index)], -1), nb.mask), nb.mask, dim=-2
-        )
+        rel = gather_neighbours(coarse_xyz, nb.index) - dense_xyz.reshape(B, H * W, 1, 3)  # (B, N, K, 3)
+        coarse = coarse_feat.reshape(B, -1, coarse_feat.shape[-1])  # (B, Nc, D)
+        up = masked_max(self.mlp1.grouped(rel, [(coarse, nb.index)], nb.mask), nb.mask, dim=-2)  # MLP([rel, f_k])
         out = self.mlp2(torch.cat([up, dense_feat.reshape(B, H * W, -1)], -1))  # (B, N, dim)
         out = out * valid_points(dense_xyz).reshape(B, H * W, 1)
         return out.reshape(B, H, W, -1)
