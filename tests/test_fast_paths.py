@@ -74,10 +74,11 @@ def _reference_masked_sequential(self: MaskedSequential, x: torch.Tensor, valid:
     return x
 
 
-def _reference_grouped(self: MaskedSequential, slots, tables, valid):
+def _reference_grouped(self: MaskedSequential, slots, tables, valid, *, through=None):
     """The plain neighbour MLP: the concatenated input, every row."""
     B, N, K = valid.shape
-    parts = [slots]
+    slots = [slots] if isinstance(slots, torch.Tensor) else list(slots)
+    parts = [through(slots[0]) if through is not None else slots[0], *slots[1:]]
     for table, index in tables:
         if index is None:
             parts.append(table.unsqueeze(2).expand(B, N, K, table.shape[-1]))
@@ -197,6 +198,31 @@ def test_the_masked_mlp_comparison_notices_a_dropped_row():
     dropped = valid.clone()
     dropped[0, 0, dropped[0, 0].nonzero()[0]] = False  # one valid slot left out of the statistics
     assert not torch.allclose(mlp(x, dropped)[valid & dropped], expected[valid & dropped], atol=1e-5)
+
+
+def test_grouped_mlp_equals_the_concatenated_input_with_gradients():
+    """Slots through a folded Linear, a second slot part, a query table and a neighbour table."""
+    g = torch.Generator().manual_seed(4)
+    B, N, K, M = 2, 12, 5, 9
+    eu, extra = torch.randn(B, N, K, 10, generator=g), torch.randn(B, N, K, 3, generator=g)
+    own, other = torch.randn(B, N, 6, generator=g), torch.randn(B, M, 7, generator=g)
+    index = torch.randint(0, M, (B, N, K), generator=g)
+    valid = torch.rand(B, N, K, generator=g) < 0.7
+    torch.manual_seed(0)
+    mlp, through = shared_mlp(8 + 3 + 6 + 7, [16, 4]).double().train(), torch.nn.Linear(10, 8).double()
+    inputs = [t.double().requires_grad_(True) for t in (eu, extra, own, other)]
+    results = []
+    for fn in (MaskedSequential.grouped, _reference_grouped):
+        for t in [*inputs, *mlp.parameters(), *through.parameters()]:
+            t.grad = None
+        out = fn(mlp, [inputs[0], inputs[1]], [(inputs[2], None), (inputs[3], index)], valid, through=through)
+        masked_max(out, valid, dim=-2).square().sum().backward()
+        grads = [t.grad.clone() for t in [*inputs, *mlp.parameters(), *through.parameters()]]
+        results.append((out.detach()[valid], grads))
+    (got, got_grads), (expected, expected_grads) = results
+    assert torch.allclose(got, expected, atol=1e-12)
+    for a, b in zip(got_grads, expected_grads):
+        assert torch.allclose(a, b, atol=1e-11)
 
 
 def test_few_valid_rows_and_synchronised_statistics_take_the_whole_tensor():

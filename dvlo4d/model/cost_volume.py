@@ -110,7 +110,8 @@ class AttentiveCostVolume(nn.Module):
 
     def _attend(self, h: torch.Tensor, eu: torch.Tensor, nb: Neighbours) -> torch.Tensor:
         """The rest of stage 1: e (B, N, D) = sum_j softmax_j(MLP2([FC(Eu_ij), h_ij])) h_ij."""
-        w = masked_softmax(self.mlp2(torch.cat([self.pos1(eu), h], -1), nb.mask), nb.mask.unsqueeze(-1), dim=2)
+        logits = self.mlp2.grouped([eu, h], [], nb.mask, through=self.pos1)  # MLP2([FC(Eu_ij), h_ij])
+        w = masked_softmax(logits, nb.mask.unsqueeze(-1), dim=2)
         return (w * h).sum(2)
 
     def _patch_to_patch(self, xyz1: torch.Tensor, feat1: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
@@ -121,7 +122,7 @@ class AttentiveCostVolume(nn.Module):
         nb = self._group(xyz1, xyz1, self.patch_window, self.patch_k, self.patch_radius, nearest=False)
         eu = relative_encoding(p, gather_neighbours(xyz1, nb.index))  # (B, N, K, 10)
         # MLP3([FC(Eu_ik), f1_i, e_k]) on the valid slots (the reference masks the input of MLP3)
-        logits = self.mlp3.grouped(self.pos2(eu), [(f1, None), (e, nb.index)], nb.mask)
+        logits = self.mlp3.grouped(eu, [(f1, None), (e, nb.index)], nb.mask, through=self.pos2)
         w = masked_softmax(logits, nb.mask.unsqueeze(-1), dim=2)
         return (w * gather_neighbours(e, nb.index)).sum(2).reshape(B, H, W, -1)
 

@@ -125,25 +125,35 @@ class MaskedSequential(nn.Sequential):
         return out.view(*x.shape[:-1], y.shape[-1])
 
     def grouped(
-        self, slots: torch.Tensor, tables: list[tuple[torch.Tensor, torch.Tensor | None]], valid: torch.Tensor
+        self,
+        slots: torch.Tensor | list[torch.Tensor],
+        tables: list[tuple[torch.Tensor, torch.Tensor | None]],
+        valid: torch.Tensor,
+        *,
+        through: nn.Linear | None = None,
     ) -> torch.Tensor:
-        """``self(cat([slots, t_1[i_1], t_2[i_2], ...], -1), valid)`` without building the concatenation.
+        """``self(cat([through(s_1), s_2, ..., t_1[i_1], t_2[i_2], ...], -1), valid)`` without building
+        the concatenation.
 
-        A neighbour MLP's input is per-slot values (relative positions) beside features gathered
-        from a table (the neighbour's, or the query's own, the same for its K slots). The first
-        Linear is linear in each part, so each table goes through its columns of the weight once
-        per table row (M rows, instead of once per slot: B N K) and the products are gathered:
-        ``W [s; t_1[i_1]] = W_s s + (W_1 t_1)[i_1]``, on the valid slots only. Equal to the
-        concatenated call within float rounding (``tests/test_fast_paths.py``).
+        A neighbour MLP's input is per-slot values (relative positions, an encoding of them)
+        beside features gathered from a table (the neighbour's, or the query's own, the same for
+        its K slots). The first Linear is linear in each part, so each table goes through its
+        columns of the weight once per table row (M rows, instead of once per slot: B N K) and the
+        products are gathered, ``W [s; t[i]] = W_s s + (W_t t)[i]``; a Linear ``through`` that the
+        first slot part passes first is folded into those columns, ``W_s (A s + b) = (W_s A) s +
+        W_s b``. Only the valid slots are computed. Equal to the concatenated call within float
+        rounding, gradients included (``tests/test_fast_paths.py``).
 
         Args:
-            slots: (B, N, K, C_s) per-slot inputs.
+            slots: (B, N, K, C_s) per-slot inputs, or a list of them (concatenated in order).
             tables: (table (B, M, C_t), index (B, N, K) into its M rows, or None for the
                 query's own row: table (B, N, C_t)).
             valid: (B, N, K) bool.
+            through: a Linear applied to the first slot part before this MLP.
         Returns:
             (B, N, K, C_out), zeros at invalid slots.
         """
+        slots = [slots] if isinstance(slots, torch.Tensor) else list(slots)
         B, N, K = valid.shape
         first = self[0]
         if not isinstance(first, nn.Linear):
@@ -151,7 +161,7 @@ class MaskedSequential(nn.Sequential):
         flat = valid.reshape(-1)
         rows = flat.nonzero().squeeze(1)  # (P_valid,) slot ids in B * N * K
         if (self.training and rows.numel() < 2) or any(getattr(m, "sync", False) for m in self):
-            parts = [slots]
+            parts = [through(slots[0]) if through is not None else slots[0], *slots[1:]]
             for table, index in tables:
                 if index is None:
                     parts.append(table.unsqueeze(2).expand(B, N, K, table.shape[-1]))
@@ -159,9 +169,22 @@ class MaskedSequential(nn.Sequential):
                     picked = table.gather(1, index.reshape(B, N * K, 1).expand(B, N * K, table.shape[-1]))
                     parts.append(picked.reshape(B, N, K, -1))
             return self(torch.cat(parts, -1), valid)
-        weights = first.weight.split([slots.shape[-1], *(t.shape[-1] for t, _ in tables)], dim=1)
-        h = nn.functional.linear(slots.reshape(-1, slots.shape[-1]).index_select(0, rows), weights[0], first.bias)
-        for (table, index), w in zip(tables, weights[1:]):
+        widths = [through.out_features if through is not None else slots[0].shape[-1]]
+        widths += [s.shape[-1] for s in slots[1:]] + [t.shape[-1] for t, _ in tables]
+        weights = list(first.weight.split(widths, dim=1))
+        bias = first.bias
+        if through is not None:  # W_s (A s + b) = (W_s A) s + W_s b
+            folded = weights[0] @ through.weight  # (C_1, C_s)
+            shift = weights[0] @ through.bias if through.bias is not None else None
+            bias = shift if bias is None else (bias if shift is None else bias + shift)
+            weights[0] = folded
+        h = None
+        for part, w in zip(slots, weights):
+            x = nn.functional.linear(part.reshape(-1, part.shape[-1]).index_select(0, rows), w)
+            h = x if h is None else h + x
+        if bias is not None:
+            h = h + bias
+        for (table, index), w in zip(tables, weights[len(slots) :]):
             projected = nn.functional.linear(table.reshape(-1, table.shape[-1]), w)  # (B * M, C_1)
             if index is None:
                 at = rows // K  # the query's row b * N + n
@@ -169,10 +192,9 @@ class MaskedSequential(nn.Sequential):
                 at = rows // (N * K) * table.shape[1] + index.reshape(-1).index_select(0, rows)
             h = h + projected.index_select(0, at)
         for layer in list(self)[1:]:
-            h = layer(h)
-        y = h  # (P_valid, C_out)
-        out = y.new_zeros(flat.shape[0], y.shape[-1]).index_copy(0, rows, y)
-        return out.view(B, N, K, y.shape[-1])
+            h = layer(h)  # (P_valid, C_out)
+        out = h.new_zeros(flat.shape[0], h.shape[-1]).index_copy(0, rows, h)
+        return out.view(B, N, K, h.shape[-1])
 
 
 def make_mlp(

@@ -29,7 +29,7 @@ from torch import nn
 
 from dvlo4d.geometry import quat_normalize, quat_rotate
 from dvlo4d.model.cost_volume import AttentiveCostVolume
-from dvlo4d.model.grouping import coarse_centres, gather_neighbours, group_window, valid_points
+from dvlo4d.model.grouping import Neighbours, coarse_centres, gather_neighbours, group_window, valid_points
 from dvlo4d.model.layers import init_pose_output, masked_max, masked_softmax_pool, shared_mlp
 from dvlo4d.model.point_encoder import SetConv
 from dvlo4d.model.point_to_plane import PlaneTarget, PointToPlanePoseSolver
@@ -134,10 +134,8 @@ class EmbeddingUpsampler(nn.Module):
         self.mlp1 = shared_mlp(3 + coarse_channels, [hidden, dim])
         self.mlp2 = shared_mlp(dim + dense_channels, [dim])
 
-    def forward(
-        self, dense_xyz: torch.Tensor, dense_feat: torch.Tensor, coarse_xyz: torch.Tensor, coarse_feat: torch.Tensor
-    ) -> torch.Tensor:
-        """dense (B, H, W, 3/C), coarse (B, Hc, Wc, 3/D) -> (B, H, W, dim), zeros at empty pixels."""
+    def neighbours(self, dense_xyz: torch.Tensor, coarse_xyz: torch.Tensor) -> tuple[Neighbours, torch.Tensor]:
+        """The coarse neighbours of every dense pixel and their offsets ``xyz_k - xyz_i`` (B, N, K, 3)."""
         B, H, W, _ = dense_xyz.shape
         nb = group_window(
             dense_xyz,
@@ -151,7 +149,30 @@ class EmbeddingUpsampler(nn.Module):
             wrap=self.wrap,
             randomise=self.training,
         )
-        rel = gather_neighbours(coarse_xyz, nb.index) - dense_xyz.reshape(B, H * W, 1, 3)  # (B, N, K, 3)
+        return nb, gather_neighbours(coarse_xyz, nb.index) - dense_xyz.reshape(B, H * W, 1, 3)
+
+    def groups_like(self, other: EmbeddingUpsampler) -> bool:
+        """Whether ``other`` picks the same neighbours outside training (same window, K, radius)."""
+        return (self.stride, self.window, self.k, self.radius, self.wrap) == (
+            other.stride,
+            other.window,
+            other.k,
+            other.radius,
+            other.wrap,
+        )
+
+    def forward(
+        self,
+        dense_xyz: torch.Tensor,
+        dense_feat: torch.Tensor,
+        coarse_xyz: torch.Tensor,
+        coarse_feat: torch.Tensor,
+        grouping: tuple[Neighbours, torch.Tensor] | None = None,
+    ) -> torch.Tensor:
+        """dense (B, H, W, 3/C), coarse (B, Hc, Wc, 3/D) -> (B, H, W, dim), zeros at empty pixels;
+        ``grouping``: :meth:`neighbours` of these points, when already found."""
+        B, H, W, _ = dense_xyz.shape
+        nb, rel = self.neighbours(dense_xyz, coarse_xyz) if grouping is None else grouping  # rel (B, N, K, 3)
         coarse = coarse_feat.reshape(B, -1, coarse_feat.shape[-1])  # (B, Nc, D)
         up = masked_max(self.mlp1.grouped(rel, [(coarse, nb.index)], nb.mask), nb.mask, dim=-2)  # MLP([rel, f_k])
         out = self.mlp2(torch.cat([up, dense_feat.reshape(B, H * W, -1)], -1))  # (B, N, dim)
@@ -240,8 +261,14 @@ class RefinementLevel(nn.Module):
         else:
             cost, matches, matched = self.cost_volume.match(xyz1, feat1, frame2[0], frame2[1])  # +(B, N, 3), (B, N)
         coarse_xyz = warp_points(coarse.xyz, coarse.pending_q, coarse.pending_t)  # into the frame of this warp
-        up_e = self.up_embedding(xyz1, feat1, coarse_xyz, coarse.embedding)
-        up_m = self.up_mask(xyz1, feat1, coarse_xyz, coarse.mask)
+        # outside training both up-samplers pick the same neighbours (a fixed scan order): found once
+        shared = (
+            None
+            if self.training or not self.up_embedding.groups_like(self.up_mask)
+            else self.up_mask.neighbours(xyz1, coarse_xyz)
+        )
+        up_e = self.up_embedding(xyz1, feat1, coarse_xyz, coarse.embedding, shared)
+        up_m = self.up_mask(xyz1, feat1, coarse_xyz, coarse.mask, shared)
         embedding = self.predict_embedding(torch.cat([feat1, up_e, cost], -1))  # E'_l
         mask = self.predict_mask(torch.cat([feat1, up_m, cost], -1))  # M_l
         B, H, W, D = embedding.shape
