@@ -9,7 +9,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from dvlo4d.model import grouping, layers
+from dvlo4d.model import grouping, layers, point_to_plane
 from dvlo4d.model.grouping import (
     Neighbours,
     coarse_centres,
@@ -20,6 +20,8 @@ from dvlo4d.model.grouping import (
     window_offsets,
 )
 from dvlo4d.model.layers import ChannelLastBatchNorm, MaskedSequential, masked_max, shared_mlp
+from dvlo4d.model.point_to_plane import PlaneTarget, projective_match
+from dvlo4d.projection import cylindrical_pixels
 
 from .test_model_dvlo4d import _tiny
 
@@ -269,6 +271,7 @@ def test_network_outputs_and_gradients_equal_the_reference_paths(solver, monkeyp
             m.setattr(module, "group_window", _reference_group_window)
         m.setattr(layers.MaskedSequential, "forward", _reference_masked_sequential)
         m.setattr(layers.MaskedSequential, "grouped", _reference_grouped)
+        m.setattr(point_to_plane, "projective_match", _reference_projective_match)
         net.load_state_dict(state)
         ref_outs, ref_grads = _training_step(net, args)
     for a, b in zip(outs, ref_outs):
@@ -283,3 +286,45 @@ def _group_window_users():
     from dvlo4d.model import cost_volume, point_encoder, refinement
 
     return cost_volume, point_encoder, refinement
+
+
+@torch.no_grad()
+def _reference_projective_match(points, target, window, gate):
+    """The plain projective match: every point gathers its (P, 3) window of candidates."""
+    B, N, _ = points.shape
+    H, W = target.xyz.shape[1:3]
+    row, col = cylindrical_pixels(points, H, W, target.fov[0], target.fov[1])
+    dh, dw = window_offsets(window)
+    rows = row[..., None] + dh
+    flat = rows.clamp(0, H - 1) * W + (col[..., None] + dw) % W
+    grid = target.xyz.reshape(B, H * W, 3)
+    cand = grid.gather(1, flat.reshape(B, -1, 1).expand(-1, -1, 3)).reshape(B, N, -1, 3)
+    d2 = (cand - points[:, :, None]).square().sum(-1)
+    ok = (rows >= 0) & (rows < H) & valid_points(cand) & (d2 <= gate * gate)
+    ok = ok & valid_points(points)[..., None]
+    best = torch.where(ok, d2, torch.full_like(d2, float("inf"))).argmin(-1, keepdim=True)
+    return flat.gather(-1, best)[..., 0], ok.any(-1)
+
+
+def _street_pair(seed: int):
+    """A grid of a street (walls, ground) and moved copies of its points, some off the grid's rows."""
+    from .test_model_dvlo4d import _inputs
+
+    grid = _inputs(2, 16, 96, 8, 8, seed=seed)[0].permute(0, 2, 3, 1).contiguous()  # (B, H, W, 3)
+    g = torch.Generator().manual_seed(seed)
+    points = grid.reshape(2, -1, 3) + 0.3 * torch.randn(2, 16 * 96, 3, generator=g)
+    points[:, :40, 2] += 6.0  # far above the top row
+    points[:, 40:60] = 0.0  # empty points
+    return grid, points
+
+
+@pytest.mark.parametrize("window,gate", [((5, 17), 1.0), ((3, 9), 0.3), ((4, 6), 100.0)])
+def test_projective_match_equals_the_gathered_reference(window, gate):
+    grid, points = _street_pair(seed=len(window) + int(gate))
+    target = PlaneTarget(grid, (2.0, -24.8))
+    index, found = projective_match(points, target, window, gate)
+    expected_index, expected_found = _reference_projective_match(points, target, window, gate)
+    assert torch.equal(found, expected_found) and found.any() and not found.all()
+    assert torch.equal(index, expected_index)
+    wrong = PlaneTarget(torch.roll(grid, 1, dims=2), (2.0, -24.8))  # the comparison notices a shifted grid
+    assert not torch.equal(projective_match(points, wrong, window, gate)[0], expected_index)

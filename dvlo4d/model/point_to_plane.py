@@ -116,6 +116,16 @@ class PlaneTarget:
         self._fit: tuple[tuple[int, ...], float] | None = None  # the (window, radius) of the kept normals
         self._normals: torch.Tensor | None = None  # (B * H * W, 3), zeros where not fitted yet
         self._known: torch.Tensor | None = None  # (B * H * W,) bool: fitted
+        self._far: dict[int, torch.Tensor] = {}  # far_channels per padding
+
+    def far_channels(self, pad: int) -> torch.Tensor:
+        """The grid channel first with ``pad`` rows above and below, flattened: (B, 3, (H + 2 pad) W);
+        empty pixels and padding rows +inf (kept per ``pad``)."""
+        if pad not in self._far:
+            far = torch.where(valid_points(self.xyz).unsqueeze(-1), self.xyz, torch.full_like(self.xyz, torch.inf))
+            far = torch.nn.functional.pad(far.permute(0, 3, 1, 2), (0, 0, pad, pad), value=torch.inf)
+            self._far[pad] = far.reshape(far.shape[0], 3, -1)
+        return self._far[pad]
 
     def normals(self, index: torch.Tensor, window: tuple[int, int] | list[int], radius: float) -> torch.Tensor:
         """:func:`normals_at` the pixels ``index`` (B, M), each pixel fitted once per target."""
@@ -152,15 +162,21 @@ def projective_match(
     H, W = target.xyz.shape[1:3]
     row, col = cylindrical_pixels(points, H, W, target.fov[0], target.fov[1])  # (B, N)
     dh, dw = window_offsets(window, points.device)  # (P,)
+    pad = int(dh.abs().max())
     rows = row[..., None] + dh  # (B, N, P)
-    flat = rows.clamp(0, H - 1) * W + (col[..., None] + dw) % W  # (B, N, P)
-    grid = target.xyz.reshape(B, H * W, 3)
-    cand = grid.gather(1, flat.reshape(B, -1, 1).expand(-1, -1, 3)).reshape(B, N, -1, 3)  # (B, N, P, 3)
-    d2 = (cand - points[:, :, None]).square().sum(-1)  # (B, N, P)
-    ok = (rows >= 0) & (rows < H) & valid_points(cand) & (d2 <= gate * gate)
-    ok = ok & valid_points(points)[..., None]
-    best = torch.where(ok, d2, torch.full_like(d2, float("inf"))).argmin(-1, keepdim=True)  # (B, N, 1)
-    return flat.gather(-1, best)[..., 0], ok.any(-1)
+    cols = (col[..., None] + dw) % W
+    # the candidates read from the +inf-padded grid, channel by channel: rows off the grid and
+    # empty pixels are +inf, so they never pass the gate (no (B, N, P, 3) gather, no validity pass)
+    at = (rows.clamp(-pad, H - 1 + pad) + pad) * W + cols  # (B, N, P) into the padded grid
+    grid = target.far_channels(pad)  # (B, 3, (H + 2 pad) W)
+    d2 = None
+    for c in range(3):
+        d = grid[:, c].gather(1, at.reshape(B, -1)).reshape(B, N, -1) - points[:, :, c, None]  # (B, N, P)
+        d2 = d * d if d2 is None else d2.add_(d * d)
+    ok = (d2 <= gate * gate) & valid_points(points)[..., None]  # (B, N, P)
+    best = d2.masked_fill_(~ok, torch.inf).argmin(-1, keepdim=True)  # (B, N, 1)
+    flat = rows.gather(-1, best).clamp(0, H - 1) * W + cols.gather(-1, best)
+    return flat[..., 0], ok.any(-1)
 
 
 def geman_mcclure(residual: torch.Tensor, kernel: float) -> torch.Tensor:
