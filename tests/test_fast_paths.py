@@ -272,6 +272,8 @@ def test_network_outputs_and_gradients_equal_the_reference_paths(solver, monkeyp
         m.setattr(layers.MaskedSequential, "forward", _reference_masked_sequential)
         m.setattr(layers.MaskedSequential, "grouped", _reference_grouped)
         m.setattr(point_to_plane, "projective_match", _reference_projective_match)
+        for module in _masked_softmax_users():
+            m.setattr(module, "masked_softmax", _reference_masked_softmax)
         net.load_state_dict(state)
         ref_outs, ref_grads = _training_step(net, args)
     for a, b in zip(outs, ref_outs):
@@ -280,6 +282,12 @@ def test_network_outputs_and_gradients_equal_the_reference_paths(solver, monkeyp
     for name, g in grads.items():
         err = float((g - ref_grads[name]).norm())
         assert err <= 1e-8 * float(ref_grads[name].norm()) + 1e-12, (name, err)  # + 1e-12: gradients that are 0
+
+
+def _masked_softmax_users():
+    import sys
+
+    return [m for name, m in sys.modules.items() if name.startswith("dvlo4d.model") and hasattr(m, "masked_softmax")]
 
 
 def _group_window_users():
@@ -328,3 +336,32 @@ def test_projective_match_equals_the_gathered_reference(window, gate):
     assert torch.equal(index, expected_index)
     wrong = PlaneTarget(torch.roll(grid, 1, dims=2), (2.0, -24.8))  # the comparison notices a shifted grid
     assert not torch.equal(projective_match(points, wrong, window, gate)[0], expected_index)
+
+
+def _reference_masked_softmax(logits, mask, dim):
+    """The plain masked softmax: exponentials of the shifted logits, masked and normalised."""
+    mask = mask.expand_as(logits)
+    logits = torch.where(mask, logits, torch.full_like(logits, torch.finfo(logits.dtype).min))
+    top = logits.amax(dim=dim, keepdim=True).detach()
+    e = torch.exp(logits - top) * mask
+    return e / e.sum(dim=dim, keepdim=True).clamp_min(torch.finfo(logits.dtype).tiny)
+
+
+def test_masked_softmax_equals_the_plain_one_with_gradients_and_empty_sets():
+    g = torch.Generator().manual_seed(5)
+    logits = (torch.randn(3, 20, 6, 4, generator=g) * 5).double()
+    mask = torch.rand(3, 20, 6, 1, generator=g) < 0.6
+    mask[0, :3] = False  # empty sets
+    weights = torch.randn(3, 20, 6, 4, generator=g).double()
+    results = []
+    for fn in (layers.masked_softmax, _reference_masked_softmax):
+        x = logits.clone().requires_grad_(True)
+        y = fn(x, mask, dim=2)
+        (y * weights).sum().backward()
+        results.append((y.detach(), x.grad))
+    (y, gx), (y_ref, gx_ref) = results
+    assert torch.allclose(y, y_ref, atol=1e-12) and torch.allclose(gx, gx_ref, atol=1e-12)
+    assert (y[0, :3] == 0).all() and torch.isfinite(gx).all() and (gx[0, :3] == 0).all()
+    assert torch.allclose(y.sum(2)[mask.any(2).expand(-1, -1, 4)], torch.ones((), dtype=y.dtype))
+    shifted = _reference_masked_softmax(logits, torch.roll(mask, 1, dims=2), dim=2)  # noticed: another mask
+    assert not torch.allclose(y, shifted, atol=1e-3)

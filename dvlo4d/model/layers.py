@@ -241,13 +241,13 @@ def rename_legacy_keys(state_dict: dict, prefix: str) -> None:
 
 
 def masked_softmax(logits: torch.Tensor, mask: torch.Tensor, dim: int) -> torch.Tensor:
-    """Softmax over ``dim`` restricted to ``mask`` (broadcastable bool); all-masked -> zeros."""
-    mask = mask.expand_as(logits)
+    """Softmax over ``dim`` restricted to ``mask`` (broadcastable bool); all-masked -> zeros.
+
+    Masked logits become the dtype's lowest value, whose exponential next to any valid logit is
+    0; a set with no valid entry gets a uniform softmax, which the final ``* mask`` zeroes (three
+    passes, PyTorch's softmax kernel forward and backward)."""
     neg = torch.finfo(logits.dtype).min
-    logits = torch.where(mask, logits, torch.full_like(logits, neg))
-    top = logits.amax(dim=dim, keepdim=True).detach()
-    e = torch.exp(logits - top) * mask
-    return e / e.sum(dim=dim, keepdim=True).clamp_min(torch.finfo(logits.dtype).tiny)
+    return torch.softmax(logits.masked_fill(~mask, neg), dim=dim) * mask
 
 
 def masked_max(x: torch.Tensor, mask: torch.Tensor, dim: int) -> torch.Tensor:
