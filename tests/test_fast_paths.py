@@ -70,10 +70,12 @@ def _reference_group_window(
 
 
 def _reference_masked_sequential(self: MaskedSequential, x: torch.Tensor, valid: torch.Tensor | None = None):
-    """The plain masked MLP: every row runs, each BatchNorm masks its statistics."""
+    """The plain masked MLP: every row runs, each BatchNorm masks its statistics; the invalid rows
+    of the output are zeroed at the end (the contract the max over slots relies on, tested below
+    against the masked max)."""
     for layer in self:
         x = layer(x, valid) if isinstance(layer, ChannelLastBatchNorm) else layer(x)
-    return x
+    return x if valid is None else torch.where(valid.unsqueeze(-1), x, torch.zeros_like(x))
 
 
 def _reference_grouped(self: MaskedSequential, slots, tables, valid, *, through=None):
@@ -190,6 +192,26 @@ def test_masked_mlp_on_valid_rows_equals_the_whole_tensor_with_masked_statistics
         assert torch.equal(a, b) if a.dtype == torch.long else torch.allclose(a, b, atol=1e-6)
     mlp.eval()  # running statistics: the valid rows are the same, with or without the mask
     assert torch.allclose(mlp(x, valid)[valid], _reference_masked_sequential(mlp, x, valid)[valid], atol=1e-5)
+
+
+def test_the_max_over_all_slots_of_a_relu_mlp_with_zeroed_invalid_slots_is_the_masked_max():
+    """Set convs and up-samplers pool with a plain max: their MLPs end in ReLU and leave zeros at
+    invalid slots, so the max over all K slots equals the masked max, gradients included (a dead
+    unit's 0 may tie with an invalid slot's 0; ReLU passes no gradient at 0 either way)."""
+    x, valid = _masked_mlp_case(3)
+    valid[0, :2] = False  # queries with no neighbour
+    torch.manual_seed(0)
+    mlp = shared_mlp(5, [8, 6]).double().train()
+    results = []
+    for pool in (lambda h: h.amax(dim=-2), lambda h: masked_max(h, valid, dim=-2)):
+        mlp.zero_grad(set_to_none=True)
+        xi = x.double().requires_grad_(True)
+        out = pool(mlp(xi, valid))
+        (out * torch.arange(6, dtype=out.dtype)).sum().backward()
+        results.append((out.detach(), [p.grad.clone() for p in mlp.parameters()], xi.grad[valid]))
+    (a, ga, xa), (b, gb, xb) = results
+    assert torch.equal(a, b) and (a[0, :2] == 0).all() and (a == 0).any()
+    assert all(torch.allclose(u, v, atol=1e-12) for u, v in zip(ga, gb)) and torch.allclose(xa, xb, atol=1e-12)
 
 
 def test_the_masked_mlp_comparison_notices_a_dropped_row():

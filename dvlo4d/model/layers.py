@@ -108,7 +108,7 @@ class MaskedSequential(nn.Sequential):
     (~20 % of them) and with PyTorch's own BatchNorm kernel. Every reader of such an output
     masks the invalid slots (masked max, masked softmax). Under ``trainer.sync_batchnorm``, or
     with fewer than two valid rows in training (no batch statistics), the whole tensor runs
-    with the mask handed to each BatchNorm.
+    with the mask handed to each BatchNorm; the invalid rows of the output are zeros either way.
     """
 
     def forward(self, x: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
@@ -119,7 +119,7 @@ class MaskedSequential(nn.Sequential):
         if (self.training and rows.numel() < 2) or any(getattr(m, "sync", False) for m in self):
             for layer in self:
                 x = layer(x, valid) if isinstance(layer, ChannelLastBatchNorm) else layer(x)
-            return x
+            return torch.where(valid.unsqueeze(-1), x, torch.zeros((), dtype=x.dtype, device=x.device))
         y = super().forward(flat.index_select(0, rows))  # (P_valid, C_out)
         out = y.new_zeros(flat.shape[0], y.shape[-1]).index_copy(0, rows, y)
         return out.view(*x.shape[:-1], y.shape[-1])

@@ -12,7 +12,7 @@ import torch
 from torch import nn
 
 from dvlo4d.model.grouping import gather_neighbours, group_window, strided_centres
-from dvlo4d.model.layers import masked_max, shared_mlp
+from dvlo4d.model.layers import shared_mlp
 
 
 class SetConv(nn.Module):
@@ -65,7 +65,9 @@ class SetConv(nn.Module):
             h = self.mlp(rel, nb.mask)  # (B, Nq, K, C_out); BatchNorm statistics over valid slots only
         else:  # MLP([rel, f_k]) with f_k gathered after the first layer (layers.MaskedSequential.grouped)
             h = self.mlp.grouped(rel, [(features.reshape(B, -1, features.shape[-1]), nb.index)], nb.mask)
-        out = masked_max(h, nb.mask, dim=-2)  # (B, Nq, C_out), zeros at empty queries
+        # the MLP ends in ReLU (>= 0) and its invalid slots are zeros (MaskedSequential), so the
+        # max over all K slots is the max over the valid ones, and 0 for an empty query
+        out = h.amax(dim=-2)  # (B, Nq, C_out)
         return query, out.reshape(B, Hq, Wq, -1)
 
 

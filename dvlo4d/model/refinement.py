@@ -30,7 +30,7 @@ from torch import nn
 from dvlo4d.geometry import quat_normalize, quat_rotate
 from dvlo4d.model.cost_volume import AttentiveCostVolume
 from dvlo4d.model.grouping import Neighbours, coarse_centres, gather_neighbours, group_window, valid_points
-from dvlo4d.model.layers import init_pose_output, masked_max, masked_softmax_pool, shared_mlp
+from dvlo4d.model.layers import init_pose_output, masked_softmax_pool, shared_mlp
 from dvlo4d.model.point_encoder import SetConv
 from dvlo4d.model.point_to_plane import PlaneTarget, PointToPlanePoseSolver
 from dvlo4d.model.pose_solver import ProcrustesPoseSolver
@@ -174,7 +174,8 @@ class EmbeddingUpsampler(nn.Module):
         B, H, W, _ = dense_xyz.shape
         nb, rel = self.neighbours(dense_xyz, coarse_xyz) if grouping is None else grouping  # rel (B, N, K, 3)
         coarse = coarse_feat.reshape(B, -1, coarse_feat.shape[-1])  # (B, Nc, D)
-        up = masked_max(self.mlp1.grouped(rel, [(coarse, nb.index)], nb.mask), nb.mask, dim=-2)  # MLP([rel, f_k])
+        h = self.mlp1.grouped(rel, [(coarse, nb.index)], nb.mask)  # MLP([rel, f_k]) (B, N, K, dim)
+        up = h.amax(dim=-2)  # the masked max: ReLU outputs (>= 0), zeros at invalid slots (MaskedSequential)
         out = self.mlp2(torch.cat([up, dense_feat.reshape(B, H * W, -1)], -1))  # (B, N, dim)
         out = out * valid_points(dense_xyz).reshape(B, H * W, 1)
         return out.reshape(B, H, W, -1)
