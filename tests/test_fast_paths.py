@@ -225,15 +225,16 @@ def test_the_masked_mlp_comparison_notices_a_dropped_row():
 
 
 def test_grouped_mlp_equals_the_concatenated_input_with_gradients():
-    """Slots through a folded Linear, a second slot part, a query table and a neighbour table."""
+    """Slots through a folded Linear, a second slot part, a narrow query table (gathered into the
+    slot input) and a wide neighbour table (projected, then gathered)."""
     g = torch.Generator().manual_seed(4)
     B, N, K, M = 2, 12, 5, 9
     eu, extra = torch.randn(B, N, K, 10, generator=g), torch.randn(B, N, K, 3, generator=g)
-    own, other = torch.randn(B, N, 6, generator=g), torch.randn(B, M, 7, generator=g)
+    own, other = torch.randn(B, N, 6, generator=g), torch.randn(B, M, 9, generator=g)
     index = torch.randint(0, M, (B, N, K), generator=g)
     valid = torch.rand(B, N, K, generator=g) < 0.7
     torch.manual_seed(0)
-    mlp, through = shared_mlp(8 + 3 + 6 + 7, [16, 4]).double().train(), torch.nn.Linear(10, 8).double()
+    mlp, through = shared_mlp(8 + 3 + 6 + 9, [16, 4]).double().train(), torch.nn.Linear(10, 8).double()
     inputs = [t.double().requires_grad_(True) for t in (eu, extra, own, other)]
     results = []
     for fn in (MaskedSequential.grouped, _reference_grouped):

@@ -139,7 +139,9 @@ class MaskedSequential(nn.Sequential):
         beside features gathered from a table (the neighbour's, or the query's own, the same for
         its K slots). The first Linear is linear in each part, so each table goes through its
         columns of the weight once per table row (M rows, instead of once per slot: B N K) and the
-        products are gathered, ``W [s; t[i]] = W_s s + (W_t t)[i]``; a Linear ``through`` that the
+        products are gathered, ``W [s; t[i]] = W_s s + (W_t t)[i]`` (a table at least half as wide as
+        the first layer; a narrower one is gathered into the per-slot input, which costs fewer
+        memory passes than the products' gather and sum); a Linear ``through`` that the
         first slot part passes first is folded into those columns, ``W_s (A s + b) = (W_s A) s +
         W_s b``. Only the valid slots are computed. Equal to the concatenated call within float
         rounding, gradients included (``tests/test_fast_paths.py``).
@@ -178,19 +180,24 @@ class MaskedSequential(nn.Sequential):
             shift = weights[0] @ through.bias if through.bias is not None else None
             bias = shift if bias is None else (bias if shift is None else bias + shift)
             weights[0] = folded
-        h = None
-        for part, w in zip(slots, weights):
-            x = nn.functional.linear(part.reshape(-1, part.shape[-1]).index_select(0, rows), w)
-            h = x if h is None else h + x
-        if bias is not None:
-            h = h + bias
+        # a narrow table is gathered into the per-slot input (one matmul with the slots); a wide
+        # one is projected per table row and the products gathered (fewer FLOPs than passes saved)
+        inputs = [part.reshape(-1, part.shape[-1]).index_select(0, rows) for part in slots]  # (P_valid, C)
+        columns, projected = list(weights[: len(slots)]), []
         for (table, index), w in zip(tables, weights[len(slots) :]):
-            projected = nn.functional.linear(table.reshape(-1, table.shape[-1]), w)  # (B * M, C_1)
             if index is None:
                 at = rows // K  # the query's row b * N + n
             else:
                 at = rows // (N * K) * table.shape[1] + index.reshape(-1).index_select(0, rows)
-            h = h + projected.index_select(0, at)
+            flat_table = table.reshape(-1, table.shape[-1])  # (B * M, C_t)
+            if 2 * table.shape[-1] < w.shape[0]:
+                inputs.append(flat_table.index_select(0, at))
+                columns.append(w)
+            else:
+                projected.append((nn.functional.linear(flat_table, w), at))  # (B * M, C_1)
+        h = nn.functional.linear(torch.cat(inputs, -1) if len(inputs) > 1 else inputs[0], torch.cat(columns, 1), bias)
+        for table_out, at in projected:
+            h = h.add_(table_out.index_select(0, at))  # h: this call's own matmul output
         for layer in list(self)[1:]:
             h = layer(h)  # (P_valid, C_out)
         out = h.new_zeros(flat.shape[0], h.shape[-1]).index_copy(0, rows, h)
