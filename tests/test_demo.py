@@ -102,7 +102,11 @@ def test_the_short_run_flag_follows_the_probes_not_the_step_count():
     from dvlo4d.demo import trained_note
 
     trained = {"optimizer_steps": 327, "epochs": 6.06, "pairs": 6976, "train_s": 390.0}
-    assert trained_note(trained, True) == "trained: 327 optimizer steps, 6.06 epochs, 6976 frame pairs in 6.5 min"
+    assert trained_note(trained, True) == (
+        "trained: 327 optimizer steps, 6.06 epochs, 6976 frame pairs in 6.5 min (17.9 pairs/s)"
+    )
+    on = trained_note({**trained, "cpu": "AMD EPYC", "cores": 2, "torch_threads": 1}, True)
+    assert on.endswith("(17.9 pairs/s on AMD EPYC, 1 torch threads)")  # where the rate was measured
     assert "TOO SHORT TO MEAN MUCH" in trained_note({**trained, "optimizer_steps": 5000}, False)
     assert trained_note({}, True).startswith("trained: unknown")
 

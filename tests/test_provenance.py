@@ -30,3 +30,10 @@ def test_provenance_without_git_says_so(monkeypatch):
     monkeypatch.setenv("PATH", "/nonexistent")  # no git executable
     got = provenance.code_provenance()
     assert got["commit"] is None and got["dirty"] is None and got["version"] == dvlo4d.__version__
+
+
+def test_machine_names_the_cpu_and_the_thread_counts():
+    from dvlo4d.runtime.provenance import machine
+
+    m = machine()
+    assert isinstance(m["cpu"], str) and m["cpu"] and m["cores"] >= 1 and m["torch_threads"] >= 1

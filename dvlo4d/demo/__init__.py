@@ -37,6 +37,7 @@ import numpy as np
 from dvlo4d.demo.summary import log_final_point, print_probes, summarize, trained_note
 from dvlo4d.demo.world import DONE_MARKER, DemoPlan, make_shards, make_world, training_mean_translation
 from dvlo4d.errors import ConfigError
+from dvlo4d.runtime.provenance import machine
 
 DEMO_CONFIG = Path(__file__).resolve().parent.parent / "conf" / "experiment" / "demo.yaml"  # packaged
 
@@ -217,7 +218,7 @@ def run_demo(
                     "epochs": trainer.current_epoch,
                     "global_step": trainer.global_step,
                     "minutes": plan.minutes,
-                    "trained": {**tally.as_dict(), "planned_steps": planned_steps(budget.train_s)},
+                    "trained": {**tally.as_dict(), "planned_steps": planned_steps(budget.train_s), **machine()},
                 }
             )
         )

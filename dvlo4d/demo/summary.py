@@ -44,6 +44,9 @@ def trained_note(trained: dict, registered: bool, again: str = "dvlo4d demo", mi
         return "trained: unknown (a run from before the demo counted its training; --retrain trains again)"
     steps = trained["optimizer_steps"]
     line = f"trained: {steps} optimizer steps, {trained['epochs']:.2f} epochs, {trained['pairs']} frame pairs in {trained['train_s'] / 60:.1f} min"
+    if trained["train_s"] > 0:
+        line += f" ({trained['pairs'] / trained['train_s']:.1f} pairs/s"
+        line += f" on {trained['cpu']}, {trained['torch_threads']} torch threads)" if "cpu" in trained else ")"
     planned = trained.get("planned_steps", 0)
     if steps < 0.5 * planned:
         rate = steps / trained["train_s"] if steps and trained["train_s"] > 0 else 0.0
