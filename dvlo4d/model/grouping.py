@@ -126,10 +126,10 @@ def _window_distances(
         win = padded.unfold(2, kh, 1).unfold(3, kw, 1)  # (B, 3, Hs, Ws, kH, kW) view
         win = win[:, :, centre_rows.to(device)[:, None], centre_cols.to(device)[None, :]]  # (B, 3, Hq, Wq, kH, kW)
         win, query, rh, rw = win[:, :, :, None, :, None], query[:, :, :, None, :, None], 1, 1
-    d2 = None
-    for c in range(3):
-        d = win[:, c] - query[:, c, ..., None, None]  # (B, hc, rh, wc, rw, kH, kW)
-        d2 = d * d if d2 is None else d2.add_(d * d)
+    d2 = torch.sub(win[:, 0], query[:, 0, ..., None, None]).square_()  # (B, hc, rh, wc, rw, kH, kW)
+    d = torch.empty_like(d2)  # one buffer for the other two coordinates: no fresh pages per pass
+    for c in (1, 2):
+        d2.add_(torch.sub(win[:, c], query[:, c, ..., None, None], out=d).square_())
     d2 = d2.reshape(B, d2.shape[1] * rh, d2.shape[3] * rw, kh * kw)
     return d2[:, :Hq, :Wq].reshape(B, Hq * Wq, kh * kw)
 
