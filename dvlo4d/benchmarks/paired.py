@@ -15,7 +15,8 @@ tree runs
 in alternating order. Per tree: the medians; per tree after the first: the median and range of
 the per-iteration ratios to the baseline (``train_ratio``, ``infer_ratio``), which cancel the
 machine's drift. ``NAME=PATH:key=value,key=value`` gives that tree config overrides (e.g. the
-baseline's recipe on a newer checkout).
+baseline's recipe on a newer checkout). A baseline checkout beside this one:
+``git worktree add ../base <commit>``.
 """
 
 from __future__ import annotations
@@ -31,7 +32,6 @@ from typing import Any
 NAME = "paired"
 HELP = "training and online step of several dvlo4d checkouts in one process, alternated: paired ratios (JSON)"
 EXAMPLES = (
-    "git worktree add ../base 29f1e95 && "
     "dvlo4d bench paired --config conf/experiment/kitti_paper.yaml --tree base=../base --tree head=. --threads 1",
     "dvlo4d bench paired --config conf/experiment/demo.yaml --batch-size 8 --tree base=../base "
     "--tree head=.:model.pose_solver=procrustes",
