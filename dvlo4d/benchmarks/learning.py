@@ -92,7 +92,7 @@ def heldout_set(plan: Any, which: str, progress: bool) -> HeldOut:
     from dvlo4d.data import kitti
     from dvlo4d.data.shards import WriteConfig, write_shards
     from dvlo4d.data.synth import generate_dataset
-    from dvlo4d.demo.world import have_sequence, training_mean_translation
+    from dvlo4d.demo.world import claim_world, have_sequence, training_mean_translation
     from dvlo4d.evaluation.report import evaluate_method
     from dvlo4d.evaluation.trajectories import MEAN_VELOCITY, ZERO_MOTION, reference_baselines
 
@@ -103,11 +103,12 @@ def heldout_set(plan: Any, which: str, progress: bool) -> HeldOut:
         shards = plan.out / "shards" / f"validation_{'_'.join(sequences)}"
         todo = [s for s in sequences if not have_sequence(plan.kitti_root, s, plan.heldout_frames)]
         if todo:
+            claim_world(plan)
             seed = plan.seed + VALIDATION_SEED_OFFSET
             print(f"[bench learning] generating validation sequences {', '.join(todo)} (seed {seed})")
             generate_dataset(
                 plan.kitti_root,
-                preset="tiny",
+                preset=plan.preset,
                 sequences=tuple(todo),
                 frames=plan.heldout_frames,
                 seed=seed,

@@ -32,6 +32,8 @@ EXAMPLES = (
     "dvlo4d study --rows table6 --seed 0-4 --steps 2000 --out study_t6",
     "dvlo4d study --rows all --seed 0,1,2 --minutes 10 --out study_demo        # again: resumes",
     "dvlo4d study --report --out study_demo                                      # table and plot only",
+    "dvlo4d study --preset tunnel --world tunnel_world --rows full,no_sqf,table7 --seed 0-4 --minutes 10 "
+    "--out study_tunnel",
     "dvlo4d study --diagnose full --out study_demo --world demo_world            # test-time interventions",
     "dvlo4d study --config kitti_paper --seed 0,1,2 --steps 186000 --out /shared/study --emit-slurm study.sbatch",
 )
@@ -105,7 +107,7 @@ def _run(args: argparse.Namespace) -> int:
         return _diagnose(args, progress)
     spec = _spec(args, args.config or "demo")
     if args.data == "demo":
-        world = demo_world(args.config, args.world, progress, minutes=spec.budget.minutes or 10.0)
+        world = demo_world(args.config, args.world, progress, minutes=spec.budget.minutes or 10.0, preset=args.preset)
     else:
         world = config_world(spec.config, spec.overrides)
     result = run_study(spec, world, progress=progress)
@@ -133,7 +135,10 @@ def _diagnose(args: argparse.Namespace, progress: bool) -> int:
         raise ConfigError(f"--interventions: unknown {', '.join(unknown)}; known: {', '.join(INTERVENTIONS)}")
     if study["world"].get("data") == "demo":
         minutes = study["budget"].get("minutes", 10.0)
-        world = demo_world(None if study["config"] == "demo" else study["config"], args.world, progress, minutes)
+        preset = study.get("preset") or "tiny"
+        world = demo_world(
+            None if study["config"] == "demo" else study["config"], args.world, progress, minutes, preset
+        )
     else:
         world = config_world(study["config"], study["overrides"])
     rows = [r.name for r in select_rows(args.diagnose)]
@@ -185,6 +190,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="demo: the demo's synthetic world and its held-out sets; config: the config's own shards",
     )
     p.add_argument("--world", default="demo_world", help="folder of the demo world (--data demo), reused across runs")
+    p.add_argument(
+        "--preset",
+        choices=("tiny", "tunnel"),
+        default="tiny",
+        help="the demo world's synthetic preset (--data demo): tiny (the demo's streets) or tunnel (a road "
+        "tunnel, where the LiDAR cannot place the motion along the track; docs/ABLATIONS.md); one per --world",
+    )
     p.add_argument(
         "--out",
         default="study_out",

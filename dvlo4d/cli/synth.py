@@ -50,9 +50,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="output root (KITTI: gets sequences/ and poses/; Argoverse: SPLIT/)")
     p.add_argument(
         "--preset",
-        choices=("tiny", "kitti", "ring-tiny", "ring"),
+        choices=("tiny", "kitti", "tunnel", "ring-tiny", "ring"),
         default="tiny",
         help="sensor sizes: tiny (32 beams x 512, 192 x 64 px) or kitti (HDL-64E, 1241 x 376); "
+        "tunnel: the tiny sensors in a road tunnel (smooth walls the LiDAR cannot place along the "
+        "track, panels and road marks the camera can; docs/DATA.md); "
         "multi-camera: ring-tiny (tiny LiDAR, 7 ring cameras of 96 x 60 px) or ring "
         "(HDL-64E, 7 ring cameras of 480 x 300 px)",
     )
@@ -77,7 +79,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--style",
         choices=("urban", "suburban", "boulevard"),
         default=None,
-        help="world character of every sequence (default: by id, 00 urban, 01 suburban, 02 boulevard, ...)",
+        help="world character of every sequence (default: the tunnel preset's own; otherwise by id, "
+        "00 urban, 01 suburban, 02 boulevard, ...)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)

@@ -3,6 +3,7 @@ seed) and their shards, each reused when it is already there (:mod:`dvlo4d.demo`
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -10,8 +11,10 @@ import numpy as np
 
 from dvlo4d.data import kitti
 from dvlo4d.data.shards import MANIFEST, WriteConfig, write_shards
+from dvlo4d.errors import DVLO4DError
 
 DONE_MARKER = "training_done.json"  # in the run folder: a finished training run (what it trained)
+WORLD_MARKER = "world.json"  # in the world folder: the preset its sequences were generated with
 
 
 @dataclass
@@ -21,6 +24,7 @@ class DemoPlan:
     out: Path
     minutes: float = 10.0
     seed: int = 0
+    preset: str = "tiny"  # the synthetic world's preset (dvlo4d.data.synth.presets): tiny or tunnel
     train_sequences: list[str] = field(default_factory=lambda: ["00", "01", "02", "03"])
     heldout_sequences: list[str] = field(default_factory=lambda: ["20", "21"])
     frames: int = 300
@@ -66,19 +70,42 @@ def have_sequence(root: Path, seq: str, frames: int) -> bool:
         return False
 
 
+def claim_world(plan: DemoPlan) -> None:
+    """Record the world's preset in ``plan.out/world.json``, or check that the folder's world has
+    ``plan.preset`` (a folder with sequences and no record holds a ``tiny`` world, as every demo
+    wrote before presets could be chosen): sequences of two presets never mix in one world."""
+    marker = plan.out / WORLD_MARKER
+    if marker.is_file():
+        stored = json.loads(marker.read_text()).get("preset")
+    else:
+        stored = "tiny" if any(plan.kitti_root.glob("sequences/*")) else None
+    if stored is not None and stored != plan.preset:
+        raise DVLO4DError(
+            f"{plan.out} holds a synthetic world of preset {stored!r}, not {plan.preset!r}: "
+            "give another world folder (--world) for another preset"
+        )
+    if not marker.is_file():
+        plan.out.mkdir(parents=True, exist_ok=True)
+        marker.write_text(json.dumps({"preset": plan.preset}) + "\n")
+
+
 def make_world(plan: DemoPlan, progress: bool = True) -> None:
     """Synthetic sequences (reused when already there); held-out ones from another seed."""
     from dvlo4d.data.synth import generate_dataset
 
+    claim_world(plan)
     for seqs, frames, seed in (
         (plan.train_sequences, plan.frames, plan.seed),
         (plan.heldout_sequences, plan.heldout_frames, plan.seed + 1000),
     ):
         todo = [s for s in seqs if not have_sequence(plan.kitti_root, s, frames)]
         if todo:
-            print(f"[demo] generating synthetic sequences {', '.join(todo)} ({frames} frames, seed {seed})")
+            print(
+                f"[demo] generating synthetic sequences {', '.join(todo)} ({frames} frames, seed {seed}, "
+                f"preset {plan.preset})"
+            )
             generate_dataset(
-                plan.kitti_root, preset="tiny", sequences=tuple(todo), frames=frames, seed=seed, progress=progress
+                plan.kitti_root, preset=plan.preset, sequences=tuple(todo), frames=frames, seed=seed, progress=progress
             )
 
 

@@ -19,7 +19,8 @@ from dvlo4d.runtime.files import json_ready, write_json
 
 FORMAT = "dvlo4d-study/1"
 # a resumed study must agree on these (rows and seeds may be added)
-SHARED = ("config", "budget", "overrides")
+SHARED = ("config", "budget", "overrides", "preset")
+ADDED_LATER = ("preset",)  # a study stored before these keys existed is not checked on them
 
 
 class Results:
@@ -67,6 +68,8 @@ class Results:
                 return
             stored = data["study"]
             for key in SHARED:
+                if key in ADDED_LATER and key not in stored:
+                    continue
                 if stored.get(key) != json_ready(meta).get(key):
                     raise ConfigError(
                         f"{self.path} holds a study with {key} = {stored.get(key)!r}, this one has "

@@ -81,6 +81,7 @@ class StudySpec:
             "config": self.config,
             "budget": self.budget.as_dict(),
             "overrides": list(self.overrides),
+            "preset": world.describe.get("preset"),
             "world": world.describe,
         }
 

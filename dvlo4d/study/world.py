@@ -1,6 +1,7 @@
 """The worlds a study trains and scores on.
 
-* ``--data demo`` (default): the demo's synthetic world (:class:`dvlo4d.demo.DemoPlan`, shared
+* ``--data demo`` (default): the demo's synthetic world (``--preset tunnel``: the same plan in
+  the tunnel world, where the LiDAR cannot place the motion along the track) (:class:`dvlo4d.demo.DemoPlan`, shared
   with ``dvlo4d bench learning`` through ``--world``): training sequences 00-03, the validation
   sequences 32/33 of a world of their own seed (decisions) and the demo's held-out 20/21 (the
   reported table), each with its mean-velocity baseline from the training sequences. The base
@@ -19,13 +20,16 @@ from pathlib import Path
 from dvlo4d.study.runner import World
 
 
-def demo_world(config: str | None, world_dir: str | Path, progress: bool = True, minutes: float = 10.0) -> World:
-    """The demo world (generated on first use, ~2 minutes) and its two scored sets."""
+def demo_world(
+    config: str | None, world_dir: str | Path, progress: bool = True, minutes: float = 10.0, preset: str = "tiny"
+) -> World:
+    """The demo world (generated on first use, ~2 minutes) and its two scored sets; ``preset``
+    ``tunnel``: the same plan (sequences, seeds, lengths) in the tunnel world (docs/DATA.md)."""
     from dvlo4d.benchmarks.learning import heldout_set
     from dvlo4d.demo import DEMO_CONFIG, DemoPlan, demo_config, make_shards, make_world
 
     # minutes: the lr anneal of the demo recipe follows the budget (dvlo4d.demo.decay_interval)
-    plan = DemoPlan(Path(world_dir), minutes=minutes, seed=0)
+    plan = DemoPlan(Path(world_dir), minutes=minutes, seed=0, preset=preset)
     base = config or DEMO_CONFIG
     probe_cfg = demo_config(plan, progress, [], config=base)
     make_world(plan, progress)
@@ -42,6 +46,7 @@ def demo_world(config: str | None, world_dir: str | Path, progress: bool = True,
         heldout,
         {
             "data": "demo",
+            "preset": preset,
             "world": str(plan.out),
             "validation": validation.sequences,
             "heldout": heldout.sequences,

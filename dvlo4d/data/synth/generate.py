@@ -39,7 +39,7 @@ from .roads import make_network
 from .terrain import Terrain
 from .trajectory import make_trajectory
 from .vehicles import Traffic
-from .world import build_world
+from .world import build_tunnel, build_world
 
 FRAME_PERIOD = 0.1  # [s], 10 Hz
 FRAME_PERIOD_NS = 100_000_000
@@ -91,6 +91,7 @@ class SynthSequence:
     ):
         self.preset = get_preset(preset) if isinstance(preset, str) else preset
         self.seq, self.frames, self.seed = seq, int(frames), int(seed)
+        style = self.preset.style if style is None else style
         self.style: Style = style_for(seq) if style is None else get_style(style)
         self.dynamic = self.style.dynamic_default if dynamic_objects is None else bool(dynamic_objects)
         rng = _streams(self.seed, seq)
@@ -99,7 +100,7 @@ class SynthSequence:
         start_s, start_ns = int(rng["times"].integers(20_000)), int(rng["times"].integers(10**9))
         self.start_ns = ARGOVERSE_EPOCH_NS + start_s * 10**9 + start_ns  # sweep 0 [ns]
         duration = FRAME_PERIOD * max(self.frames - 1, 0)
-        terrain = Terrain(rng["terrain"])
+        terrain = Terrain(rng["terrain"], amplitude=self.preset.relief)
         network = make_network(
             rng["roads"], self.style.cruise[1] * duration + 150.0, self.style, self.preset.straight_scale
         )
@@ -109,7 +110,10 @@ class SynthSequence:
         reach = float(self.trajectory.arc_length(duration)) + self.preset.ground_margin + 30.0
         network = network.truncated(reach)
         self.network = network
-        self.world = build_world(network, terrain, self.style, self.preset, rng["world"])
+        if self.preset.scene == "tunnel":
+            self.world = build_tunnel(network.main, terrain, self.preset, rng["world"])
+        else:
+            self.world = build_world(network, terrain, self.style, self.preset, rng["world"])
         count = int(self.style.moving_per_100m * network.main.length / 100.0) if self.dynamic else 0
         self.traffic = Traffic(rng["traffic"], network.main, terrain, count, duration)
         self.lidar = Lidar(self.preset.lidar, rng["lidar"])

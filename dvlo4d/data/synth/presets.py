@@ -131,6 +131,9 @@ class Preset:
     ground_margin: float  # ground is meshed this far from any road [m]
     straight_scale: float  # scales the straight road lengths (short = more turns)
     rig: tuple[RigCameraSpec, ...] = ()
+    scene: str = "city"  # what lines the roads: "city" (buildings, trees, cars) or "tunnel" (SCENES)
+    relief: float = 1.2  # amplitude of the ground relief [m] (dvlo4d.data.synth.terrain.Terrain)
+    style: str | None = None  # every sequence's style; None: each id picks one (style_for)
 
     @property
     def multi_camera(self) -> bool:
@@ -212,6 +215,14 @@ STYLES: tuple[Style, ...] = (
     ),
 )
 
+# A road tunnel (the ``tunnel`` preset): gentle curves of 15-50 deg between straights of 80-220 m
+# (no junctions, no 90-deg turns, no traffic), cruise speeds changing every 40-200 m between 6 and
+# 16 m/s, so that a constant-velocity guess is wrong by up to ~0.15 m per frame while accelerating.
+TUNNEL_STYLE = Style(
+    "tunnel", 0.0, (0.0, 0.0), (0.0, 0.0), 0.0, 0.0, 0.0, 0.0, (80.0, 220.0), 0.0, 0.0, 0.0, (6.0, 16.0), 0.0, False
+)
+SCENES = ("city", "tunnel")
+
 PRESETS: dict[str, Preset] = {
     "kitti": Preset(
         "kitti", LidarSpec(), CameraSpec(), default_frames=500, ground_cell=2.0, ground_margin=70.0, straight_scale=1.0
@@ -226,6 +237,13 @@ PRESETS: dict[str, Preset] = {
         straight_scale=0.5,
     ),
 }
+# The tiny sensors in a tunnel (dvlo4d.data.synth.world.build_tunnel): smooth walls and ceiling
+# (no geometric feature along the track within LiDAR range, only the bends), textured panels and
+# a marked road for the camera, a flatter relief (0.3 m); the walls reach 100 m past the
+# trajectory's end (ground_margin), beyond what the walls let the LiDAR see around a bend.
+PRESETS["tunnel"] = replace(
+    PRESETS["tiny"], name="tunnel", ground_margin=100.0, straight_scale=1.0, scene="tunnel", relief=0.3, style="tunnel"
+)
 PRESETS["ring-tiny"] = replace(
     PRESETS["tiny"], name="ring-tiny", camera=CameraSpec(96, 60), default_frames=50, rig=argoverse_ring(96, 60)
 )
@@ -246,10 +264,11 @@ def get_preset(name: str) -> Preset:
 
 def get_style(name: str) -> Style:
     """The style called ``name``; an unknown name is an error listing the known ones."""
-    for style in STYLES:
+    for style in (*STYLES, TUNNEL_STYLE):
         if style.name == name:
             return style
-    raise DVLO4DError(f"unknown synth style {name!r} (known: {', '.join(s.name for s in STYLES)})")
+    known = ", ".join(s.name for s in (*STYLES, TUNNEL_STYLE))
+    raise DVLO4DError(f"unknown synth style {name!r} (known: {known})")
 
 
 def style_for(seq: str) -> Style:

@@ -67,6 +67,21 @@ def _windows(u: np.ndarray, v: np.ndarray, rgb: np.ndarray, seed: int) -> np.nda
     return np.where(frame[:, None], 0.85, out)
 
 
+def _tiles(u: np.ndarray, v: np.ndarray, seed: int) -> np.ndarray:
+    """Brightness (K,) of a tunnel's glazed panels: 1.2 x 0.6 m panels in staggered rows, each of
+    its own shade (0.45-1.15, so neighbouring panels differ at any image scale), dark joints,
+    stains of a few metres, and a darker band every 12 m (a panel's number plate / a lamp niche):
+    the surface is smooth to the LiDAR but shows the motion along it to a camera."""
+    row = np.floor(v / 0.6)
+    shifted = u + (row % 2) * 0.6
+    col = np.floor(shifted / 1.2)
+    joint = (_frac(v / 0.6) < 0.06) | (_frac(shifted / 1.2) < 0.04)
+    panel = 0.45 + 0.7 * _hash(col.astype(np.int64), row.astype(np.int64), seed + 13)
+    band = np.where(_frac(u / 12.0) < 0.08, 0.55, 1.0)
+    stains = 0.75 + 0.5 * value_noise(u, v, 0.35, seed + 14)
+    return np.where(joint, 0.35, panel) * band * stains
+
+
 def _material_rgb(m: int, u, v, vertical, base, ground_class, seed) -> np.ndarray:
     """Albedo (K, 3) of K hits of material ``m`` (base colours (K, 3) in [0, 1])."""
     grain = 0.85 + 0.3 * _hash(np.floor(u / 0.04).astype(np.int64), np.floor(v / 0.04).astype(np.int64), seed)
@@ -100,6 +115,8 @@ def _material_rgb(m: int, u, v, vertical, base, ground_class, seed) -> np.ndarra
         return base * (0.45 + 1.1 * value_noise(u, v, 2.5, seed + 8) * grain)[:, None]
     if m == mat.GLASS:
         return base * (0.9 + 0.4 * value_noise(u, v, 1.0, seed + 9))[:, None]
+    if m == mat.TILE:
+        return base * _tiles(u, v, seed)[:, None]
     return base * grain[:, None]
 
 

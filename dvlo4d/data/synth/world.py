@@ -1,5 +1,6 @@
 """The static world: ground relief mesh, curbs, buildings with stepped and pilastered facades,
-walls, trees, lamp posts, signs and parked cars along every road.
+walls, trees, lamp posts, signs and parked cars along every road (:func:`build_world`, the
+``city`` scene); or a road tunnel along the main road (:func:`build_tunnel`, the ``tunnel`` scene).
 
 Objects are placed along each road side and dropped when their footprint touches a keep-out
 area of *any* road (so junctions, self-crossings and tight turns stay clear).
@@ -250,6 +251,55 @@ def build_world(
     if cars:
         xy = np.array([c[0] for c in cars])
         parts.append(car_meshes(xy, np.array([c[1] for c in cars]), terrain.height(xy), np.array([c[2] for c in cars])))
+    azimuth, elevation = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(30.0, 60.0))
+    sun = np.array([np.cos(azimuth) * np.cos(elevation), np.sin(azimuth) * np.cos(elevation), np.sin(elevation)])
+    return World(TriMesh.concat(parts), ground, terrain, sun)
+
+
+TUNNEL_WALL = HALF_WIDTH + 1.5  # the walls' distance from the road's centre line [m]
+TUNNEL_HEIGHT = 5.5  # the ceiling over the road's centre line [m]
+TUNNEL_BEHIND = 130.0  # the tunnel reaches this far behind the road's start (beyond LiDAR range) [m]
+TUNNEL_PANEL_COLOURS = np.array([[205, 200, 185], [170, 180, 190], [215, 190, 150]], np.uint8)
+
+
+def _extended_back(road: Road, length: float) -> Road:
+    """``road`` with a straight of ``length`` metres before its start (along its first heading)."""
+    n = int(np.ceil(length / DS))
+    heading = road.heading[0]
+    back = road.xy[0] - np.arange(n, 0, -1)[:, None] * DS * np.array([np.cos(heading), np.sin(heading)])
+    return Road(np.concatenate([back, road.xy]), np.concatenate([np.full(n, heading), road.heading]))
+
+
+def build_tunnel(road: Road, terrain: Terrain, preset: Preset, rng: np.random.Generator) -> World:
+    """A road tunnel along ``road`` (the ``tunnel`` scene): the road with its curbs and markings,
+    two vertical walls ``TUNNEL_WALL`` metres either side of the centre line and a flat ceiling
+    ``TUNNEL_HEIGHT`` metres over it, all smooth (a quad per metre of road; the only geometry a
+    LiDAR sees change along the track is the road's bends and its gentle relief), faced with
+    glazed panels whose colours show the motion to a camera (``materials.TILE``). The tunnel
+    starts ``TUNNEL_BEHIND`` metres before the road does, so no portal is in range. Where the road
+    passes under itself the walls leave an opening (no wall across a lane)."""
+    tube = _extended_back(road, TUNNEL_BEHIND)
+    ground = GroundMap((tube,), TUNNEL_WALL + 10.0)
+    s = np.arange(0.0, tube.length, 2 * DS)
+    centre, _ = tube.at(s)
+    top = terrain.height(centre) + TUNNEL_HEIGHT  # (S,) the ceiling's height
+    colour = TUNNEL_PANEL_COLOURS[rng.integers(len(TUNNEL_PANEL_COLOURS))]
+    parts = []
+    edges = []
+    for side in (-1.0, 1.0):
+        xy, _ = tube.at(s, side * TUNNEL_WALL)
+        bottom = np.column_stack([xy, terrain.height(xy) - 0.5])  # (S, 3)
+        upper = np.column_stack([xy, top])
+        clear = ~ground.road[ground.cells(xy)[:2]]  # (S,) False where another part of the road passes
+        keep = np.flatnonzero(clear[:-1] & clear[1:])
+        parts.append(quads(bottom[keep], bottom[keep + 1], upper[keep + 1], upper[keep], mat.TILE, colour))
+        edges.append(upper)
+    left, right = edges[1], edges[0]
+    parts.append(quads(left[:-1], left[1:], right[1:], right[:-1], mat.TILE, (colour * 0.8).astype(np.uint8)))
+    parts += [
+        _ground_mesh((tube,), ground, terrain, preset.ground_cell, TUNNEL_WALL + 2 * preset.ground_cell),
+        _curbs(tube, ground, terrain),
+    ]
     azimuth, elevation = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(30.0, 60.0))
     sun = np.array([np.cos(azimuth) * np.cos(elevation), np.sin(azimuth) * np.cos(elevation), np.sin(elevation)])
     return World(TriMesh.concat(parts), ground, terrain, sun)
