@@ -34,6 +34,8 @@ EXAMPLES = (
     "dvlo4d study --report --out study_demo                                      # table and plot only",
     "dvlo4d study --preset tunnel --world tunnel_world --rows full,no_sqf,table7 --seed 0-4 --minutes 10 "
     "--out study_tunnel",
+    "dvlo4d study --diagnose full --interventions none,image_noise --out study_tunnel --world tunnel_world",
+    "dvlo4d study --camera-summary docs/camera_world/summary.json --out study_tunnel",
     "dvlo4d study --diagnose full --out study_demo --world demo_world            # test-time interventions",
     "dvlo4d study --config kitti_paper --seed 0,1,2 --steps 186000 --out /shared/study --emit-slurm study.sbatch",
 )
@@ -105,6 +107,8 @@ def _run(args: argparse.Namespace) -> int:
     progress = not args.no_progress
     if args.diagnose:
         return _diagnose(args, progress)
+    if args.camera_summary:
+        return _camera_summary(args, progress)
     spec = _spec(args, args.config or "demo")
     if args.data == "demo":
         world = demo_world(args.config, args.world, progress, minutes=spec.budget.minutes or 10.0, preset=args.preset)
@@ -146,6 +150,18 @@ def _diagnose(args: argparse.Namespace, progress: bool) -> int:
     print(Path(result["table"]).read_text())
     print(json.dumps(result, indent=2))
     return 0 if result["mismatch"] == 0 else 1
+
+
+def _camera_summary(args: argparse.Namespace, progress: bool) -> int:
+    """``--camera-summary FILE``: the record of the study in ``--out`` on the tunnel world."""
+    from dvlo4d.runtime.files import json_ready, write_json
+    from dvlo4d.study.camera_world import camera_world_summary
+
+    summary = json_ready(camera_world_summary(Path(args.out), progress))
+    Path(args.camera_summary).parent.mkdir(parents=True, exist_ok=True)
+    write_json(args.camera_summary, summary, indent=2)
+    print(json.dumps(summary, indent=2))
+    return 0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -203,6 +219,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="study folder: results.json, table.md, study.png, runs/ (the same --out resumes)",
     )
     p.add_argument("--report", action="store_true", help="only rewrite table.md and study.png from results.json")
+    p.add_argument(
+        "--camera-summary",
+        default=None,
+        metavar="FILE",
+        help="write the JSON record of the study in --out (full, no_sqf, KISS-ICP on the same held-out "
+        "sequences, the image-noise interval of --diagnose full; dvlo4d/study/camera_world.py) and train nothing",
+    )
     p.add_argument("--list-rows", action="store_true", help="print the rows and their overrides")
     p.add_argument(
         "--emit-slurm",
