@@ -7,7 +7,6 @@ bird's-eye view of one LiDAR scan over the driven path.
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import matplotlib
 

@@ -367,6 +367,82 @@ def test_a_single_plane_gives_a_finite_pose_and_the_coarse_pose_without_planes()
     assert torch.equal(dq, torch.tensor([[1.0, 0.0, 0.0, 0.0]])) and torch.equal(dt, torch.zeros(1, 3))
 
 
+def _rotation_vector(q: torch.Tensor) -> torch.Tensor:
+    angle = 2 * torch.atan2(q[..., 1:].norm(dim=-1), q[..., 0])
+    return q[..., 1:] / q[..., 1:].norm(dim=-1, keepdim=True).clamp_min(1e-300) * angle[..., None]
+
+
+def test_the_damping_pulls_the_unconstrained_directions_to_the_prior_and_leaves_the_rest():
+    """Points on one plane z = 0 seen 0.1 m higher: the step toward a prior (w, dt) takes the
+    prior's yaw and x/y translation exactly (no plane constrains them) and the height from the
+    geometry (its information 1 >> lambda); without a prior those directions stay at zero."""
+    g = torch.Generator().manual_seed(1)
+    p = torch.cat([torch.rand(1, 200, 2, generator=g, dtype=torch.float64) * 20 - 10, torch.zeros(1, 200, 1)], -1)
+    p = p.to(torch.float64)
+    n = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).expand(1, 200, 3)
+    y = p + torch.tensor([0.0, 0.0, 0.1], dtype=torch.float64)
+    w = torch.full((1, 200), 1 / 200, dtype=torch.float64)
+    prior = torch.tensor([[0.0, 0.0, 0.05, 0.4, -0.2, 0.7]], dtype=torch.float64)
+    dq, dt = weighted_point_to_plane(p, y, n, w, 1e-3, toward=prior)
+    w_ = _rotation_vector(dq)
+    assert torch.allclose(w_[0, 2], torch.tensor(0.05, dtype=torch.float64), atol=1e-4)
+    assert torch.allclose(dt[0, :2], prior[0, 3:5], atol=1e-9)
+    assert abs(float(dt[0, 2]) - 0.1) < 2e-3 * 0.6  # lambda / information x |prior - geometry|
+    dq0, dt0 = weighted_point_to_plane(p, y, n, w, 1e-3)
+    assert torch.allclose(dt0[0, :2], torch.zeros(2, dtype=torch.float64)) and abs(float(dt0[0, 2]) - 0.1) < 1e-3
+
+
+def test_with_the_head_prior_a_flat_ground_takes_the_heads_motion_along_the_ground():
+    """The flat-ground scan again (height its only translation): each level's pose head says
+    +0.1 m along x; with ``solver_prior: head`` the three refinement levels add 0.3 m along x
+    to what the identity prior gives, and the height is the geometry's in both."""
+    H, W = 16, 256
+    el = torch.deg2rad(torch.linspace(FOV[0], FOV[1], H))
+    az = math.pi - (torch.arange(W) + 0.5) * 2 * math.pi / W
+    d = torch.stack([el.cos()[:, None] * az.cos(), el.cos()[:, None] * az.sin(), el.sin()[:, None].expand(H, W)], -1)
+    r = torch.where(d[..., 2] < -0.05, 1.73 / (-d[..., 2]).clamp_min(0.05), torch.zeros(H, W))
+    ground = (d * r[..., None])[None]  # (1, H, W, 3)
+    lifted = ground + torch.tensor([0.0, 0.0, 0.1])
+    kw = dict(pose_solver="point_to_plane", solver_iterations=3, fusion="none", solver_gate=3.0)
+    with_head, _ = _tiny(solver_prior="head", **kw)
+    plain, _ = _tiny(**kw)
+    _perturb_zero_initialised(plain)
+    missing = with_head.load_state_dict(plain.state_dict(), strict=False).missing_keys
+    assert missing and all(".head." in k for k in missing)
+    for level in with_head.refine:
+        with torch.no_grad():
+            level.head.fc_t.bias.copy_(torch.tensor([0.1, 0.0, 0.0]))
+    outs = []
+    for net in (plain, with_head):
+        net.eval()
+        with torch.no_grad():
+            outs.append(
+                net(
+                    ground.permute(0, 3, 1, 2),
+                    lifted.permute(0, 3, 1, 2),
+                    None,
+                    None,
+                    None,
+                    None,
+                    None,
+                    net.init_memory(1),
+                )
+            )
+    a, b = outs[0].t[-1][0], outs[1].t[-1][0]
+    assert abs(float(b[0] - a[0]) - 0.3) < 0.02, (a, b)
+    assert abs(float(a[2]) + 0.1) < 0.01 and abs(float(b[2]) + 0.1) < 0.01
+
+
+def test_the_head_prior_trains_the_heads():
+    net, args = _tiny(pose_solver="point_to_plane", solver_iterations=2, solver_prior="head")
+    net.train()
+    _perturb_zero_initialised(net)
+    out = net(*args, net.init_memory(2))
+    sum(t[:, 0].sum() for t in out.t[1:]).backward()
+    for level in net.refine:
+        assert (level.head.fc_t.weight.grad != 0).any() and (level.solver.confidence.weight.grad != 0).any()
+
+
 def test_point_to_plane_config_is_validated():
     with pytest.raises(ValueError, match="solver_gate"):
         _tiny(pose_solver="point_to_plane", solver_gate=0)
@@ -374,6 +450,10 @@ def test_point_to_plane_config_is_validated():
         _tiny(pose_solver="point_to_plane", solver_window="[5]")
     with pytest.raises(ValueError, match="point_to_plane"):
         _tiny(pose_solver="plane")
+    with pytest.raises(ValueError, match="solver_prior"):
+        _tiny(pose_solver="procrustes", solver_prior="head")
+    with pytest.raises(ValueError, match="solver_prior"):
+        _tiny(pose_solver="point_to_plane", solver_prior="zero")
 
 
 def _reference_normals_at(xyz: torch.Tensor, index: torch.Tensor, window, radius: float) -> torch.Tensor:

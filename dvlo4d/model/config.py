@@ -172,6 +172,11 @@ class ModelConfig:
             linearisation, KISS-ICP's kernel) [ours]. The coarsest pose still comes from the TIU
             (or its head).
         solver_damping: lambda of that step's normal equations (m^2; confidences sum to 1) [ours].
+        solver_prior: ``point_to_plane``: what the damping holds the directions no plane
+            constrains at: ``"identity"``, the zero step (the coarser level's pose); ``"head"``, the
+            residual of a pose head per level (the paper's FC head on the pooled embedding, whose
+            features carry the image), a Gaussian prior of weight ``solver_damping``
+            (dvlo4d/model/point_to_plane.py; the ``tunnel`` world's motion along the track) [ours].
         solver_iterations: Gauss-Newton steps per refinement level, each on matches found again
             around the points moved by the steps before (ICP-like; stage 1 of the cost volume
             only, the confidences kept) [ours]. With ``point_to_plane`` each step matches again.
@@ -249,6 +254,7 @@ class ModelConfig:
     head_dropout: float = 0.5
     pose_solver: str = "regression"
     solver_damping: float = 1.0e-3
+    solver_prior: str = "identity"
     solver_iterations: int = 1
     solver_gate: float = 1.0
     solver_window: list[int] = field(default_factory=lambda: [5, 17])
@@ -322,6 +328,13 @@ class ModelConfig:
             raise ValueError(f"model.pose_solver: one of {', '.join(POSE_SOLVERS)}, got {self.pose_solver!r}")
         if self.solver_gate <= 0:
             raise ValueError(f"model.solver_gate: must be > 0 metres, got {self.solver_gate}")
+        if self.solver_prior not in ("identity", "head"):
+            raise ValueError(f"model.solver_prior: 'identity' or 'head', got {self.solver_prior!r}")
+        if self.solver_prior == "head" and self.pose_solver != "point_to_plane":
+            raise ValueError(
+                f"model.solver_prior: 'head' is the point-to-plane solver's prior; model.pose_solver is "
+                f"{self.pose_solver!r} (set model.solver_prior=identity or model.pose_solver=point_to_plane)"
+            )
         if self.solver_damping <= 0:
             raise ValueError(f"model.solver_damping: must be > 0, got {self.solver_damping}")
         if self.solver_iterations < 1:

@@ -282,7 +282,7 @@ class DVLO4D(nn.Module):
                 cost_volume=refinement_cost_volume(l),
                 up_embedding=upsampler(l),
                 up_mask=upsampler(l),
-                head=pose_head() if cfg.pose_solver == "regression" else None,
+                head=pose_head() if cfg.pose_solver == "regression" or cfg.solver_prior == "head" else None,
                 solver=pose_solver(),
             )
             for l in reversed(range(L - 1))

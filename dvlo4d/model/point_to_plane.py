@@ -34,8 +34,12 @@ Per refinement level, ``iterations`` times (each on matches found again, like IC
   and ``dq = exp(w / 2)``, composed onto the steps before.
 
 A scan with no usable match (no normals, nothing within the gate) gives the zero step, so the
-level keeps the coarser pose; directions no plane constrains (a single flat ground) stay where the
-damping holds them. Nothing here is NaN for any input.
+level keeps the coarser pose; directions no plane constrains (a single flat ground, the motion
+along a tunnel) stay where the damping holds them: at zero, or with ``model.solver_prior: head``
+at the residual of the level's pose head (the paper's FC head on the pooled embedding): the
+damping term becomes ``lambda |(w, dt) - x_head|^2``, a Gaussian prior of the learned residual,
+so the planes set the directions they constrain (their information ``>> lambda``) and the head,
+whose embedding carries the fused image features, sets the others. Nothing here is NaN for any input.
 """
 
 from __future__ import annotations
@@ -188,18 +192,35 @@ def geman_mcclure(residual: torch.Tensor, kernel: float) -> torch.Tensor:
 
 @float32_region
 def weighted_point_to_plane(
-    p: torch.Tensor, y: torch.Tensor, n: torch.Tensor, weights: torch.Tensor, damping: float
+    p: torch.Tensor,
+    y: torch.Tensor,
+    n: torch.Tensor,
+    weights: torch.Tensor,
+    damping: float,
+    toward: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The damped Gauss-Newton step ``(dq, dt)`` (B, 4), (B, 3) moving points p (B, N, 3) onto
     the planes through y (B, N, 3) with normals n (B, N, 3), under weights (B, N) (summing to 1,
-    zeros where a point is not used): Low's linearisation ``a_i = [p_i x n_i, n_i]``."""
+    zeros where a point is not used): Low's linearisation ``a_i = [p_i x n_i, n_i]``. The damping
+    pulls the step toward ``toward`` (B, 6) = (w, dt) (the prior's step, ``model.solver_prior:
+    head``) instead of zero: ``(H + lambda I) x = g + lambda toward``."""
     a = torch.cat([torch.linalg.cross(p, n, dim=-1), n], -1)  # (B, N, 6)
     r = (n * (y - p)).sum(-1)  # (B, N)
     wa = a * weights[..., None]
     H = torch.einsum("bni,bnj->bij", wa, a) + damping * torch.eye(6, dtype=p.dtype, device=p.device)  # (B, 6, 6)
     g = torch.einsum("bni,bn->bi", wa, r)  # (B, 6)
+    if toward is not None:
+        g = g + damping * toward.to(g.dtype)
     x = torch.linalg.solve(H, g)  # (B, 6)
     return axis_angle_to_quat(x[:, :3]), x[:, 3:]
+
+
+def tangent(dq: torch.Tensor, dt: torch.Tensor) -> torch.Tensor:
+    """(w, dt) (B, 6) of a residual pose dq (B, 4) unit, dt (B, 3), to first order in the angle
+    (``w = 2 vec(dq)``, the sign of dq fixed by its real part: a residual turns < 1 deg, where
+    the first order is within 1e-5 of the rotation vector)."""
+    sign = torch.where(dq[:, :1] < 0, -1.0, 1.0).to(dq.dtype)
+    return torch.cat([2.0 * sign * dq[:, 1:], dt], -1)
 
 
 def register_to_planes(
@@ -212,10 +233,13 @@ def register_to_planes(
     gate: float,
     damping: float,
     iterations: int,
+    prior: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """``iterations`` re-matched point-to-plane steps (module docstring) of points p (B, N, 3)
     with confidences (B, N) (>= 0, zeros where a point is not used), composed -> (dq, dt). A
-    match's plane is fitted to the frame-2 points of ``normal_window`` within ``gate`` of it."""
+    match's plane is fitted to the frame-2 points of ``normal_window`` within ``gate`` of it.
+    ``prior`` (dq, dt): the residual pose the damping pulls the steps toward (zero without it):
+    each step's damping term is ``lambda |x_so_far + step - x_prior|^2`` in the tangent space."""
     B = p.shape[0]
     dq = p.new_zeros(B, 4)
     dq[:, 0] = 1.0
@@ -231,7 +255,8 @@ def register_to_planes(
         r = (n * (y - moved)).sum(-1).detach()
         w = confidence * geman_mcclure(r, gate / 3.0 ** (step / max(iterations - 1, 1))) * found
         w = w / w.sum(1, keepdim=True).clamp_min(torch.finfo(w.dtype).tiny)  # all zero: the zero step
-        step_q, step_t = weighted_point_to_plane(moved, y, n, w, damping)
+        toward = None if prior is None else tangent(*prior) - tangent(dq, dt)  # (B, 6)
+        step_q, step_t = weighted_point_to_plane(moved, y, n, w, damping, toward)
         dq, dt = compose_pose(step_q, step_t, dq, dt)
     return dq, dt
 
@@ -256,10 +281,17 @@ class PointToPlanePoseSolver(nn.Module):
         self.confidence = nn.Linear(2 * dim, 1)
 
     def forward(
-        self, xyz: torch.Tensor, valid: torch.Tensor, embedding: torch.Tensor, mask: torch.Tensor, target: PlaneTarget
+        self,
+        xyz: torch.Tensor,
+        valid: torch.Tensor,
+        embedding: torch.Tensor,
+        mask: torch.Tensor,
+        target: PlaneTarget,
+        prior: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """xyz (B, N, 3) warped frame-1 points, valid (B, N) bool, embedding/mask (B, N, D) the
-        level's ``E'`` and ``M`` -> residual (dq (B, 4), dt (B, 3))."""
+        level's ``E'`` and ``M`` -> residual (dq (B, 4), dt (B, 3)); ``prior``: the level's pose
+        head's residual, which the damping pulls toward (``model.solver_prior: head``)."""
         logits = self.confidence(torch.cat([embedding, mask], -1)).squeeze(-1)  # (B, N)
         confidence = masked_softmax(logits, valid, dim=1)
         return register_to_planes(
@@ -271,4 +303,5 @@ class PointToPlanePoseSolver(nn.Module):
             gate=self.gate,
             damping=self.damping,
             iterations=self.iterations,
+            prior=prior,
         )

@@ -217,7 +217,8 @@ class CoarseEmbedding(nn.Module):
 class RefinementLevel(nn.Module):
     """One warp-refinement step at level l < L-1 (Section III-C; IRMVLab/EfficientLO-Net). The residual pose
     comes from ``head`` (the paper's) or, when it is None, from ``solver`` (soft correspondences
-    of the cost volume, or point-to-plane steps onto frame 2's input grid)."""
+    of the cost volume, or point-to-plane steps onto frame 2's input grid); with both, the
+    point-to-plane steps are damped toward the head's residual (``model.solver_prior: head``)."""
 
     def __init__(
         self,
@@ -232,8 +233,10 @@ class RefinementLevel(nn.Module):
         solver: ProcrustesPoseSolver | PointToPlanePoseSolver | None = None,
     ) -> None:
         super().__init__()
-        if (head is None) == (solver is None):
-            raise ValueError("a refinement level needs exactly one of a pose head and a pose solver")
+        if head is None and solver is None:
+            raise ValueError("a refinement level needs a pose head or a pose solver")
+        if head is not None and solver is not None and not isinstance(solver, PointToPlanePoseSolver):
+            raise ValueError("a pose head beside a solver is the point-to-plane solver's prior only")
         self.cost_volume = cost_volume
         self.up_embedding = up_embedding
         self.up_mask = up_mask
@@ -280,7 +283,9 @@ class RefinementLevel(nn.Module):
             if planes is None:
                 raise ValueError("a point-to-plane level needs frame 2's input grid (planes)")
             points = xyz1.reshape(B, H * W, 3)
-            dq, dt = self.solver(points, valid, embedding.reshape(B, H * W, D), mask.reshape(B, H * W, D), planes)
+            embedding_, mask_ = embedding.reshape(B, H * W, D), mask.reshape(B, H * W, D)
+            prior = None if self.head is None else self.head(masked_softmax_pool(embedding_, mask_, valid))
+            dq, dt = self.solver(points, valid, embedding_, mask_, planes, prior)
         else:
 
             def rematch(moved: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # (B, N, 3), empty pixels kept empty
