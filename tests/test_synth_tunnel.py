@@ -121,6 +121,16 @@ def test_the_camera_sees_the_motion_along_the_track(tunnel):
     assert a.std() > 20.0  # panels of different shades, not a uniform grey
 
 
+def test_every_tunnel_looks_alike_in_colour():
+    """The panels' colours and the light are the same in every sequence (a network trained on a
+    few sequences meets no unseen colour on held-out ones): the mean colour of two sequences of
+    different seeds agrees within 10 %, although their panels differ pixel by pixel."""
+    a = SynthSequence("tunnel", "00", 31, 0).frame(30).image.reshape(-1, 3).astype(np.float64)
+    b = SynthSequence("tunnel", "20", 31, 1000).frame(30).image.reshape(-1, 3).astype(np.float64)
+    assert np.all(np.abs(a.mean(0) - b.mean(0)) < 0.1 * a.mean(0)), (a.mean(0), b.mean(0))
+    assert np.abs(a - b).mean() > 10.0
+
+
 def test_the_tunnel_has_bends_and_straights():
     """The driven path has straights (no yaw for 5 s) and bends (>= 0.5 deg per frame)."""
     sim = SynthSequence("tunnel", "00", 600, SEED)

@@ -67,19 +67,28 @@ def _windows(u: np.ndarray, v: np.ndarray, rgb: np.ndarray, seed: int) -> np.nda
     return np.where(frame[:, None], 0.85, out)
 
 
+# the glazed panels' colours (linear RGB): every tunnel shows all of them, panel by panel
+TILE_PALETTE = np.array([[0.80, 0.78, 0.72], [0.67, 0.71, 0.75], [0.84, 0.75, 0.59], [0.55, 0.60, 0.55]], np.float32)
+
+
 def _tiles(u: np.ndarray, v: np.ndarray, seed: int) -> np.ndarray:
-    """Brightness (K,) of a tunnel's glazed panels: 1.2 x 0.6 m panels in staggered rows, each of
-    its own shade (0.45-1.15, so neighbouring panels differ at any image scale), dark joints,
-    stains of a few metres, and a darker band every 12 m (a panel's number plate / a lamp niche):
-    the surface is smooth to the LiDAR but shows the motion along it to a camera."""
+    """Albedo (K, 3) of a tunnel's glazed panels: 1.2 x 0.6 m panels in staggered rows, each of
+    its own colour (``TILE_PALETTE``) and shade (0.45-1.15, so neighbouring panels differ at
+    any image scale), dark joints, stains of a few metres, and a darker band every 12 m (a
+    panel's number plate / a lamp niche): the surface is smooth to the LiDAR but shows the motion
+    along it to a camera. Every sequence draws from the same colours, so a network trained on a
+    few sequences meets no unseen colour on others."""
     row = np.floor(v / 0.6)
     shifted = u + (row % 2) * 0.6
-    col = np.floor(shifted / 1.2)
+    col = np.floor(shifted / 1.2).astype(np.int64)
+    row = row.astype(np.int64)
     joint = (_frac(v / 0.6) < 0.06) | (_frac(shifted / 1.2) < 0.04)
-    panel = 0.45 + 0.7 * _hash(col.astype(np.int64), row.astype(np.int64), seed + 13)
+    colour = TILE_PALETTE[(_hash(col, row, seed + 15) * len(TILE_PALETTE)).astype(np.int64)]  # (K, 3)
+    panel = 0.45 + 0.7 * _hash(col, row, seed + 13)
     band = np.where(_frac(u / 12.0) < 0.08, 0.55, 1.0)
     stains = 0.75 + 0.5 * value_noise(u, v, 0.35, seed + 14)
-    return np.where(joint, 0.35, panel) * band * stains
+    shade = np.where(joint, 0.35, panel) * band * stains
+    return np.where(joint[:, None], 0.5, colour) * shade[:, None]
 
 
 def _material_rgb(m: int, u, v, vertical, base, ground_class, seed) -> np.ndarray:
@@ -116,7 +125,7 @@ def _material_rgb(m: int, u, v, vertical, base, ground_class, seed) -> np.ndarra
     if m == mat.GLASS:
         return base * (0.9 + 0.4 * value_noise(u, v, 1.0, seed + 9))[:, None]
     if m == mat.TILE:
-        return base * _tiles(u, v, seed)[:, None]
+        return base * _tiles(u, v, seed)
     return base * grain[:, None]
 
 

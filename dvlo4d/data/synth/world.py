@@ -259,7 +259,7 @@ def build_world(
 TUNNEL_WALL = HALF_WIDTH + 1.5  # the walls' distance from the road's centre line [m]
 TUNNEL_HEIGHT = 5.5  # the ceiling over the road's centre line [m]
 TUNNEL_BEHIND = 130.0  # the tunnel reaches this far behind the road's start (beyond LiDAR range) [m]
-TUNNEL_PANEL_COLOURS = np.array([[205, 200, 185], [170, 180, 190], [215, 190, 150]], np.uint8)
+TUNNEL_LIGHT = np.array([0.0, 0.0, 1.0])  # the "sun" of a tunnel: its lamps light the road from above
 
 
 def _extended_back(road: Road, length: float) -> Road:
@@ -275,7 +275,8 @@ def build_tunnel(road: Road, terrain: Terrain, preset: Preset, rng: np.random.Ge
     two vertical walls ``TUNNEL_WALL`` metres either side of the centre line and a flat ceiling
     ``TUNNEL_HEIGHT`` metres over it, all smooth (a quad per metre of road; the only geometry a
     LiDAR sees change along the track is the road's bends and its gentle relief), faced with
-    glazed panels whose colours show the motion to a camera (``materials.TILE``). The tunnel
+    glazed panels whose colours show the motion to a camera (``materials.TILE``), lit from above
+    (``TUNNEL_LIGHT``, the same in every sequence: no sun reaches into a tunnel). The tunnel
     starts ``TUNNEL_BEHIND`` metres before the road does, so no portal is in range. Where the road
     passes under itself the walls leave an opening (no wall across a lane)."""
     tube = _extended_back(road, TUNNEL_BEHIND)
@@ -283,7 +284,7 @@ def build_tunnel(road: Road, terrain: Terrain, preset: Preset, rng: np.random.Ge
     s = np.arange(0.0, tube.length, 2 * DS)
     centre, _ = tube.at(s)
     top = terrain.height(centre) + TUNNEL_HEIGHT  # (S,) the ceiling's height
-    colour = TUNNEL_PANEL_COLOURS[rng.integers(len(TUNNEL_PANEL_COLOURS))]
+    white = (255, 255, 255)  # the panels' colours come from their texture (textures.TILE_PALETTE)
     parts = []
     edges = []
     for side in (-1.0, 1.0):
@@ -292,14 +293,12 @@ def build_tunnel(road: Road, terrain: Terrain, preset: Preset, rng: np.random.Ge
         upper = np.column_stack([xy, top])
         clear = ~ground.road[ground.cells(xy)[:2]]  # (S,) False where another part of the road passes
         keep = np.flatnonzero(clear[:-1] & clear[1:])
-        parts.append(quads(bottom[keep], bottom[keep + 1], upper[keep + 1], upper[keep], mat.TILE, colour))
+        parts.append(quads(bottom[keep], bottom[keep + 1], upper[keep + 1], upper[keep], mat.TILE, white))
         edges.append(upper)
     left, right = edges[1], edges[0]
-    parts.append(quads(left[:-1], left[1:], right[1:], right[:-1], mat.TILE, (colour * 0.8).astype(np.uint8)))
+    parts.append(quads(left[:-1], left[1:], right[1:], right[:-1], mat.TILE, (205, 205, 205)))
     parts += [
         _ground_mesh((tube,), ground, terrain, preset.ground_cell, TUNNEL_WALL + 2 * preset.ground_cell),
         _curbs(tube, ground, terrain),
     ]
-    azimuth, elevation = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(30.0, 60.0))
-    sun = np.array([np.cos(azimuth) * np.cos(elevation), np.sin(azimuth) * np.cos(elevation), np.sin(elevation)])
-    return World(TriMesh.concat(parts), ground, terrain, sun)
+    return World(TriMesh.concat(parts), ground, terrain, TUNNEL_LIGHT)
