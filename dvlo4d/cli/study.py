@@ -224,7 +224,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         metavar="FILE",
         help="write the JSON record of the study in --out (full, no_sqf, KISS-ICP on the same held-out "
-        "sequences, the image-noise interval of --diagnose full; dvlo4d/study/camera_world.py) and train nothing",
+        "sequences, the image-noise interval of --diagnose full; dvlo4d/study/camera_world.py) instead of training "
+        "(default: train)",
     )
     p.add_argument("--list-rows", action="store_true", help="print the rows and their overrides")
     p.add_argument(
