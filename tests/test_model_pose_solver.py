@@ -14,7 +14,7 @@ from dvlo4d.geometry import qt_compose, qt_to_matrix, quat_to_matrix, transform_
 from dvlo4d.model.cost_volume import AttentiveCostVolume
 from dvlo4d.model.dvlo4d import FrameEncoding
 from dvlo4d.model.pose_solver import ProcrustesPoseSolver, axis_angle_to_quat, skew, weighted_point_to_point
-from dvlo4d.model.refinement import RefinementLevel
+from dvlo4d.model.refinement import PoseHead, RefinementLevel
 from tests.test_model_dvlo4d import _filled_memory, _inputs, _perturb_zero_initialised, _tiny
 from tests.test_model_refinement import _ring_scan, _upsampler
 
@@ -239,5 +239,16 @@ def test_solver_switches_are_validated():
         patch_radius=2.0,
         wrap=True,
     )
-    with pytest.raises(ValueError, match="exactly one"):
+    with pytest.raises(ValueError, match="a pose head or a pose solver"):
         RefinementLevel(channels=6, dim=8, hidden=16, cost_volume=cv, up_embedding=_upsampler(), up_mask=_upsampler())
+    with pytest.raises(ValueError, match="point-to-plane solver's prior only"):
+        RefinementLevel(
+            channels=6,
+            dim=8,
+            hidden=16,
+            cost_volume=cv,
+            up_embedding=_upsampler(),
+            up_mask=_upsampler(),
+            head=PoseHead(dim=8, hidden=16, dropout=0.0),
+            solver=ProcrustesPoseSolver(dim=8, damping=1e-3, iterations=1),
+        )
