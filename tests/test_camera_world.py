@@ -89,3 +89,42 @@ def test_a_study_resumed_on_another_preset_is_refused(tmp_path):
     del old["preset"]
     legacy.begin(old)
     legacy.begin(_meta("tiny"))
+
+
+def test_kiss_icp_runs_once_per_held_out_sequence_and_is_read_back_from_its_cache(tmp_path, monkeypatch):
+    """The summary's KISS-ICP figure is KISS-ICP run on the held-out scans and scored like
+    ``dvlo4d evaluate`` scores a trajectory; a second summary reads the cache and runs nothing, a
+    new sequence runs that sequence only; a sequence shorter than KITTI's shortest segment (no
+    t_rel) is an error naming it, not a NaN in the record."""
+    pytest.importorskip("kiss_icp")
+    pytest.importorskip("embreex")
+    import dvlo4d.evaluation.evaluate as evaluate
+    from dvlo4d.data.synth import generate_dataset
+    from dvlo4d.evaluation.report import evaluate_method
+    from dvlo4d.study.camera_world import kiss_icp_heldout
+
+    root = tmp_path / "kitti"
+    generate_dataset(root, preset="tiny", sequences=("20",), frames=150, seed=5)  # ~107 m
+    generate_dataset(root, preset="tiny", sequences=("21",), frames=20, seed=6)  # ~14 m
+    cache = tmp_path / KISS_CACHE
+    got = kiss_icp_heldout(root, ["20"], cache)
+    source = evaluate.kitti_source(root, "20")
+    est = evaluate.kiss_icp_trajectory(source, 1, source.gt_cam[0])
+    want = evaluate_method("KISS-ICP", {"20": (source.gt_cam, est)}).mean_t_rel
+    assert got == {"20": pytest.approx(want)} and math.isfinite(want) and want > 0
+    assert json.loads(cache.read_text()) == got
+    with pytest.raises(ConfigError, match="sequence 21.*100 m"):
+        kiss_icp_heldout(root, ["20", "21"], cache)
+    assert json.loads(cache.read_text()) == got  # nothing written for 21
+    ran: list[str] = []
+
+    def counted(source, *args, **kwargs):
+        ran.append(source.sequence)
+        return source.gt_cam.copy()  # a perfect trajectory: t_rel 0
+
+    monkeypatch.setattr(evaluate, "kiss_icp_trajectory", counted)
+    assert kiss_icp_heldout(root, ["20"], cache) == got and ran == []
+    (root / "sequences" / "22").symlink_to(root / "sequences" / "20")
+    (root / "poses" / "22.txt").symlink_to(root / "poses" / "20.txt")
+    both = kiss_icp_heldout(root, ["22", "20"], cache)
+    assert ran == ["22"] and both == {"22": pytest.approx(0.0, abs=1e-6), "20": got["20"]}

@@ -338,15 +338,20 @@ def test_point_to_plane_levels_train_their_confidences():
         assert (net.refine[i].solver.confidence.weight.grad != 0).any()
 
 
-def test_a_single_plane_gives_a_finite_pose_and_the_coarse_pose_without_planes():
-    """Bad input: a scan of nothing but flat ground fixes only height, roll and pitch (the damping
-    holds the rest near the coarse pose); a scan with no plane anywhere keeps the coarse pose."""
-    H, W = 16, 256
+def _flat_ground_scan(H: int = 16, W: int = 256, height: float = 1.73) -> torch.Tensor:
+    """A cylindrical-projection scan (1, H, W, 3) of flat ground ``height`` m below the sensor:
+    the beams looking down return, the others are empty (zeros)."""
     el = torch.deg2rad(torch.linspace(FOV[0], FOV[1], H))
     az = math.pi - (torch.arange(W) + 0.5) * 2 * math.pi / W
     d = torch.stack([el.cos()[:, None] * az.cos(), el.cos()[:, None] * az.sin(), el.sin()[:, None].expand(H, W)], -1)
-    r = torch.where(d[..., 2] < -0.05, 1.73 / (-d[..., 2]).clamp_min(0.05), torch.zeros(H, W))
-    ground = (d * r[..., None])[None]  # (1, H, W, 3)
+    r = torch.where(d[..., 2] < -0.05, height / (-d[..., 2]).clamp_min(0.05), torch.zeros(H, W))
+    return (d * r[..., None])[None]
+
+
+def test_a_single_plane_gives_a_finite_pose_and_the_coarse_pose_without_planes():
+    """Bad input: a scan of nothing but flat ground fixes only height, roll and pitch (the damping
+    holds the rest near the coarse pose); a scan with no plane anywhere keeps the coarse pose."""
+    ground = _flat_ground_scan()  # (1, H, W, 3)
     net, _ = _tiny(pose_solver="point_to_plane", solver_iterations=3, fusion="none", solver_gate=3.0)
     _perturb_zero_initialised(net)
     net.eval()
@@ -396,12 +401,7 @@ def test_with_the_head_prior_a_flat_ground_takes_the_heads_motion_along_the_grou
     """The flat-ground scan again (height its only translation): each level's pose head says
     +0.1 m along x; with ``solver_prior: head`` the three refinement levels add 0.3 m along x
     to what the identity prior gives, and the height is the geometry's in both."""
-    H, W = 16, 256
-    el = torch.deg2rad(torch.linspace(FOV[0], FOV[1], H))
-    az = math.pi - (torch.arange(W) + 0.5) * 2 * math.pi / W
-    d = torch.stack([el.cos()[:, None] * az.cos(), el.cos()[:, None] * az.sin(), el.sin()[:, None].expand(H, W)], -1)
-    r = torch.where(d[..., 2] < -0.05, 1.73 / (-d[..., 2]).clamp_min(0.05), torch.zeros(H, W))
-    ground = (d * r[..., None])[None]  # (1, H, W, 3)
+    ground = _flat_ground_scan()  # (1, H, W, 3)
     lifted = ground + torch.tensor([0.0, 0.0, 0.1])
     kw = dict(pose_solver="point_to_plane", solver_iterations=3, fusion="none", solver_gate=3.0)
     with_head, _ = _tiny(solver_prior="head", **kw)

@@ -43,7 +43,13 @@ def kiss_icp_heldout(kitti_root: Path, sequences: list[str], cache: Path, progre
     for seq in todo:
         source = kitti_source(kitti_root, seq)
         est = kiss_icp_trajectory(source, 1, source.gt_cam[0], progress)
-        done[seq] = evaluate_method("KISS-ICP", {seq: (source.gt_cam, est)}).mean_t_rel
+        t_rel = evaluate_method("KISS-ICP", {seq: (source.gt_cam, est)}).mean_t_rel
+        if not math.isfinite(t_rel):
+            raise ConfigError(
+                f"{kitti_root}: sequence {seq} is shorter than KITTI's shortest segment (100 m): "
+                "KISS-ICP has no t_rel there; hold out longer sequences"
+            )
+        done[seq] = t_rel
         cache.write_text(json.dumps(done, indent=2) + "\n")
     return {s: done[s] for s in sequences}
 
