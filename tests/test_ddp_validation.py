@@ -3,8 +3,10 @@ has no sequence; Lightning refused its empty loader ("ClipLoader within local ra
 length") and the job died at its first validation. Now such a rank runs one padding batch, every
 rank reaches the epoch-end gather, and the metric equals the single-process one.
 
-2 gloo ranks with 1 sequence and 3 ranks with 2 sequences (``ddp_spawn``, validation on), then
-the same checkpoint validated in one process.
+3 gloo ranks with 2 sequences (``ddp_spawn``, validation on: two ranks own a sequence each, the
+third runs the padding batch), then the same checkpoint validated in one process. (A 2-rank, one-
+sequence launch tested the same path again at ~20 s of the suite; the split itself is tested for
+every rank count in tests/test_datamodule.py.)
 """
 
 from __future__ import annotations
@@ -66,7 +68,7 @@ def _same(a: float, b: float) -> bool:
 
 
 @pytest.mark.timeout(900)  # 3 interpreters on a shared 2-core machine can take minutes to start
-@pytest.mark.parametrize("world,sequences", [(2, ["08"]), (3, ["00", "08"])])
+@pytest.mark.parametrize("world,sequences", [(3, ["00", "08"])])
 def test_ddp_validation_with_more_ranks_than_sequences_equals_the_single_process_metric(
     tiny_world, two_sequence_val, tmp_path, monkeypatch, world, sequences
 ):

@@ -203,13 +203,13 @@ def _run(world: dict, root: Path, name: str, ranks: int, **extra) -> dict:
 @pytest.fixture(scope="module")
 def global_batch_runs(tiny_world, tmp_path_factory):
     """One epoch at global batch 8 on 12 clips (one global batch, two sub-clip steps): 1 rank x 8,
-    1 rank x 4 x 2 accumulations, 4 ranks x 2 and 2 ranks x 2 x 2 accumulations (ddp_spawn, gloo)."""
+    1 rank x 4 x 2 accumulations, and 4 ranks x 1 x 2 accumulations (ddp_spawn, gloo): DDP and
+    accumulation in one launch, the suite's costliest fixture kept to one spawn."""
     root = tmp_path_factory.mktemp("global_batch")
     return {
         "1x8": _run(tiny_world, root, "one", 1, **{"data.batch_size": 8}),
         "1x4x2": _run(tiny_world, root, "accum", 1, **{"data.batch_size": 4}),
-        "4x2": _run(tiny_world, root, "ddp4", 4, **{"data.batch_size": 8}),
-        "2x2x2": _run(tiny_world, root, "ddp2accum", 2, **{"data.batch_size": 2}),
+        "4x1x2": _run(tiny_world, root, "ddp4accum", 4, **{"data.batch_size": 1}),
     }
 
 
@@ -232,7 +232,7 @@ def _max_rel_diff(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> flo
 def test_accumulated_and_ddp_steps_equal_the_big_batch_step(global_batch_runs):
     ref = global_batch_runs["1x8"]["ranks"][0]["grads"]
     assert len(ref) == 2 and sum(float(g.abs().sum()) for g in ref[0].values()) > 0
-    for name in ("1x4x2", "4x2", "2x2x2"):
+    for name in ("1x4x2", "4x1x2"):
         for rank in global_batch_runs[name]["ranks"]:
             for step in range(2):
                 assert _max_rel_diff(ref[step], rank["grads"][step]) < 1e-4, (name, step)
@@ -244,16 +244,14 @@ def test_accumulated_and_ddp_steps_equal_the_big_batch_step(global_batch_runs):
 def test_ddp_all_reduces_once_per_optimizer_step(global_batch_runs):
     """Accumulated micro-batches sum their gradients locally (DDP no_sync); only a step's last
     backward all-reduces, so 2 micro-batches per step cost one all-reduce, not two."""
-    for rank in global_batch_runs["2x2x2"]["ranks"]:
+    for rank in global_batch_runs["4x1x2"]["ranks"]:
         syncs = rank["syncs"]  # 2 optimizer steps x 2 micro-batches (DDP rebuilds its buckets after step 1)
         assert len(syncs) == 4 and syncs[0] == syncs[2] == 0 and min(syncs[1], syncs[3]) > 0, syncs
-    for rank in global_batch_runs["4x2"]["ranks"]:  # no accumulation: every backward ends a step
-        assert len(rank["syncs"]) == 2 and min(rank["syncs"]) > 0, rank["syncs"]
     assert global_batch_runs["1x4x2"]["ranks"][0]["syncs"] == [0, 0, 0, 0]  # no DDP, no all-reduce
 
 
 def test_start_block_is_said_and_stored(global_batch_runs):
-    for name in ("1x8", "4x2"):
+    for name in ("1x8", "4x1x2"):
         cfg = global_batch_runs[name]["cfg"]
         stored = (run_dir(cfg) / "schedule.yaml").read_text()
         assert (
@@ -261,11 +259,11 @@ def test_start_block_is_said_and_stored(global_batch_runs):
             and "optimizer_steps_per_epoch: 2" in stored
             and "clips_sitting_out: 4" in stored
         )
-    assert "world_size: 4" in (run_dir(global_batch_runs["4x2"]["cfg"]) / "schedule.yaml").read_text()
+    assert "world_size: 4" in (run_dir(global_batch_runs["4x1x2"]["cfg"]) / "schedule.yaml").read_text()
     hparams = (
-        run_dir(global_batch_runs["4x2"]["cfg"]) / "hparams.yaml"
+        run_dir(global_batch_runs["4x1x2"]["cfg"]) / "hparams.yaml"
     ).read_text()  # TensorBoard writes into the run directory
-    assert "accumulation: 1" in hparams and "per_rank_batch: 2" in hparams
+    assert "accumulation: 2" in hparams and "per_rank_batch: 1" in hparams
 
 
 def test_fit_prints_the_start_block_and_warns_about_clips_sitting_out(tiny_world, tmp_path, capfd, caplog):

@@ -37,8 +37,7 @@ def test_gpu_figures_script_writes_every_part_on_cpu(tmp_path):
             "tiny",
             "--batch-size",
             "1",
-            "--precision",
-            "32-true",
+            "--precision",  # one precision here (a bench model process each); bf16 on CPU: test_model_benchmarks.py
             "bf16-mixed",
             "--iters",
             "1",
@@ -84,7 +83,7 @@ def test_gpu_figures_script_writes_every_part_on_cpu(tmp_path):
     model = got["model"]
     assert model["precision_option"] is True  # dvlo4d bench model takes --precision
     table = {(row["precision"], row["batch_size"]): row for row in model["table"]}
-    assert set(table) == {("32-true", 1), ("bf16-mixed", 1)}
+    assert set(table) == {("bf16-mixed", 1)}
     for row in table.values():
         assert row["train_ms_per_sub_clip"] > 0 and row["train_peak_mb"] is not None and row["infer_ms_per_pair"] > 0
     assert [level["level"] for level in got["grouping"]["levels"]] == [0, 1, 2, 3]

@@ -61,8 +61,9 @@ def straight(tiny_world, tmp_path_factory):
     return {"keys": rec.keys, "losses": rec.losses, "weights": weights}
 
 
-def _assert_chain_is_exact(starts: list[dict], straight: dict, ckpt: Path) -> None:
-    for start, sig in zip(starts, SIGNALS):
+def _assert_chain_is_exact(starts: list[dict], straight: dict, ckpt: Path, signals: tuple[str, ...] = SIGNALS) -> None:
+    assert len(starts) == len(signals) + 1
+    for start, sig in zip(starts, signals):
         assert start["signal"] == sig
         assert start["received"] == [sig]  # the main process saw it once, though the group got it
         assert start["reason"] == f"signal {sig}" and start["frozen"]
@@ -105,15 +106,18 @@ def test_each_signal_to_the_process_group_saves_once_stops_cleanly_and_resumes_e
     _assert_chain_is_exact(starts, straight, tmp_path / "group" / "checkpoints" / "last.ckpt")
 
 
-def test_each_signal_to_the_main_process_saves_once_stops_cleanly_and_resumes_exactly(tiny_world, tmp_path, straight):
+def test_a_signal_to_the_main_process_saves_once_stops_cleanly_and_resumes_exactly(tiny_world, tmp_path, straight):
+    """SIGTERM and SIGUSR1 to the main process alone (every signal reaches the group in the test
+    above, through the same handler), with validation on."""
     out = tmp_path / "self.json"
-    plan = ",".join(f"{s}@1" for s in SIGNALS)
+    signals = ("SIGTERM", "SIGUSR1")
+    plan = ",".join(f"{s}@1" for s in signals)
     # validation on: a stop must not run it (Lightning validates when a val epoch stops early)
     job = overrides(tiny_world, tmp_path, "self", **{"trainer.check_val_every_n_epoch": 1})
     assert fault_job.main([str(out), plan, "self", "yes", *job]) == 0
     starts = json.loads(out.with_name("self.rank0.json").read_text())
-    _assert_chain_is_exact(starts, straight, tmp_path / "self" / "checkpoints" / "last.ckpt")
-    assert [s["val_batches"] for s in starts[:-1]] == [0] * len(SIGNALS) and starts[-1]["val_batches"] > 0
+    _assert_chain_is_exact(starts, straight, tmp_path / "self" / "checkpoints" / "last.ckpt", signals)
+    assert [s["val_batches"] for s in starts[:-1]] == [0] * len(signals) and starts[-1]["val_batches"] > 0
 
 
 def _free_port() -> int:
