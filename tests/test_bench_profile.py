@@ -7,7 +7,7 @@ import json
 import pytest
 import torch
 
-from dvlo4d.benchmarks.profile import ModuleTimer, module_groups
+from dvlo4d.benchmarks.profile import ModuleTimer, module_groups, self_cpu_times
 from dvlo4d.cli import main
 from dvlo4d.config import load_config
 from dvlo4d.model.dvlo4d import DVLO4D
@@ -58,3 +58,32 @@ def test_module_timer_counts_each_call_and_its_time():
     timer.remove()
     groups["encoder.image"](image.flatten(0, 1))  # after remove(): not counted
     assert timer.calls["encoder.image"] == 2 and timer.seconds["encoder.image"] > 0
+
+
+def test_self_cpu_times_equal_the_profilers_key_averages():
+    """The operator table of the profile, computed from the kineto events directly, equals
+    ``key_averages()``'s self CPU time and count for every operator: nested calls (a linear's
+    addmm), an operator inside one of its name (remainder, arange), backward and the optimizer."""
+    from torch.profiler import ProfilerActivity, profile
+
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(16, 32), torch.nn.ReLU(), torch.nn.Linear(32, 1))
+    opt = torch.optim.Adam(net.parameters())
+    x = torch.randn(8, 16)
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(3):
+            idx = torch.arange(8) % 5
+            loss = torch.where(idx[:, None] > 2, net(x), -net(x)).sum()
+            loss.backward()
+            opt.step()
+    want = {e.key: (e.self_cpu_time_total, e.count) for e in prof.key_averages() if e.self_cpu_time_total > 0}
+    got = self_cpu_times(prof.profiler.kineto_results.events())
+    assert {"aten::addmm", "aten::remainder", "aten::arange", "Optimizer.step#Adam.step"} <= set(got)
+    assert set(got) == set(want)
+    for name, (us, calls) in want.items():
+        assert got[name][0] == pytest.approx(us, rel=1e-6, abs=1e-3) and got[name][1] == calls, name
+    # the check can fail: durations without the children's subtracted are another table
+    total = {e.name(): 0.0 for e in prof.profiler.kineto_results.events()}
+    for e in prof.profiler.kineto_results.events():
+        total[e.name()] += e.duration_ns() / 1e3
+    assert total["aten::linear"] > 1.5 * want.get("aten::linear", (0.0, 0))[0]

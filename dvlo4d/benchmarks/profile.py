@@ -137,6 +137,44 @@ def roofs(device, seconds: float = 0.5) -> dict[str, float]:
     }
 
 
+def self_cpu_times(events) -> dict[str, tuple[float, int]]:
+    """``{operator: (self CPU time in us, calls)}`` of a profile's kineto events (the CPU ones,
+    asynchronous ones left out), operators with no self time dropped: an event's self time is its
+    duration less its direct children's (the events it encloses on its thread); an event that is
+    the only child of one of the same name is part of that call (as the profiler's event list
+    merges them, ``EventList._remove_dup_nodes``).
+
+    What ``torch.profiler.profile.key_averages()`` gives as ``self_cpu_time_total`` and ``count``,
+    without building a ``FunctionEvent`` per event in Python: that takes ~10 s for one training
+    step of the tiny network on a 2-core CPU, this ~1 s."""
+    import torch
+
+    by_thread: dict[int, list[tuple[int, int, str]]] = defaultdict(list)
+    for e in events:
+        if e.device_type() == torch.autograd.DeviceType.CPU and not e.is_async():
+            by_thread[e.start_thread_id()].append((e.start_ns(), -e.duration_ns(), e.name()))
+    self_ns: dict[str, float] = defaultdict(float)
+    calls: dict[str, int] = defaultdict(int)
+    for spans in by_thread.values():
+        spans.sort()  # by start, the longer (enclosing) of two that start together first
+        parent = [-1] * len(spans)
+        children = [0] * len(spans)
+        stack: list[tuple[int, int]] = []  # (end, index) of the open enclosing events
+        for i, (start, neg_duration, name) in enumerate(spans):
+            while stack and stack[-1][0] <= start:
+                stack.pop()
+            if stack:
+                parent[i] = stack[-1][1]
+                children[parent[i]] += 1
+                self_ns[spans[parent[i]][2]] += neg_duration  # the parent loses this child's duration
+            self_ns[name] -= neg_duration
+            stack.append((start - neg_duration, i))
+        for i, (_, _, name) in enumerate(spans):
+            p = parent[i]
+            calls[name] += not (p >= 0 and children[p] == 1 and spans[p][2] == name)
+    return {name: (ns / 1e3, calls[name]) for name, ns in self_ns.items() if ns > 0}
+
+
 def profile_step(step, net, device, iters: int, warmup: int, top: int, backward: bool) -> dict[str, Any]:
     """The figures of one kind of step (module docstring); ``step()`` runs it once."""
     from torch.profiler import ProfilerActivity, profile
@@ -183,18 +221,13 @@ def profile_step(step, net, device, iters: int, warmup: int, top: int, backward:
     with profile(activities=activities) as prof:
         step()
         sync()
-    events = [e for e in prof.key_averages() if e.self_cpu_time_total > 0]
-    total_us = sum(e.self_cpu_time_total for e in events) or 1.0
+    ops = self_cpu_times(prof.profiler.kineto_results.events())
+    total_us = sum(us for us, _ in ops.values()) or 1.0
     top_ops = [
-        {
-            "op": e.key,
-            "self_ms": round(e.self_cpu_time_total / 1e3, 3),
-            "calls": e.count,
-            "share": round(e.self_cpu_time_total / total_us, 4),
-        }
-        for e in sorted(events, key=lambda e: -e.self_cpu_time_total)[:top]
+        {"op": name, "self_ms": round(us / 1e3, 3), "calls": calls, "share": round(us / total_us, 4)}
+        for name, (us, calls) in sorted(ops.items(), key=lambda kv: -kv[1][0])[:top]
     ]
-    gather_us = sum(e.self_cpu_time_total for e in events if any(g in e.key for g in GATHER_OPS))
+    gather_us = sum(us for name, (us, _) in ops.items() if any(g in name for g in GATHER_OPS))
     counter = FlopCounterMode(display=False)
     with counter:
         step()
