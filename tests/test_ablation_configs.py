@@ -36,6 +36,7 @@ def test_the_full_row_is_the_paper_config():
     assert to_dict(load_config(PAPER, row_overrides("full"))) == to_dict(paper)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", WITH_YAML)
 def test_ablation_yaml_is_the_paper_config_plus_its_row(name):
     row = BY_NAME[name]
@@ -67,6 +68,7 @@ def tiny_batch(tiny_world, tmp_path_factory):
     return next(iter(dm.train_dataloader()))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(BY_NAME))
 def test_row_builds_and_takes_a_training_step_on_the_tiny_base(name, tiny_world, tiny_batch, tmp_path, one_thread):
     row = BY_NAME[name]

@@ -77,6 +77,7 @@ def test_ring_shards_hold_seven_cameras_indexed_by_log(ring_world):
     assert raw.num_cameras == 7 and all(len(frame) == 7 for frame in raw.images)
 
 
+@pytest.mark.slow
 def test_training_with_seven_cameras_then_argoverse_evaluation(ring_world, ring_ckpt, tmp_path):
     from dvlo4d.evaluation.evaluate import evaluate
 
@@ -98,6 +99,7 @@ def test_training_with_seven_cameras_then_argoverse_evaluation(ring_world, ring_
     assert methods[0].mean_ate == pytest.approx(mean["ate_se3"])
 
 
+@pytest.mark.slow
 def test_online_api_with_seven_images_matches_evaluate(ring_world, ring_ckpt, tmp_path):
     from dvlo4d.evaluation.evaluate import evaluate
     from dvlo4d.odometry import Odometry
@@ -131,7 +133,7 @@ def test_model_refuses_shards_with_another_camera_count(ring_world, tmp_path):
 def test_evaluate_refuses_a_checkpoint_of_another_camera_count_before_the_forward_pass(
     ring_ckpt, tiny_world, tmp_path, capsys
 ):
-    """Issue 44.5: a 7-camera checkpoint on 1-camera shards died in SparseQueryFusion's forward
+    """A 7-camera checkpoint on 1-camera shards died in SparseQueryFusion's forward
     (a traceback, exit 1); now one message names the checkpoint, the data and both counts."""
     from dvlo4d.cli import main as cli_main
     from dvlo4d.errors import EXIT_ERROR

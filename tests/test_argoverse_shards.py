@@ -129,6 +129,7 @@ def test_bad_argoverse_requests_are_clear_errors(argo_root, tmp_path):
         )
 
 
+@pytest.mark.slow
 def test_cli_writes_argoverse_shards_by_log_id(argo_root, tmp_path):
     root, _ = argo_root
     out = tmp_path / "cli"

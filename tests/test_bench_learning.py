@@ -30,6 +30,7 @@ class TrainingClock(L.Callback):
         self.seen.append(self.curve.training_s())
 
 
+@pytest.mark.slow
 def test_curve_charges_training_time_only_and_stops_at_the_budget(tiny_world, tmp_path):
     held = learning.HeldOut("validation", tiny_world["val"], ["08"], mean_velocity_t_rel=50.0, zero_motion_t_rel=80.0)
     real_score = learning.make_scorer(held, probe_frames=5)

@@ -25,6 +25,7 @@ def _keep_torch_threads():
     torch.set_num_threads(n)
 
 
+@pytest.mark.slow
 def test_paired_runs_every_tree_and_gives_ratios_to_the_first(capsys):
     args = ["bench", "paired", "--config", "conf/experiment/tiny.yaml", "--iters", "2", "--threads", "1"]
     assert main([*args, "--tree", f"a={REPO}:{SMALL}", "--tree", f"b={REPO}:{SMALL},model.cost_k=2"]) == 0

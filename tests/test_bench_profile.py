@@ -22,6 +22,7 @@ def _keep_torch_threads():
     torch.set_num_threads(n)
 
 
+@pytest.mark.slow
 def test_profile_accounts_for_the_whole_step_by_module_and_names_the_operators(capsys):
     args = ["bench", "profile", *SMALL, "model.pose_solver=point_to_plane", "--batch-size", "1"]
     assert main([*args, "--iters", "1", "--warmup", "0", "--top", "5", "--threads", "1"]) == 0

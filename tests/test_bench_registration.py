@@ -77,6 +77,7 @@ def test_pair_scores_are_pearson_and_normalised_rmse():
     assert got["forward_nrmse"] == pytest.approx(np.sqrt(np.mean((noisy - truth) ** 2)) / truth.std())
 
 
+@pytest.mark.slow
 def test_a_fresh_network_learns_moved_pairs_and_the_curve_counts_its_steps(setup):
     cfg, train, val = setup
     # the point-to-point levels (the demo's recipe before), whose soft matches must be learned;
@@ -155,6 +156,7 @@ def test_lazy_frames_read_the_same_frames_and_keep_cached_ones(setup, tiny_world
         small[5]
 
 
+@pytest.mark.slow
 def test_a_checkpointed_curve_resumes_where_it_stopped_and_matches_an_unbroken_one(setup, tmp_path):
     cfg, train, val = setup
     batches = {"real": reg.validation_batches("real", val, cfg, pairs=4)}
@@ -225,6 +227,7 @@ def test_a_checkpointed_curve_resumes_where_it_stopped_and_matches_an_unbroken_o
         )
 
 
+@pytest.mark.slow
 def test_the_kitti_preset_path_checkpoints_and_resumes_through_run(tmp_path):
     """``--preset kitti`` on a reduced world: its training and validation sequences are there
     already (tiny-preset frames, so that the test stays cheap; a real run generates KITTI-size ones),

@@ -1,4 +1,4 @@
-"""Issue 30, checkpoint writes that fail (a full disk, injected as ENOSPC in the middle of the
+"""Checkpoint writes that fail (a full disk, injected as ENOSPC in the middle of the
 write): a few failed periodic saves are tolerated, more in a row (or one failed final save) stop
 the run with exit status 74 naming the file and the OS error, and the message says whether a
 previous file is kept."""
@@ -85,12 +85,14 @@ def test_periodic_saves_failing_past_the_limit_stop_the_run_with_exit_74(tiny_wo
     assert "3 time(s) in a row" in err and not last.exists() and _no_temporaries(tmp_path)
 
 
+@pytest.mark.slow
 def test_a_few_failed_periodic_saves_are_tolerated(tiny_world, tmp_path, disk):
     fake = disk({1, 2})  # two in a row, under the default limit of 3
     assert _fit(tiny_world, tmp_path, **{"trainer.checkpoint_every_n_steps": 1}) == 0
     assert fake.calls > 3 and (tmp_path / "disk" / "checkpoints" / "last.ckpt").is_file()
 
 
+@pytest.mark.slow
 def test_a_failed_final_save_is_an_error_and_the_previous_last_ckpt_is_kept(tiny_world, tmp_path, disk, capsys):
     fake = disk({2})  # the epoch-end save writes, the final one (train end) fails
     status = _fit(tiny_world, tmp_path, **{"trainer.checkpoint_every_n_steps": 0})

@@ -171,7 +171,7 @@ def test_plain_text_strips_rest_markup():
 
 
 def test_fit_takes_the_shared_flags_as_their_config_keys():
-    """Issue 41.5: ``dvlo4d fit --no-progress`` was rejected and fit had no --seed/--device/
+    """``dvlo4d fit --no-progress`` was rejected and fit had no --seed/--device/
     --threads/--out, though the README says the flags mean the same everywhere."""
     from dvlo4d.cli import build_parser
     from dvlo4d.cli.help import resolve_device, run_flag_overrides

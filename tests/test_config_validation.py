@@ -1,4 +1,4 @@
-"""Issue 30, part B, item 6: one validation for all commands.
+"""One validation for all commands.
 
 Everything ``fit`` would refuse later (or train with silently), ``load_config`` refuses first, so
 ``dvlo4d config`` does too: the message names the key and what it may be.
@@ -50,6 +50,7 @@ REFUSED = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("override,message", REFUSED, ids=[o for o, _ in REFUSED])
 def test_dvlo4d_config_refuses_what_fit_would_refuse_naming_the_key(override, message, capsys):
     with pytest.raises(ConfigError) as err:

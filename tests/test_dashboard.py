@@ -67,6 +67,7 @@ def dashboard_run(tiny_world, tmp_path_factory):
     }
 
 
+@pytest.mark.slow
 def test_heldout_points_reach_tensorboard_and_the_console(dashboard_run, tiny_world, tmp_path):
     ev, trainer = dashboard_run["events"], dashboard_run["trainer"]
     tags = ev.Tags()

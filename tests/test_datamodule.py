@@ -68,6 +68,7 @@ def epoch_keys(dm: ClipDataModule, epoch: int) -> list[list[str]]:
 ALL_KEYS = [f"{s}_{f:06d}" for s in ("00", "01") for f in range(0, 37, 2)]  # 38 clips
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("world", [2, 3])
 @pytest.mark.parametrize("workers", [0, 1, 2])
 def test_ranks_get_disjoint_equal_splits_of_the_epoch(data, world, workers):
@@ -144,6 +145,7 @@ def test_five_hz_training_clips(data):
             assert torch.allclose(batch["rel_poses"][b, k].double(), expect, atol=1e-5)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("workers", [0, 2])
 def test_resume_skips_consumed_batches_without_reading_them(data, monkeypatch, workers):
     full = module(data, num_workers=workers)
@@ -382,7 +384,7 @@ def test_clip_cache_refuses_settings_it_would_get_wrong(data, over, message):
 
 
 def test_chunks_lost_after_a_sequences_last_batch_are_counted_too(data, tmp_path):
-    """Issue 44.3: skips after a rank's last evaluation batch went uncounted; they now travel
+    """Skips after a rank's last evaluation batch went uncounted; they now travel
     on a padding batch of their own (nothing to score), in the place of the lost chunk's."""
     shutil.copytree(data["root"] / "val", tmp_path / "val")
     dm = module(data, stage="validate", val_shards=tmp_path / "val", val_sequences="[09]", max_corrupt_fraction=0.5)
@@ -394,7 +396,7 @@ def test_chunks_lost_after_a_sequences_last_batch_are_counted_too(data, tmp_path
 
 
 def test_an_unreachable_server_fails_an_evaluation_instead_of_shrinking_it(data, monkeypatch):
-    """Issue 44.3: an outage during validation dropped sequence 09 from val/*_mean silently."""
+    """An outage during validation dropped sequence 09 from val/*_mean silently."""
     from dvlo4d.errors import RemoteUnavailableError
 
     dm = module(data, stage="validate")

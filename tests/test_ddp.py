@@ -1,4 +1,4 @@
-"""Issue 6: a 2-process CPU DDP fit (gloo) runs to the end without hanging, each rank sees
+"""A 2-process CPU DDP fit (gloo) runs to the end without hanging, each rank sees
 disjoint clips, the logged metrics are reduced across ranks, and rank 0 writes the checkpoint.
 
 The fit runs in-process with ``trainer.strategy=ddp_spawn``: Lightning spawns two children that
@@ -113,6 +113,7 @@ def ddp_run(tiny_world, tmp_path_factory):
     return {"cfg": cfg, "trainer": trainer, "module": module, "ranks": ranks, "world": tiny_world}
 
 
+@pytest.mark.slow
 def test_ddp_fit_runs_to_the_end_on_both_ranks(ddp_run):
     trainer, ranks = ddp_run["trainer"], ddp_run["ranks"]
     assert trainer.state.finished and trainer.world_size == WORLD

@@ -1,4 +1,4 @@
-"""Issue 16.1: DDP validation on any rank count. With more ranks than validation sequences a rank
+"""DDP validation on any rank count. With more ranks than validation sequences a rank
 has no sequence; Lightning refused its empty loader ("ClipLoader within local rank has zero
 length") and the job died at its first validation. Now such a rank runs one padding batch, every
 rank reaches the epoch-end gather, and the metric equals the single-process one.
@@ -67,6 +67,7 @@ def _same(a: float, b: float) -> bool:
     return (math.isnan(a) and math.isnan(b)) or math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-9)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(900)  # 3 interpreters on a shared 2-core machine can take minutes to start
 @pytest.mark.parametrize("world,sequences", [(3, ["00", "08"])])
 def test_ddp_validation_with_more_ranks_than_sequences_equals_the_single_process_metric(

@@ -11,6 +11,7 @@ from omegaconf import OmegaConf
 from dvlo4d.demo import DemoPlan, run_demo
 
 
+@pytest.mark.slow
 def test_short_demo_writes_consistent_outputs(tmp_path, capsys):
     pytest.importorskip("embreex")
     plan = DemoPlan(

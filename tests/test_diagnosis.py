@@ -93,6 +93,7 @@ def test_memory_reset_equals_the_network_with_empty_banks():
     assert (with_memory.t_re - empty.t_re).abs().max() > 1e-7  # the memory did matter
 
 
+@pytest.mark.slow
 def test_diagnose_a_study_from_its_checkpoints_resumably(tiny_world, tmp_path, one_thread, monkeypatch):
     out = tmp_path / "study"
     spec = StudySpec(out, select_rows("full"), [0, 1], Budget(steps=2), ["data.batch_size=1"], "tiny")

@@ -135,6 +135,7 @@ def assert_png_with_content(path: Path) -> None:
 # ----------------------------------------------------------------------------- evaluate's outputs
 
 
+@pytest.mark.slow
 def test_evaluate_writes_kitti_pose_files_anchored_at_the_ground_truth(runs, seq08):
     poses = read_pose_lines(runs.kitti / "poses" / f"{SEQ}.txt")
     assert poses.shape == (N_FRAMES, 4, 4)  # one line per frame
@@ -214,6 +215,7 @@ def test_kitti_root_and_shards_give_the_same_poses(runs):
     assert not (runs.shards / "baselines").exists()  # --baselines none: no reference rows
 
 
+@pytest.mark.slow
 def test_5hz_setting_scores_every_second_frame(runs, seq08, ckpt):
     poses = read_pose_lines(runs.hz5 / "poses" / f"{SEQ}.txt")
     assert poses.shape == (11, 4, 4)  # frames 0, 2, ..., 20
@@ -354,6 +356,7 @@ def direct_kiss_icp_camera_poses(seq: kitti.KittiSequence, root: Path) -> np.nda
     return np.stack([seq.poses[0] @ Tr @ P @ np.linalg.inv(Tr) for P in lidar])
 
 
+@pytest.mark.slow
 def test_kiss_icp_row_equals_kiss_icp_run_on_the_scans(runs, seq08, tiny_world):
     out = runs.kiss
     direct = direct_kiss_icp_camera_poses(seq08, tiny_world["kitti"])

@@ -110,6 +110,7 @@ print(io.failures_in_a_row, io.last_failure, sorted(p.name for p in target.paren
 """
 
 
+@pytest.mark.slow
 def test_a_checkpoint_write_past_the_file_size_limit_is_a_counted_failure_not_a_traceback(tmp_path):
     """torch.save's zip writer turns the EFBIG OSError into 'RuntimeError: ... unexpected pos'."""
     res = subprocess.run(
@@ -134,6 +135,7 @@ class KillTheWorker(L.Callback):
                 os.kill(child.pid, signal.SIGKILL)
 
 
+@pytest.mark.slow
 def test_a_killed_loader_worker_saves_last_ckpt_and_exits_for_a_requeue(tiny_world, tmp_path):
     cfg = load_config(TINY, tiny_overrides(tiny_world, tmp_path, **{"data.num_workers": 1, "run.name": "oom"}))
     with pytest.raises(LoaderWorkerDiedError, match=r"DataLoader worker \(pid") as err:
@@ -177,6 +179,7 @@ def test_a_shard_that_is_a_folder_and_a_negative_clip_offset_are_named(tiny_worl
         ShardSet(shards)
 
 
+@pytest.mark.slow
 def test_a_full_disk_under_the_csv_logs_is_a_warning_and_training_goes_on(tiny_world, tmp_path, monkeypatch, caplog):
     """It ended a finished, checkpointed fit with exit 2 naming '(a file)'."""
     from lightning.fabric.loggers.csv_logs import _ExperimentWriter

@@ -1,6 +1,7 @@
-"""Issue 16, cases 3-8 (1 is tests/test_ddp_validation.py, 2 and 7 tests/test_signals.py): shard
-integrity, content checks, unlabeled training data, resume that refuses a changed run, damaged
-checkpoints, checkpoint permissions, config values, evaluate's errors."""
+"""Faults (the others: DDP validation in tests/test_ddp_validation.py, signals in
+tests/test_signals.py): shard integrity, content checks, unlabeled training data, resume that
+refuses a changed run, damaged checkpoints, checkpoint permissions, config values, evaluate's
+errors."""
 
 from __future__ import annotations
 
@@ -306,6 +307,7 @@ def test_a_fresh_start_into_an_existing_run_is_refused(trained):
     assert (trained["root"] / "checkpoints" / "last.ckpt").read_bytes() == before  # not overwritten
 
 
+@pytest.mark.slow
 def test_resume_refuses_a_changed_config_unless_allowed_and_keeps_each_starts_config(trained):
     root = trained["root"]
     with pytest.raises(
@@ -429,15 +431,16 @@ def test_out_of_range_config_values_are_refused_by_dvlo4d_config(override, messa
 
 
 def test_a_value_where_a_section_belongs_names_the_section(tmp_path, capsys):
-    """Issue 44, minor: ``run: [1, 2]`` said "bad config key '': None"."""
+    """``run: [1, 2]`` said "bad config key '': None"."""
     bad = tmp_path / "bad.yaml"
     bad.write_text("run: [1, 2]\n")
     assert cli_main(["config", "--config", str(bad)]) == 2
     assert f"{bad}: bad config key 'run': must be a section (key: value lines), got list" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_resuming_a_finished_run_says_so_and_how_to_train_on(trained, caplog):
-    """Issue 41.6: a resume of a run at its trainer.max_epochs exited 0 having trained nothing,
+    """A resume of a run at its trainer.max_epochs exited 0 having trained nothing,
     without a word."""
     before = (trained["root"] / "checkpoints" / "last.ckpt").read_bytes()
     with caplog.at_level(logging.WARNING, logger="dvlo4d.training.train"):

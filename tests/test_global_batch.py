@@ -1,4 +1,4 @@
-"""Issue 26: the global batch. ``data.global_batch_size`` fixes the clips per optimizer step on
+"""The global batch. ``data.global_batch_size`` fixes the clips per optimizer step on
 any number of ranks (per rank x world x accumulation); accumulated and DDP steps equal the step
 of one big batch; every fit says its schedule; ``optim.lr_scaling`` scales the lr once.
 
@@ -213,6 +213,7 @@ def global_batch_runs(tiny_world, tmp_path_factory):
     }
 
 
+@pytest.mark.slow
 def test_every_plan_makes_the_same_optimizer_steps_on_the_same_clips(global_batch_runs):
     ref = global_batch_runs["1x8"]["ranks"][0]
     assert ref["global_step"] == 2 and len(ref["keys"]) == 1 and len(ref["keys"][0]) == 8
@@ -229,6 +230,7 @@ def _max_rel_diff(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> flo
     return num / den
 
 
+@pytest.mark.slow
 def test_accumulated_and_ddp_steps_equal_the_big_batch_step(global_batch_runs):
     ref = global_batch_runs["1x8"]["ranks"][0]["grads"]
     assert len(ref) == 2 and sum(float(g.abs().sum()) for g in ref[0].values()) > 0
@@ -241,6 +243,7 @@ def test_accumulated_and_ddp_steps_equal_the_big_batch_step(global_batch_runs):
     assert _max_rel_diff(ref[0], half) > 0.4
 
 
+@pytest.mark.slow
 def test_ddp_all_reduces_once_per_optimizer_step(global_batch_runs):
     """Accumulated micro-batches sum their gradients locally (DDP no_sync); only a step's last
     backward all-reduces, so 2 micro-batches per step cost one all-reduce, not two."""
@@ -250,6 +253,7 @@ def test_ddp_all_reduces_once_per_optimizer_step(global_batch_runs):
     assert global_batch_runs["1x4x2"]["ranks"][0]["syncs"] == [0, 0, 0, 0]  # no DDP, no all-reduce
 
 
+@pytest.mark.slow
 def test_start_block_is_said_and_stored(global_batch_runs):
     for name in ("1x8", "4x1x2"):
         cfg = global_batch_runs[name]["cfg"]
@@ -266,6 +270,7 @@ def test_start_block_is_said_and_stored(global_batch_runs):
     assert "accumulation: 2" in hparams and "per_rank_batch: 1" in hparams
 
 
+@pytest.mark.slow
 def test_fit_prints_the_start_block_and_warns_about_clips_sitting_out(tiny_world, tmp_path, capfd, caplog):
     _run(tiny_world, tmp_path, "said", 1, **{"data.batch_size": 4, "trainer.limit_train_batches": 1})
     out = capfd.readouterr().out
@@ -364,6 +369,7 @@ def _resume(world: dict, runs: dict, name: str, **extra) -> tuple[L.Trainer, Rec
     return trainer, second
 
 
+@pytest.mark.slow
 def test_resume_is_exact_under_accumulation(tiny_world, accumulated_runs):
     runs = accumulated_runs
     straight, first = runs["straight"], runs["first"]
@@ -376,6 +382,7 @@ def test_resume_is_exact_under_accumulation(tiny_world, accumulated_runs):
     assert max((a[k].double() - b[k].double()).abs().max().item() for k in a) <= 1e-6
 
 
+@pytest.mark.slow
 def test_a_fixed_global_batch_resumes_elastically_on_another_split(tiny_world, accumulated_runs):
     """Pre-empted with 2 micro-batches of 2 per step, resumed with 1 of 4 (as 8 GPUs -> 4): the
     same clips per step continue; without a global batch the same change is refused."""
@@ -406,6 +413,7 @@ def test_a_fixed_global_batch_resumes_elastically_on_another_split(tiny_world, a
         check_start(rigid, root, resolve_ckpt_path(rigid, root))
 
 
+@pytest.mark.slow
 def test_dashboards_may_change_on_resume_but_the_optimisation_may_not(tiny_world, accumulated_runs):
     from dvlo4d.training.resume import check_start, resolve_ckpt_path
 

@@ -16,6 +16,7 @@ from .conftest import REPO
 SCRIPT = REPO / "scripts" / "gpu_figures.sh"
 
 
+@pytest.mark.slow
 def test_gpu_figures_script_writes_every_part_on_cpu(tmp_path):
     pytest.importorskip("embreex")
     out = tmp_path / "figures.json"

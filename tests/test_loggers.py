@@ -17,6 +17,7 @@ from .conftest import REPO, tiny_overrides
 TINY = REPO / "conf" / "experiment" / "tiny.yaml"
 
 
+@pytest.mark.slow
 def test_tiny_fit_reaches_a_real_mlflow_file_store_and_a_resume_appends(
     tiny_world, tmp_path, monkeypatch, one_thread, capsys
 ):
@@ -107,7 +108,7 @@ def test_unknown_or_missing_logger_is_a_config_error(tmp_path, monkeypatch):
 
 
 def test_a_database_store_without_full_mlflow_names_the_fix(tiny_world, tmp_path):
-    """Issue 41.4: the mlflow extra installs mlflow-skinny, and sqlite:/// (MLflow's recommended
+    """The mlflow extra installs mlflow-skinny, and sqlite:/// (MLflow's recommended
     store) then crashed with a 54-line traceback that never named `pip install mlflow`."""
     pytest.importorskip("mlflow")
     if importlib.util.find_spec("sqlalchemy") is not None:

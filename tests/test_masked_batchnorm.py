@@ -1,4 +1,4 @@
-"""Issue 26: BatchNorm statistics ignore invalid neighbour slots. An empty slot carries whatever
+"""BatchNorm statistics ignore invalid neighbour slots. An empty slot carries whatever
 its index gathered; in training mode it must not move the mean and variance that the valid
 slots are normalised with, so a set conv's or a cost volume's output does not depend on it."""
 
@@ -94,6 +94,7 @@ class RecordBatchNorm(L.Callback):
             )
 
 
+@pytest.mark.slow
 def test_sync_batchnorm_gives_every_rank_the_global_statistics(tiny_world, tmp_path):
     """Two ranks on different clips: with ``trainer.sync_batchnorm`` their running statistics
     after a step are the same (those of the global batch)."""

@@ -462,6 +462,7 @@ def _ddp_worker(rank: int, world: int, port: int, out_dir: str) -> None:
         torch.distributed.destroy_process_group()
 
 
+@pytest.mark.slow
 def test_metric_gathers_across_two_gloo_ranks(kitti_fixture):
     with tempfile.TemporaryDirectory() as tmp:
         ctx = torch.multiprocessing.start_processes(

@@ -1,4 +1,4 @@
-"""Issue 26: mixed precision that is safe. Under autocast (``trainer.precision=bf16-mixed``) the
+"""Mixed precision that is safe. Under autocast (``trainer.precision=bf16-mixed``) the
 pose solver, the SE(3) composition, the warp, the pose heads, the TIU and the losses run in
 float32 (dvlo4d/model/precision.py), and a training step of every recipe gives finite losses
 and gradients close to float32's."""
@@ -84,6 +84,7 @@ RECIPES = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("recipe", sorted(RECIPES))
 def test_a_bf16_training_step_of_every_recipe_is_finite_and_close_to_float32(recipe, one_thread):
     path, extra, shape = RECIPES[recipe]
@@ -100,6 +101,7 @@ def test_a_bf16_training_step_of_every_recipe_is_finite_and_close_to_float32(rec
     assert cosine > 0.9, float(cosine)
 
 
+@pytest.mark.slow
 def test_bf16_mixed_trains_the_demo_recipe_for_five_steps(tiny_world, tmp_path):
     from dvlo4d.training.train import fit
 

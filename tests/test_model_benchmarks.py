@@ -36,6 +36,7 @@ def test_bench_grouping_reports_speedup_and_recall(capsys):
         assert lv["speedup"] > 0 and 0.0 <= lv["window_recall"] <= 1.0
 
 
+@pytest.mark.slow
 def test_bench_model_reports_speed_and_memory(capsys):
     args = [
         "bench",
@@ -77,6 +78,7 @@ def test_bench_model_reports_speed_and_memory(capsys):
     assert entry["batch_8_fits_24gb"] is (est8 < 24 * 1024)
 
 
+@pytest.mark.slow
 def test_bench_model_runs_a_camera_ring(capsys):
     args = [
         "bench",
@@ -104,6 +106,7 @@ def test_bench_model_runs_a_camera_ring(capsys):
     assert out["cameras"] == 3 and out["infer_ms_per_pair"] > 0
 
 
+@pytest.mark.slow
 def test_bench_model_measures_bf16_mixed_beside_float32(capsys):
     args = [
         "bench",

@@ -1,4 +1,4 @@
-"""Issue 20: multi-node and SLURM on one machine, through Lightning's own cluster environments.
+"""Multi-node and SLURM on one machine, through Lightning's own cluster environments.
 
 Real ``dvlo4d fit`` processes, one CPU rank per simulated node, rendezvous on the loopback
 interface (gloo, ``GLOO_SOCKET_IFNAME=lo``):
@@ -49,7 +49,7 @@ NODES = 2
 LIMIT_S = 270  # wall-clock bound of each launch (the SLURM fixture launches twice)
 # a module fixture's launches count toward the first test that uses it: room for two launches on
 # a loaded machine (a quiet 2-core machine needs ~40 s for both)
-pytestmark = pytest.mark.timeout(2 * LIMIT_S + 60)
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(2 * LIMIT_S + 60)]
 VAL_SEQUENCES = ["01", "08"]  # as many validation sequences as ranks
 JOB_NAME = "dvlo4d"
 
@@ -741,7 +741,7 @@ def test_requeued_job_resumes_exactly_as_an_uninterrupted_run(slurm_job, two_nod
 
 
 def test_a_resubmitted_job_resumes_its_run_and_activates_its_environment(tmp_path):
-    """Issue 41.2: the template named the run <job name>-<job id>, so a resubmit (a new job id,
+    """The template named the run <job name>-<job id>, so a resubmit (a new job id,
     after an exit 2 or 74 as docs/FAULT_TOLERANCE.md says) started a fresh run silently. Two
     submissions of one job name now hand dvlo4d the same run and run.ckpt_path=last; RUN_NAME
     overrides it, and DVLO4D_ENV is activated first."""

@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 from dvlo4d import cli
@@ -97,6 +98,7 @@ def test_a_missing_shard_folder_says_how_to_write_one(tmp_path, capsys):
     assert rc == 2 and "manifest not found: no shard set in" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_evaluate_prints_zero_motion_and_mean_velocity_without_flags(tiny_world, tmp_path, capsys):
     before = torch.get_num_threads()
     torch.set_num_threads(1)

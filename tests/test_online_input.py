@@ -1,4 +1,4 @@
-"""Issue 30, part B, item 5: the online ``Odometry`` API validates its input.
+"""The online ``Odometry`` API validates its input.
 
 An untrained tiny model is enough (the checks come before the network, and a refused frame
 must leave the odometry as it was): scans of the wrong dtype or shape, NaN/Inf points, empty

@@ -1,4 +1,4 @@
-"""Issue 30, remote outages: a loopback HTTP shard server that goes away and comes back.
+"""Remote outages: a loopback HTTP shard server that goes away and comes back.
 
 An outage longer than the old retry budget (3 tries, 0.1 + 0.2 + 0.4 s) is waited out within
 ``data.remote_retry_window_s``; one longer than the window is a network failure, counted apart
@@ -114,6 +114,7 @@ def server(world):
         s.down()
 
 
+@pytest.mark.slow
 def test_an_outage_longer_than_the_old_retries_is_waited_out(world, server, waits):
     dm = module(world, train_shards=server.url("train/"), remote_retries=3, remote_retry_window_s=60.0)
     clean = [b["keys"] for b in run_epoch(dm, 1)]
@@ -188,6 +189,7 @@ def _progress(ckpt: Path) -> tuple[int, int]:
     return int(state["global_step"]), int(state["loops"]["fit_loop"]["epoch_progress"]["current"]["completed"])
 
 
+@pytest.mark.slow
 def test_a_fit_that_loses_its_server_saves_last_ckpt_exits_75_and_resumes(
     tiny_world, one_clip_shards, tmp_path, capsys
 ):
@@ -229,6 +231,7 @@ def test_a_fit_that_loses_its_server_saves_last_ckpt_exits_75_and_resumes(
 # ----------------------------------------------------------------------------- a data error past the limit
 
 
+@pytest.mark.slow
 def test_corrupt_clips_past_the_limit_save_last_ckpt_first_and_exit_2(tiny_world, tmp_path, capsys):
     from dvlo4d.config import load_config
     from dvlo4d.data.datamodule import ClipDataModule
@@ -261,7 +264,7 @@ def test_corrupt_clips_past_the_limit_save_last_ckpt_first_and_exit_2(tiny_world
 
 
 def test_a_trickling_server_counts_as_stalled_not_as_a_slow_success(world, server):
-    """Issue 44.4: a server trickling 1 KB at a time, each write well inside the stall timeout,
+    """A server trickling 1 KB at a time, each write well inside the stall timeout,
     held a batch for minutes without a word. Below data.remote_min_bytes_per_s over a
     remote_timeout_s window the transfer counts as stalled: retried, then the shard's rest is
     skipped like a damaged one (counted by the loaders)."""
@@ -279,8 +282,9 @@ def test_a_trickling_server_counts_as_stalled_not_as_a_slow_success(world, serve
         reader(64 << 10).read(name, 0, size)
 
 
+@pytest.mark.slow
 def test_a_validation_that_lost_a_chunk_says_so_and_never_ranks(tiny_world, tmp_path):
-    """Issue 44.3: with chunks lost, val/t_rel_mean was computed over what loaded and competed for
+    """With chunks lost, val/t_rel_mean was computed over what loaded and competed for
     the top-k checkpoints with complete validations. Now the validation logs how many chunks it
     lost and how many sequences it scored, and its t_rel_mean is inf: it never ranks."""
     import csv

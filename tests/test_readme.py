@@ -46,6 +46,7 @@ def _env() -> dict[str, str]:
     return env
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(900)  # ~30 s of CPU in 10 processes; on a crowded shared machine far longer
 def test_marked_readme_blocks_run(tmp_path):
     pytest.importorskip("embreex")
@@ -138,6 +139,7 @@ def _dvlo4d_lines() -> list[str]:
     return lines
 
 
+@pytest.mark.slow
 def test_every_readme_command_parses_and_its_config_loads():
     from dvlo4d.cli import build_parser
     from dvlo4d.config import load_config

@@ -1,4 +1,4 @@
-"""Issue 30, one writer per run directory: a second ``dvlo4d fit`` on a directory whose lock a
+"""One writer per run directory: a second ``dvlo4d fit`` on a directory whose lock a
 live process holds is refused naming the holder (exit 73, nothing written); a stale lock (dead
 PID on this host, the same SLURM job after a requeue, an unreadable leftover) is taken over with
 a warning; only global rank 0 takes the lock; the lock is released on success and on error."""
@@ -76,6 +76,7 @@ def _fit(world, root: Path, **extra) -> int:
     return cli_main(["fit", "--config", str(TINY), *over])
 
 
+@pytest.mark.slow
 def test_a_fit_is_refused_while_a_live_process_holds_the_run_and_takes_the_lock_once_it_died(
     tiny_world, tmp_path, holder, clean_env, capsys, caplog
 ):
@@ -186,8 +187,9 @@ def test_only_global_rank_zero_takes_the_lock(clean_env, env, holds):
     assert RL.holds_lock() is holds
 
 
+@pytest.mark.slow
 def test_a_requeue_never_takes_over_its_jobs_live_previous_run(tmp_path, clean_env):
-    """Issue 44.1: with SLURM_JOB_ID=777, restart count 0 training, the same command at restart
+    """With SLURM_JOB_ID=777, restart count 0 training, the same command at restart
     count 1 took the lock over and both trained in one directory. Now it waits for the old
     process, then is refused (exit 73) naming it; once that process is gone it takes over."""
     holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
@@ -222,7 +224,7 @@ def test_a_left_takeover_guard_is_named(tmp_path, clean_env):
 def test_a_run_root_that_cannot_be_written_is_one_message_and_leaves_no_empty_lock(
     tiny_world, tmp_path, monkeypatch, capsys, where
 ):
-    """Issue 44.2: a read-only run root was an OSError traceback (exit 1), and a full disk at
+    """A read-only run root was an OSError traceback (exit 1), and a full disk at
     the lock left a 0-byte .lock. The faults are injected (this suite may run as root, which a
     chmod does not stop)."""
     import errno

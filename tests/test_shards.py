@@ -258,6 +258,7 @@ def test_truncated_shard_member_raises_data_format_error(kitti_root, tmp_path):
         assert tar.next() is not None
 
 
+@pytest.mark.slow
 def test_cli_writes_shards(kitti_root, tmp_path):
     root, _ = kitti_root
     out = tmp_path / "cli"
@@ -312,7 +313,7 @@ def test_clip_keys_have_no_dots():
 
 
 def test_a_one_frame_sequence_is_left_out_of_the_manifest_and_an_old_listing_is_named(tmp_path):
-    """Issue 44.6: ``shards --kind sequences`` said "not written" for a one-frame sequence but
+    """``shards --kind sequences`` said "not written" for a one-frame sequence but
     listed it in the manifest; reading it then died in read_frames."""
     make_kitti(tmp_path / "k", {"03": 5, "04": 1})
     notes = []
@@ -339,7 +340,7 @@ def test_a_set_with_nothing_to_write_is_an_error_and_leaves_no_folder(tmp_path):
 
 
 def test_a_full_disk_while_writing_shards_is_one_message(kitti_root, tmp_path, monkeypatch, capsys):
-    """Issue 44, minor: a full disk during ``dvlo4d shards`` was a traceback."""
+    """A full disk during ``dvlo4d shards`` was a traceback."""
     import errno
 
     from dvlo4d.cli import main as cli_main
@@ -364,7 +365,7 @@ def test_a_full_disk_while_writing_shards_is_one_message(kitti_root, tmp_path, m
 
 
 def test_a_wrong_kitti_root_shows_the_expected_layout(kitti_root, tmp_path):
-    """Issue 41.6: a wrong --kitti-root said only "sequence folder not found"."""
+    """A wrong --kitti-root said only "sequence folder not found"."""
     root, _ = kitti_root
     with pytest.raises(
         DataFormatError, match=f"{tmp_path} has no sequences/ folder.*ROOT/sequences/00/.*ROOT/poses/00.txt"

@@ -1,4 +1,4 @@
-"""Issue 16.2 and 16.7: pre-emption by signal, and the time budget. SIGTERM, SIGUSR1, SIGUSR2 and SIGINT, to the main process
+"""Pre-emption by signal, and the time budget. SIGTERM, SIGUSR1, SIGUSR2 and SIGINT, to the main process
 or to the whole process group (loader workers and DDP ranks included, as scancel, a scheduler's
 pre-emption or Ctrl-C deliver them): ``last.ckpt`` is written once, the job stops cleanly (exit
 0), SLURM's warning signals requeue the job, and the resume is exact.
@@ -78,6 +78,7 @@ def _assert_chain_is_exact(starts: list[dict], straight: dict, ckpt: Path, signa
     assert max((got[k].double() - straight["weights"][k].double()).abs().max().item() for k in got) <= 1e-6
 
 
+@pytest.mark.slow
 def test_each_signal_to_the_process_group_saves_once_stops_cleanly_and_resumes_exactly(tiny_world, tmp_path, straight):
     """killpg (the job, its loader worker): before the fix the worker died of SIGTERM, exit 1."""
     out = tmp_path / "group.json"
@@ -106,6 +107,7 @@ def test_each_signal_to_the_process_group_saves_once_stops_cleanly_and_resumes_e
     _assert_chain_is_exact(starts, straight, tmp_path / "group" / "checkpoints" / "last.ckpt")
 
 
+@pytest.mark.slow
 def test_a_signal_to_the_main_process_saves_once_stops_cleanly_and_resumes_exactly(tiny_world, tmp_path, straight):
     """SIGTERM and SIGUSR1 to the main process alone (every signal reaches the group in the test
     above, through the same handler), with validation on."""
@@ -126,6 +128,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(900)  # two 2-rank jobs on a shared 2-core machine
 def test_ddp_group_sigusr2_saves_once_requeues_once_and_resumes_at_the_next_batch(tiny_world, tmp_path):
     """2 gloo ranks launched like ``dvlo4d fit trainer.strategy=ddp`` (Lightning re-runs the
@@ -206,8 +209,9 @@ class FakeClock(L.Callback):
         self.now += 1.0
 
 
+@pytest.mark.slow
 def test_max_time_stops_inside_the_epoch_resumes_exactly_and_is_each_starts_budget(tiny_world, tmp_path, straight):
-    """Issue 16.7: Lightning's Timer stopped at the epoch's end state (the resume skipped the rest of
+    """Lightning's Timer stopped at the epoch's end state (the resume skipped the rest of
     the epoch) and its elapsed time carried over into the resumed run."""
     clock = FakeClock()  # shared by the starts: 1 s per batch over the whole run
     starts = []
@@ -271,8 +275,9 @@ print("never", flush=True)
 """
 
 
+@pytest.mark.slow
 def test_a_signal_during_a_stuck_fetch_exits_75_within_the_grace_but_a_long_batch_is_waited_for(tmp_path):
-    """Issue 44.4: a SIGTERM while a trickling shard server held the loader had no effect for
+    """A SIGTERM while a trickling shard server held the loader had no effect for
     minutes (the flag is read at a batch boundary that never came); under SLURM the SIGKILL then
     found nothing saved. Now the wait for a batch after a signal is bounded by
     trainer.signal_grace_s; computing a batch is not a wait."""

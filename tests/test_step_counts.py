@@ -36,6 +36,7 @@ def two_steps_per_batch(tiny_world, tmp_path_factory):
     return trainer, events, root
 
 
+@pytest.mark.slow
 def test_tensorboard_scalars_and_images_of_one_validation_share_the_step(two_steps_per_batch):
     trainer, events, _ = two_steps_per_batch
     assert trainer.global_step == 6  # 3 batches x 2 optimizer steps: the batch count and the step differ

@@ -324,6 +324,7 @@ def tmp_missing(train: Path) -> Path:
     return train / "no-such-folder"
 
 
+@pytest.mark.slow
 def test_tiny_fit_streams_its_training_clips_over_http(tiny_world, tmp_path):
     from dvlo4d.training.train import fit
 

@@ -43,6 +43,7 @@ def _tiny_world(world: dict[str, Path], tmp: Path) -> World:
     return World(lambda overrides: load_config(TINY, base + overrides), val, held, {"data": "tiny"}, probe_frames=5)
 
 
+@pytest.mark.slow
 def test_study_end_to_end_killed_after_the_first_run_and_resumed(tiny_world, tmp_path, one_thread):
     out = tmp_path / "study"
     spec = StudySpec(out, select_rows("full,no_tiu"), [0, 1], Budget(steps=2), ["data.batch_size=1"], "tiny")

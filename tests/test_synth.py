@@ -204,6 +204,7 @@ def test_ground_truth_motion_aligns_consecutive_scans(tiny_root):
         assert residual(T_rel[i - 1] @ _perturbation((0, 0, 0), 1.0)).mean() > 1.25 * good.mean()
 
 
+@pytest.mark.slow
 def test_structure_is_not_degenerate_icp_recovers_the_motion(tiny_root):
     """Classical point-to-plane ICP from identity tracks the sequence to a few cm; the 6x6
     information matrix of the alignment is well conditioned (no corridor-like degeneracy)."""

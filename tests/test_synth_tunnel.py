@@ -89,6 +89,7 @@ def _shifted(T: np.ndarray, axis: int, metres: float) -> np.ndarray:
     return T @ D
 
 
+@pytest.mark.slow
 def test_on_a_straight_the_geometry_cannot_place_the_motion_along_the_track():
     """Scan i moved by the true motion onto scan i-1's surfaces: on a straight of the tunnel,
     0.3 m more or less along the track changes the point-to-plane residual by < 10 % (either
@@ -139,6 +140,7 @@ def test_the_tunnel_has_bends_and_straights():
     assert (rate < 0.05).sum() > 50 and (rate > 0.5).sum() > 20, (np.sort(rate)[[0, -1]],)
 
 
+@pytest.mark.slow
 def test_kiss_icp_slips_in_the_tunnel():
     """KISS-ICP's t_rel (50 m segments) on 150 tunnel frames is >= 3x its t_rel on the tiny
     preset's world of the same seed and length."""

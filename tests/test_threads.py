@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from dvlo4d.runtime.threads import WORK_PER_THREAD, ThreadChoice, busy_cores, choose_threads, frame_work, use_threads
@@ -87,6 +88,7 @@ def test_fit_on_a_cpu_applies_the_rule_when_cpu_threads_is_0():
         torch.set_num_threads(before)
 
 
+@pytest.mark.slow
 def test_bench_threads_reports_each_count_against_one_thread_of_the_same_run():
     import argparse
     import multiprocessing

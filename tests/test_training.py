@@ -57,6 +57,7 @@ def read_csv_metrics(root: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
+@pytest.mark.slow
 def test_fit_tiny_logs_and_checkpoints(tiny_world, tmp_path, capsys):
     cfg = load_config(TINY, tiny_overrides(tiny_world, tmp_path, **{"run.name": "smoke"}))
     rec = RecordSteps()
@@ -100,6 +101,7 @@ def test_fit_tiny_logs_and_checkpoints(tiny_world, tmp_path, capsys):
     assert ckpt["hyper_parameters"]["config"]["data"]["clip_len"] == 4  # a plain dict
 
 
+@pytest.mark.slow
 def test_training_loss_falls_and_the_model_tells_motions_apart(tiny_world, tmp_path):
     """Overfit on the training clips of two sequences (no augmentation). The loss must fall, and
     the trained model must tell the pairs' different motions apart: its forward translations
@@ -162,6 +164,7 @@ def uninterrupted(tiny_world, tmp_path_factory):
     return steps, _weights(run_dir(cfg) / "checkpoints" / "last.ckpt")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("stop_after", [3, 6])  # mid-epoch, and exactly at the epoch boundary
 def test_exact_resume_reproduces_the_uninterrupted_run(tiny_world, tmp_path, stop_after, uninterrupted):
     straight, a = uninterrupted
@@ -229,6 +232,7 @@ def test_a_fresh_clip_gives_the_same_output_whatever_came_before(tiny_world, tmp
     assert torch.equal(fresh, again)
 
 
+@pytest.mark.slow
 def test_nonfinite_loss_skips_the_step_and_counts(tiny_world, tmp_path):
     cfg = load_config(
         TINY,

@@ -1,4 +1,4 @@
-"""Issue 30, part B, item 4: untrusted files cannot run code.
+"""Untrusted files cannot run code.
 
 A crafted checkpoint whose full unpickling creates a file is refused by every loader (``dvlo4d
 evaluate``, ``Odometry.from_checkpoint``, resume through ``run.ckpt_path``) and the file is not
@@ -143,7 +143,7 @@ def test_resume_refuses_the_crafted_checkpoint_explicit_or_as_last(crafted, tmp_
 
 
 def test_a_legacy_non_zip_checkpoint_is_no_truncated_one(tmp_path):
-    """Issue 44, minor: a legacy (non-zip) torch.save file was called "probably truncated"
+    """A legacy (non-zip) torch.save file was called "probably truncated"
     (the memory-mapped load only reads the zip format); it loads now, and garbage is named as such."""
     plain = _plain_checkpoint(tmp_path / "plain.ckpt")
     legacy = tmp_path / "legacy.ckpt"
