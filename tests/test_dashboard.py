@@ -102,7 +102,7 @@ def test_known_framework_noise_is_silenced(dashboard_run):
     assert not [m for m in dashboard_run["log"] if any(n in m for n in NOISE)]
     assert any("max_epochs=1" in m for m in dashboard_run["log"])  # other Lightning lines still come
     # the filters are targeted: other warnings still show
-    from dvlo4d.training.quiet import silence_known_noise
+    from dvlo4d.training.warning_filters import silence_known_noise
 
     silence_known_noise()
     with pytest.warns(UserWarning, match="something else"):

@@ -1,4 +1,4 @@
-"""Progress lines where no terminal shows a bar (dvlo4d/training/progress.py), with an injected clock."""
+"""Progress lines where no terminal shows a bar (dvlo4d/training/runtime_callbacks.py), with an injected clock."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from types import SimpleNamespace
 import torch
 
 from dvlo4d.runtime.progress import Ticker
-from dvlo4d.training.progress import ProgressLines
+from dvlo4d.training.runtime_callbacks import ProgressLines
 
 
 class Clock:

@@ -64,7 +64,7 @@ def test_use_threads_keeps_a_count_the_caller_lowered():
 def test_fit_on_a_cpu_applies_the_rule_when_cpu_threads_is_0():
     from types import SimpleNamespace
 
-    from dvlo4d.training.progress import CpuThreads
+    from dvlo4d.training.runtime_callbacks import CpuThreads
 
     before = torch.get_num_threads()
     cfg = SimpleNamespace(
@@ -93,7 +93,7 @@ def test_bench_threads_reports_each_count_against_one_thread_of_the_same_run():
     import argparse
     import multiprocessing
 
-    from dvlo4d.benchmarks import threads as bench
+    from dvlo4d.benchmarks import thread_scaling as bench
 
     p = argparse.ArgumentParser()
     bench.add_arguments(p)

@@ -22,7 +22,7 @@ the last line says what was changed, and an overrun by how much and why.
 Threads: the demo trains and evaluates on the threads of :mod:`dvlo4d.runtime.threads` (``demo.yaml``'s
 ``trainer.cpu_threads: 0``, the rule; ``trainer.cpu_threads=N`` as an override of the command
 line sets N). Progress: Lightning's bar on a terminal, else a line every ~30 s of
-training (:class:`dvlo4d.training.progress.ProgressLines`) and every ~10 s of evaluation.
+training (:class:`dvlo4d.training.runtime_callbacks.ProgressLines`) and every ~10 s of evaluation.
 """
 
 from __future__ import annotations

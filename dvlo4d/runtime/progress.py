@@ -1,6 +1,6 @@
 """Progress that reaches a log file: :class:`Ticker` says one plain line every ``every_s``
 seconds (none for a phase shorter than that) with the work done, the rate and the time left.
-Evaluation, the demo's held-out scoring, the online API and :mod:`dvlo4d.training.progress` use
+Evaluation, the demo's held-out scoring, the online API and :mod:`dvlo4d.training.runtime_callbacks` use
 it where no terminal shows a bar (:func:`is_terminal`)."""
 
 from __future__ import annotations

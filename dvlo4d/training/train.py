@@ -39,10 +39,10 @@ from dvlo4d.training.callbacks import (
     remove_stale_temporaries,
 )
 from dvlo4d.training.lit import DVLO4DModule
-from dvlo4d.training.quiet import silence_known_noise
 from dvlo4d.training.resume import check_start, resolve_ckpt_path, save_start_config
 from dvlo4d.training.run_lock import RunLock, holds_lock
 from dvlo4d.training.schedule import ScheduleReport
+from dvlo4d.training.warning_filters import silence_known_noise
 from dvlo4d.training.watchdog import LoaderWatchdog
 
 log = logging.getLogger(__name__)
@@ -306,7 +306,7 @@ def build_trainer(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = No
             EarlyStopping(monitor=MONITOR, mode="min", patience=t.early_stopping_patience, check_finite=False)
         )
     callbacks.extend(import_callbacks(list(t.callbacks)))
-    from dvlo4d.training.progress import runtime_callbacks  # CPU thread rule, plain-text progress lines
+    from dvlo4d.training.runtime_callbacks import runtime_callbacks  # CPU thread rule, plain-text progress lines
 
     callbacks.extend(runtime_callbacks(cfg))
     callbacks.extend(extra_callbacks or [])
