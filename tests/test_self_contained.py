@@ -101,3 +101,27 @@ def test_the_citation_check_catches_a_missing_page():
         retired,
     ]
     assert CITED_MD.findall("(network_" + "anchors.md 1.4)") == ["network_" + "anchors.md"]
+
+
+# A section of a note a user never sees, cited by its tag and number (the reference notes of the
+# development workspace were cited as "[ELO] 1.5", "[DVLO] 3.3", "(anchors 5.1)"): name the
+# public reference code by repository, the paper by equation or section, or a docs page instead.
+NOTE_SECTION = re.compile(r"\[[A-Z][A-Za-z-]*\] ?\d+(\.\d+)*\b|\banchors? \d+(\.\d+)*\b")
+
+
+def test_no_section_of_an_unpublished_note_is_cited():
+    hits = []
+    for path in _project_files():
+        if path.resolve() == Path(__file__).resolve():
+            continue
+        for n, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
+            if NOTE_SECTION.search(line):
+                hits.append(f"{path.relative_to(REPO)}:{n}: {line.strip()}")
+    assert not hits, "citations of sections of notes outside the repository:\n" + "\n".join(hits)
+
+
+def test_the_note_section_check_catches_the_tags():
+    for bad in ("as in [ELO] 1.5", "[DVLO] 3.3 says", "(anchors 5.1)", "[EfficientLO-Net] 2"):
+        assert NOTE_SECTION.search(bad), bad
+    for fine in ("Eq. 8 of the paper", "IRMVLab/EfficientLO-Net", "docs/ARCHITECTURE.md", "x[0] 1", "[B, N] 3"):
+        assert not NOTE_SECTION.search(fine), fine
