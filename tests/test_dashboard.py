@@ -1,4 +1,4 @@
-"""The demo's dashboards (dvlo4d/training/dashboard.py) and budget (dvlo4d/demo/budget.py): held-out points
+"""The demo's dashboards (dvlo4d/demo/dashboard.py) and budget (dvlo4d/demo/budget.py): held-out points
 in TensorBoard, per-step training scalars, the tally of what was trained, the known-noise filters,
 and a budget that refuses at once what it cannot fit."""
 
@@ -14,8 +14,8 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from dvlo4d import cli
 from dvlo4d.config import load_config
 from dvlo4d.demo.budget import MIN_TRAIN_S, BudgetError, Costs, check_left, heldout_points_s, margin_s, plan_budget
+from dvlo4d.demo.dashboard import HeldoutEvaluation, TrainingTally
 from dvlo4d.evaluation.evaluate import evaluate
-from dvlo4d.training.dashboard import HeldoutEvaluation, TrainingTally
 from dvlo4d.training.train import fit, run_dir
 
 from .conftest import REPO, tiny_overrides
@@ -141,7 +141,7 @@ def test_budget_stop_keeps_the_final_evaluation_inside_the_budget():
     import time
     from types import SimpleNamespace
 
-    from dvlo4d.training.dashboard import BudgetStop
+    from dvlo4d.demo.dashboard import BudgetStop
 
     reserve = [10.0]
     stop = BudgetStop(time.monotonic() + 60.0, lambda: reserve[0])

@@ -1,5 +1,5 @@
 """The demo's budget on a slow machine (dvlo4d/demo/budget.py LiveBudget with the demo's callbacks of
-dvlo4d/training/dashboard.py), driven by a slowed clock: every unit of work advances the clock by
+dvlo4d/demo/dashboard.py), driven by a slowed clock: every unit of work advances the clock by
 the plan's cost times the slowdown, so no test waits or reads the wall clock."""
 
 from __future__ import annotations
@@ -9,9 +9,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from dvlo4d.demo import dashboard
 from dvlo4d.demo.budget import MIN_FINAL_FRAMES, Costs, LiveBudget, check_left, heldout_points_s, margin_s, plan_budget
-from dvlo4d.training import dashboard
-from dvlo4d.training.dashboard import BudgetStop, HeldoutEvaluation, HeldoutScores
+from dvlo4d.demo.dashboard import BudgetStop, HeldoutEvaluation, HeldoutScores
 
 SEQS = ["20", "21"]
 FRAMES = 300  # per held-out sequence, as the demo's

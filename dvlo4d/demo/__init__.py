@@ -113,7 +113,7 @@ def train_within(cfg, plan: DemoPlan, train_s: float, live, progress: bool):
     from omegaconf import OmegaConf
 
     from dvlo4d.demo.budget import heldout_points_s
-    from dvlo4d.training.dashboard import BudgetProgressBar, BudgetStop, HeldoutEvaluation, TrainingTally
+    from dvlo4d.demo.dashboard import BudgetProgressBar, BudgetStop, HeldoutEvaluation, TrainingTally
     from dvlo4d.training.train import fit
 
     tally = TrainingTally()

@@ -66,7 +66,7 @@ def trained_note(trained: dict, registered: bool, again: str = "dvlo4d demo", mi
 def log_final_point(root: Path, main, plan: DemoPlan) -> None:
     """The final table's DVLO4D row as the last held-out point in TensorBoard (same tags)."""
     from dvlo4d.data.kitti import read_poses
-    from dvlo4d.training.dashboard import HeldoutScores, log_heldout
+    from dvlo4d.demo.dashboard import HeldoutScores, log_heldout
     from dvlo4d.training.train import tensorboard_logger
 
     step = json.loads((root / DONE_MARKER).read_text()).get("global_step", 0)
