@@ -16,8 +16,8 @@ from dvlo4d.config import load_config, resolve_config, to_dict
 from dvlo4d.data.datamodule import ClipDataModule
 from dvlo4d.study.rows import AXES, BY_NAME, ROWS, row_overrides, yaml_overrides
 from dvlo4d.training.lit import DVLO4DModule
-
-from .conftest import REPO, first_clip, tiny_overrides, train_on
+from tests.helpers.paths import REPO
+from tests.helpers.tiny_runs import first_clip, tiny_overrides, train_on
 
 ABLATION = REPO / "conf" / "experiment" / "ablation"
 PAPER = REPO / "conf" / "experiment" / "kitti_paper.yaml"

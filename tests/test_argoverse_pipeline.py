@@ -15,7 +15,8 @@ from dvlo4d.data import argoverse as A
 from dvlo4d.data.shards import ShardSet, WriteConfig, write_shards
 from dvlo4d.metrics import ate, rpe
 from dvlo4d.model.dvlo4d import DVLO4D
-from tests.conftest import REPO, tiny_overrides
+from tests.helpers.paths import REPO
+from tests.helpers.tiny_runs import tiny_overrides
 
 TINY = REPO / "conf" / "experiment" / "tiny.yaml"
 FRAMES = 9

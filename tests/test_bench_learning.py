@@ -14,8 +14,8 @@ import pytest
 from dvlo4d.benchmarks import learning
 from dvlo4d.config import load_config
 from dvlo4d.training.train import fit
-
-from .conftest import REPO, tiny_overrides
+from tests.helpers.paths import REPO
+from tests.helpers.tiny_runs import tiny_overrides
 
 TINY = REPO / "conf" / "experiment" / "tiny.yaml"
 

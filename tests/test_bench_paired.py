@@ -13,8 +13,8 @@ import torch
 import dvlo4d
 from dvlo4d.benchmarks.paired import load_tree, parse_tree
 from dvlo4d.cli import main
+from tests.helpers.paths import REPO
 
-REPO = Path(__file__).resolve().parents[1]
 SMALL = "data.grid_h=16,data.grid_w=128,data.image_h=32,data.image_w=96"
 
 

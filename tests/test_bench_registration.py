@@ -15,8 +15,8 @@ from dvlo4d.benchmarks import registration as reg
 from dvlo4d.config import load_config
 from dvlo4d.data import kitti
 from dvlo4d.data.transforms import apply_transform
-
-from .conftest import REPO, tiny_overrides
+from tests.helpers.paths import REPO
+from tests.helpers.tiny_runs import tiny_overrides
 
 DEMO = REPO / "conf" / "experiment" / "demo.yaml"  # the recipe the benchmark measures
 

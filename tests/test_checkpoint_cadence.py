@@ -12,8 +12,7 @@ import pytest
 from dvlo4d.config import load_config
 from dvlo4d.errors import ConfigError
 from dvlo4d.training.callbacks import LastCheckpoint
-
-from .conftest import REPO
+from tests.helpers.paths import REPO
 
 
 class FakeTrainer:

@@ -16,9 +16,7 @@ import torch
 from dvlo4d.cli import main as cli_main
 from dvlo4d.errors import EXIT_CHECKPOINT_WRITE
 from dvlo4d.training import callbacks as C
-
-from .conftest import tiny_overrides
-from .test_training import TINY
+from tests.helpers.tiny_runs import TINY, tiny_overrides
 
 
 class FullDisk:

@@ -56,8 +56,7 @@ def test_every_key_is_documented_and_reference_lists_it():
 def test_config_reference_page_is_up_to_date():
     from dvlo4d.cli.config import REFERENCE_PAGE
     from dvlo4d.config.reference import BEGIN, END
-
-    from .conftest import REPO
+    from tests.helpers.paths import REPO
 
     page = (REPO / REFERENCE_PAGE).read_text()
     block = page.split(BEGIN, 1)[1].split(END, 1)[0].strip()
@@ -92,7 +91,7 @@ def test_packaged_configs_are_found_by_name_and_by_path(tmp_path, monkeypatch):
 
 
 def test_model_fov_follows_the_data_fov_and_a_mismatch_is_refused():
-    from .conftest import REPO
+    from tests.helpers.paths import REPO
 
     tiny = REPO / "conf" / "experiment" / "tiny.yaml"
     cfg = load_config(tiny, ["data.fov_up_deg=3.5", "data.fov_down_deg=-20.0"])

@@ -12,8 +12,7 @@ from dvlo4d.cli import main as cli_main
 from dvlo4d.config import load_config
 from dvlo4d.config.checks import AUG_PER, LR_SCALINGS, PRECISIONS
 from dvlo4d.errors import ConfigError
-
-from .conftest import REPO
+from tests.helpers.paths import REPO
 
 TINY = REPO / "conf" / "experiment" / "tiny.yaml"
 

@@ -17,8 +17,8 @@ from dvlo4d.demo.budget import MIN_TRAIN_S, BudgetError, Costs, check_left, held
 from dvlo4d.demo.dashboard import HeldoutEvaluation, TrainingTally
 from dvlo4d.evaluation.evaluate import evaluate
 from dvlo4d.training.train import fit, run_dir
-
-from .conftest import REPO, tiny_overrides
+from tests.helpers.paths import REPO
+from tests.helpers.tiny_runs import tiny_overrides
 
 NOISE = ("litlogger", "isinstance(treespec, LeafSpec)", "`IterableDataset` has `__len__`", "`weights_only` was not set")
 

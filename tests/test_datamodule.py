@@ -18,8 +18,7 @@ from dvlo4d.data.datamodule import ClipDataModule, assign_sequences
 from dvlo4d.data.datasets import epoch_batches
 from dvlo4d.errors import ConfigError, DataFormatError
 from dvlo4d.geometry import se3_inverse
-
-from .test_shards import make_kitti, write
+from tests.helpers.kitti_files import make_kitti, write
 
 B = 2
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import csv
 import json
-import socket
 from pathlib import Path
 
 import lightning as L
@@ -24,8 +23,8 @@ from dvlo4d.config import load_config
 from dvlo4d.data.datamodule import TrainClipDataset, sequence_ids
 from dvlo4d.data.shards import ShardSet
 from dvlo4d.training.train import csv_metrics_files, fit, run_dir
-
-from .conftest import REPO, tiny_overrides
+from tests.helpers.paths import REPO, free_port
+from tests.helpers.tiny_runs import tiny_overrides
 
 TINY = REPO / "conf" / "experiment" / "tiny.yaml"
 WORLD = 2
@@ -71,12 +70,6 @@ class RecordRankSteps(L.Callback):
         path.write_text(json.dumps(self.rows))  # rewritten every batch: what got done before a hang shows
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def ddp_run(tiny_world, tmp_path_factory):
     """One 2-rank ddp_spawn fit of one epoch (validation off), shared by the tests below."""
@@ -103,7 +96,7 @@ def ddp_run(tiny_world, tmp_path_factory):
         mp.setenv("DVLO4D_DDP_TIMEOUT_S", "60")
         mp.setenv("OMP_NUM_THREADS", "1")
         mp.setenv("MASTER_ADDR", "127.0.0.1")
-        mp.setenv("MASTER_PORT", str(_free_port()))
+        mp.setenv("MASTER_PORT", str(free_port()))
         trainer, module = fit(cfg, [RecordRankSteps(str(out))])
     ranks = {}
     for r in range(WORLD):

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import math
-import socket
 from pathlib import Path
 
 import lightning as L
@@ -25,8 +24,8 @@ from dvlo4d.data.datamodule import ClipDataModule
 from dvlo4d.data.shards import WriteConfig, write_shards
 from dvlo4d.training.lit import DVLO4DModule
 from dvlo4d.training.train import fit, run_dir
-
-from .conftest import REPO, tiny_overrides
+from tests.helpers.paths import REPO, free_port
+from tests.helpers.tiny_runs import tiny_overrides
 
 TINY = REPO / "conf" / "experiment" / "tiny.yaml"
 
@@ -45,12 +44,6 @@ class RecordValidation(L.Callback):
         metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}
         path = Path(self.out) / f"rank{trainer.global_rank}.json"
         path.write_text(json.dumps({"batches": self.batches, "metrics": metrics}))
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
@@ -96,7 +89,7 @@ def test_ddp_validation_with_more_ranks_than_sequences_equals_the_single_process
     monkeypatch.setenv("DVLO4D_DDP_TIMEOUT_S", "300")  # a loaded 2-core machine is slow
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
     monkeypatch.setenv("MASTER_ADDR", "127.0.0.1")
-    monkeypatch.setenv("MASTER_PORT", str(_free_port()))
+    monkeypatch.setenv("MASTER_PORT", str(free_port()))
     trainer, _ = fit(cfg, [RecordValidation(str(out))])
     assert trainer.state.finished
     ranks = [json.loads((out / f"rank{r}.json").read_text()) for r in range(world)]

@@ -15,8 +15,8 @@ from dvlo4d.evaluation.interventions import INTERVENTIONS, Intervened
 from dvlo4d.study import diagnose as study_diagnose
 from dvlo4d.study.rows import select_rows
 from dvlo4d.study.runner import Budget, StudySpec, run_study
-from tests.test_model_dvlo4d import _filled_memory, _tiny
-from tests.test_study import _tiny_world
+from tests.helpers.network import filled_memory, tiny_network
+from tests.helpers.study_world import tiny_study_world
 
 
 def _pair(net, args, intervention: str, memory):
@@ -35,9 +35,9 @@ def _plain(net, args, memory):
 
 
 def test_none_is_the_network_and_unknown_names_are_refused():
-    net, args = _tiny(pose_init="default")
+    net, args = tiny_network(pose_init="default")
     net.eval()
-    memory = _filled_memory(net, 2, 3)
+    memory = filled_memory(net, 2, 3)
     a, b = _pair(net, args, "none", memory), _plain(net, args, memory)
     assert torch.equal(a.q_re, b.q_re) and torch.equal(a.t_re, b.t_re)
     with pytest.raises(ValueError, match="image_noise"):
@@ -45,10 +45,10 @@ def test_none_is_the_network_and_unknown_names_are_refused():
 
 
 def test_image_noise_keeps_each_channels_statistics_and_only_moves_fused_models():
-    net, args = _tiny(fusion="query", pose_init="default")
+    net, args = tiny_network(fusion="query", pose_init="default")
     net.eval()
     image = args[2] * 3.0 + torch.linspace(-1, 1, 3).view(1, 1, 3, 1, 1)  # (B, N_c, 3, h, w), channel means differ
-    noise = Intervened(net, "image_noise", seed=5).noise_like(image)  # seed 0 would redraw _inputs' own images
+    noise = Intervened(net, "image_noise", seed=5).noise_like(image)  # seed 0 would redraw street_inputs' own images
     assert noise.shape == image.shape
     torch.testing.assert_close(noise.mean(dim=(-2, -1)), image.mean(dim=(-2, -1)), atol=0.05, rtol=0)
     torch.testing.assert_close(noise.std(dim=(-2, -1)), image.std(dim=(-2, -1)), atol=0.05, rtol=0.02)
@@ -61,7 +61,7 @@ def test_image_noise_keeps_each_channels_statistics_and_only_moves_fused_models(
     plain = _plain(net, args, memory)
     assert (fused.t_re - plain.t_re).abs().max() > 1e-6  # the fused network reads the image
 
-    lidar_only, args2 = _tiny(fusion="none", pose_init="default")
+    lidar_only, args2 = tiny_network(fusion="none", pose_init="default")
     lidar_only.eval()
     a, b = _pair(lidar_only, args2, "image_noise", memory), _plain(lidar_only, args2, memory)
     assert torch.equal(a.t_re, b.t_re) and torch.equal(a.q_re, b.q_re)
@@ -69,9 +69,9 @@ def test_image_noise_keeps_each_channels_statistics_and_only_moves_fused_models(
 
 @pytest.mark.parametrize("name, level", [("finest_pose", -1), ("coarse_pose", 0)])
 def test_pose_interventions_output_one_level_and_store_it_in_the_pose_bank(name, level):
-    net, args = _tiny(use_tiu=True, pose_init="default")
+    net, args = tiny_network(use_tiu=True, pose_init="default")
     net.eval()
-    memory = _filled_memory(net, 2, 3)
+    memory = filled_memory(net, 2, 3)
     out, plain = _pair(net, args, name, memory), _plain(net, args, memory)
     torch.testing.assert_close(out.q_re, plain.q[level])
     torch.testing.assert_close(out.t_re, plain.t[level])
@@ -82,9 +82,9 @@ def test_pose_interventions_output_one_level_and_store_it_in_the_pose_bank(name,
 
 
 def test_memory_reset_equals_the_network_with_empty_banks():
-    net, args = _tiny(use_tiu=True, pose_init="default")
+    net, args = tiny_network(use_tiu=True, pose_init="default")
     net.eval()
-    full = _filled_memory(net, 2, 4)
+    full = filled_memory(net, 2, 4)
     reset = _pair(net, args, "memory_reset", full)
     empty = _plain(net, args, net.init_memory(2))
     with_memory = _plain(net, args, full)
@@ -97,7 +97,7 @@ def test_memory_reset_equals_the_network_with_empty_banks():
 def test_diagnose_a_study_from_its_checkpoints_resumably(tiny_world, tmp_path, one_thread, monkeypatch):
     out = tmp_path / "study"
     spec = StudySpec(out, select_rows("full"), [0, 1], Budget(steps=2), ["data.batch_size=1"], "tiny")
-    world = _tiny_world(tiny_world, tmp_path)
+    world = tiny_study_world(tiny_world, tmp_path)
     run_study(spec, world)
     records = json.loads((out / "results.json").read_text())["records"]
     shutil.rmtree(
@@ -143,7 +143,7 @@ def test_diagnose_command_names_a_missing_study_and_unknown_interventions(tmp_pa
 
 
 def _batch(args) -> dict:
-    """The (B, F, ...) frame layout of a collated batch from _inputs' two frames."""
+    """The (B, F, ...) frame layout of a collated batch from street_inputs' two frames."""
     g1, g2, i1, i2, l1, l2, size = args
     return {
         "grids": torch.stack([g2, g1], 1),
@@ -158,7 +158,7 @@ def test_image_dependence_follows_the_gates(image_bias, share):
     from dvlo4d.evaluation.fusion_probe import image_dependence
     from dvlo4d.model.fusion import GlobalAdaptiveFusion, LevelFusion
 
-    net, args = _tiny(fusion="query", pose_init="default")
+    net, args = tiny_network(fusion="query", pose_init="default")
     for m in net.modules():
         with torch.no_grad():
             if isinstance(m, GlobalAdaptiveFusion):  # saturate the gates: A_L ~ 1, A_P ~ 0 or the reverse
@@ -175,5 +175,5 @@ def test_image_dependence_follows_the_gates(image_bias, share):
         assert level["noise_change"] > 1e-3  # F_L is made of the image (and the bias)
     assert net.training  # the probe leaves the mode as it found it
 
-    lidar_only, args2 = _tiny(fusion="none")
+    lidar_only, args2 = tiny_network(fusion="none")
     assert image_dependence(lidar_only, _batch(args2)) == []

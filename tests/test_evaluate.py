@@ -28,8 +28,8 @@ from dvlo4d.evaluation.report import CSV_COLUMNS
 from dvlo4d.geometry import lidar_to_cam, relative_poses
 from dvlo4d.odometry import Odometry
 from dvlo4d.training.train import fit, run_dir
-
-from .conftest import REPO, tiny_overrides
+from tests.helpers.paths import REPO
+from tests.helpers.tiny_runs import tiny_overrides
 
 TINY = REPO / "conf" / "experiment" / "tiny.yaml"
 SEQ = "08"

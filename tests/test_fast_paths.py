@@ -22,8 +22,7 @@ from dvlo4d.model.grouping import (
 from dvlo4d.model.layers import ChannelLastBatchNorm, MaskedSequential, masked_max, shared_mlp
 from dvlo4d.model.point_to_plane import PlaneTarget, projective_match
 from dvlo4d.projection import cylindrical_pixels
-
-from .test_model_dvlo4d import _tiny
+from tests.helpers.network import tiny_network
 
 
 @torch.no_grad()
@@ -286,7 +285,7 @@ def _training_step(net, args):
 
 @pytest.mark.parametrize("solver", ["regression", "point_to_plane"])
 def test_network_outputs_and_gradients_equal_the_reference_paths(solver, monkeypatch):
-    net, args = _tiny(pose_solver=solver)
+    net, args = tiny_network(pose_solver=solver)
     state = {k: v.clone() for k, v in net.state_dict().items()}
     outs, grads = _training_step(net, args)
     with monkeypatch.context() as m:
@@ -339,9 +338,9 @@ def _reference_projective_match(points, target, window, gate):
 
 def _street_pair(seed: int):
     """A grid of a street (walls, ground) and moved copies of its points, some off the grid's rows."""
-    from .test_model_dvlo4d import _inputs
+    from tests.helpers.network import street_inputs
 
-    grid = _inputs(2, 16, 96, 8, 8, seed=seed)[0].permute(0, 2, 3, 1).contiguous()  # (B, H, W, 3)
+    grid = street_inputs(2, 16, 96, 8, 8, seed=seed)[0].permute(0, 2, 3, 1).contiguous()  # (B, H, W, 3)
     g = torch.Generator().manual_seed(seed)
     points = grid.reshape(2, -1, 3) + 0.3 * torch.randn(2, 16 * 96, 3, generator=g)
     points[:, :40, 2] += 6.0  # far above the top row

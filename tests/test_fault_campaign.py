@@ -24,9 +24,8 @@ from dvlo4d.data.shards import ShardSet
 from dvlo4d.data.shards.writer import WRITER_LOCK, writer_lock
 from dvlo4d.errors import EXIT_REQUEUE, EXIT_RUN_LOCKED, ConfigError, DataFormatError, LoaderWorkerDiedError
 from dvlo4d.training.train import _strategy, fit, run_dir
-
-from .conftest import REPO, tiny_overrides
-from .test_training import TINY
+from tests.helpers.paths import REPO
+from tests.helpers.tiny_runs import TINY, tiny_overrides
 
 
 def test_an_output_path_that_is_a_file_is_one_message_and_exit_2(tiny_world, tmp_path, capsys):

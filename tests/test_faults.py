@@ -29,35 +29,10 @@ from dvlo4d.errors import ConfigError, DataFormatError, TrainingError
 from dvlo4d.training.callbacks import AtomicCheckpointIO
 from dvlo4d.training.resume import resolve_ckpt_path
 from dvlo4d.training.train import fit, run_dir
-
-from .conftest import tiny_overrides
-from .test_training import TINY
+from tests.helpers.shard_bytes import clip_member, copy_folder, flip_byte, tar_members
+from tests.helpers.tiny_runs import TINY, tiny_overrides
 
 NO_VAL = {"trainer.check_val_every_n_epoch": 100, "trainer.checkpoint_every_n_steps": 0}
-
-
-def _copy(src: Path, dst: Path) -> Path:
-    shutil.copytree(src, dst)
-    return dst
-
-
-def _members(tar_path: Path) -> dict[str, bytes]:
-    with tarfile.open(tar_path) as tar:
-        return {m.name: tar.extractfile(m).read() for m in tar}
-
-
-def _flip(path: Path, offset: int, mask: int = 0x40) -> None:
-    with open(path, "r+b") as f:
-        f.seek(offset)
-        byte = f.read(1)[0]
-        f.seek(offset)
-        f.write(bytes([byte ^ mask]))
-
-
-def _member(shards: S.ShardSet, key: str, suffix: str) -> tuple[Path, int, int]:
-    entry = next(c for c in shards.clips if c.key == key)
-    _, offset, size = next(m for m in entry.members if m[0] == suffix)
-    return shards.root / entry.shard, offset, size
 
 
 def _read_only(raw, epoch=0, augment=False, stream=None, reverse=False) -> dict:
@@ -87,9 +62,9 @@ def _epochs(dm: ClipDataModule, n: int) -> int:
 
 def test_a_tar_rewritten_without_one_member_is_refused_at_setup_by_name(tiny_world, tmp_path):
     """The reported case: one member dropped, every later offset shifts; used to train on."""
-    train = _copy(tiny_world["train"], tmp_path / "train")
+    train = copy_folder(tiny_world["train"], tmp_path / "train")
     shard = sorted(train.glob("*.tar"))[0]
-    members = _members(shard)
+    members = tar_members(shard)
     dropped = next(n for n in members if n.endswith(".003.png"))
     with tarfile.open(shard, "w", format=tarfile.USTAR_FORMAT) as tar:
         for name, data in members.items():
@@ -103,7 +78,7 @@ def test_a_tar_rewritten_without_one_member_is_refused_at_setup_by_name(tiny_wor
 
 
 def test_an_empty_shard_and_a_wrong_manifest_size_are_refused_by_name(tiny_world, tmp_path):
-    train = _copy(tiny_world["train"], tmp_path / "train")
+    train = copy_folder(tiny_world["train"], tmp_path / "train")
     shard = sorted(train.glob("*.tar"))[0]
     manifest = json.loads((train / S.MANIFEST).read_text())
     manifest["shards"][0]["bytes"] = 123  # the issue's "a manifest saying 123 for a 73 MB tar"
@@ -121,18 +96,18 @@ def test_the_manifest_holds_each_members_crc32(tiny_world):
     shards = S.ShardSet(tiny_world["train"])
     assert shards.manifest["format_version"] == S.FORMAT_VERSION == 3
     for path in shards.shard_paths():
-        data = _members(path)  # read independently, through tarfile
+        data = tar_members(path)  # read independently, through tarfile
         for c in (c for c in shards.clips if c.shard == path.name):
             assert c.crc32 is not None and len(c.crc32) == len(c.members)
             assert [zlib.crc32(data[f"{c.key}.{s}"]) for s, _, _ in c.members] == list(c.crc32)
 
 
 def test_a_flipped_byte_fails_its_crc_and_is_skipped_and_counted_once_per_clip(tiny_world, tmp_path):
-    train = _copy(tiny_world["train"], tmp_path / "train")
+    train = copy_folder(tiny_world["train"], tmp_path / "train")
     shards = S.ShardSet(train)
     key = shards.clips[3].key
-    path, offset, size = _member(shards, key, "002.png")
-    _flip(path, offset + size // 2, 0x01)  # one bit in the middle of an image
+    path, offset, size = clip_member(shards, key, "002.png")
+    flip_byte(path, offset + size // 2, 0x01)  # one bit in the middle of an image
     with pytest.raises(DataFormatError, match="CRC-32") as exc:
         S.ShardSet(train).read_clip(shards.clips[3])
     assert f"{path}:{key}.002.png" in str(exc.value)
@@ -144,11 +119,11 @@ def test_a_flipped_byte_fails_its_crc_and_is_skipped_and_counted_once_per_clip(t
 
 
 def test_past_max_corrupt_fraction_the_run_stops_naming_the_shard(tiny_world, tmp_path):
-    train = _copy(tiny_world["train"], tmp_path / "train")
+    train = copy_folder(tiny_world["train"], tmp_path / "train")
     shards = S.ShardSet(train)
     for clip in shards.clips[:2]:  # 2 of 12 = 17 % > 10 %
-        path, offset, size = _member(shards, clip.key, "001.bin")
-        _flip(path, offset + 5, 0x01)
+        path, offset, size = clip_member(shards, clip.key, "001.bin")
+        flip_byte(path, offset + 5, 0x01)
     dm = _datamodule(tiny_world, tmp_path, **{"data.train_shards": train, "data.max_corrupt_fraction": 0.1})
     with pytest.raises(
         DataFormatError,
@@ -172,17 +147,17 @@ def _without_checksums(root: Path) -> None:
 
 
 def test_corrupt_pose_and_scan_bytes_are_caught_by_content_checks_and_skipped(tiny_world, tmp_path):
-    train = _copy(tiny_world["train"], tmp_path / "train")
+    train = copy_folder(tiny_world["train"], tmp_path / "train")
     _without_checksums(train)
     shards = S.ShardSet(train)
     a, b = shards.clips[0], shards.clips[1]
-    path, offset, size = _member(shards, a.key, "002.pose.npy")
-    _flip(path, offset + size - 2, 0x7F)  # the exponent byte of the last translation entry -> ~1e180 or so
+    path, offset, size = clip_member(shards, a.key, "002.pose.npy")
+    flip_byte(path, offset + size - 2, 0x7F)  # the exponent byte of the last translation entry -> ~1e180 or so
     with pytest.raises(DataFormatError, match="not a rigid pose") as exc:
         shards.read_clip(a)
     assert f"{a.key}.002.pose.npy" in str(exc.value)
-    path, offset, size = _member(shards, b.key, "001.bin")
-    _flip(path, offset + 3, 0x3F)  # the exponent byte of point 0's x
+    path, offset, size = clip_member(shards, b.key, "001.bin")
+    flip_byte(path, offset + 3, 0x3F)  # the exponent byte of point 0's x
     with pytest.raises(DataFormatError, match="farther than 1000 m") as exc:
         shards.read_clip(b)
     assert f"{b.key}.001.bin" in str(exc.value)
@@ -215,7 +190,7 @@ def test_pose_files_must_be_rigid_in_readers_and_in_dvlo4d_metrics(tiny_world, t
 
 
 def test_dvlo4d_shards_refuses_non_rigid_poses_and_an_image_of_another_size(tiny_world, tmp_path):
-    root = _copy(tiny_world["kitti"], tmp_path / "kitti")
+    root = copy_folder(tiny_world["kitti"], tmp_path / "kitti")
     poses = K.read_poses(root / "poses" / "00.txt")
     poses[4, :3, :3] *= 7.0
     K.write_poses(root / "poses" / "00.txt", poses)
@@ -242,7 +217,7 @@ def test_dvlo4d_shards_refuses_non_rigid_poses_and_an_image_of_another_size(tiny
 
 
 def test_an_unlabeled_training_sequence_is_an_error_at_fit_setup(tiny_world, tmp_path):
-    root = _copy(tiny_world["kitti"], tmp_path / "kitti")
+    root = copy_folder(tiny_world["kitti"], tmp_path / "kitti")
     (root / "poses" / "00.txt").unlink()
     S.write_shards(
         S.WriteConfig(root=str(root), sequences=["00", "01"], out=str(tmp_path / "s"), clip_len=4), progress=False

@@ -11,8 +11,7 @@ from hypothesis.extra.numpy import arrays
 
 from dvlo4d import geometry as G
 from dvlo4d.data.kitti import read_poses
-
-from .conftest import KITTI_TR_04_10
+from tests.helpers.paths import KITTI_TR_04_10
 
 finite = st.floats(-1.0, 1.0, allow_nan=False, width=64)
 quats = arrays(np.float64, (4,), elements=finite).filter(lambda q: np.linalg.norm(q) > 1e-3)

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import re
-import socket
 from pathlib import Path
 
 import lightning as L
@@ -27,9 +26,8 @@ from dvlo4d.data.shards import plan_clips
 from dvlo4d.errors import ConfigError
 from dvlo4d.training.schedule import sit_out_warning, training_schedule
 from dvlo4d.training.train import fit, run_dir
-
-from .conftest import REPO, tiny_overrides
-from .test_training import PreemptAt, RecordSteps
+from tests.helpers.paths import REPO, free_port
+from tests.helpers.tiny_runs import PreemptAt, RecordSteps, tiny_overrides
 
 TINY = REPO / "conf" / "experiment" / "tiny.yaml"
 PAPER = REPO / "conf" / "experiment" / "kitti_paper.yaml"
@@ -167,12 +165,6 @@ class GradRecorder(L.Callback):
         )
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 COMMON = {
     "data.global_batch_size": 8,
     "data.augment": False,
@@ -194,7 +186,7 @@ def _run(world: dict, root: Path, name: str, ranks: int, **extra) -> dict:
         mp.setenv("DVLO4D_DDP_TIMEOUT_S", "60")
         mp.setenv("OMP_NUM_THREADS", "1")
         mp.setenv("MASTER_ADDR", "127.0.0.1")
-        mp.setenv("MASTER_PORT", str(_free_port()))
+        mp.setenv("MASTER_PORT", str(free_port()))
         trainer, _ = fit(cfg, [NetEval(), GradRecorder(str(out))])
     recs = [torch.load(out / f"rank{r}.pt", weights_only=True) for r in range(ranks)]
     return {"cfg": cfg, "trainer": trainer, "ranks": recs}

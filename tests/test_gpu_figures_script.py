@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from .conftest import REPO
+from tests.helpers.paths import REPO
 
 SCRIPT = REPO / "scripts" / "gpu_figures.sh"
 

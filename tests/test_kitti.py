@@ -10,8 +10,7 @@ import pytest
 
 from dvlo4d.data import kitti as K
 from dvlo4d.errors import DataFormatError
-
-from .conftest import KITTI_TR_04_10
+from tests.helpers.paths import KITTI_TR_04_10
 
 
 def make_calib() -> K.KittiCalib:

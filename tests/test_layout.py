@@ -7,7 +7,9 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-PACKAGE = Path(__file__).resolve().parents[1] / "dvlo4d"
+from tests.helpers.paths import REPO
+
+PACKAGE = REPO / "dvlo4d"
 MAX_LINES = 450
 MAX_TOP_LEVEL_MODULES = 8  # .py files directly under dvlo4d/, __init__.py included
 

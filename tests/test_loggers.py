@@ -11,8 +11,8 @@ import pytest
 from dvlo4d.config import load_config
 from dvlo4d.errors import ConfigError
 from dvlo4d.training.train import build_loggers, fit, run_dir
-
-from .conftest import REPO, tiny_overrides
+from tests.helpers.paths import REPO
+from tests.helpers.tiny_runs import tiny_overrides
 
 TINY = REPO / "conf" / "experiment" / "tiny.yaml"
 

@@ -12,8 +12,7 @@ import torch
 
 from dvlo4d.model.grouping import valid_points
 from dvlo4d.model.layers import ChannelLastBatchNorm, shared_mlp
-
-from .test_model_dvlo4d import _tiny
+from tests.helpers.network import tiny_network
 
 
 def test_statistics_are_those_of_the_valid_positions_only():
@@ -55,7 +54,7 @@ def _changed_at_empty_pixels(xyz: torch.Tensor, feat: torch.Tensor) -> torch.Ten
 
 
 def test_set_conv_and_cost_volume_outputs_ignore_invalid_slots():
-    net, args = _tiny()
+    net, args = tiny_network()
     net.train()
     with torch.no_grad():
         enc1 = net.encode(args[0], args[2], args[4], args[6])
@@ -100,9 +99,8 @@ def test_sync_batchnorm_gives_every_rank_the_global_statistics(tiny_world, tmp_p
     after a step are the same (those of the global batch)."""
     from dvlo4d.config import load_config
     from dvlo4d.training.train import fit
-
-    from .conftest import REPO, tiny_overrides
-    from .test_global_batch import _free_port
+    from tests.helpers.paths import REPO, free_port
+    from tests.helpers.tiny_runs import tiny_overrides
 
     out = tmp_path / "ranks"
     out.mkdir()
@@ -125,7 +123,7 @@ def test_sync_batchnorm_gives_every_rank_the_global_statistics(tiny_world, tmp_p
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("DVLO4D_DDP_TIMEOUT_S", "60")
         mp.setenv("MASTER_ADDR", "127.0.0.1")
-        mp.setenv("MASTER_PORT", str(_free_port()))
+        mp.setenv("MASTER_PORT", str(free_port()))
         fit(cfg, [RecordBatchNorm(str(out))])
     ranks = [torch.load(out / f"rank{r}.pt", weights_only=True) for r in range(2)]
     assert all(r["sync"] for r in ranks) and "BatchNorm2d" not in ranks[0]["kinds"]

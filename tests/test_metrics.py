@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 import os
-import socket
 import tempfile
 import time
 from datetime import timedelta
@@ -28,7 +27,7 @@ from dvlo4d.metrics import (
     trajectory_distances,
     umeyama_alignment,
 )
-from tests.conftest import KITTI_METRIC_FIXTURE, KITTI_TR_04_10
+from tests.helpers.paths import KITTI_METRIC_FIXTURE, KITTI_TR_04_10, free_port
 
 LENGTHS = [100, 200, 300, 400, 500, 600, 700, 800]
 
@@ -429,12 +428,6 @@ def test_metric_with_nothing_is_nan_not_crash():
     assert m.trajectories() == {}
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _ddp_worker(rank: int, world: int, port: int, out_dir: str) -> None:
     """Rank r holds its share of the pairs (rank 0 also duplicates some of rank 1's) for metric
     ``split``; for metric ``idle`` rank 1 holds nothing. Rank 0 saves both results."""
@@ -466,7 +459,7 @@ def _ddp_worker(rank: int, world: int, port: int, out_dir: str) -> None:
 def test_metric_gathers_across_two_gloo_ranks(kitti_fixture):
     with tempfile.TemporaryDirectory() as tmp:
         ctx = torch.multiprocessing.start_processes(
-            _ddp_worker, args=(2, _free_port(), tmp), nprocs=2, join=False, start_method="spawn"
+            _ddp_worker, args=(2, free_port(), tmp), nprocs=2, join=False, start_method="spawn"
         )
         deadline = time.monotonic() + 60
         while not ctx.join(timeout=1):

@@ -14,10 +14,9 @@ from dvlo4d.model.precision import compose_pose, float32_region
 from dvlo4d.model.refinement import warp_points
 from dvlo4d.training.lit import DVLO4DModule
 from dvlo4d.training.losses import PoseLoss
-
-from .conftest import REPO, tiny_overrides
-from .test_model_dvlo4d import _inputs
-from .test_training import RecordSteps
+from tests.helpers.network import street_inputs
+from tests.helpers.paths import REPO
+from tests.helpers.tiny_runs import RecordSteps, tiny_overrides
 
 EXP = REPO / "conf" / "experiment"
 BF16 = dict(device_type="cpu", dtype=torch.bfloat16)
@@ -55,7 +54,7 @@ def test_geometry_runs_in_float32_under_bf16_autocast(monkeypatch):
 
 
 def _batch(B: int, H: int, W: int, h: int, w: int) -> dict:
-    s0, s1, i0, i1, l0, l1, size = _inputs(B, H, W, h, w)
+    s0, s1, i0, i1, l0, l1, size = street_inputs(B, H, W, h, w)
     rel = torch.eye(4).repeat(B, 1, 1, 1)
     rel[..., 0, 3] = 0.8  # the second scan is 0.8 m further along x
     return {

@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,51 +14,11 @@ from omegaconf import OmegaConf
 from dvlo4d.config import load_config
 from dvlo4d.model.config import ModelConfig
 from dvlo4d.model.dvlo4d import DVLO4D
-from tests.conftest import KITTI_TR_04_10
+from tests.helpers.network import filled_memory, perturb_zero_initialised, street_inputs, tiny_network
+from tests.helpers.paths import REPO
 
-REPO = Path(__file__).resolve().parents[1]
 TINY = REPO / "conf" / "experiment" / "tiny.yaml"
 PAPER = REPO / "conf" / "experiment" / "kitti_paper.yaml"
-P2 = np.array([[707.0912, 0.0, 601.8873, 46.88783], [0.0, 707.0912, 183.1104, 0.1178601], [0.0, 0.0, 1.0, 0.006203223]])
-
-
-def _inputs(B: int, H: int, W: int, h: int, w: int, seed: int = 0):
-    """Two scans of a box-shaped street (walls, ground) and two images, KITTI calibration."""
-    g = torch.Generator().manual_seed(seed)
-    el = torch.deg2rad(torch.linspace(2.0, -24.8, H))
-    az = math.pi - (torch.arange(W) + 0.5) * 2 * math.pi / W
-
-    def scan(shift: float) -> torch.Tensor:
-        d = torch.stack([el.cos()[:, None] * az.cos(), el.cos()[:, None] * az.sin(), el.sin()[:, None].expand(H, W)], 0)
-        r_wall = 7.0 / d[1].abs().clamp_min(1e-3)  # walls at y = +-7 m
-        r_ground = 1.73 / (-d[2]).clamp_min(1e-3)  # ground 1.73 m below
-        r = torch.minimum(torch.minimum(r_wall, r_ground), torch.full_like(r_wall, 25.0))
-        r = r + 0.05 * torch.rand(B, H, W, generator=g)
-        xyz = d[None] * r[:, None] + torch.tensor([shift, 0.0, 0.0]).view(1, 3, 1, 1)
-        drop = (torch.rand(B, 1, H, W, generator=g) < 0.15).expand(B, 3, H, W)
-        return torch.where(drop, torch.zeros_like(xyz), xyz)
-
-    l2i = torch.tensor(P2 @ KITTI_TR_04_10, dtype=torch.float32)
-    scale = torch.tensor([[w / 1296, 0, 0], [0, h / 384, 0], [0, 0, 1.0]])  # shrink the camera for small images
-    l2i = (scale @ l2i).expand(B, 1, 3, 4).contiguous()
-    size = torch.tensor([min(h, 370), min(w, 1226)]).expand(B, 1, 2).contiguous()
-    imgs = [torch.randn(B, 1, 3, h, w, generator=g) for _ in range(2)]
-    return scan(0.0), scan(-0.8), imgs[0], imgs[1], l2i, l2i, size
-
-
-def _tiny(**override) -> tuple[DVLO4D, tuple]:
-    cfg = load_config(TINY, [f"model.{k}={v}" for k, v in override.items()])
-    torch.manual_seed(0)
-    return DVLO4D(cfg.model), _inputs(2, 16, 256, 64, 192)
-
-
-def _filled_memory(net: DVLO4D, B: int, n: int):
-    g = torch.Generator().manual_seed(1)
-    mem = net.init_memory(B)
-    for _ in range(n):
-        q = torch.nn.functional.normalize(torch.randn(B, 4, generator=g), dim=-1)
-        mem = mem.push(torch.randn(B, net.cfg.cost_dim, generator=g), q, torch.randn(B, 3, generator=g))
-    return mem
 
 
 def test_configs_load_and_validate():
@@ -89,7 +48,7 @@ def test_configs_load_and_validate():
 def test_checkpoints_with_the_old_parameter_names_load_exactly():
     """Before the one MLP builder, shared MLPs held ``linears.i`` / ``norms.i`` and the level fusion
     ``sqf``; such a state dict loads (strict) into the same values."""
-    net, _ = _tiny()
+    net, _ = tiny_network()
     new = net.state_dict()
 
     def old_name(key: str) -> str:
@@ -104,13 +63,13 @@ def test_checkpoints_with_the_old_parameter_names_load_exactly():
     assert (
         any(".linears.0." in k for k in old) and any(".norms.1." in k for k in old) and any(".sqf." in k for k in old)
     )
-    fresh, _ = _tiny()
+    fresh, _ = tiny_network()
     fresh.load_state_dict(old, strict=True)
     assert all(torch.equal(fresh.state_dict()[k], v + 1.0) for k, v in new.items())
 
 
 def test_tiny_shapes_at_every_level_and_memory_grows():
-    net, args = _tiny()
+    net, args = tiny_network()
     net.eval()
     enc = net.encode(args[1], args[3], args[5], args[6])
     expected = [(8, 64, 8), (4, 32, 16), (4, 16, 32), (4, 8, 64)]
@@ -136,7 +95,7 @@ def test_paper_size_forward_on_cpu_batch_1():
     cfg = load_config(PAPER)
     torch.manual_seed(0)
     net = DVLO4D(cfg.model).eval()
-    args = _inputs(1, 64, 1800, 384, 1296)
+    args = street_inputs(1, 64, 1800, 384, 1296)
     with torch.no_grad():
         enc = net.encode(args[1], args[3], args[5], args[6])
         out = net.estimate(net.encode(args[0], args[2], args[4], args[6]), enc, net.init_memory(1))
@@ -148,21 +107,11 @@ def test_paper_size_forward_on_cpu_batch_1():
     assert out.memory.history_len == 30 and out.e_ego.shape == (1, 64)
 
 
-def _perturb_zero_initialised(net: DVLO4D) -> None:
-    """Deformable-DETR zero inits (offsets, weights, query projection) block gradients to the
-    position embedding at step 0; give them small values so every path is exercised."""
-    g = torch.Generator().manual_seed(2)
-    with torch.no_grad():
-        for p in net.parameters():
-            if p.dim() > 1 and (p == 0).all():
-                p.copy_(torch.randn(p.shape, generator=g) * 0.01)
-
-
 def test_gradients_reach_every_parameter_including_the_image_encoder():
-    net, args = _tiny()
+    net, args = tiny_network()
     net.train()
-    _perturb_zero_initialised(net)
-    out = net(*args, _filled_memory(net, 2, 3))
+    perturb_zero_initialised(net)
+    out = net(*args, filled_memory(net, 2, 3))
     loss = (
         sum(q.sum() * (i + 1) + t.sum() for i, (q, t) in enumerate(zip(out.q, out.t))) + out.q_re.sum() + out.t_re.sum()
     )
@@ -174,9 +123,9 @@ def test_gradients_reach_every_parameter_including_the_image_encoder():
 
 
 def test_eval_is_deterministic_and_encode_estimate_equals_forward():
-    net, args = _tiny()
+    net, args = tiny_network()
     net.eval()
-    mem = _filled_memory(net, 2, 2)
+    mem = filled_memory(net, 2, 2)
     with torch.no_grad():
         a = net(*args, mem)
         torch.manual_seed(123)  # the global RNG must not matter in evaluation
@@ -189,13 +138,13 @@ def test_eval_is_deterministic_and_encode_estimate_equals_forward():
 
 
 def test_ablation_switches():
-    net, args = _tiny(use_tiu=False)
+    net, args = tiny_network(use_tiu=False)
     net.eval()
     with torch.no_grad():
         out = net(*args, net.init_memory(2))
     assert torch.equal(out.q_re, out.q[-1]) and torch.equal(out.t_re, out.t[-1])
     assert not hasattr(net, "interaction") and hasattr(net, "coarse_head")
-    net, args = _tiny(fusion="none", history_len=4)
+    net, args = tiny_network(fusion="none", history_len=4)
     net.eval()
     assert not any(n.startswith("encoder.image") or ".fusion." in n for n, _ in net.named_parameters())
     with torch.no_grad():
@@ -208,10 +157,10 @@ def test_ablation_switches():
 def test_activation_checkpointing_gives_the_same_gradients():
     grads = []
     for ckpt in (False, True):
-        net, args = _tiny(activation_checkpointing=ckpt)
+        net, args = tiny_network(activation_checkpointing=ckpt)
         net.train()
         torch.manual_seed(5)  # same random-K draws and dropout masks in both runs
-        out = net(*args, _filled_memory(net, 2, 2))
+        out = net(*args, filled_memory(net, 2, 2))
         (sum(q.sum() + t.sum() for q, t in zip(out.q, out.t)) + out.t_re.sum()).backward()
         grads.append({n: p.grad.clone() for n, p in net.named_parameters() if p.grad is not None})
     assert grads[0].keys() == grads[1].keys()
@@ -220,19 +169,19 @@ def test_activation_checkpointing_gives_the_same_gradients():
 
 
 def test_identity_pose_init_starts_every_output_at_the_identity():
-    net, args = _tiny()
+    net, args = tiny_network()
     net.eval()
     with torch.no_grad():
-        out = net(*args, _filled_memory(net, 2, 3))
+        out = net(*args, filled_memory(net, 2, 3))
     identity = torch.tensor([1.0, 0.0, 0.0, 0.0]).expand(2, 4)
     for q, t in zip([*out.q, out.q_re], [*out.t, out.t_re]):
         assert torch.allclose(q, identity, atol=1e-7) and torch.allclose(t, torch.zeros(2, 3), atol=1e-7)
-    default, _ = _tiny(pose_init="default")  # PyTorch's init, as the reference code: arbitrary rotations
+    default, _ = tiny_network(pose_init="default")  # PyTorch's init, as the reference code: arbitrary rotations
     with torch.no_grad():
         out = default.eval()(*args, default.init_memory(2))
     angles = [float(2 * torch.arccos(q[:, 0].abs().clamp(max=1)).max()) for q in out.q]
     assert max(angles) > math.radians(10)
     with pytest.raises(ValueError, match="pose_init"):
-        _tiny(pose_init="zeros")
+        tiny_network(pose_init="zeros")
     with pytest.raises(ValueError, match="tiu_activation"):
-        _tiny(tiu_activation="gelu")
+        tiny_network(tiu_activation="gelu")

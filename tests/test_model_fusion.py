@@ -7,7 +7,7 @@ import torch
 import torch.nn.functional as F
 
 from dvlo4d.model.fusion import LevelFusion, SparseQueryFusion, camera_references
-from tests.conftest import KITTI_TR_04_10
+from tests.helpers.paths import KITTI_TR_04_10
 
 # KITTI odometry image_2 projection of sequences 04-10 (calib.txt P2)
 P2 = np.array(

@@ -24,7 +24,7 @@ from dvlo4d.model.point_to_plane import (
 )
 from dvlo4d.model.pose_solver import weighted_point_to_point
 from dvlo4d.model.refinement import RefinementLevel, level_fov, warp_and_reproject
-from tests.test_model_dvlo4d import _perturb_zero_initialised, _tiny
+from tests.helpers.network import perturb_zero_initialised, tiny_network
 
 FOV = (2.0, -24.8)
 
@@ -95,8 +95,8 @@ def test_estimate_with_oracle_matches_ends_at_the_true_motion(monkeypatch):
     """The real network (demo recipe: procrustes, input target, 3 steps per level) with every soft
     correspondence replaced by the true position of the point in frame 2: its finest pose is the
     true motion within 1e-4 deg and 1e-4 m, whatever the untrained coarse pose."""
-    net, args = _tiny(pose_solver="procrustes", fine_cost_target="input", solver_iterations=3, fusion="none")
-    _perturb_zero_initialised(net)
+    net, args = tiny_network(pose_solver="procrustes", fine_cost_target="input", solver_iterations=3, fusion="none")
+    perturb_zero_initialised(net)
     net.eval()
     T = _motion(1.2, (0.8, -0.1, 0.02), pitch_deg=0.3)
     T_gt = torch.as_tensor(T, dtype=torch.float32)
@@ -310,9 +310,9 @@ def test_point_to_point_onto_nearest_samples_is_biased_where_point_to_plane_is_n
 
 
 def test_point_to_plane_network_measures_a_shift_and_an_identical_pair_before_training():
-    """Untrained: the scans of _inputs are 0.8 m apart along x; the point-to-plane network says
+    """Untrained: the scans of street_inputs are 0.8 m apart along x; the point-to-plane network says
     0.8 m forward, -0.8 m for the swapped pair, and exactly zero motion for a frame with itself."""
-    net, args = _tiny(pose_solver="point_to_plane", solver_iterations=3)
+    net, args = tiny_network(pose_solver="point_to_plane", solver_iterations=3)
     net.eval()
     grid_prev, grid_cur = args[0], args[1]
     with torch.no_grad():
@@ -326,12 +326,12 @@ def test_point_to_plane_network_measures_a_shift_and_an_identical_pair_before_tr
 
 
 def test_point_to_plane_levels_train_their_confidences():
-    net, args = _tiny(pose_solver="point_to_plane", solver_iterations=2)
+    net, args = tiny_network(pose_solver="point_to_plane", solver_iterations=2)
     names = [n for n, _ in net.named_parameters()]
     assert not any(".head." in n or "match_logit" in n for n in names if n.startswith("refine."))
     assert sum(n.endswith("solver.confidence.weight") for n in names) == 3
     net.train()
-    _perturb_zero_initialised(net)
+    perturb_zero_initialised(net)
     out = net(*args, net.init_memory(2))
     sum(t[:, 0].sum() + q[:, 3].sum() for q, t in zip(out.q[1:], out.t[1:])).backward()
     for i in range(3):
@@ -352,8 +352,8 @@ def test_a_single_plane_gives_a_finite_pose_and_the_coarse_pose_without_planes()
     """Bad input: a scan of nothing but flat ground fixes only height, roll and pitch (the damping
     holds the rest near the coarse pose); a scan with no plane anywhere keeps the coarse pose."""
     ground = _flat_ground_scan()  # (1, H, W, 3)
-    net, _ = _tiny(pose_solver="point_to_plane", solver_iterations=3, fusion="none", solver_gate=3.0)
-    _perturb_zero_initialised(net)
+    net, _ = tiny_network(pose_solver="point_to_plane", solver_iterations=3, fusion="none", solver_gate=3.0)
+    perturb_zero_initialised(net)
     net.eval()
     lifted = ground + torch.tensor([0.0, 0.0, 0.1])
     with torch.no_grad():
@@ -404,9 +404,9 @@ def test_with_the_head_prior_a_flat_ground_takes_the_heads_motion_along_the_grou
     ground = _flat_ground_scan()  # (1, H, W, 3)
     lifted = ground + torch.tensor([0.0, 0.0, 0.1])
     kw = dict(pose_solver="point_to_plane", solver_iterations=3, fusion="none", solver_gate=3.0)
-    with_head, _ = _tiny(solver_prior="head", **kw)
-    plain, _ = _tiny(**kw)
-    _perturb_zero_initialised(plain)
+    with_head, _ = tiny_network(solver_prior="head", **kw)
+    plain, _ = tiny_network(**kw)
+    perturb_zero_initialised(plain)
     missing = with_head.load_state_dict(plain.state_dict(), strict=False).missing_keys
     assert missing and all(".head." in k for k in missing)
     for level in with_head.refine:
@@ -434,9 +434,9 @@ def test_with_the_head_prior_a_flat_ground_takes_the_heads_motion_along_the_grou
 
 
 def test_the_head_prior_trains_the_heads():
-    net, args = _tiny(pose_solver="point_to_plane", solver_iterations=2, solver_prior="head")
+    net, args = tiny_network(pose_solver="point_to_plane", solver_iterations=2, solver_prior="head")
     net.train()
-    _perturb_zero_initialised(net)
+    perturb_zero_initialised(net)
     out = net(*args, net.init_memory(2))
     sum(t[:, 0].sum() for t in out.t[1:]).backward()
     for level in net.refine:
@@ -445,15 +445,15 @@ def test_the_head_prior_trains_the_heads():
 
 def test_point_to_plane_config_is_validated():
     with pytest.raises(ValueError, match="solver_gate"):
-        _tiny(pose_solver="point_to_plane", solver_gate=0)
+        tiny_network(pose_solver="point_to_plane", solver_gate=0)
     with pytest.raises(ValueError, match="solver_window"):
-        _tiny(pose_solver="point_to_plane", solver_window="[5]")
+        tiny_network(pose_solver="point_to_plane", solver_window="[5]")
     with pytest.raises(ValueError, match="point_to_plane"):
-        _tiny(pose_solver="plane")
+        tiny_network(pose_solver="plane")
     with pytest.raises(ValueError, match="solver_prior"):
-        _tiny(pose_solver="procrustes", solver_prior="head")
+        tiny_network(pose_solver="procrustes", solver_prior="head")
     with pytest.raises(ValueError, match="solver_prior"):
-        _tiny(pose_solver="point_to_plane", solver_prior="zero")
+        tiny_network(pose_solver="point_to_plane", solver_prior="zero")
 
 
 def _reference_normals_at(xyz: torch.Tensor, index: torch.Tensor, window, radius: float) -> torch.Tensor:

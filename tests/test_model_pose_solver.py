@@ -15,8 +15,14 @@ from dvlo4d.model.cost_volume import AttentiveCostVolume
 from dvlo4d.model.dvlo4d import FrameEncoding
 from dvlo4d.model.pose_solver import ProcrustesPoseSolver, axis_angle_to_quat, skew, weighted_point_to_point
 from dvlo4d.model.refinement import PoseHead, RefinementLevel
-from tests.test_model_dvlo4d import _filled_memory, _inputs, _perturb_zero_initialised, _tiny
-from tests.test_model_refinement import _ring_scan, _upsampler
+from tests.helpers.network import (
+    embedding_upsampler,
+    filled_memory,
+    perturb_zero_initialised,
+    ring_scan,
+    street_inputs,
+    tiny_network,
+)
 
 
 def _kabsch(p: np.ndarray, y: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -59,7 +65,7 @@ def test_skew_and_axis_angle_agree_with_cross_product_and_rodrigues():
 
 
 def test_gauss_newton_steps_converge_to_the_closed_form_kabsch():
-    p = _ring_scan(8, 64, seed=3).reshape(1, -1, 3).double()  # (1, N, 3)
+    p = ring_scan(8, 64, seed=3).reshape(1, -1, 3).double()  # (1, N, 3)
     T = _motion(math.radians(2.5), math.radians(-0.7), (0.9, -0.15, 0.04))
     y = transform_points(T, p)
     w = torch.rand(1, p.shape[1], generator=torch.Generator().manual_seed(1), dtype=torch.float64)
@@ -77,7 +83,7 @@ def test_gauss_newton_steps_converge_to_the_closed_form_kabsch():
 
 
 def test_solver_iterations_compose_their_steps_into_the_closed_form_motion():
-    p = _ring_scan(8, 64, seed=7).reshape(1, -1, 3).double()
+    p = ring_scan(8, 64, seed=7).reshape(1, -1, 3).double()
     T = _motion(math.radians(-2.0), math.radians(0.5), (1.1, 0.2, -0.03))
     y = transform_points(T, p)
     N, D = p.shape[1], 4
@@ -105,7 +111,7 @@ def test_solver_iterations_compose_their_steps_into_the_closed_form_motion():
 
 
 def test_gauss_newton_ignores_zero_weights_and_damping_bounds_a_degenerate_step():
-    p = _ring_scan(4, 32, seed=4).reshape(1, -1, 3).double()
+    p = ring_scan(4, 32, seed=4).reshape(1, -1, 3).double()
     T = _motion(math.radians(1.0), 0.0, (0.5, 0.0, 0.0))
     y = transform_points(T, p)
     outliers = torch.zeros(p.shape[1], dtype=torch.bool)
@@ -122,7 +128,7 @@ def test_gauss_newton_ignores_zero_weights_and_damping_bounds_a_degenerate_step(
 
 
 def test_soft_correspondences_with_one_candidate_are_the_nearest_point_of_the_finer_grid():
-    dense = _ring_scan(8, 64, B=2, seed=5)  # (B, 8, 64, 3) frame 2 at the input resolution
+    dense = ring_scan(8, 64, B=2, seed=5)  # (B, 8, 64, 3) frame 2 at the input resolution
     sparse = dense[:, ::2, ::4]  # (B, 4, 16, 3) frame 1: the strided points, exactly on frame 2's
     cv = AttentiveCostVolume(
         channels1=4,
@@ -163,7 +169,7 @@ def test_soft_correspondences_with_one_candidate_are_the_nearest_point_of_the_fi
 
 
 def test_input_level_gives_every_input_pixel_the_feature_of_its_level0_cell():
-    grid = _ring_scan(6, 12, B=1, seed=6)
+    grid = ring_scan(6, 12, B=1, seed=6)
     grid[0, 1, 2] = 0.0  # an empty input pixel
     f0 = torch.arange(3 * 3 * 2, dtype=torch.float32).reshape(1, 3, 3, 2)
     enc = FrameEncoding([grid[:, ::2, ::4]], [f0], grid)
@@ -176,14 +182,14 @@ def test_input_level_gives_every_input_pixel_the_feature_of_its_level0_cell():
 
 
 def test_procrustes_levels_replace_the_refinement_heads_and_train_every_parameter():
-    net, args = _tiny(pose_solver="procrustes", fine_cost_target="input", solver_iterations=2)
+    net, args = tiny_network(pose_solver="procrustes", fine_cost_target="input", solver_iterations=2)
     names = [n for n, _ in net.named_parameters()]
     assert not any(n.startswith("refine.") and ".head." in n for n in names)
     assert sum(n.endswith("solver.confidence.weight") for n in names) == 3
     assert net.refine[-1].cost_volume.target_stride == (2, 4)  # level 0 searches the 16 x 256 input grid
     net.train()
-    _perturb_zero_initialised(net)
-    out = net(*args, _filled_memory(net, 2, 3))
+    perturb_zero_initialised(net)
+    out = net(*args, filled_memory(net, 2, 3))
     loss = (
         sum(q.sum() * (i + 1) + t.sum() for i, (q, t) in enumerate(zip(out.q, out.t))) + out.q_re.sum() + out.t_re.sum()
     )
@@ -194,18 +200,18 @@ def test_procrustes_levels_replace_the_refinement_heads_and_train_every_paramete
     dead = [n for n, p in net.named_parameters() if p.grad is None or not (p.grad != 0).any()]
     assert [n for n in dead if n not in shift_invariant] == []
     assert all(abs(float(dict(net.named_parameters())[n].grad.sum())) < 1e-5 for n in shift_invariant)
-    paper_names = {n for n, _ in _tiny()[0].named_parameters()}  # the default keeps the paper's network
+    paper_names = {n for n, _ in tiny_network()[0].named_parameters()}  # the default keeps the paper's network
     assert not any("solver" in n or "match_logit" in n for n in paper_names)
 
 
 def test_procrustes_network_measures_the_direction_of_a_shift_before_training():
-    """The inductive bias, untrained: the scans of _inputs are 0.8 m apart along x (the current
+    """The inductive bias, untrained: the scans of street_inputs are 0.8 m apart along x (the current
     frame's points sit at x - 0.8), so the refined pose moves them forward, and swapping the
     frames moves them back. The magnitude falls short until the confidences learn to trust the
     few structures that carry the motion (the ground and the walls along x slide onto
     themselves), as for point-to-point ICP; the regression heads start at the identity (0)."""
-    net, _ = _tiny(pose_solver="procrustes", fine_cost_target="input", fusion="none")
-    grid_prev, grid_cur = _inputs(2, 16, 256, 64, 192)[:2]
+    net, _ = tiny_network(pose_solver="procrustes", fine_cost_target="input", fusion="none")
+    grid_prev, grid_cur = street_inputs(2, 16, 256, 64, 192)[:2]
     net.eval()
     with torch.no_grad():
         ahead = net(grid_prev, grid_cur, None, None, None, None, None, net.init_memory(2)).t_re
@@ -217,15 +223,15 @@ def test_procrustes_network_measures_the_direction_of_a_shift_before_training():
 
 def test_solver_switches_are_validated():
     with pytest.raises(ValueError, match="pose_solver"):
-        _tiny(pose_solver="svd")
+        tiny_network(pose_solver="svd")
     with pytest.raises(ValueError, match="fine_cost_target"):
-        _tiny(fine_cost_target="dense")
+        tiny_network(fine_cost_target="dense")
     with pytest.raises(ValueError, match="fine_cost_window"):
-        _tiny(fine_cost_window="[5]")
+        tiny_network(fine_cost_window="[5]")
     with pytest.raises(ValueError, match="solver_damping"):
-        _tiny(solver_damping=0)
+        tiny_network(solver_damping=0)
     with pytest.raises(ValueError, match="solver_iterations"):
-        _tiny(solver_iterations=0)
+        tiny_network(solver_iterations=0)
     cv = AttentiveCostVolume(
         channels1=6,
         channels2=6,
@@ -240,15 +246,22 @@ def test_solver_switches_are_validated():
         wrap=True,
     )
     with pytest.raises(ValueError, match="a pose head or a pose solver"):
-        RefinementLevel(channels=6, dim=8, hidden=16, cost_volume=cv, up_embedding=_upsampler(), up_mask=_upsampler())
+        RefinementLevel(
+            channels=6,
+            dim=8,
+            hidden=16,
+            cost_volume=cv,
+            up_embedding=embedding_upsampler(),
+            up_mask=embedding_upsampler(),
+        )
     with pytest.raises(ValueError, match="point-to-plane solver's prior only"):
         RefinementLevel(
             channels=6,
             dim=8,
             hidden=16,
             cost_volume=cv,
-            up_embedding=_upsampler(),
-            up_mask=_upsampler(),
+            up_embedding=embedding_upsampler(),
+            up_mask=embedding_upsampler(),
             head=PoseHead(dim=8, hidden=16, dropout=0.0),
             solver=ProcrustesPoseSolver(dim=8, damping=1e-3, iterations=1),
         )

@@ -8,28 +8,9 @@ import torch
 
 from dvlo4d.geometry import qt_to_matrix, quat_normalize, transform_points
 from dvlo4d.model.cost_volume import AttentiveCostVolume
-from dvlo4d.model.refinement import (
-    EmbeddingUpsampler,
-    LevelState,
-    PoseHead,
-    RefinementLevel,
-    level_fov,
-    warp_and_reproject,
-    warp_points,
-)
+from dvlo4d.model.refinement import LevelState, PoseHead, RefinementLevel, level_fov, warp_and_reproject, warp_points
 from dvlo4d.projection import project_to_grid
-
-
-def _ring_scan(H: int, W: int, B: int = 1, seed: int = 0) -> torch.Tensor:
-    """(B, H, W, 3) one point at every pixel centre of a 64-beam-like scan, ranges 8-20 m."""
-    g = torch.Generator().manual_seed(seed)
-    el = torch.deg2rad(torch.linspace(2.0, -24.8, H))
-    az = math.pi - (torch.arange(W) + 0.5) * 2 * math.pi / W
-    r = 8 + 12 * torch.rand(B, H, W, generator=g)
-    x = r * el.cos()[:, None] * az.cos()
-    y = r * el.cos()[:, None] * az.sin()
-    z = r * el.sin()[:, None]
-    return torch.stack([x, y, z], -1)
+from tests.helpers.network import embedding_upsampler, ring_scan
 
 
 def _pose(yaw_deg: float = 3.0, t=(0.8, 0.1, 0.02)) -> tuple[torch.Tensor, torch.Tensor]:
@@ -38,7 +19,7 @@ def _pose(yaw_deg: float = 3.0, t=(0.8, 0.1, 0.02)) -> tuple[torch.Tensor, torch
 
 
 def test_warp_and_reproject_equals_transform_then_projection():
-    xyz = _ring_scan(16, 225)
+    xyz = ring_scan(16, 225)
     xyz[0, 3, 10:20] = 0.0
     feats = torch.randn(1, 16, 225, 5)
     q, t = _pose()
@@ -55,7 +36,7 @@ def test_warp_and_reproject_equals_transform_then_projection():
 def test_level_fov_keeps_strided_rows_in_their_rows():
     """Re-projecting the un-warped strided points onto the level grid keeps every row."""
     H, W = 64, 1800
-    scan = _ring_scan(H, W)
+    scan = ring_scan(H, W)
     for row_stride, (sh, sw) in [(4, (4, 8)), (8, (8, 16)), (16, (16, 32))]:
         strided = scan[:, ::sh, ::sw]
         Hl, Wl = strided.shape[1:3]
@@ -83,22 +64,16 @@ def _refinement_level(C: int = 6, D: int = 8) -> RefinementLevel:
         dim=D,
         hidden=16,
         cost_volume=cv,
-        up_embedding=_upsampler(C, D),
-        up_mask=_upsampler(C, D),
+        up_embedding=embedding_upsampler(C, D),
+        up_mask=embedding_upsampler(C, D),
         head=PoseHead(dim=D, hidden=32, dropout=0.5),
-    )
-
-
-def _upsampler(C: int = 6, D: int = 8) -> EmbeddingUpsampler:
-    return EmbeddingUpsampler(
-        dense_channels=C, coarse_channels=D, dim=D, hidden=16, stride=[1, 2], window=[3, 5], k=4, radius=6.0, wrap=True
     )
 
 
 def _level_inputs(C: int = 6, D: int = 8):
     torch.manual_seed(0)
-    xyz1 = _ring_scan(4, 32, B=2, seed=1)
-    xyz2 = _ring_scan(4, 32, B=2, seed=2)
+    xyz1 = ring_scan(4, 32, B=2, seed=1)
+    xyz2 = ring_scan(4, 32, B=2, seed=2)
     f1, f2 = torch.randn(2, 4, 32, C), torch.randn(2, 4, 32, C)
     coarse_xyz = xyz1[:, :, ::2]
     coarse = LevelState(
@@ -151,7 +126,7 @@ def test_refinement_composes_the_residual_like_matrices():
 
 
 def test_upsampler_output_is_zero_at_empty_pixels():
-    up = _upsampler().eval()
+    up = embedding_upsampler().eval()
     (xyz1, f1), _, coarse, _, _ = _level_inputs()
     xyz1 = xyz1.clone()
     xyz1[:, 1, 5:9] = 0.0

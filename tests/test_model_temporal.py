@@ -116,16 +116,16 @@ def test_temporal_update_passes_the_finest_pose_through_without_history():
     """A trained-like update (random weights, not the identity init) changes the finest pose when
     the MPB holds poses, and leaves it exactly as it is, per sequence of the batch, when the MPB
     is empty: an identical pair at the start of a sequence keeps the levels' zero motion."""
-    from tests.test_model_dvlo4d import _filled_memory, _perturb_zero_initialised, _tiny
+    from tests.helpers.network import filled_memory, perturb_zero_initialised, tiny_network
 
-    net, args = _tiny(pose_solver="point_to_plane", solver_iterations=2)
-    _perturb_zero_initialised(net)
+    net, args = tiny_network(pose_solver="point_to_plane", solver_iterations=2)
+    perturb_zero_initialised(net)
     with torch.no_grad():
         for p in net.update.parameters():
             p.add_(0.05 * torch.randn(p.shape, generator=torch.Generator().manual_seed(3)))
     net.eval()
     empty = net.init_memory(2)
-    mixed = _filled_memory(net, 2, 3).reset(torch.tensor([True, False]))  # sequence 0 starts anew
+    mixed = filled_memory(net, 2, 3).reset(torch.tensor([True, False]))  # sequence 0 starts anew
     with torch.no_grad():
         alone = net(*args, empty)
         same = net(args[0], args[0], *args[2:], empty)

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import copy
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,8 +19,8 @@ import torch
 from dvlo4d.config import load_config, to_dict
 from dvlo4d.model.dvlo4d import DVLO4D
 from dvlo4d.model.fusion import LevelFusion, SparseQueryFusion, camera_references
+from tests.helpers.paths import REPO
 
-REPO = Path(__file__).resolve().parents[1]
 TINY = REPO / "conf" / "experiment" / "tiny.yaml"
 
 # ---------------------------------------------------------------------------------------- geometry

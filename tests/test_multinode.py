@@ -9,10 +9,10 @@ interface (gloo, ``GLOO_SOCKET_IFNAME=lo``):
 * ``slurm_job``: ``conf/slurm/train.sbatch`` itself under ``bash``, with a fake ``srun`` first on
   ``PATH`` that starts one task per slot with the variables srun sets (Lightning's
   ``SLURMEnvironment``) and a fake ``scontrol`` that records its arguments. Leg 1: both ranks
-  pause after their first batch (:class:`tests.rank_probe.RankProbe`), get SIGUSR2 one by one,
+  pause after their first batch (:class:`tests.helpers.rank_probe.RankProbe`), get SIGUSR2 one by one,
   save, requeue and exit; leg 2: the same command again, as the requeued job runs it.
 
-:mod:`tests.rank_probe` records what every rank saw. Every process runs under a wall-clock limit
+:mod:`tests.helpers.rank_probe` records what every rank saw. Every process runs under a wall-clock limit
 (its whole session is killed past it) and every collective under ``DVLO4D_DDP_TIMEOUT_S``.
 """
 
@@ -39,8 +39,8 @@ from dvlo4d.data.datamodule import ClipDataModule, TrainClipDataset, sequence_id
 from dvlo4d.data.shards import ShardSet
 from dvlo4d.training.lit import DVLO4DModule
 from dvlo4d.training.train import csv_metrics_files
-
-from .conftest import REPO, tiny_overrides
+from tests.helpers.paths import REPO
+from tests.helpers.tiny_runs import tiny_overrides
 
 TINY = REPO / "conf" / "experiment" / "tiny.yaml"
 SBATCH = REPO / "conf" / "slurm" / "train.sbatch"
@@ -58,7 +58,7 @@ TRAIN = {  # what both runs train: 2 epochs of 3 batches per rank, nothing writt
     "trainer.max_epochs": 2,
     "trainer.deterministic": True,
     "trainer.checkpoint_every_n_steps": 0,
-    "trainer.callbacks": "[tests.rank_probe:RankProbe]",
+    "trainer.callbacks": "[tests.helpers.rank_probe:RankProbe]",
 }
 
 FAKE_SRUN = r"""#!/usr/bin/env bash
@@ -102,7 +102,7 @@ def _port_is_free(port: int) -> bool:
     return True
 
 
-def _free_port(low: int = 15000, high: int = 34999) -> int:
+def free_port(low: int = 15000, high: int = 34999) -> int:
     """A free port in the range the sbatch script derives from job ids."""
     rng = random.Random(os.getpid() ^ time.time_ns())
     for _ in range(200):
@@ -213,7 +213,7 @@ def _data_overrides(world: dict[str, Path], run_root: Path, **extra: object) -> 
 def two_nodes(multinode_data, tmp_path_factory) -> dict:
     """Two ``dvlo4d fit`` processes, "nodes" 0 and 1, joined through the plain environment."""
     root = tmp_path_factory.mktemp("two_nodes")
-    probe, port = root / "probe", _free_port()
+    probe, port = root / "probe", free_port()
     overrides = _data_overrides(
         multinode_data,
         root / "runs",
@@ -260,7 +260,7 @@ def torchrun_nodes(multinode_data, tmp_path_factory) -> dict:
     gives its workers (Lightning's ``TorchElasticEnvironment``), one batch each. torchrun itself
     is not run: its workers leave the agent's session, so a hung run could not be bounded."""
     root = tmp_path_factory.mktemp("torchrun")
-    probe, port = root / "probe", _free_port()
+    probe, port = root / "probe", free_port()
     overrides = _data_overrides(
         multinode_data,
         root / "runs",
@@ -313,7 +313,7 @@ def slurm_job(multinode_data, tmp_path_factory) -> dict:
     for name, text in (("srun", FAKE_SRUN), ("scontrol", FAKE_SCONTROL)):
         (fake / name).write_text(text)
         (fake / name).chmod(0o755)
-    port = _free_port()
+    port = free_port()
     job_id = 20000 * 321 + (port - 15000)  # the script derives MASTER_PORT = 15000 + id % 20000
     overrides = _data_overrides(multinode_data, root / "runs", **TRAIN, **{"trainer.check_val_every_n_epoch": 100})
     for key in ("run.name", "data.num_workers"):  # the script's own

@@ -14,8 +14,8 @@ import torch
 from dvlo4d import cli
 from dvlo4d.config import load_config
 from dvlo4d.training.train import fit, run_dir
-
-from .conftest import REPO, tiny_overrides
+from tests.helpers.paths import REPO
+from tests.helpers.tiny_runs import tiny_overrides
 
 TINY = REPO / "conf" / "experiment" / "tiny.yaml"
 

@@ -15,8 +15,7 @@ import torch
 from dvlo4d.config import load_config, to_dict
 from dvlo4d.odometry import NoEstimateError, Odometry
 from dvlo4d.training.lit import DVLO4DModule
-
-from .conftest import REPO
+from tests.helpers.paths import REPO
 
 TINY = REPO / "conf" / "experiment" / "tiny.yaml"
 H, W = 64, 192  # tiny.yaml's data.image_h / image_w (image_scale 1)

@@ -22,10 +22,14 @@ from dvlo4d.cli import main as cli_main
 from dvlo4d.data import remote as R
 from dvlo4d.data.shards import ShardSet, WriteConfig, write_shards
 from dvlo4d.errors import EXIT_REQUEUE, DataFormatError, RemoteUnavailableError
-
-from .conftest import tiny_overrides
-from .test_streaming import ALL_KEYS, B, module, run_epoch, world  # noqa: F401 (world: the fixture)
-from .test_training import TINY
+from tests.helpers.shard_server import (
+    ALL_KEYS,
+    B,
+    module,
+    run_epoch,
+    world,  # noqa: F401 (the module fixture the tests take)
+)
+from tests.helpers.tiny_runs import TINY, tiny_overrides
 
 CHUNK = 16 << 10  # bytes per write: a response in flight notices the outage between two
 
@@ -236,10 +240,9 @@ def test_corrupt_clips_past_the_limit_save_last_ckpt_first_and_exit_2(tiny_world
     from dvlo4d.config import load_config
     from dvlo4d.data.datamodule import ClipDataModule
     from dvlo4d.errors import EXIT_ERROR
+    from tests.helpers.shard_bytes import clip_member, copy_folder, flip_byte
 
-    from .test_faults import _copy, _flip, _member
-
-    shards = _copy(tiny_world["train"], tmp_path / "train")
+    shards = copy_folder(tiny_world["train"], tmp_path / "train")
     over = tiny_overrides(
         tiny_world,
         tmp_path,
@@ -255,8 +258,8 @@ def test_corrupt_clips_past_the_limit_save_last_ckpt_first_and_exit_2(tiny_world
     dm = ClipDataModule(cfg.data, seed=cfg.run.seed, rank=0, world_size=1)
     dm.setup("fit")
     key = dm.train_dataset().batch_keys(0)[-1][0]  # a clip of the epoch's last batch
-    path, offset, size = _member(ShardSet(shards), key, "001.bin")
-    _flip(path, offset + size // 2)
+    path, offset, size = clip_member(ShardSet(shards), key, "001.bin")
+    flip_byte(path, offset + size // 2)
     assert cli_main(["fit", "--config", str(TINY), *over]) == EXIT_ERROR
     assert "data.max_corrupt_fraction" in capsys.readouterr().err
     step, epochs = _progress(tmp_path / "corrupt" / "checkpoints" / "last.ckpt")

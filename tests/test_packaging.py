@@ -5,11 +5,10 @@ into a clean environment and run from outside the repository by scripts/wheel_ch
 from __future__ import annotations
 
 import fnmatch
-from pathlib import Path
 
 import tomllib
 
-REPO = Path(__file__).resolve().parents[1]
+from tests.helpers.paths import REPO
 
 
 def test_every_packaged_config_file_is_package_data():

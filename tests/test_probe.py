@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -14,10 +13,8 @@ from dvlo4d.data.shards import read_kitti_clip
 from dvlo4d.data.transforms import ClipTransform
 from dvlo4d.evaluation import probe as P
 from dvlo4d.evaluation.probe import probe_pairs
-
-from .test_shards import make_kitti
-
-REPO = Path(__file__).resolve().parent.parent
+from tests.helpers.kitti_files import make_kitti
+from tests.helpers.paths import REPO
 
 
 class _Net(torch.nn.Module):

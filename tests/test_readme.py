@@ -18,9 +18,9 @@ from pathlib import Path
 
 import pytest
 
-from tests.readme_blocks import Block, extract_blocks, run_block
+from tests.helpers.paths import REPO
+from tests.helpers.readme_blocks import Block, extract_blocks, run_block
 
-REPO = Path(__file__).resolve().parents[1]
 README = REPO / "README.md"
 FIRST = ("docs/STEP_BY_STEP.md", "README.md")  # the rest of docs/*.md follows, by name
 

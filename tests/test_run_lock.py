@@ -20,9 +20,8 @@ import pytest
 from dvlo4d.cli import main as cli_main
 from dvlo4d.errors import EXIT_ERROR, EXIT_RUN_LOCKED, RunLockedError
 from dvlo4d.training import run_lock as RL
-
-from .conftest import REPO, tiny_overrides
-from .test_training import TINY
+from tests.helpers.paths import REPO
+from tests.helpers.tiny_runs import TINY, tiny_overrides
 
 HOLD = (
     "import sys, time\nfrom dvlo4d.training.run_lock import RunLock\n"

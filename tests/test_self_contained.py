@@ -7,7 +7,8 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+from tests.helpers.paths import REPO
+
 SCANNED_DIRS = ("dvlo4d", "tests", "scripts", "conf", ".ci", "docs")
 SCANNED_FILES = ("pyproject.toml", "README.md")
 # Built from parts so that this file does not match itself. Caught: the folder beside the repo,

@@ -3,7 +3,7 @@ or to the whole process group (loader workers and DDP ranks included, as scancel
 pre-emption or Ctrl-C deliver them): ``last.ckpt`` is written once, the job stops cleanly (exit
 0), SLURM's warning signals requeue the job, and the resume is exact.
 
-Each job is :mod:`tests.fault_job`: one process runs a chain of starts, each stopped by the next
+Each job is :mod:`tests.helpers.fault_job`: one process runs a chain of starts, each stopped by the next
 signal of the plan, each a resume of the previous, and a last start runs to the end; the
 concatenated per-step losses, clip keys and final weights must equal an uninterrupted run's.
 """
@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -30,10 +29,9 @@ from dvlo4d.data.shards import ShardSet
 from dvlo4d.errors import ConfigError
 from dvlo4d.training.callbacks import PreemptionHandler
 from dvlo4d.training.train import fit, run_dir
-
-from . import fault_job
-from .conftest import REPO, tiny_overrides
-from .test_training import TINY, RecordSteps
+from tests.helpers import fault_job
+from tests.helpers.paths import REPO, free_port
+from tests.helpers.tiny_runs import TINY, RecordSteps, tiny_overrides
 
 SIGNALS = ("SIGTERM", "SIGUSR1", "SIGUSR2", "SIGINT", "SIGHUP")  # 5 stops + the last start: the 6 batches
 # 6 batches of 2 clips in the epoch; workers on, so a group signal reaches a loader worker too
@@ -87,7 +85,7 @@ def test_each_signal_to_the_process_group_saves_once_stops_cleanly_and_resumes_e
         [
             sys.executable,
             "-m",
-            "tests.fault_job",
+            "tests.helpers.fault_job",
             str(out),
             plan,
             "group",
@@ -122,12 +120,6 @@ def test_a_signal_to_the_main_process_saves_once_stops_cleanly_and_resumes_exact
     assert [s["val_batches"] for s in starts[:-1]] == [0] * len(signals) and starts[-1]["val_batches"] > 0
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.mark.slow
 @pytest.mark.timeout(900)  # two 2-rank jobs on a shared 2-core machine
 def test_ddp_group_sigusr2_saves_once_requeues_once_and_resumes_at_the_next_batch(tiny_world, tmp_path):
@@ -154,13 +146,13 @@ def test_ddp_group_sigusr2_saves_once_requeues_once_and_resumes_at_the_next_batc
     def job(name: str, plan: str, final: str) -> list[list[dict]]:
         out = tmp_path / f"{name}.json"
         proc = subprocess.run(
-            [sys.executable, "-m", "tests.fault_job", str(out), plan, "group", final, *ddp],
+            [sys.executable, "-m", "tests.helpers.fault_job", str(out), plan, "group", final, *ddp],
             cwd=REPO,
             start_new_session=True,
             capture_output=True,
             text=True,
             timeout=420,
-            env={**env, "MASTER_PORT": str(_free_port())},
+            env={**env, "MASTER_PORT": str(free_port())},
         )
         assert proc.returncode == 0, proc.stderr[-3000:]
         return [json.loads(out.with_name(f"{name}.rank{r}.json").read_text()) for r in range(2)]

@@ -8,8 +8,8 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from dvlo4d.config import load_config
 from dvlo4d.training.train import csv_metrics_files, fit, run_dir
-
-from .conftest import REPO, tiny_overrides
+from tests.helpers.paths import REPO
+from tests.helpers.tiny_runs import tiny_overrides
 
 
 @pytest.fixture(scope="module")

@@ -15,7 +15,6 @@ import pytest
 import torch
 
 import dvlo4d
-from dvlo4d.benchmarks.learning import HeldOut
 from dvlo4d.cli import build_parser, main
 from dvlo4d.config import load_config
 from dvlo4d.errors import ConfigError
@@ -23,8 +22,8 @@ from dvlo4d.study import report as study_report
 from dvlo4d.study.results import Results
 from dvlo4d.study.rows import BY_NAME, select_rows
 from dvlo4d.study.runner import Budget, StudyInterrupted, StudySpec, World, run_study, train_and_score
-
-from .conftest import REPO, tiny_overrides
+from tests.helpers.paths import REPO
+from tests.helpers.study_world import tiny_study_world
 
 TINY = REPO / "conf" / "experiment" / "tiny.yaml"
 
@@ -33,21 +32,11 @@ class Killed(Exception):
     pass
 
 
-def _tiny_world(world: dict[str, Path], tmp: Path) -> World:
-    # validation and held-out: the tiny world's sequence 08 (the study scores both sets)
-    val = HeldOut("validation", world["val"], ["08"], mean_velocity_t_rel=50.0, zero_motion_t_rel=80.0)
-    held = HeldOut("heldout", world["val"], ["08"], mean_velocity_t_rel=50.0, zero_motion_t_rel=80.0)
-    base = tiny_overrides(
-        world, tmp, **{"trainer.max_epochs": 50, "trainer.checkpoint_every_n_steps": 0, "trainer.loggers": "[csv]"}
-    )
-    return World(lambda overrides: load_config(TINY, base + overrides), val, held, {"data": "tiny"}, probe_frames=5)
-
-
 @pytest.mark.slow
 def test_study_end_to_end_killed_after_the_first_run_and_resumed(tiny_world, tmp_path, one_thread):
     out = tmp_path / "study"
     spec = StudySpec(out, select_rows("full,no_tiu"), [0, 1], Budget(steps=2), ["data.batch_size=1"], "tiny")
-    world = _tiny_world(tiny_world, tmp_path)
+    world = tiny_study_world(tiny_world, tmp_path)
     trained: list[tuple[str, int]] = []
 
     def counting(spec, world, row, seed, progress=False):

@@ -16,40 +16,10 @@ from dvlo4d.config import load_config, to_dict
 from dvlo4d.data.datamodule import ClipDataModule
 from dvlo4d.model.dvlo4d import DVLO4D
 from dvlo4d.model.predict import encode_frame
-from dvlo4d.training.callbacks import AtomicCheckpointIO, PreemptionHandler
+from dvlo4d.training.callbacks import AtomicCheckpointIO
 from dvlo4d.training.lit import DVLO4DModule
 from dvlo4d.training.train import csv_metrics_files, fit, run_dir
-
-from .conftest import REPO, first_clip, tiny_overrides, train_on
-
-TINY = REPO / "conf" / "experiment" / "tiny.yaml"
-
-
-class RecordSteps(L.Callback):
-    """Per training batch: the clip keys, the logged sub-clip mean loss and the logged batch
-    count (``train/batch``)."""
-
-    def __init__(self) -> None:
-        self.keys: list[list[str]] = []
-        self.losses: list[float] = []
-        self.batches: list[int] = []
-
-    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
-        self.keys.append(list(batch["keys"]))
-        self.losses.append(float(trainer.callback_metrics["train/loss_step"]))
-        self.batches.append(int(trainer.callback_metrics["train/batch"]))
-
-
-class PreemptAt(L.Callback):
-    """Simulates the SLURM signal arriving while the n-th training batch of the run is processed."""
-
-    def __init__(self, after_batches: int) -> None:
-        self.after, self.seen = after_batches, 0
-
-    def on_train_batch_start(self, trainer, *args) -> None:
-        self.seen += 1
-        if self.seen == self.after:
-            next(c for c in trainer.callbacks if isinstance(c, PreemptionHandler)).request()
+from tests.helpers.tiny_runs import TINY, PreemptAt, RecordSteps, first_clip, tiny_overrides, train_on
 
 
 def read_csv_metrics(root: Path) -> list[dict[str, str]]:

@@ -13,9 +13,8 @@ from dvlo4d.data.shards import RawClip, read_kitti_clip
 from dvlo4d.errors import ConfigError
 from dvlo4d.geometry import se3_inverse
 from dvlo4d.projection import project_to_grid, project_to_image
-
-from .conftest import REPO
-from .test_shards import IMAGE_HW, make_kitti
+from tests.helpers.kitti_files import IMAGE_HW, make_kitti
+from tests.helpers.paths import REPO
 
 
 def transform(**kw) -> X.ClipTransform:

@@ -35,8 +35,7 @@ from dvlo4d.odometry import Odometry
 from dvlo4d.training.lit import DVLO4DModule
 from dvlo4d.training.resume import resolve_ckpt_path
 from dvlo4d.training.train import fit
-
-from .conftest import REPO
+from tests.helpers.paths import REPO
 
 TINY = REPO / "conf" / "experiment" / "tiny.yaml"
 

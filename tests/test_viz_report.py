@@ -32,7 +32,7 @@ from dvlo4d.evaluation.viz import (
 )
 from dvlo4d.geometry import kitti_relative_lidar_poses
 from dvlo4d.metrics import kitti_odometry_errors, kitti_odometry_errors_pooled
-from tests.conftest import KITTI_TR_04_10
+from tests.helpers.paths import KITTI_TR_04_10
 
 
 @pytest.fixture(scope="module")

@@ -1,6 +1,6 @@
-"""A training job that signals itself, for tests/test_signals.py (run as ``python -m tests.fault_job``).
+"""A training job that signals itself, for tests/test_signals.py (run as ``python -m tests.helpers.fault_job``).
 
-    python -m tests.fault_job OUT.json PLAN TARGET FINAL key=value ...
+    python -m tests.helpers.fault_job OUT.json PLAN TARGET FINAL key=value ...
 
 ``PLAN`` is a comma-separated list of ``SIGNAL@BATCH`` (e.g. ``SIGTERM@2,SIGUSR1@1``; may be
 empty): the job calls ``fit`` once per entry, each with ``run.ckpt_path=last`` (a resume, or a
@@ -25,7 +25,7 @@ from dvlo4d.config import load_config
 from dvlo4d.training.callbacks import LastCheckpoint, PreemptionHandler
 from dvlo4d.training.train import fit
 
-TINY = Path(__file__).resolve().parents[1] / "conf" / "experiment" / "tiny.yaml"
+TINY = Path(__file__).resolve().parents[2] / "conf" / "experiment" / "tiny.yaml"
 
 
 class SendSignal(L.Callback):

@@ -1,7 +1,7 @@
 """A Lightning callback that lets a test see inside ``dvlo4d fit`` processes it started.
 
 The multi-node tests start real ``dvlo4d fit`` processes (one per simulated node), so nothing of
-theirs is in the test's memory. They add ``trainer.callbacks=[tests.rank_probe:RankProbe]`` and
+theirs is in the test's memory. They add ``trainer.callbacks=[tests.helpers.rank_probe:RankProbe]`` and
 set ``DVLO4D_PROBE_DIR``; every rank then rewrites ``$DVLO4D_PROBE_DIR/rank<global rank>.json``
 at each event (so what got done before a hang shows):
 
