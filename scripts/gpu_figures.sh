@@ -6,7 +6,7 @@
 #   scripts/gpu_figures.sh                                   # -> docs/paper_scale/gpu_figures.json
 #   scripts/gpu_figures.sh out.json --device cuda:1          # another file, another device
 #   scripts/gpu_figures.sh cpu.json --device cpu --config conf/experiment/tiny.yaml --preset tiny \
-#       --batch-size 1 --fit-seconds 10 --frames 9 --sequences 2   # the CPU check (tests/test_gpu_figures_script.py)
+#       --batch-size 1 --fit-seconds 10 --frames 9 --sequences 2   # the CPU check (tests/research/test_gpu_figures_script.py)
 #
 # GPU_FIGURES_TIMEOUT (seconds, default 470) bounds the whole run; every part writes the JSON as it ends.
 set -euo pipefail

@@ -7,7 +7,7 @@ that its help
 * shows every option's default (appended as "(default: X)" unless the help already says it),
 * has no reST markup: docstrings used as descriptions go through :func:`plain_text`.
 
-``tests/test_cli_help.py`` walks every sub-command's ``--help`` and checks all of this.
+``tests/cli/test_cli_help.py`` walks every sub-command's ``--help`` and checks all of this.
 """
 
 from __future__ import annotations

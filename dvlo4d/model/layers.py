@@ -144,7 +144,7 @@ class MaskedSequential(nn.Sequential):
         memory passes than the products' gather and sum); a Linear ``through`` that the
         first slot part passes first is folded into those columns, ``W_s (A s + b) = (W_s A) s +
         W_s b``. Only the valid slots are computed. Equal to the concatenated call within float
-        rounding, gradients included (``tests/test_fast_paths.py``).
+        rounding, gradients included (``tests/model/test_fast_paths.py``).
 
         Args:
             slots: (B, N, K, C_s) per-slot inputs, or a list of them (concatenated in order).

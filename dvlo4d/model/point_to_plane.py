@@ -5,7 +5,7 @@ Why not point-to-point onto soft matches (:mod:`dvlo4d.model.pose_solver`): the 
 near a warped frame-1 point lie on the LiDAR rings of frame 2, which sample a surface at the
 sensor's own angles. A mean of nearby samples is pulled along the surface toward that pattern,
 so point-to-point steps settle on a biased pose (hundredths to tenths of a degree of yaw on a
-straight pair; tests/test_model_point_to_plane.py measures both steps on kitti-preset pairs). The distance of a point to the *plane* through its match does not
+straight pair; tests/model/test_model_point_to_plane.py measures both steps on kitti-preset pairs). The distance of a point to the *plane* through its match does not
 change when the match slides along the surface, which removes that bias: point-to-plane ICP
 (Chen & Medioni, "Object modelling by registration of multiple range images", 1992), linearised
 as in K.-L. Low, "Linear least-squares optimization for point-to-plane ICP surface

@@ -9,7 +9,7 @@ are. ``full`` is the paper model (SQF + TIU + CAL, T_s = 3, T_h = 30).
 
 The YAML files under ``conf/experiment/ablation/`` are these rows on ``kitti_paper.yaml`` (plus a
 run name, and for ``robust_5hz`` its 120-frame shards): :func:`yaml_overrides` gives what a file
-must equal, and ``tests/test_ablation_configs.py`` checks every file against it.
+must equal, and ``tests/research/test_ablation_configs.py`` checks every file against it.
 
 Each row carries the paper's figures: the table, its mean t_rel / r_rel over KITTI 07-10 and the
 relative change of t_rel against the full model (0.73 %).

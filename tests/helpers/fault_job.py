@@ -1,4 +1,4 @@
-"""A training job that signals itself, for tests/test_signals.py (run as ``python -m tests.helpers.fault_job``).
+"""A training job that signals itself, for tests/training/test_signals.py (run as ``python -m tests.helpers.fault_job``).
 
     python -m tests.helpers.fault_job OUT.json PLAN TARGET FINAL key=value ...
 

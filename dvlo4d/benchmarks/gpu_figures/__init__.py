@@ -21,7 +21,7 @@ what it measured:
    wall time the loop spent waiting for the next batch).
 
 ``--device cpu`` with a tiny config and world (``--config conf/experiment/tiny.yaml --preset
-tiny``) runs every part in seconds; tests/test_gpu_figures_script.py does so.
+tiny``) runs every part in seconds; tests/research/test_gpu_figures_script.py does so.
 """
 
 from __future__ import annotations

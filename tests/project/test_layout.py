@@ -128,3 +128,33 @@ def test_modules_are_small_and_few_at_the_top():
     assert long == {}
     top = sorted(p.name for p in PACKAGE.glob("*.py"))
     assert len(top) <= MAX_TOP_LEVEL_MODULES, top
+
+
+def _test_module_imports(source: str) -> list[str]:
+    """The test modules (``test_*``) that a test file's source imports, absolutely or relatively."""
+    found = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.ImportFrom) and node.module:
+            if any(part.startswith("test_") for part in node.module.split(".")):
+                found.append("." * node.level + node.module)
+        elif isinstance(node, ast.ImportFrom) and node.level:  # from . import test_x
+            found += ["." + a.name for a in node.names if a.name.startswith("test_")]
+    return found
+
+
+def test_tests_mirror_the_package_and_share_helpers_not_each_others_modules():
+    tests = REPO / "tests"
+    folders = sorted(p.name for p in tests.iterdir() if p.is_dir() and (p / "__init__.py").is_file())
+    assert {"model", "data", "training", "evaluation", "cli", "helpers"} <= set(folders), folders
+    assert not list(tests.glob("test_*.py")), "test modules belong in a sub-folder"
+    crossing = {
+        str(p.relative_to(tests)): got for p in tests.rglob("*.py") if (got := _test_module_imports(p.read_text()))
+    }
+    assert crossing == {}, "put what tests share in tests/helpers/"
+    # the check can fail
+    assert _test_module_imports("from tests.data.test_shards import make_kitti") == ["tests.data.test_shards"]
+    assert _test_module_imports("from .test_training import TINY\nfrom . import test_x") == [
+        ".test_training",
+        ".test_x",
+    ]
+    assert _test_module_imports("from tests.helpers.kitti_files import make_kitti") == []

@@ -210,7 +210,7 @@ def test_a_fit_that_loses_its_server_saves_last_ckpt_exits_75_and_resumes(
             "data.remote_retries": 1,
             "data.remote_retry_window_s": 0.5,
             "trainer.checkpoint_every_n_steps": 0,
-            "trainer.callbacks": "[tests.test_outages:TakeServerDown]",
+            "trainer.callbacks": "[tests.training.test_outages:TakeServerDown]",
             "run.name": "outage",
         },
     )

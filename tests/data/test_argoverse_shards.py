@@ -15,7 +15,7 @@ from dvlo4d.data import shards as S
 from dvlo4d.data.transforms import ClipTransform, image_scale_matrix
 from dvlo4d.errors import ConfigError
 from dvlo4d.projection import project_to_image
-from tests.test_argoverse import CAMERAS, N_SWEEPS, write_log
+from tests.helpers.argoverse_files import CAMERAS, N_SWEEPS, write_log
 
 NAMES = [c[0] for c in CAMERAS]
 LOG_IDS = ("b1f0e2a4-0000-3000-8000-000000000002", "a0f0e2a4-0000-3000-8000-000000000001")

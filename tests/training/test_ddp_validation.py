@@ -6,7 +6,7 @@ rank reaches the epoch-end gather, and the metric equals the single-process one.
 3 gloo ranks with 2 sequences (``ddp_spawn``, validation on: two ranks own a sequence each, the
 third runs the padding batch), then the same checkpoint validated in one process. (A 2-rank, one-
 sequence launch tested the same path again at ~20 s of the suite; the split itself is tested for
-every rank count in tests/test_datamodule.py.)
+every rank count in tests/data/test_datamodule.py.)
 """
 
 from __future__ import annotations

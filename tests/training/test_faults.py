@@ -1,5 +1,5 @@
-"""Faults (the others: DDP validation in tests/test_ddp_validation.py, signals in
-tests/test_signals.py): shard integrity, content checks, unlabeled training data, resume that
+"""Faults (the others: DDP validation in tests/training/test_ddp_validation.py, signals in
+tests/training/test_signals.py): shard integrity, content checks, unlabeled training data, resume that
 refuses a changed run, damaged checkpoints, checkpoint permissions, config values, evaluate's
 errors."""
 
