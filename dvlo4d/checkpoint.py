@@ -134,7 +134,7 @@ def load_trained(
     mode on ``device``; a missing or damaged file is a :class:`DataFormatError` naming it, one
     that needs full unpickling is refused naming ``opt_in`` unless ``trust``."""
     from dvlo4d.config import from_dict
-    from dvlo4d.model.dvlo4d import DVLO4D
+    from dvlo4d.model.network import DVLO4D
     from dvlo4d.model.predict import TrainedNetwork
 
     path = require_checkpoint(Path(path), opt_in, trust)

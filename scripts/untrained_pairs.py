@@ -27,7 +27,7 @@ from dvlo4d.data.synth.generate import SynthSequence
 from dvlo4d.data.transforms import project_scan, range_crop
 from dvlo4d.geometry import qt_to_matrix
 from dvlo4d.metrics import rotation_angle_deg
-from dvlo4d.model.dvlo4d import DVLO4D
+from dvlo4d.model.network import DVLO4D
 
 PATHS = {  # name: (overrides, range crop in metres, 0 = none)
     "procrustes (kitti_solver)": (["model.pose_solver=procrustes"], 30.0),

@@ -182,7 +182,7 @@ def _build(config: str, overrides: list[str], checkpointing: bool, device_name: 
     import torch
 
     from dvlo4d.config import load_config
-    from dvlo4d.model.dvlo4d import DVLO4D
+    from dvlo4d.model.network import DVLO4D
 
     cfg = load_config(config, [*overrides, f"model.activation_checkpointing={checkpointing}"])
     torch.manual_seed(0)
@@ -287,7 +287,7 @@ def run(args: argparse.Namespace) -> dict:
     import torch
 
     from dvlo4d.config import load_config
-    from dvlo4d.model.dvlo4d import DVLO4D
+    from dvlo4d.model.network import DVLO4D
 
     if args.threads:
         torch.set_num_threads(args.threads)

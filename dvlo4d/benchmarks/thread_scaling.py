@@ -69,7 +69,7 @@ def measure(cfg: Any, counts: list[int], frames: int, rounds: int, batch: int | 
     import torch
 
     from dvlo4d.benchmarks.model import online_seconds_per_pair, sub_clip_step, synthetic_frames
-    from dvlo4d.model.dvlo4d import DVLO4D
+    from dvlo4d.model.network import DVLO4D
 
     torch.manual_seed(0)
     device = torch.device("cpu")

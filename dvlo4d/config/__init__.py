@@ -279,7 +279,7 @@ def to_dict(cfg: DictConfig) -> dict[str, Any]:
 def legacy_defaults(config: dict[str, Any]) -> dict[str, Any]:
     """A stored full config whose ``model`` section lacks a later-added key gets the behaviour it
     was trained with (:func:`dvlo4d.model.config.with_legacy_defaults`, the one place that
-    :class:`~dvlo4d.model.dvlo4d.DVLO4D` also reads), not the schema's new default."""
+    :class:`~dvlo4d.model.network.DVLO4D` also reads), not the schema's new default."""
     from dvlo4d.model.config import LEGACY_MODEL_VALUES, with_legacy_defaults
 
     model = config.get("model")

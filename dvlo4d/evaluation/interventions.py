@@ -37,7 +37,7 @@ INTERVENTIONS: dict[str, str] = {
 
 class Intervened(nn.Module):
     """``net`` with one of :data:`INTERVENTIONS` applied; the same interface as
-    :class:`dvlo4d.model.dvlo4d.DVLO4D` for :func:`dvlo4d.model.predict.walk_pairs`."""
+    :class:`dvlo4d.model.network.DVLO4D` for :func:`dvlo4d.model.predict.walk_pairs`."""
 
     def __init__(self, net: nn.Module, intervention: str, seed: int = 0) -> None:
         super().__init__()

@@ -105,7 +105,7 @@ def range_problems(model: Mapping[str, Any]) -> list[str]:
 
 @dataclass
 class ModelConfig:
-    """Every hyper-parameter of :class:`dvlo4d.model.dvlo4d.DVLO4D`.
+    """Every hyper-parameter of :class:`dvlo4d.model.network.DVLO4D`.
 
     Point encoder (Section III-A, [ELO]):
         strides: stride (rows, cols) of each level vs the previous one; 64 x 1800 ->

@@ -76,7 +76,7 @@ class PointEncoder(nn.ModuleList):
 
     The raw scan has no features (EfficientLO-Net feeds an all-zero 3-channel tensor, which is
     the same as none). Level l+1 reads the (fused) features of level l, so the levels are
-    called one at a time by :class:`dvlo4d.model.dvlo4d.FrameEncoder`, interleaved with fusion.
+    called one at a time by :class:`dvlo4d.model.network.FrameEncoder`, interleaved with fusion.
     """
 
     def __init__(

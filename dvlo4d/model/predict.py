@@ -15,7 +15,7 @@ from typing import Any, Protocol
 import torch
 
 from dvlo4d.geometry import qt_to_matrix
-from dvlo4d.model.dvlo4d import DVLO4D
+from dvlo4d.model.network import DVLO4D
 
 FRAME_KEYS = ("grids", "images", "lidar_to_image")
 

@@ -33,8 +33,8 @@ from omegaconf import DictConfig
 from dvlo4d.config import from_dict, is_composed, to_dict
 from dvlo4d.data.batch_plan import BatchPlan, micro_batches, plan_batches
 from dvlo4d.errors import TrainingError
-from dvlo4d.model.dvlo4d import DVLO4D
 from dvlo4d.model.layers import synchronise_batchnorm
+from dvlo4d.model.network import DVLO4D
 from dvlo4d.model.predict import predicted_pose, walk_pairs
 from dvlo4d.training.callbacks import epoch_finished_in_batch_loop, normalize_epoch_end_checkpoint
 from dvlo4d.training.losses import FrameLosses, PoseLoss, collective_average_loss, frame_loss

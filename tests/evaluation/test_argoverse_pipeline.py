@@ -14,7 +14,7 @@ from dvlo4d.config import load_config
 from dvlo4d.data import argoverse as A
 from dvlo4d.data.shards import ShardSet, WriteConfig, write_shards
 from dvlo4d.metrics import ate, rpe
-from dvlo4d.model.dvlo4d import DVLO4D
+from dvlo4d.model.network import DVLO4D
 from tests.helpers.paths import REPO
 from tests.helpers.tiny_runs import tiny_overrides
 

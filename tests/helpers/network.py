@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from dvlo4d.config import load_config
-from dvlo4d.model.dvlo4d import DVLO4D
+from dvlo4d.model.network import DVLO4D
 from dvlo4d.model.refinement import EmbeddingUpsampler
 from tests.helpers.paths import KITTI_TR_04_10
 from tests.helpers.tiny_runs import TINY

@@ -13,7 +13,7 @@ from omegaconf import OmegaConf
 
 from dvlo4d.config import load_config
 from dvlo4d.model.config import ModelConfig
-from dvlo4d.model.dvlo4d import DVLO4D
+from dvlo4d.model.network import DVLO4D
 from tests.helpers.network import filled_memory, perturb_zero_initialised, street_inputs, tiny_network
 from tests.helpers.paths import REPO
 

@@ -12,7 +12,7 @@ import torch
 
 from dvlo4d.geometry import qt_compose, qt_to_matrix, quat_to_matrix, transform_points
 from dvlo4d.model.cost_volume import AttentiveCostVolume
-from dvlo4d.model.dvlo4d import FrameEncoding
+from dvlo4d.model.network import FrameEncoding
 from dvlo4d.model.pose_solver import ProcrustesPoseSolver, axis_angle_to_quat, skew, weighted_point_to_point
 from dvlo4d.model.refinement import PoseHead, RefinementLevel
 from tests.helpers.network import (

@@ -17,8 +17,8 @@ import pytest
 import torch
 
 from dvlo4d.config import load_config, to_dict
-from dvlo4d.model.dvlo4d import DVLO4D
 from dvlo4d.model.fusion import LevelFusion, SparseQueryFusion, camera_references
+from dvlo4d.model.network import DVLO4D
 from tests.helpers.paths import REPO
 
 TINY = REPO / "conf" / "experiment" / "tiny.yaml"

@@ -10,7 +10,7 @@ import torch
 from dvlo4d.benchmarks.profile import ModuleTimer, module_groups, self_cpu_times
 from dvlo4d.cli import main
 from dvlo4d.config import load_config
-from dvlo4d.model.dvlo4d import DVLO4D
+from dvlo4d.model.network import DVLO4D
 
 SMALL = ["--config", "tiny", "data.grid_h=16", "data.grid_w=128", "data.image_h=32", "data.image_w=96"]
 

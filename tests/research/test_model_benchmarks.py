@@ -10,7 +10,7 @@ import torch
 
 from dvlo4d.cli import main
 from dvlo4d.config import load_config
-from dvlo4d.model.dvlo4d import DVLO4D
+from dvlo4d.model.network import DVLO4D
 
 TINY = ["conf/experiment/tiny.yaml", "data.grid_h=16", "data.grid_w=256", "data.image_h=64", "data.image_w=192"]
 

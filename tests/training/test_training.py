@@ -14,7 +14,7 @@ import torch
 
 from dvlo4d.config import load_config, to_dict
 from dvlo4d.data.datamodule import ClipDataModule
-from dvlo4d.model.dvlo4d import DVLO4D
+from dvlo4d.model.network import DVLO4D
 from dvlo4d.model.predict import encode_frame
 from dvlo4d.training.callbacks import AtomicCheckpointIO
 from dvlo4d.training.lit import DVLO4DModule
