@@ -104,9 +104,9 @@ def test_the_citation_check_catches_a_missing_page():
     assert CITED_MD.findall("(network_" + "anchors.md 1.4)") == ["network_" + "anchors.md"]
 
 
-# A section of a note a user never sees, cited by its tag and number (the reference notes of the
-# development workspace were cited as "[ELO] 1.5", "[DVLO] 3.3", "(anchors 5.1)"): name the
-# public reference code by repository, the paper by equation or section, or a docs page instead.
+# A section of a note a user never sees, cited by its tag and number (a bracketed tag and a
+# section number, or "anchors" and a number): name the public reference code by repository, the
+# paper by equation or section, or a docs page instead.
 NOTE_SECTION = re.compile(r"\[[A-Z][A-Za-z-]*\] ?\d+(\.\d+)*\b|\banchors? \d+(\.\d+)*\b")
 
 
@@ -122,7 +122,10 @@ def test_no_section_of_an_unpublished_note_is_cited():
 
 
 def test_the_note_section_check_catches_the_tags():
-    for bad in ("as in [ELO] 1.5", "[DVLO] 3.3 says", "(anchors 5.1)", "[EfficientLO-Net] 2"):
+    # built from parts so that this file does not match itself
+    for tag, section in (("ELO", "1.5"), ("DVLO", "3.3"), ("EfficientLO-Net", "2")):
+        assert NOTE_SECTION.search(f"as in [{tag}] {section} says"), tag
+    for bad in ("(" + "anchors" + " 5.1)",):
         assert NOTE_SECTION.search(bad), bad
     for fine in ("Eq. 8 of the paper", "IRMVLab/EfficientLO-Net", "docs/ARCHITECTURE.md", "x[0] 1", "[B, N] 3"):
         assert not NOTE_SECTION.search(fine), fine
