@@ -41,7 +41,7 @@ import torch
 from dvlo4d.data.kitti import KittiCalib
 from dvlo4d.data.shards import RawClip
 from dvlo4d.data.transforms import ClipTransform, scaled_size
-from dvlo4d.model.predict import WithNetwork, predicted_pose
+from dvlo4d.model.predict import WithNetwork, chunk_memory, predicted_pose
 
 Calib = KittiCalib | np.ndarray  # KittiCalib, or (3, 4) / (N_c, 3, 4) LiDAR -> image projections
 
@@ -181,7 +181,7 @@ class Odometry:
 
     def reset(self) -> None:
         """Forget the past: empty memory banks, the next frame becomes the origin."""
-        self._memory = self.module.net.init_memory(1, self.device)
+        self._memory = None  # the memory banks, emptied at the next (first) frame
         self._previous = None  # encoding of the previous frame
         self._poses: list[np.ndarray] = []
         self._image_sizes: list[tuple[int, int]] | None = None  # per camera, from the first frame
@@ -260,6 +260,7 @@ class Odometry:
         if self._previous is None:
             pose = np.eye(4)
             self._image_sizes = [im.shape[:2] for im in images]
+            self._memory = chunk_memory(self.module.net, self._memory, True, 1, self.device)  # a clip's first frame
         else:
             out = self.module.net.estimate(self._previous, frame, self._memory)
             self._memory = out.memory

@@ -31,7 +31,7 @@ from dvlo4d.data.transforms import ClipTransform, collate
 from dvlo4d.errors import ConfigError
 from dvlo4d.evaluation.baselines import KISS_ICP, iter_scans, kiss_icp_available, kiss_icp_poses, parse_baselines
 from dvlo4d.evaluation.trajectories import MEAN_VELOCITY, ZERO_MOTION
-from dvlo4d.model.predict import WithNetwork, predict_chunk
+from dvlo4d.model.predict import WithNetwork, chunk_memory, predict_chunk
 
 log = logging.getLogger(__name__)
 ROW_NAMES = {ZERO_MOTION: "zero-motion", MEAN_VELOCITY: "mean-velocity"}
@@ -117,13 +117,14 @@ def predict_sequence(
     device = next(net.parameters()).device
     step = transform.frame_step
     pairs = (source.num_frames - 1) // step
-    memory = net.init_memory(1, device)
+    memory = None
     out, gt = [], []
     lines = phase_ticker(f"[evaluate] sequence {source.sequence}", pairs, progress=progress)
     with tqdm(
         total=pairs, desc=f"sequence {source.sequence}", unit="pair", disable=not progress or lines is not None
     ) as bar:
         for batch, raw in sequence_chunks(source, transform, chunk_len):
+            memory = chunk_memory(net, memory, batch["is_first_chunk"], 1, device)
             pred, memory = predict_chunk(net, _to_device(batch, device), memory)
             out.append(pred[0].double().cpu().numpy())
             gt.append(raw.rel_poses)

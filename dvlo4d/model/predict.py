@@ -76,6 +76,14 @@ def walk_pairs(
     return outs, memory
 
 
+def chunk_memory(net: Any, memory: Any, clip_start: bool, batch_size: int, device: Any) -> Any:
+    """The memory banks a chunk of pairs starts from, the one rule of every walker (training,
+    validation, ``dvlo4d evaluate``, the online :class:`~dvlo4d.odometry.Odometry`): empty at a
+    clip's first frame (a training clip, a sequence's first chunk or the one after a skipped
+    chunk, the first frame online; Section III-E), else what the previous chunk left."""
+    return net.init_memory(batch_size, device) if clip_start or memory is None else memory
+
+
 def predict_chunk(net: DVLO4D, batch: dict[str, Any], memory: Any) -> tuple[torch.Tensor, Any]:
     """Relative poses (B, T, 4, 4) of every pair of a chunk, the memory carried through."""
     outs, memory = walk_pairs(net, batch, 0, batch["rel_poses"].shape[1], memory)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -89,3 +90,17 @@ def collective_average_loss(frames: list[FrameLosses]) -> torch.Tensor:
     if not frames:
         raise ValueError("a sub-clip needs at least one frame")
     return torch.stack([f.total for f in frames]).mean()
+
+
+def loss_log_row(
+    loss: torch.Tensor, frames: list[FrameLosses], grad_norm: torch.Tensor, pose_loss: PoseLoss
+) -> dict[str, float]:
+    """What one sub-clip's step logs: its CAL, the gradient norm, the learned weights k_t/k_q
+    (Eq. 9) and the mean loss of each level, named l3 (coarsest) .. l0 (finest) as in the paper."""
+    out = {"loss": loss.item(), "grad_norm": grad_norm.item(), "k_t": pose_loss.k_t.item(), "k_q": pose_loss.k_q.item()}
+    levels = len(frames[0].levels)
+    for j in range(levels):
+        out[f"loss_l{levels - 1 - j}"] = float(np.mean([f.levels[j].item() for f in frames]))
+    if frames[0].refined is not None:
+        out["loss_refined"] = float(np.mean([f.refined.item() for f in frames]))
+    return out

@@ -39,6 +39,15 @@ def lr_scale(rule: str, global_batch: int, base_batch: int) -> float:
     return {"none": 1.0, "linear": ratio, "sqrt": math.sqrt(ratio)}[rule]
 
 
+def step_decay(optim: Any, epoch: int) -> float:
+    """The factor on the initial lr at ``epoch``: "exponential decay every 13 epochs until it
+    reached 0.00001" (Section IV-B), i.e. StepLR(``optim.decay_every_epochs``,
+    ``optim.decay_factor``) floored at ``optim.min_lr``, as EfficientLO-Net's train.py. A pure
+    function of the epoch (no scheduler state), so a resumed run gets the same lr wherever it
+    stopped. The floor is a fraction of the initial lr, so ``optim.lr_scaling`` scales both."""
+    return max(optim.decay_factor ** (epoch // optim.decay_every_epochs), optim.min_lr / optim.lr)
+
+
 def steps_per_batch(clip_len: int, sub_clip_len: int, sub_clips_per_step: int) -> int:
     """Optimizer steps of one training batch: one per ``sub_clips_per_step`` sub-clips of T_s
     (Section III-E: one Collective Average Loss step per sub-clip)."""

@@ -42,6 +42,7 @@ from dvlo4d.training.lit import DVLO4DModule
 from dvlo4d.training.resume import check_start, resolve_ckpt_path, save_start_config
 from dvlo4d.training.run_lock import RunLock, holds_lock
 from dvlo4d.training.schedule import ScheduleReport
+from dvlo4d.training.validation_report import ValidationReport
 from dvlo4d.training.warning_filters import silence_known_noise
 from dvlo4d.training.watchdog import LoaderWatchdog
 
@@ -298,6 +299,7 @@ def build_trainer(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = No
         # (an exact resume) and is one start's budget (Lightning's carries over across resumes)
         PreemptionHandler(last, max_time=parse_duration(t.max_time), clock=t.max_time_clock, watchdog=watchdog),
         ScheduleReport(root),
+        ValidationReport(),  # the console line and the trajectory images of each validation
     ]
     if t.early_stopping_patience > 0:
         # check_finite=False: validation sequences shorter than 100 m have no KITTI segment and a

@@ -12,6 +12,7 @@ from tests.helpers.paths import REPO
 PACKAGE = REPO / "dvlo4d"
 MAX_LINES = 450
 MAX_TOP_LEVEL_MODULES = 8  # .py files directly under dvlo4d/, __init__.py included
+LIT_MAX_LINES, LIT_MAX_METHOD_LINES = 250, 40  # training/lit.py
 
 
 def _modules() -> dict[str, Path]:
@@ -128,6 +129,25 @@ def test_modules_are_small_and_few_at_the_top():
     assert long == {}
     top = sorted(p.name for p in PACKAGE.glob("*.py"))
     assert len(top) <= MAX_TOP_LEVEL_MODULES, top
+
+
+def _long_functions(source: str, limit: int) -> dict[str, int]:
+    """``{function or method: its lines}`` of those over ``limit`` lines, docstrings included."""
+    return {
+        node.name: n
+        for node in ast.walk(ast.parse(source))
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef))
+        and (n := node.end_lineno - node.lineno + 1) > limit
+    }
+
+
+def test_the_lightning_module_is_short_with_short_methods():
+    """The LightningModule reads like Section III-E: the step's parts (sub-clip groups, the
+    optimizer step's helpers, validation, its report) live in their own modules."""
+    source = (PACKAGE / "training" / "lit.py").read_text()
+    assert len(source.splitlines()) <= LIT_MAX_LINES
+    assert _long_functions(source, LIT_MAX_METHOD_LINES) == {}
+    assert _long_functions("def f():\n" + "    x = 1\n" * 40, LIT_MAX_METHOD_LINES) == {"f": 41}
 
 
 def _test_module_imports(source: str) -> list[str]:
