@@ -108,16 +108,14 @@ class DVLO4DModule(L.LightningModule):
     def run_sub_clip(self, batch: dict[str, Any], start: int, stop: int, memory: Any):
         """Forward pairs ``start..stop-1``; returns (the CAL of Eq. 10, per-frame losses, memory)."""
         outs, memory = self.walk_pairs(batch, start, stop, memory)
-        use_re, c = self.cfg.model.use_tiu, self.cfg.loss
-        frames = [
-            frame_loss(
-                *(self.pose_loss, batch["rel_poses"][:, i], out.q, out.t),
-                *((out.q_re, out.t_re) if use_re else (None, None)),
-                *(list(c.alpha), c.beta),
-            )
-            for i, out in zip(range(start, stop), outs)
-        ]
+        frames = [self.pair_losses(out, batch["rel_poses"][:, i]) for i, out in zip(range(start, stop), outs)]
         return collective_average_loss(frames), frames, memory
+
+    def pair_losses(self, out: Any, rel_pose: torch.Tensor) -> FrameLosses:
+        """The losses of one pair's output against its target (B, 4, 4): the summand of Eq. 10."""
+        refined = (out.q_re, out.t_re) if self.cfg.model.use_tiu else (None, None)
+        c = self.cfg.loss
+        return frame_loss(self.pose_loss, rel_pose, out.q, out.t, *refined, list(c.alpha), c.beta)
 
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> None:
         """One batch = the clips of one optimizer step of this rank: ``accumulation`` micro-batches

@@ -236,7 +236,7 @@ def test_nonfinite_loss_skips_the_step_and_counts(tiny_world, tmp_path):
 def test_nonfinite_limit_stops_and_poisoned_weights_are_never_saved(tiny_world, tmp_path):
     module, batch = _module_and_batch(tiny_world, tmp_path, **{"trainer.max_nonfinite_steps": 1})
     with pytest.raises(FloatingPointError, match="max_nonfinite_steps=1"):
-        module._skip_nonfinite("loss", batch)
+        module.nonfinite.skip("loss", batch["keys"])
     with torch.no_grad():
         next(module.parameters()).fill_(float("nan"))
     with pytest.raises(FloatingPointError, match="non-finite parameters"):

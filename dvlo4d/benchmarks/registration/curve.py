@@ -145,7 +145,7 @@ def registration_curve(
     for step in range(start, steps + 1):
         t0 = time.perf_counter()
         prev, cur, T = batch_of([sample_pair(kind, train, rng, reverse) for _ in range(B)], cfg)
-        loss = module._frame_losses(estimate_pairs(module, prev, cur), T).total
+        loss = module.pair_losses(estimate_pairs(module, prev, cur), T).total
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
