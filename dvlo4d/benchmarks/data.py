@@ -119,8 +119,8 @@ def _measure(dataset, workers: int, prefetch: int) -> dict:
     t0 = time.perf_counter()
     clips = frames = 0
     for batch in loader:
-        clips += len(batch["keys"])
-        frames += int(batch["frame_index"].numel())
+        clips += batch.clips
+        frames += int(batch.frame_index.numel())
     dt = time.perf_counter() - t0
     return {
         "workers": workers,

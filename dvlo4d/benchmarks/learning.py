@@ -215,7 +215,7 @@ def _lightning_callback():
 
         def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
             # pairs of every rank; under DDP rank 0's clock decides for all (no rank stops alone)
-            self._pairs += int(np.prod(batch["rel_poses"].shape[:2])) * trainer.world_size
+            self._pairs += batch.clips * batch.pairs * trainer.world_size
             due = len(self.points) <= len(self.marks) and self.training_s() >= self.marks[len(self.points) - 1]
             if trainer.strategy.broadcast(due, src=0):
                 self._record(trainer, pl_module)

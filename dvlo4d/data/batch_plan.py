@@ -17,13 +17,8 @@ per step, on 1, 2, 4 or 8 GPUs.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
-
-import torch
 
 from dvlo4d.errors import ConfigError
-
-PER_CLIP_LISTS = ("keys", "sequence")  # the batch contract's per-clip lists (docs/INTERFACES.md)
 
 
 @dataclass(frozen=True)
@@ -67,22 +62,3 @@ def plan_batches(batch_size: int, global_batch_size: int | None, world_size: int
             f"data.batch_size to a divisor of {rank_clips}"
         )
     return BatchPlan(per_rank, rank_clips // per_rank, int(world_size))
-
-
-def micro_batches(batch: dict[str, Any], accumulation: int) -> list[dict[str, Any]]:
-    """Split a batch of ``A x b`` clips (every tensor whose first dimension is the clip count, and
-    the per-clip lists ``keys``/``sequence``) into ``A`` micro-batches of ``b`` clips, in order;
-    other entries (``sub_clip_len``, the corrupt-sample counts) are shared."""
-    if accumulation == 1:
-        return [batch]
-    clips = len(batch["keys"])
-    if clips % accumulation:
-        raise ValueError(f"a batch of {clips} clips does not split into {accumulation} micro-batches")
-    b = clips // accumulation
-
-    def part(key: str, value: Any, a: int) -> Any:
-        if (torch.is_tensor(value) and value.dim() > 0 and value.shape[0] == clips) or key in PER_CLIP_LISTS:
-            return value[a * b : (a + 1) * b]
-        return value
-
-    return [{k: part(k, v, a) for k, v in batch.items()} for a in range(accumulation)]

@@ -32,6 +32,7 @@ from typing import Any
 import lightning as L
 
 from dvlo4d.data.batch_plan import BatchPlan, plan_batches
+from dvlo4d.data.clip_batch import ClipBatch, PaddingBatch
 from dvlo4d.data.clip_cache import ClipCache
 from dvlo4d.data.datasets import ClipLoader, SequenceChunkDataset, TrainClipDataset
 from dvlo4d.data.remote import RemoteShardSet, open_shard_set
@@ -242,13 +243,13 @@ class ClipDataModule(L.LightningDataModule):
         """Distinct corrupt clips (training) and chunks (evaluation) this rank met so far."""
         return sum(len(v) for v in self.corrupt.values())
 
-    def _count(self, split: str, batch: dict) -> None:
+    def _count(self, split: str, batch: ClipBatch | PaddingBatch) -> None:
         """Main process, every batch: collect the distinct corrupt keys, stop training past the
         limit, and hand the running count to the step (``corrupt_total``)."""
         seen = self.corrupt[split]
-        new = [k for k in batch.get("corrupt_keys", []) if k not in seen]
+        new = [k for k in batch.read.corrupt_keys if k not in seen]
         seen.update(new)
-        batch["corrupt_total"] = len(seen)
+        batch.read.corrupt_total = len(seen)
         total, limit = self._totals.get(split, 0), float(self.cfg.max_corrupt_fraction)
         if split == "train" and new and total and len(seen) > limit * total:  # evaluation only counts
             raise DataFormatError(

@@ -30,11 +30,11 @@ Training (``TrainClipDataset``):
   killing a worker and the job.
 
 Validation/test (``SequenceChunkDataset``): the whole sequences of one rank, each streamed in
-frame order in chunks of ``clip_len`` pairs (batch size 1, ``is_first_chunk``/``is_last_chunk``).
-A rank with no sequence gets one padding batch (``{"padding": True}``) that the evaluation step
+frame order in chunks of ``clip_len`` pairs (batch size 1, each with its ``ChunkPosition``).
+A rank with no sequence gets one :class:`~dvlo4d.data.clip_batch.PaddingBatch` that the evaluation step
 skips: Lightning refuses an empty loader on one rank, and every rank must reach the epoch-end
 gather. The chunks arrive in frame order with at most ONE loader worker. A corrupt chunk is
-skipped and counted, and the next chunk of that sequence is flagged ``is_first_chunk`` (the
+skipped and counted, and the next chunk of that sequence is flagged a first chunk (the
 memory restarts there); the count travels with the rank's next evaluation batch (skips after its
 last batch on a padding batch of their own, which takes the place of a skipped chunk's). A shard
 server unreachable past ``data.remote_retry_window_s`` is no skip: the evaluation fails with the
@@ -55,6 +55,7 @@ from typing import Any
 import numpy as np
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
+from dvlo4d.data.clip_batch import ChunkPosition, ClipBatch, PaddingBatch, ReadReport
 from dvlo4d.data.clip_cache import ClipCache
 from dvlo4d.data.shards import RawClip, ShardSet
 from dvlo4d.data.transforms import ClipTransform, collate
@@ -173,7 +174,7 @@ class TrainClipDataset(IterableDataset):
         idx = epoch_batches(len(self.clips), self.batch_size, self.seed, e, self.rank, self.world_size)
         return [[self.clips[i].key for i in b] for b in idx]
 
-    def __iter__(self) -> Iterator[dict]:
+    def __iter__(self) -> Iterator[ClipBatch]:
         wid, nw = worker_slot()
         batches = epoch_batches(len(self.clips), self.batch_size, self.seed, self.epoch, self.rank, self.world_size)
         flat = [i for b in batches for i in b]
@@ -191,7 +192,7 @@ class TrainClipDataset(IterableDataset):
             bad.append(entry.key)
             return None
 
-    def _batch(self, idx: list[int], fallback: list[int]) -> dict:
+    def _batch(self, idx: list[int], fallback: list[int]) -> ClipBatch:
         bad: list[str] = []
         samples = [self._sample(i, bad) for i in idx]
         good = [s for s in samples if s is not None]
@@ -205,7 +206,7 @@ class TrainClipDataset(IterableDataset):
         if not good:
             raise DataFormatError(self.clips[idx[0]].key, "every clip of this rank's epoch is corrupt")
         filled = [s if s is not None else good[k % len(good)] for k, s in enumerate(samples)]
-        return {**collate(filled, self.sub_clip_len, skipped), "corrupt_keys": bad}
+        return collate(filled, self.sub_clip_len, ReadReport(corrupt_skipped=skipped, corrupt_keys=bad))
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -245,11 +246,11 @@ class SequenceChunkDataset(IterableDataset):
     def __len__(self) -> int:
         return 1 if self.padding else len(self.plan)
 
-    def __iter__(self) -> Iterator[dict]:
+    def __iter__(self) -> Iterator[ClipBatch | PaddingBatch]:
         wid, nw = worker_slot()
         if self.padding:
             if wid == 0:
-                yield {"padding": True, "corrupt_skipped": 0, "corrupt_keys": []}
+                yield PaddingBatch()
             return
         skipped, restart = 0, False  # chunks skipped since the last batch; restart the sequence
         bad: list[str] = []
@@ -265,12 +266,16 @@ class SequenceChunkDataset(IterableDataset):
                 skipped, restart = skipped + 1, True
                 bad.append(f"{seq}/chunk{k}")
                 continue
-            batch = collate([self.transform(raw, 0, False, seq)], self.sub_clip_len, skipped)
-            batch.update(chunk_index=k, is_first_chunk=k == 0 or restart, is_last_chunk=is_last, corrupt_keys=bad)
+            batch = collate(
+                [self.transform(raw, 0, False, seq)],
+                self.sub_clip_len,
+                ReadReport(corrupt_skipped=skipped, corrupt_keys=bad),
+            )
+            batch.chunk = ChunkPosition(k, k == 0 or restart, is_last)
             skipped, restart, bad = 0, False, []
             yield batch
         if bad:  # chunks skipped after the last batch: counted on a batch with nothing to score
-            yield {"padding": True, "corrupt_skipped": skipped, "corrupt_keys": bad}
+            yield PaddingBatch(ReadReport(corrupt_skipped=skipped, corrupt_keys=bad))
 
 
 # ----------------------------------------------------------------------------- loader
@@ -288,7 +293,7 @@ class ClipLoader(DataLoader):
         num_workers: int,
         prefetch_factor: int,
         epoch_fn: Callable[[], int] | None = None,
-        on_batch: Callable[[dict], None] | None = None,
+        on_batch: Callable[[ClipBatch | PaddingBatch], None] | None = None,
         rank: int = 0,
     ):
         super().__init__(
@@ -302,7 +307,7 @@ class ClipLoader(DataLoader):
         self._resume: dict | None = None
         self._epoch, self._done = 0, 0
 
-    def __iter__(self) -> Iterator[dict]:
+    def __iter__(self) -> Iterator[ClipBatch | PaddingBatch]:
         if self._epoch_fn is not None and hasattr(self.dataset, "set_epoch"):
             self.dataset.set_epoch(self._epoch_fn())
         self._epoch = getattr(self.dataset, "epoch", 0)
@@ -315,7 +320,7 @@ class ClipLoader(DataLoader):
         self._done = start
         return self._counted(super().__iter__())
 
-    def _counted(self, it: Iterator[dict]) -> Iterator[dict]:
+    def _counted(self, it: Iterator[ClipBatch | PaddingBatch]) -> Iterator[ClipBatch | PaddingBatch]:
         for batch in it:
             self._done += 1
             if self._on_batch is not None:

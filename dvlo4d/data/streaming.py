@@ -41,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from dvlo4d.data.clip_batch import ClipBatch, ReadReport
 from dvlo4d.data.datasets import TrainClipDataset, worker_slot
 from dvlo4d.data.remote import RemoteShardSet
 from dvlo4d.data.shards import ClipEntry, RawClip
@@ -222,7 +223,7 @@ class StreamingTrainDataset(TrainClipDataset):
             for j in range(self.num_batches)
         ]
 
-    def __iter__(self) -> Iterator[dict]:
+    def __iter__(self) -> Iterator[ClipBatch]:
         wid, nw = worker_slot()
         if nw != self.streams:
             raise ConfigError(f"the streaming dataset was planned for {self.streams} loader worker(s), runs in {nw}")
@@ -251,7 +252,7 @@ class StreamingTrainDataset(TrainClipDataset):
     def _take(self, i: int, bad: list[str], lost: list[str]) -> dict | None:
         return self._ahead.pop(i) if i in self._ahead else self._draw(i, bad, lost)
 
-    def _stream_batch(self, idx: list[int], later: Callable[[], Iterator[int]]) -> dict:
+    def _stream_batch(self, idx: list[int], later: Callable[[], Iterator[int]]) -> ClipBatch:
         bad: list[str] = []  # keys of the clips that failed (the datamodule counts distinct ones)
         lost: list[str] = []  # keys of the clips the network lost (counted apart, stop the run)
         samples = [self._take(i, bad, lost) for i in idx]
@@ -274,10 +275,10 @@ class StreamingTrainDataset(TrainClipDataset):
             raise DataFormatError(self.clips[idx[0]].key, "every clip of this worker's epoch is corrupt")
         self._last_good = good[-1]
         filled = [s if s is not None else good[k % len(good)] for k, s in enumerate(samples)]
-        batch = {**collate(filled, self.sub_clip_len, skipped), "corrupt_keys": bad}
+        read = ReadReport(corrupt_skipped=skipped, corrupt_keys=bad)
         if lost:
-            batch.update(network_lost_keys=lost, network_error=str(self._network_error))
-        return batch
+            read.network_lost_keys, read.network_error = lost, str(self._network_error)
+        return collate(filled, self.sub_clip_len, read)
 
 
 def streaming_dataset(

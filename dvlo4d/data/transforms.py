@@ -46,6 +46,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from dvlo4d.data.clip_batch import TENSOR_FIELDS, ClipBatch, ReadReport
 from dvlo4d.data.shards import RawClip
 from dvlo4d.errors import ConfigError
 from dvlo4d.geometry import se3_inverse
@@ -313,14 +314,13 @@ class ClipTransform:
         }
 
 
-TENSOR_KEYS = ("grids", "images", "lidar_to_image", "image_size", "rel_poses", "frame_index")
-
-
-def collate(samples: list[dict], sub_clip_len: int, corrupt_skipped: int = 0) -> dict:
-    """Stack B samples into the batch contract (INTERFACES.md) plus ``corrupt_skipped`` (int)."""
-    batch = {k: torch.stack([s[k] for s in samples]) for k in TENSOR_KEYS}
-    batch["keys"] = [s["key"] for s in samples]
-    batch["sequence"] = [s["sequence"] for s in samples]
-    batch["sub_clip_len"] = int(sub_clip_len)
-    batch["corrupt_skipped"] = int(corrupt_skipped)
-    return batch
+def collate(samples: list[dict], sub_clip_len: int, read: ReadReport | None = None) -> ClipBatch:
+    """Stack B samples (the transform's dicts) into a :class:`ClipBatch` (docs/INTERFACES.md),
+    with what reading them met (``read``: nothing by default)."""
+    return ClipBatch(
+        **{k: torch.stack([s[k] for s in samples]) for k in TENSOR_FIELDS},
+        keys=[s["key"] for s in samples],
+        sequence=[s["sequence"] for s in samples],
+        sub_clip_len=int(sub_clip_len),
+        read=read if read is not None else ReadReport(),
+    )

@@ -69,7 +69,7 @@ class TrainingTally(L.Callback):
     def on_train_batch_end(
         self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any, batch_idx: int
     ) -> None:
-        B, T = batch["rel_poses"].shape[:2]  # (B, T, 4, 4): B clips of T pairs
+        B, T = batch.clips, batch.pairs  # a ClipBatch of B clips of T pairs
         t = self.tally
         t.batches += 1
         t.clips += int(B)

@@ -26,6 +26,7 @@ from tqdm import tqdm
 
 from dvlo4d.checkpoint import load_trained
 from dvlo4d.data import kitti
+from dvlo4d.data.clip_batch import ChunkPosition, ClipBatch
 from dvlo4d.data.shards import RawClip, ShardSet, read_kitti_clip
 from dvlo4d.data.transforms import ClipTransform, collate
 from dvlo4d.errors import ConfigError
@@ -65,7 +66,9 @@ def shard_source(shards: ShardSet, seq: str) -> SequenceSource:
     )
 
 
-def sequence_chunks(source: SequenceSource, transform: ClipTransform, chunk_len: int) -> Iterator[tuple[dict, RawClip]]:
+def sequence_chunks(
+    source: SequenceSource, transform: ClipTransform, chunk_len: int
+) -> Iterator[tuple[ClipBatch, RawClip]]:
     """(batch (B = 1), raw frames) of ``chunk_len`` pairs of one sequence in frame order (pairs
     of frames ``frame_step`` apart); consecutive chunks share their boundary frame."""
     step = transform.frame_step
@@ -74,12 +77,8 @@ def sequence_chunks(source: SequenceSource, transform: ClipTransform, chunk_len:
         stop = min(start + chunk_len, pairs)
         raw = source.read(start * step, stop * step)
         batch = collate([transform(raw, 0, False, source.sequence)], 1)
-        batch.update(chunk_index=k, is_first_chunk=k == 0, is_last_chunk=stop == pairs)
+        batch.chunk = ChunkPosition(k, k == 0, stop == pairs)
         yield batch, raw
-
-
-def _to_device(batch: dict, device: torch.device) -> dict:
-    return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
 
 
 def truncated(source: SequenceSource, frames: int | None) -> SequenceSource:
@@ -124,8 +123,8 @@ def predict_sequence(
         total=pairs, desc=f"sequence {source.sequence}", unit="pair", disable=not progress or lines is not None
     ) as bar:
         for batch, raw in sequence_chunks(source, transform, chunk_len):
-            memory = chunk_memory(net, memory, batch["is_first_chunk"], 1, device)
-            pred, memory = predict_chunk(net, _to_device(batch, device), memory)
+            memory = chunk_memory(net, memory, batch.clip_start, 1, device)
+            pred, memory = predict_chunk(net, batch.to(device), memory)
             out.append(pred[0].double().cpu().numpy())
             gt.append(raw.rel_poses)
             bar.update(pred.shape[1])

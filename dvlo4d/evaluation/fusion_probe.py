@@ -16,16 +16,15 @@ image is noise; ``dvlo4d study --diagnose`` reports both.
 
 from __future__ import annotations
 
-from typing import Any
-
 import torch
 
+from dvlo4d.data.clip_batch import ClipBatch
 from dvlo4d.evaluation.interventions import Intervened
 from dvlo4d.model.fusion import GlobalAdaptiveFusion, LevelFusion, camera_references
 
 
 @torch.no_grad()
-def image_dependence(net: torch.nn.Module, batch: dict[str, Any], frame: int = 0, seed: int = 0) -> list[dict]:
+def image_dependence(net: torch.nn.Module, batch: ClipBatch, frame: int = 0, seed: int = 0) -> list[dict]:
     """Per fusing level, in the network's module order (empty for a LiDAR-only network):
     ``points_seen``, ``gate_image``, ``image_term`` and ``noise_change`` of frame ``frame`` of
     ``batch`` (module docstring)."""
@@ -45,7 +44,7 @@ def image_dependence(net: torch.nn.Module, batch: dict[str, Any], frame: int = 0
 
     hooks = [m.register_forward_hook(keep_mask) for m in levels_]
     hooks += [m.global_fusion.register_forward_hook(keep_inputs) for m in levels_]
-    args = (batch["grids"][:, frame], batch["images"][:, frame], batch["lidar_to_image"][:, frame], batch["image_size"])
+    args = (batch.grids[:, frame], batch.images[:, frame], batch.lidar_to_image[:, frame], batch.image_size)
     was_training = net.training
     net.eval()
     try:

@@ -100,9 +100,8 @@ def probe_pairs(module: WithNetwork, clips: list[RawClip], transform: ClipTransf
     net.eval()
     try:
         device = next(net.parameters()).device
-        batch = collate([transform(c) for c in clips], sub_clip_len=1)
-        batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
-        frames = [encode_frame(net, batch, i) for i in range(batch["grids"].shape[1])]  # each once
+        batch = collate([transform(c) for c in clips], sub_clip_len=1).to(device)
+        frames = [encode_frame(net, batch, i) for i in range(batch.pairs + 1)]  # each once
         pairs = range(len(frames) - 1)
         B = len(clips)
         yaw, normal = _single_pair_poses(net, frames, [(i, i + 1) for i in pairs], B, device)
@@ -110,7 +109,7 @@ def probe_pairs(module: WithNetwork, clips: list[RawClip], transform: ClipTransf
         yaw_same, same = _single_pair_poses(net, frames, [(i, i) for i in pairs], B, device)
     finally:
         net.train(was_training)
-    rel = batch["rel_poses"].transpose(0, 1).cpu().numpy()  # (F-1, B, 4, 4)
+    rel = batch.rel_poses.transpose(0, 1).cpu().numpy()  # (F-1, B, 4, 4)
     truth, true_yaw = rel[..., 0, 3], yaw_deg(rel[..., :3, :3])  # (F-1, B)
     fwd = normal[..., 0]
     return PairProbe(

@@ -3,8 +3,9 @@
 Below both :mod:`dvlo4d.training` (the LightningModule trains through :func:`walk_pairs`) and
 :mod:`dvlo4d.evaluation` (which scores a :class:`TrainedNetwork` read by
 :func:`dvlo4d.checkpoint.load_trained`, or the LightningModule itself: anything with ``cfg`` and
-``net``). A batch holds B clips of T pairs (docs/INTERFACES.md): ``grids`` (B, T+1, ...),
-``images``, ``lidar_to_image``, ``image_size`` and ``rel_poses`` (B, T, 4, 4).
+``net``). A batch is a :class:`dvlo4d.data.clip_batch.ClipBatch` of B clips of T pairs
+(docs/INTERFACES.md), read here by its fields (the network package does not import the data
+package): ``grids`` (B, T+1, ...), ``images``, ``lidar_to_image``, ``image_size``, ``pairs``.
 """
 
 from __future__ import annotations
@@ -16,8 +17,6 @@ import torch
 
 from dvlo4d.geometry import qt_to_matrix
 from dvlo4d.model.network import DVLO4D
-
-FRAME_KEYS = ("grids", "images", "lidar_to_image")
 
 
 class WithNetwork(Protocol):
@@ -43,7 +42,7 @@ class TrainedNetwork:
         self.net.eval()
         return self
 
-    def predict_chunk(self, batch: dict[str, Any], memory: Any) -> tuple[torch.Tensor, Any]:
+    def predict_chunk(self, batch: Any, memory: Any) -> tuple[torch.Tensor, Any]:
         return predict_chunk(self.net, batch, memory)
 
 
@@ -52,14 +51,13 @@ def predicted_pose(out: Any) -> torch.Tensor:
     return qt_to_matrix(out.q_re, out.t_re)
 
 
-def encode_frame(net: DVLO4D, batch: dict[str, Any], i: int) -> Any:
+def encode_frame(net: DVLO4D, batch: Any, i: int) -> Any:
     """Encoding of frame i of every clip of the batch (point + image pyramids, fused)."""
-    g, im, l2i = (batch[k] for k in FRAME_KEYS)
-    return net.encode(g[:, i], im[:, i], l2i[:, i], batch["image_size"])
+    return net.encode(batch.grids[:, i], batch.images[:, i], batch.lidar_to_image[:, i], batch.image_size)
 
 
 def walk_pairs(
-    net: DVLO4D, batch: dict[str, Any], start: int, stop: int, memory: Any, hide_memory: bool = False
+    net: DVLO4D, batch: Any, start: int, stop: int, memory: Any, hide_memory: bool = False
 ) -> tuple[list[Any], Any]:
     """Network outputs of pairs ``start..stop-1``, the memory carried through; each frame is
     encoded once (a frame is the current frame of one pair and the previous of the next).
@@ -84,7 +82,7 @@ def chunk_memory(net: Any, memory: Any, clip_start: bool, batch_size: int, devic
     return net.init_memory(batch_size, device) if clip_start or memory is None else memory
 
 
-def predict_chunk(net: DVLO4D, batch: dict[str, Any], memory: Any) -> tuple[torch.Tensor, Any]:
+def predict_chunk(net: DVLO4D, batch: Any, memory: Any) -> tuple[torch.Tensor, Any]:
     """Relative poses (B, T, 4, 4) of every pair of a chunk, the memory carried through."""
-    outs, memory = walk_pairs(net, batch, 0, batch["rel_poses"].shape[1], memory)
+    outs, memory = walk_pairs(net, batch, 0, batch.pairs, memory)
     return torch.stack([predicted_pose(out) for out in outs], dim=1), memory

@@ -23,8 +23,6 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from dvlo4d.study.results import Results
 from dvlo4d.study.rows import Row, row_overrides
 
@@ -110,7 +108,7 @@ def _budget_callback():
                 trainer.should_stop = True
 
         def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
-            self.pairs += int(np.prod(batch["rel_poses"].shape[:2])) * trainer.world_size
+            self.pairs += batch.clips * batch.pairs * trainer.world_size
             self.train_s = time.perf_counter() - self._t0
             if self.budget.steps is not None:
                 done = trainer.global_step >= self.budget.steps

@@ -352,8 +352,9 @@ class PreemptionHandler(L.Callback):
         return self._deadline is not None and self.clock() >= self._deadline
 
     def _note_network_loss(self, batch: Any) -> None:
-        if isinstance(batch, dict) and batch.get("network_lost_keys") and self.network_failure is None:
-            self.network_failure = str(batch.get("network_error") or "the shard server cannot be reached")
+        read = getattr(batch, "read", None)  # a ClipBatch's or PaddingBatch's ReadReport
+        if read is not None and read.network_lost_keys and self.network_failure is None:
+            self.network_failure = read.network_error or "the shard server cannot be reached"
 
     def on_train_batch_end(self, trainer: L.Trainer, *args: Any) -> None:
         # every rank takes part in the reduction, so every rank saves and stops at the same batch

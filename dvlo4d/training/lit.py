@@ -29,7 +29,8 @@ import torch
 from omegaconf import DictConfig
 
 from dvlo4d.config import from_dict, is_composed, to_dict
-from dvlo4d.data.batch_plan import BatchPlan, micro_batches, plan_batches
+from dvlo4d.data.batch_plan import BatchPlan, plan_batches
+from dvlo4d.data.clip_batch import ClipBatch, PaddingBatch
 from dvlo4d.errors import TrainingError
 from dvlo4d.model.layers import synchronise_batchnorm
 from dvlo4d.model.network import DVLO4D
@@ -97,7 +98,7 @@ class DVLO4DModule(L.LightningModule):
 
     # ------------------------------------------------------------------ the training step
 
-    def walk_pairs(self, batch: dict[str, Any], start: int, stop: int, memory: Any) -> tuple[list[Any], Any]:
+    def walk_pairs(self, batch: ClipBatch, start: int, stop: int, memory: Any) -> tuple[list[Any], Any]:
         """Network outputs of pairs ``start..stop-1`` (:func:`dvlo4d.model.predict.walk_pairs`).
         During the memory warm-up (``optim.memory_warmup_epochs``) every training pair sees empty
         banks: the pose must come from the pair itself before the TIU may lean on the pose
@@ -105,10 +106,10 @@ class DVLO4DModule(L.LightningModule):
         warmup = self.training and self.current_epoch < self.cfg.optim.memory_warmup_epochs
         return walk_pairs(self.net, batch, start, stop, memory, hide_memory=warmup)
 
-    def run_sub_clip(self, batch: dict[str, Any], start: int, stop: int, memory: Any):
+    def run_sub_clip(self, batch: ClipBatch, start: int, stop: int, memory: Any):
         """Forward pairs ``start..stop-1``; returns (the CAL of Eq. 10, per-frame losses, memory)."""
         outs, memory = self.walk_pairs(batch, start, stop, memory)
-        frames = [self.pair_losses(out, batch["rel_poses"][:, i]) for i, out in zip(range(start, stop), outs)]
+        frames = [self.pair_losses(out, batch.rel_poses[:, i]) for i, out in zip(range(start, stop), outs)]
         return collective_average_loss(frames), frames, memory
 
     def pair_losses(self, out: Any, rel_pose: torch.Tensor) -> FrameLosses:
@@ -117,26 +118,25 @@ class DVLO4DModule(L.LightningModule):
         c = self.cfg.loss
         return frame_loss(self.pose_loss, rel_pose, out.q, out.t, *refined, list(c.alpha), c.beta)
 
-    def training_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+    def training_step(self, batch: ClipBatch, batch_idx: int) -> None:
         """One batch = the clips of one optimizer step of this rank: ``accumulation`` micro-batches
-        (:func:`dvlo4d.data.batch_plan.micro_batches`). Each sub-clip group
+        (:meth:`~dvlo4d.data.clip_batch.ClipBatch.micro_batches`). Each sub-clip group
         (:func:`~dvlo4d.training.sub_clips.sub_clip_groups`) is one optimizer step on the mean
         CAL over its sub-clips and the micro-batches, i.e. the step of one batch of all those
         clips (every loss is a batch mean); each micro-batch carries its own memory, empty at the
         clip's first frame."""
         torch.manual_seed(step_seed(self.cfg.run.seed, self.global_step, self.global_rank))
         t0 = time.perf_counter()
-        B, T = batch["rel_poses"].shape[:2]
-        T_s = int(batch.get("sub_clip_len", self.cfg.data.sub_clip_len))
-        parts = micro_batches(batch, self.batch_plan.accumulation if self.batch_plan else 1)
-        memories = [chunk_memory(self.net, None, True, len(p["rel_poses"]), self.device) for p in parts]
+        B, T = batch.clips, batch.pairs
+        parts = batch.micro_batches(self.batch_plan.accumulation if self.batch_plan else 1)
+        memories = [chunk_memory(self.net, None, True, p.clips, self.device) for p in parts]  # a clip's start
         logs: list[dict[str, float]] = []
-        for group in sub_clip_groups(T, T_s, self.cfg.optim.sub_clips_per_step):
-            logs += self._optimizer_step(group, parts, memories, list(batch.get("keys", [])))
-        self._log_training(logs, B, B * T / (time.perf_counter() - t0), float(batch.get("corrupt_total", 0)))
+        for group in sub_clip_groups(T, batch.sub_clip_len, self.cfg.optim.sub_clips_per_step):
+            logs += self._optimizer_step(group, parts, memories, batch.keys)
+        self._log_training(logs, B, B * T / (time.perf_counter() - t0), float(batch.read.corrupt_total))
 
     def _optimizer_step(
-        self, group: list[SubClip], parts: list[dict[str, Any]], memories: list[Any], keys: list[str]
+        self, group: list[SubClip], parts: list[ClipBatch], memories: list[Any], keys: list[str]
     ) -> list[dict[str, float]]:
         """One optimizer step on the mean CAL of a sub-clip group over the micro-batches (their
         memories carried on in place, detached: truncated BPTT); skipped, and counted, when a loss
@@ -154,7 +154,7 @@ class DVLO4DModule(L.LightningModule):
                 done.append((loss, frames))
                 # collective: under DDP a rank that skipped its backward alone would hang the others
                 if not self.trainer.strategy.reduce_boolean_decision(bool(torch.isfinite(loss)), all=True):
-                    self.nonfinite.skip("loss", list(part.get("keys", [])))
+                    self.nonfinite.skip("loss", part.keys)
                     finite = False
                 elif finite:
                     with backward_sync(self.trainer.strategy, last=len(done) == backwards):
@@ -225,7 +225,7 @@ class DVLO4DModule(L.LightningModule):
     # ------------------------------------------------------------------ validation
 
     @torch.no_grad()
-    def predict_chunk(self, batch: dict[str, Any], memory: Any) -> tuple[torch.Tensor, Any]:
+    def predict_chunk(self, batch: ClipBatch, memory: Any) -> tuple[torch.Tensor, Any]:
         """Relative poses (B, T, 4, 4) of every pair of a chunk, the memory carried through."""
         return predict_chunk(self.net, batch, memory)
 
@@ -236,7 +236,7 @@ class DVLO4DModule(L.LightningModule):
         broadcast_from_rank0(self.net.buffers())
         self.validation.start()
 
-    def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+    def validation_step(self, batch: ClipBatch | PaddingBatch, batch_idx: int) -> None:
         self.validation.score(self.net, batch, self.predict_chunk)
 
     def on_validation_epoch_end(self) -> None:

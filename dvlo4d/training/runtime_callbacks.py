@@ -59,7 +59,7 @@ class ProgressLines(L.Callback):
     ) -> None:
         if not self.enabled:
             return
-        rel = batch.get("rel_poses") if isinstance(batch, dict) else None
+        rel = getattr(batch, "rel_poses", None)  # (B, T, 4, 4) of a ClipBatch
         if rel is not None:
             self._pairs += int(rel.shape[0]) * int(rel.shape[1])
         now, step = self.clock(), int(trainer.global_step)

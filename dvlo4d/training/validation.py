@@ -15,13 +15,14 @@ from typing import Any
 import torch
 from torch import nn
 
+from dvlo4d.data.clip_batch import ClipBatch, PaddingBatch
 from dvlo4d.evaluation.metrics_torch import OdometryMetric
 from dvlo4d.model.predict import chunk_memory
 from dvlo4d.training.ranks import sum_over_ranks
 
 log = logging.getLogger(__name__)
 
-Predict = Callable[[dict[str, Any], Any], tuple[torch.Tensor, Any]]  # (batch, memory) -> (poses, memory)
+Predict = Callable[[ClipBatch, Any], tuple[torch.Tensor, Any]]  # (batch, memory) -> (poses, memory)
 
 
 class SequenceValidation(nn.Module):
@@ -40,17 +41,17 @@ class SequenceValidation(nn.Module):
         self.metric.reset()
         self.results, self._memory, self._skipped = {}, None, []
 
-    def score(self, net: Any, batch: dict[str, Any], predict: Predict) -> None:
+    def score(self, net: Any, batch: ClipBatch | PaddingBatch, predict: Predict) -> None:
         """Predict and score one chunk (B sequences' consecutive pairs) with ``predict``."""
-        self._skipped += list(batch.get("corrupt_keys", []))
-        if batch.get("padding", False):
-            return  # a rank without a validation sequence: nothing to score (see ClipDataModule)
-        rel = batch["rel_poses"]  # (B, T, 4, 4)
-        memory = chunk_memory(net, self._memory, batch.get("is_first_chunk", True), rel.shape[0], rel.device)
+        self._skipped += batch.read.corrupt_keys
+        if isinstance(batch, PaddingBatch):
+            return  # nothing to score (a rank without a validation sequence, see ClipDataModule)
+        rel = batch.rel_poses  # (B, T, 4, 4)
+        memory = chunk_memory(net, self._memory, batch.clip_start, batch.clips, rel.device)
         pred, self._memory = predict(batch, memory)  # (B, T, 4, 4)
-        frames = batch["frame_index"][:, 1:]  # pair i ends at frame i+1
-        for b in range(rel.shape[0]):
-            self.metric.update([batch["sequence"][b]] * pred.shape[1], frames[b], pred[b], rel[b])
+        frames = batch.frame_index[:, 1:]  # pair i ends at frame i+1
+        for b in range(batch.clips):
+            self.metric.update([batch.sequence[b]] * pred.shape[1], frames[b], pred[b], rel[b])
 
     def finish(self, step: int, device: torch.device) -> dict[str, torch.Tensor]:
         """The figures of every rank's pairs (``t_rel/<seq>``, ``t_rel_mean``, ...), with the

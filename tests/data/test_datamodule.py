@@ -14,6 +14,7 @@ import torch
 
 from dvlo4d.config import load_config
 from dvlo4d.data import shards as S
+from dvlo4d.data.clip_batch import ClipBatch, PaddingBatch
 from dvlo4d.data.datamodule import ClipDataModule, assign_sequences
 from dvlo4d.data.datasets import epoch_batches
 from dvlo4d.errors import ConfigError, DataFormatError
@@ -61,7 +62,7 @@ def module(data: dict, rank: int = 0, world: int = 1, seed: int = 5, stage: str 
 
 def epoch_keys(dm: ClipDataModule, epoch: int) -> list[list[str]]:
     dm.set_epoch(epoch)
-    return [b["keys"] for b in dm.train_dataloader()]
+    return [b.keys for b in dm.train_dataloader()]
 
 
 ALL_KEYS = [f"{s}_{f:06d}" for s in ("00", "01") for f in range(0, 37, 2)]  # 38 clips
@@ -103,26 +104,26 @@ def test_epoch_order_is_a_pure_function():
 def test_workers_do_not_change_the_content(data):
     a = next(iter(module(data, num_workers=0).train_dataloader()))
     b = next(iter(module(data, num_workers=2).train_dataloader()))
-    assert a["keys"] == b["keys"]
+    assert a.keys == b.keys
     for k in ("grids", "images", "lidar_to_image", "rel_poses", "frame_index"):
-        assert torch.equal(a[k], b[k]), k
+        assert torch.equal(getattr(a, k), getattr(b, k)), k
 
 
 def test_batch_contract_frames_in_order_and_ground_truth(data):
     dm = module(data, augment=False)
     batch = next(iter(dm.train_dataloader()))
     T = 4
-    assert batch["grids"].shape == (B, T + 1, 3, 16, 128) and batch["grids"].dtype == torch.float32
-    assert batch["images"].shape == (B, T + 1, 1, 3, 32, 96) and batch["lidar_to_image"].shape == (B, T + 1, 1, 3, 4)
-    assert batch["rel_poses"].shape == (B, T, 4, 4) and batch["image_size"].tolist() == [[[20, 60]]] * B
-    assert batch["sub_clip_len"] == 3 and batch["corrupt_skipped"] == 0
-    for b, key in enumerate(batch["keys"]):
+    assert batch.grids.shape == (B, T + 1, 3, 16, 128) and batch.grids.dtype == torch.float32
+    assert batch.images.shape == (B, T + 1, 1, 3, 32, 96) and batch.lidar_to_image.shape == (B, T + 1, 1, 3, 4)
+    assert batch.rel_poses.shape == (B, T, 4, 4) and batch.image_size.tolist() == [[[20, 60]]] * B
+    assert batch.sub_clip_len == 3 and batch.read.corrupt_skipped == 0
+    for b, key in enumerate(batch.keys):
         seq, first = key.split("_")
-        assert batch["sequence"][b] == seq and "." not in key
-        assert batch["frame_index"][b].tolist() == list(range(int(first), int(first) + T + 1))
+        assert batch.sequence[b] == seq and "." not in key
+        assert batch.frame_index[b].tolist() == list(range(int(first), int(first) + T + 1))
         P = data["truth"][seq]["P"][int(first) : int(first) + T + 1]
-        assert torch.allclose(batch["rel_poses"][b].double(), torch.from_numpy(se3_inverse(P[:-1]) @ P[1:]), atol=1e-5)
-    T_s = batch["sub_clip_len"]
+        assert torch.allclose(batch.rel_poses[b].double(), torch.from_numpy(se3_inverse(P[:-1]) @ P[1:]), atol=1e-5)
+    T_s = batch.sub_clip_len
     walked = [i for s in range(0, T, T_s) for i in range(s, min(s + T_s, T))]  # the module's sub-clip walk
     assert walked == list(range(T))
 
@@ -132,16 +133,16 @@ def test_five_hz_training_clips(data):
         module(data, frame_step=2)
     dm = module(data, frame_step=2, clip_len=2, sub_clip_len=2, augment=False)  # a sub-clip fits in a clip
     batch = next(iter(dm.train_dataloader()))
-    assert batch["rel_poses"].shape == (B, 2, 4, 4) and batch["grids"].shape[1] == 3
-    for b, key in enumerate(batch["keys"]):
+    assert batch.rel_poses.shape == (B, 2, 4, 4) and batch.grids.shape[1] == 3
+    for b, key in enumerate(batch.keys):
         seq, first = key.split("_")
         f = int(first)
-        assert batch["frame_index"][b].tolist() == [f, f + 2, f + 4]
+        assert batch.frame_index[b].tolist() == [f, f + 2, f + 4]
         P = data["truth"][seq]["P"]
         ten_hz = [se3_inverse(P[i]) @ P[i + 1] for i in range(f, f + 4)]
         for k in range(2):
             expect = torch.from_numpy(ten_hz[2 * k] @ ten_hz[2 * k + 1])
-            assert torch.allclose(batch["rel_poses"][b, k].double(), expect, atol=1e-5)
+            assert torch.allclose(batch.rel_poses[b, k].double(), expect, atol=1e-5)
 
 
 @pytest.mark.slow
@@ -163,10 +164,10 @@ def test_resume_skips_consumed_batches_without_reading_them(data, monkeypatch, w
     resumed.set_epoch(1)
     resumed.load_state_dict(state)
     rest = list(resumed.train_dataloader())
-    assert [b["keys"] for b in rest] == [b["keys"] for b in seen[3:]]
-    assert all(torch.equal(a["grids"], b["grids"]) for a, b in zip(rest, seen[3:]))
+    assert [b.keys for b in rest] == [b.keys for b in seen[3:]]
+    assert all(torch.equal(a.grids, b.grids) for a, b in zip(rest, seen[3:]))
     if workers == 0:
-        assert sorted(reads) == sorted(k for b in seen[3:] for k in b["keys"])
+        assert sorted(reads) == sorted(k for b in seen[3:] for k in b.keys)
     assert resumed.state_dict() == {"epoch": 1, "batches_done": len(seen)}
     resumed.set_epoch(2)  # a resume state applies to its own epoch only
     assert len(list(resumed.train_dataloader())) == len(seen)
@@ -202,11 +203,11 @@ def test_corrupt_members_are_skipped_counted_and_warned(data, tmp_path, caplog, 
     paths = [_truncate_member(tmp_path / "train", v) for v in (v1, v2)]
     with caplog.at_level(logging.WARNING, logger="dvlo4d.data.datasets"):
         batches = list(dm.train_dataloader())
-    assert len(batches) == len(dm.train_dataloader()) and all(len(b["keys"]) == B for b in batches)
-    assert dm.corrupt_samples == 2 and [b["corrupt_skipped"] for b in batches].count(1) == 2
+    assert len(batches) == len(dm.train_dataloader()) and all(len(b.keys) == B for b in batches)
+    assert dm.corrupt_samples == 2 and [b.read.corrupt_skipped for b in batches].count(1) == 2
     for j, v in ((j1, v1), (j2, v2)):
-        assert v not in batches[j]["keys"] and batches[j]["keys"][0] == batches[j]["keys"][1]
-        assert batches[j]["corrupt_skipped"] == 1
+        assert v not in batches[j].keys and batches[j].keys[0] == batches[j].keys[1]
+        assert batches[j].read.corrupt_skipped == 1
     if workers == 0:  # the workers' log records do not reach caplog
         msgs = [r.getMessage() for r in caplog.records]
         assert len(msgs) == 1, "the second warning falls inside the rate-limit interval"
@@ -227,38 +228,38 @@ def test_validation_streams_whole_sequences_balanced_over_ranks(data):
             assert len(chunks) == len(loader)
             by_seq: dict[str, list[dict]] = {}
             for c in chunks:
-                by_seq.setdefault(c["sequence"][0], []).append(c)
+                by_seq.setdefault(c.sequence[0], []).append(c)
             for seq, cs in by_seq.items():
-                assert [c["chunk_index"] for c in cs] == list(range(len(cs)))
-                assert [c["is_first_chunk"] for c in cs] == [True] + [False] * (len(cs) - 1)
-                assert [c["is_last_chunk"] for c in cs] == [False] * (len(cs) - 1) + [True]
-                frames = [cs[0]["frame_index"][0, 0].item()] + [f for c in cs for f in c["frame_index"][0, 1:].tolist()]
+                assert [c.chunk.index for c in cs] == list(range(len(cs)))
+                assert [c.chunk.is_first for c in cs] == [True] + [False] * (len(cs) - 1)
+                assert [c.chunk.is_last for c in cs] == [False] * (len(cs) - 1) + [True]
+                frames = [cs[0].frame_index[0, 0].item()] + [f for c in cs for f in c.frame_index[0, 1:].tolist()]
                 assert frames == list(range(lengths[seq] + 1))
                 P = data["truth"][seq]["P"]
-                rel = torch.cat([c["rel_poses"][0] for c in cs]).double()
+                rel = torch.cat([c.rel_poses[0] for c in cs]).double()
                 assert torch.allclose(rel, torch.from_numpy(se3_inverse(P[:-1]) @ P[1:]), atol=1e-5)
-                assert all(c["grids"].shape[0] == 1 and c["rel_poses"].shape[1] <= 4 for c in cs)
+                assert all(c.grids.shape[0] == 1 and c.rel_poses.shape[1] <= 4 for c in cs)
             got += list(by_seq)
         assert sorted(got) == ["07", "08", "09"]  # every sequence on exactly one rank
     test = module(data, stage="test").test_dataloader()
-    assert {c["sequence"][0] for c in test} == {"09"}
+    assert {c.sequence[0] for c in test} == {"09"}
 
 
 def test_validation_at_five_hz_and_corrupt_chunk(data, tmp_path):
     dm = module(data, stage="validate", frame_step=2, val_sequences="[07]")
     chunks = list(dm.val_dataloader())
-    assert [c["frame_index"][0].tolist() for c in chunks] == [[0, 2, 4, 6, 8], [8, 10, 12, 14, 16], [16, 18, 20, 22]]
+    assert [c.frame_index[0].tolist() for c in chunks] == [[0, 2, 4, 6, 8], [8, 10, 12, 14, 16], [16, 18, 20, 22]]
     P = data["truth"]["07"]["P"]
     expect = torch.from_numpy(se3_inverse(P[18]) @ P[20])
-    assert torch.allclose(chunks[2]["rel_poses"][0, 1].double(), expect, atol=1e-5)
+    assert torch.allclose(chunks[2].rel_poses[0, 1].double(), expect, atol=1e-5)
     shutil.copytree(data["root"] / "val", tmp_path / "val")
     # cut the stored chunk of frames 4..8 at frame 5: output chunks 1 (frames 4..8) and 2 (8..12) are lost
     dm = module(data, stage="validate", val_shards=tmp_path / "val", val_sequences="[07]", max_corrupt_fraction=0.5)
     _truncate_member(tmp_path / "val", "07_000004", "001.png")  # while the job runs
     chunks = list(dm.val_dataloader())
-    assert [c["chunk_index"] for c in chunks] == [0, 3, 4, 5]
-    assert [c["is_first_chunk"] for c in chunks] == [True, True, False, False]
-    assert chunks[1]["corrupt_skipped"] == 2 and dm.corrupt_samples == 2
+    assert [c.chunk.index for c in chunks] == [0, 3, 4, 5]
+    assert [c.chunk.is_first for c in chunks] == [True, True, False, False]
+    assert chunks[1].read.corrupt_skipped == 2 and dm.corrupt_samples == 2
 
 
 def test_setup_errors(data, tmp_path):
@@ -285,8 +286,8 @@ class _Recorder(L.LightningModule):
         self.seen: list[tuple[int, tuple[str, ...]]] = []
 
     def training_step(self, batch, batch_idx):
-        self.seen.append((self.current_epoch, tuple(batch["keys"])))
-        return (self.w * batch["rel_poses"].mean()).sum()
+        self.seen.append((self.current_epoch, tuple(batch.keys)))
+        return (self.w * batch.rel_poses.mean()).sum()
 
     def configure_optimizers(self):
         return torch.optim.SGD(self.parameters(), lr=0.0)
@@ -354,10 +355,10 @@ def test_clip_cache_serves_exactly_what_the_shards_give(data):
         got, want = _batches(cached, epoch), _batches(plain, epoch)
         assert len(got) == len(want) > 0
         for g, w in zip(got, want):
-            assert g["keys"] == w["keys"]
+            assert g.keys == w.keys
             for k in ("grids", "images", "lidar_to_image", "image_size", "rel_poses", "frame_index"):
-                assert torch.equal(g[k], w[k]), (epoch, k)
-            reversed_seen += int((g["frame_index"][:, 0] > g["frame_index"][:, -1]).sum())
+                assert torch.equal(getattr(g, k), getattr(w, k)), (epoch, k)
+            reversed_seen += int((g.frame_index[:, 0] > g.frame_index[:, -1]).sum())
         if epoch > 0:
             assert len(reads) == n_reads  # served from memory
     assert reversed_seen > 0
@@ -390,8 +391,14 @@ def test_chunks_lost_after_a_sequences_last_batch_are_counted_too(data, tmp_path
     _truncate_member(tmp_path / "val", "09_000012", "001.png")  # the last stored chunk (frames 12..14)
     loader = dm.val_dataloader()
     chunks = list(loader)
-    assert [c.get("chunk_index") for c in chunks] == [0, 1, 2, None] and len(chunks) == len(loader)
-    assert chunks[-1]["padding"] and chunks[-1]["corrupt_keys"] == ["09/chunk3"] and dm.corrupt_samples == 1
+    assert [c.chunk.index if isinstance(c, ClipBatch) else None for c in chunks] == [0, 1, 2, None] and len(
+        chunks
+    ) == len(loader)
+    assert (
+        isinstance(chunks[-1], PaddingBatch)
+        and chunks[-1].read.corrupt_keys == ["09/chunk3"]
+        and dm.corrupt_samples == 1
+    )
 
 
 def test_an_unreachable_server_fails_an_evaluation_instead_of_shrinking_it(data, monkeypatch):

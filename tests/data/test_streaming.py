@@ -68,15 +68,15 @@ def test_one_http_epoch_sees_the_local_clips_with_the_same_bytes(world):
     assert type(remote.train_shards) is RemoteShardSet and len(remote.train_dataloader()) == len(ALL_KEYS) // B
     got, want = run_epoch(remote, 0), run_epoch(local, 0)
     assert len(got) == len(want) == len(ALL_KEYS) // B
-    assert Counter(k for b in got for k in b["keys"]) == Counter(ALL_KEYS)
-    assert sum(b["corrupt_skipped"] for b in got) == 0
-    by_key = {k: b["grids"][i] for b in want for i, k in enumerate(b["keys"])}
+    assert Counter(k for b in got for k in b.keys) == Counter(ALL_KEYS)
+    assert sum(b.read.corrupt_skipped for b in got) == 0
+    by_key = {k: b.grids[i] for b in want for i, k in enumerate(b.keys)}
     for b in got:  # the transforms are seeded per (epoch, clip): equal grids = equal decoded bytes
-        assert all(torch.equal(b["grids"][i], by_key[k]) for i, k in enumerate(b["keys"]))
+        assert all(torch.equal(b.grids[i], by_key[k]) for i, k in enumerate(b.keys))
     entry = remote.train_shards.clips[5]
     blob = remote.train_shards.read_range(entry.shard, entry.offset, entry.nbytes)
     assert blob == (world["root"] / "train" / entry.shard).read_bytes()[entry.offset : entry.offset + entry.nbytes]
-    assert [b["keys"] for b in got] == remote.train_dataset().batch_keys(0)
+    assert [b.keys for b in got] == remote.train_dataset().batch_keys(0)
     # validation over HTTP: the same chunks, in frame order, with the memory reset flags
     val_remote = module(world, stage="validate", val_shards=server.url("val/"))
     val_local = module(world, stage="validate")
@@ -84,8 +84,8 @@ def test_one_http_epoch_sees_the_local_clips_with_the_same_bytes(world):
     a, b = list(val_remote.val_dataloader()), list(val_local.val_dataloader())
     val_shards = {c.shard for c in val_local.eval_shards["val"].clips}
     assert len([r for r in server.log[before:] if r[0].startswith("val/v")]) == len(val_shards) == 2  # one request each
-    assert [x["chunk_index"] for x in a] == [0, 1, 2] and [x["is_first_chunk"] for x in a] == [True, False, False]
-    assert all(torch.equal(x["grids"], y["grids"]) for x, y in zip(a, b)) and len(a) == len(b)
+    assert [x.chunk.index for x in a] == [0, 1, 2] and [x.chunk.is_first for x in a] == [True, False, False]
+    assert all(torch.equal(x.grids, y.grids) for x, y in zip(a, b)) and len(a) == len(b)
 
 
 def test_two_ranks_two_workers_disjoint_equal_and_pure(world):
@@ -93,11 +93,9 @@ def test_two_ranks_two_workers_disjoint_equal_and_pure(world):
     per_rank = []
     for rank in (0, 1):
         dm = module(world, rank=rank, size=2, num_workers=2, train_shards=url)
-        keys = [b["keys"] for b in run_epoch(dm, 3)]
+        keys = [b.keys for b in run_epoch(dm, 3)]
         assert keys == dm.train_dataset().batch_keys(3)  # what the pure plan says, in order
-        assert keys == [
-            b["keys"] for b in run_epoch(module(world, rank=rank, size=2, num_workers=2, train_shards=url), 3)
-        ]
+        assert keys == [b.keys for b in run_epoch(module(world, rank=rank, size=2, num_workers=2, train_shards=url), 3)]
         assert len(keys) == len(dm.train_dataloader()) == len(ALL_KEYS) // (2 * B)
         per_rank.append([k for b in keys for k in b])
     assert not set(per_rank[0]) & set(per_rank[1])
@@ -118,8 +116,8 @@ def test_resume_mid_epoch_over_http_matches_and_skips_consumed_shards(world, wor
     resumed.set_epoch(1)
     resumed.load_state_dict({"epoch": 1, "batches_done": 6})
     rest = list(resumed.train_dataloader())
-    assert [b["keys"] for b in rest] == [b["keys"] for b in full[6:]]
-    assert all(torch.equal(a["grids"], b["grids"]) for a, b in zip(rest, full[6:]))
+    assert [b.keys for b in rest] == [b.keys for b in full[6:]]
+    assert all(torch.equal(a.grids, b.grids) for a, b in zip(rest, full[6:]))
     assert resumed.state_dict() == {"epoch": 1, "batches_done": len(full)}
     served = server.log[first:]
     plan = resumed.train_dataset().plan(1)
@@ -134,12 +132,12 @@ def test_resume_mid_epoch_over_http_matches_and_skips_consumed_shards(world, wor
 def test_dropped_connection_is_retried_then_the_shard_rest_is_skipped_and_counted(world):
     server = world["server"]
     url = server.url("train/")
-    clean = [b["keys"] for b in run_epoch(module(world, train_shards=url), 2)]
+    clean = [b.keys for b in run_epoch(module(world, train_shards=url), 2)]
     shard = module(world).train_shards.clips[7].shard
     server.cut[shard] = (2, 40_000)  # two drops: remote_retries=2 reconnects, Range from where it stopped
     before = len(server.log)
     retried = run_epoch(module(world, train_shards=url), 2)
-    assert [b["keys"] for b in retried] == clean and sum(b["corrupt_skipped"] for b in retried) == 0
+    assert [b.keys for b in retried] == clean and sum(b.read.corrupt_skipped for b in retried) == 0
     tries = [r for r in server.log[before:] if r[0] == f"train/{shard}"]
     assert len(tries) == 3 and tries[1][1] == tries[0][2] and tries[2][1] == tries[1][2]  # resumed, not restarted
     server.cut[shard] = (None, 40_000)  # every response is cut: given up after 2 retries
@@ -150,8 +148,8 @@ def test_dropped_connection_is_retried_then_the_shard_rest_is_skipped_and_counte
     assert len(requests) == 3  # the first try and 2 retries, then no more requests for that shard
     assert len(skipped) == len(clean)  # the run goes on, same batch count
     lost = [c.key for c in module(world).train_shards.clips if c.shard == shard]
-    assert sum(b["corrupt_skipped"] for b in skipped) == len(lost)
-    seen = {k for b in skipped for k in b["keys"]}
+    assert sum(b.read.corrupt_skipped for b in skipped) == len(lost)
+    seen = {k for b in skipped for k in b.keys}
     assert seen == set(ALL_KEYS) - set(lost)
 
 
@@ -175,7 +173,7 @@ def test_a_stalled_connection_times_out_and_the_shard_rest_is_skipped(world):
     finally:
         server.cut.clear()
     lost = {c.key for c in module(world).train_shards.clips if c.shard == entry.shard}
-    assert len(batches) == len(ALL_KEYS) // B and sum(b["corrupt_skipped"] for b in batches) == len(lost)
+    assert len(batches) == len(ALL_KEYS) // B and sum(b.read.corrupt_skipped for b in batches) == len(lost)
     assert took < 40.0  # two 0.3 s timeouts (and a loaded machine's epoch), not the server's 2 x 60 s stall
 
 
@@ -205,7 +203,7 @@ def test_pipe_command_with_a_brace_pattern_streams_the_chosen_shards(world):
     chosen = {c.key for c in S.ShardSet(train).clips if c.shard <= "train-000003.tar"}
     assert {c.key for c in dm.train_shards.clips} == chosen and len(chosen) == 12
     batches = run_epoch(dm, 0)
-    assert Counter(k for b in batches for k in b["keys"]) == Counter(chosen)
+    assert Counter(k for b in batches for k in b.keys) == Counter(chosen)
     with pytest.raises(DataFormatError, match="cannot read"):
         RemoteShardSet(f"pipe:cat {tmp_missing(train)}/x.tar")
 

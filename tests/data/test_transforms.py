@@ -9,6 +9,7 @@ import torch
 
 from dvlo4d.data import kitti as K
 from dvlo4d.data import transforms as X
+from dvlo4d.data.clip_batch import TENSOR_FIELDS, ReadReport
 from dvlo4d.data.shards import RawClip, read_kitti_clip
 from dvlo4d.errors import ConfigError
 from dvlo4d.geometry import se3_inverse
@@ -246,7 +247,7 @@ def test_sample_contract_and_determinism(clip):
     assert a["grids"].shape == (9, 3, 16, 128) and a["images"].shape == (9, 1, 3, 32, 96)
     assert a["lidar_to_image"].shape == (9, 1, 3, 4) and a["rel_poses"].shape == (8, 4, 4)
     assert a["image_size"].tolist() == [list(IMAGE_HW)] and a["frame_index"].tolist() == list(range(9))
-    for k in X.TENSOR_KEYS:
+    for k in TENSOR_FIELDS:
         assert torch.equal(a[k], b[k])
     other = T(raw, 3, True)
     assert not torch.equal(a["rel_poses"], other["rel_poses"])
@@ -256,6 +257,6 @@ def test_sample_contract_and_determinism(clip):
         RawClip(raw.key, raw.sequence, raw.frame_index, raw.scans, raw.images, None, raw.lidar_to_image, raw.Tr)
     )
     assert torch.isnan(unlabeled["rel_poses"]).all()
-    batch = X.collate([a, b], sub_clip_len=3, corrupt_skipped=1)
-    assert batch["grids"].shape == (2, 9, 3, 16, 128) and batch["keys"] == [raw.key] * 2
-    assert batch["sub_clip_len"] == 3 and batch["corrupt_skipped"] == 1 and batch["image_size"].shape == (2, 1, 2)
+    batch = X.collate([a, b], sub_clip_len=3, read=ReadReport(corrupt_skipped=1))
+    assert batch.grids.shape == (2, 9, 3, 16, 128) and batch.keys == [raw.key] * 2
+    assert batch.sub_clip_len == 3 and batch.read.corrupt_skipped == 1 and batch.image_size.shape == (2, 1, 2)

@@ -49,7 +49,7 @@ class _Module:
 
 def _encode_truth(net, batch, i):
     # p_prev = R p_cur + t: frame i+1 sits at t_i in frame i (straight, near-zero rotation)
-    rel = batch["rel_poses"].double()
+    rel = batch.rel_poses.double()
     steps = torch.stack([rel[..., 0, 3], torch.rad2deg(torch.atan2(rel[..., 1, 0], rel[..., 0, 0]))], -1)
     return torch.cat([torch.zeros_like(steps[:, :1]), steps.cumsum(1)], 1)[:, i].float()  # (B, 2)
 

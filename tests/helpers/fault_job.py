@@ -47,7 +47,7 @@ class SendSignal(L.Callback):
                 os.kill(os.getpid(), self.sig)
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
-        self.keys.append(list(batch["keys"]))
+        self.keys.append(list(batch.keys))
         self.losses.append(float(trainer.callback_metrics["train/loss_step"]))
 
     def on_validation_batch_end(self, *args, **kwargs) -> None:

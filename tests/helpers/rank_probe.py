@@ -112,7 +112,7 @@ class RankProbe(L.Callback):
             {
                 "epoch": trainer.current_epoch,
                 "batch_idx": batch_idx,
-                "keys": list(batch["keys"]),
+                "keys": list(batch.keys),
                 "local_loss": self._local,
                 "logged_step_loss": float(trainer.callback_metrics["train/loss_step"]),
                 "global_step": trainer.global_step,

@@ -3,11 +3,13 @@ one clip, an epoch over ready-made batches, and callbacks that record or pre-emp
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import lightning as L
 import torch
 
+from dvlo4d.data.clip_batch import ClipBatch
 from dvlo4d.training.callbacks import PreemptionHandler
 from tests.helpers.paths import REPO
 
@@ -34,24 +36,14 @@ def tiny_overrides(world: dict[str, Path], run_root: Path, **extra: object) -> l
     return [f"{k}={v}" for k, v in base.items()]
 
 
-def first_clip(batch: dict, sub_clip_len: int, pairs: int | None = None) -> dict:
+def first_clip(batch: ClipBatch, sub_clip_len: int, pairs: int | None = None) -> ClipBatch:
     """A training batch cut to its first clip (B = 1 keeps a step cheap) and, with ``pairs``, to
     its first ``pairs`` pairs, with sub-clips of T_s."""
-    B, T = batch["rel_poses"].shape[:2]
-    cut = {
-        k: v[:1] if (torch.is_tensor(v) or isinstance(v, (list, tuple))) and len(v) == B else v
-        for k, v in batch.items()
-    }
+    cut = batch.select(slice(0, 1))
     if pairs is not None:  # per-frame tensors have T + 1 entries on dim 1, per-pair ones T
-        cut = {
-            k: v[:, : pairs + 1]
-            if torch.is_tensor(v) and v.dim() > 1 and v.shape[1] == T + 1
-            else v[:, :pairs]
-            if torch.is_tensor(v) and v.dim() > 1 and v.shape[1] == T
-            else v
-            for k, v in cut.items()
-        }
-    return {**cut, "sub_clip_len": sub_clip_len}
+        frames = {k: getattr(cut, k)[:, : pairs + 1] for k in ("grids", "images", "lidar_to_image", "frame_index")}
+        cut = dataclasses.replace(cut, **frames, rel_poses=cut.rel_poses[:, :pairs])
+    return dataclasses.replace(cut, sub_clip_len=sub_clip_len)
 
 
 class _Batches(torch.utils.data.Dataset):
@@ -65,7 +57,7 @@ class _Batches(torch.utils.data.Dataset):
         return self.batches[i]
 
 
-def train_on(module, batches: list[dict]):
+def train_on(module, batches: list[ClipBatch]):
     """One epoch of ``module.training_step`` over ready-made batches (a real Lightning loop on the
     CPU, no logger, checkpoint or validation); returns the trainer."""
     import lightning as L
@@ -96,7 +88,7 @@ class RecordSteps(L.Callback):
         self.batches: list[int] = []
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
-        self.keys.append(list(batch["keys"]))
+        self.keys.append(list(batch.keys))
         self.losses.append(float(trainer.callback_metrics["train/loss_step"]))
         self.batches.append(int(trainer.callback_metrics["train/batch"]))
 

@@ -9,11 +9,13 @@ import pytest
 import torch
 
 from dvlo4d.config import load_config, to_dict
+from dvlo4d.data.clip_batch import ClipBatch
 from dvlo4d.model import pose_solver
 from dvlo4d.model.precision import compose_pose, float32_region
 from dvlo4d.model.refinement import warp_points
 from dvlo4d.training.lit import DVLO4DModule
 from dvlo4d.training.losses import PoseLoss
+from tests.helpers.batches import clip_batch
 from tests.helpers.network import street_inputs
 from tests.helpers.paths import REPO
 from tests.helpers.tiny_runs import RecordSteps, tiny_overrides
@@ -53,23 +55,25 @@ def test_geometry_runs_in_float32_under_bf16_autocast(monkeypatch):
     assert float32_region(lambda a: a)(torch.zeros(1, dtype=torch.float64)).dtype == torch.float64
 
 
-def _batch(B: int, H: int, W: int, h: int, w: int) -> dict:
+def _batch(B: int, H: int, W: int, h: int, w: int) -> ClipBatch:
     s0, s1, i0, i1, l0, l1, size = street_inputs(B, H, W, h, w)
     rel = torch.eye(4).repeat(B, 1, 1, 1)
     rel[..., 0, 3] = 0.8  # the second scan is 0.8 m further along x
-    return {
-        "grids": torch.stack([s0, s1], 1),
-        "images": torch.stack([i0, i1], 1),
-        "lidar_to_image": torch.stack([l0, l1], 1),
-        "image_size": size,
-        "rel_poses": rel,
-    }
+    return clip_batch(
+        B,
+        1,
+        grids=torch.stack([s0, s1], 1),
+        images=torch.stack([i0, i1], 1),
+        lidar_to_image=torch.stack([l0, l1], 1),
+        image_size=size,
+        rel_poses=rel,
+    )
 
 
-def _loss_and_grads(module: DVLO4DModule, batch: dict, bf16: bool) -> tuple[torch.Tensor, torch.Tensor]:
+def _loss_and_grads(module: DVLO4DModule, batch: ClipBatch, bf16: bool) -> tuple[torch.Tensor, torch.Tensor]:
     module.zero_grad(set_to_none=True)
     with torch.autocast(**BF16, enabled=bf16):
-        loss, _, _ = module.run_sub_clip(batch, 0, 1, module.net.init_memory(batch["rel_poses"].shape[0]))
+        loss, _, _ = module.run_sub_clip(batch, 0, 1, module.net.init_memory(batch.clips))
     loss.backward()
     grads = torch.cat([p.grad.flatten() for p in module.parameters() if p.grad is not None])
     return loss.detach(), grads

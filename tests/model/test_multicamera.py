@@ -17,8 +17,10 @@ import pytest
 import torch
 
 from dvlo4d.config import load_config, to_dict
+from dvlo4d.data.clip_batch import ClipBatch
 from dvlo4d.model.fusion import LevelFusion, SparseQueryFusion, camera_references
 from dvlo4d.model.network import DVLO4D
+from tests.helpers.batches import clip_batch
 from tests.helpers.paths import REPO
 
 TINY = REPO / "conf" / "experiment" / "tiny.yaml"
@@ -466,7 +468,7 @@ def street_scan(B: int, shift: float, g: torch.Generator) -> torch.Tensor:
     return torch.where(drop, torch.zeros_like(xyz), xyz)
 
 
-def ring_batch(B: int, frames: int, cameras: int = 3, seed: int = 0) -> dict:
+def ring_batch(B: int, frames: int, cameras: int = 3, seed: int = 0) -> ClipBatch:
     """A hand-made multi-camera clip in the batch contract of docs/INTERFACES.md."""
     g = torch.Generator().manual_seed(seed)
     grids = torch.stack([street_scan(B, -0.8 * t, g) for t in range(frames)], 1)
@@ -477,14 +479,16 @@ def ring_batch(B: int, frames: int, cameras: int = 3, seed: int = 0) -> dict:
     )
     rel = torch.eye(4).repeat(B, frames - 1, 1, 1)
     rel[..., 0, 3] = 0.8
-    return {
-        "grids": grids,
-        "images": images,
-        "lidar_to_image": l2i.expand(B, frames, cameras, 3, 4).contiguous(),
-        "image_size": torch.tensor([CAM_H, CAM_W]).expand(B, cameras, 2).contiguous(),
-        "rel_poses": rel,
-        "sub_clip_len": frames - 1,
-    }
+    return clip_batch(
+        B,
+        frames - 1,
+        sub_clip_len=frames - 1,
+        grids=grids,
+        images=images,
+        lidar_to_image=l2i.expand(B, frames, cameras, 3, 4).contiguous(),
+        image_size=torch.tensor([CAM_H, CAM_W]).expand(B, cameras, 2).contiguous(),
+        rel_poses=rel,
+    )
 
 
 def tiny_config(**extra):
@@ -499,23 +503,21 @@ def test_tiny_dvlo4d_forward_with_three_cameras_and_wrong_camera_count():
     batch = ring_batch(2, 2)
     # the ring cameras do see the scan at every level (so the fusion is exercised)
     with torch.no_grad():
-        enc = net.encode(
-            batch["grids"][:, 1], batch["images"][:, 1], batch["lidar_to_image"][:, 1], batch["image_size"]
-        )
+        enc = net.encode(batch.grids[:, 1], batch.images[:, 1], batch.lidar_to_image[:, 1], batch.image_size)
         for xyz_l in enc.xyz:
             pts = xyz_l.reshape(2, -1, 3)
             _, in_view = camera_references(
-                pts, (pts != 0).any(-1), batch["lidar_to_image"][:, 1], batch["image_size"], (IMG_H, IMG_W), MAX_DEPTH
+                pts, (pts != 0).any(-1), batch.lidar_to_image[:, 1], batch.image_size, (IMG_H, IMG_W), MAX_DEPTH
             )
             assert in_view.any(-1).all()  # every camera sees points
         args = [
-            batch["grids"][:, 0],
-            batch["grids"][:, 1],
-            batch["images"][:, 0],
-            batch["images"][:, 1],
-            batch["lidar_to_image"][:, 0],
-            batch["lidar_to_image"][:, 1],
-            batch["image_size"],
+            batch.grids[:, 0],
+            batch.grids[:, 1],
+            batch.images[:, 0],
+            batch.images[:, 1],
+            batch.lidar_to_image[:, 0],
+            batch.lidar_to_image[:, 1],
+            batch.image_size,
         ]
         out = net(*args, net.init_memory(2))
     assert len(out.q) == len(out.t) == 4
@@ -526,14 +528,14 @@ def test_tiny_dvlo4d_forward_with_three_cameras_and_wrong_camera_count():
     # a batch with 2 cameras for a model built for 3
     two = ring_batch(2, 2, cameras=2)
     with pytest.raises(ValueError, match="3 cameras, got 2"):
-        net.encode(two["grids"][:, 0], two["images"][:, 0], two["lidar_to_image"][:, 0], two["image_size"])
+        net.encode(two.grids[:, 0], two.images[:, 0], two.lidar_to_image[:, 0], two.image_size)
     # images of 3 cameras but the projections / sizes of 2 (or 1): an error, not a broadcast
     for n in (1, 2):
         bad = ring_batch(2, 2, cameras=n)
         with pytest.raises(ValueError, match="camera"):
-            net.encode(batch["grids"][:, 0], batch["images"][:, 0], bad["lidar_to_image"][:, 0], batch["image_size"])
+            net.encode(batch.grids[:, 0], batch.images[:, 0], bad.lidar_to_image[:, 0], batch.image_size)
         with pytest.raises(ValueError, match="camera"):
-            net.encode(batch["grids"][:, 0], batch["images"][:, 0], batch["lidar_to_image"][:, 0], bad["image_size"])
+            net.encode(batch.grids[:, 0], batch.images[:, 0], batch.lidar_to_image[:, 0], bad.image_size)
 
 
 def test_training_step_gives_gradients_to_every_camera_block():

@@ -87,7 +87,7 @@ def test_row_builds_and_takes_a_training_step_on_the_tiny_base(name, tiny_world,
         batch = next(iter(batch.train_dataloader()))
     batch = first_clip(batch, cfg.data.sub_clip_len, pairs=2)
     trainer = train_on(module, [batch])
-    T = batch["rel_poses"].shape[1]
+    T = batch.rel_poses.shape[1]
     sub_clips = math.ceil(T / cfg.data.sub_clip_len)
     assert trainer.global_step == math.ceil(sub_clips / cfg.optim.sub_clips_per_step)
     changed = [n for n, p in module.named_parameters() if not torch.equal(p, before[n])]

@@ -11,10 +11,12 @@ import shutil
 import pytest
 import torch
 
+from dvlo4d.data.clip_batch import ClipBatch
 from dvlo4d.evaluation.interventions import INTERVENTIONS, Intervened
 from dvlo4d.study import diagnose as study_diagnose
 from dvlo4d.study.rows import select_rows
 from dvlo4d.study.runner import Budget, StudySpec, run_study
+from tests.helpers.batches import clip_batch
 from tests.helpers.network import filled_memory, tiny_network
 from tests.helpers.study_world import tiny_study_world
 
@@ -142,15 +144,17 @@ def test_diagnose_command_names_a_missing_study_and_unknown_interventions(tmp_pa
     assert "unknown blur" in err and "image_noise" in err
 
 
-def _batch(args) -> dict:
-    """The (B, F, ...) frame layout of a collated batch from street_inputs' two frames."""
+def _batch(args) -> ClipBatch:
+    """A collated batch of street_inputs' two frames."""
     g1, g2, i1, i2, l1, l2, size = args
-    return {
-        "grids": torch.stack([g2, g1], 1),
-        "images": torch.stack([i2, i1], 1),
-        "lidar_to_image": torch.stack([l2, l1], 1),
-        "image_size": size,
-    }
+    return clip_batch(
+        g1.shape[0],
+        1,
+        grids=torch.stack([g2, g1], 1),
+        images=torch.stack([i2, i1], 1),
+        lidar_to_image=torch.stack([l2, l1], 1),
+        image_size=size,
+    )
 
 
 @pytest.mark.parametrize("image_bias, share", [(20.0, 1.0), (-20.0, 0.0)])

@@ -20,6 +20,7 @@ import pytest
 import torch
 
 from dvlo4d.config import load_config
+from dvlo4d.data.clip_batch import PaddingBatch
 from dvlo4d.data.datamodule import ClipDataModule
 from dvlo4d.data.shards import WriteConfig, write_shards
 from dvlo4d.training.lit import DVLO4DModule
@@ -38,7 +39,7 @@ class RecordValidation(L.Callback):
         self.batches: list[str] = []
 
     def on_validation_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0) -> None:
-        self.batches.append("padding" if batch.get("padding") else batch["sequence"][0])
+        self.batches.append("padding" if isinstance(batch, PaddingBatch) else batch.sequence[0])
 
     def on_validation_end(self, trainer, pl_module) -> None:
         metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}

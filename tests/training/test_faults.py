@@ -53,7 +53,7 @@ def _epochs(dm: ClipDataModule, n: int) -> int:
     failed = 0
     for epoch in range(n):
         dm.set_epoch(epoch)
-        failed += sum(int(b["corrupt_skipped"]) for b in dm.train_dataloader())
+        failed += sum(b.read.corrupt_skipped for b in dm.train_dataloader())
     return failed
 
 
@@ -236,7 +236,7 @@ def test_an_unlabeled_training_sequence_is_an_error_at_fit_setup(tiny_world, tmp
 def test_a_run_that_ends_without_an_optimizer_step_is_an_error(tiny_world, tmp_path):
     class NoTargets(L.Callback):
         def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
-            batch["rel_poses"][:] = float("nan")
+            batch.rel_poses[:] = float("nan")
 
     cfg = load_config(
         TINY,

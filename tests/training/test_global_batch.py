@@ -21,7 +21,7 @@ from torch.distributed.algorithms.ddp_comm_hooks import default_hooks
 from torch.nn.parallel import DistributedDataParallel
 
 from dvlo4d.config import load_config
-from dvlo4d.data.batch_plan import micro_batches, plan_batches
+from dvlo4d.data.batch_plan import plan_batches
 from dvlo4d.data.shards import plan_clips
 from dvlo4d.errors import ConfigError
 from dvlo4d.training.schedule import sit_out_warning, training_schedule
@@ -51,22 +51,6 @@ def test_plan_splits_the_global_batch_over_ranks_and_micro_batches():
         plan_batches(8, 8, 64)
     with pytest.raises(ConfigError, match=r"not a multiple of data.batch_size=3"):
         plan_batches(3, 8, 1)
-
-
-def test_micro_batches_split_per_clip_entries_and_share_the_rest():
-    batch = {
-        "rel_poses": torch.arange(6 * 2).reshape(6, 2),
-        "keys": list("abcdef"),
-        "sequence": list("xxyyzz"),
-        "sub_clip_len": 3,
-        "corrupt_keys": ["q", "r", "s"],
-        "corrupt_skipped": 1,
-    }
-    parts = micro_batches(batch, 3)
-    assert [p["keys"] for p in parts] == [["a", "b"], ["c", "d"], ["e", "f"]]
-    assert torch.equal(torch.cat([p["rel_poses"] for p in parts]), batch["rel_poses"])
-    assert all(p["corrupt_keys"] == ["q", "r", "s"] and p["sub_clip_len"] == 3 for p in parts)
-    assert micro_batches(batch, 1) == [batch]
 
 
 def _kitti_train_clips(clip_len: int = 60) -> int:
@@ -149,7 +133,7 @@ class GradRecorder(L.Callback):
         self._reduced = 0
 
     def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
-        self.keys.append(list(batch["keys"]))
+        self.keys.append(list(batch.keys))
 
     def on_before_optimizer_step(self, trainer, pl_module, optimizer) -> None:
         if len(self.grads) < 2:

@@ -121,7 +121,7 @@ def server(world):
 @pytest.mark.slow
 def test_an_outage_longer_than_the_old_retries_is_waited_out(world, server, waits):
     dm = module(world, train_shards=server.url("train/"), remote_retries=3, remote_retry_window_s=60.0)
-    clean = [b["keys"] for b in run_epoch(dm, 1)]
+    clean = [b.keys for b in run_epoch(dm, 1)]
     server.down()
     back = threading.Timer(1.5, server.up)  # twice the old 0.7 s of backoff
     back.start()
@@ -129,9 +129,9 @@ def test_an_outage_longer_than_the_old_retries_is_waited_out(world, server, wait
         batches = run_epoch(dm, 1)
     finally:
         back.join()
-    assert [b["keys"] for b in batches] == clean
-    assert sum(b["corrupt_skipped"] for b in batches) == 0 and dm.corrupt_samples == 0
-    assert not any(b.get("network_lost_keys") for b in batches)
+    assert [b.keys for b in batches] == clean
+    assert sum(b.read.corrupt_skipped for b in batches) == 0 and dm.corrupt_samples == 0
+    assert not any(b.read.network_lost_keys for b in batches)
     assert None not in waits and sum(waits) >= 1.0  # waited past the old budget, never gave up
 
 
@@ -145,10 +145,10 @@ def test_an_outage_longer_than_the_window_is_a_network_failure_not_corruption(wo
     server.down()
     rest = list(batches)
     assert len(rest) == len(ALL_KEYS) // B - 1  # the epoch keeps its length (slots filled with good clips)
-    lost = [k for b in rest for k in b.get("network_lost_keys", [])]
-    assert lost and set(lost) <= set(ALL_KEYS) - set(first["keys"])
-    assert sum(b["corrupt_skipped"] for b in rest) == 0 and dm.corrupt_samples == 0
-    error = next(b["network_error"] for b in rest if b.get("network_lost_keys"))
+    lost = [k for b in rest for k in b.read.network_lost_keys]
+    assert lost and set(lost) <= set(ALL_KEYS) - set(first.keys)
+    assert sum(b.read.corrupt_skipped for b in rest) == 0 and dm.corrupt_samples == 0
+    error = next(b.read.network_error for b in rest if b.read.network_lost_keys)
     assert f"127.0.0.1:{server.port}/train/" in error and "network failure" in error and "Connection refused" in error
     assert waits.count(None) >= 1 and sum(w for w in waits if w) <= 0.5 + 1e-6  # one window, then one try per read
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 import re
 from pathlib import Path
@@ -101,9 +102,9 @@ def test_training_loss_falls_and_the_model_tells_motions_apart(tiny_world, tmp_p
     module.eval()
     pred, true = [], []
     for batch in dm.train_dataloader():
-        poses, _ = module.predict_chunk(batch, module.net.init_memory(batch["rel_poses"].shape[0]))
+        poses, _ = module.predict_chunk(batch, module.net.init_memory(batch.clips))
         pred.append(poses[..., 0, 3].flatten())
-        true.append(batch["rel_poses"][..., 0, 3].flatten())
+        true.append(batch.rel_poses[..., 0, 3].flatten())
     pred, true = torch.cat(pred).double(), torch.cat(true).double()
     assert len(true) == 48 and true.std() > 0.05  # the two sequences do move at different speeds
     corr = torch.corrcoef(torch.stack([pred, true]))[0, 1]
@@ -194,7 +195,9 @@ def test_a_fresh_clip_gives_the_same_output_whatever_came_before(tiny_world, tmp
     module.eval()
     fresh, _ = module.predict_chunk(batch, module.net.init_memory(2, "cpu"))
     # run other clips first (as a previous batch would), then the same batch from a reset memory
-    _, carried = module.predict_chunk(dict(batch, grids=batch["grids"].flip(0)), module.net.init_memory(2, "cpu"))
+    _, carried = module.predict_chunk(
+        dataclasses.replace(batch, grids=batch.grids.flip(0)), module.net.init_memory(2, "cpu")
+    )
     # without a reset the history changes the estimate: the memory is really used
     differs, _ = module.predict_chunk(batch, carried)
     assert not torch.equal(fresh, differs)
@@ -217,7 +220,7 @@ def test_nonfinite_loss_skips_the_step_and_counts(tiny_world, tmp_path):
         def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
             self.before = {k: v.clone() for k, v in pl_module.state_dict().items()}
             if batch_idx == 0:
-                batch["rel_poses"][:] = float("nan")
+                batch.rel_poses[:] = float("nan")
 
         def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
             after = pl_module.state_dict()
@@ -236,7 +239,7 @@ def test_nonfinite_loss_skips_the_step_and_counts(tiny_world, tmp_path):
 def test_nonfinite_limit_stops_and_poisoned_weights_are_never_saved(tiny_world, tmp_path):
     module, batch = _module_and_batch(tiny_world, tmp_path, **{"trainer.max_nonfinite_steps": 1})
     with pytest.raises(FloatingPointError, match="max_nonfinite_steps=1"):
-        module.nonfinite.skip("loss", batch["keys"])
+        module.nonfinite.skip("loss", batch.keys)
     with torch.no_grad():
         next(module.parameters()).fill_(float("nan"))
     with pytest.raises(FloatingPointError, match="non-finite parameters"):
@@ -278,7 +281,7 @@ def test_memory_warmup_hides_the_banks_from_every_training_pair(tiny_world, tmp_
         for p in module.parameters():
             if p.dim() > 1 and (p == 0).all():
                 p.normal_(0.0, 0.05)
-    B, T = batch["rel_poses"].shape[:2]
+    B, T = batch.clips, batch.pairs
 
     def fresh_memory_each_pair() -> list:
         outs, prev = [], encode_frame(module.net, batch, 0)
