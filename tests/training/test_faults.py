@@ -23,8 +23,8 @@ from dvlo4d.cli import main as cli_main
 from dvlo4d.config import load_config
 from dvlo4d.data import kitti as K
 from dvlo4d.data import shards as S
+from dvlo4d.data.clip_batch import TENSOR_FIELDS
 from dvlo4d.data.datamodule import ClipDataModule
-from dvlo4d.data.transforms import TENSOR_KEYS
 from dvlo4d.errors import ConfigError, DataFormatError, TrainingError
 from dvlo4d.training.callbacks import AtomicCheckpointIO
 from dvlo4d.training.resume import resolve_ckpt_path
@@ -37,7 +37,7 @@ NO_VAL = {"trainer.check_val_every_n_epoch": 100, "trainer.checkpoint_every_n_st
 
 def _read_only(raw, epoch=0, augment=False, stream=None, reverse=False) -> dict:
     """A stand-in transform: the clip was read and checked; skip the projection (speed)."""
-    return {**{k: torch.zeros(1) for k in TENSOR_KEYS}, "key": raw.key, "sequence": raw.sequence}
+    return {**{k: torch.zeros(1) for k in TENSOR_FIELDS}, "key": raw.key, "sequence": raw.sequence}
 
 
 def _datamodule(world, tmp_path, **extra) -> ClipDataModule:

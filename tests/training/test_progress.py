@@ -9,6 +9,7 @@ import torch
 
 from dvlo4d.runtime.progress import Ticker
 from dvlo4d.training.runtime_callbacks import ProgressLines
+from tests.helpers.batches import clip_batch
 
 
 class Clock:
@@ -51,7 +52,7 @@ def test_fit_piped_to_a_file_gets_a_line_at_the_first_step_and_every_30_s():
         fit_loop=SimpleNamespace(epoch_loop=loop),
     )
     lines.on_train_start(trainer, None)
-    batch = {"rel_poses": torch.zeros(8, 8, 4, 4)}  # 8 clips of 8 pairs
+    batch = clip_batch(8, 8)  # 8 clips of 8 pairs
     for i in range(10):
         clock.t += 8.0  # one batch every 8 s: 8 pairs/s
         trainer.global_step += 3
