@@ -320,8 +320,7 @@ def run(args: argparse.Namespace) -> dict:
         }
     if args.points < 1 or args.minutes <= 0:
         raise SystemExit("bench learning: --points must be >= 1 and --minutes > 0")
-    from omegaconf import OmegaConf
-
+    from dvlo4d.config import replaced
     from dvlo4d.demo import DEMO_CONFIG, DemoPlan, demo_config, make_shards, make_world
     from dvlo4d.training.train import fit
 
@@ -334,7 +333,7 @@ def run(args: argparse.Namespace) -> dict:
     make_world(plan, progress)
     make_shards(plan, int(cfg.data.clip_len))
     held = heldout_set(plan, args.heldout, progress)
-    cfg = OmegaConf.merge(cfg, {"trainer": {"max_time": None}})
+    cfg = replaced(cfg, trainer={"max_time": None})
     if "LOCAL_RANK" not in os.environ:  # not in a DDP child, which re-runs this command into rank 0's run
         shutil.rmtree(out / "runs", ignore_errors=True)  # every curve trains from scratch
     curve = _lightning_callback()(args.minutes * 60, args.points, make_scorer(held))

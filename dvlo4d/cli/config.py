@@ -25,7 +25,7 @@ def _run(args: argparse.Namespace) -> int:
         else:
             print(reference_markdown())
         return 0
-    from dvlo4d.config import SBATCH_TEMPLATE, load_config, packaged_configs, resolve_config
+    from dvlo4d.config import SBATCH_TEMPLATE, load_config, packaged_configs, resolve_config, to_yaml
 
     if args.list:
         configs = packaged_configs()
@@ -38,9 +38,8 @@ def _run(args: argparse.Namespace) -> int:
     if args.path:
         print(resolve_config(args.config) if args.config else SBATCH_TEMPLATE)
         return 0
-    from omegaconf import OmegaConf
 
-    print(OmegaConf.to_yaml(load_config(args.config, args.overrides), resolve=True), end="")
+    print(to_yaml(load_config(args.config, args.overrides)), end="")
     return 0
 
 

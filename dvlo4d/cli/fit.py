@@ -58,7 +58,7 @@ def check_shard_sets(cfg) -> None:
         wanted.append(("val_shards", list(d.val_sequences), "sequences"))
     all_sequences = compact_sequences(sorted({s for _, seqs, _ in wanted for s in seqs}))
     for key, sequences, kind in wanted:
-        spec = str(d[key])
+        spec = str(getattr(d, key))
         if is_remote(spec):
             continue  # probed by the datamodule (HEAD requests), with its own messages
         root = Path(spec)

@@ -13,6 +13,7 @@ Each section's schema lives beside the code it configures (``dvlo4d/data/config.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -237,10 +238,10 @@ def _tie_fov(cfg: DictConfig, explicit: DictConfig | None, source: str) -> None:
         cfg.model[key] = data_value
 
 
-def load_config(path: str | os.PathLike | None = None, overrides: list[str] | None = None) -> DictConfig:
+def load_config(path: str | os.PathLike | None = None, overrides: list[str] | None = None) -> Config:
     """Compose the schema, the YAML chain of ``path`` (a file or a packaged config's name,
     :func:`resolve_config`) and ``key=value`` overrides; ``model.fov_*`` follows ``data.fov_*``
-    (:func:`_tie_fov`)."""
+    (:func:`_tie_fov`). Returns the typed :class:`Config`, validated once (:func:`_typed`)."""
     cfg = OmegaConf.structured(Config)
     explicit: list[DictConfig] = []
     if path is not None:
@@ -261,19 +262,35 @@ def load_config(path: str | os.PathLike | None = None, overrides: list[str] | No
         reason = str(getattr(exc, "msg", None) or exc).splitlines()[0]
         raise ConfigError(f"{path or 'command line'}: cannot resolve config key '{key}': {reason}") from None
     _tie_fov(cfg, OmegaConf.merge(*explicit) if explicit else None, str(path or "command line"))
-    check_values(cfg)
-    OmegaConf.set_readonly(cfg, True)
-    return cfg
+    return _typed(cfg)
+
+
+def _typed(cfg: DictConfig) -> Config:
+    """The composed ``cfg`` as the typed :class:`Config` (``OmegaConf.to_object``), after the
+    value checks of :func:`~dvlo4d.config.checks.check_values`, whose validated model section it
+    holds: every section is read at use as a typed attribute, and nothing checks it again."""
+    model = check_values(cfg)
+    typed = OmegaConf.to_object(cfg)
+    typed.model = model
+    return typed
 
 
 def is_composed(cfg: Any) -> bool:
-    """``cfg`` came out of :func:`load_config` or :func:`from_dict` (validated, read-only)."""
-    return isinstance(cfg, DictConfig) and OmegaConf.get_type(cfg) is Config and OmegaConf.is_readonly(cfg)
+    """``cfg`` came out of :func:`load_config` or :func:`from_dict` (typed and validated)."""
+    return isinstance(cfg, Config) and isinstance(cfg.model, ModelConfig) and cfg.model.validated
 
 
-def to_dict(cfg: DictConfig) -> dict[str, Any]:
-    """Plain, resolved dict (for checkpoints and ``save_hyperparameters``)."""
-    return OmegaConf.to_container(cfg, resolve=True)  # type: ignore[return-value]
+def to_dict(cfg: Config) -> dict[str, Any]:
+    """A plain dict of the typed config (for checkpoints and ``save_hyperparameters``)."""
+    return dataclasses.asdict(cfg)
+
+
+def replaced(cfg: Config, **sections: dict[str, Any]) -> Config:
+    """A copy of ``cfg`` with keys of whole sections replaced, e.g. ``replaced(cfg, trainer={"max_time":
+    None})``: for values a command sets itself after the user's config was checked (a time budget)."""
+    return dataclasses.replace(
+        cfg, **{name: dataclasses.replace(getattr(cfg, name), **values) for name, values in sections.items()}
+    )
 
 
 def legacy_defaults(config: dict[str, Any]) -> dict[str, Any]:
@@ -288,20 +305,23 @@ def legacy_defaults(config: dict[str, Any]) -> dict[str, Any]:
     return {**config, "model": with_legacy_defaults(model)}
 
 
-def from_dict(d: dict[str, Any]) -> DictConfig:
+def from_dict(d: dict[str, Any]) -> Config:
     """Re-validate a plain dict (a checkpoint's, a stored run's) against the schema and the value
     checks of :func:`load_config`, the model keys it predates filled in with the values it was
     trained with (:func:`legacy_defaults`)."""
     d = legacy_defaults(d)
     cfg = _merge(OmegaConf.structured(Config), d, "checkpoint config")
     _tie_fov(cfg, OmegaConf.create(d), "checkpoint config")
-    check_values(cfg)
-    OmegaConf.set_readonly(cfg, True)
-    return cfg
+    return _typed(cfg)
 
 
-def save_config(cfg: DictConfig, path: str | os.PathLike) -> None:
-    """Write the resolved config as YAML (atomically)."""
+def to_yaml(cfg: Config) -> str:
+    """The config as YAML, every key."""
+    return OmegaConf.to_yaml(OmegaConf.structured(cfg))
+
+
+def save_config(cfg: Config, path: str | os.PathLike) -> None:
+    """Write the config as YAML (atomically)."""
     from dvlo4d.runtime.files import write_text
 
-    write_text(path, OmegaConf.to_yaml(cfg, resolve=True))
+    write_text(path, to_yaml(cfg))

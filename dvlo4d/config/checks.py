@@ -227,21 +227,20 @@ def _agreement_problems(cfg: DictConfig) -> list[str]:
     return problems
 
 
-def _model_problems(cfg: DictConfig) -> list[str]:
-    """What the network's own validation (:meth:`ModelConfig.validate`) refuses in ``model``."""
-    model = _lookup(cfg, "model")
-    if not isinstance(model, dict):
-        return []
+def _model_section(cfg: DictConfig) -> tuple[ModelConfig | None, list[str]]:
+    """The typed ``model`` section, validated by the network's own checks
+    (:meth:`ModelConfig.validate`), or what they refuse in it."""
     try:
-        ModelConfig.from_any(model)
+        model = ModelConfig.from_any(_lookup(cfg, "model"))
     except (ValueError, TypeError) as exc:
-        return [str(exc) if str(exc).startswith("model.") else f"model: {exc}"]
-    return []
+        return None, [str(exc) if str(exc).startswith("model.") else f"model: {exc}"]
+    return model, []
 
 
-def check_values(cfg: DictConfig) -> None:
+def check_values(cfg: DictConfig) -> ModelConfig:
     """Raise :class:`ConfigError` naming every key whose value is out of range, and every
-    disagreement of :func:`_agreement_problems` and :func:`_model_problems`."""
+    disagreement of :func:`_agreement_problems` and :func:`_model_section`; else return the
+    typed, validated ``model`` section (the only validation it gets: the network takes it as is)."""
     problems = []
     for key, (ok, what) in RULES.items():
         value = _lookup(cfg, key)
@@ -260,7 +259,10 @@ def check_values(cfg: DictConfig) -> None:
     if betas is not None and (len(betas) != 2 or not all(0 <= b < 1 for b in betas)):
         problems.append(f"optim.betas={list(betas)} must be two values in [0, 1)")
     problems += _agreement_problems(cfg)
+    model = None
     if not any(p.startswith("model.") for p in problems):  # the network's checks assume sane shapes
-        problems += _model_problems(cfg)
-    if problems:
+        model, more = _model_section(cfg)
+        problems += more
+    if problems or model is None:
         raise ConfigError("bad config value(s): " + "; ".join(problems))
+    return model

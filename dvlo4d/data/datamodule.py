@@ -101,9 +101,7 @@ class ClipDataModule(L.LightningDataModule):
         trainer = self.trainer
         self.rank = self._rank_arg if self._rank_arg is not None else (trainer.global_rank if trainer else 0)
         self.world_size = self._world_arg if self._world_arg is not None else (trainer.world_size if trainer else 1)
-        self.batch_plan: BatchPlan = plan_batches(
-            int(self.cfg.batch_size), self.cfg.get("global_batch_size"), self.world_size
-        )
+        self.batch_plan: BatchPlan = plan_batches(int(self.cfg.batch_size), self.cfg.global_batch_size, self.world_size)
         self.transform = ClipTransform.from_config(self.cfg, self.seed)
         if stage in (None, "fit"):
             self.train_shards = open_shard_set(self.cfg.train_shards, self.cfg)

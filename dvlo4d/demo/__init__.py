@@ -110,8 +110,7 @@ def train_within(cfg, plan: DemoPlan, train_s: float, live, progress: bool):
     :class:`dvlo4d.demo.budget.LiveBudget`) measures the machine as training runs: held-out
     points are shortened or dropped, and training stops earlier when the final evaluation at the
     measured speed would no longer fit."""
-    from omegaconf import OmegaConf
-
+    from dvlo4d.config import replaced
     from dvlo4d.demo.budget import heldout_points_s
     from dvlo4d.demo.dashboard import BudgetProgressBar, BudgetStop, HeldoutEvaluation, TrainingTally
     from dvlo4d.training.train import fit
@@ -130,7 +129,7 @@ def train_within(cfg, plan: DemoPlan, train_s: float, live, progress: bool):
     stop = BudgetStop(live.deadline, live.final_reserve_s, clock=live.clock)
     callbacks = [tally, heldout, stop]
     callbacks += [BudgetProgressBar(time.monotonic() + train_s)] if progress else []
-    cfg = OmegaConf.merge(cfg, {"trainer": {"max_time": _hms(train_s)}})
+    cfg = replaced(cfg, trainer={"max_time": _hms(train_s)})
     trainer, module = fit(cfg, extra_callbacks=callbacks)
     live.end()
     heldout.calibrate(module)  # the machine's speed now, for the final evaluation's plan

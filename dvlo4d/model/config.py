@@ -278,7 +278,8 @@ class ModelConfig:
 
     @classmethod
     def from_any(cls, cfg: ModelConfig | Mapping[str, Any]) -> ModelConfig:
-        """A validated :class:`ModelConfig` from itself, an omegaconf node or a plain mapping.
+        """A validated :class:`ModelConfig` from itself (checked unless :attr:`validated`), an
+        omegaconf node or a plain mapping.
 
         A mapping missing keys is read as a stored (checkpoint) config: the keys of
         :data:`LEGACY_MODEL_VALUES` get their legacy values, every other key its default.
@@ -296,13 +297,27 @@ class ModelConfig:
             if unknown:
                 raise ValueError(f"model config: unknown keys {sorted(unknown)}")
             cfg = cls(**with_legacy_defaults(cfg))
-        cfg.validate()
+        if not cfg.validated:
+            cfg.validate()
         return cfg
+
+    def _values(self) -> tuple:
+        return tuple(repr(getattr(self, f.name)) for f in fields(self))
+
+    @property
+    def validated(self) -> bool:
+        """True when :meth:`validate` passed these very values (a typed config of
+        :func:`dvlo4d.config.load_config`): the network then takes them without a second check."""
+        return self.__dict__.get("_passed") == self._values()
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming every value out of range (:func:`range_problems`), else the
         first inconsistent field. The one place that checks the ``model`` keys: ``dvlo4d config``
-        and ``load_config`` report through it (:mod:`dvlo4d.config.checks`)."""
+        and ``load_config`` report through it (:mod:`dvlo4d.config.checks`), once per config."""
+        self._check()
+        self.__dict__["_passed"] = self._values()  # not a field: no part of equality or asdict
+
+    def _check(self) -> None:
         problems = range_problems({f.name: getattr(self, f.name) for f in fields(self)})
         if problems:
             raise ValueError("; ".join(problems))

@@ -31,7 +31,7 @@ class WithNetwork(Protocol):
 class TrainedNetwork:
     """The network of a checkpoint and the (validated) config it was trained with."""
 
-    cfg: Any  # the full config, a read-only DictConfig of dvlo4d.config.Config
+    cfg: Any  # the full config, the typed dvlo4d.config.Config
     net: DVLO4D
 
     @property

@@ -26,9 +26,8 @@ from typing import Any
 import lightning as L
 import numpy as np
 import torch
-from omegaconf import DictConfig
 
-from dvlo4d.config import from_dict, is_composed, to_dict
+from dvlo4d.config import Config, from_dict, is_composed, to_dict
 from dvlo4d.data.batch_plan import BatchPlan, plan_batches
 from dvlo4d.data.clip_batch import ClipBatch, PaddingBatch
 from dvlo4d.errors import TrainingError
@@ -48,9 +47,9 @@ log = logging.getLogger(__name__)
 
 
 class DVLO4DModule(L.LightningModule):
-    """DVLO4D + Collective Average Loss. ``config`` is the full resolved config (dict or DictConfig)."""
+    """DVLO4D + Collective Average Loss. ``config`` is the full resolved config (dict or Config)."""
 
-    def __init__(self, config: dict[str, Any] | DictConfig):
+    def __init__(self, config: dict[str, Any] | Config):
         super().__init__()
         # the composed config as it is; a plain dict (a stored run's) is validated by the schema first
         cfg = config if is_composed(config) else from_dict(config if isinstance(config, dict) else to_dict(config))

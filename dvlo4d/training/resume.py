@@ -24,10 +24,8 @@ import logging
 from pathlib import Path
 from typing import Any
 
-from omegaconf import DictConfig
-
 from dvlo4d.checkpoint import checkpoint_problem, load_checkpoint, require_checkpoint
-from dvlo4d.config import from_dict, save_config, to_dict
+from dvlo4d.config import Config, from_dict, save_config, to_dict
 from dvlo4d.errors import ConfigError, DataFormatError
 
 log = logging.getLogger(__name__)
@@ -103,7 +101,7 @@ def checkpoint_config(path: str | Path, trust: bool = False) -> dict[str, Any]:
     return config
 
 
-def resolve_ckpt_path(cfg: DictConfig, run_root: Path) -> str | None:
+def resolve_ckpt_path(cfg: Config, run_root: Path) -> str | None:
     """``run.ckpt_path``: None (fresh), ``last`` (this run's last.ckpt, or the newest good
     checkpoint if it is damaged; None if the run has no checkpoint yet), or a path."""
     ckpt, trust = cfg.run.ckpt_path, bool(cfg.run.trust_checkpoint)
@@ -152,7 +150,7 @@ def previous_results(run_root: Path) -> list[Path]:
     return sorted([*(run_root / "checkpoints").glob("*.ckpt"), *run_root.glob("csv/version_*/metrics.csv")])
 
 
-def check_start(cfg: DictConfig, run_root: Path, ckpt_path: str | None) -> None:
+def check_start(cfg: Config, run_root: Path, ckpt_path: str | None) -> None:
     """Refuse a fresh start over an earlier run's results, and a resume with a changed config
     (see the module docstring). Raises :class:`ConfigError`."""
     if ckpt_path is None:
@@ -186,7 +184,7 @@ def check_start(cfg: DictConfig, run_root: Path, ckpt_path: str | None) -> None:
     )
 
 
-def save_start_config(cfg: DictConfig, run_root: Path) -> Path:
+def save_start_config(cfg: Config, run_root: Path) -> Path:
     """Write ``config.yaml`` (the latest start) and ``configs/start-NNN.yaml`` (this start's,
     numbered from 0); returns the latter."""
     history = run_root / "configs"

@@ -24,9 +24,8 @@ from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger, MLFlowLogger, TensorBoardLogger
 from lightning.pytorch.plugins.environments import ClusterEnvironment, SLURMEnvironment, TorchElasticEnvironment
 from lightning.pytorch.strategies import DDPStrategy
-from omegaconf import DictConfig
 
-from dvlo4d.config import to_dict
+from dvlo4d.config import Config
 from dvlo4d.config.checks import parse_duration
 from dvlo4d.data.datamodule import ClipDataModule
 from dvlo4d.errors import ConfigError, LoaderWorkerDiedError
@@ -51,7 +50,7 @@ log = logging.getLogger(__name__)
 MONITOR = "val/t_rel_mean"
 
 
-def run_dir(cfg: DictConfig) -> Path:
+def run_dir(cfg: Config) -> Path:
     return Path(cfg.run.root) / cfg.run.name
 
 
@@ -78,7 +77,7 @@ def env_int(name: str, default: int, low: int, high: int | None = None, what: st
     return value
 
 
-def _strategy(cfg: DictConfig) -> Any:
+def _strategy(cfg: Config) -> Any:
     if cfg.trainer.strategy in ("ddp", "ddp_spawn"):
         env_int("MASTER_PORT", 0, 1, 65535, " (the rendezvous port of rank 0)")
         # every parameter takes part in every step (masked empty memory), so no unused-parameter
@@ -178,7 +177,7 @@ class _MLFlowLogger(MLFlowLogger):
             super().log_hyperparams(flat)
 
 
-def build_loggers(cfg: DictConfig, root: Path) -> list[Any]:
+def build_loggers(cfg: Config, root: Path) -> list[Any]:
     """``trainer.loggers``: Lightning's loggers by name. TensorBoard and MLflow / W&B runs carry on
     across (re)starts (the MLflow and W&B run ids are kept in the run directory); Lightning's CSV
     writer deletes an existing metrics.csv, so every (re)start writes csv/version_N/metrics.csv."""
@@ -269,7 +268,7 @@ class RememberRunIds(L.Callback):
                 (self.root / RUN_ID_FILES[kind]).write_text(f"{run_id}\n")
 
 
-def build_trainer(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = None) -> L.Trainer:
+def build_trainer(cfg: Config, extra_callbacks: list[L.Callback] | None = None) -> L.Trainer:
     """A Trainer with the project's loggers, checkpoints and pre-emption handling."""
     silence_known_noise()
     root = run_dir(cfg)
@@ -342,7 +341,7 @@ def build_trainer(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = No
     )
 
 
-def fit(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = None) -> tuple[L.Trainer, DVLO4DModule]:
+def fit(cfg: Config, extra_callbacks: list[L.Callback] | None = None) -> tuple[L.Trainer, DVLO4DModule]:
     """Train per ``cfg`` holding the run directory's lock (rank 0; :mod:`dvlo4d.training.run_lock`).
     A stop for a network failure raises its :class:`~dvlo4d.errors.RemoteUnavailableError`
     (exit status 75) after ``last.ckpt`` is saved."""
@@ -352,7 +351,7 @@ def fit(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = None) -> tup
     return trainer, module
 
 
-def _fit(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = None) -> tuple[L.Trainer, DVLO4DModule]:
+def _fit(cfg: Config, extra_callbacks: list[L.Callback] | None = None) -> tuple[L.Trainer, DVLO4DModule]:
     """Train per ``cfg``; resumes when ``run.ckpt_path`` says so."""
     L.seed_everything(cfg.run.seed, workers=True)
     if cfg.trainer.cpu_threads > 0:
@@ -366,7 +365,7 @@ def _fit(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = None) -> tu
         for stale in remove_stale_temporaries(root / "checkpoints"):
             log.warning("removed %s, left by an interrupted checkpoint write", stale)
         save_start_config(cfg, root)
-    module = DVLO4DModule(to_dict(cfg))
+    module = DVLO4DModule(cfg)
     datamodule = ClipDataModule(cfg.data, seed=cfg.run.seed, num_cameras=cfg.model.num_cameras)
     handler = next(c for c in trainer.callbacks if isinstance(c, PreemptionHandler))
     start_step = _checkpoint_step(ckpt_path, cfg)
@@ -415,7 +414,7 @@ def _fit(cfg: DictConfig, extra_callbacks: list[L.Callback] | None = None) -> tu
     return trainer, module
 
 
-def _checkpoint_step(ckpt_path: str | None, cfg: DictConfig) -> int | None:
+def _checkpoint_step(ckpt_path: str | None, cfg: Config) -> int | None:
     """The optimizer step a resume starts from (None for a fresh start)."""
     if ckpt_path is None:
         return None

@@ -105,3 +105,21 @@ def test_the_name_lists_match_the_code_that_dispatches_on_them():
         )
     }
     assert set(PRECISIONS) <= accepted
+
+
+def test_the_model_section_is_validated_once_from_load_config_to_the_lightning_module(monkeypatch):
+    from dvlo4d.config import replaced, to_dict
+    from dvlo4d.model.config import ModelConfig
+    from dvlo4d.training.lit import DVLO4DModule
+
+    checks = []
+    check = ModelConfig._check
+    monkeypatch.setattr(ModelConfig, "_check", lambda self: checks.append(self) or check(self))
+    cfg = load_config(TINY)
+    module = DVLO4DModule(cfg)
+    assert len(checks) == 1 and module.net.cfg is cfg.model  # the typed section, as load_config checked it
+    DVLO4DModule(to_dict(cfg))  # a stored config (a checkpoint's hyper-parameters): checked once more, as read
+    assert len(checks) == 2
+    # a section changed after the check was never validated: it is checked, and refused
+    with pytest.raises(ConfigError, match="model.solver_iterations"):
+        DVLO4DModule(replaced(cfg, model={"solver_iterations": 0}))

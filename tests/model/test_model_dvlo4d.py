@@ -25,7 +25,9 @@ def test_configs_load_and_validate():
     for path in (TINY, PAPER):
         cfg = load_config(path)
         m = ModelConfig.from_any(cfg.model)
-        assert dataclasses.asdict(m) == OmegaConf.to_container(cfg.model)  # every key carried over as loaded
+        assert m is cfg.model and m.validated  # the typed section of load_config, checked there
+        written = OmegaConf.to_container(OmegaConf.load(path)).get("model") or {}
+        assert written and all(getattr(m, k) == v for k, v in written.items())  # every key as written
         net = DVLO4D(m)
         assert len(net.refine) == m.num_levels - 1 == len(m.strides) - 1  # one refinement per finer level
     three = {

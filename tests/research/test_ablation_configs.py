@@ -6,11 +6,11 @@ any base)."""
 
 from __future__ import annotations
 
+import functools
 import math
 
 import pytest
 import torch
-from omegaconf import OmegaConf
 
 from dvlo4d.config import load_config, resolve_config, to_dict
 from dvlo4d.data.datamodule import ClipDataModule
@@ -18,6 +18,12 @@ from dvlo4d.study.rows import AXES, BY_NAME, ROWS, row_overrides, yaml_overrides
 from dvlo4d.training.lit import DVLO4DModule
 from tests.helpers.paths import REPO
 from tests.helpers.tiny_runs import first_clip, tiny_overrides, train_on
+
+
+def _at(cfg, key: str):
+    """The value of a dotted key (``model.fusion``) of a typed config."""
+    return functools.reduce(getattr, key.split("."), cfg)
+
 
 ABLATION = REPO / "conf" / "experiment" / "ablation"
 PAPER = REPO / "conf" / "experiment" / "kitti_paper.yaml"
@@ -32,7 +38,7 @@ def test_every_ablation_config_is_a_row_and_every_row_has_one():
 def test_the_full_row_is_the_paper_config():
     paper = load_config(PAPER)
     for key, value in AXES.items():
-        assert OmegaConf.select(paper, key) == value, key
+        assert _at(paper, key) == value, key
     assert to_dict(load_config(PAPER, row_overrides("full"))) == to_dict(paper)
 
 
@@ -47,7 +53,7 @@ def test_ablation_yaml_is_the_paper_config_plus_its_row(name):
     assert to_dict(load_config(path)) == to_dict(load_config(PAPER, yaml_overrides(row)))
     # and the row changes something of the paper model, or says which row it trains as
     paper = load_config(PAPER)
-    changed = [k for k, v in row.changes.items() if OmegaConf.select(paper, k) != v]
+    changed = [k for k, v in row.changes.items() if _at(paper, k) != v]
     assert changed or row.same_as or name.startswith("fusion_"), name
 
 
@@ -77,7 +83,7 @@ def test_row_builds_and_takes_a_training_step_on_the_tiny_base(name, tiny_world,
     cfg = load_config(TINY, tiny_overrides(tiny_world, tmp_path, **fit_shards) + row_overrides(row) + short)
     for key, value in row.overrides.items():
         if not (short and key == "data.sub_clip_len"):
-            assert OmegaConf.select(cfg, key) == value, key
+            assert _at(cfg, key) == value, key
     module = DVLO4DModule(to_dict(cfg))
     before = {n: p.detach().clone() for n, p in module.named_parameters()}
     batch = tiny_batch

@@ -9,10 +9,9 @@ from argparse import Namespace
 
 import numpy as np
 import pytest
-from omegaconf import OmegaConf
 
 from dvlo4d.benchmarks import registration as reg
-from dvlo4d.config import load_config
+from dvlo4d.config import load_config, replaced
 from dvlo4d.data import kitti
 from dvlo4d.data.transforms import apply_transform
 from tests.helpers.paths import REPO
@@ -82,7 +81,7 @@ def test_a_fresh_network_learns_moved_pairs_and_the_curve_counts_its_steps(setup
     cfg, train, val = setup
     # the point-to-point levels (the demo's recipe before), whose soft matches must be learned;
     # the point-to-plane ones register moved pairs untrained (the next test)
-    cfg = OmegaConf.merge(cfg, {"model": {"pose_solver": "procrustes"}})
+    cfg = replaced(cfg, model={"pose_solver": "procrustes"})
     batches = {
         "moved": reg.validation_batches("moved", val, cfg, pairs=32),
         "real": reg.validation_batches("real", val, cfg, pairs=8),

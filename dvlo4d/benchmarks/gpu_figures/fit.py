@@ -120,7 +120,7 @@ def part_fit(args: argparse.Namespace, world: dict, work: Path, seconds: float) 
         "wall_s": round(time.perf_counter() - t0, 1),
         "max_time": _hms(seconds),
         "batch_size": int(cfg.data.batch_size),
-        "global_batch_size": cfg.data.get("global_batch_size"),
+        "global_batch_size": cfg.data.global_batch_size,
         "sub_clip_len": int(cfg.data.sub_clip_len),
         "num_workers": int(cfg.data.num_workers),
         "precision": str(cfg.trainer.precision),
