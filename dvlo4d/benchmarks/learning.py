@@ -92,7 +92,7 @@ def heldout_set(plan: Any, which: str, progress: bool) -> HeldOut:
     from dvlo4d.data import kitti
     from dvlo4d.data.shards import WriteConfig, write_shards
     from dvlo4d.data.synth import generate_dataset
-    from dvlo4d.demo.world import claim_world, have_sequence, training_mean_translation
+    from dvlo4d.demo.plan import claim_world, have_sequence, training_mean_translation
     from dvlo4d.evaluation.report import evaluate_method
     from dvlo4d.evaluation.trajectories import MEAN_VELOCITY, ZERO_MOTION, reference_baselines
 

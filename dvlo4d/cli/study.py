@@ -102,7 +102,7 @@ def _run(args: argparse.Namespace) -> int:
         )
         return 0
     from dvlo4d.study.runner import run_study
-    from dvlo4d.study.world import config_world, demo_world
+    from dvlo4d.study.sequences import config_world, demo_world
 
     progress = not args.no_progress
     if args.diagnose:
@@ -128,7 +128,7 @@ def _diagnose(args: argparse.Namespace, progress: bool) -> int:
     from dvlo4d.study.diagnose import diagnose_study
     from dvlo4d.study.results import Results
     from dvlo4d.study.rows import select_rows
-    from dvlo4d.study.world import config_world, demo_world
+    from dvlo4d.study.sequences import config_world, demo_world
 
     study = Results(Path(args.out) / "results.json").load()["study"]
     if study is None:

@@ -17,6 +17,7 @@ per step, on 1, 2, 4 or 8 GPUs.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 from dvlo4d.errors import ConfigError
 
@@ -62,3 +63,8 @@ def plan_batches(batch_size: int, global_batch_size: int | None, world_size: int
             f"data.batch_size to a divisor of {rank_clips}"
         )
     return BatchPlan(per_rank, rank_clips // per_rank, int(world_size))
+
+
+def batch_plan_of(data: Any, world_size: int) -> BatchPlan:
+    """The plan of a data section (:class:`dvlo4d.data.config.DataConfig`) on ``world_size`` ranks."""
+    return plan_batches(data.batch_size, data.global_batch_size, world_size)

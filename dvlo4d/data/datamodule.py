@@ -31,7 +31,7 @@ from typing import Any
 
 import lightning as L
 
-from dvlo4d.data.batch_plan import BatchPlan, plan_batches
+from dvlo4d.data.batch_plan import BatchPlan, batch_plan_of
 from dvlo4d.data.clip_batch import ClipBatch, PaddingBatch
 from dvlo4d.data.clip_cache import ClipCache
 from dvlo4d.data.datasets import ClipLoader, SequenceChunkDataset, TrainClipDataset
@@ -101,7 +101,7 @@ class ClipDataModule(L.LightningDataModule):
         trainer = self.trainer
         self.rank = self._rank_arg if self._rank_arg is not None else (trainer.global_rank if trainer else 0)
         self.world_size = self._world_arg if self._world_arg is not None else (trainer.world_size if trainer else 1)
-        self.batch_plan: BatchPlan = plan_batches(int(self.cfg.batch_size), self.cfg.global_batch_size, self.world_size)
+        self.batch_plan: BatchPlan = batch_plan_of(self.cfg, self.world_size)  # the run's one plan
         self.transform = ClipTransform.from_config(self.cfg, self.seed)
         if stage in (None, "fit"):
             self.train_shards = open_shard_set(self.cfg.train_shards, self.cfg)

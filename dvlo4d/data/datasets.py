@@ -55,8 +55,9 @@ from typing import Any
 import numpy as np
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from dvlo4d.data.clip_batch import ChunkPosition, ClipBatch, PaddingBatch, ReadReport
+from dvlo4d.data.clip_batch import ClipBatch, PaddingBatch, ReadReport
 from dvlo4d.data.clip_cache import ClipCache
+from dvlo4d.data.sequence_walk import chunk_spans
 from dvlo4d.data.shards import RawClip, ShardSet
 from dvlo4d.data.transforms import ClipTransform, collate
 from dvlo4d.errors import ConfigError, DataFormatError, RemoteUnavailableError
@@ -229,19 +230,14 @@ class SequenceChunkDataset(IterableDataset):
         self.shards, self.sequences, self.transform = shards, list(sequences), transform
         self.chunk_len, self.sub_clip_len = int(chunk_len), int(sub_clip_len)
         self._warn = RateLimitedWarning(warn_interval_s)
-        self.plan = [c for s in self.sequences for c in self._chunks(s)]
+        step = transform.frame_step
+        self.plan = [  # (sequence, chunk) in frame order, sequence by sequence
+            (s, span)
+            for s in self.sequences
+            for span in chunk_spans(int(shards.sequences[s]["num_frames"]), step, self.chunk_len)
+        ]
         # a rank without a sequence yields one batch to skip (see the module docstring)
         self.padding = bool(padding) and not self.plan
-
-    def _chunks(self, seq: str) -> list[tuple[str, int, int, int, bool]]:
-        """(sequence, chunk index, first frame, last frame, is last) of one sequence."""
-        step = self.transform.frame_step
-        pairs = (int(self.shards.sequences[seq]["num_frames"]) - 1) // step
-        starts = range(0, pairs, self.chunk_len)
-        return [
-            (seq, k, s * step, min(s + self.chunk_len, pairs) * step, s + self.chunk_len >= pairs)
-            for k, s in enumerate(starts)
-        ]
 
     def __len__(self) -> int:
         return 1 if self.padding else len(self.plan)
@@ -255,23 +251,23 @@ class SequenceChunkDataset(IterableDataset):
         skipped, restart = 0, False  # chunks skipped since the last batch; restart the sequence
         bad: list[str] = []
         for j in range(wid, len(self.plan), nw):
-            seq, k, first, last, is_last = self.plan[j]
-            restart = restart and k > 0
+            seq, span = self.plan[j]
+            restart = restart and span.index > 0
             try:
-                raw = self.shards.read_frames(seq, first, last)
+                raw = self.shards.read_frames(seq, span.first_frame, span.last_frame)
             except RemoteUnavailableError:
                 raise  # an outage past the retry window: the evaluation fails visibly, never shrinks
             except DataFormatError as exc:
-                self._warn(f"skipping corrupt chunk {k} of sequence {seq}: {exc}")
+                self._warn(f"skipping corrupt chunk {span.index} of sequence {seq}: {exc}")
                 skipped, restart = skipped + 1, True
-                bad.append(f"{seq}/chunk{k}")
+                bad.append(f"{seq}/chunk{span.index}")
                 continue
             batch = collate(
                 [self.transform(raw, 0, False, seq)],
                 self.sub_clip_len,
                 ReadReport(corrupt_skipped=skipped, corrupt_keys=bad),
             )
-            batch.chunk = ChunkPosition(k, k == 0 or restart, is_last)
+            batch.chunk = span.position(restart)
             skipped, restart, bad = 0, False, []
             yield batch
         if bad:  # chunks skipped after the last batch: counted on a batch with nothing to score

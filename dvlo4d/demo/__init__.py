@@ -34,8 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dvlo4d.demo.plan import DONE_MARKER, DemoPlan, make_shards, make_world, training_mean_translation
 from dvlo4d.demo.summary import log_final_point, print_probes, summarize, trained_note
-from dvlo4d.demo.world import DONE_MARKER, DemoPlan, make_shards, make_world, training_mean_translation
 from dvlo4d.errors import ConfigError
 from dvlo4d.runtime.provenance import machine
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from dvlo4d.data import kitti
 from dvlo4d.demo.budget import HELDOUT_SHARE
-from dvlo4d.demo.world import DONE_MARKER, DemoPlan
+from dvlo4d.demo.plan import DONE_MARKER, DemoPlan
 from dvlo4d.runtime.files import json_ready, write_json
 
 

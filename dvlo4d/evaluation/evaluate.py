@@ -26,7 +26,8 @@ from tqdm import tqdm
 
 from dvlo4d.checkpoint import load_trained
 from dvlo4d.data import kitti
-from dvlo4d.data.clip_batch import ChunkPosition, ClipBatch
+from dvlo4d.data.clip_batch import ClipBatch
+from dvlo4d.data.sequence_walk import chunk_spans, sequence_pairs
 from dvlo4d.data.shards import RawClip, ShardSet, read_kitti_clip
 from dvlo4d.data.transforms import ClipTransform, collate
 from dvlo4d.errors import ConfigError
@@ -71,13 +72,10 @@ def sequence_chunks(
 ) -> Iterator[tuple[ClipBatch, RawClip]]:
     """(batch (B = 1), raw frames) of ``chunk_len`` pairs of one sequence in frame order (pairs
     of frames ``frame_step`` apart); consecutive chunks share their boundary frame."""
-    step = transform.frame_step
-    pairs = (source.num_frames - 1) // step
-    for k, start in enumerate(range(0, pairs, chunk_len)):
-        stop = min(start + chunk_len, pairs)
-        raw = source.read(start * step, stop * step)
+    for span in chunk_spans(source.num_frames, transform.frame_step, chunk_len):
+        raw = source.read(span.first_frame, span.last_frame)
         batch = collate([transform(raw, 0, False, source.sequence)], 1)
-        batch.chunk = ChunkPosition(k, k == 0, stop == pairs)
+        batch.chunk = span.position()
         yield batch, raw
 
 
@@ -114,8 +112,7 @@ def predict_sequence(
     total)`` is called after every chunk with the pairs done (it may raise to stop the pass)."""
     net = module.net.eval()
     device = next(net.parameters()).device
-    step = transform.frame_step
-    pairs = (source.num_frames - 1) // step
+    pairs = sequence_pairs(source.num_frames, transform.frame_step)
     memory = None
     out, gt = [], []
     lines = phase_ticker(f"[evaluate] sequence {source.sequence}", pairs, progress=progress)

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from dvlo4d.config import Config, from_dict, is_composed, to_dict
-from dvlo4d.data.batch_plan import BatchPlan, plan_batches
+from dvlo4d.data.batch_plan import BatchPlan
 from dvlo4d.data.clip_batch import ClipBatch, PaddingBatch
 from dvlo4d.errors import TrainingError
 from dvlo4d.model.layers import synchronise_batchnorm
@@ -38,7 +38,7 @@ from dvlo4d.training.callbacks import epoch_finished_in_batch_loop, normalize_ep
 from dvlo4d.training.losses import FrameLosses, PoseLoss, collective_average_loss, frame_loss, loss_log_row
 from dvlo4d.training.optimizer_step import NonfiniteGuard, adam, backward_sync, gradient_norm, step_seed
 from dvlo4d.training.ranks import broadcast_from_rank0
-from dvlo4d.training.schedule import lr_scale, step_decay
+from dvlo4d.training.schedule import batch_plan, lr_scale, step_decay
 from dvlo4d.training.sub_clips import SubClip, sub_clip_groups
 from dvlo4d.training.validation import SequenceValidation
 from dvlo4d.training.validation_report import batches_done
@@ -72,13 +72,13 @@ class DVLO4DModule(L.LightningModule):
         return self.nonfinite.count
 
     def setup(self, stage: str) -> None:
-        """The batch plan on this world (``data.global_batch_size``) and the lr it implies
+        """The run's batch plan (the datamodule's, :func:`~dvlo4d.training.schedule.batch_plan`) and the lr it implies
         (``optim.lr_scaling``, once, here: :mod:`dvlo4d.training.schedule`). With
         ``trainer.sync_batchnorm`` on several ranks every BatchNorm all-reduces its (masked) sums
         (:func:`~dvlo4d.model.layers.synchronise_batchnorm`; Lightning's own would swap in
         ``torch.nn.SyncBatchNorm``, GPU-only and without the validity mask)."""
         world = self.trainer.world_size if self._trainer is not None else 1
-        self.batch_plan = plan_batches(int(self.cfg.data.batch_size), self.cfg.data.global_batch_size, world)
+        self.batch_plan = batch_plan(self._trainer, self.cfg.data)  # the datamodule's
         o = self.cfg.optim
         self.lr_scale = lr_scale(o.lr_scaling, self.batch_plan.global_batch, int(o.base_batch_size))
         if self.cfg.trainer.sync_batchnorm and world > 1:

@@ -22,7 +22,7 @@ from typing import Any
 import lightning as L
 from omegaconf import OmegaConf
 
-from dvlo4d.data.batch_plan import BatchPlan, plan_batches
+from dvlo4d.data.batch_plan import BatchPlan, batch_plan_of
 from dvlo4d.errors import ConfigError
 
 log = logging.getLogger(__name__)
@@ -109,12 +109,18 @@ def min_lr_epoch(lr: float, min_lr: float, decay_every: int, factor: float) -> i
     return decays * decay_every
 
 
+def batch_plan(trainer: L.Trainer | None, data: Any) -> BatchPlan:
+    """The run's batch plan: the one the datamodule computed in its set-up (it runs first), else
+    (a module fitted on plain loaders, or no trainer) the plan of ``data`` on the trainer's world."""
+    plan = getattr(trainer.datamodule, "batch_plan", None) if trainer is not None else None
+    return plan if isinstance(plan, BatchPlan) else batch_plan_of(data, trainer.world_size if trainer else 1)
+
+
 def training_schedule(
-    cfg: Any, world_size: int, train_clips: int, batches_per_epoch: int | None = None
+    cfg: Any, plan: BatchPlan, train_clips: int, batches_per_epoch: int | None = None
 ) -> TrainingSchedule:
-    """The schedule of ``cfg`` (the composed config) on ``world_size`` ranks with ``train_clips``
+    """The schedule of ``cfg`` (the composed config) under the batch ``plan`` with ``train_clips``
     training clips; ``batches_per_epoch`` overrides the count (``trainer.limit_train_batches``)."""
-    plan: BatchPlan = plan_batches(int(cfg.data.batch_size), cfg.data.global_batch_size, world_size)
     o = cfg.optim
     full = train_clips // plan.global_batch
     batches = full if batches_per_epoch is None else min(full, int(batches_per_epoch))
@@ -169,11 +175,12 @@ class ScheduleReport(L.Callback):
         clips = int(getattr(trainer.datamodule, "train_clip_count", 0) or 0)
         if stage != "fit" or not clips:
             return
-        s = training_schedule(pl_module.cfg, trainer.world_size, clips)
+        plan = batch_plan(trainer, pl_module.cfg.data)
+        s = training_schedule(pl_module.cfg, plan, clips)
         limit = trainer.limit_train_batches
         if isinstance(limit, int) or (isinstance(limit, float) and limit < 1.0):
             limited = limit if isinstance(limit, int) else int(s.batches_per_epoch * limit)
-            s = training_schedule(pl_module.cfg, trainer.world_size, clips, limited)
+            s = training_schedule(pl_module.cfg, plan, clips, limited)
         self.schedule = s
         if not trainer.is_global_zero:
             return

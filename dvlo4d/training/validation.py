@@ -16,7 +16,7 @@ import torch
 from torch import nn
 
 from dvlo4d.data.clip_batch import ClipBatch, PaddingBatch
-from dvlo4d.evaluation.metrics_torch import OdometryMetric
+from dvlo4d.evaluation.validation_metric import OdometryMetric
 from dvlo4d.model.predict import chunk_memory
 from dvlo4d.training.ranks import sum_over_ranks
 

@@ -159,7 +159,7 @@ def test_kiss_icp_slips_in_the_tunnel():
 def test_a_world_folder_holds_one_preset(tmp_path: Path):
     """The demo plan's world folder records its preset; another preset there is an error naming
     the folder; a folder of sequences without the record is a tiny world (as written before)."""
-    from dvlo4d.demo.world import DemoPlan, claim_world
+    from dvlo4d.demo.plan import DemoPlan, claim_world
     from dvlo4d.errors import DVLO4DError
 
     claim_world(DemoPlan(tmp_path / "a", preset="tunnel"))

@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from dvlo4d.data.kitti import read_poses
-from dvlo4d.evaluation.metrics_torch import OdometryMetric, decode_sequence, encode_sequence
+from dvlo4d.evaluation.validation_metric import OdometryMetric, decode_sequence, encode_sequence
 from dvlo4d.geometry import cam_to_lidar, relative_poses
 from dvlo4d.metrics import (
     SEGMENT_LENGTHS,

@@ -119,6 +119,6 @@ def test_ddp_validation_with_more_ranks_than_sequences_equals_the_single_process
 def test_an_idle_ranks_metric_state_stays_float64_after_moving_to_a_device():
     """The cause of the DDP crash once the empty loader was fixed: torchmetrics resets the dtype
     on ``.to(device)``, the idle rank's empty state became float32 and the gather mismatched."""
-    from dvlo4d.evaluation.metrics_torch import OdometryMetric
+    from dvlo4d.evaluation.validation_metric import OdometryMetric
 
     assert OdometryMetric().to("cpu").dtype == torch.float64

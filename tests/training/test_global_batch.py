@@ -21,7 +21,7 @@ from torch.distributed.algorithms.ddp_comm_hooks import default_hooks
 from torch.nn.parallel import DistributedDataParallel
 
 from dvlo4d.config import load_config
-from dvlo4d.data.batch_plan import plan_batches
+from dvlo4d.data.batch_plan import batch_plan_of, plan_batches
 from dvlo4d.data.shards import plan_clips
 from dvlo4d.errors import ConfigError
 from dvlo4d.training.schedule import sit_out_warning, training_schedule
@@ -57,6 +57,10 @@ def _kitti_train_clips(clip_len: int = 60) -> int:
     return sum(len(plan_clips(n, s, clip_len, clip_len, "clips")[0]) for s, n in KITTI_TRAIN_FRAMES.items())
 
 
+def _plan(cfg, world_size: int):
+    return batch_plan_of(cfg.data, world_size)
+
+
 def _sbatch_world() -> int:
     text = SBATCH.read_text()
     nodes = int(re.search(r"#SBATCH --nodes=(\d+)", text).group(1))
@@ -71,29 +75,29 @@ def test_paper_config_gives_620_steps_per_epoch_on_one_gpu_and_on_the_sbatch_all
     world = _sbatch_world()
     assert world == 8
     for w in (1, 2, 4, world):
-        s = training_schedule(cfg, w, clips)
+        s = training_schedule(cfg, _plan(cfg, w), clips)
         assert s.global_batch == 8 and s.batches_per_epoch == 31 and s.optimizer_steps_per_epoch == 620, (w, s)
         assert s.total_optimizer_steps == 620 * 300 and s.clips_sitting_out == 3
-    assert training_schedule(cfg, 8, clips).per_rank_batch == 1
+    assert training_schedule(cfg, _plan(cfg, 8), clips).per_rank_batch == 1
     # the decay of Section IV-B: x0.7 every 13 epochs, at 1e-5 from epoch 13 x 13
-    assert training_schedule(cfg, 1, clips).min_lr_from_epoch == 169
+    assert training_schedule(cfg, _plan(cfg, 1), clips).min_lr_from_epoch == 169
     with pytest.raises(ConfigError, match="64"):
-        training_schedule(cfg, 64, clips)
+        training_schedule(cfg, _plan(cfg, 64), clips)
 
 
 def test_without_a_global_batch_more_ranks_mean_fewer_steps_and_a_warning():
     cfg = load_config(PAPER, ["data.global_batch_size=null"])
-    s = training_schedule(cfg, 8, _kitti_train_clips())
+    s = training_schedule(cfg, _plan(cfg, 8), _kitti_train_clips())
     assert s.global_batch == 64 and s.optimizer_steps_per_epoch == 3 * 20 and s.clips_sitting_out == 59
     message = sit_out_warning(s)
     assert message and "59 of 251" in message and "--clip-stride" in message
-    assert sit_out_warning(training_schedule(load_config(PAPER), 8, 251)) is None
+    assert sit_out_warning(training_schedule(load_config(PAPER), _plan(load_config(PAPER), 8), 251)) is None
 
 
 @pytest.mark.parametrize("rule, factor", [("none", 1.0), ("linear", 4.0), ("sqrt", 2.0)])
 def test_lr_scaling_rules(rule, factor):
     cfg = load_config(PAPER, ["data.global_batch_size=32", f"optim.lr_scaling={rule}"])
-    s = training_schedule(cfg, 8, 251)
+    s = training_schedule(cfg, _plan(cfg, 8), 251)
     assert s.lr == pytest.approx(1e-3 * factor) and s.min_lr == pytest.approx(1e-5 * factor)
 
 

@@ -5,13 +5,16 @@ from __future__ import annotations
 
 import logging
 import math
+import types
 
 import pytest
 import torch
 
+from dvlo4d.data.batch_plan import BatchPlan
+from dvlo4d.data.config import DataConfig
 from dvlo4d.model.predict import chunk_memory
 from dvlo4d.training.optimizer_step import NonfiniteGuard, backward_sync, gradient_norm
-from dvlo4d.training.schedule import steps_per_batch
+from dvlo4d.training.schedule import batch_plan, steps_per_batch
 from dvlo4d.training.sub_clips import SubClip, sub_clip_groups
 from dvlo4d.training.validation_report import validation_line
 
@@ -125,3 +128,13 @@ def test_validation_line_names_the_step_batch_and_every_sequence():
     assert "mean t_rel nan % (07: 2.2, 08: 4.8), mean r_rel 1.25 deg/100 m (no 100 m segment);" in validation_line(
         short, 1, 1, 0
     )
+
+
+def test_the_module_and_the_schedule_take_the_datamodules_batch_plan():
+    data = DataConfig(batch_size=2, global_batch_size=8)
+    planned = BatchPlan(per_rank=1, accumulation=1, world_size=1)  # not what data says: must be taken as is
+    trainer = types.SimpleNamespace(datamodule=types.SimpleNamespace(batch_plan=planned), world_size=4)
+    assert batch_plan(trainer, data) is planned
+    # without a datamodule (plain loaders) the plan of the data section on the trainer's world
+    assert batch_plan(types.SimpleNamespace(datamodule=None, world_size=4), data) == BatchPlan(2, 1, 4)
+    assert batch_plan(None, data) == BatchPlan(2, 4, 1)

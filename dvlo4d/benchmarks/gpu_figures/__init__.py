@@ -36,7 +36,7 @@ from typing import Any
 from dvlo4d.benchmarks.gpu_figures.fit import part_fit
 from dvlo4d.benchmarks.gpu_figures.network import part_grouping, part_model
 from dvlo4d.benchmarks.gpu_figures.online import part_online
-from dvlo4d.benchmarks.gpu_figures.world import part_world
+from dvlo4d.benchmarks.gpu_figures.timing_world import part_world
 from dvlo4d.runtime.files import json_ready, write_json
 
 NAME = "gpu-figures"

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from dvlo4d.benchmarks.gpu_figures.child import dvlo4d
-from dvlo4d.benchmarks.gpu_figures.world import config, world_overrides
+from dvlo4d.benchmarks.gpu_figures.timing_world import config, world_overrides
 from dvlo4d.runtime.files import write_json
 
 WAIT_ENV = "DVLO4D_LOADER_WAIT_OUT"  # where LoaderWait writes its figures (set by part_fit)

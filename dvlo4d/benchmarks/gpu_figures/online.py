@@ -8,7 +8,7 @@ import argparse
 import time
 from pathlib import Path
 
-from dvlo4d.benchmarks.gpu_figures.world import world_overrides
+from dvlo4d.benchmarks.gpu_figures.timing_world import world_overrides
 
 
 def _online(config: str, overrides: list[str], device: str, root: str, frames: int) -> dict:

@@ -50,6 +50,15 @@ from pathlib import Path
 
 from dvlo4d.benchmarks.registration.compare import compare, summarise
 from dvlo4d.benchmarks.registration.curve import load_state, registration_curve, save_state
+from dvlo4d.benchmarks.registration.curve_data import (
+    KITTI_TRAIN,
+    KITTI_VALIDATION,
+    KITTI_VALIDATION_SEED,
+    PRESETS,
+    kitti_world,
+    load_world,
+    parse_validation,
+)
 from dvlo4d.benchmarks.registration.frames import FRAME_CACHE, Frame, LazyFrames, Sequence, load_sequence
 from dvlo4d.benchmarks.registration.pairs import (
     KINDS,
@@ -68,15 +77,6 @@ from dvlo4d.benchmarks.registration.probe import PROBE_PAIRS, probe_module, prob
 from dvlo4d.benchmarks.registration.results import NAME
 from dvlo4d.benchmarks.registration.scores import METRICS, estimate_pairs, pair_scores, score
 from dvlo4d.benchmarks.registration.train import train_curves
-from dvlo4d.benchmarks.registration.world import (
-    KITTI_TRAIN,
-    KITTI_VALIDATION,
-    KITTI_VALIDATION_SEED,
-    PRESETS,
-    kitti_world,
-    load_world,
-    parse_validation,
-)
 
 __all__ = [  # the benchmark's entry (dvlo4d.cli.bench) and its parts, importable from here
     "EXAMPLES",

@@ -11,11 +11,11 @@ from typing import Any
 
 import numpy as np
 
+from dvlo4d.benchmarks.registration.curve_data import load_world, parse_validation
 from dvlo4d.benchmarks.registration.frames import Frame, Sequence
 from dvlo4d.benchmarks.registration.pairs import batch_of
 from dvlo4d.benchmarks.registration.results import NAME, write_result
 from dvlo4d.benchmarks.registration.scores import estimate_pairs
-from dvlo4d.benchmarks.registration.world import load_world, parse_validation
 
 PROBE_PAIRS = 8
 

@@ -10,10 +10,10 @@ import time
 from pathlib import Path
 
 from dvlo4d.benchmarks.registration.curve import registration_curve
+from dvlo4d.benchmarks.registration.curve_data import load_world, parse_validation
 from dvlo4d.benchmarks.registration.pairs import validation_batches
 from dvlo4d.benchmarks.registration.plot import plot
 from dvlo4d.benchmarks.registration.results import NAME, write_result
-from dvlo4d.benchmarks.registration.world import load_world, parse_validation
 
 
 def train_curves(args: argparse.Namespace) -> dict:

@@ -47,7 +47,7 @@ def kitti_world(
     ``train`` (default 00-03) of ``frames`` frames (seed 0) and validation sequence 32 (seed 2000),
     generated when missing. Returns the KITTI root."""
     from dvlo4d.data.synth import generate_dataset
-    from dvlo4d.demo.world import have_sequence
+    from dvlo4d.demo.plan import have_sequence
 
     kitti_root = root / "kitti"
     jobs = [(train or KITTI_TRAIN, frames, 0)]
