@@ -41,6 +41,7 @@ import torch
 from dvlo4d.data.kitti import KittiCalib
 from dvlo4d.data.shards import RawClip
 from dvlo4d.data.transforms import ClipTransform, scaled_size
+from dvlo4d.model.frame_inputs import FrameInputs
 from dvlo4d.model.predict import WithNetwork, chunk_memory, predicted_pose
 
 Calib = KittiCalib | np.ndarray  # KittiCalib, or (3, 4) / (N_c, 3, 4) LiDAR -> image projections
@@ -245,7 +246,7 @@ class Odometry:
             )
         d = self.device
         return self.module.net.encode(
-            x["grids"][:1].to(d), x["images"][:1].to(d), x["lidar_to_image"][:1].to(d), x["image_size"][None].to(d)
+            FrameInputs(x["grids"][:1], x["images"][:1], x["lidar_to_image"][:1], x["image_size"][None]).to(d)
         )
 
     @torch.no_grad()

@@ -83,7 +83,7 @@ def run(args: argparse.Namespace) -> dict:
     m = ModelConfig.from_any(cfg.model)
     device = torch.device(args.device)
     H, W = cfg.data.grid_h, cfg.data.grid_w
-    grid = synthetic_frames(1, args.batch_size, H, W, 8, 8)[0][0].to(device)
+    grid = synthetic_frames(1, args.batch_size, H, W, 8, 8)[0].grid.to(device)
     support = grid.permute(0, 2, 3, 1).contiguous()  # (B, H, W, 3)
     levels = []
     for l in range(m.num_levels):

@@ -31,7 +31,10 @@ import argparse
 import math
 import statistics
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from dvlo4d.model.frame_inputs import FrameInputs
 
 NAME = "model"
 HELP = "DVLO4D parameters, inference/training speed and peak memory (JSON)"
@@ -87,12 +90,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def synthetic_frames(n: int, B: int, H: int, W: int, h: int, w: int, seed: int = 0, cameras: int = 1) -> list[tuple]:
-    """``n`` frames of (grid (B, 3, H, W), image (B, N_c, 3, h, w), lidar_to_image (B, N_c, 3, 4),
+def synthetic_frames(
+    n: int, B: int, H: int, W: int, h: int, w: int, seed: int = 0, cameras: int = 1
+) -> list[FrameInputs]:
+    """``n`` frames (grid (B, 3, H, W), image (B, N_c, 3, h, w), lidar_to_image (B, N_c, 3, 4),
     image_size (B, N_c, 2)): a street with walls at +-7 m and a ground 1.73 m below, driven along
     +x at 0.8 m per frame, 15 % of the pixels dropped; camera k is KITTI's image_2 turned by
     2 pi k / N_c about the vertical axis (a ring)."""
     import torch
+
+    from dvlo4d.model.frame_inputs import FrameInputs
 
     g = torch.Generator().manual_seed(seed)
     el = torch.deg2rad(torch.linspace(2.0, -24.8, H))
@@ -117,7 +124,7 @@ def synthetic_frames(n: int, B: int, H: int, W: int, h: int, w: int, seed: int =
         xyz = d[None] * rr[:, None]
         drop = (torch.rand(B, 1, H, W, generator=g) < 0.15).expand(B, 3, H, W)
         grid = torch.where(drop, torch.zeros_like(xyz), xyz)
-        frames.append((grid, torch.randn(B, cameras, 3, h, w, generator=g), l2i, size))
+        frames.append(FrameInputs(grid, torch.randn(B, cameras, 3, h, w, generator=g), l2i, size))
     return frames
 
 
@@ -148,11 +155,11 @@ def online_seconds_per_pair(net, data: list[tuple], device) -> float:
 
     with torch.no_grad():
         mem = net.init_memory(1, device)
-        prev = net.encode(*data[0])
+        prev = net.encode(data[0])
         _sync(device)
         t0 = time.perf_counter()
         for f in data[1:]:
-            cur = net.encode(*f)
+            cur = net.encode(f)
             mem = net.estimate(prev, cur, mem).memory
             prev = cur
         _sync(device)
@@ -166,7 +173,7 @@ def sub_clip_step(net, opt, data: list[tuple], batch: int, device, dtype: str | 
     import torch
 
     with torch.autocast(device.type, dtype=getattr(torch, dtype or "float32"), enabled=dtype is not None):
-        encodings = [net.encode(*f) for f in data]  # each frame of the sub-clip once
+        encodings = [net.encode(f) for f in data]  # each frame of the sub-clip once
         mem = net.init_memory(batch, device)
         outputs = []
         for prev, cur in zip(encodings[:-1], encodings[1:]):
@@ -190,10 +197,6 @@ def _build(config: str, overrides: list[str], checkpointing: bool, device_name: 
     return cfg, DVLO4D(cfg.model).to(device), device
 
 
-def _move(frame: tuple, device) -> tuple:
-    return tuple(x.to(device) for x in frame)
-
-
 def measure_inference(config: str, overrides: list[str], device_name: str, frames: int) -> dict[str, float]:
     """Evaluation-mode ms per frame pair, online (encode each frame once) and via forward()."""
     import torch
@@ -201,18 +204,18 @@ def measure_inference(config: str, overrides: list[str], device_name: str, frame
     cfg, net, device = _build(config, overrides, False, device_name)
     net.eval()
     H, W, h, w = _sizes(cfg)
-    data = [_move(f, device) for f in synthetic_frames(frames + 1, 1, H, W, h, w, cameras=cfg.model.num_cameras)]
+    data = [f.to(device) for f in synthetic_frames(frames + 1, 1, H, W, h, w, cameras=cfg.model.num_cameras)]
     with torch.no_grad():
         mem = net.init_memory(1, device)
-        prev = net.encode(*data[0])
+        prev = net.encode(data[0])
         for _ in range(2):  # warm-up
-            net.estimate(prev, net.encode(*data[1]), mem)
+            net.estimate(prev, net.encode(data[1]), mem)
     online = online_seconds_per_pair(net, data, device)
     with torch.no_grad():
         mem = net.init_memory(1, device)
         t0 = time.perf_counter()
         for a, b in zip(data[:-1], data[1:]):
-            mem = net(a[0], b[0], a[1], b[1], a[2], b[2], b[3], mem).memory
+            mem = net(a, b, mem).memory
         _sync(device)
         full = (time.perf_counter() - t0) / frames
     return {"infer_ms_per_pair": 1e3 * online, "infer_forward_ms_per_pair": 1e3 * full}
@@ -241,9 +244,7 @@ def measure_training(
     cfg, net, device = _build(config, overrides, checkpointing, device_name)
     net.train()
     H, W, h, w = _sizes(cfg)
-    data = [
-        _move(f, device) for f in synthetic_frames(sub_clip_len + 1, batch, H, W, h, w, cameras=cfg.model.num_cameras)
-    ]
+    data = [f.to(device) for f in synthetic_frames(sub_clip_len + 1, batch, H, W, h, w, cameras=cfg.model.num_cameras)]
     opt = torch.optim.Adam(net.parameters(), lr=1e-4)
 
     dtype = PRECISIONS[precision]

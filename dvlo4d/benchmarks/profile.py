@@ -247,7 +247,7 @@ def profile_step(step, net, device, iters: int, warmup: int, top: int, backward:
 def run(args: argparse.Namespace) -> dict:
     import torch
 
-    from dvlo4d.benchmarks.model import _build, _move, _sizes, sub_clip_step, synthetic_frames
+    from dvlo4d.benchmarks.model import _build, _sizes, sub_clip_step, synthetic_frames
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -256,20 +256,20 @@ def run(args: argparse.Namespace) -> dict:
     batch = args.batch_size or int(cfg.data.batch_size)
     T = int(cfg.data.sub_clip_len)
     cams = int(cfg.model.num_cameras)
-    train_data = [_move(f, device) for f in synthetic_frames(T + 1, batch, H, W, h, w, cameras=cams)]
+    train_data = [f.to(device) for f in synthetic_frames(T + 1, batch, H, W, h, w, cameras=cams)]
     opt = torch.optim.Adam(net.parameters(), lr=1e-4)
     net.train()
     train = profile_step(
         lambda: sub_clip_step(net, opt, train_data, batch, device), net, device, args.iters, args.warmup, args.top, True
     )
     net.eval()
-    frames = [_move(f, device) for f in synthetic_frames(2, 1, H, W, h, w, seed=1, cameras=cams)]
+    frames = [f.to(device) for f in synthetic_frames(2, 1, H, W, h, w, seed=1, cameras=cams)]
     with torch.no_grad():
-        prev, memory = net.encode(*frames[0]), net.init_memory(1, device)
+        prev, memory = net.encode(frames[0]), net.init_memory(1, device)
 
     def online() -> None:
         with torch.no_grad():
-            net.estimate(prev, net.encode(*frames[1]), memory)
+            net.estimate(prev, net.encode(frames[1]), memory)
 
     infer = profile_step(online, net, device, args.iters, args.warmup, args.top, False)
     roof = roofs(device)

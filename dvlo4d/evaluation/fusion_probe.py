@@ -21,6 +21,7 @@ import torch
 from dvlo4d.data.clip_batch import ClipBatch
 from dvlo4d.evaluation.interventions import Intervened
 from dvlo4d.model.fusion import GlobalAdaptiveFusion, LevelFusion, camera_references
+from dvlo4d.model.predict import frame_inputs
 
 
 @torch.no_grad()
@@ -44,13 +45,13 @@ def image_dependence(net: torch.nn.Module, batch: ClipBatch, frame: int = 0, see
 
     hooks = [m.register_forward_hook(keep_mask) for m in levels_]
     hooks += [m.global_fusion.register_forward_hook(keep_inputs) for m in levels_]
-    args = (batch.grids[:, frame], batch.images[:, frame], batch.lidar_to_image[:, frame], batch.image_size)
+    inputs = frame_inputs(batch, frame)
     was_training = net.training
     net.eval()
     try:
-        net.encode(*args)
+        net.encode(inputs)
         real = dict(seen)
-        Intervened(net, "image_noise", seed=seed).encode(*args)
+        Intervened(net, "image_noise", seed=seed).encode(inputs)
         noise = dict(seen)
     finally:
         for h in hooks:

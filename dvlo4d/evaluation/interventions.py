@@ -24,6 +24,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from dvlo4d.model.frame_inputs import FrameInputs
 from dvlo4d.model.predict import TrainedNetwork, WithNetwork
 
 INTERVENTIONS: dict[str, str] = {
@@ -58,10 +59,10 @@ class Intervened(nn.Module):
         noise = torch.randn(image.shape, generator=self._noise, dtype=torch.float32).to(image)
         return mean + std * noise
 
-    def encode(self, grid: torch.Tensor, image: torch.Tensor | None = None, *args: Any) -> Any:
-        if self.intervention == "image_noise" and image is not None:
-            image = self.noise_like(image)
-        return self.net.encode(grid, image, *args)
+    def encode(self, frame: FrameInputs) -> Any:
+        if self.intervention == "image_noise" and frame.image is not None:
+            frame = replace(frame, image=self.noise_like(frame.image))
+        return self.net.encode(frame)
 
     def estimate(self, prev: Any, cur: Any, memory: Any) -> Any:
         if self.intervention == "memory_reset":

@@ -3,9 +3,9 @@ the temporally refined pose and the new memory out (docs/INTERFACES.md).
 
 Two entry points share one code path:
 
-* ``forward(grid_prev, grid_cur, img_prev, img_cur, l2i_prev, l2i_cur, image_size, memory)``
-  encodes both frames and estimates the pose of the pair;
-* ``encode(grid, image, lidar_to_image, image_size)`` encodes one frame (point encoder, image
+* ``forward(prev, cur, memory)`` encodes both frames (:class:`FrameInputs`) and estimates the
+  pose of the pair;
+* ``encode(frame)`` encodes one frame (point encoder, image
   pyramid, SQF at every level; both frames use the same weights and the same fused features, so
   a frame's encoding serves as "current" in one pair and "previous" in the next), and
   ``estimate(enc_prev, enc_cur, memory)`` runs the cost volumes, the refinement and the TIU.
@@ -25,6 +25,7 @@ from torch import nn
 
 from dvlo4d.model.config import ModelConfig
 from dvlo4d.model.cost_volume import AttentiveCostVolume
+from dvlo4d.model.frame_inputs import FrameInputs
 from dvlo4d.model.fusion import LevelFusion, local_fusion
 from dvlo4d.model.grouping import valid_points
 from dvlo4d.model.image_encoder import ImageEncoder
@@ -141,22 +142,16 @@ class FrameEncoder(nn.Module):
             feat_l = self.fusion[l](feat_l, xyz_l, image_features, lidar_to_image, image_size, padded_hw)
         return xyz_l, feat_l
 
-    def forward(
-        self,
-        grid: torch.Tensor,
-        image: torch.Tensor | None,
-        lidar_to_image: torch.Tensor | None,
-        image_size: torch.Tensor | None,
-    ) -> FrameEncoding:
-        """grid (B, 3, H, W); image (B, N_c, 3, h, w), lidar_to_image (B, N_c, 3, 4),
-        image_size (B, N_c, 2) (ignored, may be None, when fusion is "none")."""
+    def forward(self, frame: FrameInputs) -> FrameEncoding:
+        """The frame's multi-level features; its images are ignored (may be None) when fusion is "none"."""
+        grid, image, lidar_to_image, image_size = frame.grid, frame.image, frame.lidar_to_image, frame.image_size
         B = grid.shape[0]
         xyz = input_xyz = grid.permute(0, 2, 3, 1)  # (B, H, W, 3)
         features = None
         image_levels: list[torch.Tensor | None] = [None] * self.cfg.num_levels
         padded_hw = (0, 0)
         if self.fuses:
-            if image is None or lidar_to_image is None or image_size is None:
+            if not frame.has_images:
                 raise ValueError(f"fusion={self.cfg.fusion!r} needs image, lidar_to_image and image_size")
             Nc, _, h, w = image.shape[1:]
             padded_hw = (h, w)
@@ -312,16 +307,9 @@ class DVLO4D(nn.Module):
         """Empty MFB and MPB (zeros, all invalid) for ``batch_size`` sequences."""
         return MemoryState.empty(batch_size, self.cfg.history_len, self.cfg.cost_dim, device)
 
-    def encode(
-        self,
-        grid: torch.Tensor,
-        image: torch.Tensor | None = None,
-        lidar_to_image: torch.Tensor | None = None,
-        image_size: torch.Tensor | None = None,
-    ) -> FrameEncoding:
-        """Encode one frame: grid (B, 3, H, W), image (B, N_c, 3, h, w), lidar_to_image
-        (B, N_c, 3, 4), image_size (B, N_c, 2)."""
-        return self.encoder(grid, image, lidar_to_image, image_size)
+    def encode(self, frame: FrameInputs) -> FrameEncoding:
+        """Encode one frame (point encoder, image pyramid, SQF at every level)."""
+        return self.encoder(frame)
 
     def _level_fov(self, enc: FrameEncoding, level: int) -> tuple[float, float]:
         row_stride = math.prod(s[0] for s in self.cfg.strides[: level + 1])
@@ -359,19 +347,6 @@ class DVLO4D(nn.Module):
             q_re, t_re = q, t
         return DVLO4DOutput(qs, ts, q_re, t_re, e_ego, memory.push(e_ego, q_re, t_re))
 
-    def forward(
-        self,
-        grid_prev: torch.Tensor,
-        grid_cur: torch.Tensor,
-        img_prev: torch.Tensor | None,
-        img_cur: torch.Tensor | None,
-        l2i_prev: torch.Tensor | None,
-        l2i_cur: torch.Tensor | None,
-        image_size: torch.Tensor | None,
-        memory: MemoryState,
-    ) -> DVLO4DOutput:
-        """One frame pair (docs/INTERFACES.md): grids (B, 3, H, W), images (B, N_c, 3, h, w),
-        projections (B, N_c, 3, 4), image_size (B, N_c, 2), and the memory state."""
-        prev = self.encode(grid_prev, img_prev, l2i_prev, image_size)
-        cur = self.encode(grid_cur, img_cur, l2i_cur, image_size)
-        return self.estimate(prev, cur, memory)
+    def forward(self, prev: FrameInputs, cur: FrameInputs, memory: MemoryState) -> DVLO4DOutput:
+        """One frame pair (docs/INTERFACES.md): the previous and the current frame, and the memory."""
+        return self.estimate(self.encode(prev), self.encode(cur), memory)

@@ -16,6 +16,7 @@ from typing import Any, Protocol
 import torch
 
 from dvlo4d.geometry import qt_to_matrix
+from dvlo4d.model.frame_inputs import FrameInputs
 from dvlo4d.model.network import DVLO4D
 
 
@@ -51,9 +52,14 @@ def predicted_pose(out: Any) -> torch.Tensor:
     return qt_to_matrix(out.q_re, out.t_re)
 
 
+def frame_inputs(batch: Any, i: int) -> FrameInputs:
+    """Frame i of every clip of a batch (:class:`dvlo4d.data.clip_batch.ClipBatch`)."""
+    return FrameInputs(batch.grids[:, i], batch.images[:, i], batch.lidar_to_image[:, i], batch.image_size)
+
+
 def encode_frame(net: DVLO4D, batch: Any, i: int) -> Any:
     """Encoding of frame i of every clip of the batch (point + image pyramids, fused)."""
-    return net.encode(batch.grids[:, i], batch.images[:, i], batch.lidar_to_image[:, i], batch.image_size)
+    return net.encode(frame_inputs(batch, i))
 
 
 def walk_pairs(

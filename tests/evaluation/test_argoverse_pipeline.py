@@ -14,6 +14,7 @@ from dvlo4d.config import load_config
 from dvlo4d.data import argoverse as A
 from dvlo4d.data.shards import ShardSet, WriteConfig, write_shards
 from dvlo4d.metrics import ate, rpe
+from dvlo4d.model.frame_inputs import FrameInputs
 from dvlo4d.model.network import DVLO4D
 from tests.helpers.paths import REPO
 from tests.helpers.tiny_runs import tiny_overrides
@@ -180,5 +181,6 @@ def test_argoverse_paper_config_builds_and_runs_a_seven_camera_forward_pass():
     l2i = torch.stack(l2i)[None]  # (1, 7, 3, 4)
     size = torch.tensor([[[log_h, log_w]] * 7])
     with torch.no_grad():
-        out = net(grid, grid, images, images, l2i, l2i, size, net.init_memory(B))
+        frame = FrameInputs(grid, images, l2i, size)
+        out = net(frame, frame, net.init_memory(B))
     assert out.q_re.shape == (B, 4) and torch.isfinite(out.t_re).all() and len(out.q) == 4

@@ -10,6 +10,7 @@ import numpy as np
 import torch
 
 from dvlo4d.config import load_config
+from dvlo4d.model.frame_inputs import FrameInputs
 from dvlo4d.model.network import DVLO4D
 from dvlo4d.model.refinement import EmbeddingUpsampler
 from tests.helpers.paths import KITTI_TR_04_10
@@ -18,8 +19,9 @@ from tests.helpers.tiny_runs import TINY
 P2 = np.array([[707.0912, 0.0, 601.8873, 46.88783], [0.0, 707.0912, 183.1104, 0.1178601], [0.0, 0.0, 1.0, 0.006203223]])
 
 
-def street_inputs(B: int, H: int, W: int, h: int, w: int, seed: int = 0):
-    """Two scans of a box-shaped street (walls, ground) and two images, KITTI calibration."""
+def street_inputs(B: int, H: int, W: int, h: int, w: int, seed: int = 0) -> tuple[FrameInputs, FrameInputs]:
+    """The previous and the current frame of a box-shaped street (walls, ground): two scans 0.8 m
+    apart along x and two images, KITTI calibration."""
     g = torch.Generator().manual_seed(seed)
     el = torch.deg2rad(torch.linspace(2.0, -24.8, H))
     az = math.pi - (torch.arange(W) + 0.5) * 2 * math.pi / W
@@ -39,10 +41,11 @@ def street_inputs(B: int, H: int, W: int, h: int, w: int, seed: int = 0):
     l2i = (scale @ l2i).expand(B, 1, 3, 4).contiguous()
     size = torch.tensor([min(h, 370), min(w, 1226)]).expand(B, 1, 2).contiguous()
     imgs = [torch.randn(B, 1, 3, h, w, generator=g) for _ in range(2)]
-    return scan(0.0), scan(-0.8), imgs[0], imgs[1], l2i, l2i, size
+    return FrameInputs(scan(0.0), imgs[0], l2i, size), FrameInputs(scan(-0.8), imgs[1], l2i, size)
 
 
-def tiny_network(**override) -> tuple[DVLO4D, tuple]:
+def tiny_network(**override) -> tuple[DVLO4D, tuple[FrameInputs, FrameInputs]]:
+    """The tiny config's network (``model.*`` overrides) and :func:`street_inputs` for it: ``net(*pair, memory)``."""
     cfg = load_config(TINY, [f"model.{k}={v}" for k, v in override.items()])
     torch.manual_seed(0)
     return DVLO4D(cfg.model), street_inputs(2, 16, 256, 64, 192)

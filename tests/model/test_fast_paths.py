@@ -6,6 +6,8 @@ path that computes something else (a neighbour from the wrong index, a dropped r
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pytest
 import torch
 
@@ -267,17 +269,20 @@ def _training_step(net, args):
     torch.set_default_dtype(torch.float64)  # the memory banks too
     try:
         net.double()
-        args = tuple(a.double() if a.is_floating_point() else a for a in args)
+        args = tuple(
+            replace(f, grid=f.grid.double(), image=f.image.double(), lidar_to_image=f.lidar_to_image.double())
+            for f in args
+        )
         torch.manual_seed(11)  # the same random-K draws in both runs
         net.train()
         net.zero_grad(set_to_none=True)
-        out = net(*args, net.init_memory(args[0].shape[0]))
+        out = net(*args, net.init_memory(args[0].batch_size))
         loss = sum(q.square().sum() + t.square().sum() for q, t in zip(out.q, out.t)) + out.t_re.sum()
         loss.backward()
         grads = {n: p.grad.clone() for n, p in net.named_parameters() if p.grad is not None}
         net.eval()
         with torch.no_grad():
-            online = net(*args, net.init_memory(args[0].shape[0]))
+            online = net(*args, net.init_memory(args[0].batch_size))
     finally:
         torch.set_default_dtype(default)
     return [*out.q, *out.t, out.q_re, out.t_re, online.q_re, online.t_re], grads
@@ -340,7 +345,7 @@ def _street_pair(seed: int):
     """A grid of a street (walls, ground) and moved copies of its points, some off the grid's rows."""
     from tests.helpers.network import street_inputs
 
-    grid = street_inputs(2, 16, 96, 8, 8, seed=seed)[0].permute(0, 2, 3, 1).contiguous()  # (B, H, W, 3)
+    grid = street_inputs(2, 16, 96, 8, 8, seed=seed)[0].grid.permute(0, 2, 3, 1).contiguous()  # (B, H, W, 3)
     g = torch.Generator().manual_seed(seed)
     points = grid.reshape(2, -1, 3) + 0.3 * torch.randn(2, 16 * 96, 3, generator=g)
     points[:, :40, 2] += 6.0  # far above the top row

@@ -57,8 +57,8 @@ def test_set_conv_and_cost_volume_outputs_ignore_invalid_slots():
     net, args = tiny_network()
     net.train()
     with torch.no_grad():
-        enc1 = net.encode(args[0], args[2], args[4], args[6])
-        enc2 = net.encode(args[1], args[3], args[5], args[6])
+        enc1 = net.encode(args[0])
+        enc2 = net.encode(args[1])
         xyz0, f0 = enc1.xyz[0], enc1.features[0]
         conv = net.encoder.points[1]
         changed = _changed_at_empty_pixels(xyz0, f0)

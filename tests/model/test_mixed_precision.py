@@ -56,16 +56,16 @@ def test_geometry_runs_in_float32_under_bf16_autocast(monkeypatch):
 
 
 def _batch(B: int, H: int, W: int, h: int, w: int) -> ClipBatch:
-    s0, s1, i0, i1, l0, l1, size = street_inputs(B, H, W, h, w)
+    prev, cur = street_inputs(B, H, W, h, w)
     rel = torch.eye(4).repeat(B, 1, 1, 1)
     rel[..., 0, 3] = 0.8  # the second scan is 0.8 m further along x
     return clip_batch(
         B,
         1,
-        grids=torch.stack([s0, s1], 1),
-        images=torch.stack([i0, i1], 1),
-        lidar_to_image=torch.stack([l0, l1], 1),
-        image_size=size,
+        grids=torch.stack([prev.grid, cur.grid], 1),
+        images=torch.stack([prev.image, cur.image], 1),
+        lidar_to_image=torch.stack([prev.lidar_to_image, cur.lidar_to_image], 1),
+        image_size=prev.image_size,
         rel_poses=rel,
     )
 

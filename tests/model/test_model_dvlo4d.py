@@ -13,6 +13,7 @@ from omegaconf import OmegaConf
 
 from dvlo4d.config import load_config
 from dvlo4d.model.config import ModelConfig
+from dvlo4d.model.frame_inputs import FrameInputs
 from dvlo4d.model.network import DVLO4D
 from tests.helpers.network import filled_memory, perturb_zero_initialised, street_inputs, tiny_network
 from tests.helpers.paths import REPO
@@ -73,7 +74,7 @@ def test_checkpoints_with_the_old_parameter_names_load_exactly():
 def test_tiny_shapes_at_every_level_and_memory_grows():
     net, args = tiny_network()
     net.eval()
-    enc = net.encode(args[1], args[3], args[5], args[6])
+    enc = net.encode(args[1])
     expected = [(8, 64, 8), (4, 32, 16), (4, 16, 32), (4, 8, 64)]
     assert [tuple(x.shape) for x in enc.xyz] == [(2, h, w, 3) for h, w, _ in expected]
     assert [tuple(f.shape) for f in enc.features] == [(2, h, w, c) for h, w, c in expected]
@@ -99,11 +100,11 @@ def test_paper_size_forward_on_cpu_batch_1():
     net = DVLO4D(cfg.model).eval()
     args = street_inputs(1, 64, 1800, 384, 1296)
     with torch.no_grad():
-        enc = net.encode(args[1], args[3], args[5], args[6])
-        out = net.estimate(net.encode(args[0], args[2], args[4], args[6]), enc, net.init_memory(1))
+        enc = net.encode(args[1])
+        out = net.estimate(net.encode(args[0]), enc, net.init_memory(1))
     assert [tuple(f.shape[1:]) for f in enc.features] == [(16, 225, 16), (8, 113, 32), (4, 57, 64), (4, 29, 128)]
     assert [int(np.prod(f.shape[1:3])) for f in enc.features] == [3600, 904, 228, 116]  # the paper's queries
-    image_levels = net.encoder.image(args[3].flatten(0, 1))
+    image_levels = net.encoder.image(args[1].image.flatten(0, 1))
     assert [tuple(f.shape[1:]) for f in image_levels] == [(16, 64, 216), (32, 32, 108), (64, 16, 54), (128, 8, 27)]
     assert all(torch.isfinite(q).all() for q in [*out.q, *out.t, out.q_re, out.t_re])
     assert out.memory.history_len == 30 and out.e_ego.shape == (1, 64)
@@ -132,8 +133,8 @@ def test_eval_is_deterministic_and_encode_estimate_equals_forward():
         a = net(*args, mem)
         torch.manual_seed(123)  # the global RNG must not matter in evaluation
         b = net(*args, mem)
-        prev = net.encode(args[0], args[2], args[4], args[6])
-        cur = net.encode(args[1], args[3], args[5], args[6])
+        prev = net.encode(args[0])
+        cur = net.encode(args[1])
         c = net.estimate(prev, cur, mem)
     for x, y, z in zip([*a.q, *a.t, a.q_re, a.t_re], [*b.q, *b.t, b.q_re, b.t_re], [*c.q, *c.t, c.q_re, c.t_re]):
         assert torch.equal(x, y) and torch.equal(x, z)
@@ -150,7 +151,7 @@ def test_ablation_switches():
     net.eval()
     assert not any(n.startswith("encoder.image") or ".fusion." in n for n, _ in net.named_parameters())
     with torch.no_grad():
-        out = net(args[0], args[1], None, None, None, None, None, net.init_memory(2))
+        out = net(FrameInputs(args[0].grid), FrameInputs(args[1].grid), net.init_memory(2))  # scans only
     assert out.memory.history_len == 4 and out.q_re.shape == (2, 4)
     with pytest.raises(ValueError, match="T_h"):
         net(*args, DVLO4D(load_config(TINY).model).init_memory(2))
@@ -187,3 +188,20 @@ def test_identity_pose_init_starts_every_output_at_the_identity():
         tiny_network(pose_init="zeros")
     with pytest.raises(ValueError, match="tiu_activation"):
         tiny_network(tiu_activation="gelu")
+
+
+def test_a_fusing_network_refuses_a_frame_without_its_images_and_a_lidar_only_one_ignores_them():
+    net, (prev, cur) = tiny_network()
+    scans_only = (FrameInputs(prev.grid), dataclasses.replace(cur, image_size=None))
+    for frame in scans_only:
+        assert not frame.has_images
+        with pytest.raises(ValueError, match="needs image, lidar_to_image and image_size"):
+            net.encode(frame)
+    lidar_only, _ = tiny_network(fusion="none")
+    lidar_only.eval()
+    with torch.no_grad():
+        a = lidar_only(prev, cur, lidar_only.init_memory(2))
+        b = lidar_only(FrameInputs(prev.grid), FrameInputs(cur.grid), lidar_only.init_memory(2))
+    assert torch.equal(a.q_re, b.q_re) and torch.equal(a.t_re, b.t_re)
+    moved = FrameInputs(prev.grid).to("cpu")  # None fields stay None
+    assert moved.image is None and torch.equal(moved.grid, prev.grid) and moved.batch_size == 2

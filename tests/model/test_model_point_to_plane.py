@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from dvlo4d.geometry import matrix_to_quat, qt_compose, qt_to_matrix, transform_points
+from dvlo4d.model.frame_inputs import FrameInputs
 from dvlo4d.model.grouping import valid_points
 from dvlo4d.model.point_to_plane import (
     PlaneTarget,
@@ -124,9 +125,8 @@ def test_estimate_with_oracle_matches_ends_at_the_true_motion(monkeypatch):
     monkeypatch.setattr(RefinementLevel, "forward", forward)
     monkeypatch.setattr(type(net.refine[0].cost_volume), "match", match)
     monkeypatch.setattr(type(net.refine[0].cost_volume), "rematch", rematch)
-    grid_prev, grid_cur = args[0], args[1]
     with torch.no_grad():
-        out = net(grid_prev, grid_cur, None, None, None, None, None, net.init_memory(2))
+        out = net(*args, net.init_memory(2))
     coarse = qt_to_matrix(out.q[0], out.t[0]).double().numpy()
     finest = qt_to_matrix(out.q[-1], out.t[-1]).double().numpy()
     for b in range(2):
@@ -314,11 +314,11 @@ def test_point_to_plane_network_measures_a_shift_and_an_identical_pair_before_tr
     0.8 m forward, -0.8 m for the swapped pair, and exactly zero motion for a frame with itself."""
     net, args = tiny_network(pose_solver="point_to_plane", solver_iterations=3)
     net.eval()
-    grid_prev, grid_cur = args[0], args[1]
+    prev, cur = args
     with torch.no_grad():
-        ahead = net(grid_prev, grid_cur, *args[2:], net.init_memory(2)).t_re
-        back = net(grid_cur, grid_prev, *args[2:], net.init_memory(2)).t_re
-        same = net(grid_prev, grid_prev, *args[2:], net.init_memory(2))
+        ahead = net(prev, cur, net.init_memory(2)).t_re
+        back = net(cur, prev, net.init_memory(2)).t_re
+        same = net(prev, prev, net.init_memory(2))
     assert torch.allclose(ahead[:, 0], torch.tensor(0.8), atol=0.02) and (ahead[:, 1:].abs() < 0.02).all()
     assert torch.allclose(back[:, 0], torch.tensor(-0.8), atol=0.02)
     assert torch.equal(same.t_re, torch.zeros_like(same.t_re))
@@ -348,6 +348,11 @@ def _flat_ground_scan(H: int = 16, W: int = 256, height: float = 1.73) -> torch.
     return (d * r[..., None])[None]
 
 
+def _scan_only(scan: torch.Tensor) -> FrameInputs:
+    """A LiDAR-only network's input from a scan (B, H, W, 3)."""
+    return FrameInputs(scan.permute(0, 3, 1, 2))
+
+
 def test_a_single_plane_gives_a_finite_pose_and_the_coarse_pose_without_planes():
     """Bad input: a scan of nothing but flat ground fixes only height, roll and pitch (the damping
     holds the rest near the coarse pose); a scan with no plane anywhere keeps the coarse pose."""
@@ -357,9 +362,7 @@ def test_a_single_plane_gives_a_finite_pose_and_the_coarse_pose_without_planes()
     net.eval()
     lifted = ground + torch.tensor([0.0, 0.0, 0.1])
     with torch.no_grad():
-        out = net(
-            ground.permute(0, 3, 1, 2), lifted.permute(0, 3, 1, 2), None, None, None, None, None, net.init_memory(1)
-        )
+        out = net(_scan_only(ground), _scan_only(lifted), net.init_memory(1))
     assert all(torch.isfinite(x).all() for x in (*out.q, *out.t, out.q_re, out.t_re))
     assert abs(float(out.t[-1][0, 2]) + 0.1) < 0.01  # the height it can see
     # nothing within the gate anywhere: the levels add nothing to the coarse pose
@@ -416,18 +419,7 @@ def test_with_the_head_prior_a_flat_ground_takes_the_heads_motion_along_the_grou
     for net in (plain, with_head):
         net.eval()
         with torch.no_grad():
-            outs.append(
-                net(
-                    ground.permute(0, 3, 1, 2),
-                    lifted.permute(0, 3, 1, 2),
-                    None,
-                    None,
-                    None,
-                    None,
-                    None,
-                    net.init_memory(1),
-                )
-            )
+            outs.append(net(_scan_only(ground), _scan_only(lifted), net.init_memory(1)))
     a, b = outs[0].t[-1][0], outs[1].t[-1][0]
     assert abs(float(b[0] - a[0]) - 0.3) < 0.02, (a, b)
     assert abs(float(a[2]) + 0.1) < 0.01 and abs(float(b[2]) + 0.1) < 0.01

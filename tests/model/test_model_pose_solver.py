@@ -12,6 +12,7 @@ import torch
 
 from dvlo4d.geometry import qt_compose, qt_to_matrix, quat_to_matrix, transform_points
 from dvlo4d.model.cost_volume import AttentiveCostVolume
+from dvlo4d.model.frame_inputs import FrameInputs
 from dvlo4d.model.network import FrameEncoding
 from dvlo4d.model.pose_solver import ProcrustesPoseSolver, axis_angle_to_quat, skew, weighted_point_to_point
 from dvlo4d.model.refinement import PoseHead, RefinementLevel
@@ -211,11 +212,11 @@ def test_procrustes_network_measures_the_direction_of_a_shift_before_training():
     few structures that carry the motion (the ground and the walls along x slide onto
     themselves), as for point-to-point ICP; the regression heads start at the identity (0)."""
     net, _ = tiny_network(pose_solver="procrustes", fine_cost_target="input", fusion="none")
-    grid_prev, grid_cur = street_inputs(2, 16, 256, 64, 192)[:2]
+    prev, cur = (FrameInputs(f.grid) for f in street_inputs(2, 16, 256, 64, 192))  # scans only
     net.eval()
     with torch.no_grad():
-        ahead = net(grid_prev, grid_cur, None, None, None, None, None, net.init_memory(2)).t_re
-        back = net(grid_cur, grid_prev, None, None, None, None, None, net.init_memory(2)).t_re
+        ahead = net(prev, cur, net.init_memory(2)).t_re
+        back = net(cur, prev, net.init_memory(2)).t_re
     assert (ahead[:, 0] > 0.08).all() and (ahead[:, 0] < 0.8).all()
     assert (back[:, 0] < -0.08).all() and (back[:, 0] > -0.8).all()
     assert (ahead[:, 1:].abs() < 0.1).all() and (back[:, 1:].abs() < 0.1).all()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import torch
 
 from dvlo4d.model.memory import MemoryFeatureBank, MemoryPoseBank, MemoryState
@@ -128,7 +130,7 @@ def test_temporal_update_passes_the_finest_pose_through_without_history():
     mixed = filled_memory(net, 2, 3).reset(torch.tensor([True, False]))  # sequence 0 starts anew
     with torch.no_grad():
         alone = net(*args, empty)
-        same = net(args[0], args[0], *args[2:], empty)
+        same = net(args[0], replace(args[1], grid=args[0].grid), empty)  # the previous scan twice
         half = net(*args, mixed)
     assert torch.equal(alone.q_re, alone.q[-1]) and torch.equal(alone.t_re, alone.t[-1])
     assert torch.equal(same.q_re, same.q[-1]) and torch.equal(same.t_re, same.t[-1])

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import copy
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -20,6 +21,7 @@ from dvlo4d.config import load_config, to_dict
 from dvlo4d.data.clip_batch import ClipBatch
 from dvlo4d.model.fusion import LevelFusion, SparseQueryFusion, camera_references
 from dvlo4d.model.network import DVLO4D
+from dvlo4d.model.predict import frame_inputs
 from tests.helpers.batches import clip_batch
 from tests.helpers.paths import REPO
 
@@ -503,23 +505,14 @@ def test_tiny_dvlo4d_forward_with_three_cameras_and_wrong_camera_count():
     batch = ring_batch(2, 2)
     # the ring cameras do see the scan at every level (so the fusion is exercised)
     with torch.no_grad():
-        enc = net.encode(batch.grids[:, 1], batch.images[:, 1], batch.lidar_to_image[:, 1], batch.image_size)
+        enc = net.encode(frame_inputs(batch, 1))
         for xyz_l in enc.xyz:
             pts = xyz_l.reshape(2, -1, 3)
             _, in_view = camera_references(
                 pts, (pts != 0).any(-1), batch.lidar_to_image[:, 1], batch.image_size, (IMG_H, IMG_W), MAX_DEPTH
             )
             assert in_view.any(-1).all()  # every camera sees points
-        args = [
-            batch.grids[:, 0],
-            batch.grids[:, 1],
-            batch.images[:, 0],
-            batch.images[:, 1],
-            batch.lidar_to_image[:, 0],
-            batch.lidar_to_image[:, 1],
-            batch.image_size,
-        ]
-        out = net(*args, net.init_memory(2))
+        out = net(frame_inputs(batch, 0), frame_inputs(batch, 1), net.init_memory(2))
     assert len(out.q) == len(out.t) == 4
     for q, t in zip([*out.q, out.q_re], [*out.t, out.t_re]):
         assert q.shape == (2, 4) and t.shape == (2, 3)
@@ -528,14 +521,14 @@ def test_tiny_dvlo4d_forward_with_three_cameras_and_wrong_camera_count():
     # a batch with 2 cameras for a model built for 3
     two = ring_batch(2, 2, cameras=2)
     with pytest.raises(ValueError, match="3 cameras, got 2"):
-        net.encode(two.grids[:, 0], two.images[:, 0], two.lidar_to_image[:, 0], two.image_size)
+        net.encode(frame_inputs(two, 0))
     # images of 3 cameras but the projections / sizes of 2 (or 1): an error, not a broadcast
     for n in (1, 2):
         bad = ring_batch(2, 2, cameras=n)
         with pytest.raises(ValueError, match="camera"):
-            net.encode(batch.grids[:, 0], batch.images[:, 0], bad.lidar_to_image[:, 0], batch.image_size)
+            net.encode(replace(frame_inputs(batch, 0), lidar_to_image=bad.lidar_to_image[:, 0]))
         with pytest.raises(ValueError, match="camera"):
-            net.encode(batch.grids[:, 0], batch.images[:, 0], batch.lidar_to_image[:, 0], bad.image_size)
+            net.encode(replace(frame_inputs(batch, 0), image_size=bad.image_size))
 
 
 def test_training_step_gives_gradients_to_every_camera_block():

@@ -24,16 +24,15 @@ from tests.helpers.study_world import tiny_study_world
 def _pair(net, args, intervention: str, memory):
     """(output, memory in) of one pair through ``Intervened``; the same noise seed each call."""
     wrapped = Intervened(net, intervention, seed=5).eval()
-    g1, g2, i1, i2, l1, l2, size = args
+    first, second = args
     with torch.no_grad():
-        prev, cur = wrapped.encode(g2, i2, l2, size), wrapped.encode(g1, i1, l1, size)
-        return wrapped.estimate(prev, cur, memory)
+        return wrapped.estimate(wrapped.encode(second), wrapped.encode(first), memory)
 
 
 def _plain(net, args, memory):
-    g1, g2, i1, i2, l1, l2, size = args
+    first, second = args
     with torch.no_grad():
-        return net.estimate(net.encode(g2, i2, l2, size), net.encode(g1, i1, l1, size), memory)
+        return net.estimate(net.encode(second), net.encode(first), memory)
 
 
 def test_none_is_the_network_and_unknown_names_are_refused():
@@ -49,7 +48,9 @@ def test_none_is_the_network_and_unknown_names_are_refused():
 def test_image_noise_keeps_each_channels_statistics_and_only_moves_fused_models():
     net, args = tiny_network(fusion="query", pose_init="default")
     net.eval()
-    image = args[2] * 3.0 + torch.linspace(-1, 1, 3).view(1, 1, 3, 1, 1)  # (B, N_c, 3, h, w), channel means differ
+    image = args[0].image * 3.0 + torch.linspace(-1, 1, 3).view(
+        1, 1, 3, 1, 1
+    )  # (B, N_c, 3, h, w), channel means differ
     noise = Intervened(net, "image_noise", seed=5).noise_like(image)  # seed 0 would redraw street_inputs' own images
     assert noise.shape == image.shape
     torch.testing.assert_close(noise.mean(dim=(-2, -1)), image.mean(dim=(-2, -1)), atol=0.05, rtol=0)
@@ -146,14 +147,14 @@ def test_diagnose_command_names_a_missing_study_and_unknown_interventions(tmp_pa
 
 def _batch(args) -> ClipBatch:
     """A collated batch of street_inputs' two frames."""
-    g1, g2, i1, i2, l1, l2, size = args
+    first, second = args
     return clip_batch(
-        g1.shape[0],
+        first.batch_size,
         1,
-        grids=torch.stack([g2, g1], 1),
-        images=torch.stack([i2, i1], 1),
-        lidar_to_image=torch.stack([l2, l1], 1),
-        image_size=size,
+        grids=torch.stack([second.grid, first.grid], 1),
+        images=torch.stack([second.image, first.image], 1),
+        lidar_to_image=torch.stack([second.lidar_to_image, first.lidar_to_image], 1),
+        image_size=first.image_size,
     )
 
 

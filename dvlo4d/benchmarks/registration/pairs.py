@@ -18,6 +18,8 @@ from dvlo4d.benchmarks.registration.frames import Frame, Sequence
 if TYPE_CHECKING:
     import torch
 
+    from dvlo4d.model.frame_inputs import FrameInputs
+
 KINDS = ("moved", "real", "real-moved")
 MAX_YAW_DEG, MAX_X, MAX_Y = 3.0, 1.5, 0.3  # the random motion of a moved pair
 VALIDATION_PAIRS = 64
@@ -63,23 +65,23 @@ def sample_pair(
     return prev, cur, T
 
 
-def batch_of(pairs: list[tuple[Frame, Frame, np.ndarray]], cfg: Any) -> tuple[tuple, tuple, torch.Tensor]:
-    """Network inputs of the previous and current frames ((grid, image, lidar_to_image,
-    image_size), batched) and the targets (B, 4, 4)."""
+def batch_of(pairs: list[tuple[Frame, Frame, np.ndarray]], cfg: Any) -> tuple[FrameInputs, FrameInputs, torch.Tensor]:
+    """Network inputs of the previous and current frames, batched, and the targets (B, 4, 4)."""
     import torch
 
     from dvlo4d.data.transforms import project_scan
+    from dvlo4d.model.frame_inputs import FrameInputs
 
     d = cfg.data
 
-    def inputs(frames: list[Frame]) -> tuple:
+    def inputs(frames: list[Frame]) -> FrameInputs:
         grids = torch.stack(
             [
                 project_scan(f.xyz, int(d.grid_h), int(d.grid_w), float(d.fov_up_deg), float(d.fov_down_deg))
                 for f in frames
             ]
         )
-        return (
+        return FrameInputs(
             grids,
             torch.stack([f.image for f in frames]),
             torch.tensor(np.stack([f.lidar_to_image for f in frames]), dtype=torch.float32),

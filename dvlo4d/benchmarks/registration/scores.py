@@ -14,15 +14,15 @@ import numpy as np
 if TYPE_CHECKING:
     import torch
 
+    from dvlo4d.model.frame_inputs import FrameInputs
+
 METRICS = ("forward_corr", "forward_nrmse", "yaw_corr", "yaw_nrmse")
 
 
-def estimate_pairs(module: Any, prev: tuple, cur: tuple) -> Any:
+def estimate_pairs(module: Any, prev: FrameInputs, cur: FrameInputs) -> Any:
     """The network's output for batched pairs (:func:`~dvlo4d.benchmarks.registration.pairs.batch_of`),
     each with empty memory banks."""
-    return module.net(
-        prev[0], cur[0], prev[1], cur[1], prev[2], cur[2], prev[3], module.net.init_memory(prev[0].shape[0])
-    )
+    return module.net(prev, cur, module.net.init_memory(prev.batch_size))
 
 
 def pair_scores(
