@@ -34,6 +34,7 @@ import lightning as L
 from dvlo4d.data.batch_plan import BatchPlan, batch_plan_of
 from dvlo4d.data.clip_batch import ClipBatch, PaddingBatch
 from dvlo4d.data.clip_cache import ClipCache
+from dvlo4d.data.config import DataConfig
 from dvlo4d.data.datasets import ClipLoader, SequenceChunkDataset, TrainClipDataset
 from dvlo4d.data.remote import RemoteShardSet, open_shard_set
 from dvlo4d.data.shards import ClipEntry, ShardSet
@@ -75,7 +76,7 @@ class ClipDataModule(L.LightningDataModule):
 
     def __init__(
         self,
-        cfg: Any,
+        cfg: DataConfig,
         seed: int = 0,
         rank: int | None = None,
         world_size: int | None = None,
@@ -147,7 +148,7 @@ class ClipDataModule(L.LightningDataModule):
             )
 
     def _check_train_shards(self, shards: ShardSet) -> None:
-        step, T = int(self.cfg.frame_step), int(self.cfg.clip_len)
+        step, T = self.cfg.frame_step, self.cfg.clip_len
         if shards.clip_len % step or shards.clip_len // step != T:
             raise ConfigError(
                 f"{shards.root}: shards hold clips of {shards.clip_len} pairs; with data.frame_step={step} "
@@ -165,7 +166,7 @@ class ClipDataModule(L.LightningDataModule):
             raise RuntimeError("call setup('fit') first")
         clips: list[ClipEntry] = self.train_shards.clips_of(sequence_ids(self.cfg.train_sequences))
         if isinstance(self.train_shards, RemoteShardSet):  # shard-level streaming (streaming.py)
-            if float(self.cfg.cache_mb) > 0:
+            if self.cfg.cache_mb > 0:
                 raise ConfigError("data.cache_mb works on local shard folders only; remote shards stream")
             return streaming_dataset(
                 self.train_shards,
@@ -187,8 +188,8 @@ class ClipDataModule(L.LightningDataModule):
             self.seed,
             self.rank,
             self.world_size,
-            bool(self.cfg.augment),
-            float(self.cfg.corrupt_warn_interval_s),
+            self.cfg.augment,
+            self.cfg.corrupt_warn_interval_s,
             self._clip_cache(),
         )
 
@@ -201,15 +202,15 @@ class ClipDataModule(L.LightningDataModule):
 
     def _clip_cache(self) -> ClipCache | None:
         """One in-memory clip cache per datamodule (kept across epochs), or None (``data.cache_mb``)."""
-        if float(self.cfg.cache_mb) <= 0:
+        if self.cfg.cache_mb <= 0:
             return None
-        if int(self.cfg.num_workers) != 0:
+        if self.cfg.num_workers != 0:
             raise ConfigError(
                 f"data.cache_mb={self.cfg.cache_mb} needs data.num_workers=0: the cache lives in the "
                 f"training process (loader workers restart every epoch and would lose it)"
             )
         if self._cache is None:
-            self._cache = ClipCache(self.train_shards.read_clip, self.transform, float(self.cfg.cache_mb))
+            self._cache = ClipCache(self.train_shards.read_clip, self.transform, self.cfg.cache_mb)
         return self._cache
 
     def train_dataloader(self) -> ClipLoader:
@@ -217,8 +218,8 @@ class ClipDataModule(L.LightningDataModule):
         self._totals["train"] = len(dataset.clips)
         loader = ClipLoader(
             dataset,
-            int(self.cfg.num_workers),
-            int(self.cfg.prefetch_factor),
+            self.cfg.num_workers,
+            self.cfg.prefetch_factor,
             epoch_fn=self._current_epoch,
             on_batch=functools.partial(self._count, "train"),
             rank=self.rank,
@@ -248,7 +249,7 @@ class ClipDataModule(L.LightningDataModule):
         new = [k for k in batch.read.corrupt_keys if k not in seen]
         seen.update(new)
         batch.read.corrupt_total = len(seen)
-        total, limit = self._totals.get(split, 0), float(self.cfg.max_corrupt_fraction)
+        total, limit = self._totals.get(split, 0), self.cfg.max_corrupt_fraction
         if split == "train" and new and total and len(seen) > limit * total:  # evaluation only counts
             raise DataFormatError(
                 self._shard_names(seen),
@@ -269,26 +270,22 @@ class ClipDataModule(L.LightningDataModule):
         sequences = sequence_ids(getattr(self.cfg, f"{split}_sequences")) if shards is not None else []
         mine: list[str] = []
         if sequences:
-            step = int(self.cfg.frame_step)
+            step = self.cfg.frame_step
             pairs = {s: (int(shards.sequences[s]["num_frames"]) - 1) // step for s in sequences}
             mine = assign_sequences(pairs, self.world_size)[self.rank]
         dataset = SequenceChunkDataset(
             shards,
             mine,
             self.transform,
-            int(self.cfg.clip_len),
-            int(self.cfg.sub_clip_len),
-            float(self.cfg.corrupt_warn_interval_s),
+            self.cfg.clip_len,
+            self.cfg.sub_clip_len,
+            self.cfg.corrupt_warn_interval_s,
             padding=bool(sequences),
         )
         self._totals[split] = len(dataset.plan)
-        workers = min(int(self.cfg.num_workers), 1)  # one worker keeps the chunks in frame order
+        workers = min(self.cfg.num_workers, 1)  # one worker keeps the chunks in frame order
         return ClipLoader(
-            dataset,
-            workers,
-            int(self.cfg.prefetch_factor),
-            on_batch=functools.partial(self._count, split),
-            rank=self.rank,
+            dataset, workers, self.cfg.prefetch_factor, on_batch=functools.partial(self._count, split), rank=self.rank
         )
 
     def val_dataloader(self) -> ClipLoader:

@@ -37,11 +37,11 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
 from dvlo4d.data.clip_batch import ClipBatch, ReadReport
+from dvlo4d.data.config import DataConfig
 from dvlo4d.data.datasets import TrainClipDataset, worker_slot
 from dvlo4d.data.remote import RemoteShardSet
 from dvlo4d.data.shards import ClipEntry, RawClip
@@ -285,7 +285,7 @@ def streaming_dataset(
     shards: RemoteShardSet,
     clips: Sequence[ClipEntry],
     transform: ClipTransform,
-    cfg: Any,
+    cfg: DataConfig,
     seed: int,
     rank: int,
     world_size: int,
@@ -298,12 +298,12 @@ def streaming_dataset(
         clips,
         transform,
         int(batch_size),
-        int(cfg.sub_clip_len),
+        cfg.sub_clip_len,
         seed,
         rank,
         world_size,
-        bool(cfg.augment),
-        float(cfg.corrupt_warn_interval_s),
-        int(cfg.num_workers),
-        int(cfg.shuffle_buffer),
+        cfg.augment,
+        cfg.corrupt_warn_interval_s,
+        cfg.num_workers,
+        cfg.shuffle_buffer,
     )
