@@ -277,10 +277,14 @@ def measure_training(
 
 
 def _in_child(fn, *args):
-    """Run ``fn(*args)`` in a fresh process (clean peak RSS on CPU)."""
+    """Run ``fn(*args)`` in a fresh process (clean peak RSS on CPU) with the allocator setting of
+    a ``dvlo4d`` command (:mod:`dvlo4d.runtime.allocator`) where this process has it."""
     import multiprocessing as mp
 
-    with mp.get_context("spawn").Pool(1, maxtasksperchild=1) as pool:
+    from dvlo4d.runtime.allocator import allocator_setting, retain_freed_memory
+
+    setup = retain_freed_memory if allocator_setting()["retain_freed_memory"] else None
+    with mp.get_context("spawn").Pool(1, initializer=setup, maxtasksperchild=1) as pool:
         return pool.apply(fn, args)
 
 
@@ -289,6 +293,7 @@ def run(args: argparse.Namespace) -> dict:
 
     from dvlo4d.config import load_config
     from dvlo4d.model.network import DVLO4D
+    from dvlo4d.runtime.allocator import allocator_setting
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -307,6 +312,7 @@ def run(args: argparse.Namespace) -> dict:
         "cameras": cfg.model.num_cameras,
         "parameters": n_params,
         "sub_clip_len": sub_clip,
+        "allocator": allocator_setting(),
         "memory_measure": "cuda max_memory_allocated - allocated before the step"
         if cuda
         else "CPU peak RSS increase during the step (ru_maxrss, fresh process per measurement)",

@@ -15,7 +15,9 @@ tree runs
 in alternating order. Per tree: the medians; per tree after the first: the median and range of
 the per-iteration ratios to the baseline (``train_ratio``, ``infer_ratio``), which cancel the
 machine's drift. ``NAME=PATH:key=value,key=value`` gives that tree config overrides (e.g. the
-baseline's recipe on a newer checkout). A baseline checkout beside this one:
+baseline's recipe on a newer checkout). The trees share the process and so its C allocator's
+setting (``allocator`` in the output, :mod:`dvlo4d.runtime.allocator`): a ratio here is that of
+the code alone; what the setting itself saves shows between separate ``dvlo4d bench model`` runs. A baseline checkout beside this one:
 ``git worktree add ../base <commit>``.
 """
 
@@ -115,6 +117,8 @@ def _online_seconds(tree: dict[str, Any]) -> float:
 def run(args: argparse.Namespace) -> dict:
     import torch
 
+    from dvlo4d.runtime.allocator import allocator_setting
+
     if args.threads:
         torch.set_num_threads(args.threads)
     specs = [parse_tree(s) for s in args.tree]
@@ -139,6 +143,7 @@ def run(args: argparse.Namespace) -> dict:
         "batch": args.batch_size,
         "iters": args.iters,
         "threads": torch.get_num_threads(),
+        "allocator": allocator_setting(),
         "baseline": base,
         "trees": {},
     }

@@ -248,6 +248,7 @@ def run(args: argparse.Namespace) -> dict:
     import torch
 
     from dvlo4d.benchmarks.model import _build, _sizes, sub_clip_step, synthetic_frames
+    from dvlo4d.runtime.allocator import allocator_setting
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -286,6 +287,7 @@ def run(args: argparse.Namespace) -> dict:
         "batch": batch,
         "sub_clip_len": T,
         "pose_solver": cfg.model.pose_solver,
+        "allocator": allocator_setting(),
         "roof": {k: round(v, 3) for k, v in roof.items()},
         "train": train,
         "infer": infer,

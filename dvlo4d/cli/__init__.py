@@ -17,6 +17,7 @@ import sys
 from dvlo4d import __version__
 from dvlo4d.cli.help import HelpFormatter, examples_epilog
 from dvlo4d.errors import DVLO4DError, StorageError, is_path_conflict, is_storage_error
+from dvlo4d.runtime.allocator import retain_freed_memory
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -46,6 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
+    retain_freed_memory()  # freed tensors reused, not page-faulted in again (dvlo4d/runtime/allocator.py)
     try:
         return int(args.func(args) or 0)
     except DVLO4DError as exc:

@@ -54,8 +54,15 @@ def cpu_model() -> str:
 
 
 def machine() -> dict[str, object]:
-    """Where a speed was measured: ``cpu`` (:func:`cpu_model`), ``cores`` (logical CPUs) and
-    ``torch_threads``."""
+    """Where a speed was measured: ``cpu`` (:func:`cpu_model`), ``cores`` (logical CPUs),
+    ``torch_threads`` and ``allocator`` (:func:`dvlo4d.runtime.allocator.allocator_setting`)."""
     import torch
 
-    return {"cpu": cpu_model(), "cores": os.cpu_count(), "torch_threads": torch.get_num_threads()}
+    from dvlo4d.runtime.allocator import allocator_setting
+
+    return {
+        "cpu": cpu_model(),
+        "cores": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "allocator": allocator_setting(),
+    }

@@ -37,3 +37,4 @@ def test_machine_names_the_cpu_and_the_thread_counts():
 
     m = machine()
     assert isinstance(m["cpu"], str) and m["cpu"] and m["cores"] >= 1 and m["torch_threads"] >= 1
+    assert m["allocator"]["retain_freed_memory"] in (True, False)  # where the speed's allocator is said
