@@ -109,20 +109,67 @@ class MaskedSequential(nn.Sequential):
     masks the invalid slots (masked max, masked softmax). Under ``trainer.sync_batchnorm``, or
     with fewer than two valid rows in training (no batch statistics), the whole tensor runs
     with the mask handed to each BatchNorm; the invalid rows of the output are zeros either way.
+    Outside training every BatchNorm is folded into the Linear before it (:meth:`folded`).
     """
 
     def forward(self, x: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
         if valid is None:
-            return super().forward(x)
+            return self._layers(x)
         flat = x.reshape(-1, x.shape[-1])  # (P, C)
         rows = valid.reshape(-1).nonzero().squeeze(1)  # (P_valid,)
         if (self.training and rows.numel() < 2) or any(getattr(m, "sync", False) for m in self):
             for layer in self:
                 x = layer(x, valid) if isinstance(layer, ChannelLastBatchNorm) else layer(x)
             return torch.where(valid.unsqueeze(-1), x, torch.zeros((), dtype=x.dtype, device=x.device))
-        y = super().forward(flat.index_select(0, rows))  # (P_valid, C_out)
+        y = self._layers(flat.index_select(0, rows))  # (P_valid, C_out)
         out = y.new_zeros(flat.shape[0], y.shape[-1]).index_copy(0, rows, y)
         return out.view(*x.shape[:-1], y.shape[-1])
+
+    def folded(self) -> list[tuple[torch.Tensor, torch.Tensor | None, nn.Module | None]] | None:
+        """Outside training: the layers as ``(weight, bias, activation)`` steps, each BatchNorm
+        (running statistics: a per-channel affine map) folded into the Linear before it,
+        ``gamma (W x + b - mu) / sqrt(var + eps) + beta = (s W) x + s (b - mu) + beta`` with
+        ``s = gamma / sqrt(var + eps)``; one matmul and one in-place activation per layer instead
+        of a matmul, a BatchNorm pass and a new activation tensor. None in training, for a
+        BatchNorm without running statistics, or for a layer it does not know."""
+        if self.training:
+            return None
+        steps: list[tuple[torch.Tensor, torch.Tensor | None, nn.Module | None]] = []
+        layers = list(self)
+        i = 0
+        while i < len(layers):
+            linear = layers[i]
+            if not isinstance(linear, nn.Linear):
+                return None
+            weight, bias = linear.weight, linear.bias
+            i += 1
+            if i < len(layers) and isinstance(layers[i], nn.BatchNorm1d):
+                norm = layers[i]
+                if norm.running_mean is None or norm.running_var is None:
+                    return None
+                scale = torch.rsqrt(norm.running_var + norm.eps)  # (C,)
+                shift = -norm.running_mean if bias is None else bias - norm.running_mean
+                if norm.affine:
+                    scale = scale * norm.weight
+                weight, bias = weight * scale.unsqueeze(1), shift * scale
+                if norm.affine:
+                    bias = bias + norm.bias
+                i += 1
+            activation = None
+            if i < len(layers) and isinstance(layers[i], (nn.ReLU, nn.LeakyReLU)):
+                activation = layers[i]
+                i += 1
+            steps.append((weight, bias, activation))
+        return steps
+
+    def _layers(self, x: torch.Tensor) -> torch.Tensor:
+        """The layers on position-wise rows x (..., C): the folded steps outside training."""
+        steps = self.folded()
+        if steps is None:
+            return super().forward(x)
+        for weight, bias, activation in steps:
+            x = _activate_(nn.functional.linear(x, weight, bias), activation)
+        return x
 
     def grouped(
         self,
@@ -173,8 +220,9 @@ class MaskedSequential(nn.Sequential):
             return self(torch.cat(parts, -1), valid)
         widths = [through.out_features if through is not None else slots[0].shape[-1]]
         widths += [s.shape[-1] for s in slots[1:]] + [t.shape[-1] for t, _ in tables]
-        weights = list(first.weight.split(widths, dim=1))
-        bias = first.bias
+        steps = self.folded()  # outside training: the first BatchNorm folded into the first Linear
+        weight, bias = (first.weight, first.bias) if steps is None else steps[0][:2]
+        weights = list(weight.split(widths, dim=1))
         if through is not None:  # W_s (A s + b) = (W_s A) s + W_s b
             folded = weights[0] @ through.weight  # (C_1, C_s)
             shift = weights[0] @ through.bias if through.bias is not None else None
@@ -198,10 +246,24 @@ class MaskedSequential(nn.Sequential):
         h = nn.functional.linear(torch.cat(inputs, -1) if len(inputs) > 1 else inputs[0], torch.cat(columns, 1), bias)
         for table_out, at in projected:
             h = h.add_(table_out.index_select(0, at))  # h: this call's own matmul output
-        for layer in list(self)[1:]:
-            h = layer(h)  # (P_valid, C_out)
+        if steps is None:
+            for layer in list(self)[1:]:
+                h = layer(h)  # (P_valid, C_out)
+        else:
+            h = _activate_(h, steps[0][2])
+            for weight, bias, activation in steps[1:]:
+                h = _activate_(nn.functional.linear(h, weight, bias), activation)
         out = h.new_zeros(flat.shape[0], h.shape[-1]).index_copy(0, rows, h)
         return out.view(B, N, K, h.shape[-1])
+
+
+def _activate_(x: torch.Tensor, activation: nn.Module | None) -> torch.Tensor:
+    """``activation(x)`` in place on a Linear's fresh output x (ReLU or LeakyReLU; None: x)."""
+    if activation is None:
+        return x
+    if isinstance(activation, nn.LeakyReLU):
+        return nn.functional.leaky_relu_(x, activation.negative_slope)
+    return x.relu_()
 
 
 def make_mlp(

@@ -1,5 +1,6 @@
 """The fast paths compute what the plain ones did: window grouping read as a strided view of the
-grid, and masked MLPs run on the valid rows only. The plain code paths are kept here as
+grid, masked MLPs run on the valid rows only, and outside training their BatchNorms folded into
+the Linears. The plain code paths are kept here as
 reference functions (not in the package); fixed inputs go through both and every output, every
 gradient and every BatchNorm statistic is compared. Each comparison is also shown to notice a
 path that computes something else (a neighbour from the wrong index, a dropped row)."""
@@ -21,7 +22,7 @@ from dvlo4d.model.grouping import (
     valid_points,
     window_offsets,
 )
-from dvlo4d.model.layers import ChannelLastBatchNorm, MaskedSequential, masked_max, shared_mlp
+from dvlo4d.model.layers import ChannelLastBatchNorm, MaskedSequential, make_mlp, masked_max, shared_mlp
 from dvlo4d.model.point_to_plane import PlaneTarget, projective_match
 from dvlo4d.projection import cylindrical_pixels
 from tests.helpers.network import tiny_network
@@ -259,6 +260,62 @@ def test_few_valid_rows_and_synchronised_statistics_take_the_whole_tensor():
     assert torch.allclose(mlp(x, one)[one], _reference_masked_sequential(mlp, x, one)[one], atol=1e-5)
     mlp[1].sync = True  # trainer.sync_batchnorm without a process group: the masked path, same numbers
     assert torch.allclose(mlp(x, valid)[valid], _reference_masked_sequential(mlp, x, valid)[valid], atol=1e-5)
+
+
+def _evaluation_mlps():
+    """Evaluation-mode MLPs of each layer order the network builds, with running statistics and
+    affine parameters away from their initial values."""
+    torch.manual_seed(5)
+    mlps = {
+        "shared": shared_mlp(5, [16, 8]),
+        "leaky_bn": make_mlp(5, [12, 7], activation="leaky_relu", batch_norm=True),
+        "plain_head": make_mlp(5, [12, 7]),
+    }
+    for mlp in mlps.values():
+        for m in mlp:
+            if isinstance(m, torch.nn.BatchNorm1d):
+                m.running_mean.uniform_(-1.0, 1.0)
+                m.running_var.uniform_(0.2, 3.0)
+                m.weight.data.uniform_(0.5, 1.5)
+                m.bias.data.uniform_(-0.5, 0.5)
+        mlp.double().eval()
+    return mlps
+
+
+@pytest.mark.parametrize("name", ["shared", "leaky_bn", "plain_head"])
+def test_evaluation_mlps_with_folded_batchnorm_equal_the_layer_by_layer_path(name):
+    mlp = _evaluation_mlps()[name]
+    x, valid = _masked_mlp_case(6)
+    x = x.double()
+    assert mlp.folded() is not None and mlp.train().folded() is None
+    mlp.eval()
+    assert torch.allclose(mlp(x), _reference_masked_sequential(mlp, x), atol=1e-12)  # every row
+    got, expected = mlp(x, valid), _reference_masked_sequential(mlp, x, valid)
+    assert torch.allclose(got[valid], expected[valid], atol=1e-12) and (got[~valid] == 0).all()
+    # the neighbour form: a folded first Linear, the query's own row and a gathered table
+    g = torch.Generator().manual_seed(7)
+    B, N, K, M = 2, 30, 6, 9
+    slot = torch.randn(B, N, K, 3, generator=g, dtype=torch.float64)
+    own, table = (
+        torch.randn(B, N, 1, generator=g, dtype=torch.float64),
+        torch.randn(B, M, 2, generator=g, dtype=torch.float64),
+    )
+    index = torch.randint(0, M, (B, N, K), generator=g)
+    args = ([slot], [(own, None), (table, index)], valid)
+    x_in = torch.nn.Linear(3, 2).double()
+    got, expected = mlp.grouped(*args, through=x_in), _reference_grouped(mlp, *args, through=x_in)
+    assert torch.allclose(got[valid], expected[valid], atol=1e-12)
+
+
+def test_the_folding_comparison_notices_a_dropped_running_mean(monkeypatch):
+    mlp = _evaluation_mlps()["shared"]
+    x, valid = _masked_mlp_case(6)
+    x = x.double()
+    expected = _reference_masked_sequential(mlp, x, valid)
+    for m in mlp:
+        if isinstance(m, torch.nn.BatchNorm1d):
+            m.running_mean.zero_()  # what a fold that forgot the mean computes
+    assert not torch.allclose(MaskedSequential.forward(mlp, x, valid)[valid], expected[valid], atol=1e-6)
 
 
 def _training_step(net, args):
