@@ -267,7 +267,7 @@ def _evaluation_mlps():
     affine parameters away from their initial values."""
     torch.manual_seed(5)
     mlps = {
-        "shared": shared_mlp(5, [16, 8]),
+        "shared_mlp": shared_mlp(5, [16, 8]),
         "leaky_bn": make_mlp(5, [12, 7], activation="leaky_relu", batch_norm=True),
         "plain_head": make_mlp(5, [12, 7]),
     }
@@ -282,7 +282,7 @@ def _evaluation_mlps():
     return mlps
 
 
-@pytest.mark.parametrize("name", ["shared", "leaky_bn", "plain_head"])
+@pytest.mark.parametrize("name", ["shared_mlp", "leaky_bn", "plain_head"])
 def test_evaluation_mlps_with_folded_batchnorm_equal_the_layer_by_layer_path(name):
     mlp = _evaluation_mlps()[name]
     x, valid = _masked_mlp_case(6)
@@ -308,7 +308,7 @@ def test_evaluation_mlps_with_folded_batchnorm_equal_the_layer_by_layer_path(nam
 
 
 def test_the_folding_comparison_notices_a_dropped_running_mean(monkeypatch):
-    mlp = _evaluation_mlps()["shared"]
+    mlp = _evaluation_mlps()["shared_mlp"]
     x, valid = _masked_mlp_case(6)
     x = x.double()
     expected = _reference_masked_sequential(mlp, x, valid)
