@@ -2,8 +2,10 @@
 # The package as a user installs it: build the wheel, install it (not editable) into a fresh
 # virtual environment, and from a folder outside the repository run the commands a newcomer
 # runs first, on tiny sizes: --help, the packaged configs by name, synth -> shards -> fit ->
-# evaluate, the online API imported from a folder that holds a folder named dvlo4d, and with
-# WHEEL_DEMO_MINUTES=M (CI: 6) the demo itself to its table.
+# evaluate, the online API imported from a folder that holds a folder named dvlo4d, the demo's
+# planning (a budget it refuses, at once, naming the budget that fits), and with
+# WHEEL_DEMO_MINUTES=M the demo itself to its table (6: ~6.5 minutes; before a release). The
+# suite runs the demo end to end on a short plan (tests/research/test_demo.py).
 # Called by .ci/run after ./test.sh; alone: bash scripts/wheel_check.sh [WORK_DIR]
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -78,6 +80,12 @@ assert odo.trajectory.shape == (len(seq), 4, 4)
 print("online odometry:", pose[:3, 3])
 PYEOF
 cd "$WORK/user"
+say "the demo's plan: dvlo4d demo --minutes 2 refuses a fresh world at once"
+if dvlo4d demo --out demo_plan --minutes 2 --no-progress >demo_plan.txt 2>&1; then
+  echo "dvlo4d demo --minutes 2 ran on a fresh world?" >&2; exit 1
+fi
+grep -q "cannot fit the demo: .* use --minutes [0-9.]* or more" demo_plan.txt
+test ! -e demo_plan/world   # refused before generating anything
 if [ "${WHEEL_DEMO_MINUTES:-0}" != "0" ]; then
   say "the demo, as a user runs it from here: dvlo4d demo --out demo_out --minutes $WHEEL_DEMO_MINUTES"
   # the thread rule of a user's run, not the check's OMP_NUM_THREADS=1; on a busy machine the demo
