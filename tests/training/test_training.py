@@ -85,7 +85,7 @@ def test_training_loss_falls_and_the_model_tells_motions_apart(tiny_world, tmp_p
             tmp_path,
             **{
                 "run.name": "overfit",
-                "trainer.max_epochs": 12,
+                "trainer.max_epochs": 24,
                 "trainer.limit_train_batches": 1,
                 "trainer.check_val_every_n_epoch": 100,
                 "data.augment": False,
@@ -108,8 +108,10 @@ def test_training_loss_falls_and_the_model_tells_motions_apart(tiny_world, tmp_p
     pred, true = torch.cat(pred).double(), torch.cat(true).double()
     assert len(true) == 48 and true.std() > 0.05  # the two sequences do move at different speeds
     corr = torch.corrcoef(torch.stack([pred, true]))[0, 1]
-    # 24 optimizer steps give a weak but clear signal (measured: spread 0.29 x the truth's,
-    # correlation 0.42); a constant pose has no spread (0 in eval mode) and no correlation
+    # 48 optimizer steps give a clear signal (measured: spread 0.28 / 0.40 x the truth's,
+    # correlation 0.70 / 0.71 with run.seed 0 / 1; 24 steps gave 0.12 / 0.31, too near the
+    # bound to hold on another machine's world); a constant pose has no spread (0 in eval mode)
+    # and no correlation
     assert pred.std() > 0.1 * true.std() and corr > 0.2, (float(pred.std()), float(true.std()), float(corr))
 
 
