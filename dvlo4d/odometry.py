@@ -144,10 +144,12 @@ class Odometry:
         self.module = module
         module.net.eval()
         self.threads = None
-        if self.device.type == "cpu":
+        if self.device.type == "cpu":  # the process's threads and C allocator, as a dvlo4d command sets them
+            from dvlo4d.runtime.allocator import retain_freed_memory
             from dvlo4d.runtime.threads import use_threads
 
             self.threads = use_threads(module.cfg.data, 1, threads, cameras=int(module.cfg.model.num_cameras))
+            retain_freed_memory()
         from dvlo4d.runtime.progress import Ticker, is_terminal
 
         self._ticker = (

@@ -145,3 +145,12 @@ def test_camera_and_calib_counts_must_agree(odo):
         odo.step(scan(), [image(), image()])
     with pytest.raises(ValueError, match=r"calib must be \(3, 4\) or \(N_c, 3, 4\)"):
         odo.step(scan(), image(), np.eye(4))
+
+
+def test_an_odometry_on_the_cpu_keeps_freed_memory_as_a_dvlo4d_command_does(module, monkeypatch):
+    from dvlo4d.runtime import allocator
+
+    calls = []
+    monkeypatch.setattr(allocator, "retain_freed_memory", lambda: calls.append(True) or True)
+    Odometry(module, calib=calib(), threads=1)
+    assert calls == [True]
