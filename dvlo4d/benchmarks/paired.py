@@ -17,8 +17,8 @@ the per-iteration ratios to the baseline (``train_ratio``, ``infer_ratio``), whi
 machine's drift. ``NAME=PATH:key=value,key=value`` gives that tree config overrides (e.g. the
 baseline's recipe on a newer checkout). The trees share the process and so its C allocator's
 setting (``allocator`` in the output, :mod:`dvlo4d.runtime.allocator`): a ratio here is that of
-the code alone; what the setting itself saves shows between separate ``dvlo4d bench model`` runs. A baseline checkout beside this one:
-``git worktree add ../base <commit>``.
+the code alone; what the setting itself saves shows between separate ``dvlo4d bench model``
+runs. A baseline checkout beside this one: ``git worktree add ../base <commit>``.
 """
 
 from __future__ import annotations

@@ -165,11 +165,7 @@ class MaskedSequential(nn.Sequential):
     def _layers(self, x: torch.Tensor) -> torch.Tensor:
         """The layers on position-wise rows x (..., C): the folded steps outside training."""
         steps = self.folded()
-        if steps is None:
-            return super().forward(x)
-        for weight, bias, activation in steps:
-            x = _activate_(nn.functional.linear(x, weight, bias), activation)
-        return x
+        return super().forward(x) if steps is None else _run_folded(steps, x)
 
     def grouped(
         self,
@@ -250,11 +246,18 @@ class MaskedSequential(nn.Sequential):
             for layer in list(self)[1:]:
                 h = layer(h)  # (P_valid, C_out)
         else:
-            h = _activate_(h, steps[0][2])
-            for weight, bias, activation in steps[1:]:
-                h = _activate_(nn.functional.linear(h, weight, bias), activation)
+            h = _run_folded(steps[1:], _activate_(h, steps[0][2]))
         out = h.new_zeros(flat.shape[0], h.shape[-1]).index_copy(0, rows, h)
         return out.view(B, N, K, h.shape[-1])
+
+
+def _run_folded(
+    steps: list[tuple[torch.Tensor, torch.Tensor | None, nn.Module | None]], x: torch.Tensor
+) -> torch.Tensor:
+    """x (..., C) through :meth:`MaskedSequential.folded` steps: a Linear and an in-place activation each."""
+    for weight, bias, activation in steps:
+        x = _activate_(nn.functional.linear(x, weight, bias), activation)
+    return x
 
 
 def _activate_(x: torch.Tensor, activation: nn.Module | None) -> torch.Tensor:

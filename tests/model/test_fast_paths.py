@@ -307,7 +307,9 @@ def test_evaluation_mlps_with_folded_batchnorm_equal_the_layer_by_layer_path(nam
     assert torch.allclose(got[valid], expected[valid], atol=1e-12)
 
 
-def test_the_folding_comparison_notices_a_dropped_running_mean(monkeypatch):
+def test_the_folding_comparison_notices_a_dropped_running_mean():
+    """The running mean moves the output beyond the equivalence tolerance: a fold that forgot it
+    would fail the comparison above."""
     mlp = _evaluation_mlps()["shared_mlp"]
     x, valid = _masked_mlp_case(6)
     x = x.double()
