@@ -6,15 +6,22 @@ model's of the same seed) with its 95 % t-interval, the relative change (mean di
 full model's mean over the same seeds) and a two-sided sign test; beside it the paper's t_rel and
 relative change; the verdict says whether the interval lies above 0 (the row is worse than
 the full model), below it (better) or holds it (no measurable effect). The validation figures (decisions) get the same table below the reported one.
+
+A last table reads the pair probes of every run (:mod:`dvlo4d.evaluation.probe`, held-out pairs with
+empty memory banks): whether a row *measures* the motion along the track or guesses it. A row can
+score a fair t_rel with a speed prior alone (a constant forward motion near the sequences' mean);
+its identical pairs then move as far as its real ones and its forward motion does not follow the
+truth (correlation near 0).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
+from dvlo4d.evaluation.probe import PairProbe
 from dvlo4d.runtime.files import write_text
 from dvlo4d.study.rows import BY_NAME, PAPER_FULL_T_REL
-from dvlo4d.study.stats import finite, seed_figures
+from dvlo4d.study.stats import finite, mean_sd, seed_figures
 
 WHICH = {"heldout": "held-out sequences (reported)", "validation": "validation world (decisions)"}
 
@@ -104,6 +111,53 @@ def markdown(summary: list[dict], title: str) -> str:
     return "\n".join(lines)
 
 
+def probe_summary(data: dict, order: list[str] | None = None) -> list[dict]:
+    """Per row with probed runs, over its seeds: mean and SD of the forward motion's correlation
+    with the truth, the mean true and predicted forward motion [m], the mean forward motion of the
+    reversed pairs and the mean |t| of identical pairs, and how many seeds register the pair
+    (:attr:`~dvlo4d.evaluation.probe.PairProbe.registers`)."""
+    records = [r for r in data["records"] if r.get("probe")]
+    names = list(dict.fromkeys([*(order or []), *(r["row"] for r in records)]))
+    out = []
+    for name in names:
+        probes = [PairProbe(**r["probe"]) for r in records if r["row"] == name]
+        if not probes:
+            continue
+        corr, corr_sd = mean_sd([p.forward_corr for p in probes if finite(p.forward_corr)])
+        out.append(
+            {
+                "row": name,
+                "seeds": len(probes),
+                "forward_corr_mean": corr,
+                "forward_corr_sd": corr_sd,
+                **{
+                    key: sum(getattr(p, key) for p in probes) / len(probes)
+                    for key in ("true_forward", "forward", "reversed_forward", "identical_translation")
+                },
+                "registering": sum(p.registers for p in probes),
+            }
+        )
+    return out
+
+
+def probe_markdown(summary: list[dict]) -> str:
+    """The table of :func:`probe_summary`."""
+    lines = [
+        "### pair probes (held-out pairs, empty memory): does the row measure the motion?",
+        "",
+        "| row | seeds | forward corr with truth (mean ± sd) | true forward m | forward m | reversed pairs m "
+        "| identical pairs \\|t\\| m | seeds that register |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for s in summary:
+        lines.append(
+            f"| {s['row']} | {s['seeds']} | {_f(s['forward_corr_mean'], '.2f')} ± {_f(s['forward_corr_sd'], '.2f')} | "
+            f"{_f(s['true_forward'], '.2f')} | {_f(s['forward'], '.2f')} | {_f(s['reversed_forward'], '+.2f')} | "
+            f"{_f(s['identical_translation'], '.2f')} | {s['registering']}/{s['seeds']} |"
+        )
+    return "\n".join(lines)
+
+
 def plot(summary: list[dict], data: dict, path: Path) -> Path:
     """Left: t_rel per row, every seed a dot, the mean a bar. Right: the relative change of t_rel
     against full (mean and 95 % interval) beside the paper's."""
@@ -164,7 +218,10 @@ def write_report(out: Path, data: dict, order: list[str] | None = None) -> dict:
         "those seeds; the paper's figures are KITTI 07-10 after 300 epochs.",
         "",
     ]
+    probes = probe_summary(data, order)
     text = "\n".join(head + [markdown(summaries[w], WHICH[w]) + "\n" for w in WHICH])
+    if probes:
+        text += "\n" + probe_markdown(probes) + "\n"
     out.mkdir(parents=True, exist_ok=True)
     write_text(out / "table.md", text)
     png = plot(summaries["heldout"], data, out / "study.png") if data["records"] else None
@@ -174,4 +231,5 @@ def write_report(out: Path, data: dict, order: list[str] | None = None) -> dict:
         "png": str(png) if png else None,
         "rows": summaries["heldout"],
         "validation_rows": summaries["validation"],
+        "probes": probes,
     }

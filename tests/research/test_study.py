@@ -292,3 +292,51 @@ def test_emit_slurm_array_job_runs_one_row_and_seed_per_task(tmp_path, capsys):
     )
     assert bad.returncode == 2 and "8 tasks" in bad.stderr
     assert re.search(r"sbatch --dependency=afterany:\$jobid --wrap \"dvlo4d study --report", text)
+
+
+def _probe(forward: float, identical: float, reversed_: float, corr: float) -> dict:
+    """A PairProbe dict with the forward figures given and the yaw figures of a registering run."""
+    return {
+        "pairs": 120,
+        "true_forward": 0.75,
+        "forward": forward,
+        "reversed_forward": reversed_,
+        "identical_translation": identical,
+        "forward_corr": corr,
+        "true_yaw_std": 0.4,
+        "yaw_std": 0.4,
+        "yaw_corr": 0.99,
+        "reversed_yaw_corr": 0.99,
+        "identical_yaw": 0.01,
+    }
+
+
+def test_the_probe_table_tells_a_speed_prior_from_a_measurement(tmp_path):
+    """Two runs that register (reversed pairs backwards, identical pairs still) and one that
+    guesses a constant speed (identical pairs move as far as real ones): the table's means, SDs
+    and counts against the numbers given; a NaN correlation is left out of the mean, not the counts."""
+    results = Results(tmp_path / "results.json")
+    results.begin({"config": "demo", "budget": {"steps": 10}, "overrides": []})
+    probes = {
+        ("full", 0): _probe(0.74, 0.05, -0.70, 0.9),
+        ("full", 1): _probe(0.76, 0.10, -0.72, 0.7),
+        ("full", 2): _probe(0.95, 0.90, +0.88, float("nan")),
+        ("no_sqf", 0): _probe(0.90, 0.85, +0.80, 0.1),
+    }
+    for (row, seed), probe in probes.items():
+        assert results.append(
+            {"row": row, "seed": seed, "t_rel_mean": 10.0, "r_rel_mean": 1.0, "steps": 10, "probe": probe}
+        )
+    assert results.append({"row": "no_tiu", "seed": 0, "t_rel_mean": 10.0, "r_rel_mean": 1.0, "steps": 10})  # no probe
+    out = study_report.write_report(tmp_path, results.load(), ["full", "no_sqf"])
+    by = {s["row"]: s for s in out["probes"]}
+    assert set(by) == {"full", "no_sqf"}  # a row without probed runs has no line
+    full = by["full"]
+    assert full["seeds"] == 3 and full["registering"] == 2
+    assert full["forward_corr_mean"] == pytest.approx(0.8)
+    assert full["forward_corr_sd"] == pytest.approx(math.sqrt(0.02))  # sample SD of 0.9 and 0.7
+    assert full["identical_translation"] == pytest.approx(1.05 / 3)
+    assert full["reversed_forward"] == pytest.approx((-0.70 - 0.72 + 0.88) / 3)
+    assert by["no_sqf"]["registering"] == 0
+    line = next(x for x in Path(out["table"]).read_text().splitlines() if x.startswith("| full | 3 |"))
+    assert "0.80 ± 0.14" in line and "| 2/3 |" in line and "| -0.18 |" in line
