@@ -187,6 +187,19 @@ class ModelConfig:
             searched around a point's own pixel [ours].
         solver_normal_window: ``point_to_plane``: the window (rows, cols) of the input grid whose
             points (within the gate) fit a match's plane [ours].
+        photometric_weight: ``point_to_plane``: beta, the weight of the camera's photometric
+            Gauss-Newton terms added to every step (0: none, the paper's); the current frame's
+            input points seen by a camera, coloured in its image, matched in the previous image
+            (dvlo4d/model/photometric.py; DVL-SLAM's direct alignment). A LiDAR-only network
+            (``fusion: none``) has no camera and no such terms [ours].
+        photometric_kernel: the Geman-McClure scale of the colour residual (normalised image
+            units) [ours].
+        photometric_strides: the box filter of the images per refinement level 0..L-2 (finest
+            first): coarse images first, a wider basin [ours].
+        photometric_threshold: the photometric terms enter only the directions whose plane
+            information (an eigenvalue of the step's normal matrix, confidences summing to 1) is
+            below this: the camera fills what the planes leave free and cannot bias the rest
+            (degeneracy-aware fusion, Zhang et al., ICRA 2016) [ours].
         pose_init: ``"identity"``: every pose output layer (refinement heads, TIU heads) starts
             at the identity pose (zero weights, bias q = (1, 0, 0, 0)) [ours]; ``"default"``:
             PyTorch's default init, as the [ELO] code (random rotations of 70-170 deg at first).
@@ -259,6 +272,10 @@ class ModelConfig:
     solver_gate: float = 1.0
     solver_window: list[int] = field(default_factory=lambda: [5, 17])
     solver_normal_window: list[int] = field(default_factory=lambda: [3, 9])
+    photometric_weight: float = 0.0
+    photometric_kernel: float = 0.5
+    photometric_strides: list[int] = field(default_factory=lambda: [1, 2, 4])
+    photometric_threshold: float = 0.05
     pose_init: str = "identity"
     # temporal interaction and update (switches of Table VI's TIU row and Table VIII's T_h)
     use_tiu: bool = True
@@ -352,6 +369,14 @@ class ModelConfig:
             )
         if self.solver_damping <= 0:
             raise ValueError(f"model.solver_damping: must be > 0, got {self.solver_damping}")
+        if self.photometric_weight < 0 or self.photometric_kernel <= 0 or self.photometric_threshold <= 0:
+            raise ValueError(
+                "model.photometric_weight must be >= 0, model.photometric_kernel and model.photometric_threshold > 0"
+            )
+        if len(self.photometric_strides) != L - 1 or min(self.photometric_strides) < 1:
+            raise ValueError(f"model.photometric_strides: {L - 1} strides >= 1 (levels 0..L-2)")
+        if self.photometric_weight > 0 and self.pose_solver != "point_to_plane":
+            raise ValueError("model.photometric_weight: the photometric terms join the point_to_plane solver's steps")
         if self.solver_iterations < 1:
             raise ValueError(f"model.solver_iterations: must be >= 1, got {self.solver_iterations}")
         if self.fine_cost_target not in ("level", "input"):

@@ -31,6 +31,7 @@ from dvlo4d.model.grouping import valid_points
 from dvlo4d.model.image_encoder import ImageEncoder
 from dvlo4d.model.layers import maybe_checkpoint, rename_legacy_keys
 from dvlo4d.model.memory import MemoryState
+from dvlo4d.model.photometric import PhotometricTarget
 from dvlo4d.model.point_encoder import PointEncoder, SetConv
 from dvlo4d.model.point_to_plane import PlaneTarget, PointToPlanePoseSolver
 from dvlo4d.model.pose_solver import ProcrustesPoseSolver
@@ -52,11 +53,14 @@ class FrameEncoding:
     xyz: per level l0..l(L-1), (B, H_l, W_l, 3) points of the level grid (zeros = empty).
     features: per level, (B, H_l, W_l, C_l).
     input_xyz: (B, H, W, 3) the input grid (``model.fine_cost_target: input`` searches it).
+    camera: the frame's images as encoded (:class:`FrameInputs` with its grid) when the network
+        fuses the camera, for the photometric terms (``model.photometric_weight``); else None.
     """
 
     xyz: list[torch.Tensor]
     features: list[torch.Tensor]
     input_xyz: torch.Tensor
+    camera: FrameInputs | None = None
 
     @property
     def input_rows(self) -> int:
@@ -172,7 +176,7 @@ class FrameEncoder(nn.Module):
             )
             xyzs.append(xyz)
             feats.append(features)
-        return FrameEncoding(xyzs, feats, input_xyz)
+        return FrameEncoding(xyzs, feats, input_xyz, frame if self.fuses else None)
 
 
 def _legacy_keys_hook(state_dict: dict, prefix: str, *args: Any) -> None:
@@ -238,7 +242,7 @@ class DVLO4D(nn.Module):
         def pose_head() -> PoseHead:
             return PoseHead(dim=D, hidden=cfg.head_hidden, dropout=cfg.head_dropout, identity_init=identity)
 
-        def pose_solver() -> ProcrustesPoseSolver | PointToPlanePoseSolver | None:
+        def pose_solver(level: int) -> ProcrustesPoseSolver | PointToPlanePoseSolver | None:
             if cfg.pose_solver == "procrustes":
                 return ProcrustesPoseSolver(dim=D, damping=cfg.solver_damping, iterations=cfg.solver_iterations)
             if cfg.pose_solver == "point_to_plane":
@@ -249,6 +253,7 @@ class DVLO4D(nn.Module):
                     gate=cfg.solver_gate,
                     window=cfg.solver_window,
                     normal_window=cfg.solver_normal_window,
+                    photometric_stride=cfg.photometric_strides[level],
                 )
             return None
 
@@ -278,7 +283,7 @@ class DVLO4D(nn.Module):
                 up_embedding=upsampler(l),
                 up_mask=upsampler(l),
                 head=pose_head() if cfg.pose_solver == "regression" or cfg.solver_prior == "head" else None,
-                solver=pose_solver(),
+                solver=pose_solver(l),
             )
             for l in reversed(range(L - 1))
         )
@@ -316,6 +321,23 @@ class DVLO4D(nn.Module):
         rows = enc.xyz[level].shape[1]
         return level_fov(self.cfg.fov_up_deg, self.cfg.fov_down_deg, enc.input_rows, row_stride, rows)
 
+    def _photometric_target(self, prev: FrameEncoding, cur: FrameEncoding) -> PhotometricTarget | None:
+        """The camera's terms of the pair (:mod:`dvlo4d.model.photometric`): the current frame's
+        input points and both frames' images; None when ``model.photometric_weight`` is 0 or the
+        network does not fuse the camera (``model.fusion: none`` is LiDAR only)."""
+        if self.cfg.photometric_weight <= 0 or cur.camera is None or prev.camera is None:
+            return None
+        B = cur.input_xyz.shape[0]
+        return PhotometricTarget(
+            cur.input_xyz.reshape(B, -1, 3),
+            (cur.camera.image, cur.camera.lidar_to_image),
+            (prev.camera.image, prev.camera.lidar_to_image),
+            cur.camera.image_size,
+            weight=self.cfg.photometric_weight,
+            kernel=self.cfg.photometric_kernel,
+            threshold=self.cfg.photometric_threshold,
+        )
+
     def estimate(self, prev: FrameEncoding, cur: FrameEncoding, memory: MemoryState) -> DVLO4DOutput:
         """Pose of the pair (previous, current) from the two encodings and the memory."""
         if memory.history_len != self.cfg.history_len:
@@ -335,9 +357,10 @@ class DVLO4D(nn.Module):
         qs, ts = [q], [t]
         state = LevelState(cur.xyz[L - 1], embedding, mask, q, t)  # un-warped grid: the whole pose is pending
         planes = PlaneTarget(prev.input_xyz, (self.cfg.fov_up_deg, self.cfg.fov_down_deg))
+        camera = self._photometric_target(prev, cur)
         for step, level in zip(self.refine, reversed(range(L - 1))):
             q, t, state = maybe_checkpoint(
-                step, f1[level], f2[level], state, q, t, self._level_fov(cur, level), planes, enabled=ckpt
+                step, f1[level], f2[level], state, q, t, self._level_fov(cur, level), planes, camera, enabled=ckpt
             )
             qs.append(q)
             ts.append(t)

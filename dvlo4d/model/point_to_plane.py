@@ -44,6 +44,8 @@ whose embedding carries the fused image features, sets the others. Nothing here 
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
 from torch import nn
 
@@ -53,6 +55,9 @@ from dvlo4d.model.layers import masked_softmax
 from dvlo4d.model.pose_solver import axis_angle_to_quat
 from dvlo4d.model.precision import compose_pose, float32_region
 from dvlo4d.projection import cylindrical_pixels
+
+if TYPE_CHECKING:
+    from dvlo4d.model.photometric import PhotometricTarget
 
 MIN_NORMAL_POINTS = 4  # a plane fit needs at least this many neighbours (itself included)
 MIN_SPREAD_RATIO = 1e-2  # middle / largest eigenvalue below this: the points lie on a line (one ring)
@@ -198,21 +203,41 @@ def weighted_point_to_plane(
     weights: torch.Tensor,
     damping: float,
     toward: torch.Tensor | None = None,
+    extra: tuple[torch.Tensor, torch.Tensor, float] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The damped Gauss-Newton step ``(dq, dt)`` (B, 4), (B, 3) moving points p (B, N, 3) onto
     the planes through y (B, N, 3) with normals n (B, N, 3), under weights (B, N) (summing to 1,
     zeros where a point is not used): Low's linearisation ``a_i = [p_i x n_i, n_i]``. The damping
     pulls the step toward ``toward`` (B, 6) = (w, dt) (the prior's step, ``model.solver_prior:
-    head``) instead of zero: ``(H + lambda I) x = g + lambda toward``."""
+    head``) instead of zero: ``(H + lambda I) x = g + lambda toward``. ``extra`` ((B, 6, 6), (B, 6),
+    threshold): more normal equations in the same tangent space (the camera's photometric terms),
+    added only in the directions the planes leave weak (:func:`weak_directions`)."""
     a = torch.cat([torch.linalg.cross(p, n, dim=-1), n], -1)  # (B, N, 6)
     r = (n * (y - p)).sum(-1)  # (B, N)
     wa = a * weights[..., None]
     H = torch.einsum("bni,bnj->bij", wa, a) + damping * torch.eye(6, dtype=p.dtype, device=p.device)  # (B, 6, 6)
     g = torch.einsum("bni,bn->bi", wa, r)  # (B, 6)
+    if extra is not None:
+        weak = weak_directions(H.detach() - damping * torch.eye(6, dtype=p.dtype, device=p.device), extra[2])
+        H = H + (weak @ extra[0].to(H.dtype) @ weak)
+        g = g + (weak @ extra[1].to(g.dtype)[..., None])[..., 0]
     if toward is not None:
         g = g + damping * toward.to(g.dtype)
     x = torch.linalg.solve(H, g)  # (B, 6)
     return axis_angle_to_quat(x[:, :3]), x[:, 3:]
+
+
+def weak_directions(H: torch.Tensor, threshold: float) -> torch.Tensor:
+    """The projector (B, 6, 6) onto the eigenvectors of the planes' information H (B, 6, 6) whose
+    eigenvalue is below ``threshold``: the directions the planes leave to the damping (the motion
+    along a tunnel's walls). Other terms enter only there, so they cannot bias what the planes
+    determine (degeneracy-aware fusion: Zhang, Kaess & Singh, "On degeneracy of optimization-based
+    state estimation problems", ICRA 2016). Computed without gradients (an eigenvector's derivative
+    diverges where eigenvalues meet)."""
+    with torch.no_grad():
+        evals, evecs = torch.linalg.eigh(H.double())  # ascending
+        keep = (evals < threshold).to(evecs.dtype)  # (B, 6)
+        return ((evecs * keep[:, None]) @ evecs.transpose(-1, -2)).to(H.dtype)
 
 
 def tangent(dq: torch.Tensor, dt: torch.Tensor) -> torch.Tensor:
@@ -234,12 +259,15 @@ def register_to_planes(
     damping: float,
     iterations: int,
     prior: tuple[torch.Tensor, torch.Tensor] | None = None,
+    camera: tuple[PhotometricTarget, tuple[torch.Tensor, torch.Tensor], int] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """``iterations`` re-matched point-to-plane steps (module docstring) of points p (B, N, 3)
     with confidences (B, N) (>= 0, zeros where a point is not used), composed -> (dq, dt). A
     match's plane is fitted to the frame-2 points of ``normal_window`` within ``gate`` of it.
     ``prior`` (dq, dt): the residual pose the damping pulls the steps toward (zero without it):
-    each step's damping term is ``lambda |x_so_far + step - x_prior|^2`` in the tangent space."""
+    each step's damping term is ``lambda |x_so_far + step - x_prior|^2`` in the tangent space.
+    ``camera`` (target, (q, t), stride): the photometric terms (:mod:`dvlo4d.model.photometric`)
+    of the pose ``(dq, dt)`` composed onto ``(q, t)``, the pose p was warped with, at ``stride``."""
     B = p.shape[0]
     dq = p.new_zeros(B, 4)
     dq[:, 0] = 1.0
@@ -256,7 +284,12 @@ def register_to_planes(
         w = confidence * geman_mcclure(r, gate / 3.0 ** (step / max(iterations - 1, 1))) * found
         w = w / w.sum(1, keepdim=True).clamp_min(torch.finfo(w.dtype).tiny)  # all zero: the zero step
         toward = None if prior is None else tangent(*prior) - tangent(dq, dt)  # (B, 6)
-        step_q, step_t = weighted_point_to_plane(moved, y, n, w, damping, toward)
+        extra = None
+        if camera is not None:
+            photometric, (q0, t0), stride = camera
+            pose = compose_pose(dq.detach(), dt.detach(), q0.detach(), t0.detach())
+            extra = (*photometric.normal_equations(*pose, stride), photometric.threshold)
+        step_q, step_t = weighted_point_to_plane(moved, y, n, w, damping, toward, extra)
         dq, dt = compose_pose(step_q, step_t, dq, dt)
     return dq, dt
 
@@ -274,9 +307,11 @@ class PointToPlanePoseSolver(nn.Module):
         gate: float,
         window: tuple[int, int] | list[int],
         normal_window: tuple[int, int] | list[int],
+        photometric_stride: int = 1,
     ) -> None:
         super().__init__()
         self.damping, self.iterations, self.gate = damping, iterations, gate
+        self.photometric_stride = photometric_stride
         self.window, self.normal_window = tuple(window), tuple(normal_window)
         self.confidence = nn.Linear(2 * dim, 1)
 
@@ -288,10 +323,16 @@ class PointToPlanePoseSolver(nn.Module):
         mask: torch.Tensor,
         target: PlaneTarget,
         prior: tuple[torch.Tensor, torch.Tensor] | None = None,
+        camera: PhotometricTarget | None = None,
+        warped_with: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """xyz (B, N, 3) warped frame-1 points, valid (B, N) bool, embedding/mask (B, N, D) the
         level's ``E'`` and ``M`` -> residual (dq (B, 4), dt (B, 3)); ``prior``: the level's pose
-        head's residual, which the damping pulls toward (``model.solver_prior: head``)."""
+        head's residual, which the damping pulls toward (``model.solver_prior: head``);
+        ``camera``: the pair's photometric terms at this level's stride, for the pose
+        ``warped_with`` (q (B, 4), t (B, 3)) the points were warped with."""
+        if camera is not None and warped_with is None:
+            raise ValueError("the photometric terms need the pose the points were warped with")
         logits = self.confidence(torch.cat([embedding, mask], -1)).squeeze(-1)  # (B, N)
         confidence = masked_softmax(logits, valid, dim=1)
         return register_to_planes(
@@ -304,4 +345,5 @@ class PointToPlanePoseSolver(nn.Module):
             damping=self.damping,
             iterations=self.iterations,
             prior=prior,
+            camera=None if camera is None else (camera, warped_with, self.photometric_stride),
         )

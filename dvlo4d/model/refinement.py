@@ -31,6 +31,7 @@ from dvlo4d.geometry import quat_normalize, quat_rotate
 from dvlo4d.model.cost_volume import AttentiveCostVolume
 from dvlo4d.model.grouping import Neighbours, coarse_centres, gather_neighbours, group_window, valid_points
 from dvlo4d.model.layers import init_pose_output, masked_softmax_pool, shared_mlp
+from dvlo4d.model.photometric import PhotometricTarget
 from dvlo4d.model.point_encoder import SetConv
 from dvlo4d.model.point_to_plane import PlaneTarget, PointToPlanePoseSolver
 from dvlo4d.model.pose_solver import ProcrustesPoseSolver
@@ -254,10 +255,12 @@ class RefinementLevel(nn.Module):
         t: torch.Tensor,
         fov: tuple[float, float],
         planes: PlaneTarget | None = None,
+        camera: PhotometricTarget | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, LevelState]:
         """Refine ``(q, t)`` (B, 4), (B, 3) from level l+1 with the (xyz, features) of level l of
         frames 1 and 2 ((B, H, W, 3), (B, H, W, C)); ``planes``: frame 2's input grid, needed by a
-        point-to-plane solver. Returns ``(q^l, t^l)`` and the level state."""
+        point-to-plane solver; ``camera``: the pair's photometric terms for it (None: none).
+        Returns ``(q^l, t^l)`` and the level state."""
         xyz1, feat1 = warp_and_reproject(frame1[0], frame1[1], q, t, fov)  # (B, H, W, 3), (B, H, W, C)
         soft_matches = isinstance(self.solver, ProcrustesPoseSolver)
         if not soft_matches:
@@ -285,7 +288,7 @@ class RefinementLevel(nn.Module):
             points = xyz1.reshape(B, H * W, 3)
             embedding_, mask_ = embedding.reshape(B, H * W, D), mask.reshape(B, H * W, D)
             prior = None if self.head is None else self.head(masked_softmax_pool(embedding_, mask_, valid))
-            dq, dt = self.solver(points, valid, embedding_, mask_, planes, prior)
+            dq, dt = self.solver(points, valid, embedding_, mask_, planes, prior, camera, (q, t))
         else:
 
             def rematch(moved: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # (B, N, 3), empty pixels kept empty

@@ -10,14 +10,9 @@ import torch.nn.functional as F
 
 pytest.importorskip("embreex")
 
-from dvlo4d.config import load_config
-from dvlo4d.data.synth import generate_dataset
-from dvlo4d.data.transforms import ClipTransform
-from dvlo4d.evaluation.evaluate import kitti_source, sequence_chunks
 from dvlo4d.projection import project_to_image
-from tests.helpers.paths import REPO
+from tests.helpers.tunnel_pairs import tunnel_chunk
 
-SEED = 3
 SCALES = (0.0, 0.5, 1.0, 1.5, 2.0)
 
 
@@ -40,9 +35,7 @@ def test_the_camera_references_agree_in_colour_at_the_true_motion(tmp_path):
     still at the truth; at a quarter (the stride of the tiny network's finest image level),
     box-filtered, the dip is shallower than at a half (on these frames it is no dip: a coarse view
     of a tunnel hardly changes under forward motion, so standing still agrees best)."""
-    generate_dataset(tmp_path, "tunnel", ["00"], 40, SEED)
-    cfg = load_config(REPO / "conf" / "experiment" / "tiny.yaml")
-    batch, _ = list(sequence_chunks(kitti_source(tmp_path, "00"), ClipTransform.from_config(cfg.data, 0), 8))[-1]
+    batch = tunnel_chunk(tmp_path)
     errors = {}
     for stride in (1, 2, 4):
         per_scale = {s: [] for s in SCALES}
