@@ -32,8 +32,8 @@ EXAMPLES = (
     "dvlo4d study --rows table6 --seed 0-4 --steps 2000 --out study_t6",
     "dvlo4d study --rows all --seed 0,1,2 --minutes 10 --out study_demo        # again: resumes",
     "dvlo4d study --report --out study_demo                                      # table and plot only",
-    "dvlo4d study --preset tunnel --world tunnel_world --rows full,no_sqf,table7 --seed 0-4 --minutes 10 "
-    "--out study_tunnel",
+    "dvlo4d study --preset tunnel --world tunnel_world --rows full,no_sqf --seed 0-9 --steps 250 --out study_tunnel "
+    "data.reverse_prob=0.0 model.solver_prior=head model.photometric_weight=0.3   # docs/ABLATIONS.md",
     "dvlo4d study --diagnose full --interventions none,image_noise --out study_tunnel --world tunnel_world",
     "dvlo4d study --camera-summary docs/camera_world/summary.json --out study_tunnel",
     "dvlo4d study --diagnose full --out study_demo --world demo_world            # test-time interventions",

@@ -195,7 +195,8 @@ class ModelConfig:
         photometric_kernel: the Geman-McClure scale of the colour residual (normalised image
             units) [ours].
         photometric_strides: the box filter of the images per refinement level 0..L-2 (finest
-            first): coarse images first, a wider basin [ours].
+            first; empty: 2^l at level l, 1, 2, 4 for four levels): coarse images first, a wider
+            basin [ours].
         photometric_threshold: the photometric terms enter only the directions whose plane
             information (an eigenvalue of the step's normal matrix, confidences summing to 1) is
             below this: the camera fills what the planes leave free and cannot bias the rest
@@ -274,7 +275,7 @@ class ModelConfig:
     solver_normal_window: list[int] = field(default_factory=lambda: [3, 9])
     photometric_weight: float = 0.0
     photometric_kernel: float = 0.5
-    photometric_strides: list[int] = field(default_factory=lambda: [1, 2, 4])
+    photometric_strides: list[int] = field(default_factory=list)
     photometric_threshold: float = 0.05
     pose_init: str = "identity"
     # temporal interaction and update (switches of Table VI's TIU row and Table VIII's T_h)
@@ -327,6 +328,10 @@ class ModelConfig:
         :func:`dvlo4d.config.load_config`): the network then takes them without a second check."""
         return self.__dict__.get("_passed") == self._values()
 
+    def photometric_stride(self, level: int) -> int:
+        """The box filter of the photometric terms at refinement level ``level`` (0 = finest)."""
+        return self.photometric_strides[level] if self.photometric_strides else 2**level
+
     def validate(self) -> None:
         """Raise ``ValueError`` naming every value out of range (:func:`range_problems`), else the
         first inconsistent field. The one place that checks the ``model`` keys: ``dvlo4d config``
@@ -373,8 +378,8 @@ class ModelConfig:
             raise ValueError(
                 "model.photometric_weight must be >= 0, model.photometric_kernel and model.photometric_threshold > 0"
             )
-        if len(self.photometric_strides) != L - 1 or min(self.photometric_strides) < 1:
-            raise ValueError(f"model.photometric_strides: {L - 1} strides >= 1 (levels 0..L-2)")
+        if self.photometric_strides and (len(self.photometric_strides) != L - 1 or min(self.photometric_strides) < 1):
+            raise ValueError(f"model.photometric_strides: {L - 1} strides >= 1 (levels 0..L-2), or none")
         if self.photometric_weight > 0 and self.pose_solver != "point_to_plane":
             raise ValueError("model.photometric_weight: the photometric terms join the point_to_plane solver's steps")
         if self.solver_iterations < 1:

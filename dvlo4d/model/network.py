@@ -253,7 +253,7 @@ class DVLO4D(nn.Module):
                     gate=cfg.solver_gate,
                     window=cfg.solver_window,
                     normal_window=cfg.solver_normal_window,
-                    photometric_stride=cfg.photometric_strides[level],
+                    photometric_stride=cfg.photometric_stride(level),
                 )
             return None
 

@@ -33,9 +33,9 @@ import torch.nn.functional as F
 
 from dvlo4d.geometry import quat_rotate
 from dvlo4d.model.grouping import valid_points
-from dvlo4d.model.point_to_plane import geman_mcclure
+from dvlo4d.model.point_to_plane import ExtraTerms, geman_mcclure
 from dvlo4d.model.pose_solver import skew
-from dvlo4d.model.precision import float32_region
+from dvlo4d.model.precision import compose_pose, float32_region
 from dvlo4d.projection import project_to_image
 
 MIN_DEPTH = 1.0  # m along the optical axis: nearer points are not used (the camera's near field)
@@ -117,6 +117,17 @@ class PhotometricTarget:
             prev = _pooled(self.previous[0], stride)
             self._kept[stride] = (template, seen, prev, _gradients(prev).flatten(2, 3))
         return self._kept[stride]
+
+    def terms_for_level(self, warped_with: tuple[torch.Tensor, torch.Tensor], stride: int) -> ExtraTerms:
+        """The photometric terms of a level's steps (``extra_terms`` of
+        :func:`~dvlo4d.model.point_to_plane.register_to_planes`): its steps ``(dq, dt)`` compose onto
+        ``warped_with`` (q (B, 4), t (B, 3)), the pose the level's points were warped with."""
+        q0, t0 = (x.detach() for x in warped_with)
+
+        def terms(dq: torch.Tensor, dt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, float]:
+            return (*self.normal_equations(*compose_pose(dq, dt, q0, t0), stride), self.threshold)
+
+        return terms
 
     @torch.no_grad()
     @float32_region

@@ -44,7 +44,7 @@ whose embedding carries the fused image features, sets the others. Nothing here 
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from collections.abc import Callable
 
 import torch
 from torch import nn
@@ -56,8 +56,9 @@ from dvlo4d.model.pose_solver import axis_angle_to_quat
 from dvlo4d.model.precision import compose_pose, float32_region
 from dvlo4d.projection import cylindrical_pixels
 
-if TYPE_CHECKING:
-    from dvlo4d.model.photometric import PhotometricTarget
+# more normal equations of the pose so far (dq, dt) of a level's steps: (H (B, 6, 6), g (B, 6), the
+# plane-information threshold below which they enter; the camera's photometric terms)
+ExtraTerms = Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor, float]]
 
 MIN_NORMAL_POINTS = 4  # a plane fit needs at least this many neighbours (itself included)
 MIN_SPREAD_RATIO = 1e-2  # middle / largest eigenvalue below this: the points lie on a line (one ring)
@@ -259,15 +260,15 @@ def register_to_planes(
     damping: float,
     iterations: int,
     prior: tuple[torch.Tensor, torch.Tensor] | None = None,
-    camera: tuple[PhotometricTarget, tuple[torch.Tensor, torch.Tensor], int] | None = None,
+    extra_terms: ExtraTerms | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """``iterations`` re-matched point-to-plane steps (module docstring) of points p (B, N, 3)
     with confidences (B, N) (>= 0, zeros where a point is not used), composed -> (dq, dt). A
     match's plane is fitted to the frame-2 points of ``normal_window`` within ``gate`` of it.
     ``prior`` (dq, dt): the residual pose the damping pulls the steps toward (zero without it):
     each step's damping term is ``lambda |x_so_far + step - x_prior|^2`` in the tangent space.
-    ``camera`` (target, (q, t), stride): the photometric terms (:mod:`dvlo4d.model.photometric`)
-    of the pose ``(dq, dt)`` composed onto ``(q, t)``, the pose p was warped with, at ``stride``."""
+    ``extra_terms(dq, dt)``: more normal equations of the step so far (the camera's photometric
+    terms, :mod:`dvlo4d.model.photometric`), added where the planes leave a direction weak."""
     B = p.shape[0]
     dq = p.new_zeros(B, 4)
     dq[:, 0] = 1.0
@@ -284,11 +285,7 @@ def register_to_planes(
         w = confidence * geman_mcclure(r, gate / 3.0 ** (step / max(iterations - 1, 1))) * found
         w = w / w.sum(1, keepdim=True).clamp_min(torch.finfo(w.dtype).tiny)  # all zero: the zero step
         toward = None if prior is None else tangent(*prior) - tangent(dq, dt)  # (B, 6)
-        extra = None
-        if camera is not None:
-            photometric, (q0, t0), stride = camera
-            pose = compose_pose(dq.detach(), dt.detach(), q0.detach(), t0.detach())
-            extra = (*photometric.normal_equations(*pose, stride), photometric.threshold)
+        extra = None if extra_terms is None else extra_terms(dq.detach(), dt.detach())
         step_q, step_t = weighted_point_to_plane(moved, y, n, w, damping, toward, extra)
         dq, dt = compose_pose(step_q, step_t, dq, dt)
     return dq, dt
@@ -311,7 +308,7 @@ class PointToPlanePoseSolver(nn.Module):
     ) -> None:
         super().__init__()
         self.damping, self.iterations, self.gate = damping, iterations, gate
-        self.photometric_stride = photometric_stride
+        self.photometric_stride = photometric_stride  # the box filter of this level's photometric terms
         self.window, self.normal_window = tuple(window), tuple(normal_window)
         self.confidence = nn.Linear(2 * dim, 1)
 
@@ -323,16 +320,12 @@ class PointToPlanePoseSolver(nn.Module):
         mask: torch.Tensor,
         target: PlaneTarget,
         prior: tuple[torch.Tensor, torch.Tensor] | None = None,
-        camera: PhotometricTarget | None = None,
-        warped_with: tuple[torch.Tensor, torch.Tensor] | None = None,
+        extra_terms: ExtraTerms | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """xyz (B, N, 3) warped frame-1 points, valid (B, N) bool, embedding/mask (B, N, D) the
         level's ``E'`` and ``M`` -> residual (dq (B, 4), dt (B, 3)); ``prior``: the level's pose
         head's residual, which the damping pulls toward (``model.solver_prior: head``);
-        ``camera``: the pair's photometric terms at this level's stride, for the pose
-        ``warped_with`` (q (B, 4), t (B, 3)) the points were warped with."""
-        if camera is not None and warped_with is None:
-            raise ValueError("the photometric terms need the pose the points were warped with")
+        ``extra_terms``: more normal equations of each step (:func:`register_to_planes`)."""
         logits = self.confidence(torch.cat([embedding, mask], -1)).squeeze(-1)  # (B, N)
         confidence = masked_softmax(logits, valid, dim=1)
         return register_to_planes(
@@ -345,5 +338,5 @@ class PointToPlanePoseSolver(nn.Module):
             damping=self.damping,
             iterations=self.iterations,
             prior=prior,
-            camera=None if camera is None else (camera, warped_with, self.photometric_stride),
+            extra_terms=extra_terms,
         )

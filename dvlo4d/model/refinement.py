@@ -288,7 +288,8 @@ class RefinementLevel(nn.Module):
             points = xyz1.reshape(B, H * W, 3)
             embedding_, mask_ = embedding.reshape(B, H * W, D), mask.reshape(B, H * W, D)
             prior = None if self.head is None else self.head(masked_softmax_pool(embedding_, mask_, valid))
-            dq, dt = self.solver(points, valid, embedding_, mask_, planes, prior, camera, (q, t))
+            photometric = None if camera is None else camera.terms_for_level((q, t), self.solver.photometric_stride)
+            dq, dt = self.solver(points, valid, embedding_, mask_, planes, prior, photometric)
         else:
 
             def rematch(moved: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # (B, N, 3), empty pixels kept empty

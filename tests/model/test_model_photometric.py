@@ -136,7 +136,7 @@ def _register(batch, pair: int, offset: float, weight: float) -> tuple[float, fl
             gate=model.solver_gate,
             damping=model.solver_damping,
             iterations=3,
-            camera=(camera, (q, t), stride) if weight > 0 else None,
+            extra_terms=camera.terms_for_level((q, t), stride) if weight > 0 else None,
         )
         q, t = compose_pose(dq, dt, q, t)
     R = quat_to_matrix(q)[0] @ truth[0, :3, :3].T

@@ -104,9 +104,9 @@ def test_estimate_with_oracle_matches_ends_at_the_true_motion(monkeypatch):
     state: dict[str, torch.Tensor] = {}
     original_forward = RefinementLevel.forward
 
-    def forward(self, frame1, frame2, coarse, q, t, fov, planes=None):
+    def forward(self, frame1, frame2, coarse, q, t, fov, planes=None, camera=None):
         state["into_level"] = qt_to_matrix(q, t)  # (B, 4, 4) the pose the level warps frame 1 with
-        return original_forward(self, frame1, frame2, coarse, q, t, fov, planes)
+        return original_forward(self, frame1, frame2, coarse, q, t, fov, planes, camera)
 
     def oracle(xyz1: torch.Tensor) -> torch.Tensor:  # warped points (B, H, W, 3) -> T_gt inv(T_est) p
         B = xyz1.shape[0]
