@@ -81,23 +81,24 @@ def test_the_normal_equations_hold_the_jacobian_of_the_colour_residual():
 
 
 def test_a_gauss_newton_step_on_the_colours_alone_recovers_a_small_motion():
-    """The template coloured at a known motion: one step from the identity lands near it."""
+    """The current camera sees each point where the previous camera sees it moved by a known
+    motion (its projection is the previous one's times that motion): one step from the identity
+    lands near the motion."""
     points, image = _points(), _smooth_image()
     truth_q = axis_angle_to_quat(torch.tensor([[0.0, 0.004, -0.006]], dtype=torch.float64))
     truth_t = torch.tensor([[0.15, 0.04, -0.03]], dtype=torch.float64)
-    moved = quat_rotate(truth_q[:, None], points) + truth_t[:, None]
-    view = (image, LIDAR_TO_IMAGE[None, None])
-    # the current frame is the previous one seen from the moved points: its template is the colour there
-    target = PhotometricTarget(points, view, view, torch.tensor([[[48, 64]]]), weight=1.0, kernel=1e6, threshold=1.0)
-    target._at_stride(1)
-    shifted = PhotometricTarget(moved, view, view, torch.tensor([[[48, 64]]]), weight=1.0, kernel=1e6, threshold=1.0)
-    template = shifted._at_stride(1)[0]
-    target._kept[1] = (template, target._kept[1][1] & shifted._kept[1][1], *target._kept[1][2:])
+    motion = torch.eye(4, dtype=torch.float64)
+    motion[:3, :3], motion[:3, 3] = quat_to_matrix(truth_q)[0], truth_t[0]
+    current = (image, (LIDAR_TO_IMAGE @ motion)[None, None])
+    previous = (image, LIDAR_TO_IMAGE[None, None])
+    target = PhotometricTarget(
+        points, current, previous, torch.tensor([[[48, 64]]]), weight=1.0, kernel=1e6, threshold=1.0
+    )
     identity = torch.tensor([[1.0, 0, 0, 0]], dtype=torch.float64)
     H, rhs = target.normal_equations(identity, torch.zeros(1, 3, dtype=torch.float64), 1)
     x = torch.linalg.solve(H, rhs)[0]
     want = torch.cat([2 * truth_q[0, 1:], truth_t[0]])
-    assert torch.allclose(x, want, atol=0.25 * want.abs().max().item()), (x, want)
+    assert torch.allclose(x[:3], want[:3], atol=5e-4) and torch.allclose(x[3:], want[3:], atol=5e-3), (x, want)
 
 
 def test_weak_directions_project_onto_the_eigenvectors_below_the_threshold():
