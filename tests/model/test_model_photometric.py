@@ -196,3 +196,23 @@ def test_the_photometric_keys_are_checked():
         load_config(DEMO, ["model.photometric_strides=[1,2]"])
     with pytest.raises(Exception, match="photometric"):
         load_config(DEMO, ["model.photometric_weight=-1"])
+
+
+def test_points_no_camera_sees_add_nothing():
+    """Points behind the camera or outside its image, and empty points: zero terms, no NaN, and a
+    pair of frames where one sees points and the other none keeps its own terms."""
+    image = _smooth_image()
+    behind = _points() * torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64)
+    empty = torch.zeros_like(behind)
+    identity = torch.tensor([[1.0, 0, 0, 0]], dtype=torch.float64)
+    for points in (behind, empty):
+        H, rhs = _target(points, image).normal_equations(identity, torch.zeros(1, 3, dtype=torch.float64), 2)
+        assert torch.equal(H, torch.zeros_like(H)) and torch.equal(rhs, torch.zeros_like(rhs))
+    both = torch.cat([_points(), behind])  # (2, n, 3): frame 0 seen, frame 1 not
+    view = (image.expand(2, -1, -1, -1, -1), LIDAR_TO_IMAGE[None, None].expand(2, -1, -1, -1))
+    target = PhotometricTarget(both, view, view, torch.tensor([[[48, 64]]] * 2), weight=1.0, kernel=1e6, threshold=1.0)
+    t0 = torch.tensor([[0.3, 0.0, 0.0]] * 2, dtype=torch.float64)
+    H, rhs = target.normal_equations(identity.expand(2, -1), t0, 1)
+    alone, _ = _target(_points(), image).normal_equations(identity, t0[:1], 1)
+    assert torch.allclose(H[0], alone[0]) and torch.equal(H[1], torch.zeros_like(H[1]))
+    assert torch.isfinite(rhs).all()
