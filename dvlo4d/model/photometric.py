@@ -34,7 +34,6 @@ import torch.nn.functional as F
 from dvlo4d.geometry import quat_rotate
 from dvlo4d.model.grouping import valid_points
 from dvlo4d.model.point_to_plane import ExtraTerms, geman_mcclure
-from dvlo4d.model.pose_solver import skew
 from dvlo4d.model.precision import compose_pose, float32_region
 from dvlo4d.projection import project_to_image
 
@@ -144,13 +143,15 @@ class PhotometricTarget:
         g = _sample(grads, uv, self.padded_hw).unflatten(-1, (3, 2)) / stride  # (B, Nc, M, 3, 2) per full-res pixel
         P, z = to_image[:, :, None], depth.clamp_min(1e-5)[..., None]  # (B, Nc, 1, 3, 4), (B, Nc, M, 1)
         duv_dp = (P[..., :2, :3] - uv[..., :, None] * P[..., 2:3, :3]) / z[..., None]  # (B, Nc, M, 2, 3)
-        dp_dx = torch.cat(
-            [-skew(moved), torch.eye(3, dtype=moved.dtype, device=moved.device).expand(*moved.shape, 3)], -1
-        )
-        J = g @ duv_dp @ dp_dx[:, None]  # (B, Nc, M, 3, 6)
+        # d(u, v)/d(w, dt) of a left step p -> p + w x p + dt: rows [p x a, a] for a = du/dp, dv/dp
+        # (a . (w x p) = w . (p x a)), as the point-to-plane rows [p x n, n]
+        p = moved[:, None, :, None].expand_as(duv_dp)  # (B, Nc, M, 2, 3)
+        duv_dx = torch.cat([torch.linalg.cross(p, duv_dp, dim=-1), duv_dp], -1)  # (B, Nc, M, 2, 6)
+        J = g[..., 0:1] * duv_dx[..., 0:1, :] + g[..., 1:2] * duv_dx[..., 1:2, :]  # (B, Nc, M, 3, 6)
         rho = geman_mcclure(e.norm(dim=-1), self.kernel) * ok  # (B, Nc, M)
         rho = rho / rho.sum((1, 2), keepdim=True).clamp_min(torch.finfo(rho.dtype).tiny)
         rho = rho * self.weight
-        H = torch.einsum("bkmci,bkmcj,bkm->bij", J, J, rho)  # (B, 6, 6)
-        rhs = -torch.einsum("bkmci,bkmc,bkm->bi", J, e, rho)  # (B, 6)
-        return H, rhs
+        B = J.shape[0]
+        J, e = J.reshape(B, -1, 6), e.reshape(B, -1, 1)  # rows over (camera, point, channel)
+        wJ = J * rho[..., None].expand(-1, -1, -1, 3).reshape(B, -1, 1)
+        return wJ.transpose(1, 2) @ J, -(wJ.transpose(1, 2) @ e)[..., 0]  # (B, 6, 6), (B, 6)
