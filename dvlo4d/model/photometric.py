@@ -20,10 +20,11 @@ Gauss-Newton step, with the points ``p_i`` of the current frame's input grid tha
   image units), renormalised to sum to 1 over the points seen in both images;
 
 and adds ``beta sum_i rho_i J_i^T J_i`` to the point-to-plane normal matrix and
-``-beta sum_i rho_i J_i^T e_i`` to its right-hand side (``beta = model.photometric_weight``). The
-planes keep the directions they constrain (their information is larger); the camera sets those
-they leave to the damping. The images are the ones the network encodes, so the diagnosis's
-``image_noise`` replaces them here too. A pair that no camera sees adds nothing.
+``-beta sum_i rho_i J_i^T e_i`` to its right-hand side (``beta = model.photometric_weight``), both
+projected onto the directions whose plane information is below ``model.photometric_threshold``
+(:func:`~dvlo4d.model.point_to_plane.weak_directions`): the planes keep the directions they fix,
+the camera sets those they leave to the damping. The images are the ones the network encodes,
+so the diagnosis's ``image_noise`` replaces them here too. A pair that no camera sees adds nothing.
 """
 
 from __future__ import annotations
@@ -77,8 +78,9 @@ class PhotometricTarget:
     """The camera's side of one pair: the current frame's input points (B, M, 3) with their
     validity (B, M), the current and previous frames' normalised images (B, N_c, 3, h, w) and
     projections ``lidar_to_image`` (B, N_c, 3, 4), the valid image area (B, N_c, 2), the weight
-    ``beta`` and the kernel scale. Pooled images, gradients and templates are kept per stride: the
-    steps of a level (``solver_iterations``) share them."""
+    ``beta``, the kernel scale and the plane-information threshold of the directions the terms
+    enter. Pooled images, gradients and templates are kept per stride: the steps of a level
+    (``solver_iterations``) share them."""
 
     def __init__(
         self,
