@@ -75,9 +75,9 @@ def _in_view(uv: torch.Tensor, depth: torch.Tensor, image_size: torch.Tensor) ->
 
 
 class PhotometricTarget:
-    """The camera's side of one pair: the current frame's input points (B, M, 3) with their
-    validity (B, M), the current and previous frames' normalised images (B, N_c, 3, h, w) and
-    projections ``lidar_to_image`` (B, N_c, 3, 4), the valid image area (B, N_c, 2), the weight
+    """The camera's side of one pair: the current frame's input points (B, M, 3) (zeros: empty),
+    the current and previous frames' normalised images (B, N_c, 3, h, w) and projections
+    ``lidar_to_image`` (B, N_c, 3, 4), the valid image area (B, N_c, 2), the weight
     ``beta``, the kernel scale and the plane-information threshold of the directions the terms
     enter. Pooled images, gradients and templates are kept per stride: the steps of a level
     (``solver_iterations``) share them."""
@@ -94,29 +94,30 @@ class PhotometricTarget:
         threshold: float,
     ) -> None:
         self.current, self.previous, self.image_size = current, previous, image_size
-        self.points, self.valid = self._seen_points(points.detach())
+        self.points, self.uv, self.seen = self._seen_points(points.detach())
         self.padded_hw = tuple(current[0].shape[-2:])
         self.weight, self.kernel, self.threshold = weight, kernel, threshold
         self._kept: dict[int, tuple[torch.Tensor, ...]] = {}
 
-    def _seen_points(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The points (B, M, 3) some camera sees, packed to the front: (B, K, 3) and valid (B, K)
-        with K the most any frame has (a camera sees ~1/9 of a 360 deg scan: the steps run on K)."""
+    def _seen_points(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The points (B, M, 3) some camera sees, packed to the front: (B, K, 3) with K the most
+        any frame has (a camera sees ~1/9 of a 360 deg scan: the steps run on K), their pixels in
+        the current images (B, N_c, K, 2) and whether each camera sees them (B, N_c, K)."""
         uv, depth = project_to_image(points[:, None], self.current[1])  # (B, Nc, M, 2), (B, Nc, M)
-        seen = (_in_view(uv, depth, self.image_size).any(1) & valid_points(points)).to(torch.uint8)  # (B, M)
+        in_view = _in_view(uv, depth, self.image_size) & valid_points(points)[:, None]  # (B, Nc, M)
+        seen = in_view.any(1).to(torch.uint8)  # (B, M)
         order = seen.argsort(dim=1, descending=True, stable=True)[:, : max(int(seen.sum(1).max()), 1)]  # (B, K)
         packed = points.gather(1, order[..., None].expand(-1, -1, 3))
-        return packed, seen.gather(1, order).bool()
+        Nc = uv.shape[1]
+        at = order[:, None].expand(-1, Nc, -1)  # (B, Nc, K)
+        return packed, uv.gather(2, at[..., None].expand(-1, -1, -1, 2)), in_view.gather(2, at)
 
     def _at_stride(self, stride: int) -> tuple[torch.Tensor, ...]:
         """(template colours (B, Nc, M, 3), seen (B, Nc, M), previous image and its gradients) at ``stride``."""
         if stride not in self._kept:
-            image, to_image = self.current
-            uv, depth = project_to_image(self.points[:, None], to_image)  # (B, Nc, M, 2), (B, Nc, M)
-            template = _sample(_pooled(image, stride), uv, self.padded_hw)
-            seen = _in_view(uv, depth, self.image_size) & self.valid[:, None]
+            template = _sample(_pooled(self.current[0], stride), self.uv, self.padded_hw)
             prev = _pooled(self.previous[0], stride)
-            self._kept[stride] = (template, seen, prev, _gradients(prev).flatten(2, 3))
+            self._kept[stride] = (template, self.seen, prev, _gradients(prev).flatten(2, 3))
         return self._kept[stride]
 
     def terms_for_level(self, warped_with: tuple[torch.Tensor, torch.Tensor], stride: int) -> ExtraTerms:

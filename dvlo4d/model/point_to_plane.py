@@ -216,10 +216,11 @@ def weighted_point_to_plane(
     a = torch.cat([torch.linalg.cross(p, n, dim=-1), n], -1)  # (B, N, 6)
     r = (n * (y - p)).sum(-1)  # (B, N)
     wa = a * weights[..., None]
-    H = torch.einsum("bni,bnj->bij", wa, a) + damping * torch.eye(6, dtype=p.dtype, device=p.device)  # (B, 6, 6)
+    info = torch.einsum("bni,bnj->bij", wa, a)  # (B, 6, 6) the planes' information
+    H = info + damping * torch.eye(6, dtype=p.dtype, device=p.device)
     g = torch.einsum("bni,bn->bi", wa, r)  # (B, 6)
     if extra is not None:
-        weak = weak_directions(H.detach() - damping * torch.eye(6, dtype=p.dtype, device=p.device), extra[2])
+        weak = weak_directions(info.detach(), extra[2])
         H = H + (weak @ extra[0].to(H.dtype) @ weak)
         g = g + (weak @ extra[1].to(g.dtype)[..., None])[..., 0]
     if toward is not None:
